@@ -1,0 +1,335 @@
+"""The robot-controller interface every back-end implements.
+
+Back-ends: KUKA RSI (streaming UDP), KUKA via KUKAVARPROXY/EKI handshake programs, Modbus TCP
+register maps, UR via ur_rtde, CAN controllers (AgileX PiPER Cartesian targets, CiA 402 drives).
+
+Template method: the public methods check state, limits and the safety envelope *before
+anything is sent*, then call the ``_*_internal`` hooks that do the device I/O. Inside robcal the
+flange pose is a :class:`~robcal.solver.poses.Pose` ``base_from_flange`` (mm, rotation matrix);
+joints are radians. Vendor units (KUKA mm/deg A-B-C, UR m/rotation vector, register scales)
+are converted only inside a back-end.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import numpy as np
+from numpy.typing import NDArray
+from robcal.solver.poses import Pose, exp_so3, log_so3, rotation_angle_rad
+
+from robcal.errors import ConnectionLostError, DeviceTimeoutError, RobotFaultError, SafetyError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a back-end can do and how fine its numbers are.
+
+    ``native_rotation``: the controller's convention ("kuka_abc_deg", "ur_rotvec", "fanuc_wpr_deg",
+    "quat_wxyz", "rpy_xyz_deg"). ``pose_resolution_mm`` / ``angle_resolution_rad`` /
+    ``joint_resolution_rad``: the quantum of the readings on the wire. ``measured_pose`` /
+    ``measured_joints``: True when the reading comes from encoders (actual), False when it is
+    the commanded set-point.
+    """
+
+    cartesian_moves: bool
+    joint_moves: bool
+    streaming: bool
+    native_rotation: str
+    pose_resolution_mm: float
+    angle_resolution_rad: float
+    joint_resolution_rad: float
+    measured_pose: bool
+    measured_joints: bool
+    n_joints: int = 6
+    max_state_rate_hz: float = 0.0
+
+
+@dataclass(frozen=True)
+class RobotStatus:
+    enabled: bool
+    moving: bool
+    error: bool = False
+    error_code: int | None = None
+    error_text: str = ""
+    protective_stop: bool = False
+    emergency_stop: bool = False
+    mode: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.enabled and not (self.error or self.protective_stop or self.emergency_stop)
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """Flange pose in the base frame, read in one atomic transaction.
+
+    ``t_robot_s``: the controller's own clock if it sends one (RSI IPOC/1000, RTDE timestamp).
+    """
+
+    base_from_flange: Pose
+    t_monotonic_s: float = field(default_factory=time.monotonic)
+    t_host_s: float = field(default_factory=time.time)
+    t_robot_s: float | None = None
+    measured: bool = True
+
+
+@dataclass(frozen=True)
+class JointSample:
+    joints_rad: NDArray[np.float64]
+    t_monotonic_s: float = field(default_factory=time.monotonic)
+    t_host_s: float = field(default_factory=time.time)
+    t_robot_s: float | None = None
+    measured: bool = True
+
+
+@dataclass(frozen=True)
+class SettledSample:
+    """An averaged standstill reading to pair with a tracker measurement.
+
+    ``pose_spread_mm`` / ``angle_spread_rad`` / ``joint_spread_rad``: the largest deviation of any
+    sample from the average during the dwell.
+    """
+
+    base_from_flange: Pose
+    joints_rad: NDArray[np.float64]
+    n_samples: int
+    pose_spread_mm: float
+    angle_spread_rad: float
+    joint_spread_rad: float
+    t_start_s: float
+    t_end_s: float
+
+
+@dataclass(frozen=True)
+class SafetyEnvelope:
+    """Where the flange may go and how fast, in the robot base frame.
+
+    ``box_min_mm`` / ``box_max_mm``: axis-aligned box for the flange origin (base frame, mm).
+    A linear move between two points in the box stays in it (the box is convex).
+    ``max_step_mm``: the longest single Cartesian move. ``joint_limits_rad``: (n, 2) lower/upper.
+    """
+
+    box_min_mm: tuple[float, float, float] = (-3000.0, -3000.0, -1000.0)
+    box_max_mm: tuple[float, float, float] = (3000.0, 3000.0, 3000.0)
+    max_linear_speed_mm_s: float = 250.0
+    max_angular_speed_rad_s: float = 0.5
+    max_joint_speed_rad_s: float = 0.5
+    max_step_mm: float = 2000.0
+    joint_limits_rad: tuple[tuple[float, float], ...] | None = None
+
+    def check_point(self, p_mm: NDArray[np.float64], what: str = "target") -> None:
+        p = np.asarray(p_mm, dtype=np.float64).reshape(3)
+        lo, hi = np.asarray(self.box_min_mm), np.asarray(self.box_max_mm)
+        if not np.all(np.isfinite(p)):
+            raise SafetyError(f"{what}: position is not finite: {p}")
+        bad = [ax for ax, v, a, b in zip("xyz", p, lo, hi, strict=True) if not a <= v <= b]
+        if bad:
+            raise SafetyError(
+                f"{what}: flange position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) mm leaves the safety "
+                f"box [{lo.tolist()} .. {hi.tolist()}] mm (base frame) on axis {', '.join(bad)}"
+            )
+
+    def check_linear_move(self, start: Pose, target: Pose, speed_mm_s: float) -> None:
+        self.check_point(target.translation_mm)
+        if not 0 < speed_mm_s <= self.max_linear_speed_mm_s:
+            raise SafetyError(
+                f"linear speed {speed_mm_s:g} mm/s outside (0, {self.max_linear_speed_mm_s:g}] mm/s"
+            )
+        step = float(np.linalg.norm(target.translation_mm - start.translation_mm))
+        if step > self.max_step_mm:
+            raise SafetyError(f"move of {step:.1f} mm exceeds max_step_mm = {self.max_step_mm:g}")
+
+    def check_joints(self, q_rad: NDArray[np.float64], speed_rad_s: float | None = None) -> None:
+        q = np.asarray(q_rad, dtype=np.float64).ravel()
+        if not np.all(np.isfinite(q)):
+            raise SafetyError(f"joint target is not finite: {q}")
+        if self.joint_limits_rad is not None:
+            if len(self.joint_limits_rad) != q.size:
+                raise SafetyError(f"joint target has {q.size} joints, limits have "
+                                  f"{len(self.joint_limits_rad)}")
+            for i, (v, (a, b)) in enumerate(zip(q, self.joint_limits_rad, strict=True)):
+                if not a <= v <= b:
+                    raise SafetyError(
+                        f"joint A{i + 1} target {np.degrees(v):.2f}° outside its limits "
+                        f"[{np.degrees(a):.1f}°, {np.degrees(b):.1f}°]"
+                    )
+        if speed_rad_s is not None and not 0 < speed_rad_s <= self.max_joint_speed_rad_s:
+            raise SafetyError(f"joint speed {speed_rad_s:g} rad/s outside (0, "
+                              f"{self.max_joint_speed_rad_s:g}] rad/s")
+
+
+class Robot(abc.ABC):
+    """A robot controller. Use as a context manager; :meth:`close` is idempotent.
+
+    Moves block until the controller reports the motion finished (or ``timeout_s`` passes, which
+    stops the robot and raises :class:`~robcal.errors.DeviceTimeoutError`). :meth:`stop` may be
+    called from another thread (e.g. a Ctrl-C handler) while a move blocks.
+    """
+
+    name: str = "abstract"
+    capabilities: Capabilities
+
+    def __init__(self, envelope: SafetyEnvelope | None = None) -> None:
+        self.envelope = envelope or SafetyEnvelope()
+        self._open = False
+
+    # ---- lifecycle ------------------------------------------------------------------------
+    def connect(self) -> dict[str, str]:
+        """Open the link; returns the controller's identity (for provenance). Idempotent."""
+        if not self._open:
+            self._identity = self._connect_internal()
+            self._open = True
+        return self._identity
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._close_internal()
+
+    def __enter__(self) -> Robot:
+        self.connect()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_open", False):
+            warnings.warn(f"{type(self).__name__} garbage-collected while open", ResourceWarning,
+                          stacklevel=1)
+
+    def _require_open(self) -> None:
+        if not self._open:
+            raise ConnectionLostError(f"{self.name} robot is not connected (call connect())")
+
+    # ---- reads ----------------------------------------------------------------------------
+    def status(self) -> RobotStatus:
+        self._require_open()
+        return self._status_internal()
+
+    def read_pose(self) -> PoseSample:
+        """Flange pose in the base frame (``base_from_flange``), one atomic read."""
+        self._require_open()
+        return self._read_pose_internal()
+
+    def read_joints(self) -> JointSample:
+        self._require_open()
+        return self._read_joints_internal()
+
+    # ---- moves ----------------------------------------------------------------------------
+    def move_linear(self, target: Pose, *, speed_mm_s: float, accel_mm_s2: float | None = None,
+                    timeout_s: float = 120.0) -> None:
+        """Straight-line move of the flange to ``target`` (``base_from_flange``)."""
+        self._require_open()
+        if not self.capabilities.cartesian_moves:
+            raise NotImplementedError(f"{self.name}: no Cartesian moves")
+        start = self._read_pose_internal().base_from_flange
+        self.envelope.check_linear_move(start, target, speed_mm_s)
+        log.info("move_linear to %s mm at %g mm/s", np.round(target.translation_mm, 3), speed_mm_s)
+        self._move_linear_internal(target, speed_mm_s, accel_mm_s2, timeout_s)
+
+    def move_joints(self, q_rad: NDArray[np.float64], *, speed_rad_s: float,
+                    accel_rad_s2: float | None = None, timeout_s: float = 120.0) -> None:
+        self._require_open()
+        if not self.capabilities.joint_moves:
+            raise NotImplementedError(f"{self.name}: no joint moves")
+        q = np.asarray(q_rad, dtype=np.float64).ravel()
+        self.envelope.check_joints(q, speed_rad_s)
+        self._move_joints_internal(q, speed_rad_s, accel_rad_s2, timeout_s)
+
+    def stop(self) -> None:
+        """Stop motion now (controlled stop). Safe to call at any time, from any thread."""
+        if self._open:
+            self._stop_internal()
+
+    def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float = 0.01,
+                     ang_tol_rad: float = 2e-5, dwell_s: float = 0.5, n_avg: int = 10,
+                     poll_s: float = 0.02) -> SettledSample:
+        """Wait until the controller says not moving and readings stay within tolerance for
+        ``dwell_s``; return the average of the last ``n_avg`` readings with their spread."""
+        self._require_open()
+        deadline = time.monotonic() + timeout_s
+        window: list[tuple[PoseSample, JointSample]] = []
+        window_start = time.monotonic()
+        while True:
+            now = time.monotonic()
+            if now > deadline:
+                raise DeviceTimeoutError(f"{self.name}: robot did not settle within {timeout_s:g} s")
+            st = self._status_internal()
+            if st.error or st.protective_stop or st.emergency_stop:
+                raise RobotFaultError(f"{self.name}: robot fault while settling: {st.error_text}",
+                                      code=st.error_code, device=self.name)
+            sample = (self._read_pose_internal(), self._read_joints_internal())
+            if st.moving or (window and not _within(window[0], sample, pos_tol_mm, ang_tol_rad)):
+                window = []
+                window_start = now
+            window.append(sample)
+            if not st.moving and now - window_start >= dwell_s and len(window) >= min(n_avg, 2):
+                return _average(window[-n_avg:], window_start, now)
+            time.sleep(poll_s)
+
+    # ---- hooks ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _connect_internal(self) -> dict[str, str]: ...
+
+    @abc.abstractmethod
+    def _close_internal(self) -> None: ...
+
+    @abc.abstractmethod
+    def _status_internal(self) -> RobotStatus: ...
+
+    @abc.abstractmethod
+    def _read_pose_internal(self) -> PoseSample: ...
+
+    @abc.abstractmethod
+    def _read_joints_internal(self) -> JointSample: ...
+
+    @abc.abstractmethod
+    def _stop_internal(self) -> None: ...
+
+    def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
+                              timeout_s: float) -> None:
+        raise NotImplementedError
+
+    def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
+                              accel_rad_s2: float | None, timeout_s: float) -> None:
+        raise NotImplementedError
+
+
+def _within(a: tuple[PoseSample, JointSample], b: tuple[PoseSample, JointSample],
+            pos_tol_mm: float, ang_tol_rad: float) -> bool:
+    pa, pb = a[0].base_from_flange, b[0].base_from_flange
+    dp = float(np.linalg.norm(pa.translation_mm - pb.translation_mm))
+    da = rotation_angle_rad(pa.rotation.T @ pb.rotation)
+    return dp <= pos_tol_mm and da <= ang_tol_rad
+
+
+def _average(window: list[tuple[PoseSample, JointSample]], t0: float, t1: float) -> SettledSample:
+    ref = window[0][0].base_from_flange
+    ts = np.array([s[0].base_from_flange.translation_mm for s in window])
+    # average rotation: mean of small rotation vectors about the first sample
+    dws = np.array([log_so3(ref.rotation.T @ s[0].base_from_flange.rotation) for s in window])
+    r_mean = ref.rotation @ exp_so3(dws.mean(axis=0))
+    t_mean = ts.mean(axis=0)
+    qs = np.array([s[1].joints_rad for s in window])
+    q_mean = qs.mean(axis=0)
+    return SettledSample(
+        base_from_flange=Pose(r_mean, t_mean),
+        joints_rad=q_mean,
+        n_samples=len(window),
+        pose_spread_mm=float(np.linalg.norm(ts - t_mean, axis=1).max()),
+        angle_spread_rad=float(np.linalg.norm(dws - dws.mean(axis=0), axis=1).max()),
+        joint_spread_rad=float(np.abs(qs - q_mean).max()),
+        t_start_s=t0,
+        t_end_s=t1,
+    )

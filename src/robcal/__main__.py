@@ -1,0 +1,3 @@
+from robcal.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,72 @@
+"""The ``robcal`` command line.
+
+Each area registers its own sub-commands from a module in :mod:`robcal.commands`; this file only
+builds the parser, dispatches, and turns :class:`~robcal.errors.RobcalError` into a one-line
+message and a non-zero exit code (never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from robcal import __version__
+from robcal.errors import RobcalError
+
+# Modules under robcal.commands that provide ``register(sub, mock_sub)``. A module that is not
+# there yet is skipped, so areas can land independently.
+COMMAND_MODULES = ("solve", "tracker", "robot", "run", "mock_tracker", "mock_robot", "mock_serve")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="robcal",
+        description="Calibrate an industrial robot against a laser tracker "
+        "(base frame in the tracker frame, optical TCP, uncertainty).",
+    )
+    parser.add_argument("--version", action="version", version=f"robcal {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    mock = sub.add_parser("mock", help="run protocol-level mock devices backed by the simulated cell")
+    mock_sub = mock.add_subparsers(dest="mock_command", metavar="DEVICE")
+    mock.set_defaults(func=lambda args: _missing(mock))
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"robcal.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"robcal.commands.{name}":
+                continue
+            raise
+        module.register(sub, mock_sub)
+    return parser
+
+
+def _missing(parser: argparse.ArgumentParser) -> int:
+    parser.print_help(sys.stderr)
+    return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(func(args) or 0)
+    except RobcalError as exc:
+        print(f"robcal: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("robcal: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0

@@ -1,0 +1,92 @@
+"""The one error hierarchy of robcal.
+
+Every error robcal raises on purpose derives from :class:`RobcalError`, and where a builtin
+exception fits, also from that builtin (so ``except TimeoutError`` keeps working). The command
+line prints ``str(error)`` of a :class:`RobcalError` and exits non-zero: messages must name the
+file, line, field or device and what was expected.
+"""
+
+from __future__ import annotations
+
+
+class RobcalError(Exception):
+    """Root of every robcal error."""
+
+    exit_code = 2
+
+
+class ConfigError(RobcalError, ValueError):
+    """A configuration file or option is wrong; the message names the file and key."""
+
+
+class InputFileError(RobcalError, ValueError):
+    """A data file (CSV, journal) is malformed; the message names the file, line and column."""
+
+
+class SolverError(RobcalError, ValueError):
+    """The numerical problem cannot be solved as posed."""
+
+
+class DegenerateGeometryError(SolverError):
+    """The measured geometry does not determine the unknowns (too few, collinear, too similar)."""
+
+
+class SafetyError(RobcalError):
+    """A motion target or speed lies outside the configured safety envelope; nothing was sent."""
+
+
+class DeviceError(RobcalError):
+    """The device answered with an error code. ``code`` is the device's own number."""
+
+    def __init__(self, message: str, *, code: int | None = None, device: str = "") -> None:
+        super().__init__(message)
+        self.code = code
+        self.device = device
+
+
+class DeviceTimeoutError(RobcalError, TimeoutError):
+    """The device did not answer within the deadline."""
+
+
+class ConnectionLostError(RobcalError, ConnectionError):
+    """The link to the device dropped or could not be opened."""
+
+
+class ProtocolError(RobcalError):
+    """Bytes on the wire did not follow the protocol. ``raw`` holds the offending frame."""
+
+    def __init__(self, message: str, *, raw: bytes | str | None = None) -> None:
+        super().__init__(message)
+        self.raw = raw
+
+
+class RobotFaultError(DeviceError):
+    """The robot controller reports a fault or stop (e-stop, protective stop, RSI stopped)."""
+
+
+class TrackerError(DeviceError):
+    """Base of tracker-side measurement errors."""
+
+
+class NoTargetError(TrackerError):
+    """No reflector found or locked."""
+
+
+class BeamBrokenError(TrackerError):
+    """The beam was interrupted during the measurement; no point was taken."""
+
+
+class BusyError(TrackerError):
+    """The instrument is busy with another operation."""
+
+
+class NotReadyError(TrackerError):
+    """The instrument is not ready (warming up, asleep, not initialised)."""
+
+
+class LicenceError(TrackerError):
+    """The instrument lacks the licence or firmware for the requested function."""
+
+
+class AbortedError(RobcalError):
+    """The operator or the program aborted the operation."""

@@ -1,0 +1,53 @@
+"""Shared test set-up.
+
+The suite runs against the *installed* robcal (the wheel, see README/.ci/run); the check below
+fails loudly if the source folders were picked up by accident instead.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+import robcal
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    where = os.path.abspath(robcal.__file__)
+    installed = "site-packages" in where.split(os.sep)
+    dev_tree = where.startswith(os.path.join(here, ".dev") + os.sep)  # scripts/dev-env, on purpose
+    if where.startswith(here + os.sep) and not (installed or dev_tree):
+        raise pytest.UsageError(
+            f"robcal imported from the source tree ({where}); install it (pip install .) and run "
+            "the tests against the install (scripts/test), or use scripts/dev-env"
+        )
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_threads():
+    """Every test must stop the threads it starts (mock servers, RSI loops)."""
+    before = set(threading.enumerate())
+    yield
+    deadline = 5.0
+    import time
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < deadline:
+        extra = [t for t in threading.enumerate() if t not in before and t.is_alive() and not t.daemon]
+        if not extra:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"test leaked threads: {[t.name for t in extra]}")
+
+
+@pytest.fixture
+def shared_dir() -> str:
+    """../shared beside the checkout (the paper, the references)."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(os.path.dirname(here), "shared")
+    if not os.path.isdir(path):
+        pytest.skip("../shared not present")
+    return path
