@@ -90,3 +90,7 @@ class LicenceError(TrackerError):
 
 class AbortedError(RobcalError):
     """The operator or the program aborted the operation."""
+
+
+class UnreachableError(SafetyError):
+    """A pose cannot be reached by the arm (outside the workspace or joint limits)."""
