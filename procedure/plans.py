@@ -1,0 +1,206 @@
+"""Plans: generators of steps for the paper's calibration procedure (and its parts).
+
+Plans touch no drivers, clocks or randomness except a seed from the config; only the runner
+executes their steps. The full procedure (Yang et al. 2018, restated in docs/procedure.md):
+
+1. home, then axis moves along +X, +Y, +Z of the base frame from home (orientation held);
+2. TCP poses (clearly different flange orientations);
+3. sample points around home;
+4. verification points (never used in the fit);
+5. back to home.
+
+Every measurement is followed by a checkpoint, so a resume restarts with a move.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Generator, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from robcal.errors import ConfigError
+from robcal.procedure.config import GenerateConfig, ProcedureConfig, RunConfig
+from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, Step
+from robcal.solver.poses import Pose, exp_so3
+
+Plan = Generator[Step, Any, list[MeasuredPoint]]
+
+
+@dataclass(frozen=True)
+class Target:
+    phase: str
+    index: int
+    pose: Pose
+
+    @property
+    def label(self) -> str:
+        return f"{self.phase}[{self.index}]"
+
+
+def axis_targets(home: Pose, distance_mm: float) -> list[Target]:
+    """Home and the three axis-move end points (+X, +Y, +Z of the base frame, orientation held)."""
+    out = [Target("home", 0, home)]
+    for i, axis in enumerate("xyz"):
+        d = np.zeros(3)
+        d[i] = distance_mm
+        out.append(Target(axis, 0, Pose(home.rotation, home.translation_mm + d)))
+    return out
+
+
+def generate_positions(gen: GenerateConfig, orientation: np.ndarray, *, phase: str,
+                       accept: Callable[[Pose], bool] | None = None,
+                       candidates: int = 400) -> list[Pose]:
+    """Spread ``gen.count`` positions over the region (farthest-point selection among seeded
+    random candidates), flange orientation ``orientation`` tilted by up to ``gen.tilt_deg``."""
+    rng = np.random.default_rng(gen.seed)
+    lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
+    cands: list[Pose] = []
+    tries = 0
+    while len(cands) < candidates and tries < candidates * 20:
+        tries += 1
+        p = lo + rng.random(3) * (hi - lo)
+        r = orientation @ _tilt(rng, gen.tilt_deg)
+        pose = Pose(r, p)
+        if accept is None or accept(pose):
+            cands.append(pose)
+    if len(cands) < gen.count:
+        raise ConfigError(f"[procedure].{phase}_generate: only {len(cands)} reachable candidate "
+                          f"poses found in the region, {gen.count} asked")
+    pts = np.array([c.translation_mm for c in cands])
+    chosen = [int(np.argmin(np.linalg.norm(pts - (lo + hi) / 2, axis=1)))]
+    dmin = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    while len(chosen) < gen.count:
+        k = int(np.argmax(dmin))
+        chosen.append(k)
+        dmin = np.minimum(dmin, np.linalg.norm(pts - pts[k], axis=1))
+    return [cands[k] for k in chosen]
+
+
+def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    if max_deg <= 0:
+        return np.eye(3)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return exp_so3(axis * np.radians(max_deg) * np.sqrt(rng.random()))
+
+
+def tcp_information(rotations: Iterable[np.ndarray]) -> np.ndarray:
+    """The 3×3 information (per unit variance) that a set of flange orientations carries about
+    the TCP when the base pose is also unknown: Σ (R_i − R̄)ᵀ (R_i − R̄)."""
+    rs = np.array(list(rotations))
+    d = rs - rs.mean(axis=0)
+    return np.einsum("nji,njk->ik", d, d)
+
+
+def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
+                       accept: Callable[[Pose], bool] | None = None,
+                       candidates: int = 300) -> list[Pose]:
+    """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
+    region, orientations tilted up to ``gen.tilt_deg`` and turned about the flange axis) to
+    maximise the smallest eigenvalue of :func:`tcp_information` (the worst-determined TCP
+    direction)."""
+    rng = np.random.default_rng(gen.seed)
+    lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
+    cands: list[Pose] = []
+    tries = 0
+    while len(cands) < candidates and tries < candidates * 20:
+        tries += 1
+        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(max(gen.tilt_deg, 1e-9))])
+        pose = Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
+        if accept is None or accept(pose):
+            cands.append(pose)
+    if len(cands) < max(gen.count, 3):
+        raise ConfigError(f"[procedure].tcp_generate: only {len(cands)} reachable candidate poses "
+                          f"found, {gen.count} asked")
+    chosen: list[int] = [0]
+    while len(chosen) < gen.count:
+        best, best_val = -1, -np.inf
+        for k in range(len(cands)):
+            if k in chosen:
+                continue
+            info = tcp_information([cands[j].rotation for j in [*chosen, k]])
+            ev = np.linalg.eigvalsh(info)
+            # lexicographic: smallest eigenvalue first, then the total
+            val = ev[0] * 1e3 + ev.sum() if len(chosen) >= 2 else ev.sum()
+            if val > best_val:
+                best, best_val = k, val
+        chosen.append(best)
+    return [cands[k] for k in chosen]
+
+
+def resolve_targets(proc: ProcedureConfig,
+                    accept: Callable[[Pose], bool] | None = None) -> dict[str, list[Target]]:
+    """All targets of the procedure by phase, generated ones included (deterministic)."""
+    tcp = list(proc.tcp_poses) or generate_tcp_poses(proc.tcp_generate, proc.home,  # type: ignore[arg-type]
+                                                    accept=accept)
+    if proc.sample_poses:
+        sample = list(proc.sample_poses)
+    else:
+        sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
+                                    phase="sample", accept=accept)
+    if proc.verify_poses:
+        verify = list(proc.verify_poses)
+    elif proc.verify_generate is not None:
+        verify = generate_positions(proc.verify_generate, proc.home.rotation, phase="verify",
+                                    accept=accept)
+    else:
+        verify = []
+    return {
+        "axis": axis_targets(proc.home, proc.axis_distance_mm),
+        "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],
+        "sample": [Target("sample", i, p) for i, p in enumerate(sample)],
+        "verify": [Target("verify", i, p) for i, p in enumerate(verify)],
+    }
+
+
+def measure_at(target: Target, proc: ProcedureConfig, speed_mm_s: float) -> Plan:
+    """Move, settle, measure (``repeats`` times), checkpoint. Returns the measured points."""
+    out: list[MeasuredPoint] = []
+    yield Move(target.pose, target.label, speed_mm_s)
+    for rep in range(proc.repeats):
+        yield Settle(target.label)
+        point = yield Measure(target.phase, target.index, target.label, rep)
+        out.append(point)
+    yield Checkpoint(f"after {target.label}")
+    return out
+
+
+def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
+    """The paper's whole procedure as one plan (see the module docstring)."""
+    proc, speed = cfg.procedure, cfg.robot.speed_mm_s
+    points: list[MeasuredPoint] = []
+    yield Note(f"procedure: {len(targets['tcp'])} TCP poses, {len(targets['sample'])} sample "
+               f"points, {len(targets['verify'])} verification points, {proc.repeats} repeat(s)")
+    home, *axes = targets["axis"]
+    yield Note("phase 1: initial rotation from axis moves along base X, Y, Z")
+    points += yield from measure_at(home, proc, speed)
+    for t in axes:
+        points += yield from measure_at(t, proc, speed)
+        yield Move(home.pose, f"home after {t.label}", speed)  # each axis move starts from home
+    yield Note("phase 2: optical TCP poses")
+    for t in targets["tcp"]:
+        points += yield from measure_at(t, proc, speed)
+    yield Note("phase 3: sample points")
+    yield Move(home.pose, "home before samples", speed)
+    for t in targets["sample"]:
+        points += yield from measure_at(t, proc, speed)
+    if targets["verify"]:
+        yield Note("phase 4: verification points")
+        for t in targets["verify"]:
+            points += yield from measure_at(t, proc, speed)
+    yield Move(home.pose, "home (end)", speed)
+    yield Note("procedure complete")
+    return points
+
+
+def all_moves(targets: dict[str, list[Target]]) -> list[Pose]:
+    """Every pose the full plan moves to, in order (for pre-flight checks)."""
+    home = targets["axis"][0].pose
+    seq = [home]
+    for t in targets["axis"][1:]:
+        seq += [t.pose, home]
+    seq += [t.pose for t in targets["tcp"]] + [home]
+    seq += [t.pose for t in targets["sample"]] + [t.pose for t in targets["verify"]] + [home]
+    return seq

@@ -1,0 +1,135 @@
+"""Pre-flight checks: everything the plan will do is checked before the robot moves.
+
+Refused (raises :class:`~robcal.errors.SafetyError` or :class:`~robcal.errors.ConfigError`):
+a target outside the safety box, a step longer than ``max_step_mm``, a target the nominal
+kinematic model cannot reach (when ``[robot].model`` names one), fewer than 3 TCP poses or a
+TCP orientation set that does not determine the TCP. Warned (journaled and reported): a poorly
+conditioned TCP set, axis moves short for the tracker's noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from robcal.errors import ConfigError, SafetyError, UnreachableError
+from robcal.procedure.config import RunConfig
+from robcal.procedure.plans import Target, all_moves, tcp_information
+from robcal.solver.poses import Pose
+
+# thresholds, documented in docs/procedure.md
+TCP_COND_WARN = 30.0
+TCP_COND_REFUSE = 1000.0
+AXIS_DIRECTION_WARN_RAD = 50e-6
+AXIS_MIN_MM = 50.0
+ASSUMED_RANGE_MM = 5000.0
+
+
+@dataclass(frozen=True)
+class Finding:
+    severity: str  # "warning" (refusals raise instead)
+    code: str
+    message: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"severity": self.severity, "code": self.code, "message": self.message}
+
+
+def tcp_condition(poses: list[Pose]) -> float:
+    """Condition number (√ of the eigenvalue ratio) of the TCP information of a pose set."""
+    if len(poses) < 3:
+        return math.inf
+    ev = np.linalg.eigvalsh(tcp_information([p.rotation for p in poses]))
+    return math.inf if ev[0] <= 1e-12 * max(ev[-1], 1e-300) else float(np.sqrt(ev[-1] / ev[0]))
+
+
+def _kinematics(model: str | None) -> Any:
+    if model is None:
+        return None
+    try:
+        from robcal.mocks.kinematics import robot_model  # nominal published geometry
+    except ImportError:  # pragma: no cover - kinematics ships with robcal
+        return None
+    try:
+        return robot_model(model)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
+
+
+def preflight(cfg: RunConfig, targets: dict[str, list[Target]]) -> list[Finding]:
+    findings: list[Finding] = []
+    env = cfg.safety
+    moves = all_moves(targets)
+    labelled = [(t.label, t.pose) for ts in targets.values() for t in ts]
+    for label, pose in labelled:
+        env.check_point(pose.translation_mm, what=f"[procedure] target {label}")
+    for a, b in zip(moves, moves[1:], strict=False):
+        step = float(np.linalg.norm(b.translation_mm - a.translation_mm))
+        if step > env.max_step_mm:
+            raise SafetyError(f"the plan moves {step:.1f} mm in one step (from "
+                              f"{np.round(a.translation_mm, 1).tolist()} to "
+                              f"{np.round(b.translation_mm, 1).tolist()} mm), more than "
+                              f"[safety].max_step_mm = {env.max_step_mm:g}")
+
+    kin = _kinematics(cfg.robot.model)
+    if kin is not None:
+        q = None
+        for label, pose in labelled:
+            seed = q if q is not None else _home_seed(kin)
+            try:
+                q = kin.ik(pose, seed)
+            except UnreachableError as exc:
+                raise SafetyError(f"[procedure] target {label} is not reachable by a nominal "
+                                  f"{cfg.robot.model}: {exc}") from exc
+            if env.joint_limits_rad is not None:
+                env.check_joints(q)
+
+    tcp = [t.pose for t in targets["tcp"]]
+    if len(tcp) < 3:
+        raise ConfigError(f"[procedure]: {len(tcp)} TCP poses; at least 3 with clearly "
+                          "different orientations are needed")
+    cond = tcp_condition(tcp)
+    if cond > TCP_COND_REFUSE:
+        raise ConfigError(f"[procedure]: the TCP poses' orientations do not determine the TCP "
+                          f"(condition {cond:.3g} > {TCP_COND_REFUSE:g}): tilt the flange about "
+                          "more than one axis")
+    if cond > TCP_COND_WARN:
+        findings.append(Finding("warning", "tcp_conditioning",
+                                f"TCP orientation set poorly conditioned (condition {cond:.1f} > "
+                                f"{TCP_COND_WARN:g}); the TCP will be weakly determined along one "
+                                "direction"))
+
+    d = cfg.procedure.axis_distance_mm
+    if d < AXIS_MIN_MM:
+        raise ConfigError(f"[procedure].axis_distance_mm = {d:g} mm is too short for the initial "
+                          f"rotation (at least {AXIS_MIN_MM:g} mm)")
+    sigma = _point_sigma_mm(cfg)
+    if sigma is not None:
+        dir_sigma = math.sqrt(2.0) * sigma / d
+        if dir_sigma > AXIS_DIRECTION_WARN_RAD:
+            findings.append(Finding("warning", "axis_short",
+                                    f"axis moves of {d:g} mm give the initial axes a direction "
+                                    f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
+                                    f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
+    return findings
+
+
+def _home_seed(kin: Any) -> np.ndarray:
+    home = getattr(kin, "home_joints_rad", None)
+    if home is not None:
+        return np.asarray(home, dtype=float)
+    lim = np.asarray(kin.joint_limits_rad, dtype=float)
+    return lim.mean(axis=1)
+
+
+def _point_sigma_mm(cfg: RunConfig) -> float | None:
+    n = cfg.solver.noise
+    if n is None:
+        return None
+    if n.sigma_mm is not None:
+        return n.sigma_mm
+    assert n.range_sigma_mm is not None and n.angle_sigma_rad is not None
+    return max(n.range_sigma_mm, n.angle_sigma_rad * ASSUMED_RANGE_MM)

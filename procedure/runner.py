@@ -1,0 +1,248 @@
+"""The runner: the only code that executes plan steps against the drivers.
+
+For every step it writes the intent to the journal, executes it, and writes the response, each
+fsynced, so nothing measured is lost and a resume can replay the journal up to the last
+checkpoint (``Runner(..., replay=state)``). Faults:
+
+- a beam break or lost target while measuring: search (near the last point seen), re-measure,
+  at most ``[tracker].max_retries`` times; each attempt is journaled;
+- a robot fault or timeout while moving or settling: stop the robot, journal it, raise
+  :class:`RunStopped` (the journal stays resumable);
+- Ctrl-C: the first stops the robot and ends the run cleanly at once (resumable); a second one
+  while stopping aborts immediately.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from robcal.drivers.robot import Robot
+from robcal.drivers.tracker import Measurement, Tracker
+from robcal.errors import (
+    BeamBrokenError,
+    NoTargetError,
+    RobcalError,
+)
+from robcal.procedure.config import RunConfig
+from robcal.procedure.journal import Journal, JournalState
+from robcal.procedure.plans import Plan
+from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+
+log = logging.getLogger(__name__)
+
+
+class RunStopped(RobcalError):
+    """The run stopped before completing; the journal is resumable with ``robcal run --resume``."""
+
+    exit_code = 3
+
+
+class Progress:
+    """A one-line progress display on stderr (only on a terminal, unless quiet)."""
+
+    def __init__(self, total: int, *, quiet: bool = False, stream: Any = None) -> None:
+        self.stream = stream or sys.stderr
+        self.enabled = not quiet and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.total = max(total, 1)
+        self.done = 0
+
+    def update(self, text: str, advance: int = 0) -> None:
+        self.done += advance
+        if self.enabled:
+            width = 30
+            filled = int(width * min(self.done, self.total) / self.total)
+            bar = "#" * filled + "-" * (width - filled)
+            self.stream.write(f"\r[{bar}] {self.done}/{self.total} {text[:50]:<50}")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Runner:
+    def __init__(self, cfg: RunConfig, tracker: Tracker, robot: Robot, journal: Journal, *,
+                 replay: JournalState | None = None, progress: Progress | None = None,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.cfg = cfg
+        self.tracker = tracker
+        self.robot = robot
+        self.journal = journal
+        self.replay = replay
+        self.progress = progress or Progress(0, quiet=True)
+        self.sleep = sleep
+        self.seq = 0
+        self.points: list[MeasuredPoint] = []
+        self._interrupts = 0
+        self._last_seen_tracker_mm: np.ndarray | None = None
+        self._settled: dict[str, Any] | None = None
+
+    # ---- signal handling ------------------------------------------------------------------
+    def _on_sigint(self, signum: int, frame: FrameType | None) -> None:
+        self._interrupts += 1
+        if self._interrupts >= 2:
+            raise KeyboardInterrupt
+        log.warning("interrupt: stopping the robot; press Ctrl-C again to abort at once")
+        try:
+            self.robot.stop()
+        except Exception:  # noqa: BLE001 - best effort in a signal handler
+            log.exception("robot stop failed")
+
+    def _check_interrupt(self) -> None:
+        if self._interrupts:
+            raise RunStopped("interrupted by the operator; resume with robcal run --resume")
+
+    # ---- main loop ------------------------------------------------------------------------
+    def run(self, plan: Plan) -> list[MeasuredPoint]:
+        installed = False
+        if threading.current_thread() is threading.main_thread():
+            prev = signal.signal(signal.SIGINT, self._on_sigint)
+            installed = True
+        try:
+            return self._run(plan)
+        except RunStopped as exc:
+            self.journal.append({"type": "stop", "reason": "stopped", "message": str(exc)})
+            raise
+        except KeyboardInterrupt:
+            self._safe_stop()
+            self.journal.append({"type": "stop", "reason": "aborted"})
+            raise
+        finally:
+            if installed:
+                signal.signal(signal.SIGINT, prev)
+            self.progress.close()
+
+    def _run(self, plan: Plan) -> list[MeasuredPoint]:
+        response: Any = None
+        while True:
+            try:
+                step = plan.send(response)
+            except StopIteration as stop:
+                self.journal.append({"type": "stop", "reason": "completed"})
+                return list(stop.value or self.points)
+            response = self._execute(step)
+            self.seq += 1
+
+    def _replaying(self) -> bool:
+        return self.replay is not None and self.seq <= self.replay.last_checkpoint
+
+    def _execute(self, step: Any) -> Any:
+        seq = self.seq
+        if self._replaying():
+            assert self.replay is not None
+            journaled = self.replay.steps.get(seq)
+            if journaled is not None and journaled.get("kind") != step.to_json().get("kind"):
+                raise RunStopped(f"journal step {seq} is {journaled.get('kind')!r} but the plan now "
+                                 f"asks for {step.to_json().get('kind')!r}: the plan changed")
+            if isinstance(step, Measure):
+                point = MeasuredPoint.from_json(self.replay.responses[seq])
+                self.points.append(point)
+                self._last_seen_tracker_mm = point.tracker_mm
+                self.progress.update(f"replayed {step.label}", 1)
+                return point
+            return None
+        self._check_interrupt()
+        self.journal.append({"type": "step", "seq": seq, "step": step.to_json()})
+        if isinstance(step, Note):
+            log.info("%s", step.text)
+            self.journal.append({"type": "done", "seq": seq, "response": None})
+            return None
+        if isinstance(step, Checkpoint):
+            self.journal.append({"type": "checkpoint", "seq": seq, "name": step.name})
+            return None
+        if isinstance(step, Move):
+            self.progress.update(f"moving to {step.label}")
+            self._guard(seq, "move", lambda: self.robot.move_linear(
+                step.target, speed_mm_s=step.speed_mm_s or self.cfg.robot.speed_mm_s,
+                accel_mm_s2=self.cfg.robot.accel_mm_s2, timeout_s=self.cfg.robot.move_timeout_s))
+            self.journal.append({"type": "done", "seq": seq, "response": None})
+            return None
+        if isinstance(step, Settle):
+            st = self.cfg.procedure.settle
+            s = self._guard(seq, "settle", lambda: self.robot.wait_settled(
+                timeout_s=st.timeout_s, pos_tol_mm=st.pos_tol_mm, ang_tol_rad=st.ang_tol_rad,
+                dwell_s=st.dwell_s, n_avg=st.n_avg))
+            self._settled = {
+                "base_from_flange": pose_to_json(s.base_from_flange),
+                "joints_rad": [float(v) for v in s.joints_rad],
+                "n_samples": s.n_samples, "pose_spread_mm": s.pose_spread_mm,
+                "angle_spread_rad": s.angle_spread_rad, "joint_spread_rad": s.joint_spread_rad,
+                "t_start_s": s.t_start_s, "t_end_s": s.t_end_s,
+                "measured": self.robot.capabilities.measured_pose,
+            }
+            self.journal.append({"type": "done", "seq": seq, "response": self._settled})
+            return self._settled
+        if isinstance(step, Measure):
+            if self._settled is None:
+                raise RunStopped(f"step {seq}: measure without a settled robot reading")
+            self.progress.update(f"measuring {step.label}")
+            m = self._measure(seq, step)
+            rec = {"phase": step.phase, "index": step.index, "label": step.label,
+                   "repeat": step.repeat, "robot": self._settled, "tracker": m.to_json()}
+            self.journal.append({"type": "done", "seq": seq, "response": rec})
+            point = MeasuredPoint.from_json(rec)
+            self.points.append(point)
+            self._last_seen_tracker_mm = point.tracker_mm
+            self.progress.update(f"measured {step.label}", 1)
+            return point
+        raise RunStopped(f"step {seq}: unknown step {step!r}")
+
+    def _guard(self, seq: int, what: str, fn: Callable[[], Any]) -> Any:
+        """Run a robot action; on any robot-side error stop the robot and stop the run."""
+        try:
+            return fn()
+        except RobcalError as exc:
+            self._safe_stop()
+            self.journal.append({"type": "fault", "seq": seq, "during": what,
+                                 "error": type(exc).__name__, "message": str(exc)})
+            if self._interrupts:
+                raise RunStopped("interrupted by the operator; resume with robcal run --resume") from exc
+            raise RunStopped(f"robot {what} failed at step {seq}: {exc}; the robot was stopped and "
+                             f"the journal is resumable (robcal run --resume)") from exc
+
+    def _safe_stop(self) -> None:
+        try:
+            self.robot.stop()
+        except Exception:  # noqa: BLE001 - the original error matters more
+            log.exception("robot stop failed")
+
+    def _measure(self, seq: int, step: Measure) -> Measurement:
+        tc = self.cfg.tracker
+        attempts = tc.max_retries + 1
+        for attempt in range(attempts):
+            self._check_interrupt()
+            try:
+                return self.tracker.measure(duration_s=tc.measure_duration_s, timeout_s=tc.timeout_s)
+            except (BeamBrokenError, NoTargetError) as exc:
+                self.journal.append({"type": "fault", "seq": seq, "during": "measure",
+                                     "attempt": attempt + 1, "error": type(exc).__name__,
+                                     "message": str(exc)})
+                log.warning("%s at %s (attempt %d/%d): re-acquiring", type(exc).__name__,
+                            step.label, attempt + 1, attempts)
+                if attempt + 1 == attempts:
+                    raise RunStopped(f"no valid measurement at {step.label} after {attempts} "
+                                     f"attempts ({exc}); the journal is resumable") from exc
+                self._reacquire()
+            except RobcalError as exc:
+                self.journal.append({"type": "fault", "seq": seq, "during": "measure",
+                                     "error": type(exc).__name__, "message": str(exc)})
+                raise RunStopped(f"tracker failed at {step.label}: {exc}") from exc
+        raise AssertionError("unreachable")
+
+    def _reacquire(self) -> None:
+        try:
+            self.tracker.search(self._last_seen_tracker_mm, 100.0)
+        except NotImplementedError:
+            self.sleep(0.5)
+        except RobcalError as exc:
+            log.warning("search failed: %s", exc)

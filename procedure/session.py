@@ -1,0 +1,123 @@
+"""One calibration run, start to finish: devices, pre-flight, plan, journal, outputs.
+
+``execute`` is what ``robcal run`` and ``robcal dry-run`` share: it connects the configured
+drivers, identifies them, checks the plan before any motion, runs it through the
+:class:`~robcal.procedure.runner.Runner` (journaling every step), and writes the run's outputs.
+A resume (``resume=True``) reads ``RUN_DIR/journal.jsonl``, refuses a changed configuration or
+different devices, replays the journal up to its last checkpoint and continues live.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from robcal.drivers.registry import open_robot, open_tracker
+from robcal.drivers.robot import Robot
+from robcal.drivers.tracker import Tracker
+from robcal.errors import ConfigError, RobcalError
+from robcal.procedure.config import RunConfig
+from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
+from robcal.procedure.plans import full_calibration, resolve_targets
+from robcal.procedure.preflight import preflight
+from robcal.procedure.runner import Progress, Runner
+from robcal.procedure.steps import MeasuredPoint
+
+log = logging.getLogger(__name__)
+
+JOURNAL = "journal.jsonl"
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    out_dir: Path
+    points: list[MeasuredPoint]
+    devices: dict[str, Any]
+    findings: list[Any]
+
+
+def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
+    tracker = open_tracker(cfg.tracker.driver, dict(cfg.tracker.options))
+    robot = open_robot(cfg.robot.driver, dict(cfg.robot.options), envelope=cfg.safety)
+    return tracker, robot
+
+
+def identify(tracker: Tracker, robot: Robot) -> dict[str, Any]:
+    ident = tracker.connect()
+    robot_ident = robot.connect()
+    return {
+        "tracker": {"dialect": ident.dialect, "model": ident.model, "serial": ident.serial,
+                    "firmware": ident.firmware},
+        "robot": {k: str(v) for k, v in dict(robot_ident).items()},
+    }
+
+
+def check_resume(state: JournalState, cfg: RunConfig, devices: dict[str, Any], journal: Path) -> None:
+    """Refuse to resume a journal written for another configuration or other devices."""
+    if state.completed:
+        raise ConfigError(f"{journal}: this run is already complete; nothing to resume")
+    if state.start.get("config_sha256") != cfg.sha256:
+        raise ConfigError(f"{journal}: was written for a different configuration "
+                          f"(sha256 {str(state.start.get('config_sha256'))[:12]}…, now "
+                          f"{cfg.sha256[:12]}…); resume refused")
+    old = state.start.get("devices", {})
+    for kind in ("tracker", "robot"):
+        if old.get(kind) != devices.get(kind):
+            raise ConfigError(f"{journal}: the {kind} differs from the one the run started with "
+                              f"(was {old.get(kind)}, now {devices.get(kind)}); resume refused")
+
+
+def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
+            tracker: Tracker | None = None, robot: Robot | None = None,
+            extra_provenance: dict[str, Any] | None = None) -> RunOutcome:
+    """Run (or resume) the full procedure and write the outputs into ``out_dir``."""
+    out = Path(out_dir)
+    jpath = out / JOURNAL
+    if resume and not jpath.exists():
+        raise ConfigError(f"{out}: no {JOURNAL} to resume from")
+    if not resume and jpath.exists():
+        raise ConfigError(f"{out}: already holds a run ({JOURNAL}); use --resume to continue it "
+                          "or choose another --out folder")
+    out.mkdir(parents=True, exist_ok=True)
+
+    targets = resolve_targets(cfg.procedure, accept=None)
+    findings = preflight(cfg, targets)  # raises before any device is touched if refused
+    for f in findings:
+        log.warning("pre-flight: %s", f.message)
+
+    if tracker is None or robot is None:
+        tracker, robot = build_devices(cfg)
+    with tracker, robot:
+        devices = identify(tracker, robot)
+        state = None
+        if resume:
+            state = read_journal(jpath)
+            check_resume(state, cfg, devices, jpath)
+        with Journal(jpath) as journal:
+            rec = start_record("resume" if resume else "start", cfg.path, cfg.sha256, devices)
+            rec["preflight"] = [f.to_json() for f in findings]
+            if extra_provenance:
+                rec["provenance"] = extra_provenance
+            journal.append(rec)
+            _prepare_tracker(cfg, tracker, journal)
+            n_points = sum(len(v) for v in targets.values()) * cfg.procedure.repeats
+            runner = Runner(cfg, tracker, robot, journal, replay=state,
+                            progress=Progress(n_points, quiet=quiet))
+            points = runner.run(full_calibration(cfg, targets))
+    return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings)
+
+
+def _prepare_tracker(cfg: RunConfig, tracker: Tracker, journal: Journal) -> None:
+    for what, fn, arg in (("reflector", tracker.set_reflector, cfg.tracker.reflector),
+                          ("environment", tracker.set_environment, cfg.tracker.environment)):
+        if arg is None:
+            continue
+        try:
+            fn(arg)
+        except NotImplementedError:
+            journal.append({"type": "note", "text": f"tracker cannot set its {what}; "
+                                                    "left as configured on the instrument"})
+        except RobcalError as exc:
+            raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc

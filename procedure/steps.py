@@ -1,0 +1,118 @@
+"""The small immutable steps a plan yields; only the runner executes them.
+
+A plan is a generator: ``response = yield step``. Responses are rebuilt from their JSON form
+(the journal's) both live and on resume, so a replayed run feeds the plan exactly what a live
+run did.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from robcal.solver.poses import Pose
+
+PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")
+
+
+@dataclass(frozen=True)
+class Move:
+    """Linear flange move to ``target`` (``base_from_flange``, mm)."""
+
+    target: Pose
+    label: str
+    speed_mm_s: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "move", "label": self.label, "target": pose_to_json(self.target),
+                "speed_mm_s": self.speed_mm_s}
+
+
+@dataclass(frozen=True)
+class Settle:
+    """Wait for standstill; the response is the averaged settled robot reading."""
+
+    label: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "settle", "label": self.label}
+
+
+@dataclass(frozen=True)
+class Measure:
+    """Measure the reflector at the current (settled) pose. Response: a :class:`MeasuredPoint`."""
+
+    phase: str
+    index: int
+    label: str
+    repeat: int = 0
+    near_tracker_mm: tuple[float, float, float] | None = None  # where to search if the beam is lost
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "measure", "phase": self.phase, "index": self.index, "label": self.label,
+                "repeat": self.repeat}
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Everything before this point is on disk; a resume restarts after the last checkpoint."""
+
+    name: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "checkpoint", "name": self.name}
+
+
+@dataclass(frozen=True)
+class Note:
+    text: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "note", "text": self.text}
+
+
+Step = Move | Settle | Measure | Checkpoint | Note
+
+
+@dataclass(frozen=True)
+class MeasuredPoint:
+    """One paired measurement: the settled flange pose the controller reported (base frame)
+    and the reflector centre the tracker measured (tracker frame), with their raw records."""
+
+    phase: str
+    index: int
+    label: str
+    repeat: int
+    base_from_flange: Pose
+    joints_rad: np.ndarray
+    tracker_mm: np.ndarray
+    robot: dict[str, Any] = field(repr=False)
+    tracker: dict[str, Any] = field(repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"phase": self.phase, "index": self.index, "label": self.label,
+                "repeat": self.repeat, "robot": self.robot, "tracker": self.tracker}
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> MeasuredPoint:
+        r, t = d["robot"], d["tracker"]
+        return MeasuredPoint(
+            phase=d["phase"], index=int(d["index"]), label=d["label"], repeat=int(d["repeat"]),
+            base_from_flange=pose_from_json(r["base_from_flange"]),
+            joints_rad=np.array(r["joints_rad"], dtype=float),
+            tracker_mm=np.array([t["x_mm"], t["y_mm"], t["z_mm"]], dtype=float),
+            robot=r, tracker=t,
+        )
+
+
+def pose_to_json(p: Pose) -> dict[str, Any]:
+    """Pose as JSON: translation (mm) and unit quaternion (w, x, y, z)."""
+    return {"translation_mm": [float(v) for v in p.translation_mm],
+            "quat_wxyz": [float(v) for v in p.quat_wxyz()]}
+
+
+def pose_from_json(d: dict[str, Any]) -> Pose:
+    q = np.asarray(d["quat_wxyz"], dtype=float)
+    return Pose.from_quat(d["translation_mm"], q / np.linalg.norm(q))

@@ -1,0 +1,131 @@
+"""Runner + journal + resume with object-level fakes (fast, deterministic)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from procedure_fakes import FakeRobot, FakeTracker
+from robcal.errors import ConfigError, SafetyError
+from robcal.procedure.config import load_config, parse_config
+from robcal.procedure.journal import read_journal
+from robcal.procedure.plans import resolve_targets
+from robcal.procedure.runner import RunStopped
+from robcal.procedure.session import execute
+
+DATA = Path(__file__).parent / "procedure_data"
+N_POINTS = 4 + 6 + 5 + 6
+
+
+def _devices(cfg, **kw):
+    robot = FakeRobot(cfg.safety, fail_on_move=kw.pop("fail_on_move", None),
+                      serial=kw.pop("serial", "R1"))
+    return FakeTracker(robot, **kw), robot
+
+
+def test_full_plan_measures_every_point_and_journals_each_before_the_next_move(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    tracker, robot = _devices(cfg)
+    out = execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert len(out.points) == N_POINTS
+    assert [p.phase for p in out.points[:4]] == ["home", "x", "y", "z"]
+    recs = [json.loads(line) for line in (tmp_path / "run/journal.jsonl").read_text().splitlines()]
+    assert recs[0]["type"] == "start" and recs[0]["config_sha256"] == cfg.sha256
+    assert recs[-1] == {**recs[-1], "type": "stop", "reason": "completed"}
+    # every measurement's response is on disk before the next move is even announced
+    measure_seqs = {r["seq"] for r in recs if r["type"] == "step" and r["step"]["kind"] == "measure"}
+    for i, r in enumerate(recs):
+        if r["type"] == "step" and r["step"]["kind"] == "move":
+            earlier_done = {x["seq"] for x in recs[:i] if x["type"] == "done"}
+            assert {s for s in measure_seqs if s < r["seq"]} <= earlier_done
+    # the measured tracker point is the true reflector (within noise)
+    p = out.points[0]
+    assert p.tracker["x_mm"] == pytest.approx(p.tracker_mm[0])
+    assert np.linalg.norm(p.tracker_mm - tracker.true_point()) < 5.0  # home (end) == home
+
+
+def test_beam_break_is_reacquired_and_remeasured(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    tracker, robot = _devices(cfg, beam_breaks=2)
+    out = execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert len(out.points) == N_POINTS
+    assert tracker.searches == 2
+    faults = read_journal(tmp_path / "run/journal.jsonl").faults
+    assert [f["error"] for f in faults] == ["BeamBrokenError", "BeamBrokenError"]
+
+
+def test_beam_break_beyond_retries_stops_resumably(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")  # max_retries = 2 → 3 attempts
+    tracker, robot = _devices(cfg, beam_breaks=3)
+    with pytest.raises(RunStopped, match="after 3 attempts"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    tracker2, robot2 = _devices(cfg)
+    out = execute(cfg, tmp_path / "run", tracker=tracker2, robot=robot2, resume=True, quiet=True)
+    assert len(out.points) == N_POINTS
+
+
+def test_robot_fault_stops_robot_and_resume_completes_with_replayed_points(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    tracker, robot = _devices(cfg, fail_on_move=9)
+    with pytest.raises(RunStopped, match="robot move failed"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.stops >= 1
+    state = read_journal(tmp_path / "run/journal.jsonl")
+    done_before = [r["response"] for r in state.records
+                   if r["type"] == "done" and r.get("response") and "phase" in r["response"]]
+    assert 0 < len(done_before) < N_POINTS
+
+    tracker2, robot2 = _devices(cfg, seed=99)
+    out = execute(cfg, tmp_path / "run", tracker=tracker2, robot=robot2, resume=True, quiet=True)
+    assert len(out.points) == N_POINTS
+    # the points measured before the fault are replayed exactly, not re-measured
+    for old, new in zip(done_before, out.points, strict=False):
+        assert new.tracker == old["tracker"]
+    assert tracker2.calls == N_POINTS - len(done_before)
+    labels = [(p.phase, p.index) for p in out.points]
+    assert len(set(labels)) == len(labels)  # nothing duplicated
+
+
+def test_resume_is_refused_for_changed_config_or_other_devices(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    tracker, robot = _devices(cfg, fail_on_move=5)
+    with pytest.raises(RunStopped):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    raw = load_config(DATA / "minimal.toml").raw
+    raw["procedure"]["axis_distance_mm"] = 250.0
+    changed = parse_config(raw, file="changed.toml")
+    t, r = _devices(changed)
+    with pytest.raises(ConfigError, match="different configuration"):
+        execute(changed, tmp_path / "run", tracker=t, robot=r, resume=True, quiet=True)
+    t, r = _devices(cfg, serial="OTHER")
+    with pytest.raises(ConfigError, match="robot differs"):
+        execute(cfg, tmp_path / "run", tracker=t, robot=r, resume=True, quiet=True)
+    t, r = _devices(cfg)
+    with pytest.raises(ConfigError, match="already holds a run"):
+        execute(cfg, tmp_path / "run", tracker=t, robot=r, quiet=True)
+
+
+def test_target_outside_envelope_is_refused_before_any_motion(tmp_path) -> None:
+    raw = load_config(DATA / "minimal.toml").raw
+    raw["procedure"]["sample_poses"][2] = [1900.0, 0.0, 1000.0, 0.0, 90.0, 0.0]
+    cfg = parse_config(raw, file="bad.toml")
+    tracker, robot = _devices(cfg)
+    with pytest.raises(SafetyError, match=r"target sample\[2\].*axis x"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.moves == 0 and not (tmp_path / "run" / "journal.jsonl").exists()
+
+
+def test_generated_verification_points_are_deterministic_and_inside_region() -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    a = resolve_targets(cfg.procedure)["verify"]
+    b = resolve_targets(cfg.procedure)["verify"]
+    assert [t.pose.translation_mm.tolist() for t in a] == [t.pose.translation_mm.tolist() for t in b]
+    pts = np.array([t.pose.translation_mm for t in a])
+    assert len(pts) == 6
+    assert np.all(pts >= [900, -400, 700]) and np.all(pts <= [1500, 400, 1300])
+    # spread: no two generated points closer than 150 mm
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(6) * 1e9
+    assert d.min() > 150.0
