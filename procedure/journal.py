@@ -33,7 +33,7 @@ class Journal:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._repair_tail()
-        self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        self._fh = open(self.path, "a", encoding="utf-8")
 
     def _repair_tail(self) -> None:
         """Cut a truncated last line left by a crash, so appends start on a fresh line."""

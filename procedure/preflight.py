@@ -9,16 +9,17 @@ conditioned TCP set, axis moves short for the tracker's noise.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from robcal.errors import ConfigError, SafetyError, UnreachableError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Target, all_moves, tcp_information
 from robcal.solver.poses import Pose
+
+from robcal.errors import ConfigError, SafetyError, UnreachableError
 
 # thresholds, documented in docs/procedure.md
 TCP_COND_WARN = 30.0
@@ -66,7 +67,7 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]]) -> list[Finding]
     labelled = [(t.label, t.pose) for ts in targets.values() for t in ts]
     for label, pose in labelled:
         env.check_point(pose.translation_mm, what=f"[procedure] target {label}")
-    for a, b in zip(moves, moves[1:], strict=False):
+    for a, b in itertools.pairwise(moves):
         step = float(np.linalg.norm(b.translation_mm - a.translation_mm))
         if step > env.max_step_mm:
             raise SafetyError(f"the plan moves {step:.1f} mm in one step (from "

@@ -24,18 +24,18 @@ from types import FrameType
 from typing import Any
 
 import numpy as np
-
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Measurement, Tracker
+from robcal.procedure.config import RunConfig
+from robcal.procedure.journal import Journal, JournalState
+from robcal.procedure.plans import Plan
+from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+
 from robcal.errors import (
     BeamBrokenError,
     NoTargetError,
     RobcalError,
 )
-from robcal.procedure.config import RunConfig
-from robcal.procedure.journal import Journal, JournalState
-from robcal.procedure.plans import Plan
-from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ class Runner:
         log.warning("interrupt: stopping the robot; press Ctrl-C again to abort at once")
         try:
             self.robot.stop()
-        except Exception:  # noqa: BLE001 - best effort in a signal handler
+        except Exception:
             log.exception("robot stop failed")
 
     def _check_interrupt(self) -> None:
@@ -213,7 +213,7 @@ class Runner:
     def _safe_stop(self) -> None:
         try:
             self.robot.stop()
-        except Exception:  # noqa: BLE001 - the original error matters more
+        except Exception:
             log.exception("robot stop failed")
 
     def _measure(self, seq: int, step: Measure) -> Measurement:

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from robcal.procedure.config import load_config, parse_config
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config, parse_config
 
 DATA = Path(__file__).parent / "procedure_data"
 
