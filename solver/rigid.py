@@ -1,0 +1,389 @@
+"""Rigid fit of point pairs: robot points in {B} → tracker points in {L}.
+
+Three estimators behind :func:`fit_rigid`:
+
+- ``"cayley"``: the paper's method (Yang et al. 2018, eq. 10-18): centroids, then the linear
+  least squares y − x = S (x + y) for the Cayley/Rodrigues matrix S, R = (I − S)⁻¹ (I + S),
+  t = ȳ − R x̄. It minimises an algebraic error, degrades as the angle grows and cannot
+  represent a half-turn.
+- ``"kabsch"``: closed-form SVD (Kabsch/Umeyama without scale), unweighted: minimises Σ |r_i|².
+- ``"optimal"`` (default): maximum likelihood under the tracker noise model: minimises
+  Σ r_iᵀ Σ_i⁻¹ r_i by Gauss-Newton from the (scalar-weighted) closed form.
+
+Residuals are r_i = y_i − (R x_i + t) in mm, tracker frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from robcal.solver._gn import GNResult, Model, exp_batch, gauss_newton, inverse_scaled, log_batch, skew_batch
+from robcal.solver.noise import TrackerNoise, weights_from_covariance
+from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
+from robcal.solver.poses import Pose
+from robcal.solver.stats import Chi2Test, chi2_test
+from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
+
+from robcal.errors import DegenerateGeometryError, SolverError
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+METHODS = ("optimal", "kabsch", "cayley")
+
+
+def _ro(a: ArrayLike) -> Any:
+    out = np.array(a, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+def as_points(a: ArrayLike, what: str) -> FloatArray:
+    """An (n, 3) float array of finite points, or a SolverError naming ``what``."""
+    p = np.asarray(a, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise SolverError(f"{what}: expected an (n, 3) array of points in mm, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        bad = int(np.argwhere(~np.isfinite(p))[0][0])
+        raise SolverError(f"{what}: point {bad} has non-finite coordinates")
+    return p
+
+
+def check_geometry(x: FloatArray, what: str = "points", *, minimum: int = 3) -> None:
+    """n ≥ 3 and not collinear (second principal extent ≥ 1e-6 of the first), else an error."""
+    n = x.shape[0]
+    if n < minimum:
+        raise DegenerateGeometryError(f"{what}: need at least {minimum} points, got {n}")
+    s = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
+    if s[0] <= 1e-9:
+        raise DegenerateGeometryError(f"{what}: all {n} points coincide")
+    if s[1] <= 1e-6 * s[0]:
+        raise DegenerateGeometryError(
+            f"{what}: the {n} points are collinear (spread {s[0] / np.sqrt(n):.4g} mm along the line, "
+            f"{s[1] / np.sqrt(n):.3g} mm across it); a rotation about that line is undetermined"
+        )
+
+
+# ---- closed forms (batched over a leading axis of y) ------------------------------------------
+
+def kabsch_batch(
+    x: FloatArray, y: FloatArray, weights: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Weighted closed-form rigid fit. x (n, 3), y (B, n, 3), weights (n,) → R (B,3,3), t (B,3)."""
+    w = np.ones(x.shape[0]) if weights is None else weights
+    w = w / w.sum()
+    xm = w @ x
+    ym = np.einsum("n,bni->bi", w, y)
+    xc = x - xm
+    yc = y - ym[:, None, :]
+    h = np.einsum("bni,n,nj->bij", yc, w, xc)  # Σ w y xᵀ
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    u = u.copy()
+    u[:, :, 2] *= d[:, None]
+    r = u @ vt
+    t = ym - np.einsum("bij,j->bi", r, xm)
+    return r, t
+
+
+def cayley_batch(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The paper's centroid + Cayley fit. x (n, 3), y (B, n, 3) → R, t, v (B, 3).
+
+    With S = [v]×, y_c − x_c = S (x_c + y_c) is −[s]× v = d (s = x_c + y_c, d = y_c − x_c);
+    the normal equations are Σ(|s|² I − s sᵀ) v = Σ s × d. The paper's (a, b, c) are
+    (v_x, −v_y, v_z).
+    """
+    xm = x.mean(axis=0)
+    ym = y.mean(axis=1)
+    xc = x - xm
+    yc = y - ym[:, None, :]
+    s = xc + yc
+    d = yc - xc
+    ss = np.einsum("bni,bni->b", s, s)
+    n_mat = ss[:, None, None] * np.eye(3) - np.einsum("bni,bnj->bij", s, s)
+    rhs = np.cross(s, d).sum(axis=1)
+    ev = np.linalg.eigvalsh(n_mat)
+    if np.any(ev[:, 0] <= 1e-13 * np.maximum(ev[:, -1], 1e-300)):
+        raise SolverError(
+            "cayley: the Cayley/Rodrigues system is singular: the rotation is a half-turn (180°), "
+            "which the paper's parameters cannot represent; use method='optimal'"
+        )
+    v = np.linalg.solve(n_mat, rhs[..., None])[..., 0]
+    if np.any(np.linalg.norm(v, axis=-1) > 1e8):
+        raise SolverError(
+            "cayley: the rotation is within 1e-8 rad of a half-turn, which the Cayley/Rodrigues "
+            "parameters cannot represent; use method='optimal'"
+        )
+    sk = skew_batch(v)
+    eye = np.eye(3)
+    r = np.asarray(np.linalg.solve(eye - sk, eye + sk), dtype=np.float64)
+    t: FloatArray = ym - np.einsum("bij,j->bi", r, xm)
+    return r, t, np.asarray(v, dtype=np.float64)
+
+
+# ---- result --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RigidFit:
+    """A fitted ``tracker_from_base`` with its residuals and uncertainty.
+
+    ``tracker_from_base``: 4×4, maps base coordinates (mm) into the tracker frame.
+    ``residuals_mm``: (n, 3) measured − fitted tracker point, tracker frame, input order (every
+    point, also flagged ones). ``errors_mm``: their norms. ``rmse_mm`` (3D: √mean |r|²),
+    ``rmse_axis_mm`` (per tracker axis), ``max_error_mm``: over the points used in the fit.
+    ``outliers``: 0-based indices flagged as gross errors (excluded only if ``reject_outliers``).
+    ``covariance``: 6×6 over (δθ rad in {L}, translation mm); with a noise model it is the
+    model's; without one it is scaled by the a-posteriori ``variance_factor`` (mm²).
+    """
+
+    method: str
+    tracker_from_base: FloatArray
+    residuals_mm: FloatArray
+    errors_mm: FloatArray
+    rmse_mm: float
+    rmse_axis_mm: FloatArray
+    max_error_mm: float
+    outliers: tuple[int, ...]
+    used: BoolArray
+    covariance: FloatArray
+    variance_factor: float
+    dof: int
+    chi2: Chi2Test | None
+    outlier_test: OutlierTest
+    noise: TrackerNoise | None
+    iterations: int
+    cayley_parameters: FloatArray | None = field(default=None)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.residuals_mm.shape[0])
+
+    @property
+    def rotation(self) -> FloatArray:
+        r: FloatArray = self.tracker_from_base[:3, :3]
+        return r
+
+    @property
+    def translation_mm(self) -> FloatArray:
+        t: FloatArray = self.tracker_from_base[:3, 3]
+        return t
+
+    @property
+    def pose(self) -> Pose:
+        """``tracker_from_base`` as a :class:`Pose`."""
+        return Pose(self.rotation, self.translation_mm)
+
+    @property
+    def base_from_tracker(self) -> FloatArray:
+        return self.pose.inverse().matrix
+
+    @property
+    def sigma0_mm(self) -> float:
+        """√variance_factor: without a noise model, the a-posteriori σ per axis (mm)."""
+        return float(np.sqrt(self.variance_factor))
+
+    def uncertainty(self, k: float = 2.0) -> Uncertainty:
+        return uncertainty_from_covariance(self.covariance, k=k)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (lists and floats), keys as in docs/formats.md."""
+        d: dict[str, Any] = {
+            "method": self.method,
+            "tracker_from_base": self.tracker_from_base.tolist(),
+            "base_from_tracker": self.base_from_tracker.tolist(),
+            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_batch(self.rotation[None])[0]))),
+            "n_points": self.n_points,
+            "n_used": int(self.used.sum()),
+            "rmse_mm": self.rmse_mm,
+            "rmse_axis_mm": self.rmse_axis_mm.tolist(),
+            "max_error_mm": self.max_error_mm,
+            "residuals_mm": self.residuals_mm.tolist(),
+            "errors_mm": self.errors_mm.tolist(),
+            "outliers": list(self.outliers),
+            "outlier_statistic": self.outlier_test.statistic.tolist(),
+            "outlier_threshold": self.outlier_test.threshold,
+            "covariance": self.covariance.tolist(),
+            "variance_factor": self.variance_factor,
+            "dof": self.dof,
+            "chi2": None if self.chi2 is None else self.chi2.as_dict(),
+            "uncertainty": self.uncertainty().as_dict(),
+        }
+        if self.noise is None:
+            d["sigma0_mm"] = self.sigma0_mm
+        if self.cayley_parameters is not None:
+            d["cayley_abc"] = self.cayley_parameters.tolist()
+        return d
+
+
+# ---- the fit ---------------------------------------------------------------------------------
+
+def _noise_cov(noise: TrackerNoise | None, y: FloatArray) -> FloatArray:
+    if noise is None:
+        return np.broadcast_to(np.eye(3), (y.shape[0], 3, 3)).copy()
+    return noise.covariance(y)
+
+
+def _robust_start(x: FloatArray, y: FloatArray, w_scalar: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Closed form on the half of the points whose pairwise distances agree best in both frames."""
+    n = x.shape[0]
+    if n <= 4:
+        r, t = kabsch_batch(x, y[None], w_scalar)
+        return r[0], t[0]
+    dx = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1)
+    dy = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=-1)
+    dd = np.abs(dx - dy)
+    np.fill_diagonal(dd, np.nan)
+    score = np.nanmedian(dd, axis=1)
+    m = max(3, (n + 1) // 2 + 1)
+    pick = np.argsort(score)[:m]
+    try:
+        check_geometry(x[pick])
+    except DegenerateGeometryError:
+        pick = np.arange(n)
+    r, t = kabsch_batch(x[pick], y[pick][None], w_scalar[pick])
+    return r[0], t[0]
+
+
+def _optimal(model: Model, y: FloatArray, w: FloatArray, mask: BoolArray) -> GNResult:
+    ws = 1.0 / np.trace(np.linalg.inv(w), axis1=-2, axis2=-1)
+    r0, t0 = kabsch_batch(model.f[mask], y[mask][None], ws[mask])
+    return gauss_newton(model, y[None], w, r0, t0, mask=mask.astype(np.float64))
+
+
+def fit_rigid(
+    robot_mm: ArrayLike,
+    tracker_mm: ArrayLike,
+    *,
+    method: str = "optimal",
+    noise: TrackerNoise | None = None,
+    reject_outliers: bool = False,
+    alpha: float = DEFAULT_ALPHA,
+) -> RigidFit:
+    """Fit ``tracker_from_base`` to point pairs (robot in {B}, tracker in {L}, both (n, 3) mm).
+
+    ``method``: "optimal" (default, weighted ML), "kabsch" or "cayley" (the paper's).
+    ``noise``: the tracker noise model; None means unknown isotropic noise, estimated from the
+    residuals. Gross errors are always tested (family-wise false-alarm rate ``alpha``) and
+    listed in ``.outliers``; ``reject_outliers=True`` also leaves them out of the fit.
+    """
+    if method not in METHODS:
+        raise SolverError(f"unknown fit method {method!r}; expected one of {', '.join(METHODS)}")
+    x = as_points(robot_mm, "robot points")
+    y = as_points(tracker_mm, "tracker points")
+    if x.shape != y.shape:
+        raise SolverError(f"robot and tracker point counts differ: {x.shape[0]} vs {y.shape[0]}")
+    check_geometry(x, "robot points")
+    n = x.shape[0]
+    cov = _noise_cov(noise, y)
+    w = weights_from_covariance(cov, what="tracker point")
+    model = Model(f=x)
+    noise_known = noise is not None
+    ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1)
+
+    r_s, t_s = _robust_start(x, y, ws)
+    start = gauss_newton(model, y[None], w, r_s[None], t_s[None], max_iter=0)
+    test = snoop(lambda m: _optimal(model, y, w, m), start, w, cov, noise_known=noise_known,
+                 min_points=3, alpha=alpha)
+    used = ~test.flagged if reject_outliers else np.ones(n, dtype=bool)
+    if reject_outliers:
+        check_geometry(x[used], "robot points left after rejecting outliers")
+    maskf = used.astype(np.float64)
+
+    abc: FloatArray | None = None
+    if method == "optimal":
+        res = _optimal(model, y, w, used)
+        iterations = res.iterations
+    else:
+        if method == "kabsch":
+            r1, t1 = kabsch_batch(x[used], y[used][None])
+        else:
+            r1, t1, v = cayley_batch(x[used], y[used][None])
+            abc = np.array([v[0, 0], -v[0, 1], v[0, 2]])
+        res = gauss_newton(model, y[None], w, r1, t1, mask=maskf, max_iter=0)
+        iterations = 0
+
+    m = int(used.sum())
+    dof = 3 * m - 6
+    resid = res.residuals[0]
+    cost = float(res.cost[0])
+    vf = cost / dof if dof > 0 else float("nan")
+    s2 = 1.0 if noise_known else (vf if dof > 0 else float("nan"))
+
+    if method == "optimal":
+        covariance = s2 * inverse_scaled(res.normal[0], what="rigid fit")
+    elif method == "kabsch":
+        j = res.jacobian[0][used]
+        hu_inv = inverse_scaled(np.einsum("nik,nil->kl", j, j)[None], what="rigid fit")[0]
+        meat = np.einsum("nik,nij,njl->kl", j, cov[used], j)
+        covariance = s2 * (hu_inv @ meat @ hu_inv)
+    else:
+        covariance = s2 * _cayley_covariance(x[used], y[used], cov[used])
+
+    errors = np.linalg.norm(resid, axis=1)
+    ru = resid[used]
+    t_fb = np.eye(4)
+    t_fb[:3, :3] = res.r[0]
+    t_fb[:3, 3] = res.t[0]
+    return RigidFit(
+        method=method,
+        tracker_from_base=_ro(t_fb),
+        residuals_mm=_ro(resid),
+        errors_mm=_ro(errors),
+        rmse_mm=float(np.sqrt(np.mean(np.sum(ru**2, axis=1)))),
+        rmse_axis_mm=_ro(np.sqrt(np.mean(ru**2, axis=0))),
+        max_error_mm=float(errors[used].max()),
+        outliers=tuple(int(i) for i in np.flatnonzero(test.flagged)),
+        used=np.array(used),
+        covariance=_ro(0.5 * (covariance + covariance.T)),
+        variance_factor=vf,
+        dof=dof,
+        chi2=chi2_test(cost, dof) if noise_known else None,
+        outlier_test=test,
+        noise=noise,
+        iterations=iterations,
+        cayley_parameters=None if abc is None else _ro(abc),
+    )
+
+
+def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatArray:
+    """Linearised covariance of the Cayley estimator: central differences in each tracker
+    coordinate (one batched solve), propagated through the per-point covariances."""
+    n = x.shape[0]
+    h = 1e-4
+    pert = np.zeros((2 * 3 * n, n, 3))
+    for s, sign in enumerate((1.0, -1.0)):
+        idx = np.arange(3 * n)
+        pert[s * 3 * n + idx, idx // 3, idx % 3] = sign * h
+    r0, t0, _ = cayley_batch(x, y[None])
+    r, t, _ = cayley_batch(x, y[None] + pert)
+    dth = log_batch(r @ np.swapaxes(r0, 1, 2))
+    dt = t - t0
+    dpar = np.concatenate([dth, dt], axis=1)  # (2·3n, 6)
+    g = (dpar[: 3 * n] - dpar[3 * n:]) / (2 * h)  # (3n, 6): d params / d y_(i,a)
+    g = g.reshape(n, 3, 6)
+    c: FloatArray = np.einsum("nak,nab,nbl->kl", g, cov, g)
+    return c
+
+
+def apply_rigid(tracker_from_base: ArrayLike, robot_mm: ArrayLike) -> FloatArray:
+    """Map (n, 3) base points (mm) into the tracker frame with a 4×4 ``tracker_from_base``."""
+    m = np.asarray(tracker_from_base, dtype=np.float64)
+    p = np.asarray(robot_mm, dtype=np.float64)
+    out: FloatArray = p @ m[:3, :3].T + m[:3, 3]
+    return out
+
+
+__all__ = [
+    "METHODS",
+    "RigidFit",
+    "apply_rigid",
+    "cayley_batch",
+    "check_geometry",
+    "exp_batch",
+    "fit_rigid",
+    "kabsch_batch",
+]
