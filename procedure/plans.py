@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from robcal.procedure.config import GenerateConfig, ProcedureConfig, RunConfig
+from robcal.procedure.information import information, tcp_variance_sum
 from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, Step
 from robcal.solver.poses import Pose, exp_so3
 
@@ -96,45 +97,48 @@ def tcp_information(rotations: Iterable[np.ndarray]) -> np.ndarray:
 
 def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
                        accept: Callable[[Pose], bool] | None = None,
-                       candidates: int = 300) -> list[Pose]:
+                       common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
+                       spin_deg: float = 90.0, candidates: int = 300) -> list[Pose]:
     """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
-    region, orientations tilted up to ``gen.tilt_deg`` and turned about the flange axis) to
-    maximise the smallest eigenvalue of :func:`tcp_information` (the worst-determined TCP
-    direction)."""
+    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``spin_deg`` about the
+    flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
+    ``common`` poses measured anyway (home and axis moves)."""
     rng = np.random.default_rng(gen.seed)
     lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
     cands: list[Pose] = []
     tries = 0
     while len(cands) < candidates and tries < candidates * 20:
         tries += 1
-        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(max(gen.tilt_deg, 1e-9))])
+        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(spin_deg)])
         pose = Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
         if accept is None or accept(pose):
             cands.append(pose)
     if len(cands) < max(gen.count, 3):
         raise ConfigError(f"[procedure].tcp_generate: only {len(cands)} reachable candidate poses "
                           f"found, {gen.count} asked")
-    chosen: list[int] = [0]
+    base = information(common, tcp)
+    each = [information([c], tcp) for c in cands]
+    chosen: list[int] = []
+    h = base.copy()
     while len(chosen) < gen.count:
-        best, best_val = -1, -np.inf
-        for k in range(len(cands)):
-            if k in chosen:
-                continue
-            info = tcp_information([cands[j].rotation for j in [*chosen, k]])
-            ev = np.linalg.eigvalsh(info)
-            # lexicographic: smallest eigenvalue first, then the total
-            val = ev[0] * 1e3 + ev.sum() if len(chosen) >= 2 else ev.sum()
-            if val > best_val:
-                best, best_val = k, val
-        chosen.append(best)
+        # regularised until the set determines everything, then the true A-criterion
+        reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)
+        scores = [np.inf if k in chosen else tcp_variance_sum(h + each[k] + reg)
+                  for k in range(len(cands))]
+        k = int(np.argmin(scores))
+        chosen.append(k)
+        h = h + each[k]
     return [cands[k] for k in chosen]
 
 
 def resolve_targets(proc: ProcedureConfig,
                     accept: Callable[[Pose], bool] | None = None) -> dict[str, list[Target]]:
     """All targets of the procedure by phase, generated ones included (deterministic)."""
-    tcp = list(proc.tcp_poses) or generate_tcp_poses(proc.tcp_generate, proc.home,  # type: ignore[arg-type]
-                                                    accept=accept)
+    axes = axis_targets(proc.home, proc.axis_distance_mm)
+    tcp = list(proc.tcp_poses) or generate_tcp_poses(
+        proc.tcp_generate, proc.home, accept=accept,  # type: ignore[arg-type]
+        common=[t.pose for t in axes])
     if proc.sample_poses:
         sample = list(proc.sample_poses)
     else:
@@ -148,7 +152,7 @@ def resolve_targets(proc: ProcedureConfig,
     else:
         verify = []
     return {
-        "axis": axis_targets(proc.home, proc.axis_distance_mm),
+        "axis": axes,
         "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],
         "sample": [Target("sample", i, p) for i, p in enumerate(sample)],
         "verify": [Target("verify", i, p) for i, p in enumerate(verify)],

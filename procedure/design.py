@@ -1,0 +1,98 @@
+"""Experiment design: predicted uncertainty of a pose set, and how many moves generated poses save.
+
+The joint model of the calibration is ``y_i = R (R_Ei p + p_Ei) + t`` (tracker point of pose i
+from the flange pose (R_Ei, p_Ei) in the base frame, unknown ``tracker_from_base`` = (R, t) and
+TCP p). Its Jacobian over (δθ, t, p) is ``[-[R b_i]×, I, R R_Ei]`` with ``b_i = R_Ei p + p_Ei``.
+With isotropic tracker noise σ the predicted covariance is ``σ² (JᵀJ)⁻¹`` and does not depend on
+R, so a plan can be scored before the tracker is even placed. (With the real anisotropic noise
+model the solver reports the actual covariance after the run.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from robcal.procedure.config import GenerateConfig, ProcedureConfig
+from robcal.procedure.information import information
+from robcal.procedure.plans import Target, axis_targets, generate_positions, generate_tcp_poses
+from robcal.solver.poses import Pose, exp_so3
+
+
+def predicted_sigmas(poses: list[Pose], tcp_mm: np.ndarray, sigma_mm: float) -> dict[str, float]:
+    """Predicted 1σ (root of the trace over 3 axes) of rotation (arcsec), translation and TCP (mm)."""
+    h = information(poses, tcp_mm)
+    try:
+        cov = np.linalg.inv(h) * sigma_mm**2
+    except np.linalg.LinAlgError:
+        return {"rotation_arcsec": np.inf, "translation_mm": np.inf, "tcp_mm": np.inf}
+    d = np.diag(cov)
+    if np.any(d < 0):
+        return {"rotation_arcsec": np.inf, "translation_mm": np.inf, "tcp_mm": np.inf}
+    return {"rotation_arcsec": float(np.sqrt(d[:3].sum()) * 206264.806),
+            "translation_mm": float(np.sqrt(d[3:6].sum())),
+            "tcp_mm": float(np.sqrt(d[6:].sum()))}
+
+
+def paper_tcp_set(home: Pose, n_pairs: int = 5) -> list[Pose]:
+    """The paper's style of TCP set: pairs about home differing mainly by a joint-1 rotation
+    (about base z) plus a joint-6 turn (about the flange z axis), spread in height."""
+    out = []
+    for k in range(n_pairs):
+        phi = np.radians(8.0 + 4.0 * k)
+        psi = np.radians(40.0 + 10.0 * k) * (-1) ** k
+        dz = (k - (n_pairs - 1) / 2) * 60.0
+        lift = Pose(np.eye(3), np.array([0.0, 0.0, dz]))
+        for sign, turn in ((1.0, 0.0), (-1.0, psi)):
+            j1 = Pose(exp_so3([0.0, 0.0, sign * phi]), np.zeros(3))
+            j6 = Pose(exp_so3([0.0, 0.0, turn]), np.zeros(3))
+            out.append(lift @ j1 @ home @ j6)
+    return out
+
+
+@dataclass(frozen=True)
+class DesignComparison:
+    reference_moves: int
+    reference_sigmas: dict[str, float]
+    generated_moves_needed: int | None
+    generated_sigmas: dict[str, float] | None
+    saved_moves: int | None
+    sigma_mm: float
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+    def sentence(self) -> str:
+        if self.generated_moves_needed is None:
+            return ("generated TCP poses could not reach the paper set's predicted TCP uncertainty "
+                    f"({self.reference_sigmas['tcp_mm'] * 1000:.1f} µm) within the candidates tried")
+        return (f"generated TCP poses reach the paper-style set's predicted TCP uncertainty "
+                f"({self.reference_sigmas['tcp_mm'] * 1000:.1f} µm at σ = {self.sigma_mm * 1000:.0f} µm, "
+                f"{self.reference_moves} TCP poses) with {self.generated_moves_needed} poses: "
+                f"{self.saved_moves} moves saved")
+
+
+def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[Target], *,
+                       sigma_mm: float = 0.02, tcp_guess_mm: np.ndarray | None = None,
+                       accept: Any = None) -> DesignComparison:
+    """How many generated TCP poses give the same predicted TCP uncertainty as the paper's set
+    (10 poses in 5 pairs), with the same axis moves and sample points around them."""
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else tcp_guess_mm
+    common = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)] + [t.pose for t in sample]
+    ref = paper_tcp_set(proc.home)
+    ref_s = predicted_sigmas(common + ref, tcp, sigma_mm)
+    axes = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)]
+    g = GenerateConfig(count=len(ref), region_min_mm=gen.region_min_mm,
+                       region_max_mm=gen.region_max_mm, tilt_deg=gen.tilt_deg, seed=gen.seed)
+    # greedy selection is nested: the first n of the full greedy list are the greedy n-set
+    poses = generate_tcp_poses(g, proc.home, accept=accept, common=axes, tcp_guess_mm=tcp)
+    for n in range(1, len(poses) + 1):
+        s = predicted_sigmas(common + poses[:n], tcp, sigma_mm)
+        if s["tcp_mm"] <= ref_s["tcp_mm"]:
+            return DesignComparison(len(ref), ref_s, n, s, len(ref) - n, sigma_mm)
+    return DesignComparison(len(ref), ref_s, None, None, None, sigma_mm)
+
+
+__all__ = ["DesignComparison", "compare_with_paper", "generate_positions", "information",
+           "paper_tcp_set", "predicted_sigmas"]

@@ -1,0 +1,115 @@
+"""The dry-run: the same procedure, through the same drivers, against the mocks on loopback.
+
+``robcal dry-run CONFIG`` starts ``robcal mock serve CONFIG`` as a separate process (the mocks
+share one simulated cell there), points the configured drivers at the addresses it prints,
+runs :func:`robcal.procedure.session.execute`, and compares the result with the cell's truth.
+The truth is rebuilt here from the config's ``[mock]`` table and seed (the cell is
+deterministic), never read through a device protocol. The mock process exits when its
+standard input closes, so a killed dry-run leaves no mock behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from robcal.procedure.config import RunConfig
+
+from robcal.errors import ConfigError, RobcalError
+
+MOCK_READY_TIMEOUT_S = 60.0
+
+
+@dataclass
+class MockProcess:
+    proc: subprocess.Popen[str]
+    addresses: dict[str, Any]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                assert self.proc.stdin is not None
+                self.proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.terminate()
+                try:
+                    self.proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
+
+    def __enter__(self) -> MockProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def start_mocks(config_path: str, *, robot_address: str | None = None,
+                extra_args: list[str] | None = None) -> MockProcess:
+    """Start ``robcal mock serve`` in a child process and wait for its address line."""
+    args = [sys.executable, "-m", "robcal", "mock", "serve", config_path, "--json"]
+    if robot_address:
+        args += ["--robot-address", robot_address]
+    args += extra_args or []
+    env = dict(os.environ)
+    proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    assert proc.stdout is not None
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + MOCK_READY_TIMEOUT_S
+    line = ""
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            break
+        if sel.select(timeout=0.2):
+            line = proc.stdout.readline()
+            break
+    sel.close()
+    if not line:
+        proc.kill()
+        proc.wait()
+        tail = (proc.stderr.read() if proc.stderr is not None else "").strip().splitlines()
+        err = tail[-1] if tail else ""
+        raise RobcalError(f"the mock devices did not start within {MOCK_READY_TIMEOUT_S:g} s"
+                          + (f": {err}" if err else ""))
+    try:
+        addresses = json.loads(line)
+    except json.JSONDecodeError as exc:
+        proc.kill()
+        proc.wait()
+        raise RobcalError(f"unexpected first line from the mock process: {line!r}") from exc
+    return MockProcess(proc, addresses)
+
+
+def truth_of(cfg: RunConfig) -> Any:
+    """The simulated cell's truth, rebuilt from the config (deterministic from the seed)."""
+    if cfg.mock is None:
+        raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
+    from robcal.mocks.cell import Cell
+
+    return Cell.from_table(cfg.mock, where=f"{cfg.path}: [mock]").truth
+
+
+def default_out_dir(cfg: RunConfig) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{Path(cfg.path).stem}-{stamp}"

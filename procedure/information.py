@@ -1,0 +1,33 @@
+"""Fisher information of a pose set for the joint calibration model (used to design plans).
+
+Model: ``y_i = R (R_Ei p + p_Ei) + t``; Jacobian over (δθ rad, t mm, p mm) is
+``[-[R b_i]×, I, R R_Ei]`` with ``b_i = R_Ei p + p_Ei``. For isotropic noise the covariance
+``σ² (JᵀJ)⁻¹`` does not depend on R, so R = I is used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+from robcal.solver.poses import Pose, skew
+
+
+def information(poses: Iterable[Pose], tcp_mm: np.ndarray) -> np.ndarray:
+    """9×9 information per unit variance (mm⁻²) of (δθ, t, tcp) from these flange poses."""
+    h = np.zeros((9, 9))
+    for p in poses:
+        b = p.rotation @ tcp_mm + p.translation_mm
+        j = np.hstack([-skew(b), np.eye(3), p.rotation])
+        h += j.T @ j
+    return h
+
+
+def tcp_variance_sum(h: np.ndarray) -> float:
+    """Trace of the TCP block of h⁻¹ (mm² per unit variance); inf when h is singular."""
+    try:
+        c = np.linalg.inv(h)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    v = float(np.trace(c[6:, 6:]))
+    return v if np.isfinite(v) and v > 0 and np.linalg.cond(h) < 1e14 else float("inf")
