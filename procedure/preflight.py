@@ -51,11 +51,11 @@ def _kinematics(model: str | None) -> Any:
     if model is None:
         return None
     try:
-        from robcal.mocks.kinematics import robot_model  # nominal published geometry
+        from robcal.mocks.kinematics import nominal  # nominal published geometry
     except ImportError:  # pragma: no cover - kinematics ships with robcal
         return None
     try:
-        return robot_model(model)
+        return nominal(model)
     except (KeyError, ValueError) as exc:
         raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
 

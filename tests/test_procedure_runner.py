@@ -129,3 +129,26 @@ def test_generated_verification_points_are_deterministic_and_inside_region() -> 
     # spread: no two generated points closer than 150 mm
     d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(6) * 1e9
     assert d.min() > 150.0
+
+
+def test_unreachable_target_is_refused_before_motion_with_a_kinematic_model(tmp_path) -> None:
+    raw = load_config(DATA / "minimal.toml").raw
+    raw["robot"]["model"] = "kr16_2"
+    raw["safety"]["box_max_mm"] = [3000.0, 900.0, 1600.0]
+    raw["safety"]["max_step_mm"] = 3000.0
+    raw["procedure"]["sample_poses"][1] = [2400.0, 0.0, 1000.0, 0.0, 90.0, 0.0]
+    cfg = parse_config(raw, file="far.toml")
+    tracker, robot = _devices(cfg)
+    with pytest.raises(SafetyError, match=r"sample\[1\] is not reachable by a nominal kr16_2"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.moves == 0
+
+
+def test_tcp_orientations_too_similar_are_refused(tmp_path) -> None:
+    raw = load_config(DATA / "minimal.toml").raw
+    raw["procedure"]["tcp_poses"] = [[1100.0 + 50 * i, 0.0, 1000.0, 0.0, 90.0, 0.0] for i in range(6)]
+    cfg = parse_config(raw, file="flat.toml")
+    tracker, robot = _devices(cfg)
+    with pytest.raises(ConfigError, match="do not determine the TCP"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.moves == 0
