@@ -1,0 +1,214 @@
+"""KUKA RSI wire format, sensor (PC) side: what the robot sends, what the sensor answers.
+
+Bytes only, no sockets, no threads, so it is testable against the golden transcripts in
+``tests/golden/rsi/``. Two levels:
+
+- **The reply path** (runs every cycle on the real-time thread): :func:`extract_ipoc` finds the
+  ``<IPOC>`` by a bytes search (no DOM, no regex compile per call), :class:`ReplyTemplate` holds
+  preformatted reply bodies so a reply is ``body + b"<IPOC>" + digits + tail``.
+- **The state** (runs after the reply is sent): :func:`parse_rob` parses the untrusted
+  ``<Rob>`` datagram with :mod:`defusedxml` (no DTD, no entity expansion, no external
+  references) into a :class:`RobFrame` of plain floats, in KUKA units (mm, degrees).
+
+Units on the wire: X, Y, Z in mm; A, B, C and axis angles in degrees (KUKA A-B-C is
+``R = Rz(A)·Ry(B)·Rx(C)``). The driver converts to mm/rad; nothing here does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from xml.etree.ElementTree import Element
+
+from defusedxml import DefusedXmlException
+from defusedxml.ElementTree import fromstring
+
+from robcal.errors import ProtocolError
+
+CART_KEYS = ("X", "Y", "Z", "A", "B", "C")
+AXIS_KEYS = ("A1", "A2", "A3", "A4", "A5", "A6")
+EXT_KEYS = ("E1", "E2", "E3", "E4", "E5", "E6")
+
+_IPOC_OPEN = b"<IPOC>"
+_IPOC_CLOSE = b"</IPOC>"
+_DELAY_OPEN = b'<Delay D="'
+MAX_FRAME_BYTES = 65507  # the largest UDP payload; the robot's frames are a few hundred bytes
+
+
+def extract_ipoc(buf: bytes | bytearray, n: int | None = None) -> int | None:
+    """The IPOC of a ``<Rob>`` datagram ``buf[:n]`` by bytes search, or None when absent or not
+    a plain decimal number. Cheap enough for the reply path (~1 µs)."""
+    end = len(buf) if n is None else n
+    i = buf.rfind(_IPOC_OPEN, 0, end)
+    if i < 0:
+        return None
+    i += len(_IPOC_OPEN)
+    j = buf.find(_IPOC_CLOSE, i, end)
+    if j < 0 or j == i or j - i > 20:
+        return None
+    digits = buf[i:j]
+    if not digits.isdigit():  # rejects signs, spaces, dots: the robot sends plain digits
+        return None
+    return int(digits)
+
+
+def extract_delay(buf: bytes | bytearray, n: int | None = None) -> int | None:
+    """``<Delay D="n"/>`` by bytes search, or None when absent."""
+    end = len(buf) if n is None else n
+    i = buf.find(_DELAY_OPEN, 0, end)
+    if i < 0:
+        return None
+    i += len(_DELAY_OPEN)
+    j = buf.find(b'"', i, end)
+    if j < 0 or not buf[i:j].isdigit():
+        return None
+    return int(buf[i:j])
+
+
+def looks_like_rob(buf: bytes | bytearray, n: int | None = None) -> bool:
+    """A cheap shape check for the reply path: starts with ``<Rob`` and ends with ``</Rob>``
+    (surrounding whitespace allowed). The full parse after the reply does the rest."""
+    b = bytes(buf[: len(buf) if n is None else n]).strip()
+    return b.startswith(b"<Rob") and b.endswith(b"</Rob>")
+
+
+@dataclass(frozen=True)
+class RobFrame:
+    """One parsed ``<Rob>`` datagram, KUKA units (mm, degrees).
+
+    ``cart``: Cartesian elements (``RIst``, ``RSol``) as 6-tuples X, Y, Z, A, B, C.
+    ``axes``: axis elements (``AIPos``, ``ASPos``, ``EIPos``, ``ESPos``, ``MACur``, ...) as tuples
+    in A1..A6 / E1..E6 order (as many as present). ``other``: any other element, attributes or
+    text as strings (user tags, ``Tech``, ``Digout``...).
+    """
+
+    ipoc: int
+    rob_type: str
+    delay: int | None
+    cart: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    axes: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    other: dict[str, str | dict[str, str]] = field(default_factory=dict)
+    raw: bytes = b""
+
+
+def _floats(el: Element, keys: tuple[str, ...], raw: bytes) -> tuple[float, ...]:
+    out = []
+    for k in keys:
+        v = el.get(k)
+        if v is None:
+            break
+        try:
+            out.append(float(v))
+        except ValueError as exc:
+            raise ProtocolError(f"RSI frame: <{el.tag} {k}={v!r}> is not a number", raw=raw) from exc
+    return tuple(out)
+
+
+def parse_rob(data: bytes) -> RobFrame:
+    """Parse an untrusted ``<Rob Type="KUKA">`` datagram.
+
+    Raises :class:`~robcal.errors.ProtocolError` (with ``raw``) for anything that is not a
+    well-formed ``<Rob>`` element with a decimal ``<IPOC>``; DTDs and entities are refused.
+    Attribute names of the root are matched case-insensitively (KUKA writes ``Type``, the old
+    ROS simulator ``TYPE``); elements are found by name, not position.
+    """
+    if len(data) > MAX_FRAME_BYTES:
+        raise ProtocolError(f"RSI frame of {len(data)} bytes is too long", raw=data[:200])
+    try:
+        root = fromstring(data, forbid_dtd=True, forbid_entities=True, forbid_external=True)
+    except DefusedXmlException as exc:
+        raise ProtocolError(f"RSI frame refused ({type(exc).__name__}): {exc}", raw=data) from exc
+    except Exception as exc:  # ParseError and friends from expat
+        raise ProtocolError(f"RSI frame is not well-formed XML: {exc}", raw=data) from exc
+    if root.tag != "Rob":
+        raise ProtocolError(f"RSI frame root is <{root.tag}>, expected <Rob>", raw=data)
+    rob_type = next((v for k, v in root.attrib.items() if k.lower() == "type"), "")
+    ipoc: int | None = None
+    delay: int | None = None
+    cart: dict[str, tuple[float, ...]] = {}
+    axes: dict[str, tuple[float, ...]] = {}
+    other: dict[str, str | dict[str, str]] = {}
+    for el in root:
+        tag = el.tag
+        if tag == "IPOC":
+            text = (el.text or "").strip()
+            if not text.isdigit():
+                raise ProtocolError(f"RSI frame: IPOC {text!r} is not a decimal number", raw=data)
+            ipoc = int(text)
+        elif tag == "Delay":
+            d = el.get("D", "")
+            if not d.strip().isdigit():
+                raise ProtocolError(f"RSI frame: <Delay D={d!r}> is not a count", raw=data)
+            delay = int(d)
+        elif ("X" in el.attrib and tag in ("RIst", "RSol")) or set(el.attrib) >= set(CART_KEYS):
+            vals = _floats(el, CART_KEYS, data)
+            if len(vals) != 6:
+                raise ProtocolError(f"RSI frame: <{tag}> lacks one of X Y Z A B C", raw=data)
+            cart[tag] = vals
+        elif "A1" in el.attrib:
+            axes[tag] = _floats(el, AXIS_KEYS, data)
+        elif "E1" in el.attrib:
+            axes[tag] = _floats(el, EXT_KEYS, data)
+        else:
+            other[tag] = dict(el.attrib) if el.attrib else (el.text or "")
+    if ipoc is None:
+        raise ProtocolError("RSI frame has no <IPOC>", raw=data)
+    return RobFrame(ipoc=ipoc, rob_type=rob_type, delay=delay, cart=cart, axes=axes, other=other,
+                    raw=bytes(data))
+
+
+def _fmt_attrs(keys: tuple[str, ...], decimals: int) -> str:
+    return " ".join(f'{k}="%.{decimals}f"' for k in keys)
+
+
+class ReplyTemplate:
+    """Preformatted ``<Sen>`` replies.
+
+    ``elements``: the RECEIVE elements in the configured order, from ``"Stop"``, ``"RKorr"``
+    (Cartesian correction X Y Z mm, A B C deg) and ``"AKorr"`` (axis correction A1..A6 deg); the
+    tag names of the correction elements may be renamed (``rkorr_tag="RK"``, ``akorr_tag="AK"``)
+    to match the ethernet XML. ``decimals``: digits after the point (KUKA's SDK uses 6).
+
+    :meth:`body` formats everything before the IPOC once per correction value (the planner does
+    it ahead of the move); :meth:`reply` appends the IPOC on the reply path.
+    """
+
+    def __init__(self, sen_type: str = "ImFree", elements: tuple[str, ...] = ("Stop", "RKorr"), *,
+                 decimals: int = 6, rkorr_tag: str = "RKorr", akorr_tag: str = "AKorr") -> None:
+        for name in (sen_type, rkorr_tag, akorr_tag):
+            if not name.replace("_", "").isalnum():
+                raise ValueError(f"RSI tag or Sen Type {name!r} must be alphanumeric")
+        unknown = set(elements) - {"Stop", "RKorr", "AKorr"}
+        if unknown:
+            raise ValueError(f"unknown RSI reply elements {sorted(unknown)}; known: Stop, RKorr, AKorr")
+        self.sen_type = sen_type
+        self.elements = tuple(elements)
+        self.decimals = decimals
+        parts = [f'<Sen Type="{sen_type}">']
+        for e in self.elements:
+            if e == "Stop":
+                parts.append("<Stop>%d</Stop>")
+            elif e == "RKorr":
+                parts.append(f"<{rkorr_tag} {_fmt_attrs(CART_KEYS, decimals)}/>")
+            else:
+                parts.append(f"<{akorr_tag} {_fmt_attrs(AXIS_KEYS, decimals)}/>")
+        self._fmt = "".join(parts)
+        self._tail = b"</IPOC></Sen>"
+
+    def body(self, *, stop: bool = False, rkorr: tuple[float, ...] = (0.0,) * 6,
+             akorr: tuple[float, ...] = (0.0,) * 6) -> bytes:
+        """Everything up to and including ``<IPOC>``. KUKA units: mm and degrees."""
+        values: list[float | int] = []
+        for e in self.elements:
+            if e == "Stop":
+                values.append(1 if stop else 0)
+            elif e == "RKorr":
+                values.extend(rkorr)
+            else:
+                values.extend(akorr)
+        # "-0.000000" would be odd on the wire: normalise negative zeros.
+        text = self._fmt % tuple(values)
+        text = text.replace('"-0.' + "0" * self.decimals + '"', '"0.' + "0" * self.decimals + '"')
+        return text.encode("ascii") + b"<IPOC>"
+
+    def reply(self, body: bytes, ipoc: int) -> bytes:
+        return body + str(ipoc).encode("ascii") + self._tail

@@ -1,0 +1,574 @@
+"""A protocol-level mock of a KUKA robot controller running an RSI context.
+
+It is what the KRC does once ``RSI_ON(#ABSOLUTE, #IPO_FAST)`` and ``RSI_MOVECORR()`` run: a UDP
+*client* that sends a ``<Rob Type="KUKA">`` frame every cycle to the sensor's address, from a
+monotonic clock, never waiting for replies, and applies the corrections it gets back to the
+arm of a :class:`robcal.mocks.cell.Cell` (so the tracker mock sees the true arm while ``RIst``
+reports the nominal kinematics, as a real controller does).
+
+Timing. Robot time advances one cycle (``cycle_ms``, 4 or 12) per frame; ``IPOC`` advances by
+``ipoc_step`` per frame (the cycle in ms on KR C4 / RSI 3.x-4.x; 1 for RSI 2.x). Frames leave
+every ``cycle_ms / time_scale`` wall milliseconds: ``time_scale`` is robot time per wall time
+(default: the cell clock's ``time_scale``), e.g. ``cycle_ms = 12, time_scale = 3`` sends a frame
+every 4 ms wall with IPOC += 12, a 3× fast dry run whose robot dynamics are those of 12 ms.
+
+Per cycle k: send frame k; accept the first ``<Sen>`` reply whose ``Type`` equals ``sen_type``
+and whose ``IPOC`` equals frame k's, if it arrives before frame k+1 is due; otherwise the cycle
+is *late*: the late count grows (``Delay D``, total or consecutive), each RECEIVE element
+follows its ``HOLDON`` (1: last value again, 0: zero) and at ``timeout`` late cycles RSI stops:
+no more frames, state ``"error"`` ("RSI stopped: execution error").
+
+Corrections. ``RKorr`` (POSCORR, base frame: commanded flange pose = ``(R(A,B,C)·R_start,
+t_start + XYZ)``, nominal IK seeded with the previous command) and ``AKorr`` (AXISCORR: start
+axes + correction), ``#ABSOLUTE`` (offset from the pose at RSI start) or ``#RELATIVE``
+(increments, accumulated). POSCORR/AXISCORR limits clamp; POSCORRMON/AXISCORRMON stop RSI when
+the requested correction exceeds them. ``<Stop>1</Stop>`` ends RSI_MOVECORR (state
+``"finished"``). The axes follow the command through a ``lag_cycles`` delay and a rate- and
+acceleration-limited servo; a following error above ``following_error_deg`` is the controller's
+"1073 Command gear torque A<n>" (a discontinuous command): state ``"error"``, the arm stops.
+
+Faults (``cell.faults``, target ``"robot"``; each :meth:`take` consumes one frame's worth, and
+a time-window fault from :meth:`active` applies to every frame in the window):
+``drop`` (frame not sent), ``delay`` (frame sent ``delay_ms`` later, default 1.5 cycles),
+``duplicate`` (sent twice), ``reorder`` (held back and sent after the next frame),
+``malformed`` (cut in half: broken XML, no IPOC; ``variant="attr"`` breaks an attribute but
+keeps the IPOC), ``missing_ipoc`` (well-formed, no ``<IPOC>``), ``controller_stop`` (the
+controller stops RSI now: no more frames, state ``"error"``). Wrong ``Sen Type`` replies are
+not accepted (counted in ``wrong_sen_type``) and so count as late.
+
+This module encodes and parses the wire format itself: it must not import robcal.drivers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import select
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from defusedxml.ElementTree import fromstring as _safe_fromstring
+from numpy.typing import NDArray
+from robcal.solver.poses import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
+
+from robcal.errors import ConfigError, RobcalError
+
+log = logging.getLogger(__name__)
+
+_SEND_ELEMENTS = ("RIst", "RSol", "AIPos", "ASPos", "Delay")
+_KNOWN_SEND = ("RIst", "RSol", "AIPos", "ASPos", "EIPos", "ESPos", "MACur", "Delay")
+
+
+@dataclass(frozen=True)
+class RsiControllerConfig:
+    """The controller side: RSI context, ethernet XML and robot dynamics, in one table.
+
+    Mirrors the ETHERNET object (``sen_type``, ``send_elements`` in order, ``precision``,
+    ``timeout``), POSCORR/POSCORRMON (mm, deg), AXISCORR/AXISCORRMON (deg, relative to the axes
+    at RSI start), ``RSI_ON`` arguments (``mode``, ``cycle_ms``) and the RECEIVE elements'
+    ``holdon``. Dynamics: ``max_joint_accel_deg_s2``, ``following_error_deg``, ``lag_cycles``;
+    the axis speed limit is the nominal kinematics' ``max_joint_speed_rad_s``.
+    """
+
+    cycle_ms: int = 4
+    time_scale: float | None = None
+    ipoc_step: int | None = None
+    ipoc_start: int = 123456784
+    send_elements: tuple[str, ...] = _SEND_ELEMENTS
+    precision: int = 4
+    rob_type: str = "KUKA"
+    type_attr: str = "Type"
+    sen_type: str = "ImFree"
+    rkorr_tag: str = "RKorr"
+    akorr_tag: str = "AKorr"
+    holdon_rkorr: bool = True
+    holdon_akorr: bool = True
+    mode: str = "absolute"
+    timeout: int = 100
+    delay_counts: str = "total"
+    count_late_before_first_reply: bool = False
+    short_first_frame: bool = False
+    poscorr_limit_mm: float = 500.0
+    poscorr_max_rot_deg: float = 30.0
+    poscorrmon_max_trans_mm: float = 600.0
+    poscorrmon_max_rot_deg: float = 35.0
+    axiscorr_limit_deg: float = 90.0
+    axiscorrmon_max_deg: float = 95.0
+    max_joint_accel_deg_s2: float = 1000.0
+    following_error_deg: float = 0.5
+    lag_cycles: int = 1
+
+    def __post_init__(self) -> None:
+        if self.cycle_ms not in (4, 12):
+            raise ValueError(f"cycle_ms must be 4 (#IPO_FAST) or 12 (#IPO), not {self.cycle_ms!r}")
+        if self.time_scale is not None and not self.time_scale > 0:
+            raise ValueError("time_scale must be positive")
+        if self.mode not in ("absolute", "relative"):
+            raise ValueError(f"mode must be 'absolute' or 'relative', not {self.mode!r}")
+        if self.delay_counts not in ("total", "consecutive"):
+            raise ValueError("delay_counts must be 'total' or 'consecutive'")
+        bad = [e for e in self.send_elements if e not in _KNOWN_SEND]
+        if bad:
+            raise ValueError(f"unknown send elements {bad}; known: {', '.join(_KNOWN_SEND)}")
+        if not 0 <= self.precision <= 9:
+            raise ValueError("precision must be 0..9")
+        if self.timeout < 1 or self.lag_cycles < 0:
+            raise ValueError("timeout must be >= 1 and lag_cycles >= 0")
+
+    @staticmethod
+    def from_table(table: dict[str, Any], *, where: str = "[mock.kuka_rsi]") -> RsiControllerConfig:
+        fields = {f.name: f for f in dataclasses.fields(RsiControllerConfig)}
+        kw: dict[str, Any] = {}
+        for key, value in table.items():
+            if key not in fields:
+                raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
+            if key == "send_elements":
+                if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+                    raise ConfigError(f"{where}: send_elements must be a list of element names")
+                value = tuple(value)
+            kw[key] = value
+        try:
+            return RsiControllerConfig(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+
+@dataclass
+class _Reply:
+    stop: bool
+    rkorr: tuple[float, ...] | None
+    akorr: tuple[float, ...] | None
+
+
+@dataclass
+class CycleRecord:
+    """One cycle as the controller saw it (KUKA units), kept when ``record=True``."""
+
+    ipoc: int
+    accepted: bool
+    rkorr: tuple[float, ...] | None
+    akorr: tuple[float, ...] | None
+    stop: bool = False
+    q_act_rad: NDArray[np.float64] = field(default_factory=lambda: np.zeros(6))
+
+
+def _fmt(v: float, decimals: int) -> str:
+    s = f"{v:.{decimals}f}"
+    return "0." + "0" * decimals if s.startswith("-") and float(s) == 0.0 else s
+
+
+class KukaRsiController:
+    """The mock controller. ``send_to`` is the sensor's (driver's) ``(host, port)``.
+
+    Start with :meth:`start` (or as a context manager), end with :meth:`close` (idempotent).
+    ``state``: "idle", "running", "finished" (Stop received), "error" (``error_text`` says why),
+    "closed".
+    """
+
+    def __init__(self, cell: Any, send_to: tuple[str, int], *, config: RsiControllerConfig | None = None,
+                 bind: tuple[str, int] = ("127.0.0.1", 0), record: bool = False) -> None:
+        self.cell = cell
+        self.config = config or RsiControllerConfig()
+        self.send_to = (send_to[0], int(send_to[1]))
+        self._bind = bind
+        self.record = record
+        self.history: list[CycleRecord] = []
+        self.state = "idle"
+        self.error_text = ""
+        self.late_count = 0
+        self.late_total = 0
+        self.frames_sent = 0
+        self.cycles = 0
+        self.replies_accepted = 0
+        self.replies_ignored = 0
+        self.wrong_sen_type = 0
+        self.clamped = 0
+        self.ipoc = self.config.ipoc_start
+        self._lock = threading.Lock()
+        self._stop_evt = threading.Event()
+        self._done_evt = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
+
+    # ---- lifecycle --------------------------------------------------------------------------
+    @property
+    def address(self) -> tuple[str, int]:
+        """The controller's own UDP (host, port), the source of its frames."""
+        if self._sock is None:
+            self._open_socket()
+        assert self._sock is not None
+        h, p = self._sock.getsockname()[:2]
+        return h, p
+
+    def _open_socket(self) -> None:
+        family = socket.AF_INET6 if ":" in self._bind[0] else socket.AF_INET
+        s = socket.socket(family, socket.SOCK_DGRAM)
+        s.bind(self._bind)
+        self._sock = s
+
+    def start(self) -> KukaRsiController:
+        if self._thread is not None:
+            return self
+        if self._sock is None:
+            self._open_socket()
+        self.state = "running"
+        self._thread = threading.Thread(target=self._run, name="mock-kuka-rsi", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop_evt.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self.state in ("running", "idle"):
+            self.state = "closed"
+        self._done_evt.set()
+
+    stop = close
+
+    def __enter__(self) -> KukaRsiController:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_done(self, timeout: float) -> str:
+        """Wait until RSI ended ("finished" or "error"); returns the state."""
+        self._done_evt.wait(timeout)
+        return self.state
+
+    # ---- encoding -----------------------------------------------------------------------------
+    def _frame(self, ipoc: int, pose_act: Pose, pose_cmd: Pose, q_act: NDArray[np.float64],
+               q_cmd: NDArray[np.float64], *, with_ipoc: bool = True) -> bytes:
+        c = self.config
+        d = c.precision
+        parts = [f'<Rob {c.type_attr}="{c.rob_type}">']
+        for name in c.send_elements:
+            if name in ("RIst", "RSol"):
+                pose = pose_act if name == "RIst" else pose_cmd
+                x, y, z = pose.translation_mm
+                a, b, cc = matrix_to_kuka_abc_deg(pose.rotation)
+                vals = (x, y, z, a, b, cc)
+                attrs = " ".join(f'{k}="{_fmt(v, d)}"' for k, v in zip("XYZABC", vals, strict=True))
+                parts.append(f"<{name} {attrs}/>")
+            elif name in ("AIPos", "ASPos", "MACur"):
+                q = q_act if name != "ASPos" else q_cmd
+                vals6 = np.degrees(q) if name != "MACur" else np.zeros(6)
+                attrs = " ".join(f'A{i + 1}="{_fmt(float(v), d)}"' for i, v in enumerate(vals6))
+                parts.append(f"<{name} {attrs}/>")
+            elif name in ("EIPos", "ESPos"):
+                attrs = " ".join(f'E{i + 1}="{_fmt(0.0, d)}"' for i in range(6))
+                parts.append(f"<{name} {attrs}/>")
+            elif name == "Delay":
+                parts.append(f'<Delay D="{self.late_count}"/>')
+        if with_ipoc:
+            parts.append(f"<IPOC>{ipoc}</IPOC>")
+        parts.append("</Rob>")
+        return "".join(parts).encode("ascii")
+
+    # ---- reply parsing ---------------------------------------------------------------------
+    def _parse_reply(self, data: bytes, want_ipoc: int) -> _Reply | None:
+        c = self.config
+        try:
+            root = _safe_fromstring(data, forbid_dtd=True, forbid_entities=True, forbid_external=True)
+        except Exception:
+            self.replies_ignored += 1
+            return None
+        if root.tag != "Sen":
+            self.replies_ignored += 1
+            return None
+        if root.get("Type") != c.sen_type:
+            self.wrong_sen_type += 1
+            return None
+        ipoc_el = root.find("IPOC")
+        text = (ipoc_el.text or "").strip() if ipoc_el is not None else ""
+        if not text.isdigit() or int(text) != want_ipoc:
+            self.replies_ignored += 1
+            return None
+        stop = False
+        rk = ak = None
+        for el in root:
+            if el.tag == "Stop":
+                stop = (el.text or "").strip() in ("1", "TRUE", "true", "True")
+            elif el.tag in (c.rkorr_tag, c.akorr_tag):
+                keys = ("X", "Y", "Z", "A", "B", "C") if el.tag == c.rkorr_tag else tuple(
+                    f"A{i}" for i in range(1, 7))
+                try:
+                    vals = tuple(float(el.get(k, "0")) for k in keys)
+                except ValueError:
+                    self.replies_ignored += 1
+                    return None
+                if not all(math.isfinite(v) for v in vals):
+                    self.replies_ignored += 1
+                    return None
+                if el.tag == c.rkorr_tag:
+                    rk = vals
+                else:
+                    ak = vals
+        return _Reply(stop, rk, ak)
+
+    # ---- the controller loop ---------------------------------------------------------------
+    def _fail(self, text: str) -> None:
+        log.info("mock kuka-rsi: %s", text)
+        self.error_text = text
+        self.state = "error"
+
+    def _run(self) -> None:
+        try:
+            self._run_body()
+        except Exception as exc:  # a mock bug must show up, not hang the driver silently
+            log.exception("mock kuka-rsi crashed")
+            self._fail(f"mock controller crashed: {exc!r}")
+        finally:
+            self._done_evt.set()
+
+    def _run_body(self) -> None:
+        c = self.config
+        cell = self.cell
+        kin = cell.robot.nominal
+        sock = self._sock
+        assert sock is not None
+        poller = select.poll()
+        poller.register(sock.fileno(), select.POLLIN)
+        time_scale = c.time_scale if c.time_scale is not None else float(
+            getattr(getattr(cell, "clock", None), "time_scale", 1.0) or 1.0)
+        dt = c.cycle_ms / 1000.0  # robot seconds per cycle
+        period = dt / time_scale  # wall seconds per frame
+        step = c.ipoc_step if c.ipoc_step is not None else c.cycle_ms
+        vmax = np.asarray(kin.max_joint_speed_rad_s, dtype=np.float64)
+        amax = math.radians(c.max_joint_accel_deg_s2)
+        ferr = math.radians(c.following_error_deg)
+        limits = np.asarray(kin.joint_limits_rad, dtype=np.float64)
+
+        q_start = np.asarray(cell.robot.joints_rad, dtype=np.float64).copy()
+        pose_start = kin.fk(q_start)
+        q_act = q_start.copy()
+        v_act = np.zeros_like(q_act)
+        q_cmd = q_start.copy()
+        pose_act = pose_start
+        pose_cmd = pose_start
+        lag: deque[NDArray[np.float64]] = deque([q_start.copy()] * c.lag_cycles, maxlen=c.lag_cycles or 1)
+        rk_total = np.zeros(6)  # KUKA units: mm, deg (A, B, C)
+        ak_total = np.zeros(6)
+        rk_last = np.zeros(6)  # last received value of each element (absolute) / increment
+        ak_last = np.zeros(6)
+        have_reply = False
+        ik_cache: list[Any] = [None, q_start]
+        fk_cache: list[Any] = [q_start.copy(), q_start.copy()]
+        held: bytes | None = None  # a frame held back for "reorder"
+        deferred: list[tuple[float, bytes]] = []
+        send_to = self.send_to
+        faults = getattr(cell, "faults", None)
+
+        def take(kind: str) -> Any:
+            if faults is None:
+                return None
+            f = faults.take("robot", kind)
+            if f is None:
+                f = faults.active("robot", kind)
+            return f
+
+        def apply(reply: _Reply | None) -> None:
+            """Advance the arm one cycle with this cycle's reply (None: late)."""
+            nonlocal q_cmd, q_act, v_act, pose_act, pose_cmd, rk_total, ak_total, rk_last, ak_last
+            if reply is not None and reply.stop:
+                v_act[:] = 0.0
+                self.state = "finished"
+                return
+            rk_in = reply.rkorr if reply is not None else None
+            ak_in = reply.akorr if reply is not None else None
+            rk_val = np.array(rk_in) if rk_in is not None else (rk_last if c.holdon_rkorr else np.zeros(6))
+            ak_val = np.array(ak_in) if ak_in is not None else (ak_last if c.holdon_akorr else np.zeros(6))
+            rk_last, ak_last = rk_val, ak_val
+            if c.mode == "absolute":
+                rk_total, ak_total = rk_val, ak_val
+            else:
+                rk_total = _compose_relative(rk_total, rk_val)
+                ak_total = ak_total + ak_val
+            # POSCORRMON / AXISCORRMON: stop on the requested correction
+            r_req = kuka_abc_deg_to_matrix(*rk_total[3:])
+            ang_req = math.degrees(rotation_angle_rad(r_req))
+            if (float(np.linalg.norm(rk_total[:3])) > c.poscorrmon_max_trans_mm
+                    or ang_req > c.poscorrmon_max_rot_deg):
+                self._fail(f"POSCORRMON: correction {np.round(rk_total, 3).tolist()} exceeds MaxTrans "
+                           f"{c.poscorrmon_max_trans_mm:g} mm / MaxRotAngle {c.poscorrmon_max_rot_deg:g}°"
+                           " - RSI stopped")
+                v_act[:] = 0.0
+                return
+            if np.any(np.abs(ak_total) > c.axiscorrmon_max_deg):
+                i = int(np.argmax(np.abs(ak_total)))
+                self._fail(f"AXISCORRMON: A{i + 1} correction {ak_total[i]:.3f}° exceeds Max "
+                           f"{c.axiscorrmon_max_deg:g}° - RSI stopped")
+                v_act[:] = 0.0
+                return
+            # POSCORR / AXISCORR: clamp
+            d = np.clip(rk_total[:3], -c.poscorr_limit_mm, c.poscorr_limit_mm)
+            r_c = r_req
+            if ang_req > c.poscorr_max_rot_deg:
+                from scipy.spatial.transform import Rotation
+
+                rv = Rotation.from_matrix(r_req).as_rotvec()
+                r_c = Rotation.from_rotvec(rv * (c.poscorr_max_rot_deg / ang_req)).as_matrix()
+            ak_c = np.clip(ak_total, -c.axiscorr_limit_deg, c.axiscorr_limit_deg)
+            if (d != rk_total[:3]).any() or r_c is not r_req or (ak_c != ak_total).any():
+                self.clamped += 1
+            # commanded axes (IK only when the correction changed)
+            key = (d.tobytes(), r_c.tobytes(), ak_c.tobytes())
+            if key == ik_cache[0]:
+                q_base = ik_cache[1]
+            elif rk_total.any():
+                target = Pose(r_c @ pose_start.rotation, pose_start.translation_mm + d)
+                try:
+                    q_base = np.asarray(kin.ik(target, q_cmd - np.radians(ak_c)), dtype=np.float64)
+                except RobcalError as exc:
+                    self._fail(f"workspace error: corrected pose not reachable ({exc}) - RSI stopped")
+                    v_act[:] = 0.0
+                    return
+            else:
+                q_base = q_start
+            ik_cache[0], ik_cache[1] = key, q_base
+            q_new = q_base + np.radians(ak_c)
+            out = (q_new < limits[:, 0]) | (q_new > limits[:, 1])
+            if out.any():
+                i = int(np.argmax(out))
+                self._fail(f"software limit switch A{i + 1} ({math.degrees(q_new[i]):.2f}°) - RSI stopped")
+                v_act[:] = 0.0
+                return
+            q_cmd = q_new
+            # servo: lag, then rate- and acceleration-limited following
+            if c.lag_cycles:
+                q_srv = lag[0]
+                lag.append(q_cmd.copy())
+            else:
+                q_srv = q_cmd
+            v_des = np.clip((q_srv - q_act) / dt, -vmax, vmax)
+            v_act = np.clip(v_des, v_act - amax * dt, v_act + amax * dt)
+            q_act = q_act + v_act * dt
+            fe = np.abs(q_srv - q_act)
+            if np.any(fe > ferr):
+                i = int(np.argmax(fe))
+                self._fail(f"1073 Command gear torque A{i + 1}: following error "
+                           f"{math.degrees(fe[i]):.3f}° (discontinuous correction) - RSI stopped")
+                v_act[:] = 0.0
+                return
+            if not np.array_equal(q_act, fk_cache[0]):
+                cell.robot.set_joints(q_act)
+                pose_act = kin.fk(q_act)
+                fk_cache[0] = q_act.copy()
+            if not np.array_equal(q_cmd, fk_cache[1]):
+                pose_cmd = kin.fk(q_cmd)
+                fk_cache[1] = q_cmd.copy()
+
+        t_next = time.monotonic()
+        first = True
+        while not self._stop_evt.is_set() and self.state == "running":
+            ipoc = self.ipoc
+            # ---- faults on the way out, then send frame k ----
+            if take("controller_stop") is not None:
+                self._fail("RSI stopped by the controller (fault injection: controller_stop)")
+                break
+            if first and c.short_first_frame:
+                frame = f'<Rob {c.type_attr}="{c.rob_type}"><IPOC>{ipoc}</IPOC></Rob>'.encode()
+            elif take("missing_ipoc") is not None:
+                frame = self._frame(ipoc, pose_act, pose_cmd, q_act, q_cmd, with_ipoc=False)
+            else:
+                frame = self._frame(ipoc, pose_act, pose_cmd, q_act, q_cmd)
+                f = take("malformed")
+                if f is not None:
+                    if getattr(f, "params", {}).get("variant") == "attr":
+                        frame = frame.replace(b'Y="', b'Y=', 1)
+                    else:
+                        frame = frame[: len(frame) // 2]
+            first = False
+            now = time.monotonic()
+            out: list[tuple[float, bytes]] = []
+            if take("drop") is None:
+                f = take("delay")
+                if f is not None:
+                    ms = float(getattr(f, "params", {}).get("delay_ms", 1.5 * c.cycle_ms / time_scale))
+                    out.append((now + ms / 1000.0, frame))
+                elif take("reorder") is not None and held is None:
+                    held = frame
+                else:
+                    out.append((now, frame))
+                    if take("duplicate") is not None:
+                        out.append((now, frame))
+                    if held is not None and frame is not held:
+                        out.append((now, held))
+                        held = None
+            deferred.extend(out)
+            deferred.sort(key=lambda x: x[0])
+            self.frames_sent += 1
+            t_next += period
+            if t_next < now - period:  # far behind (suspended): restart the schedule
+                t_next = now + period
+            # ---- wait for this cycle's reply until the next frame is due ----
+            accepted: _Reply | None = None
+            while True:
+                now = time.monotonic()
+                while deferred and deferred[0][0] <= now:
+                    _, data = deferred.pop(0)
+                    try:
+                        sock.sendto(data, send_to)
+                    except OSError:
+                        pass  # nobody listening yet: the same as a lost datagram
+                remaining = t_next - now
+                if remaining <= 0:
+                    break
+                wake = min(remaining, deferred[0][0] - now) if deferred else remaining
+                if not poller.poll(max(0.0, wake) * 1000.0):
+                    continue
+                try:
+                    data, _peer = sock.recvfrom(65536)
+                except OSError:
+                    continue
+                if accepted is not None:
+                    self.replies_ignored += 1
+                    continue
+                reply = self._parse_reply(data, ipoc)
+                if reply is not None:
+                    accepted = reply
+                    have_reply = True
+                    self.replies_accepted += 1
+                    if c.delay_counts == "consecutive":
+                        self.late_count = 0
+                    with self._lock:
+                        apply(reply)
+                    if self.record:
+                        self.history.append(CycleRecord(ipoc, True, reply.rkorr, reply.akorr,
+                                                        reply.stop, q_act.copy()))
+                    if self.state != "running":
+                        break
+            if self.state != "running":
+                break
+            if accepted is None:
+                if have_reply or c.count_late_before_first_reply:
+                    self.late_count += 1
+                    self.late_total += 1
+                with self._lock:
+                    apply(None)
+                if self.record:
+                    self.history.append(CycleRecord(ipoc, False, None, None, False, q_act.copy()))
+                if self.late_count >= c.timeout and self.state == "running":
+                    self._fail(f"RSI stopped: execution error, {self.late_count} late packets "
+                               f"(Timeout {c.timeout})")
+            self.cycles += 1
+            self.ipoc = ipoc + step
+        self._done_evt.set()
+
+
+def _compose_relative(total: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
+    """#RELATIVE: translation increments add; rotation increments compose (about base axes)."""
+    r = kuka_abc_deg_to_matrix(*inc[3:]) @ kuka_abc_deg_to_matrix(*total[3:])
+    a, b, c = matrix_to_kuka_abc_deg(r)
+    return np.array([*(total[:3] + inc[:3]), a, b, c])

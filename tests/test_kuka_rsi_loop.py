@@ -1,0 +1,258 @@
+"""KUKA RSI driver against the mock controller over loopback UDP (port 0 everywhere)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
+from robcal.drivers.robot import SafetyEnvelope
+from robcal.errors import ProtocolError, RobotFaultError, SafetyError
+from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+from robcal.solver.poses import Pose
+
+pytestmark = pytest.mark.timeout(30)
+
+
+def _cell():
+    """The real simulated cell when it is in the tree, else a small stand-in."""
+    try:
+        from robcal.mocks.cell import Cell
+    except ModuleNotFoundError:
+        return _StandInCell()
+    return Cell.default(seed=0)
+
+
+# ---- a stand-in for robcal.mocks.cell.Cell (only what the mock controller uses) -------------
+class _StandInKinematics:
+    """A gantry with a wrist: q[0:3] move the flange 1000 mm per rad, q[3:6] are Z-Y-X wrist
+    angles. Enough for exact IK; not a KUKA."""
+
+    name = "standin"
+    n_joints = 6
+
+    def __init__(self) -> None:
+        self.p0 = np.array([800.0, 0.0, 1000.0])
+        self.r0 = Pose.from_kuka(0, 0, 0, 0.0, 90.0, 0.0).rotation
+        self.joint_limits_rad = np.array([[-1.5, 1.5]] * 3 + [[-3.0, 3.0]] * 3)
+        self.max_joint_speed_rad_s = np.full(6, 2.0)
+
+    def fk(self, q):
+        from scipy.spatial.transform import Rotation
+
+        q = np.asarray(q, dtype=float)
+        r = self.r0 @ Rotation.from_euler("ZYX", q[3:]).as_matrix()
+        return Pose(r, self.p0 + 1000.0 * q[:3])
+
+    def ik(self, pose, q_seed):
+        from scipy.spatial.transform import Rotation
+
+        q = np.empty(6)
+        q[:3] = (pose.translation_mm - self.p0) / 1000.0
+        q[3:] = Rotation.from_matrix(self.r0.T @ pose.rotation).as_euler("ZYX")
+        seed = np.asarray(q_seed, dtype=float)
+        q[3:] = seed[3:] + (q[3:] - seed[3:] + np.pi) % (2 * np.pi) - np.pi
+        return q
+
+
+class _Fault:
+    def __init__(self, kind, count, params):
+        self.kind, self.count, self.params = kind, count, params
+
+
+class _StandInFaults:
+    def __init__(self) -> None:
+        self._pending: dict[tuple[str, str], _Fault] = {}
+        self._lock = threading.Lock()
+
+    def inject(self, target, kind, *, count=1, at_s=None, duration_s=None, **params):
+        with self._lock:
+            self._pending[(target, kind)] = _Fault(kind, count, params)
+
+    def take(self, target, kind):
+        with self._lock:
+            f = self._pending.get((target, kind))
+            if f is None:
+                return None
+            f.count -= 1
+            if f.count <= 0:
+                del self._pending[(target, kind)]
+            return f
+
+    def active(self, target, kind):
+        return None
+
+
+class _StandInRobot:
+    def __init__(self) -> None:
+        self.nominal = _StandInKinematics()
+        self.true = self.nominal
+        self.home_joints_rad = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        self._q = self.home_joints_rad.copy()
+        self._lock = threading.Lock()
+
+    @property
+    def joints_rad(self):
+        with self._lock:
+            return self._q.copy()
+
+    def set_joints(self, q):
+        with self._lock:
+            self._q = np.asarray(q, dtype=float).copy()
+
+    def flange_nominal(self):
+        return self.nominal.fk(self.joints_rad)
+
+
+class _Clock:
+    time_scale = 1.0
+
+
+class _StandInCell:
+    def __init__(self) -> None:
+        self.robot = _StandInRobot()
+        self.faults = _StandInFaults()
+        self.clock = _Clock()
+        self.rng = np.random.default_rng(0)
+
+
+# ---- fixtures -------------------------------------------------------------------------------
+FAST = {"cycle_ms": 12, "time_scale": 3.0}  # robot time 3x wall: a frame every 4 ms, IPOC += 12
+
+
+def _options(**kw):
+    base = dict(host="127.0.0.1", port=0, connect_timeout_s=5.0, receive_timeout_s=0.3,
+                accel_mm_s2=2000.0, jerk_mm_s3=20000.0, angular_speed_deg_s=30.0,
+                angular_accel_deg_s2=300.0, angular_jerk_deg_s3=3000.0)
+    base.update(kw)
+    return KukaRsiOptions(**base)
+
+
+class Rig:
+    def __init__(self, cell, robot, ctl):
+        self.cell, self.robot, self.ctl = cell, robot, ctl
+
+
+def _rig(cell=None, *, opts=None, cfg=None, record=True, envelope=None):
+    cell = cell or _cell()
+    robot = KukaRsiRobot(opts or _options(), envelope=envelope)
+    host, port = robot.bind()
+    ctl = KukaRsiController(cell, (host, port), config=cfg or RsiControllerConfig(**FAST),
+                            record=record)
+    ctl.start()
+    try:
+        robot.connect()
+    except BaseException:
+        ctl.close()
+        robot.close()
+        raise
+    return Rig(cell, robot, ctl)
+
+
+@pytest.fixture
+def rig():
+    r = _rig()
+    yield r
+    r.robot.close()
+    r.ctl.close()
+
+
+def _offset(pose: Pose, dx=0.0, dy=0.0, dz=0.0, da=0.0, db=0.0, dc=0.0) -> Pose:
+    x, y, z, a, b, c = pose.to_kuka()
+    return Pose.from_kuka(x + dx, y + dy, z + dz, a + da, b + db, c + dc)
+
+
+# ---- tests ------------------------------------------------------------------------------------
+def test_connect_reports_start_pose_and_cycle(rig):
+    ident = rig.robot.connect()
+    assert ident["cycle_ms"] == "12" and ident["ipoc_step"] == "12"
+    p = rig.robot.read_pose().base_from_flange
+    truth = rig.cell.robot.flange_nominal()
+    assert np.allclose(p.translation_mm, truth.translation_mm, atol=2e-4)
+    q = rig.robot.read_joints().joints_rad
+    assert np.allclose(q, rig.cell.robot.joints_rad, atol=math.radians(2e-4))
+    st = rig.robot.status()
+    assert st.enabled and not st.moving and not st.error
+
+
+def test_move_linear_lands_within_resolution_and_respects_step_limits(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    target = _offset(start, 20.0, -10.0, 15.0, 2.0, -1.5, 1.0)
+    speed = 200.0
+    robot.move_linear(target, speed_mm_s=speed, timeout_s=10)
+    reached = robot.read_pose().base_from_flange
+    assert np.abs(reached.translation_mm - target.translation_mm).max() < 2e-4 * 2
+    assert np.allclose(reached.rotation, target.rotation, atol=1e-5)
+    # the mock saw a smooth stream: no correction step above the speed limits
+    recs = [h for h in rig.ctl.history if h.accepted and h.rkorr is not None]
+    rk = np.array([h.rkorr for h in recs])
+    dt = 0.012
+    steps = np.linalg.norm(np.diff(rk[:, :3], axis=0), axis=1)
+    assert steps.max() <= speed * dt * (1 + 1e-6) + 1e-5
+    assert np.abs(np.diff(rk[:, 3:], axis=0)).max() <= 30.0 * dt * 1.01 + 1e-5
+    assert np.abs(rk[-1, :3] - (target.translation_mm - start.translation_mm)).max() < 1e-5
+    stats = robot.stats()
+    assert stats.cycles > 10 and stats.latency_ms["p50"] < 4.0
+    assert rig.ctl.state == "running"
+
+
+def test_safety_error_before_anything_is_sent(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    n_before = len([h for h in rig.ctl.history if h.rkorr and any(h.rkorr)])
+    robot.envelope = SafetyEnvelope(box_min_mm=(-5000, -5000, -5000), box_max_mm=(5000, 5000, 5000))
+    with pytest.raises(SafetyError):
+        robot.move_linear(_offset(start, dx=10000.0), speed_mm_s=100.0)
+    with pytest.raises(SafetyError):  # beyond the RSI correction limit (500 mm)
+        robot.move_linear(_offset(start, dx=600.0), speed_mm_s=100.0)
+    with pytest.raises(SafetyError):  # too fast
+        robot.move_linear(_offset(start, dx=1.0), speed_mm_s=1e6)
+    time.sleep(0.05)
+    assert len([h for h in rig.ctl.history if h.rkorr and any(h.rkorr)]) == n_before
+    assert robot.correction() == (0.0,) * 6
+
+
+def test_close_sends_stop_and_controller_finishes():
+    r = _rig()
+    try:
+        start = r.robot.read_pose().base_from_flange
+        r.robot.move_linear(_offset(start, dz=5.0), speed_mm_s=100.0)
+        r.robot.close()
+        assert r.ctl.wait_done(2.0) == "finished"
+        assert any(h.stop for h in r.ctl.history)
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_malformed_frame_is_a_protocol_error_and_the_robot_stops(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    rig.cell.faults.inject("robot", "malformed")
+    with pytest.raises(ProtocolError):
+        robot.move_linear(_offset(start, dx=30.0), speed_mm_s=50.0, timeout_s=10)
+    assert rig.ctl.wait_done(3.0) == "finished"  # the driver ramped down and sent Stop
+    q1 = rig.cell.robot.joints_rad
+    time.sleep(0.05)
+    assert np.array_equal(q1, rig.cell.robot.joints_rad)
+    with pytest.raises(RobotFaultError):
+        robot.move_linear(start, speed_mm_s=50.0)
+
+
+def test_controller_stop_mid_move_is_a_robot_fault(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    timer = threading.Timer(0.1, lambda: rig.cell.faults.inject("robot", "controller_stop"))
+    timer.start()
+    try:
+        with pytest.raises(RobotFaultError, match="stopped RSI"):
+            robot.move_linear(_offset(start, dy=40.0), speed_mm_s=100.0, timeout_s=10)
+    finally:
+        timer.cancel()
+    assert rig.ctl.state == "error"
+    assert not robot.status().enabled
