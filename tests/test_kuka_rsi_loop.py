@@ -256,3 +256,205 @@ def test_controller_stop_mid_move_is_a_robot_fault(rig):
         timer.cancel()
     assert rig.ctl.state == "error"
     assert not robot.status().enabled
+
+
+@pytest.mark.parametrize("kind", ["drop", "delay", "duplicate", "reorder"])
+def test_isolated_network_faults_are_absorbed_and_counted(rig, kind):
+    """One lost/late/duplicated/reordered frame: HOLDON holds the correction for that cycle, the
+    move still lands, and the statistics show it."""
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    target = _offset(start, dx=15.0)
+    timer = threading.Timer(0.05, lambda: rig.cell.faults.inject("robot", kind, count=2))
+    timer.start()
+    try:
+        robot.move_linear(target, speed_mm_s=100.0, timeout_s=10)
+    finally:
+        timer.cancel()
+    reached = robot.read_pose().base_from_flange
+    assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
+    s = robot.stats()
+    if kind in ("drop", "delay", "reorder"):
+        assert rig.ctl.late_total >= 1
+        assert s.late_cycles >= 1 or s.missed_cycles >= 1
+    else:
+        assert s.stale_frames >= 1
+    assert rig.ctl.state == "running"
+
+
+def test_sustained_drops_trip_the_timeout_and_end_in_a_robot_fault():
+    cfg = RsiControllerConfig(**FAST, timeout=10)
+    r = _rig(cfg=cfg)
+    try:
+        start = r.robot.read_pose().base_from_flange
+        timer = threading.Timer(0.05, lambda: r.cell.faults.inject("robot", "drop", count=50))
+        timer.start()
+        with pytest.raises(RobotFaultError):
+            r.robot.move_linear(_offset(start, dx=40.0), speed_mm_s=100.0, timeout_s=10)
+        timer.cancel()
+        assert r.ctl.state == "error" and "late" in r.ctl.error_text
+        q1 = r.cell.robot.joints_rad
+        time.sleep(0.05)
+        assert np.array_equal(q1, r.cell.robot.joints_rad)
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_missing_ipoc_is_a_protocol_error(rig):
+    start = rig.robot.read_pose().base_from_flange
+    rig.cell.faults.inject("robot", "missing_ipoc")
+    with pytest.raises(ProtocolError, match="IPOC"):
+        rig.robot.move_linear(_offset(start, dx=10.0), speed_mm_s=50.0, timeout_s=10)
+    assert rig.ctl.wait_done(3.0) == "finished"
+
+
+def test_malformed_attribute_with_ipoc_is_a_protocol_error(rig):
+    start = rig.robot.read_pose().base_from_flange
+    rig.cell.faults.inject("robot", "malformed", variant="attr")
+    with pytest.raises(ProtocolError):
+        rig.robot.move_linear(_offset(start, dx=10.0), speed_mm_s=50.0, timeout_s=10)
+    assert rig.ctl.wait_done(3.0) == "finished"
+
+
+def test_wrong_sen_type_is_never_accepted_and_rsi_stops():
+    cfg = RsiControllerConfig(**FAST, timeout=20, count_late_before_first_reply=True)
+    cell = _cell()
+    robot = KukaRsiRobot(_options(sen_type="Wrong"))
+    ctl = KukaRsiController(cell, robot.bind(), config=cfg)
+    ctl.start()
+    try:
+        robot.connect()
+        with pytest.raises(RobotFaultError, match="stopped RSI"):
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline:
+                robot.status()
+                time.sleep(0.02)
+        assert ctl.state == "error" and "late" in ctl.error_text
+        assert ctl.wrong_sen_type >= 20 and ctl.replies_accepted == 0
+    finally:
+        robot.close()
+        ctl.close()
+
+
+def test_holdon_zero_turns_a_lost_packet_into_a_jump_and_a_gear_torque_fault():
+    """With HOLDON=0 an absolute correction falls back to 0 for a lost packet: the mock's servo
+    cannot follow and raises the gear-torque fault; the driver reports a stopped robot."""
+    cfg = RsiControllerConfig(**FAST, holdon_rkorr=False)
+    r = _rig(cfg=cfg)
+    try:
+        start = r.robot.read_pose().base_from_flange
+        r.robot.move_linear(_offset(start, dx=30.0), speed_mm_s=200.0, timeout_s=10)
+        r.cell.faults.inject("robot", "drop")
+        assert r.ctl.wait_done(2.0) == "error"
+        assert "gear torque" in r.ctl.error_text
+        with pytest.raises(RobotFaultError):
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline:
+                r.robot.status()
+                time.sleep(0.02)
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_poscorr_clamps_and_poscorrmon_stops():
+    cfg = RsiControllerConfig(**FAST, poscorr_limit_mm=5.0, poscorrmon_max_trans_mm=6.0)
+    r = _rig(cfg=cfg, opts=_options(corr_limit_mm=10.0, arrive_tol_mm=0.01))
+    try:
+        start = r.robot.read_pose().base_from_flange
+        # 5.5 mm: clamped at 5 mm, the driver times out waiting for arrival
+        from robcal.errors import DeviceTimeoutError
+
+        with pytest.raises(DeviceTimeoutError, match="clamped"):
+            r.robot.move_linear(_offset(start, dx=5.5), speed_mm_s=100.0, timeout_s=1.0)
+        got = r.robot.read_pose().base_from_flange.translation_mm - start.translation_mm
+        assert abs(got[0] - 5.0) < 1e-3 and r.ctl.clamped > 0
+        with pytest.raises(RobotFaultError):
+            r.robot.move_linear(_offset(start, dx=8.0), speed_mm_s=100.0, timeout_s=5.0)
+        assert r.ctl.state == "error" and "POSCORRMON" in r.ctl.error_text
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_stop_mid_move_ramps_down_without_a_jump(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    errors = []
+
+    def mover():
+        try:
+            robot.move_linear(_offset(start, dx=100.0), speed_mm_s=200.0, timeout_s=10)
+        except RobotFaultError as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=mover)
+    t.start()
+    time.sleep(0.15)
+    robot.stop()
+    t.join(5)
+    assert errors and "stopped before" in str(errors[0])
+    x = robot.read_pose().base_from_flange.translation_mm[0] - start.translation_mm[0]
+    assert 1.0 < x < 99.0
+    rk = np.array([h.rkorr for h in rig.ctl.history if h.accepted and h.rkorr is not None])
+    steps = np.linalg.norm(np.diff(rk[:, :3], axis=0), axis=1)
+    assert steps.max() <= 200.0 * 0.012 * (1 + 1e-6) + 1e-5
+    acc = np.abs(np.diff(rk[:, 0], 2)) / 0.012**2
+    assert acc.max() < 2000.0 * 1.6  # the ramp peaks at 1.5 × accel
+    assert rig.ctl.state == "running"
+    # the robot can move again after a stop
+    robot.move_linear(start, speed_mm_s=200.0, timeout_s=10)
+
+
+def test_wait_settled_after_move(rig):
+    robot = rig.robot
+    start = robot.read_pose().base_from_flange
+    target = _offset(start, dx=-5.0, dz=5.0)
+    robot.move_linear(target, speed_mm_s=100.0, timeout_s=10)
+    s = robot.wait_settled(timeout_s=5, dwell_s=0.1, n_avg=5, poll_s=0.01)
+    assert np.abs(s.base_from_flange.translation_mm - target.translation_mm).max() < 5e-4
+    assert s.pose_spread_mm < 1e-3
+
+
+def test_joint_mode_moves_by_akorr():
+    r = _rig(opts=_options(correction="joint"))
+    try:
+        q0 = r.robot.read_joints().joints_rad
+        target = q0 + np.radians([5.0, -3.0, 2.0, 4.0, -2.0, 6.0])
+        r.robot.move_joints(target, speed_rad_s=0.4, timeout_s=10)
+        q = r.robot.wait_settled(timeout_s=5, dwell_s=0.05, n_avg=3, poll_s=0.01).joints_rad
+        assert np.abs(np.degrees(q - target)).max() < 2e-4
+        with pytest.raises(SafetyError):
+            r.robot.move_joints(q0 + np.radians([100.0, 0, 0, 0, 0, 0]), speed_rad_s=0.4)
+        assert not r.robot.capabilities.cartesian_moves
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_rsi2_ipoc_plus_one_and_4ms_real_time():
+    cfg = RsiControllerConfig(cycle_ms=4, time_scale=1.0, ipoc_step=1)
+    r = _rig(cfg=cfg, opts=_options(cycle_ms=4.0))
+    try:
+        assert r.robot.connect()["ipoc_step"] == "1"
+        start = r.robot.read_pose().base_from_flange
+        r.robot.move_linear(_offset(start, dz=3.0), speed_mm_s=100.0, timeout_s=10)
+        assert r.robot.stats().cycle_ms == 4.0
+    finally:
+        r.robot.close()
+        r.ctl.close()
+
+
+def test_from_options_rejects_unknown_keys_and_bad_types():
+    from robcal.drivers.registry import open_robot
+    from robcal.errors import ConfigError
+
+    robot = open_robot("kuka-rsi", {"listen": "127.0.0.1:0", "sen_type": "KROSHU", "cycle_ms": 4})
+    assert robot.options.port == 0 and robot.options.sen_type == "KROSHU"
+    with pytest.raises(ConfigError, match=r"\[robot\].*'speed'"):
+        open_robot("kuka-rsi", {"speed": 3})
+    with pytest.raises(ConfigError, match="receive_timeout_s"):
+        KukaRsiRobot.from_options({"receive_timeout_s": "x"}, where="[robot]")
+    with pytest.raises(ConfigError, match="correction"):
+        KukaRsiRobot.from_options({"correction": "both"})
