@@ -280,7 +280,7 @@ def _run_measurements(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
         d["noise"] = None if noise is None else noise.as_dict()
         out.write(_dumps(d) + "\n")
         return 0
-    out.write(calibration_summary(args.measurements, m.lines, cal, noise))
+    out.write(calibration_summary(args.measurements, m.lines, m.phases, cal, noise))
     return 0
 
 
@@ -413,4 +413,84 @@ def pairs_summary(path: str, lines_no: Sequence[int], fit: Any, other: Any, chec
     o.append("Per point:")
     o += _point_table(lines_no, fit.residuals_mm, fit.outlier_test.statistic, fit.outlier_test.threshold,
                       fit.outliers, fit.used)
+    return "\n".join(o) + "\n"
+
+
+def _ver_line(name: str, v: Any) -> str:
+    if v is None:
+        return f"  {name:<28}: n/a"
+    verdict = "" if v.passed is None else (
+        f"   {'PASS' if v.passed else 'FAIL'} ({v.n_within_tolerance}/{v.n_points} within {v.tolerance_mm:g} mm)"
+    )
+    return (f"  {name:<28}: 3D RMSE {_f(v.rmse_mm)}  per axis {_vec(v.rmse_axis_mm, 4, 7)}  "
+            f"max {_f(v.max_error_mm)} mm{verdict}")
+
+
+def calibration_summary(path: str, lines_no: Sequence[int], phases: Sequence[str], cal: Any,
+                        noise: Any) -> str:
+    o: list[str] = []
+    counts = ", ".join(f"{k} {v}" for k, v in cal.counts.items())
+    o.append(f"robcal solve: {sum(cal.counts.values())} measurements from {path} ({counts})")
+    o.append(f"  headline    : {'joint adjustment of base pose and TCP' if cal.joint is not None else 'sequential pipeline, ' + cal.method + ' rigid fit'}")  # noqa: E501
+    o.append(f"  noise model : {_noise_text(noise)}")
+    o.append("  units       : mm, degrees / arcsec as marked; flange poses as the controller reports them")
+    o.append("")
+    ini = cal.initial
+    o.append("Step 1, initial rotation R0 from the X/Y/Z moves:")
+    o.append(f"  axis angles X-Y, Y-Z, Z-X {_vec(ini.axis_angles_deg, 4, 8)} deg; |R0ᵀR0 − I| max "
+             f"{ini.orthogonality_error:.2e}; orthonormalised (polar) by {_vec(ini.column_corrections_deg, 4, 7)} deg")
+    if ini.length_errors_mm is not None:
+        o.append(f"  move length, tracker − robot: {_vec(ini.length_errors_mm, 4, 7)} mm; orientation change during the"
+                 f" moves {cal.diagnostics['axis_moves_max_orientation_change_deg']:.3f} deg")
+    t0 = cal.tcp_initial
+    o.append(f"Step 2, TCP by the distance principle (R0, {t0.n_poses} poses): ({_vec(t0.tcp_mm, 4, 9)}) mm, "
+             f"condition number {t0.condition_number:.2f}")
+    o.append("")
+    o += _pose_block("tracker_from_base  (maps robot-base coordinates into the tracker frame: "
+                     "p_tracker = R p_base + t)", cal.tracker_from_base)
+    o.append("")
+    o += _pose_block("base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
+                     cal.base_from_tracker)
+    o.append("")
+    o.append(f"TCP (reflector centre in the flange frame): ({_vec(cal.tcp_mm, 4, 9)}) mm")
+    o.append("")
+    fit = cal.joint if cal.joint is not None else cal.sequential.fit
+    o.append(f"Residuals of the fit over {int(fit.used.sum())} points (verify points excluded):")
+    o.append(f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis {_vec(fit.rmse_axis_mm, 4, 7)} mm   max {_f(fit.max_error_mm)} mm")
+    if fit.chi2 is not None:
+        c = fit.chi2
+        o.append(f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
+                 f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
+                 f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}")
+    else:
+        o.append(f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (dof {fit.dof}); the covariance is scaled by it")
+    if cal.outliers:
+        rows = ", ".join(f"line {lines_no[i]} ({phases[i]})" for i in cal.outliers)
+        action = ("left out of the fit" if cal.joint is not None and not cal.joint.used.all()
+                  else "kept in the fit; use --reject-outliers to leave them out")
+        o.append(f"  gross-error test: {len(cal.outliers)} point(s) inconsistent with the rest: {rows}; {action}")
+    else:
+        o.append("  gross-error test: no point is inconsistent with the rest")
+    o.append("")
+    o.append("Expanded uncertainty (k = 2, ≈95 %), linearised:")
+    o += _uncertainty_lines(cal.uncertainty, "base origin in tracker x, y, z")
+    mc = cal.monte_carlo
+    if mc is not None:
+        o.append(f"  Monte Carlo ({mc.draws} draws, seed {mc.seed}): σ_MC / σ_linear = {_vec(mc.std_ratio, 3, 6)}"
+                 f"  -> {'agrees' if mc.agrees else 'DISAGREES'}")
+    o.append("")
+    o.append("Verification on the verify points (never used in a fit):")
+    o.append(_ver_line("this calibration", cal.verification))
+    o.append(_ver_line("paper's method (Cayley)", cal.paper_verification))
+    o.append(_ver_line("initial R0 + initial TCP", cal.initial_verification))
+    o.append("")
+    ck = cal.cross_check
+    if ck.error:
+        o.append(f"Cross-check with the paper's method: it failed: {ck.error}")
+    else:
+        o.append(f"Cross-check with the paper's method: differs by {np.degrees(ck.angle_difference_rad) * 3600:.2f} "
+                 f"arcsec, ({_vec(ck.translation_difference_mm, 4, 8)}) mm in t, "
+                 f"({_vec(cal.tcp_difference_paper_mm, 4, 8)}) mm in the TCP")
+        o.append(f"  {'consistent with' if ck.consistent else 'NOT explained by'} the noise "
+                 f"(statistic {ck.statistic:.2f}, 99 % limit {ck.threshold:.2f})")
     return "\n".join(o) + "\n"

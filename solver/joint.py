@@ -1,0 +1,193 @@
+"""Step 4 done jointly: (R, t, p_tcp) from every measured flange pose and tracker point.
+
+The model is y_i = R (R_Ei p + p_Ei) + t with (R, t) = tracker_from_base and p the TCP in the
+flange frame; weighted Gauss-Newton minimises Σ r_iᵀ Σ_i⁻¹ r_i (Σ_i from the tracker noise
+model, or I with the a-posteriori variance factor when the noise is unknown). The 9×9 covariance
+is over (δθ rad in {L}, t mm in {L}, p mm in {E}).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
+from robcal.solver.noise import TrackerNoise, weights_from_covariance
+from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
+from robcal.solver.poses import Pose, log_so3
+from robcal.solver.rigid import as_points
+from robcal.solver.stats import Chi2Test, chi2_test
+from robcal.solver.tcp import flange_arrays
+from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
+
+from robcal.errors import DegenerateGeometryError, SolverError
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+def _ro(a: ArrayLike) -> Any:
+    out = np.array(a, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class JointFit:
+    """Joint adjustment result. Residuals (n, 3) are measured − predicted tracker points (mm,
+    tracker frame) for every input point; RMSE figures are over the used points."""
+
+    tracker_from_base: FloatArray
+    tcp_mm: FloatArray
+    covariance: FloatArray
+    residuals_mm: FloatArray
+    errors_mm: FloatArray
+    rmse_mm: float
+    rmse_axis_mm: FloatArray
+    max_error_mm: float
+    outliers: tuple[int, ...]
+    used: BoolArray
+    variance_factor: float
+    dof: int
+    chi2: Chi2Test | None
+    outlier_test: OutlierTest
+    noise: TrackerNoise | None
+    iterations: int
+    converged: bool
+
+    @property
+    def n_points(self) -> int:
+        return int(self.residuals_mm.shape[0])
+
+    @property
+    def pose(self) -> Pose:
+        return Pose(self.tracker_from_base[:3, :3], self.tracker_from_base[:3, 3])
+
+    @property
+    def base_from_tracker(self) -> FloatArray:
+        return self.pose.inverse().matrix
+
+    @property
+    def sigma0_mm(self) -> float:
+        return float(np.sqrt(self.variance_factor))
+
+    def uncertainty(self, k: float = 2.0) -> Uncertainty:
+        return uncertainty_from_covariance(self.covariance, k=k)
+
+    def correlation(self) -> FloatArray:
+        sd = np.sqrt(np.diag(self.covariance))
+        c: FloatArray = self.covariance / np.outer(sd, sd)
+        return c
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "tracker_from_base": self.tracker_from_base.tolist(),
+            "base_from_tracker": self.base_from_tracker.tolist(),
+            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_so3(self.tracker_from_base[:3, :3])))),
+            "tcp_mm": self.tcp_mm.tolist(),
+            "covariance": self.covariance.tolist(),
+            "n_points": self.n_points,
+            "n_used": int(self.used.sum()),
+            "rmse_mm": self.rmse_mm,
+            "rmse_axis_mm": self.rmse_axis_mm.tolist(),
+            "max_error_mm": self.max_error_mm,
+            "residuals_mm": self.residuals_mm.tolist(),
+            "errors_mm": self.errors_mm.tolist(),
+            "outliers": list(self.outliers),
+            "outlier_statistic": self.outlier_test.statistic.tolist(),
+            "outlier_threshold": self.outlier_test.threshold,
+            "variance_factor": self.variance_factor,
+            "sigma0_mm": self.sigma0_mm if self.noise is None else None,
+            "dof": self.dof,
+            "chi2": None if self.chi2 is None else self.chi2.as_dict(),
+            "iterations": self.iterations,
+            "converged": self.converged,
+            "uncertainty": self.uncertainty().as_dict(),
+        }
+
+
+def joint_model(base_from_flange: Sequence[Pose] | ArrayLike) -> Model:
+    r_e, p_e = flange_arrays(base_from_flange)
+    return Model(f=p_e, e=r_e)
+
+
+def adjust_joint(
+    base_from_flange: Sequence[Pose] | ArrayLike,
+    tracker_mm: ArrayLike,
+    *,
+    initial_tracker_from_base: ArrayLike | Pose,
+    initial_tcp_mm: ArrayLike,
+    noise: TrackerNoise | None = None,
+    reject_outliers: bool = False,
+    alpha: float = DEFAULT_ALPHA,
+) -> JointFit:
+    """Weighted least squares of (tracker_from_base, tcp) over every (flange pose, tracker point).
+
+    Start from ``initial_tracker_from_base`` (4×4 or Pose) and ``initial_tcp_mm`` (flange frame),
+    e.g. from steps 1-3. Gross errors are always tested and listed; ``reject_outliers`` leaves
+    them out.
+    """
+    model = joint_model(base_from_flange)
+    y = as_points(tracker_mm, "tracker points")
+    n = model.n
+    if y.shape[0] != n:
+        raise SolverError(f"joint adjustment: {n} flange poses but {y.shape[0]} tracker points")
+    if n < 4:
+        raise DegenerateGeometryError(f"joint adjustment: need at least 4 measurements, got {n}")
+    init = initial_tracker_from_base
+    m0 = init.matrix if isinstance(init, Pose) else np.asarray(init, dtype=np.float64)
+    r0 = Pose.from_matrix(m0).rotation[None]
+    t0 = m0[:3, 3][None]
+    p0 = np.asarray(initial_tcp_mm, dtype=np.float64).reshape(1, 3)
+    cov = np.broadcast_to(np.eye(3), (n, 3, 3)).copy() if noise is None else noise.covariance(y)
+    w = weights_from_covariance(cov, what="tracker point")
+    noise_known = noise is not None
+
+    def fit_on(mask: BoolArray) -> GNResult:
+        return gauss_newton(model, y[None], w, r0, t0, p0, mask=mask.astype(np.float64))
+
+    try:
+        start = gauss_newton(model, y[None], w, r0, t0, p0, max_iter=0)
+        test = snoop(fit_on, start, w, cov, noise_known=noise_known, min_points=min(n, 6), alpha=alpha)
+        used = ~test.flagged if reject_outliers else np.ones(n, dtype=bool)
+        res = fit_on(used)
+        m = int(used.sum())
+        dof = 3 * m - 9
+        cost = float(res.cost[0])
+        vf = cost / dof if dof > 0 else float("nan")
+        s2 = 1.0 if noise_known else vf
+        c = s2 * inverse_scaled(res.normal[0], what="joint adjustment")
+    except DegenerateGeometryError as exc:
+        raise DegenerateGeometryError(
+            f"{exc}; in the joint adjustment this means the flange orientations do not determine the "
+            "TCP (or the points the base pose)"
+        ) from None
+    resid = res.residuals[0]
+    errors = np.linalg.norm(resid, axis=1)
+    ru = resid[used]
+    tfb = np.eye(4)
+    tfb[:3, :3] = res.r[0]
+    tfb[:3, 3] = res.t[0]
+    assert res.p is not None
+    return JointFit(
+        tracker_from_base=_ro(tfb),
+        tcp_mm=_ro(res.p[0]),
+        covariance=_ro(0.5 * (c + c.T)),
+        residuals_mm=_ro(resid),
+        errors_mm=_ro(errors),
+        rmse_mm=float(np.sqrt(np.mean(np.sum(ru**2, axis=1)))),
+        rmse_axis_mm=_ro(np.sqrt(np.mean(ru**2, axis=0))),
+        max_error_mm=float(errors[used].max()),
+        outliers=tuple(int(i) for i in np.flatnonzero(test.flagged)),
+        used=np.array(used),
+        variance_factor=vf,
+        dof=dof,
+        chi2=chi2_test(cost, dof) if noise_known else None,
+        outlier_test=test,
+        noise=noise,
+        iterations=res.iterations,
+        converged=res.converged,
+    )
