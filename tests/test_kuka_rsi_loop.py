@@ -8,12 +8,12 @@ import time
 
 import numpy as np
 import pytest
-
 from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
-from robcal.errors import ProtocolError, RobotFaultError, SafetyError
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 from robcal.solver.poses import Pose
+
+from robcal.errors import ProtocolError, RobotFaultError, SafetyError
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -448,6 +448,7 @@ def test_rsi2_ipoc_plus_one_and_4ms_real_time():
 
 def test_from_options_rejects_unknown_keys_and_bad_types():
     from robcal.drivers.registry import open_robot
+
     from robcal.errors import ConfigError
 
     robot = open_robot("kuka-rsi", {"listen": "127.0.0.1:0", "sen_type": "KROSHU", "cycle_ms": 4})

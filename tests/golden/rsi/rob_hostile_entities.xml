@@ -1,0 +1,1 @@
+<?xml version="1.0"?><!DOCTYPE Rob [<!ENTITY x "AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA"><!ENTITY y "&x;&x;&x;&x;&x;&x;&x;&x;&x;&x;">]><Rob Type="KUKA"><Delay D="0"/><Note>&y;</Note><IPOC>5</IPOC></Rob>

@@ -1,0 +1,1 @@
+<Rob Type="KUKA"><IPOC>123456784</IPOC></Rob>
