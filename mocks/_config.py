@@ -1,0 +1,156 @@
+"""Strict reading of TOML tables: every key checked, unknown keys refused, errors name the key.
+
+Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number >= 0, got -1``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from robcal.errors import ConfigError
+
+
+def _show(v: Any) -> str:
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+class Reader:
+    """One TOML table: typed getters that remember which keys were read; ``done()`` refuses the rest."""
+
+    def __init__(self, table: Any, where: str, file: str | None = None) -> None:
+        self.where = where  # e.g. "[mock.tracker]" or "[[mock.faults]] #2"
+        self.file = file
+        if not isinstance(table, dict):
+            raise self.error(None, f"expected a table, got {type(table).__name__} {_show(table)}")
+        self.table: dict[str, Any] = table
+        self._seen: set[str] = set()
+
+    # ---- errors -------------------------------------------------------------------------
+    def path(self, key: str | None) -> str:
+        return self.where if key is None else f"{self.where}.{key}"
+
+    def error(self, key: str | None, msg: str) -> ConfigError:
+        prefix = f"{self.file}: " if self.file else ""
+        return ConfigError(f"{prefix}{self.path(key)}: {msg}")
+
+    # ---- structure ----------------------------------------------------------------------
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def sub(self, key: str, *, required: bool = False) -> Reader | None:
+        """A sub-table ``[where.key]`` (None when absent and not required)."""
+        self._seen.add(key)
+        if key not in self.table:
+            if required:
+                raise self.error(key, "missing (a table is required)")
+            return None
+        inner = self.where[1:-1] if self.where.startswith("[") and self.where.endswith("]") else self.where
+        return Reader(self.table[key], f"[{inner}.{key}]", self.file)
+
+    def subs(self, key: str) -> list[Reader]:
+        """An array of tables ``[[where.key]]`` (empty when absent)."""
+        self._seen.add(key)
+        if key not in self.table:
+            return []
+        v = self.table[key]
+        inner = self.where.strip("[]")
+        if not isinstance(v, list):
+            raise self.error(key, f"expected an array of tables ([[{inner}.{key}]]), got {_show(v)}")
+        return [Reader(t, f"[[{inner}.{key}]] #{i + 1}", self.file) for i, t in enumerate(v)]
+
+    def done(self) -> None:
+        extra = sorted(set(self.table) - self._seen)
+        if extra:
+            known = ", ".join(sorted(self._seen)) or "none"
+            raise self.error(extra[0], f"unknown key (known keys here: {known})")
+
+    # ---- values -------------------------------------------------------------------------
+    def raw(self, key: str, default: Any = None) -> Any:
+        self._seen.add(key)
+        return self.table.get(key, default)
+
+    def number(self, key: str, default: float | None, *, min: float | None = None,
+               max: float | None = None, min_open: bool = False, required: bool = False) -> float:
+        self._seen.add(key)
+        if key not in self.table:
+            if required or default is None:
+                raise self.error(key, "missing (a number is required)")
+            return float(default)
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
+            raise self.error(key, f"expected a finite number{_range_text(min, max, min_open)}, "
+                                  f"got {_show(v)}")
+        f = float(v)
+        if (min is not None and (f < min or (min_open and f == min))) or (max is not None and f > max):
+            raise self.error(key, f"expected a number{_range_text(min, max, min_open)}, got {_show(v)}")
+        return f
+
+    def integer(self, key: str, default: int, *, min: int | None = None) -> int:
+        self._seen.add(key)
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.error(key, f"expected an integer, got {_show(v)}")
+        if min is not None and v < min:
+            raise self.error(key, f"expected an integer >= {min}, got {v}")
+        return int(v)
+
+    def boolean(self, key: str, default: bool) -> bool:
+        self._seen.add(key)
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if not isinstance(v, bool):
+            raise self.error(key, f"expected true or false, got {_show(v)}")
+        return v
+
+    def choice(self, key: str, default: str, choices: Sequence[str]) -> str:
+        self._seen.add(key)
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if not isinstance(v, str) or v not in choices:
+            raise self.error(key, f"expected one of {', '.join(repr(c) for c in choices)}, got {_show(v)}")
+        return v
+
+    def string(self, key: str, default: str) -> str:
+        self._seen.add(key)
+        if key not in self.table:
+            return default
+        v = self.table[key]
+        if not isinstance(v, str):
+            raise self.error(key, f"expected a string, got {_show(v)}")
+        return v
+
+    def vector(self, key: str, n: int, default: Sequence[float] | None, *, what: str = "numbers",
+               check: Callable[[np.ndarray], str | None] | None = None) -> np.ndarray | None:
+        """A list of ``n`` finite numbers (None when absent and no default)."""
+        self._seen.add(key)
+        if key not in self.table:
+            return None if default is None else np.asarray(default, dtype=np.float64)
+        v = self.table[key]
+        ok = (isinstance(v, list) and len(v) == n
+              and all(not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(float(x))
+                      for x in v))
+        if not ok:
+            raise self.error(key, f"expected a list of {n} finite {what}, got {_show(v)}")
+        a = np.asarray(v, dtype=np.float64)
+        if check is not None and (msg := check(a)):
+            raise self.error(key, f"{msg}, got {_show(v)}")
+        return a
+
+
+def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
+    if lo is not None and hi is not None:
+        return f" in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    if lo is not None:
+        return f" {'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f" <= {hi:g}"
+    return ""
