@@ -153,7 +153,10 @@ def adjust_joint(
         start = gauss_newton(model, y[None], w, r0, t0, p0, max_iter=0)
         test = snoop(fit_on, start, w, cov, noise_known=noise_known, min_points=min(n, 6), alpha=alpha)
         used = ~test.flagged if reject_outliers else np.ones(n, dtype=bool)
-        res = fit_on(used)
+        if test.last_fit is not None and test.last_mask is not None and np.array_equal(test.last_mask, used):
+            res = test.last_fit
+        else:
+            res = fit_on(used)
         m = int(used.sum())
         dof = 3 * m - 9
         cost = float(res.cost[0])

@@ -15,7 +15,8 @@ from the median of the statistics), then alternates fit and test until S stops c
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,8 +43,11 @@ class OutlierTest:
     alpha: float
     noise_known: bool
     iterations: int
+    last_fit: GNResult | None = field(default=None, repr=False, compare=False)
+    last_mask: BoolArray | None = field(default=None, repr=False, compare=False)
 
 
+@lru_cache(maxsize=1024)
 def threshold(n: int, dof: int, *, noise_known: bool, alpha: float = DEFAULT_ALPHA) -> float:
     a = alpha / max(n, 1)
     if noise_known or dof <= 0:
@@ -93,19 +97,22 @@ def snoop(
     mask = _at_least(t0 <= thr, t0, min_points)
     stat = t0
     rounds = 0
+    last: GNResult | None = None
+    last_mask: BoolArray | None = None
     for rounds in range(1, max_rounds + 1):  # noqa: B007
         try:
             fit = fit_on(mask)
             stat, _, dof = normalized_residuals(fit, w, cov, mask, noise_known=noise_known)
         except DegenerateGeometryError:
             break
+        last, last_mask = fit, mask.copy()
         thr = threshold(n, dof, noise_known=noise_known, alpha=alpha)
         new = _at_least(stat <= thr, stat, min_points)
         if np.array_equal(new, mask):
             break
         mask = new
     flagged = stat > thr
-    return OutlierTest(flagged, stat, thr, alpha, noise_known, rounds)
+    return OutlierTest(flagged, stat, thr, alpha, noise_known, rounds, last, last_mask)
 
 
 def _at_least(mask: BoolArray, stat: FloatArray, m: int) -> BoolArray:

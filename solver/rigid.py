@@ -236,8 +236,9 @@ def _robust_start(x: FloatArray, y: FloatArray, w_scalar: FloatArray) -> tuple[F
     dx = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1)
     dy = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=-1)
     dd = np.abs(dx - dy)
-    np.fill_diagonal(dd, np.nan)
-    score = np.nanmedian(dd, axis=1)
+    np.fill_diagonal(dd, np.inf)
+    srt = np.sort(dd, axis=1)[:, : n - 1]  # the n − 1 distances to the other points
+    score = np.median(srt, axis=1)
     m = max(3, (n + 1) // 2 + 1)
     pick = np.argsort(score)[:m]
     try:
@@ -295,7 +296,10 @@ def fit_rigid(
 
     abc: FloatArray | None = None
     if method == "optimal":
-        res = _optimal(model, y, w, used)
+        if test.last_fit is not None and test.last_mask is not None and np.array_equal(test.last_mask, used):
+            res = test.last_fit
+        else:
+            res = _optimal(model, y, w, used)
         iterations = res.iterations
     else:
         if method == "kabsch":
@@ -369,6 +373,50 @@ def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatAr
     return c
 
 
+def fit_rigid_batch(
+    robot_mm: ArrayLike,
+    tracker_mm: ArrayLike,
+    *,
+    method: str = "optimal",
+    noise: TrackerNoise | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Many fits of the same robot points at once (Monte Carlo, simulation studies).
+
+    ``robot_mm`` (n, 3), ``tracker_mm`` (B, n, 3) → (rotations (B, 3, 3), translations (B, 3))
+    of ``tracker_from_base``. The same estimators as :func:`fit_rigid`, without the gross-error
+    test and the covariance.
+    """
+    if method not in METHODS:
+        raise SolverError(f"unknown fit method {method!r}; expected one of {', '.join(METHODS)}")
+    x = as_points(robot_mm, "robot points")
+    y = np.asarray(tracker_mm, dtype=np.float64)
+    if y.ndim != 3 or y.shape[1:] != x.shape:
+        raise SolverError(f"tracker points must have shape (B, {x.shape[0]}, 3), got {y.shape}")
+    check_geometry(x, "robot points")
+    if method == "kabsch":
+        return kabsch_batch(x, y)
+    if method == "cayley":
+        r, t, _ = cayley_batch(x, y)
+        return r, t
+    out_r = np.empty((y.shape[0], 3, 3))
+    out_t = np.empty((y.shape[0], 3))
+    model = Model(f=x)
+    for s in range(0, y.shape[0], 2000):
+        yb = y[s:s + 2000]
+        if noise is None:
+            w = np.broadcast_to(np.eye(3), yb.shape + (3,))
+            r0, t0 = kabsch_batch(x, yb)
+        else:
+            cov = noise.covariance(yb)
+            w = np.asarray(np.linalg.inv(cov), dtype=np.float64)
+            ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)
+            r0, t0 = kabsch_batch(x, yb, ws)
+        res = gauss_newton(model, yb, w, r0, t0, max_iter=10)
+        out_r[s:s + 2000] = res.r
+        out_t[s:s + 2000] = res.t
+    return out_r, out_t
+
+
 def apply_rigid(tracker_from_base: ArrayLike, robot_mm: ArrayLike) -> FloatArray:
     """Map (n, 3) base points (mm) into the tracker frame with a 4×4 ``tracker_from_base``."""
     m = np.asarray(tracker_from_base, dtype=np.float64)
@@ -385,5 +433,6 @@ __all__ = [
     "check_geometry",
     "exp_batch",
     "fit_rigid",
+    "fit_rigid_batch",
     "kabsch_batch",
 ]
