@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
+from robcal.mocks.cell import Cell
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 from robcal.solver.poses import Pose
 
@@ -18,106 +19,14 @@ from robcal.errors import ProtocolError, RobotFaultError, SafetyError
 pytestmark = pytest.mark.timeout(30)
 
 
+START_DEG = (10.0, -80.0, 100.0, 5.0, 40.0, -10.0)  # away from the wrist singularity (A5 = 0)
+
+
 def _cell():
-    """The real simulated cell when it is in the tree, else a small stand-in."""
-    try:
-        from robcal.mocks.cell import Cell
-    except ModuleNotFoundError:
-        return _StandInCell()
-    return Cell.default(seed=0)
-
-
-# ---- a stand-in for robcal.mocks.cell.Cell (only what the mock controller uses) -------------
-class _StandInKinematics:
-    """A gantry with a wrist: q[0:3] move the flange 1000 mm per rad, q[3:6] are Z-Y-X wrist
-    angles. Enough for exact IK; not a KUKA."""
-
-    name = "standin"
-    n_joints = 6
-
-    def __init__(self) -> None:
-        self.p0 = np.array([800.0, 0.0, 1000.0])
-        self.r0 = Pose.from_kuka(0, 0, 0, 0.0, 90.0, 0.0).rotation
-        self.joint_limits_rad = np.array([[-1.5, 1.5]] * 3 + [[-3.0, 3.0]] * 3)
-        self.max_joint_speed_rad_s = np.full(6, 2.0)
-
-    def fk(self, q):
-        from scipy.spatial.transform import Rotation
-
-        q = np.asarray(q, dtype=float)
-        r = self.r0 @ Rotation.from_euler("ZYX", q[3:]).as_matrix()
-        return Pose(r, self.p0 + 1000.0 * q[:3])
-
-    def ik(self, pose, q_seed):
-        from scipy.spatial.transform import Rotation
-
-        q = np.empty(6)
-        q[:3] = (pose.translation_mm - self.p0) / 1000.0
-        q[3:] = Rotation.from_matrix(self.r0.T @ pose.rotation).as_euler("ZYX")
-        seed = np.asarray(q_seed, dtype=float)
-        q[3:] = seed[3:] + (q[3:] - seed[3:] + np.pi) % (2 * np.pi) - np.pi
-        return q
-
-
-class _Fault:
-    def __init__(self, kind, count, params):
-        self.kind, self.count, self.params = kind, count, params
-
-
-class _StandInFaults:
-    def __init__(self) -> None:
-        self._pending: dict[tuple[str, str], _Fault] = {}
-        self._lock = threading.Lock()
-
-    def inject(self, target, kind, *, count=1, at_s=None, duration_s=None, **params):
-        with self._lock:
-            self._pending[(target, kind)] = _Fault(kind, count, params)
-
-    def take(self, target, kind):
-        with self._lock:
-            f = self._pending.get((target, kind))
-            if f is None:
-                return None
-            f.count -= 1
-            if f.count <= 0:
-                del self._pending[(target, kind)]
-            return f
-
-    def active(self, target, kind):
-        return None
-
-
-class _StandInRobot:
-    def __init__(self) -> None:
-        self.nominal = _StandInKinematics()
-        self.true = self.nominal
-        self.home_joints_rad = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-        self._q = self.home_joints_rad.copy()
-        self._lock = threading.Lock()
-
-    @property
-    def joints_rad(self):
-        with self._lock:
-            return self._q.copy()
-
-    def set_joints(self, q):
-        with self._lock:
-            self._q = np.asarray(q, dtype=float).copy()
-
-    def flange_nominal(self):
-        return self.nominal.fk(self.joints_rad)
-
-
-class _Clock:
-    time_scale = 1.0
-
-
-class _StandInCell:
-    def __init__(self) -> None:
-        self.robot = _StandInRobot()
-        self.faults = _StandInFaults()
-        self.clock = _Clock()
-        self.rng = np.random.default_rng(0)
+    """The simulated cell (KR 16-2), its arm at a well-conditioned start pose."""
+    cell = Cell.default(seed=0)
+    cell.robot.set_joints(np.radians(START_DEG))
+    return cell
 
 
 # ---- fixtures -------------------------------------------------------------------------------
@@ -185,7 +94,7 @@ def test_move_linear_lands_within_resolution_and_respects_step_limits(rig):
     target = _offset(start, 20.0, -10.0, 15.0, 2.0, -1.5, 1.0)
     speed = 200.0
     robot.move_linear(target, speed_mm_s=speed, timeout_s=10)
-    reached = robot.read_pose().base_from_flange
+    reached = robot.wait_settled(timeout_s=5, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
     assert np.abs(reached.translation_mm - target.translation_mm).max() < 2e-4 * 2
     assert np.allclose(reached.rotation, target.rotation, atol=1e-5)
     # the mock saw a smooth stream: no correction step above the speed limits
@@ -459,3 +368,72 @@ def test_from_options_rejects_unknown_keys_and_bad_types():
         KukaRsiRobot.from_options({"receive_timeout_s": "x"}, where="[robot]")
     with pytest.raises(ConfigError, match="correction"):
         KukaRsiRobot.from_options({"correction": "both"})
+
+
+# ---- command line -------------------------------------------------------------------------
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_cli_robot_move_json(capsys):
+    import json
+
+    from robcal.cli import main
+
+    cell = _cell()
+    port = _free_udp_port()
+    x, y, z, a, b, c = cell.robot.flange_nominal().to_kuka()
+    ctl = KukaRsiController(cell, ("127.0.0.1", port), config=RsiControllerConfig(**FAST))
+    ctl.start()
+    try:
+        rc = main(["robot", "move", "--driver", "kuka-rsi", "--listen", f"127.0.0.1:{port}",
+                   "--pose", f"{x + 10},{y - 5},{z + 3},{a},{b},{c}", "--speed", "150",
+                   "--connect-timeout", "5", "--option", "receive_timeout_s=0.3", "--json"])
+    finally:
+        ctl.close()
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["pose"][0] - (x + 10)) < 2e-4 and abs(out["pose"][1] - (y - 5)) < 2e-4
+    assert out["late_cycles"] == 0 and set(out["latency_ms"]) >= {"p50", "p99", "p99.9", "max"}
+    assert ctl.state == "finished"
+
+
+def test_cli_robot_move_fault_exits_nonzero(capsys):
+    from robcal.cli import main
+
+    rc = main(["robot", "move", "--listen", f"127.0.0.1:{_free_udp_port()}", "--pose", "1,2,3,0,0,0",
+               "--connect-timeout", "0.3"])
+    assert rc != 0 and "no RSI frame" in capsys.readouterr().err
+    rc = main(["robot", "move", "--pose", "1,2,3", "--connect-timeout", "0.3"])
+    assert rc == 2 and "--pose" in capsys.readouterr().err
+
+
+def test_cli_mock_kuka_rsi_runs_against_the_driver(monkeypatch, capsys):
+    import json
+
+    from robcal.cli import main
+    from robcal.commands import mock_robot
+
+    cell = _cell()
+    monkeypatch.setattr(mock_robot, "load_cell", lambda path: cell)
+    robot = KukaRsiRobot(_options())
+    host, port = robot.bind()
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("rc", main(
+        ["mock", "kuka-rsi", "--send-to", f"{host}:{port}", "--cycle-ms", "12", "--time-scale", "3",
+         "--duration", "10", "--json"])))
+    t.start()
+    try:
+        with robot:
+            start = robot.read_pose().base_from_flange
+            robot.move_linear(_offset(start, dz=-4.0), speed_mm_s=100.0, timeout_s=10)
+    finally:
+        robot.close()
+        t.join(10)
+    assert result["rc"] == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last)["state"] == "finished"

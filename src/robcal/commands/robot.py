@@ -1,0 +1,117 @@
+"""``robcal robot``: drive a real robot controller from the command line.
+
+    robcal robot move --driver kuka-rsi --listen 0.0.0.0:49152 --pose 900,0,1200,180,0,180 --json
+
+``move`` waits for the controller (for RSI: its frames on HOST:PORT), moves the flange in a
+straight line to the pose (base frame, KUKA convention: X, Y, Z in mm, A, B, C in degrees),
+prints the reached pose and the cycle statistics, and closes the link (RSI: ``<Stop>1</Stop>``
+ends ``RSI_MOVECORR``). Any fault exits non-zero with a one-line message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+from robcal.errors import ConfigError
+
+
+def register(sub: Any, mock_sub: Any) -> None:
+    p = sub.add_parser("robot", help="move and read a robot controller")
+    rsub = p.add_subparsers(dest="robot_command", metavar="ACTION")
+    p.set_defaults(func=lambda args: _usage(p))
+    m = rsub.add_parser(
+        "move", help="move the flange to a pose (base frame, KUKA mm/deg)",
+        description="Wait for the controller, move the flange along a straight line to POSE "
+        "(base frame; X,Y,Z mm and A,B,C degrees, KUKA R = Rz(A)·Ry(B)·Rx(C)), print the reached "
+        "pose and the cycle statistics.")
+    m.add_argument("--driver", default="kuka-rsi", help="robot driver (default kuka-rsi)")
+    m.add_argument("--listen", metavar="HOST:PORT",
+                   help="RSI: the address in the ethernet XML (IP_NUMBER:PORT) to bind")
+    m.add_argument("--pose", required=True, metavar="X,Y,Z,A,B,C", help="target flange pose")
+    m.add_argument("--speed", type=float, default=50.0, metavar="MM_S",
+                   help="linear speed, mm/s (default 50; the safety envelope caps it at 250)")
+    m.add_argument("--accel", type=float, metavar="MM_S2", help="linear acceleration, mm/s²")
+    m.add_argument("--angular-speed", type=float, metavar="DEG_S", help="angular speed, deg/s")
+    m.add_argument("--corr-limit-mm", type=float, metavar="MM",
+                   help="RSI: largest correction per axis from the pose at RSI start")
+    m.add_argument("--corr-limit-deg", type=float, metavar="DEG",
+                   help="RSI: largest rotation of the correction")
+    m.add_argument("--cycle-ms", type=float, help="RSI: cycle (default: from the IPOC step)")
+    m.add_argument("--sen-type", help="RSI: the SENTYPE of the ethernet XML (default ImFree)")
+    m.add_argument("--connect-timeout", type=float, metavar="S", help="wait this long for the controller")
+    m.add_argument("--rt-priority", type=int, metavar="N", help="RSI: SCHED_FIFO priority of the loop")
+    m.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other driver option (repeatable; VALUE parsed as JSON if it can be)")
+    m.add_argument("--timeout", type=float, default=120.0, metavar="S", help="move timeout")
+    m.add_argument("--json", action="store_true", help="print one JSON object")
+    m.set_defaults(func=_move)
+
+
+def _usage(p: argparse.ArgumentParser) -> int:
+    p.print_help(sys.stderr)
+    return 2
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"{what} must be {n} comma-separated numbers, not {text!r}")
+    return vals
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    opts: dict[str, Any] = {}
+    for item in args.option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--option {item!r}: expected KEY=VALUE")
+        try:
+            opts[key] = json.loads(value)
+        except json.JSONDecodeError:
+            opts[key] = value
+    if args.listen:
+        opts["listen"] = args.listen
+    flags = {"accel_mm_s2": args.accel, "angular_speed_deg_s": args.angular_speed,
+             "corr_limit_mm": args.corr_limit_mm, "corr_limit_deg": args.corr_limit_deg,
+             "cycle_ms": args.cycle_ms, "sen_type": args.sen_type,
+             "connect_timeout_s": args.connect_timeout, "rt_priority": args.rt_priority}
+    opts.update({k: v for k, v in flags.items() if v is not None})
+    return opts
+
+
+def _move(args: argparse.Namespace) -> int:
+    from robcal.drivers.registry import open_robot
+    from robcal.solver.poses import Pose
+
+    x, y, z, a, b, c = _floats(args.pose, 6, "--pose")
+    target = Pose.from_kuka(x, y, z, a, b, c)
+    robot = open_robot(args.driver, _options(args), where="robcal robot move")
+    with robot:
+        robot.move_linear(target, speed_mm_s=args.speed, timeout_s=args.timeout)
+        reached = robot.wait_settled(timeout_s=10.0, pos_tol_mm=0.002, dwell_s=0.2, n_avg=10,
+                                     poll_s=0.01).base_from_flange
+        stats = robot.stats() if hasattr(robot, "stats") else None
+    pose = [round(v, 4) for v in reached.to_kuka()]
+    out: dict[str, Any] = {"pose": pose}
+    if stats is not None:
+        out.update({"cycles": stats.cycles, "late_cycles": stats.late_cycles,
+                    "missed_cycles": stats.missed_cycles, "stale_frames": stats.stale_frames,
+                    "cycle_ms": stats.cycle_ms,
+                    "latency_ms": {k: round(v, 4) for k, v in stats.latency_ms.items()}})
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print("reached X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*pose))
+        if stats is not None:
+            lat = out["latency_ms"]
+            print(f"cycles {stats.cycles}  late {stats.late_cycles}  missed {stats.missed_cycles}  "
+                  f"latency ms p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} p99.9 {lat['p99.9']:.3f} "
+                  f"max {lat['max']:.3f}")
+    return 0
