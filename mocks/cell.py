@@ -97,6 +97,11 @@ class Weather:
     pressure_hpa: float = 1013.25
     humidity_pct: float = 50.0
 
+    @property
+    def temperature_c(self) -> float:
+        """Alias of ``temp_c`` (the drivers' ``Environment`` spelling)."""
+        return self.temp_c
+
 
 def refractivity_ppm(w: Weather) -> float:
     """Group refractivity N = (n − 1)·10⁶ of air for the distance meter, simplified formula.
@@ -630,18 +635,18 @@ class SimTracker:
         for i, ob in enumerate(self._obstacles):
             if ob.kind != "window" and ob.blocks(p):
                 return False, f"beam blocked by obstacle {ob.name or i + 1} ({ob.kind})"
-        if r_tf is not None:
+        if r_tf is not None:  # on the robot (a reflector on a stand faces the tracker)
             off = cell._facing_angle_rad(p, r_tf)
             half = cell.truth.acceptance_half_angle_rad
             if off > half:
                 return False, (f"reflector faces away: {math.degrees(off):.1f}° off the beam, "
                                f"acceptance ±{math.degrees(half):.0f}°")
-            rad = cell.robot.link_radius_mm
-            if rad > 0:
-                t_fb = cell.truth.tracker_from_base
-                for a, b in cell.robot.link_segments_base_mm():
-                    if _segment_segment_distance(np.zeros(3), p, t_fb.apply(a), t_fb.apply(b)) < rad:
-                        return False, "beam blocked by the robot arm"
+        rad = cell.robot.link_radius_mm
+        if rad > 0:
+            t_fb = cell.truth.tracker_from_base
+            for i, (a, b) in enumerate(cell.robot.link_segments_base_mm()):
+                if _segment_segment_distance(np.zeros(3), p, t_fb.apply(a), t_fb.apply(b)) < rad:
+                    return False, f"beam blocked by the robot arm (link {i + 1})"
         return True, ""
 
     def _update(self, now: float, t0: float | None = None,
@@ -732,6 +737,7 @@ class SimTracker:
             z = self._rng.standard_normal(6)
             u = self._rng.random(2)
             status, msg = "ok", ""
+            p: FloatArray | None = None
             if now < self.spec.warm_up_s:
                 status, msg = "not_ready", f"warming up until t = {self.spec.warm_up_s:g} s"
             elif faults.take("tracker", "asleep") is not None:
@@ -818,6 +824,22 @@ _ROBOT_DEFAULTS = {
 }
 
 
+def _facing_yaw_deg(base_from_flange_home: Pose, tcp_mm: FloatArray, facing_flange: FloatArray,
+                    t_mm: FloatArray) -> float:
+    """Yaw (deg, about z) of a base at ``t_mm`` (tracker frame) that turns the home reflector
+    towards the tracker."""
+    h = base_from_flange_home.rotation @ facing_flange
+    p_h = base_from_flange_home.apply(tcp_mm)
+    if math.hypot(h[0], h[1]) < 0.3:  # the reflector looks up or down at home: face the base
+        return math.degrees(math.atan2(-t_mm[1], -t_mm[0]))
+    yaw = math.atan2(-t_mm[1], -t_mm[0]) - math.atan2(h[1], h[0])
+    for _ in range(5):
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        r = t_mm[:2] + np.array([c * p_h[0] - s_ * p_h[1], s_ * p_h[0] + c * p_h[1]])
+        yaw = math.atan2(-r[1], -r[0]) - math.atan2(h[1], h[0])
+    return math.degrees(math.remainder(yaw, 2.0 * math.pi))
+
+
 class Cell:
     """The simulated world. Build with :meth:`from_table`, :meth:`from_file` or :meth:`default`."""
 
@@ -861,14 +883,22 @@ class Cell:
         # ---- truth ------------------------------------------------------------------------
         geo = np.random.default_rng(geo_ss)
         rt = r.sub("truth") or Reader({}, f"[{where.strip('[]')}.truth]", file)
-        t_fb = self._read_pose(rt, "tracker_from_base", geo)
-        tcp = rt.vector("tcp_mm", 3, None)
+        # random defaults are drawn whatever the config says, so one key given does not shift
+        # the draws of the others
+        g_dist, g_bearing = geo.uniform(3000.0, 6000.0), geo.uniform(-math.pi, math.pi)
+        g_z, g_jitter = geo.uniform(-1500.0, -500.0), geo.uniform(-10.0, 10.0)
+        g_tilt = geo.normal(0.0, 0.05, 2)
         tcp_rand = np.array([geo.uniform(-30, 30), geo.uniform(-30, 30), geo.uniform(60, 160)])
+        tcp = rt.vector("tcp_mm", 3, None)
         tcp = tcp_rand if tcp is None else tcp
-        facing = rt.vector("reflector_facing", 3, [0.0, 0.0, 1.0], check=lambda a: None if float(
+        facing = rt.vector("reflector_facing", 3, dfl["facing"], check=lambda a: None if float(
             np.linalg.norm(a)) > 1e-9 else "expected a non-zero direction (flange frame)")
         assert facing is not None
         facing = facing / float(np.linalg.norm(facing))
+        t_rand = np.array([g_dist * math.cos(g_bearing), g_dist * math.sin(g_bearing), g_z])
+        yaw = _facing_yaw_deg(nominal.fk(home), tcp, facing, t_rand) + g_jitter
+        t_fb = self._read_pose(rt, "tracker_from_base",
+                               Pose(kuka_abc_deg_to_matrix(yaw, g_tilt[0], g_tilt[1]), t_rand))
         accept = rt.number("acceptance_half_angle_deg", 30.0, min=0.0, max=90.0, min_open=True)
         reflector = rt.choice("reflector", "RRR1.5", list(REFLECTOR_CONSTANTS_MM))
         static = rt.vector("static_reflector_mm", 3, None)
@@ -998,16 +1028,10 @@ class Cell:
 
     # ---- TOML readers ------------------------------------------------------------------------
     @staticmethod
-    def _read_pose(rt: Reader, key: str, geo: np.random.Generator) -> Pose:
+    def _read_pose(rt: Reader, key: str, default: Pose) -> Pose:
         tr = rt.sub(key)
-        # random default drawn regardless, so the draws after it do not depend on the config
-        dist = geo.uniform(2500.0, 5000.0)
-        bearing = geo.uniform(-math.pi, math.pi)
-        t_rand = np.array([dist * math.cos(bearing), dist * math.sin(bearing), geo.uniform(-1500, -500)])
-        yaw = math.degrees(bearing + math.pi) + geo.uniform(-30.0, 30.0)
-        tilt = geo.normal(0.0, 0.05, 2)
         if tr is None:
-            return Pose(kuka_abc_deg_to_matrix(yaw, tilt[0], tilt[1]), t_rand)
+            return default
         t = tr.vector("translation_mm", 3, None)
         if t is None:
             raise tr.error("translation_mm", "missing (3 numbers, mm, the base origin in the tracker frame)")

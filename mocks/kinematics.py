@@ -263,8 +263,9 @@ class Kinematics:
         if cands is not None:
             wrapped = [w for c in cands if (w := self._wrap_near(c, seed)) is not None]
             if not wrapped and cands:
-                reasons.append("every closed-form branch violates the joint limits ("
-                               + "; ".join(self.limit_violations(cands[0])) + ")")
+                near = min(cands, key=lambda c: len(self.limit_violations(c)))
+                reasons.append(f"all {len(cands)} closed-form branches violate the joint limits (e.g. "
+                               + "; ".join(self.limit_violations(near)) + ")")
             wrapped.sort(key=lambda w: float(np.linalg.norm(w - seed)))
             if self._parent is None and self._closed_form is not None:
                 sols = [w for w in wrapped if self._residual_ok(w, target)]
