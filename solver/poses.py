@@ -160,8 +160,10 @@ def matrix_to_kuka_abc_deg(r: ArrayLike) -> tuple[float, float, float]:
     At the gimbal lock (B = ±90°) only A ∓ C is defined; C is then set to 0.
     """
     m = _as_rotation_matrix(r)
-    b = float(np.degrees(np.arcsin(np.clip(-m[2, 0], -1.0, 1.0))))
-    if np.hypot(m[0, 0], m[1, 0]) < 1e-9:
+    # atan2 rather than arcsin(-m[2,0]): arcsin loses half the digits next to B = ±90°
+    cb = float(np.hypot(m[0, 0], m[1, 0]))
+    b = float(np.degrees(np.arctan2(-m[2, 0], cb)))
+    if cb < 1e-9:
         # Gimbal lock: put everything in A.
         a = float(np.degrees(np.arctan2(-m[0, 1], m[1, 1])))
         c = 0.0
