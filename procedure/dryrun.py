@@ -113,3 +113,45 @@ def truth_of(cfg: RunConfig) -> Any:
 def default_out_dir(cfg: RunConfig) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{Path(cfg.path).stem}-{stamp}"
+
+
+def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
+            quiet: bool = False) -> tuple[Path, list[str]]:
+    """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
+
+    Returns the report path and a few summary lines for the terminal.
+    """
+    from robcal.procedure.result import finish_run, truth_comparison
+    from robcal.procedure.session import execute
+
+    if cfg.mock is None:
+        raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
+    truth = truth_of(cfg)
+    robot_opts: dict[str, Any] = {}
+    robot_address = None
+    if cfg.robot.driver == "kuka-rsi":
+        robot_address = f"127.0.0.1:{free_udp_port()}"
+        robot_opts = {"listen": robot_address}
+    t0 = time.monotonic()
+    with start_mocks(cfg.path, robot_address=robot_address) as mocks:
+        tracker_opts = {"url": mocks.addresses["tracker"]["url"]}
+        live = cfg.with_addresses(tracker_opts, robot_opts)
+        outcome = execute(live, out_dir, resume=resume, quiet=quiet,
+                          extra_provenance={"dry_run": True, "mock_addresses": mocks.addresses})
+    elapsed = time.monotonic() - t0
+    holder: dict[str, Any] = {}
+
+    def extra(cal: Any) -> dict[str, Any]:
+        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm)
+        cmp["wall_time_s"] = elapsed
+        holder.update(cmp)
+        return {"dry_run": cmp}
+
+    report = finish_run(cfg, outcome, extra=extra)
+    lines = [
+        f"dry-run: {len(outcome.points)} points measured in {elapsed:.1f} s",
+        f"base vs truth: {holder['base_error_mm'] * 1000:.1f} µm, {holder['base_error_arcsec']:.2f} arcsec;"
+        f" TCP vs truth: {holder['tcp_error_mm'] * 1000:.1f} µm;"
+        f" truth inside the reported 95 % region: {'yes' if holder['truth_inside_95'] else 'NO'}",
+    ]
+    return report, lines

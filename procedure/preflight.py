@@ -24,7 +24,7 @@ from robcal.errors import ConfigError, SafetyError, UnreachableError
 # thresholds, documented in docs/procedure.md
 TCP_COND_WARN = 30.0
 TCP_COND_REFUSE = 1000.0
-AXIS_DIRECTION_WARN_RAD = 50e-6
+AXIS_DIRECTION_WARN_RAD = 200e-6
 AXIS_MIN_MM = 50.0
 ASSUMED_RANGE_MM = 5000.0
 

@@ -31,11 +31,10 @@ def _fig_to_png(fig: Any) -> bytes:
 
 
 def _per_point_plot(ver: dict[str, Any], title: str) -> bytes:
-    pts = ver.get("per_point", [])
+    err = np.array(ver.get("errors_xyz_mm", []), dtype=float).reshape(-1, 3)
     fig, ax = plt.subplots(figsize=(8, 3.2))
-    if pts:
-        err = np.array([p["error_mm"] for p in pts])
-        idx = np.arange(1, len(pts) + 1)
+    if len(err):
+        idx = np.arange(1, len(err) + 1)
         w = 0.22
         for k, axis in enumerate(AXES):
             ax.bar(idx + (k - 1) * w, err[:, k], width=w, label=f"Δ{axis}")
@@ -52,11 +51,11 @@ def _per_point_plot(ver: dict[str, Any], title: str) -> bytes:
 
 def _rmse_plot(result: dict[str, Any]) -> bytes:
     rows = []
-    for key, name in (("verification_initial", "initial R0 (paper eq. 1)"),
-                      ("paper_verification", "paper method (Cayley)"),
-                      ("verification", f"robcal ({result.get('fit', {}).get('method', 'optimal')})")):
+    for key, name in (("initial_verification", "initial R0 (paper eq. 1)"),
+                      ("paper_verification", "paper method (Cayley, refined)"),
+                      ("verification", f"robcal ({result.get('method', 'optimal')})")):
         v = result.get(key)
-        if v and v.get("n", 0):
+        if v and v.get("n_points", 0):
             rows.append((name, v["rmse_axis_mm"], v["rmse_mm"]))
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     w = 0.2
@@ -71,16 +70,18 @@ def _rmse_plot(result: dict[str, Any]) -> bytes:
 
 
 def _residual_plot(result: dict[str, Any]) -> bytes:
-    fit = result.get("fit", {})
-    res = np.array(fit.get("residuals_mm", []), dtype=float).reshape(-1, 3)
+    res = np.array(result.get("residuals_mm", []), dtype=float).reshape(-1, 3)
+    fit_idx = [i for i, lab in enumerate(result.get("point_labels", [])) if not lab.startswith("verify")]
     fig, axs = plt.subplots(1, 2, figsize=(8, 3.0))
     if len(res):
         for k, axis in enumerate(AXES):
             axs[0].hist(res[:, k], bins=min(20, max(5, len(res) // 2)), alpha=0.5, label=axis)
         axs[1].plot(np.linalg.norm(res, axis=1), "o", ms=3)
-        for i in result.get("outliers_index", []):
-            if 0 <= i < len(res):
-                axs[1].plot(i, np.linalg.norm(res[i]), "rx", ms=8)
+        for o in result.get("outlier_points", []):
+            if o["index"] in fit_idx:
+                j = fit_idx.index(o["index"])
+                if j < len(res):
+                    axs[1].plot(j, np.linalg.norm(res[j]), "rx", ms=8)
     axs[0].set_xlabel("fit residual per axis (mm, tracker frame)")
     axs[0].legend(fontsize=7)
     axs[1].set_xlabel("fit point (x: flagged outlier)")
@@ -123,11 +124,11 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
     plots_dir = out / "plots"
     plots_dir.mkdir(parents=True, exist_ok=True)
     pngs: dict[str, bytes] = {}
-    if result.get("verification_initial", {}).get("n"):
-        pngs["verify_initial"] = _per_point_plot(result["verification_initial"],
+    if (result.get("initial_verification") or {}).get("n_points"):
+        pngs["verify_initial"] = _per_point_plot(result["initial_verification"],
                                                  "Initial transform (R0 from axis moves): error per "
                                                  "verification point (cf. paper Fig. 4)")
-    if result.get("verification", {}).get("n"):
+    if (result.get("verification") or {}).get("n_points"):
         pngs["verify_optimized"] = _per_point_plot(result["verification"],
                                                    "Calibrated transform: error per verification "
                                                    "point (cf. paper Fig. 5)")
@@ -142,23 +143,26 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
         b64 = base64.b64encode(pngs[name]).decode()
         return f'<p><img alt="{name}" src="data:image/png;base64,{b64}"></p>'
 
-    v = result.get("verification", {})
+    v = result.get("verification") or {}
     verdict = ""
-    if v.get("n"):
-        ok = v.get("pass")
+    if v.get("n_points"):
+        ok = v.get("passed")
+        tol = v.get("tolerance_mm")
+        tol_s = "no tolerance set" if tol is None else f"tolerance {tol:.3f} mm on every point"
         verdict = (f'<p class="{"pass" if ok else "fail"}">Verification {"PASSED" if ok else "FAILED"}:'
-                   f' 3D RMSE {v["rmse_mm"]:.4f} mm, max {v["max_error_mm"]:.4f} mm on {v["n"]} points'
-                   f' (tolerance {v.get("tolerance_mm", float("nan")):.3f} mm on the max error)</p>')
-    unc = result.get("uncertainty", {})
-    unc_rows = []
-    for key, label, unit in (("translation_mm", "translation (tracker frame)", "mm"),
-                             ("rotation_arcsec", "rotation (about tracker axes)", "arcsec"),
-                             ("rotation_mdeg", "rotation (about tracker axes)", "mdeg"),
-                             ("tcp_mm", "TCP (flange frame)", "mm")):
-        u = unc.get(key)
-        if u:
-            unc_rows.append([label, unit, *u["one_sigma"], *u["expanded"]])
+                   f' 3D RMSE {v["rmse_mm"]:.4f} mm, max {v["max_error_mm"]:.4f} mm on {v["n_points"]} points'
+                   f' ({tol_s})</p>')
+    unc = result.get("uncertainty") or {}
     k = unc.get("k", 2)
+    unc_rows = []
+    for std_key, exp_key, label, unit, scale in (
+            ("translation_std_mm", "translation_expanded_mm", "base origin (tracker frame)", "mm", 1.0),
+            ("rotation_std_arcsec", "rotation_expanded_arcsec", "rotation (about tracker axes)", "arcsec", 1.0),
+            ("rotation_std_arcsec", "rotation_expanded_arcsec", "rotation (about tracker axes)", "mdeg", 1 / 3.6),
+            ("tcp_std_mm", "tcp_expanded_mm", "TCP (flange frame)", "mm", 1.0)):
+        if unc.get(std_key) is not None and unc.get(exp_key) is not None:
+            unc_rows.append([label, unit, *(x * scale for x in unc[std_key]),
+                             *(x * scale for x in unc[exp_key])])
     kuka = result.get("tracker_from_base_kuka", {})
     dry = result.get("dry_run")
     dry_html = ""
@@ -171,10 +175,12 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
                       ["TCP error", "mm", dry.get("tcp_error_mm")],
                       ["truth inside the reported 95 % region", "", str(inside)]],
                      ["quantity", "unit", "value"]))
-    outliers = result.get("outliers", [])
+    outliers = result.get("outlier_points", [])
+    rejected = "excluded from the fit" if result.get("reject_outliers") else "kept in the fit"
     out_html = ("<p>No gross errors flagged.</p>" if not outliers else
-                _table([[o.get("label", ""), o.get("phase", ""), o.get("normalized_residual", "")]
-                        for o in outliers], ["point", "phase", "normalized residual"]))
+                f"<p>{len(outliers)} point(s) flagged as gross errors ({rejected}):</p>"
+                + _table([[o.get("label", ""), o.get("phase", "")] for o in outliers],
+                         ["point", "phase"]))
     faults = result.get("faults", [])
     fault_html = "" if not faults else (
         "<h2>Faults met during the run</h2>"
@@ -183,15 +189,22 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
     pre = result.get("preflight", [])
     pre_html = "" if not pre else "<ul>" + "".join(
         f'<li class="warn">{html.escape(f["message"])}</li>' for f in pre) + "</ul>"
-    cross = result.get("paper_method", {})
+    cross = result.get("cross_check") or {}
     cross_html = ""
     if cross:
-        cross_html = ("<h2>Cross-check: the paper's method</h2>"
-                      + _table([["rotation difference", "arcsec", cross.get("rotation_diff_arcsec")],
-                                ["translation difference", "mm", cross.get("translation_diff_mm")],
-                                ["TCP difference", "mm", cross.get("tcp_diff_mm")],
-                                ["consistent with the noise", "", str(cross.get("agrees"))]],
-                               ["quantity", "unit", "value"]))
+        tcp_d = result.get("tcp_difference_paper_mm")
+        rows = [["rotation difference", "arcsec", cross.get("angle_difference_arcsec")],
+                ["translation difference", "mm",
+                 float(np.linalg.norm(cross.get("translation_difference_mm") or [np.nan]))],
+                ["TCP difference", "mm", float(np.linalg.norm(tcp_d)) if tcp_d else "n/a"],
+                ["test statistic / 99 % limit", "", f"{cross.get('statistic', float('nan')):.2f} / "
+                                                    f"{cross.get('threshold', float('nan')):.2f}"],
+                ["consistent with the noise", "", str(cross.get("consistent"))]]
+        cross_html = (f"<h2>Cross-check: the paper's method ({html.escape(str(cross.get('other')))}) "
+                      f"against {html.escape(str(cross.get('reference')))}</h2>"
+                      + _table(rows, ["quantity", "unit", "value"]))
+        if cross.get("error"):
+            cross_html += f"<p class='warn'>{html.escape(str(cross['error']))}</p>"
     prov = result.get("provenance", {})
     doc = f"""<!doctype html><html><head><meta charset="utf-8">
 <title>robcal report: {html.escape(str(result.get('name', '')))}</title><style>{CSS}</style></head><body>
@@ -204,6 +217,7 @@ config {html.escape(str(prov.get('config_path', '')))} (sha256 {html.escape(str(
 p_tracker = R · p_base + t.</p>
 {_matrix(result.get('tracker_from_base', [[0] * 4] * 4))}
 <p>As a KUKA frame (X, Y, Z mm; A, B, C deg, Rz·Ry·Rx): {html.escape(', '.join(f'{k_}={v_:.4f}' for k_, v_ in kuka.items()))}</p>
+{_controller_html(result)}
 <p><b>TCP</b> (reflector centre in the flange frame): {html.escape(', '.join(f'{c:.4f}' for c in result.get('tcp_mm', [])))} mm</p>
 <h2>Uncertainty</h2>
 {_table(unc_rows, ['parameter', 'unit', '1σ x', '1σ y', '1σ z', f'k={k} x', f'k={k} y', f'k={k} z'])}
@@ -222,6 +236,15 @@ p_tracker = R · p_base + t.</p>
     path = out / "report.html"
     path.write_text(doc, encoding="utf-8")
     return path
+
+
+def _controller_html(result: dict[str, Any]) -> str:
+    frames = result.get("controller_frames") or {}
+    if not frames:
+        return ""
+    rows = "".join(f"<li><code>{html.escape(k)}</code>: <code>{html.escape(v)}</code></li>"
+                   for k, v in frames.items())
+    return f"<p>For the controllers:</p><ul>{rows}</ul>"
 
 
 def _devices_text(devices: dict[str, Any]) -> str:

@@ -1,0 +1,127 @@
+"""Turn a run's measured points into its result: solve, then write measurements.csv,
+result.json and report.html into RUN_DIR (docs/outputs.md lists every key)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from robcal import __version__
+from robcal.procedure.config import RunConfig
+from robcal.procedure.journal import read_journal
+from robcal.procedure.outputs import write_measurements_csv, write_result_json
+from robcal.procedure.report import write_report
+from robcal.procedure.steps import MeasuredPoint
+from robcal.solver import TrackerNoise
+from robcal.solver.calibrate import Calibration, Measurements, calibrate
+from robcal.solver.poses import Pose, log_so3
+
+ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+
+
+def noise_model(cfg: RunConfig) -> TrackerNoise | None:
+    n = cfg.solver.noise
+    if n is None:
+        return None
+    if n.sigma_mm is not None:
+        return TrackerNoise.isotropic(n.sigma_mm)
+    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad)
+
+
+def solve_points(cfg: RunConfig, points: list[MeasuredPoint]) -> Calibration:
+    meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
+                                   np.array([p.tracker_mm for p in points]))
+    return calibrate(meas, noise=noise_model(cfg), method=cfg.solver.method,
+                     reject_outliers=cfg.solver.reject_outliers, tolerance_mm=cfg.solver.tolerance_mm,
+                     monte_carlo=cfg.solver.monte_carlo, seed=cfg.solver.seed)
+
+
+def kuka_frame(pose: Pose) -> dict[str, float]:
+    x, y, z, a, b, c = pose.to_kuka()
+    return {"x_mm": x, "y_mm": y, "z_mm": z, "a_deg": a, "b_deg": b, "c_deg": c}
+
+
+def controller_frames(cal: Calibration) -> dict[str, str]:
+    """The result in the controllers' own formats (KUKA A, B, C are Z-Y-X, degrees)."""
+    base_from_tracker = cal.pose.inverse()
+    x, y, z, a, b, c = base_from_tracker.to_kuka()
+    t = cal.tcp_mm
+    return {
+        "kuka_base_data_tracker_frame": (f"{{FRAME: X {x:.4f}, Y {y:.4f}, Z {z:.4f}, "
+                                         f"A {a:.5f}, B {b:.5f}, C {c:.5f}}}"),
+        "kuka_tool_data_reflector": (f"{{FRAME: X {t[0]:.4f}, Y {t[1]:.4f}, Z {t[2]:.4f}, "
+                                     "A 0.0, B 0.0, C 0.0}"),
+        "ur_tcp_reflector": (f"p[{t[0] / 1000:.7f}, {t[1] / 1000:.7f}, {t[2] / 1000:.7f}, "
+                             "0.0, 0.0, 0.0]"),
+    }
+
+
+def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
+                 devices: dict[str, Any], out_dir: Path,
+                 findings: list[Any] | None = None) -> dict[str, Any]:
+    res = cal.as_dict()
+    res.update({
+        "name": cfg.name,
+        "robcal_version": __version__,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "units": "mm, rad unless a key says otherwise; tracker_from_base maps base coordinates "
+                 "into the tracker frame",
+        "tracker_from_base_kuka": kuka_frame(cal.pose),
+        "base_from_tracker_kuka": kuka_frame(cal.pose.inverse()),
+        "controller_frames": controller_frames(cal),
+        "provenance": {"config_path": cfg.path, "config_sha256": cfg.sha256,
+                       "journal": str(out_dir / "journal.jsonl"), "devices": devices},
+        "devices": devices,
+        "point_labels": [p.label for p in points],
+        "verify_labels": [p.label for p in points if p.phase == "verify"],
+        "outlier_points": [{"index": i, "label": points[i].label, "phase": points[i].phase}
+                           for i in cal.outliers],
+        "preflight": [f.to_json() for f in (findings or [])],
+    })
+    jpath = out_dir / "journal.jsonl"
+    if jpath.exists():
+        res["faults"] = [{k: r.get(k) for k in ("seq", "during", "error", "message", "attempt")}
+                         for r in read_journal(jpath).faults]
+    return res
+
+
+def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
+                     truth_tcp_mm: np.ndarray) -> dict[str, Any]:
+    """Estimate − truth, and whether the truth lies in the reported 95 % region (χ², 9 dof)."""
+    r_hat = cal.tracker_from_base[:3, :3]
+    d_theta = log_so3(truth_tracker_from_base.rotation @ r_hat.T)  # R_true = exp([δθ]×) R̂
+    d_t = truth_tracker_from_base.translation_mm - cal.tracker_from_base[:3, 3]
+    d_p = np.asarray(truth_tcp_mm) - cal.tcp_mm
+    e = np.concatenate([d_theta, d_t, d_p])
+    cov = cal.covariance
+    d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
+    d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
+    return {
+        "base_error_mm": float(np.linalg.norm(d_t)),
+        "base_error_arcsec": float(np.linalg.norm(d_theta) * ARCSEC_PER_RAD),
+        "base_error_xyz_mm": d_t.tolist(),
+        "base_error_rot_arcsec": (d_theta * ARCSEC_PER_RAD).tolist(),
+        "tcp_error_mm": float(np.linalg.norm(d_p)),
+        "tcp_error_xyz_mm": d_p.tolist(),
+        "mahalanobis_d2": d2,
+        "chi2_95_9dof": float(chi2.ppf(0.95, 9)),
+        "truth_inside_95": bool(d2 <= chi2.ppf(0.95, 9)),
+        "base_mahalanobis_d2": d2_base,
+        "base_truth_inside_95": bool(d2_base <= chi2.ppf(0.95, 6)),
+    }
+
+
+def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = None) -> Path:
+    """Solve the run's points and write measurements.csv, result.json and report.html."""
+    out = Path(outcome.out_dir)
+    write_measurements_csv(outcome.points, out / "measurements.csv")
+    cal = solve_points(cfg, outcome.points)
+    res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings)
+    if extra:
+        res.update(extra(cal) if callable(extra) else extra)
+    write_result_json(res, out / "result.json")
+    return write_report(res, out)

@@ -1,0 +1,62 @@
+"""``robcal mock serve CONFIG``: start the configuration's mocks, print their addresses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Any
+
+
+def register(sub: Any, mock_sub: Any) -> None:
+    p = mock_sub.add_parser(
+        "serve", help="start every mock a run configuration needs (one simulated cell)",
+        description="Start the tracker and robot mocks the CONFIG's [tracker] and [robot] "
+        "drivers need, on loopback, sharing the simulated cell of its [mock] table; print their "
+        "addresses (one JSON line with --json) and serve until interrupted or until standard "
+        "input closes.")
+    p.add_argument("config", help="a run configuration with a [mock] table")
+    p.add_argument("--robot-address", metavar="HOST:PORT",
+                   help="where the robot driver listens (RSI: the mock controller sends there); "
+                        "default: [robot.options].listen of the config")
+    p.add_argument("--json", action="store_true", help="print the addresses as one JSON line")
+    p.set_defaults(func=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from robcal.errors import ConfigError
+    from robcal.mocks.serve import start_all
+    from robcal.procedure.config import load_config
+
+    cfg = load_config(args.config)
+    if cfg.mock is None:
+        raise ConfigError(f"{cfg.path}: no [mock] table: nothing to simulate")
+    robot_address = args.robot_address or cfg.robot.options.get("listen")
+    stop = threading.Event()
+    with start_all(cfg.mock, tracker_driver=cfg.tracker.driver, robot_driver=cfg.robot.driver,
+                   robot_address=robot_address, file=cfg.path) as mocks:
+        if args.json:
+            print(json.dumps(mocks.addresses), flush=True)
+        else:
+            print(f"tracker ({cfg.tracker.driver}) mock: {mocks.addresses['tracker']['url']}")
+            print(f"robot ({cfg.robot.driver}) mock: sending to {robot_address}", flush=True)
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+        def watch_stdin() -> None:  # parent gone (pipe closed) → stop
+            try:
+                while sys.stdin.read(1024):
+                    pass
+            except (OSError, ValueError):
+                pass
+            stop.set()
+
+        if not sys.stdin.isatty():
+            threading.Thread(target=watch_stdin, daemon=True, name="stdin-watch").start()
+        try:
+            while not stop.wait(0.2):
+                pass
+        except KeyboardInterrupt:
+            pass
+    return 0

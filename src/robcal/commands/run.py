@@ -1,0 +1,79 @@
+"""``robcal run`` (real devices) and ``robcal dry-run`` (the same procedure against the mocks)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any, mock_sub: Any) -> None:
+    p = sub.add_parser("run", help="run the calibration procedure on real devices",
+                       description="Run the calibration procedure configured in CONFIG against "
+                       "the real tracker and robot; write journal, measurements, result and report "
+                       "into RUN_DIR.")
+    p.add_argument("config", nargs="?", help="the run configuration (TOML)")
+    p.add_argument("--out", metavar="RUN_DIR", help="output folder (default runs/<config>-<time>)")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue an interrupted run from its last checkpoint (CONFIG defaults to "
+                        "the one the journal names)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+    d = sub.add_parser("dry-run", help="run the same procedure against the mock devices",
+                       description="Start the configured mocks on loopback (one simulated cell, "
+                       "separate process), run the procedure through the production drivers, and "
+                       "compare the result with the simulated truth.")
+    d.add_argument("config", help="a run configuration with a [mock] table")
+    d.add_argument("--out", metavar="RUN_DIR", help="output folder (default runs/<config>-<time>)")
+    d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=_dry_run)
+
+
+def _config_for_resume(run_dir: str) -> str:
+    from robcal.errors import ConfigError
+    from robcal.procedure.journal import read_journal
+
+    j = Path(run_dir) / "journal.jsonl"
+    if not j.exists():
+        raise ConfigError(f"{run_dir}: no journal.jsonl to resume from")
+    return str(read_journal(j).start["config_path"])
+
+
+def _run(args: argparse.Namespace) -> int:
+    from robcal.errors import ConfigError
+    from robcal.procedure.config import load_config
+    from robcal.procedure.dryrun import default_out_dir
+    from robcal.procedure.result import finish_run
+    from robcal.procedure.session import execute
+
+    if args.resume:
+        config = args.config or _config_for_resume(args.resume)
+        out = Path(args.resume)
+    else:
+        if not args.config:
+            raise ConfigError("robcal run: give a CONFIG file (or --resume RUN_DIR)")
+        config = args.config
+    cfg = load_config(config)
+    if not args.resume:
+        out = Path(args.out) if args.out else default_out_dir(cfg)
+    outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet)
+    report = finish_run(cfg, outcome)
+    print(f"report: {report}")
+    return 0
+
+
+def _dry_run(args: argparse.Namespace) -> int:
+    from robcal.procedure.config import load_config
+    from robcal.procedure.dryrun import default_out_dir, dry_run
+
+    cfg = load_config(args.config)
+    out = Path(args.out) if args.out else default_out_dir(cfg)
+    report, summary = dry_run(cfg, out, resume=args.resume, quiet=args.quiet)
+    for line in summary:
+        print(line)
+    print(f"report: {report}")
+    sys.stdout.flush()
+    return 0
