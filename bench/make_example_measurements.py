@@ -83,23 +83,33 @@ def main(out_path: str) -> None:
         if q[0] < 0:
             q = -q
         rows.append((phase, *p_e, *q, *y))
+    rv = " ".join(f"{v:.9f}" for v in TRUE_ROTVEC)
+    tt = " ".join(f"{v:.3f}" for v in TRUE_T_MM)
+    tcp = " ".join(f"{v:.3f}" for v in TRUE_TCP_MM)
     lines = [
-        "# Synthetic run from bench/make_example_measurements.py (seed %d); regenerate with that script." % SEED,
+        f"# Synthetic run from bench/make_example_measurements.py (seed {SEED}); regenerate with it.",
         "# robot_*: flange pose base_from_flange as the controller reports it (mm, unit quaternion w,x,y,z);",
-        "# tracker_*: reflector centre in the tracker frame (mm). Truth: tracker_from_base rotation vector "
-        + "(%.9f %.9f %.9f) rad," % tuple(TRUE_ROTVEC),
-        "# translation (%.3f %.3f %.3f) mm; TCP (%.3f %.3f %.3f) mm; the first sample point has a 0.8 mm gross error."
-        % (*TRUE_T_MM, *TRUE_TCP_MM),
+        "# tracker_*: reflector centre in the tracker frame (mm).",
+        f"# Truth: tracker_from_base rotation vector ({rv}) rad,",
+        f"# translation ({tt}) mm; TCP ({tcp}) mm; the first sample point has a 0.8 mm gross error.",
         "phase,robot_x,robot_y,robot_z,robot_qw,robot_qx,robot_qy,robot_qz,tracker_x,tracker_y,tracker_z",
     ]
     for row in rows:
-        lines.append(row[0] + "," + ",".join(f"{v:.4f}" for v in row[1:4]) + ","
-                     + ",".join(f"{v:.10f}" for v in row[4:8]) + ","
-                     + ",".join(f"{v:.4f}" for v in row[8:11]))
+        lines.append(
+            row[0]
+            + ","
+            + ",".join(f"{v:.4f}" for v in row[1:4])
+            + ","
+            + ",".join(f"{v:.10f}" for v in row[4:8])
+            + ","
+            + ",".join(f"{v:.4f}" for v in row[8:11])
+        )
     Path(out_path).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"wrote {len(rows)} measurements to {out_path}")
 
 
 if __name__ == "__main__":
     here = Path(__file__).resolve().parent.parent
-    main(sys.argv[1] if len(sys.argv) > 1 else str(here / "configs" / "examples" / "example_measurements.csv"))
+    main(
+        sys.argv[1] if len(sys.argv) > 1 else str(here / "configs" / "examples" / "example_measurements.csv")
+    )

@@ -78,7 +78,9 @@ class Measurements:
         phases = tuple(str(p).strip().lower() for p in self.phases)
         for i, p in enumerate(phases):
             if p not in PHASES:
-                raise SolverError(f"measurement {i}: unknown phase {p!r}; expected one of {', '.join(PHASES)}")
+                raise SolverError(
+                    f"measurement {i}: unknown phase {p!r}; expected one of {', '.join(PHASES)}"
+                )
         r, t = flange_arrays(self.base_from_flange)
         y = np.asarray(self.tracker_mm, dtype=np.float64)
         if y.shape != (len(phases), 3) or r.shape[0] != len(phases):
@@ -117,7 +119,9 @@ class Measurements:
         q = np.asarray(flange_quat_wxyz, dtype=np.float64)
         p = np.asarray(flange_mm, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 4 or p.shape != (q.shape[0], 3):
-            raise SolverError(f"measurements: flange positions {p.shape} and quaternions {q.shape} do not match")
+            raise SolverError(
+                f"measurements: flange positions {p.shape} and quaternions {q.shape} do not match"
+            )
         m = np.zeros((q.shape[0], 4, 4))
         for i in range(q.shape[0]):
             try:
@@ -243,7 +247,9 @@ class Calibration:
             if self.tcp_difference_paper_mm is None
             else self.tcp_difference_paper_mm.tolist(),
             "verification": None if self.verification is None else self.verification.as_dict(),
-            "paper_verification": None if self.paper_verification is None else self.paper_verification.as_dict(),
+            "paper_verification": None
+            if self.paper_verification is None
+            else self.paper_verification.as_dict(),
             "initial_verification": None
             if self.initial_verification is None
             else self.initial_verification.as_dict(),
@@ -259,11 +265,21 @@ def _sequential(
     it = meas.indices("tcp")
     ismp = meas.indices("sample")
     tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], rotation)
-    fit = fit_rigid(meas.robot_points(tcp.tcp_mm)[ismp], meas.tracker_mm[ismp], method=method, noise=noise,
-                    reject_outliers=reject)
+    fit = fit_rigid(
+        meas.robot_points(tcp.tcp_mm)[ismp],
+        meas.tracker_mm[ismp],
+        method=method,
+        noise=noise,
+        reject_outliers=reject,
+    )
     tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], fit.rotation)
-    fit = fit_rigid(meas.robot_points(tcp.tcp_mm)[ismp], meas.tracker_mm[ismp], method=method, noise=noise,
-                    reject_outliers=reject)
+    fit = fit_rigid(
+        meas.robot_points(tcp.tcp_mm)[ismp],
+        meas.tracker_mm[ismp],
+        method=method,
+        noise=noise,
+        reject_outliers=reject,
+    )
     return Sequential(method, fit, tcp)
 
 
@@ -294,7 +310,10 @@ def calibrate(
     home_flange = p_e[ih].mean(axis=0)
     axes = [meas.indices(a) for a in "xyz"]
     init = initial_rotation(
-        y[ih], y[axes[0]], y[axes[1]], y[axes[2]],
+        y[ih],
+        y[axes[0]],
+        y[axes[1]],
+        y[axes[2]],
         base_moves_mm=[p_e[a] - home_flange for a in axes],
     )
     r_home = r_e[ih[0]]
@@ -311,8 +330,11 @@ def calibrate(
     paper: Sequential | None
     paper_error: str | None = None
     try:
-        paper = sequential if seq_method == "cayley" else _sequential(meas, init.rotation, "cayley", noise,
-                                                                      reject_outliers)
+        paper = (
+            sequential
+            if seq_method == "cayley"
+            else _sequential(meas, init.rotation, "cayley", noise, reject_outliers)
+        )
     except SolverError as exc:
         paper, paper_error = None, str(exc)
 
@@ -321,9 +343,12 @@ def calibrate(
     joint: JointFit | None = None
     if method == "optimal":
         joint = adjust_joint(
-            meas.base_from_flange[fit_idx], y[fit_idx],
+            meas.base_from_flange[fit_idx],
+            y[fit_idx],
             initial_tracker_from_base=sequential.tracker_from_base,
-            initial_tcp_mm=sequential.tcp_mm, noise=noise, reject_outliers=reject_outliers,
+            initial_tcp_mm=sequential.tcp_mm,
+            noise=noise,
+            reject_outliers=reject_outliers,
         )
         tfb, tcp, cov = joint.tracker_from_base, joint.tcp_mm, joint.covariance
         outliers = tuple(int(fit_idx[i]) for i in joint.outliers)
@@ -339,14 +364,25 @@ def calibrate(
         if joint is not None:
             used = fit_idx[joint.used]
             model = Model(f=p_e[used], e=r_e[used])
-            mc = run_monte_carlo(model, tfb[:3, :3], tfb[:3, 3], tcp, noise, joint.sigma0_mm, cov,
-                                 draws=monte_carlo, seed=seed)
+            mc = run_monte_carlo(
+                model, tfb[:3, :3], tfb[:3, 3], tcp, noise, joint.sigma0_mm, cov, draws=monte_carlo, seed=seed
+            )
         else:
             f = sequential.fit
             ismp = meas.indices("sample")
             model = Model(f=meas.robot_points(tcp)[ismp][f.used])
-            mc = run_monte_carlo(model, f.rotation, f.translation_mm, None, noise, f.sigma0_mm, f.covariance,
-                                 method=f.method, draws=monte_carlo, seed=seed)
+            mc = run_monte_carlo(
+                model,
+                f.rotation,
+                f.translation_mm,
+                None,
+                noise,
+                f.sigma0_mm,
+                f.covariance,
+                method=f.method,
+                draws=monte_carlo,
+                seed=seed,
+            )
 
     # 7. verification and cross-check
     iv = meas.indices("verify")
@@ -354,8 +390,9 @@ def calibrate(
     if iv.size:
         ver = verify(tfb, meas.robot_points(tcp)[iv], y[iv], tolerance_mm=tolerance_mm)
         if paper is not None:
-            pver = verify(paper.tracker_from_base, meas.robot_points(paper.tcp_mm)[iv], y[iv],
-                          tolerance_mm=tolerance_mm)
+            pver = verify(
+                paper.tracker_from_base, meas.robot_points(paper.tcp_mm)[iv], y[iv], tolerance_mm=tolerance_mm
+            )
         ismp = meas.indices("sample")
         b0 = meas.robot_points(tcp0.tcp_mm)
         t0 = y[ismp].mean(axis=0) - init.rotation @ b0[ismp].mean(axis=0)
@@ -364,12 +401,18 @@ def calibrate(
         m0[:3, 3] = t0
         iver = verify(m0, b0[iv], y[iv], tolerance_mm=tolerance_mm)
     if paper is not None:
-        check = compare_poses(tfb, paper.tracker_from_base, paper.fit.covariance,
-                              reference=method if joint is None else "joint", other="cayley (paper)")
+        check = compare_poses(
+            tfb,
+            paper.tracker_from_base,
+            paper.fit.covariance,
+            reference=method if joint is None else "joint",
+            other="cayley (paper)",
+        )
         dtcp = _ro(paper.tcp_mm - tcp)
     else:
-        check = failed_cross_check("joint" if joint is not None else method, "cayley (paper)",
-                                   paper_error or "")
+        check = failed_cross_check(
+            "joint" if joint is not None else method, "cayley (paper)", paper_error or ""
+        )
         dtcp = None
     diagnostics = {
         "axis_moves_max_orientation_change_deg": float(np.degrees(orient_change)),

@@ -119,7 +119,9 @@ def initial_rotation(
         if base_moves_mm is not None:
             b = _pts(base_moves_mm[j], f"{'xyz'[j]} flange moves")
             if b.shape[0] != d.shape[0]:
-                raise SolverError(f"{'xyz'[j]} moves: {d.shape[0]} tracker points but {b.shape[0]} flange moves")
+                raise SolverError(
+                    f"{'xyz'[j]} moves: {d.shape[0]} tracker points but {b.shape[0]} flange moves"
+                )
             sign = np.sign(b[:, j])
             if np.any(sign == 0):
                 raise DegenerateGeometryError(f"{'xyz'[j]} moves: a flange move has no {'XYZ'[j]} component")
@@ -142,7 +144,9 @@ def initial_rotation(
         raw=_ro(raw),
         rotation=_ro(rot),
         orthogonality_error=float(np.abs(g - np.eye(3)).max()),
-        axis_angles_deg=_ro([ang(raw[:, 0], raw[:, 1]), ang(raw[:, 1], raw[:, 2]), ang(raw[:, 2], raw[:, 0])]),
+        axis_angles_deg=_ro(
+            [ang(raw[:, 0], raw[:, 1]), ang(raw[:, 1], raw[:, 2]), ang(raw[:, 2], raw[:, 0])]
+        ),
         column_corrections_deg=_ro([ang(raw[:, j], rot[:, j]) for j in range(3)]),
         move_lengths_mm=_ro(lengths),
         length_errors_mm=None if base_moves_mm is None else _ro(len_err),

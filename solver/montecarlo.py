@@ -136,14 +136,19 @@ def run_monte_carlo(
             else:
                 w = np.asarray(np.linalg.inv(noise.covariance(ys)), dtype=np.float64)
             res = gauss_newton(
-                model, ys, w, np.repeat(r_hat[None], b, 0), np.repeat(t_hat[None], b, 0),
-                None if p_hat is None else np.repeat(p_hat[None], b, 0), max_iter=8,
+                model,
+                ys,
+                w,
+                np.repeat(r_hat[None], b, 0),
+                np.repeat(t_hat[None], b, 0),
+                None if p_hat is None else np.repeat(p_hat[None], b, 0),
+                max_iter=8,
             )
             r, t, p = res.r, res.t, res.p
         d = [log_batch(r @ r_hat.T), t - t_hat]
         if p is not None and p_hat is not None:
             d.append(p - p_hat)
-        devs[done:done + b] = np.concatenate(d, axis=1)
+        devs[done : done + b] = np.concatenate(d, axis=1)
         done += b
     lin = np.sqrt(np.clip(np.diag(linear_covariance)[:k], 0, None))
     return MonteCarloResult(
@@ -176,6 +181,15 @@ def monte_carlo_rigid(
     del tracker_mm
     model = Model(f=x[fit.used])
     return run_monte_carlo(
-        model, fit.rotation, fit.translation_mm, None, fit.noise, fit.sigma0_mm, fit.covariance,
-        method=fit.method, draws=draws, seed=seed, keep=keep,
+        model,
+        fit.rotation,
+        fit.translation_mm,
+        None,
+        fit.noise,
+        fit.sigma0_mm,
+        fit.covariance,
+        method=fit.method,
+        draws=draws,
+        seed=seed,
+        keep=keep,
     )

@@ -120,8 +120,7 @@ class Pose:
 
     # ---- vendor conventions -------------------------------------------------------------
     @staticmethod
-    def from_kuka(x_mm: float, y_mm: float, z_mm: float, a_deg: float, b_deg: float,
-                  c_deg: float) -> Pose:
+    def from_kuka(x_mm: float, y_mm: float, z_mm: float, a_deg: float, b_deg: float, c_deg: float) -> Pose:
         return Pose(kuka_abc_deg_to_matrix(a_deg, b_deg, c_deg), np.array([x_mm, y_mm, z_mm]))
 
     def to_kuka(self) -> tuple[float, float, float, float, float, float]:

@@ -69,6 +69,7 @@ def check_geometry(x: FloatArray, what: str = "points", *, minimum: int = 3) -> 
 
 # ---- closed forms (batched over a leading axis of y) ------------------------------------------
 
+
 def kabsch_batch(
     x: FloatArray, y: FloatArray, weights: FloatArray | None = None
 ) -> tuple[FloatArray, FloatArray]:
@@ -126,6 +127,7 @@ def cayley_batch(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, 
 
 
 # ---- result --------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class RigidFit:
@@ -221,6 +223,7 @@ class RigidFit:
 
 # ---- the fit ---------------------------------------------------------------------------------
 
+
 def _noise_cov(noise: TrackerNoise | None, y: FloatArray) -> FloatArray:
     if noise is None:
         return np.broadcast_to(np.eye(3), (y.shape[0], 3, 3)).copy()
@@ -287,8 +290,9 @@ def fit_rigid(
 
     r_s, t_s = _robust_start(x, y, ws)
     start = gauss_newton(model, y[None], w, r_s[None], t_s[None], max_iter=0)
-    test = snoop(lambda m: _optimal(model, y, w, m), start, w, cov, noise_known=noise_known,
-                 min_points=3, alpha=alpha)
+    test = snoop(
+        lambda m: _optimal(model, y, w, m), start, w, cov, noise_known=noise_known, min_points=3, alpha=alpha
+    )
     used = ~test.flagged if reject_outliers else np.ones(n, dtype=bool)
     if reject_outliers:
         check_geometry(x[used], "robot points left after rejecting outliers")
@@ -367,7 +371,7 @@ def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatAr
     dth = log_batch(r @ np.swapaxes(r0, 1, 2))
     dt = t - t0
     dpar = np.concatenate([dth, dt], axis=1)  # (2·3n, 6)
-    g = (dpar[: 3 * n] - dpar[3 * n:]) / (2 * h)  # (3n, 6): d params / d y_(i,a)
+    g = (dpar[: 3 * n] - dpar[3 * n :]) / (2 * h)  # (3n, 6): d params / d y_(i,a)
     g = g.reshape(n, 3, 6)
     c: FloatArray = np.einsum("nak,nab,nbl->kl", g, cov, g)
     return c
@@ -402,9 +406,9 @@ def fit_rigid_batch(
     out_t = np.empty((y.shape[0], 3))
     model = Model(f=x)
     for s in range(0, y.shape[0], 2000):
-        yb = y[s:s + 2000]
+        yb = y[s : s + 2000]
         if noise is None:
-            w = np.broadcast_to(np.eye(3), yb.shape + (3,))
+            w = np.broadcast_to(np.eye(3), (*yb.shape, 3))
             r0, t0 = kabsch_batch(x, yb)
         else:
             cov = noise.covariance(yb)
@@ -412,8 +416,8 @@ def fit_rigid_batch(
             ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)
             r0, t0 = kabsch_batch(x, yb, ws)
         res = gauss_newton(model, yb, w, r0, t0, max_iter=10)
-        out_r[s:s + 2000] = res.r
-        out_t[s:s + 2000] = res.t
+        out_r[s : s + 2000] = res.r
+        out_t[s : s + 2000] = res.t
     return out_r, out_t
 
 

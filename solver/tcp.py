@@ -142,7 +142,8 @@ def tcp_distance_principle(
     if spread[-1] < min_spread_rad or cond > max_condition:
         raise DegenerateGeometryError(
             f"tcp: the TCP system is ill-conditioned (condition number {cond:.3g}, weakest rms "
-            f"orientation change {np.degrees(spread[-1]):.2f}°): the orientation changes are nearly all about "
+            f"orientation change {np.degrees(spread[-1]):.2f}°): "
+            "the orientation changes are nearly all about "
             f"one axis, so the TCP along flange direction ({weak[0]:.2f}, {weak[1]:.2f}, {weak[2]:.2f}) is "
             "undetermined; add poses rotated about another axis"
         )

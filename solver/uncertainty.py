@@ -85,6 +85,4 @@ def uncertainty_from_covariance(covariance: ArrayLike, *, k: float = 2.0) -> Unc
     if c.shape not in ((6, 6), (9, 9)):
         raise SolverError(f"covariance must be 6×6 or 9×9, got {c.shape}")
     sd = np.sqrt(np.clip(np.diag(c), 0.0, None))
-    return Uncertainty(
-        float(k), _ro(sd[0:3]), _ro(sd[3:6]), _ro(sd[6:9]) if c.shape == (9, 9) else None
-    )
+    return Uncertainty(float(k), _ro(sd[0:3]), _ro(sd[3:6]), _ro(sd[6:9]) if c.shape == (9, 9) else None)

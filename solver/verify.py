@@ -159,8 +159,12 @@ def compare_poses(
 def cross_check(reference: RigidFit, other: RigidFit, *, alpha: float = 0.01) -> CrossCheck:
     """Cross-check two rigid fits of the same points (usually optimal vs cayley)."""
     return compare_poses(
-        reference.tracker_from_base, other.tracker_from_base, other.covariance,
-        reference=reference.method, other=other.method, alpha=alpha,
+        reference.tracker_from_base,
+        other.tracker_from_base,
+        other.covariance,
+        reference=reference.method,
+        other=other.method,
+        alpha=alpha,
     )
 
 

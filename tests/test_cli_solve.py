@@ -39,8 +39,16 @@ def test_pairs_json_has_the_documented_keys(capsys: pytest.CaptureFixture[str]) 
     rc, out, _ = run(["solve", "--pairs", str(PAIRS), "--json"], capsys)
     assert rc == 0
     d = json.loads(out)
-    for key in ("tracker_from_base", "base_from_tracker", "rmse_mm", "rmse_axis_mm", "max_error_mm",
-                "residuals_mm", "outliers", "covariance"):
+    for key in (
+        "tracker_from_base",
+        "base_from_tracker",
+        "rmse_mm",
+        "rmse_axis_mm",
+        "max_error_mm",
+        "residuals_mm",
+        "outliers",
+        "covariance",
+    ):
         assert key in d, key
     assert d["rmse_mm"] == pytest.approx(0.6728, abs=5e-5)
     t = np.array(d["tracker_from_base"])
@@ -51,8 +59,23 @@ def test_pairs_json_has_the_documented_keys(capsys: pytest.CaptureFixture[str]) 
 
 @pytest.mark.parametrize("method", ["cayley", "kabsch"])
 def test_pairs_methods_and_noise_options(method: str, capsys: pytest.CaptureFixture[str]) -> None:
-    rc, out, _ = run(["solve", "--pairs", str(PAIRS), "--json", "--method", method,
-                      "--range-sigma-mm", "0.01", "--angle-sigma-urad", "10", "--sigma-mm", "0.4"], capsys)
+    rc, out, _ = run(
+        [
+            "solve",
+            "--pairs",
+            str(PAIRS),
+            "--json",
+            "--method",
+            method,
+            "--range-sigma-mm",
+            "0.01",
+            "--angle-sigma-urad",
+            "10",
+            "--sigma-mm",
+            "0.4",
+        ],
+        capsys,
+    )
     assert rc == 0
     d = json.loads(out)
     assert d["method"] == method
@@ -68,15 +91,37 @@ def test_reject_outliers_option(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_measurements_example(capsys: pytest.CaptureFixture[str]) -> None:
-    rc, out, err = run(["solve", "--measurements", str(MEAS), "--range-sigma-mm", "0.005",
-                        "--angle-sigma-urad", "5", "--sigma-mm", "0.015", "--reject-outliers",
-                        "--tolerance-mm", "0.1"], capsys)
+    rc, out, err = run(
+        [
+            "solve",
+            "--measurements",
+            str(MEAS),
+            "--range-sigma-mm",
+            "0.005",
+            "--angle-sigma-urad",
+            "5",
+            "--sigma-mm",
+            "0.015",
+            "--reject-outliers",
+            "--tolerance-mm",
+            "0.1",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert "TCP (reflector centre in the flange frame)" in out
     assert "PASS" in out
     rc, out, _ = run(["solve", "--measurements", str(MEAS), "--json", "--monte-carlo", "200"], capsys)
     d = json.loads(out)
-    for key in ("tcp_mm", "covariance", "initial_rotation", "paper", "verification", "cross_check", "monte_carlo"):
+    for key in (
+        "tcp_mm",
+        "covariance",
+        "initial_rotation",
+        "paper",
+        "verification",
+        "cross_check",
+        "monte_carlo",
+    ):
         assert key in d
     assert np.array(d["covariance"]).shape == (9, 9)
     # the truth in the generator's header: TCP (-12.46, -60.71, 72.97) mm
@@ -108,7 +153,7 @@ GOOD_ROWS = "0,0,0,1,1,1\n100,0,0,101,1,1\n0,100,0,1,101,1\n0,0,100,1,1,101\n"
 )
 def test_bad_pairs_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, needle: str) -> None:
     path = write(tmp_path, text)
-    rc, out, err = run(["solve", "--pairs", path], capsys)
+    rc, _out, err = run(["solve", "--pairs", path], capsys)
     assert rc != 0
     assert path in err and needle in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
@@ -128,8 +173,9 @@ def test_missing_file(capsys: pytest.CaptureFixture[str]) -> None:
         ("home,0,0,0,1,0,0,0,1,inf,3", "column 10 (tracker_y)"),
     ],
 )
-def test_bad_measurement_files(tmp_path: Path, capsys: pytest.CaptureFixture[str], row: str,
-                               needle: str) -> None:
+def test_bad_measurement_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], row: str, needle: str
+) -> None:
     path = write(tmp_path, "# comment line\n" + HEADER_M + "\n" + row + "\n")
     rc, _, err = run(["solve", "--measurements", path], capsys)
     assert rc != 0
@@ -152,7 +198,12 @@ def test_bad_options(capsys: pytest.CaptureFixture[str]) -> None:
 def test_console_script_runs_from_another_directory(tmp_path: Path) -> None:
     exe = shutil.which("robcal")
     cmd = [exe] if exe else [sys.executable, "-m", "robcal"]
-    p = subprocess.run([*cmd, "solve", "--pairs", str(PAIRS), "--json"], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=60)
+    p = subprocess.run(
+        [*cmd, "solve", "--pairs", str(PAIRS), "--json"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["rmse_mm"] == pytest.approx(0.6728, abs=5e-5)

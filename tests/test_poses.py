@@ -6,9 +6,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial.transform import Rotation
-
-from robcal.errors import SolverError
 from robcal.solver.poses import (
     Pose,
     exp_so3,
@@ -24,6 +21,9 @@ from robcal.solver.poses import (
     rotvec_to_matrix,
     skew,
 )
+from scipy.spatial.transform import Rotation
+
+from robcal.errors import SolverError
 
 
 def rz(a: float) -> np.ndarray:
@@ -42,8 +42,9 @@ def rx(a: float) -> np.ndarray:
 
 
 angles = st.floats(-180.0, 180.0, allow_nan=False)
-near_lock = st.one_of(st.floats(89.0, 90.0), st.floats(-90.0, -89.0), st.floats(89.999999, 90.0),
-                      st.sampled_from([90.0, -90.0]))
+near_lock = st.one_of(
+    st.floats(89.0, 90.0), st.floats(-90.0, -89.0), st.floats(89.999999, 90.0), st.sampled_from([90.0, -90.0])
+)
 unit_axes = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.1)
 
 
@@ -53,6 +54,7 @@ def rand_rotation(seed: int) -> np.ndarray:
 
 
 # ---- definitions against hand-written elementary rotations ------------------------------------
+
 
 def test_kuka_abc_is_rz_ry_rx() -> None:
     for a, b, c in [(10.0, 20.0, 30.0), (-170.0, 45.0, 100.0), (90.0, -89.0, -45.0)]:
@@ -118,6 +120,7 @@ def test_skew_exp_log() -> None:
 
 # ---- round trips (hypothesis) -------------------------------------------------------------------
 
+
 @settings(max_examples=200, deadline=None)
 @given(a=angles, b=st.floats(-89.9, 89.9), c=angles)
 def test_kuka_round_trip_generic(a: float, b: float, c: float) -> None:
@@ -145,8 +148,10 @@ def test_fanuc_round_trip(w: float, p: float, r: float) -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(axis=unit_axes, angle=st.one_of(st.floats(0.0, np.pi), st.floats(np.pi - 1e-6, np.pi),
-                                       st.floats(0.0, 1e-6)))
+@given(
+    axis=unit_axes,
+    angle=st.one_of(st.floats(0.0, np.pi), st.floats(np.pi - 1e-6, np.pi), st.floats(0.0, 1e-6)),
+)
 def test_rotvec_round_trip_including_half_turn(axis, angle: float) -> None:
     u = np.asarray(axis) / np.linalg.norm(axis)
     m = rotvec_to_matrix(angle * u)

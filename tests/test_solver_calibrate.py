@@ -6,9 +6,6 @@ import time
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
-from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.solver import (
     Measurements,
     Pose,
@@ -19,16 +16,27 @@ from robcal.solver import (
     tcp_distance_principle,
     verify,
 )
+from scipy.spatial.transform import Rotation
 
-TRUE_R = Rotation.from_rotvec(np.radians(160.0) * np.array([0.01, -0.02, 1.0]) / np.linalg.norm([0.01, -0.02, 1.0]))
+from robcal.errors import DegenerateGeometryError, SolverError
+
+TRUE_R = Rotation.from_rotvec(
+    np.radians(160.0) * np.array([0.01, -0.02, 1.0]) / np.linalg.norm([0.01, -0.02, 1.0])
+)
 TRUE_T = np.array([2600.0, -400.0, 750.0])
 TRUE_TCP = np.array([-12.5, -60.7, 73.0])
 HOME_R = Rotation.from_euler("ZYX", [0.0, 90.0, 0.0], degrees=True)
 HOME_P = np.array([1500.0, -900.0, 700.0])
 
 
-def synthetic_run(seed: int = 0, *, sigma: float = 0.01, gross: dict[int, np.ndarray] | None = None,
-                  n_sample: int = 8, n_verify: int = 6):
+def synthetic_run(
+    seed: int = 0,
+    *,
+    sigma: float = 0.01,
+    gross: dict[int, np.ndarray] | None = None,
+    n_sample: int = 8,
+    n_verify: int = 6,
+):
     """(Measurements, truth tracker_from_base 4×4) of a cell with isotropic tracker noise."""
     rng = np.random.default_rng(seed)
     phases, poses = [], []
@@ -49,9 +57,15 @@ def synthetic_run(seed: int = 0, *, sigma: float = 0.01, gross: dict[int, np.nda
             r6 = Rotation.from_rotvec(HOME_R.apply([1, 0, 0]) * s * np.radians(35 + 8 * k))
             add("tcp", rz * Rotation.from_rotvec(rng.normal(0, 0.2, 3)) * r6 * HOME_R, rz.apply(c))
     for _ in range(n_sample):
-        add("sample", Rotation.from_rotvec(rng.normal(0, 0.15, 3)) * HOME_R, HOME_P + rng.uniform(-400, 400, 3))
+        add(
+            "sample",
+            Rotation.from_rotvec(rng.normal(0, 0.15, 3)) * HOME_R,
+            HOME_P + rng.uniform(-400, 400, 3),
+        )
     for _ in range(n_verify):
-        add("verify", Rotation.from_rotvec(rng.normal(0, 0.2, 3)) * HOME_R, HOME_P + rng.uniform(-450, 450, 3))
+        add(
+            "verify", Rotation.from_rotvec(rng.normal(0, 0.2, 3)) * HOME_R, HOME_P + rng.uniform(-450, 450, 3)
+        )
     b = np.array([p.rotation @ TRUE_TCP + p.translation_mm for p in poses])
     y = b @ TRUE_R.as_matrix().T + TRUE_T + rng.normal(0, sigma, b.shape)
     for i, e in (gross or {}).items():
@@ -67,6 +81,7 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ---- step 1 ---------------------------------------------------------------------------------------
+
 
 def test_initial_rotation_recovers_the_axes_and_reports_non_orthogonality() -> None:
     r = TRUE_R.as_matrix()
@@ -87,8 +102,13 @@ def test_initial_rotation_recovers_the_axes_and_reports_non_orthogonality() -> N
 def test_initial_rotation_uses_move_signs_and_checks_lengths() -> None:
     r = TRUE_R.as_matrix()
     p0 = np.zeros(3) + 500.0
-    ini = initial_rotation(p0, [p0 - 100 * r[:, 0]], [p0 + 100 * r[:, 1]], [p0 + 100 * r[:, 2]],
-                           base_moves_mm=[[[-100.0, 0, 0]], [[0, 100.0, 0]], [[0, 0, 100.0]]])
+    ini = initial_rotation(
+        p0,
+        [p0 - 100 * r[:, 0]],
+        [p0 + 100 * r[:, 1]],
+        [p0 + 100 * r[:, 2]],
+        base_moves_mm=[[[-100.0, 0, 0]], [[0, 100.0, 0]], [[0, 0, 100.0]]],
+    )
     np.testing.assert_allclose(ini.rotation, r, atol=1e-12)
     np.testing.assert_allclose(ini.length_errors_mm, 0.0, atol=1e-9)
 
@@ -105,12 +125,14 @@ def test_initial_rotation_degenerate_moves_raise() -> None:
 
 # ---- step 2 ---------------------------------------------------------------------------------------
 
+
 def test_tcp_distance_principle_recovers_the_tcp() -> None:
     meas, _ = synthetic_run(1, sigma=0.0)
     it = meas.indices("tcp")
     for pairing in ("centroid", "consecutive"):
-        est = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], TRUE_R.as_matrix(),
-                                     pairing=pairing)
+        est = tcp_distance_principle(
+            meas.base_from_flange[it], meas.tracker_mm[it], TRUE_R.as_matrix(), pairing=pairing
+        )
         np.testing.assert_allclose(est.tcp_mm, TRUE_TCP, atol=1e-8)
         assert 1.0 <= est.condition_number < 20.0
 
@@ -147,12 +169,17 @@ def test_tcp_ill_posed_pose_sets_raise_naming_why() -> None:
 
 # ---- steps 4-7 ------------------------------------------------------------------------------------
 
+
 def test_joint_adjustment_recovers_truth_from_a_rough_start() -> None:
     meas, truth = synthetic_run(3, sigma=0.0)
     idx = meas.indices("home", "x", "y", "z", "tcp", "sample")
     start = Pose(Rotation.from_rotvec([0.01, -0.02, 0.03]).as_matrix() @ truth[:3, :3], truth[:3, 3] + 5.0)
-    j = adjust_joint(meas.base_from_flange[idx], meas.tracker_mm[idx], initial_tracker_from_base=start,
-                     initial_tcp_mm=TRUE_TCP + 3.0)
+    j = adjust_joint(
+        meas.base_from_flange[idx],
+        meas.tracker_mm[idx],
+        initial_tracker_from_base=start,
+        initial_tcp_mm=TRUE_TCP + 3.0,
+    )
     np.testing.assert_allclose(j.tracker_from_base, truth, atol=1e-6)
     np.testing.assert_allclose(j.tcp_mm, TRUE_TCP, atol=1e-6)
     assert j.covariance.shape == (9, 9)
@@ -200,9 +227,23 @@ def test_calibrate_recovers_truth_and_reports_everything() -> None:
     assert u.tcp_expanded_mm is not None
     np.testing.assert_allclose(u.rotation_expanded_arcsec, 2 * np.degrees(sd[:3]) * 3600)
     d = cal.as_dict()
-    for key in ("tracker_from_base", "base_from_tracker", "tcp_mm", "covariance", "rmse_mm", "rmse_axis_mm",
-                "max_error_mm", "residuals_mm", "outliers", "initial_rotation", "paper", "verification",
-                "cross_check", "uncertainty", "monte_carlo"):
+    for key in (
+        "tracker_from_base",
+        "base_from_tracker",
+        "tcp_mm",
+        "covariance",
+        "rmse_mm",
+        "rmse_axis_mm",
+        "max_error_mm",
+        "residuals_mm",
+        "outliers",
+        "initial_rotation",
+        "paper",
+        "verification",
+        "cross_check",
+        "uncertainty",
+        "monte_carlo",
+    ):
         assert key in d, key
     assert np.array(d["covariance"]).shape == (9, 9)
 
@@ -224,7 +265,7 @@ def test_verify_points_are_never_used_in_the_fit() -> None:
 def test_calibrate_flags_and_rejects_a_gross_error() -> None:
     meas0, _ = synthetic_run(6, sigma=0.01)
     i_bad = int(meas0.indices("sample")[2])
-    meas, truth = synthetic_run(6, sigma=0.01, gross={i_bad: np.array([0.0, 0.7, 0.7])})
+    meas, _truth = synthetic_run(6, sigma=0.01, gross={i_bad: np.array([0.0, 0.7, 0.7])})
     noise = TrackerNoise.isotropic(0.01)
     kept = calibrate(meas, noise=noise)
     assert i_bad in kept.outliers
@@ -260,7 +301,7 @@ def test_sequential_methods_are_available_as_headline() -> None:
 
 def test_calibrate_input_errors() -> None:
     meas, _ = synthetic_run(9)
-    keep = [i for i, p in enumerate(meas.phases) if p != "tcp"][:-1] + [int(meas.indices("tcp")[0])]
+    keep = [*[i for i, p in enumerate(meas.phases) if p != "tcp"][:-1], int(meas.indices("tcp")[0])]
     m2 = Measurements(tuple(meas.phases[i] for i in keep), meas.base_from_flange[keep], meas.tracker_mm[keep])
     with pytest.raises(SolverError, match="tcp"):
         calibrate(m2)
@@ -290,10 +331,20 @@ def test_joint_fit_of_50_points_is_fast() -> None:
     idx = meas.indices("home", "x", "y", "z", "tcp", "sample")
     assert len(idx) == 47
     noise = TrackerNoise(range_mm=0.01, angle_rad=1e-5)
-    adjust_joint(meas.base_from_flange[idx], meas.tracker_mm[idx], initial_tracker_from_base=truth,
-                 initial_tcp_mm=TRUE_TCP, noise=noise)
+    adjust_joint(
+        meas.base_from_flange[idx],
+        meas.tracker_mm[idx],
+        initial_tracker_from_base=truth,
+        initial_tcp_mm=TRUE_TCP,
+        noise=noise,
+    )
     t0 = time.perf_counter()
     for _ in range(10):
-        adjust_joint(meas.base_from_flange[idx], meas.tracker_mm[idx], initial_tracker_from_base=truth,
-                     initial_tcp_mm=TRUE_TCP, noise=noise)
+        adjust_joint(
+            meas.base_from_flange[idx],
+            meas.tracker_mm[idx],
+            initial_tracker_from_base=truth,
+            initial_tcp_mm=TRUE_TCP,
+            noise=noise,
+        )
     assert (time.perf_counter() - t0) / 10 < 0.05  # target 20 ms; generous for a loaded CI box

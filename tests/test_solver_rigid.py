@@ -8,20 +8,22 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from robcal.solver import RigidFit, TrackerNoise, fit_rigid, fit_rigid_batch
 from scipy.spatial.transform import Rotation
 
 from robcal.errors import DegenerateGeometryError, SolverError
-from robcal.solver import RigidFit, TrackerNoise, fit_rigid, fit_rigid_batch
 
 FIXTURE = Path(__file__).parent / "fixtures" / "paper_table1.csv"
 
 # The paper's printed T (Yang et al. 2018, section 5); it maps tracker {L} into base {B}.
-PAPER_T_B_FROM_L = np.array([
-    [-0.866831636, 0.498565472, -0.00594847, 2599.553058],
-    [-0.498576612, -0.866845517, 0.00045985, -363.6409589],
-    [-0.004927139, 0.003364381, 0.999982202, -747.2897101],
-    [0.0, 0.0, 0.0, 1.0],
-])
+PAPER_T_B_FROM_L = np.array(
+    [
+        [-0.866831636, 0.498565472, -0.00594847, 2599.553058],
+        [-0.498576612, -0.866845517, 0.00045985, -363.6409589],
+        [-0.004927139, 0.003364381, 0.999982202, -747.2897101],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 
 def table1() -> tuple[np.ndarray, np.ndarray]:
@@ -37,6 +39,7 @@ def rmse3d(r: np.ndarray) -> float:
 
 
 # ---- the paper's data ------------------------------------------------------------------------
+
 
 def test_table1_fixture_matches_the_paper_matrix() -> None:
     # The paper's T maps tracker points onto robot points: 0.896 mm 3D, 0.517 mm per axis (method.md).
@@ -93,6 +96,7 @@ def test_table1_outliers_listed_but_kept_unless_rejected() -> None:
 
 
 # ---- synthetic truth ---------------------------------------------------------------------------
+
 
 def make_cell(rng: np.random.Generator, angle_deg: float, n: int = 20, dist_mm: float = 3000.0):
     axis = rng.normal(size=3)
@@ -201,9 +205,10 @@ def test_fit_is_invariant_to_point_order_and_base_frame_change(seed, perm_seed) 
 
 # ---- degenerate and bad input -----------------------------------------------------------------------
 
+
 def test_too_few_points_raise() -> None:
     with pytest.raises(DegenerateGeometryError, match="at least 3"):
-        fit_rigid(np.zeros((2, 3)) + [[0, 0, 0], [1, 0, 0]], np.zeros((2, 3)))
+        fit_rigid(np.array([[0.0, 0, 0], [1, 0, 0]]), np.zeros((2, 3)))
 
 
 def test_collinear_points_raise() -> None:

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from robcal.solver import TrackerNoise, fit_rigid, fit_rigid_batch, monte_carlo_rigid
+from scipy.spatial.transform import Rotation
 
 RANGE_SIGMA = 0.010  # mm
 ANGLE_SIGMA = 10e-6  # rad
@@ -58,7 +57,9 @@ def deviations(r_hat: np.ndarray, t_hat: np.ndarray, r: np.ndarray, t: np.ndarra
 
 def far_cell(seed: int, angle_deg: float = 120.0, n: int = 20, dist: float = 8000.0):
     rng = np.random.default_rng(seed)
-    r = Rotation.from_rotvec(np.radians(angle_deg) * np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0]))
+    r = Rotation.from_rotvec(
+        np.radians(angle_deg) * np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    )
     r = r.as_matrix()
     robot = rng.uniform(-600, 600, (n, 3)) + np.array([1500.0, 0.0, 600.0])
     t = np.array([dist, 500.0, 300.0]) - r @ robot.mean(axis=0)
@@ -92,8 +93,9 @@ def efficiency(dev: np.ndarray, info: np.ndarray) -> float:
 
 def test_noise_model_matches_the_test_model(far: dict) -> None:
     y = far["robot"] @ far["r"].T + far["t"]
-    np.testing.assert_allclose(far["noise"].covariance(y), model_cov(y, RANGE_SIGMA, ANGLE_SIGMA),
-                               rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(
+        far["noise"].covariance(y), model_cov(y, RANGE_SIGMA, ANGLE_SIGMA), rtol=1e-5, atol=1e-12
+    )
 
 
 def test_optimal_reaches_the_cramer_rao_bound_far_anisotropic_tracker(far: dict) -> None:
@@ -195,6 +197,7 @@ def test_monte_carlo_agrees_with_the_linearised_covariance(far: dict) -> None:
 
 
 # ---- gross errors --------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("known", [True, False])
 def test_gross_error_is_flagged_and_rejected_on_request(known: bool) -> None:

@@ -25,14 +25,24 @@ from robcal.errors import InputFileError, RobcalError, SolverError
 
 PAIR_COLUMNS = ("robot_x", "robot_y", "robot_z", "tracker_x", "tracker_y", "tracker_z")
 MEASUREMENT_COLUMNS = (
-    "phase", "robot_x", "robot_y", "robot_z", "robot_qw", "robot_qx", "robot_qy", "robot_qz",
-    "tracker_x", "tracker_y", "tracker_z",
+    "phase",
+    "robot_x",
+    "robot_y",
+    "robot_z",
+    "robot_qw",
+    "robot_qx",
+    "robot_qy",
+    "robot_qz",
+    "tracker_x",
+    "tracker_y",
+    "tracker_z",
 )
 PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")
 QUAT_TOL = 1e-5
 
 
 # ---- CSV reading -------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Table:
@@ -91,7 +101,9 @@ def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -
                     f"{path}:{lineno}: column {j + 1} ({name}): {s!r} is not a number"
                 ) from None
             if not math.isfinite(v):
-                raise InputFileError(f"{path}:{lineno}: column {j + 1} ({name}): {s!r} is not a finite number")
+                raise InputFileError(
+                    f"{path}:{lineno}: column {j + 1} ({name}): {s!r} is not a finite number"
+                )
             numbers[r, k] = v
         text.append(tuple(fields[col_index[name]].strip() for name in textual))
         lines.append(lineno)
@@ -145,6 +157,7 @@ def read_measurements(path: str) -> MeasurementFile:
 
 # ---- options -----------------------------------------------------------------------------------
 
+
 def register(sub: Any, mock_sub: Any) -> None:
     p = sub.add_parser(
         "solve",
@@ -153,22 +166,42 @@ def register(sub: Any, mock_sub: Any) -> None:
         "whole run, the optical TCP, with uncertainty. Units mm; formats in docs/formats.md.",
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--pairs", metavar="FILE.csv",
-                     help="robot/tracker point pairs: robot_x,robot_y,robot_z,tracker_x,tracker_y,tracker_z")
-    src.add_argument("--measurements", metavar="FILE.csv",
-                     help="a whole run: phase,robot_x..z,robot_qw..qz,tracker_x..z")
-    p.add_argument("--method", choices=("optimal", "cayley", "kabsch"), default="optimal",
-                   help="rigid-fit method (default optimal: maximum likelihood under the noise model)")
+    src.add_argument(
+        "--pairs",
+        metavar="FILE.csv",
+        help="robot/tracker point pairs: robot_x,robot_y,robot_z,tracker_x,tracker_y,tracker_z",
+    )
+    src.add_argument(
+        "--measurements", metavar="FILE.csv", help="a whole run: phase,robot_x..z,robot_qw..qz,tracker_x..z"
+    )
+    p.add_argument(
+        "--method",
+        choices=("optimal", "cayley", "kabsch"),
+        default="optimal",
+        help="rigid-fit method (default optimal: maximum likelihood under the noise model)",
+    )
     noise = p.add_argument_group("noise model (default: unknown isotropic, estimated from the residuals)")
     noise.add_argument("--sigma-mm", type=float, metavar="S", help="isotropic σ per axis, mm")
     noise.add_argument("--range-sigma-mm", type=float, metavar="R", help="tracker range σ, mm")
     noise.add_argument("--angle-sigma-urad", type=float, metavar="A", help="tracker angle σ, µrad")
-    p.add_argument("--reject-outliers", action="store_true",
-                   help="leave flagged gross errors out of the fit (they are always listed)")
-    p.add_argument("--tolerance-mm", type=float, metavar="T",
-                   help="verification tolerance: pass when every verify point's 3D error ≤ T (mm)")
-    p.add_argument("--monte-carlo", type=int, default=0, metavar="N",
-                   help="also estimate the uncertainty from N Monte Carlo draws (GUM S1)")
+    p.add_argument(
+        "--reject-outliers",
+        action="store_true",
+        help="leave flagged gross errors out of the fit (they are always listed)",
+    )
+    p.add_argument(
+        "--tolerance-mm",
+        type=float,
+        metavar="T",
+        help="verification tolerance: pass when every verify point's 3D error ≤ T (mm)",
+    )
+    p.add_argument(
+        "--monte-carlo",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also estimate the uncertainty from N Monte Carlo draws (GUM S1)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for --monte-carlo (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=run)
@@ -227,6 +260,7 @@ def _dumps(obj: Any) -> str:
 
 # ---- --pairs -------------------------------------------------------------------------------------
 
+
 def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
     from robcal.solver import fit_rigid
     from robcal.solver.montecarlo import monte_carlo_rigid
@@ -239,7 +273,9 @@ def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
         raise _fail(args.pairs, exc) from None
     paper_name = "cayley" if args.method != "cayley" else "optimal"
     try:
-        other = fit_rigid(robot, tracker, method=paper_name, noise=noise, reject_outliers=args.reject_outliers)
+        other = fit_rigid(
+            robot, tracker, method=paper_name, noise=noise, reject_outliers=args.reject_outliers
+        )
         check = cross_check(fit, other)
     except SolverError as exc:
         other = None
@@ -268,8 +304,13 @@ def _run_measurements(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
     try:
         meas = Measurements.from_arrays(m.phases, m.flange_mm, m.quat_wxyz, m.tracker_mm)
         cal = calibrate(
-            meas, noise=noise, method=args.method, reject_outliers=args.reject_outliers,
-            tolerance_mm=args.tolerance_mm, monte_carlo=args.monte_carlo, seed=args.seed,
+            meas,
+            noise=noise,
+            method=args.method,
+            reject_outliers=args.reject_outliers,
+            tolerance_mm=args.tolerance_mm,
+            monte_carlo=args.monte_carlo,
+            seed=args.seed,
         )
     except SolverError as exc:
         raise _fail(args.measurements, exc) from None
@@ -285,6 +326,7 @@ def _run_measurements(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
 
 
 # ---- the readable summary ----------------------------------------------------------------------
+
 
 def _f(v: float, nd: int = 4) -> str:
     return f"{v:.{nd}f}" if math.isfinite(v) else "n/a"
@@ -338,8 +380,14 @@ def _uncertainty_lines(u: Any, what_t: str) -> list[str]:
     return lines
 
 
-def _point_table(lines_no: Sequence[int], resid: np.ndarray, stat: np.ndarray, thr: float,
-                 flagged: Sequence[int], used: np.ndarray) -> list[str]:
+def _point_table(
+    lines_no: Sequence[int],
+    resid: np.ndarray,
+    stat: np.ndarray,
+    thr: float,
+    flagged: Sequence[int],
+    used: np.ndarray,
+) -> list[str]:
     out = ["  row  line     ex mm     ey mm     ez mm    |e| mm   test T  note"]
     fl = set(flagged)
     for i, (ln, r) in enumerate(zip(lines_no, resid, strict=True)):
@@ -353,8 +401,9 @@ def _point_table(lines_no: Sequence[int], resid: np.ndarray, stat: np.ndarray, t
     return out
 
 
-def pairs_summary(path: str, lines_no: Sequence[int], fit: Any, other: Any, check: Any, noise: Any,
-                  mc: Any) -> str:
+def pairs_summary(
+    path: str, lines_no: Sequence[int], fit: Any, other: Any, check: Any, noise: Any, mc: Any
+) -> str:
     from robcal.solver.uncertainty import uncertainty_from_covariance
 
     method_text = {
@@ -366,109 +415,183 @@ def pairs_summary(path: str, lines_no: Sequence[int], fit: Any, other: Any, chec
     o.append(f"robcal solve: {fit.n_points} point pairs from {path}")
     o.append(f"  method      : {method_text}")
     o.append(f"  noise model : {_noise_text(noise)}")
-    o.append("  units       : mm; robot = TCP in the robot base frame, tracker = the same point in the tracker frame")
+    o.append(
+        "  units       : mm; robot = TCP in the robot base frame, "
+        "tracker = the same point in the tracker frame"
+    )
     o.append("")
-    o += _pose_block("tracker_from_base  (maps robot-base coordinates into the tracker frame: "
-                     "p_tracker = R p_base + t)", fit.tracker_from_base)
+    o += _pose_block(
+        "tracker_from_base  (maps robot-base coordinates into the tracker frame: p_tracker = R p_base + t)",
+        fit.tracker_from_base,
+    )
     o.append("")
-    o += _pose_block("base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
-                     fit.base_from_tracker)
+    o += _pose_block(
+        "base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
+        fit.base_from_tracker,
+    )
     o.append("")
-    o.append(f"Residuals (tracker − transformed robot point, tracker frame), over {int(fit.used.sum())} fitted points:")
-    o.append(f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis x {_f(fit.rmse_axis_mm[0])}  y {_f(fit.rmse_axis_mm[1])}"
-             f"  z {_f(fit.rmse_axis_mm[2])} mm   max {_f(fit.max_error_mm)} mm")
+    o.append(
+        f"Residuals (tracker − transformed robot point, tracker frame), "
+        f"over {int(fit.used.sum())} fitted points:"
+    )
+    o.append(
+        f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis x {_f(fit.rmse_axis_mm[0])}  y {_f(fit.rmse_axis_mm[1])}"
+        f"  z {_f(fit.rmse_axis_mm[2])} mm   max {_f(fit.max_error_mm)} mm"
+    )
     if fit.chi2 is not None:
         c = fit.chi2
-        o.append(f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
-                 f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
-                 f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}")
+        o.append(
+            f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
+            f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
+            f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}"
+        )
     else:
-        o.append(f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (variance factor {fit.variance_factor:.4g} mm², "
-                 f"dof {fit.dof}); the covariance is scaled by it")
+        o.append(
+            f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm "
+            f"(variance factor {fit.variance_factor:.4g} mm², "
+            f"dof {fit.dof}); the covariance is scaled by it"
+        )
     o.append("")
     u = uncertainty_from_covariance(fit.covariance, k=2.0)
     o.append("Expanded uncertainty (k = 2, ≈95 %), from the linearised covariance:")
     o += _uncertainty_lines(u, "base origin in tracker x, y, z")
     if mc is not None:
-        o.append(f"  Monte Carlo ({mc.draws} draws, seed {mc.seed}): σ_MC / σ_linear = "
-                 f"{_vec(mc.std_ratio, 3, 6)}  -> {'agrees' if mc.agrees else 'DISAGREES'}")
+        o.append(
+            f"  Monte Carlo ({mc.draws} draws, seed {mc.seed}): σ_MC / σ_linear = "
+            f"{_vec(mc.std_ratio, 3, 6)}  -> {'agrees' if mc.agrees else 'DISAGREES'}"
+        )
     o.append("")
     if fit.outliers:
         rows = ", ".join(f"row {i + 1} (line {lines_no[i]})" for i in fit.outliers)
-        action = "left out of the fit" if not fit.used.all() else "kept in the fit; use --reject-outliers to leave them out"
-        o.append(f"Gross-error test: {len(fit.outliers)} point(s) inconsistent with the rest: {rows}; {action}.")
+        action = (
+            "left out of the fit"
+            if not fit.used.all()
+            else "kept in the fit; use --reject-outliers to leave them out"
+        )
+        o.append(
+            f"Gross-error test: {len(fit.outliers)} point(s) inconsistent with the rest: {rows}; {action}."
+        )
     else:
         o.append("Gross-error test: no point is inconsistent with the rest.")
     o.append("")
     if check.error is not None:
         o.append(f"Cross-check with {check.other}: failed: {check.error}")
     else:
-        o.append(f"Cross-check with {check.other}"
-                 f"{' (the paper' + chr(39) + 's method)' if check.other == 'cayley' else ''}: "
-                 f"3D RMSE {_f(other.rmse_mm)} mm; differs by {np.degrees(check.angle_difference_rad) * 3600:.2f} arcsec "
-                 f"and ({_vec(check.translation_difference_mm, 4, 8)}) mm in t")
-        o.append(f"  {'consistent with' if check.consistent else 'NOT explained by'} the noise "
-                 f"(statistic {check.statistic:.2f}, 99 % limit {check.threshold:.2f})")
+        o.append(
+            f"Cross-check with {check.other}"
+            f"{' (the paper' + chr(39) + 's method)' if check.other == 'cayley' else ''}: "
+            f"3D RMSE {_f(other.rmse_mm)} mm; "
+            f"differs by {np.degrees(check.angle_difference_rad) * 3600:.2f} arcsec "
+            f"and ({_vec(check.translation_difference_mm, 4, 8)}) mm in t"
+        )
+        o.append(
+            f"  {'consistent with' if check.consistent else 'NOT explained by'} the noise "
+            f"(statistic {check.statistic:.2f}, 99 % limit {check.threshold:.2f})"
+        )
     o.append("")
     o.append("Per point:")
-    o += _point_table(lines_no, fit.residuals_mm, fit.outlier_test.statistic, fit.outlier_test.threshold,
-                      fit.outliers, fit.used)
+    o += _point_table(
+        lines_no,
+        fit.residuals_mm,
+        fit.outlier_test.statistic,
+        fit.outlier_test.threshold,
+        fit.outliers,
+        fit.used,
+    )
     return "\n".join(o) + "\n"
 
 
 def _ver_line(name: str, v: Any) -> str:
     if v is None:
         return f"  {name:<28}: n/a"
-    verdict = "" if v.passed is None else (
-        f"   {'PASS' if v.passed else 'FAIL'} ({v.n_within_tolerance}/{v.n_points} within {v.tolerance_mm:g} mm)"
+    verdict = (
+        ""
+        if v.passed is None
+        else (
+            f"   {'PASS' if v.passed else 'FAIL'} "
+            f"({v.n_within_tolerance}/{v.n_points} within {v.tolerance_mm:g} mm)"
+        )
     )
-    return (f"  {name:<28}: 3D RMSE {_f(v.rmse_mm)}  per axis {_vec(v.rmse_axis_mm, 4, 7)}  "
-            f"max {_f(v.max_error_mm)} mm{verdict}")
+    return (
+        f"  {name:<28}: 3D RMSE {_f(v.rmse_mm)}  per axis {_vec(v.rmse_axis_mm, 4, 7)}  "
+        f"max {_f(v.max_error_mm)} mm{verdict}"
+    )
 
 
-def calibration_summary(path: str, lines_no: Sequence[int], phases: Sequence[str], cal: Any,
-                        noise: Any) -> str:
+def calibration_summary(
+    path: str, lines_no: Sequence[int], phases: Sequence[str], cal: Any, noise: Any
+) -> str:
     o: list[str] = []
     counts = ", ".join(f"{k} {v}" for k, v in cal.counts.items())
     o.append(f"robcal solve: {sum(cal.counts.values())} measurements from {path} ({counts})")
-    o.append(f"  headline    : {'joint adjustment of base pose and TCP' if cal.joint is not None else 'sequential pipeline, ' + cal.method + ' rigid fit'}")  # noqa: E501
+    headline = (
+        "joint adjustment of base pose and TCP"
+        if cal.joint is not None
+        else f"sequential pipeline, {cal.method} rigid fit"
+    )
+    o.append(f"  headline    : {headline}")
     o.append(f"  noise model : {_noise_text(noise)}")
     o.append("  units       : mm, degrees / arcsec as marked; flange poses as the controller reports them")
     o.append("")
     ini = cal.initial
     o.append("Step 1, initial rotation R0 from the X/Y/Z moves:")
-    o.append(f"  axis angles X-Y, Y-Z, Z-X {_vec(ini.axis_angles_deg, 4, 8)} deg; |R0ᵀR0 − I| max "
-             f"{ini.orthogonality_error:.2e}; orthonormalised (polar) by {_vec(ini.column_corrections_deg, 4, 7)} deg")
+    o.append(
+        f"  axis angles X-Y, Y-Z, Z-X {_vec(ini.axis_angles_deg, 4, 8)} deg; |R0ᵀR0 − I| max "
+        f"{ini.orthogonality_error:.2e}; "
+        f"orthonormalised (polar) by {_vec(ini.column_corrections_deg, 4, 7)} deg"
+    )
     if ini.length_errors_mm is not None:
-        o.append(f"  move length, tracker − robot: {_vec(ini.length_errors_mm, 4, 7)} mm; orientation change during the"
-                 f" moves {cal.diagnostics['axis_moves_max_orientation_change_deg']:.3f} deg")
+        o.append(
+            f"  move length, tracker − robot: {_vec(ini.length_errors_mm, 4, 7)} mm; "
+            f"orientation change during the"
+            f" moves {cal.diagnostics['axis_moves_max_orientation_change_deg']:.3f} deg"
+        )
     t0 = cal.tcp_initial
-    o.append(f"Step 2, TCP by the distance principle (R0, {t0.n_poses} poses): ({_vec(t0.tcp_mm, 4, 9)}) mm, "
-             f"condition number {t0.condition_number:.2f}")
+    o.append(
+        f"Step 2, TCP by the distance principle (R0, {t0.n_poses} poses): ({_vec(t0.tcp_mm, 4, 9)}) mm, "
+        f"condition number {t0.condition_number:.2f}"
+    )
     o.append("")
-    o += _pose_block("tracker_from_base  (maps robot-base coordinates into the tracker frame: "
-                     "p_tracker = R p_base + t)", cal.tracker_from_base)
+    o += _pose_block(
+        "tracker_from_base  (maps robot-base coordinates into the tracker frame: p_tracker = R p_base + t)",
+        cal.tracker_from_base,
+    )
     o.append("")
-    o += _pose_block("base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
-                     cal.base_from_tracker)
+    o += _pose_block(
+        "base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
+        cal.base_from_tracker,
+    )
     o.append("")
     o.append(f"TCP (reflector centre in the flange frame): ({_vec(cal.tcp_mm, 4, 9)}) mm")
     o.append("")
     fit = cal.joint if cal.joint is not None else cal.sequential.fit
     o.append(f"Residuals of the fit over {int(fit.used.sum())} points (verify points excluded):")
-    o.append(f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis {_vec(fit.rmse_axis_mm, 4, 7)} mm   max {_f(fit.max_error_mm)} mm")
+    o.append(
+        f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis {_vec(fit.rmse_axis_mm, 4, 7)} mm   "
+        f"max {_f(fit.max_error_mm)} mm"
+    )
     if fit.chi2 is not None:
         c = fit.chi2
-        o.append(f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
-                 f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
-                 f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}")
+        o.append(
+            f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
+            f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
+            f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}"
+        )
     else:
-        o.append(f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (dof {fit.dof}); the covariance is scaled by it")
+        o.append(
+            f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (dof {fit.dof}); "
+            "the covariance is scaled by it"
+        )
     if cal.outliers:
         rows = ", ".join(f"line {lines_no[i]} ({phases[i]})" for i in cal.outliers)
-        action = ("left out of the fit" if cal.joint is not None and not cal.joint.used.all()
-                  else "kept in the fit; use --reject-outliers to leave them out")
-        o.append(f"  gross-error test: {len(cal.outliers)} point(s) inconsistent with the rest: {rows}; {action}")
+        action = (
+            "left out of the fit"
+            if cal.joint is not None and not cal.joint.used.all()
+            else "kept in the fit; use --reject-outliers to leave them out"
+        )
+        o.append(
+            f"  gross-error test: {len(cal.outliers)} point(s) inconsistent with the rest: {rows}; {action}"
+        )
     else:
         o.append("  gross-error test: no point is inconsistent with the rest")
     o.append("")
@@ -476,8 +599,10 @@ def calibration_summary(path: str, lines_no: Sequence[int], phases: Sequence[str
     o += _uncertainty_lines(cal.uncertainty, "base origin in tracker x, y, z")
     mc = cal.monte_carlo
     if mc is not None:
-        o.append(f"  Monte Carlo ({mc.draws} draws, seed {mc.seed}): σ_MC / σ_linear = {_vec(mc.std_ratio, 3, 6)}"
-                 f"  -> {'agrees' if mc.agrees else 'DISAGREES'}")
+        o.append(
+            f"  Monte Carlo ({mc.draws} draws, seed {mc.seed}): σ_MC / σ_linear = {_vec(mc.std_ratio, 3, 6)}"
+            f"  -> {'agrees' if mc.agrees else 'DISAGREES'}"
+        )
     o.append("")
     o.append("Verification on the verify points (never used in a fit):")
     o.append(_ver_line("this calibration", cal.verification))
@@ -488,9 +613,14 @@ def calibration_summary(path: str, lines_no: Sequence[int], phases: Sequence[str
     if ck.error:
         o.append(f"Cross-check with the paper's method: it failed: {ck.error}")
     else:
-        o.append(f"Cross-check with the paper's method: differs by {np.degrees(ck.angle_difference_rad) * 3600:.2f} "
-                 f"arcsec, ({_vec(ck.translation_difference_mm, 4, 8)}) mm in t, "
-                 f"({_vec(cal.tcp_difference_paper_mm, 4, 8)}) mm in the TCP")
-        o.append(f"  {'consistent with' if ck.consistent else 'NOT explained by'} the noise "
-                 f"(statistic {ck.statistic:.2f}, 99 % limit {ck.threshold:.2f})")
+        o.append(
+            f"Cross-check with the paper's method: "
+            f"differs by {np.degrees(ck.angle_difference_rad) * 3600:.2f} "
+            f"arcsec, ({_vec(ck.translation_difference_mm, 4, 8)}) mm in t, "
+            f"({_vec(cal.tcp_difference_paper_mm, 4, 8)}) mm in the TCP"
+        )
+        o.append(
+            f"  {'consistent with' if ck.consistent else 'NOT explained by'} the noise "
+            f"(statistic {ck.statistic:.2f}, 99 % limit {ck.threshold:.2f})"
+        )
     return "\n".join(o) + "\n"
