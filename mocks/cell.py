@@ -505,6 +505,7 @@ class SimTracker:
         self._lost_reason = "no_target"
         self._visible_since: float | None = None
         self._last_dir: tuple[float, float] = (0.0, math.pi / 2)
+        self._locked_at = -math.inf  # when the automatic re-lock caught the reflector again
         self._started = False
 
     def _start(self) -> None:
@@ -633,7 +634,7 @@ class SimTracker:
             return False, (f"reflector at {d / 1000.0:.3f} m, outside the range "
                            f"[{self.spec.min_range_m:g}, {self.spec.max_range_m:g}] m")
         for i, ob in enumerate(self._obstacles):
-            if ob.kind != "window" and ob.blocks(p):
+            if ob.kind != "window" and ob.start_s <= now and ob.end_s > t0 and ob.blocks(p):
                 return False, f"beam blocked by obstacle {ob.name or i + 1} ({ob.kind})"
         if r_tf is not None:  # on the robot (a reflector on a stand faces the tracker)
             off = cell._facing_angle_rad(p, r_tf)
@@ -659,6 +660,11 @@ class SimTracker:
             vis, why = False, hard_reason
         if not vis and why in ("no_target", "asleep") and self._state == "locked":
             self._state, self._lost_since, self._lost_reason = "none", None, why
+        if (self._state == "locked" and vis and self._lost_since is not None
+                and now - self._lost_since > self.spec.prediction_grace_s):
+            # lost at the last look and nobody looked during the grace time: count it as lost
+            # (conservative), then re-acquire as from "none"
+            self._state, self._lost_since, self._visible_since = "none", None, None
         if self._state == "locked":
             if vis:
                 self._lost_since = None
@@ -677,6 +683,7 @@ class SimTracker:
                     self._visible_since = now
                 if now - self._visible_since >= self.spec.relock_s:
                     self._state = "locked"
+                    self._locked_at = self._visible_since + self.spec.relock_s
                     self._visible_since = None
                     self._point_at(p)
             elif not vis:
@@ -710,10 +717,12 @@ class SimTracker:
                 np.linalg.norm(p - np.asarray(near_xyz_mm, dtype=np.float64).reshape(3))) <= radius_mm
             if vis and near_ok:
                 self._state, self._lost_since, self._visible_since = "locked", None, None
+                self._locked_at = -math.inf  # an explicit search: measurements start afresh
                 self._lost_reason = ""
                 self._point_at(p)
                 return True
-            self._state, self._lost_since, self._lost_reason = "none", None, "no_target"
+            self._state, self._lost_since, self._lost_reason = "none", None, "search failed"
+            self._visible_since = None
             return False
 
     # ---- measure ----------------------------------------------------------------------------
@@ -749,7 +758,6 @@ class SimTracker:
                     hard = "no_target"
                 elif faults.take("tracker", "beam_break") is not None:
                     hard = "beam_break"
-                was_locked = self._state == "locked" and self._lost_since is None
                 vis, why, p = self._update(now, t0, hard)
                 if why == "asleep":
                     status, msg = "not_ready", "asleep (injected)"
@@ -758,10 +766,12 @@ class SimTracker:
                 elif not vis:
                     status, msg = "beam_broken", why
                 elif self._state != "locked" or self._lost_since is not None:
-                    status = "no_target" if self._lost_reason in ("no_target", "") else "beam_broken"
+                    status = ("no_target" if self._lost_reason in ("no_target", "", "search failed")
+                              else "beam_broken")
                     msg = "not locked" + (f" (lost: {self._lost_reason})" if self._lost_reason else "")
-                elif not was_locked:
-                    status, msg = "beam_broken", "lock re-acquired during the measurement"
+                elif self._locked_at > t0:
+                    status, msg = "beam_broken", (f"lock re-acquired at t = {self._locked_at:.3f} s, "
+                                                  "during the measurement")
             return self._reading(now, float(duration_s), status, msg, z, u, p)
 
     def _reading(self, now: float, duration: float, status: str, msg: str, z: FloatArray,

@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 import pytest
-
-from robcal.errors import UnreachableError
 from robcal.mocks.kinematics import kr16_2, nominal, ur5e
 from robcal.solver.poses import Pose
+
+from robcal.errors import UnreachableError
 
 
 def _ry(a: float) -> np.ndarray:
@@ -36,8 +36,7 @@ def test_kr16_2_fk_matches_published_geometry() -> None:
     home = np.radians([0, -90, 90, 0, 0, 0])
     ph = k.fk(home)
     np.testing.assert_allclose(ph.translation_mm, [260 + 670 + 158, 0.0, 675 + 680 - 35], atol=1e-9)
-    x, y, z, a, b, c = ph.to_kuka()
-    assert (a, b, c) == pytest.approx((0.0, 90.0, 0.0), abs=1e-9)
+    assert ph.to_kuka()[3:] == pytest.approx((0.0, 90.0, 0.0), abs=1e-9)
     # A1 = +90° turns the arm clockwise seen from above (KUKA: A1 axis points down): +x → −y
     p1 = k.fk(np.radians([90, -90, 90, 0, 0, 0]))
     np.testing.assert_allclose(p1.translation_mm, [0.0, -(260 + 670 + 158), 675 + 680 - 35], atol=1e-9)
@@ -140,7 +139,7 @@ def test_joint_limits_respected_or_unreachable() -> None:
 def test_out_of_reach_raises_with_reason(model: str) -> None:
     k = nominal(model)
     far = Pose(np.eye(3), [5000.0, 0.0, 500.0])
-    with pytest.raises(UnreachableError, match="unreachable: .*reach"):
+    with pytest.raises(UnreachableError, match=r"unreachable: .*reach"):
         k.ik(far, k.home_joints_rad)
     true = k.perturbed(np.random.default_rng(1), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
     with pytest.raises(UnreachableError):
