@@ -189,6 +189,8 @@ class KukaRsiController:
         self.replies_ignored = 0
         self.wrong_sen_type = 0
         self.clamped = 0
+        self.max_send_lag_s = 0.0  # how far behind its schedule the mock sent a frame (wall s)
+        self.late_sends = 0  # frames sent more than half a period behind schedule
         self.ipoc = self.config.ipoc_start
         self._lock = threading.Lock()
         self._stop_evt = threading.Event()
@@ -509,6 +511,11 @@ class KukaRsiController:
             deferred.extend(out)
             deferred.sort(key=lambda x: x[0])
             self.frames_sent += 1
+            lag_s = now - t_next
+            if lag_s > self.max_send_lag_s:
+                self.max_send_lag_s = lag_s
+            if lag_s > 0.5 * period:
+                self.late_sends += 1
             t_next += period
             if t_next < now - period:  # far behind (suspended): restart the schedule
                 t_next = now + period

@@ -45,6 +45,7 @@ import math
 import os
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -87,6 +88,16 @@ log = logging.getLogger(__name__)
 
 _LAT_RING = 1 << 18  # latency samples kept (about 17 min at 4 ms)
 _GC_EVERY = 64  # cycles between young-generation collections
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value (SO_TIMESTAMPNS_OLD)
+
+
+def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's receive time (CLOCK_REALTIME, ns) from SO_TIMESTAMPNS ancillary data, or 0."""
+    for level, kind, data in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack_from("qq", data)
+            return sec * 1_000_000_000 + nsec
+    return 0
 
 
 @dataclass(frozen=True)
@@ -165,11 +176,14 @@ class RsiStats:
 
     ``cycles``: frames answered. ``late_cycles``: the controller's own late count (growth of
     ``<Delay D>``; the authority on whether replies arrived in time). ``missed_cycles``: IPOC
-    values never seen (lost or drained). ``stale_frames``: frames not answered because a newer one
-    was waiting (drained), or an older/equal IPOC arrived (duplicate, reordered).
-    ``latency_ms``: percentiles of receive → reply-sent time on this host (p50, p90, p99, p99.9,
-    max). ``slow_replies``: replies that took longer than half a cycle. ``max_gc_ms``: the
-    longest young-generation collection the loop ran.
+    values this driver did not answer (lost on the way, or drained because a newer frame was
+    already waiting). ``stale_frames``: frames not answered because a newer one was waiting
+    (drained), or an older/equal IPOC arrived (duplicate, reordered).
+    ``latency_ms``: percentiles of the reply latency on this host, from the kernel's receive
+    timestamp of the datagram (SO_TIMESTAMPNS: includes waking up the loop thread and taking the
+    GIL) to the reply handed to the kernel (p50, p90, p99, p99.9, max). ``slow_replies``:
+    replies that took longer than half a cycle. ``max_gc_ms``: the longest young-generation
+    collection the loop ran.
     """
 
     cycles: int
@@ -485,6 +499,11 @@ class KukaRsiRobot(Robot):
         dontwait = socket.MSG_DONTWAIT
         template = self._template
         slow_ns = 10**9  # until the cycle is known
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            use_ts = True
+        except OSError:
+            use_ts = False
         gc_count = 0
         while self._running:
             events = poller.poll(50)
@@ -499,18 +518,19 @@ class KukaRsiRobot(Robot):
                         f"stopped RSI (late-packet Timeout, E-stop, program stop); last IPOC "
                         f"{last_ipoc}, controller late count {d}", device=self.name)
                 continue
-            n, peer = sock.recvfrom_into(mv_a)
+            n, anc, _fl, peer = sock.recvmsg_into([mv_a], 64)
             t0 = perf()
             # drain: answer only the newest datagram
             while True:
                 try:
-                    n2, peer2 = sock.recvfrom_into(mv_b, 0, dontwait)
+                    n2, anc2, _fl, peer2 = sock.recvmsg_into([mv_b], 64, dontwait)
                 except BlockingIOError:
                     break
                 mv_a, mv_b = mv_b, mv_a
                 buf_a, buf_b = buf_b, buf_a
-                n, peer = n2, peer2
+                n, peer, anc = n2, peer2, anc2
                 self._stale += 1
+            t_arrival = _kernel_stamp_ns(anc) if use_ts else 0
             last_rx = time.monotonic()
             ipoc = extract_ipoc(buf_a, n)
             if ipoc is None:
@@ -536,7 +556,9 @@ class KukaRsiRobot(Robot):
             sock.sendto(template.reply(body, ipoc), peer)
             t1 = perf()
             # ---- off the reply path ----
-            dt_ns = t1 - t0
+            # latency from the kernel's arrival stamp (includes waking up and the GIL), else
+            # from the return of recvmsg
+            dt_ns = time.time_ns() - t_arrival if t_arrival else t1 - t0
             lat[self._n_cycles % ring] = dt_ns
             self._n_cycles += 1
             if dt_ns > self._lat_max_ns:
@@ -622,8 +644,14 @@ class KukaRsiRobot(Robot):
         return {"akorr": tuple(float(v) for v in np.degrees(state))}
 
     def _bodies(self, states: NDArray[np.float64]) -> list[bytes]:
+        """Reply bodies for a whole plan, vectorised (KUKA A-B-C = intrinsic Z-Y'-X'', the
+        convention of robcal.solver.poses), so the planning thread holds the GIL briefly."""
         t = self._template
-        return [t.body(**self._korr_kwargs(s)) for s in states]
+        if self.options.correction == "cartesian":
+            abc = Rotation.from_rotvec(states[:, 3:]).as_euler("ZYX", degrees=True)
+            rows = np.concatenate([states[:, :3], abc], axis=1).tolist()
+            return [t.body(rkorr=tuple(r)) for r in rows]
+        return [t.body(akorr=tuple(r)) for r in np.degrees(states).tolist()]
 
     def _begin_stop(self) -> None:
         """Loop side: replace the running plan by a smooth ramp to rest (or just finish)."""

@@ -38,6 +38,8 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--mode", choices=("absolute", "relative"), default="absolute")
     p.add_argument("--bind", default="127.0.0.1:0", metavar="HOST:PORT",
                    help="the controller's own address (default 127.0.0.1, any port)")
+    p.add_argument("--start-joints", metavar="A1,...,A6",
+                   help="put the arm here (degrees) before RSI starts (default: the cell's joints)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
     p.set_defaults(func=_mock_kuka_rsi)
@@ -68,6 +70,16 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"robcal mock kuka-rsi: {exc}") from exc
     cell = load_cell(args.cell)
+    if args.start_joints:
+        import numpy as np
+
+        try:
+            q = [float(v) for v in args.start_joints.split(",")]
+        except ValueError:
+            q = []
+        if len(q) != cell.robot.nominal.n_joints:
+            raise ConfigError(f"--start-joints needs {cell.robot.nominal.n_joints} numbers (degrees)")
+        cell.robot.set_joints(np.radians(q))
     ctl = KukaRsiController(cell, _hostport(args.send_to, "--send-to"), config=cfg,
                             bind=_hostport(args.bind, "--bind"))
     t0 = time.monotonic()
@@ -84,7 +96,8 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
         state = ctl.state
     counters = {"state": state, "error": ctl.error_text, "frames_sent": ctl.frames_sent,
                 "late": ctl.late_total, "accepted": ctl.replies_accepted,
-                "wrong_sen_type": ctl.wrong_sen_type}
+                "wrong_sen_type": ctl.wrong_sen_type, "late_sends": ctl.late_sends,
+                "max_send_lag_ms": round(ctl.max_send_lag_s * 1000.0, 3)}
     print(json.dumps(counters) if args.json else
           f"mock kuka-rsi: {state} after {ctl.frames_sent} frames, {ctl.late_total} late"
           + (f": {ctl.error_text}" if ctl.error_text else ""))
