@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from robcal.solver._gn import Model, gauss_newton, log_batch
-from robcal.solver.noise import TrackerNoise
+from robcal.solver.noise import TrackerNoise, inv3
 from robcal.solver.rigid import RigidFit, as_points, cayley_batch, kabsch_batch
 
 from robcal.errors import SolverError
@@ -134,7 +134,7 @@ def run_monte_carlo(
             if noise is None:
                 w = np.broadcast_to(np.eye(3), (n, 3, 3))
             else:
-                w = np.asarray(np.linalg.inv(noise.covariance(ys)), dtype=np.float64)
+                w = inv3(noise.covariance(ys))
             res = gauss_newton(
                 model,
                 ys,
@@ -143,6 +143,7 @@ def run_monte_carlo(
                 np.repeat(t_hat[None], b, 0),
                 None if p_hat is None else np.repeat(p_hat[None], b, 0),
                 max_iter=8,
+                tol=1e-9,
             )
             r, t, p = res.r, res.t, res.p
         d = [log_batch(r @ r_hat.T), t - t_hat]

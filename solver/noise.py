@@ -96,6 +96,26 @@ class TrackerNoise:
         return {"range_mm": self.range_mm, "angle_rad": self.angle_rad, "isotropic_mm": self.isotropic_mm}
 
 
+def inv3(m: FloatArray) -> FloatArray:
+    """Inverse of a stack of 3×3 matrices (..., 3, 3) by the adjugate (fast for many small ones)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    out = np.empty_like(m)
+    out[..., 0, 0] = e * i - f * h
+    out[..., 1, 0] = f * g - d * i
+    out[..., 2, 0] = d * h - e * g
+    out[..., 0, 1] = c * h - b * i
+    out[..., 1, 1] = a * i - c * g
+    out[..., 2, 1] = b * g - a * h
+    out[..., 0, 2] = b * f - c * e
+    out[..., 1, 2] = c * d - a * f
+    out[..., 2, 2] = a * e - b * d
+    det = a * out[..., 0, 0] + b * out[..., 1, 0] + c * out[..., 2, 0]
+    res: FloatArray = out / det[..., None, None]
+    return res
+
+
 def weights_from_covariance(cov: FloatArray, *, what: str = "point") -> FloatArray:
     """Inverse of each 3×3 covariance (..., 3, 3); a singular one is a clear error."""
     ev = np.linalg.eigvalsh(cov)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from robcal.solver._gn import GNResult, Model, exp_batch, gauss_newton, inverse_scaled, log_batch, skew_batch
-from robcal.solver.noise import TrackerNoise, weights_from_covariance
+from robcal.solver.noise import TrackerNoise, inv3, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
 from robcal.solver.poses import Pose
 from robcal.solver.stats import Chi2Test, chi2_test
@@ -412,7 +412,7 @@ def fit_rigid_batch(
             r0, t0 = kabsch_batch(x, yb)
         else:
             cov = noise.covariance(yb)
-            w = np.asarray(np.linalg.inv(cov), dtype=np.float64)
+            w = inv3(cov)
             ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)
             r0, t0 = kabsch_batch(x, yb, ws)
         res = gauss_newton(model, yb, w, r0, t0, max_iter=10)
