@@ -35,6 +35,16 @@ log = logging.getLogger(__name__)
 #: Query options accepted on a plain device path (``/dev/ttyUSB0?baudrate=115200``).
 DEVICE_OPTIONS = ("baudrate",)
 
+#: Query options pyserial's URL handlers understand, per scheme (checked before opening, so an
+#: unknown option is always a ConfigError naming the URL; pyserial 3.5's own loop:// message
+#: formatting is broken).
+URL_OPTIONS: dict[str, frozenset[str]] = {
+    "socket": frozenset({"logging"}),
+    "loop": frozenset({"logging"}),
+    "rfc2217": frozenset({"logging", "ign_set_control", "poll_modem", "timeout"}),
+    "spy": frozenset({"file", "color", "raw", "all"}),
+}
+
 #: Read chunk while waiting for a terminator (bytes).
 _CHUNK = 4096
 
@@ -45,7 +55,10 @@ def split_device_options(url: str) -> tuple[str, dict[str, int]]:
     URLs with a scheme (``socket://`` ...) are returned unchanged: their options belong to
     pyserial's handler, which rejects unknown ones itself.
     """
-    if "://" in url or "?" not in url:
+    if "://" in url:
+        check_url_options(url)
+        return url, {}
+    if "?" not in url:
         return url, {}
     path, _, query = url.partition("?")
     options: dict[str, int] = {}
@@ -58,6 +71,21 @@ def split_device_options(url: str) -> tuple[str, dict[str, int]]:
         except ValueError:
             raise ConfigError(f"{url!r}: option {key!r} must be an integer") from None
     return path, options
+
+
+def check_url_options(url: str) -> None:
+    """Raise :class:`ConfigError` for an unknown scheme or query option in ``url``."""
+    scheme, _, rest = url.partition("://")
+    if scheme not in URL_OPTIONS:
+        raise ConfigError(f"{url!r}: unknown URL scheme {scheme!r} (known: "
+                          f"{', '.join(s + '://' for s in URL_OPTIONS)}, or a device path)")
+    body, _, query = rest.partition("?")
+    for key in urllib.parse.parse_qs(query, keep_blank_values=True):
+        if key not in URL_OPTIONS[scheme]:
+            raise ConfigError(f"{url!r}: unknown option {key!r} for {scheme}:// (known: "
+                              f"{', '.join(sorted(URL_OPTIONS[scheme]))})")
+    if scheme == "spy" and "://" in body:
+        check_url_options(body)
 
 
 class LineStream:

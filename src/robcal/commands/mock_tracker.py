@@ -1,0 +1,87 @@
+"""``robcal mock tracker``: serve a GeoCOM or T2SA mock instrument backed by the simulated cell."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from typing import Any
+
+from robcal.errors import ConfigError
+
+
+def register(sub: Any, mock_sub: Any) -> None:
+    p = mock_sub.add_parser("tracker", help="a GeoCOM or T2SA mock tracker on TCP")
+    p.add_argument("--dialect", required=True, choices=("geocom", "t2sa"))
+    p.add_argument("--listen", default="127.0.0.1:0", metavar="HOST:PORT",
+                   help="address to listen on (default 127.0.0.1:0, any free port)")
+    p.add_argument("--smr", metavar="X,Y,Z", help="a static reflector at X,Y,Z (mm, tracker frame)")
+    p.add_argument("--cell", metavar="FILE", help="a TOML file with a [mock] table (default: Cell.default())")
+    p.add_argument("--seed", type=int, default=0, help="seed of the default cell")
+    p.add_argument("--time-scale", type=float, default=None,
+                   help="simulated seconds per wall second (default: the cell's, 1 for the default cell)")
+    p.set_defaults(func=_serve)
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"--listen {text!r}: expected HOST:PORT (e.g. 127.0.0.1:5501)")
+    return host, int(port)
+
+
+def _xyz(text: str) -> list[float]:
+    parts = text.split(",")
+    try:
+        xyz = [float(v) for v in parts]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3:
+        raise ConfigError(f"--smr {text!r}: expected three numbers X,Y,Z in mm")
+    return xyz
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from robcal.mocks.cell import Cell
+
+    host, port = _address(args.listen)
+    if args.time_scale is not None and not args.time_scale > 0:
+        raise ConfigError("--time-scale must be > 0")
+    if args.cell:
+        cell = Cell.from_file(args.cell)
+        if args.time_scale is not None:
+            cell.clock.time_scale = args.time_scale
+    else:
+        cell = Cell.default(seed=args.seed, time_scale=args.time_scale or 1.0)
+    if args.smr:
+        cell.set_static_reflector(np.array(_xyz(args.smr)))
+        cell.tracker.search()
+    server: Any
+    if args.dialect == "geocom":
+        from robcal.mocks.geocom_server import GeoComServer
+
+        server = GeoComServer(cell, host=host, port=port)
+    else:
+        from robcal.mocks.t2sa_server import T2saServer
+
+        server = T2saServer(cell, host=host, port=port, laser="LON")
+    done = threading.Event()
+
+    def _stop(signum: int, frame: Any) -> None:
+        done.set()
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with server:
+            print(server.url, flush=True)
+            print(f"robcal: {args.dialect} mock tracker serving on {server.url} (Ctrl-C stops)",
+                  file=sys.stderr, flush=True)
+            while not done.wait(0.5):
+                server.check()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -1,0 +1,61 @@
+"""``robcal tracker measure``: one stationary measurement from a tracker at a URL."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from robcal.errors import ConfigError
+
+
+def register(sub: Any, mock_sub: Any) -> None:
+    p = sub.add_parser("tracker", help="talk to a laser tracker (or a GeoCOM total station)")
+    tsub = p.add_subparsers(dest="tracker_command", metavar="ACTION")
+    p.set_defaults(func=lambda args: (p.print_help(sys.stderr), 2)[1])
+    m = tsub.add_parser("measure", help="take one stationary measurement and print it")
+    m.add_argument("--url", required=True,
+                   help="pyserial URL: socket://HOST:PORT, /dev/ttyUSB0[?baudrate=N], rfc2217://..., spy://...")
+    m.add_argument("--dialect", required=True, choices=("geocom", "t2sa"))
+    m.add_argument("--duration", type=float, default=1.0, help="measurement time, s (default 1)")
+    m.add_argument("--timeout", type=float, default=30.0, help="per-request timeout, wall s (default 30)")
+    m.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra driver option (repeatable), e.g. --option crc=off; values parsed as JSON "
+                        "when possible")
+    m.add_argument("--json", action="store_true", help="print the measurement as JSON")
+    m.set_defaults(func=_measure)
+
+
+def _parse_options(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--option {pair!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _measure(args: argparse.Namespace) -> int:
+    from robcal.drivers.registry import open_tracker
+
+    options: dict[str, Any] = {"url": args.url, "timeout_s": args.timeout, **_parse_options(args.option)}
+    tracker = open_tracker(args.dialect, options, where=f"--dialect {args.dialect}")
+    with tracker:
+        ident = tracker.identity
+        m = tracker.measure(duration_s=args.duration, timeout_s=args.timeout)
+    if args.json:
+        doc = m.to_json()
+        doc["dialect"] = args.dialect
+        doc["instrument"] = {"model": ident.model, "serial": ident.serial, "firmware": ident.firmware,
+                             "url": ident.url}
+        print(json.dumps(doc))
+    else:
+        x, y, z = (float(v) for v in m.xyz_mm)
+        print(f"x_mm={x:.4f} y_mm={y:.4f} z_mm={z:.4f} status={m.status}"
+              + (f" warnings={','.join(m.warnings)}" if m.warnings else ""))
+    return 0
