@@ -13,11 +13,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from robcal.solver import Pose, TrackerNoise, adjust_joint, fit_rigid, fit_rigid_batch, monte_carlo_rigid
-from robcal.solver.montecarlo import run_monte_carlo
 from robcal.solver.joint import joint_model
+from robcal.solver.montecarlo import run_monte_carlo
+from scipy.spatial.transform import Rotation
 
 SR, SA = 0.010, 10e-6
 
@@ -86,7 +85,7 @@ def fit_times() -> None:
         row = []
         for method in ("optimal", "kabsch", "cayley"):
             row.append(
-                timing(lambda m=method: fit_rigid(robot, y, method=m, noise=noise), 20 if n < 500 else 5)
+                timing(lambda m=method: fit_rigid(robot, y, method=m, noise=noise), 20 if n < 500 else 5)  # noqa: B023 (called at once)
             )
         # joint: flange poses with varied orientation, the same reflector offset
         rot = Rotation.random(n, random_state=n).as_matrix() if n else None
@@ -99,7 +98,7 @@ def fit_times() -> None:
         start = Pose(r, t)
         tj = timing(
             lambda: adjust_joint(
-                poses, y, initial_tracker_from_base=start, initial_tcp_mm=tcp + 1.0, noise=noise
+                poses, y, initial_tracker_from_base=start, initial_tcp_mm=tcp + 1.0, noise=noise  # noqa: B023
             ),
             20 if n < 500 else 5,
         )
