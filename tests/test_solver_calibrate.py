@@ -186,6 +186,7 @@ def test_joint_adjustment_recovers_truth_from_a_rough_start() -> None:
     assert j.converged
 
 
+@pytest.mark.slow
 def test_joint_covariance_agrees_with_repeated_runs() -> None:
     sigma = 0.02
     noise = TrackerNoise.isotropic(sigma)
