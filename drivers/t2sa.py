@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
 from robcal.drivers.tracker import Environment, LockState, Measurement, Reflector, Tracker, TrackerIdentity
 from robcal.drivers.transport import LineStream
-
 from robcal.errors import (
     BeamBrokenError,
     BusyError,

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from robcal.mocks._serving import Link, PtyLineServer, TcpLineServer, sim_sleep
 
 log = logging.getLogger(__name__)

@@ -31,6 +31,7 @@ import threading
 from typing import Any
 
 import numpy as np
+
 from robcal.mocks._serving import Link, TcpLineServer, sim_sleep
 
 log = logging.getLogger(__name__)

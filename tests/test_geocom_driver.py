@@ -8,14 +8,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_geocom_standin_cell import real_cell_or_standin
+
 from robcal.drivers.geocom import GeoComTracker
 from robcal.drivers.geocom.catalogue import IncMode, MeasurePrg, OnOff
 from robcal.drivers.registry import open_tracker
 from robcal.drivers.tracker import Environment, LockState
-from robcal.mocks.geocom_server import GeoComServer
-from test_geocom_standin_cell import real_cell_or_standin
-
 from robcal.errors import BusyError, ConfigError, LicenceError, NoTargetError
+from robcal.mocks.geocom_server import GeoComServer
 
 TOL_MM = 0.5  # far above the simulated noise (tens of µm), far below any protocol slip
 

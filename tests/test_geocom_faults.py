@@ -8,11 +8,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-from robcal.drivers.geocom import GeoComTracker
-from robcal.drivers.registry import open_tracker
-from robcal.mocks.geocom_server import GeoComServer
 from test_geocom_standin_cell import real_cell_or_standin
 
+from robcal.drivers.geocom import GeoComTracker
+from robcal.drivers.registry import open_tracker
 from robcal.errors import (
     BeamBrokenError,
     BusyError,
@@ -21,6 +20,7 @@ from robcal.errors import (
     NoTargetError,
     NotReadyError,
 )
+from robcal.mocks.geocom_server import GeoComServer
 
 TOL_MM = 0.5
 SCALE = 500.0

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_geocom_standin_cell import real_cell_or_standin
+
 from robcal.drivers.geocom import codec
 from robcal.mocks.geocom_server import GeoComServer
-from test_geocom_standin_cell import real_cell_or_standin
 
 GOLDEN = Path(__file__).parent / "golden" / "geocom"
 FILES = sorted(GOLDEN.glob("*.txt"))

@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_geocom_standin_cell import real_cell_or_standin
+
 from robcal.drivers.registry import open_tracker
 from robcal.mocks.geocom_server import GeoComPtyServer, GeoComServer
-from test_geocom_standin_cell import real_cell_or_standin
 
 TOL_MM = 0.5
 

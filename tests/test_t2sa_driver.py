@@ -11,12 +11,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_geocom_standin_cell import real_cell_or_standin
+
 from robcal.drivers.registry import open_tracker
 from robcal.drivers.t2sa import Dialect, T2saTracker
 from robcal.drivers.tracker import Environment, LockState
-from robcal.mocks.t2sa_server import T2saServer
-from test_geocom_standin_cell import real_cell_or_standin
-
 from robcal.errors import (
     BeamBrokenError,
     BusyError,
@@ -27,6 +26,7 @@ from robcal.errors import (
     NotReadyError,
     ProtocolError,
 )
+from robcal.mocks.t2sa_server import T2saServer
 
 TOL_MM = 0.5
 SCALE = 500.0

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_geocom_standin_cell import real_cell_or_standin
+
 from robcal.drivers.t2sa import Dialect
 from robcal.mocks.t2sa_server import T2saServer
-from test_geocom_standin_cell import real_cell_or_standin
 
 GOLDEN = Path(__file__).parent / "golden" / "t2sa"
 FILES = sorted(GOLDEN.glob("*.txt"))

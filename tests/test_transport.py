@@ -10,8 +10,8 @@ import tty
 from pathlib import Path
 
 import pytest
-from robcal.drivers.transport import LineStream, split_device_options
 
+from robcal.drivers.transport import LineStream, split_device_options
 from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError
 
 

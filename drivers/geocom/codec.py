@@ -20,7 +20,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from robcal.drivers.geocom.catalogue import CATALOGUE, DATA_CODES, Field, Kind, Rpc
-
 from robcal.errors import ProtocolError
 
 TERMINATOR = b"\r\n"

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
 from robcal.drivers.geocom import codes
 from robcal.drivers.geocom.catalogue import (
     BY_NAME,
@@ -62,7 +63,6 @@ from robcal.drivers.tracker import (
     TrackerIdentity,
 )
 from robcal.drivers.transport import LineStream
-
 from robcal.errors import (
     BusyError,
     ConfigError,
