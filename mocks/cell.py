@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from robcal.errors import ConfigError, SolverError, UnreachableError
 from robcal.mocks import kinematics as _kin
 from robcal.mocks._config import Reader
 from robcal.mocks.clock import SimClock
@@ -38,8 +40,6 @@ from robcal.solver.poses import (
     quat_wxyz_to_matrix,
     rotvec_to_matrix,
 )
-
-from robcal.errors import ConfigError, SolverError, UnreachableError
 
 FloatArray = NDArray[np.float64]
 

@@ -37,13 +37,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from robcal.solver.poses import Pose
 
 from robcal.errors import UnreachableError
+from robcal.solver.poses import Pose
 
 FloatArray = NDArray[np.float64]
 
@@ -105,23 +104,6 @@ def _log_rot(r: FloatArray) -> FloatArray:
     return w * (theta / (2.0 * sin_t))
 
 
-def _fix_rotation(r: FloatArray) -> FloatArray:
-    """Nearest proper rotation (re-orthonormalise accumulated round-off)."""
-    u, _, vt = np.linalg.svd(r)
-    m = u @ vt
-    if np.linalg.det(m) < 0:
-        u[:, -1] = -u[:, -1]
-        m = u @ vt
-    return m
-
-
-@dataclass(frozen=True)
-class _Closed:
-    """Marker: this chain has the KUKA-style spherical-wrist closed form with these lengths."""
-
-    kind: str
-
-
 class Kinematics:
     """A serial revolute arm. Lengths mm, angles rad; ``fk`` returns ``base_from_flange``."""
 
@@ -176,17 +158,23 @@ class Kinematics:
             raise ValueError(f"{self.name}: {what} are not finite: {q}")
         return q
 
-    def _frames(self, q: FloatArray) -> tuple[list[FloatArray], FloatArray]:
-        """Joint frames (4×4, base_from_joint_i before its rotation) and base_from_flange (4×4)."""
-        m = np.eye(4)
+    def _frames(self, q: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray]:
+        """Joint frames (rotation, origin) in the base frame, before each joint's own rotation,
+        and base_from_flange (4×4)."""
+        r = np.eye(3)
+        p = np.zeros(3)
         frames = []
         for i in range(self.n_joints):
-            m = m @ self._origins[i]
-            frames.append(m)
-            r = np.eye(4)
-            r[:3, :3] = _rot_axis(self._axes[i], float(q[i] + self.joint_offsets_rad[i]))
-            m = m @ r
-        return frames, m @ self._tool
+            o = self._origins[i]
+            p = p + r @ o[:3, 3]
+            r = r @ o[:3, :3]
+            frames.append((r, p))
+            r = r @ _rot_axis(self._axes[i], float(q[i] + self.joint_offsets_rad[i]))
+        m = np.empty((4, 4))
+        m[:3, :3] = r @ self._tool[:3, :3]
+        m[:3, 3] = p + r @ self._tool[:3, 3]
+        m[3] = (0.0, 0.0, 0.0, 1.0)
+        return frames, m
 
     def fk_matrix(self, q_rad: ArrayLike) -> FloatArray:
         """base_from_flange as a 4×4 matrix (mm)."""
@@ -195,12 +183,12 @@ class Kinematics:
     def fk(self, q_rad: ArrayLike) -> Pose:
         """base_from_flange at joints ``q_rad``."""
         m = self.fk_matrix(q_rad)
-        return Pose(_fix_rotation(m[:3, :3]), m[:3, 3])
+        return Pose(m[:3, :3], m[:3, 3])
 
     def joint_positions_mm(self, q_rad: ArrayLike) -> FloatArray:
         """(n + 1, 3) positions in the base frame: every joint origin, then the flange origin."""
         frames, flange = self._frames(self._check_q(q_rad))
-        return np.array([f[:3, 3] for f in frames] + [flange[:3, 3]])
+        return np.array([f[1] for f in frames] + [flange[:3, 3]])
 
     def jacobian(self, q_rad: ArrayLike) -> FloatArray:
         """(6, n) geometric Jacobian of the flange in the base frame: rows [v (mm/rad); ω]."""
@@ -210,9 +198,9 @@ class Kinematics:
         frames, flange = self._frames(q)
         p = flange[:3, 3]
         j = np.empty((6, self.n_joints))
-        for i, f in enumerate(frames):
-            w = f[:3, :3] @ self._axes[i]
-            j[:3, i] = np.cross(w, p - f[:3, 3])
+        for i, (r, o) in enumerate(frames):
+            w = r @ self._axes[i]
+            j[:3, i] = np.cross(w, p - o)
             j[3:, i] = w
         return j, flange
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robcal.mocks.cell import Cell
 
 from robcal.errors import ConfigError
+from robcal.mocks.cell import Cell
 
 CELLS = Path(__file__).resolve().parents[1] / "configs" / "cells"
 

@@ -7,6 +7,7 @@ import threading
 import time
 
 import pytest
+
 from robcal.mocks.cell import Cell, FaultInjector
 from robcal.mocks.clock import SimClock
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from robcal.mocks.cell import Cell, SimReading, polar_to_xyz, xyz_to_polar
 
 

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+
 from robcal.mocks.cell import Cell, polar_to_xyz, refractivity_ppm, xyz_to_polar
 
 POINT = np.array([3000.0, 2000.0, -500.0])  # mm, tracker frame: a reflector on a stand ~3.6 m away

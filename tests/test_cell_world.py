@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+
 from robcal.mocks.cell import Cell
 from robcal.solver.poses import Pose
 

@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 import pytest
-from robcal.mocks.kinematics import kr16_2, nominal, ur5e
-from robcal.solver.poses import Pose
 
 from robcal.errors import UnreachableError
+from robcal.mocks.kinematics import kr16_2, nominal, ur5e
+from robcal.solver.poses import Pose
 
 
 def _ry(a: float) -> np.ndarray:
