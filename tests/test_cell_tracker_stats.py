@@ -162,3 +162,13 @@ def test_warm_up_not_ready_then_noisier_then_settled() -> None:
     cell.clock.advance(600.0)
     r2 = cell.tracker.measure(1.0)
     assert r1.sigma_range_mm / r2.sigma_range_mm == pytest.approx(3.0, rel=0.02)
+
+
+def test_wrong_reflector_type_biases_the_distance_by_the_constant_difference() -> None:
+    cell = _cell(10, systematics_scale=0.0)
+    cell.tracker.set_reflector("TBR0.5")  # the beam still hits the 1.5" RRR of [mock.truth]
+    n = 200
+    e, sig = _errors(cell, n)
+    assert e[:, 2].mean() == pytest.approx(-5.3, abs=4.5 * sig[2] / math.sqrt(n))
+    with pytest.raises(ValueError, match="unknown reflector"):
+        cell.tracker.set_reflector("RRR2")

@@ -260,3 +260,37 @@ def test_ur5e_cell_works_end_to_end() -> None:
     np.testing.assert_allclose(cell.robot.flange_nominal().translation_mm,
                                target.translation_mm + np.array([50.0, 0.0, -30.0]), atol=1e-6)
     np.testing.assert_allclose(cell.robot.joints_rad, q)
+
+
+def test_mocks_in_threads_share_one_cell() -> None:
+    import threading
+
+    cell = Cell.default(seed=9, time_scale=50)
+    stop = threading.Event()
+    errors: list[BaseException] = []
+    statuses: list[str] = []
+
+    def run(fn) -> None:
+        try:
+            while not stop.is_set():
+                fn()
+        except BaseException as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    home = cell.robot.home_joints_rad
+    rng = np.random.default_rng(0)
+    jobs = [lambda: statuses.append(cell.tracker.measure(0.01).status),
+            lambda: cell.tracker.lock_state(),
+            lambda: cell.robot.set_joints(home + np.radians(rng.uniform(-2, 2, 6))),
+            lambda: cell.faults.hit("tracker", "garble")]
+    threads = [threading.Thread(target=run, args=(j,)) for j in jobs]
+    for t in threads:
+        t.start()
+    import time
+
+    time.sleep(0.3)
+    stop.set()
+    for t in threads:
+        t.join(5.0)
+    assert not errors, errors
+    assert statuses and set(statuses) <= {"ok", "beam_broken", "no_target"}
