@@ -9,7 +9,8 @@ reports the nominal kinematics, as a real controller does).
 Timing. Robot time advances one cycle (``cycle_ms``, 4 or 12) per frame; ``IPOC`` advances by
 ``ipoc_step`` per frame (the cycle in ms on KR C4 / RSI 3.x-4.x; 1 for RSI 2.x). Frames leave
 every ``cycle_ms / time_scale`` wall milliseconds: ``time_scale`` is robot time per wall time
-(default: the cell clock's ``time_scale``), e.g. ``cycle_ms = 12, time_scale = 3`` sends a frame
+(default: the cell clock's ``time_scale``, capped so a frame leaves at most every 4 ms of wall
+time: a Python driver cannot answer much faster), e.g. ``cycle_ms = 12, time_scale = 3`` sends a frame
 every 4 ms wall with IPOC += 12, a 3× fast dry run whose robot dynamics are those of 12 ms.
 
 Per cycle k: send frame k; accept the first ``<Sen>`` reply whose ``Type`` equals ``sen_type``
@@ -42,6 +43,7 @@ This module encodes and parses the wire format itself: it must not import robcal
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import math
 import select
@@ -55,9 +57,9 @@ from typing import Any
 import numpy as np
 from defusedxml.ElementTree import fromstring as _safe_fromstring
 from numpy.typing import NDArray
-from robcal.solver.poses import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
 
 from robcal.errors import ConfigError, RobcalError
+from robcal.solver.poses import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +76,10 @@ class RsiControllerConfig:
     at RSI start), ``RSI_ON`` arguments (``mode``, ``cycle_ms``) and the RECEIVE elements'
     ``holdon``. Dynamics: ``max_joint_accel_deg_s2``, ``following_error_deg``, ``lag_cycles``;
     the axis speed limit is the nominal kinematics' ``max_joint_speed_rad_s``.
+    ``start_joints_deg``: put the arm there when RSI starts (the BCO move; default: where the
+    cell's arm is). Keep it away from singularities (A5 = 0 on a KUKA): a Cartesian correction
+    there makes A4/A6 jump, which the servo answers with the gear-torque fault, as a real KRC
+    would refuse it.
     """
 
     cycle_ms: int = 4
@@ -103,6 +109,7 @@ class RsiControllerConfig:
     max_joint_accel_deg_s2: float = 1000.0
     following_error_deg: float = 0.5
     lag_cycles: int = 1
+    start_joints_deg: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.cycle_ms not in (4, 12):
@@ -128,6 +135,8 @@ class RsiControllerConfig:
         for key, value in table.items():
             if key not in fields:
                 raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
+            if key == "start_joints_deg" and isinstance(value, list | tuple):
+                value = tuple(float(v) for v in value)
             if key == "send_elements":
                 if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
                     raise ConfigError(f"{where}: send_elements must be a list of element names")
@@ -342,8 +351,11 @@ class KukaRsiController:
         assert sock is not None
         poller = select.poll()
         poller.register(sock.fileno(), select.POLLIN)
-        time_scale = c.time_scale if c.time_scale is not None else float(
-            getattr(getattr(cell, "clock", None), "time_scale", 1.0) or 1.0)
+        if c.time_scale is not None:
+            time_scale = c.time_scale
+        else:  # the cell's clock, but never a frame more often than every 4 ms of wall time
+            cell_scale = float(getattr(getattr(cell, "clock", None), "time_scale", 1.0) or 1.0)
+            time_scale = min(cell_scale, c.cycle_ms / 4.0)
         dt = c.cycle_ms / 1000.0  # robot seconds per cycle
         period = dt / time_scale  # wall seconds per frame
         step = c.ipoc_step if c.ipoc_step is not None else c.cycle_ms
@@ -352,6 +364,8 @@ class KukaRsiController:
         ferr = math.radians(c.following_error_deg)
         limits = np.asarray(kin.joint_limits_rad, dtype=np.float64)
 
+        if c.start_joints_deg is not None:
+            cell.robot.set_joints(np.radians(np.asarray(c.start_joints_deg, dtype=np.float64)))
         q_start = np.asarray(cell.robot.joints_rad, dtype=np.float64).copy()
         pose_start = kin.fk(q_start)
         q_act = q_start.copy()
@@ -571,6 +585,8 @@ class KukaRsiController:
                                f"(Timeout {c.timeout})")
             self.cycles += 1
             self.ipoc = ipoc + step
+            if self.cycles % 64 == 0 and not gc.isenabled():
+                gc.collect(1)  # the process owner disabled gc (robcal mock kuka-rsi does)
         self._done_evt.set()
 
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from robcal.drivers.kuka_rsi.codec import ReplyTemplate, extract_delay, extract_ipoc, parse_rob
+from robcal.errors import ProtocolError
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 from robcal.solver.poses import Pose
-
-from robcal.errors import ProtocolError
 
 pytestmark = pytest.mark.timeout(10)
 

@@ -8,13 +8,13 @@ import time
 
 import numpy as np
 import pytest
+
 from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
+from robcal.errors import ProtocolError, RobotFaultError, SafetyError
 from robcal.mocks.cell import Cell
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 from robcal.solver.poses import Pose
-
-from robcal.errors import ProtocolError, RobotFaultError, SafetyError
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -233,8 +233,8 @@ def test_wrong_sen_type_is_never_accepted_and_rsi_stops():
     ctl = KukaRsiController(cell, robot.bind(), config=cfg)
     ctl.start()
     try:
-        robot.connect()
         with pytest.raises(RobotFaultError, match="stopped RSI"):
+            robot.connect()  # may already see RSI stop when the machine is busy
             deadline = time.monotonic() + 5
             while time.monotonic() < deadline:
                 robot.status()
@@ -357,7 +357,6 @@ def test_rsi2_ipoc_plus_one_and_4ms_real_time():
 
 def test_from_options_rejects_unknown_keys_and_bad_types():
     from robcal.drivers.registry import open_robot
-
     from robcal.errors import ConfigError
 
     robot = open_robot("kuka-rsi", {"listen": "127.0.0.1:0", "sen_type": "KROSHU", "cycle_ms": 4})

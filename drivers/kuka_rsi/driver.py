@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
 from robcal.drivers.kuka_rsi.codec import (
     ReplyTemplate,
     RobFrame,
@@ -71,9 +73,6 @@ from robcal.drivers.robot import (
     RobotStatus,
     SafetyEnvelope,
 )
-from robcal.solver.poses import Pose, exp_so3, log_so3, matrix_to_kuka_abc_deg, rotation_angle_rad
-from scipy.spatial.transform import Rotation
-
 from robcal.errors import (
     ConfigError,
     ConnectionLostError,
@@ -83,12 +82,41 @@ from robcal.errors import (
     RobotFaultError,
     SafetyError,
 )
+from robcal.solver.poses import Pose, exp_so3, log_so3, matrix_to_kuka_abc_deg, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 
 _LAT_RING = 1 << 18  # latency samples kept (about 17 min at 4 ms)
 _GC_EVERY = 64  # cycles between young-generation collections
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value (SO_TIMESTAMPNS_OLD)
+
+
+_RT_LOCK = threading.Lock()
+_RT_STATE: dict[str, Any] = {"users": 0, "gc_enabled": True, "interval": 0.005}
+
+
+def _realtime_enter(switch_interval_s: float) -> None:
+    """Process-wide settings while any RSI driver is connected (reference-counted): gc frozen
+    and disabled, a short interpreter switch interval."""
+    with _RT_LOCK:
+        if _RT_STATE["users"] == 0:
+            _RT_STATE["gc_enabled"] = gc.isenabled()
+            _RT_STATE["interval"] = sys.getswitchinterval()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        _RT_STATE["users"] += 1
+        sys.setswitchinterval(min(switch_interval_s, sys.getswitchinterval()))
+
+
+def _realtime_exit() -> None:
+    with _RT_LOCK:
+        _RT_STATE["users"] -= 1
+        if _RT_STATE["users"] == 0:
+            sys.setswitchinterval(_RT_STATE["interval"])
+            gc.unfreeze()
+            if _RT_STATE["gc_enabled"]:
+                gc.enable()
 
 
 def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int:
@@ -362,11 +390,8 @@ class KukaRsiRobot(Robot):
     def _connect_internal(self) -> dict[str, str]:
         self._reset_session()
         host, port = self.bind()
-        self._prev_gc = (gc.isenabled(), sys.getswitchinterval())
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        sys.setswitchinterval(self.options.switch_interval_s)
+        _realtime_enter(self.options.switch_interval_s)
+        self._prev_gc = (True, 0.0)  # marks "entered"; the state lives in _RT_STATE
         self._running = True
         self._thread = threading.Thread(target=self._loop, name=f"kuka-rsi-{port}", daemon=True)
         self._thread.start()
@@ -425,12 +450,8 @@ class KukaRsiRobot(Robot):
             self._sock.close()
             self._sock = None
         if self._prev_gc is not None:
-            enabled, interval = self._prev_gc
             self._prev_gc = None
-            sys.setswitchinterval(interval)
-            gc.unfreeze()
-            if enabled:
-                gc.enable()
+            _realtime_exit()
 
     # ---- errors from the loop ------------------------------------------------------------
     def _fail(self, exc: BaseException) -> None:

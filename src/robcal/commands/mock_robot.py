@@ -82,6 +82,13 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
         cell.robot.set_joints(np.radians(q))
     ctl = KukaRsiController(cell, _hostport(args.send_to, "--send-to"), config=cfg,
                             bind=_hostport(args.bind, "--bind"))
+    # a controller never pauses: in this dedicated process, no full garbage collections
+    # (the loop collects the young generations between cycles)
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     t0 = time.monotonic()
     with ctl:
         print(f"mock kuka-rsi: sending to {ctl.send_to[0]}:{ctl.send_to[1]} from "
