@@ -126,6 +126,10 @@ class Kinematics:
         self._origins = np.array([np.asarray(o, dtype=np.float64) for o in origins])
         ax = np.array([np.asarray(a, dtype=np.float64) for a in axes])
         self._axes = ax / np.linalg.norm(ax, axis=1, keepdims=True)
+        self._origin_r = self._origins[:, :3, :3].copy()
+        self._origin_t = self._origins[:, :3, 3].copy()
+        self._k1 = np.array([[[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]] for x, y, z in self._axes])
+        self._k2 = self._k1 @ self._k1
         self._tool = np.asarray(tool, dtype=np.float64)
         lim = np.asarray(joint_limits_rad, dtype=np.float64).reshape(self.n_joints, 2)
         lim.setflags(write=False)
@@ -161,15 +165,18 @@ class Kinematics:
     def _frames(self, q: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray]:
         """Joint frames (rotation, origin) in the base frame, before each joint's own rotation,
         and base_from_flange (4×4)."""
+        theta = q + self.joint_offsets_rad
+        c, s = np.cos(theta), np.sin(theta)
+        # Rodrigues for every joint at once: R_i = I + sin θ_i [a_i]× + (1 − cos θ_i) [a_i]×²
+        rots = np.eye(3) + s[:, None, None] * self._k1 + (1.0 - c)[:, None, None] * self._k2
         r = np.eye(3)
         p = np.zeros(3)
         frames = []
         for i in range(self.n_joints):
-            o = self._origins[i]
-            p = p + r @ o[:3, 3]
-            r = r @ o[:3, :3]
+            p = p + r @ self._origin_t[i]
+            r = r @ self._origin_r[i]
             frames.append((r, p))
-            r = r @ _rot_axis(self._axes[i], float(q[i] + self.joint_offsets_rad[i]))
+            r = r @ rots[i]
         m = np.empty((4, 4))
         m[:3, :3] = r @ self._tool[:3, :3]
         m[:3, 3] = p + r @ self._tool[:3, 3]
