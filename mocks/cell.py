@@ -115,7 +115,7 @@ def refractivity_ppm(w: Weather) -> float:
     a = 1.0 / 273.15
     t, p, h = w.temp_c, w.pressure_hpa, w.humidity_pct
     x = 7.5 * t / (237.3 + t) + 0.7857
-    return 0.29525 * p / (1.0 + a * t) - 4.126e-4 * h / (1.0 + a * t) * 10.0 ** x
+    return float(0.29525 * p / (1.0 + a * t) - 4.126e-4 * h / (1.0 + a * t) * 10.0 ** x)
 
 
 # =============================================================================================
@@ -1053,6 +1053,7 @@ class Cell:
         try:
             if form == "quat_wxyz":
                 q = tr.vector(form, 4, None)
+                assert q is not None
                 rot = quat_wxyz_to_matrix(q)
             else:
                 v = tr.vector(form, 3, None)
@@ -1123,7 +1124,7 @@ class Cell:
             raise o.error("kind", "missing: expected 'sphere', 'box' or 'window'")
         name = o.string("name", "")
         start = o.number("start_s", 0.0, min=0.0)
-        end = o.number("end_s", math.inf if kind != "window" else None, min=0.0)  # type: ignore[arg-type]
+        end = o.number("end_s", math.inf if kind != "window" else None, min=0.0)
         if end <= start:
             raise o.error("end_s", f"must be after start_s ({start:g} s), got {end:g}")
         if kind == "sphere":

@@ -100,8 +100,10 @@ def _log_rot(r: FloatArray) -> FloatArray:
         axis = m[:, k] / math.sqrt(max(m[k, k], 1e-300))
         if np.dot(axis, w) < 0:
             axis = -axis
-        return axis * theta
-    return w * (theta / (2.0 * sin_t))
+        out: FloatArray = axis * theta
+        return out
+    res: FloatArray = w * (theta / (2.0 * sin_t))
+    return res
 
 
 class Kinematics:
@@ -236,8 +238,9 @@ class Kinematics:
             ok = [c for c in cands if lo - 1e-9 <= c <= hi + 1e-9]
             if not ok:
                 return None
-            out[i] = min(ok, key=lambda c, s=seed[i]: abs(c - s))
-            out[i] = min(max(out[i], lo), hi)
+            s_i = float(seed[i])
+            best = min(ok, key=lambda c: abs(c - s_i))
+            out[i] = min(max(best, lo), hi)
         return out
 
     # ---- inverse ------------------------------------------------------------------------
@@ -323,7 +326,8 @@ class Kinematics:
             e = np.empty(6)
             e[:3] = target[:3, 3] - m[:3, 3]
             e[3:] = _log_rot(target[:3, :3] @ m[:3, :3].T)
-            return e * w
+            ew: FloatArray = e * w
+            return ew
 
         j, m = self._jacobian(q)
         e = err(m)
