@@ -253,15 +253,14 @@ def test_holdon_zero_turns_a_lost_packet_into_a_jump_and_a_gear_torque_fault():
     r = _rig(cfg=cfg)
     try:
         start = r.robot.read_pose().base_from_flange
-        r.robot.move_linear(_offset(start, dx=30.0), speed_mm_s=200.0, timeout_s=10)
-        r.cell.faults.inject("robot", "drop")
+        # (a late cycle of a busy machine has the same effect as the injected drop)
+        timer = threading.Timer(0.1, lambda: r.cell.faults.inject("robot", "drop"))
+        timer.start()
+        with pytest.raises(RobotFaultError):
+            r.robot.move_linear(_offset(start, dx=60.0), speed_mm_s=100.0, timeout_s=10)
+        timer.cancel()
         assert r.ctl.wait_done(2.0) == "error"
         assert "gear torque" in r.ctl.error_text
-        with pytest.raises(RobotFaultError):
-            deadline = time.monotonic() + 3
-            while time.monotonic() < deadline:
-                r.robot.status()
-                time.sleep(0.02)
     finally:
         r.robot.close()
         r.ctl.close()
