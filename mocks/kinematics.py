@@ -49,7 +49,8 @@ FloatArray = NDArray[np.float64]
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
 IK_TOL_MM = 1e-7
 IK_TOL_RAD = 1e-10
-_LENGTH_SCALE_MM = 500.0  # weights rotation errors like a lever of this length in the LM solve
+_LENGTH_SCALE_MM = 500.0
+_FAR_BRANCH_RAD = 0.5  # a closed-form answer this far from the seed: also try LM from the seed  # weights rotation errors like a lever of this length in the LM solve
 
 
 def _rot_axis(axis: FloatArray, angle: float) -> FloatArray:
@@ -266,7 +267,23 @@ class Kinematics:
                                + "; ".join(self.limit_violations(near)) + ")")
             wrapped.sort(key=lambda w: float(np.linalg.norm(w - seed)))
             if self._parent is None and self._closed_form is not None:
-                sols = [w for w in wrapped if self._residual_ok(w, target)]
+                # Near a singularity (e.g. the wrist at A5 ≈ 0) the closed form loses digits and
+                # the branch nearest the seed can miss the tolerance: polish such a branch
+                # numerically instead of dropping it (dropping it made the IK jump to a far
+                # branch for a 0.01 mm step), and try the seed itself as a start.
+                sols = []
+                for w in wrapped:
+                    if not self._residual_ok(w, target):
+                        q = self._solve_lm(target, w)
+                        w = None if q is None else self._wrap_near(q, seed)
+                    if w is not None and self._residual_ok(w, target):
+                        sols.append(w)
+                        break  # sorted by distance to the seed: the first valid one is the nearest
+                if not sols or float(np.linalg.norm(sols[0] - seed)) > _FAR_BRANCH_RAD:
+                    q = self._solve_lm(target, seed)
+                    w = None if q is None else self._wrap_near(q, seed)
+                    if w is not None and self._residual_ok(w, target):
+                        sols.append(w)
                 starts = []
             else:
                 starts = wrapped

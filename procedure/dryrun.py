@@ -64,15 +64,21 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 
 def start_mocks(config_path: str, *, robot_address: str | None = None,
-                extra_args: list[str] | None = None) -> MockProcess:
-    """Start ``robcal mock serve`` in a child process and wait for its address line."""
-    args = [sys.executable, "-m", "robcal", "mock", "serve", config_path, "--json"]
+                extra_args: list[str] | None = None, log_path: str | Path | None = None) -> MockProcess:
+    """Start ``robcal mock serve`` in a child process and wait for its address line.
+    The child's log (stderr) goes to ``log_path`` (or is discarded)."""
+    args = [sys.executable, "-m", "robcal", "-v", "mock", "serve", config_path, "--json"]
     if robot_address:
         args += ["--robot-address", robot_address]
     args += extra_args or []
     env = dict(os.environ)
-    proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+    log_fh = open(log_path, "a", encoding="utf-8") if log_path else subprocess.DEVNULL  # noqa: SIM115
+    try:
+        proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=log_fh, text=True, env=env)
+    finally:
+        if log_path:
+            log_fh.close()  # type: ignore[union-attr]
     assert proc.stdout is not None
     sel = selectors.DefaultSelector()
     sel.register(proc.stdout, selectors.EVENT_READ)
@@ -88,8 +94,10 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
     if not line:
         proc.kill()
         proc.wait()
-        tail = (proc.stderr.read() if proc.stderr is not None else "").strip().splitlines()
-        err = tail[-1] if tail else ""
+        err = ""
+        if log_path and Path(log_path).exists():
+            tail = Path(log_path).read_text(encoding="utf-8").strip().splitlines()
+            err = tail[-1] if tail else ""
         raise RobcalError(f"the mock devices did not start within {MOCK_READY_TIMEOUT_S:g} s"
                           + (f": {err}" if err else ""))
     try:
@@ -105,9 +113,9 @@ def truth_of(cfg: RunConfig) -> Any:
     """The simulated cell's truth, rebuilt from the config (deterministic from the seed)."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    from robcal.mocks.cell import Cell
+    from robcal.mocks.serve import build_cell
 
-    return Cell.from_table(cfg.mock, where=f"{cfg.path}: [mock]").truth
+    return build_cell(cfg.mock, file=cfg.path).truth
 
 
 def default_out_dir(cfg: RunConfig) -> Path:
@@ -133,7 +141,9 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
         robot_address = f"127.0.0.1:{free_udp_port()}"
         robot_opts = {"listen": robot_address}
     t0 = time.monotonic()
-    with start_mocks(cfg.path, robot_address=robot_address) as mocks:
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    with start_mocks(cfg.path, robot_address=robot_address,
+                     log_path=Path(out_dir) / "mocks.log") as mocks:
         tracker_opts = {"url": mocks.addresses["tracker"]["url"]}
         live = cfg.with_addresses(tracker_opts, robot_opts)
         outcome = execute(live, out_dir, resume=resume, quiet=quiet,

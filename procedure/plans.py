@@ -76,7 +76,20 @@ def generate_positions(gen: GenerateConfig, orientation: np.ndarray, *, phase: s
         k = int(np.argmax(dmin))
         chosen.append(k)
         dmin = np.minimum(dmin, np.linalg.norm(pts - pts[k], axis=1))
-    return [cands[k] for k in chosen]
+    return _short_tour([cands[k] for k in chosen])
+
+
+def _short_tour(poses: list[Pose]) -> list[Pose]:
+    """Visit order: nearest neighbour from the first (the one nearest the region's centre), so
+    consecutive moves stay short."""
+    left = list(range(1, len(poses)))
+    order = [0]
+    while left:
+        here = poses[order[-1]].translation_mm
+        k = min(left, key=lambda j: float(np.linalg.norm(poses[j].translation_mm - here)))
+        left.remove(k)
+        order.append(k)
+    return [poses[k] for k in order]
 
 
 def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:

@@ -184,3 +184,20 @@ def test_true_arm_differs_by_a_few_tenths_of_a_mm(model: str) -> None:
     b = nom.perturbed(np.random.default_rng(5), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
     q = nom.home_joints_rad
     np.testing.assert_array_equal(a.fk(q).matrix, b.fk(q).matrix)
+
+
+def test_kr16_ik_is_continuous_through_small_steps_at_the_wrist_singularity() -> None:
+    """HOME has A5 = 0 (wrist singular): tiny Cartesian steps must give tiny joint steps, not a
+    jump to another branch (a mock controller would fault on the discontinuity)."""
+    from robcal.mocks.kinematics import nominal
+    from robcal.solver.poses import Pose
+
+    k = nominal("kr16_2")
+    q = k.home_joints_rad
+    start = k.fk(q)
+    for d_mm in (1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 2.0, 5.0):
+        target = Pose(start.rotation, start.translation_mm + [d_mm, 0.0, 0.0])
+        q_new = k.ik(target, q)
+        assert np.abs(q_new - q).max() < np.radians(1.0), (d_mm, np.degrees(q_new))
+        np.testing.assert_allclose(k.fk(q_new).translation_mm, target.translation_mm, atol=1e-6)
+        q = q_new
