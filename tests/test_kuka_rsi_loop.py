@@ -240,7 +240,7 @@ def test_wrong_sen_type_is_never_accepted_and_rsi_stops():
                 robot.status()
                 time.sleep(0.02)
         assert ctl.state == "error" and "late" in ctl.error_text
-        assert ctl.wrong_sen_type >= 20 and ctl.replies_accepted == 0
+        assert ctl.wrong_sen_type >= 10 and ctl.replies_accepted == 0  # late = wrong type + unanswered
     finally:
         robot.close()
         ctl.close()
