@@ -22,11 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
-from robcal.solver.poses import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
-
 from robcal.errors import ConfigError
+from robcal.solver.poses import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")
 

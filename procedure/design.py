@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from robcal.procedure.config import GenerateConfig, ProcedureConfig
 from robcal.procedure.information import information
 from robcal.procedure.plans import Target, axis_targets, generate_positions, generate_tcp_poses

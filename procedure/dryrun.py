@@ -21,9 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from robcal.procedure.config import RunConfig
-
 from robcal.errors import ConfigError, RobcalError
+from robcal.procedure.config import RunConfig
 
 MOCK_READY_TIMEOUT_S = 60.0
 
@@ -72,7 +71,7 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
         args += ["--robot-address", robot_address]
     args += extra_args or []
     env = dict(os.environ)
-    log_fh = open(log_path, "a", encoding="utf-8") if log_path else subprocess.DEVNULL  # noqa: SIM115
+    log_fh = open(log_path, "a", encoding="utf-8") if log_path else subprocess.DEVNULL
     try:
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=log_fh, text=True, env=env)

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from robcal.errors import ConfigError, SafetyError, UnreachableError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Target, all_moves, tcp_information
 from robcal.solver.poses import Pose
-
-from robcal.errors import ConfigError, SafetyError, UnreachableError
 
 # thresholds, documented in docs/procedure.md
 TCP_COND_WARN = 30.0

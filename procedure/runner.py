@@ -24,18 +24,28 @@ from types import FrameType
 from typing import Any
 
 import numpy as np
+
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Measurement, Tracker
-from robcal.procedure.config import RunConfig
-from robcal.procedure.journal import Journal, JournalState
-from robcal.procedure.plans import Plan
-from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
-
 from robcal.errors import (
     BeamBrokenError,
     NoTargetError,
     RobcalError,
 )
+from robcal.procedure.config import RunConfig
+from robcal.procedure.journal import Journal, JournalState
+from robcal.procedure.plans import Plan
+from robcal.procedure.steps import (
+    Checkpoint,
+    Measure,
+    MeasuredPoint,
+    Move,
+    Note,
+    Settle,
+    pose_from_json,
+    pose_to_json,
+)
+from robcal.solver.initial import initial_rotation
 
 log = logging.getLogger(__name__)
 
@@ -239,9 +249,29 @@ class Runner:
                 raise RunStopped(f"tracker failed at {step.label}: {exc}") from exc
         raise AssertionError("unreachable")
 
-    def _reacquire(self) -> None:
+    def _predict_tracker_mm(self) -> tuple[np.ndarray | None, float]:
+        """Where the reflector should be now (tracker frame, mm) and how sure (radius, mm).
+
+        Before the axis moves are measured: the last point seen. After: R0 from the axis moves and
+        the home point, with the TCP taken as the flange origin (so within about the TCP length).
+        """
+        by_phase = {p.phase: p for p in self.points if p.phase in ("home", "x", "y", "z")}
+        if self._settled is None or len(by_phase) < 4:
+            return self._last_seen_tracker_mm, 300.0
         try:
-            self.tracker.search(self._last_seen_tracker_mm, 100.0)
+            init = initial_rotation(*(by_phase[k].tracker_mm for k in ("home", "x", "y", "z")))
+        except RobcalError:
+            return self._last_seen_tracker_mm, 300.0
+        r0 = init.rotation
+        home = by_phase["home"]
+        t0 = home.tracker_mm - r0 @ home.base_from_flange.translation_mm
+        flange_now = pose_from_json(self._settled["base_from_flange"])
+        return r0 @ flange_now.translation_mm + t0, 250.0
+
+    def _reacquire(self) -> None:
+        near, radius = self._predict_tracker_mm()
+        try:
+            self.tracker.search(near, radius)
         except NotImplementedError:
             self.sleep(0.5)
         except RobcalError as exc:

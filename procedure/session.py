@@ -17,14 +17,13 @@ from typing import Any
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker
+from robcal.errors import ConfigError, RobcalError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.plans import full_calibration, resolve_targets
 from robcal.procedure.preflight import preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
-
-from robcal.errors import ConfigError, RobcalError
 
 log = logging.getLogger(__name__)
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from robcal.solver.poses import Pose
 
 PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -35,6 +36,10 @@ def _serve(args: argparse.Namespace) -> int:
         raise ConfigError(f"{cfg.path}: no [mock] table: nothing to simulate")
     robot_address = args.robot_address or cfg.robot.options.get("listen")
     stop = threading.Event()
+    # a controller mock runs a hard real-time loop: no full collections in this process
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     with start_all(cfg.mock, tracker_driver=cfg.tracker.driver, robot_driver=cfg.robot.driver,
                    robot_address=robot_address, file=cfg.path) as mocks:
         if args.json:
