@@ -204,6 +204,17 @@ class NoiseConfig:
     sigma_mm: float | None = None
     range_sigma_mm: float | None = None
     angle_sigma_rad: float | None = None
+    repeatability_sigma_mm: float = 0.0  # the robot's pose repeatability, isotropic, per axis
+
+
+@dataclass(frozen=True)
+class RobotErrorPrior:
+    """The robot's kinematic errors for the uncertainty budget (1σ; see procedure/budget.py)."""
+
+    joint_offset_sigma_deg: float
+    link_error_sigma_mm: float
+    axis_tilt_sigma_deg: float
+    draws: int
 
 
 @dataclass(frozen=True)
@@ -214,6 +225,7 @@ class SolverConfig:
     tolerance_mm: float
     monte_carlo: int
     seed: int
+    robot_errors: RobotErrorPrior | None = None
 
 
 @dataclass(frozen=True)
@@ -419,12 +431,24 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
     noise = None
     if so.has("noise"):
         nz = so.sub("noise")
+        rep = nz.num("repeatability_sigma_mm", 0.0, lo=0.0)
         if nz.has("sigma_mm"):
-            noise = NoiseConfig(sigma_mm=nz.num("sigma_mm", lo=0.0, lo_open=True))
+            noise = NoiseConfig(sigma_mm=nz.num("sigma_mm", lo=0.0, lo_open=True),
+                                repeatability_sigma_mm=rep)
         else:
             noise = NoiseConfig(range_sigma_mm=nz.num("range_sigma_mm", lo=0.0, lo_open=True),
-                                angle_sigma_rad=nz.num("angle_sigma_urad", lo=0.0, lo_open=True) * 1e-6)
+                                angle_sigma_rad=nz.num("angle_sigma_urad", lo=0.0, lo_open=True) * 1e-6,
+                                repeatability_sigma_mm=rep)
         nz.done()
+    robot_errors = None
+    if so.has("robot_errors"):
+        re_ = so.sub("robot_errors")
+        robot_errors = RobotErrorPrior(
+            joint_offset_sigma_deg=re_.num("joint_offset_sigma_deg", lo=0.0),
+            link_error_sigma_mm=re_.num("link_error_sigma_mm", lo=0.0),
+            axis_tilt_sigma_deg=re_.num("axis_tilt_sigma_deg", 0.0, lo=0.0),
+            draws=re_.int("draws", 300, lo=20))
+        re_.done()
     solver = SolverConfig(
         method=so.str("method", "optimal", ("optimal", "cayley", "kabsch")),
         noise=noise,
@@ -432,8 +456,12 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         tolerance_mm=so.num("tolerance_mm", 0.5, lo=0.0, lo_open=True),
         monte_carlo=so.int("monte_carlo", 0, lo=0),
         seed=so.int("seed", run_seed, lo=0),
+        robot_errors=robot_errors,
     )
     so.done()
+    if robot_errors is not None and robot.model is None:
+        raise ConfigError(f"{file}: [solver.robot_errors] needs [robot].model (the nominal kinematic "
+                          "model the errors perturb)")
 
     mock = None
     if top.has("mock"):

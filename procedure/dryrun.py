@@ -150,8 +150,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}
 
-    def extra(cal: Any) -> dict[str, Any]:
-        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm)
+    def extra(cal: Any, res: dict[str, Any]) -> dict[str, Any]:
+        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"])
         cmp["wall_time_s"] = elapsed
         holder.update(cmp)
         return {"dry_run": cmp}

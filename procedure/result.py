@@ -11,12 +11,13 @@ import numpy as np
 from scipy.stats import chi2
 
 from robcal import __version__
+from robcal.procedure.budget import KinematicPrior, describe, kinematic_covariance
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import read_journal
 from robcal.procedure.outputs import write_measurements_csv, write_result_json
 from robcal.procedure.report import write_report
 from robcal.procedure.steps import MeasuredPoint
-from robcal.solver import TrackerNoise
+from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
 from robcal.solver.poses import Pose, log_so3
 
@@ -28,8 +29,9 @@ def noise_model(cfg: RunConfig) -> TrackerNoise | None:
     if n is None:
         return None
     if n.sigma_mm is not None:
-        return TrackerNoise.isotropic(n.sigma_mm)
-    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad)
+        return TrackerNoise(isotropic_mm=float(np.hypot(n.sigma_mm, n.repeatability_sigma_mm)))
+    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad,
+                        isotropic_mm=n.repeatability_sigma_mm)
 
 
 def solve_points(cfg: RunConfig, points: list[MeasuredPoint]) -> Calibration:
@@ -82,6 +84,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                            for i in cal.outliers],
         "preflight": [f.to_json() for f in (findings or [])],
     })
+    res.update(headline_covariance(cfg, points, cal))
     jpath = out_dir / "journal.jsonl"
     if jpath.exists():
         res["faults"] = [{k: r.get(k) for k in ("seq", "during", "error", "message", "attempt")}
@@ -89,15 +92,58 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     return res
 
 
+def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
+                        cal: Calibration) -> dict[str, Any]:
+    """The covariance a user should rely on, with its components and the reason.
+
+    - With ``[solver.robot_errors]``: the fit's covariance plus the robot's kinematic errors
+      propagated through the fit (procedure/budget.py).
+    - Else, with a noise model whose χ² test says the residuals are larger than it explains:
+      the model covariance scaled by the a-posteriori variance factor (conservative).
+    - Else: the fit's covariance as it is.
+    """
+    cov_fit = np.asarray(cal.covariance, dtype=float)
+    fit = cal.joint if cal.joint is not None else cal.sequential.fit
+    chi2 = fit.chi2
+    out: dict[str, Any] = {"covariance_fit": cov_fit.tolist(),
+                           "uncertainty_fit": cal.uncertainty.as_dict()}
+    prior = cfg.solver.robot_errors
+    if prior is not None and cfg.robot.model is not None:
+        idx = [i for i, p in enumerate(points) if p.phase != "verify"]
+        cov_kin = kinematic_covariance(
+            cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
+            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise_model(cfg),
+            KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
+                           prior.axis_tilt_sigma_deg, prior.draws), seed=cfg.solver.seed)
+        total = cov_fit + cov_kin
+        policy = ("fit covariance (tracker noise and repeatability) + the robot's kinematic errors "
+                  f"propagated through the fit ({describe(prior)})")
+        out["covariance_robot_kinematics"] = cov_kin.tolist()
+        out["uncertainty_robot_kinematics"] = uncertainty_from_covariance(cov_kin).as_dict()
+    elif cfg.solver.noise is not None and chi2 is not None and not chi2.passed and fit.variance_factor > 1:
+        total = cov_fit * fit.variance_factor
+        policy = (f"noise-model covariance scaled by the a-posteriori variance factor "
+                  f"{fit.variance_factor:.3g}: the residuals are larger than the noise model explains "
+                  "(robot positioning errors); set [solver.robot_errors] for a budget instead")
+    else:
+        total = cov_fit
+        policy = ("noise-model covariance (χ² test passed)" if cfg.solver.noise is not None
+                  else "covariance scaled by the a-posteriori variance factor (no noise model given)")
+    out.update({"covariance": total.tolist(),
+                "uncertainty": uncertainty_from_covariance(total).as_dict() | {"basis": policy},
+                "covariance_policy": policy})
+    return out
+
+
 def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
-                     truth_tcp_mm: np.ndarray) -> dict[str, Any]:
+                     truth_tcp_mm: np.ndarray, covariance: Any = None) -> dict[str, Any]:
     """Estimate − truth, and whether the truth lies in the reported 95 % region (χ², 9 dof)."""
     r_hat = cal.tracker_from_base[:3, :3]
     d_theta = log_so3(truth_tracker_from_base.rotation @ r_hat.T)  # R_true = exp([δθ]×) R̂
     d_t = truth_tracker_from_base.translation_mm - cal.tracker_from_base[:3, 3]
     d_p = np.asarray(truth_tcp_mm) - cal.tcp_mm
     e = np.concatenate([d_theta, d_t, d_p])
-    cov = cal.covariance
+    cov = np.asarray(cal.covariance if covariance is None else covariance, dtype=float)
     d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
     d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
     return {
@@ -122,6 +168,17 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
     cal = solve_points(cfg, outcome.points)
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings)
     if extra:
-        res.update(extra(cal) if callable(extra) else extra)
+        res.update(extra(cal, res) if callable(extra) else extra)
     write_result_json(res, out / "result.json")
     return write_report(res, out)
+
+
+def points_from_journal(journal_path: str | Path) -> list[MeasuredPoint]:
+    """The measured points of a (possibly resumed) run, each the last one journaled for its step
+    (a step re-measured after a resume counts once)."""
+    state = read_journal(journal_path)
+    by_seq: dict[int, MeasuredPoint] = {}
+    for rec in state.records:
+        if rec["type"] == "done" and isinstance(rec.get("response"), dict) and "phase" in rec["response"]:
+            by_seq[int(rec["seq"])] = MeasuredPoint.from_json(rec["response"])
+    return [by_seq[k] for k in sorted(by_seq)]

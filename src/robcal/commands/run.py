@@ -30,6 +30,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_dry_run)
+    register_report(sub)
 
 
 def _config_for_resume(run_dir: str) -> str:
@@ -76,4 +77,29 @@ def _dry_run(args: argparse.Namespace) -> int:
         print(line)
     print(f"report: {report}")
     sys.stdout.flush()
+    return 0
+
+
+def register_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="re-solve a run folder from its journal and rewrite its outputs",
+                       description="Read RUN_DIR/journal.jsonl, solve again with the [solver] options "
+                       "of CONFIG (default: the configuration the journal names), and rewrite "
+                       "measurements.csv, result.json and report.html. No device is touched.")
+    p.add_argument("run_dir", help="a run folder with a journal.jsonl")
+    p.add_argument("--config", help="configuration whose [solver] options to use")
+    p.set_defaults(func=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from robcal.procedure.config import load_config
+    from robcal.procedure.journal import read_journal
+    from robcal.procedure.result import finish_run, points_from_journal
+    from robcal.procedure.session import RunOutcome
+
+    run_dir = Path(args.run_dir)
+    cfg = load_config(args.config or _config_for_resume(args.run_dir))
+    state = read_journal(run_dir / "journal.jsonl")
+    outcome = RunOutcome(out_dir=run_dir, points=points_from_journal(run_dir / "journal.jsonl"),
+                         devices=state.start.get("devices", {}), findings=[])
+    print(f"report: {finish_run(cfg, outcome)}")
     return 0
