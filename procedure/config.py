@@ -296,6 +296,12 @@ def _generate(t: _Table, key: str, seed: int) -> GenerateConfig | None:
 
 
 def _canonical_hash(data: dict[str, Any]) -> str:
+    """SHA-256 of the parsed tables. ``[[mock.faults]]`` (the simulated world's scheduled
+    events, a test harness setting) is left out, so a dry-run stopped by an injected fault can
+    be resumed with the fault removed; everything else counts."""
+    data = copy.deepcopy(data)
+    if isinstance(data.get("mock"), dict):
+        data["mock"].pop("faults", None)
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 

@@ -16,14 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from robcal.errors import ConfigError, SafetyError, UnreachableError
+from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.procedure.config import RunConfig
-from robcal.procedure.plans import Target, all_moves, tcp_information
-from robcal.solver.poses import Pose
+from robcal.procedure.plans import Target, all_moves
+from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md
 TCP_COND_WARN = 30.0
-TCP_COND_REFUSE = 1000.0
 AXIS_DIRECTION_WARN_RAD = 200e-6
 AXIS_MIN_MM = 50.0
 ASSUMED_RANGE_MM = 5000.0
@@ -37,14 +36,6 @@ class Finding:
 
     def to_json(self) -> dict[str, Any]:
         return {"severity": self.severity, "code": self.code, "message": self.message}
-
-
-def tcp_condition(poses: list[Pose]) -> float:
-    """Condition number (√ of the eigenvalue ratio) of the TCP information of a pose set."""
-    if len(poses) < 3:
-        return math.inf
-    ev = np.linalg.eigvalsh(tcp_information([p.rotation for p in poses]))
-    return math.inf if ev[0] <= 1e-12 * max(ev[-1], 1e-300) else float(np.sqrt(ev[-1] / ev[0]))
 
 
 def _kinematics(model: str | None) -> Any:
@@ -92,16 +83,19 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]]) -> list[Finding]
     if len(tcp) < 3:
         raise ConfigError(f"[procedure]: {len(tcp)} TCP poses; at least 3 with clearly "
                           "different orientations are needed")
-    cond = tcp_condition(tcp)
-    if cond > TCP_COND_REFUSE:
-        raise ConfigError(f"[procedure]: the TCP poses' orientations do not determine the TCP "
-                          f"(condition {cond:.3g} > {TCP_COND_REFUSE:g}): tilt the flange about "
-                          "more than one axis")
+    # the solver's own observability test on the planned orientations (it needs no tracker data:
+    # the flange positions stand in for the tracker points), so a plan the solve would refuse
+    # is refused before the robot moves
+    try:
+        est = tcp_distance_principle(tcp, np.array([p.translation_mm for p in tcp]), np.eye(3))
+    except DegenerateGeometryError as exc:
+        raise ConfigError(f"[procedure]: the planned TCP poses do not determine the TCP: {exc}") from exc
+    cond = est.condition_number
     if cond > TCP_COND_WARN:
         findings.append(Finding("warning", "tcp_conditioning",
                                 f"TCP orientation set poorly conditioned (condition {cond:.1f} > "
-                                f"{TCP_COND_WARN:g}); the TCP will be weakly determined along one "
-                                "direction"))
+                                f"{TCP_COND_WARN:g}); the TCP will be weakly determined along flange "
+                                f"direction {np.round(est.weak_direction, 2).tolist()}"))
 
     d = cfg.procedure.axis_distance_mm
     if d < AXIS_MIN_MM:

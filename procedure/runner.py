@@ -96,6 +96,7 @@ class Runner:
         self._interrupts = 0
         self._last_seen_tracker_mm: np.ndarray | None = None
         self._settled: dict[str, Any] | None = None
+        self._acquired = False
 
     # ---- signal handling ------------------------------------------------------------------
     def _on_sigint(self, signum: int, frame: FrameType | None) -> None:
@@ -228,6 +229,10 @@ class Runner:
 
     def _measure(self, seq: int, step: Measure) -> Measurement:
         tc = self.cfg.tracker
+        if not self._acquired:  # first live measurement: find and lock the reflector first
+            self._acquired = True
+            self.journal.append({"type": "note", "text": "acquiring the reflector"})
+            self._reacquire()
         attempts = tc.max_retries + 1
         for attempt in range(attempts):
             self._check_interrupt()

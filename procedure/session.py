@@ -64,9 +64,19 @@ def check_resume(state: JournalState, cfg: RunConfig, devices: dict[str, Any], j
                           f"{cfg.sha256[:12]}…); resume refused")
     old = state.start.get("devices", {})
     for kind in ("tracker", "robot"):
-        if old.get(kind) != devices.get(kind):
+        if _identity(old.get(kind)) != _identity(devices.get(kind)):
             raise ConfigError(f"{journal}: the {kind} differs from the one the run started with "
                               f"(was {old.get(kind)}, now {devices.get(kind)}); resume refused")
+
+
+# keys of a device identity that describe this session, not the device (addresses, the pose the
+# robot happened to start from); a resume compares the rest
+SESSION_KEYS = frozenset({"url", "listen", "peer", "address", "port", "start_pose_kuka",
+                          "start_joints", "start_joints_deg"})
+
+
+def _identity(ident: Any) -> dict[str, Any]:
+    return {k: v for k, v in dict(ident or {}).items() if k not in SESSION_KEYS}
 
 
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,

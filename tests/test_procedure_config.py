@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from robcal.procedure.config import load_config, parse_config
 
 from robcal.errors import ConfigError
+from robcal.procedure.config import load_config, parse_config
 
 DATA = Path(__file__).parent / "procedure_data"
 
@@ -77,3 +77,13 @@ def test_unreadable_and_invalid_toml_are_clear(tmp_path: Path) -> None:
     bad.write_text("[robot\ndriver = 1\n")
     with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
         load_config(bad)
+
+
+def test_hash_leaves_out_only_the_scheduled_mock_faults() -> None:
+    d = _minimal()
+    d["mock"] = {"seed": 1}
+    base = parse_config(d).sha256
+    d["mock"]["faults"] = [{"target": "robot", "kind": "controller_stop", "at_s": 5.0}]
+    assert parse_config(d).sha256 == base
+    d["mock"]["seed"] = 2
+    assert parse_config(d).sha256 != base

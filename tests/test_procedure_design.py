@@ -5,11 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
 from robcal.procedure.config import GenerateConfig, load_config
 from robcal.procedure.design import compare_with_paper, paper_tcp_set, predicted_sigmas
 from robcal.procedure.plans import axis_targets, resolve_targets
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 DATA = Path(__file__).parent / "procedure_data"
 

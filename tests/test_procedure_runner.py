@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from procedure_fakes import FakeRobot, FakeTracker
+
+from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.config import load_config, parse_config
 from robcal.procedure.journal import read_journal
 from robcal.procedure.plans import resolve_targets
 from robcal.procedure.runner import RunStopped
 from robcal.procedure.session import execute
-
-from robcal.errors import ConfigError, SafetyError
 
 DATA = Path(__file__).parent / "procedure_data"
 N_POINTS = 4 + 6 + 5 + 6
@@ -52,7 +52,7 @@ def test_beam_break_is_reacquired_and_remeasured(tmp_path) -> None:
     tracker, robot = _devices(cfg, beam_breaks=2)
     out = execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
     assert len(out.points) == N_POINTS
-    assert tracker.searches == 2
+    assert tracker.searches == 1 + 2  # the initial acquisition, then one per beam break
     faults = read_journal(tmp_path / "run/journal.jsonl").faults
     assert [f["error"] for f in faults] == ["BeamBrokenError", "BeamBrokenError"]
 

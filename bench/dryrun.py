@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""Time the full paper procedure as a dry-run (mocks in their own process, real sockets).
+
+    python bench/dryrun.py                 # the shipped config, time-scaled mocks
+    python bench/dryrun.py --realtime      # the same with every clock at 1× (motion in real time)
+    python bench/dryrun.py --config FILE
+
+Prints the wall time of the whole command, the procedure's own time (first to last journal
+record), the time by step kind, and the dry-run's errors against the truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default=str(ROOT / "configs" / "kr16_geocom_dryrun.toml"))
+    ap.add_argument("--realtime", action="store_true", help="run every mock clock at 1×")
+    args = ap.parse_args()
+    cfg = Path(args.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.realtime:
+            text = cfg.read_text()
+            text = re.sub(r"(?m)^time_scale = [0-9.]+", "time_scale = 1.0", text)
+            cfg = Path(tmp) / cfg.name
+            cfg.write_text(text)
+        out = Path(tmp) / "run"
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"],
+                           capture_output=True, text=True)
+        wall = time.monotonic() - t0
+        if r.returncode != 0:
+            print(r.stderr, file=sys.stderr)
+            return r.returncode
+        recs = [json.loads(line) for line in (out / "journal.jsonl").read_text().splitlines()]
+        steps: dict[int, tuple[str, float]] = {}
+        by_kind: dict[str, float] = {}
+        for rec in recs:
+            if rec["type"] == "step":
+                steps[rec["seq"]] = (rec["step"]["kind"], rec["t_host_s"])
+            elif rec["type"] == "done" and rec["seq"] in steps:
+                kind, t = steps[rec["seq"]]
+                by_kind[kind] = by_kind.get(kind, 0.0) + rec["t_host_s"] - t
+        res = json.loads((out / "result.json").read_text())
+        n = sum(res["counts"].values())
+        print(f"config: {args.config}{' (real time)' if args.realtime else ''}")
+        print(f"points measured: {n}")
+        print(f"whole command wall time: {wall:.1f} s")
+        print(f"procedure (journal start to stop): {recs[-1]['t_host_s'] - recs[0]['t_host_s']:.1f} s")
+        for kind in ("move", "settle", "measure"):
+            print(f"  {kind:8s} {by_kind.get(kind, 0.0):6.1f} s")
+        d = res["dry_run"]
+        print(f"base error {d['base_error_mm'] * 1000:.1f} µm / {d['base_error_arcsec']:.1f} arcsec, "
+              f"TCP error {d['tcp_error_mm'] * 1000:.1f} µm, truth inside 95 %: {d['truth_inside_95']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,217 @@
+"""End to end: `robcal dry-run` against the mocks in separate processes, over real sockets.
+
+These run the production drivers (GeoCOM over TCP, KUKA RSI over UDP) against the mock
+devices started by `robcal mock serve`, and compare with the simulated cell's truth.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
+SMALL = Path(__file__).parent / "procedure_data" / "dryrun_small.toml"
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+
+
+def robcal(*args: str, timeout: float = 240.0, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "robcal", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
+
+
+def result_of(run_dir: Path) -> dict:
+    return json.loads((run_dir / "result.json").read_text())
+
+
+def measured(run_dir: Path) -> list[dict]:
+    """The measurement responses in the journal, in order (later ones of a step win)."""
+    by_seq: dict[int, dict] = {}
+    for line in (run_dir / "journal.jsonl").read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if rec["type"] == "done" and isinstance(rec.get("response"), dict) and "phase" in rec["response"]:
+            by_seq[rec["seq"]] = rec["response"]
+    return [by_seq[k] for k in sorted(by_seq)]
+
+
+def with_faults(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "faulty.toml"
+    p.write_text(SMALL.read_text() + "\n" + text)
+    return p
+
+
+def test_shipped_dry_run_recovers_the_truth_within_its_uncertainty(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    r = robcal("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "report:" in r.stdout
+    res = result_of(out)
+    dry = res["dry_run"]
+    # the truth (the cell's mounting and TCP, read from the cell, not the protocols) lies inside
+    # the reported 95 % region, and the errors are consistent with the expanded uncertainty
+    assert dry["truth_inside_95"] is True, dry
+    k2_t = np.linalg.norm(res["uncertainty"]["translation_expanded_mm"])
+    assert dry["base_error_mm"] < 1.5 * k2_t
+    assert dry["tcp_error_mm"] < 1.5 * np.linalg.norm(res["uncertainty"]["tcp_expanded_mm"])
+    # the paper's procedure: 4 axis points, 10 TCP poses, 5 samples, 30 verification points
+    assert res["counts"] == {"home": 1, "x": 1, "y": 1, "z": 1, "tcp": 10, "sample": 5, "verify": 30}
+    assert res["verification"]["n_points"] == 30 and res["verification"]["passed"] is True
+    with open(out / "measurements.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 49 and rows[0]["phase"] == "home"
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 3 and "tracker_from_base" in html
+    assert {p.name for p in (out / "plots").iterdir()} >= {"verify_initial.png", "verify_optimized.png",
+                                                          "rmse.png", "residuals.png"}
+    # the run can be re-solved offline from its measurements.csv
+    s = robcal("solve", "--measurements", str(out / "measurements.csv"), "--json",
+               "--range-sigma-mm", "0.006", "--angle-sigma-urad", "5")
+    assert s.returncode == 0, s.stderr
+    offline = np.array(json.loads(s.stdout)["tracker_from_base"])
+    online = np.array(res["tracker_from_base"])
+    assert np.abs(offline[:3, 3] - online[:3, 3]).max() < 0.05
+    print(f"shipped dry-run wall time {wall:.1f} s")
+
+
+def _kill_after(cmd: list[str], run_dir: Path, n_points: int, timeout: float = 120.0) -> None:
+    """Start a dry-run and SIGKILL it once its journal holds ``n_points`` measurements."""
+    proc = subprocess.Popen([sys.executable, "-m", "robcal", *cmd], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            if (run_dir / "journal.jsonl").exists() and len(measured(run_dir)) >= n_points:
+                break
+            if proc.poll() is not None:
+                raise AssertionError(f"the run ended (rc {proc.returncode}) before it could be killed")
+            time.sleep(0.05)
+        else:
+            raise AssertionError("the run never reached the kill point")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+
+
+def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Path) -> None:
+    ref = tmp_path / "ref"
+    r = robcal("dry-run", str(SMALL), "--out", str(ref), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    run = tmp_path / "killed"
+    cmd = ["dry-run", str(SMALL), "--out", str(run), "--quiet"]
+    _kill_after(cmd, run, 3)
+    before_first = measured(run)
+    _kill_after([*cmd, "--resume"], run, 12)
+    before_second = measured(run)
+    r = robcal(*cmd, "--resume")
+    assert r.returncode == 0, r.stderr[-2000:]
+    final = result_of(run)
+    with open(run / "measurements.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    with open(ref / "measurements.csv") as fh:
+        ref_rows = list(csv.DictReader(fh))
+    # same plan, every point once, in order
+    assert [row["phase"] for row in rows] == [row["phase"] for row in ref_rows]
+    assert final["point_labels"] == result_of(ref)["point_labels"]
+    # what was measured before each kill is used as measured, not measured again
+    for before in (before_first, before_second):
+        for m in before[:-1]:  # the last one may not have reached its checkpoint
+            i = final["point_labels"].index(m["label"])
+            assert float(rows[i]["tracker_x"]) == pytest.approx(m["tracker"]["x_mm"], abs=1e-5)
+    # and the result agrees with the uninterrupted run within the reported uncertainty
+    sigma = np.array(final["uncertainty"]["translation_std_mm"])
+    d = np.array(final["tracker_from_base"])[:3, 3] - np.array(result_of(ref)["tracker_from_base"])[:3, 3]
+    assert np.all(np.abs(d) < 3 * sigma), (d, sigma)
+    assert final["dry_run"]["truth_inside_95"] is True
+
+
+def test_beam_breaks_mid_run_are_reacquired_and_nothing_is_lost(tmp_path: Path) -> None:
+    cfg = with_faults(tmp_path, """
+[[mock.faults]]
+target = "tracker"
+kind = "beam_break"
+count = 2
+at_s = 120.0
+""")
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = result_of(out)
+    assert sum(res["counts"].values()) == 20
+    assert [f["error"] for f in res["faults"]] == ["BeamBrokenError", "BeamBrokenError"]
+    assert res["dry_run"]["truth_inside_95"] is True
+
+
+def test_controller_fault_stops_the_run_resumably(tmp_path: Path) -> None:
+    cfg = with_faults(tmp_path, """
+[[mock.faults]]
+target = "robot"
+kind = "controller_stop"
+at_s = 150.0
+""")
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
+    assert "resumable" in r.stderr and "Traceback" not in r.stderr
+    got = measured(out)
+    assert 0 < len(got) < 20
+    assert not (out / "result.json").exists()
+    # the world without the injected fault: same configuration hash, so the resume is accepted
+    r = robcal("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = result_of(out)
+    assert sum(res["counts"].values()) == 20
+    assert any(f["error"] == "RobotFaultError" for f in res["faults"])
+
+
+def test_bad_config_and_unreachable_target_are_refused_before_motion(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SMALL.read_text().replace("axis_distance_mm = 300.0", "axis_distance_mm = \"far\""))
+    r = robcal("dry-run", str(bad), "--out", str(tmp_path / "a"))
+    assert r.returncode == 2
+    assert "bad.toml: [procedure].axis_distance_mm: expected a finite number" in r.stderr
+    assert "Traceback" not in r.stderr
+    far = tmp_path / "far.toml"
+    far.write_text(SMALL.read_text()
+                   .replace("box_max_mm = [1500.0, 600.0, 1700.0]", "box_max_mm = [2600.0, 600.0, 1700.0]")
+                   .replace("max_step_mm = 800.0", "max_step_mm = 2000.0")
+                   .replace("[916.832, 200.0, 1391.0, 180.0, 60.0, 180.0]",
+                            "[2500.0, 200.0, 1391.0, 180.0, 60.0, 180.0]"))
+    r = robcal("dry-run", str(far), "--out", str(tmp_path / "b"))
+    assert r.returncode == 2, r.stderr
+    assert "sample[3] is not reachable by a nominal kr16_2" in r.stderr
+    assert not (tmp_path / "b" / "journal.jsonl").exists()
+
+
+def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SMALL), "--json",
+                             "--robot-address", "127.0.0.1:9"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        addresses = json.loads(line)
+        assert addresses["tracker"]["url"].startswith("socket://127.0.0.1:")
+        r = robcal("tracker", "measure", "--url", addresses["tracker"]["url"], "--dialect", "geocom",
+                   "--json", timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert {"x_mm", "y_mm", "z_mm"} <= set(json.loads(r.stdout))
+        proc.stdin.close()
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
