@@ -37,8 +37,8 @@ def main() -> int:
             cfg.write_text(text)
         out = Path(tmp) / "run"
         t0 = time.monotonic()
-        r = subprocess.run([sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"],
-                           capture_output=True, text=True)
+        cmd = [sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"]
+        r = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.monotonic() - t0
         if r.returncode != 0:
             print(r.stderr, file=sys.stderr)

@@ -30,7 +30,7 @@ class MockSet:
             c = self._closers.pop()
             try:
                 c()
-            except Exception:  # noqa: BLE001, S110 - closing the rest matters more
+            except Exception:
                 pass
 
     def __enter__(self) -> MockSet:
