@@ -15,15 +15,14 @@ from __future__ import annotations
 import abc
 import logging
 import time
-import warnings
 from dataclasses import dataclass, field
-from types import TracebackType
 
 import numpy as np
 from numpy.typing import NDArray
-from robcal.solver.poses import Pose, exp_so3, log_so3, rotation_angle_rad
 
-from robcal.errors import ConnectionLostError, DeviceTimeoutError, RobotFaultError, SafetyError
+from robcal.drivers.device import Device
+from robcal.errors import DeviceTimeoutError, RobotFaultError, SafetyError
+from robcal.solver.poses import Pose, exp_so3, log_so3, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +166,7 @@ class SafetyEnvelope:
                               f"{self.max_joint_speed_rad_s:g}] rad/s")
 
 
-class Robot(abc.ABC):
+class Robot(Device[dict[str, str]]):
     """A robot controller. Use as a context manager; :meth:`close` is idempotent.
 
     Moves block until the controller reports the motion finished (or ``timeout_s`` passes, which
@@ -178,39 +177,15 @@ class Robot(abc.ABC):
     name: str = "abstract"
     capabilities: Capabilities
 
+    device_kind = "robot"
+
     def __init__(self, envelope: SafetyEnvelope | None = None) -> None:
+        super().__init__()
         self.envelope = envelope or SafetyEnvelope()
-        self._open = False
 
-    # ---- lifecycle ------------------------------------------------------------------------
-    def connect(self) -> dict[str, str]:
-        """Open the link; returns the controller's identity (for provenance). Idempotent."""
-        if not self._open:
-            self._identity = self._connect_internal()
-            self._open = True
-        return self._identity
-
-    def close(self) -> None:
-        if self._open:
-            self._open = False
-            self._close_internal()
-
-    def __enter__(self) -> Robot:
-        self.connect()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        if getattr(self, "_open", False):
-            warnings.warn(f"{type(self).__name__} garbage-collected while open", ResourceWarning,
-                          stacklevel=1)
-
-    def _require_open(self) -> None:
-        if not self._open:
-            raise ConnectionLostError(f"{self.name} robot is not connected (call connect())")
+    @property
+    def device_name(self) -> str:
+        return self.name
 
     # ---- reads ----------------------------------------------------------------------------
     def status(self) -> RobotStatus:
@@ -279,12 +254,6 @@ class Robot(abc.ABC):
             time.sleep(poll_s)
 
     # ---- hooks ----------------------------------------------------------------------------
-    @abc.abstractmethod
-    def _connect_internal(self) -> dict[str, str]: ...
-
-    @abc.abstractmethod
-    def _close_internal(self) -> None: ...
-
     @abc.abstractmethod
     def _status_internal(self) -> RobotStatus: ...
 

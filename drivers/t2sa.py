@@ -24,13 +24,14 @@ import re
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from robcal.drivers.options import options_from_table
 from robcal.drivers.tracker import Environment, LockState, Measurement, Reflector, Tracker, TrackerIdentity
 from robcal.drivers.transport import LineStream
 from robcal.errors import (
@@ -192,22 +193,8 @@ class T2saOptions:
 
     @classmethod
     def from_table(cls, options: dict[str, Any], *, where: str = "[tracker]") -> T2saOptions:
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(options) - set(known))
-        if unknown:
-            raise ConfigError(f"{where}: unknown option {unknown[0]!r} for driver 't2sa' "
-                              f"(known: {', '.join(sorted(known))})")
-        if "url" not in options:
-            raise ConfigError(f"{where}: option 'url' is required for driver 't2sa'")
-        values: dict[str, Any] = {}
-        for key, value in options.items():
-            want = str if key == "url" else type(known[key].default)
-            if want is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if not isinstance(value, want) or (want is int and isinstance(value, bool)):
-                raise ConfigError(f"{where}: option {key!r} must be {want.__name__}, got {value!r}")
-            values[key] = value
-        opts = cls(**values)
+        opts = options_from_table(cls, dict(options), where=where, driver="t2sa", required=("url",),
+                                  types={"url": (str,)})
         for key in ("timeout_s", "warmup_timeout_s", "poll_s"):
             if not getattr(opts, key) > 0:
                 raise ConfigError(f"{where}: option {key!r} must be > 0")

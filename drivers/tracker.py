@@ -12,14 +12,12 @@ import abc
 import enum
 import logging
 import time
-import warnings
 from dataclasses import dataclass, field
-from types import TracebackType
 
 import numpy as np
 from numpy.typing import NDArray
 
-from robcal.errors import ConnectionLostError
+from robcal.drivers.device import Device
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +111,7 @@ class TrackerIdentity:
     url: str = ""
 
 
-class Tracker(abc.ABC):
+class Tracker(Device[TrackerIdentity]):
     """A laser tracker (or a GeoCOM total station used as one).
 
     Use as a context manager; :meth:`close` may be called any number of times. Errors are raised,
@@ -123,52 +121,11 @@ class Tracker(abc.ABC):
     """
 
     dialect: str = "abstract"
-
-    def __init__(self) -> None:
-        self._open = False
-        self._closed = False
-
-    # ---- lifecycle ------------------------------------------------------------------------
-    def connect(self) -> TrackerIdentity:
-        """Open the link, wake and identify the instrument. Idempotent."""
-        if not self._open:
-            self._closed = False
-            ident = self._connect_internal()
-            self._open = True
-            self._identity = ident
-            log.info("tracker connected: %s", ident)
-        return self._identity
-
-    def close(self) -> None:
-        """Release the link. Safe to call any number of times."""
-        if self._open:
-            self._open = False
-            try:
-                self._close_internal()
-            finally:
-                self._closed = True
-
-    def __enter__(self) -> Tracker:
-        self.connect()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        if getattr(self, "_open", False):
-            warnings.warn(f"{type(self).__name__} garbage-collected while open", ResourceWarning,
-                          stacklevel=1)
-
-    def _require_open(self) -> None:
-        if not self._open:
-            raise ConnectionLostError(f"{self.dialect} tracker is not connected (call connect())")
+    device_kind = "tracker"
 
     @property
-    def identity(self) -> TrackerIdentity:
-        self._require_open()
-        return self._identity
+    def device_name(self) -> str:
+        return self.dialect
 
     # ---- set-up ---------------------------------------------------------------------------
     def set_environment(self, env: Environment) -> None:
@@ -215,12 +172,6 @@ class Tracker(abc.ABC):
             self._abort_internal()
 
     # ---- hooks ----------------------------------------------------------------------------
-    @abc.abstractmethod
-    def _connect_internal(self) -> TrackerIdentity: ...
-
-    @abc.abstractmethod
-    def _close_internal(self) -> None: ...
-
     @abc.abstractmethod
     def _measure_internal(self, duration_s: float, timeout_s: float) -> Measurement: ...
 

@@ -51,7 +51,14 @@ def test_spy_logs_a_serial_device(tmp_path: Path) -> None:
         os.close(master)
         os.close(slave)
     text = log.read_text()
-    assert "25 52 31 51" in text and "25 52 31 50" in text  # hexdump of "%R1Q" and "%R1P"
+
+    def hexbytes(direction: str) -> str:
+        # a read may arrive in several pieces under load: join every logged chunk of a direction
+        rows = [line.split(None, 3)[3][:49] for line in text.splitlines()
+                if line.split()[1:2] == [direction] and len(line.split(None, 3)) == 4]
+        return " ".join(" ".join(r.split()) for r in rows)
+
+    assert "25 52 31 51" in hexbytes("TX") and "25 52 31 50" in hexbytes("RX")  # "%R1Q", "%R1P"
 
 
 @pytest.mark.parametrize("url", ["socket://127.0.0.1:9?colour=red", "loop://?speed=1",

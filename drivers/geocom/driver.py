@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,6 +54,7 @@ from robcal.drivers.geocom.catalogue import (
     UserMeasPrg,
 )
 from robcal.drivers.geocom.codec import Reply, decode_reply, decode_values, encode_request
+from robcal.drivers.options import options_from_table
 from robcal.drivers.tracker import (
     Environment,
     LockState,
@@ -111,25 +112,11 @@ class GeoComOptions:
 
     @classmethod
     def from_table(cls, options: dict[str, Any], *, where: str = "[tracker]") -> GeoComOptions:
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(options) - set(known))
-        if unknown:
-            raise ConfigError(f"{where}: unknown option {unknown[0]!r} for driver 'geocom' "
-                              f"(known: {', '.join(sorted(known))})")
-        if "url" not in options:
-            raise ConfigError(f"{where}: option 'url' is required for driver 'geocom'")
-        values: dict[str, Any] = {}
-        for key, value in options.items():
-            default = known[key].default
-            want = type(default) if key != "url" else str
-            if want is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if key == "crc" and isinstance(value, bool):
-                value = "on" if value else "off"
-            if not isinstance(value, want) or (want is int and isinstance(value, bool)):
-                raise ConfigError(f"{where}: option {key!r} must be {want.__name__}, got {value!r}")
-            values[key] = value
-        opts = cls(**values)
+        table = dict(options)
+        if isinstance(table.get("crc"), bool):
+            table["crc"] = "on" if table["crc"] else "off"
+        opts = options_from_table(cls, table, where=where, driver="geocom", required=("url",),
+                                  types={"url": (str,)})
         opts._validate(where)
         return opts
 

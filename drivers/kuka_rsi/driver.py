@@ -65,6 +65,7 @@ from robcal.drivers.kuka_rsi.codec import (
     parse_rob,
 )
 from robcal.drivers.kuka_rsi.trajectory import sample_times, smooth_stop, unit_profile
+from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -291,40 +292,13 @@ class KukaRsiRobot(Robot):
                      where: str = "[robot]") -> KukaRsiRobot:
         """Build from a config table; unknown keys, wrong types and bad values are a ConfigError
         naming ``where`` and the key. ``listen = "HOST:PORT"`` is accepted for host + port."""
-        fields = {f.name: f for f in dataclasses.fields(KukaRsiOptions)}
-        kw: dict[str, Any] = {}
-        for key, value in dict(options).items():
-            if key in ("driver", "name"):
-                continue
-            if key == "listen":
-                kw["host"], kw["port"] = _parse_hostport(value, f"{where} listen")
-                continue
-            if key not in fields:
-                raise ConfigError(f"{where}: unknown option {key!r} for driver kuka-rsi; known: "
-                                  f"listen, {', '.join(sorted(fields))}")
-            default = fields[key].default
-            if value is None and default is None:
-                kw[key] = None
-                continue
-            want: tuple[type, ...]
-            if isinstance(default, bool):
-                want = (bool,)
-            elif isinstance(default, int) and key not in ("cpu",):
-                want = (int,)
-            elif isinstance(default, float) or key == "cycle_ms":
-                want = (int, float)
-            elif isinstance(default, str):
-                want = (str,)
-            else:
-                want = (int,)
-            if not isinstance(value, want) or (isinstance(value, bool) and bool not in want):
-                raise ConfigError(f"{where}: option {key!r} must be "
-                                  f"{' or '.join(t.__name__ for t in want)}, not {value!r}")
-            kw[key] = float(value) if float in want and not isinstance(value, bool) else value
-        try:
-            opts = KukaRsiOptions(**kw)
-        except ValueError as exc:
-            raise ConfigError(f"{where}: {exc}") from exc
+        table = {k: v for k, v in dict(options).items() if k not in ("driver", "name")}
+        if "listen" in table:
+            table["host"], table["port"] = _parse_hostport(table.pop("listen"), f"{where} listen")
+        opts = options_from_table(KukaRsiOptions, table, where=where, driver="kuka-rsi",
+                                  types={"cycle_ms": (int, float), "cpu": (int,),
+                                         "max_late_cycles": (int,)},
+                                  extra_known=("listen",))
         return cls(opts, envelope=envelope)
 
     # ---- session state ------------------------------------------------------------------------
