@@ -10,6 +10,7 @@ standard input closes, so a killed dry-run leaves no mock behind.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import selectors
@@ -17,6 +18,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -122,6 +124,24 @@ def default_out_dir(cfg: RunConfig) -> Path:
     return Path("runs") / f"{Path(cfg.path).stem}-{stamp}"
 
 
+@contextlib.contextmanager
+def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[tuple[RunConfig, dict[str, Any]]]:
+    """Start the config's mocks in a child process; yield the config pointed at them and the
+    provenance to journal. The mocks stop when the block ends."""
+    if cfg.mock is None:
+        raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
+    robot_opts: dict[str, Any] = {}
+    robot_address = None
+    if cfg.robot.driver == "kuka-rsi":
+        robot_address = f"127.0.0.1:{free_udp_port()}"
+        robot_opts = {"listen": robot_address}
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    with start_mocks(cfg.path, robot_address=robot_address,
+                     log_path=Path(out_dir) / "mocks.log") as mocks:
+        live = cfg.with_addresses({"url": mocks.addresses["tracker"]["url"]}, robot_opts)
+        yield live, {"dry_run": True, "mock_addresses": mocks.addresses}
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
             quiet: bool = False) -> tuple[Path, list[str]]:
     """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
@@ -134,19 +154,9 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
     truth = truth_of(cfg)
-    robot_opts: dict[str, Any] = {}
-    robot_address = None
-    if cfg.robot.driver == "kuka-rsi":
-        robot_address = f"127.0.0.1:{free_udp_port()}"
-        robot_opts = {"listen": robot_address}
     t0 = time.monotonic()
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    with start_mocks(cfg.path, robot_address=robot_address,
-                     log_path=Path(out_dir) / "mocks.log") as mocks:
-        tracker_opts = {"url": mocks.addresses["tracker"]["url"]}
-        live = cfg.with_addresses(tracker_opts, robot_opts)
-        outcome = execute(live, out_dir, resume=resume, quiet=quiet,
-                          extra_provenance={"dry_run": True, "mock_addresses": mocks.addresses})
+    with mocked(cfg, out_dir) as (live, provenance):
+        outcome = execute(live, out_dir, resume=resume, quiet=quiet, extra_provenance=provenance)
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}
 

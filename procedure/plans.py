@@ -212,12 +212,33 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     return points
 
 
+def check_targets(targets: dict[str, list[Target]]) -> dict[str, list[Target]]:
+    """The targets of a recalibration check: home and the verification points."""
+    return {"axis": targets["axis"][:1], "tcp": [], "sample": [], "verify": targets["verify"]}
+
+
+def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
+    """The scheduled recalibration check: measure home and the verification points with the
+    robot, to compare with a stored calibration (nothing is fitted)."""
+    proc, speed = cfg.procedure, cfg.robot.speed_mm_s
+    points: list[MeasuredPoint] = []
+    yield Note(f"recalibration check: home and {len(targets['verify'])} verification points")
+    home = targets["axis"][0]
+    points += yield from measure_at(home, proc, speed)
+    for t in targets["verify"]:
+        points += yield from measure_at(t, proc, speed)
+    yield Move(home.pose, "home (end)", speed)
+    yield Note("check complete")
+    return points
+
+
 def all_moves(targets: dict[str, list[Target]]) -> list[Pose]:
     """Every pose the full plan moves to, in order (for pre-flight checks)."""
     home = targets["axis"][0].pose
     seq = [home]
     for t in targets["axis"][1:]:
         seq += [t.pose, home]
-    seq += [t.pose for t in targets["tcp"]] + [home]
+    if targets["tcp"] or targets["sample"]:
+        seq += [t.pose for t in targets["tcp"]] + [home]
     seq += [t.pose for t in targets["sample"]] + [t.pose for t in targets["verify"]] + [home]
     return seq

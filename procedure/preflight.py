@@ -51,7 +51,8 @@ def _kinematics(model: str | None) -> Any:
         raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
 
 
-def preflight(cfg: RunConfig, targets: dict[str, list[Target]]) -> list[Finding]:
+def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = True) -> list[Finding]:
+    """Check the plan's targets; ``tcp=False`` for a plan without TCP poses (a check)."""
     findings: list[Finding] = []
     env = cfg.safety
     moves = all_moves(targets)
@@ -79,15 +80,18 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]]) -> list[Finding]
             if env.joint_limits_rad is not None:
                 env.check_joints(q)
 
-    tcp = [t.pose for t in targets["tcp"]]
-    if len(tcp) < 3:
-        raise ConfigError(f"[procedure]: {len(tcp)} TCP poses; at least 3 with clearly "
+    if not tcp:
+        return findings
+    tcp_poses = [t.pose for t in targets["tcp"]]
+    if len(tcp_poses) < 3:
+        raise ConfigError(f"[procedure]: {len(tcp_poses)} TCP poses; at least 3 with clearly "
                           "different orientations are needed")
     # the solver's own observability test on the planned orientations (it needs no tracker data:
     # the flange positions stand in for the tracker points), so a plan the solve would refuse
     # is refused before the robot moves
     try:
-        est = tcp_distance_principle(tcp, np.array([p.translation_mm for p in tcp]), np.eye(3))
+        est = tcp_distance_principle(tcp_poses, np.array([p.translation_mm for p in tcp_poses]),
+                                     np.eye(3))
     except DegenerateGeometryError as exc:
         raise ConfigError(f"[procedure]: the planned TCP poses do not determine the TCP: {exc}") from exc
     cond = est.condition_number

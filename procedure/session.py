@@ -20,7 +20,7 @@ from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, RobcalError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
-from robcal.procedure.plans import full_calibration, resolve_targets
+from robcal.procedure.plans import check_plan, check_targets, full_calibration, resolve_targets
 from robcal.procedure.preflight import preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
@@ -81,8 +81,11 @@ def _identity(ident: Any) -> dict[str, Any]:
 
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
             tracker: Tracker | None = None, robot: Robot | None = None,
-            extra_provenance: dict[str, Any] | None = None) -> RunOutcome:
-    """Run (or resume) the full procedure and write the outputs into ``out_dir``."""
+            extra_provenance: dict[str, Any] | None = None, check: bool = False) -> RunOutcome:
+    """Run (or resume) the full procedure and journal it into ``out_dir``.
+
+    ``check=True``: the recalibration check instead (home and the verification points only).
+    """
     out = Path(out_dir)
     jpath = out / JOURNAL
     if resume and not jpath.exists():
@@ -93,7 +96,12 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     out.mkdir(parents=True, exist_ok=True)
 
     targets = resolve_targets(cfg.procedure, accept=None)
-    findings = preflight(cfg, targets)  # raises before any device is touched if refused
+    if check:
+        targets = check_targets(targets)
+        if not targets["verify"]:
+            raise ConfigError(f"{cfg.path}: [procedure]: a check needs verification points "
+                              "(verify_poses or [procedure.verify_generate])")
+    findings = preflight(cfg, targets, tcp=not check)  # raises before any device is touched
     for f in findings:
         log.warning("pre-flight: %s", f.message)
 
@@ -115,7 +123,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             n_points = sum(len(v) for v in targets.values()) * cfg.procedure.repeats
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet))
-            points = runner.run(full_calibration(cfg, targets))
+            plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
+            points = runner.run(plan)
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings)
 
 

@@ -107,10 +107,39 @@ def _kill_after(cmd: list[str], run_dir: Path, n_points: int, timeout: float = 1
         proc.wait(timeout=30)
 
 
-def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Path) -> None:
-    ref = tmp_path / "ref"
+@pytest.fixture(scope="module")
+def small_ref(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One uninterrupted small dry-run, shared by the tests that compare with it."""
+    ref = tmp_path_factory.mktemp("small") / "ref"
     r = robcal("dry-run", str(SMALL), "--out", str(ref), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
+    return ref
+
+
+def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, small_ref: Path) -> None:
+    history = tmp_path / "history.csv"
+    r = robcal("check", str(SMALL), "--calibration", str(small_ref / "result.json"), "--dry-run",
+               "--out", str(tmp_path / "c1"), "--history", str(history), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.startswith("check: holds")
+    moved = json.loads((small_ref / "result.json").read_text())
+    moved["tracker_from_base"][1][3] += 1.0  # as if the tracker had been bumped 1 mm along y
+    bad = tmp_path / "moved.json"
+    bad.write_text(json.dumps(moved))
+    r = robcal("check", str(SMALL), "--calibration", str(bad), "--dry-run",
+               "--out", str(tmp_path / "c2"), "--history", str(history), "--quiet")
+    assert r.returncode == 4, r.stderr[-2000:]
+    assert r.stdout.startswith("check: recalibrate")
+    c2 = json.loads((tmp_path / "c2" / "check.json").read_text())["check"]
+    # measured − predicted: the prediction moved +1 mm in y, so the common error is about −1 mm
+    assert c2["mean_error_xyz_mm"][1] == pytest.approx(-1.0, abs=0.2)
+    with open(history) as fh:
+        rows = list(csv.DictReader(fh))
+    assert [row["passed"] for row in rows] == ["yes", "no"]
+
+
+def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Path, small_ref: Path) -> None:
+    ref = small_ref
     run = tmp_path / "killed"
     cmd = ["dry-run", str(SMALL), "--out", str(run), "--quiet"]
     _kill_after(cmd, run, 3)

@@ -31,6 +31,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_dry_run)
     register_report(sub)
+    register_check(sub)
 
 
 def _config_for_resume(run_dir: str) -> str:
@@ -103,3 +104,44 @@ def _report(args: argparse.Namespace) -> int:
                          devices=state.start.get("devices", {}), findings=[])
     print(f"report: {finish_run(cfg, outcome)}")
     return 0
+
+
+def register_check(sub: Any) -> None:
+    p = sub.add_parser("check", help="scheduled recalibration check against a stored calibration",
+                       description="Move to home and the CONFIG's verification points, measure, and "
+                       "compare with what the stored calibration (a result.json) predicts; write "
+                       "check.json, append a row to --history, exit 0 if it holds and 4 if it does "
+                       "not (recalibrate).")
+    p.add_argument("config", help="the run configuration (its verification points and tolerance)")
+    p.add_argument("--calibration", required=True, metavar="RESULT_JSON",
+                   help="the result.json of the calibration to check")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/check-<config>-<time>)")
+    p.add_argument("--history", metavar="CSV", help="append the outcome to this CSV (drift log)")
+    p.add_argument("--dry-run", action="store_true", help="against the config's mocks")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted check in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_check)
+
+
+def _check(args: argparse.Namespace) -> int:
+    import time
+
+    from robcal.procedure.check import finish_check, load_calibration
+    from robcal.procedure.config import load_config
+    from robcal.procedure.dryrun import mocked
+    from robcal.procedure.session import execute
+
+    cfg = load_config(args.config)
+    calibration = load_calibration(args.calibration)
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"check-{Path(cfg.path).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if args.dry_run:
+        with mocked(cfg, out) as (live, provenance):
+            outcome = execute(live, out, resume=args.resume, quiet=args.quiet, check=True,
+                              extra_provenance=provenance)
+    else:
+        outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True)
+    res, path = finish_check(cfg, outcome, calibration, args.history)
+    print(f"check: {res['check']['verdict']}")
+    print(f"details: {path}")
+    return 0 if res["check"]["passed"] else 4
