@@ -22,12 +22,11 @@ TRACKERS: dict[str, str] = {
 
 ROBOTS: dict[str, str] = {
     "kuka-rsi": "robcal.drivers.kuka_rsi:KukaRsiRobot",
-    "kuka-kvp": "robcal.drivers.kuka_kvp:KukaKvpRobot",
-    "modbus": "robcal.drivers.modbus:ModbusRobot",
-    "ur-rtde": "robcal.drivers.ur_rtde:UrRtdeRobot",
-    "piper-can": "robcal.drivers.piper_can:PiperCanRobot",
-    "cia402-can": "robcal.drivers.cia402_can:Cia402Robot",
 }
+
+#: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are
+#: not implemented yet: naming one is a clear error, not an import failure.
+PLANNED_ROBOTS = ("kuka-kvp", "modbus", "ur-rtde", "piper-can", "cia402-can")
 
 
 def _table(kind: str) -> dict[str, str]:
@@ -41,6 +40,9 @@ def _table(kind: str) -> dict[str, str]:
 def resolve(kind: str, name: str) -> type[Any]:
     """The driver class registered as ``name`` for ``kind`` ("tracker" or "robot")."""
     table = _table(kind)
+    if kind == "robot" and name in PLANNED_ROBOTS and name not in table:
+        raise ConfigError(f"robot driver {name!r} is designed (docs/robots.md) but not implemented "
+                          f"in this version; available: {', '.join(sorted(table))}")
     if name not in table:
         raise ConfigError(f"unknown {kind} driver {name!r}; known: {', '.join(sorted(table))}")
     module_name, _, cls_name = table[name].partition(":")

@@ -39,3 +39,13 @@ def test_unknown_driver_is_a_clear_error() -> None:
 
     with pytest.raises(ConfigError, match="unknown robot driver 'kuka-foo'; known: .*kuka-rsi"):
         resolve("robot", "kuka-foo")
+
+
+def test_planned_robot_driver_is_a_clear_error() -> None:
+    import pytest
+
+    from robcal.drivers.registry import resolve
+    from robcal.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="'ur-rtde' is designed .* not implemented"):
+        resolve("robot", "ur-rtde")
