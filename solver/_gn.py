@@ -125,7 +125,12 @@ def solve_scaled(h: FloatArray, g: FloatArray) -> FloatArray:
     """Solve H δ = g with Jacobi scaling (rad and mm columns differ by the lever arm²)."""
     d = np.sqrt(np.clip(np.einsum("bii->bi", h), 1e-300, None))
     hs = h / d[:, :, None] / d[:, None, :]
-    z = np.linalg.solve(hs, (g / d)[..., None])[..., 0]
+    try:
+        z = np.linalg.solve(hs, (g / d)[..., None])[..., 0]
+    except np.linalg.LinAlgError as exc:
+        # e.g. the outlier test left a subset whose orientations do not determine the TCP
+        raise DegenerateGeometryError("singular normal equations: the points used do not "
+                                      "determine every parameter") from exc
     out: FloatArray = z / d
     return out
 
