@@ -13,10 +13,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
 from robcal.solver import Pose, TrackerNoise, adjust_joint, fit_rigid, fit_rigid_batch, monte_carlo_rigid
 from robcal.solver.joint import joint_model
 from robcal.solver.montecarlo import run_monte_carlo
-from scipy.spatial.transform import Rotation
 
 SR, SA = 0.010, 10e-6
 

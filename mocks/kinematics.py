@@ -49,8 +49,8 @@ FloatArray = NDArray[np.float64]
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
 IK_TOL_MM = 1e-7
 IK_TOL_RAD = 1e-10
-_LENGTH_SCALE_MM = 500.0
-_FAR_BRANCH_RAD = 0.5  # a closed-form answer this far from the seed: also try LM from the seed  # weights rotation errors like a lever of this length in the LM solve
+_LENGTH_SCALE_MM = 500.0  # weights rotation errors like a lever of this length in the LM solve
+_FAR_BRANCH_RAD = 0.5  # a closed-form answer this far from the seed: also try LM from the seed
 
 
 def _rot_axis(axis: FloatArray, angle: float) -> FloatArray:

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from robcal.errors import SolverError
 from robcal.solver._gn import Model
 from robcal.solver.initial import InitialRotation, initial_rotation
 from robcal.solver.joint import JointFit, adjust_joint
@@ -47,8 +49,6 @@ from robcal.solver.verify import (
     failed_cross_check,
     verify,
 )
-
-from robcal.errors import SolverError
 
 FloatArray = NDArray[np.float64]
 

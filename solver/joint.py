@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
@@ -22,8 +24,6 @@ from robcal.solver.rigid import as_points
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.tcp import flange_arrays
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
-
-from robcal.errors import DegenerateGeometryError, SolverError
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from robcal.errors import SolverError
 from robcal.solver._gn import Model, gauss_newton, log_batch
 from robcal.solver.noise import TrackerNoise, inv3
 from robcal.solver.rigid import RigidFit, as_points, cayley_batch, kabsch_batch
-
-from robcal.errors import SolverError
 
 FloatArray = NDArray[np.float64]
 

@@ -20,10 +20,10 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from robcal.solver._gn import GNResult, inverse_scaled
 from scipy import stats  # type: ignore[import-untyped]
 
 from robcal.errors import DegenerateGeometryError
+from robcal.solver._gn import GNResult, inverse_scaled
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

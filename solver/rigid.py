@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.solver._gn import GNResult, Model, exp_batch, gauss_newton, inverse_scaled, log_batch, skew_batch
 from robcal.solver.noise import TrackerNoise, inv3, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
 from robcal.solver.poses import Pose
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
-
-from robcal.errors import DegenerateGeometryError, SolverError
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from robcal.solver.poses import Pose
 
 from robcal.errors import DegenerateGeometryError, SolverError
+from robcal.solver.poses import Pose
 
 FloatArray = NDArray[np.float64]
 

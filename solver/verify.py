@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from robcal.solver._gn import log_batch
-from robcal.solver.rigid import RigidFit, apply_rigid, as_points
 from scipy import stats  # type: ignore[import-untyped]
 
 from robcal.errors import SolverError
+from robcal.solver._gn import log_batch
+from robcal.solver.rigid import RigidFit, apply_rigid, as_points
 
 FloatArray = NDArray[np.float64]
 

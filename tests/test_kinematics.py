@@ -196,7 +196,7 @@ def test_kr16_ik_is_continuous_through_small_steps_at_the_wrist_singularity() ->
     q = k.home_joints_rad
     start = k.fk(q)
     for d_mm in (1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 2.0, 5.0):
-        target = Pose(start.rotation, start.translation_mm + [d_mm, 0.0, 0.0])
+        target = Pose(start.rotation, start.translation_mm + np.array([d_mm, 0.0, 0.0]))
         q_new = k.ik(target, q)
         assert np.abs(q_new - q).max() < np.radians(1.0), (d_mm, np.degrees(q_new))
         np.testing.assert_allclose(k.fk(q_new).translation_mm, target.translation_mm, atol=1e-6)

@@ -37,7 +37,7 @@ def test_unknown_driver_is_a_clear_error() -> None:
     from robcal.drivers.registry import resolve
     from robcal.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="unknown robot driver 'kuka-foo'; known: .*kuka-rsi"):
+    with pytest.raises(ConfigError, match=r"unknown robot driver 'kuka-foo'; known: .*kuka-rsi"):
         resolve("robot", "kuka-foo")
 
 
@@ -47,5 +47,5 @@ def test_planned_robot_driver_is_a_clear_error() -> None:
     from robcal.drivers.registry import resolve
     from robcal.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="'ur-rtde' is designed .* not implemented"):
+    with pytest.raises(ConfigError, match=r"'ur-rtde' is designed .* not implemented"):
         resolve("robot", "ur-rtde")

@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from robcal.errors import SolverError
 from robcal.solver.poses import (
     Pose,
     exp_so3,
@@ -21,9 +24,6 @@ from robcal.solver.poses import (
     rotvec_to_matrix,
     skew,
 )
-from scipy.spatial.transform import Rotation
-
-from robcal.errors import SolverError
 
 
 def rz(a: float) -> np.ndarray:

@@ -6,6 +6,9 @@ import time
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
+from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.solver import (
     Measurements,
     Pose,
@@ -16,9 +19,6 @@ from robcal.solver import (
     tcp_distance_principle,
     verify,
 )
-from scipy.spatial.transform import Rotation
-
-from robcal.errors import DegenerateGeometryError, SolverError
 
 TRUE_R = Rotation.from_rotvec(
     np.radians(160.0) * np.array([0.01, -0.02, 1.0]) / np.linalg.norm([0.01, -0.02, 1.0])

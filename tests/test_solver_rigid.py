@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from robcal.solver import RigidFit, TrackerNoise, fit_rigid, fit_rigid_batch
 from scipy.spatial.transform import Rotation
 
 from robcal.errors import DegenerateGeometryError, SolverError
+from robcal.solver import RigidFit, TrackerNoise, fit_rigid, fit_rigid_batch
 
 FIXTURE = Path(__file__).parent / "fixtures" / "paper_table1.csv"
 

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from robcal.solver import TrackerNoise, fit_rigid, fit_rigid_batch, monte_carlo_rigid
 from scipy.spatial.transform import Rotation
+
+from robcal.solver import TrackerNoise, fit_rigid, fit_rigid_batch, monte_carlo_rigid
 
 RANGE_SIGMA = 0.010  # mm
 ANGLE_SIGMA = 10e-6  # rad
