@@ -152,3 +152,46 @@ def test_tcp_orientations_too_similar_are_refused(tmp_path) -> None:
     with pytest.raises(ConfigError, match="do not determine the TCP"):
         execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
     assert robot.moves == 0
+
+
+class _InterruptingRobot(FakeRobot):
+    """Delivers Ctrl-C (SIGINT to this process) in the middle of its n-th move."""
+
+    def __init__(self, *a, interrupt_on_move: int, times: int = 1, **kw):
+        super().__init__(*a, **kw)
+        self.interrupt_on_move = interrupt_on_move
+        self.times = times
+
+    def _move_linear_internal(self, target, speed_mm_s, accel_mm_s2, timeout_s):
+        import os
+        import signal
+
+        super()._move_linear_internal(target, speed_mm_s, accel_mm_s2, timeout_s)
+        if self.moves == self.interrupt_on_move:
+            for _ in range(self.times):
+                os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_first_ctrl_c_stops_the_robot_and_ends_resumably(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    robot = _InterruptingRobot(cfg.safety, interrupt_on_move=6)
+    tracker = FakeTracker(robot)
+    with pytest.raises(RunStopped, match="interrupted by the operator"):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.stops >= 1 and robot.moves == 6  # stopped at once, no further move
+    state = read_journal(tmp_path / "run/journal.jsonl")
+    assert state.stops[-1]["reason"] == "stopped"
+    r2 = FakeRobot(cfg.safety)
+    out = execute(cfg, tmp_path / "run", tracker=FakeTracker(r2), robot=r2, resume=True, quiet=True)
+    assert len(out.points) == N_POINTS
+
+
+def test_second_ctrl_c_aborts_at_once(tmp_path) -> None:
+    cfg = load_config(DATA / "minimal.toml")
+    robot = _InterruptingRobot(cfg.safety, interrupt_on_move=6, times=2)
+    tracker = FakeTracker(robot)
+    with pytest.raises(KeyboardInterrupt):
+        execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.stops >= 1
+    state = read_journal(tmp_path / "run/journal.jsonl")
+    assert state.stops[-1]["reason"] == "aborted"
