@@ -172,13 +172,15 @@ class SettleConfig:
 @dataclass(frozen=True)
 class GenerateConfig:
     """A request to generate poses: ``count`` targets inside ``region_min_mm``..``region_max_mm``
-    (base frame) with flange tilts up to ``tilt_deg`` from the home orientation."""
+    (base frame) with flange tilts up to ``tilt_deg`` from the home orientation and, for TCP
+    poses, turns up to ``spin_deg`` about the flange axis."""
 
     count: int
     region_min_mm: tuple[float, float, float]
     region_max_mm: tuple[float, float, float]
     tilt_deg: float
     seed: int
+    spin_deg: float = 90.0
 
 
 @dataclass(frozen=True)
@@ -288,6 +290,7 @@ def _generate(t: _Table, key: str, seed: int) -> GenerateConfig | None:
         region_max_mm=g.vec("region_max_mm", 3),  # type: ignore[arg-type]
         tilt_deg=g.num("tilt_deg", 0.0, lo=0.0, hi=90.0),
         seed=g.int("seed", seed),
+        spin_deg=g.num("spin_deg", 90.0, lo=0.0, hi=180.0),
     )
     g.done()
     if any(a >= b for a, b in zip(out.region_min_mm, out.region_max_mm, strict=True)):

@@ -85,7 +85,8 @@ def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[
     ref_s = predicted_sigmas(common + ref, tcp, sigma_mm)
     axes = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)]
     g = GenerateConfig(count=len(ref), region_min_mm=gen.region_min_mm,
-                       region_max_mm=gen.region_max_mm, tilt_deg=gen.tilt_deg, seed=gen.seed)
+                       region_max_mm=gen.region_max_mm, tilt_deg=gen.tilt_deg, seed=gen.seed,
+                       spin_deg=gen.spin_deg)
     # greedy selection is nested: the first n of the full greedy list are the greedy n-set
     poses = generate_tcp_poses(g, proc.home, accept=accept, common=axes, tcp_guess_mm=tcp)
     for n in range(1, len(poses) + 1):

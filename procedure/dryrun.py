@@ -167,10 +167,13 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
         return {"dry_run": cmp}
 
     report = finish_run(cfg, outcome, extra=extra)
+    design = json.loads((Path(out_dir) / "result.json").read_text()).get("design")
     lines = [
         f"dry-run: {len(outcome.points)} points measured in {elapsed:.1f} s",
         f"base vs truth: {holder['base_error_mm'] * 1000:.1f} µm, {holder['base_error_arcsec']:.2f} arcsec;"
         f" TCP vs truth: {holder['tcp_error_mm'] * 1000:.1f} µm;"
         f" truth inside the reported 95 % region: {'yes' if holder['truth_inside_95'] else 'NO'}",
     ]
+    if design:
+        lines.append(f"design: {design['summary']}")
     return report, lines

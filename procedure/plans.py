@@ -111,9 +111,9 @@ def tcp_information(rotations: Iterable[np.ndarray]) -> np.ndarray:
 def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
                        accept: Callable[[Pose], bool] | None = None,
                        common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
-                       spin_deg: float = 90.0, candidates: int = 300) -> list[Pose]:
+                       candidates: int = 300) -> list[Pose]:
     """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
-    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``spin_deg`` about the
+    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the
     flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
     ``common`` poses measured anyway (home and axis moves)."""
     rng = np.random.default_rng(gen.seed)
@@ -123,7 +123,7 @@ def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
     tries = 0
     while len(cands) < candidates and tries < candidates * 20:
         tries += 1
-        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(spin_deg)])
+        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(gen.spin_deg)])
         pose = Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
         if accept is None or accept(pose):
             cands.append(pose)

@@ -38,7 +38,8 @@ class Finding:
         return {"severity": self.severity, "code": self.code, "message": self.message}
 
 
-def _kinematics(model: str | None) -> Any:
+def kinematics_of(model: str | None) -> Any:
+    """The nominal kinematic model named by ``[robot].model`` (None when not given)."""
     if model is None:
         return None
     try:
@@ -67,7 +68,7 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = T
                               f"{np.round(b.translation_mm, 1).tolist()} mm), more than "
                               f"[safety].max_step_mm = {env.max_step_mm:g}")
 
-    kin = _kinematics(cfg.robot.model)
+    kin = kinematics_of(cfg.robot.model)
     if kin is not None:
         q = None
         for label, pose in labelled:

@@ -64,7 +64,8 @@ def controller_frames(cal: Calibration) -> dict[str, str]:
 
 def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  devices: dict[str, Any], out_dir: Path,
-                 findings: list[Any] | None = None) -> dict[str, Any]:
+                 findings: list[Any] | None = None,
+                 targets: dict[str, Any] | None = None) -> dict[str, Any]:
     res = cal.as_dict()
     res.update({
         "name": cfg.name,
@@ -85,6 +86,17 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
         "preflight": [f.to_json() for f in (findings or [])],
     })
     res.update(headline_covariance(cfg, points, cal))
+    if cfg.procedure.tcp_generate is not None:
+        from robcal.procedure.design import compare_with_paper
+        from robcal.procedure.plans import resolve_targets
+        from robcal.procedure.session import reach_filter
+
+        accept = reach_filter(cfg)
+        sample = (targets or resolve_targets(cfg.procedure, accept=accept))["sample"]
+        # the number of poses needed does not depend on σ (isotropic design), only the σ quoted
+        cmp = compare_with_paper(cfg.procedure, cfg.procedure.tcp_generate, sample,
+                                 sigma_mm=0.02, tcp_guess_mm=cal.tcp_mm, accept=accept)
+        res["design"] = cmp.to_json() | {"summary": cmp.sentence()}
     jpath = out_dir / "journal.jsonl"
     if jpath.exists():
         res["faults"] = [{k: r.get(k) for k in ("seq", "during", "error", "message", "attempt")}
@@ -166,7 +178,8 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
     out = Path(outcome.out_dir)
     write_measurements_csv(outcome.points, out / "measurements.csv")
     cal = solve_points(cfg, outcome.points)
-    res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings)
+    res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
+                       getattr(outcome, "targets", None))
     if extra:
         res.update(extra(cal, res) if callable(extra) else extra)
     write_result_json(res, out / "result.json")

@@ -10,20 +10,24 @@ different devices, replays the journal up to its last checkpoint and continues l
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, RobcalError
+from robcal.errors import ConfigError, RobcalError, UnreachableError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.plans import check_plan, check_targets, full_calibration, resolve_targets
-from robcal.procedure.preflight import preflight
+from robcal.procedure.preflight import kinematics_of, preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
+from robcal.solver.poses import Pose
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +40,7 @@ class RunOutcome:
     points: list[MeasuredPoint]
     devices: dict[str, Any]
     findings: list[Any]
+    targets: dict[str, Any] | None = None
 
 
 def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
@@ -79,6 +84,27 @@ def _identity(ident: Any) -> dict[str, Any]:
     return {k: v for k, v in dict(ident or {}).items() if k not in SESSION_KEYS}
 
 
+def reach_filter(cfg: RunConfig) -> Callable[[Pose], bool]:
+    """For generated poses: inside the safety box and, with a ``[robot].model``, reachable by
+    the nominal arm (IK from home) within the joint limits."""
+    kin = kinematics_of(cfg.robot.model)
+    lo, hi = np.asarray(cfg.safety.box_min_mm), np.asarray(cfg.safety.box_max_mm)
+
+    def accept(pose: Pose) -> bool:
+        p = pose.translation_mm
+        if not (np.all(p >= lo) and np.all(p <= hi)):
+            return False
+        if kin is None:
+            return True
+        try:
+            kin.ik(pose, kin.home_joints_rad)
+        except UnreachableError:
+            return False
+        return True
+
+    return accept
+
+
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
             tracker: Tracker | None = None, robot: Robot | None = None,
             extra_provenance: dict[str, Any] | None = None, check: bool = False) -> RunOutcome:
@@ -95,7 +121,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                           "or choose another --out folder")
     out.mkdir(parents=True, exist_ok=True)
 
-    targets = resolve_targets(cfg.procedure, accept=None)
+    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg))
     if check:
         targets = check_targets(targets)
         if not targets["verify"]:
@@ -125,7 +151,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                             progress=Progress(n_points, quiet=quiet))
             plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
             points = runner.run(plan)
-    return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings)
+    return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)
 
 
 def _prepare_tracker(cfg: RunConfig, tracker: Tracker, journal: Journal) -> None:

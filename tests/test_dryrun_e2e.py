@@ -244,3 +244,17 @@ def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path)
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_generated_poses_dry_run_says_how_many_moves_it_saves(tmp_path: Path) -> None:
+    cfg = ROOT / "configs" / "kr16_geocom_generated_dryrun.toml"
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "moves saved" in r.stdout
+    res = result_of(out)
+    design = res["design"]
+    assert res["counts"]["tcp"] == 6 and res["counts"]["sample"] == 5
+    assert design["reference_moves"] == 10 and design["saved_moves"] >= 1
+    assert design["generated_sigmas"]["tcp_mm"] <= design["reference_sigmas"]["tcp_mm"]
+    assert res["dry_run"]["truth_inside_95"] is True
