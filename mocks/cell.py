@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import ConfigError, SolverError, UnreachableError
 from robcal.mocks import kinematics as _kin
-from robcal.mocks._config import Reader
+from robcal.tomlcheck import Reader
 from robcal.mocks.clock import SimClock
 from robcal.mocks.kinematics import Kinematics
 from robcal.solver.poses import (

@@ -16,7 +16,6 @@ import hashlib
 import json
 import math
 import tomllib
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,116 +26,9 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
 from robcal.errors import ConfigError
 from robcal.solver.poses import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
+from robcal.tomlcheck import Reader
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")
-
-
-class _Table:
-    """A strict view on one TOML table: every key must be taken, leftovers are errors."""
-
-    def __init__(self, data: Any, where: str, file: str) -> None:
-        if not isinstance(data, dict):
-            raise ConfigError(f"{file}: {where} must be a table, got {type(data).__name__}")
-        self.data = dict(data)
-        self.where = where
-        self.file = file
-        self.taken: set[str] = set()
-
-    def err(self, key: str, expected: str, got: Any = None) -> ConfigError:
-        got_s = "" if got is None else f", got {got!r}"
-        return ConfigError(f"{self.file}: {self.where}.{key}: expected {expected}{got_s}")
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str, default: Any = None) -> Any:
-        self.taken.add(key)
-        return self.data.get(key, default)
-
-    def str(self, key: str, default: str | None = None, choices: tuple[str, ...] | None = None) -> str:
-        v = self.raw(key, default)
-        if v is None:
-            raise self.err(key, "a string (required)")
-        if not isinstance(v, str):
-            raise self.err(key, "a string", v)
-        if choices is not None and v not in choices:
-            raise self.err(key, f"one of {', '.join(choices)}", v)
-        return v
-
-    def num(self, key: str, default: float | None = None, *, lo: float | None = None,
-            hi: float | None = None, lo_open: bool = False) -> float:
-        v = self.raw(key, default)
-        if v is None:
-            raise self.err(key, "a number (required)")
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.err(key, "a finite number", v)
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.err(key, f"a number {'>' if lo_open else '>='} {lo:g}", v)
-        if hi is not None and v > hi:
-            raise self.err(key, f"a number <= {hi:g}", v)
-        return float(v)
-
-    def int(self, key: str, default: int | None = None, *, lo: int | None = None) -> int:
-        v = self.raw(key, default)
-        if v is None:
-            raise self.err(key, "an integer (required)")
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.err(key, "an integer", v)
-        if lo is not None and v < lo:
-            raise self.err(key, f"an integer >= {lo}", v)
-        return v
-
-    def bool(self, key: str, default: bool | None = None) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise self.err(key, "true or false", v)
-        return v
-
-    def vec(self, key: str, n: int, default: Any = None) -> tuple[float, ...]:
-        v = self.raw(key, default)
-        if v is None:
-            raise self.err(key, f"a list of {n} numbers (required)")
-        return self._vec(key, v, n)
-
-    def _vec(self, key: str, v: Any, n: int) -> tuple[float, ...]:
-        if (not isinstance(v, list) or len(v) != n
-                or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
-                or not all(math.isfinite(x) for x in v)):
-            raise self.err(key, f"a list of {n} finite numbers", v)
-        return tuple(float(x) for x in v)
-
-    def vec_list(self, key: str, n: int) -> list[tuple[float, ...]]:
-        v = self.raw(key, [])
-        if not isinstance(v, list):
-            raise self.err(key, f"a list of [{n} numbers] entries", v)
-        out = []
-        for i, item in enumerate(v):
-            if (not isinstance(item, list) or len(item) != n
-                    or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in item)):
-                raise self.err(f"{key}[{i}]", f"a list of {n} numbers", item)
-            out.append(tuple(float(x) for x in item))
-        return out
-
-    def sub(self, key: str, default: dict[str, Any] | None = None) -> _Table:
-        self.taken.add(key)
-        if key not in self.data:
-            if default is None:
-                raise ConfigError(f"{self.file}: missing table {self.where}.{key}")
-            return _Table(default, f"{self.where}.{key}", self.file)
-        return _Table(self.data[key], f"{self.where}.{key}", self.file)
-
-    def rest(self) -> dict[str, Any]:
-        """All not-yet-taken keys (for option tables forwarded to a driver)."""
-        out = {k: v for k, v in self.data.items() if k not in self.taken}
-        self.taken.update(out)
-        return out
-
-    def done(self) -> None:
-        extra = sorted(set(self.data) - self.taken)
-        if extra:
-            known = ", ".join(sorted(self.taken)) or "(none)"
-            raise ConfigError(f"{self.file}: {self.where}: unknown key(s) {', '.join(extra)}; "
-                              f"known keys here: {known}")
 
 
 @dataclass(frozen=True)
@@ -254,48 +146,62 @@ class RunConfig:
                             "tracker": t, "robot": r})
 
 
-def _pose_parser(convention: str, t: _Table) -> Callable[[str, Any], Pose]:
-    def parse(key: str, v: Any) -> Pose:
-        n = 7 if convention == "quat_wxyz" else 6
-        vals = t._vec(key, v, n)
-        xyz = np.array(vals[:3])
-        try:
-            if convention == "kuka_abc_deg":
-                return Pose.from_kuka(*vals)
-            if convention == "fanuc_wpr_deg":
-                return Pose(fanuc_wpr_deg_to_matrix(*vals[3:]), xyz)
-            if convention == "ur_rotvec_mm_rad":
-                return Pose.from_ur([*(xyz / 1000.0), *vals[3:]])
-            return Pose(quat_wxyz_to_matrix(vals[3:]), xyz)
-        except ValueError as exc:
-            raise t.err(key, f"a pose in {convention}: {exc}", v) from exc
+def _pose(t: Reader, key: str, convention: str, value: Any) -> Pose:
+    """One flange pose in ``convention`` (6 numbers, or 7 for quat_wxyz)."""
+    n = 7 if convention == "quat_wxyz" else 6
+    ok = (isinstance(value, list) and len(value) == n
+          and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                  for x in value))
+    if not ok:
+        raise t.error(key, f"expected a list of {n} finite numbers (a {convention} pose), got {value!r}")
+    vals = [float(x) for x in value]
+    xyz = np.array(vals[:3])
+    try:
+        if convention == "kuka_abc_deg":
+            return Pose.from_kuka(*vals)
+        if convention == "fanuc_wpr_deg":
+            return Pose(fanuc_wpr_deg_to_matrix(*vals[3:]), xyz)
+        if convention == "ur_rotvec_mm_rad":
+            return Pose.from_ur([*(xyz / 1000.0), *vals[3:]])
+        return Pose(quat_wxyz_to_matrix(vals[3:]), xyz)
+    except ValueError as exc:
+        raise t.error(key, f"not a valid {convention} pose: {exc}") from exc
 
-    return parse
 
-
-def _poses(t: _Table, key: str, parse: Callable[[str, Any], Pose]) -> tuple[Pose, ...]:
+def _poses(t: Reader, key: str, convention: str) -> tuple[Pose, ...]:
     v = t.raw(key, [])
     if not isinstance(v, list):
-        raise t.err(key, "a list of poses", v)
-    return tuple(parse(f"{key}[{i}]", item) for i, item in enumerate(v))
+        raise t.error(key, f"expected a list of poses, got {v!r}")
+    return tuple(_pose(t, f"{key}[{i}]", convention, item) for i, item in enumerate(v))
 
 
-def _generate(t: _Table, key: str, seed: int) -> GenerateConfig | None:
-    if not t.has(key):
-        return None
+def _vec3(t: Reader, key: str, default: Any = None) -> tuple[float, float, float]:
+    v = t.vector(key, 3, default)
+    if v is None:
+        raise t.error(key, "missing (a list of 3 numbers is required)")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _generate(t: Reader, key: str, seed: int) -> GenerateConfig | None:
     g = t.sub(key)
+    if g is None:
+        return None
     out = GenerateConfig(
-        count=g.int("count", lo=1),
-        region_min_mm=g.vec("region_min_mm", 3),  # type: ignore[arg-type]
-        region_max_mm=g.vec("region_max_mm", 3),  # type: ignore[arg-type]
-        tilt_deg=g.num("tilt_deg", 0.0, lo=0.0, hi=90.0),
-        seed=g.int("seed", seed),
-        spin_deg=g.num("spin_deg", 90.0, lo=0.0, hi=180.0),
+        count=g.integer("count", 0, min=1) if g.has("count") else _missing(g, "count"),
+        region_min_mm=_vec3(g, "region_min_mm"),
+        region_max_mm=_vec3(g, "region_max_mm"),
+        tilt_deg=g.number("tilt_deg", 0.0, min=0.0, max=90.0),
+        seed=g.integer("seed", seed),
+        spin_deg=g.number("spin_deg", 90.0, min=0.0, max=180.0),
     )
     g.done()
     if any(a >= b for a, b in zip(out.region_min_mm, out.region_max_mm, strict=True)):
-        raise g.err("region_min_mm", "each component below region_max_mm")
+        raise g.error("region_min_mm", "expected each component below region_max_mm")
     return out
+
+
+def _missing(t: Reader, key: str) -> Any:
+    raise t.error(key, "missing (required)")
 
 
 def _canonical_hash(data: dict[str, Any]) -> str:
@@ -325,105 +231,107 @@ def load_config(path: str | Path) -> RunConfig:
 
 
 def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
-    top = _Table(data, "top level", file)
+    top = Reader(data, "", file)
 
-    run = top.sub("run", {})
-    run.where = "[run]"
-    name = run.str("name", Path(file).stem)
-    run_seed = run.int("seed", 0, lo=0)
+    run = top.sub("run") or Reader({}, "[run]", file)
+    name = run.string("name", Path(file).stem)
+    run_seed = run.integer("seed", 0, min=0)
     run.done()
 
-    tr = top.sub("tracker")
-    tr.where = "[tracker]"
-    refl = tr.sub("reflector", {})
-    reflector = Reflector(name=refl.str("name", "RRR1.5"),
-                          constant_mm=refl.num("constant_mm", 0.0),
-                          diameter_mm=refl.num("diameter_mm", 38.1, lo=0.0, lo_open=True))
+    tr = top.sub("tracker", required=True)
+    assert tr is not None
+    refl = tr.sub("reflector") or Reader({}, "[tracker.reflector]", file)
+    reflector = Reflector(name=refl.string("name", "RRR1.5"),
+                          constant_mm=refl.number("constant_mm", 0.0),
+                          diameter_mm=refl.number("diameter_mm", 38.1, min=0.0, min_open=True))
     refl.done()
     environment = None
-    if tr.has("environment"):
-        env = tr.sub("environment")
-        environment = Environment(temperature_c=env.num("temperature_c", 20.0, lo=-30, hi=60),
-                                  pressure_hpa=env.num("pressure_hpa", 1013.25, lo=500, hi=1200),
-                                  humidity_pct=env.num("humidity_pct", 50.0, lo=0, hi=100))
+    env = tr.sub("environment")
+    if env is not None:
+        environment = Environment(temperature_c=env.number("temperature_c", 20.0, min=-30, max=60),
+                                  pressure_hpa=env.number("pressure_hpa", 1013.25, min=500, max=1200),
+                                  humidity_pct=env.number("humidity_pct", 50.0, min=0, max=100))
         env.done()
+    if not tr.has("driver"):
+        raise tr.error("driver", "missing (a tracker driver name such as \"geocom\" is required)")
     tracker = TrackerConfig(
-        driver=tr.str("driver"),
-        options=dict(tr.sub("options", {}).rest()),
+        driver=tr.string("driver", ""),
+        options=(tr.sub("options") or Reader({}, "[tracker.options]", file)).rest(),
         reflector=reflector,
         environment=environment,
-        measure_duration_s=tr.num("measure_duration_s", 1.0, lo=0.0),
-        max_retries=tr.int("max_retries", 3, lo=0),
-        timeout_s=tr.num("timeout_s", 30.0, lo=0.0, lo_open=True),
+        measure_duration_s=tr.number("measure_duration_s", 1.0, min=0.0),
+        max_retries=tr.integer("max_retries", 3, min=0),
+        timeout_s=tr.number("timeout_s", 30.0, min=0.0, min_open=True),
     )
     tr.done()
 
-    rb = top.sub("robot")
-    rb.where = "[robot]"
+    rb = top.sub("robot", required=True)
+    assert rb is not None
+    if not rb.has("driver"):
+        raise rb.error("driver", "missing (a robot driver name such as \"kuka-rsi\" is required)")
+    model = rb.string("model", "") or None
     robot = RobotConfig(
-        driver=rb.str("driver"),
-        options=dict(rb.sub("options", {}).rest()),
-        model=rb.raw("model", None),
-        speed_mm_s=rb.num("speed_mm_s", 100.0, lo=0.0, lo_open=True),
-        accel_mm_s2=(rb.num("accel_mm_s2", lo=0.0, lo_open=True) if rb.has("accel_mm_s2")
+        driver=rb.string("driver", ""),
+        options=(rb.sub("options") or Reader({}, "[robot.options]", file)).rest(),
+        model=model,
+        speed_mm_s=rb.number("speed_mm_s", 100.0, min=0.0, min_open=True),
+        accel_mm_s2=(rb.number("accel_mm_s2", None, min=0.0, min_open=True) if rb.has("accel_mm_s2")
                      else None),
-        move_timeout_s=rb.num("move_timeout_s", 120.0, lo=0.0, lo_open=True),
+        move_timeout_s=rb.number("move_timeout_s", 120.0, min=0.0, min_open=True),
     )
-    if robot.model is not None and not isinstance(robot.model, str):
-        raise rb.err("model", "a robot model name such as \"kr16_2\"", robot.model)
     rb.done()
 
-    sf = top.sub("safety")
-    sf.where = "[safety]"
+    sf = top.sub("safety", required=True)
+    assert sf is not None
     limits = None
     if sf.has("joint_limits_deg"):
-        lim = sf.vec_list("joint_limits_deg", 2)
-        limits = tuple((math.radians(a), math.radians(b)) for a, b in lim)
+        limits = tuple((math.radians(a), math.radians(b))
+                       for a, b in sf.vector_list("joint_limits_deg", 2))
     safety = SafetyEnvelope(
-        box_min_mm=sf.vec("box_min_mm", 3),  # type: ignore[arg-type]
-        box_max_mm=sf.vec("box_max_mm", 3),  # type: ignore[arg-type]
-        max_linear_speed_mm_s=sf.num("max_linear_speed_mm_s", lo=0.0, lo_open=True),
-        max_angular_speed_rad_s=math.radians(sf.num("max_angular_speed_deg_s", 30.0, lo=0.0,
-                                                    lo_open=True)),
-        max_joint_speed_rad_s=math.radians(sf.num("max_joint_speed_deg_s", 30.0, lo=0.0,
-                                                  lo_open=True)),
-        max_step_mm=sf.num("max_step_mm", 2000.0, lo=0.0, lo_open=True),
+        box_min_mm=_vec3(sf, "box_min_mm"),
+        box_max_mm=_vec3(sf, "box_max_mm"),
+        max_linear_speed_mm_s=sf.number("max_linear_speed_mm_s", None, min=0.0, min_open=True),
+        max_angular_speed_rad_s=math.radians(sf.number("max_angular_speed_deg_s", 30.0, min=0.0,
+                                                       min_open=True)),
+        max_joint_speed_rad_s=math.radians(sf.number("max_joint_speed_deg_s", 30.0, min=0.0,
+                                                     min_open=True)),
+        max_step_mm=sf.number("max_step_mm", 2000.0, min=0.0, min_open=True),
         joint_limits_rad=limits,
     )
     sf.done()
     if any(a >= b for a, b in zip(safety.box_min_mm, safety.box_max_mm, strict=True)):
-        raise ConfigError(f"{file}: [safety].box_min_mm: expected each component below box_max_mm")
+        raise sf.error("box_min_mm", "expected each component below box_max_mm")
     if robot.speed_mm_s > safety.max_linear_speed_mm_s:
         raise ConfigError(f"{file}: [robot].speed_mm_s: expected <= [safety].max_linear_speed_mm_s "
                           f"({safety.max_linear_speed_mm_s:g}), got {robot.speed_mm_s:g}")
 
-    pr = top.sub("procedure")
-    pr.where = "[procedure]"
-    conv = pr.str("pose_convention", "kuka_abc_deg", POSE_CONVENTIONS)
-    parse = _pose_parser(conv, pr)
+    pr = top.sub("procedure", required=True)
+    assert pr is not None
+    conv = pr.choice("pose_convention", "kuka_abc_deg", POSE_CONVENTIONS)
     if not pr.has("home"):
-        raise pr.err("home", "the home flange pose (required)")
-    home = parse("home", pr.raw("home"))
-    st = pr.sub("settle", {})
-    settle = SettleConfig(dwell_s=st.num("dwell_s", 0.5, lo=0.0),
-                          timeout_s=st.num("timeout_s", 30.0, lo=0.0, lo_open=True),
-                          pos_tol_mm=st.num("pos_tol_mm", 0.01, lo=0.0, lo_open=True),
-                          ang_tol_rad=math.radians(st.num("ang_tol_deg", 0.001, lo=0.0, lo_open=True)),
-                          n_avg=st.int("n_avg", 10, lo=1))
+        raise pr.error("home", "missing (the home flange pose is required)")
+    home = _pose(pr, "home", conv, pr.raw("home"))
+    st = pr.sub("settle") or Reader({}, "[procedure.settle]", file)
+    settle = SettleConfig(dwell_s=st.number("dwell_s", 0.5, min=0.0),
+                          timeout_s=st.number("timeout_s", 30.0, min=0.0, min_open=True),
+                          pos_tol_mm=st.number("pos_tol_mm", 0.01, min=0.0, min_open=True),
+                          ang_tol_rad=math.radians(st.number("ang_tol_deg", 0.001, min=0.0,
+                                                             min_open=True)),
+                          n_avg=st.integer("n_avg", 10, min=1))
     st.done()
     procedure = ProcedureConfig(
         pose_convention=conv,
         home=home,
-        axis_distance_mm=pr.num("axis_distance_mm", 300.0, lo=0.0, lo_open=True),
-        tcp_poses=_poses(pr, "tcp_poses", parse),
+        axis_distance_mm=pr.number("axis_distance_mm", 300.0, min=0.0, min_open=True),
+        tcp_poses=_poses(pr, "tcp_poses", conv),
         tcp_generate=_generate(pr, "tcp_generate", run_seed),
-        sample_poses=_poses(pr, "sample_poses", parse),
+        sample_poses=_poses(pr, "sample_poses", conv),
         sample_generate=_generate(pr, "sample_generate", run_seed + 1),
-        verify_poses=_poses(pr, "verify_poses", parse),
+        verify_poses=_poses(pr, "verify_poses", conv),
         verify_generate=_generate(pr, "verify_generate", run_seed + 2),
-        repeats=pr.int("repeats", 1, lo=1),
+        repeats=pr.integer("repeats", 1, min=1),
         settle=settle,
-        pause_between_s=pr.num("pause_between_s", 0.0, lo=0.0),
+        pause_between_s=pr.number("pause_between_s", 0.0, min=0.0),
     )
     pr.done()
     for what, given, gen in (("tcp_poses", procedure.tcp_poses, procedure.tcp_generate),
@@ -435,36 +343,36 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
             raise ConfigError(f"{file}: [procedure]: {what} (a list of poses) or "
                               f"{what.replace('poses', 'generate')} (a table) is required")
 
-    so = top.sub("solver", {})
-    so.where = "[solver]"
+    so = top.sub("solver") or Reader({}, "[solver]", file)
     noise = None
-    if so.has("noise"):
-        nz = so.sub("noise")
-        rep = nz.num("repeatability_sigma_mm", 0.0, lo=0.0)
+    nz = so.sub("noise")
+    if nz is not None:
+        rep = nz.number("repeatability_sigma_mm", 0.0, min=0.0)
         if nz.has("sigma_mm"):
-            noise = NoiseConfig(sigma_mm=nz.num("sigma_mm", lo=0.0, lo_open=True),
+            noise = NoiseConfig(sigma_mm=nz.number("sigma_mm", None, min=0.0, min_open=True),
                                 repeatability_sigma_mm=rep)
         else:
-            noise = NoiseConfig(range_sigma_mm=nz.num("range_sigma_mm", lo=0.0, lo_open=True),
-                                angle_sigma_rad=nz.num("angle_sigma_urad", lo=0.0, lo_open=True) * 1e-6,
-                                repeatability_sigma_mm=rep)
+            noise = NoiseConfig(
+                range_sigma_mm=nz.number("range_sigma_mm", None, min=0.0, min_open=True),
+                angle_sigma_rad=nz.number("angle_sigma_urad", None, min=0.0, min_open=True) * 1e-6,
+                repeatability_sigma_mm=rep)
         nz.done()
     robot_errors = None
-    if so.has("robot_errors"):
-        re_ = so.sub("robot_errors")
+    re_ = so.sub("robot_errors")
+    if re_ is not None:
         robot_errors = RobotErrorPrior(
-            joint_offset_sigma_deg=re_.num("joint_offset_sigma_deg", lo=0.0),
-            link_error_sigma_mm=re_.num("link_error_sigma_mm", lo=0.0),
-            axis_tilt_sigma_deg=re_.num("axis_tilt_sigma_deg", 0.0, lo=0.0),
-            draws=re_.int("draws", 300, lo=20))
+            joint_offset_sigma_deg=re_.number("joint_offset_sigma_deg", None, min=0.0),
+            link_error_sigma_mm=re_.number("link_error_sigma_mm", None, min=0.0),
+            axis_tilt_sigma_deg=re_.number("axis_tilt_sigma_deg", 0.0, min=0.0),
+            draws=re_.integer("draws", 300, min=20))
         re_.done()
     solver = SolverConfig(
-        method=so.str("method", "optimal", ("optimal", "cayley", "kabsch")),
+        method=so.choice("method", "optimal", ("optimal", "cayley", "kabsch")),
         noise=noise,
-        reject_outliers=so.bool("reject_outliers", False),
-        tolerance_mm=so.num("tolerance_mm", 0.5, lo=0.0, lo_open=True),
-        monte_carlo=so.int("monte_carlo", 0, lo=0),
-        seed=so.int("seed", run_seed, lo=0),
+        reject_outliers=so.boolean("reject_outliers", False),
+        tolerance_mm=so.number("tolerance_mm", 0.5, min=0.0, min_open=True),
+        monte_carlo=so.integer("monte_carlo", 0, min=0),
+        seed=so.integer("seed", run_seed, min=0),
         robot_errors=robot_errors,
     )
     so.done()
@@ -476,7 +384,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
     if top.has("mock"):
         mock = copy.deepcopy(top.raw("mock"))
         if not isinstance(mock, dict):
-            raise ConfigError(f"{file}: [mock] must be a table")
+            raise top.error("mock", "expected a table (the simulated cell)")
     top.done()
 
     return RunConfig(path=file, name=name, tracker=tracker, robot=robot, safety=safety,

@@ -47,18 +47,18 @@ def test_hash_ignores_layout_but_not_values(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("mutate", "message"),
     [
-        (lambda d: d["safety"].update(max_step=3), r"\[safety\]: unknown key\(s\) max_step"),
+        (lambda d: d["safety"].update(max_step=3), r"\[safety\]\.max_step: unknown key \(known keys here: .*max_step_mm"),
         (lambda d: d["procedure"].update(axis_distance_mm="far"),
-         r"\[procedure\]\.axis_distance_mm: expected a finite number, got 'far'"),
+         r"\[procedure\]\.axis_distance_mm: expected a finite number > 0, got 'far'"),
         (lambda d: d["procedure"].update(axis_distance_mm=-5.0),
          r"\[procedure\]\.axis_distance_mm: expected a number > 0"),
         (lambda d: d["procedure"]["tcp_poses"].__setitem__(1, [1, 2, 3]),
          r"\[procedure\]\.tcp_poses\[1\]: expected a list of 6 finite numbers"),
         (lambda d: d["solver"].update(method="magic"),
-         r"\[solver\]\.method: expected one of optimal, cayley, kabsch, got 'magic'"),
-        (lambda d: d.pop("robot"), r"missing table top level\.robot"),
+         r"\[solver\]\.method: expected one of 'optimal', 'cayley', 'kabsch', got 'magic'"),
+        (lambda d: d.pop("robot"), r"cell\.toml: robot: missing \(a table is required\)"),
         (lambda d: d["robot"].update(speed_mm_s=900.0), r"\[robot\]\.speed_mm_s: expected <= \[safety\]"),
-        (lambda d: d.update(extra={}), r"top level: unknown key\(s\) extra"),
+        (lambda d: d.update(extra={}), r"cell\.toml: extra: unknown key"),
         (lambda d: d["procedure"].pop("sample_poses"), r"sample_poses .* or sample_generate"),
     ],
 )

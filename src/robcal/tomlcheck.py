@@ -1,6 +1,7 @@
 """Strict reading of TOML tables: every key checked, unknown keys refused, errors name the key.
 
-Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number >= 0, got -1``.
+Used for every configuration robcal reads (run configs, the simulated cell). Messages look like
+``cells/a.toml: [mock.tracker].range_sigma_um: expected a number >= 0, got -1``.
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ class Reader:
 
     # ---- errors -------------------------------------------------------------------------
     def path(self, key: str | None) -> str:
-        return self.where if key is None else f"{self.where}.{key}"
+        if key is None:
+            return self.where or "top level"
+        return f"{self.where}.{key}" if self.where else key
 
     def error(self, key: str | None, msg: str) -> ConfigError:
         prefix = f"{self.file}: " if self.file else ""
@@ -50,7 +53,7 @@ class Reader:
                 raise self.error(key, "missing (a table is required)")
             return None
         inner = self.where[1:-1] if self.where.startswith("[") and self.where.endswith("]") else self.where
-        return Reader(self.table[key], f"[{inner}.{key}]", self.file)
+        return Reader(self.table[key], f"[{inner}.{key}]" if inner else f"[{key}]", self.file)
 
     def subs(self, key: str) -> list[Reader]:
         """An array of tables ``[[where.key]]`` (empty when absent)."""
@@ -59,15 +62,22 @@ class Reader:
             return []
         v = self.table[key]
         inner = self.where.strip("[]")
+        name = f"{inner}.{key}" if inner else key
         if not isinstance(v, list):
-            raise self.error(key, f"expected an array of tables ([[{inner}.{key}]]), got {_show(v)}")
-        return [Reader(t, f"[[{inner}.{key}]] #{i + 1}", self.file) for i, t in enumerate(v)]
+            raise self.error(key, f"expected an array of tables ([[{name}]]), got {_show(v)}")
+        return [Reader(t, f"[[{name}]] #{i + 1}", self.file) for i, t in enumerate(v)]
 
     def done(self) -> None:
         extra = sorted(set(self.table) - self._seen)
         if extra:
             known = ", ".join(sorted(self._seen)) or "none"
             raise self.error(extra[0], f"unknown key (known keys here: {known})")
+
+    def rest(self) -> dict[str, Any]:
+        """Every key not read yet (an option table forwarded whole to a driver, which checks it)."""
+        out = {k: v for k, v in self.table.items() if k not in self._seen}
+        self._seen.update(out)
+        return out
 
     # ---- values -------------------------------------------------------------------------
     def raw(self, key: str, default: Any = None) -> Any:
@@ -144,6 +154,23 @@ class Reader:
         if check is not None and (msg := check(a)):
             raise self.error(key, f"{msg}, got {_show(v)}")
         return a
+
+
+    def vector_list(self, key: str, n: int, *, what: str = "numbers") -> list[np.ndarray]:
+        """A list of lists of ``n`` finite numbers (empty when absent); errors name the item."""
+        self._seen.add(key)
+        v = self.table.get(key, [])
+        if not isinstance(v, list):
+            raise self.error(key, f"expected a list of [{n} {what}] entries, got {_show(v)}")
+        out = []
+        for i, item in enumerate(v):
+            ok = (isinstance(item, list) and len(item) == n
+                  and all(not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(float(x))
+                          for x in item))
+            if not ok:
+                raise self.error(f"{key}[{i}]", f"expected a list of {n} finite {what}, got {_show(item)}")
+            out.append(np.asarray(item, dtype=np.float64))
+        return out
 
 
 def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
