@@ -52,7 +52,7 @@ def axis_targets(home: Pose, distance_mm: float) -> list[Target]:
 
 def generate_positions(gen: GenerateConfig, orientation: np.ndarray, *, phase: str,
                        accept: Callable[[Pose], bool] | None = None,
-                       candidates: int = 400) -> list[Pose]:
+                       candidates: int = 150) -> list[Pose]:
     """Spread ``gen.count`` positions over the region (farthest-point selection among seeded
     random candidates), flange orientation ``orientation`` tilted by up to ``gen.tilt_deg``."""
     rng = np.random.default_rng(gen.seed)
