@@ -18,7 +18,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,40 @@ MOCK_READY_TIMEOUT_S = 60.0
 @dataclass
 class MockProcess:
     proc: subprocess.Popen[str]
-    addresses: dict[str, Any]
+    log_path: Path | None = None
+    addresses: dict[str, Any] | None = None
+
+    def wait_ready(self, timeout_s: float = MOCK_READY_TIMEOUT_S) -> dict[str, Any]:
+        """Wait for the child's address line (once) and return the addresses."""
+        if self.addresses is not None:
+            return self.addresses
+        proc = self.proc
+        assert proc.stdout is not None
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout_s
+        line = ""
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                break
+            if sel.select(timeout=0.2):
+                line = proc.stdout.readline()
+                break
+        sel.close()
+        if not line:
+            self.stop()
+            err = ""
+            if self.log_path and self.log_path.exists():
+                tail = self.log_path.read_text(encoding="utf-8").strip().splitlines()
+                err = tail[-1] if tail else ""
+            raise RobcalError(f"the mock devices did not start within {timeout_s:g} s"
+                              + (f": {err}" if err else ""))
+        try:
+            self.addresses = json.loads(line)
+        except json.JSONDecodeError as exc:
+            self.stop()
+            raise RobcalError(f"unexpected first line from the mock process: {line!r}") from exc
+        return self.addresses
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -65,49 +98,25 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 
 def start_mocks(config_path: str, *, robot_address: str | None = None,
-                extra_args: list[str] | None = None, log_path: str | Path | None = None) -> MockProcess:
-    """Start ``robcal mock serve`` in a child process and wait for its address line.
-    The child's log (stderr) goes to ``log_path`` (or is discarded)."""
+                extra_args: list[str] | None = None, log_path: str | Path | None = None,
+                wait: bool = True) -> MockProcess:
+    """Start ``robcal mock serve`` in a child process (and by default wait for its address
+    line). The child's log (stderr) goes to ``log_path`` (or is discarded)."""
     args = [sys.executable, "-m", "robcal", "-v", "mock", "serve", config_path, "--json"]
     if robot_address:
         args += ["--robot-address", robot_address]
     args += extra_args or []
-    env = dict(os.environ)
     log_fh = open(log_path, "a", encoding="utf-8") if log_path else subprocess.DEVNULL
     try:
         proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                stderr=log_fh, text=True, env=env)
+                                stderr=log_fh, text=True, env=dict(os.environ))
     finally:
         if log_path:
             log_fh.close()  # type: ignore[union-attr]
-    assert proc.stdout is not None
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
-    deadline = time.monotonic() + MOCK_READY_TIMEOUT_S
-    line = ""
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            break
-        if sel.select(timeout=0.2):
-            line = proc.stdout.readline()
-            break
-    sel.close()
-    if not line:
-        proc.kill()
-        proc.wait()
-        err = ""
-        if log_path and Path(log_path).exists():
-            tail = Path(log_path).read_text(encoding="utf-8").strip().splitlines()
-            err = tail[-1] if tail else ""
-        raise RobcalError(f"the mock devices did not start within {MOCK_READY_TIMEOUT_S:g} s"
-                          + (f": {err}" if err else ""))
-    try:
-        addresses = json.loads(line)
-    except json.JSONDecodeError as exc:
-        proc.kill()
-        proc.wait()
-        raise RobcalError(f"unexpected first line from the mock process: {line!r}") from exc
-    return MockProcess(proc, addresses)
+    mp = MockProcess(proc, Path(log_path) if log_path else None)
+    if wait:
+        mp.wait_ready()
+    return mp
 
 
 def truth_of(cfg: RunConfig) -> Any:
@@ -125,9 +134,10 @@ def default_out_dir(cfg: RunConfig) -> Path:
 
 
 @contextlib.contextmanager
-def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[tuple[RunConfig, dict[str, Any]]]:
-    """Start the config's mocks in a child process; yield the config pointed at them and the
-    provenance to journal. The mocks stop when the block ends."""
+def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[RunConfig, dict[str, Any]]]]:
+    """Start the config's mocks in a child process; yield a function that waits until they
+    listen and returns the config pointed at them plus the provenance to journal (so the
+    caller can do its pre-flight while the mocks start). The mocks stop when the block ends."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
     robot_opts: dict[str, Any] = {}
@@ -136,10 +146,15 @@ def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[tuple[RunConfig, dic
         robot_address = f"127.0.0.1:{free_udp_port()}"
         robot_opts = {"listen": robot_address}
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    with start_mocks(cfg.path, robot_address=robot_address,
+    with start_mocks(cfg.path, robot_address=robot_address, wait=False,
                      log_path=Path(out_dir) / "mocks.log") as mocks:
-        live = cfg.with_addresses({"url": mocks.addresses["tracker"]["url"]}, robot_opts)
-        yield live, {"dry_run": True, "mock_addresses": mocks.addresses}
+
+        def live() -> tuple[RunConfig, dict[str, Any]]:
+            addresses = mocks.wait_ready()
+            return (cfg.with_addresses({"url": addresses["tracker"]["url"]}, robot_opts),
+                    {"dry_run": True, "mock_addresses": addresses})
+
+        yield live
 
 
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
@@ -155,8 +170,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
     truth = truth_of(cfg)
     t0 = time.monotonic()
-    with mocked(cfg, out_dir) as (live, provenance):
-        outcome = execute(live, out_dir, resume=resume, quiet=quiet, extra_provenance=provenance)
+    with mocked(cfg, out_dir) as live:
+        outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live)
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}
 

@@ -25,7 +25,8 @@ AXES = ("x", "y", "z")
 
 def _fig_to_png(fig: Any) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
     return buf.getvalue()
 
@@ -42,8 +43,8 @@ def _per_point_plot(ver: dict[str, Any], title: str) -> bytes:
         ax.set_xticks(idx)
         ax.tick_params(axis="x", labelsize=7)
     ax.axhline(0.0, color="0.5", lw=0.5)
-    ax.set_xlabel("verification point")
-    ax.set_ylabel("measured − transformed (mm, tracker frame)")
+    ax.set_xlabel("verification point (errors along the tracker axes)")
+    ax.set_ylabel("measured − transformed (mm)")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, ncol=4)
     return _fig_to_png(fig)

@@ -99,8 +99,12 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
         res["design"] = cmp.to_json() | {"summary": cmp.sentence()}
     jpath = out_dir / "journal.jsonl"
     if jpath.exists():
+        state = read_journal(jpath)
         res["faults"] = [{k: r.get(k) for k in ("seq", "during", "error", "message", "attempt")}
-                         for r in read_journal(jpath).faults]
+                         for r in state.faults]
+        link = [r["robot"] for r in state.records if r["type"] == "link_stats"]
+        if link:
+            res["robot_link_stats"] = link  # one per session (a resumed run has several)
     return res
 
 

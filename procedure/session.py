@@ -9,6 +9,7 @@ different devices, replays the journal up to its last checkpoint and continues l
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -107,10 +108,14 @@ def reach_filter(cfg: RunConfig) -> Callable[[Pose], bool]:
 
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
             tracker: Tracker | None = None, robot: Robot | None = None,
-            extra_provenance: dict[str, Any] | None = None, check: bool = False) -> RunOutcome:
+            extra_provenance: dict[str, Any] | None = None, check: bool = False,
+            devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None) -> RunOutcome:
     """Run (or resume) the full procedure and journal it into ``out_dir``.
 
     ``check=True``: the recalibration check instead (home and the verification points only).
+    ``devices_config``: called after the pre-flight, before any device is opened; returns the
+    configuration whose driver options to use and provenance to journal (a dry-run points the
+    drivers at its mocks this way, while they start).
     """
     out = Path(out_dir)
     jpath = out / JOURNAL
@@ -131,6 +136,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     for f in findings:
         log.warning("pre-flight: %s", f.message)
 
+    if devices_config is not None:
+        cfg, more = devices_config()
+        extra_provenance = {**(extra_provenance or {}), **more}
     if tracker is None or robot is None:
         tracker, robot = build_devices(cfg)
     with tracker, robot:
@@ -150,8 +158,24 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet))
             plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
-            points = runner.run(plan)
+            try:
+                points = runner.run(plan)
+            finally:
+                _journal_link_stats(robot, journal)
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)
+
+
+def _journal_link_stats(robot: Robot, journal: Journal) -> None:
+    """Streaming back-ends (RSI) report cycle statistics: keep them with the run."""
+    stats = getattr(robot, "stats", None)
+    if not callable(stats):
+        return
+    try:
+        st = stats()
+        data = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
+    except Exception as exc:
+        data = {"error": str(exc)}
+    journal.append({"type": "link_stats", "robot": data})
 
 
 def _prepare_tracker(cfg: RunConfig, tracker: Tracker, journal: Journal) -> None:

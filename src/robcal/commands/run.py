@@ -136,9 +136,9 @@ def _check(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / (
         f"check-{Path(cfg.path).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.dry_run:
-        with mocked(cfg, out) as (live, provenance):
-            outcome = execute(live, out, resume=args.resume, quiet=args.quiet, check=True,
-                              extra_provenance=provenance)
+        with mocked(cfg, out) as live:
+            outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
+                              devices_config=live)
     else:
         outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True)
     res, path = finish_check(cfg, outcome, calibration, args.history)
