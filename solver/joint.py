@@ -20,10 +20,9 @@ from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
 from robcal.solver.poses import Pose, log_so3
-from robcal.solver.rigid import as_points
+from robcal.solver.rigid import TransformFit, as_points
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.tcp import flange_arrays
-from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -36,7 +35,7 @@ def _ro(a: ArrayLike) -> Any:
 
 
 @dataclass(frozen=True)
-class JointFit:
+class JointFit(TransformFit):
     """Joint adjustment result. Residuals (n, 3) are measured − predicted tracker points (mm,
     tracker frame) for every input point; RMSE figures are over the used points."""
 
@@ -57,25 +56,6 @@ class JointFit:
     noise: TrackerNoise | None
     iterations: int
     converged: bool
-
-    @property
-    def n_points(self) -> int:
-        return int(self.residuals_mm.shape[0])
-
-    @property
-    def pose(self) -> Pose:
-        return Pose(self.tracker_from_base[:3, :3], self.tracker_from_base[:3, 3])
-
-    @property
-    def base_from_tracker(self) -> FloatArray:
-        return self.pose.inverse().matrix
-
-    @property
-    def sigma0_mm(self) -> float:
-        return float(np.sqrt(self.variance_factor))
-
-    def uncertainty(self, k: float = 2.0) -> Uncertainty:
-        return uncertainty_from_covariance(self.covariance, k=k)
 
     def correlation(self) -> FloatArray:
         sd = np.sqrt(np.diag(self.covariance))

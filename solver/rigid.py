@@ -129,36 +129,17 @@ def cayley_batch(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, 
 # ---- result --------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class RigidFit:
-    """A fitted ``tracker_from_base`` with its residuals and uncertainty.
+class TransformFit:
+    """What every fitted ``tracker_from_base`` offers (a mixin of the result dataclasses).
 
-    ``tracker_from_base``: 4×4, maps base coordinates (mm) into the tracker frame.
-    ``residuals_mm``: (n, 3) measured − fitted tracker point, tracker frame, input order (every
-    point, also flagged ones). ``errors_mm``: their norms. ``rmse_mm`` (3D: √mean |r|²),
-    ``rmse_axis_mm`` (per tracker axis), ``max_error_mm``: over the points used in the fit.
-    ``outliers``: 0-based indices flagged as gross errors (excluded only if ``reject_outliers``).
-    ``covariance``: 6×6 over (δθ rad in {L}, translation mm); with a noise model it is the
-    model's; without one it is scaled by the a-posteriori ``variance_factor`` (mm²).
+    ``tracker_from_base`` (4×4, mm) maps base coordinates into the tracker frame;
+    ``residuals_mm`` (n, 3); ``covariance`` over (δθ rad {L}, t mm, ...); ``variance_factor``.
     """
 
-    method: str
     tracker_from_base: FloatArray
     residuals_mm: FloatArray
-    errors_mm: FloatArray
-    rmse_mm: float
-    rmse_axis_mm: FloatArray
-    max_error_mm: float
-    outliers: tuple[int, ...]
-    used: BoolArray
     covariance: FloatArray
     variance_factor: float
-    dof: int
-    chi2: Chi2Test | None
-    outlier_test: OutlierTest
-    noise: TrackerNoise | None
-    iterations: int
-    cayley_parameters: FloatArray | None = field(default=None)
 
     @property
     def n_points(self) -> int:
@@ -190,6 +171,38 @@ class RigidFit:
 
     def uncertainty(self, k: float = 2.0) -> Uncertainty:
         return uncertainty_from_covariance(self.covariance, k=k)
+
+
+@dataclass(frozen=True)
+class RigidFit(TransformFit):
+    """A fitted ``tracker_from_base`` with its residuals and uncertainty.
+
+    ``tracker_from_base``: 4×4, maps base coordinates (mm) into the tracker frame.
+    ``residuals_mm``: (n, 3) measured − fitted tracker point, tracker frame, input order (every
+    point, also flagged ones). ``errors_mm``: their norms. ``rmse_mm`` (3D: √mean |r|²),
+    ``rmse_axis_mm`` (per tracker axis), ``max_error_mm``: over the points used in the fit.
+    ``outliers``: 0-based indices flagged as gross errors (excluded only if ``reject_outliers``).
+    ``covariance``: 6×6 over (δθ rad in {L}, translation mm); with a noise model it is the
+    model's; without one it is scaled by the a-posteriori ``variance_factor`` (mm²).
+    """
+
+    method: str
+    tracker_from_base: FloatArray
+    residuals_mm: FloatArray
+    errors_mm: FloatArray
+    rmse_mm: float
+    rmse_axis_mm: FloatArray
+    max_error_mm: float
+    outliers: tuple[int, ...]
+    used: BoolArray
+    covariance: FloatArray
+    variance_factor: float
+    dof: int
+    chi2: Chi2Test | None
+    outlier_test: OutlierTest
+    noise: TrackerNoise | None
+    iterations: int
+    cayley_parameters: FloatArray | None = field(default=None)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (lists and floats), keys as in docs/formats.md."""
