@@ -217,12 +217,13 @@ config {html.escape(str(prov.get('config_path', '')))} (sha256 {html.escape(str(
 <p><b>tracker_from_base</b> maps robot-base coordinates (mm) into the tracker frame:
 p_tracker = R · p_base + t.</p>
 {_matrix(result.get('tracker_from_base', [[0] * 4] * 4))}
-<p>As a KUKA frame (X, Y, Z mm; A, B, C deg, Rz·Ry·Rx): {html.escape(', '.join(f'{k_}={v_:.4f}' for k_, v_ in kuka.items()))}</p>
+<p>tracker_from_base as X, Y, Z (mm), A, B, C (deg, KUKA Rz·Ry·Rx): {html.escape(', '.join(f'{k_}={v_:.4f}' for k_, v_ in kuka.items()))}</p>
 {_controller_html(result)}
 <p><b>TCP</b> (reflector centre in the flange frame): {html.escape(', '.join(f'{c:.4f}' for c in result.get('tcp_mm', [])))} mm</p>
 <h2>Uncertainty</h2>
 {_table(unc_rows, ['parameter', 'unit', '1σ x', '1σ y', '1σ z', f'k={k} x', f'k={k} y', f'k={k} z'])}
 <p class="small">{html.escape(str(unc.get('basis', '')))}</p>
+{_chi2_html(result)}
 {dry_html}
 <h2>Verification</h2>
 {img('verify_initial')}{img('verify_optimized')}{img('rmse')}
@@ -239,11 +240,29 @@ p_tracker = R · p_base + t.</p>
     return path
 
 
+def _chi2_html(result: dict[str, Any]) -> str:
+    chi2 = (result.get("fit") or {}).get("chi2")
+    if not chi2:
+        sigma0 = (result.get("fit") or {}).get("sigma0_mm")
+        return "" if sigma0 is None else f"<p>No noise model given: a-posteriori σ0 = {sigma0:.4f} mm per axis.</p>"
+    vf = chi2.get("variance_factor", float("nan"))
+    if chi2.get("passed"):
+        return f"<p>χ² test of the noise model passed (variance factor {vf:.2f}).</p>"
+    return (f'<p class="warn">χ² test: the residuals are {np.sqrt(vf):.1f}× larger than the tracker noise '
+            "model explains (variance factor "
+            f"{vf:.2f}). On an uncalibrated robot this is its own positioning error; the uncertainty "
+            "above accounts for it as stated in its basis.</p>")
+
+
 def _controller_html(result: dict[str, Any]) -> str:
     frames = result.get("controller_frames") or {}
     if not frames:
         return ""
-    rows = "".join(f"<li><code>{html.escape(k)}</code>: <code>{html.escape(v)}</code></li>"
+    labels = {"kuka_base_data_tracker_frame": "KUKA BASE_DATA: the tracker frame in the robot base "
+                                              "(base_from_tracker)",
+              "kuka_tool_data_reflector": "KUKA TOOL_DATA: the reflector on the flange",
+              "ur_tcp_reflector": "UR set_tcp: the reflector on the flange (m)"}
+    rows = "".join(f"<li>{html.escape(labels.get(k, k))}: <code>{html.escape(v)}</code></li>"
                    for k, v in frames.items())
     return f"<p>For the controllers:</p><ul>{rows}</ul>"
 

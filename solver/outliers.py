@@ -30,6 +30,11 @@ BoolArray = NDArray[np.bool_]
 
 DEFAULT_ALPHA = 0.01
 _CHI2_3_MEDIAN = float(stats.chi2.median(3))
+#: When the robust (median) variance factor of the residuals exceeds this, the noise model does
+#: not describe the scatter (e.g. the robot's own positioning errors dominate it): points are
+#: then tested against the rest of the data instead of against the model, so systematic robot
+#: errors are not reported as gross errors.
+MODEL_SCALE_LIMIT = 4.0
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,8 @@ def snoop(
     n = r.shape[0]
     k = start.jacobian.shape[-1]
     t0 = np.einsum("ni,nij,nj->n", r, w, r)
+    if noise_known and float(np.median(t0)) / _CHI2_3_MEDIAN > MODEL_SCALE_LIMIT:
+        noise_known = False  # the model explains less than half the scatter: test against the rest
     if not noise_known:
         s2 = float(np.median(t0)) / _CHI2_3_MEDIAN
         t0 = t0 / max(s2, 1e-300)
