@@ -19,7 +19,7 @@ from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
-from robcal.solver.poses import Pose, log_so3
+from robcal.solver.poses import Pose
 from robcal.solver.rigid import TransformFit, as_points
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.tcp import flange_arrays
@@ -63,30 +63,8 @@ class JointFit(TransformFit):
         return c
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "tracker_from_base": self.tracker_from_base.tolist(),
-            "base_from_tracker": self.base_from_tracker.tolist(),
-            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_so3(self.tracker_from_base[:3, :3])))),
-            "tcp_mm": self.tcp_mm.tolist(),
-            "covariance": self.covariance.tolist(),
-            "n_points": self.n_points,
-            "n_used": int(self.used.sum()),
-            "rmse_mm": self.rmse_mm,
-            "rmse_axis_mm": self.rmse_axis_mm.tolist(),
-            "max_error_mm": self.max_error_mm,
-            "residuals_mm": self.residuals_mm.tolist(),
-            "errors_mm": self.errors_mm.tolist(),
-            "outliers": list(self.outliers),
-            "outlier_statistic": self.outlier_test.statistic.tolist(),
-            "outlier_threshold": self.outlier_test.threshold,
-            "variance_factor": self.variance_factor,
-            "sigma0_mm": self.sigma0_mm if self.noise is None else None,
-            "dof": self.dof,
-            "chi2": None if self.chi2 is None else self.chi2.as_dict(),
-            "iterations": self.iterations,
-            "converged": self.converged,
-            "uncertainty": self.uncertainty().as_dict(),
-        }
+        return {**self.fit_dict(), "tcp_mm": self.tcp_mm.tolist(), "iterations": self.iterations,
+                "converged": self.converged}
 
 
 def joint_model(base_from_flange: Sequence[Pose] | ArrayLike) -> Model:

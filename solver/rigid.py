@@ -138,8 +138,42 @@ class TransformFit:
 
     tracker_from_base: FloatArray
     residuals_mm: FloatArray
+    errors_mm: FloatArray
     covariance: FloatArray
     variance_factor: float
+    rmse_mm: float
+    rmse_axis_mm: FloatArray
+    max_error_mm: float
+    outliers: tuple[int, ...]
+    used: BoolArray
+    outlier_test: OutlierTest
+    dof: int
+    chi2: Chi2Test | None
+    noise: TrackerNoise | None
+
+    def fit_dict(self) -> dict[str, Any]:
+        """The JSON-ready keys every fit has (docs/formats.md)."""
+        return {
+            "tracker_from_base": self.tracker_from_base.tolist(),
+            "base_from_tracker": self.base_from_tracker.tolist(),
+            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_batch(self.rotation[None])[0]))),
+            "n_points": self.n_points,
+            "n_used": int(self.used.sum()),
+            "rmse_mm": self.rmse_mm,
+            "rmse_axis_mm": self.rmse_axis_mm.tolist(),
+            "max_error_mm": self.max_error_mm,
+            "residuals_mm": self.residuals_mm.tolist(),
+            "errors_mm": self.errors_mm.tolist(),
+            "outliers": list(self.outliers),
+            "outlier_statistic": self.outlier_test.statistic.tolist(),
+            "outlier_threshold": self.outlier_test.threshold,
+            "covariance": self.covariance.tolist(),
+            "variance_factor": self.variance_factor,
+            "sigma0_mm": self.sigma0_mm if self.noise is None else None,
+            "dof": self.dof,
+            "chi2": None if self.chi2 is None else self.chi2.as_dict(),
+            "uncertainty": self.uncertainty().as_dict(),
+        }
 
     @property
     def n_points(self) -> int:
@@ -206,29 +240,9 @@ class RigidFit(TransformFit):
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (lists and floats), keys as in docs/formats.md."""
-        d: dict[str, Any] = {
-            "method": self.method,
-            "tracker_from_base": self.tracker_from_base.tolist(),
-            "base_from_tracker": self.base_from_tracker.tolist(),
-            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_batch(self.rotation[None])[0]))),
-            "n_points": self.n_points,
-            "n_used": int(self.used.sum()),
-            "rmse_mm": self.rmse_mm,
-            "rmse_axis_mm": self.rmse_axis_mm.tolist(),
-            "max_error_mm": self.max_error_mm,
-            "residuals_mm": self.residuals_mm.tolist(),
-            "errors_mm": self.errors_mm.tolist(),
-            "outliers": list(self.outliers),
-            "outlier_statistic": self.outlier_test.statistic.tolist(),
-            "outlier_threshold": self.outlier_test.threshold,
-            "covariance": self.covariance.tolist(),
-            "variance_factor": self.variance_factor,
-            "dof": self.dof,
-            "chi2": None if self.chi2 is None else self.chi2.as_dict(),
-            "uncertainty": self.uncertainty().as_dict(),
-        }
-        if self.noise is None:
-            d["sigma0_mm"] = self.sigma0_mm
+        d: dict[str, Any] = {"method": self.method, **self.fit_dict()}
+        if d["sigma0_mm"] is None:
+            del d["sigma0_mm"]
         if self.cayley_parameters is not None:
             d["cayley_abc"] = self.cayley_parameters.tolist()
         return d

@@ -369,6 +369,17 @@ def _pose_block(title: str, m: np.ndarray) -> list[str]:
     return lines
 
 
+def _variance_line(fit: Any) -> str:
+    """The χ² verdict with a noise model, else the a-posteriori σ0 the covariance is scaled by."""
+    if fit.chi2 is not None:
+        c = fit.chi2
+        return (f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
+                f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
+                f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}")
+    return (f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (variance factor "
+            f"{fit.variance_factor:.4g} mm², dof {fit.dof}); the covariance is scaled by it")
+
+
 def _uncertainty_lines(u: Any, what_t: str) -> list[str]:
     lines = [
         f"  rotation about tracker x, y, z  : {_vec(u.rotation_expanded_arcsec, 2, 8)}  arcsec"
@@ -438,19 +449,7 @@ def pairs_summary(
         f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis x {_f(fit.rmse_axis_mm[0])}  y {_f(fit.rmse_axis_mm[1])}"
         f"  z {_f(fit.rmse_axis_mm[2])} mm   max {_f(fit.max_error_mm)} mm"
     )
-    if fit.chi2 is not None:
-        c = fit.chi2
-        o.append(
-            f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
-            f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
-            f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}"
-        )
-    else:
-        o.append(
-            f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm "
-            f"(variance factor {fit.variance_factor:.4g} mm², "
-            f"dof {fit.dof}); the covariance is scaled by it"
-        )
+    o.append(_variance_line(fit))
     o.append("")
     u = uncertainty_from_covariance(fit.covariance, k=2.0)
     o.append("Expanded uncertainty (k = 2, ≈95 %), from the linearised covariance:")
@@ -570,18 +569,7 @@ def calibration_summary(
         f"  3D RMSE {_f(fit.rmse_mm)} mm   per axis {_vec(fit.rmse_axis_mm, 4, 7)} mm   "
         f"max {_f(fit.max_error_mm)} mm"
     )
-    if fit.chi2 is not None:
-        c = fit.chi2
-        o.append(
-            f"  χ² test of the noise model: variance factor {c.variance_factor:.3f} "
-            f"(accept {c.lower:.2f}..{c.upper:.2f}, dof {c.dof}, p = {c.p_value:.3g}): "
-            f"{'PASS' if c.passed else 'FAIL: the noise model does not explain the residuals'}"
-        )
-    else:
-        o.append(
-            f"  a-posteriori σ0 per axis {_f(fit.sigma0_mm)} mm (dof {fit.dof}); "
-            "the covariance is scaled by it"
-        )
+    o.append(_variance_line(fit))
     if cal.outliers:
         rows = ", ".join(f"line {lines_no[i]} ({phases[i]})" for i in cal.outliers)
         action = (
