@@ -9,13 +9,14 @@ that, so a fit that only reports it is over-confident against the robot's real m
 This module propagates a prior on the robot's kinematic errors (type B, from the maker's
 accuracy figures or experience) linearly through the weighted least-squares fit:
 
-    δparams = G δy,   G = (Jᵀ W J)⁻¹ Jᵀ W,
+    δparams = G S ε,   G = (Jᵀ W J)⁻¹ Jᵀ W,   ε ~ N(0, I),
 
 with J the joint model's Jacobian over (δθ rad, t mm, p mm) at the estimate (the same model as
-:mod:`robcal.procedure.information`), W the fit's weights, and δy the change in the tracker
-points that an arm drawn from the prior (``Kinematics.perturbed``) causes at the measured joint
-configurations. The covariance of ``G δy`` over the draws is the kinematic contribution, added to
-the tracker-noise covariance.
+:mod:`robcal.procedure.information`), W the fit's weights, and S the sensitivity of the tracker
+points at the measured joint configurations to each geometric error parameter at its 1σ size
+(joint zero offsets, link-vector shifts, axis tilts: exactly the parameters of
+``Kinematics.perturbed``, each displaced alone). The kinematic contribution to the covariance is
+``(G S)(G S)ᵀ``, added to the tracker-noise covariance — deterministic, no sampling.
 """
 
 from __future__ import annotations
@@ -38,13 +39,30 @@ class KinematicPrior:
     joint_offset_sigma_deg: float
     link_error_sigma_mm: float
     axis_tilt_sigma_deg: float = 0.0
-    draws: int = 300
+
+
+class _OneParameter:
+    """Stands in for the random generator of ``Kinematics.perturbed``: every standard-normal draw
+    is 0 except parameter ``k`` (in the order perturbed draws them), which is 1 — so the arm it
+    builds is the nominal one displaced by 1σ along one error parameter."""
+
+    def __init__(self, k: int) -> None:
+        self.k = k
+        self.pos = 0
+
+    def normal(self, loc: float, scale: float, size: Any) -> np.ndarray:
+        shape = (size,) if isinstance(size, int) else tuple(size)
+        m = int(np.prod(shape))
+        out = np.zeros(m)
+        if self.pos <= self.k < self.pos + m:
+            out[self.k - self.pos] = 1.0
+        self.pos += m
+        return loc + scale * out.reshape(shape)
 
 
 def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
                          tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
-                         noise: TrackerNoise | None, prior: KinematicPrior,
-                         seed: int = 0) -> np.ndarray:
+                         noise: TrackerNoise | None, prior: KinematicPrior) -> np.ndarray:
     """9×9 covariance over (δθ rad, t mm, tcp mm) caused by the kinematic prior (linearised)."""
     try:
         from robcal.mocks.kinematics import nominal
@@ -72,20 +90,27 @@ def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: 
             w[3 * i:3 * i + 3, 3 * i:3 * i + 3] = np.linalg.inv(c)
     gain = np.linalg.solve(jac.T @ w @ jac, jac.T @ w)  # (9, 3n)
     nominal_pts = np.array([f.apply(p) for f in flanges])
-    rng = np.random.default_rng(seed)
-    out = np.zeros((prior.draws, 9))
-    for k in range(prior.draws):
-        arm = nom.perturbed(rng, joint_offset_sigma_rad=np.radians(prior.joint_offset_sigma_deg),
+    j = nom.n_joints
+    sigmas = ([prior.joint_offset_sigma_deg] * j + [prior.link_error_sigma_mm] * (3 * (j + 1))
+              + [prior.axis_tilt_sigma_deg] * (2 * j))
+    columns = []
+    for k, sigma in enumerate(sigmas):
+        if sigma == 0.0:
+            continue
+        arm = nom.perturbed(_OneParameter(k),  # type: ignore[arg-type]
+                            joint_offset_sigma_rad=np.radians(prior.joint_offset_sigma_deg),
                             link_error_sigma_mm=prior.link_error_sigma_mm,
                             axis_tilt_sigma_rad=np.radians(prior.axis_tilt_sigma_deg))
-        true_pts = np.array([arm.fk(qi).apply(p) for qi in q])
-        dy = (true_pts - nominal_pts) @ r.T
-        out[k] = gain @ dy.ravel()
-    cov: np.ndarray = np.cov(out, rowvar=False, bias=False)
+        moved = np.array([arm.fk(qi).apply(p) for qi in q])
+        columns.append(gain @ ((moved - nominal_pts) @ r.T).ravel())
+    if not columns:
+        return np.zeros((9, 9))
+    gs = np.array(columns).T  # (9, m): the fit's response to each 1σ error
+    cov: np.ndarray = gs @ gs.T
     return cov
 
 
 def describe(prior: KinematicPrior) -> dict[str, Any]:
     return {"joint_offset_sigma_deg": prior.joint_offset_sigma_deg,
             "link_error_sigma_mm": prior.link_error_sigma_mm,
-            "axis_tilt_sigma_deg": prior.axis_tilt_sigma_deg, "draws": prior.draws}
+            "axis_tilt_sigma_deg": prior.axis_tilt_sigma_deg}

@@ -108,7 +108,6 @@ class RobotErrorPrior:
     joint_offset_sigma_deg: float
     link_error_sigma_mm: float
     axis_tilt_sigma_deg: float
-    draws: int
 
 
 @dataclass(frozen=True)
@@ -363,8 +362,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         robot_errors = RobotErrorPrior(
             joint_offset_sigma_deg=re_.number("joint_offset_sigma_deg", None, min=0.0),
             link_error_sigma_mm=re_.number("link_error_sigma_mm", None, min=0.0),
-            axis_tilt_sigma_deg=re_.number("axis_tilt_sigma_deg", 0.0, min=0.0),
-            draws=re_.integer("draws", 300, min=20))
+            axis_tilt_sigma_deg=re_.number("axis_tilt_sigma_deg", 0.0, min=0.0))
         re_.done()
     solver = SolverConfig(
         method=so.choice("method", "optimal", ("optimal", "cayley", "kabsch")),

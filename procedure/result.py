@@ -130,7 +130,7 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
             cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
             cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise_model(cfg),
             KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
-                           prior.axis_tilt_sigma_deg, prior.draws), seed=cfg.solver.seed)
+                           prior.axis_tilt_sigma_deg))
         total = cov_fit + cov_kin
         policy = ("fit covariance (tracker noise and repeatability) + the robot's kinematic errors "
                   f"propagated through the fit ({describe(prior)})")
