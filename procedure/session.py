@@ -148,7 +148,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             state = read_journal(jpath)
             check_resume(state, cfg, devices, jpath)
         with Journal(jpath) as journal:
-            rec = start_record("resume" if resume else "start", cfg.path, cfg.sha256, devices)
+            # the absolute config path, so `robcal run --resume RUN_DIR` works from any folder
+            rec = start_record("resume" if resume else "start", str(Path(cfg.path).resolve()),
+                               cfg.sha256, devices)
             rec["preflight"] = [f.to_json() for f in findings]
             if extra_provenance:
                 rec["provenance"] = extra_provenance
