@@ -163,7 +163,7 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
 
     Returns the report path and a few summary lines for the terminal.
     """
-    from robcal.procedure.result import finish_run, truth_comparison
+    from robcal.procedure.result import finish_run, summary_lines, truth_comparison
     from robcal.procedure.session import execute
 
     if cfg.mock is None:
@@ -182,9 +182,11 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
         return {"dry_run": cmp}
 
     report = finish_run(cfg, outcome, extra=extra)
-    design = json.loads((Path(out_dir) / "result.json").read_text()).get("design")
+    res = json.loads((Path(out_dir) / "result.json").read_text())
+    design = res.get("design")
     lines = [
         f"dry-run: {len(outcome.points)} points measured in {elapsed:.1f} s",
+        *summary_lines(res),
         f"base vs truth: {holder['base_error_mm'] * 1000:.1f} µm, {holder['base_error_arcsec']:.2f} arcsec;"
         f" TCP vs truth: {holder['tcp_error_mm'] * 1000:.1f} µm;"
         f" truth inside the reported 95 % region: {'yes' if holder['truth_inside_95'] else 'NO'}",

@@ -199,3 +199,24 @@ def points_from_journal(journal_path: str | Path) -> list[MeasuredPoint]:
         if rec["type"] == "done" and isinstance(rec.get("response"), dict) and "phase" in rec["response"]:
             by_seq[int(rec["seq"])] = MeasuredPoint.from_json(rec["response"])
     return [by_seq[k] for k in sorted(by_seq)]
+
+
+def summary_lines(res: dict[str, Any]) -> list[str]:
+    """A few lines for the terminal: the result, its uncertainty and the verification verdict."""
+    k = res.get("tracker_from_base_kuka", {})
+    u = res.get("uncertainty", {})
+    lines = [
+        "tracker_from_base (base → tracker): X {x_mm:.3f} Y {y_mm:.3f} Z {z_mm:.3f} mm, "
+        "A {a_deg:.4f} B {b_deg:.4f} C {c_deg:.4f} deg".format(**k) if k else "",
+        f"TCP (flange frame): {', '.join(f'{c:.3f}' for c in res.get('tcp_mm', []))} mm",
+    ]
+    if u.get("translation_expanded_mm"):
+        lines.append("expanded uncertainty (k=2): base "
+                     + "/".join(f"{v:.3f}" for v in u["translation_expanded_mm"]) + " mm, rotation "
+                     + "/".join(f"{v:.1f}" for v in u["rotation_expanded_arcsec"]) + " arcsec, TCP "
+                     + "/".join(f"{v:.3f}" for v in u.get("tcp_expanded_mm", [])) + " mm")
+    v = res.get("verification") or {}
+    if v.get("n_points"):
+        lines.append(f"verification on {v['n_points']} points: RMSE {v['rmse_mm']:.4f} mm, max "
+                     f"{v['max_error_mm']:.4f} mm: {'PASSED' if v.get('passed') else 'FAILED'}")
+    return [line for line in lines if line]

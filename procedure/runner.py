@@ -204,6 +204,7 @@ class Runner:
             point = MeasuredPoint.from_json(rec)
             self.points.append(point)
             self._last_seen_tracker_mm = point.tracker_mm
+            log.info("measured %s: tracker (%.3f, %.3f, %.3f) mm", step.label, *point.tracker_mm)
             self.progress.update(f"measured {step.label}", 1)
             return point
         raise RunStopped(f"step {seq}: unknown step {step!r}")

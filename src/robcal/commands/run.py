@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -48,7 +49,7 @@ def _run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.procedure.config import load_config
     from robcal.procedure.dryrun import default_out_dir
-    from robcal.procedure.result import finish_run
+    from robcal.procedure.result import finish_run, summary_lines
     from robcal.procedure.session import execute
 
     if args.resume:
@@ -63,6 +64,8 @@ def _run(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else default_out_dir(cfg)
     outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet)
     report = finish_run(cfg, outcome)
+    for line in summary_lines(json.loads((out / "result.json").read_text())):
+        print(line)
     print(f"report: {report}")
     return 0
 
