@@ -31,7 +31,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import ConfigError, SolverError, UnreachableError
 from robcal.mocks import kinematics as _kin
-from robcal.tomlcheck import Reader
 from robcal.mocks.clock import SimClock
 from robcal.mocks.kinematics import Kinematics
 from robcal.solver.poses import (
@@ -40,6 +39,7 @@ from robcal.solver.poses import (
     quat_wxyz_to_matrix,
     rotvec_to_matrix,
 )
+from robcal.tomlcheck import Reader
 
 FloatArray = NDArray[np.float64]
 

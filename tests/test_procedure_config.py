@@ -47,7 +47,8 @@ def test_hash_ignores_layout_but_not_values(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("mutate", "message"),
     [
-        (lambda d: d["safety"].update(max_step=3), r"\[safety\]\.max_step: unknown key \(known keys here: .*max_step_mm"),
+        (lambda d: d["safety"].update(max_step=3),
+         r"\[safety\]\.max_step: unknown key \(known keys here: .*max_step_mm"),
         (lambda d: d["procedure"].update(axis_distance_mm="far"),
          r"\[procedure\]\.axis_distance_mm: expected a finite number > 0, got 'far'"),
         (lambda d: d["procedure"].update(axis_distance_mm=-5.0),
