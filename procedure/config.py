@@ -88,7 +88,6 @@ class ProcedureConfig:
     verify_generate: GenerateConfig | None
     repeats: int
     settle: SettleConfig
-    pause_between_s: float
 
 
 @dataclass(frozen=True)
@@ -330,7 +329,6 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         verify_generate=_generate(pr, "verify_generate", run_seed + 2),
         repeats=pr.integer("repeats", 1, min=1),
         settle=settle,
-        pause_between_s=pr.number("pause_between_s", 0.0, min=0.0),
     )
     pr.done()
     for what, given, gen in (("tcp_poses", procedure.tcp_poses, procedure.tcp_generate),

@@ -17,7 +17,7 @@ import numpy as np
 
 from robcal.procedure.config import GenerateConfig, ProcedureConfig
 from robcal.procedure.information import information
-from robcal.procedure.plans import Target, axis_targets, generate_positions, generate_tcp_poses
+from robcal.procedure.plans import Target, axis_targets, generate_tcp_poses
 from robcal.solver.poses import Pose, exp_so3
 
 
@@ -95,6 +95,3 @@ def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[
             return DesignComparison(len(ref), ref_s, n, s, len(ref) - n, sigma_mm)
     return DesignComparison(len(ref), ref_s, None, None, None, sigma_mm)
 
-
-__all__ = ["DesignComparison", "compare_with_paper", "generate_positions", "information",
-           "paper_tcp_set", "predicted_sigmas"]

@@ -100,14 +100,6 @@ def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     return exp_so3(axis * np.radians(max_deg) * np.sqrt(rng.random()))
 
 
-def tcp_information(rotations: Iterable[np.ndarray]) -> np.ndarray:
-    """The 3×3 information (per unit variance) that a set of flange orientations carries about
-    the TCP when the base pose is also unknown: Σ (R_i − R̄)ᵀ (R_i − R̄)."""
-    rs = np.array(list(rotations))
-    d = rs - rs.mean(axis=0)
-    return np.einsum("nji,njk->ik", d, d)
-
-
 def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
                        accept: Callable[[Pose], bool] | None = None,
                        common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,

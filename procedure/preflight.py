@@ -72,7 +72,7 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = T
     if kin is not None:
         q = None
         for label, pose in labelled:
-            seed = q if q is not None else _home_seed(kin)
+            seed = q if q is not None else kin.home_joints_rad
             try:
                 q = kin.ik(pose, seed)
             except UnreachableError as exc:
@@ -115,14 +115,6 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = T
                                     f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
                                     f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
     return findings
-
-
-def _home_seed(kin: Any) -> np.ndarray:
-    home = getattr(kin, "home_joints_rad", None)
-    if home is not None:
-        return np.asarray(home, dtype=float)
-    lim = np.asarray(kin.joint_limits_rad, dtype=float)
-    return lim.mean(axis=1)
 
 
 def _point_sigma_mm(cfg: RunConfig) -> float | None:

@@ -16,6 +16,7 @@ import math
 import sys
 from typing import Any
 
+from robcal.commands import parse_kv_options
 from robcal.errors import ConfigError
 
 
@@ -67,15 +68,7 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    opts: dict[str, Any] = {}
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--option {item!r}: expected KEY=VALUE")
-        try:
-            opts[key] = json.loads(value)
-        except json.JSONDecodeError:
-            opts[key] = value
+    opts = parse_kv_options(args.option)
     if args.listen:
         opts["listen"] = args.listen
     flags = {"accel_mm_s2": args.accel, "angular_speed_deg_s": args.angular_speed,

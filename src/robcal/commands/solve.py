@@ -347,6 +347,17 @@ def _noise_text(noise: Any) -> str:
     return " + ".join(parts)
 
 
+def _transform_blocks(tracker_from_base: np.ndarray, base_from_tracker: np.ndarray) -> list[str]:
+    """Both directions of the result, each saying which way it maps."""
+    return [
+        *_pose_block("tracker_from_base  (maps robot-base coordinates into the tracker frame: "
+                     "p_tracker = R p_base + t)", tracker_from_base),
+        "",
+        *_pose_block("base_from_tracker  (the inverse: maps tracker coordinates into the robot base "
+                     "frame)", base_from_tracker),
+    ]
+
+
 def _pose_block(title: str, m: np.ndarray) -> list[str]:
     from robcal.solver.poses import Pose
 
@@ -431,15 +442,7 @@ def pairs_summary(
         "tracker = the same point in the tracker frame"
     )
     o.append("")
-    o += _pose_block(
-        "tracker_from_base  (maps robot-base coordinates into the tracker frame: p_tracker = R p_base + t)",
-        fit.tracker_from_base,
-    )
-    o.append("")
-    o += _pose_block(
-        "base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
-        fit.base_from_tracker,
-    )
+    o += _transform_blocks(fit.tracker_from_base, fit.base_from_tracker)
     o.append("")
     o.append(
         f"Residuals (tracker − transformed robot point, tracker frame), "
@@ -551,15 +554,7 @@ def calibration_summary(
         f"condition number {t0.condition_number:.2f}"
     )
     o.append("")
-    o += _pose_block(
-        "tracker_from_base  (maps robot-base coordinates into the tracker frame: p_tracker = R p_base + t)",
-        cal.tracker_from_base,
-    )
-    o.append("")
-    o += _pose_block(
-        "base_from_tracker  (the inverse: maps tracker coordinates into the robot base frame)",
-        cal.base_from_tracker,
-    )
+    o += _transform_blocks(cal.tracker_from_base, cal.base_from_tracker)
     o.append("")
     o.append(f"TCP (reflector centre in the flange frame): ({_vec(cal.tcp_mm, 4, 9)}) mm")
     o.append("")

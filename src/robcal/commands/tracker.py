@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from robcal.errors import ConfigError
+from robcal.commands import parse_kv_options
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -27,23 +27,10 @@ def register(sub: Any, mock_sub: Any) -> None:
     m.set_defaults(func=_measure)
 
 
-def _parse_options(pairs: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--option {pair!r}: expected KEY=VALUE")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
 def _measure(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_tracker
 
-    options: dict[str, Any] = {"url": args.url, "timeout_s": args.timeout, **_parse_options(args.option)}
+    options: dict[str, Any] = {"url": args.url, "timeout_s": args.timeout, **parse_kv_options(args.option)}
     tracker = open_tracker(args.dialect, options, where=f"--dialect {args.dialect}")
     with tracker:
         ident = tracker.identity
