@@ -261,10 +261,12 @@ def _controller_html(result: dict[str, Any]) -> str:
     labels = {"kuka_base_data_tracker_frame": "KUKA BASE_DATA: the tracker frame in the robot base "
                                               "(base_from_tracker)",
               "kuka_tool_data_reflector": "KUKA TOOL_DATA: the reflector on the flange",
+              "ur_feature_tracker_frame": "UR feature: the tracker frame in the robot base (m, rotation vector)",
               "ur_tcp_reflector": "UR set_tcp: the reflector on the flange (m)"}
     rows = "".join(f"<li>{html.escape(labels.get(k, k))}: <code>{html.escape(v)}</code></li>"
                    for k, v in frames.items())
-    return f"<p>For the controllers:</p><ul>{rows}</ul>"
+    return (f"<p>For the controllers (<code>robcal export RUN_DIR --format kuka|ur|abb|fanuc|ros</code> "
+            f"writes complete files):</p><ul>{rows}</ul>")
 
 
 def _devices_text(devices: dict[str, Any]) -> str:

@@ -48,17 +48,18 @@ def kuka_frame(pose: Pose) -> dict[str, float]:
 
 
 def controller_frames(cal: Calibration) -> dict[str, str]:
-    """The result in the controllers' own formats (KUKA A, B, C are Z-Y-X, degrees)."""
+    """The result in the controllers' own formats, from the same code as ``robcal export``
+    (procedure/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
+    (m, rotation vector)."""
+    from robcal.procedure.exports import kuka_frame_literal, ur_pose_literal
+
     base_from_tracker = cal.pose.inverse()
-    x, y, z, a, b, c = base_from_tracker.to_kuka()
-    t = cal.tcp_mm
+    reflector = Pose(np.eye(3), cal.tcp_mm)
     return {
-        "kuka_base_data_tracker_frame": (f"{{FRAME: X {x:.4f}, Y {y:.4f}, Z {z:.4f}, "
-                                         f"A {a:.5f}, B {b:.5f}, C {c:.5f}}}"),
-        "kuka_tool_data_reflector": (f"{{FRAME: X {t[0]:.4f}, Y {t[1]:.4f}, Z {t[2]:.4f}, "
-                                     "A 0.0, B 0.0, C 0.0}"),
-        "ur_tcp_reflector": (f"p[{t[0] / 1000:.7f}, {t[1] / 1000:.7f}, {t[2] / 1000:.7f}, "
-                             "0.0, 0.0, 0.0]"),
+        "kuka_base_data_tracker_frame": kuka_frame_literal(base_from_tracker),
+        "kuka_tool_data_reflector": kuka_frame_literal(reflector),
+        "ur_feature_tracker_frame": ur_pose_literal(base_from_tracker),
+        "ur_tcp_reflector": ur_pose_literal(reflector),
     }
 
 
