@@ -33,30 +33,26 @@ and sends ``<Stop>1</Stop>`` (an RSI ``Stop`` object in ExitMoveCorr mode ends `
 ``$TOOL = $NULLFRAME`` (and ``$BASE = $NULLFRAME`` for the robot root frame), which is the setup
 this driver documents (docs/kuka-rsi.md); ``AIPos`` are the axis angles. Both are actual values.
 
-KUKA mm / degrees / A-B-C are converted only in this module.
+KUKA mm / degrees / A-B-C are converted only in this package (:mod:`.planner` for corrections).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import logging
 import math
 import os
 import select
 import socket
-import struct
-import sys
 import threading
 import time
 from array import array
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
+from robcal.drivers.kuka_rsi import planner
 from robcal.drivers.kuka_rsi.codec import (
     ReplyTemplate,
     RobFrame,
@@ -64,7 +60,10 @@ from robcal.drivers.kuka_rsi.codec import (
     looks_like_rob,
     parse_rob,
 )
-from robcal.drivers.kuka_rsi.trajectory import sample_times, smooth_stop, unit_profile
+from robcal.drivers.kuka_rsi.options import KukaRsiOptions, parse_hostport
+from robcal.drivers.kuka_rsi.planner import PathLimits, Plan
+from robcal.drivers.kuka_rsi.realtime import SO_TIMESTAMPNS, kernel_stamp_ns, realtime_enter, realtime_exit
+from robcal.drivers.kuka_rsi.stats import LAT_RING, RsiStats, latency_percentiles, ring_in_order
 from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
@@ -75,7 +74,6 @@ from robcal.drivers.robot import (
     SafetyEnvelope,
 )
 from robcal.errors import (
-    ConfigError,
     ConnectionLostError,
     DeviceTimeoutError,
     ProtocolError,
@@ -83,174 +81,11 @@ from robcal.errors import (
     RobotFaultError,
     SafetyError,
 )
-from robcal.solver.poses import Pose, exp_so3, log_so3, matrix_to_kuka_abc_deg, rotation_angle_rad
+from robcal.solver.poses import Pose, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 
-_LAT_RING = 1 << 18  # latency samples kept (about 17 min at 4 ms)
 _GC_EVERY = 64  # cycles between young-generation collections
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value (SO_TIMESTAMPNS_OLD)
-
-
-_RT_LOCK = threading.Lock()
-_RT_STATE: dict[str, Any] = {"users": 0, "gc_enabled": True, "interval": 0.005}
-
-
-def _realtime_enter(switch_interval_s: float) -> None:
-    """Process-wide settings while any RSI driver is connected (reference-counted): gc frozen
-    and disabled, a short interpreter switch interval."""
-    with _RT_LOCK:
-        if _RT_STATE["users"] == 0:
-            _RT_STATE["gc_enabled"] = gc.isenabled()
-            _RT_STATE["interval"] = sys.getswitchinterval()
-            gc.collect()
-            gc.freeze()
-            gc.disable()
-        _RT_STATE["users"] += 1
-        sys.setswitchinterval(min(switch_interval_s, sys.getswitchinterval()))
-
-
-def _realtime_exit() -> None:
-    with _RT_LOCK:
-        _RT_STATE["users"] -= 1
-        if _RT_STATE["users"] == 0:
-            sys.setswitchinterval(_RT_STATE["interval"])
-            gc.unfreeze()
-            if _RT_STATE["gc_enabled"]:
-                gc.enable()
-
-
-def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int:
-    """The kernel's receive time (CLOCK_REALTIME, ns) from SO_TIMESTAMPNS ancillary data, or 0."""
-    for level, kind, data in anc:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
-            sec, nsec = struct.unpack_from("qq", data)
-            return sec * 1_000_000_000 + nsec
-    return 0
-
-
-@dataclass(frozen=True)
-class KukaRsiOptions:
-    """Options of the ``kuka-rsi`` driver (the ``[robot]`` table with ``driver = "kuka-rsi"``).
-
-    Network: ``host``/``port`` to bind (the ethernet XML's ``IP_NUMBER``/``PORT``; port 0 picks a
-    free one, see :meth:`KukaRsiRobot.bind`). Protocol: ``sen_type`` (the XML's ``SENTYPE``),
-    ``correction`` ("cartesian" → ``RKorr``, "joint" → ``AKorr``), tag names of the correction
-    elements, ``stop_element`` (send ``<Stop>``, KUKA SDK style), ``reply_decimals``,
-    ``cycle_ms`` (None: from the IPOC step: 4/12 on KR C4, a step of 1 = RSI 2.x at 12 ms).
-    Limits: ``corr_limit_mm`` per axis and ``corr_limit_deg`` (rotation angle) of ``RKorr``,
-    ``axis_corr_limit_deg`` per axis of ``AKorr``, all relative to the pose at RSI start; they
-    must not exceed the RSI context's POSCORR/AXISCORR limits. Motion: accelerations and jerks
-    (the speed comes with each move), angular speed of Cartesian moves. Arrival: a move returns
-    when the profile has been sent and ``RIst``/``AIPos`` are within ``arrive_tol_*`` of the
-    target. Timing: ``connect_timeout_s`` for the first frame, ``receive_timeout_s`` of silence
-    that means RSI stopped; ``max_late_cycles``: fault when the controller's late count grows by
-    more than this (None: leave it to the controller's ``Timeout``). Real time: ``rt_priority``
-    (SCHED_FIFO priority of the loop thread, 0 = leave the scheduler alone), ``cpu`` (pin the loop
-    thread), ``switch_interval_s`` (interpreter thread switch interval while connected).
-    """
-
-    host: str = "0.0.0.0"
-    port: int = 49152
-    sen_type: str = "ImFree"
-    correction: str = "cartesian"
-    rkorr_tag: str = "RKorr"
-    akorr_tag: str = "AKorr"
-    stop_element: bool = True
-    reply_decimals: int = 6
-    cycle_ms: float | None = None
-    corr_limit_mm: float = 500.0
-    corr_limit_deg: float = 30.0
-    axis_corr_limit_deg: float = 90.0
-    accel_mm_s2: float = 500.0
-    jerk_mm_s3: float = 5000.0
-    angular_speed_deg_s: float = 20.0
-    angular_accel_deg_s2: float = 60.0
-    angular_jerk_deg_s3: float = 600.0
-    joint_accel_deg_s2: float = 60.0
-    joint_jerk_deg_s3: float = 600.0
-    arrive_tol_mm: float = 0.01
-    arrive_tol_deg: float = 0.005
-    connect_timeout_s: float = 10.0
-    receive_timeout_s: float = 1.0
-    max_late_cycles: int | None = None
-    rt_priority: int = 0
-    cpu: int | None = None
-    switch_interval_s: float = 0.0005
-
-    def __post_init__(self) -> None:
-        if self.correction not in ("cartesian", "joint"):
-            raise ValueError(f"correction must be 'cartesian' or 'joint', not {self.correction!r}")
-        if not 0 <= self.port <= 65535:
-            raise ValueError(f"port {self.port} outside 0..65535")
-        if self.cycle_ms is not None and self.cycle_ms <= 0:
-            raise ValueError("cycle_ms must be positive")
-        for name in ("corr_limit_mm", "corr_limit_deg", "axis_corr_limit_deg", "accel_mm_s2",
-                     "jerk_mm_s3", "angular_speed_deg_s", "angular_accel_deg_s2",
-                     "angular_jerk_deg_s3", "joint_accel_deg_s2", "joint_jerk_deg_s3",
-                     "arrive_tol_mm", "arrive_tol_deg", "connect_timeout_s", "receive_timeout_s",
-                     "switch_interval_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, not {v!r}")
-        if not 0 <= self.reply_decimals <= 9:
-            raise ValueError("reply_decimals must be 0..9")
-        if not 0 <= self.rt_priority <= 99:
-            raise ValueError("rt_priority must be 0..99")
-
-
-@dataclass(frozen=True)
-class RsiStats:
-    """Cycle statistics since connect.
-
-    ``cycles``: frames answered. ``late_cycles``: the controller's own late count (growth of
-    ``<Delay D>``; the authority on whether replies arrived in time). ``missed_cycles``: IPOC
-    values this driver did not answer (lost on the way, or drained because a newer frame was
-    already waiting). ``stale_frames``: frames not answered because a newer one was waiting
-    (drained), or an older/equal IPOC arrived (duplicate, reordered).
-    ``latency_ms``: percentiles of the reply latency on this host, from the kernel's receive
-    timestamp of the datagram (SO_TIMESTAMPNS: includes waking up the loop thread and taking the
-    GIL) to the reply handed to the kernel (p50, p90, p99, p99.9, max). ``slow_replies``:
-    replies that took longer than half a cycle. ``max_gc_ms``: the longest young-generation
-    collection the loop ran.
-    """
-
-    cycles: int
-    late_cycles: int
-    missed_cycles: int
-    stale_frames: int
-    slow_replies: int
-    cycle_ms: float | None
-    latency_ms: dict[str, float]
-    max_gc_ms: float
-    delay_d: int | None
-
-    def as_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-class _Plan:
-    """A move as the loop plays it: one preformatted reply body per cycle."""
-
-    __slots__ = ("bodies", "done", "final_state", "index", "interrupted", "kind", "states", "target")
-
-    def __init__(self, bodies: list[bytes], states: NDArray[np.float64], kind: str,
-                 target: Any) -> None:
-        self.bodies = bodies
-        self.states = states  # (n, 6) internal correction state per cycle
-        self.index = 0  # bodies sent so far (advanced by the loop only)
-        self.done = threading.Event()
-        self.kind = kind  # "move" or "stop"
-        self.target = target
-        self.final_state = states[-1].copy()
-        self.interrupted = False
-
-
-def _parse_hostport(text: str, where: str) -> tuple[str, int]:
-    host, sep, port = str(text).rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError(f"{where}: listen must be HOST:PORT, not {text!r}")
-    return host.strip("[]") or "0.0.0.0", int(port)
 
 
 class KukaRsiRobot(Robot):
@@ -294,7 +129,7 @@ class KukaRsiRobot(Robot):
         naming ``where`` and the key. ``listen = "HOST:PORT"`` is accepted for host + port."""
         table = {k: v for k, v in dict(options).items() if k not in ("driver", "name")}
         if "listen" in table:
-            table["host"], table["port"] = _parse_hostport(table.pop("listen"), f"{where} listen")
+            table["host"], table["port"] = parse_hostport(table.pop("listen"), f"{where} listen")
         opts = options_from_table(KukaRsiOptions, table, where=where, driver="kuka-rsi",
                                   types={"cycle_ms": (int, float), "cpu": (int,),
                                          "max_late_cycles": (int,)},
@@ -319,8 +154,8 @@ class KukaRsiRobot(Robot):
         self._ipoc_steps: list[int] = []
         self._ipoc_step = 0
         self._cycle_s: float | None = None
-        self._plan: _Plan | None = None
-        self._pending: _Plan | None = None
+        self._plan: Plan | None = None
+        self._pending: Plan | None = None
         self._hold_state = z.copy()
         self._hold_body = self._template.body()
         self._hold_stop_body = self._template.body(stop=True)
@@ -333,7 +168,7 @@ class KukaRsiRobot(Robot):
         self._late = 0
         self._delay_prev = 0
         self._delay_d: int | None = None
-        self._lat = array("q", bytes(8 * _LAT_RING))
+        self._lat = array("q", bytes(8 * LAT_RING))
         self._lat_max_ns = 0
         self._gc_max_ns = 0
         self._prev_gc: tuple[bool, float] | None = None
@@ -364,7 +199,7 @@ class KukaRsiRobot(Robot):
     def _connect_internal(self) -> dict[str, str]:
         self._reset_session()
         host, port = self.bind()
-        _realtime_enter(self.options.switch_interval_s)
+        realtime_enter(self.options.switch_interval_s)
         self._prev_gc = (True, 0.0)  # marks "entered"; the state lives in _RT_STATE
         self._running = True
         self._thread = threading.Thread(target=self._loop, name=f"kuka-rsi-{port}", daemon=True)
@@ -425,7 +260,7 @@ class KukaRsiRobot(Robot):
             self._sock = None
         if self._prev_gc is not None:
             self._prev_gc = None
-            _realtime_exit()
+            realtime_exit()
 
     # ---- errors from the loop ------------------------------------------------------------
     def _fail(self, exc: BaseException) -> None:
@@ -489,13 +324,13 @@ class KukaRsiRobot(Robot):
         last_rx = 0.0
         started = False
         lat = self._lat
-        ring = _LAT_RING
+        ring = LAT_RING
         perf = time.perf_counter_ns
         dontwait = socket.MSG_DONTWAIT
         template = self._template
         slow_ns = 10**9  # until the cycle is known
         try:
-            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             use_ts = True
         except OSError:
             use_ts = False
@@ -525,7 +360,7 @@ class KukaRsiRobot(Robot):
                 buf_a, buf_b = buf_b, buf_a
                 n, peer, anc = n2, peer2, anc2
                 self._stale += 1
-            t_arrival = _kernel_stamp_ns(anc) if use_ts else 0
+            t_arrival = kernel_stamp_ns(anc) if use_ts else 0
             last_rx = time.monotonic()
             ipoc = extract_ipoc(buf_a, n)
             if ipoc is None:
@@ -633,20 +468,10 @@ class KukaRsiRobot(Robot):
             self._start_axes_deg = np.array(frame.axes["AIPos"][:6], dtype=np.float64)
 
     def _korr_kwargs(self, state: NDArray[np.float64]) -> dict[str, tuple[float, ...]]:
-        if self.options.correction == "cartesian":
-            a, b, c = matrix_to_kuka_abc_deg(exp_so3(state[3:]))
-            return {"rkorr": (float(state[0]), float(state[1]), float(state[2]), a, b, c)}
-        return {"akorr": tuple(float(v) for v in np.degrees(state))}
+        return planner.korr_kwargs(state, self.options.correction)
 
     def _bodies(self, states: NDArray[np.float64]) -> list[bytes]:
-        """Reply bodies for a whole plan, vectorised (KUKA A-B-C = intrinsic Z-Y'-X'', the
-        convention of robcal.solver.poses), so the planning thread holds the GIL briefly."""
-        t = self._template
-        if self.options.correction == "cartesian":
-            abc = Rotation.from_rotvec(states[:, 3:]).as_euler("ZYX", degrees=True)
-            rows = np.concatenate([states[:, :3], abc], axis=1).tolist()
-            return [t.body(rkorr=tuple(r)) for r in rows]
-        return [t.body(akorr=tuple(r)) for r in np.degrees(states).tolist()]
+        return planner.bodies_of(self._template, states, self.options.correction)
 
     def _begin_stop(self) -> None:
         """Loop side: replace the running plan by a smooth ramp to rest (or just finish)."""
@@ -660,14 +485,13 @@ class KukaRsiRobot(Robot):
         cur = plan.states[i - 1] if i >= 1 else plan.states[0]
         prev = plan.states[i - 2] if i >= 2 else self._hold_state
         dt = self._cycle_s or 0.004
-        vel = (cur - prev) / dt
         o = self.options
         if o.correction == "cartesian":
             amax = np.array([o.accel_mm_s2] * 3 + [math.radians(o.angular_accel_deg_s2)] * 3)
         else:
             amax = np.full(6, math.radians(o.joint_accel_deg_s2))
-        states = smooth_stop(cur, vel, amax, dt)
-        stop = _Plan(self._bodies(states), states, "stop", None)
+        states = planner.stop_states(cur, prev, amax, dt)
+        stop = Plan(self._bodies(states), states, "stop", None)
         plan.interrupted = True
         plan.done.set()
         self._plan = stop
@@ -717,27 +541,17 @@ class KukaRsiRobot(Robot):
     # ---- statistics ---------------------------------------------------------------------
     def stats(self) -> RsiStats:
         """Cycle statistics (see :class:`RsiStats`). Safe to call at any time."""
-        n = min(self._n_cycles, _LAT_RING)
-        lat = np.frombuffer(self._lat, dtype=np.int64)[:n] / 1e6
-        if n:
-            q = np.percentile(lat, [50, 90, 99, 99.9])
-            pct = {"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]),
-                   "p99.9": float(q[3]), "max": self._lat_max_ns / 1e6}
-        else:
-            pct = {"p50": 0.0, "p90": 0.0, "p99": 0.0, "p99.9": 0.0, "max": 0.0}
+        n = min(self._n_cycles, LAT_RING)
+        pct = latency_percentiles(np.frombuffer(self._lat, dtype=np.int64)[:n], self._lat_max_ns)
         return RsiStats(cycles=self._n_cycles, late_cycles=self._late, missed_cycles=self._missed,
                         stale_frames=self._stale, slow_replies=self._slow,
                         cycle_ms=None if self._cycle_s is None else self._cycle_s * 1000.0,
                         latency_ms=pct, max_gc_ms=self._gc_max_ns / 1e6, delay_d=self._delay_d)
 
+
     def latencies_ms(self) -> NDArray[np.float64]:
         """The reply latencies (ms) of the last cycles (up to 2**18), oldest first."""
-        n = self._n_cycles
-        arr = np.frombuffer(self._lat, dtype=np.int64) / 1e6
-        if n <= _LAT_RING:
-            return arr[:n].copy()
-        k = n % _LAT_RING
-        return np.concatenate([arr[k:], arr[:k]])
+        return ring_in_order(np.frombuffer(self._lat, dtype=np.int64), self._n_cycles) / 1e6
 
     @property
     def start_pose(self) -> Pose:
@@ -760,21 +574,10 @@ class KukaRsiRobot(Robot):
 
     # ---- moves ------------------------------------------------------------------------------
     def _cartesian_state(self, pose: Pose) -> NDArray[np.float64]:
-        start = self.start_pose
-        d = pose.translation_mm - start.translation_mm
-        r_corr = pose.rotation @ start.rotation.T
-        return np.concatenate([d, log_so3(r_corr)])
+        return planner.cartesian_state(self.start_pose, pose)
 
     def _check_cart_limits(self, state: NDArray[np.float64]) -> None:
-        o = self.options
-        d = state[:3]
-        ang = float(np.degrees(np.linalg.norm(state[3:])))
-        if np.any(np.abs(d) > o.corr_limit_mm + 1e-9) or ang > o.corr_limit_deg + 1e-9:
-            raise SafetyError(
-                f"kuka-rsi: the target needs a correction of ({d[0]:.1f}, {d[1]:.1f}, {d[2]:.1f}) mm "
-                f"and {ang:.2f}° from the pose at RSI start, beyond corr_limit_mm = "
-                f"{o.corr_limit_mm:g} per axis / corr_limit_deg = {o.corr_limit_deg:g}; move the "
-                "robot there with a KRL motion first (BCO) or open the POSCORR limits")
+        planner.check_cart_limits(state, self.options.corr_limit_mm, self.options.corr_limit_deg)
 
     def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
                               timeout_s: float) -> None:
@@ -782,57 +585,36 @@ class KukaRsiRobot(Robot):
         o = self.options
         s1 = self._cartesian_state(target)
         self._check_cart_limits(s1)
-        s0 = self._hold_state.copy()
-        start = self.start_pose
-        r0 = exp_so3(s0[3:]) @ start.rotation  # commanded orientation now
-        r1 = target.rotation
-        dr = log_so3(r0.T @ r1)  # body-frame rotation of the move
         ang_speed = min(math.radians(o.angular_speed_deg_s), self.envelope.max_angular_speed_rad_s)
-        lengths = np.array([float(np.linalg.norm(s1[:3] - s0[:3])), float(np.linalg.norm(dr))])
         acc = accel_mm_s2 or o.accel_mm_s2
-        prof = unit_profile(lengths, np.array([speed_mm_s, ang_speed]),
-                            np.array([acc, math.radians(o.angular_accel_deg_s2)]),
-                            np.array([max(o.jerk_mm_s3, acc), math.radians(o.angular_jerk_deg_s3)]))
-        dt = self._cycle_s or 0.004
-        s, _, _ = prof.sample(sample_times(prof.duration, dt))
-        s[-1] = 1.0
-        states = np.empty((s.size, 6))
-        states[:, :3] = s0[:3] + s[:, None] * (s1[:3] - s0[:3])
-        r = r0[None] @ Rotation.from_rotvec(s[:, None] * dr[None, :]).as_matrix() @ start.rotation.T
-        states[:, 3:] = Rotation.from_matrix(r).as_rotvec()
-        states[-1] = s1
+        limits = PathLimits(speed=(speed_mm_s, ang_speed),
+                            accel=(acc, math.radians(o.angular_accel_deg_s2)),
+                            jerk=(max(o.jerk_mm_s3, acc), math.radians(o.angular_jerk_deg_s3)))
+        states = planner.linear_states(self.start_pose, self._hold_state.copy(), target, limits,
+                                       self._cycle_s or 0.004)
         for st in states[:: max(1, states.shape[0] // 50)]:
             self._check_cart_limits(st)  # the path stays inside (straight line, convex limits)
         self._run_plan(states, target, timeout_s)
+
 
     def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
                               accel_rad_s2: float | None, timeout_s: float) -> None:
         self._check_can_move()
         o = self.options
-        q_start = self.start_joints_rad
         if q_rad.size != 6:
             raise SafetyError(f"kuka-rsi: expected 6 joint values, got {q_rad.size}")
-        s1 = q_rad - q_start
-        lim = math.radians(o.axis_corr_limit_deg)
-        if np.any(np.abs(s1) > lim + 1e-12):
-            i = int(np.argmax(np.abs(s1)))
-            raise SafetyError(f"kuka-rsi: A{i + 1} would need an axis correction of "
-                              f"{math.degrees(s1[i]):.2f}° from its position at RSI start, beyond "
-                              f"axis_corr_limit_deg = {o.axis_corr_limit_deg:g}")
-        s0 = self._hold_state.copy()
+        s1 = q_rad - self.start_joints_rad
+        planner.check_axis_limits(s1, o.axis_corr_limit_deg)
         acc = accel_rad_s2 or math.radians(o.joint_accel_deg_s2)
-        lengths = np.abs(s1 - s0)
-        prof = unit_profile(lengths, np.full(6, speed_rad_s), np.full(6, acc),
-                            np.full(6, max(math.radians(o.joint_jerk_deg_s3), acc)))
-        dt = self._cycle_s or 0.004
-        s, _, _ = prof.sample(sample_times(prof.duration, dt))
-        s[-1] = 1.0
-        states = s0[None, :] + s[:, None] * (s1 - s0)[None, :]
+        limits = PathLimits(speed=(speed_rad_s,) * 6, accel=(acc,) * 6,
+                            jerk=(max(math.radians(o.joint_jerk_deg_s3), acc),) * 6)
+        states = planner.joint_states(self._hold_state.copy(), s1, limits, self._cycle_s or 0.004)
         self._run_plan(states, q_rad.copy(), timeout_s)
+
 
     def _run_plan(self, states: NDArray[np.float64], target: Any, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
-        plan = _Plan(self._bodies(states), states, "move", target)
+        plan = Plan(self._bodies(states), states, "move", target)
         if self._plan is not None or self._pending is not None:
             raise RobotFaultError("kuka-rsi: a move is already running", device=self.name)
         self._pending = plan
@@ -849,7 +631,7 @@ class KukaRsiRobot(Robot):
                                   device=self.name)
         self._wait_arrival(target, deadline)
 
-    def _check_running(self, plan: _Plan) -> None:
+    def _check_running(self, plan: Plan) -> None:
         self._raise_loop_error()
         if self._error is not None or self._session_over:
             self._check_can_move()

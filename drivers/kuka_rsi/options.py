@@ -1,0 +1,89 @@
+"""Options of the ``kuka-rsi`` driver: one frozen dataclass, validated on construction.
+
+KUKA units (mm, degrees) as the controller's RSI context writes them; the driver converts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from robcal.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class KukaRsiOptions:
+    """Options of the ``kuka-rsi`` driver (the ``[robot]`` table with ``driver = "kuka-rsi"``).
+
+    Network: ``host``/``port`` to bind (the ethernet XML's ``IP_NUMBER``/``PORT``; port 0 picks a
+    free one, see :meth:`KukaRsiRobot.bind`). Protocol: ``sen_type`` (the XML's ``SENTYPE``),
+    ``correction`` ("cartesian" → ``RKorr``, "joint" → ``AKorr``), tag names of the correction
+    elements, ``stop_element`` (send ``<Stop>``, KUKA SDK style), ``reply_decimals``,
+    ``cycle_ms`` (None: from the IPOC step: 4/12 on KR C4, a step of 1 = RSI 2.x at 12 ms).
+    Limits: ``corr_limit_mm`` per axis and ``corr_limit_deg`` (rotation angle) of ``RKorr``,
+    ``axis_corr_limit_deg`` per axis of ``AKorr``, all relative to the pose at RSI start; they
+    must not exceed the RSI context's POSCORR/AXISCORR limits. Motion: accelerations and jerks
+    (the speed comes with each move), angular speed of Cartesian moves. Arrival: a move returns
+    when the profile has been sent and ``RIst``/``AIPos`` are within ``arrive_tol_*`` of the
+    target. Timing: ``connect_timeout_s`` for the first frame, ``receive_timeout_s`` of silence
+    that means RSI stopped; ``max_late_cycles``: fault when the controller's late count grows by
+    more than this (None: leave it to the controller's ``Timeout``). Real time: ``rt_priority``
+    (SCHED_FIFO priority of the loop thread, 0 = leave the scheduler alone), ``cpu`` (pin the loop
+    thread), ``switch_interval_s`` (interpreter thread switch interval while connected).
+    """
+
+    host: str = "0.0.0.0"
+    port: int = 49152
+    sen_type: str = "ImFree"
+    correction: str = "cartesian"
+    rkorr_tag: str = "RKorr"
+    akorr_tag: str = "AKorr"
+    stop_element: bool = True
+    reply_decimals: int = 6
+    cycle_ms: float | None = None
+    corr_limit_mm: float = 500.0
+    corr_limit_deg: float = 30.0
+    axis_corr_limit_deg: float = 90.0
+    accel_mm_s2: float = 500.0
+    jerk_mm_s3: float = 5000.0
+    angular_speed_deg_s: float = 20.0
+    angular_accel_deg_s2: float = 60.0
+    angular_jerk_deg_s3: float = 600.0
+    joint_accel_deg_s2: float = 60.0
+    joint_jerk_deg_s3: float = 600.0
+    arrive_tol_mm: float = 0.01
+    arrive_tol_deg: float = 0.005
+    connect_timeout_s: float = 10.0
+    receive_timeout_s: float = 1.0
+    max_late_cycles: int | None = None
+    rt_priority: int = 0
+    cpu: int | None = None
+    switch_interval_s: float = 0.0005
+
+    def __post_init__(self) -> None:
+        if self.correction not in ("cartesian", "joint"):
+            raise ValueError(f"correction must be 'cartesian' or 'joint', not {self.correction!r}")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port {self.port} outside 0..65535")
+        if self.cycle_ms is not None and self.cycle_ms <= 0:
+            raise ValueError("cycle_ms must be positive")
+        for name in ("corr_limit_mm", "corr_limit_deg", "axis_corr_limit_deg", "accel_mm_s2",
+                     "jerk_mm_s3", "angular_speed_deg_s", "angular_accel_deg_s2",
+                     "angular_jerk_deg_s3", "joint_accel_deg_s2", "joint_jerk_deg_s3",
+                     "arrive_tol_mm", "arrive_tol_deg", "connect_timeout_s", "receive_timeout_s",
+                     "switch_interval_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, not {v!r}")
+        if not 0 <= self.reply_decimals <= 9:
+            raise ValueError("reply_decimals must be 0..9")
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError("rt_priority must be 0..99")
+
+
+def parse_hostport(text: str, where: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6) → (host, port); an empty host is 0.0.0.0."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError(f"{where}: listen must be HOST:PORT, not {text!r}")
+    return host.strip("[]") or "0.0.0.0", int(port)
