@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
-"""Solver benchmark: efficiency against the Cramér-Rao bound, time per fit, Monte Carlo time.
+"""Solver benchmark: efficiency against the Cramér-Rao bound, time per fit, Monte Carlo time,
+and how time and peak memory grow with the number of point pairs (10² … 10⁶).
 
-    python bench/solver.py            (uses the installed robcal)
+    python bench/solver.py                    (uses the installed robcal)
+    python bench/solver.py --max-pairs 100000 (stop the growth table earlier; 10⁶ takes minutes)
 
 Targets (issue 2): joint fit of 50 points ≤ 20 ms; 10 000 Monte Carlo draws ≤ 2 s.
 The bound is computed here from the noise model (range σ 10 µm, angle σ 10 µrad, tracker 8 m
@@ -10,7 +12,9 @@ away); the efficiency is 6 / mean(δᵀ F δ) over simulated draws (1 for an eff
 
 from __future__ import annotations
 
+import argparse
 import time
+import tracemalloc
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -147,9 +151,51 @@ def mc_times() -> None:
     )
 
 
+def measured(fn) -> tuple[float, float]:
+    """(wall time s, peak traced memory MB) of one call (tracemalloc sees numpy's buffers)."""
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return dt, peak / 1e6
+
+
+def growth(max_pairs: int) -> None:
+    """Every fit with its robust start, gross-error test and covariance must be O(n) in memory
+    (issue 10): the peak per pair must stay flat from 10³ to 10⁶ pairs, the time near linear."""
+    noise = TrackerNoise(range_mm=SR, angle_rad=SA)
+    print("Growth with the number of pairs: wall time s / peak memory MB (bytes per pair)")
+    print("  pairs      fit_rigid optimal          kabsch                   cayley                   joint")
+    n = 100
+    while n <= max_pairs:
+        rng, r, t, robot = cell(n)
+        y = spherical_noise(rng, robot @ r.T + t, 1)[0]
+        cols = [measured(lambda m=method: fit_rigid(robot, y, method=m, noise=noise))  # noqa: B023
+                for method in ("optimal", "kabsch", "cayley")]
+        rot = Rotation.random(n, random_state=3).as_matrix()
+        tcp = np.array([-12.0, -60.0, 73.0])
+        poses = np.zeros((n, 4, 4))
+        poses[:, :3, :3] = rot
+        poses[:, :3, 3] = robot - np.einsum("nij,j->ni", rot, tcp)
+        poses[:, 3, 3] = 1
+        start = Pose(r, t)
+        cols.append(measured(lambda p=poses, yy=y, s=start, c=tcp + 1.0: adjust_joint(
+            p, yy, initial_tracker_from_base=s, initial_tcp_mm=c, noise=noise)))
+        print(f"  {n:8d}" + "".join(f"   {dt:7.3f} s {mb:7.1f} MB ({mb * 1e6 / n:5.0f})" for dt, mb in cols),
+              flush=True)
+        n *= 10
+
+
 if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max-pairs", type=int, default=1_000_000, help="largest size of the growth table")
+    args = ap.parse_args()
     efficiency_table()
     print()
     fit_times()
     print()
     mc_times()
+    print()
+    growth(args.max_pairs)

@@ -257,18 +257,29 @@ def _noise_cov(noise: TrackerNoise | None, y: FloatArray) -> FloatArray:
     return noise.covariance(y)
 
 
+#: The robust start scores every point against at most this many anchor points (evenly spread
+#: over the input), so it costs O(n) memory and time instead of the O(n²) of all pairs.
+ROBUST_ANCHORS = 256
+
+
 def _robust_start(x: FloatArray, y: FloatArray, w_scalar: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Closed form on the half of the points whose pairwise distances agree best in both frames."""
+    """Closed form on the half of the points whose distances to the anchor points agree best in
+    both frames (score: median over the anchors of ||x_i − x_a| − |y_i − y_a||). With n ≤
+    ``ROBUST_ANCHORS`` every point is an anchor (all pairs); beyond, ``ROBUST_ANCHORS`` evenly
+    spaced ones: the median stays robust while fewer than half the anchors are gross errors."""
     n = x.shape[0]
     if n <= 4:
         r, t = kabsch_batch(x, y[None], w_scalar)
         return r[0], t[0]
-    dx = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1)
-    dy = np.linalg.norm(y[:, None, :] - y[None, :, :], axis=-1)
-    dd = np.abs(dx - dy)
-    np.fill_diagonal(dd, np.inf)
-    srt = np.sort(dd, axis=1)[:, : n - 1]  # the n − 1 distances to the other points
-    score = np.median(srt, axis=1)
+    anchors = np.unique(np.linspace(0, n - 1, min(n, ROBUST_ANCHORS)).round().astype(np.int64))
+    score = np.empty(n)
+    for s in range(0, n, 1024):  # (chunk × anchors) at a time
+        xs, ys = x[s : s + 1024], y[s : s + 1024]
+        dx = np.linalg.norm(xs[:, None, :] - x[anchors][None, :, :], axis=-1)
+        dy = np.linalg.norm(ys[:, None, :] - y[anchors][None, :, :], axis=-1)
+        dd = np.abs(dx - dy)
+        dd[np.arange(s, s + xs.shape[0])[:, None] == anchors[None, :]] = np.nan  # not against itself
+        score[s : s + xs.shape[0]] = np.nanmedian(dd, axis=1)
     m = max(3, (n + 1) // 2 + 1)
     pick = np.argsort(score)[:m]
     try:
@@ -385,22 +396,43 @@ def fit_rigid(
 
 
 def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatArray:
-    """Linearised covariance of the Cayley estimator: central differences in each tracker
-    coordinate (one batched solve), propagated through the per-point covariances."""
+    """Linearised covariance of the Cayley estimator, Σ_j G_j Σ_j G_jᵀ with G_j = ∂(δθ, t)/∂y_j
+    in closed form (O(n) memory and time).
+
+    Moving y_j by δ moves every centred s_i = x_ci + y_ci and d_i = y_ci − x_ci by
+    (1[i = j] − 1/n) δ; the 1/n parts cancel in N = Σ(|s|²I − s sᵀ) and b = Σ s × d because
+    Σ s_i = Σ d_i = 0, so dN = 2(s_j·δ)I − δ s_jᵀ − s_j δᵀ and db = 2 [x_cj]× δ, and
+    dv = N⁻¹(db − dN v). The rotation's response dθ = M dv (M from R(v), by central
+    differences in the three components of v), and dt = δ/n + [R x̄]× dθ (t = ȳ − R x̄).
+    """
     n = x.shape[0]
-    h = 1e-4
-    pert = np.zeros((2 * 3 * n, n, 3))
-    for s, sign in enumerate((1.0, -1.0)):
-        idx = np.arange(3 * n)
-        pert[s * 3 * n + idx, idx // 3, idx % 3] = sign * h
-    r0, t0, _ = cayley_batch(x, y[None])
-    r, t, _ = cayley_batch(x, y[None] + pert)
-    dth = log_batch(r @ np.swapaxes(r0, 1, 2))
-    dt = t - t0
-    dpar = np.concatenate([dth, dt], axis=1)  # (2·3n, 6)
-    g = (dpar[: 3 * n] - dpar[3 * n :]) / (2 * h)  # (3n, 6): d params / d y_(i,a)
-    g = g.reshape(n, 3, 6)
-    c: FloatArray = np.einsum("nak,nab,nbl->kl", g, cov, g)
+    xm = x.mean(axis=0)
+    xc = x - xm
+    yc = y - y.mean(axis=0)
+    s = xc + yc
+    d = yc - xc
+    n_mat = np.einsum("ni,ni->", s, s) * np.eye(3) - s.T @ s
+    v = np.linalg.solve(n_mat, np.cross(s, d).sum(axis=0))
+    eye = np.eye(3)
+    sv = s @ v  # (n,)
+    inner = (2.0 * skew_batch(xc) - 2.0 * v[None, :, None] * s[:, None, :] + sv[:, None, None] * eye
+             + s[:, :, None] * v[None, None, :])
+    a = np.einsum("ij,njk->nik", np.linalg.inv(n_mat), inner)  # dv/dy_j, (n, 3, 3)
+
+    def rot(vv: FloatArray) -> FloatArray:
+        sk = skew_batch(vv)
+        out: FloatArray = np.asarray(np.linalg.solve(eye - sk, eye + sk), dtype=np.float64)
+        return out
+
+    r0 = rot(v[None])[0]
+    h = 1e-6 * max(1.0, float(np.linalg.norm(v)))
+    vp = v[None] + h * eye
+    vm = v[None] - h * eye
+    m = ((log_batch(rot(vp) @ r0.T) - log_batch(rot(vm) @ r0.T)) / (2 * h)).T  # (3, 3): dθ/dv
+    g_rot = np.einsum("ij,njk->nik", m, a)  # (n, 3, 3)
+    g_t = eye / n + np.einsum("ij,njk->nik", skew_batch(r0 @ xm), g_rot)
+    g = np.concatenate([g_rot, g_t], axis=1)  # (n, 6, 3): ∂(δθ, t)/∂y_j
+    c: FloatArray = np.einsum("nka,nab,nlb->kl", g, cov, g)
     return c
 
 

@@ -207,3 +207,61 @@ def test_console_script_runs_from_another_directory(tmp_path: Path) -> None:
     )
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["rmse_mm"] == pytest.approx(0.6728, abs=5e-5)
+
+
+def _known_pairs(tmp_path: Path) -> tuple[Path, np.ndarray, np.ndarray, np.ndarray]:
+    """A pairs file made from a known tracker_from_base (rotation 130° about a tilted axis,
+    the base 4 m from the tracker), robot points in {B}; point 3's tracker reading is 0.5 mm off
+    along +x of the tracker frame."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    axis = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+    r = Rotation.from_rotvec(np.radians(130.0) * axis)
+    rot = r.as_matrix()
+    t = np.array([4000.0, 1500.0, 600.0])
+    robot = rng.uniform(-400, 400, (12, 3)) + np.array([1000.0, 0.0, 1200.0])
+    tracker = robot @ rot.T + t
+    tracker[3, 0] += 0.5
+    f = tmp_path / "pairs.csv"
+    rows = ["robot_x,robot_y,robot_z,tracker_x,tracker_y,tracker_z"]
+    rows += [",".join(f"{v:.6f}" for v in (*a, *b)) for a, b in zip(robot, tracker, strict=True)]
+    f.write_text("\n".join(rows) + "\n")
+    return f, rot, t, robot
+
+
+def test_pairs_json_keys_point_the_documented_way(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f, rot, t, _ = _known_pairs(tmp_path)
+    rc, out, _ = run(["solve", "--pairs", str(f), "--json", "--sigma-mm", "0.02"], capsys)
+    assert rc == 0
+    d = json.loads(out)
+    tfb = np.array(d["tracker_from_base"])
+    # tracker_from_base maps base coordinates into the tracker frame: [R t] of the generator
+    # (the 0.5 mm error on one of 12 points over a 400 mm spread tilts it by ≲ 1e-4 rad)
+    np.testing.assert_allclose(tfb[:3, :3], rot, atol=2e-4)
+    np.testing.assert_allclose(tfb[:3, 3], t, atol=0.5)
+    # base_from_tracker maps a tracker point back to the robot point
+    bft = np.array(d["base_from_tracker"])
+    np.testing.assert_allclose(bft[:3, :3], rot.T, atol=2e-4)
+    np.testing.assert_allclose(bft[:3, 3], -rot.T @ t, atol=0.5)
+    # residual = measured tracker − predicted: point 3 has ≈ +0.5 mm in tracker x (less the
+    # share the fit absorbs), the others small
+    res = np.array(d["residuals_mm"])
+    assert 0.35 < res[3, 0] < 0.5, res[3]
+    assert np.abs(np.delete(res, 3, axis=0)).max() < 0.1
+    assert d["errors_mm"][3] == pytest.approx(float(np.linalg.norm(res[3])), rel=1e-9)
+    assert np.array(d["covariance"]).shape == (6, 6)
+    # rotation angle of tracker_from_base is 130°
+    assert d["rotation_angle_deg"] == pytest.approx(130.0, abs=0.01)
+
+
+def test_kabsch_runs_no_cross_check_unless_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f, *_ = _known_pairs(tmp_path)
+    rc, out, _ = run(["solve", "--pairs", str(f), "--json", "--method", "kabsch"], capsys)
+    assert rc == 0 and json.loads(out)["cross_check"] is None
+    rc, out, _ = run(["solve", "--pairs", str(f), "--method", "kabsch"], capsys)
+    assert rc == 0 and "Cross-check: not run" in out
+    rc, out, _ = run(["solve", "--pairs", str(f), "--json", "--method", "kabsch", "--cross-check"], capsys)
+    assert rc == 0 and json.loads(out)["cross_check"]["other"] == "cayley"
+    rc, out, _ = run(["solve", "--pairs", str(f), "--json", "--no-cross-check"], capsys)
+    assert rc == 0 and json.loads(out)["cross_check"] is None

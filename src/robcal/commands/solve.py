@@ -202,6 +202,13 @@ def register(sub: Any, mock_sub: Any) -> None:
         metavar="N",
         help="also estimate the uncertainty from N Monte Carlo draws (GUM S1)",
     )
+    p.add_argument(
+        "--cross-check",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="--pairs: also fit with the paper's Cayley method (with --method cayley: the optimal one) and "
+        "compare; default on, except with --method kabsch (asked for a plain closed form)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for --monte-carlo (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.set_defaults(func=run)
@@ -272,14 +279,17 @@ def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
     except SolverError as exc:
         raise _fail(args.pairs, exc) from None
     paper_name = "cayley" if args.method != "cayley" else "optimal"
-    try:
-        other = fit_rigid(
-            robot, tracker, method=paper_name, noise=noise, reject_outliers=args.reject_outliers
-        )
-        check = cross_check(fit, other)
-    except SolverError as exc:
-        other = None
-        check = failed_cross_check(fit.method, paper_name, str(exc))
+    want_check = args.method != "kabsch" if getattr(args, "cross_check", None) is None else args.cross_check
+    other = check = None
+    if want_check:
+        try:
+            other = fit_rigid(
+                robot, tracker, method=paper_name, noise=noise, reject_outliers=args.reject_outliers
+            )
+            check = cross_check(fit, other)
+        except SolverError as exc:
+            other = None
+            check = failed_cross_check(fit.method, paper_name, str(exc))
     mc = None
     if args.monte_carlo:
         mc = monte_carlo_rigid(fit, robot, tracker, draws=args.monte_carlo, seed=args.seed)
@@ -288,8 +298,9 @@ def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
         d["input"] = {"file": args.pairs, "lines": list(lines)}
         d["outlier_lines"] = [lines[i] for i in fit.outliers]
         d["noise"] = None if noise is None else noise.as_dict()
-        d["cross_check"] = check.as_dict()
-        d["cross_check"]["other_rmse_mm"] = None if other is None else other.rmse_mm
+        d["cross_check"] = None if check is None else check.as_dict()
+        if check is not None:
+            d["cross_check"]["other_rmse_mm"] = None if other is None else other.rmse_mm
         d["monte_carlo"] = None if mc is None else mc.as_dict()
         out.write(_dumps(d) + "\n")
         return 0
@@ -476,7 +487,9 @@ def pairs_summary(
     else:
         o.append("Gross-error test: no point is inconsistent with the rest.")
     o.append("")
-    if check.error is not None:
+    if check is None:
+        o.append("Cross-check: not run (--method kabsch; --cross-check runs it)")
+    elif check.error is not None:
         o.append(f"Cross-check with {check.other}: failed: {check.error}")
     else:
         o.append(
