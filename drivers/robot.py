@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -21,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
-from robcal.errors import DeviceTimeoutError, RobotFaultError, SafetyError
+from robcal.errors import ConfigError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.solver.poses import Pose, exp_so3, log_so3, rotation_angle_rad
 
 log = logging.getLogger(__name__)
@@ -208,6 +209,7 @@ class Robot(Device[dict[str, str]]):
         self._require_open()
         if not self.capabilities.cartesian_moves:
             raise NotImplementedError(f"{self.name}: no Cartesian moves")
+        _check_timing(self.name, timeout_s, accel_mm_s2)
         start = self._read_pose_internal().base_from_flange
         self.envelope.check_linear_move(start, target, speed_mm_s)
         log.info("move_linear to %s mm at %g mm/s", np.round(target.translation_mm, 3), speed_mm_s)
@@ -218,6 +220,7 @@ class Robot(Device[dict[str, str]]):
         self._require_open()
         if not self.capabilities.joint_moves:
             raise NotImplementedError(f"{self.name}: no joint moves")
+        _check_timing(self.name, timeout_s, accel_rad_s2)
         q = np.asarray(q_rad, dtype=np.float64).ravel()
         self.envelope.check_joints(q, speed_rad_s)
         self._move_joints_internal(q, speed_rad_s, accel_rad_s2, timeout_s)
@@ -273,6 +276,15 @@ class Robot(Device[dict[str, str]]):
     def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
                               accel_rad_s2: float | None, timeout_s: float) -> None:
         raise NotImplementedError
+
+
+def _check_timing(name: str, timeout_s: float, accel: float | None) -> None:
+    """A move needs a positive deadline and, if given, a positive acceleration (nothing is sent
+    otherwise)."""
+    if not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise ConfigError(f"{name}: move timeout {timeout_s!r} s: expected a number > 0")
+    if accel is not None and not (math.isfinite(accel) and accel > 0):
+        raise ConfigError(f"{name}: move acceleration {accel!r}: expected a number > 0")
 
 
 def _within(a: tuple[PoseSample, JointSample], b: tuple[PoseSample, JointSample],

@@ -11,6 +11,7 @@ from __future__ import annotations
 import abc
 import enum
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -18,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
+from robcal.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -160,8 +162,10 @@ class Tracker(Device[TrackerIdentity]):
         a distance.
         """
         self._require_open()
-        if duration_s < 0 or timeout_s <= 0:
-            raise ValueError("duration_s must be >= 0 and timeout_s > 0")
+        if not (math.isfinite(duration_s) and duration_s >= 0 and math.isfinite(timeout_s)
+                and timeout_s > 0):
+            raise ConfigError(f"{self.dialect}: measure(duration_s={duration_s!r}, timeout_s={timeout_s!r}): "
+                              "expected duration_s >= 0 and timeout_s > 0 seconds")
         m = self._measure_internal(duration_s, timeout_s)
         log.debug("tracker measurement %s", m.xyz_mm)
         return m

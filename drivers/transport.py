@@ -86,6 +86,19 @@ def check_url_options(url: str) -> None:
                               f"{', '.join(sorted(URL_OPTIONS[scheme]))})")
     if scheme == "spy" and "://" in body:
         check_url_options(body)
+    if scheme in ("socket", "rfc2217"):
+        check_host_port(url, body)
+
+
+def check_host_port(url: str, body: str) -> None:
+    """``HOST:PORT`` of a network URL: a host and a port 1..65535 (pyserial's own messages for
+    a missing or out-of-range port are internal errors, not advice)."""
+    host, sep, port = body.rstrip("/").rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"{url!r}: expected {url.partition('://')[0]}://HOST:PORT with a port "
+                          "1..65535 (e.g. socket://192.168.0.10:1212)")
 
 
 class LineStream:

@@ -30,22 +30,80 @@ HISTORY_HEADER = ["utc", "config", "calibration_sha256", "n_points", "rmse_mm", 
 
 
 def load_calibration(path: str | Path) -> dict[str, Any]:
+    """Read and validate a stored calibration (a robcal ``result.json``) before anything moves:
+    ``tracker_from_base`` a finite 4×4 rigid transform (orthonormal rotation, det +1, last row
+    0 0 0 1), ``tcp_mm`` three finite numbers. Each failure names the file and the key."""
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        raw = p.read_bytes()
+        data = json.loads(raw.decode("utf-8"))
     except OSError as exc:
         raise InputFileError(f"{p}: cannot read the calibration: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError:
+        raise InputFileError(f"{p}: not UTF-8 text: expected a robcal result.json") from None
     except json.JSONDecodeError as exc:
-        raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from exc
+        raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
+    except RecursionError:
+        raise InputFileError(f"{p}: JSON nested too deeply: expected a robcal result.json") from None
+    if not isinstance(data, dict):
+        raise InputFileError(f"{p}: expected a JSON object (a robcal result.json), found "
+                             f"{type(data).__name__}")
     for key in ("tracker_from_base", "tcp_mm"):
         if key not in data:
             raise InputFileError(f"{p}: no {key!r}: expected a robcal result.json")
-    m = np.asarray(data["tracker_from_base"], dtype=float)
-    if m.shape != (4, 4) or np.asarray(data["tcp_mm"], dtype=float).shape != (3,):
-        raise InputFileError(f"{p}: tracker_from_base must be 4×4 and tcp_mm 3 numbers")
-    data["_sha256"] = hashlib.sha256(p.read_bytes()).hexdigest()
+    m = _numbers(p, "tracker_from_base", data["tracker_from_base"], (4, 4))
+    tcp = _numbers(p, "tcp_mm", data["tcp_mm"], (3,))
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise InputFileError(f"{p}: tracker_from_base[3] must be [0, 0, 0, 1], found {m[3].tolist()}")
+    r = m[:3, :3]
+    dev = float(np.abs(r.T @ r - np.eye(3)).max())
+    if dev > RIGID_TOL or np.linalg.det(r) <= 0:
+        raise InputFileError(f"{p}: tracker_from_base: the rotation part is not a rotation "
+                             f"(|RᵀR − I| = {dev:.2g}, det {np.linalg.det(r):.6g}; expected "
+                             f"orthonormal within {RIGID_TOL:g}, det +1)")
+    data["tracker_from_base"], data["tcp_mm"] = m.tolist(), tcp.tolist()
+    data["_sha256"] = hashlib.sha256(raw).hexdigest()
     data["_path"] = str(p)
     return data
+
+
+#: How far from orthonormal a stored rotation may be (the JSON keeps 17 significant digits).
+RIGID_TOL = 1e-6
+
+
+def _numbers(p: Path, key: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a finite float array of ``shape``, or an error naming ``key[i][j]``."""
+    want = "×".join(map(str, shape))
+
+    def walk(v: Any, depth: int, where: str) -> None:
+        if depth == len(shape):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise InputFileError(f"{p}: {where}: expected a finite number, found {v!r:.40}")
+            return
+        if not isinstance(v, list) or len(v) != shape[depth]:
+            raise InputFileError(f"{p}: {where}: expected {want} numbers, found {v!r:.60}")
+        for i, item in enumerate(v):
+            walk(item, depth + 1, f"{where}[{i}]")
+
+    walk(value, 0, key)
+    return np.asarray(value, dtype=float)
+
+
+def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[str]:
+    """What is suspicious but not wrong about checking ``calibration`` with ``cfg``."""
+    out = []
+    prov = calibration.get("provenance")
+    made_with = prov.get("config_sha256") if isinstance(prov, dict) else None
+    if made_with is None:
+        out.append(f"{calibration['_path']}: no provenance.config_sha256: cannot tell which "
+                   "configuration made this calibration")
+    elif made_with != cfg.sha256:
+        where = prov.get("config_path") if isinstance(prov, dict) else None
+        out.append(f"{calibration['_path']} was made with another configuration"
+                   f"{f' ({where})' if isinstance(where, str) else ''}, config sha256 "
+                   f"{str(made_with)[:12]}…; {cfg.path} has {cfg.sha256[:12]}…: make sure it is the "
+                   "same robot, tool and tracker set-up")
+    return out
 
 
 def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any]) -> dict[str, Any]:
@@ -63,6 +121,7 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
             "labels": [p.label for p in points], **v.as_dict(),
             "mean_error_xyz_mm": mean.tolist(),
             "calibration_verification_rmse_mm": calib_ver.get("rmse_mm"),
+            "warnings": list(calibration.get("_warnings", [])),
             "verdict": ("holds" if v.passed else "recalibrate") + f": RMSE {v.rmse_mm:.4f} mm, max "
                        f"{v.max_error_mm:.4f} mm (tolerance {cfg.solver.tolerance_mm:g} mm on every point)",
         },

@@ -386,3 +386,35 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
     return RunConfig(path=file, name=name, tracker=tracker, robot=robot, safety=safety,
                      procedure=procedure, solver=solver, mock=mock, raw=data,
                      sha256=_canonical_hash(data))
+
+
+#: The mark a shipped template puts on every line the user must fill in for their cell.
+PLACEHOLDER_MARK = "FILL IN"
+
+
+def placeholders(path: str | Path) -> list[str]:
+    """The lines of a configuration file still marked ``FILL IN``, as ``line N [table].key``."""
+    out = []
+    table = ""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return out  # load_config reports an unreadable file
+    for n, line in enumerate(lines, 1):
+        code = line.split("#", 1)[0].strip()
+        if code.startswith("["):
+            table = code.strip("[]").strip()
+        if PLACEHOLDER_MARK in line and code and "=" in code:  # a setting, not a prose comment
+            key = code.partition("=")[0].strip()
+            out.append(f"line {n} " + (f"[{table}].{key}" if table else key))
+    return out
+
+
+def refuse_placeholders(cfg: RunConfig) -> None:
+    """Real devices: refuse a configuration that still holds template placeholders (the
+    shipped site template's safety box and addresses are examples, not this cell's)."""
+    marks = placeholders(cfg.path)
+    if marks:
+        raise ConfigError(f"{cfg.path}: still has {len(marks)} placeholder(s) marked {PLACEHOLDER_MARK}: "
+                          f"{', '.join(marks)}; check each value for this cell, then delete its "
+                          f"{PLACEHOLDER_MARK} mark")

@@ -157,6 +157,28 @@ def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[R
         yield live
 
 
+@contextlib.contextmanager
+def leave_nothing_on_refusal(out_dir: str | Path) -> Iterator[None]:
+    """A run refused before its journal was opened (a bad config, a pre-flight refusal, mocks
+    that did not start) leaves no output folder behind: the error message says why, and a folder
+    holding only ``mocks.log`` would look like a run. A folder that existed before keeps what it
+    had (only the mocks.log this attempt made is removed)."""
+    out = Path(out_dir)
+    existed = out.exists()
+    log_existed = (out / "mocks.log").exists()
+    try:
+        yield
+    except BaseException:
+        if not (out / "journal.jsonl").exists():
+            if not log_existed:
+                with contextlib.suppress(OSError):
+                    (out / "mocks.log").unlink()
+            if not existed:
+                with contextlib.suppress(OSError):
+                    out.rmdir()  # only if empty
+        raise
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
             quiet: bool = False) -> tuple[Path, list[str]]:
     """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
@@ -168,10 +190,14 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
 
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
+    from robcal.procedure.journal import resume_command
+
     truth = truth_of(cfg)
     t0 = time.monotonic()
-    with mocked(cfg, out_dir) as live:
-        outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live)
+    hint = resume_command("dry-run", out_dir, config=cfg.path)
+    with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir) as live:
+        outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
+                          resume_hint=hint)
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}
 

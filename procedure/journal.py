@@ -89,21 +89,24 @@ def start_record(kind: str, config_path: str, config_sha256: str,
 def read_journal(path: str | Path) -> JournalState:
     p = Path(path)
     try:
-        lines = p.read_text(encoding="utf-8").split("\n")
+        lines = p.read_bytes().split(b"\n")
     except OSError as exc:
         raise InputFileError(f"{p}: cannot read journal: {exc.strerror or exc}") from exc
     records: list[dict[str, Any]] = []
-    for i, line in enumerate(lines):
-        if not line.strip():
+    for i, raw in enumerate(lines):
+        if not raw.strip():
             continue
         try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
+            rec = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             if i == len(lines) - 1:  # truncated final line: the crash happened while writing it
                 break
-            raise InputFileError(f"{p}: line {i + 1}: not a JSON record ({exc.msg})") from exc
-        if not isinstance(rec, dict) or "type" not in rec:
+            what = ("not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else
+                    "nested too deeply" if isinstance(exc, RecursionError) else exc.msg)
+            raise InputFileError(f"{p}: line {i + 1}: not a JSON record ({what})") from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("type"), str):
             raise InputFileError(f"{p}: line {i + 1}: expected an object with a 'type' field")
+        _check_record(p, i + 1, rec)
         records.append(rec)
     if not records or records[0]["type"] != "start":
         raise InputFileError(f"{p}: line 1: a journal must begin with a 'start' record")
@@ -111,13 +114,86 @@ def read_journal(path: str | Path) -> JournalState:
     for rec in records:
         t = rec["type"]
         if t == "step":
-            st.steps[int(rec["seq"])] = rec["step"]
+            st.steps[rec["seq"]] = rec["step"]
         elif t == "done":
-            st.responses[int(rec["seq"])] = rec.get("response")
+            st.responses[rec["seq"]] = rec.get("response")
         elif t == "checkpoint":
-            st.last_checkpoint = max(st.last_checkpoint, int(rec["seq"]))
+            st.last_checkpoint = max(st.last_checkpoint, rec["seq"])
         elif t == "fault":
             st.faults.append(rec)
         elif t == "stop":
             st.stops.append(rec)
     return st
+
+
+#: The fields a record type must carry, and their JSON types (a resume relies on them).
+_REQUIRED: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "start": {"devices": dict}, "resume": {},
+    "step": {"seq": int, "step": dict}, "done": {"seq": int}, "checkpoint": {"seq": int},
+    "stop": {}, "fault": {}, "note": {},
+}
+
+
+def _check_record(p: Path, line: int, rec: dict[str, Any]) -> None:
+    for key, kind in _REQUIRED.get(rec["type"], {}).items():
+        v = rec.get(key)
+        if key == "devices" and v is None:
+            continue  # a journal from before devices were recorded
+        if not isinstance(v, kind) or isinstance(v, bool):
+            want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+            raise InputFileError(f"{p}: line {line}: a {rec['type']!r} record needs {key!r} "
+                                 f"({'integer' if kind is int else want}), found {v!r:.40}")
+    if rec["type"] in ("step", "done", "checkpoint") and rec["seq"] < 0:
+        raise InputFileError(f"{p}: line {line}: 'seq' must be >= 0, found {rec['seq']}")
+    if "stop" == rec["type"] and not isinstance(rec.get("reason", ""), str):
+        raise InputFileError(f"{p}: line {line}: a 'stop' record's 'reason' must be text")
+
+
+def journal_kind(state: JournalState) -> str:
+    """Which command wrote the journal: ``"run"``, ``"dry-run"`` or ``"check"`` (from the start
+    record's provenance; a check against the mocks is a ``"check"`` with ``dry_run`` set)."""
+    prov = state.start.get("provenance")
+    prov = prov if isinstance(prov, dict) else {}
+    if prov.get("check"):
+        return "check"
+    return "dry-run" if prov.get("dry_run") else "run"
+
+
+def resume_command(kind: str, run_dir: str | Path, *, config: str | None = None,
+                   calibration: str | None = None, dry_run: bool = False) -> str:
+    """The command line that continues a run of ``kind`` in ``run_dir``."""
+    cfg = config or "CONFIG"
+    if kind == "dry-run":
+        return f"robcal dry-run {cfg} --out {run_dir} --resume"
+    if kind == "check":
+        return (f"robcal check {cfg} --calibration {calibration or 'RESULT_JSON'} --out {run_dir} --resume"
+                + (" --dry-run" if dry_run else ""))
+    return f"robcal run --resume {run_dir}"
+
+
+def refuse_foreign_resume(path: str | Path, command: str, config_sha256: str, *,
+                          dry_run: bool = False) -> JournalState:
+    """Read the journal a resume would continue and refuse, before any device is opened, a
+    completed run, a journal another command wrote (a dry-run resumed as a real run, a check as a
+    calibration, ...) or one written for another configuration."""
+    p = Path(path)
+    if not p.exists():
+        raise InputFileError(f"{p.parent}: no {p.name} to resume from")
+    state = read_journal(p)
+    kind = journal_kind(state)
+    prov = state.start.get("provenance")
+    prov = prov if isinstance(prov, dict) else {}
+    hint = resume_command(kind, p.parent, config=state.start.get("config_path"),
+                          calibration=prov.get("calibration"), dry_run=bool(prov.get("dry_run")))
+    if state.completed:
+        raise InputFileError(f"{p}: this {kind} is already complete; nothing to resume "
+                             "(robcal report re-solves it)")
+    if kind != command or (kind == "check" and bool(prov.get("dry_run")) != dry_run):
+        was = f"robcal {kind}" + (" --dry-run" if kind == "check" and prov.get("dry_run") else "")
+        now = f"robcal {command}" + (" --dry-run" if command == "check" and dry_run else "")
+        raise InputFileError(f"{p}: was written by {was}, not {now}; resume it with: {hint}")
+    if state.start.get("config_sha256") != config_sha256:
+        raise InputFileError(f"{p}: was written for a different configuration (sha256 "
+                             f"{str(state.start.get('config_sha256'))[:12]}…, now {config_sha256[:12]}…); "
+                             "resume refused")
+    return state

@@ -51,7 +51,8 @@ log = logging.getLogger(__name__)
 
 
 class RunStopped(RobcalError):
-    """The run stopped before completing; the journal is resumable with ``robcal run --resume``."""
+    """The run stopped before completing; the journal is resumable (the message says with which
+    command: ``robcal run --resume``, ``robcal dry-run ... --resume`` or ``robcal check ... --resume``)."""
 
     exit_code = 3
 
@@ -83,7 +84,8 @@ class Progress:
 class Runner:
     def __init__(self, cfg: RunConfig, tracker: Tracker, robot: Robot, journal: Journal, *,
                  replay: JournalState | None = None, progress: Progress | None = None,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep,
+                 resume_hint: str = "robcal run --resume RUN_DIR") -> None:
         self.cfg = cfg
         self.tracker = tracker
         self.robot = robot
@@ -91,6 +93,7 @@ class Runner:
         self.replay = replay
         self.progress = progress or Progress(0, quiet=True)
         self.sleep = sleep
+        self.resume_hint = resume_hint  # the command that continues this run, for stop messages
         self.seq = 0
         self.points: list[MeasuredPoint] = []
         self._interrupts = 0
@@ -111,7 +114,7 @@ class Runner:
 
     def _check_interrupt(self) -> None:
         if self._interrupts:
-            raise RunStopped("interrupted by the operator; resume with robcal run --resume")
+            raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}")
 
     # ---- main loop ------------------------------------------------------------------------
     def run(self, plan: Plan) -> list[MeasuredPoint]:
@@ -218,9 +221,9 @@ class Runner:
             self.journal.append({"type": "fault", "seq": seq, "during": what,
                                  "error": type(exc).__name__, "message": str(exc)})
             if self._interrupts:
-                raise RunStopped("interrupted by the operator; resume with robcal run --resume") from exc
+                raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}") from exc
             raise RunStopped(f"robot {what} failed at step {seq}: {exc}; the robot was stopped and "
-                             f"the journal is resumable (robcal run --resume)") from exc
+                             f"the journal is resumable ({self.resume_hint})") from exc
 
     def _safe_stop(self) -> None:
         try:
@@ -246,8 +249,8 @@ class Runner:
                 log.warning("%s at %s (attempt %d/%d): re-acquiring", type(exc).__name__,
                             step.label, attempt + 1, attempts)
                 if attempt + 1 == attempts:
-                    raise RunStopped(f"no valid measurement at {step.label} after {attempts} "
-                                     f"attempts ({exc}); the journal is resumable") from exc
+                    raise RunStopped(f"no valid measurement at {step.label} after {attempts} attempts "
+                                     f"({exc}); the journal is resumable ({self.resume_hint})") from exc
                 self._reacquire()
             except RobcalError as exc:
                 self.journal.append({"type": "fault", "seq": seq, "during": "measure",

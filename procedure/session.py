@@ -109,13 +109,15 @@ def reach_filter(cfg: RunConfig) -> Callable[[Pose], bool]:
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
             tracker: Tracker | None = None, robot: Robot | None = None,
             extra_provenance: dict[str, Any] | None = None, check: bool = False,
-            devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None) -> RunOutcome:
+            devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None,
+            resume_hint: str | None = None) -> RunOutcome:
     """Run (or resume) the full procedure and journal it into ``out_dir``.
 
     ``check=True``: the recalibration check instead (home and the verification points only).
     ``devices_config``: called after the pre-flight, before any device is opened; returns the
     configuration whose driver options to use and provenance to journal (a dry-run points the
     drivers at its mocks this way, while they start).
+    ``resume_hint``: the command line that resumes this run, for the stop messages.
     """
     out = Path(out_dir)
     jpath = out / JOURNAL
@@ -158,7 +160,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             _prepare_tracker(cfg, tracker, journal)
             n_points = sum(len(v) for v in targets.values()) * cfg.procedure.repeats
             runner = Runner(cfg, tracker, robot, journal, replay=state,
-                            progress=Progress(n_points, quiet=quiet))
+                            progress=Progress(n_points, quiet=quiet),
+                            resume_hint=resume_hint or f"robcal run --resume {out}")
             plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
             try:
                 points = runner.run(plan)

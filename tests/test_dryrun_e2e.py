@@ -122,15 +122,19 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
                "--out", str(tmp_path / "c1"), "--history", str(history), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.startswith("check: holds")
+    assert "warning" not in r.stderr  # the calibration was made with this configuration
     moved = json.loads((small_ref / "result.json").read_text())
     moved["tracker_from_base"][1][3] += 1.0  # as if the tracker had been bumped 1 mm along y
+    moved["provenance"]["config_sha256"] = "0" * 64  # and made with another configuration
     bad = tmp_path / "moved.json"
     bad.write_text(json.dumps(moved))
     r = robcal("check", str(SMALL), "--calibration", str(bad), "--dry-run",
                "--out", str(tmp_path / "c2"), "--history", str(history), "--quiet")
     assert r.returncode == 4, r.stderr[-2000:]
     assert r.stdout.startswith("check: recalibrate")
+    assert "robcal: warning:" in r.stderr and "another configuration" in r.stderr
     c2 = json.loads((tmp_path / "c2" / "check.json").read_text())["check"]
+    assert any("another configuration" in w for w in c2["warnings"])
     # measured − predicted: the prediction moved +1 mm in y, so the common error is about −1 mm
     assert c2["mean_error_xyz_mm"][1] == pytest.approx(-1.0, abs=0.2)
     with open(history) as fh:

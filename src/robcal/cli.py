@@ -42,7 +42,20 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub, mock_sub)
+    _verbose_everywhere(parser)
     return parser
+
+
+def _verbose_everywhere(parser: argparse.ArgumentParser) -> None:
+    """``-v`` after a sub-command as well as before it (``robcal solve -v ...``): every
+    sub-parser gets the option; SUPPRESS keeps the top-level count when it is not given there."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in {id(p): p for p in action.choices.values()}.values():
+                if not any("-v" in a.option_strings for a in child._actions):
+                    child.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                                       help="more log output")
+                _verbose_everywhere(child)
 
 
 def _missing(parser: argparse.ArgumentParser) -> int:

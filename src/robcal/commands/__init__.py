@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 from robcal.errors import ConfigError
@@ -21,3 +22,18 @@ def parse_kv_options(pairs: list[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def check_number(option: str, value: float | None, *, minimum: float = 0.0, inclusive: bool = False,
+                 maximum: float | None = None, unit: str = "") -> None:
+    """Refuse a command-line number outside its range (or NaN/inf) with a one-line error naming
+    the option. ``None`` (option not given) passes."""
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value >= minimum if inclusive else value > minimum)
+    if ok and maximum is not None:
+        ok = value <= maximum
+    if not ok:
+        lo = f">= {minimum:g}" if inclusive else f"> {minimum:g}"
+        hi = f" and at most {maximum:g}" if maximum is not None else ""
+        raise ConfigError(f"{option} {value:g}: expected a number {lo}{hi}{(' ' + unit) if unit else ''}")

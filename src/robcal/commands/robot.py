@@ -16,7 +16,7 @@ import math
 import sys
 from typing import Any
 
-from robcal.commands import parse_kv_options
+from robcal.commands import check_number, parse_kv_options
 from robcal.errors import ConfigError
 
 
@@ -34,7 +34,8 @@ def register(sub: Any, mock_sub: Any) -> None:
                    help="RSI: the address in the ethernet XML (IP_NUMBER:PORT) to bind")
     m.add_argument("--pose", required=True, metavar="X,Y,Z,A,B,C", help="target flange pose")
     m.add_argument("--speed", type=float, default=50.0, metavar="MM_S",
-                   help="linear speed, mm/s (default 50; the safety envelope caps it at 250)")
+                   help="linear speed, mm/s (default 50; at most 250, the default safety "
+                        "envelope's max_linear_speed_mm_s: a faster move is refused, not slowed)")
     m.add_argument("--accel", type=float, metavar="MM_S2", help="linear acceleration, mm/s²")
     m.add_argument("--angular-speed", type=float, metavar="DEG_S", help="angular speed, deg/s")
     m.add_argument("--corr-limit-mm", type=float, metavar="MM",
@@ -81,9 +82,20 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
 
 def _move(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_robot
+    from robcal.drivers.robot import SafetyEnvelope
     from robcal.solver.poses import Pose
 
+    # every argument is checked before the driver waits for a controller
     x, y, z, a, b, c = _floats(args.pose, 6, "--pose")
+    check_number("--speed", args.speed, maximum=SafetyEnvelope().max_linear_speed_mm_s, unit="mm/s")
+    check_number("--timeout", args.timeout, unit="s")
+    for option, value, unit in (("--accel", args.accel, "mm/s²"),
+                                ("--angular-speed", args.angular_speed, "deg/s"),
+                                ("--corr-limit-mm", args.corr_limit_mm, "mm"),
+                                ("--corr-limit-deg", args.corr_limit_deg, "deg"),
+                                ("--cycle-ms", args.cycle_ms, "ms"),
+                                ("--connect-timeout", args.connect_timeout, "s")):
+        check_number(option, value, unit=unit)
     target = Pose.from_kuka(x, y, z, a, b, c)
     robot = open_robot(args.driver, _options(args), where="robcal robot move")
     with robot:

@@ -36,21 +36,26 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def _config_for_resume(run_dir: str) -> str:
-    from robcal.errors import ConfigError
+    from robcal.errors import ConfigError, InputFileError
     from robcal.procedure.journal import read_journal
 
     j = Path(run_dir) / "journal.jsonl"
     if not j.exists():
         raise ConfigError(f"{run_dir}: no journal.jsonl to resume from")
-    return str(read_journal(j).start["config_path"])
+    path = read_journal(j).start.get("config_path")
+    if not isinstance(path, str) or not path:
+        raise InputFileError(f"{j}: line 1: the start record has no 'config_path' (the configuration "
+                             "the run used); name the configuration on the command line")
+    return path
 
 
 def _run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
-    from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import default_out_dir
+    from robcal.procedure.config import load_config, refuse_placeholders
+    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal
+    from robcal.procedure.journal import refuse_foreign_resume, resume_command
     from robcal.procedure.result import finish_run, summary_lines
-    from robcal.procedure.session import execute
+    from robcal.procedure.session import JOURNAL, execute
 
     if args.resume:
         config = args.config or _config_for_resume(args.resume)
@@ -60,9 +65,14 @@ def _run(args: argparse.Namespace) -> int:
             raise ConfigError("robcal run: give a CONFIG file (or --resume RUN_DIR)")
         config = args.config
     cfg = load_config(config)
-    if not args.resume:
+    refuse_placeholders(cfg)
+    if args.resume:  # before any device is opened
+        refuse_foreign_resume(out / JOURNAL, "run", cfg.sha256)
+    else:
         out = Path(args.out) if args.out else default_out_dir(cfg)
-    outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet)
+    with leave_nothing_on_refusal(out):
+        outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet,
+                          resume_hint=resume_command("run", out))
     report = finish_run(cfg, outcome)
     for line in summary_lines(json.loads((out / "result.json").read_text())):
         print(line)
@@ -71,10 +81,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _dry_run(args: argparse.Namespace) -> int:
+    from robcal.errors import ConfigError
     from robcal.procedure.config import load_config
     from robcal.procedure.dryrun import default_out_dir, dry_run
+    from robcal.procedure.journal import refuse_foreign_resume
+    from robcal.procedure.session import JOURNAL
 
     cfg = load_config(args.config)
+    if args.resume:
+        if not args.out:
+            raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
+        refuse_foreign_resume(Path(args.out) / JOURNAL, "dry-run", cfg.sha256)
     out = Path(args.out) if args.out else default_out_dir(cfg)
     report, summary = dry_run(cfg, out, resume=args.resume, quiet=args.quiet)
     for line in summary:
@@ -129,21 +146,39 @@ def register_check(sub: Any) -> None:
 def _check(args: argparse.Namespace) -> int:
     import time
 
-    from robcal.procedure.check import finish_check, load_calibration
-    from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import mocked
-    from robcal.procedure.session import execute
+    from robcal.errors import ConfigError
+    from robcal.procedure.check import calibration_warnings, finish_check, load_calibration
+    from robcal.procedure.config import load_config, refuse_placeholders
+    from robcal.procedure.dryrun import leave_nothing_on_refusal, mocked
+    from robcal.procedure.journal import refuse_foreign_resume, resume_command
+    from robcal.procedure.session import JOURNAL, execute
 
+    # everything is validated before the first connection or move
     cfg = load_config(args.config)
+    if not args.dry_run:
+        refuse_placeholders(cfg)
     calibration = load_calibration(args.calibration)
+    warnings = calibration_warnings(cfg, calibration)
+    for w in warnings:
+        print(f"robcal: warning: {w}", file=sys.stderr)
+    calibration["_warnings"] = warnings
+    if args.resume:
+        if not args.out:
+            raise ConfigError("robcal check --resume: give the folder to continue with --out DIR")
+        refuse_foreign_resume(Path(args.out) / JOURNAL, "check", cfg.sha256, dry_run=args.dry_run)
     out = Path(args.out) if args.out else Path("runs") / (
         f"check-{Path(cfg.path).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if args.dry_run:
-        with mocked(cfg, out) as live:
+    hint = resume_command("check", out, config=cfg.path, calibration=args.calibration,
+                          dry_run=args.dry_run)
+    prov = {"check": True, "calibration": str(args.calibration)}
+    with leave_nothing_on_refusal(out):
+        if args.dry_run:
+            with mocked(cfg, out) as live:
+                outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
+                                  devices_config=live, extra_provenance=prov, resume_hint=hint)
+        else:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
-                              devices_config=live)
-    else:
-        outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True)
+                              extra_provenance=prov, resume_hint=hint)
     res, path = finish_check(cfg, outcome, calibration, args.history)
     print(f"check: {res['check']['verdict']}")
     print(f"details: {path}")

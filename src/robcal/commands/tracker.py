@@ -7,7 +7,7 @@ import json
 import sys
 from typing import Any
 
-from robcal.commands import parse_kv_options
+from robcal.commands import check_number, parse_kv_options
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -30,6 +30,8 @@ def register(sub: Any, mock_sub: Any) -> None:
 def _measure(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_tracker
 
+    check_number("--duration", args.duration, inclusive=True, unit="s")
+    check_number("--timeout", args.timeout, unit="s")
     options: dict[str, Any] = {"url": args.url, "timeout_s": args.timeout, **parse_kv_options(args.option)}
     tracker = open_tracker(args.dialect, options, where=f"--dialect {args.dialect}")
     with tracker:
