@@ -1,12 +1,15 @@
 """Strict reading of TOML tables: every key checked, unknown keys refused, errors name the key.
 
-Used for every configuration robcal reads (run configs, the simulated cell). Messages look like
-``cells/a.toml: [mock.tracker].range_sigma_um: expected a number >= 0, got -1``.
+Used for every configuration robcal reads (run configs, the simulated cell, Modbus register
+profiles). Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number
+>= 0, got -1``; a reader given the file's text (``source``) adds the line of the key
+(``profiles/x.toml:42: [values.x].type: ...``), found by :func:`line_of`.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -23,9 +26,11 @@ def _show(v: Any) -> str:
 class Reader:
     """One TOML table: typed getters that remember which keys were read; ``done()`` refuses the rest."""
 
-    def __init__(self, table: Any, where: str, file: str | None = None) -> None:
+    def __init__(self, table: Any, where: str, file: str | None = None,
+                 source: str | None = None) -> None:
         self.where = where  # e.g. "[mock.tracker]" or "[[mock.faults]] #2"
         self.file = file
+        self.source = source  # the file's text, for line numbers in errors
         if not isinstance(table, dict):
             raise self.error(None, f"expected a table, got {type(table).__name__} {_show(table)}")
         self.table: dict[str, Any] = table
@@ -38,7 +43,8 @@ class Reader:
         return f"{self.where}.{key}" if self.where else key
 
     def error(self, key: str | None, msg: str) -> ConfigError:
-        prefix = f"{self.file}: " if self.file else ""
+        line = line_of(self.source, self.where, key) if self.source is not None else None
+        prefix = f"{self.file}{f':{line}' if line else ''}: " if self.file else ""
         return ConfigError(f"{prefix}{self.path(key)}: {msg}")
 
     # ---- structure ----------------------------------------------------------------------
@@ -53,7 +59,8 @@ class Reader:
                 raise self.error(key, "missing (a table is required)")
             return None
         inner = self.where[1:-1] if self.where.startswith("[") and self.where.endswith("]") else self.where
-        return Reader(self.table[key], f"[{inner}.{key}]" if inner else f"[{key}]", self.file)
+        return Reader(self.table[key], f"[{inner}.{key}]" if inner else f"[{key}]", self.file,
+                      self.source)
 
     def subs(self, key: str) -> list[Reader]:
         """An array of tables ``[[where.key]]`` (empty when absent)."""
@@ -65,7 +72,7 @@ class Reader:
         name = f"{inner}.{key}" if inner else key
         if not isinstance(v, list):
             raise self.error(key, f"expected an array of tables ([[{name}]]), got {_show(v)}")
-        return [Reader(t, f"[[{name}]] #{i + 1}", self.file) for i, t in enumerate(v)]
+        return [Reader(t, f"[[{name}]] #{i + 1}", self.file, self.source) for i, t in enumerate(v)]
 
     def done(self) -> None:
         extra = sorted(set(self.table) - self._seen)
@@ -171,6 +178,44 @@ class Reader:
                 raise self.error(f"{key}[{i}]", f"expected a list of {n} finite {what}, got {_show(item)}")
             out.append(np.asarray(item, dtype=np.float64))
         return out
+
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\[\]#]+?)\s*\]\]?\s*(#.*)?$")
+
+
+def _dotted(name: str) -> str:
+    return ".".join(part.strip().strip('"').strip("'") for part in name.split("."))
+
+
+def line_of(source: str | None, where: str, key: str | None) -> int | None:
+    """The 1-based line of ``key`` in the table ``where`` ("[a.b]", "[[a.b]] #2", "" for the top
+    level) of TOML text ``source``; the table's header line when the key is not found there
+    (e.g. an inline table), None when the table is not found either."""
+    if not source:
+        return None
+    m = re.match(r"^(\[\[?)(.*?)\]\]?(?: #(\d+))?$", where.strip()) if where else None
+    want_array = bool(m and m.group(1) == "[[")
+    want_name = _dotted(m.group(2)) if m else ""
+    want_nth = int(m.group(3)) if m and m.group(3) else 1
+    bare = None if key is None else key.split("[", 1)[0]
+    key_re = (re.compile(r"^\s*(?:" + re.escape(bare) + r"|\"" + re.escape(bare) + r"\"|'"
+                         + re.escape(bare) + r"')\s*=") if bare else None)
+    inside = not want_name
+    header_line = None
+    seen = 0
+    for no, text in enumerate(source.splitlines(), start=1):
+        h = _HEADER.match(text)
+        if h:
+            if (inside and header_line is not None) or (inside and not want_name):
+                break
+            if _dotted(h.group(2)) == want_name and (h.group(1) == "[[") == want_array:
+                seen += 1
+                if seen == want_nth:
+                    inside, header_line = True, no
+            continue
+        if inside and key_re is not None and key_re.match(text):
+            return no
+    return header_line
 
 
 def _range_text(lo: float | None, hi: float | None, lo_open: bool) -> str:
