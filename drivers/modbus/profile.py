@@ -82,7 +82,8 @@ class MoveSpec:
     reply to an older command is never taken for this one. ``command`` / ``command_linear``:
     a move-type register written with the block. ``speed``: written with the block when it is
     part of it, else before it (FC6/FC16). ``stop`` / ``stop_value``: the stop command.
-    ``result_success``: the result code of a move that reached its target;
+    ``result_success`` / ``result_rejected`` / ``result_stopped``: the result codes of a move
+    that reached its target / was refused / was stopped before it;
     ``error_unreachable``: the error code the controller reports for a target it cannot reach
     (the mock uses it). ``max_speed_mm_s``: 100 % for a speed given in percent.
     """
@@ -100,6 +101,8 @@ class MoveSpec:
     stop: str | None = None
     stop_value: int = 1
     result_success: int | None = None
+    result_rejected: int | None = None
+    result_stopped: int | None = None
     error_unreachable: int | None = None
 
 
@@ -116,9 +119,13 @@ class StatusSpec:
 
 @dataclass(frozen=True)
 class HeartbeatSpec:
+    """robcal writes an incrementing counter into ``value`` every ``period_s``; the robot side
+    stops a move when it stands still for ``timeout_s`` and reports ``error_code``."""
+
     value: str
     period_s: float
     timeout_s: float
+    error_code: int | None = None
 
 
 @dataclass(frozen=True)
@@ -388,6 +395,9 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
                                                              min_open=True),
             stop=one(mv, "stop"), stop_value=mv.integer("stop_value", 1, min=0),
             result_success=mv.integer("result_success", 1, min=0) if mv.has("result_success") else None,
+            result_rejected=(mv.integer("result_rejected", 0, min=0) if mv.has("result_rejected")
+                             else None),
+            result_stopped=mv.integer("result_stopped", 0, min=0) if mv.has("result_stopped") else None,
             error_unreachable=(mv.integer("error_unreachable", 0, min=0)
                                if mv.has("error_unreachable") else None),
         )
@@ -426,7 +436,8 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
         hv = one(hb, "value", required=True)
         assert hv is not None
         heartbeat = HeartbeatSpec(hv, hb.number("period_s", 0.5, min=0.0, min_open=True),
-                                  hb.number("timeout_s", 2.0, min=0.0, min_open=True))
+                                  hb.number("timeout_s", 2.0, min=0.0, min_open=True),
+                                  hb.integer("error_code", 0, min=0) if hb.has("error_code") else None)
         hb.done()
         _check_writable(hb, "value", hv, values)
         if heartbeat.timeout_s <= heartbeat.period_s:

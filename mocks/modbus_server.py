@@ -1,0 +1,639 @@
+"""A robot controller behind Modbus TCP registers: a pymodbus server driven by a register profile.
+
+The mock reads the same profile file as the driver (``drivers/modbus/profiles/NAME.toml``, or a
+path): the profile is data. It does **not** use the driver's loader or value codec: it reads the
+TOML itself (leniently: the driver's loader is the strict one) and packs registers with
+``struct``, so a codec bug is not shared by both sides. A new profile gets a mock for free.
+
+The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Cell`):
+
+- **reads** (FC1-4): the pymodbus simulator's ``action`` hook writes the live state into the
+  register block *before* each read is served: pose (``cell.robot.flange_nominal()``, what the
+  controller believes), joints, busy, in-position, result, error code and text, sequence
+  counters. One request is one instant: a multi-register read is never torn. Encoding rounds to
+  the map's steps, so the readings are quantised as on the real controller;
+- **writes** (FC5/6/15/16) land in the block; a write covering a trigger starts a move: a rising
+  edge on the trigger coil, or a new number in the trigger register (the mailbox protocol:
+  ack, then done with the same number). A target the nominal arm cannot reach (inverse
+  kinematics, joint limits) is rejected with the profile's ``error_unreachable`` code. A new
+  target while moving stops the arm, then starts the next move (as the igus/CPR iRC does);
+- **motion** runs on the cell's clock (scaled simulated time): a smooth joint-space profile whose
+  duration follows the speed register, the angular speed and the arm's joint speed limits;
+  busy while it runs;
+- a write to a value the profile does not mark ``writable`` gets exception 02 (illegal address);
+  addresses the profile does not declare are not served (02, from pymodbus).
+
+**Faults** (``cell.faults``, target "robot"; counted ones are consumed, windows last
+``duration_s`` of simulated time): ``modbus_exception`` (the next request gets exception
+``params.code``, default 04; ``params.when = "moving"`` only while a move runs),
+``modbus_busy`` (window: each request answered 06 with probability ``params.rate``, default
+0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
+next request, or with ``when = "moving"`` the next one during a move, closes every client
+connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
+default the profile's ``error_unreachable``). Options ``latency_ms`` and ``busy_rate`` set the
+same behaviour for the whole session.
+
+Heartbeat: when the profile has one, a move stops (result "stopped", the heartbeat error code)
+when the counter has not changed for ``timeout_s`` of wall time while the arm moves.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import struct
+import threading
+import time
+import tomllib
+import warnings
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymodbus.constants import ExcCodes
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+from scipy.spatial.transform import Rotation
+
+from robcal.errors import ConfigError, UnreachableError
+from robcal.solver.poses import Pose
+
+log = logging.getLogger(__name__)
+
+_LENGTH = {"mm": 1.0, "m": 1000.0, "um": 1e-3}
+_ANGLE = {"deg": math.pi / 180.0, "rad": 1.0, "mrad": 1e-3, "urad": 1e-6}
+_SPEED = {"mm/s": 1.0, "m/s": 1000.0}
+_TABLE_OF_FC = {1: "coil", 5: "coil", 15: "coil", 2: "discrete_input", 4: "input",
+                3: "holding", 6: "holding", 16: "holding", 22: "holding", 23: "holding"}
+_TABLES = ("coil", "discrete_input", "holding", "input")
+
+
+@dataclass(frozen=True)
+class _Val:
+    name: str
+    table: str
+    address: int
+    type: str
+    order: str
+    sign: str
+    scale: float
+    unit: str
+    length: int
+    writable: bool
+
+    @property
+    def count(self) -> int:
+        if self.type == "string":
+            return self.length
+        return 2 if self.type in ("int32", "uint32", "float32") else 1
+
+    @property
+    def bits(self) -> bool:
+        return self.table in ("coil", "discrete_input")
+
+
+# ---- the mock's own codec (struct) ------------------------------------------------------------
+_STRUCT = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f"}
+
+
+def pack(v: _Val, x: float | int | str) -> list[int]:
+    """Registers of ``x`` (in the value's unit): round to the step, big-endian bytes, then the
+    profile's word/byte order. Values out of range saturate (a controller clamps)."""
+    if v.type == "string":
+        data = str(x).encode("ascii", "replace")[: 2 * v.length].ljust(2 * v.length, b"\0")
+        return [data[i] << 8 | data[i + 1] for i in range(0, len(data), 2)]
+    if v.type == "float32":
+        raw = struct.pack(">f", float(x) / v.scale)
+    else:
+        n = round(float(x) / v.scale)
+        bits = 16 if v.type.endswith("16") else 32
+        if v.type.startswith("u"):
+            n = min(max(n, 0), (1 << bits) - 1)
+            raw = struct.pack(_STRUCT[v.type], n)
+        elif v.sign == "sign_magnitude":
+            m = min(abs(n), (1 << (bits - 1)) - 1)
+            raw = struct.pack(">H" if bits == 16 else ">I", m | ((1 << (bits - 1)) if n < 0 else 0))
+        else:
+            n = min(max(n, -(1 << (bits - 1))), (1 << (bits - 1)) - 1)
+            raw = struct.pack(_STRUCT[v.type], n)
+    return _order(raw, v.order)
+
+
+def unpack(v: _Val, regs: list[int]) -> float | int | str:
+    if v.type == "string":
+        return b"".join(struct.pack(">H", r) for r in regs).rstrip(b"\0 ").decode("ascii", "replace")
+    raw = _unorder(regs, v.order)
+    if v.type == "float32":
+        return struct.unpack(">f", raw)[0] * v.scale
+    if v.sign == "sign_magnitude" and not v.type.startswith("u"):
+        (u,) = struct.unpack(">H" if len(raw) == 2 else ">I", raw)
+        top = 1 << (8 * len(raw) - 1)
+        n = -(u & (top - 1)) if u & top else u
+    else:
+        (n,) = struct.unpack(_STRUCT[v.type], raw)
+    return n * v.scale
+
+
+def _order(raw: bytes, order: str) -> list[int]:
+    if len(raw) == 4:
+        a, b, c, d = raw
+        raw = bytes({"ABCD": (a, b, c, d), "CDAB": (c, d, a, b), "BADC": (b, a, d, c),
+                     "DCBA": (d, c, b, a)}[order])
+    elif order in ("BADC", "DCBA"):
+        raw = raw[::-1]
+    return [raw[i] << 8 | raw[i + 1] for i in range(0, len(raw), 2)]
+
+
+def _unorder(regs: list[int], order: str) -> bytes:
+    raw = b"".join(struct.pack(">H", r & 0xFFFF) for r in regs)
+    if len(raw) == 4:
+        p, q, r, s = raw
+        # each order is its own inverse except CDAB/DCBA pairs, which are too
+        return bytes({"ABCD": (p, q, r, s), "CDAB": (r, s, p, q), "BADC": (q, p, s, r),
+                      "DCBA": (s, r, q, p)}[order])
+    return raw[::-1] if order in ("BADC", "DCBA") else raw
+
+
+# ---- the profile, read leniently ---------------------------------------------------------------
+def profile_text(name_or_path: str) -> tuple[str, str]:
+    """The TOML text of a shipped profile (by name) or a profile file, and its name for messages."""
+    p = Path(name_or_path)
+    if name_or_path.endswith(".toml") or p.exists():
+        return p.read_text(encoding="utf-8"), str(p)
+    res = resources.files("robcal.drivers.modbus") / "profiles" / f"{name_or_path}.toml"
+    if not res.is_file():
+        raise ConfigError(f"modbus mock: unknown profile {name_or_path!r}")
+    return res.read_text(encoding="utf-8"), name_or_path
+
+
+class MockProfile:
+    """What the mock needs from a profile (the driver's loader does the strict validation)."""
+
+    def __init__(self, text: str, name: str) -> None:
+        d = tomllib.loads(text)
+        self.name = str(d.get("profile", {}).get("name", name))
+        df = d.get("defaults", {})
+        self.values: dict[str, _Val] = {}
+        for n, t in d.get("values", {}).items():
+            table = t.get("table", df.get("table", "holding"))
+            bits = table in ("coil", "discrete_input")
+            self.values[n] = _Val(n, table, int(t["address"]),
+                                  "bool" if bits else t.get("type", df.get("type", "int16")),
+                                  t.get("word_order", df.get("word_order", "ABCD")),
+                                  t.get("signedness", df.get("signedness", "twos_complement")),
+                                  float(t.get("scale", 1.0)), t.get("unit", ""), int(t.get("length", 1)),
+                                  bool(t.get("writable", False)))
+        self.pose = list(d["pose"]["values"])
+        self.rotation = d["pose"].get("rotation", "abc")
+        self.joints = list(d.get("joints", {}).get("values", []))
+        self.status = dict(d.get("status", {}))
+        self.move = dict(d.get("move", {}))
+        self.heartbeat = dict(d.get("heartbeat", {}))
+        ident = d.get("identity", {})
+        self.identity = list(ident.get("values", []))
+        self.expect = dict(ident.get("expect", {}))
+
+    def get(self, role: str) -> _Val | None:
+        n = self.status.get(role) if role in self.status else self.move.get(role)
+        return self.values.get(n) if isinstance(n, str) else None
+
+
+def rotation_to_values(rotation: str, r: np.ndarray) -> list[float]:
+    """The rotation matrix in the profile's convention, radians (quaternion: components)."""
+    rot = Rotation.from_matrix(r)
+    if rotation in ("abc", "rpy", "wpr"):
+        with warnings.catch_warnings():  # at B = ±90° scipy sets C = 0: still the same matrix
+            warnings.simplefilter("ignore", UserWarning)
+            a, b, c = rot.as_euler("ZYX")
+        return [a, b, c] if rotation == "abc" else [c, b, a]  # A, B, C / roll, pitch, yaw
+    if rotation == "rotvec":
+        return list(rot.as_rotvec())
+    x, y, z, w = rot.as_quat()
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    return [w, x, y, z]
+
+
+def rotation_from_values(rotation: str, v: list[float]) -> np.ndarray:
+    if rotation == "abc":
+        return Rotation.from_euler("ZYX", v).as_matrix()
+    if rotation in ("rpy", "wpr"):
+        return Rotation.from_euler("ZYX", [v[2], v[1], v[0]]).as_matrix()
+    if rotation == "rotvec":
+        return Rotation.from_rotvec(v).as_matrix()
+    return Rotation.from_quat([v[1], v[2], v[3], v[0]]).as_matrix()
+
+
+# ---- the device -------------------------------------------------------------------------------
+class ModbusRobotMock:
+    """A robot controller serving ``profile`` over Modbus TCP on a real socket.
+
+    ``angular_speed_deg_s`` limits the rotation speed of a move, ``default_speed_mm_s`` is
+    used when the speed register is 0; ``device_id`` 0 answers every unit id.
+    """
+
+    def __init__(self, cell: Any, profile: str = "robcal-mailbox", *, host: str = "127.0.0.1",
+                 port: int = 0, latency_ms: float = 0.0, busy_rate: float = 0.0,
+                 angular_speed_deg_s: float = 60.0, default_speed_mm_s: float = 100.0,
+                 device_id: int = 0) -> None:
+        self.cell = cell
+        text, name = profile_text(profile)
+        self.profile = MockProfile(text, name)
+        self.host, self.port = host, int(port)
+        self.latency_s = float(latency_ms) / 1000.0
+        self.busy_rate = float(busy_rate)
+        self.angular_speed = math.radians(angular_speed_deg_s)
+        self.default_speed = float(default_speed_mm_s)
+        self.device_id = device_id
+        self._lock = threading.RLock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._server: ModbusTcpServer | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._stopped = False
+        # controller state
+        self._bits: dict[tuple[str, int], bool] = {}
+        self._shadow: dict[int, int] = {}  # holding registers as the client wrote them
+        self._moving = False
+        self._q0 = self._q1 = cell.robot.joints_rad
+        self._t0 = 0.0
+        self._duration = 0.0
+        self.seq = 0  # the number of the command being executed / last executed
+        self.ack = 0
+        self.done = 0
+        self.result = 0
+        self.error = 0
+        self.error_text = ""
+        self._last_heartbeat: Any = None
+        self._heartbeat_wall = time.monotonic()
+        self.stats = {"requests": 0, "exceptions": 0, "drops": 0, "moves": 0, "rejected": 0,
+                      "preempted": 0}
+        self.moves: list[dict[str, Any]] = []  # every accepted move (for tests)
+
+    # ---- life cycle ----------------------------------------------------------------------------
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.host, self.port
+
+    @property
+    def url(self) -> str:
+        return f"modbus://{self.host}:{self.port}"
+
+    def start(self) -> ModbusRobotMock:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=f"modbus-mock-{self.profile.name}",
+                                            daemon=True)
+            self._thread.start()
+            if not self._ready.wait(10.0):
+                raise RuntimeError("modbus mock did not start")
+            if self._error is not None:
+                raise RuntimeError(f"modbus mock failed to start: {self._error}") from self._error
+        return self
+
+    def stop(self) -> None:
+        if self._stopped or self._loop is None:
+            return
+        self._stopped = True
+        loop = self._loop
+        with contextlib.suppress(RuntimeError):
+            asyncio.run_coroutine_threadsafe(self._shutdown(), loop).result(5.0)
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    close = stop
+
+    def __enter__(self) -> ModbusRobotMock:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def drop_connections(self) -> int:
+        """Close every client connection now (from any thread); returns how many."""
+        if self._loop is None:
+            return 0
+        fut = asyncio.run_coroutine_threadsafe(self._drop(), self._loop)
+        return fut.result(5.0)
+
+    async def _drop(self) -> int:
+        srv = self._server
+        if srv is None:
+            return 0
+        conns = list(srv.active_connections.values())
+        for c in conns:
+            with contextlib.suppress(Exception):
+                c.close()
+        self.stats["drops"] += 1
+        return len(conns)
+
+    async def _shutdown(self) -> None:
+        if self._server is not None:
+            await self._server.shutdown()
+
+    def _run(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as exc:  # reported by start()
+            self._error = exc
+            self._ready.set()
+        finally:
+            loop.close()
+
+    async def _serve(self) -> None:
+        device = SimDevice(self.device_id, simdata=self._blocks(), action=self._action)
+        self._server = ModbusTcpServer(device, address=(self.host, self.port))
+        await self._server.serve_forever(background=True)
+        sock = self._server.transport.sockets[0]  # type: ignore[union-attr]
+        self.port = int(sock.getsockname()[1])
+        self._ready.set()
+        log.info("modbus mock (%s) listening on %s", self.profile.name, self.url)
+        ticker = asyncio.ensure_future(self._tick())
+        try:
+            while self._server.transport is not None and not self._stopped:
+                await asyncio.sleep(0.05)
+        finally:
+            ticker.cancel()
+
+    async def _tick(self) -> None:
+        """Advance a running move every few ms of wall time, so the arm moves between reads."""
+        while True:
+            with self._lock:
+                self._advance()
+            await asyncio.sleep(0.005)
+
+    def _blocks(self) -> tuple[list[SimData], list[SimData], list[SimData], list[SimData]]:
+        out: list[list[SimData]] = []
+        for table in _TABLES:
+            vals = sorted((v for v in self.profile.values.values() if v.table == table),
+                          key=lambda v: v.address)
+            if table in ("coil", "discrete_input"):
+                top = max((v.address for v in vals), default=0)
+                out.append([SimData(0, count=top // 16 + 2, datatype=DataType.BITS)])
+                continue
+            runs: list[list[int]] = []
+            for v in vals:
+                if runs and v.address <= runs[-1][1]:
+                    runs[-1][1] = max(runs[-1][1], v.address + v.count)
+                else:
+                    runs.append([v.address, v.address + v.count])
+            blocks = [SimData(a, count=b - a, datatype=DataType.REGISTERS) for a, b in runs]
+            out.append(blocks or [SimData(65000, count=1, datatype=DataType.REGISTERS)])
+        return out[0], out[1], out[2], out[3]
+
+    # ---- request handling ------------------------------------------------------------------------
+    async def _action(self, fc: int, start: int, address: int, count: int, regs: list[int],
+                      values: list[int] | list[bool] | None) -> ExcCodes | None:
+        table = _TABLE_OF_FC.get(fc)
+        if table is None:
+            return ExcCodes.ILLEGAL_FUNCTION
+        if fc == 5 and values is None:
+            return None  # pymodbus reads the coil back after a single-coil write
+        self.stats["requests"] += 1
+        faults = self.cell.faults
+        latency = self.latency_s
+        lat = faults.active("robot", "modbus_latency")
+        if lat is not None:
+            latency += float(lat.params.get("ms", 50.0)) / 1000.0
+        if latency > 0:
+            await asyncio.sleep(latency)
+        with self._lock:
+            self._advance()
+            moving = self._moving
+        for f in faults.pending("robot", "modbus_drop"):
+            if f.params.get("when") != "moving" or moving:
+                if faults.take("robot", "modbus_drop") is not None:
+                    log.info("modbus mock: dropping the connection (fault)")
+                    asyncio.get_running_loop().call_soon(lambda: asyncio.ensure_future(self._drop()))
+                    await asyncio.sleep(0.05)
+                    return ExcCodes.DEVICE_FAILURE
+        for f in faults.pending("robot", "modbus_exception"):
+            if f.params.get("when") != "moving" or moving:
+                if faults.take("robot", "modbus_exception") is not None:
+                    self.stats["exceptions"] += 1
+                    return ExcCodes(int(f.params.get("code", 4)))
+        busy = faults.active("robot", "modbus_busy")
+        rate = self.busy_rate if busy is None else float(busy.params.get("rate", 0.5))
+        if rate > 0 and self.cell.rng.random() < rate:
+            self.stats["exceptions"] += 1
+            return ExcCodes.DEVICE_BUSY
+        with self._lock:
+            if values is None:
+                self._publish(table, start, address, count, regs)
+                return None
+            return self._write(table, start, address, list(values), regs)
+
+    def _values_in(self, table: str, lo: int, hi: int) -> list[_Val]:
+        return [v for v in self.profile.values.values()
+                if v.table == table and v.address < hi and v.address + v.count > lo]
+
+    def _write(self, table: str, start: int, address: int, values: list[Any],
+               regs: list[int]) -> ExcCodes | None:
+        hit = self._values_in(table, address, address + len(values))
+        if any(not v.writable for v in hit):
+            self.stats["exceptions"] += 1
+            return ExcCodes.ILLEGAL_ADDRESS
+        if table == "coil":
+            for i, b in enumerate(values):
+                self._on_coil(address + i, bool(b))
+            return None
+        # apply to a copy first: the trigger sees the whole request (command + sequence number)
+        new = {address + i: int(x) & 0xFFFF for i, x in enumerate(values)}
+
+        def reg(v: _Val) -> list[int]:
+            return [new.get(a, regs[a - start]) for a in range(v.address, v.address + v.count)]
+
+        p = self.profile
+        hb = p.values.get(p.heartbeat.get("value", ""))
+        if hb is not None and hb in hit:
+            self._heartbeat_wall = time.monotonic()
+        stop = p.get("stop")
+        stop_value = int(p.move.get("stop_value", 1))
+        if stop is not None and stop in hit and int(unpack(stop, reg(stop))) == stop_value:
+            self._stop_motion()
+            new[stop.address] = 0  # acted on: the controller clears the stop request
+        trig = p.values.get(p.move.get("trigger_value", ""))
+        if p.move.get("trigger") == "register" and trig is not None and trig in hit:
+            seq = int(unpack(trig, reg(trig)))
+            if seq != self.seq:
+                cmd = p.get("command")
+                code = int(unpack(cmd, reg(cmd))) if cmd is not None else int(p.move.get("command_linear", 1))
+                self._store(new, regs, start)
+                self.seq = seq
+                self._start_move(seq, code)
+                return None
+        self._store(new, regs, start)
+        return None
+
+    def _store(self, new: dict[int, int], regs: list[int], start: int) -> None:
+        for a, x in new.items():
+            regs[a - start] = x
+        self._shadow.update(new)
+
+    def _on_coil(self, address: int, value: bool) -> None:
+        p = self.profile
+        prev = self._bits.get(("coil", address), False)
+        self._bits[("coil", address)] = value
+        stop = p.get("stop")
+        if stop is not None and stop.table == "coil" and stop.address == address and value:
+            self._stop_motion()
+            self._bits[("coil", address)] = False
+        trig = p.values.get(p.move.get("trigger_value", ""))
+        if (p.move.get("trigger") == "coil" and trig is not None and trig.table == "coil"
+                and trig.address == address and value and not prev):
+            self.seq += 1
+            self._start_move(self.seq, int(p.move.get("command_linear", 1)))
+
+    # ---- motion --------------------------------------------------------------------------------
+    def _target(self) -> tuple[Pose, float]:
+        """The target pose and speed from the holding registers as the client wrote them."""
+        p = self.profile
+        mrot = p.move.get("rotation", p.rotation)
+        vals = [float(unpack(p.values[n], self._written(p.values[n]))) for n in p.move["target"]]
+        pos = np.array([x * _LENGTH[p.values[n].unit] for x, n in zip(vals[:3], p.move["target"][:3],
+                                                                        strict=True)])
+        ang = vals[3:] if mrot == "quat_wxyz" else [
+            x * _ANGLE[p.values[n].unit] for x, n in zip(vals[3:], p.move["target"][3:], strict=True)]
+        r = rotation_from_values(mrot, ang)
+        speed = self.default_speed
+        sv = p.get("speed")
+        if sv is not None:
+            s = float(unpack(sv, self._written(sv)))
+            if s > 0:
+                speed = (s * float(p.move.get("max_speed_mm_s", 1000.0)) / 100.0 if sv.unit == "%"
+                         else s * _SPEED.get(sv.unit, 1.0))
+        return Pose(r, pos), speed
+
+    def _written(self, v: _Val) -> list[int]:
+        return [self._shadow.get(a, 0) for a in range(v.address, v.address + v.count)]
+
+    def _start_move(self, seq: int, command: int) -> None:
+        p = self.profile
+        if self._moving:  # a new target while moving: stop, then start the next move
+            self._halt()
+            self.stats["preempted"] += 1
+        self.ack = seq
+        unreachable = int(p.move.get("error_unreachable", 1))
+        rejected = p.move.get("result_rejected", 2)
+        kin = self.cell.faults.take("robot", "kinematics_error")
+        try:
+            if command != int(p.move.get("command_linear", 1)):
+                raise ValueError(f"unknown command {command}")
+            target, speed = self._target()
+            if kin is not None:
+                raise UnreachableError(f"injected kinematics error {kin.params.get('code', unreachable)}")
+            q0 = self.cell.robot.joints_rad
+            q1 = self.cell.robot.nominal.ik(target, q0)
+        except (UnreachableError, ValueError) as exc:
+            self.stats["rejected"] += 1
+            code = int(kin.params.get("code", unreachable)) if kin is not None else unreachable
+            self._finish(result=int(rejected), error=code, text=str(exc)[:32], in_position=False)
+            log.info("modbus mock: move %d rejected: %s", seq, exc)
+            return
+        start_pose = self.cell.robot.flange_nominal()
+        dist = float(np.linalg.norm(target.translation_mm - start_pose.translation_mm))
+        ang = float(np.linalg.norm(Rotation.from_matrix(target.rotation @ start_pose.rotation.T).as_rotvec()))
+        qmax = np.asarray(self.cell.robot.nominal.max_joint_speed_rad_s, dtype=float)
+        t_joint = float(np.max(np.abs(q1 - q0) / qmax))
+        self._duration = max(dist / max(speed, 1e-6), ang / self.angular_speed, t_joint, 0.02) * 1.5
+        self._q0, self._q1, self._t0 = q0, q1, self.cell.clock.now()
+        self._moving = True
+        self._heartbeat_wall = time.monotonic()
+        self.result, self.error, self.error_text = 0, 0, ""
+        self.stats["moves"] += 1
+        self.moves.append({"seq": seq, "target_mm": target.translation_mm.tolist(), "speed_mm_s": speed,
+                           "t_sim_s": self._t0})
+
+    def _advance(self) -> None:
+        if not self._moving:
+            return
+        hb = self.profile.heartbeat
+        if hb and time.monotonic() - self._heartbeat_wall > float(hb.get("timeout_s", 2.0)):
+            self._halt()
+            self._finish(result=int(self.profile.move.get("result_stopped", 3)),
+                         error=int(hb.get("error_code", 0)), text="heartbeat lost", in_position=False)
+            return
+        s = (self.cell.clock.now() - self._t0) / self._duration
+        if s >= 1.0:
+            self.cell.robot.set_joints(self._q1)
+            self._moving = False
+            self._finish(result=int(self.profile.move.get("result_success", 1)), error=0, text="",
+                         in_position=True)
+            return
+        k = s * s * (3.0 - 2.0 * s)
+        self.cell.robot.set_joints(self._q0 + (self._q1 - self._q0) * k)
+
+    def _halt(self) -> None:
+        self._advance_to_now()
+        self._moving = False
+
+    def _advance_to_now(self) -> None:
+        s = min((self.cell.clock.now() - self._t0) / max(self._duration, 1e-9), 1.0)
+        k = s * s * (3.0 - 2.0 * s)
+        self.cell.robot.set_joints(self._q0 + (self._q1 - self._q0) * k)
+
+    def _stop_motion(self) -> None:
+        if self._moving:
+            self._halt()
+            self._finish(result=int(self.profile.move.get("result_stopped", 3)), error=0,
+                         text="stopped", in_position=False)
+
+    def _finish(self, *, result: int, error: int, text: str, in_position: bool) -> None:
+        self.result, self.error, self.error_text = result, error, text
+        self._in_position = in_position
+        self.done = self.seq
+
+    _in_position = True
+
+    # ---- the state on the wire ----------------------------------------------------------------
+    def _state(self) -> dict[str, float | int | str]:
+        """Every robot-side value now, in the profile's units."""
+        p = self.profile
+        pose = self.cell.robot.flange_nominal()
+        out: dict[str, float | int | str] = {}
+        for n, x in zip(p.pose[:3], pose.translation_mm, strict=True):
+            out[n] = float(x) / _LENGTH[p.values[n].unit]
+        ang = rotation_to_values(p.rotation, pose.rotation)
+        for n, a in zip(p.pose[3:], ang, strict=True):
+            out[n] = a if p.rotation == "quat_wxyz" else a / _ANGLE[p.values[n].unit]
+        for n, q in zip(p.joints, self.cell.robot.joints_rad, strict=False):
+            out[n] = float(q) / _ANGLE[p.values[n].unit]
+        st = p.status
+        in_position = int(not self._moving and self._in_position)
+        for role, value in (("busy", int(self._moving)), ("in_position", in_position),
+                            ("result", self.result), ("error", self.error),
+                            ("error_text", self.error_text)):
+            if isinstance(st.get(role), str):
+                out[st[role]] = value
+        for role, value in (("ack", self.ack), ("done", self.done)):
+            if isinstance(p.move.get(role), str):
+                out[p.move[role]] = value
+        for n in p.identity:
+            out[n] = float(p.expect.get(n, 1))
+        return out
+
+    def _publish(self, table: str, start: int, address: int, count: int, regs: list[int]) -> None:
+        state = self._state()
+        if table in ("coil", "discrete_input"):
+            for name, x in state.items():
+                v = self.profile.values[name]
+                if v.table == table:
+                    self._bits[(table, v.address)] = bool(x)
+            for (t, a), b in self._bits.items():
+                if t == table and (a // 16 - start) < len(regs):
+                    i = a // 16 - start
+                    regs[i] = (regs[i] | (1 << (a % 16))) if b else (regs[i] & ~(1 << (a % 16)))
+            return
+        for name, x in state.items():
+            v = self.profile.values[name]
+            if v.table != table or v.writable:
+                continue
+            i = v.address - start
+            if 0 <= i and i + v.count <= len(regs):
+                regs[i: i + v.count] = pack(v, x)

@@ -1,0 +1,178 @@
+"""The Modbus robot mock, checked with an independent client (pyModbusTCP) and its own codec
+against the golden registers; it never sees the driver."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pyModbusTCP.client import ModbusClient
+
+from robcal.mocks.cell import Cell
+from robcal.mocks.modbus_server import ModbusRobotMock, _Val, pack, unpack
+from robcal.solver.poses import Pose
+
+GOLDEN = Path(__file__).parent / "golden" / "modbus" / "registers.txt"
+
+
+def s32(hi: int, lo: int) -> int:
+    v = (hi << 16) | lo
+    return v - (1 << 32) if v & (1 << 31) else v
+
+
+def words32(v: int) -> tuple[int, int]:
+    u = v & 0xFFFFFFFF
+    return u >> 16, u & 0xFFFF
+
+
+@pytest.fixture
+def cell() -> Cell:
+    return Cell.default(seed=3, time_scale=20.0)
+
+
+def client(mock: ModbusRobotMock) -> ModbusClient:
+    return ModbusClient(host="127.0.0.1", port=mock.port, unit_id=1, timeout=5.0, auto_open=True)
+
+
+def wait_for(pred, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("line", [ln for ln in GOLDEN.read_text().splitlines()
+                                  if ln.strip() and not ln.startswith("#")])
+def test_mock_codec_golden(line: str) -> None:
+    t, order, sign, scale, value, *regs = line.split()
+    v = _Val("v", "holding", 0, t, order, sign, float(scale), "", 1, False)
+    want = [int(r, 16) for r in regs]
+    assert pack(v, float(value)) == want
+    assert unpack(v, want) == pytest.approx(float(value), rel=1e-7)
+
+
+def test_mailbox_map_read_by_an_independent_client(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        c = client(mock)
+        regs = c.read_holding_registers(128, 64)
+        assert regs is not None and len(regs) == 64
+        assert regs[0] == 1  # map_version
+        pose = cell.robot.flange_nominal()
+        xyz_um = [s32(regs[152 - 128 + 2 * i], regs[153 - 128 + 2 * i]) for i in range(3)]
+        assert np.allclose(np.array(xyz_um) / 1000.0, pose.translation_mm, atol=0.0006)
+        q = [s32(regs[164 - 128 + 2 * i], regs[165 - 128 + 2 * i]) * 1e-4 for i in range(6)]
+        assert np.allclose(np.radians(q), cell.robot.joints_rad, atol=1e-6)
+        c.close()
+
+
+def test_mailbox_move_with_sequence_number(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        c = client(mock)
+        start = cell.robot.flange_nominal()
+        x, y, z, a, b, cc = start.to_kuka()
+        target = [x - 40.0, y + 25.0, z - 30.0]
+        block = [1500]  # speed 150.0 mm/s in 0.1 mm/s
+        for v in target:
+            block += words32(round(v * 1000))
+        for v in (a, b, cc):
+            block += words32(round(v * 1e4))
+        assert c.write_multiple_registers(139, block)
+        assert c.read_holding_registers(139, len(block)) == block  # what we wrote stays there
+        assert c.write_multiple_registers(130, [1, 41])
+        wait_for(lambda: c.read_holding_registers(134, 1) == [41])
+        ack, done, busy, inpos, result, err = c.read_holding_registers(133, 6)
+        assert (ack, done, busy, inpos, result, err) == (41, 41, 0, 1, 1, 0)
+        got = np.array([s32(*c.read_holding_registers(152 + 2 * i, 2)) for i in range(3)]) / 1000.0
+        assert np.allclose(got, target, atol=0.0006)  # quantised to 1 µm
+        assert np.allclose(cell.robot.flange_nominal().translation_mm, target, atol=1e-6)
+        # the same number again is not a new command
+        assert c.write_multiple_registers(130, [1, 41])
+        time.sleep(0.05)
+        assert mock.stats["moves"] == 1
+        c.close()
+
+
+def test_write_to_a_robot_side_register_is_illegal_address(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        c = client(mock)
+        assert not c.write_single_register(135, 1)  # busy is the robot's
+        assert c.last_except == 2
+        assert c.read_holding_registers(300, 2) is None  # not in the map
+        assert c.last_except == 2
+        c.close()
+
+
+def igus_target(c: ModbusClient, pose_mm_deg: list[float], speed_mm_s: float) -> None:
+    block: list[int] = []
+    for v in pose_mm_deg:
+        hi, lo = words32(round(v * 100))
+        block += [lo, hi]  # low word first
+    assert c.write_multiple_registers(130, block)
+    assert c.write_single_register(180, round(speed_mm_s * 10))
+
+
+def test_igus_rising_edge_low_word_first_and_preemption(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "igus-rebel") as mock:
+        c = client(mock)
+        ir = c.read_input_registers(130, 12)
+        xyz = np.array([s32(ir[2 * i + 1], ir[2 * i]) for i in range(3)]) / 100.0
+        assert np.allclose(xyz, cell.robot.flange_nominal().translation_mm, atol=0.006)
+        x, y, z, a, b, cc = cell.robot.flange_nominal().to_kuka()
+        far = [x - 200.0, y, z - 100.0, a, b, cc]
+        igus_target(c, far, 20.0)  # slow: still moving when the next target comes
+        assert c.write_single_coil(50, False) and c.write_single_coil(50, True)
+        wait_for(lambda: c.read_discrete_inputs(40, 1) == [True])
+        near = [x - 20.0, y + 10.0, z, a, b, cc]
+        igus_target(c, near, 200.0)
+        assert c.write_single_coil(50, False) and c.write_single_coil(50, True)
+        wait_for(lambda: c.read_discrete_inputs(40, 1) == [False])
+        assert mock.stats["preempted"] == 1 and mock.stats["moves"] == 2
+        ir = c.read_input_registers(130, 6)
+        got = np.array([s32(ir[2 * i + 1], ir[2 * i]) for i in range(3)]) / 100.0
+        assert np.allclose(got, near[:3], atol=0.006)
+        assert c.read_input_registers(95, 1) == [0]
+        c.close()
+
+
+def test_igus_unreachable_target_reports_a_kinematics_error(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "igus-rebel") as mock:
+        c = client(mock)
+        x, y, z, a, b, cc = cell.robot.flange_nominal().to_kuka()
+        igus_target(c, [x + 5000.0, y, z, a, b, cc], 100.0)
+        q_before = cell.robot.joints_rad
+        assert c.write_single_coil(50, False) and c.write_single_coil(50, True)
+        wait_for(lambda: c.read_input_registers(95, 1) == [22])  # "target out of range"
+        assert np.array_equal(cell.robot.joints_rad, q_before)
+        assert mock.stats["rejected"] == 1
+        c.close()
+
+
+def test_injected_exception_and_dropped_connection(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        c = client(mock)
+        cell.faults.inject("robot", "modbus_exception", code=6)
+        assert c.read_holding_registers(128, 1) is None and c.last_except == 6
+        assert c.read_holding_registers(128, 1) == [1]
+        cell.faults.inject("robot", "modbus_drop")
+        assert c.read_holding_registers(128, 1) in (None, [])
+        wait_for(lambda: not c.is_open or c.read_holding_registers(128, 1) is None, 5.0)
+        c.close()
+        assert c.read_holding_registers(128, 1) == [1]  # a new connection is served
+        assert mock.stats["drops"] == 1
+        c.close()
+
+
+def test_ur_modbus_pose_quantised_to_the_map(cell: Cell) -> None:
+    cell.robot.move_to(Pose.from_kuka(1100.123, 55.555, 1200.04, 170.0, 40.0, 175.0))
+    with ModbusRobotMock(cell, "ur-modbus") as mock:
+        c = client(mock)
+        regs = c.read_holding_registers(400, 6)
+        raw = [r - 65536 if r & 0x8000 else r for r in regs]
+        pose = cell.robot.flange_nominal()
+        assert np.allclose(np.array(raw[:3]) * 0.1, pose.translation_mm, atol=0.05 + 1e-9)
+        rv = pose.to_ur()[3:]
+        assert np.allclose(np.array(raw[3:]) * 1e-3, rv, atol=0.0005 + 1e-9)
+        assert not c.write_single_register(400, 0) and c.last_except == 2  # read-only map
+        c.close()
