@@ -1,0 +1,85 @@
+"""SO(3): skew matrices, exponential and logarithm, on :class:`scipy.spatial.transform.Rotation`.
+
+Every function takes a single value or a stack with leading axes, like ``Rotation``: a rotation
+vector ``(..., 3)`` (radians, axis × angle) maps to rotation matrices ``(..., 3, 3)`` and back.
+A rotation matrix ``R`` turns vectors actively: ``v' = R v``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from robcal.errors import SolverError
+
+#: The array type of every float computation in robcal (mm, rad, ...).
+FloatArray = NDArray[np.float64]
+
+#: Largest |RᵀR − I| entry accepted for a rotation matrix.
+ORTHO_TOL = 1e-6
+
+
+def as_rotation_matrix(r: ArrayLike, *, what: str = "rotation") -> FloatArray:
+    """``r`` as a float array of proper rotation matrices ``(..., 3, 3)``; raises
+    :class:`~robcal.errors.SolverError` naming ``what`` if it is not one (shape, non-finite
+    entries, RᵀR ≠ I beyond :data:`ORTHO_TOL`, or det < 0)."""
+    m = np.asarray(r, dtype=np.float64)
+    if m.ndim < 2 or m.shape[-2:] != (3, 3):
+        raise SolverError(f"{what}: expected a 3×3 matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise SolverError(f"{what}: matrix has non-finite entries")
+    if m.size and (np.abs(np.swapaxes(m, -1, -2) @ m - np.eye(3)).max() > ORTHO_TOL
+                   or np.any(np.linalg.det(m) < 0.0)):
+        raise SolverError(f"{what}: not a proper rotation (RᵀR ≠ I or det < 0)")
+    return m
+
+
+def skew(v: ArrayLike) -> FloatArray:
+    """The cross-product matrices ``[v]×`` of vectors ``(..., 3)``: ``[v]× w = v × w``."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape[-1:] != (3,):
+        raise SolverError(f"skew: expected vectors of length 3, got shape {a.shape}")
+    out = np.zeros((*a.shape[:-1], 3, 3))
+    out[..., 0, 1] = -a[..., 2]
+    out[..., 0, 2] = a[..., 1]
+    out[..., 1, 0] = a[..., 2]
+    out[..., 1, 2] = -a[..., 0]
+    out[..., 2, 0] = -a[..., 1]
+    out[..., 2, 1] = a[..., 0]
+    return out
+
+
+def exp_so3(omega_rad: ArrayLike) -> FloatArray:
+    """Rotation matrices ``exp([ω]×)`` of rotation vectors ``(..., 3)`` (radians)."""
+    w = np.asarray(omega_rad, dtype=np.float64)
+    if w.shape[-1:] != (3,):
+        raise SolverError(f"exp_so3: expected rotation vectors of length 3, got shape {w.shape}")
+    m: FloatArray = Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(*w.shape[:-1], 3, 3)
+    return m
+
+
+def log_so3(r: ArrayLike) -> FloatArray:
+    """Rotation vectors ``(..., 3)`` (radians, angle in [0, π]) of rotation matrices
+    ``(..., 3, 3)``. The matrices are not checked (scipy projects a slightly non-orthogonal
+    matrix onto the nearest rotation); use :func:`as_rotation_matrix` first where input is
+    untrusted."""
+    m = np.asarray(r, dtype=np.float64)
+    if m.ndim < 2 or m.shape[-2:] != (3, 3):
+        raise SolverError(f"log_so3: expected 3×3 matrices, got shape {m.shape}")
+    v: FloatArray = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec().reshape(*m.shape[:-2], 3)
+    return v
+
+
+def rotation_angle_rad(r: ArrayLike) -> float:
+    """Angle of one rotation matrix, in [0, π] radians."""
+    return float(np.linalg.norm(log_so3(r)))
+
+
+def rotation_about(axis: ArrayLike, angle_rad: float) -> FloatArray:
+    """Rotation matrix turning by ``angle_rad`` (right hand) about ``axis`` (normalised here)."""
+    a = np.asarray(axis, dtype=np.float64).reshape(3)
+    n = float(np.linalg.norm(a))
+    if not n > 0.0:
+        raise SolverError("rotation_about: the axis has zero length")
+    return exp_so3(a * (angle_rad / n))
