@@ -5,15 +5,26 @@ come from arbitrary dotted paths. Outside packages can add drivers through the e
 groups ``robcal.trackers`` and ``robcal.robots``. Each driver class is built with
 ``Class.from_options(options: dict, *, envelope=None, where="[tracker]")``, which must reject
 unknown keys with a :class:`~robcal.errors.ConfigError` naming ``where`` and the key.
+
+Adding a driver is one line here (docs/architecture.md, "How to add a driver"): the CLI's
+``--dialect`` / ``--driver`` choices and the mock registry (:mod:`robcal.mocks.serve`) read
+these tables, nothing else lists the names. A name in :data:`PLANNED_ROBOTS` is designed but not
+implemented; implementing it moves the name from there into :data:`ROBOTS`.
 """
 
 from __future__ import annotations
 
 import importlib
 from importlib.metadata import entry_points
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from robcal.errors import ConfigError
+
+if TYPE_CHECKING:
+    from robcal.drivers.robot import Robot
+    from robcal.drivers.tracker import Tracker
+
+Kind = Literal["tracker", "robot"]
 
 TRACKERS: dict[str, str] = {
     "geocom": "robcal.drivers.geocom:GeoComTracker",
@@ -26,19 +37,40 @@ ROBOTS: dict[str, str] = {
 
 #: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are
 #: not implemented yet: naming one is a clear error, not an import failure.
-PLANNED_ROBOTS = ("kuka-kvp", "modbus", "ur-rtde", "piper-can", "cia402-can")
+PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "modbus", "ur-rtde", "piper-can", "cia402-can")
+
+_GROUPS = {"tracker": "robcal.trackers", "robot": "robcal.robots"}
 
 
-def _table(kind: str) -> dict[str, str]:
+def _table(kind: Kind) -> dict[str, str]:
     base = dict(TRACKERS if kind == "tracker" else ROBOTS)
-    group = "robcal.trackers" if kind == "tracker" else "robcal.robots"
-    for ep in entry_points(group=group):
+    for ep in entry_points(group=_GROUPS[kind]):
         base.setdefault(ep.name, ep.value)
     return base
 
 
-def resolve(kind: str, name: str) -> type[Any]:
-    """The driver class registered as ``name`` for ``kind`` ("tracker" or "robot")."""
+def names(kind: Kind) -> list[str]:
+    """The implemented driver names of ``kind`` (built-in and entry points), sorted: the CLI's
+    ``choices``."""
+    return sorted(_table(kind))
+
+
+def _interface(kind: Kind) -> type[Any]:
+    if kind == "tracker":
+        from robcal.drivers.tracker import Tracker
+
+        return Tracker
+    from robcal.drivers.robot import Robot
+
+    return Robot
+
+
+def resolve(kind: Kind, name: str) -> type[Any]:
+    """The driver class registered as ``name`` for ``kind`` ("tracker" or "robot"); it is
+    checked to be a :class:`~robcal.drivers.tracker.Tracker` / :class:`~robcal.drivers.robot.Robot`
+    subclass."""
+    if kind not in _GROUPS:
+        raise ValueError(f"kind must be 'tracker' or 'robot', not {kind!r}")
     table = _table(kind)
     if kind == "robot" and name in PLANNED_ROBOTS and name not in table:
         raise ConfigError(f"robot driver {name!r} is designed (docs/robots.md) but not implemented "
@@ -51,15 +83,22 @@ def resolve(kind: str, name: str) -> type[Any]:
     except ModuleNotFoundError as exc:
         raise ConfigError(f"{kind} driver {name!r} is not available in this installation "
                           f"({exc.name} missing)") from exc
-    return getattr(module, cls_name)  # type: ignore[no-any-return]
+    cls = getattr(module, cls_name, None)
+    base = _interface(kind)
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise ConfigError(f"{kind} driver {name!r} is registered as {table[name]!r}, which is not a "
+                          f"{base.__module__}.{base.__name__} subclass")
+    return cls
 
 
-def open_tracker(name: str, options: dict[str, Any], *, where: str = "[tracker]") -> Any:
+def open_tracker(name: str, options: dict[str, Any], *, where: str = "[tracker]") -> Tracker:
     """Build (not connect) the tracker driver ``name`` from its option table."""
-    return resolve("tracker", name).from_options(options, where=where)
+    tracker: Tracker = resolve("tracker", name).from_options(options, where=where)
+    return tracker
 
 
 def open_robot(name: str, options: dict[str, Any], *, envelope: Any = None,
-               where: str = "[robot]") -> Any:
+               where: str = "[robot]") -> Robot:
     """Build (not connect) the robot driver ``name`` from its option table."""
-    return resolve("robot", name).from_options(options, envelope=envelope, where=where)
+    robot: Robot = resolve("robot", name).from_options(options, envelope=envelope, where=where)
+    return robot

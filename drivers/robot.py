@@ -17,6 +17,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -255,6 +256,15 @@ class Robot(Device[dict[str, str]]):
             if not st.moving and now - window_start >= dwell_s and len(window) >= min(n_avg, 2):
                 return _average(window[-n_avg:], window_start, now)
             time.sleep(poll_s)
+
+    # ---- optional ---------------------------------------------------------------------------
+    def link_stats(self) -> dict[str, Any] | None:
+        """Statistics of the link to the controller since connect, JSON-ready, or None when the
+        back-end keeps none (the default). Streaming back-ends report at least ``cycles``,
+        ``late_cycles``, ``missed_cycles``, ``stale_frames``, ``cycle_ms`` and ``latency_ms``
+        (percentiles "p50", "p90", "p99", "p99.9", "max"); the run journals it, ``robcal robot
+        move`` prints it. Safe to call at any time, also after close."""
+        return None
 
     # ---- hooks ----------------------------------------------------------------------------
     @abc.abstractmethod

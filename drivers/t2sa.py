@@ -32,7 +32,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.options import options_from_table
-from robcal.drivers.tracker import Environment, LockState, Measurement, Reflector, Tracker, TrackerIdentity
+from robcal.drivers.tracker import (
+    Environment,
+    LockState,
+    Measurement,
+    Reflector,
+    Tracker,
+    TrackerCapabilities,
+    TrackerIdentity,
+)
 from robcal.drivers.transport import LineStream
 from robcal.errors import (
     BeamBrokenError,
@@ -229,6 +237,15 @@ class T2saTracker(Tracker):
     @classmethod
     def from_options(cls, options: dict[str, Any], *, where: str = "[tracker]") -> T2saTracker:
         return cls(T2saOptions.from_table(options, where=where))
+
+    @property
+    def capabilities(self) -> TrackerCapabilities:
+        """What the configured dialect's command set allows."""
+        has = {k for k, v in self.spec.commands.items() if v}
+        return TrackerCapabilities(
+            set_environment="set_environment" in has, set_reflector="set_reflector" in has,
+            point_to="point_to" in has, search="search" in has, lock_state="lock_state" in has,
+            search_needs_guess=True)
 
     # ---- the exchange ----------------------------------------------------------------------
     def command(self, name: str, *, timeout_s: float | None = None,

@@ -103,6 +103,27 @@ class Measurement:
 
 
 @dataclass(frozen=True)
+class TrackerCapabilities:
+    """What a tracker driver can do (like the robot's :class:`~robcal.drivers.robot.Capabilities`).
+
+    ``set_environment`` / ``set_reflector``: the instrument takes the weather / the reflector
+    from robcal (else it is left as set up on the instrument, and the run journals a note);
+    ``point_to`` / ``search``: it can turn its head / search for the reflector (the runner's
+    re-acquisition after a beam break); ``lock_state``: it reports its beam lock;
+    ``search_needs_guess``: a search needs a point to search near. The default is read from
+    which hooks a driver overrides; a driver whose abilities depend on the instrument (a
+    data-driven dialect) overrides :attr:`Tracker.capabilities`.
+    """
+
+    set_environment: bool = False
+    set_reflector: bool = False
+    point_to: bool = False
+    search: bool = False
+    lock_state: bool = False
+    search_needs_guess: bool = False
+
+
+@dataclass(frozen=True)
 class TrackerIdentity:
     """What the instrument says it is; goes into the run's provenance."""
 
@@ -128,6 +149,19 @@ class Tracker(Device[TrackerIdentity]):
     @property
     def device_name(self) -> str:
         return self.dialect
+
+    @property
+    def capabilities(self) -> TrackerCapabilities:
+        """What this driver can do (default: the hooks its class overrides)."""
+        cls = type(self)
+
+        def has(hook: str) -> bool:
+            return getattr(cls, hook) is not getattr(Tracker, hook)
+
+        return TrackerCapabilities(
+            set_environment=has("_set_environment_internal"),
+            set_reflector=has("_set_reflector_internal"), point_to=has("_point_to_internal"),
+            search=has("_search_internal"), lock_state=has("_lock_state_internal"))
 
     # ---- set-up ---------------------------------------------------------------------------
     def set_environment(self, env: Environment) -> None:

@@ -692,3 +692,14 @@ class GeoComPtyServer(PtyLineServer):
         super().__init__(mock, cell, baudrate=baudrate, name="geocom-pty")
         mock.stopping = self.stopping
         self.mock = mock
+
+
+def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
+    """The mock registry's factory (:mod:`robcal.mocks.serve`): a GeoCOM instrument on loopback
+    TCP; ``table`` (``[mock.geocom]``) holds the :class:`GeoComMock` options (and host/port)."""
+    from robcal.mocks.serve import RunningMock
+
+    srv = GeoComServer(cell, **table)
+    srv.start()
+    return RunningMock(address={"url": srv.url}, driver_options={"url": srv.url}, close=srv.stop,
+                       text=srv.url, check=srv.check, device=srv)

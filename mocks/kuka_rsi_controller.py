@@ -595,3 +595,23 @@ def _compose_relative(total: NDArray[np.float64], inc: NDArray[np.float64]) -> N
     r = kuka_abc_deg_to_matrix(*inc[3:]) @ kuka_abc_deg_to_matrix(*total[3:])
     a, b, c = matrix_to_kuka_abc_deg(r)
     return np.array([*(total[:3] + inc[:3]), a, b, c])
+
+
+def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
+    """The mock registry's factory (:mod:`robcal.mocks.serve`): a KUKA controller running RSI
+    that sends to the address the driver listens on (``[robot.options].listen``; with
+    ``request.loopback``, or a port 0 there, a free loopback port it reports back)."""
+    from robcal.mocks.serve import RunningMock, free_udp_address, parse_hostport
+
+    listen = request.driver_options.get("listen")
+    if request.loopback or (listen is not None and parse_hostport(listen, "listen")[1] == 0):
+        listen = free_udp_address()
+    if listen is None:
+        raise ConfigError("the kuka-rsi mock controller needs the driver's address "
+                          "(--robot-address HOST:PORT)")
+    rcfg = RsiControllerConfig.from_table(table, where=request.where)
+    ctl = KukaRsiController(cell, parse_hostport(listen, "--robot-address"), config=rcfg)
+    ctl.start()
+    return RunningMock(address={"listen": listen, "controller": "kuka-rsi mock"},
+                       driver_options={"listen": listen}, close=ctl.close,
+                       text=f"sending to {listen}", device=ctl)

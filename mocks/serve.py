@@ -1,29 +1,145 @@
 """Start every mock a run configuration needs, on loopback, sharing one simulated cell.
 
-``start_all`` reads the config's ``[mock]`` table: the cell keys (docs/cell.md) build the
-:class:`~robcal.mocks.cell.Cell`; the device sub-tables ``[mock.geocom]``, ``[mock.t2sa]``
-(options of the tracker mock servers) and ``[mock.kuka_rsi]`` (the mock controller's RSI
-context, ethernet config and dynamics) configure the devices. The tracker mock is chosen by
-``[tracker].driver``, the robot mock by ``[robot].driver``. This module does not import any
-driver (mocks never share a codec with drivers).
+The mock registry: :data:`MOCK_TRACKERS` and :data:`MOCK_ROBOTS` map a *driver* name (the one
+``[tracker].driver`` / ``[robot].driver`` use, :mod:`robcal.drivers.registry`) to the
+``module:function`` of the mock that plays that device. Every factory has one signature::
+
+    def start_mock(cell: Cell, table: dict, request: MockRequest) -> RunningMock
+
+``table`` is the config's ``[mock.<name>]`` sub-table (``<name>`` = the driver name with ``-``
+written ``_``, e.g. ``[mock.kuka_rsi]``); ``request`` says where the table came from (for
+errors) and what the run needs of the mock (the driver's own option table, e.g. the UDP address
+an RSI driver listens on). The factory starts the device and returns a :class:`RunningMock`:
+what to print and journal (``address``), the **driver option overrides** that point the
+production driver at it (``{"url": "socket://127.0.0.1:PORT"}``, ``{"listen": ...}``,
+``{"host": "127.0.0.5"}``) and ``close``.
+
+``robcal mock serve CONFIG --json`` (:func:`start_all`) runs every mock of a config in one process
+(the cell is shared in memory; the drivers run elsewhere, so a client library that holds the GIL
+in its constructors, like ur_rtde's, never starves a mock) and prints one JSON line: each
+device's ``address`` under ``"tracker"`` / ``"robot"`` and the overrides under
+``"driver_options"``. The dry-run applies those overrides to the config as they are: it knows
+nothing of any particular driver. A mock that needs the address a driver will listen on gets it
+from ``request.driver_options``; a port 0 there means "choose a free loopback port" (the mock
+reports the one it chose in its overrides).
+
+This module does not import any driver (mocks never share a codec with drivers); the registry of
+driver names is read only for the sub-table names.
 """
 
 from __future__ import annotations
 
+import importlib
+import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from robcal.errors import ConfigError
 from robcal.mocks.cell import Cell
 
-DEVICE_TABLES = ("geocom", "t2sa", "kuka_rsi")
+#: driver name -> "module:factory" of the mock that plays it (the factory signature above)
+MOCK_TRACKERS: dict[str, str] = {
+    "geocom": "robcal.mocks.geocom_server:start_mock",
+    "t2sa": "robcal.mocks.t2sa_server:start_mock",
+}
+MOCK_ROBOTS: dict[str, str] = {
+    "kuka-rsi": "robcal.mocks.kuka_rsi_controller:start_mock",
+}
+
+
+@dataclass(frozen=True)
+class MockRequest:
+    """What a mock factory is told. ``where``: the sub-table's name for messages
+    (``"[mock.geocom]"``); ``file``: the config file; ``driver``: the driver name;
+    ``driver_options``: the driver's option table as the run configures it (for a mock that
+    must know where the driver listens); ``standalone``: started on its own from the command
+    line (``robcal mock tracker``), not for a run (e.g. an instrument already warmed up);
+    ``loopback``: choose free loopback addresses for whatever the mock must know of the driver
+    instead of the configured ones (a dry-run: ``robcal mock serve --loopback``)."""
+
+    driver: str
+    where: str
+    file: str | None = None
+    driver_options: dict[str, Any] = field(default_factory=dict)
+    standalone: bool = False
+    loopback: bool = False
+
+    def error(self, msg: str) -> ConfigError:
+        return ConfigError(f"{self.file}: {self.where}: {msg}" if self.file else f"{self.where}: {msg}")
+
+
+@dataclass
+class RunningMock:
+    """A started mock. ``address``: what to print and journal about where it is;
+    ``driver_options``: the option overrides that point the production driver at it;
+    ``text``: one human line (``robcal mock serve`` without ``--json``); ``close``: stop it;
+    ``check``: re-raise a failure of its serving threads (called while serving)."""
+
+    address: dict[str, Any]
+    driver_options: dict[str, Any]
+    close: Callable[[], None]
+    text: str = ""
+    check: Callable[[], None] = lambda: None
+    device: Any = None
+
+
+MockFactory = Callable[[Cell, dict[str, Any], MockRequest], RunningMock]
+
+
+def table_name(driver: str) -> str:
+    """The ``[mock.<name>]`` sub-table of a driver's mock (``kuka-rsi`` → ``kuka_rsi``)."""
+    return driver.replace("-", "_")
+
+
+def device_tables() -> frozenset[str]:
+    """Every device sub-table name ``[mock]`` may hold, from the registry."""
+    return frozenset(table_name(n) for n in (*MOCK_TRACKERS, *MOCK_ROBOTS))
+
+
+def mock_factory(kind: str, driver: str) -> MockFactory:
+    """The factory of the mock for ``driver`` (``kind`` "tracker" or "robot")."""
+    table = MOCK_TRACKERS if kind == "tracker" else MOCK_ROBOTS
+    if driver not in table:
+        raise ConfigError(f"[{kind}].driver {driver!r}: no mock for it "
+                          f"(mocks exist for {', '.join(sorted(table))})")
+    module_name, _, fn = table[driver].partition(":")
+    factory: MockFactory = getattr(importlib.import_module(module_name), fn)
+    return factory
+
+
+def free_udp_address(host: str = "127.0.0.1") -> str:
+    """A loopback ``HOST:PORT`` with a UDP port that was free a moment ago (for a mock that sends
+    to a driver, which binds it afterwards)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return f"{host}:{s.getsockname()[1]}"
+
+
+def parse_hostport(text: str, what: str) -> tuple[str, int]:
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError(f"{what}: expected HOST:PORT, got {text!r}")
+    return host.strip("[]") or "127.0.0.1", int(port)
 
 
 @dataclass
 class MockSet:
     cell: Cell
     addresses: dict[str, Any]
+    driver_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    texts: dict[str, str] = field(default_factory=dict)
+    checks: list[Callable[[], None]] = field(default_factory=list)
     _closers: list[Any] = field(default_factory=list)
+
+    def check(self) -> None:
+        """Re-raise a failure of any mock's serving threads."""
+        for c in self.checks:
+            c()
+
+    def to_json(self) -> dict[str, Any]:
+        """The line ``robcal mock serve --json`` prints."""
+        return {**self.addresses, "driver_options": self.driver_options}
 
     def close(self) -> None:
         while self._closers:
@@ -42,12 +158,13 @@ class MockSet:
 
 def split_mock_table(mock: dict[str, Any]) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
     """(the cell's own table, the device sub-tables)."""
-    cell_table = {k: v for k, v in mock.items() if k not in DEVICE_TABLES}
-    devices = {k: dict(v) for k, v in mock.items() if k in DEVICE_TABLES}
+    names = device_tables()
+    cell_table = {k: v for k, v in mock.items() if k not in names}
+    devices = {k: v for k, v in mock.items() if k in names}
     for k, v in devices.items():
         if not isinstance(v, dict):
             raise ConfigError(f"[mock.{k}] must be a table")
-    return cell_table, devices
+    return cell_table, {k: dict(v) for k, v in devices.items()}
 
 
 def build_cell(mock: dict[str, Any], *, file: str | None = None) -> Cell:
@@ -55,53 +172,30 @@ def build_cell(mock: dict[str, Any], *, file: str | None = None) -> Cell:
     return Cell.from_table(cell_table, where="[mock]", file=file)
 
 
-def _hostport(text: str, what: str) -> tuple[str, int]:
-    host, sep, port = str(text).rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError(f"{what}: expected HOST:PORT, got {text!r}")
-    return host.strip("[]") or "127.0.0.1", int(port)
-
-
 def start_all(mock: dict[str, Any], *, tracker_driver: str, robot_driver: str,
-              robot_address: str | None = None, file: str | None = None) -> MockSet:
-    """Build the cell and start the tracker and robot mocks; return their addresses.
-
-    ``robot_address``: for RSI, the sensor (driver) address the mock controller sends to.
-    """
+              tracker_options: dict[str, Any] | None = None,
+              robot_options: dict[str, Any] | None = None, file: str | None = None,
+              loopback: bool = False) -> MockSet:
+    """Build the cell and start the tracker and robot mocks; return their addresses and the
+    driver option overrides. ``tracker_options`` / ``robot_options``: the drivers' option tables
+    as the run will use them (a mock that sends to its driver reads the address there);
+    ``loopback``: see :class:`MockRequest`."""
     _, devices = split_mock_table(mock)
     cell = build_cell(mock, file=file)
     ms = MockSet(cell, {})
     try:
-        if tracker_driver == "geocom":
-            from robcal.mocks.geocom_server import GeoComServer
-
-            srv = GeoComServer(cell, **devices.get("geocom", {}))
-        elif tracker_driver == "t2sa":
-            from robcal.mocks.t2sa_server import T2saServer
-
-            srv = T2saServer(cell, **devices.get("t2sa", {}))
-        else:
-            raise ConfigError(f"[tracker].driver {tracker_driver!r}: no mock for it "
-                              "(mocks exist for geocom, t2sa)")
-        srv.start()
-        ms._closers.append(srv.stop)
-        ms.addresses["tracker"] = {"url": srv.url}
-
-        if robot_driver == "kuka-rsi":
-            from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
-
-            if robot_address is None:
-                raise ConfigError("the kuka-rsi mock controller needs the driver's address "
-                                  "(--robot-address HOST:PORT)")
-            rcfg = RsiControllerConfig.from_table(devices.get("kuka_rsi", {}),
-                                                  where="[mock.kuka_rsi]")
-            ctl = KukaRsiController(cell, _hostport(robot_address, "--robot-address"), config=rcfg)
-            ctl.start()
-            ms._closers.append(ctl.close)
-            ms.addresses["robot"] = {"listen": robot_address, "controller": "kuka-rsi mock"}
-        else:
-            raise ConfigError(f"[robot].driver {robot_driver!r}: no mock for it "
-                              "(mocks exist for kuka-rsi)")
+        for kind, driver, options in (("tracker", tracker_driver, tracker_options),
+                                      ("robot", robot_driver, robot_options)):
+            factory = mock_factory(kind, driver)
+            name = table_name(driver)
+            request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
+                                  driver_options=dict(options or {}), loopback=loopback)
+            running = factory(cell, devices.get(name, {}), request)
+            ms._closers.append(running.close)
+            ms.addresses[kind] = running.address
+            ms.driver_options[kind] = running.driver_options
+            ms.texts[kind] = running.text
+            ms.checks.append(running.check)
     except BaseException:
         ms.close()
         raise

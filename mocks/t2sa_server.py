@@ -299,3 +299,16 @@ class T2saServer(TcpLineServer):
     def _stop(self) -> None:
         super()._stop()
         self.mock.join()
+
+
+def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
+    """The mock registry's factory (:mod:`robcal.mocks.serve`): a T2SA tracker on loopback TCP;
+    ``table`` (``[mock.t2sa]``) holds the :class:`T2saMock` options (and host/port). Started on
+    its own from the command line, the laser is on (warmed up) unless the table says otherwise."""
+    from robcal.mocks.serve import RunningMock
+
+    options = {"laser": "LON", **table} if request.standalone else dict(table)
+    srv = T2saServer(cell, **options)
+    srv.start()
+    return RunningMock(address={"url": srv.url}, driver_options={"url": srv.url}, close=srv.stop,
+                       text=srv.url, check=srv.check, device=srv)

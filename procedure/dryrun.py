@@ -1,11 +1,12 @@
 """The dry-run: the same procedure, through the same drivers, against the mocks on loopback.
 
-``robcal dry-run CONFIG`` starts ``robcal mock serve CONFIG`` as a separate process (the mocks
-share one simulated cell there), points the configured drivers at the addresses it prints,
-runs :func:`robcal.procedure.session.execute`, and compares the result with the cell's truth.
-The truth is rebuilt here from the config's ``[mock]`` table and seed (the cell is
-deterministic), never read through a device protocol. The mock process exits when its
-standard input closes, so a killed dry-run leaves no mock behind.
+``robcal dry-run CONFIG`` starts ``robcal mock serve CONFIG --loopback`` as a separate process
+(the mocks share one simulated cell there), applies the driver option overrides it prints (each
+mock says how to point its driver at it: :mod:`robcal.mocks.serve`; nothing here knows a
+particular driver), runs :func:`robcal.procedure.session.execute`, and compares the result
+with the cell's truth. The truth is rebuilt here from the config's ``[mock]`` table and seed
+(the cell is deterministic), never read through a device protocol. The mock process exits when
+its standard input closes, so a killed dry-run leaves no mock behind.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import contextlib
 import json
 import os
 import selectors
-import socket
 import subprocess
 import sys
 import time
@@ -91,18 +91,15 @@ class MockProcess:
         self.stop()
 
 
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
 def start_mocks(config_path: str, *, robot_address: str | None = None,
                 extra_args: list[str] | None = None, log_path: str | Path | None = None,
-                wait: bool = True) -> MockProcess:
+                wait: bool = True, loopback: bool = True) -> MockProcess:
     """Start ``robcal mock serve`` in a child process (and by default wait for its address
-    line). The child's log (stderr) goes to ``log_path`` (or is discarded)."""
+    line). The child's log (stderr) goes to ``log_path`` (or is discarded). ``loopback``: the
+    mocks choose free loopback addresses (their JSON line's ``driver_options`` say which)."""
     args = [sys.executable, "-m", "robcal", "-v", "mock", "serve", config_path, "--json"]
+    if loopback:
+        args.append("--loopback")
     if robot_address:
         args += ["--robot-address", robot_address]
     args += extra_args or []
@@ -140,19 +137,14 @@ def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[R
     caller can do its pre-flight while the mocks start). The mocks stop when the block ends."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    robot_opts: dict[str, Any] = {}
-    robot_address = None
-    if cfg.robot.driver == "kuka-rsi":
-        robot_address = f"127.0.0.1:{free_udp_port()}"
-        robot_opts = {"listen": robot_address}
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    with start_mocks(cfg.path, robot_address=robot_address, wait=False,
-                     log_path=Path(out_dir) / "mocks.log") as mocks:
+    with start_mocks(cfg.path, wait=False, log_path=Path(out_dir) / "mocks.log") as mocks:
 
         def live() -> tuple[RunConfig, dict[str, Any]]:
-            addresses = mocks.wait_ready()
-            return (cfg.with_addresses({"url": addresses["tracker"]["url"]}, robot_opts),
-                    {"dry_run": True, "mock_addresses": addresses})
+            line = dict(mocks.wait_ready())
+            overrides = line.pop("driver_options", {})
+            return (cfg.with_addresses(overrides.get("tracker", {}), overrides.get("robot", {})),
+                    {"dry_run": True, "mock_addresses": line})
 
         yield live
 

@@ -27,11 +27,7 @@ import numpy as np
 
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Measurement, Tracker
-from robcal.errors import (
-    BeamBrokenError,
-    NoTargetError,
-    RobcalError,
-)
+from robcal.errors import BeamBrokenError, ConfigError, NoTargetError, RobcalError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState
 from robcal.procedure.plans import Plan
@@ -118,6 +114,9 @@ class Runner:
 
     # ---- main loop ------------------------------------------------------------------------
     def run(self, plan: Plan) -> list[MeasuredPoint]:
+        """Set the tracker up, execute the plan, journal the robot link's statistics at the end
+        (also when the run stops)."""
+        self._prepare_tracker()
         installed = False
         if threading.current_thread() is threading.main_thread():
             prev = signal.signal(signal.SIGINT, self._on_sigint)
@@ -135,6 +134,37 @@ class Runner:
             if installed:
                 signal.signal(signal.SIGINT, prev)
             self.progress.close()
+            self._journal_link_stats()
+
+    def _prepare_tracker(self) -> None:
+        """Tell the tracker the configured reflector and weather, where it can take them."""
+        caps = self.tracker.capabilities
+        tc = self.cfg.tracker
+        for what, able, fn, arg in (("reflector", caps.set_reflector, self.tracker.set_reflector,
+                                     tc.reflector),
+                                    ("environment", caps.set_environment, self.tracker.set_environment,
+                                     tc.environment)):
+            if arg is None:
+                continue
+            if able:
+                try:
+                    fn(arg)  # type: ignore[operator]
+                except NotImplementedError:
+                    able = False
+                except RobcalError as exc:
+                    raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc
+            if not able:
+                self.journal.append({"type": "note", "text": f"tracker cannot set its {what}; "
+                                                             "left as configured on the instrument"})
+
+    def _journal_link_stats(self) -> None:
+        """Streaming back-ends (RSI) report link statistics: keep them with the run."""
+        try:
+            data = self.robot.link_stats()
+        except Exception as exc:
+            data = {"error": str(exc)}
+        if data is not None:
+            self.journal.append({"type": "link_stats", "robot": data})
 
     def _run(self, plan: Plan) -> list[MeasuredPoint]:
         response: Any = None

@@ -9,7 +9,6 @@ different devices, replays the journal up to its last checkpoint and continues l
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ import numpy as np
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, RobcalError, UnreachableError
+from robcal.errors import ConfigError, UnreachableError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.plans import check_plan, check_targets, full_calibration, resolve_targets
@@ -157,41 +156,10 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             if extra_provenance:
                 rec["provenance"] = extra_provenance
             journal.append(rec)
-            _prepare_tracker(cfg, tracker, journal)
             n_points = sum(len(v) for v in targets.values()) * cfg.procedure.repeats
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet),
                             resume_hint=resume_hint or f"robcal run --resume {out}")
             plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
-            try:
-                points = runner.run(plan)
-            finally:
-                _journal_link_stats(robot, journal)
+            points = runner.run(plan)
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)
-
-
-def _journal_link_stats(robot: Robot, journal: Journal) -> None:
-    """Streaming back-ends (RSI) report cycle statistics: keep them with the run."""
-    stats = getattr(robot, "stats", None)
-    if not callable(stats):
-        return
-    try:
-        st = stats()
-        data = dataclasses.asdict(st) if dataclasses.is_dataclass(st) else dict(st)
-    except Exception as exc:
-        data = {"error": str(exc)}
-    journal.append({"type": "link_stats", "robot": data})
-
-
-def _prepare_tracker(cfg: RunConfig, tracker: Tracker, journal: Journal) -> None:
-    for what, fn, arg in (("reflector", tracker.set_reflector, cfg.tracker.reflector),
-                          ("environment", tracker.set_environment, cfg.tracker.environment)):
-        if arg is None:
-            continue
-        try:
-            fn(arg)
-        except NotImplementedError:
-            journal.append({"type": "note", "text": f"tracker cannot set its {what}; "
-                                                    "left as configured on the instrument"})
-        except RobcalError as exc:
-            raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc

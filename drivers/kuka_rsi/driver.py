@@ -539,6 +539,10 @@ class KukaRsiRobot(Robot):
         )
 
     # ---- statistics ---------------------------------------------------------------------
+    def link_stats(self) -> dict[str, Any]:
+        """The Robot interface's link statistics: :meth:`stats` as a dict."""
+        return self.stats().as_dict()
+
     def stats(self) -> RsiStats:
         """Cycle statistics (see :class:`RsiStats`). Safe to call at any time."""
         n = min(self._n_cycles, LAT_RING)

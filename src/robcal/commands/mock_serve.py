@@ -22,6 +22,9 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--robot-address", metavar="HOST:PORT",
                    help="where the robot driver listens (RSI: the mock controller sends there); "
                         "default: [robot.options].listen of the config")
+    p.add_argument("--loopback", action="store_true",
+                   help="choose free loopback addresses for what the mocks must know of the drivers "
+                        "(a dry-run); the JSON line's driver_options say which")
     p.add_argument("--json", action="store_true", help="print the addresses as one JSON line")
     p.set_defaults(func=_serve)
 
@@ -34,19 +37,22 @@ def _serve(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: no [mock] table: nothing to simulate")
-    robot_address = args.robot_address or cfg.robot.options.get("listen")
+    robot_options = dict(cfg.robot.options)
+    if args.robot_address:
+        robot_options["listen"] = args.robot_address
     stop = threading.Event()
     # a controller mock runs a hard real-time loop: no full collections in this process
     gc.collect()
     gc.freeze()
     gc.disable()
     with start_all(cfg.mock, tracker_driver=cfg.tracker.driver, robot_driver=cfg.robot.driver,
-                   robot_address=robot_address, file=cfg.path) as mocks:
+                   tracker_options=dict(cfg.tracker.options), robot_options=robot_options,
+                   file=cfg.path, loopback=args.loopback) as mocks:
         if args.json:
-            print(json.dumps(mocks.addresses), flush=True)
+            print(json.dumps(mocks.to_json()), flush=True)
         else:
-            print(f"tracker ({cfg.tracker.driver}) mock: {mocks.addresses['tracker']['url']}")
-            print(f"robot ({cfg.robot.driver}) mock: sending to {robot_address}", flush=True)
+            print(f"tracker ({cfg.tracker.driver}) mock: {mocks.texts['tracker']}")
+            print(f"robot ({cfg.robot.driver}) mock: {mocks.texts['robot']}", flush=True)
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
         def watch_stdin() -> None:  # parent gone (pipe closed) → stop

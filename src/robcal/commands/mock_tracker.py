@@ -1,4 +1,5 @@
-"""``robcal mock tracker``: serve a GeoCOM or T2SA mock instrument backed by the simulated cell."""
+"""``robcal mock tracker``: serve a mock tracker (any in the mock registry) backed by the simulated
+cell."""
 
 from __future__ import annotations
 
@@ -12,8 +13,11 @@ from robcal.errors import ConfigError
 
 
 def register(sub: Any, mock_sub: Any) -> None:
-    p = mock_sub.add_parser("tracker", help="a GeoCOM or T2SA mock tracker on TCP")
-    p.add_argument("--dialect", required=True, choices=("geocom", "t2sa"))
+    from robcal.mocks.serve import MOCK_TRACKERS
+
+    p = mock_sub.add_parser("tracker", help="a mock tracker on TCP ("
+                            + " or ".join(n.upper() for n in sorted(MOCK_TRACKERS)) + ")")
+    p.add_argument("--dialect", required=True, choices=sorted(MOCK_TRACKERS))
     p.add_argument("--listen", default="127.0.0.1:0", metavar="HOST:PORT",
                    help="address to listen on (default 127.0.0.1:0, any free port)")
     p.add_argument("--smr", metavar="X,Y,Z", help="a static reflector at X,Y,Z (mm, tracker frame)")
@@ -59,15 +63,9 @@ def _serve(args: argparse.Namespace) -> int:
     if args.smr:
         cell.set_static_reflector(np.array(_xyz(args.smr)))
         cell.tracker.search()
-    server: Any
-    if args.dialect == "geocom":
-        from robcal.mocks.geocom_server import GeoComServer
+    from robcal.mocks.serve import MockRequest, mock_factory
 
-        server = GeoComServer(cell, host=host, port=port)
-    else:
-        from robcal.mocks.t2sa_server import T2saServer
-
-        server = T2saServer(cell, host=host, port=port, laser="LON")
+    factory = mock_factory("tracker", args.dialect)
     done = threading.Event()
 
     def _stop(signum: int, frame: Any) -> None:
@@ -75,12 +73,17 @@ def _serve(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        with server:
-            print(server.url, flush=True)
-            print(f"robcal: {args.dialect} mock tracker serving on {server.url} (Ctrl-C stops)",
+        server = factory(cell, {"host": host, "port": port},
+                         MockRequest(driver=args.dialect, where="robcal mock tracker", standalone=True))
+        try:
+            url = server.driver_options["url"]
+            print(url, flush=True)
+            print(f"robcal: {args.dialect} mock tracker serving on {url} (Ctrl-C stops)",
                   file=sys.stderr, flush=True)
             while not done.wait(0.5):
                 server.check()
+        finally:
+            server.close()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -102,21 +102,20 @@ def _move(args: argparse.Namespace) -> int:
         robot.move_linear(target, speed_mm_s=args.speed, timeout_s=args.timeout)
         reached = robot.wait_settled(timeout_s=10.0, pos_tol_mm=0.002, dwell_s=0.2, n_avg=10,
                                      poll_s=0.01).base_from_flange
-        stats = robot.stats() if hasattr(robot, "stats") else None
+        stats = robot.link_stats()
     pose = [round(v, 4) for v in reached.to_kuka()]
     out: dict[str, Any] = {"pose": pose}
     if stats is not None:
-        out.update({"cycles": stats.cycles, "late_cycles": stats.late_cycles,
-                    "missed_cycles": stats.missed_cycles, "stale_frames": stats.stale_frames,
-                    "cycle_ms": stats.cycle_ms,
-                    "latency_ms": {k: round(v, 4) for k, v in stats.latency_ms.items()}})
+        out.update({k: stats[k] for k in ("cycles", "late_cycles", "missed_cycles", "stale_frames",
+                                          "cycle_ms")})
+        out["latency_ms"] = {k: round(v, 4) for k, v in stats["latency_ms"].items()}
     if args.json:
         print(json.dumps(out))
     else:
         print("reached X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*pose))
         if stats is not None:
             lat = out["latency_ms"]
-            print(f"cycles {stats.cycles}  late {stats.late_cycles}  missed {stats.missed_cycles}  "
+            print(f"cycles {out['cycles']}  late {out['late_cycles']}  missed {out['missed_cycles']}  "
                   f"latency ms p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} p99.9 {lat['p99.9']:.3f} "
                   f"max {lat['max']:.3f}")
     return 0

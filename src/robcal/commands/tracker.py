@@ -11,13 +11,15 @@ from robcal.commands import check_number, parse_kv_options
 
 
 def register(sub: Any, mock_sub: Any) -> None:
+    from robcal.drivers.registry import names
+
     p = sub.add_parser("tracker", help="talk to a laser tracker (or a GeoCOM total station)")
     tsub = p.add_subparsers(dest="tracker_command", metavar="ACTION")
     p.set_defaults(func=lambda args: (p.print_help(sys.stderr), 2)[1])
     m = tsub.add_parser("measure", help="take one stationary measurement and print it")
     m.add_argument("--url", required=True,
                    help="pyserial URL: socket://HOST:PORT, /dev/ttyUSB0[?baudrate=N], rfc2217://..., spy://...")
-    m.add_argument("--dialect", required=True, choices=("geocom", "t2sa"))
+    m.add_argument("--dialect", required=True, choices=names("tracker"))
     m.add_argument("--duration", type=float, default=1.0, help="measurement time, s (default 1)")
     m.add_argument("--timeout", type=float, default=30.0, help="per-request timeout, wall s (default 30)")
     m.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
