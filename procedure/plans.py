@@ -222,15 +222,3 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     yield Move(home.pose, "home (end)", speed)
     yield Note("check complete")
     return points
-
-
-def all_moves(targets: dict[str, list[Target]]) -> list[Pose]:
-    """Every pose the full plan moves to, in order (for pre-flight checks)."""
-    home = targets["axis"][0].pose
-    seq = [home]
-    for t in targets["axis"][1:]:
-        seq += [t.pose, home]
-    if targets["tcp"] or targets["sample"]:
-        seq += [t.pose for t in targets["tcp"]] + [home]
-    seq += [t.pose for t in targets["sample"]] + [t.pose for t in targets["verify"]] + [home]
-    return seq

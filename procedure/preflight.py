@@ -1,5 +1,11 @@
 """Pre-flight checks: everything the plan will do is checked before the robot moves.
 
+The pre-flight runs *the plan itself* without hardware (like bluesky's ``check_limits``):
+:func:`simulate` drives the same generator the runner will execute, answering every settle with
+the last move's target (reached exactly) and every measurement with a stand-in point, and
+records each move and measurement. The checks below read that record, so a move added to a plan
+is checked without any other edit; no second list of the plan's moves exists.
+
 Refused (raises :class:`~robcal.errors.SafetyError` or :class:`~robcal.errors.ConfigError`):
 a target outside the safety box, a step longer than ``max_step_mm``, a target the nominal
 kinematic model cannot reach (when ``[robot].model`` names one), fewer than 3 TCP poses or a
@@ -11,14 +17,16 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.procedure.config import RunConfig
-from robcal.procedure.plans import Target, all_moves
+from robcal.procedure.plans import Plan
+from robcal.procedure.steps import Measure, MeasuredPoint, Move, Settle, pose_to_json
+from robcal.solver.poses import Pose
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md
@@ -38,6 +46,47 @@ class Finding:
         return {"severity": self.severity, "code": self.code, "message": self.message}
 
 
+@dataclass
+class SimulatedRun:
+    """What a plan does, recorded by :func:`simulate`: its moves in order, and each measurement
+    with the flange pose it is taken at."""
+
+    moves: list[Move] = field(default_factory=list)
+    measures: list[tuple[Measure, Pose]] = field(default_factory=list)
+
+
+def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
+    """Drive ``plan`` without hardware and record what it does.
+
+    A settle is answered as if the robot had reached the last move's target exactly; a
+    measurement with a point at that flange pose (the flange position standing in for the
+    tracker's). A plan that moves nowhere before it settles or measures is refused.
+    """
+    run = SimulatedRun()
+    response: Any = None
+    for _ in range(max_steps):
+        try:
+            step = plan.send(response)
+        except StopIteration:
+            return run
+        response = None
+        if isinstance(step, Move):
+            run.moves.append(step)
+        elif isinstance(step, Settle | Measure):
+            if not run.moves:
+                raise ConfigError(f"the plan's {step.label}: settles or measures before any move")
+            pose = run.moves[-1].target
+            if isinstance(step, Settle):
+                response = {"base_from_flange": pose_to_json(pose), "simulated": True}
+            else:
+                run.measures.append((step, pose))
+                response = MeasuredPoint(phase=step.phase, index=step.index, label=step.label,
+                                         repeat=step.repeat, base_from_flange=pose,
+                                         joints_rad=np.zeros(0), tracker_mm=pose.translation_mm.copy(),
+                                         robot={"simulated": True}, tracker={"simulated": True})
+    raise ConfigError(f"the plan did not end within {max_steps} steps")
+
+
 def kinematics_of(model: str | None) -> Any:
     """The nominal kinematic model named by ``[robot].model`` (None when not given)."""
     if model is None:
@@ -52,14 +101,16 @@ def kinematics_of(model: str | None) -> Any:
         raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
 
 
-def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = True) -> list[Finding]:
-    """Check the plan's targets; ``tcp=False`` for a plan without TCP poses (a check)."""
+def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
+    """Check what ``plan`` will do (it is driven here, without hardware: :func:`simulate`; pass
+    a fresh generator, the run executes another one); ``tcp=False`` for a plan without TCP
+    poses (a check)."""
     findings: list[Finding] = []
     env = cfg.safety
-    moves = all_moves(targets)
-    labelled = [(t.label, t.pose) for ts in targets.values() for t in ts]
-    for label, pose in labelled:
-        env.check_point(pose.translation_mm, what=f"[procedure] target {label}")
+    run = simulate(plan)
+    moves = [m.target for m in run.moves]
+    for m in run.moves:
+        env.check_point(m.target.translation_mm, what=f"[procedure] target {m.label}")
     for a, b in itertools.pairwise(moves):
         step = float(np.linalg.norm(b.translation_mm - a.translation_mm))
         if step > env.max_step_mm:
@@ -71,19 +122,19 @@ def preflight(cfg: RunConfig, targets: dict[str, list[Target]], *, tcp: bool = T
     kin = kinematics_of(cfg.robot.model)
     if kin is not None:
         q = None
-        for label, pose in labelled:
+        for m in run.moves:
             seed = q if q is not None else kin.home_joints_rad
             try:
-                q = kin.ik(pose, seed)
+                q = kin.ik(m.target, seed)
             except UnreachableError as exc:
-                raise SafetyError(f"[procedure] target {label} is not reachable by a nominal "
+                raise SafetyError(f"[procedure] target {m.label} is not reachable by a nominal "
                                   f"{cfg.robot.model}: {exc}") from exc
             if env.joint_limits_rad is not None:
                 env.check_joints(q)
 
     if not tcp:
         return findings
-    tcp_poses = [t.pose for t in targets["tcp"]]
+    tcp_poses = [pose for step, pose in run.measures if step.phase == "tcp" and step.repeat == 0]
     if len(tcp_poses) < 3:
         raise ConfigError(f"[procedure]: {len(tcp_poses)} TCP poses; at least 3 with clearly "
                           "different orientations are needed")

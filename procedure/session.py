@@ -23,7 +23,7 @@ from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, UnreachableError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
-from robcal.procedure.plans import check_plan, check_targets, full_calibration, resolve_targets
+from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
 from robcal.procedure.preflight import kinematics_of, preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
@@ -133,7 +133,11 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         if not targets["verify"]:
             raise ConfigError(f"{cfg.path}: [procedure]: a check needs verification points "
                               "(verify_poses or [procedure.verify_generate])")
-    findings = preflight(cfg, targets, tcp=not check)  # raises before any device is touched
+
+    def plan() -> Plan:
+        return check_plan(cfg, targets) if check else full_calibration(cfg, targets)
+
+    findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
     for f in findings:
         log.warning("pre-flight: %s", f.message)
 
@@ -160,6 +164,5 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet),
                             resume_hint=resume_hint or f"robcal run --resume {out}")
-            plan = check_plan(cfg, targets) if check else full_calibration(cfg, targets)
-            points = runner.run(plan)
+            points = runner.run(plan())
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)
