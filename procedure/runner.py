@@ -1,8 +1,17 @@
 """The runner: the only code that executes plan steps against the drivers.
 
-For every step it writes the intent to the journal, executes it, and writes the response, each
-fsynced, so nothing measured is lost and a resume can replay the journal up to the last
-checkpoint (``Runner(..., replay=state)``). Faults:
+Steps are dispatched through a table keyed by step type (:meth:`Runner.handle` adds or replaces
+an entry; a handler takes the step's sequence number and the step and returns the response the
+plan receives). The runner *emits records* (plain dicts with a ``type``; docs/procedure.md lists
+them) to its subscribers, in the spirit of bluesky's callbacks: the journal is always the first
+subscriber and is called synchronously, so every record (the step's intent before it executes,
+its response after) is fsynced before the next step can start and nothing measured is lost;
+the progress bar and the log are two more subscribers, and a history database or a UI is one
+more (``Runner(..., subscribers=[...])``), not an edit of the runner. A subscriber other than
+the journal that raises is logged and kept out of the run. ``replayed`` and ``end`` records
+(a step taken from the journal on resume; the runner is done) are for the subscribers only and
+are not journaled. A resume replays the journal up to its last checkpoint
+(``Runner(..., replay=state)``). Faults:
 
 - a beam break or lost target while measuring: search (near the last point seen), re-measure,
   at most ``[tracker].max_retries`` times; each attempt is journaled;
@@ -19,9 +28,9 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from types import FrameType
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -38,6 +47,7 @@ from robcal.procedure.steps import (
     Move,
     Note,
     Settle,
+    Step,
     pose_from_json,
     pose_to_json,
 )
@@ -53,14 +63,53 @@ class RunStopped(RobcalError):
     exit_code = 3
 
 
+Record = dict[str, Any]
+Subscriber = Callable[[Record], None]
+StepT = TypeVar("StepT", bound=Step)
+Handler = Callable[[int, Any], Any]
+
+#: record types the runner emits for its subscribers only (never journaled)
+TRANSIENT = frozenset({"replayed", "end"})
+
+
+class JournalSubscriber:
+    """The first subscriber: appends every record (except :data:`TRANSIENT` ones) to the journal,
+    fsynced before it returns."""
+
+    def __init__(self, journal: Journal) -> None:
+        self.journal = journal
+
+    def __call__(self, record: Record) -> None:
+        if record["type"] not in TRANSIENT:
+            self.journal.append(record)
+
+
+def _measured(record: Record) -> dict[str, Any] | None:
+    """The measured point of a ``done`` record (None for other records)."""
+    resp = record.get("response") if record["type"] == "done" else None
+    return resp if isinstance(resp, dict) and "tracker" in resp else None
+
+
 class Progress:
-    """A one-line progress display on stderr (only on a terminal, unless quiet)."""
+    """A one-line progress display on stderr (only on a terminal, unless quiet); a subscriber."""
 
     def __init__(self, total: int, *, quiet: bool = False, stream: Any = None) -> None:
         self.stream = stream or sys.stderr
         self.enabled = not quiet and hasattr(self.stream, "isatty") and self.stream.isatty()
         self.total = max(total, 1)
         self.done = 0
+
+    def __call__(self, record: Record) -> None:
+        kind = record["type"]
+        if kind == "step" and record["step"]["kind"] in ("move", "measure"):
+            verb = "moving to" if record["step"]["kind"] == "move" else "measuring"
+            self.update(f"{verb} {record['step']['label']}")
+        elif kind == "replayed":
+            self.update(f"replayed {record['label']}", 1)
+        elif (point := _measured(record)) is not None:
+            self.update(f"measured {point['label']}", 1)
+        elif kind == "end":
+            self.close()
 
     def update(self, text: str, advance: int = 0) -> None:
         self.done += advance
@@ -77,9 +126,23 @@ class Progress:
             self.stream.flush()
 
 
+def log_records(record: Record) -> None:
+    """The log subscriber: the plan's notes and each measured point, at INFO."""
+    if record["type"] == "step" and record["step"]["kind"] == "note":
+        log.info("%s", record["step"]["text"])
+    elif (point := _measured(record)) is not None:
+        t = point["tracker"]
+        log.info("measured %s: tracker (%.3f, %.3f, %.3f) mm", point["label"], t["x_mm"], t["y_mm"],
+                 t["z_mm"])
+
+
 class Runner:
+    """Executes a plan. ``subscribers`` get every record after the journal (default: the log);
+    ``progress`` is the shorthand for adding a :class:`Progress` bar."""
+
     def __init__(self, cfg: RunConfig, tracker: Tracker, robot: Robot, journal: Journal, *,
                  replay: JournalState | None = None, progress: Progress | None = None,
+                 subscribers: Iterable[Subscriber] = (log_records,),
                  sleep: Callable[[float], None] = time.sleep,
                  resume_hint: str = "robcal run --resume RUN_DIR") -> None:
         self.cfg = cfg
@@ -87,7 +150,9 @@ class Runner:
         self.robot = robot
         self.journal = journal
         self.replay = replay
-        self.progress = progress or Progress(0, quiet=True)
+        self.subscribers: list[Subscriber] = [JournalSubscriber(journal), *subscribers]
+        if progress is not None:
+            self.subscribers.append(progress)
         self.sleep = sleep
         self.resume_hint = resume_hint  # the command that continues this run, for stop messages
         self.seq = 0
@@ -96,6 +161,33 @@ class Runner:
         self._last_seen_tracker_mm: np.ndarray | None = None
         self._settled: dict[str, Any] | None = None
         self._acquired = False
+        self._handlers: dict[type, Handler] = {}
+        self.handle(Note, self._note)
+        self.handle(Checkpoint, self._checkpoint)
+        self.handle(Move, self._move)
+        self.handle(Settle, self._settle)
+        self.handle(Measure, self._measure_step)
+
+    def handle(self, kind: type[StepT], handler: Callable[[int, StepT], Any]) -> None:
+        """Execute steps of type ``kind`` with ``handler(seq, step) -> response``."""
+        self._handlers[kind] = handler
+
+    def subscribe(self, subscriber: Subscriber) -> None:
+        """Add a subscriber (called after the journal with every later record)."""
+        self.subscribers.append(subscriber)
+
+    def emit(self, record: Record) -> None:
+        """Stamp ``record`` with the host time and hand it to every subscriber, the journal first
+        (its failure stops the run: nothing unrecorded may happen)."""
+        rec = {"t_host_s": time.time(), **record}
+        journal, *others = self.subscribers
+        journal(rec)
+        for sub in others:
+            try:
+                sub(rec)
+            except Exception:
+                log.exception("run record subscriber %r failed; the run goes on without it", sub)
+                self.subscribers.remove(sub)
 
     # ---- signal handling ------------------------------------------------------------------
     def _on_sigint(self, signum: int, frame: FrameType | None) -> None:
@@ -124,17 +216,17 @@ class Runner:
         try:
             return self._run(plan)
         except RunStopped as exc:
-            self.journal.append({"type": "stop", "reason": "stopped", "message": str(exc)})
+            self.emit({"type": "stop", "reason": "stopped", "message": str(exc)})
             raise
         except KeyboardInterrupt:
             self._safe_stop()
-            self.journal.append({"type": "stop", "reason": "aborted"})
+            self.emit({"type": "stop", "reason": "aborted"})
             raise
         finally:
             if installed:
                 signal.signal(signal.SIGINT, prev)
-            self.progress.close()
             self._journal_link_stats()
+            self.emit({"type": "end"})
 
     def _prepare_tracker(self) -> None:
         """Tell the tracker the configured reflector and weather, where it can take them."""
@@ -154,8 +246,8 @@ class Runner:
                 except RobcalError as exc:
                     raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc
             if not able:
-                self.journal.append({"type": "note", "text": f"tracker cannot set its {what}; "
-                                                             "left as configured on the instrument"})
+                self.emit({"type": "note", "text": f"tracker cannot set its {what}; "
+                                                   "left as configured on the instrument"})
 
     def _journal_link_stats(self) -> None:
         """Streaming back-ends (RSI) report link statistics: keep them with the run."""
@@ -164,7 +256,7 @@ class Runner:
         except Exception as exc:
             data = {"error": str(exc)}
         if data is not None:
-            self.journal.append({"type": "link_stats", "robot": data})
+            self.emit({"type": "link_stats", "robot": data})
 
     def _run(self, plan: Plan) -> list[MeasuredPoint]:
         response: Any = None
@@ -172,7 +264,7 @@ class Runner:
             try:
                 step = plan.send(response)
             except StopIteration as stop:
-                self.journal.append({"type": "stop", "reason": "completed"})
+                self.emit({"type": "stop", "reason": "completed"})
                 return list(stop.value or self.points)
             response = self._execute(step)
             self.seq += 1
@@ -180,67 +272,72 @@ class Runner:
     def _replaying(self) -> bool:
         return self.replay is not None and self.seq <= self.replay.last_checkpoint
 
-    def _execute(self, step: Any) -> Any:
+    def _execute(self, step: Step) -> Any:
         seq = self.seq
         if self._replaying():
-            assert self.replay is not None
-            journaled = self.replay.steps.get(seq)
-            if journaled is not None and journaled.get("kind") != step.to_json().get("kind"):
-                raise RunStopped(f"journal step {seq} is {journaled.get('kind')!r} but the plan now "
-                                 f"asks for {step.to_json().get('kind')!r}: the plan changed")
-            if isinstance(step, Measure):
-                point = MeasuredPoint.from_json(self.replay.responses[seq])
-                self.points.append(point)
-                self._last_seen_tracker_mm = point.tracker_mm
-                self.progress.update(f"replayed {step.label}", 1)
-                return point
-            return None
+            return self._replay(seq, step)
         self._check_interrupt()
-        self.journal.append({"type": "step", "seq": seq, "step": step.to_json()})
-        if isinstance(step, Note):
-            log.info("%s", step.text)
-            self.journal.append({"type": "done", "seq": seq, "response": None})
+        self.emit({"type": "step", "seq": seq, "step": step.to_json()})
+        handler = self._handlers.get(type(step))
+        if handler is None:
+            raise RunStopped(f"step {seq}: unknown step {step!r}")
+        return handler(seq, step)
+
+    def _replay(self, seq: int, step: Step) -> Any:
+        """A step before the resumed journal's last checkpoint: its journaled response."""
+        assert self.replay is not None
+        journaled = self.replay.steps.get(seq)
+        if journaled is not None and journaled.get("kind") != step.to_json().get("kind"):
+            raise RunStopped(f"journal step {seq} is {journaled.get('kind')!r} but the plan now "
+                             f"asks for {step.to_json().get('kind')!r}: the plan changed")
+        if not isinstance(step, Measure):
             return None
-        if isinstance(step, Checkpoint):
-            self.journal.append({"type": "checkpoint", "seq": seq, "name": step.name})
-            return None
-        if isinstance(step, Move):
-            self.progress.update(f"moving to {step.label}")
-            self._guard(seq, "move", lambda: self.robot.move_linear(
-                step.target, speed_mm_s=step.speed_mm_s or self.cfg.robot.speed_mm_s,
-                accel_mm_s2=self.cfg.robot.accel_mm_s2, timeout_s=self.cfg.robot.move_timeout_s))
-            self.journal.append({"type": "done", "seq": seq, "response": None})
-            return None
-        if isinstance(step, Settle):
-            st = self.cfg.procedure.settle
-            s = self._guard(seq, "settle", lambda: self.robot.wait_settled(
-                timeout_s=st.timeout_s, pos_tol_mm=st.pos_tol_mm, ang_tol_rad=st.ang_tol_rad,
-                dwell_s=st.dwell_s, n_avg=st.n_avg))
-            self._settled = {
-                "base_from_flange": pose_to_json(s.base_from_flange),
-                "joints_rad": [float(v) for v in s.joints_rad],
-                "n_samples": s.n_samples, "pose_spread_mm": s.pose_spread_mm,
-                "angle_spread_rad": s.angle_spread_rad, "joint_spread_rad": s.joint_spread_rad,
-                "t_start_s": s.t_start_s, "t_end_s": s.t_end_s,
-                "measured": self.robot.capabilities.measured_pose,
-            }
-            self.journal.append({"type": "done", "seq": seq, "response": self._settled})
-            return self._settled
-        if isinstance(step, Measure):
-            if self._settled is None:
-                raise RunStopped(f"step {seq}: measure without a settled robot reading")
-            self.progress.update(f"measuring {step.label}")
-            m = self._measure(seq, step)
-            rec = {"phase": step.phase, "index": step.index, "label": step.label,
-                   "repeat": step.repeat, "robot": self._settled, "tracker": m.to_json()}
-            self.journal.append({"type": "done", "seq": seq, "response": rec})
-            point = MeasuredPoint.from_json(rec)
-            self.points.append(point)
-            self._last_seen_tracker_mm = point.tracker_mm
-            log.info("measured %s: tracker (%.3f, %.3f, %.3f) mm", step.label, *point.tracker_mm)
-            self.progress.update(f"measured {step.label}", 1)
-            return point
-        raise RunStopped(f"step {seq}: unknown step {step!r}")
+        point = MeasuredPoint.from_json(self.replay.responses[seq])
+        self.points.append(point)
+        self._last_seen_tracker_mm = point.tracker_mm
+        self.emit({"type": "replayed", "seq": seq, "label": step.label})
+        return point
+
+    # ---- the step handlers ---------------------------------------------------------------
+    def _note(self, seq: int, step: Note) -> None:
+        self.emit({"type": "done", "seq": seq, "response": None})
+
+    def _checkpoint(self, seq: int, step: Checkpoint) -> None:
+        self.emit({"type": "checkpoint", "seq": seq, "name": step.name})
+
+    def _move(self, seq: int, step: Move) -> None:
+        self._guard(seq, "move", lambda: self.robot.move_linear(
+            step.target, speed_mm_s=step.speed_mm_s or self.cfg.robot.speed_mm_s,
+            accel_mm_s2=self.cfg.robot.accel_mm_s2, timeout_s=self.cfg.robot.move_timeout_s))
+        self.emit({"type": "done", "seq": seq, "response": None})
+
+    def _settle(self, seq: int, step: Settle) -> dict[str, Any]:
+        st = self.cfg.procedure.settle
+        s = self._guard(seq, "settle", lambda: self.robot.wait_settled(
+            timeout_s=st.timeout_s, pos_tol_mm=st.pos_tol_mm, ang_tol_rad=st.ang_tol_rad,
+            dwell_s=st.dwell_s, n_avg=st.n_avg))
+        self._settled = {
+            "base_from_flange": pose_to_json(s.base_from_flange),
+            "joints_rad": [float(v) for v in s.joints_rad],
+            "n_samples": s.n_samples, "pose_spread_mm": s.pose_spread_mm,
+            "angle_spread_rad": s.angle_spread_rad, "joint_spread_rad": s.joint_spread_rad,
+            "t_start_s": s.t_start_s, "t_end_s": s.t_end_s,
+            "measured": self.robot.capabilities.measured_pose,
+        }
+        self.emit({"type": "done", "seq": seq, "response": self._settled})
+        return self._settled
+
+    def _measure_step(self, seq: int, step: Measure) -> MeasuredPoint:
+        if self._settled is None:
+            raise RunStopped(f"step {seq}: measure without a settled robot reading")
+        m = self._measure(seq, step)
+        rec = {"phase": step.phase, "index": step.index, "label": step.label,
+               "repeat": step.repeat, "robot": self._settled, "tracker": m.to_json()}
+        self.emit({"type": "done", "seq": seq, "response": rec})
+        point = MeasuredPoint.from_json(rec)
+        self.points.append(point)
+        self._last_seen_tracker_mm = point.tracker_mm
+        return point
 
     def _guard(self, seq: int, what: str, fn: Callable[[], Any]) -> Any:
         """Run a robot action; on any robot-side error stop the robot and stop the run."""
@@ -248,7 +345,7 @@ class Runner:
             return fn()
         except RobcalError as exc:
             self._safe_stop()
-            self.journal.append({"type": "fault", "seq": seq, "during": what,
+            self.emit({"type": "fault", "seq": seq, "during": what,
                                  "error": type(exc).__name__, "message": str(exc)})
             if self._interrupts:
                 raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}") from exc
@@ -265,7 +362,7 @@ class Runner:
         tc = self.cfg.tracker
         if not self._acquired:  # first live measurement: find and lock the reflector first
             self._acquired = True
-            self.journal.append({"type": "note", "text": "acquiring the reflector"})
+            self.emit({"type": "note", "text": "acquiring the reflector"})
             self._reacquire()
         attempts = tc.max_retries + 1
         for attempt in range(attempts):
@@ -273,9 +370,8 @@ class Runner:
             try:
                 return self.tracker.measure(duration_s=tc.measure_duration_s, timeout_s=tc.timeout_s)
             except (BeamBrokenError, NoTargetError) as exc:
-                self.journal.append({"type": "fault", "seq": seq, "during": "measure",
-                                     "attempt": attempt + 1, "error": type(exc).__name__,
-                                     "message": str(exc)})
+                self.emit({"type": "fault", "seq": seq, "during": "measure",
+                           "attempt": attempt + 1, "error": type(exc).__name__, "message": str(exc)})
                 log.warning("%s at %s (attempt %d/%d): re-acquiring", type(exc).__name__,
                             step.label, attempt + 1, attempts)
                 if attempt + 1 == attempts:
@@ -283,8 +379,8 @@ class Runner:
                                      f"({exc}); the journal is resumable ({self.resume_hint})") from exc
                 self._reacquire()
             except RobcalError as exc:
-                self.journal.append({"type": "fault", "seq": seq, "during": "measure",
-                                     "error": type(exc).__name__, "message": str(exc)})
+                self.emit({"type": "fault", "seq": seq, "during": "measure",
+                           "error": type(exc).__name__, "message": str(exc)})
                 raise RunStopped(f"tracker failed at {step.label}: {exc}") from exc
         raise AssertionError("unreachable")
 
