@@ -1,6 +1,7 @@
 """T2saTracker: a laser tracker behind New River Kinematics' T2SA ASCII interface (TCP).
 
-T2SA (tracker-protocols.md §2.5, from lsst-ts/ts_lasertracker) is a line protocol: ``!NAME:a;b``
+T2SA (New River Kinematics' SpatialAnalyzer ASCII interface, as used by the Rubin Observatory's
+``lsst-ts/ts_lasertracker`` client and mock; docs/trackers.md) is a line protocol: ``!NAME:a;b``
 runs an action, ``?NAME`` queries; the answer is ``ACK-ddd <body>`` or ``ERR-ddd <text>``,
 CR/LF-terminated; success is 300 (104, 106, 111 informational); 201 busy, 338 not ready,
 305 measurement failed, ... A single point arrives as
@@ -14,6 +15,14 @@ TOML file given as ``dialect_file``): the command templates (``str.format`` fiel
 T2SA template uses other command names, or a bridge speaking the same ACK/ERR grammar, is a
 configuration change. Commands set to ``""`` are unsupported and the matching Tracker method
 raises ``NotImplementedError``.
+
+The default dialect is stock T2SA only (status, laser, single point, halt, clear errors): a stock
+server leaves an unknown command unanswered, so nothing robcal invented is sent unless asked
+for. robcal's own bridge commands (:data:`ROBCAL_EXTENSIONS`: measurement time, environment,
+reflector, search, pointing, lock state; robcal's mock speaks them) are opt-in with the option
+``extensions = true``. A command that is refused or not answered raises an error naming the
+command line and the dialect key that sends it (``commands.<key>``), so it can be blanked or
+changed in a dialect file.
 """
 
 from __future__ import annotations
@@ -57,8 +66,19 @@ from robcal.errors import (
 
 log = logging.getLogger(__name__)
 
-#: The dialect robcal's mock speaks: T2SA's commands plus the few set-up commands a bridge
-#: needs (``!SET_ENV``, ``!SET_SMR``, ``!FIND``, ``!MOVEXYZ``, ``?LOCK``, ``!MODE``).
+#: robcal's bridge commands (not stock T2SA; robcal's mock speaks them): opt-in with the
+#: option ``extensions = true``.
+ROBCAL_EXTENSIONS: dict[str, str] = {
+    "measure_mode": "!MODE:STAT;{duration_ms}",
+    "set_environment": "!SET_ENV:{temperature_c:.2f};{pressure_hpa:.2f};{humidity_pct:.1f}",
+    "set_reflector": "!SET_SMR:{name}",
+    "search": "!FIND:{x_mm:.4f};{y_mm:.4f};{z_mm:.4f};{radius_mm:.2f}",
+    "point_to": "!MOVEXYZ:{x_mm:.4f};{y_mm:.4f};{z_mm:.4f}",
+    "lock_state": "?LOCK",
+}
+
+#: Stock T2SA: the commands SpatialAnalyzer's interface answers. The measurement time is SA's
+#: single-point profile's (set up in SA), so ``measure_mode`` is empty here.
 DEFAULT_DIALECT: dict[str, Any] = {
     "terminator": "\r\n",
     "commands": {
@@ -66,14 +86,9 @@ DEFAULT_DIALECT: dict[str, Any] = {
         "laser_status": "?LSTA",
         "laser_on": "!LST:1",
         "measure": "!MEAS_SINGLE_POINT:{collection};{group};{point}",
-        "measure_mode": "!MODE:STAT;{duration_ms}",
         "halt": "!HALT",
         "clear_errors": "!CLERCL",
-        "set_environment": "!SET_ENV:{temperature_c:.2f};{pressure_hpa:.2f};{humidity_pct:.1f}",
-        "set_reflector": "!SET_SMR:{name}",
-        "search": "!FIND:{x_mm:.4f};{y_mm:.4f};{z_mm:.4f};{radius_mm:.2f}",
-        "point_to": "!MOVEXYZ:{x_mm:.4f};{y_mm:.4f};{z_mm:.4f}",
-        "lock_state": "?LOCK",
+        **{name: "" for name in ROBCAL_EXTENSIONS},
     },
     "replies": {
         "ack": r"ACK-(?P<code>\d{3})(?: (?P<body>.*))?",
@@ -126,9 +141,13 @@ class Dialect:
     names: dict[str, str]
 
     @classmethod
-    def load(cls, overrides: dict[str, Any] | None = None, *, where: str = "T2SA dialect") -> Dialect:
-        """The default dialect with ``overrides`` (the same tables, partial) applied."""
+    def load(cls, overrides: dict[str, Any] | None = None, *, where: str = "T2SA dialect",
+             extensions: bool = False) -> Dialect:
+        """The default dialect (with robcal's :data:`ROBCAL_EXTENSIONS` if ``extensions``) with
+        ``overrides`` (the same tables, partial) applied."""
         d = copy.deepcopy(DEFAULT_DIALECT)
+        if extensions:
+            d["commands"].update(ROBCAL_EXTENSIONS)
         for key, value in (overrides or {}).items():
             if key not in d:
                 raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(d)})")
@@ -171,15 +190,17 @@ class Dialect:
         return cls(d["terminator"].encode(), dict(d["commands"]), replies, codes, dict(d["names"]))
 
     @classmethod
-    def from_file(cls, path: str | Path) -> Dialect:
+    def from_file(cls, path: str | Path, *, extensions: bool = False) -> Dialect:
         p = Path(path)
         try:
-            doc = tomllib.loads(p.read_text())
+            doc = tomllib.loads(p.read_text(encoding="utf-8"))
         except OSError as exc:
             raise ConfigError(f"{p}: cannot read the T2SA dialect file: {exc}") from exc
+        except UnicodeDecodeError:
+            raise ConfigError(f"{p}: the T2SA dialect file is not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-        return cls.load(doc.get("t2sa", doc), where=str(p))
+        return cls.load(doc.get("t2sa", doc), where=str(p), extensions=extensions)
 
 
 def _sample(field_name: str) -> Any:
@@ -193,6 +214,7 @@ class T2saOptions:
     url: str
     timeout_s: float = 10.0             # per command, on top of a measurement's duration
     dialect_file: str = ""              # TOML file overriding parts of DEFAULT_DIALECT
+    extensions: bool = False            # also send robcal's bridge commands (ROBCAL_EXTENSIONS)
     warmup_timeout_s: float = 600.0     # how long connect() waits for the laser to warm up
     poll_s: float = 0.5                 # status polling interval while warming up
     busy_retries: int = 3
@@ -225,8 +247,9 @@ class T2saTracker(Tracker):
     def __init__(self, options: T2saOptions, dialect: Dialect | None = None) -> None:
         super().__init__()
         self.options = options
-        self.spec = dialect or (Dialect.from_file(options.dialect_file) if options.dialect_file
-                                else Dialect.load())
+        ext = options.extensions
+        self.spec = dialect or (Dialect.from_file(options.dialect_file, extensions=ext)
+                                if options.dialect_file else Dialect.load(extensions=ext))
         self._stream = LineStream(options.url)
         self._lock = threading.Lock()
         self._point_no = 0
@@ -262,7 +285,7 @@ class T2saTracker(Tracker):
         with self._lock:
             while True:
                 try:
-                    reply = self._exchange(line, timeout, accept)
+                    reply = self._exchange(line, timeout, accept, key=name)
                 except ProtocolError as exc:
                     if not resend:
                         raise
@@ -283,19 +306,27 @@ class T2saTracker(Tracker):
                     continue
                 break
         if not reply.ok or reply.code not in self.spec.codes["ok"]:
-            raise self._error(reply, line)
+            raise self._error(reply, line, name)
         return reply
 
-    def _exchange(self, line: str, timeout: float, accept: Any = None) -> T2saReply:
+    def _exchange(self, line: str, timeout: float, accept: Any = None, *, key: str = "") -> T2saReply:
         term = self.spec.terminator
         self._stream.flush_input()  # a late answer to an earlier, timed-out command goes here
-        self._stream.write(line.encode("ascii") + term)
+        self._stream.write(line.encode("ascii", "replace") + term)
         deadline = time.monotonic() + timeout
+        unanswered = f"t2sa: no reply to {line!r} within {timeout:.3g} s"
+        if key:
+            unanswered += (f" (dialect key commands.{key}; a server that does not know a command "
+                           f"leaves it unanswered: blank commands.{key} in a dialect file"
+                           + (" or set extensions = false" if key in ROBCAL_EXTENSIONS else "") + ")")
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise DeviceTimeoutError(f"t2sa: no reply to {line!r} within {timeout:.3g} s")
-            raw = self._stream.read_line(term, remaining).decode("ascii", "replace")
+                raise DeviceTimeoutError(unanswered)
+            try:
+                raw = self._stream.read_line(term, remaining).decode("ascii", "replace")
+            except DeviceTimeoutError:
+                raise DeviceTimeoutError(unanswered) from None
             if not raw.strip():
                 continue
             m = self.spec.replies["event"].fullmatch(raw)
@@ -316,8 +347,8 @@ class T2saTracker(Tracker):
             else:
                 raise ProtocolError(f"t2sa: unexpected line in reply to {line!r}: {raw!r}", raw=raw)
 
-    def _error(self, reply: T2saReply, line: str) -> RobcalError:
-        text = f"t2sa: {line!r} answered {reply.raw!r}"
+    def _error(self, reply: T2saReply, line: str, key: str = "") -> RobcalError:
+        text = f"t2sa: {line!r}{f' (dialect key commands.{key})' if key else ''} answered {reply.raw!r}"
         c, codes = reply.code, self.spec.codes
         if c in codes["busy"]:
             return BusyError(text, code=c, device="t2sa")

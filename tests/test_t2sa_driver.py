@@ -30,7 +30,8 @@ from robcal.mocks.t2sa_server import T2saServer
 
 TOL_MM = 0.5
 SCALE = 500.0
-FAST = {"timeout_s": 1.0, "poll_s": 0.01, "busy_backoff_s": 0.01, "warmup_timeout_s": 5.0}
+FAST = {"timeout_s": 1.0, "poll_s": 0.01, "busy_backoff_s": 0.01, "warmup_timeout_s": 5.0,
+        "extensions": True}  # robcal's mock is a bridge: it speaks robcal's extensions too
 
 
 @pytest.fixture

@@ -45,7 +45,7 @@ def test_golden_files_present() -> None:
 
 @pytest.mark.parametrize("path", FILES, ids=[p.stem for p in FILES])
 def test_golden_against_driver_dialect(path: Path) -> None:
-    d = Dialect.load()
+    d = Dialect.load(extensions=True)  # the golden files include robcal's bridge commands
     made = {d.commands["status"], d.commands["laser_status"], d.commands["laser_on"],
             d.commands["halt"], d.commands["lock_state"],
             d.commands["measure"].format(collection="A", group="ROBCAL", point="P1"),

@@ -1,0 +1,123 @@
+"""The T2SA driver's default dialect against a *stock* T2SA server: a small independent one
+written here from the public protocol (the lsst-ts/ts_lasertracker mock's behaviour), which
+answers only SpatialAnalyzer's own commands and leaves anything else unanswered, as the real
+interface does. robcal's bridge commands are opt-in; an unanswered or refused command is an
+error naming the command line and the dialect key that sends it."""
+
+from __future__ import annotations
+
+import re
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from robcal.drivers.registry import open_tracker
+from robcal.errors import DeviceTimeoutError, TrackerError
+
+POINT = (1234.5, -678.25, 90.125)
+
+
+class StockT2sa:
+    """One client at a time; CR/LF lines; ``ACK-300``/``ERR-ddd``; unknown commands ignored."""
+
+    def __init__(self, *, refuse_measure: bool = False) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(1)
+        self.sock.settimeout(0.2)
+        self.url = f"socket://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.received: list[str] = []
+        self.refuse_measure = refuse_measure
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="stock-t2sa")
+        self._thread.start()
+
+    def _answer(self, line: str) -> str | None:
+        if line == "?STAT":
+            return "ACK-300 Instrument is connected"
+        if line == "?LSTA":
+            return "ACK-300 LON"
+        if line.startswith("!LST:"):
+            return "ACK-300 Tracker Interface Started: True"
+        m = re.fullmatch(r"!MEAS_SINGLE_POINT:(\w+);(\w+);(\w+)", line)
+        if m:
+            if self.refuse_measure:
+                return "ERR-305 Measurement of point failed"
+            x, y, z = POINT
+            return (f"ACK-300 Single Point Measurement {m.group(3)} result {x},{y},{z} "
+                    "07/25/2025 16:19:47 True")
+        if line in ("!HALT", "!CLERCL"):
+            return "ACK-300 READY"
+        return None  # not a command this server knows: no answer at all
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                conn.settimeout(0.2)
+                buf = b""
+                while not self._stop.is_set():
+                    try:
+                        data = conn.recv(4096)
+                    except TimeoutError:
+                        continue
+                    if not data:
+                        break
+                    buf += data
+                    while b"\r\n" in buf:
+                        raw, buf = buf.split(b"\r\n", 1)
+                        line = raw.decode("ascii", "replace")
+                        self.received.append(line)
+                        reply = self._answer(line)
+                        if reply is not None:
+                            conn.sendall(reply.encode() + b"\r\n")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.sock.close()
+
+
+@pytest.fixture
+def stock() -> Iterator[StockT2sa]:
+    srv = StockT2sa()
+    yield srv
+    srv.close()
+
+
+def test_default_dialect_measures_against_a_stock_server(stock: StockT2sa) -> None:
+    t0 = time.monotonic()
+    with open_tracker("t2sa", {"url": stock.url, "timeout_s": 5.0}) as tr:
+        m = tr.measure(duration_s=1.0)
+    assert time.monotonic() - t0 < 3.0  # no command waited for an answer that never comes
+    assert tuple(m.xyz_mm) == POINT
+    assert not any(line.startswith(("!MODE", "!SET_", "!FIND", "!MOVEXYZ", "?LOCK"))
+                   for line in stock.received), stock.received
+
+
+def test_an_unanswered_extension_names_the_command_and_its_dialect_key(stock: StockT2sa) -> None:
+    with open_tracker("t2sa", {"url": stock.url, "timeout_s": 0.5, "extensions": True}) as tr:
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeoutError) as info:
+            tr.measure(duration_s=1.0, timeout_s=0.5)
+        assert time.monotonic() - t0 < 3.0
+    text = str(info.value)
+    assert "'!MODE:STAT;1000'" in text and "commands.measure_mode" in text
+
+
+def test_a_refused_command_names_its_dialect_key() -> None:
+    srv = StockT2sa(refuse_measure=True)
+    try:
+        with open_tracker("t2sa", {"url": srv.url, "timeout_s": 2.0}) as tr, \
+                pytest.raises(TrackerError) as info:
+            tr.measure(duration_s=0.1)
+    finally:
+        srv.close()
+    text = str(info.value)
+    assert "!MEAS_SINGLE_POINT:A;ROBCAL;P1" in text and "commands.measure" in text and "ERR-305" in text
