@@ -123,7 +123,7 @@ def refractivity_ppm(w: Weather) -> float:
 # =============================================================================================
 #: ADM/additive constant of each reflector type (mm): the tracker reports the reflector centre
 #: when the configured reflector is the one in the beam; otherwise the distance is off by
-#: (true constant − configured constant). From the LMF simulator list (tracker-protocols.md §4.5).
+#: (true constant − configured constant). From Leica's LMF simulator reflector list.
 REFLECTOR_CONSTANTS_MM: dict[str, float] = {
     "RRR1.5": 0.0, "RRR0.875": 0.0, "RRR0.5": 0.0, "BRR1.5": 0.0, "BRR0.5": 0.0,
     "TBR0.5": 5.3, "RFI0.5": 5.3, "CatEye75": 59.114, "SuperCatEye1.5": 26.1,

@@ -1,10 +1,10 @@
 """A protocol-level Leica GeoCOM instrument (robotic total station) backed by the simulated cell.
 
 It shares no code with ``robcal.drivers``: the line grammar, the CRC and the value formats are
-implemented here a second time from the documents (tracker-protocols.md §1; TPS1200 GeoCOM
+implemented here a second time from the documents (TPS1200 GeoCOM
 manual), and both sides are checked against ``tests/golden/geocom/``.
 
-Behaviour (manual and §5.3 of the reference):
+Behaviour (after the manual):
 
 * strict syntax: no blanks, every parameter present; a line that is not GeoCOM is answered
   ``%R1P,3094,0:0``; wrong parameter count or malformed numbers ``<strict_code>`` (3080) in

@@ -1,6 +1,6 @@
 """A protocol-level T2SA server (NRK SpatialAnalyzer's ASCII interface) backed by the cell.
 
-Implemented from tracker-protocols.md §2.5 (after lsst-ts/ts_lasertracker's client and mock),
+Implemented from the public T2SA grammar (after lsst-ts/ts_lasertracker's client and mock),
 sharing no code with ``robcal.drivers.t2sa``. Lines are CR/LF-terminated; answers are
 ``ACK-ddd <body>`` / ``ERR-ddd <text>``; unsolicited ``EVT-ddd <text>`` lines are sent between
 answers (laser warmed up, beam broken, and every ``event_every``-th answer a heartbeat).

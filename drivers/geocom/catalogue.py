@@ -6,7 +6,7 @@ has it. The codec (:mod:`robcal.drivers.geocom.codec`) is driven entirely by thi
 driver never formats or splits a line by hand.
 
 Sources: Leica TPS1200 GeoCOM Reference Manual v1.10/1.20, cross-checked with dmpack's
-``dm_geocom_api.f90`` and geocompy 1.0.0 (see ../shared/reference/tracker-protocols.md §1.7).
+``dm_geocom_api.f90`` and geocompy 1.0.0 (docs/references.md).
 Units on the wire: m, rad, hPa, °C, ms for ``waitTime``, s for AUT timeouts.
 """
 

@@ -1,6 +1,6 @@
 """GeoCOM return codes and their mapping to robcal's typed errors.
 
-Sources: the TPS1200 GeoCOM manual and geocompy's ``gctypes.py`` (tracker-protocols.md §1.10).
+Sources: the TPS1200 GeoCOM manual and geocompy's ``gctypes.py`` (docs/references.md).
 The manual's errata (AUT_LockIn listing 517, AUT_FineAdjust listing 8716) are accepted as
 documented: both values map to the error the manual meant.
 """

@@ -1,6 +1,6 @@
 """GeoComTracker: a Leica GeoCOM instrument (robotic total station) behind the Tracker API.
 
-Link discipline (manual §2.2, App. B-2; tracker-protocols.md §1.5, §5.4):
+Link discipline (GeoCOM manual §2.2, App. B-2):
 
 * on connect: open the stream, send a lone LF, flush whatever the instrument had queued, then
   ``COM_NullProc`` with retries; negotiate the CRC (``crc = "auto"``) and the double precision
