@@ -37,7 +37,9 @@ class Capabilities:
     "quat_wxyz", "rpy_xyz_deg"). ``pose_resolution_mm`` / ``angle_resolution_rad`` /
     ``joint_resolution_rad``: the quantum of the readings on the wire. ``measured_pose`` /
     ``measured_joints``: True when the reading comes from encoders (actual), False when it is
-    the commanded set-point.
+    the commanded set-point. ``calibration_refusal``: why the readings are unfit for a
+    calibration (too coarse; "" when fit): ``robcal run`` refuses such a robot before it moves,
+    reading and moving stay possible.
     """
 
     cartesian_moves: bool
@@ -51,6 +53,14 @@ class Capabilities:
     measured_joints: bool
     n_joints: int = 6
     max_state_rate_hz: float = 0.0
+    calibration_refusal: str = ""
+
+    def quantisation_sigma_mm(self, lever_mm: float) -> float:
+        """σ per axis (mm) that rounding the reported pose to its resolution adds to a point
+        ``lever_mm`` from the flange (the reflector): a uniform error of width q has σ = q/√12;
+        a rotation error δθ moves the point by δθ × r, whose per-axis RMS is (2/3)^½·|r|·σ_θ."""
+        qp, qa = self.pose_resolution_mm, self.angle_resolution_rad
+        return math.sqrt(qp**2 / 12.0 + (2.0 / 3.0) * (lever_mm * qa) ** 2 / 12.0)
 
 
 @dataclass(frozen=True)

@@ -637,3 +637,29 @@ class ModbusRobotMock:
             i = v.address - start
             if 0 <= i and i + v.count <= len(regs):
                 regs[i: i + v.count] = pack(v, x)
+
+
+MOCK_OPTIONS = ("profile", "host", "port", "latency_ms", "busy_rate", "angular_speed_deg_s",
+                "default_speed_mm_s", "device_id")
+
+
+def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
+    """The mock registry's factory (:mod:`robcal.mocks.serve`): a Modbus robot on loopback TCP.
+    ``table`` (``[mock.modbus]``) holds the :class:`ModbusRobotMock` options; the profile
+    defaults to the driver's (``[robot.options].profile``)."""
+    from robcal.mocks.serve import RunningMock
+
+    opts = dict(table)
+    unknown = sorted(set(opts) - set(MOCK_OPTIONS))
+    if unknown:
+        raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
+    opts.setdefault("profile", str(request.driver_options.get("profile", "robcal-mailbox")))
+    try:
+        mock = ModbusRobotMock(cell, **opts)
+    except (TypeError, ValueError, KeyError, tomllib.TOMLDecodeError) as exc:
+        raise request.error(f"cannot serve profile {opts['profile']!r}: {exc}") from exc
+    mock.start()
+    return RunningMock(address={"url": mock.url, "profile": mock.profile.name,
+                                "controller": "modbus mock"},
+                       driver_options={"url": mock.url}, close=mock.stop,
+                       text=f"listening on {mock.url} (profile {mock.profile.name})", device=mock)

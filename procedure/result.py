@@ -24,22 +24,47 @@ from robcal.solver.poses import Pose, log_so3
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
 
-def noise_model(cfg: RunConfig) -> TrackerNoise | None:
+def noise_model(cfg: RunConfig, reading_sigma_mm: float = 0.0) -> TrackerNoise | None:
+    """The fit's noise model: the tracker's, plus the robot's repeatability and the quantisation
+    of its reported pose (``reading_sigma_mm``, see :func:`reading_sigma_mm`) as isotropic terms."""
     n = cfg.solver.noise
     if n is None:
         return None
+    robot = float(np.hypot(n.repeatability_sigma_mm, reading_sigma_mm))
     if n.sigma_mm is not None:
-        return TrackerNoise(isotropic_mm=float(np.hypot(n.sigma_mm, n.repeatability_sigma_mm)))
-    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad,
-                        isotropic_mm=n.repeatability_sigma_mm)
+        return TrackerNoise(isotropic_mm=float(np.hypot(n.sigma_mm, robot)))
+    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad, isotropic_mm=robot)
 
 
-def solve_points(cfg: RunConfig, points: list[MeasuredPoint]) -> Calibration:
+def reading_sigma_mm(devices: dict[str, Any] | None, lever_mm: float) -> float:
+    """σ per axis (mm) that the rounding of the robot's reported pose adds at the reflector,
+    ``lever_mm`` from the flange: q/√12 of the position step and (2/3)^½·lever·q_θ/√12 of the
+    rotation step, from the resolution the driver declared (journaled as
+    ``devices.robot_resolution``; 0 when unknown)."""
+    res = (devices or {}).get("robot_resolution") or {}
+    qp = float(res.get("pose_mm", 0.0))
+    qa = float(res.get("angle_rad", 0.0))
+    return float(np.sqrt(qp**2 / 12.0 + (2.0 / 3.0) * (lever_mm * qa) ** 2 / 12.0))
+
+
+def solve_points(cfg: RunConfig, points: list[MeasuredPoint],
+                 devices: dict[str, Any] | None = None) -> Calibration:
+    """Solve the run. With ``devices`` (the journaled identities and the robot's resolution) the
+    quantisation of the robot's readings enters the noise model; its rotation part needs the
+    reflector's lever arm, taken from a first fit's TCP."""
     meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
                                    np.array([p.tracker_mm for p in points]))
-    return calibrate(meas, noise=noise_model(cfg), method=cfg.solver.method,
-                     reject_outliers=cfg.solver.reject_outliers, tolerance_mm=cfg.solver.tolerance_mm,
-                     monte_carlo=cfg.solver.monte_carlo, seed=cfg.solver.seed)
+
+    def fit(reading: float, mc: int) -> Calibration:
+        return calibrate(meas, noise=noise_model(cfg, reading), method=cfg.solver.method,
+                         reject_outliers=cfg.solver.reject_outliers,
+                         tolerance_mm=cfg.solver.tolerance_mm, monte_carlo=mc, seed=cfg.solver.seed)
+
+    res = (devices or {}).get("robot_resolution") or {}
+    if cfg.solver.noise is not None and float(res.get("angle_rad", 0.0)) > 0.0:
+        lever = float(np.linalg.norm(fit(reading_sigma_mm(devices, 0.0), 0).tcp_mm))
+        return fit(reading_sigma_mm(devices, lever), cfg.solver.monte_carlo)
+    return fit(reading_sigma_mm(devices, 0.0), cfg.solver.monte_carlo)
 
 
 def kuka_frame(pose: Pose) -> dict[str, float]:
@@ -86,7 +111,9 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                            for i in cal.outliers],
         "preflight": [f.to_json() for f in (findings or [])],
     })
-    res.update(headline_covariance(cfg, points, cal))
+    reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
+    res["robot_reading_sigma_mm"] = reading
+    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading))
     if cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design import compare_with_paper
         from robcal.procedure.plans import resolve_targets
@@ -110,7 +137,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
 
 
 def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
-                        cal: Calibration) -> dict[str, Any]:
+                        cal: Calibration, *, reading_sigma_mm: float = 0.0) -> dict[str, Any]:
     """The covariance a user should rely on, with its components and the reason.
 
     - With ``[solver.robot_errors]``: the fit's covariance plus the robot's kinematic errors
@@ -129,7 +156,7 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
         idx = [i for i, p in enumerate(points) if p.phase != "verify"]
         cov_kin = kinematic_covariance(
             cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
-            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise_model(cfg),
+            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise_model(cfg, reading_sigma_mm),
             KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
                            prior.axis_tilt_sigma_deg))
         total = cov_fit + cov_kin
@@ -182,7 +209,7 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
     """Solve the run's points and write measurements.csv, result.json and report.html."""
     out = Path(outcome.out_dir)
     write_measurements_csv(outcome.points, out / "measurements.csv")
-    cal = solve_points(cfg, outcome.points)
+    cal = solve_points(cfg, outcome.points, outcome.devices)
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
                        getattr(outcome, "targets", None))
     if extra:

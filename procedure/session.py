@@ -52,10 +52,14 @@ def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
 def identify(tracker: Tracker, robot: Robot) -> dict[str, Any]:
     ident = tracker.connect()
     robot_ident = robot.connect()
+    caps = robot.capabilities
     return {
         "tracker": {"dialect": ident.dialect, "model": ident.model, "serial": ident.serial,
                     "firmware": ident.firmware},
         "robot": {k: str(v) for k, v in dict(robot_ident).items()},
+        # the quantum of the robot's readings: its rounding enters the solver's noise model
+        "robot_resolution": {"pose_mm": caps.pose_resolution_mm, "angle_rad": caps.angle_resolution_rad,
+                             "joint_rad": caps.joint_resolution_rad},
     }
 
 
@@ -146,6 +150,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         extra_provenance = {**(extra_provenance or {}), **more}
     if tracker is None or robot is None:
         tracker, robot = build_devices(cfg)
+    refusal = robot.capabilities.calibration_refusal
+    if refusal:  # before any device is opened, so nothing moves
+        raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
     with tracker, robot:
         devices = identify(tracker, robot)
         state = None

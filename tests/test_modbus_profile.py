@@ -23,8 +23,7 @@ def test_the_three_profiles_ship() -> None:
 
 def test_mailbox_reads_state_in_one_request_and_is_fit_for_calibration() -> None:
     p = load_profile("robcal-mailbox")
-    names = [*p.pose, *p.joints, "busy", "in_position", "result", "error_code", "done_seq"]
-    plan = read_plan(p, names)
+    plan = read_plan(p, [p.pose, p.joints, ("busy", "in_position", "result", "error_code", "done_seq")])
     assert len(plan) == 1 and plan[0][0] == "holding" and plan[0][2] <= 125
     assert p.calibration_refusal() == ""
     assert p.pose_resolution_mm == pytest.approx(0.001)
@@ -152,6 +151,20 @@ def test_target_block_with_a_gap_refused(tmp_path: Path) -> None:
 def test_read_only_table_cannot_be_written(tmp_path: Path) -> None:
     text = BASE.replace("[values.x]\n", '[values.x]\ntable = "input"\nwritable = true\n')
     assert "read-only in Modbus" in error_of(tmp_path, text)
+
+
+def test_read_plan_never_splits_a_group(tmp_path: Path) -> None:
+    text = BASE.replace('name = "t"', 'name = "t"\nmerge_gap = 200')
+    for n, a in zip("xyzabc", (118, 120, 122, 124, 126, 128), strict=True):
+        old = f"[values.{n}]\naddress = {2 * 'xyzabc'.index(n)}\n"
+        text = text.replace(old, f"[values.{n}]\naddress = {a}\n")
+    text += '[values.s]\naddress = 0\ntype = "uint16"\n'
+    p = load_profile(write(tmp_path, text))
+    assert p.values["c"].address == 128
+    plan = read_plan(p, [("s",), p.pose])
+    assert plan == [("holding", 0, 1, ["s"]), ("holding", 118, 12, list(p.pose))]
+    near = read_plan(p, [("s",), ("x", "y")])
+    assert near == [("holding", 0, 122, ["s", "x", "y"])]
 
 
 def test_unknown_shipped_profile_names_the_known_ones() -> None:

@@ -21,6 +21,7 @@ calibration (and what to use instead), though it stays usable for reading.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import tomllib
@@ -104,6 +105,7 @@ class MoveSpec:
     result_rejected: int | None = None
     result_stopped: int | None = None
     error_unreachable: int | None = None
+    block: tuple[str, ...] = ()  # target (+ command, speed when adjacent): one FC16
 
 
 @dataclass(frozen=True)
@@ -420,6 +422,7 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
             if extra is not None and _adjacent(values, block, extra):
                 block.append(extra)
         _check_block(mv, "target", tuple(block), values, max_write, max_write, "write")
+        move = dataclasses.replace(move, block=tuple(sorted(block, key=lambda n: values[n].address)))
         for key in ("trigger_value", "stop", "command", "speed"):
             n = getattr(move, key)
             if n is not None:
@@ -550,29 +553,37 @@ def _check_writable(rd: Reader, key: str, name: str, values: dict[str, ValueSpec
         raise rd.error(key, f"{name!r} is in the {_TABLE_NAMES[v.table]}, which cannot be written")
 
 
-def read_plan(profile: Profile, names: tuple[str, ...] | list[str]) -> list[tuple[str, int, int, list[str]]]:
-    """Requests that read ``names``: (table, address, count, value names) each; values of one
-    table are merged into one request while it stays within the size limit and the gap between
-    two values is at most ``merge_gap`` addresses."""
-    by_table: dict[str, list[ValueSpec]] = {}
-    for n in dict.fromkeys(names):
-        v = profile.values[n]
-        by_table.setdefault(v.table, []).append(v)
+def read_plan(profile: Profile, groups: list[tuple[str, ...]] | list[list[str]]
+              ) -> list[tuple[str, int, int, list[str]]]:
+    """Requests that read every value of ``groups``: (table, address, count, value names) each.
+
+    A group's values of one table stay in one request (the pose, the joints: never torn);
+    groups of one table are merged into one request while it stays within the size limit and
+    the gap between them is at most ``merge_gap`` addresses.
+    """
+    units: dict[str, list[tuple[int, int, list[str]]]] = {}
+    seen: set[str] = set()
+    for group in groups:
+        by_table: dict[str, list[str]] = {}
+        for n in group:
+            if n not in seen:
+                seen.add(n)
+                by_table.setdefault(profile.values[n].table, []).append(n)
+        for table, names in by_table.items():
+            lo = min(profile.values[n].address for n in names)
+            hi = max(profile.values[n].end for n in names)
+            units.setdefault(table, []).append((lo, hi, names))
     out: list[tuple[str, int, int, list[str]]] = []
     for table in TABLES:
-        vs = sorted(by_table.get(table, []), key=lambda v: v.address)
         limit = profile.max_read_bits if table in BIT_TABLES else profile.max_read_registers
-        cur: list[ValueSpec] = []
-        for v in vs:
-            if cur:
-                lo, hi = cur[0].address, max(c.end for c in cur)
-                if v.address - hi <= profile.merge_gap and max(hi, v.end) - lo <= limit:
-                    cur.append(v)
-                    continue
-                out.append((table, lo, hi - lo, [c.name for c in cur]))
-            cur = [v]
-        if cur:
-            lo, hi = cur[0].address, max(c.end for c in cur)
-            out.append((table, lo, hi - lo, [c.name for c in cur]))
+        cur: tuple[int, int, list[str]] | None = None
+        for lo, hi, names in sorted(units.get(table, [])):
+            if cur is not None and lo - cur[1] <= profile.merge_gap and max(hi, cur[1]) - cur[0] <= limit:
+                cur = (cur[0], max(hi, cur[1]), cur[2] + names)
+                continue
+            if cur is not None:
+                out.append((table, cur[0], cur[1] - cur[0], cur[2]))
+            cur = (lo, hi, list(names))
+        if cur is not None:
+            out.append((table, cur[0], cur[1] - cur[0], cur[2]))
     return out
-

@@ -1,0 +1,684 @@
+"""The ``modbus`` robot driver: any controller whose register map a profile describes.
+
+``driver = "modbus"`` with options ``url`` (``modbus://HOST:PORT``, ``HOST:PORT`` or ``HOST``
+with the profile's port) and ``profile`` (a shipped name such as ``robcal-mailbox`` or a
+profile file, see :mod:`robcal.drivers.modbus.profile` and docs/modbus.md). pymodbus 3.16's
+synchronous TCP client does the Modbus; this module only decides what to read and write.
+
+- **Reads**: the pose, the joints and each group the profile declares are read with one request
+  each (FC1-4), never torn across two; the status poll of a move or a settle reads status, pose
+  and joints in as few requests as the map allows (one for robcal-mailbox).
+- **Writes are verified**: the target block goes out in one FC16 and is read back; a mismatch is
+  a :class:`~robcal.errors.ProtocolError` naming the register.
+- **Exceptions** 01/02/03/04/06 become typed errors that name the value, the table, the
+  addresses and the profile (:class:`ModbusExceptionError` and its subclasses); 06 (busy) is
+  retried with back-off for ``busy_retry_s`` first.
+- **A dropped connection** is re-established with exponential back-off (``reconnect_s`` in
+  all). A read is then repeated (reads are idempotent). A move that was in flight is **not**:
+  the driver reconnects, stops the robot and raises :class:`MoveInterruptedError`, so the
+  runner journals the fault and a resume re-issues the move deliberately; an interrupted move is
+  never repeated silently nor taken as done.
+- **Moves**: target block (with speed and command when adjacent), read back, then the trigger:
+  a rising edge on a coil (written 0, then 1), or a new sequence number in a register whose
+  echo (``ack``, then ``done``) ties the robot's answer to this command. The result and error
+  codes are reported with the profile's texts. The move then has to have arrived: the actual
+  pose within ``arrive_tol_mm`` / ``arrive_tol_deg`` of the target (default three steps of the
+  map's resolution, at least 0.01 mm / 0.001°).
+- **Heartbeat**: when the profile has one, a thread writes an incrementing counter every
+  ``period_s`` while connected.
+- **Resolution**: ``capabilities`` carries the map's pose resolution (the quantisation the
+  solver adds to its noise model as q/√12) and, for a map too coarse for calibration, the
+  reason and what to use instead (``calibration_refusal``; ``robcal run`` refuses it, reading
+  works).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pymodbus.client import ModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusIOException
+
+from robcal.drivers.modbus.codec import BIT_TABLES, decode, encode
+from robcal.drivers.modbus.profile import (
+    ROTATIONS,
+    Profile,
+    load_profile,
+    profile_path,
+    read_plan,
+)
+from robcal.drivers.options import options_from_table
+from robcal.drivers.robot import (
+    Capabilities,
+    JointSample,
+    PoseSample,
+    Robot,
+    RobotStatus,
+    SafetyEnvelope,
+)
+from robcal.errors import (
+    ConfigError,
+    ConnectionLostError,
+    DeviceError,
+    DeviceTimeoutError,
+    ProtocolError,
+    RobotFaultError,
+)
+from robcal.geometry import (
+    Pose,
+    fanuc_wpr_deg_to_matrix,
+    kuka_abc_deg_to_matrix,
+    matrix_to_fanuc_wpr_deg,
+    matrix_to_kuka_abc_deg,
+    matrix_to_quat_wxyz,
+    matrix_to_rotvec,
+    quat_wxyz_to_matrix,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+)
+
+log = logging.getLogger(__name__)
+
+EXCEPTION_TEXT = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
+                  4: "server device failure", 5: "acknowledge", 6: "server device busy",
+                  8: "memory parity error", 10: "gateway path unavailable",
+                  11: "gateway target device failed to respond"}
+
+
+class ModbusExceptionError(DeviceError):
+    """The controller answered a request with a Modbus exception. ``code`` is the exception
+    code, ``what`` the values and registers of the request, ``profile`` the profile's name."""
+
+    def __init__(self, message: str, *, code: int, what: str = "", profile: str = "") -> None:
+        super().__init__(message, code=code, device="modbus")
+        self.what = what
+        self.profile = profile
+
+
+class IllegalFunctionError(ModbusExceptionError):
+    """01: the controller does not support this function code (a profile error)."""
+
+
+class IllegalAddressError(ModbusExceptionError):
+    """02: an address the controller does not serve, or may not be written (a profile error)."""
+
+
+class IllegalValueError(ModbusExceptionError):
+    """03: the controller refused a value (out of its range)."""
+
+
+class DeviceFailureError(ModbusExceptionError, RobotFaultError):
+    """04: the controller failed to perform the request."""
+
+
+class DeviceBusyError(ModbusExceptionError):
+    """06: still busy after ``busy_retry_s`` of retries."""
+
+
+class MoveInterruptedError(ConnectionLostError):
+    """The connection dropped while a move was in flight; the robot was stopped (as far as the
+    link allowed) and the move is not repeated: resume the run to re-issue it."""
+
+
+_EXC_CLASS: dict[int, type[ModbusExceptionError]] = {1: IllegalFunctionError, 2: IllegalAddressError,
+                                                     3: IllegalValueError, 4: DeviceFailureError,
+                                                     6: DeviceBusyError}
+
+
+@dataclass(frozen=True)
+class ModbusOptions:
+    """Options of the ``modbus`` driver (``[robot.options]`` with ``driver = "modbus"``).
+
+    ``url``: the controller (``modbus://HOST:PORT``, ``HOST:PORT``, or ``HOST`` with the
+    profile's port). ``profile``: a shipped profile name or a profile file. ``device_id``: the
+    Modbus unit id (-1: the profile's). ``timeout_s``: per request. ``busy_retry_s``: how long
+    exception 06 is retried. ``reconnect_s``: how long to try to reconnect after a drop.
+    ``poll_s``: status poll interval during a move. ``ack_timeout_s``: a register-triggered
+    command must be acknowledged this fast (is the robot program running?). ``start_timeout_s``:
+    a coil-triggered move must show busy (or be at the target) this fast. ``arrive_tol_mm`` /
+    ``arrive_tol_deg``: how close the actual pose must be to the target after a move (0: three
+    steps of the map's resolution, at least 0.01 mm / 0.001°).
+    """
+
+    url: str = ""
+    profile: str = "robcal-mailbox"
+    device_id: int = -1
+    timeout_s: float = 1.0
+    busy_retry_s: float = 5.0
+    reconnect_s: float = 10.0
+    poll_s: float = 0.01
+    ack_timeout_s: float = 2.0
+    start_timeout_s: float = 2.0
+    arrive_tol_mm: float = 0.0
+    arrive_tol_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.url:
+            raise ValueError("option 'url' is required (modbus://HOST:PORT)")
+        for name in ("timeout_s", "busy_retry_s", "reconnect_s", "poll_s", "ack_timeout_s",
+                     "start_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, not {v!r}")
+        for name in ("arrive_tol_mm", "arrive_tol_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0, not {v!r}")
+        if not -1 <= self.device_id <= 255:
+            raise ValueError(f"device_id must be 0..255, not {self.device_id}")
+
+
+def parse_url(url: str, default_port: int, where: str) -> tuple[str, int]:
+    """``modbus://h:p`` / ``tcp://h:p`` / ``h:p`` / ``h`` → (host, port)."""
+    text = url
+    for scheme in ("modbus://", "modbus+tcp://", "tcp://"):
+        if text.startswith(scheme):
+            text = text[len(scheme):]
+            break
+    else:
+        if "://" in text:
+            raise ConfigError(f"{where}: url {url!r}: expected modbus://HOST:PORT")
+    text = text.rstrip("/")
+    host, sep, port = text.rpartition(":")
+    if (text.startswith("[") and text.endswith("]")) or not sep or "]" in port:
+        host, port = text, str(default_port)
+    host = host.strip("[]")
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ConfigError(f"{where}: url {url!r}: expected modbus://HOST:PORT")
+    return host, int(port)
+
+
+class ModbusRobot(Robot):
+    """The ``modbus`` back-end; see the module docstring."""
+
+    name = "modbus"
+
+    def __init__(self, options: ModbusOptions, *, envelope: SafetyEnvelope | None = None,
+                 where: str = "[robot.options]") -> None:
+        super().__init__(envelope)
+        self.options = options
+        text, _ = profile_path(options.profile)
+        self.profile: Profile = load_profile(options.profile)
+        self.profile_sha256 = hashlib.sha256(text.encode()).hexdigest()
+        self.host, self.port = parse_url(options.url, self.profile.port, where)
+        self.device_id = self.profile.device_id if options.device_id < 0 else options.device_id
+        p = self.profile
+        self.capabilities = Capabilities(
+            cartesian_moves=p.move is not None, joint_moves=False, streaming=False,
+            native_rotation=ROTATIONS[p.pose_rotation][1],
+            pose_resolution_mm=p.pose_resolution_mm, angle_resolution_rad=p.angle_resolution_rad,
+            joint_resolution_rad=p.joint_resolution_rad, measured_pose=True, measured_joints=True,
+            n_joints=len(p.joints) or 6, calibration_refusal=p.calibration_refusal())
+        self._lock = threading.RLock()
+        self._client: ModbusTcpClient | None = None
+        self._in_move = False
+        self._snapshot: dict[str, Any] | None = None
+        self._snap_pose: PoseSample | None = None
+        self._snap_joints: JointSample | None = None
+        self._hb_thread: threading.Thread | None = None
+        self._hb_stop = threading.Event()
+        self._hb_count = 0
+        self.stats_counts = {"requests": 0, "busy_retries": 0, "reconnects": 0, "moves": 0}
+        st = p.status
+        self._status_names = tuple(n for n in (st.busy, st.in_position, st.error, st.result,
+                                               st.error_text, st.mode, st.enabled) if n)
+        mv = p.move
+        self._move_names = tuple(n for n in ((mv.ack, mv.done) if mv else ()) if n)
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
+                     where: str = "[robot]") -> ModbusRobot:
+        table = {k: v for k, v in dict(options).items() if k not in ("driver", "name")}
+        opts = options_from_table(ModbusOptions, table, where=where, driver="modbus",
+                                  required=("url",))
+        return cls(opts, envelope=envelope, where=where)
+
+    # ---- link ---------------------------------------------------------------------------------
+    def _open_client(self) -> ModbusTcpClient:
+        c = ModbusTcpClient(self.host, port=self.port, timeout=self.options.timeout_s, retries=0,
+                            reconnect_delay=0, reconnect_delay_max=0)
+        if not c.connect():
+            c.close()
+            raise ConnectionLostError(f"modbus: cannot connect to {self.host}:{self.port} "
+                                      f"(profile {self.profile.name})")
+        return c
+
+    def _connect_internal(self) -> dict[str, str]:
+        self._client = self._open_client()
+        ident: dict[str, str] = {"driver": "modbus", "url": f"modbus://{self.host}:{self.port}",
+                                 "profile": self.profile.name, "profile_sha256": self.profile_sha256,
+                                 "device_id": str(self.device_id)}
+        try:
+            if self.profile.identity:
+                values = self._read_values([self.profile.identity])
+                for n in self.profile.identity:
+                    ident[n] = f"{values[n]:g}" if isinstance(values[n], float) else str(values[n])
+                for n, want in self.profile.expect.items():
+                    got = values.get(n)
+                    if got is None:
+                        got = self._read_values([(n,)])[n]
+                    if float(got) != want:
+                        raise ConfigError(f"modbus: {self.profile.describe(n)} reads {got}, the profile "
+                                          f"expects {want:g}: this controller does not serve this map")
+            else:
+                self._read_values([self.profile.pose])  # the map answers
+        except BaseException:
+            self._client.close()
+            self._client = None
+            raise
+        if self.profile.heartbeat is not None:
+            self._hb_stop.clear()
+            self._hb_thread = threading.Thread(target=self._heartbeat, name="modbus-heartbeat",
+                                               daemon=True)
+            self._hb_thread.start()
+        return ident
+
+    def _close_internal(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(2.0)
+            self._hb_thread = None
+        with self._lock:
+            if self._client is not None:
+                self._client.close()
+                self._client = None
+
+    def _heartbeat(self) -> None:
+        hb = self.profile.heartbeat
+        assert hb is not None
+        spec = self.profile.values[hb.value]
+        while not self._hb_stop.wait(hb.period_s):
+            self._hb_count = (self._hb_count + 1) % 65536
+            try:
+                with self._lock:
+                    c = self._client
+                    if c is None or not c.connected:
+                        continue
+                    c.write_register(spec.address, encode(spec, self._hb_count)[0],
+                                     device_id=self.device_id)
+            except Exception as exc:  # the main path reports link problems
+                log.debug("modbus heartbeat: %s", exc)
+
+    def _reconnect(self, cause: BaseException) -> None:
+        """Reopen the link with exponential back-off; ConnectionLostError after reconnect_s."""
+        deadline = time.monotonic() + self.options.reconnect_s
+        delay = 0.05
+        log.warning("modbus: link to %s:%d lost (%s); reconnecting", self.host, self.port, cause)
+        while True:
+            if self._client is not None:
+                self._client.close()
+                self._client = None
+            try:
+                self._client = self._open_client()
+                self.stats_counts["reconnects"] += 1
+                log.info("modbus: reconnected to %s:%d", self.host, self.port)
+                return
+            except ConnectionLostError:
+                if time.monotonic() + delay > deadline:
+                    raise ConnectionLostError(
+                        f"modbus: link to {self.host}:{self.port} lost ({cause}) and not back within "
+                        f"{self.options.reconnect_s:g} s (profile {self.profile.name})") from cause
+                time.sleep(delay)
+                delay = min(delay * 2.0, 1.0)
+
+    # ---- one request ----------------------------------------------------------------------------
+    def _what(self, table: str, address: int, count: int, names: list[str] | tuple[str, ...]) -> str:
+        kind = self.profile.table_name(table)
+        span = f"{address}" if count == 1 else f"{address}-{address + count - 1}"
+        return f"{', '.join(names)} ({kind} {span})"
+
+    def _request(self, op: str, table: str, address: int, arg: Any, names: list[str] | tuple[str, ...],
+                 *, idempotent: bool = True) -> Any:
+        """One Modbus request with busy retries and reconnects. ``op``: "read" or "write";
+        ``arg``: the count (read) or the values (write)."""
+        count = arg if op == "read" else len(arg)
+        what = self._what(table, address, count, names)
+        busy_deadline: float | None = None
+        delay = 0.01
+        while True:
+            with self._lock:
+                try:
+                    if self._client is None:
+                        raise ConnectionException("not connected")
+                    rr = self._call(op, table, address, arg)
+                    self.stats_counts["requests"] += 1
+                except (ConnectionException, ModbusIOException, OSError) as exc:
+                    in_move = self._in_move
+                    self._reconnect(exc)
+                    if in_move or not idempotent:
+                        self._in_move = False
+                        self._stop_after_drop()
+                        raise MoveInterruptedError(
+                            f"modbus: the link dropped during a move ({op} {what}, profile "
+                            f"{self.profile.name}); reconnected and stopped the robot; the move is "
+                            "not repeated (resume the run to re-issue it)") from exc
+                    continue
+            if not rr.isError():
+                return rr
+            code = int(getattr(rr, "exception_code", 0) or 0)
+            if code == 6:
+                now = time.monotonic()
+                busy_deadline = busy_deadline or now + self.options.busy_retry_s
+                if now < busy_deadline:
+                    self.stats_counts["busy_retries"] += 1
+                    time.sleep(delay)
+                    delay = min(delay * 2.0, 0.2)
+                    continue
+            cls = _EXC_CLASS.get(code, ModbusExceptionError)
+            raise cls(f"modbus: exception {code:02d} ({EXCEPTION_TEXT.get(code, 'unknown')}) on {op} "
+                      f"of {what}, profile {self.profile.name} ({self.profile.file})",
+                      code=code, what=what, profile=self.profile.name)
+
+    def _call(self, op: str, table: str, address: int, arg: Any) -> Any:
+        c = self._client
+        assert c is not None
+        dev = self.device_id
+        if op == "read":
+            fn = {"coil": c.read_coils, "discrete_input": c.read_discrete_inputs,
+                  "holding": c.read_holding_registers, "input": c.read_input_registers}[table]
+            return fn(address, count=arg, device_id=dev)
+        if table == "coil":
+            if len(arg) == 1:
+                return c.write_coil(address, bool(arg[0]), device_id=dev)
+            return c.write_coils(address, [bool(b) for b in arg], device_id=dev)
+        if table != "holding":
+            raise ConfigError(f"modbus: cannot write {self.profile.table_name(table)}")
+        if len(arg) == 1:
+            return c.write_register(address, int(arg[0]), device_id=dev)
+        return c.write_registers(address, [int(v) for v in arg], device_id=dev)
+
+    def _stop_after_drop(self) -> None:
+        try:
+            self._send_stop()
+        except Exception as exc:
+            log.warning("modbus: stop after the dropped link failed: %s", exc)
+
+    # ---- values ---------------------------------------------------------------------------------
+    def _read_values(self, groups: list[tuple[str, ...]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for table, address, count, names in read_plan(self.profile, groups):
+            rr = self._request("read", table, address, count, names)
+            data = rr.bits if table in BIT_TABLES else rr.registers
+            if len(data) < count:
+                raise ProtocolError(f"modbus: {self._what(table, address, count, names)}: got "
+                                    f"{len(data)} of {count} values")
+            for n in names:
+                v = self.profile.values[n]
+                i = v.address - address
+                out[n] = decode(v, data[i: i + v.count])
+        return out
+
+    def _write_values(self, names: tuple[str, ...], values: dict[str, Any], *, verify: bool = True,
+                      idempotent: bool = True) -> None:
+        """Write contiguous values of one table in one request, optionally read back."""
+        specs = sorted((self.profile.values[n] for n in names), key=lambda v: v.address)
+        table = specs[0].table
+        regs: list[int] = []
+        for v in specs:
+            try:
+                regs += encode(v, values[v.name])
+            except ValueError as exc:
+                raise ConfigError(f"modbus: {self.profile.describe(v.name)}: {exc}") from exc
+        address = specs[0].address
+        self._request("write", table, address, regs, [v.name for v in specs], idempotent=idempotent)
+        if verify:
+            rr = self._request("read", table, address, len(regs), [v.name for v in specs])
+            back = list(rr.bits[: len(regs)]) if table in BIT_TABLES else list(rr.registers)
+            want = [bool(r) for r in regs] if table in BIT_TABLES else regs
+            for i, (a, b) in enumerate(zip(want, back, strict=False)):
+                if a != b:
+                    raise ProtocolError(f"modbus: write not verified: {self.profile.table_name(table)} "
+                                        f"{address + i} reads back {b} after writing {a} "
+                                        f"({', '.join(v.name for v in specs)}, profile {self.profile.name})")
+
+    # ---- poses ---------------------------------------------------------------------------------
+    def _pose_from(self, values: dict[str, Any], names: tuple[str, ...], rotation: str) -> Pose:
+        p = self.profile
+        xyz = np.array([float(values[n]) * p.factor(n) for n in names[:3]])
+        if rotation == "quat_wxyz":
+            return Pose(quat_wxyz_to_matrix([float(values[n]) for n in names[3:]]), xyz)
+        ang = [float(values[n]) * p.factor(n) for n in names[3:]]
+        if rotation == "rotvec":
+            return Pose(rotvec_to_matrix(ang), xyz)
+        d = [math.degrees(a) for a in ang]
+        if rotation == "abc":
+            return Pose(kuka_abc_deg_to_matrix(*d), xyz)
+        if rotation == "wpr":
+            return Pose(fanuc_wpr_deg_to_matrix(*d), xyz)
+        return Pose(kuka_abc_deg_to_matrix(d[2], d[1], d[0]), xyz)  # rpy: roll, pitch, yaw
+
+    def _values_of(self, pose: Pose, names: tuple[str, ...], rotation: str) -> dict[str, float]:
+        p = self.profile
+        out = {n: float(x) / p.factor(n) for n, x in zip(names[:3], pose.translation_mm, strict=True)}
+        r = pose.rotation
+        if rotation == "quat_wxyz":
+            out.update({n: float(q) for n, q in zip(names[3:], matrix_to_quat_wxyz(r), strict=True)})
+            return out
+        if rotation == "rotvec":
+            ang = [float(a) for a in matrix_to_rotvec(r)]
+        elif rotation == "abc":
+            ang = [math.radians(a) for a in matrix_to_kuka_abc_deg(r)]
+        elif rotation == "wpr":
+            ang = [math.radians(a) for a in matrix_to_fanuc_wpr_deg(r)]
+        else:
+            a, b, c = matrix_to_kuka_abc_deg(r)
+            ang = [math.radians(c), math.radians(b), math.radians(a)]
+        out.update({n: a / p.factor(n) for n, a in zip(names[3:], ang, strict=True)})
+        return out
+
+    # ---- reads ----------------------------------------------------------------------------------
+    def _take_snapshot(self) -> dict[str, Any]:
+        """Status, pose and joints in as few requests as the map allows (each group whole)."""
+        p = self.profile
+        groups = [*((n,) for n in self._status_names + self._move_names), p.pose, p.joints]
+        values = self._read_values([g for g in groups if g])
+        t = time.monotonic()
+        self._snap_pose = PoseSample(self._pose_from(values, p.pose, p.pose_rotation), t_monotonic_s=t)
+        self._snap_joints = (JointSample(np.array([float(values[n]) * p.factor(n) for n in p.joints]),
+                                         t_monotonic_s=t) if p.joints else None)
+        self._snapshot = values
+        return values
+
+    def _status_from(self, v: dict[str, Any]) -> RobotStatus:
+        st = self.profile.status
+        code = int(v[st.error]) if st.error else None
+        result = int(v[st.result]) if st.result else None
+        failed_result = (result is not None and self.profile.move is not None
+                         and result not in (0, self.profile.move.result_success))
+        text = ""
+        if code:
+            text = self.profile.error_codes.get(code, f"error code {code}")
+        if st.error_text and v.get(st.error_text):
+            text = f"{text}: {v[st.error_text]}" if text else str(v[st.error_text])
+        if result is not None and failed_result and not text:
+            text = self.profile.result_codes.get(result, f"result code {result}")
+        return RobotStatus(enabled=bool(v[st.enabled]) if st.enabled else True,
+                           moving=bool(v[st.busy]) if st.busy else False,
+                           error=bool(code), error_code=code, error_text=text,
+                           mode=str(v[st.mode]) if st.mode else "")
+
+    def _status_internal(self) -> RobotStatus:
+        return self._status_from(self._take_snapshot())
+
+    def _read_pose_internal(self) -> PoseSample:
+        s = self._snap_pose
+        if s is not None and time.monotonic() - s.t_monotonic_s < self.options.poll_s:
+            self._snap_pose = None  # each snapshot serves one reading
+            return s
+        values = self._read_values([self.profile.pose])
+        return PoseSample(self._pose_from(values, self.profile.pose, self.profile.pose_rotation))
+
+    def _read_joints_internal(self) -> JointSample:
+        if not self.profile.joints:
+            raise NotImplementedError(f"modbus: profile {self.profile.name} has no joints")
+        s = self._snap_joints
+        if s is not None and time.monotonic() - s.t_monotonic_s < self.options.poll_s:
+            self._snap_joints = None
+            return s
+        values = self._read_values([self.profile.joints])
+        return JointSample(np.array([float(values[n]) * self.profile.factor(n) for n in self.profile.joints]))
+
+    # ---- moves ----------------------------------------------------------------------------------
+    def _send_stop(self) -> None:
+        mv = self.profile.move
+        if mv is None or mv.stop is None:
+            return
+        self._write_values((mv.stop,), {mv.stop: mv.stop_value}, verify=False)
+
+    def _stop_internal(self) -> None:
+        with self._lock:
+            was = self._in_move
+            self._in_move = False
+            try:
+                self._send_stop()
+            finally:
+                self._in_move = was
+
+    def _arrive_tolerances(self) -> tuple[float, float]:
+        o, c = self.options, self.capabilities
+        tol_mm = o.arrive_tol_mm or max(3.0 * c.pose_resolution_mm, 0.01)
+        tol_rad = math.radians(o.arrive_tol_deg) if o.arrive_tol_deg else max(3.0 * c.angle_resolution_rad,
+                                                                              math.radians(0.001))
+        return tol_mm, tol_rad
+
+    def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
+                              timeout_s: float) -> None:
+        p = self.profile
+        mv = p.move
+        assert mv is not None
+        values: dict[str, Any] = self._values_of(target, mv.target, mv.rotation)
+        if mv.speed is not None:
+            sv = p.values[mv.speed]
+            values[mv.speed] = (speed_mm_s / mv.max_speed_mm_s * 100.0 if sv.unit == "%"
+                                else speed_mm_s / p.factor(mv.speed))
+        if mv.command is not None:
+            values[mv.command] = mv.command_linear
+        trig = p.values[mv.trigger_value]
+        with_trigger = (mv.command is not None and mv.command not in mv.block
+                        and p.values[mv.command].end == trig.address)
+        # 1. the target block (+ speed, command when adjacent), verified
+        self._write_values(mv.block, values)
+        for extra in (mv.speed, mv.command):
+            if extra is not None and extra not in mv.block and not (extra == mv.command and with_trigger):
+                self._write_values((extra,), values)
+        deadline = time.monotonic() + timeout_s
+        self.stats_counts["moves"] += 1
+        # 2. the trigger
+        if mv.trigger == "register":
+            assert mv.done is not None
+            before = self._read_values([tuple(n for n in (mv.trigger_value, mv.done, mv.ack) if n)])
+            seq = max(int(before[mv.trigger_value]), int(before[mv.done])) % 65535 + 1
+            names = (mv.command, mv.trigger_value) if with_trigger else (mv.trigger_value,)
+            values[mv.trigger_value] = seq
+            self._in_move = True
+            try:
+                self._write_values(tuple(n for n in names if n), values, verify=False, idempotent=False)
+                self._wait_sequence(seq, deadline, timeout_s)
+            finally:
+                self._in_move = False
+        else:
+            self._write_values((mv.trigger_value,), {mv.trigger_value: False}, verify=True)
+            self._in_move = True
+            try:
+                self._write_values((mv.trigger_value,), {mv.trigger_value: True}, verify=False,
+                                   idempotent=False)
+                self._wait_flags(target, deadline, timeout_s)
+            finally:
+                self._in_move = False
+        # 3. arrived?
+        reached = self._read_pose_internal().base_from_flange
+        tol_mm, tol_rad = self._arrive_tolerances()
+        dp = float(np.linalg.norm(reached.translation_mm - target.translation_mm))
+        da = rotation_angle_rad(reached.rotation.T @ target.rotation)
+        if dp > tol_mm or da > tol_rad:
+            raise RobotFaultError(f"modbus: the move ended {dp:.4f} mm / {math.degrees(da):.4f}° from its "
+                                  f"target (tolerance {tol_mm:g} mm / {math.degrees(tol_rad):g}°; profile "
+                                  f"{p.name})", device="modbus")
+
+    def _timeout(self, timeout_s: float, what: str) -> DeviceTimeoutError:
+        try:
+            self._send_stop()
+        except Exception as exc:
+            log.warning("modbus: stop after the timeout failed: %s", exc)
+        return DeviceTimeoutError(f"modbus: {what} within {timeout_s:g} s; the robot was stopped "
+                                  f"(profile {self.profile.name})")
+
+    def _wait_sequence(self, seq: int, deadline: float, timeout_s: float) -> None:
+        p = self.profile
+        mv = p.move
+        assert mv is not None and mv.done is not None
+        ack_deadline = time.monotonic() + self.options.ack_timeout_s
+        acked = mv.ack is None
+        while True:
+            v = self._take_snapshot()
+            if not acked:
+                acked = int(v[mv.ack]) == seq or int(v[mv.done]) == seq
+            if int(v[mv.done]) == seq:
+                break
+            now = time.monotonic()
+            if not acked and now > ack_deadline:
+                raise self._timeout(self.options.ack_timeout_s,
+                                    f"the robot program did not acknowledge command {seq} "
+                                    f"({p.describe(mv.ack or mv.trigger_value)}; is it running?)")
+            if now > deadline:
+                raise self._timeout(timeout_s, f"move {seq} did not finish")
+            time.sleep(self.options.poll_s)
+        st = self._status_from(v)
+        result = int(v[p.status.result]) if p.status.result else None
+        if st.error or (result is not None and mv.result_success is not None and result != mv.result_success):
+            rtext = p.result_codes.get(result, f"result {result}") if result is not None else ""
+            raise RobotFaultError(f"modbus: move {seq} failed: {rtext}"
+                                  + (f"; {st.error_text}" if st.error_text else "")
+                                  + f" (profile {p.name})", code=st.error_code or result, device="modbus")
+
+    def _wait_flags(self, target: Pose, deadline: float, timeout_s: float) -> None:
+        """Coil protocol: busy (or not in position) after the edge, then idle at the target."""
+        p = self.profile
+        st = p.status
+        start_deadline = time.monotonic() + self.options.start_timeout_s
+        tol_mm, tol_rad = self._arrive_tolerances()
+        started = False
+        while True:
+            v = self._take_snapshot()
+            status = self._status_from(v)
+            busy = bool(v[st.busy]) if st.busy else not bool(v[st.in_position])
+            if status.error:
+                raise RobotFaultError(f"modbus: move refused or failed: error {status.error_code} "
+                                      f"({status.error_text}) (profile {p.name})",
+                                      code=status.error_code, device="modbus")
+            started = started or busy
+            pose = self._snap_pose.base_from_flange if self._snap_pose else None
+            at_target = pose is not None and (
+                float(np.linalg.norm(pose.translation_mm - target.translation_mm)) <= tol_mm
+                and rotation_angle_rad(pose.rotation.T @ target.rotation) <= tol_rad)
+            if not busy and (started or at_target):
+                return
+            now = time.monotonic()
+            if not started and now > start_deadline:
+                raise self._timeout(self.options.start_timeout_s, "the move did not start")
+            if now > deadline:
+                raise self._timeout(timeout_s, "the move did not finish")
+            time.sleep(self.options.poll_s)
+
+    # ---- extras --------------------------------------------------------------------------------
+    def stats(self) -> dict[str, int]:
+        """Requests, busy retries, reconnects and moves since construction (journaled per run)."""
+        return dict(self.stats_counts)
+
+    def read_state(self) -> dict[str, Any]:
+        """Every value of the pose, joints, status and identity, decoded (robcal robot read)."""
+        p = self.profile
+        singles = [(n,) for n in (*self._status_names, *self._move_names, *p.identity)]
+        return self._read_values([g for g in (p.pose, p.joints, *singles) if g])
+
+
+def joints_deg(sample: JointSample) -> NDArray[np.float64]:
+    return np.degrees(sample.joints_rad)
