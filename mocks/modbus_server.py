@@ -30,7 +30,8 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Ce
 0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
 next request, or with ``when = "moving"`` the next one during a move, closes every client
 connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
-default the profile's ``error_unreachable``). Options ``latency_ms`` and ``busy_rate`` set the
+default the profile's ``error_unreachable``), ``program_stopped`` (window: the robot program
+does not run, so a register trigger is stored but never acknowledged). Options ``latency_ms`` and ``busy_rate`` set the
 same behaviour for the whole session.
 
 Heartbeat: when the profile has one, a move stops (result "stopped", the heartbeat error code)
@@ -427,7 +428,7 @@ class ModbusRobotMock:
             if values is None:
                 self._publish(table, start, address, count, regs)
                 return None
-            return self._write(table, start, address, list(values), regs)
+            return self._write(table, start, address, values, regs)
 
     def _values_in(self, table: str, lo: int, hi: int) -> list[_Val]:
         return [v for v in self.profile.values.values()
@@ -461,19 +462,20 @@ class ModbusRobotMock:
         trig = p.values.get(p.move.get("trigger_value", ""))
         if p.move.get("trigger") == "register" and trig is not None and trig in hit:
             seq = int(unpack(trig, reg(trig)))
-            if seq != self.seq:
+            if seq != self.seq and self.cell.faults.active("robot", "program_stopped") is None:
                 cmd = p.get("command")
                 code = int(unpack(cmd, reg(cmd))) if cmd is not None else int(p.move.get("command_linear", 1))
-                self._store(new, regs, start)
+                self._store(new, values, address)
                 self.seq = seq
                 self._start_move(seq, code)
                 return None
-        self._store(new, regs, start)
+        self._store(new, values, address)
         return None
 
-    def _store(self, new: dict[int, int], regs: list[int], start: int) -> None:
+    def _store(self, new: dict[int, int], values: list[Any], address: int) -> None:
+        """What pymodbus stores after this hook: the request's values (edited in place)."""
         for a, x in new.items():
-            regs[a - start] = x
+            values[a - address] = x
         self._shadow.update(new)
 
     def _on_coil(self, address: int, value: bool) -> None:
