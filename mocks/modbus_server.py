@@ -30,9 +30,9 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Ce
 0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
 next request, or with ``when = "moving"`` the next one during a move, closes every client
 connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
-default the profile's ``error_unreachable``), ``program_stopped`` (window: the robot program
-does not run, so a register trigger is stored but never acknowledged). Options ``latency_ms`` and ``busy_rate`` set the
-same behaviour for the whole session.
+default the profile's ``error_unreachable``), ``program_stopped`` (window: the robot
+program does not run, so a register trigger is stored but never acknowledged). Options
+``latency_ms`` and ``busy_rate`` set the same behaviour for the whole session.
 
 Heartbeat: when the profile has one, a move stops (result "stopped", the heartbeat error code)
 when the counter has not changed for ``timeout_s`` of wall time while the arm moves.

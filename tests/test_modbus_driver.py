@@ -20,6 +20,7 @@ from robcal.drivers.modbus.driver import (
     parse_url,
 )
 from robcal.drivers.registry import open_robot
+from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import ConfigError, DeviceTimeoutError, ProtocolError, RobotFaultError
 from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
@@ -50,7 +51,8 @@ def test_move_and_read_against_the_mock(cell: Cell, profile: str) -> None:
         truth = cell.robot.flange_nominal()
         assert np.allclose(truth.translation_mm, target.translation_mm, atol=1e-6)
         got = robot.read_pose().base_from_flange
-        assert np.abs(got.translation_mm - truth.translation_mm).max() <= robot.capabilities.pose_resolution_mm / 2 + 1e-9
+        half_step = robot.capabilities.pose_resolution_mm / 2 + 1e-9
+        assert np.abs(got.translation_mm - truth.translation_mm).max() <= half_step
         q = robot.read_joints().joints_rad
         assert np.allclose(q, cell.robot.joints_rad, atol=robot.capabilities.joint_resolution_rad)
         assert mock.moves[-1]["speed_mm_s"] == pytest.approx(250.0)
@@ -136,8 +138,8 @@ def test_drop_mid_move_is_never_repeated_nor_taken_as_done(cell: Cell) -> None:
 def test_unreachable_target_is_a_fault_with_the_profile_texts(cell: Cell) -> None:
     with ModbusRobotMock(cell, "robcal-mailbox") as mock, robot_for(mock, "robcal-mailbox") as robot:
         start = robot.read_pose().base_from_flange
-        robot.envelope = robot.envelope.__class__(box_min_mm=(-9000, -9000, -9000), box_max_mm=(9000, 9000, 9000),
-                                                  max_step_mm=9000)
+        robot.envelope = SafetyEnvelope(box_min_mm=(-9000, -9000, -9000), box_max_mm=(9000, 9000, 9000),
+                                        max_step_mm=9000)
         with pytest.raises(RobotFaultError, match="rejected") as ei:
             robot.move_linear(offset(start, 4000.0, 0, 0), speed_mm_s=100.0)
         assert "target not reachable" in str(ei.value)

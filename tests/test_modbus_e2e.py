@@ -92,9 +92,10 @@ params = { when = "moving" }
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     assert "not repeated" in r.stderr and "Traceback" not in r.stderr
     faults = [rec for rec in journal(out) if rec["type"] == "fault"]
-    assert [f["error"] for f in faults] == ["MoveInterruptedError"] and faults[0]["during"] == "move"
-    first = [rec["response"] for rec in journal(out)
-             if rec["type"] == "done" and isinstance(rec.get("response"), dict) and "phase" in rec["response"]]
+    assert [f["error"] for f in faults] == ["MoveInterruptedError"]
+    assert faults[0]["during"] == "move"
+    first = [rec["response"] for rec in journal(out) if rec["type"] == "done"
+             and isinstance(rec.get("response"), dict) and "phase" in rec["response"]]
     assert 0 < len(first) < 20
     # the world without the fault has the same configuration hash: the resume is accepted
     r = robcal("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
@@ -123,7 +124,8 @@ def test_profile_with_an_error_is_refused_before_anything_moves(tmp_path: Path) 
     out = tmp_path / "a"
     r = robcal("dry-run", str(cfg), "--out", str(out))
     assert r.returncode == 2, r.stderr
-    assert f"bad_map.toml:{line}: [values.ty].address: 'ty' (holding registers 141-142) overlaps 'tx'" in r.stderr
+    want = f"bad_map.toml:{line}: [values.ty].address: 'ty' (holding registers 141-142) overlaps 'tx'"
+    assert want in r.stderr
     assert "Traceback" not in r.stderr
     assert not (out / "journal.jsonl").exists()
     # a map too coarse for calibration: refused with the reason and what to use instead
