@@ -104,7 +104,7 @@ def test_busy_is_retried_then_typed(cell: Cell) -> None:
             robot_for(mock, "robcal-mailbox") as robot:
         start = robot.read_pose().base_from_flange
         robot.move_linear(offset(start, 20, 20, 20), speed_mm_s=200.0)
-        assert robot.stats()["busy_retries"] > 0
+        assert robot.link_stats()["busy_retries"] > 0
         assert np.allclose(cell.robot.flange_nominal().translation_mm, start.translation_mm + 20, atol=1e-6)
     with ModbusRobotMock(cell, "robcal-mailbox", busy_rate=1.0) as mock:
         robot = ModbusRobot.from_options({"url": mock.url, "busy_retry_s": 0.2})
@@ -117,7 +117,7 @@ def test_drop_while_idle_reconnects(cell: Cell) -> None:
         robot.read_pose()
         assert mock.drop_connections() == 1
         robot.read_pose()  # the next read notices, reconnects and is repeated
-        assert robot.stats()["reconnects"] == 1
+        assert robot.link_stats()["reconnects"] == 1
 
 
 def test_drop_mid_move_is_never_repeated_nor_taken_as_done(cell: Cell) -> None:

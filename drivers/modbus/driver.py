@@ -39,11 +39,11 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 
@@ -227,6 +227,7 @@ class ModbusRobot(Robot):
         self._hb_stop = threading.Event()
         self._hb_count = 0
         self.stats_counts = {"requests": 0, "busy_retries": 0, "reconnects": 0, "moves": 0}
+        self._rtt: deque[float] = deque(maxlen=1 << 16)  # request round trips (s), newest
         st = p.status
         self._status_names = tuple(n for n in (st.busy, st.in_position, st.error, st.result,
                                                st.error_text, st.mode, st.enabled) if n)
@@ -348,7 +349,9 @@ class ModbusRobot(Robot):
                 try:
                     if self._client is None:
                         raise ConnectionException("not connected")
+                    t0 = time.perf_counter()
                     rr = self._call(op, table, address, arg)
+                    self._rtt.append(time.perf_counter() - t0)
                     self.stats_counts["requests"] += 1
                 except (ConnectionException, ModbusIOException, OSError) as exc:
                     in_move = self._in_move
@@ -669,9 +672,13 @@ class ModbusRobot(Robot):
             time.sleep(self.options.poll_s)
 
     # ---- extras --------------------------------------------------------------------------------
-    def stats(self) -> dict[str, int]:
-        """Requests, busy retries, reconnects and moves since construction (journaled per run)."""
-        return dict(self.stats_counts)
+    def link_stats(self) -> dict[str, Any]:
+        """Requests, busy retries, reconnects and moves since construction, and the round-trip
+        time of the requests (ms: p50, p90, p99, max) — the run journals it."""
+        rtt = np.array(self._rtt, dtype=float) * 1000.0
+        lat = ({k: float(np.percentile(rtt, q)) for k, q in (("p50", 50), ("p90", 90), ("p99", 99))}
+               | {"max": float(rtt.max())}) if rtt.size else {}
+        return {**self.stats_counts, "latency_ms": lat, "profile": self.profile.name}
 
     def read_state(self) -> dict[str, Any]:
         """Every value of the pose, joints, status and identity, decoded (robcal robot read)."""
@@ -679,6 +686,3 @@ class ModbusRobot(Robot):
         singles = [(n,) for n in (*self._status_names, *self._move_names, *p.identity)]
         return self._read_values([g for g in (p.pose, p.joints, *singles) if g])
 
-
-def joints_deg(sample: JointSample) -> NDArray[np.float64]:
-    return np.degrees(sample.joints_rad)

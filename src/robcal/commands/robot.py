@@ -51,6 +51,18 @@ def register(sub: Any, mock_sub: Any) -> None:
     m.add_argument("--timeout", type=float, default=120.0, metavar="S", help="move timeout")
     m.add_argument("--json", action="store_true", help="print one JSON object")
     m.set_defaults(func=_move)
+    r = rsub.add_parser(
+        "read", help="read the flange pose, joints and status once",
+        description="Connect, read the flange pose (base frame, KUKA X,Y,Z mm and A,B,C deg), the "
+        "joints (deg) and the status, print them and close. Nothing moves. A driver that reads a "
+        "register map (modbus) also prints every mapped value.")
+    r.add_argument("--driver", default="kuka-rsi", help="robot driver (default kuka-rsi)")
+    r.add_argument("--listen", metavar="HOST:PORT", help="RSI: the address to bind")
+    r.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a driver option (repeatable), e.g. url=modbus://10.0.0.5:502, "
+                        "profile=robcal-mailbox")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=_read)
 
 
 def _usage(p: argparse.ArgumentParser) -> int:
@@ -105,17 +117,67 @@ def _move(args: argparse.Namespace) -> int:
         stats = robot.link_stats()
     pose = [round(v, 4) for v in reached.to_kuka()]
     out: dict[str, Any] = {"pose": pose}
-    if stats is not None:
+    streaming = stats is not None and "cycles" in stats
+    if streaming:
+        assert stats is not None
         out.update({k: stats[k] for k in ("cycles", "late_cycles", "missed_cycles", "stale_frames",
                                           "cycle_ms")})
         out["latency_ms"] = {k: round(v, 4) for k, v in stats["latency_ms"].items()}
+    elif stats is not None:  # a request/response link (modbus): its own counters
+        out["link"] = stats
     if args.json:
         print(json.dumps(out))
     else:
         print("reached X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*pose))
-        if stats is not None:
+        if not streaming and stats is not None:
+            print("link: " + ", ".join(f"{k} {v}" for k, v in stats.items() if not isinstance(v, dict)))
+        if streaming:
             lat = out["latency_ms"]
             print(f"cycles {out['cycles']}  late {out['late_cycles']}  missed {out['missed_cycles']}  "
                   f"latency ms p50 {lat['p50']:.3f} p99 {lat['p99']:.3f} p99.9 {lat['p99.9']:.3f} "
                   f"max {lat['max']:.3f}")
+    return 0
+
+
+def _read(args: argparse.Namespace) -> int:
+    from robcal.drivers.registry import open_robot
+
+    opts = parse_kv_options(args.option)
+    if args.listen:
+        opts["listen"] = args.listen
+    robot = open_robot(args.driver, opts, where="robcal robot read")
+    with robot:
+        pose = robot.read_pose().base_from_flange
+        try:
+            joints: list[float] | None = [round(math.degrees(q), 4) for q in robot.read_joints().joints_rad]
+        except NotImplementedError:
+            joints = None
+        status = robot.status()
+        raw = robot.read_state() if hasattr(robot, "read_state") else None
+        caps = robot.capabilities
+    out: dict[str, Any] = {
+        "pose": [round(v, 4) for v in pose.to_kuka()], "joints_deg": joints,
+        "status": {"enabled": status.enabled, "moving": status.moving, "error": status.error,
+                   "error_code": status.error_code, "error_text": status.error_text},
+        "resolution": {"pose_mm": caps.pose_resolution_mm,
+                       "angle_deg": math.degrees(caps.angle_resolution_rad)},
+        "calibration_refusal": caps.calibration_refusal,
+    }
+    if raw is not None:
+        out["values"] = raw
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print("pose X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*out["pose"]))
+    if joints is not None:
+        print("joints " + " ".join(f"{q:.4f}" for q in joints) + " deg")
+    st = out["status"]
+    print(f"status: {'moving' if st['moving'] else 'idle'}"
+          + (f", error {st['error_code']}: {st['error_text']}" if st["error"] else ""))
+    print(f"resolution {caps.pose_resolution_mm:g} mm, {out['resolution']['angle_deg']:g} deg")
+    if caps.calibration_refusal:
+        print(f"note: {caps.calibration_refusal}")
+    if raw is not None:
+        print("values: " + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                                     for k, v in raw.items()))
     return 0
