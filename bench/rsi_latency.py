@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
-    from robcal.solver.poses import Pose
+    from robcal.geometry import Pose
 
     ncpu = os.cpu_count() or 1
     drv_cpu, other = (0, 1) if ncpu >= 2 else (None, None)

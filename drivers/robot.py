@@ -5,7 +5,7 @@ register maps, UR via ur_rtde, CAN controllers (AgileX PiPER Cartesian targets, 
 
 Template method: the public methods check state, limits and the safety envelope *before
 anything is sent*, then call the ``_*_internal`` hooks that do the device I/O. Inside robcal the
-flange pose is a :class:`~robcal.solver.poses.Pose` ``base_from_flange`` (mm, rotation matrix);
+flange pose is a :class:`~robcal.geometry.Pose` ``base_from_flange`` (mm, rotation matrix);
 joints are radians. Vendor units (KUKA mm/deg A-B-C, UR m/rotation vector, register scales)
 are converted only inside a back-end.
 """
@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
 from robcal.errors import ConfigError, DeviceTimeoutError, RobotFaultError, SafetyError
-from robcal.solver.poses import Pose, exp_so3, log_so3, rotation_angle_rad
+from robcal.geometry import Pose, exp_so3, log_so3, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 

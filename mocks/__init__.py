@@ -1,13 +1,15 @@
 """robcal.mocks: the simulated cell and the mock devices that draw from it.
 
 ``from robcal.mocks import Cell`` works; the names are imported on first use, so importing
-``robcal.mocks`` (or one mock server) stays light.
+``robcal.mocks`` (or one mock server) stays light. :data:`_EXPORTS` is the one list of them.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import importlib
+from typing import Any
 
+#: Every name ``robcal.mocks`` offers, and the module it comes from.
 _EXPORTS = {
     "Cell": "robcal.mocks.cell",
     "CellTruth": "robcal.mocks.cell",
@@ -18,52 +20,19 @@ _EXPORTS = {
     "SimTracker": "robcal.mocks.cell",
     "TrackerSystematics": "robcal.mocks.cell",
     "Weather": "robcal.mocks.cell",
-    "polar_to_xyz": "robcal.mocks.cell",
-    "xyz_to_polar": "robcal.mocks.cell",
+    "polar_to_xyz": "robcal.geometry",
+    "xyz_to_polar": "robcal.geometry",
     "SimClock": "robcal.mocks.clock",
-    "Kinematics": "robcal.mocks.kinematics",
+    "Kinematics": "robcal.kinematics",
 }
 
-__all__ = [
-    "Cell",
-    "CellTruth",
-    "Fault",
-    "FaultInjector",
-    "Kinematics",
-    "SimClock",
-    "SimReading",
-    "SimRobot",
-    "SimTracker",
-    "TrackerSystematics",
-    "Weather",
-    "polar_to_xyz",
-    "xyz_to_polar",
-]
-
-if TYPE_CHECKING:
-    from robcal.mocks.cell import (
-        Cell,
-        CellTruth,
-        Fault,
-        FaultInjector,
-        SimReading,
-        SimRobot,
-        SimTracker,
-        TrackerSystematics,
-        Weather,
-        polar_to_xyz,
-        xyz_to_polar,
-    )
-    from robcal.mocks.clock import SimClock
-    from robcal.mocks.kinematics import Kinematics
+__all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
     mod = _EXPORTS.get(name)
     if mod is None:
         raise AttributeError(f"module 'robcal.mocks' has no attribute {name!r}")
-    import importlib
-
     value = getattr(importlib.import_module(mod), name)
     globals()[name] = value
     return value

@@ -11,8 +11,9 @@ Units: mm, rad, simulated seconds. Poses are ``a_from_b`` (``p_a = R p_b + t``).
 is the instrument frame: origin at the tracker head, right-handed, z up (station at 0, no
 orientation). Polar values follow GeoCOM: Hz clockwise from the instrument's zero direction, V the
 zenith angle, slope distance d, and ``x = d·sinV·sinHz, y = d·sinV·cosHz, z = d·cosV``
-(:func:`polar_to_xyz`, :func:`xyz_to_polar`). Ground truth is read from :attr:`Cell.truth`, never
-through a device protocol. The model and the TOML ``[mock]`` table are described in docs/cell.md.
+(:mod:`robcal.geometry.polar`; ``polar_to_xyz`` and ``xyz_to_polar`` are re-exported here).
+Ground truth is read from :attr:`Cell.truth`, never through a device protocol. The model and
+the TOML ``[mock]`` table are described in docs/cell.md.
 """
 
 from __future__ import annotations
@@ -27,21 +28,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from robcal import geometry
+from robcal import kinematics as _kin
 from robcal.errors import ConfigError, SolverError, UnreachableError
-from robcal.mocks import kinematics as _kin
-from robcal.mocks.clock import SimClock
-from robcal.mocks.kinematics import Kinematics
-from robcal.solver.poses import (
+from robcal.geometry import (
+    FloatArray,
     Pose,
     kuka_abc_deg_to_matrix,
+    polar_to_xyz,
     quat_wxyz_to_matrix,
     rotvec_to_matrix,
+    xyz_to_polar,
 )
+from robcal.kinematics import Kinematics
+from robcal.mocks.clock import SimClock
+from robcal.mocks.kinematics import perturbed
 from robcal.tomlcheck import Reader
-
-FloatArray = NDArray[np.float64]
 
 __all__ = [
     "REFLECTOR_CONSTANTS_MM",
@@ -63,30 +67,6 @@ _TWO_PI = 2.0 * math.pi
 
 
 # =============================================================================================
-# Polar ↔ Cartesian, in one place
-# =============================================================================================
-def polar_to_xyz(hz_rad: float, v_rad: float, distance_mm: float) -> FloatArray:
-    """Instrument polar values → xyz (mm) in the tracker frame.
-
-    ``x = d·sinV·sinHz`` (E), ``y = d·sinV·cosHz`` (N), ``z = d·cosV`` (H): Hz is clockwise seen
-    from above, from the +y axis (the instrument's zero direction) towards +x; V is the zenith
-    angle (0 = straight up, π/2 = horizontal). Station at the origin, no orientation.
-    """
-    sv = math.sin(v_rad)
-    return np.array([distance_mm * sv * math.sin(hz_rad), distance_mm * sv * math.cos(hz_rad),
-                     distance_mm * math.cos(v_rad)])
-
-
-def xyz_to_polar(xyz_mm: ArrayLike) -> tuple[float, float, float]:
-    """xyz (mm, tracker frame) → (Hz in [0, 2π), V in [0, π], slope distance mm); face I."""
-    x, y, z = (float(c) for c in np.asarray(xyz_mm, dtype=np.float64).reshape(3))
-    d = math.sqrt(x * x + y * y + z * z)
-    hz = math.atan2(x, y) % _TWO_PI
-    v = math.atan2(math.hypot(x, y), z)
-    return hz, v, d
-
-
-# =============================================================================================
 # Weather
 # =============================================================================================
 @dataclass(frozen=True)
@@ -104,18 +84,9 @@ class Weather:
 
 
 def refractivity_ppm(w: Weather) -> float:
-    """Group refractivity N = (n − 1)·10⁶ of air for the distance meter, simplified formula.
-
-    The Leica EDM formula (Barrel & Sears form, as in the TPS1200/TS manuals):
-    ``N = 0.29525·p / (1 + αt) − 4.126·10⁻⁴·h / (1 + αt) · 10^x`` with p in hPa, t in °C,
-    h in % RH, α = 1/273.15, x = 7.5·t/(237.3 + t) + 0.7857. Near 20 °C, 1013 hPa it changes by
-    −0.95 ppm per °C and +0.27 ppm per hPa (≈ 1 ppm per °C, 1 ppm per 3.6 hPa, as the AT500
-    manual quotes).
-    """
-    a = 1.0 / 273.15
-    t, p, h = w.temp_c, w.pressure_hpa, w.humidity_pct
-    x = 7.5 * t / (237.3 + t) + 0.7857
-    return float(0.29525 * p / (1.0 + a * t) - 4.126e-4 * h / (1.0 + a * t) * 10.0 ** x)
+    """Group refractivity N (ppm) of this air for the distance meter
+    (:func:`robcal.geometry.refractivity_ppm`, Leica's formula)."""
+    return geometry.refractivity_ppm(w.temp_c, w.pressure_hpa, w.humidity_pct)
 
 
 # =============================================================================================
@@ -886,9 +857,9 @@ class Cell:
         link_radius = rr.number("link_radius_mm", 0.0, min=0.0, max=500.0)
         rr.done()
         nominal = nominal.with_home(home)
-        true = nominal.perturbed(np.random.default_rng(arm_ss),
-                                 joint_offset_sigma_rad=math.radians(joint_off),
-                                 link_error_sigma_mm=link_err, axis_tilt_sigma_rad=math.radians(tilt))
+        true = perturbed(nominal, np.random.default_rng(arm_ss),
+                         joint_offset_sigma_rad=math.radians(joint_off),
+                         link_error_sigma_mm=link_err, axis_tilt_sigma_rad=math.radians(tilt))
 
         # ---- truth ------------------------------------------------------------------------
         geo = np.random.default_rng(geo_ss)

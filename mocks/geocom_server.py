@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from robcal.geometry import atmospheric_ppm, polar_to_xyz, xyz_to_polar
 from robcal.mocks._serving import Link, PtyLineServer, TcpLineServer, sim_sleep
 
 log = logging.getLogger(__name__)
@@ -114,29 +115,10 @@ def _as_bool(tok: str) -> bool:
     return tok == "1"
 
 
-def _direction(xyz_mm: np.ndarray) -> tuple[float, float, float]:
-    """(Hz, V, d_mm): Hz clockwise from +y (N) towards +x (E), V from +z (zenith)."""
-    x, y, z = (float(c) for c in xyz_mm)
-    d = math.sqrt(x * x + y * y + z * z)
-    hz = math.atan2(x, y)
-    if hz < 0:
-        hz += 2 * math.pi
-    v = math.atan2(math.hypot(x, y), z)
-    return hz, v, d
-
-
 def _angle_between(hz1: float, v1: float, hz2: float, v2: float) -> float:
-    a = np.array([math.sin(v1) * math.sin(hz1), math.sin(v1) * math.cos(hz1), math.cos(v1)])
-    b = np.array([math.sin(v2) * math.sin(hz2), math.sin(v2) * math.cos(hz2), math.cos(v2)])
+    a = polar_to_xyz(hz1, v1, 1.0)
+    b = polar_to_xyz(hz2, v2, 1.0)
     return float(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
-
-
-def _ppm_from_weather(t_c: float, p_hpa: float, rh_pct: float) -> float:
-    """Leica's atmospheric ppm (TPS1200 manual, λ ≈ 658 nm): ΔD = 286.338 − 0.29535·p/(1+αt)
-    − 4.126e-4·h/(1+αt)·10^x, x = 7.5t/(237.3+t) + 0.7857, α = 1/273.15."""
-    a = 1.0 / 273.15
-    x = 7.5 * t_c / (237.3 + t_c) + 0.7857
-    return 286.338 - 0.29535 * p_hpa / (1 + a * t_c) - 4.126e-4 * rh_pct / (1 + a * t_c) * 10 ** x
 
 
 def _rh_from_wet_bulb(t_c: float, tw_c: float, p_hpa: float) -> float:
@@ -389,14 +371,14 @@ class GeoComMock:
     def _aim_at_reflector(self) -> None:
         p = self._reflector()
         if p is not None:
-            self.state.hz, self.state.v, _ = _direction(p)
+            self.state.hz, self.state.v, _ = xyz_to_polar(p)
             self.state.aimed = True
 
     def _offset_rad(self) -> float:
         p = self._reflector()
         if p is None:
             return math.inf
-        hz, v, _ = _direction(p)
+        hz, v, _ = xyz_to_polar(p)
         return _angle_between(self.state.hz, self.state.v, hz, v)
 
     def _fault(self, kind: str) -> Any:
@@ -458,7 +440,7 @@ class GeoComMock:
         st = self.state
         if st.ppm_direct is not None:
             return st.ppm_direct
-        return _ppm_from_weather(st.dry_c, st.pressure_hpa, _rh_from_wet_bulb(st.dry_c, st.wet_c,
+        return atmospheric_ppm(st.dry_c, st.pressure_hpa, _rh_from_wet_bulb(st.dry_c, st.wet_c,
                                                                                 st.pressure_hpa))
 
     def _set_prism(self, prism: int) -> list[str]:
@@ -528,7 +510,7 @@ class GeoComMock:
             raise _Rc(8710)
         p = self._reflector()
         assert p is not None
-        hz, v, _ = _direction(p)
+        hz, v, _ = xyz_to_polar(p)
         self.state.hz, self.state.v = hz, v + 0.3 * self.atr_field_rad  # near, not on, the target
         self.state.aimed = False
         return []
@@ -600,7 +582,7 @@ class GeoComMock:
         if status == "no_target":
             e.result = (1292, st.hz, st.v, 0.0)
             return e.result
-        hz, v, d_mm = _direction(np.asarray(reading.xyz_mm, dtype=float))
+        hz, v, d_mm = xyz_to_polar(np.asarray(reading.xyz_mm, dtype=float))
         d_mm += PRISM_CONSTANT_MM[st.prism] - PRISM_CONSTANT_MM[0]
         if st.ppm_direct is not None:  # a ppm set directly overrides the weather-derived one
             d_mm *= 1.0 + (st.ppm_direct - self._ppm_weather()) * 1e-6
@@ -616,7 +598,7 @@ class GeoComMock:
 
     def _ppm_weather(self) -> float:
         st = self.state
-        return _ppm_from_weather(st.dry_c, st.pressure_hpa,
+        return atmospheric_ppm(st.dry_c, st.pressure_hpa,
                                  _rh_from_wet_bulb(st.dry_c, st.wet_c, st.pressure_hpa))
 
     def _warm(self) -> bool:

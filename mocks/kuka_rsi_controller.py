@@ -59,7 +59,7 @@ from defusedxml.ElementTree import fromstring as _safe_fromstring
 from numpy.typing import NDArray
 
 from robcal.errors import ConfigError, RobcalError
-from robcal.solver.poses import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
+from robcal.geometry import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 

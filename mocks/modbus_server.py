@@ -61,7 +61,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from scipy.spatial.transform import Rotation
 
 from robcal.errors import ConfigError, UnreachableError
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
 
 log = logging.getLogger(__name__)
 

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from robcal import net
 from robcal.errors import ConfigError
 from robcal.mocks.cell import Cell
 
@@ -118,10 +119,8 @@ def free_udp_address(host: str = "127.0.0.1") -> str:
 
 
 def parse_hostport(text: str, what: str) -> tuple[str, int]:
-    host, sep, port = str(text).rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError(f"{what}: expected HOST:PORT, got {text!r}")
-    return host.strip("[]") or "127.0.0.1", int(port)
+    """A mock's peer ``HOST:PORT`` (host defaults to 127.0.0.1): :func:`robcal.net.parse_hostport`."""
+    return net.parse_hostport(text, what=what, default_host="127.0.0.1")
 
 
 @dataclass

@@ -14,9 +14,10 @@ accuracy figures or experience) linearly through the weighted least-squares fit:
 with J the joint model's Jacobian over (δθ rad, t mm, p mm) at the estimate (the same model as
 :mod:`robcal.procedure.information`), W the fit's weights, and S the sensitivity of the tracker
 points at the measured joint configurations to each geometric error parameter at its 1σ size
-(joint zero offsets, link-vector shifts, axis tilts: exactly the parameters of
-``Kinematics.perturbed``, each displaced alone). The kinematic contribution to the covariance is
-``(G S)(G S)ᵀ``, added to the tracker-noise covariance — deterministic, no sampling.
+(joint zero offsets, link-vector shifts, axis tilts: the error vector of
+:meth:`robcal.kinematics.Kinematics.with_errors`, each entry displaced alone). The kinematic
+contribution to the covariance is ``(G S)(G S)ᵀ``, added to the tracker-noise covariance —
+deterministic, no sampling.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import ConfigError
+from robcal.geometry import skew
+from robcal.kinematics import nominal
 from robcal.solver import TrackerNoise
-from robcal.solver.poses import skew
 
 
 @dataclass(frozen=True)
@@ -41,33 +43,10 @@ class KinematicPrior:
     axis_tilt_sigma_deg: float = 0.0
 
 
-class _OneParameter:
-    """Stands in for the random generator of ``Kinematics.perturbed``: every standard-normal draw
-    is 0 except parameter ``k`` (in the order perturbed draws them), which is 1 — so the arm it
-    builds is the nominal one displaced by 1σ along one error parameter."""
-
-    def __init__(self, k: int) -> None:
-        self.k = k
-        self.pos = 0
-
-    def normal(self, loc: float, scale: float, size: Any) -> np.ndarray:
-        shape = (size,) if isinstance(size, int) else tuple(size)
-        m = int(np.prod(shape))
-        out = np.zeros(m)
-        if self.pos <= self.k < self.pos + m:
-            out[self.k - self.pos] = 1.0
-        self.pos += m
-        return loc + scale * out.reshape(shape)
-
-
 def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
                          tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
                          noise: TrackerNoise | None, prior: KinematicPrior) -> np.ndarray:
     """9×9 covariance over (δθ rad, t mm, tcp mm) caused by the kinematic prior (linearised)."""
-    try:
-        from robcal.mocks.kinematics import nominal
-    except ImportError as exc:  # pragma: no cover
-        raise ConfigError("the kinematic uncertainty budget needs robcal's kinematic models") from exc
     try:
         nom = nominal(model)
     except ValueError as exc:
@@ -91,16 +70,17 @@ def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: 
     gain = np.linalg.solve(jac.T @ w @ jac, jac.T @ w)  # (9, 3n)
     nominal_pts = np.array([f.apply(p) for f in flanges])
     j = nom.n_joints
-    sigmas = ([prior.joint_offset_sigma_deg] * j + [prior.link_error_sigma_mm] * (3 * (j + 1))
-              + [prior.axis_tilt_sigma_deg] * (2 * j))
+    # 1σ of every entry of the error vector, in its units (rad, mm, rad)
+    sigmas = np.array([np.radians(prior.joint_offset_sigma_deg)] * j
+                      + [prior.link_error_sigma_mm] * (3 * (j + 1))
+                      + [np.radians(prior.axis_tilt_sigma_deg)] * (2 * j))
     columns = []
     for k, sigma in enumerate(sigmas):
         if sigma == 0.0:
             continue
-        arm = nom.perturbed(_OneParameter(k),  # type: ignore[arg-type]
-                            joint_offset_sigma_rad=np.radians(prior.joint_offset_sigma_deg),
-                            link_error_sigma_mm=prior.link_error_sigma_mm,
-                            axis_tilt_sigma_rad=np.radians(prior.axis_tilt_sigma_deg))
+        errors = np.zeros(nom.n_error_parameters)
+        errors[k] = sigma
+        arm = nom.with_errors(errors)
         moved = np.array([arm.fk(qi).apply(p) for qi in q])
         columns.append(gain @ ((moved - nominal_pts) @ r.T).ravel())
     if not columns:

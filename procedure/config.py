@@ -25,7 +25,7 @@ import numpy as np
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
 from robcal.errors import ConfigError
-from robcal.solver.poses import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
+from robcal.geometry import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
 from robcal.tomlcheck import Reader
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")

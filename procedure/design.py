@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from robcal.geometry import Pose, exp_so3
 from robcal.procedure.config import GenerateConfig, ProcedureConfig
 from robcal.procedure.information import information
 from robcal.procedure.plans import Target, axis_targets, generate_tcp_poses
-from robcal.solver.poses import Pose, exp_so3
 
 
 def predicted_sigmas(poses: list[Pose], tcp_mm: np.ndarray, sigma_mm: float) -> dict[str, float]:

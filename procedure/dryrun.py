@@ -4,8 +4,8 @@
 (the mocks share one simulated cell there), applies the driver option overrides it prints (each
 mock says how to point its driver at it: :mod:`robcal.mocks.serve`; nothing here knows a
 particular driver), runs :func:`robcal.procedure.session.execute`, and compares the result
-with the cell's truth. The truth is rebuilt here from the config's ``[mock]`` table and seed
-(the cell is deterministic), never read through a device protocol. The mock process exits when
+with the cell's truth. The caller rebuilds the truth from the config's ``[mock]`` table and
+seed (the cell is deterministic), never read through a device protocol. The mock process exits when
 its standard input closes, so a killed dry-run leaves no mock behind.
 """
 
@@ -116,15 +116,6 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
     return mp
 
 
-def truth_of(cfg: RunConfig) -> Any:
-    """The simulated cell's truth, rebuilt from the config (deterministic from the seed)."""
-    if cfg.mock is None:
-        raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    from robcal.mocks.serve import build_cell
-
-    return build_cell(cfg.mock, file=cfg.path).truth
-
-
 def default_out_dir(cfg: RunConfig) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return Path("runs") / f"{Path(cfg.path).stem}-{stamp}"
@@ -171,9 +162,13 @@ def leave_nothing_on_refusal(out_dir: str | Path) -> Iterator[None]:
         raise
 
 
-def dry_run(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False,
-            quiet: bool = False) -> tuple[Path, list[str]]:
+def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
+            resume: bool = False, quiet: bool = False) -> tuple[Path, list[str]]:
     """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
+
+    ``truth_of(cfg)`` gives the simulated cell's truth (``tracker_from_base``, ``tcp_mm``): the
+    command layer rebuilds it from the config's ``[mock]`` table, since procedure/ does not
+    import the mocks.
 
     Returns the report path and a few summary lines for the terminal.
     """

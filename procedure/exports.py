@@ -19,7 +19,7 @@ Conventions, each from the vendor's own documentation (docs/exports.md):
 | FANUC ``UFRAME``/``UTOOL`` | mm | W, P, R deg: ``R = Rz(R)·Ry(P)·Rx(W)`` |
 | ROS tf / URDF | m | quaternion x, y, z, w (tf); roll-pitch-yaw about fixed X, Y, Z (URDF) |
 
-The angle conversions are robcal's one implementation (``robcal.solver.poses``); this module
+The angle conversions are robcal's one implementation (``robcal.geometry``); this module
 only formats. Every number is written with enough digits that parsing the file back gives the
 pose to 1e-9 (mm, deg, m, rad); the controller rounds to its own REAL precision on load (a
 32-bit REAL holds about 0.5 µm at 4 m). Controllers reference a base frame to WORLD: the files
@@ -44,7 +44,7 @@ import numpy as np
 
 from robcal import __version__
 from robcal.errors import ConfigError, InputFileError
-from robcal.solver.poses import Pose, matrix_to_fanuc_wpr_deg
+from robcal.geometry import Pose, matrix_to_fanuc_wpr_deg
 
 FORMATS = ("kuka", "ur", "abb", "fanuc", "ros")
 

@@ -11,7 +11,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from robcal.solver.poses import Pose, skew
+from robcal.geometry import Pose, skew
 
 
 def information(poses: Iterable[Pose], tcp_mm: np.ndarray) -> np.ndarray:

@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import ConfigError
+from robcal.geometry import Pose, exp_so3
 from robcal.procedure.config import GenerateConfig, ProcedureConfig, RunConfig
 from robcal.procedure.information import information, tcp_variance_sum
 from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, Step
-from robcal.solver.poses import Pose, exp_so3
 
 Plan = Generator[Step, Any, list[MeasuredPoint]]
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
+from robcal.kinematics import nominal
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Plan
 from robcal.procedure.steps import Measure, MeasuredPoint, Move, Settle, pose_to_json
@@ -90,10 +91,6 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
 def kinematics_of(model: str | None) -> Any:
     """The nominal kinematic model named by ``[robot].model`` (None when not given)."""
     if model is None:
-        return None
-    try:
-        from robcal.mocks.kinematics import nominal  # nominal published geometry
-    except ImportError:  # pragma: no cover - kinematics ships with robcal
         return None
     try:
         return nominal(model)

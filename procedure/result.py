@@ -11,6 +11,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from robcal import __version__
+from robcal.geometry import Pose, log_so3
 from robcal.procedure.budget import KinematicPrior, describe, kinematic_covariance
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import read_journal
@@ -19,7 +20,6 @@ from robcal.procedure.report import write_report
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
-from robcal.solver.poses import Pose, log_so3
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 

@@ -27,7 +27,7 @@ from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibra
 from robcal.procedure.preflight import kinematics_of, preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
 
 log = logging.getLogger(__name__)
 

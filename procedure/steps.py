@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
 
 PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")
 

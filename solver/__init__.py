@@ -4,13 +4,13 @@ No I/O, no logging set-up, no global state, no driver imports. Millimetres and r
 See docs/solver.md for the mathematics and the conventions.
 """
 
+from robcal.geometry import Pose
 from robcal.solver.calibrate import Calibration, Measurements, Sequential, calibrate
 from robcal.solver.initial import InitialRotation, initial_rotation, orthonormalize
 from robcal.solver.joint import JointFit, adjust_joint
 from robcal.solver.montecarlo import MonteCarloResult, monte_carlo_rigid, run_monte_carlo
 from robcal.solver.noise import TrackerNoise
 from robcal.solver.outliers import OutlierTest
-from robcal.solver.poses import Pose
 from robcal.solver.rigid import METHODS, RigidFit, apply_rigid, fit_rigid, fit_rigid_batch
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.tcp import TcpEstimate, tcp_distance_principle

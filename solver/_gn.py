@@ -18,38 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
 
 from robcal.errors import DegenerateGeometryError
-
-FloatArray = NDArray[np.float64]
-
-
-def skew_batch(v: FloatArray) -> FloatArray:
-    """[v]× for v of shape (..., 3) → (..., 3, 3)."""
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
-
-
-def exp_batch(omega: FloatArray) -> FloatArray:
-    """exp([ω]×) for ω (..., 3)."""
-    flat = omega.reshape(-1, 3)
-    m: FloatArray = Rotation.from_rotvec(flat).as_matrix().reshape(*omega.shape[:-1], 3, 3)
-    return m
-
-
-def log_batch(r: FloatArray) -> FloatArray:
-    """Rotation vectors of rotation matrices (..., 3, 3)."""
-    flat = r.reshape(-1, 3, 3)
-    v: FloatArray = Rotation.from_matrix(flat).as_rotvec().reshape(*r.shape[:-2], 3)
-    return v
+from robcal.geometry import FloatArray, exp_so3, skew
 
 
 @dataclass(frozen=True)
@@ -84,7 +55,7 @@ class Model:
         """d prediction / d parameters, shape (B, n, 3, k)."""
         bsz, n = u.shape[0], u.shape[1]
         j = np.zeros((bsz, n, 3, self.k))
-        j[..., 0:3] = -skew_batch(u)
+        j[..., 0:3] = -skew(u)
         j[..., 3:6] = np.eye(3)
         if self.e is not None:
             j[..., 6:9] = np.einsum("bij,njk->bnik", r, self.e)
@@ -174,7 +145,7 @@ def gauss_newton(
         j = model.jacobian(r, u)
         h, g, _ = normal_equations(j, w, res, mask)
         delta = solve_scaled(h, g)
-        r = exp_batch(delta[:, 0:3]) @ r
+        r = exp_so3(delta[:, 0:3]) @ r
         t = t + delta[:, 3:6]
         if p is not None:
             p = p + delta[:, 6:9]

@@ -33,12 +33,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import SolverError
+from robcal.geometry import Pose, quat_wxyz_to_matrix, rotation_angle_rad
 from robcal.solver._gn import Model
 from robcal.solver.initial import InitialRotation, initial_rotation
 from robcal.solver.joint import JointFit, adjust_joint
 from robcal.solver.montecarlo import MonteCarloResult, run_monte_carlo
 from robcal.solver.noise import TrackerNoise
-from robcal.solver.poses import Pose, quat_wxyz_to_matrix, rotation_angle_rad
 from robcal.solver.rigid import METHODS, RigidFit, fit_rigid
 from robcal.solver.tcp import TcpEstimate, flange_arrays, tcp_distance_principle
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance

@@ -16,10 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import DegenerateGeometryError, SolverError
+from robcal.geometry import Pose
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
-from robcal.solver.poses import Pose
 from robcal.solver.rigid import TransformFit, as_points
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.tcp import flange_arrays

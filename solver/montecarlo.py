@@ -17,7 +17,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import SolverError
-from robcal.solver._gn import Model, gauss_newton, log_batch
+from robcal.geometry import log_so3
+from robcal.solver._gn import Model, gauss_newton
 from robcal.solver.noise import TrackerNoise, inv3
 from robcal.solver.rigid import RigidFit, as_points, cayley_batch, kabsch_batch
 
@@ -146,7 +147,7 @@ def run_monte_carlo(
                 tol=1e-9,
             )
             r, t, p = res.r, res.t, res.p
-        d = [log_batch(r @ r_hat.T), t - t_hat]
+        d = [log_so3(r @ r_hat.T), t - t_hat]
         if p is not None and p_hat is not None:
             d.append(p - p_hat)
         devs[done : done + b] = np.concatenate(d, axis=1)

@@ -20,7 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import stats  # type: ignore[import-untyped]
+from scipy import stats
 
 from robcal.errors import DegenerateGeometryError
 from robcal.solver._gn import GNResult, inverse_scaled

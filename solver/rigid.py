@@ -22,10 +22,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import DegenerateGeometryError, SolverError
-from robcal.solver._gn import GNResult, Model, exp_batch, gauss_newton, inverse_scaled, log_batch, skew_batch
+from robcal.geometry import Pose, log_so3, skew
+from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, inv3, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
-from robcal.solver.poses import Pose
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
 
@@ -119,7 +119,7 @@ def cayley_batch(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, 
             "cayley: the rotation is within 1e-8 rad of a half-turn, which the Cayley/Rodrigues "
             "parameters cannot represent; use method='optimal'"
         )
-    sk = skew_batch(v)
+    sk = skew(v)
     eye = np.eye(3)
     r = np.asarray(np.linalg.solve(eye - sk, eye + sk), dtype=np.float64)
     t: FloatArray = ym - np.einsum("bij,j->bi", r, xm)
@@ -156,7 +156,7 @@ class TransformFit:
         return {
             "tracker_from_base": self.tracker_from_base.tolist(),
             "base_from_tracker": self.base_from_tracker.tolist(),
-            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_batch(self.rotation[None])[0]))),
+            "rotation_angle_deg": float(np.degrees(np.linalg.norm(log_so3(self.rotation)))),
             "n_points": self.n_points,
             "n_used": int(self.used.sum()),
             "rmse_mm": self.rmse_mm,
@@ -415,12 +415,12 @@ def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatAr
     v = np.linalg.solve(n_mat, np.cross(s, d).sum(axis=0))
     eye = np.eye(3)
     sv = s @ v  # (n,)
-    inner = (2.0 * skew_batch(xc) - 2.0 * v[None, :, None] * s[:, None, :] + sv[:, None, None] * eye
+    inner = (2.0 * skew(xc) - 2.0 * v[None, :, None] * s[:, None, :] + sv[:, None, None] * eye
              + s[:, :, None] * v[None, None, :])
     a = np.einsum("ij,njk->nik", np.linalg.inv(n_mat), inner)  # dv/dy_j, (n, 3, 3)
 
     def rot(vv: FloatArray) -> FloatArray:
-        sk = skew_batch(vv)
+        sk = skew(vv)
         out: FloatArray = np.asarray(np.linalg.solve(eye - sk, eye + sk), dtype=np.float64)
         return out
 
@@ -428,9 +428,9 @@ def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatAr
     h = 1e-6 * max(1.0, float(np.linalg.norm(v)))
     vp = v[None] + h * eye
     vm = v[None] - h * eye
-    m = ((log_batch(rot(vp) @ r0.T) - log_batch(rot(vm) @ r0.T)) / (2 * h)).T  # (3, 3): dθ/dv
+    m = ((log_so3(rot(vp) @ r0.T) - log_so3(rot(vm) @ r0.T)) / (2 * h)).T  # (3, 3): dθ/dv
     g_rot = np.einsum("ij,njk->nik", m, a)  # (n, 3, 3)
-    g_t = eye / n + np.einsum("ij,njk->nik", skew_batch(r0 @ xm), g_rot)
+    g_t = eye / n + np.einsum("ij,njk->nik", skew(r0 @ xm), g_rot)
     g = np.concatenate([g_rot, g_t], axis=1)  # (n, 6, 3): ∂(δθ, t)/∂y_j
     c: FloatArray = np.einsum("nka,nab,nlb->kl", g, cov, g)
     return c
@@ -494,7 +494,6 @@ __all__ = [
     "apply_rigid",
     "cayley_batch",
     "check_geometry",
-    "exp_batch",
     "fit_rigid",
     "fit_rigid_batch",
     "kabsch_batch",

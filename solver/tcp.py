@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import DegenerateGeometryError, SolverError
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
 
 FloatArray = NDArray[np.float64]
 

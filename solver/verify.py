@@ -7,10 +7,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import stats  # type: ignore[import-untyped]
+from scipy import stats
 
 from robcal.errors import SolverError
-from robcal.solver._gn import log_batch
+from robcal.geometry import log_so3
 from robcal.solver.rigid import RigidFit, apply_rigid, as_points
 
 FloatArray = NDArray[np.float64]
@@ -148,7 +148,7 @@ def compare_poses(
     a = np.asarray(reference_tracker_from_base, dtype=np.float64)
     b = np.asarray(other_tracker_from_base, dtype=np.float64)
     c = np.asarray(other_covariance, dtype=np.float64)[:6, :6]
-    dth = log_batch((b[:3, :3] @ a[:3, :3].T)[None])[0]
+    dth = log_so3(b[:3, :3] @ a[:3, :3].T)
     dt = b[:3, 3] - a[:3, 3]
     d = np.concatenate([dth, dt])
     stat = float(d @ np.linalg.pinv(c, rcond=1e-12, hermitian=True) @ d)

@@ -11,7 +11,7 @@ import numpy as np
 from robcal.drivers.robot import Capabilities, JointSample, PoseSample, Robot, RobotStatus
 from robcal.drivers.tracker import Measurement, Tracker, TrackerIdentity
 from robcal.errors import BeamBrokenError, RobotFaultError
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
 
 TRUE_TRACKER_FROM_BASE = Pose.from_kuka(2900.0, -50.0, 750.0, -150.0, 0.3, -0.2)
 TRUE_TCP_MM = np.array([12.0, -8.0, 95.0])

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
-from robcal.solver.poses import Pose
 
 POSE_B = np.radians([25.0, -80.0, 95.0, 0.0, 10.0, 0.0])  # a second pose of the KR 16-2
 

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from robcal.cli import main
+from robcal.geometry import Pose
 from robcal.procedure.exports import ExportRefused, render
-from robcal.solver.poses import Pose
 
 NUM = r"(-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)"
 

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from robcal.errors import UnreachableError
-from robcal.mocks.kinematics import kr16_2, nominal, ur5e
-from robcal.solver.poses import Pose
+from robcal.geometry import Pose
+from robcal.kinematics import kr16_2, nominal, ur5e
+from robcal.kinematics.kr16 import kuka6_ik
+from robcal.mocks.kinematics import perturbed
 
 
 def _ry(a: float) -> np.ndarray:
@@ -78,7 +80,7 @@ def _random_q(k, rng):
 def test_ik_round_trip_nominal_and_true(model: str) -> None:
     rng = np.random.default_rng(7)
     nom = nominal(model)
-    true = nom.perturbed(rng, joint_offset_sigma_rad=math.radians(0.01), link_error_sigma_mm=0.1,
+    true = perturbed(nom, rng, joint_offset_sigma_rad=math.radians(0.01), link_error_sigma_mm=0.1,
                          axis_tilt_sigma_rad=math.radians(0.005))
     for kin, n in ((nom, 60), (true, 25)):
         for _ in range(n):
@@ -126,7 +128,7 @@ def test_joint_limits_respected_or_unreachable() -> None:
     # geometrically in reach but only with A2 = 63° (limit +35°) or A3 beyond -130°
     for q_deg, joint in (([0, 60, 0, 0, 0, 0], "joint 2"), ([0, -90, -150, 0, 0, 0], "joint 3")):
         free = k.__class__(k.name, list(k._origins), list(k._axes), k._tool,
-                           np.radians([[-360, 360]] * 6), k.max_joint_speed_rad_s, closed_form="kuka6")
+                           np.radians([[-360, 360]] * 6), k.max_joint_speed_rad_s, closed_form=kuka6_ik)
         target = free.fk(np.radians(q_deg))
         with pytest.raises(UnreachableError, match=f"violate the joint limits .*{joint} ="):
             k.ik(target, np.radians(q_deg))
@@ -141,7 +143,7 @@ def test_out_of_reach_raises_with_reason(model: str) -> None:
     far = Pose(np.eye(3), [5000.0, 0.0, 500.0])
     with pytest.raises(UnreachableError, match=r"unreachable: .*reach"):
         k.ik(far, k.home_joints_rad)
-    true = k.perturbed(np.random.default_rng(1), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
+    true = perturbed(k, np.random.default_rng(1), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
     with pytest.raises(UnreachableError):
         true.ik(far, k.home_joints_rad)
 
@@ -171,7 +173,7 @@ def test_true_arm_differs_by_a_few_tenths_of_a_mm(model: str) -> None:
     rng = np.random.default_rng(11)
     medians, maxima = [], []
     for seed in range(5):
-        true = nom.perturbed(np.random.default_rng(seed), joint_offset_sigma_rad=math.radians(0.01),
+        true = perturbed(nom, np.random.default_rng(seed), joint_offset_sigma_rad=math.radians(0.01),
                              link_error_sigma_mm=0.1)
         errs = [np.linalg.norm(true.fk(q).translation_mm - nom.fk(q).translation_mm)
                 for q in (_random_q(nom, rng) for _ in range(200))]
@@ -180,8 +182,8 @@ def test_true_arm_differs_by_a_few_tenths_of_a_mm(model: str) -> None:
     assert all(0.1 < m < 1.0 for m in medians), medians
     assert max(maxima) < 2.0, maxima
     # and the same generator state gives the same arm
-    a = nom.perturbed(np.random.default_rng(5), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
-    b = nom.perturbed(np.random.default_rng(5), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
+    a = perturbed(nom, np.random.default_rng(5), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
+    b = perturbed(nom, np.random.default_rng(5), joint_offset_sigma_rad=1e-4, link_error_sigma_mm=0.1)
     q = nom.home_joints_rad
     np.testing.assert_array_equal(a.fk(q).matrix, b.fk(q).matrix)
 
@@ -189,8 +191,8 @@ def test_true_arm_differs_by_a_few_tenths_of_a_mm(model: str) -> None:
 def test_kr16_ik_is_continuous_through_small_steps_at_the_wrist_singularity() -> None:
     """HOME has A5 = 0 (wrist singular): tiny Cartesian steps must give tiny joint steps, not a
     jump to another branch (a mock controller would fault on the discontinuity)."""
-    from robcal.mocks.kinematics import nominal
-    from robcal.solver.poses import Pose
+    from robcal.geometry import Pose
+    from robcal.kinematics import nominal
 
     k = nominal("kr16_2")
     q = k.home_joints_rad
@@ -201,3 +203,29 @@ def test_kr16_ik_is_continuous_through_small_steps_at_the_wrist_singularity() ->
         assert np.abs(q_new - q).max() < np.radians(1.0), (d_mm, np.degrees(q_new))
         np.testing.assert_allclose(k.fk(q_new).translation_mm, target.translation_mm, atol=1e-6)
         q = q_new
+
+
+def test_with_errors_one_parameter_at_a_time() -> None:
+    """The error vector's order (offsets, link shifts, tilts) against what each entry must do."""
+    k = kr16_2()
+    q = k.home_joints_rad + np.radians([10.0, 5.0, -5.0, 20.0, 30.0, 10.0])
+    assert k.n_error_parameters == 6 + 3 * 7 + 2 * 6
+    # a zero offset on A1 is the same as turning A1 further
+    e = np.zeros(k.n_error_parameters)
+    e[0] = 0.01
+    dq = np.zeros(6)
+    dq[0] = 0.01
+    np.testing.assert_allclose(k.with_errors(e).fk(q).matrix, k.fk(q + dq).matrix, atol=1e-9)
+    # the tool translation's z shift (last link-shift triple) moves the flange along the last
+    # joint frame's z: here the tool frame is Ry(90°) from it, so along the flange's −x
+    e = np.zeros(k.n_error_parameters)
+    e[6 + 3 * 6 + 2] = 0.5
+    d = k.with_errors(e).fk(q).translation_mm - k.fk(q).translation_mm
+    np.testing.assert_allclose(d, -0.5 * k.fk(q).rotation[:, 0], atol=1e-9)
+    # the base joint origin's x shift moves everything by 0.5 mm along base x
+    e = np.zeros(k.n_error_parameters)
+    e[6] = 0.5
+    np.testing.assert_allclose(k.with_errors(e).fk(q).translation_mm - k.fk(q).translation_mm,
+                               [0.5, 0.0, 0.0], atol=1e-9)
+    with pytest.raises(ValueError, match="39 entries"):
+        k.with_errors(np.zeros(5))

@@ -13,8 +13,8 @@ import pytest
 
 from robcal.drivers.kuka_rsi.codec import ReplyTemplate, extract_delay, extract_ipoc, parse_rob
 from robcal.errors import ProtocolError
+from robcal.geometry import Pose
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
-from robcal.solver.poses import Pose
 
 pytestmark = pytest.mark.timeout(10)
 

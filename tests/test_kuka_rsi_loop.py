@@ -12,9 +12,9 @@ import pytest
 from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import ProtocolError, RobotFaultError, SafetyError
+from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
-from robcal.solver.poses import Pose
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from pyModbusTCP.client import ModbusClient
 
+from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
 from robcal.mocks.modbus_server import ModbusRobotMock, _Val, pack, unpack
-from robcal.solver.poses import Pose
 
 GOLDEN = Path(__file__).parent / "golden" / "modbus" / "registers.txt"
 

@@ -1,4 +1,4 @@
-"""robcal.solver.poses: vendor conventions and Pose, with round trips near the singularities."""
+"""robcal.geometry: vendor conventions and Pose, with round trips near the singularities."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from robcal.errors import SolverError
-from robcal.solver.poses import (
+from robcal.geometry import (
     Pose,
     exp_so3,
     fanuc_wpr_deg_to_matrix,

@@ -75,6 +75,7 @@ from robcal.errors import (
     ProtocolError,
     RobcalError,
 )
+from robcal.geometry import polar_to_xyz, xyz_to_polar
 
 log = logging.getLogger(__name__)
 
@@ -159,23 +160,6 @@ _PRISM_NAMES = {"ROUND": PrismType.ROUND, "MINI": PrismType.MINI, "TAPE": PrismT
 
 def _prism(name: str) -> PrismType | None:
     return _PRISM_NAMES.get(name.upper())
-
-
-def xyz_from_polar_mm(hz_rad: float, v_rad: float, d_mm: float) -> NDArray[np.float64]:
-    """Tracker-frame xyz (mm) from GeoCOM Hz (clockwise from N), V (zenith) and slope distance."""
-    s = math.sin(v_rad)
-    return np.array([d_mm * s * math.sin(hz_rad), d_mm * s * math.cos(hz_rad), d_mm * math.cos(v_rad)])
-
-
-def polar_from_xyz(xyz_mm: NDArray[np.float64]) -> tuple[float, float, float]:
-    """(Hz rad in [0, 2π), V rad in [0, π], d mm) of a tracker-frame point (face I)."""
-    x, y, z = (float(c) for c in xyz_mm)
-    d = math.sqrt(x * x + y * y + z * z)
-    if d == 0:
-        raise ValueError("cannot point at the instrument's own centre")
-    hz = math.atan2(x, y) % (2 * math.pi)
-    v = math.acos(max(-1.0, min(1.0, z / d)))
-    return hz, v, d
 
 
 class GeoComTracker(Tracker):
@@ -434,13 +418,13 @@ class GeoComTracker(Tracker):
 
     # ---- pointing --------------------------------------------------------------------------
     def _point_to_internal(self, xyz_mm: NDArray[np.float64]) -> None:
-        hz, v, _ = polar_from_xyz(xyz_mm)
+        hz, v, _ = xyz_to_polar(xyz_mm)
         self.call("AUT_MakePositioning", hz, v, PosMode.NORMAL, AtrMode.POSITION, False)
 
     def _search_internal(self, near_xyz_mm: NDArray[np.float64] | None, radius_mm: float) -> None:
         window = self.options.search_window_rad
         if near_xyz_mm is not None:
-            hz, v, d = polar_from_xyz(near_xyz_mm)
+            hz, v, d = xyz_to_polar(near_xyz_mm)
             window = min(max(2.0 * radius_mm / d, 0.002), 0.5)
             self.call("AUT_MakePositioning", hz, v, PosMode.NORMAL, AtrMode.POSITION, False)
         try:
@@ -488,7 +472,7 @@ class GeoComTracker(Tracker):
         d_mm = d_m * 1000.0
         warn = tuple(f"{c} {codes.name(c)}" for c in (reply.rc,) if c in codes.WARNING_CODES)
         return Measurement(
-            xyz_mm=xyz_from_polar_mm(hz, v, d_mm), hz_rad=hz, v_rad=v, distance_mm=d_mm,
+            xyz_mm=polar_to_xyz(hz, v, d_mm), hz_rad=hz, v_rad=v, distance_mm=d_mm,
             face=2 if v > math.pi else 1, duration_s=duration_s,
             environment=self._environment, lock=lock, status="ok" if not warn else "warning",
             warnings=warn)
@@ -523,5 +507,4 @@ def wet_bulb_c(temp_c: float, rh_pct: float) -> float:
             - 4.686035)
 
 
-__all__ = ["BusyError", "GeoComOptions", "GeoComTracker", "polar_from_xyz", "wet_bulb_c",
-           "xyz_from_polar_mm"]
+__all__ = ["BusyError", "GeoComOptions", "GeoComTracker", "wet_bulb_c"]

@@ -81,7 +81,7 @@ from robcal.errors import (
     RobotFaultError,
     SafetyError,
 )
-from robcal.solver.poses import Pose, rotation_angle_rad
+from robcal.geometry import Pose, rotation_angle_rad
 
 log = logging.getLogger(__name__)
 

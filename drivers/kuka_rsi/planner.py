@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from robcal.drivers.kuka_rsi.codec import ReplyTemplate
 from robcal.drivers.kuka_rsi.trajectory import sample_times, smooth_stop, unit_profile
 from robcal.errors import SafetyError
-from robcal.solver.poses import Pose, exp_so3, log_so3
+from robcal.geometry import Pose, exp_so3, log_so3
 
 FloatArray = NDArray[np.float64]
 

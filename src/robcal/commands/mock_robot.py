@@ -16,6 +16,7 @@ import time
 from typing import Any
 
 from robcal.errors import ConfigError, RobotFaultError
+from robcal.net import parse_hostport
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -43,13 +44,6 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
     p.set_defaults(func=_mock_kuka_rsi)
-
-
-def _hostport(text: str, what: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConfigError(f"{what} must be HOST:PORT, not {text!r}")
-    return host.strip("[]") or "127.0.0.1", int(port)
 
 
 def load_cell(path: str | None) -> Any:
@@ -80,8 +74,9 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
         if len(q) != cell.robot.nominal.n_joints:
             raise ConfigError(f"--start-joints needs {cell.robot.nominal.n_joints} numbers (degrees)")
         cell.robot.set_joints(np.radians(q))
-    ctl = KukaRsiController(cell, _hostport(args.send_to, "--send-to"), config=cfg,
-                            bind=_hostport(args.bind, "--bind"))
+    send_to = parse_hostport(args.send_to, what="--send-to", default_host="127.0.0.1")
+    bind = parse_hostport(args.bind, what="--bind", default_host="127.0.0.1")
+    ctl = KukaRsiController(cell, send_to, config=cfg, bind=bind)
     # a controller never pauses: in this dedicated process, no full garbage collections
     # (the loop collects the young generations between cycles)
     import gc

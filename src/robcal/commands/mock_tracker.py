@@ -10,6 +10,7 @@ import threading
 from typing import Any
 
 from robcal.errors import ConfigError
+from robcal.net import parse_hostport
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -28,13 +29,6 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.set_defaults(func=_serve)
 
 
-def _address(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ConfigError(f"--listen {text!r}: expected HOST:PORT (e.g. 127.0.0.1:5501)")
-    return host, int(port)
-
-
 def _xyz(text: str) -> list[float]:
     parts = text.split(",")
     try:
@@ -51,7 +45,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from robcal.mocks.cell import Cell
 
-    host, port = _address(args.listen)
+    host, port = parse_hostport(args.listen, what="--listen")
     if args.time_scale is not None and not args.time_scale > 0:
         raise ConfigError("--time-scale must be > 0")
     if args.cell:

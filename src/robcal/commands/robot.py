@@ -95,7 +95,7 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
 def _move(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_robot
     from robcal.drivers.robot import SafetyEnvelope
-    from robcal.solver.poses import Pose
+    from robcal.geometry import Pose
 
     # every argument is checked before the driver waits for a controller
     x, y, z, a, b, c = _floats(args.pose, 6, "--pose")

@@ -80,6 +80,13 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cell_truth(cfg: Any) -> Any:
+    """The simulated cell's truth, rebuilt from the config's [mock] table (deterministic)."""
+    from robcal.mocks.serve import build_cell
+
+    return build_cell(cfg.mock, file=cfg.path).truth
+
+
 def _dry_run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.procedure.config import load_config
@@ -93,7 +100,7 @@ def _dry_run(args: argparse.Namespace) -> int:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "dry-run", cfg.sha256)
     out = Path(args.out) if args.out else default_out_dir(cfg)
-    report, summary = dry_run(cfg, out, resume=args.resume, quiet=args.quiet)
+    report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet)
     for line in summary:
         print(line)
     print(f"report: {report}")

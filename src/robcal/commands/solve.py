@@ -370,12 +370,12 @@ def _transform_blocks(tracker_from_base: np.ndarray, base_from_tracker: np.ndarr
 
 
 def _pose_block(title: str, m: np.ndarray) -> list[str]:
-    from robcal.solver.poses import Pose
+    from robcal.geometry import Pose
 
     pose = Pose.from_matrix(m)
     rv = pose.inverse().rotation  # only for shape; angle/axis below from pose itself
     del rv
-    from robcal.solver.poses import log_so3
+    from robcal.geometry import log_so3
 
     w = log_so3(pose.rotation)
     ang = float(np.linalg.norm(w))

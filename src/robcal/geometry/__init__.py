@@ -5,13 +5,12 @@ Millimetres and radians everywhere except where a vendor convention says otherwi
 UR metres). A pose ``a_from_b`` maps b coordinates into a: ``p_a = R p_b + t``. The layer imports
 numpy, scipy and :mod:`robcal.errors` only; every other part of robcal may import it.
 
-========================  ==========================================================
-:mod:`.pose`              :class:`Pose` (one), :class:`Poses` (a stack as one object)
-:mod:`.so3`               ``skew``, ``exp_so3``, ``log_so3`` (stacked), ``rotation_about``
-:mod:`.conventions`       KUKA A/B/C, FANUC W/P/R, UR rotation vector, quaternion (w, x, y, z)
-:mod:`.polar`             tracker Hz / V / slope distance ↔ xyz (Leica's convention)
-:mod:`.atmosphere`        group refractivity and Leica's ppm correction
-========================  ==========================================================
+- :mod:`.pose`: :class:`Pose` (one), :class:`Poses` (a stack as one object);
+- :mod:`.so3`: ``skew``, ``exp_so3``, ``log_so3`` (stacked), ``rotation_about``,
+  ``rotations_about_axes``;
+- :mod:`.conventions`: KUKA A/B/C, FANUC W/P/R, UR rotation vector, quaternion (w, x, y, z);
+- :mod:`.polar`: tracker Hz / V / slope distance ↔ xyz (Leica's convention);
+- :mod:`.atmosphere`: group refractivity and Leica's ppm correction.
 """
 
 from __future__ import annotations
@@ -40,6 +39,7 @@ from robcal.geometry.so3 import (
     log_so3,
     rotation_about,
     rotation_angle_rad,
+    rotations_about_axes,
     skew,
 )
 
@@ -67,6 +67,7 @@ __all__ = [
     "refractivity_ppm",
     "rotation_about",
     "rotation_angle_rad",
+    "rotations_about_axes",
     "rotvec_to_matrix",
     "skew",
     "xyz_to_polar",

@@ -7,6 +7,8 @@ A rotation matrix ``R`` turns vectors actively: ``v' = R v``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
@@ -76,10 +78,32 @@ def rotation_angle_rad(r: ArrayLike) -> float:
     return float(np.linalg.norm(log_so3(r)))
 
 
+def rotations_about_axes(axes: ArrayLike, angles_rad: ArrayLike) -> FloatArray:
+    """Rotations by ``angles_rad`` (n,) about unit ``axes`` (n, 3), shape (n, 3, 3).
+
+    Rodrigues, ``R = I + sin θ [a]× + (1 − cos θ) [a]×²``, in plain numpy: the same matrices as
+    ``exp_so3(axes · angles)`` (to rounding) without scipy's per-call cost, for the hot paths
+    (a robot's joints in forward kinematics, run every controller cycle). The axes must be unit
+    vectors; they are not normalised here.
+    """
+    k1 = skew(axes)
+    th = np.asarray(angles_rad, dtype=np.float64)
+    c, s = np.cos(th), np.sin(th)
+    out: FloatArray = np.eye(3) + s[..., None, None] * k1 + (1.0 - c)[..., None, None] * (k1 @ k1)
+    return out
+
+
 def rotation_about(axis: ArrayLike, angle_rad: float) -> FloatArray:
     """Rotation matrix turning by ``angle_rad`` (right hand) about ``axis`` (normalised here)."""
     a = np.asarray(axis, dtype=np.float64).reshape(3)
     n = float(np.linalg.norm(a))
     if not n > 0.0:
         raise SolverError("rotation_about: the axis has zero length")
-    return exp_so3(a * (angle_rad / n))
+    x, y, z = a / n
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    v = 1.0 - c
+    return np.array([
+        [c + x * x * v, x * y * v - z * s, x * z * v + y * s],
+        [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
+        [z * x * v - y * s, z * y * v + x * s, c + z * z * v],
+    ])
