@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
+from robcal.geometry import Pose
 from robcal.kinematics import nominal
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Plan
 from robcal.procedure.steps import Measure, MeasuredPoint, Move, Settle, pose_to_json
-from robcal.solver.poses import Pose
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md

@@ -21,13 +21,13 @@ from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, UnreachableError
+from robcal.geometry import Pose
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
 from robcal.procedure.preflight import kinematics_of, preflight
 from robcal.procedure.runner import Progress, Runner
 from robcal.procedure.steps import MeasuredPoint
-from robcal.geometry import Pose
 
 log = logging.getLogger(__name__)
 
