@@ -19,11 +19,17 @@ from typing import Any
 
 import numpy as np
 
+from robcal import __version__
 from robcal.errors import InputFileError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.outputs import write_result_json
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver.verify import verify
+
+# exit codes of `robcal check` (stable; docs/check.md): 0 the calibration holds, 4 recalibrate,
+# 3 a device fault stopped the check (RunStopped), 2 bad input (RobcalError's default)
+EXIT_HOLDS = 0
+EXIT_RECALIBRATE = 4
 
 HISTORY_HEADER = ["utc", "config", "calibration_sha256", "n_points", "rmse_mm", "max_error_mm",
                   "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm", "passed"]
@@ -126,7 +132,9 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
                        f"{v.max_error_mm:.4f} mm (tolerance {cfg.solver.tolerance_mm:g} mm on every point)",
         },
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cell": cfg.name, "robcal_version": __version__,
         "config": cfg.path, "config_sha256": cfg.sha256,
+        "exit_code": EXIT_HOLDS if v.passed else EXIT_RECALIBRATE,
     }
 
 
@@ -146,9 +154,10 @@ def append_history(path: str | Path, result: dict[str, Any]) -> Path:
 
 
 def finish_check(cfg: RunConfig, outcome: Any, calibration: dict[str, Any],
-                 history: str | Path | None) -> tuple[dict[str, Any], Path]:
+                 history: str | Path | None, *, simulated: bool = False) -> tuple[dict[str, Any], Path]:
     res = evaluate(cfg, outcome.points, calibration)
     res["devices"] = outcome.devices
+    res["simulated"] = simulated
     out = write_result_json(res, Path(outcome.out_dir) / "check.json")
     if history is not None:
         append_history(history, res)

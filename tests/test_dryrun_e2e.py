@@ -7,6 +7,7 @@ devices started by `robcal mock serve`, and compare with the simulated cell's tr
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -140,6 +141,20 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
     with open(history) as fh:
         rows = list(csv.DictReader(fh))
     assert [row["passed"] for row in rows] == ["yes", "no"]
+    # both checks are in the history database beside their folders, with provenance
+    from robcal.procedure.history import History
+
+    with History(str(tmp_path / "history.sqlite")) as db:
+        recs = db.rows()
+    assert [(r["kind"], r["passed"], r["exit_code"], r["simulated"]) for r in recs] == [
+        ("check", True, 0, True), ("check", False, 4, True)]
+    assert recs[1]["calibration_sha256"] == hashlib.sha256(bad.read_bytes()).hexdigest()
+    assert recs[0]["config_sha256"] and json.loads(recs[0]["devices"])["tracker"]
+    assert recs[1]["mean_dy_mm"] == pytest.approx(c2["mean_error_xyz_mm"][1])
+    # and so is the calibration the dry-run made
+    with History(str(small_ref.parent / "history.sqlite")) as db:
+        (cal,) = db.rows(kind="calibration")
+    assert cal["run_dir"] == str(small_ref.resolve()) and cal["simulated"] is True
 
 
 def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Path, small_ref: Path) -> None:

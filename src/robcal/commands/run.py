@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from robcal.commands.history import add_db_argument, record
+
 
 def register(sub: Any, mock_sub: Any) -> None:
     p = sub.add_parser("run", help="run the calibration procedure on real devices",
@@ -20,6 +22,7 @@ def register(sub: Any, mock_sub: Any) -> None:
                    help="continue an interrupted run from its last checkpoint (CONFIG defaults to "
                         "the one the journal names)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_db_argument(p)
     p.set_defaults(func=_run)
 
     d = sub.add_parser("dry-run", help="run the same procedure against the mock devices",
@@ -30,6 +33,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--out", metavar="RUN_DIR", help="output folder (default runs/<config>-<time>)")
     d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_db_argument(d)
     d.set_defaults(func=_dry_run)
     register_report(sub)
     register_check(sub)
@@ -77,6 +81,7 @@ def _run(args: argparse.Namespace) -> int:
     for line in summary_lines(json.loads((out / "result.json").read_text())):
         print(line)
     print(f"report: {report}")
+    record(args, out)
     return 0
 
 
@@ -104,6 +109,7 @@ def _dry_run(args: argparse.Namespace) -> int:
     for line in summary:
         print(line)
     print(f"report: {report}")
+    record(args, out)
     sys.stdout.flush()
     return 0
 
@@ -147,6 +153,7 @@ def register_check(sub: Any) -> None:
     p.add_argument("--dry-run", action="store_true", help="against the config's mocks")
     p.add_argument("--resume", action="store_true", help="continue an interrupted check in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_db_argument(p)
     p.set_defaults(func=_check)
 
 
@@ -186,7 +193,8 @@ def _check(args: argparse.Namespace) -> int:
         else:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                               extra_provenance=prov, resume_hint=hint)
-    res, path = finish_check(cfg, outcome, calibration, args.history)
+    res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
     print(f"check: {res['check']['verdict']}")
     print(f"details: {path}")
-    return 0 if res["check"]["passed"] else 4
+    record(args, out)
+    return int(res["exit_code"])
