@@ -120,6 +120,8 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
     v = verify(tfb, robot, tracker, tolerance_mm=cfg.solver.tolerance_mm)
     mean = v.errors_xyz_mm.mean(axis=0)
     calib_ver = calibration.get("verification") or {}
+    drift = assess_drift(cfg, points, calibration)
+    recalibrate = (not v.passed) or bool(drift.get("beyond_tolerance"))
     return {
         "check": {
             "calibration": calibration["_path"], "calibration_sha256": calibration["_sha256"],
@@ -128,14 +130,29 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
             "mean_error_xyz_mm": mean.tolist(),
             "calibration_verification_rmse_mm": calib_ver.get("rmse_mm"),
             "warnings": list(calibration.get("_warnings", [])),
-            "verdict": ("holds" if v.passed else "recalibrate") + f": RMSE {v.rmse_mm:.4f} mm, max "
-                       f"{v.max_error_mm:.4f} mm (tolerance {cfg.solver.tolerance_mm:g} mm on every point)",
+            "verdict": ("recalibrate" if recalibrate else "holds") + f": RMSE {v.rmse_mm:.4f} mm, max "
+                       f"{v.max_error_mm:.4f} mm (tolerance {cfg.solver.tolerance_mm:g} mm on every point)"
+                       + ("; base moved beyond the tolerance" if v.passed and recalibrate else ""),
         },
+        "drift": drift,
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "cell": cfg.name, "robcal_version": __version__,
         "config": cfg.path, "config_sha256": cfg.sha256,
-        "exit_code": EXIT_HOLDS if v.passed else EXIT_RECALIBRATE,
+        "exit_code": EXIT_RECALIBRATE if recalibrate else EXIT_HOLDS,
     }
+
+
+def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any]) -> dict[str, Any]:
+    """The change of the base (and TCP) since the calibration, with its significance
+    (procedure/drift.py); a fixed tracker is assumed unless the cell has monuments."""
+    from robcal.procedure.drift import assess, reference_from_run
+    from robcal.procedure.result import noise_model
+
+    out = assess(points, calibration, noise=noise_model(cfg), tolerance_mm=cfg.solver.tolerance_mm,
+                 reference=reference_from_run(calibration))
+    out["tracker"] = ("assumed fixed since the calibration (no [cell.monuments]): a tracker that was "
+                      "moved shows as a moved base")
+    return out
 
 
 def append_history(path: str | Path, result: dict[str, Any]) -> Path:
@@ -162,3 +179,16 @@ def finish_check(cfg: RunConfig, outcome: Any, calibration: dict[str, Any],
     if history is not None:
         append_history(history, res)
     return res, out
+
+
+def check_summary_lines(res: dict[str, Any]) -> list[str]:
+    """The check's outcome for the terminal (the first line starts with holds / recalibrate)."""
+    lines = [f"check: {res['check']['verdict']}"]
+    drift = res.get("drift") or {}
+    if drift.get("assessed"):
+        lines.append(f"drift: {drift['verdict']}")
+    elif drift:
+        lines.append(f"drift: not assessed: {drift.get('reason')}")
+    if drift.get("tracker"):
+        lines.append(f"tracker: {drift['tracker']}")
+    return lines

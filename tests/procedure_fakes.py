@@ -61,8 +61,11 @@ class FakeTracker(Tracker):
     dialect = "fake"
 
     def __init__(self, robot: FakeRobot, *, seed: int = 0, sigma_mm: float = 0.02,
-                 beam_breaks: int = 0):
+                 beam_breaks: int = 0, tracker_from_base: Pose = TRUE_TRACKER_FROM_BASE,
+                 tcp_mm: np.ndarray = TRUE_TCP_MM):
         super().__init__()
+        self.tracker_from_base = tracker_from_base
+        self.tcp_mm = np.asarray(tcp_mm, dtype=float)
         self.robot = robot
         self.rng = np.random.default_rng(seed)
         self.sigma_mm = sigma_mm
@@ -71,7 +74,7 @@ class FakeTracker(Tracker):
         self.calls = 0
 
     def true_point(self) -> np.ndarray:
-        return TRUE_TRACKER_FROM_BASE.apply(self.robot.pose.apply(TRUE_TCP_MM))
+        return self.tracker_from_base.apply(self.robot.pose.apply(self.tcp_mm))
 
     def _connect_internal(self):
         return TrackerIdentity(dialect="fake", model="FT-1", serial="T1")

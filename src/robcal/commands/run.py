@@ -161,7 +161,12 @@ def _check(args: argparse.Namespace) -> int:
     import time
 
     from robcal.errors import ConfigError
-    from robcal.procedure.check import calibration_warnings, finish_check, load_calibration
+    from robcal.procedure.check import (
+        calibration_warnings,
+        check_summary_lines,
+        finish_check,
+        load_calibration,
+    )
     from robcal.procedure.config import load_config, refuse_placeholders
     from robcal.procedure.dryrun import leave_nothing_on_refusal, mocked
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
@@ -194,7 +199,8 @@ def _check(args: argparse.Namespace) -> int:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                               extra_provenance=prov, resume_hint=hint)
     res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
-    print(f"check: {res['check']['verdict']}")
+    for line in check_summary_lines(res):
+        print(line)
     print(f"details: {path}")
     record(args, out)
     return int(res["exit_code"])
