@@ -44,9 +44,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from robcal.errors import InputFileError
+from robcal.geometry import Pose, skew
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
-from robcal.solver.poses import Pose, skew
 
 ALPHA = 0.01
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
@@ -271,7 +271,7 @@ def _refit(tfb: Pose, then: Frame, now: Frame, d_theta: np.ndarray, d_t: np.ndar
            d_p: np.ndarray | None) -> dict[str, Any]:
     """The base (and TCP) re-fitted from the check: frame_from_base now = Δ ∘ frame_from_base then,
     with the covariance of both (the calibration's plus the change's)."""
-    from robcal.solver.poses import exp_so3
+    from robcal.geometry import exp_so3
 
     r_d = exp_so3(d_theta)
     delta = Pose(r_d, c + d_t - r_d @ c)

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
+from robcal.geometry import Pose, exp_so3
 from robcal.procedure.check import finish_check, load_calibration
 from robcal.procedure.config import load_config
 from robcal.procedure.result import finish_run
 from robcal.procedure.session import execute
-from robcal.solver.poses import Pose, exp_so3
 
 DATA = Path(__file__).parent / "procedure_data"
 

@@ -151,7 +151,7 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
     assert recs[1]["calibration_sha256"] == hashlib.sha256(bad.read_bytes()).hexdigest()
     assert recs[0]["config_sha256"] and json.loads(recs[0]["devices"])["tracker"]
     assert recs[1]["mean_dy_mm"] == pytest.approx(c2["mean_error_xyz_mm"][1])
-    # and so is the calibration the dry-run made
+    # and so is the calibration the dry-run made (the shift check below writes to its own db)
     with History(str(small_ref.parent / "history.sqlite")) as db:
         (cal,) = db.rows(kind="calibration")
     assert cal["run_dir"] == str(small_ref.resolve()) and cal["simulated"] is True
@@ -277,3 +277,20 @@ def test_generated_poses_dry_run_says_how_many_moves_it_saves(tmp_path: Path) ->
     assert design["reference_moves"] == 10 and design["saved_moves"] >= 1
     assert design["generated_sigmas"]["tcp_mm"] <= design["reference_sigmas"]["tcp_mm"]
     assert res["dry_run"]["truth_inside_95"] is True
+
+
+def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, small_ref: Path) -> None:
+    """The simulated base moved 0.2 mm along the tracker's y since the calibration: within the
+    tolerance, so the check holds, but the drift is reported as significant and measured."""
+    text = SMALL.read_text()
+    assert "translation_mm = [4006.2, 1449.3, 620.6]" in text
+    shifted = tmp_path / "shifted.toml"
+    shifted.write_text(text.replace("translation_mm = [4006.2, 1449.3, 620.6]",
+                                    "translation_mm = [4006.2, 1449.5, 620.6]"))
+    r = robcal("check", str(shifted), "--calibration", str(small_ref / "result.json"), "--dry-run",
+               "--out", str(tmp_path / "c"), "--quiet", "--no-db")
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads((tmp_path / "c" / "check.json").read_text())["drift"]
+    assert d["verdict_short"] == "moved, significant", d["verdict"]
+    assert d["shift_xyz_mm"][1] == pytest.approx(0.2, abs=0.05)
+    assert not (tmp_path / "history.sqlite").exists()  # --no-db
