@@ -113,6 +113,11 @@ def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[st
 
 
 def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any]) -> dict[str, Any]:
+    from robcal.procedure.iso9283 import evaluate_iso9283
+    from robcal.procedure.plans import iso9283_poses
+
+    iso = evaluate_iso9283(cfg, points, calibration, iso9283_poses(cfg))
+    points = [p for p in points if p.phase in ("home", "verify")]
     tfb = np.asarray(calibration["tracker_from_base"], dtype=float)
     tcp = np.asarray(calibration["tcp_mm"], dtype=float)
     robot = np.array([p.base_from_flange.apply(tcp) for p in points])
@@ -135,6 +140,7 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
                        + ("; base moved beyond the tolerance" if v.passed and recalibrate else ""),
         },
         "drift": drift,
+        "iso9283": iso,
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "cell": cfg.name, "robcal_version": __version__,
         "config": cfg.path, "config_sha256": cfg.sha256,
@@ -149,7 +155,7 @@ def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[
     from robcal.procedure.result import noise_model
 
     out = assess(points, calibration, noise=noise_model(cfg), tolerance_mm=cfg.solver.tolerance_mm,
-                 reference=reference_from_run(calibration))
+                 reference=reference_from_run(calibration), alpha=cfg.check.alpha)
     out["tracker"] = ("assumed fixed since the calibration (no [cell.monuments]): a tracker that was "
                       "moved shows as a moved base")
     return out
@@ -191,4 +197,6 @@ def check_summary_lines(res: dict[str, Any]) -> list[str]:
         lines.append(f"drift: not assessed: {drift.get('reason')}")
     if drift.get("tracker"):
         lines.append(f"tracker: {drift['tracker']}")
-    return lines
+    from robcal.procedure.iso9283 import iso_lines
+
+    return lines + iso_lines(res.get("iso9283"))

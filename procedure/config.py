@@ -121,6 +121,23 @@ class SolverConfig:
 
 
 @dataclass(frozen=True)
+class Iso9283Config:
+    """ISO 9283 pose accuracy and repeatability: the cube's five poses, ``cycles`` times."""
+
+    cycles: int = 30
+    cube_side_mm: float = 400.0
+    centre: Pose | None = None     # flange pose at P1 (the cube's centre); default [procedure].home
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """``[check]``: what a recalibration check does besides the verification points."""
+
+    alpha: float = 0.01             # level of the drift test
+    iso9283: Iso9283Config | None = None
+
+
+@dataclass(frozen=True)
 class RunConfig:
     path: str
     name: str
@@ -132,6 +149,7 @@ class RunConfig:
     mock: dict[str, Any] | None
     raw: dict[str, Any] = field(repr=False)
     sha256: str = ""
+    check: CheckConfig = field(default_factory=CheckConfig)
 
     def with_addresses(self, tracker_options: dict[str, Any],
                        robot_options: dict[str, Any]) -> RunConfig:
@@ -376,6 +394,8 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         raise ConfigError(f"{file}: [solver.robot_errors] needs [robot].model (the nominal kinematic "
                           "model the errors perturb)")
 
+    check = _check_config(top.sub("check"), conv)
+
     mock = None
     if top.has("mock"):
         mock = copy.deepcopy(top.raw("mock"))
@@ -385,7 +405,23 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
 
     return RunConfig(path=file, name=name, tracker=tracker, robot=robot, safety=safety,
                      procedure=procedure, solver=solver, mock=mock, raw=data,
-                     sha256=_canonical_hash(data))
+                     sha256=_canonical_hash(data), check=check)
+
+
+def _check_config(ck: Reader | None, conv: str) -> CheckConfig:
+    if ck is None:
+        return CheckConfig()
+    iso = None
+    it = ck.sub("iso9283")
+    if it is not None:
+        iso = Iso9283Config(
+            cycles=it.integer("cycles", 30, min=2),
+            cube_side_mm=it.number("cube_side_mm", 400.0, min=0.0, min_open=True),
+            centre=_pose(it, "centre", conv, it.raw("centre")) if it.has("centre") else None)
+        it.done()
+    out = CheckConfig(alpha=ck.number("alpha", 0.01, min=0.0, max=0.5, min_open=True), iso9283=iso)
+    ck.done()
+    return out
 
 
 #: The mark a shipped template puts on every line the user must fill in for their cell.

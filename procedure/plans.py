@@ -209,9 +209,44 @@ def check_targets(targets: dict[str, list[Target]]) -> dict[str, list[Target]]:
     return {"axis": targets["axis"][:1], "tcp": [], "sample": [], "verify": targets["verify"]}
 
 
+def iso9283_poses(cfg: RunConfig) -> list[Pose]:
+    """The ISO 9283 test poses P1…P5 (flange poses, base frame): P1 the cube's centre, P2…P5 on
+    the diagonal plane through the cube's ±X edges (C1-C2-C7-C8), each 10 % of the cube's
+    diagonal from its corner, i.e. c + 0.8·h·(±1, ±1, ±1) with the Y and Z signs equal:
+    P2 (+,+,+), P3 (−,+,+), P4 (−,−,−), P5 (+,−,−); the orientation of P1 throughout."""
+    iso = cfg.check.iso9283
+    if iso is None:
+        return []
+    centre = iso.centre or cfg.procedure.home
+    h = iso.cube_side_mm / 2.0
+    c = centre.translation_mm
+    signs = [(1, 1, 1), (-1, 1, 1), (-1, -1, -1), (1, -1, -1)]
+    return [centre] + [Pose(centre.rotation, c + 0.8 * h * np.array(sg, dtype=float)) for sg in signs]
+
+
+def iso9283_plan(cfg: RunConfig) -> Plan:
+    """``cycles`` cycles over P1…P5, each pose approached from the previous one in the cycle;
+    a measurement per pose and cycle (phase ``iso``, index = pose number, repeat = cycle)."""
+    iso = cfg.check.iso9283
+    points: list[MeasuredPoint] = []
+    if iso is None:
+        return points
+    poses, speed = iso9283_poses(cfg), cfg.robot.speed_mm_s
+    yield Note(f"ISO 9283: poses P1…P5 of a {iso.cube_side_mm:g} mm cube, {iso.cycles} cycles")
+    for k in range(iso.cycles):
+        for j, pose in enumerate(poses, start=1):
+            label = f"iso9283 P{j} cycle {k + 1}"
+            yield Move(pose, label, speed)
+            yield Settle(label)
+            points.append((yield Measure("iso", j, label, k)))
+            yield Checkpoint(f"after {label}")
+    return points
+
+
 def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     """The scheduled recalibration check: measure home and the verification points with the
-    robot, to compare with a stored calibration (nothing is fitted)."""
+    robot, to compare with a stored calibration, then (with ``[check.iso9283]``) the ISO 9283
+    cycles."""
     proc, speed = cfg.procedure, cfg.robot.speed_mm_s
     points: list[MeasuredPoint] = []
     yield Note(f"recalibration check: home and {len(targets['verify'])} verification points")
@@ -219,6 +254,7 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     points += yield from measure_at(home, proc, speed)
     for t in targets["verify"]:
         points += yield from measure_at(t, proc, speed)
+    points += yield from iso9283_plan(cfg)
     yield Move(home.pose, "home (end)", speed)
     yield Note("check complete")
     return points

@@ -168,6 +168,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                 rec["provenance"] = extra_provenance
             journal.append(rec)
             n_points = sum(len(v) for v in targets.values()) * cfg.procedure.repeats
+            if check and cfg.check.iso9283 is not None:
+                n_points += 5 * cfg.check.iso9283.cycles
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet),
                             resume_hint=resume_hint or f"robcal run --resume {out}")
