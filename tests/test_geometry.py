@@ -202,3 +202,14 @@ def test_parse_hostport() -> None:
     for bad in ("127.0.0.1", ":5501", "host:http", "host:70000", "host:-1", ""):
         with pytest.raises(ConfigError, match=r"^--listen: expected HOST:PORT .*got"):
             parse_hostport(bad, what="--listen")
+
+
+def test_log_of_one_matrix_matches_the_stacked_path_also_near_a_half_turn() -> None:
+    """One matrix takes the closed form, a stack scipy: both give the same rotation vector."""
+    axis = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    for angle in (0.0, 1e-14, 1e-7, 0.3, 2.0, math.pi - 1e-5, math.pi - 1e-8):
+        r = exp_so3(axis * angle)
+        assert np.allclose(log_so3(r), log_so3(r[None])[0], atol=1e-9), angle
+        assert np.allclose(log_so3(r), axis * angle, atol=1e-9), angle
+    half = log_so3(rotation_about(axis, math.pi))
+    assert np.allclose(np.abs(half), np.abs(axis) * math.pi, atol=1e-9)

@@ -6,8 +6,8 @@ UR metres). A pose ``a_from_b`` maps b coordinates into a: ``p_a = R p_b + t``. 
 numpy, scipy and :mod:`robcal.errors` only; every other part of robcal may import it.
 
 - :mod:`.pose`: :class:`Pose` (one), :class:`Poses` (a stack as one object);
-- :mod:`.so3`: ``skew``, ``exp_so3``, ``log_so3`` (stacked), ``rotation_about``,
-  ``rotations_about_axes``;
+- :mod:`.so3`: ``skew``, ``exp_so3``, ``log_so3`` (stacked), ``rot_x/y/z``,
+  ``rotation_about``, ``rotations_about_axes``;
 - :mod:`.conventions`: KUKA A/B/C, FANUC W/P/R, UR rotation vector, quaternion (w, x, y, z);
 - :mod:`.polar`: tracker Hz / V / slope distance ↔ xyz (Leica's convention);
 - :mod:`.atmosphere`: group refractivity and Leica's ppm correction.
@@ -37,6 +37,9 @@ from robcal.geometry.so3 import (
     as_rotation_matrix,
     exp_so3,
     log_so3,
+    rot_x,
+    rot_y,
+    rot_z,
     rotation_about,
     rotation_angle_rad,
     rotations_about_axes,
@@ -65,6 +68,9 @@ __all__ = [
     "quat_wxyz_to_matrix",
     "quat_wxyz_to_matrix_many",
     "refractivity_ppm",
+    "rot_x",
+    "rot_y",
+    "rot_z",
     "rotation_about",
     "rotation_angle_rad",
     "rotations_about_axes",

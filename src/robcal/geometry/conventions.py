@@ -15,6 +15,8 @@ arrays with a leading axis, for trajectories and Monte Carlo draws.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
@@ -60,8 +62,12 @@ def matrix_to_kuka_abc_deg(r: ArrayLike) -> tuple[float, float, float]:
     m = as_rotation_matrix(r)
     if m.shape != (3, 3):
         raise SolverError(f"rotation: expected a 3×3 matrix, got shape {m.shape}")
-    a, b, c = (float(v) for v in matrix_to_kuka_abc_deg_many(m))
-    return a, b, c
+    # scalar arithmetic, the same as the stacked twin's: this runs every RSI cycle
+    cb = math.hypot(m[0, 0], m[1, 0])
+    b = math.degrees(math.atan2(-m[2, 0], cb))
+    if cb < _GIMBAL_COS:
+        return math.degrees(math.atan2(-m[0, 1], m[1, 1])), b, 0.0
+    return math.degrees(math.atan2(m[1, 0], m[0, 0])), b, math.degrees(math.atan2(m[2, 1], m[2, 2]))
 
 
 # ---- FANUC W/P/R -------------------------------------------------------------------------------

@@ -30,7 +30,16 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robcal.errors import UnreachableError
-from robcal.geometry import FloatArray, Pose, log_so3, rotation_about, rotations_about_axes
+from robcal.geometry import (
+    FloatArray,
+    Pose,
+    log_so3,
+    rot_x,
+    rot_y,
+    rot_z,
+    rotation_about,
+    rotations_about_axes,
+)
 
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
 IK_TOL_MM = 1e-7
@@ -53,19 +62,7 @@ def tf(rot: FloatArray | None = None, trans: ArrayLike | None = None) -> FloatAr
     return m
 
 
-def rx(a: float) -> FloatArray:
-    """Rotation about x by ``a`` rad."""
-    return rotation_about([1.0, 0.0, 0.0], a)
-
-
-def ry(a: float) -> FloatArray:
-    """Rotation about y by ``a`` rad."""
-    return rotation_about([0.0, 1.0, 0.0], a)
-
-
-def rz(a: float) -> FloatArray:
-    """Rotation about z by ``a`` rad."""
-    return rotation_about([0.0, 0.0, 1.0], a)
+rx, ry, rz = rot_x, rot_y, rot_z  # short names for the models' closed forms
 
 
 class Kinematics:
