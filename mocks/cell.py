@@ -853,13 +853,15 @@ class Cell:
         joint_off = rr.number("joint_offset_sigma_deg", 0.01, min=0.0, max=1.0)
         link_err = rr.number("link_error_sigma_mm", 0.1, min=0.0, max=10.0)
         tilt = rr.number("axis_tilt_sigma_deg", 0.0, min=0.0, max=1.0)
+        gear = rr.number("gear_ratio_sigma_ppm", 0.0, min=0.0, max=10000.0)
         rep = rr.number("repeatability_mm", _kin.REPEATABILITY_MM[model], min=0.0, max=5.0)
         link_radius = rr.number("link_radius_mm", 0.0, min=0.0, max=500.0)
         rr.done()
         nominal = nominal.with_home(home)
         true = perturbed(nominal, np.random.default_rng(arm_ss),
                          joint_offset_sigma_rad=math.radians(joint_off),
-                         link_error_sigma_mm=link_err, axis_tilt_sigma_rad=math.radians(tilt))
+                         link_error_sigma_mm=link_err, axis_tilt_sigma_rad=math.radians(tilt),
+                         gear_ratio_sigma=gear * 1e-6)
 
         # ---- truth ------------------------------------------------------------------------
         geo = np.random.default_rng(geo_ss)

@@ -7,7 +7,10 @@ partly absorbed into the fitted base pose and TCP. The tracker-noise covariance 
 that, so a fit that only reports it is over-confident against the robot's real mounting.
 
 This module propagates a prior on the robot's kinematic errors (type B, from the maker's
-accuracy figures or experience) linearly through the weighted least-squares fit:
+accuracy figures or experience) linearly through the weighted least-squares fit, and then
+checks that prior and the tracker noise model against the fit's residuals (:func:`self_check`,
+docs/solver.md): each term is scaled by the variance scale the residuals give it, with that
+scale's own degrees of freedom. The propagation:
 
     δparams = G S ε,   G = (Jᵀ W J)⁻¹ Jᵀ W,   ε ~ N(0, I),
 
@@ -43,10 +46,24 @@ class KinematicPrior:
     axis_tilt_sigma_deg: float = 0.0
 
 
-def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
-                         tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
-                         noise: TrackerNoise | None, prior: KinematicPrior) -> np.ndarray:
-    """9×9 covariance over (δθ rad, t mm, tcp mm) caused by the kinematic prior (linearised)."""
+@dataclass(frozen=True)
+class KinematicBudget:
+    """The linear propagation of the kinematic prior through the fit, per fitted point i:
+    ``jacobian`` (n, 3, 9) of the joint model, ``weights`` W_i (n, 3, 3) of the fit,
+    ``sensitivity`` (n, 3, m): the tracker-frame displacement of point i for each of the m error
+    parameters at its 1σ, and ``covariance`` (9×9) = (G S)(G S)ᵀ with G = (Jᵀ W J)⁻¹ Jᵀ W."""
+
+    jacobian: np.ndarray
+    weights: np.ndarray
+    sensitivity: np.ndarray
+    covariance: np.ndarray
+
+
+def kinematic_budget(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
+                     tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
+                     noise: TrackerNoise | None, prior: KinematicPrior) -> KinematicBudget:
+    """The kinematic prior's sensitivities and its 9×9 covariance over (δθ rad, t mm, tcp mm)
+    (linearised; O(n·m) memory: the weights are block-diagonal, one 3×3 per point)."""
     try:
         nom = nominal(model)
     except ValueError as exc:
@@ -56,18 +73,16 @@ def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: 
     p = np.asarray(tcp_mm, dtype=float)
     flanges = [nom.fk(qi) for qi in q]
     n = len(flanges)
-    jac = np.zeros((3 * n, 9))
+    jac = np.zeros((n, 3, 9))
     for i, f in enumerate(flanges):
         b = f.rotation @ p + f.translation_mm
-        jac[3 * i:3 * i + 3] = np.hstack([-skew(r @ b), np.eye(3), r @ f.rotation])
+        jac[i] = np.hstack([-skew(r @ b), np.eye(3), r @ f.rotation])
     if noise is None:
-        w = np.eye(3 * n)
+        w = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     else:
-        covs = noise.covariance(np.asarray(tracker_points_mm, dtype=float))
-        w = np.zeros((3 * n, 3 * n))
-        for i, c in enumerate(covs):
-            w[3 * i:3 * i + 3, 3 * i:3 * i + 3] = np.linalg.inv(c)
-    gain = np.linalg.solve(jac.T @ w @ jac, jac.T @ w)  # (9, 3n)
+        w = np.linalg.inv(noise.covariance(np.asarray(tracker_points_mm, dtype=float)))
+    wj = w @ jac  # (n, 3, 9)
+    h = np.einsum("nak,nal->kl", jac, wj)
     nominal_pts = np.array([f.apply(p) for f in flanges])
     j = nom.n_joints
     # 1σ of every entry of the error vector, in its units (rad, mm, rad)
@@ -81,13 +96,264 @@ def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: 
         errors = np.zeros(nom.n_error_parameters)
         errors[k] = sigma
         arm = nom.with_errors(errors)
-        moved = np.array([arm.fk(qi).apply(p) for qi in q])
-        columns.append(gain @ ((moved - nominal_pts) @ r.T).ravel())
-    if not columns:
-        return np.zeros((9, 9))
-    gs = np.array(columns).T  # (9, m): the fit's response to each 1σ error
-    cov: np.ndarray = gs @ gs.T
-    return cov
+        ms = np.array([arm.fk_matrix(qi) for qi in q])
+        moved = ms[:, :3, :3] @ p + ms[:, :3, 3]
+        columns.append((moved - nominal_pts) @ r.T)
+    sens = np.stack(columns, axis=-1) if columns else np.zeros((n, 3, 0))
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, sens))  # (9, m): the fit's response
+    return KinematicBudget(jac, w, sens, gs @ gs.T)
+
+
+def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
+                         tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
+                         noise: TrackerNoise | None, prior: KinematicPrior) -> np.ndarray:
+    """9×9 covariance over (δθ rad, t mm, tcp mm) caused by the kinematic prior (linearised)."""
+    return kinematic_budget(model, joints_rad, tracker_from_base, tcp_mm, tracker_points_mm,
+                            noise, prior).covariance
+
+
+# ---- the budget checks itself against the residuals --------------------------------------------
+
+#: level of the self-check's two tests (noise model, kinematic prior)
+SELF_CHECK_ALPHA = 0.05
+#: below this many effective degrees of freedom a scale estimated from the data is too uncertain
+#: to claim a coverage probability with
+MIN_DOF_FOR_COVERAGE = 3.0
+
+
+@dataclass(frozen=True)
+class ScaleTest:
+    """One variance scale of the budget tested against the residuals: the stated model has
+    scale 1; ``estimate`` is the maximum-likelihood scale of the variance (σ_true/σ_stated =
+    √estimate), ``interval`` its 95 % likelihood interval, ``dof`` its effective degrees of
+    freedom (2·estimate²/var), ``p_value`` of the likelihood-ratio test of scale 1 (χ²₁),
+    ``used`` the scale applied to the term."""
+
+    name: str
+    estimate: float
+    interval: tuple[float, float]
+    dof: float
+    p_value: float
+    rejected: bool
+    used: float
+    used_dof: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"estimate": self.estimate, "sigma_ratio": float(np.sqrt(max(self.estimate, 0.0))),
+                "interval_95": list(self.interval), "dof": self.dof, "p_value": self.p_value,
+                "rejected": self.rejected, "scale_used": self.used,
+                "dof_used": None if not np.isfinite(self.used_dof) else self.used_dof}
+
+
+@dataclass(frozen=True)
+class SelfCheck:
+    """What the residuals say about the budget (docs/solver.md, "The budget checks itself").
+
+    ``noise``: the tracker-noise model's variance scale a; ``prior``: the kinematic prior's
+    variance scale b. ``covariance`` = a_used · C_fit + b_used · C_kinematic. ``dof_eff``
+    (Welch-Satterthwaite over the two scaled terms, weighted by their share of the 9-parameter
+    covariance), ``k`` = t₀.₉₇₅(dof_eff), ``region_d2_95`` = 9·F₀.₉₅(9, dof_eff) (χ²₉ when dof_eff is
+    inf): the 95 % region is d² ≤ region_d2_95. ``coverage_claimed`` is False when a scale had
+    to be estimated from fewer than MIN_DOF_FOR_COVERAGE degrees of freedom."""
+
+    alpha: float
+    dof_residuals: int
+    dof_noise_only: int
+    expected_cost: float
+    observed_cost: float
+    noise: ScaleTest
+    prior: ScaleTest
+    covariance: np.ndarray
+    dof_eff: float
+    k: float
+    region_d2_95: float
+    coverage_claimed: bool
+    verdict: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"alpha": self.alpha, "dof_residuals": self.dof_residuals,
+                "dof_outside_prior": self.dof_noise_only,
+                "expected_weighted_cost": self.expected_cost, "observed_weighted_cost": self.observed_cost,
+                "noise": self.noise.as_dict(), "robot_prior": self.prior.as_dict(),
+                "dof_eff": None if not np.isfinite(self.dof_eff) else self.dof_eff, "k": self.k,
+                "region_d2_95": self.region_d2_95, "coverage_claimed": self.coverage_claimed,
+                "verdict": self.verdict}
+
+
+def _whiten(w: np.ndarray) -> np.ndarray:
+    """Per point C_iᵀ with C_i C_iᵀ = W_i, so |C_iᵀ r|² = rᵀ W_i r."""
+    return np.swapaxes(np.linalg.cholesky(w), -1, -2)
+
+
+def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: np.ndarray, *,
+               noise_known: bool, alpha: float = SELF_CHECK_ALPHA) -> SelfCheck:
+    """Test the budget (noise model + kinematic prior) against the fit's residuals and scale
+    what the data reject. ``residuals_mm`` (n, 3) of the points the fit used, in the budget's
+    order; ``cov_fit_unit`` the fit's 9×9 covariance for the stated noise (H⁻¹; without a noise
+    model, for unit variance).
+
+    In the whitened space z = Wʰ r the residuals are z = P (ξ + A ε), ξ ~ N(0, a I) the noise,
+    A = Wʰ S the prior's sensitivities, ε ~ N(0, b I), P the projection the fit leaves. With
+    B = P A = U Λ Vᵀ, the components u = Uᵀ z have variances a + b λ_k², the rest of z (the
+    residual directions no prior error reaches) has variance a alone: that separates the two.
+    """
+    from scipy import optimize, stats
+
+    ct = _whiten(budget.weights)
+    n = ct.shape[0]
+    jw = np.einsum("nab,nbk->nak", ct, budget.jacobian).reshape(3 * n, 9)
+    aw = np.einsum("nab,nbm->nam", ct, budget.sensitivity).reshape(3 * n, -1)
+    z = np.einsum("nab,nb->na", ct, np.asarray(residuals_mm, dtype=float)).ravel()
+    q, _ = np.linalg.qr(jw)
+    z = z - q @ (q.T @ z)
+    bmat = aw - q @ (q.T @ aw)
+    dof = 3 * n - 9
+    if bmat.shape[1]:
+        u, lam, _ = np.linalg.svd(bmat, full_matrices=False)
+        keep = lam > 1e-6 * max(float(lam.max()), 1e-300)
+        u, lam = u[:, keep], lam[keep]
+    else:
+        u, lam = np.zeros((3 * n, 0)), np.zeros(0)
+    comp = u.T @ z
+    lam2 = lam**2
+    cost = float(z @ z)
+    c_perp = max(cost - float(comp @ comp), 0.0)
+    d_perp = dof - lam.size
+
+    def nll(a: float, b: float) -> float:
+        v = a + b * lam2
+        return 0.5 * float(np.sum(np.log(v) + comp**2 / v) + d_perp * np.log(a) + c_perp / a)
+
+    def fit(a_fixed: float | None, b_fixed: float | None) -> tuple[float, float, float]:
+        """Maximum likelihood over the scales not fixed: (a, b, −log L)."""
+        if a_fixed is not None and b_fixed is not None:
+            return a_fixed, b_fixed, nll(a_fixed, b_fixed)
+        if a_fixed is None and b_fixed is None:
+            best = None
+            a0 = np.log(max(cost / max(dof, 1), 1e-12))
+            for x0 in ([a0, -3.0], [a0, 0.0], [0.0, 3.0]):
+                res = optimize.minimize(lambda x: nll(float(np.exp(x[0])), float(np.exp(x[1]))), x0,
+                                        method="Nelder-Mead",
+                                        options={"xatol": 1e-8, "fatol": 1e-10, "maxiter": 4000})
+                if best is None or res.fun < best.fun:
+                    best = res
+            assert best is not None
+            return float(np.exp(best.x[0])), float(np.exp(best.x[1])), float(best.fun)
+
+        def one(x: float) -> float:
+            return nll(float(np.exp(x)), b_fixed) if a_fixed is None else nll(a_fixed, float(np.exp(x)))  # type: ignore[arg-type]
+
+        res = optimize.minimize_scalar(one, bounds=(-30.0, 20.0), method="bounded",
+                                       options={"xatol": 1e-9})
+        v = float(np.exp(res.x))
+        return (v, b_fixed, float(res.fun)) if a_fixed is None else (a_fixed, v, float(res.fun))  # type: ignore[return-value]
+
+    def info(a: float, b: float) -> np.ndarray:
+        """Fisher information of (a, b)."""
+        v = a + b * lam2
+        return 0.5 * np.array([[np.sum(1 / v**2) + d_perp / a**2, np.sum(lam2 / v**2)],
+                               [np.sum(lam2 / v**2), np.sum(lam2**2 / v**2)]])
+
+    def interval(est: float, nu: float) -> tuple[float, float]:
+        """95 % interval of a variance scale with ν degrees of freedom (est·ν/χ²_ν)."""
+        if not (nu > 1e-3 and est > 0):
+            return (0.0, float("inf"))
+        if not np.isfinite(nu):
+            return (est, est)
+        lo_q, hi_q = float(stats.chi2.ppf(0.975, nu)), float(stats.chi2.ppf(0.025, nu))
+        return (est * nu / lo_q if lo_q > 0 else 0.0, est * nu / hi_q if hi_q > 0 else float("inf"))
+
+    have_prior = lam.size > 0
+    bfix = None if have_prior else 0.0
+    a_hat, b_hat, l_full = fit(None, bfix)
+    # likelihood-ratio tests (χ²₁) of the stated scales, the other scale free
+    def lr_p(nll_restricted: float) -> float:
+        return float(stats.chi2.sf(max(2 * (nll_restricted - l_full), 0.0), 1))
+
+    p_noise = lr_p(fit(1.0, bfix)[2]) if noise_known else float("nan")
+    p_prior = lr_p(fit(None, 1.0)[2]) if have_prior else float("nan")
+    rej_noise = (not noise_known) or p_noise < alpha
+    rej_prior = have_prior and p_prior < alpha
+    # The scales used are always the data's (maximum likelihood, both at once), whatever the
+    # tests say: with the few effective degrees of freedom a run gives the kinematic scale, a
+    # pretest ("keep the prior unless rejected") misses a 2× arm often enough to under-cover
+    # (docs/solver.md); the estimate with its own degrees of freedom (F / Student t) does not.
+    a_use, b_use = a_hat, b_hat
+    if have_prior:
+        # at the boundary (the residuals show no kinematic error at all) the estimate and its
+        # dof both go to 0, which would drop the term: floor it at 2 standard deviations of the
+        # estimate around 0 (what the data cannot tell from 0)
+        b_use = max(b_hat, 2.0 / np.sqrt(info(a_hat, 0.0)[1, 1]))
+    fi = info(a_use, b_use if have_prior else 0.0)
+    cov_s = np.linalg.pinv(fi) if have_prior else np.diag([1.0 / fi[0, 0], np.inf])
+    var_a, var_b = float(cov_s[0, 0]), float(cov_s[1, 1])
+    nu_a = 2 * a_use**2 / var_a
+    nu_b = 2 * b_use**2 / var_b if have_prior else np.inf
+    cov_hat = (np.linalg.pinv(info(a_hat, b_hat)) if have_prior
+               else np.diag([1 / info(a_hat, 0.0)[0, 0], np.inf]))
+    nu_a_hat = float(2 * a_hat**2 / cov_hat[0, 0])
+    nu_b_hat = float(2 * b_hat**2 / cov_hat[1, 1]) if have_prior else 0.0
+    noise_t = ScaleTest("noise", a_hat, interval(a_hat, nu_a_hat), nu_a_hat, p_noise, bool(rej_noise),
+                        float(a_use), float(nu_a))
+    prior_t = ScaleTest("prior", b_hat, interval(b_hat, nu_b_hat), nu_b_hat, p_prior, bool(rej_prior),
+                        float(b_use), float(nu_b))
+    c_fit = a_use * np.asarray(cov_fit_unit, dtype=float)
+    c_kin = b_use * budget.covariance
+    total = c_fit + c_kin
+    # Welch-Satterthwaite for the region: in the space whitened by the total covariance, the
+    # fractions f of the 9 dimensions' variance that each scaled term carries give
+    # d² ≈ χ²₉ / (f_fit·χ²_νa/νa + f_kin·χ²_νb/νb), i.e. 9·F(9, ν_eff) with
+    # ν_eff = 1 / (f_fit²/νa + f_kin²/νb).
+    tinv = np.linalg.pinv(total, hermitian=True)
+    f_fit = float(np.trace(tinv @ c_fit)) / 9.0
+    f_kin = float(np.trace(tinv @ c_kin)) / 9.0
+    denom = (f_fit**2 / nu_a if np.isfinite(nu_a) and nu_a > 0 else 0.0) + (
+        f_kin**2 / nu_b if np.isfinite(nu_b) and nu_b > 0 else 0.0)
+    if (nu_a <= 0 and f_fit > 0) or (nu_b <= 0 and f_kin > 1e-12):
+        denom = np.inf
+    dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
+    if np.isfinite(dof_eff):
+        k = float(stats.t.ppf(0.975, max(dof_eff, 1.0)))
+        region = float(9 * stats.f.ppf(0.95, 9, max(dof_eff, 1.0)))
+    else:
+        k = 2.0
+        region = float(stats.chi2.ppf(0.95, 9))
+    claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
+    expected = float(dof + np.sum(lam2))
+    verdict = _verdict(noise_t, prior_t, noise_known, have_prior, claimed, dof_eff)
+    return SelfCheck(alpha, dof, int(d_perp), expected, cost, noise_t, prior_t, total, dof_eff, k,
+                     region, claimed, verdict)
+
+
+def _verdict(noise: ScaleTest, prior: ScaleTest, noise_known: bool, have_prior: bool, claimed: bool,
+             dof_eff: float) -> str:
+    """One sentence for the terminal and the report: each test, then the scales used."""
+    parts = []
+    if not noise_known:
+        parts.append(f"no noise model given: the noise variance is estimated from the residuals "
+                     f"({noise.estimate:.3g} mm², {noise.dof:.0f} dof)")
+    else:
+        what = "DISAGREES with" if noise.rejected else "agrees with"
+        parts.append(f"the tracker noise model {what} the residuals (σ × {np.sqrt(noise.estimate):.2f}, "
+                     f"p = {noise.p_value:.2g})")
+    if not have_prior:
+        parts.append("the kinematic prior leaves no trace in the residuals (not checkable)")
+    elif prior.rejected:
+        big = "LARGER" if prior.estimate > 1 else "SMALLER"
+        parts.append(f"the arm's errors are {big} than [solver.robot_errors] states (σ × "
+                     f"{np.sqrt(prior.estimate):.2f}, p = {prior.p_value:.2g})")
+    else:
+        parts.append(f"the kinematic prior agrees with the residuals (σ × {np.sqrt(prior.estimate):.2f}, "
+                     f"p = {prior.p_value:.2g})")
+    used = f"noise variance × {noise.used:.3g}"
+    if have_prior:
+        used += f", prior variance × {prior.used:.3g}"
+    if not claimed:
+        parts.append(f"{used}, on {dof_eff:.1f} effective degrees of freedom: NO coverage probability is "
+                     "claimed for this uncertainty")
+    elif np.isfinite(dof_eff):
+        parts.append(f"{used} as estimated from the residuals ({dof_eff:.1f} effective dof)")
+    return "; ".join(parts)
 
 
 def describe(prior: KinematicPrior) -> dict[str, Any]:

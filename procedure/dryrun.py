@@ -189,7 +189,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     holder: dict[str, Any] = {}
 
     def extra(cal: Any, res: dict[str, Any]) -> dict[str, Any]:
-        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"])
+        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"],
+                               res.get("region_d2_95"))
         cmp["wall_time_s"] = elapsed
         holder.update(cmp)
         return {"dry_run": cmp}
@@ -202,7 +203,10 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
         *summary_lines(res),
         f"base vs truth: {holder['base_error_mm'] * 1000:.1f} µm, {holder['base_error_arcsec']:.2f} arcsec;"
         f" TCP vs truth: {holder['tcp_error_mm'] * 1000:.1f} µm;"
-        f" truth inside the reported 95 % region: {'yes' if holder['truth_inside_95'] else 'NO'}",
+        f" truth inside the reported 95 % region: {'yes' if holder['truth_inside_95'] else 'NO'}"
+        f" (d² {holder['mahalanobis_d2']:.1f}, limit {holder['region_d2_95']:.1f})"
+        + ("" if (res.get("uncertainty_self_check") or {}).get("coverage_claimed", True)
+           else "; robcal claims NO coverage probability for this uncertainty (see the self-check)"),
     ]
     if design:
         lines.append(f"design: {design['summary']}")

@@ -174,6 +174,8 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
             + _table([["base position error", "mm", dry.get("base_error_mm")],
                       ["base rotation error", "arcsec", dry.get("base_error_arcsec")],
                       ["TCP error", "mm", dry.get("tcp_error_mm")],
+                      ["squared Mahalanobis distance of the truth (9 dof)", "", dry.get("mahalanobis_d2")],
+                      ["limit of the reported 95 % region", "", dry.get("region_d2_95")],
                       ["truth inside the reported 95 % region", "", str(inside)]],
                      ["quantity", "unit", "value"]))
     outliers = result.get("outlier_points", [])
@@ -224,6 +226,7 @@ p_tracker = R · p_base + t.</p>
 {_table(unc_rows, ['parameter', 'unit', '1σ x', '1σ y', '1σ z', f'k={k} x', f'k={k} y', f'k={k} z'])}
 <p class="small">{html.escape(str(unc.get('basis', '')))}</p>
 {_chi2_html(result)}
+{_self_check_html(result)}
 {dry_html}
 <h2>Verification</h2>
 {img('verify_initial')}{img('verify_optimized')}{img('rmse')}
@@ -252,6 +255,40 @@ def _chi2_html(result: dict[str, Any]) -> str:
             "model explains (variance factor "
             f"{vf:.2f}). On an uncalibrated robot this is its own positioning error; the uncertainty "
             "above accounts for it as stated in its basis.</p>")
+
+
+def _self_check_html(result: dict[str, Any]) -> str:
+    """What the residuals said about the uncertainty budget (docs/solver.md)."""
+    sc = result.get("uncertainty_self_check")
+    if not sc:
+        return ""
+    rows = []
+    for key, name in (("noise", "tracker noise model (+ repeatability)"), ("robot_prior", "robot kinematic prior")):
+        t = sc.get(key) or {}
+        if not t:
+            continue
+        lo, hi = (t.get("interval_95") or [float("nan"), float("nan")])[:2]
+        p = t.get("p_value")
+        rows.append([name, t.get("estimate"), f"{lo:.3g} … {hi:.3g}", t.get("dof"),
+                     "—" if p is None else f"{p:.3g}",
+                     "disagrees" if t.get("rejected") else "agrees", t.get("scale_used")])
+    cls = "warn" if (not sc.get("coverage_claimed", True)
+                     or any((sc.get(k) or {}).get("rejected") for k in ("noise", "robot_prior"))) else "pass"
+    dof = sc.get("dof_eff")
+    return (f"<h2>The uncertainty checked against the residuals</h2>"
+            f"<p>Expected weighted residual sum under the stated noise model and robot prior: "
+            f"{sc.get('expected_weighted_cost', float('nan')):.1f}; observed: "
+            f"{sc.get('observed_weighted_cost', float('nan')):.1f} ({sc.get('dof_residuals')} dof, "
+            f"{sc.get('dof_outside_prior')} of them out of the prior's reach). Each variance scale is "
+            f"tested against 1 (likelihood ratio, level {sc.get('alpha')}) and estimated from the "
+            "residuals; the reported covariance uses the estimates.</p>"
+            + _table(rows, ["term", "variance scale (1 = as stated)", "95 % interval", "dof",
+                            "p (scale = 1)", "test", "scale used"])
+            + f'<p class="{cls}">{html.escape(sc.get("verdict", ""))}. Coverage factor k = {sc.get("k", 2):.2f}'
+            + ("" if dof is None else f" (Student t, {dof:.1f} effective dof)")
+            + f"; the 95 % region of the 9 parameters is d² ≤ {sc.get('region_d2_95', float('nan')):.1f}"
+            + ("" if sc.get("coverage_claimed", True) else "; NO coverage probability is claimed")
+            + ".</p>")
 
 
 def _controller_html(result: dict[str, Any]) -> str:

@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
 from robcal.geometry import Pose, log_so3
-from robcal.procedure.budget import KinematicPrior, describe, kinematic_covariance
+from robcal.procedure.budget import KinematicPrior, describe, kinematic_budget, self_check
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import read_journal
 from robcal.procedure.outputs import write_measurements_csv, write_result_json
@@ -152,18 +152,38 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     out: dict[str, Any] = {"covariance_fit": cov_fit.tolist(),
                            "uncertainty_fit": cal.uncertainty.as_dict()}
     prior = cfg.solver.robot_errors
+    region = float(chi2_dist.ppf(0.95, 9))
+    k = 2.0
     if prior is not None and cfg.robot.model is not None:
         idx = [i for i, p in enumerate(points) if p.phase != "verify"]
-        cov_kin = kinematic_covariance(
+        noise = noise_model(cfg, reading_sigma_mm)
+        budget = kinematic_budget(
             cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
-            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise_model(cfg, reading_sigma_mm),
+            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
             KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
                            prior.axis_tilt_sigma_deg))
-        total = cov_fit + cov_kin
-        policy = ("fit covariance (tracker noise and repeatability) + the robot's kinematic errors "
-                  f"propagated through the fit ({describe(prior)})")
+        cov_kin = budget.covariance
         out["covariance_robot_kinematics"] = cov_kin.tolist()
         out["uncertainty_robot_kinematics"] = uncertainty_from_covariance(cov_kin).as_dict()
+        if cal.joint is not None:
+            # the budget checks itself against the residuals of the joint fit (the points it used)
+            used = np.asarray(cal.joint.used, dtype=bool)
+            sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
+                               _kin_cov_of(budget, used))
+            unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
+            check = self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
+                               noise_known=noise is not None)
+            total = check.covariance
+            k, region = check.k, check.region_d2_95
+            out["uncertainty_self_check"] = check.as_dict()
+            policy = ("fit covariance × noise scale + the robot's kinematic errors propagated through "
+                      f"the fit × prior scale ({describe(prior)}), both checked against the residuals: "
+                      + check.verdict)
+        else:
+            total = cov_fit + cov_kin
+            policy = ("fit covariance (tracker noise and repeatability) + the robot's kinematic errors "
+                      f"propagated through the fit ({describe(prior)}); not checked against the "
+                      f"residuals (method {cal.method}: only the joint fit has the budget's model)")
     elif cfg.solver.noise is not None and chi2 is not None and not chi2.passed and fit.variance_factor > 1:
         total = cov_fit * fit.variance_factor
         policy = (f"noise-model covariance scaled by the a-posteriori variance factor "
@@ -174,14 +194,27 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
         policy = ("noise-model covariance (χ² test passed)" if cfg.solver.noise is not None
                   else "covariance scaled by the a-posteriori variance factor (no noise model given)")
     out.update({"covariance": total.tolist(),
-                "uncertainty": uncertainty_from_covariance(total).as_dict() | {"basis": policy},
-                "covariance_policy": policy})
+                "uncertainty": uncertainty_from_covariance(total, k=k).as_dict() | {"basis": policy},
+                "covariance_policy": policy, "region_d2_95": region})
+    return out
+
+
+def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
+    """The kinematic covariance of the fit on the ``used`` points only (as the fit made it)."""
+    if used.all():
+        return np.asarray(budget.covariance)
+    wj = budget.weights[used] @ budget.jacobian[used]
+    h = np.einsum("nak,nal->kl", budget.jacobian[used], wj)
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, budget.sensitivity[used]))
+    out: np.ndarray = gs @ gs.T
     return out
 
 
 def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
-                     truth_tcp_mm: np.ndarray, covariance: Any = None) -> dict[str, Any]:
-    """Estimate − truth, and whether the truth lies in the reported 95 % region (χ², 9 dof)."""
+                     truth_tcp_mm: np.ndarray, covariance: Any = None,
+                     region_d2_95: float | None = None) -> dict[str, Any]:
+    """Estimate − truth, and whether the truth lies in the reported 95 % region: d² ≤
+    ``region_d2_95`` (the result's own threshold; χ²₉(0.95) when not given)."""
     r_hat = cal.tracker_from_base[:3, :3]
     d_theta = log_so3(truth_tracker_from_base.rotation @ r_hat.T)  # R_true = exp([δθ]×) R̂
     d_t = truth_tracker_from_base.translation_mm - cal.tracker_from_base[:3, 3]
@@ -190,6 +223,9 @@ def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
     cov = np.asarray(cal.covariance if covariance is None else covariance, dtype=float)
     d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
     d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
+    thr9 = float(chi2_dist.ppf(0.95, 9)) if region_d2_95 is None else float(region_d2_95)
+    # the 6-dof region with the same widening (F(6, ν) against F(9, ν) through the same ν)
+    thr6 = float(chi2_dist.ppf(0.95, 6)) * thr9 / float(chi2_dist.ppf(0.95, 9))
     return {
         "base_error_mm": float(np.linalg.norm(d_t)),
         "base_error_arcsec": float(np.linalg.norm(d_theta) * ARCSEC_PER_RAD),
@@ -198,10 +234,10 @@ def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
         "tcp_error_mm": float(np.linalg.norm(d_p)),
         "tcp_error_xyz_mm": d_p.tolist(),
         "mahalanobis_d2": d2,
-        "chi2_95_9dof": float(chi2.ppf(0.95, 9)),
-        "truth_inside_95": bool(d2 <= chi2.ppf(0.95, 9)),
+        "region_d2_95": thr9,
+        "truth_inside_95": bool(d2 <= thr9),
         "base_mahalanobis_d2": d2_base,
-        "base_truth_inside_95": bool(d2_base <= chi2.ppf(0.95, 6)),
+        "base_truth_inside_95": bool(d2_base <= thr6),
     }
 
 
@@ -239,10 +275,13 @@ def summary_lines(res: dict[str, Any]) -> list[str]:
         f"TCP (flange frame): {', '.join(f'{c:.3f}' for c in res.get('tcp_mm', []))} mm",
     ]
     if u.get("translation_expanded_mm"):
-        lines.append("expanded uncertainty (k=2): base "
+        lines.append(f"expanded uncertainty (k={u.get('k', 2.0):.2f}): base "
                      + "/".join(f"{v:.3f}" for v in u["translation_expanded_mm"]) + " mm, rotation "
                      + "/".join(f"{v:.1f}" for v in u["rotation_expanded_arcsec"]) + " arcsec, TCP "
                      + "/".join(f"{v:.3f}" for v in u.get("tcp_expanded_mm", [])) + " mm")
+    sc = res.get("uncertainty_self_check")
+    if sc:
+        lines.append("uncertainty self-check: " + sc["verdict"])
     v = res.get("verification") or {}
     if v.get("n_points"):
         lines.append(f"verification on {v['n_points']} points: RMSE {v['rmse_mm']:.4f} mm, max "

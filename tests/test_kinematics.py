@@ -229,3 +229,34 @@ def test_with_errors_one_parameter_at_a_time() -> None:
                                [0.5, 0.0, 0.0], atol=1e-9)
     with pytest.raises(ValueError, match="39 entries"):
         k.with_errors(np.zeros(5))
+
+
+def test_gear_ratio_errors_scale_each_joint_angle() -> None:
+    """A transmission error g turns joint i by (1 + g_i)·q_i: the true arm at q is the nominal
+    arm at the scaled angles, the same at q = 0, and the draws of the other errors (which come
+    first) are unchanged by asking for gear errors."""
+    nom = kr16_2()
+    kw = dict(joint_offset_sigma_rad=math.radians(0.01), link_error_sigma_mm=0.1)
+    plain = perturbed(nom, np.random.default_rng(5), **kw)
+    geared = perturbed(nom, np.random.default_rng(5), **kw, gear_ratio_sigma=200e-6)
+    only = perturbed(nom, np.random.default_rng(5), joint_offset_sigma_rad=0.0, link_error_sigma_mm=0.0,
+                     gear_ratio_sigma=200e-6)
+    g = only.joint_scales - 1.0
+    assert np.all(np.abs(g) > 0) and np.all(np.abs(g) < 5 * 200e-6)
+    q = np.radians([30.0, -60.0, 80.0, 20.0, 40.0, -90.0])
+    np.testing.assert_allclose(only.fk_matrix(q), nom.fk_matrix(q * (1.0 + g)), atol=1e-9)
+    np.testing.assert_allclose(only.fk_matrix(np.zeros(6)), nom.fk_matrix(np.zeros(6)), atol=1e-9)
+    # 200 ppm of 90° on A6 alone is 0.018°: the flange turns by that much more about its axis
+    d = only.fk(q).rotation @ nom.fk(q).rotation.T
+    assert 0 < math.degrees(math.acos(min(1.0, (np.trace(d) - 1) / 2))) < 0.2
+    # the other errors are drawn first, so adding gear errors keeps them
+    np.testing.assert_allclose(plain.joint_offsets_rad, geared.joint_offsets_rad)
+    np.testing.assert_allclose(plain.fk_matrix(np.zeros(6)), geared.fk_matrix(np.zeros(6)), atol=1e-9)
+    # the analytic Jacobian follows the scaled joints
+    j = geared.jacobian(q)
+    h = 1e-6
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = h
+        fd = (geared.fk_matrix(q + dq)[:3, 3] - geared.fk_matrix(q - dq)[:3, 3]) / (2 * h)
+        np.testing.assert_allclose(j[:3, i], fd, rtol=1e-5, atol=1e-6)

@@ -78,6 +78,7 @@ class Kinematics:
         max_joint_speed_rad_s: ArrayLike,
         *,
         joint_offsets_rad: ArrayLike | None = None,
+        joint_scales: ArrayLike | None = None,
         home_joints_rad: ArrayLike | None = None,
         closed_form: ClosedForm | None = None,
         parent: Kinematics | None = None,
@@ -100,6 +101,11 @@ class Kinematics:
                else np.asarray(joint_offsets_rad, dtype=np.float64).reshape(self.n_joints))
         off.setflags(write=False)
         self.joint_offsets_rad: FloatArray = off
+        #: transmission (gear-ratio) factors: joint i turns by joint_scales[i]·q_i (+ its offset)
+        sc = (np.ones(self.n_joints) if joint_scales is None
+              else np.asarray(joint_scales, dtype=np.float64).reshape(self.n_joints))
+        sc.setflags(write=False)
+        self.joint_scales: FloatArray = sc
         home = (np.zeros(self.n_joints) if home_joints_rad is None
                 else np.asarray(home_joints_rad, dtype=np.float64).reshape(self.n_joints))
         home.setflags(write=False)
@@ -124,7 +130,7 @@ class Kinematics:
     def _frames(self, q: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray]:
         """Joint frames (rotation, origin) in the base frame, before each joint's own rotation,
         and base_from_flange (4×4)."""
-        theta = q + self.joint_offsets_rad
+        theta = q * self.joint_scales + self.joint_offsets_rad
         rots = rotations_about_axes(self._axes, theta)  # every joint's own rotation at once
         r = np.eye(3)
         p = np.zeros(3)
@@ -163,7 +169,7 @@ class Kinematics:
         p = flange[:3, 3]
         j = np.empty((6, self.n_joints))
         for i, (r, o) in enumerate(frames):
-            w = r @ self._axes[i]
+            w = r @ self._axes[i] * self.joint_scales[i]
             j[:3, i] = np.cross(w, p - o)
             j[3:, i] = w
         return j, flange
@@ -388,10 +394,21 @@ class Kinematics:
         """The same arm with another home configuration (rad)."""
         k = Kinematics(self.name, list(self._origins), list(self._axes), self._tool,
                        self.joint_limits_rad, self.max_joint_speed_rad_s,
-                       joint_offsets_rad=self.joint_offsets_rad, home_joints_rad=home_joints_rad,
-                       closed_form=self._closed_form, parent=self._parent)
+                       joint_offsets_rad=self.joint_offsets_rad, joint_scales=self.joint_scales,
+                       home_joints_rad=home_joints_rad, closed_form=self._closed_form, parent=self._parent)
         k._dh = dict(self._dh)
         return k
+
+    def with_joint_scales(self, scales: ArrayLike, *, name: str | None = None) -> Kinematics:
+        """This arm with transmission (gear-ratio) errors: joint i turns by scales[i]·q_i. Not an
+        entry of :meth:`with_errors` (the uncertainty budget's prior does not list it); the
+        simulated cell uses it as an error the prior does not know. IK is solved numerically."""
+        sc = np.asarray(scales, dtype=np.float64).reshape(self.n_joints)
+        return Kinematics(name or self.name, list(self._origins), list(self._axes), self._tool,
+                          self.joint_limits_rad, self.max_joint_speed_rad_s,
+                          joint_offsets_rad=self.joint_offsets_rad, joint_scales=self.joint_scales * sc,
+                          home_joints_rad=self.home_joints_rad, closed_form=None,
+                          parent=self._parent or self)
 
     @property
     def geometry(self) -> dict[str, FloatArray]:
