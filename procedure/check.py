@@ -22,7 +22,7 @@ import numpy as np
 from robcal import __version__
 from robcal.errors import InputFileError
 from robcal.procedure.config import RunConfig
-from robcal.procedure.outputs import write_result_json
+from robcal.procedure.formats import write_json
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver.verify import verify
 
@@ -181,7 +181,7 @@ def finish_check(cfg: RunConfig, outcome: Any, calibration: dict[str, Any],
     res = evaluate(cfg, outcome.points, calibration)
     res["devices"] = outcome.devices
     res["simulated"] = simulated
-    out = write_result_json(res, Path(outcome.out_dir) / "check.json")
+    out = write_json(res, Path(outcome.out_dir) / "check.json")
     if history is not None:
         append_history(history, res)
     return res, out

@@ -172,8 +172,9 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
 
     Returns the report path and a few summary lines for the terminal.
     """
-    from robcal.procedure.result import finish_run, summary_lines, truth_comparison
+    from robcal.procedure.result import finish_run, truth_comparison
     from robcal.procedure.session import execute
+    from robcal.procedure.summary import summary_lines
 
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")

@@ -14,8 +14,8 @@ from robcal import __version__
 from robcal.geometry import Pose, log_so3
 from robcal.procedure.budget import KinematicPrior, describe, kinematic_budget, self_check
 from robcal.procedure.config import RunConfig
+from robcal.procedure.formats import write_json, write_measurements_csv
 from robcal.procedure.journal import read_journal
-from robcal.procedure.outputs import write_measurements_csv, write_result_json
 from robcal.procedure.report import write_report
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
@@ -250,7 +250,7 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
                        getattr(outcome, "targets", None))
     if extra:
         res.update(extra(cal, res) if callable(extra) else extra)
-    write_result_json(res, out / "result.json")
+    write_json(res, out / "result.json")
     return write_report(res, out)
 
 
@@ -263,27 +263,3 @@ def points_from_journal(journal_path: str | Path) -> list[MeasuredPoint]:
         if rec["type"] == "done" and isinstance(rec.get("response"), dict) and "phase" in rec["response"]:
             by_seq[int(rec["seq"])] = MeasuredPoint.from_json(rec["response"])
     return [by_seq[k] for k in sorted(by_seq)]
-
-
-def summary_lines(res: dict[str, Any]) -> list[str]:
-    """A few lines for the terminal: the result, its uncertainty and the verification verdict."""
-    k = res.get("tracker_from_base_kuka", {})
-    u = res.get("uncertainty", {})
-    lines = [
-        "tracker_from_base (base → tracker): X {x_mm:.3f} Y {y_mm:.3f} Z {z_mm:.3f} mm, "
-        "A {a_deg:.4f} B {b_deg:.4f} C {c_deg:.4f} deg".format(**k) if k else "",
-        f"TCP (flange frame): {', '.join(f'{c:.3f}' for c in res.get('tcp_mm', []))} mm",
-    ]
-    if u.get("translation_expanded_mm"):
-        lines.append(f"expanded uncertainty (k={u.get('k', 2.0):.2f}): base "
-                     + "/".join(f"{v:.3f}" for v in u["translation_expanded_mm"]) + " mm, rotation "
-                     + "/".join(f"{v:.1f}" for v in u["rotation_expanded_arcsec"]) + " arcsec, TCP "
-                     + "/".join(f"{v:.3f}" for v in u.get("tcp_expanded_mm", [])) + " mm")
-    sc = res.get("uncertainty_self_check")
-    if sc:
-        lines.append("uncertainty self-check: " + sc["verdict"])
-    v = res.get("verification") or {}
-    if v.get("n_points"):
-        lines.append(f"verification on {v['n_points']} points: RMSE {v['rmse_mm']:.4f} mm, max "
-                     f"{v['max_error_mm']:.4f} mm: {'PASSED' if v.get('passed') else 'FAILED'}")
-    return [line for line in lines if line]

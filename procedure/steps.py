@@ -14,8 +14,6 @@ import numpy as np
 
 from robcal.geometry import Pose
 
-PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")
-
 
 @dataclass(frozen=True)
 class Move:

@@ -58,8 +58,9 @@ def _run(args: argparse.Namespace) -> int:
     from robcal.procedure.config import load_config, refuse_placeholders
     from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
-    from robcal.procedure.result import finish_run, summary_lines
+    from robcal.procedure.result import finish_run
     from robcal.procedure.session import JOURNAL, execute
+    from robcal.procedure.summary import summary_lines
 
     if args.resume:
         config = args.config or _config_for_resume(args.resume)
