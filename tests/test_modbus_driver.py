@@ -201,3 +201,40 @@ def test_write_verification_catches_a_register_that_does_not_hold(cell: Cell) ->
         with pytest.raises(ProtocolError, match="holding registers 145 reads back 0"):
             robot.move_linear(offset(start, 5, 0, 0), speed_mm_s=50.0)
         assert mock.stats["moves"] == 0  # nothing triggered
+
+
+def test_cli_robot_read_and_move(cell: Cell, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from robcal.cli import main
+
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        opts = ["--driver", "modbus", "--option", f"url={mock.url}", "--option", "profile=robcal-mailbox"]
+        assert main(["robot", "read", *opts, "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        x, y, z, a, b, c = cell.robot.flange_nominal().to_kuka()
+        assert out["pose"][:3] == pytest.approx([x, y, z], abs=0.0006)
+        assert out["values"]["map_version"] == 1 and out["calibration_refusal"] == ""
+        assert main(["robot", "move", *opts, "--pose", f"{x - 20},{y},{z},{a},{b},{c}", "--speed", "100",
+                     "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["pose"][0] == pytest.approx(x - 20, abs=0.0006)
+        assert out["link"]["moves"] == 1 and out["link"]["requests"] > 3
+
+
+def test_heartbeat_keeps_a_move_alive_and_its_loss_stops_it(cell: Cell, tmp_path) -> None:
+    from robcal.drivers.modbus.profile import profile_path
+
+    text, _ = profile_path("robcal-mailbox")
+    fast = tmp_path / "fast_hb.toml"
+    fast.write_text(text.replace("period_s = 0.5\ntimeout_s = 2.0", "period_s = 0.05\ntimeout_s = 0.3"))
+    with ModbusRobotMock(cell, str(fast)) as mock, robot_for(mock, str(fast)) as robot:
+        start = robot.read_pose().base_from_flange
+        # a 1.5 s move (wall) outlives the mock's 0.3 s watchdog only because the driver beats
+        robot.move_linear(offset(start, -30.0, 0, 0), speed_mm_s=1.0)
+        assert mock.result == 1
+        robot._hb_stop.set()  # the driver's heartbeat stops (robcal gone, link half-open)
+        robot._hb_thread.join(1.0)  # type: ignore[union-attr]
+        with pytest.raises(RobotFaultError, match="heartbeat lost"):
+            robot.move_linear(start, speed_mm_s=1.0)
+        assert mock.error == 5
