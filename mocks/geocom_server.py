@@ -53,6 +53,7 @@ import numpy as np
 
 from robcal.geometry import atmospheric_ppm, polar_to_xyz, xyz_to_polar
 from robcal.mocks._serving import Link, PtyLineServer, TcpLineServer, sim_sleep
+from robcal.tomlcheck import Reader
 
 log = logging.getLogger(__name__)
 
@@ -655,6 +656,34 @@ class GeoComMock:
         return [self._d(self.state.hz), self._d(self.state.v)]
 
 
+def _read_geocom_options(r: Reader) -> dict[str, Any]:
+    """The :class:`GeoComMock` keyword options of a ``[mock.geocom]`` table (defaults: the
+    constructor's)."""
+    def triple(key: str, default: tuple[int, int, int]) -> tuple[int, int, int]:
+        v = r.vector(key, 3, default, what="integers",
+                     check=lambda a: None if all(x == int(x) >= 0 for x in a) else "expected integers >= 0")
+        assert v is not None
+        a, b, c = (int(x) for x in v)
+        return a, b, c
+
+    return {
+        "precision": r.integer("precision", 7, min=0),
+        "crc_supported": r.boolean("crc_supported", True),
+        "values_on_error": r.boolean("values_on_error", True),
+        "strict_code": r.integer("strict_code", 3080, min=0),
+        "aut_licence": r.boolean("aut_licence", True),
+        "name": r.string("name", "TS60"),
+        "serial": r.integer("serial", 1907113, min=0),
+        "geocom_version": triple("geocom_version", (1, 60, 0)),
+        "firmware": triple("firmware", (7, 0, 2)),
+        "edm_time_scale": r.number("edm_time_scale", 1.0, min=0.0, min_open=True),
+        "slew_rad_s": r.number("slew_rad_s", 1.5, min=0.0, min_open=True),
+        "atr_field_rad": r.number("atr_field_rad", 0.016, min=0.0, min_open=True),
+        "edm_beam_rad": r.number("edm_beam_rad", 0.003, min=0.0, min_open=True),
+        "signed_trid_wrap": r.boolean("signed_trid_wrap", True),
+    }
+
+
 class GeoComServer(TcpLineServer):
     """The GeoCOM mock on TCP (127.0.0.1, port 0 unless given). ``.mock`` is the instrument."""
 
@@ -663,6 +692,18 @@ class GeoComServer(TcpLineServer):
         super().__init__(mock, host=host, port=port, name="geocom-mock")
         mock.stopping = self.stopping
         self.mock = mock
+
+    @classmethod
+    def from_table(cls, cell: Any, table: dict[str, Any], *, where: str = "[mock.geocom]",
+                   file: str | None = None) -> GeoComServer:
+        """From a ``[mock.geocom]`` table through the strict reader: an unknown key or a value
+        of the wrong type is a ConfigError naming the table and the key."""
+        r = Reader(table, where, file)
+        host = r.string("host", "127.0.0.1")
+        port = r.integer("port", 0, min=0)
+        options = _read_geocom_options(r)
+        r.done()
+        return cls(cell, host=host, port=port, **options)
 
 
 class GeoComPtyServer(PtyLineServer):
@@ -681,7 +722,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     TCP; ``table`` (``[mock.geocom]``) holds the :class:`GeoComMock` options (and host/port)."""
     from robcal.mocks.serve import RunningMock
 
-    srv = GeoComServer(cell, **table)
+    srv = GeoComServer.from_table(cell, table, where=request.where, file=request.file)
     srv.start()
     return RunningMock(address={"url": srv.url}, driver_options={"url": srv.url}, close=srv.stop,
                        text=srv.url, check=srv.check, device=srv)

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from robcal.mocks._serving import Link, TcpLineServer, sim_sleep
+from robcal.tomlcheck import Reader
 
 log = logging.getLogger(__name__)
 
@@ -300,6 +301,25 @@ class T2saServer(TcpLineServer):
         super()._stop()
         self.mock.join()
 
+    @classmethod
+    def from_table(cls, cell: Any, table: dict[str, Any], *, where: str = "[mock.t2sa]",
+                   file: str | None = None, laser: str = "LOFF") -> T2saServer:
+        """From a ``[mock.t2sa]`` table through the strict reader: an unknown key or a value of
+        the wrong type is a ConfigError naming the table and the key. ``laser``: the default of
+        the table's ``laser`` key."""
+        r = Reader(table, where, file)
+        host = r.string("host", "127.0.0.1")
+        port = r.integer("port", 0, min=0)
+        options = {
+            "laser": r.choice("laser", laser, ("LOFF", "LON")),
+            "warmup_s": r.number("warmup_s", 60.0, min=0.0),
+            "default_measure_s": r.number("default_measure_s", 1.0, min=0.0, min_open=True),
+            "slew_rad_s": r.number("slew_rad_s", 3.0, min=0.0, min_open=True),
+            "event_every": r.integer("event_every", 0, min=0),
+        }
+        r.done()
+        return cls(cell, host=host, port=port, **options)
+
 
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     """The mock registry's factory (:mod:`robcal.mocks.serve`): a T2SA tracker on loopback TCP;
@@ -307,8 +327,8 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     its own from the command line, the laser is on (warmed up) unless the table says otherwise."""
     from robcal.mocks.serve import RunningMock
 
-    options = {"laser": "LON", **table} if request.standalone else dict(table)
-    srv = T2saServer(cell, **options)
+    srv = T2saServer.from_table(cell, table, where=request.where, file=request.file,
+                                laser="LON" if request.standalone else "LOFF")
     srv.start()
     return RunningMock(address={"url": srv.url}, driver_options={"url": srv.url}, close=srv.stop,
                        text=srv.url, check=srv.check, device=srv)
