@@ -189,6 +189,37 @@ class Dialect:
             codes[name] = frozenset(values)
         return cls(d["terminator"].encode(), dict(d["commands"]), replies, codes, dict(d["names"]))
 
+    def parse(self, raw: str) -> T2saReply | tuple[int, str]:
+        """One received line: a reply (``ACK``/``ERR``), or an unsolicited event as
+        ``(code, text)``. Anything else is a :class:`ProtocolError`."""
+        if len(raw) > MAX_LINE_CHARS:
+            raise ProtocolError(f"t2sa: a line of {len(raw)} characters (at most {MAX_LINE_CHARS})",
+                                raw=raw[:200])
+        m = self.replies["event"].fullmatch(raw)
+        if m:
+            return int(m.group("code")), m.group("body") or ""
+        for kind in ("ack", "err"):
+            m = self.replies[kind].fullmatch(raw)
+            if m:
+                return T2saReply(kind == "ack", int(m.group("code")), m.group("body") or "", raw)
+        raise ProtocolError(f"t2sa: unexpected line {raw[:200]!r}", raw=raw[:200])
+
+    def point(self, body: str) -> tuple[str, NDArray[np.float64], bool] | None:
+        """A single-point result body: (point name, xyz mm, valid flag), or None when the body is
+        not a single-point result. Non-finite coordinates are a :class:`ProtocolError`."""
+        m = self.replies["point"].fullmatch(body)
+        if not m:
+            return None
+        try:
+            xyz = np.array([float(m.group("x")), float(m.group("y")), float(m.group("z"))])
+        except ValueError:
+            raise ProtocolError(f"t2sa: coordinates are not numbers: {body[:200]!r}",
+                                raw=body[:200]) from None
+        if not np.all(np.isfinite(xyz)):
+            raise ProtocolError(f"t2sa: non-finite coordinates {body[:200]!r}", raw=body[:200])
+        name = m.group("name") if "name" in m.re.groupindex else ""
+        return name or "", xyz, m.group("valid") == "True"
+
     @classmethod
     def from_file(cls, path: str | Path, *, extensions: bool = False) -> Dialect:
         p = Path(path)
@@ -201,6 +232,10 @@ class Dialect:
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
         return cls.load(doc.get("t2sa", doc), where=str(p), extensions=extensions)
+
+
+#: The longest reply line taken (characters); a point result is under 100.
+MAX_LINE_CHARS = 4096
 
 
 def _sample(field_name: str) -> Any:
@@ -329,23 +364,20 @@ class T2saTracker(Tracker):
                 raise DeviceTimeoutError(unanswered) from None
             if not raw.strip():
                 continue
-            m = self.spec.replies["event"].fullmatch(raw)
-            if m:
-                code = int(m.group("code"))
-                self.events.append((code, m.group("body") or ""))
-                log.info("t2sa event %d: %s", code, m.group("body"))
+            try:
+                parsed = self.spec.parse(raw)
+            except ProtocolError as exc:
+                raise ProtocolError(f"t2sa: unexpected line in reply to {line!r}: {raw[:200]!r}",
+                                    raw=exc.raw) from None
+            if isinstance(parsed, tuple):
+                self.events.append(parsed)
+                log.info("t2sa event %d: %s", *parsed)
                 continue
-            for kind in ("ack", "err"):
-                m = self.spec.replies[kind].fullmatch(raw)
-                if m:
-                    reply = T2saReply(kind == "ack", int(m.group("code")), m.group("body") or "", raw)
-                    if accept is not None and not accept(reply):
-                        self.stale_replies += 1
-                        log.warning("t2sa: discarding %r (not the answer to %r)", raw, line)
-                        break
-                    return reply
-            else:
-                raise ProtocolError(f"t2sa: unexpected line in reply to {line!r}: {raw!r}", raw=raw)
+            if accept is not None and not accept(parsed):
+                self.stale_replies += 1
+                log.warning("t2sa: discarding %r (not the answer to %r)", raw, line)
+                continue
+            return parsed
 
     def _error(self, reply: T2saReply, line: str, key: str = "") -> RobcalError:
         text = f"t2sa: {line!r}{f' (dialect key commands.{key})' if key else ''} answered {reply.raw!r}"
@@ -450,18 +482,16 @@ class T2saTracker(Tracker):
 
         def ours(r: T2saReply) -> bool:  # a late result for an earlier point is not this one
             pm = point_rx.fullmatch(r.body) if r.ok else None
-            return pm is None or pm.group("name") == name
+            return pm is None or "name" not in pm.re.groupindex or pm.group("name") == name
 
         reply = self.command("measure", collection=names["collection"], group=names["group"], point=name,
                              timeout_s=min(timeout_s, self.options.timeout_s) + duration_s, accept=ours)
-        m = self.spec.replies["point"].fullmatch(reply.body)
-        if not m:
-            raise ProtocolError(f"t2sa: not a single-point result: {reply.body!r}", raw=reply.raw)
-        if m.group("valid") != "True":
+        result = self.spec.point(reply.body)
+        if result is None:
+            raise ProtocolError(f"t2sa: not a single-point result: {reply.body[:200]!r}", raw=reply.raw)
+        _, xyz, valid = result
+        if not valid:
             raise BeamBrokenError(f"t2sa: point {name} flagged invalid: {reply.body!r}", device="t2sa")
-        xyz = np.array([float(m.group("x")), float(m.group("y")), float(m.group("z"))])
-        if not np.all(np.isfinite(xyz)):
-            raise ProtocolError(f"t2sa: non-finite coordinates {reply.body!r}", raw=reply.raw)
         return Measurement(xyz_mm=xyz, duration_s=duration_s, environment=self._environment,
                            status="ok")
 

@@ -28,7 +28,7 @@ from types import TracebackType
 
 import serial
 
-from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError
+from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, ProtocolError
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,11 @@ URL_OPTIONS: dict[str, frozenset[str]] = {
 
 #: Read chunk while waiting for a terminator (bytes).
 _CHUNK = 4096
+
+#: The longest line a reader keeps waiting for (bytes): an instrument's reply is a few hundred
+#: bytes; a stream of bytes without a terminator is dropped with a ProtocolError instead of
+#: growing the buffer without bound.
+MAX_LINE_BYTES = 65536
 
 
 def split_device_options(url: str) -> tuple[str, dict[str, int]]:
@@ -206,7 +211,8 @@ class LineStream:
         """The next line without its terminator, waiting at most ``timeout_s`` (wall seconds).
 
         Raises :class:`DeviceTimeoutError` when no complete line arrived in time (the partial
-        bytes stay buffered), :class:`ConnectionLostError` when the peer closed the link.
+        bytes stay buffered), :class:`ConnectionLostError` when the peer closed the link,
+        :class:`ProtocolError` when more than MAX_LINE_BYTES arrive without a terminator.
         """
         port = self._require()
         if not terminator:
@@ -231,6 +237,12 @@ class LineStream:
                 raise ConnectionLostError(f"{self.url}: link lost while reading: {exc}") from exc
             if chunk:
                 self._buffer += chunk
+                if len(self._buffer) > MAX_LINE_BYTES and self._buffer.find(terminator) < 0:
+                    head = bytes(self._buffer[:80])
+                    n = len(self._buffer)
+                    self._buffer.clear()
+                    raise ProtocolError(f"{self.url}: {n} bytes without a line terminator (at most "
+                                        f"{MAX_LINE_BYTES}); dropped", raw=head)
 
     def pending(self) -> bytes:
         """Bytes received but not yet returned as a line (diagnostics)."""

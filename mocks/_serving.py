@@ -32,6 +32,14 @@ log = logging.getLogger(__name__)
 #: Longest wall-clock slice of a simulated wait (s): bounds how long stop() can take.
 _SLICE_WALL_S = 0.05
 
+#: A received line longer than this (bytes) is dropped whole, as an instrument's input buffer
+#: would overflow: garbage without a terminator never grows the mock's memory.
+MAX_LINE_BYTES = 8192
+
+#: Client connections served side by side; more are accepted and closed at once (an instrument
+#: has a few sockets, and a flood of connections must not cost a thread each).
+MAX_CONNECTIONS = 8
+
 
 class Link(Protocol):
     """What a device sees of its client connection."""
@@ -102,6 +110,7 @@ class _Server:
                     self._errors.append(exc)
 
         t = threading.Thread(target=run, name=f"{self.name}-{name}", daemon=True)
+        self._threads = [x for x in self._threads if x.is_alive()]  # finished clients cost nothing
         self._threads.append(t)
         t.start()
         return t
@@ -164,18 +173,40 @@ class _SocketLink:
         return self._closed
 
 
-def _split_lines(buffer: bytearray) -> list[bytes]:
-    """Complete lines (LF-terminated, a trailing CR dropped) taken out of ``buffer``."""
-    lines = []
-    while True:
-        idx = buffer.find(b"\n")
-        if idx < 0:
-            return lines
-        line = bytes(buffer[:idx])
-        del buffer[: idx + 1]
-        if line.endswith(b"\r"):
-            line = line[:-1]
-        lines.append(line)
+class LineBuffer:
+    """Received bytes → complete lines (LF-terminated, a trailing CR dropped), at most
+    :data:`MAX_LINE_BYTES` each: a longer line is dropped whole (counted in ``overlong``),
+    including the rest of it that arrives later, up to its terminator."""
+
+    def __init__(self, max_line: int = MAX_LINE_BYTES) -> None:
+        self.max_line = max_line
+        self.overlong = 0
+        self._buf = bytearray()
+        self._skipping = False
+
+    def feed(self, data: bytes) -> list[bytes]:
+        self._buf += data
+        lines = []
+        while True:
+            idx = self._buf.find(b"\n")
+            if idx < 0:
+                if len(self._buf) > self.max_line:
+                    if not self._skipping:
+                        self.overlong += 1
+                        log.warning("mock: dropping a line longer than %d bytes", self.max_line)
+                    self._skipping = True
+                    self._buf.clear()
+                return lines
+            line = bytes(self._buf[:idx])
+            del self._buf[: idx + 1]
+            if self._skipping or len(line) > self.max_line:
+                if not self._skipping:
+                    self.overlong += 1
+                self._skipping = False
+                continue
+            if line.endswith(b"\r"):
+                line = line[:-1]
+            lines.append(line)
 
 
 class TcpLineServer(_Server):
@@ -192,6 +223,8 @@ class TcpLineServer(_Server):
         self._sock: socket.socket | None = None
         self._links: list[_SocketLink] = []
         self._links_lock = threading.Lock()
+        self.refused_connections = 0
+        self.overlong_lines = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -229,6 +262,13 @@ class TcpLineServer(_Server):
                 continue
             except OSError:
                 return
+            with self._links_lock:
+                full = len(self._links) >= MAX_CONNECTIONS
+            if full:
+                self.refused_connections += 1
+                with contextlib.suppress(OSError):
+                    conn.close()
+                continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(0.1)
             link = _SocketLink(conn)
@@ -237,7 +277,7 @@ class TcpLineServer(_Server):
             self._spawn(self._serve, conn, link, name="conn")
 
     def _serve(self, conn: socket.socket, link: _SocketLink) -> None:
-        buffer = bytearray()
+        buffer = LineBuffer()
         try:
             while not self.stopping.is_set() and not link.closed:
                 try:
@@ -248,8 +288,10 @@ class TcpLineServer(_Server):
                     return
                 if not data:
                     return
-                buffer += data
-                for line in _split_lines(buffer):
+                lines = buffer.feed(data)
+                self.overlong_lines += buffer.overlong
+                buffer.overlong = 0
+                for line in lines:
                     if self.stopping.is_set() or link.closed:
                         return
                     self.device.handle(line, link)
@@ -335,7 +377,7 @@ class PtyLineServer(_Server):
 
     def _serve(self) -> None:
         link = _PtyLink(self)
-        buffer = bytearray()
+        buffer = LineBuffer()
         while not self.stopping.is_set():
             r, _, _ = select.select([self.master_fd], [], [], 0.1)
             if not r:
@@ -349,8 +391,7 @@ class PtyLineServer(_Server):
                 continue
             if not data:
                 continue
-            buffer += data
-            for line in _split_lines(buffer):
+            for line in buffer.feed(data):
                 self.wire_wait(len(line) + 2)
                 self.device.handle(line, link)
 

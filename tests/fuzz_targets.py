@@ -1,0 +1,250 @@
+"""Every parser robcal runs on input from outside, as a fuzz target: bytes in, and either a
+result or one of robcal's typed errors (:class:`~robcal.errors.RobcalError`) out. Anything else
+escaping is a bug. Used by the property tests (tests/test_fuzz_parsers.py, seconds) and by the
+long runs of bench/fuzz.py (>= 100 000 inputs per target).
+
+Each target has seeds: valid inputs taken from the shipped configs, the golden transcripts and
+the examples in the docs, which the fuzzers mutate.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from robcal.errors import RobcalError
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = ROOT / "tests" / "golden"
+
+#: Exceptions a parser may raise on bad input: robcal's typed errors only.
+EXPECTED: tuple[type[BaseException], ...] = (RobcalError,)
+
+
+@dataclass
+class Target:
+    name: str
+    run: Callable[[bytes], object]
+    seeds: list[bytes] = field(default_factory=list)
+
+
+_TMP = Path(tempfile.mkdtemp(prefix="robcal-fuzz-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
+
+
+def _file(name: str, data: bytes) -> Path:
+    p = _TMP / f"{os.getpid()}-{name}"
+    p.write_bytes(data)
+    return p
+
+
+def _golden_lines(folder: str, tags: tuple[str, ...]) -> list[bytes]:
+    out = []
+    for path in sorted((GOLDEN / folder).glob("*.txt")):
+        for raw in path.read_text().splitlines():
+            tag, _, text = raw.partition(" ")
+            if tag in tags:
+                out.append(text.encode())
+    return out
+
+
+# ---- trackers ------------------------------------------------------------------------------
+
+def geocom_reply(data: bytes) -> object:
+    """A GeoCOM reply line, then its values for the RPC the first byte picks."""
+    from robcal.drivers.geocom.catalogue import CATALOGUE
+    from robcal.drivers.geocom.codec import decode_reply, decode_values
+
+    reply = decode_reply(data)
+    rpcs = sorted(CATALOGUE)
+    rpc = rpcs[data[0] % len(rpcs)] if data else rpcs[0]
+    return decode_values(rpc, reply)
+
+
+def t2sa_reply(data: bytes) -> object:
+    """A T2SA line as the driver reads it (ASCII with replacement), then a point result."""
+    from robcal.drivers.t2sa import Dialect, T2saReply
+
+    spec = _t2sa_dialect()
+    parsed = spec.parse(data.decode("ascii", "replace"))
+    if isinstance(parsed, T2saReply):
+        return spec.point(parsed.body)
+    assert isinstance(spec, Dialect)
+    return parsed
+
+
+_DIALECT: list[object] = []
+
+
+def _t2sa_dialect():  # type: ignore[no-untyped-def]
+    from robcal.drivers.t2sa import Dialect
+
+    if not _DIALECT:
+        _DIALECT.append(Dialect.load(extensions=True))
+    return _DIALECT[0]
+
+
+def t2sa_dialect_file(data: bytes) -> object:
+    from robcal.drivers.t2sa import Dialect
+
+    return Dialect.from_file(_file("dialect.toml", data))
+
+
+# ---- robots --------------------------------------------------------------------------------
+
+def rsi_frame(data: bytes) -> object:
+    """A datagram on the RSI port: the reply path's byte checks, then the full parse."""
+    from robcal.drivers.kuka_rsi.codec import extract_delay, extract_ipoc, looks_like_rob, parse_rob
+
+    extract_ipoc(data)
+    extract_delay(data)
+    looks_like_rob(data)
+    return parse_rob(data)
+
+
+def modbus_profile(data: bytes) -> object:
+    from robcal.drivers.modbus.profile import parse_profile
+
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return None  # the profile loader reads text files; bytes are checked by its caller
+    return parse_profile(text, file="fuzz.toml")
+
+
+def modbus_registers(data: bytes) -> object:
+    """Register words as a device may send them, decoded by every value of the shipped
+    profiles: a number, text or a flag comes out (never an exception)."""
+    from robcal.drivers.modbus.codec import decode
+
+    words = [int.from_bytes(data[i:i + 2], "big") for i in range(0, len(data) - 1, 2)] or [0]
+    out = []
+    for spec in _modbus_values():
+        regs = (words * (spec.count // len(words) + 1))[: spec.count]
+        v = decode(spec, regs)
+        assert isinstance(v, (int, float, str, bool)), (spec.name, v)
+        out.append(v)
+    return out
+
+
+_VALUES: list[object] = []
+
+
+def _modbus_values():  # type: ignore[no-untyped-def]
+    from robcal.drivers.modbus.profile import load_profile, shipped_profiles
+
+    if not _VALUES:
+        for name in shipped_profiles():
+            _VALUES.extend(load_profile(name).values.values())
+    return _VALUES
+
+
+# ---- files ---------------------------------------------------------------------------------
+
+def journal(data: bytes) -> object:
+    from robcal.procedure.journal import read_journal
+
+    return read_journal(_file("journal.jsonl", data))
+
+
+def run_config(data: bytes) -> object:
+    from robcal.procedure.config import load_config
+
+    return load_config(_file("config.toml", data))
+
+
+def cell_config(data: bytes) -> object:
+    """The [mock] table of a dry-run config: the simulated cell's strict reader."""
+    import tomllib
+
+    from robcal.mocks.cell import Cell
+
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None  # the TOML layer itself is covered by run_config
+    table = doc.get("mock", doc)
+    if not isinstance(table, dict):
+        return None
+    return Cell.from_table(table, where="[mock]")
+
+
+def calibration(data: bytes) -> object:
+    from robcal.procedure.check import load_calibration
+
+    return load_calibration(_file("result.json", data))
+
+
+# ---- seeds ---------------------------------------------------------------------------------
+
+def _read(*paths: Path) -> list[bytes]:
+    return [p.read_bytes() for p in paths if p.exists()]
+
+
+def _journal_seed() -> bytes:
+    import json
+
+    recs = [{"type": "start", "config_path": "c.toml", "config_sha256": "ab" * 32, "devices": {}},
+            {"type": "step", "seq": 0, "step": {"kind": "move", "label": "home"}},
+            {"type": "done", "seq": 0, "response": None},
+            {"type": "checkpoint", "seq": 0, "name": "home"},
+            {"type": "fault", "seq": 1, "during": "measure", "error": "BeamBrokenError"},
+            {"type": "stop", "reason": "completed"}]
+    text = "".join(json.dumps(r) + "\n" for r in recs)
+    return (text + '{"type":"done","seq":1,"resp').encode()  # a torn last line, as after a crash
+
+
+def _calibration_seed() -> bytes:
+    import json
+
+    m = np.eye(4)
+    m[:3, 3] = [4000.0, 1450.0, 620.0]
+    return json.dumps({"tracker_from_base": m.tolist(), "tcp_mm": [11.9, -7.9, 95.4],
+                       "provenance": {"config_sha256": "ab" * 32}}).encode()
+
+
+def targets() -> list[Target]:
+    configs = [*sorted((ROOT / "configs").glob("*.toml")),
+               *sorted((ROOT / "tests" / "procedure_data").glob("*.toml"))]
+    cells = sorted((ROOT / "configs" / "cells").glob("*.toml"))
+    profiles = sorted((ROOT / "drivers" / "modbus" / "profiles").glob("*.toml"))
+    rsi = sorted((GOLDEN / "rsi").glob("rob_*.xml"))
+    return [
+        Target("geocom_reply", geocom_reply,
+               [*_golden_lines("geocom", ("<", "<~")),
+                b"%R1P,0,0:0,0.785398163397448,1.570796326794897,4.250413", b"%R1P,0,5,12345:0"]),
+        Target("t2sa_reply", t2sa_reply,
+               [*_golden_lines("t2sa", ("<", "<~")),
+                b"ACK-300 Single Point Measurement P7 result 1500.0,-800.0,400.0 07/25/2025 16:19:47 True",
+                b"EVT-104 Laser warmed up"]),
+        Target("t2sa_dialect_file", t2sa_dialect_file,
+               [b'[t2sa.commands]\nmeasure_mode = ""\n[t2sa.names]\ngroup = "CELL1"\n',
+                b"[t2sa.replies]\npoint = 'Single Point Measurement (?P<name>\\S+) result (?P<x>\\S+),"
+                b"(?P<y>\\S+),(?P<z>\\S+) (?P<date>\\S+) (?P<time>\\S+) (?P<valid>True|False)'\n"]),
+        Target("rsi_frame", rsi_frame, _read(*rsi)),
+        Target("modbus_profile", modbus_profile, _read(*profiles)),
+        Target("modbus_registers", modbus_registers,
+               [bytes(range(32)), b"\xff" * 32, b"\x7f\xc0\x00\x00" * 8]),
+        Target("journal", journal, [_journal_seed()]),
+        Target("run_config", run_config, _read(*configs)),
+        Target("cell_config", cell_config, _read(*cells)),
+        Target("calibration", calibration, [_calibration_seed()]),
+    ]
+
+
+def check(target: Target, data: bytes) -> BaseException | None:
+    """Run ``target`` on ``data``: None when it returned or raised a typed error, else the
+    unexpected exception."""
+    try:
+        target.run(data)
+    except EXPECTED:
+        return None
+    except RecursionError as exc:  # reported like any other unhandled exception
+        return exc
+    except Exception as exc:
+        return exc
+    return None

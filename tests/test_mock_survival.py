@@ -1,0 +1,115 @@
+"""The mock devices are devices on a network port: garbage, a megabyte line and a flood of
+connections cost them neither their memory nor their life, and a good client is answered
+afterwards."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from robcal.drivers.registry import open_tracker
+from robcal.mocks._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
+from robcal.mocks.cell import Cell
+from robcal.mocks.geocom_server import GeoComServer
+from robcal.mocks.t2sa_server import T2saServer
+
+REFLECTOR = np.array([2100.0, -1300.0, 350.0])
+
+
+@pytest.fixture
+def cell() -> Cell:
+    c = Cell.default(seed=5, time_scale=500.0)
+    c.set_static_reflector(REFLECTOR)
+    assert c.tracker.search()
+    return c
+
+
+def abuse(address: tuple[str, int]) -> None:
+    """Random bytes, a 1 MB line, lines of NULs, many connections at once (held open)."""
+    rng = np.random.default_rng(1)
+    with socket.create_connection(address, timeout=5) as s:
+        s.sendall(rng.integers(0, 256, 200_000, dtype=np.uint8).tobytes())
+        s.sendall(b"%R1Q,5008:" + b"9" * 1_000_000 + b"\r\n")  # a megabyte, then its end
+        s.sendall(b"\x00" * 5000 + b"\n" + b"\xff\xfe\r\n" * 100)
+        s.sendall(b"A" * 3 * MAX_LINE_BYTES)  # and one that never ends
+        time.sleep(0.2)
+    held = []
+    try:
+        for _ in range(4 * MAX_CONNECTIONS):
+            try:
+                c = socket.create_connection(address, timeout=2)
+            except OSError:
+                continue
+            c.sendall(os.urandom(64))
+            held.append(c)
+        time.sleep(0.3)
+    finally:
+        for c in held:
+            c.close()
+    time.sleep(0.3)  # the server notices the closed connections
+
+
+def measured(url: str, dialect: str, **opts: Any) -> np.ndarray:
+    with open_tracker(dialect, {"url": url, "timeout_s": 5.0, **opts}) as tr:
+        return tr.measure(duration_s=0.2).xyz_mm
+
+
+@pytest.mark.parametrize("make, dialect, opts", [
+    (lambda cell: GeoComServer(cell), "geocom", {}),
+    (lambda cell: T2saServer(cell, laser="LON"), "t2sa", {"poll_s": 0.01, "extensions": True}),
+])
+def test_tracker_mocks_survive_garbage_and_floods(cell: Cell, make: Callable[[Cell], Any], dialect: str,
+                                                  opts: dict[str, Any]) -> None:
+    with make(cell) as srv:
+        abuse(srv.address)
+        assert srv.overlong_lines >= 1
+        xyz = measured(srv.url, dialect, **opts)
+        assert np.linalg.norm(xyz - cell.reflector_true_tracker_mm()) < 0.5
+        srv.check()  # no serving thread died
+        assert srv.connections <= 1
+
+
+def test_connections_beyond_the_limit_are_closed_not_served(cell: Cell) -> None:
+    with GeoComServer(cell) as srv:
+        held = [socket.create_connection(srv.address, timeout=2) for _ in range(MAX_CONNECTIONS + 5)]
+        try:
+            time.sleep(0.3)
+            assert srv.connections == MAX_CONNECTIONS
+            assert srv.refused_connections >= 5
+        finally:
+            for c in held:
+                c.close()
+        time.sleep(0.3)
+        assert np.linalg.norm(measured(srv.url, "geocom") - cell.reflector_true_tracker_mm()) < 0.5
+
+
+def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> None:
+    from pyModbusTCP.client import ModbusClient
+
+    from robcal.mocks.modbus_server import ModbusRobotMock
+
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        address = ("127.0.0.1", mock.port)
+        with socket.create_connection(address, timeout=5) as s:
+            s.sendall(os.urandom(100_000))
+            s.sendall(b"\x00\x01\x00\x00\xff\xff\x01\x03" + b"\x00" * 1_000_000)  # MBAP length 65535
+            time.sleep(0.2)
+        held = []
+        for _ in range(50):
+            try:
+                held.append(socket.create_connection(address, timeout=2))
+            except OSError:
+                pass
+        for c in held:
+            c.close()
+        time.sleep(0.3)
+        c = ModbusClient(host="127.0.0.1", port=mock.port, unit_id=1, timeout=5.0, auto_open=True)
+        regs = c.read_holding_registers(128, 8)
+        c.close()
+        assert regs is not None and regs[0] == 1  # map_version
