@@ -200,3 +200,21 @@ def check_summary_lines(res: dict[str, Any]) -> list[str]:
     from robcal.procedure.iso9283 import iso_lines
 
     return lines + iso_lines(res.get("iso9283"))
+
+
+def check_summary_json(res: dict[str, Any], path: Path, stored: str | None) -> dict[str, Any]:
+    """``robcal check --json``: one object for a plant's MES (the full record is check.json)."""
+    c, d, iso = res["check"], res.get("drift") or {}, res.get("iso9283") or {}
+    return {
+        "cell": res.get("cell"), "utc": res.get("utc"), "exit_code": res["exit_code"],
+        "holds": res["exit_code"] == EXIT_HOLDS, "verdict": c["verdict"],
+        "passed": c["passed"], "rmse_mm": c["rmse_mm"], "max_error_mm": c["max_error_mm"],
+        "tolerance_mm": c["tolerance_mm"], "n_points": c["n_points"],
+        "moved": d.get("verdict_short"), "drift": d.get("verdict"),
+        "shift_mm": d.get("translation_mm"), "rotation_arcsec": d.get("rotation_arcsec"),
+        "max_displacement_mm": d.get("max_displacement_mm"), "tcp_change_mm": d.get("tcp_change_mm"),
+        "ap_mm": iso.get("ap_mm"), "rp_mm": iso.get("rp_mm"), "rp_tracker_mm": iso.get("rp_tracker_mm"),
+        "warnings": list(c.get("warnings", [])) + list(iso.get("warnings", [])),
+        "check_json": str(path), "history": stored,
+        "calibration_sha256": c.get("calibration_sha256"), "config_sha256": res.get("config_sha256"),
+    }

@@ -111,3 +111,14 @@ def test_check_json_and_history_carry_the_drift(tmp_path, calibrated):
     assert json.loads(path.read_text())["drift"]["verdict_short"] == res["drift"]["verdict_short"]
     rec = record_from_check(path)
     assert rec["moved"] == "moved, significant" and rec["base_shift_mm"] == pytest.approx(0.2, abs=0.03)
+
+
+def test_summary_json_for_a_mes(tmp_path, calibrated):
+    from robcal.procedure.check import check_summary_json
+
+    res = run_check(tmp_path, calibrated, seed=12, moved=shift(dx=0.8), name="j")
+    js = check_summary_json(res, tmp_path / "j12" / "check.json", None)
+    assert js["exit_code"] == 4 and js["holds"] is False
+    assert js["moved"] == "moved beyond the tolerance: recalibrate"
+    assert js["max_displacement_mm"] == pytest.approx(0.8, abs=0.05)
+    assert json.loads(json.dumps(js, allow_nan=False)) == js

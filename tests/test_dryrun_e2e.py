@@ -288,8 +288,11 @@ def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, s
     shifted.write_text(text.replace("translation_mm = [4006.2, 1449.3, 620.6]",
                                     "translation_mm = [4006.2, 1449.5, 620.6]"))
     r = robcal("check", str(shifted), "--calibration", str(small_ref / "result.json"), "--dry-run",
-               "--out", str(tmp_path / "c"), "--quiet", "--no-db")
+               "--out", str(tmp_path / "c"), "--quiet", "--no-db", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
+    mes = json.loads(r.stdout)  # --json: one object on stdout, for a plant's MES
+    assert mes["exit_code"] == 0 and mes["holds"] and mes["moved"] == "moved, significant"
+    assert mes["shift_mm"] == pytest.approx(0.2, abs=0.05) and mes["history"] is None
     d = json.loads((tmp_path / "c" / "check.json").read_text())["drift"]
     assert d["verdict_short"] == "moved, significant", d["verdict"]
     assert d["shift_xyz_mm"][1] == pytest.approx(0.2, abs=0.05)

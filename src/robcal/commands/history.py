@@ -24,14 +24,17 @@ def add_db_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-db", action="store_true", help="do not record in the history database")
 
 
-def record(args: argparse.Namespace, run_dir: Any) -> None:
-    """After a run or check: store its outcome (a database problem is a warning: the files are written)."""
+def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> str | None:
+    """After a run or check: store its outcome (a database problem is a warning: the files are
+    written). Returns the message (printed unless ``quiet``; a warning always goes to stderr)."""
     from robcal.procedure.history import default_url, record_quietly
 
     if getattr(args, "no_db", False):
-        return
+        return None
     ok, msg = record_quietly(args.db or default_url(run_dir), run_dir)
-    print(msg, file=sys.stdout if ok else sys.stderr)
+    if not ok or not quiet:
+        print(msg, file=sys.stdout if ok else sys.stderr)
+    return msg
 
 
 def register(sub: Any, mock_sub: Any) -> None:

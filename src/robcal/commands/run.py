@@ -154,6 +154,8 @@ def register_check(sub: Any) -> None:
     p.add_argument("--dry-run", action="store_true", help="against the config's mocks")
     p.add_argument("--resume", action="store_true", help="continue an interrupted check in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true",
+                   help="print the outcome as one JSON object (for a plant's MES) instead of text")
     add_db_argument(p)
     p.set_defaults(func=_check)
 
@@ -164,6 +166,7 @@ def _check(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.procedure.check import (
         calibration_warnings,
+        check_summary_json,
         check_summary_lines,
         finish_check,
         load_calibration,
@@ -200,6 +203,10 @@ def _check(args: argparse.Namespace) -> int:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                               extra_provenance=prov, resume_hint=hint)
     res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
+    if args.json:
+        stored = record(args, out, quiet=True)
+        print(json.dumps(check_summary_json(res, path, stored), allow_nan=False))
+        return int(res["exit_code"])
     for line in check_summary_lines(res):
         print(line)
     print(f"details: {path}")
