@@ -18,7 +18,7 @@ import selectors
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -163,7 +163,8 @@ def leave_nothing_on_refusal(out_dir: str | Path) -> Iterator[None]:
 
 
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
-            resume: bool = False, quiet: bool = False) -> tuple[Path, list[str]]:
+            resume: bool = False, quiet: bool = False,
+            subscribers: Sequence[Any] = ()) -> tuple[Path, list[str]]:
     """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
 
     ``truth_of(cfg)`` gives the simulated cell's truth (``tracker_from_base``, ``tcp_mm``): the
@@ -185,6 +186,7 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     hint = resume_command("dry-run", out_dir, config=cfg.path)
     with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir) as live:
         outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
+                          subscribers=subscribers,
                           resume_hint=hint)
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from robcal import __version__
 from robcal.errors import ConfigError, InputFileError, RobcalError
 
 ENV_URL = "ROBCAL_HISTORY_DB"
@@ -555,3 +556,56 @@ def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
         hi.append(mu + w)
         out.append(not (mu - w <= prev <= mu + w))
     return Ewma(z, lo, hi, mu, sigma, out)
+
+
+# ---- a run that stopped: a subscriber to the runner's records ------------------------------------
+class StopRecorder:
+    """Records a run or check that a device fault (or the operator) stopped, so an unattended
+    check that never finished still shows in the history (exit code 3, or 130 when aborted).
+
+    A subscriber to the runner's records (``execute(..., subscribers=[StopRecorder(...)])``): it
+    counts the faults (beam breaks, retries) and, on a ``stop`` record that is not ``completed``,
+    writes one record with the journal's provenance. A finished run is recorded from its output
+    file instead (:func:`record_quietly`), which also carries the figures."""
+
+    def __init__(self, url: str, *, kind: str, cell: str, out_dir: str | Path) -> None:
+        self.url, self.kind, self.cell, self.out_dir = url, kind, cell, Path(out_dir)
+        self.faults: list[dict[str, Any]] = []
+        self.message: str | None = None
+        self.stored = False
+
+    def __call__(self, record: dict[str, Any]) -> None:
+        kind = record.get("type")
+        if kind == "fault":
+            self.faults.append({k: record.get(k) for k in ("seq", "during", "error", "message")})
+        elif kind == "stop" and record.get("reason") in ("stopped", "aborted"):
+            self.stored, self.message = self.store(record)
+
+    def store(self, stop: dict[str, Any]) -> tuple[bool, str]:
+        start: dict[str, Any] = {}
+        jpath = self.out_dir / "journal.jsonl"
+        try:
+            from robcal.procedure.journal import read_journal
+
+            start = dict(read_journal(jpath).start or {})
+        except (RobcalError, OSError):
+            pass
+        aborted = stop.get("reason") == "aborted"
+        utc = _utc_now()
+        msg = str(stop.get("message") or stop.get("reason"))
+        rec = {
+            "uid": "stop:" + hashlib.sha256(f"{self.out_dir.resolve()}|{utc}|{msg}".encode()).hexdigest(),
+            "kind": self.kind, "cell": self.cell, "utc": utc, "source": "stopped",
+            "robcal_version": __version__, "config_path": start.get("config_path"),
+            "config_sha256": start.get("config_sha256"), "run_dir": str(self.out_dir.resolve()),
+            "devices": start.get("devices"), "passed": None, "exit_code": 130 if aborted else 3,
+            "verdict": ("aborted by the operator" if aborted else f"device fault: {msg}")[:500],
+            "data": {"stop": {k: stop.get(k) for k in ("reason", "message")}, "faults": self.faults[-50:],
+                     "resumable": True},
+        }
+        try:
+            with History(self.url) as db:
+                db.add(rec)
+        except RobcalError as exc:
+            return False, f"history: the stop was not recorded: {exc}"
+        return True, f"history: the stop was recorded in {describe_url(self.url)}"

@@ -10,7 +10,7 @@ different devices, replays the journal up to its last checkpoint and continues l
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,7 @@ from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
 from robcal.procedure.preflight import kinematics_of, preflight
-from robcal.procedure.runner import Progress, Runner
+from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
 from robcal.procedure.steps import MeasuredPoint
 
 log = logging.getLogger(__name__)
@@ -113,7 +113,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             tracker: Tracker | None = None, robot: Robot | None = None,
             extra_provenance: dict[str, Any] | None = None, check: bool = False,
             devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None,
-            resume_hint: str | None = None) -> RunOutcome:
+            resume_hint: str | None = None, subscribers: Sequence[Subscriber] = ()) -> RunOutcome:
     """Run (or resume) the full procedure and journal it into ``out_dir``.
 
     ``check=True``: the recalibration check instead (home and the verification points only).
@@ -121,6 +121,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     configuration whose driver options to use and provenance to journal (a dry-run points the
     drivers at its mocks this way, while they start).
     ``resume_hint``: the command line that resumes this run, for the stop messages.
+    ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
+    the history database's (:class:`robcal.procedure.history.StopRecorder`).
     """
     out = Path(out_dir)
     jpath = out / JOURNAL
@@ -172,6 +174,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                 n_points += 5 * cfg.check.iso9283.cycles
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet),
+                            subscribers=(log_records, *subscribers),
                             resume_hint=resume_hint or f"robcal run --resume {out}")
             points = runner.run(plan())
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)

@@ -250,3 +250,29 @@ def test_unreachable_postgres_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("robcal: error: postgresql://nobody@/nodb") and "cannot connect" in err
     assert len(err.strip().splitlines()) == 1
+
+
+# ---- a stopped check is recorded by the runner subscriber ---------------------------------------
+def test_a_check_stopped_by_a_robot_fault_is_in_the_history(tmp_path, db_url):
+    from procedure_fakes import FakeRobot, FakeTracker
+
+    from robcal.procedure.config import load_config
+    from robcal.procedure.history import StopRecorder
+    from robcal.procedure.runner import RunStopped
+    from robcal.procedure.session import execute
+
+    cfg = load_config(Path(__file__).parent / "procedure_data" / "minimal.toml")
+    robot = FakeRobot(cfg.safety, fail_on_move=3)
+    out = tmp_path / "chk"
+    rec = StopRecorder(db_url, kind="check", cell="cell9", out_dir=out)
+    with pytest.raises(RunStopped):
+        execute(cfg, out, tracker=FakeTracker(robot, beam_breaks=1), robot=robot, quiet=True, check=True,
+                subscribers=[rec])
+    assert rec.stored, rec.message
+    with History(db_url) as db:
+        (r,) = db.rows()
+    assert (r["kind"], r["cell"], r["exit_code"], r["passed"]) == ("check", "cell9", 3, None)
+    assert r["verdict"].startswith("device fault: ") and "injected controller fault" in r["verdict"]
+    assert r["config_sha256"] == cfg.sha256 and json.loads(r["devices"])["robot"]["serial"] == "R1"
+    data = json.loads(r["data"])
+    assert data["resumable"] and [f["during"] for f in data["faults"]][:1] == ["measure"]

@@ -37,6 +37,15 @@ def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> st
     return msg
 
 
+def stop_recorders(args: argparse.Namespace, kind: str, cell: str, run_dir: Any) -> list[Any]:
+    """The runner subscriber that records a stopped run or check (none with --no-db)."""
+    from robcal.procedure.history import StopRecorder, default_url
+
+    if getattr(args, "no_db", False):
+        return []
+    return [StopRecorder(args.db or default_url(run_dir), kind=kind, cell=cell, out_dir=run_dir)]
+
+
 def register(sub: Any, mock_sub: Any) -> None:
     p = sub.add_parser("history", help="the trend of calibrations and checks (SQLite or PostgreSQL)",
                        description="Print or draw the stored calibrations and checks, or add to them "

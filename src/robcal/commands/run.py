@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from robcal.commands.history import add_db_argument, record
+from robcal.commands.history import add_db_argument, record, stop_recorders
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -77,7 +77,8 @@ def _run(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else default_out_dir(cfg)
     with leave_nothing_on_refusal(out):
         outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet,
-                          resume_hint=resume_command("run", out))
+                          resume_hint=resume_command("run", out),
+                          subscribers=stop_recorders(args, "calibration", cfg.name, out))
     report = finish_run(cfg, outcome)
     for line in summary_lines(json.loads((out / "result.json").read_text())):
         print(line)
@@ -106,7 +107,8 @@ def _dry_run(args: argparse.Namespace) -> int:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "dry-run", cfg.sha256)
     out = Path(args.out) if args.out else default_out_dir(cfg)
-    report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet)
+    report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
+                              subscribers=stop_recorders(args, "calibration", cfg.name, out))
     for line in summary:
         print(line)
     print(f"report: {report}")
@@ -194,14 +196,16 @@ def _check(args: argparse.Namespace) -> int:
     hint = resume_command("check", out, config=cfg.path, calibration=args.calibration,
                           dry_run=args.dry_run)
     prov = {"check": True, "calibration": str(args.calibration)}
+    subs = stop_recorders(args, "check", cfg.name, out)
     with leave_nothing_on_refusal(out):
         if args.dry_run:
             with mocked(cfg, out) as live:
                 outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
-                                  devices_config=live, extra_provenance=prov, resume_hint=hint)
+                                  devices_config=live, extra_provenance=prov, resume_hint=hint,
+                                  subscribers=subs)
         else:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
-                              extra_provenance=prov, resume_hint=hint)
+                              extra_provenance=prov, resume_hint=hint, subscribers=subs)
     res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
     if args.json:
         stored = record(args, out, quiet=True)
