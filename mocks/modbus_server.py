@@ -351,7 +351,7 @@ class ModbusRobotMock:
         device = SimDevice(self.device_id, simdata=self._blocks(), action=self._action)
         self._server = ModbusTcpServer(device, address=(self.host, self.port))
         await self._server.serve_forever(background=True)
-        sock = self._server.transport.sockets[0]  # type: ignore[union-attr]
+        sock = self._server.transport.sockets[0]  # type: ignore[attr-defined,union-attr]
         self.port = int(sock.getsockname()[1])
         self._ready.set()
         log.info("modbus mock (%s) listening on %s", self.profile.name, self.url)

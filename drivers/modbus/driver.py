@@ -344,6 +344,7 @@ class ModbusRobot(Robot):
         what = self._what(table, address, count, names)
         busy_deadline: float | None = None
         delay = 0.01
+        drops = 0
         while True:
             with self._lock:
                 try:
@@ -355,6 +356,11 @@ class ModbusRobot(Robot):
                     self.stats_counts["requests"] += 1
                 except (ConnectionException, ModbusIOException, OSError) as exc:
                     in_move = self._in_move
+                    drops += 1
+                    if drops > 3:  # a peer that accepts and drops again: not a passing glitch
+                        raise ConnectionLostError(
+                            f"modbus: {op} of {what} failed {drops} times with the link re-established "
+                            f"in between ({exc}); profile {self.profile.name}") from exc
                     self._reconnect(exc)
                     if in_move or not idempotent:
                         self._in_move = False
@@ -622,7 +628,7 @@ class ModbusRobot(Robot):
         acked = mv.ack is None
         while True:
             v = self._take_snapshot()
-            if not acked:
+            if not acked and mv.ack is not None:
                 acked = int(v[mv.ack]) == seq or int(v[mv.done]) == seq
             if int(v[mv.done]) == seq:
                 break
@@ -652,7 +658,11 @@ class ModbusRobot(Robot):
         while True:
             v = self._take_snapshot()
             status = self._status_from(v)
-            busy = bool(v[st.busy]) if st.busy else not bool(v[st.in_position])
+            if st.busy is not None:
+                busy = bool(v[st.busy])
+            else:  # the loader makes sure one of the two flags exists for a coil trigger
+                assert st.in_position is not None
+                busy = not bool(v[st.in_position])
             if status.error:
                 raise RobotFaultError(f"modbus: move refused or failed: error {status.error_code} "
                                       f"({status.error_text}) (profile {p.name})",
