@@ -33,7 +33,7 @@ TRACKERS: dict[str, str] = {
 
 ROBOTS: dict[str, str] = {
     "kuka-rsi": "robcal.drivers.kuka_rsi:KukaRsiRobot",
-    "modbus": "robcal.drivers.modbus:ModbusRobot",
+    "modbus": "robcal.drivers.modbus.driver:ModbusRobot",
 }
 
 #: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are

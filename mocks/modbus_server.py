@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.util
 import logging
 import math
 import struct
@@ -50,7 +51,6 @@ import time
 import tomllib
 import warnings
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -165,10 +165,14 @@ def profile_text(name_or_path: str) -> tuple[str, str]:
     p = Path(name_or_path)
     if name_or_path.endswith(".toml") or p.exists():
         return p.read_text(encoding="utf-8"), str(p)
-    res = resources.files("robcal.drivers.modbus") / "profiles" / f"{name_or_path}.toml"
-    if not res.is_file():
-        raise ConfigError(f"modbus mock: unknown profile {name_or_path!r}")
-    return res.read_text(encoding="utf-8"), name_or_path
+    # the shipped profiles are package data next to the driver: located, never imported
+    spec = importlib.util.find_spec("robcal.drivers.modbus")
+    folders = list(spec.submodule_search_locations or []) if spec is not None else []
+    for folder in folders:
+        f = Path(folder) / "profiles" / f"{name_or_path}.toml"
+        if f.is_file():
+            return f.read_text(encoding="utf-8"), name_or_path
+    raise ConfigError(f"modbus mock: unknown profile {name_or_path!r}")
 
 
 class MockProfile:

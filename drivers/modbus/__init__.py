@@ -1,5 +1,5 @@
-"""Modbus TCP robots: register maps as data (profiles), the ``modbus`` driver on pymodbus."""
+"""Modbus TCP robots: register maps as data (``profiles/*.toml``, package data), the loader
+(``profile``), the value codec (``codec``) and the ``modbus`` driver (``driver``).
 
-from robcal.drivers.modbus.driver import ModbusOptions, ModbusRobot
-
-__all__ = ["ModbusOptions", "ModbusRobot"]
+Nothing is imported here, so the mock can locate the profile files without loading the driver.
+"""
