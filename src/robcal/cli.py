@@ -19,7 +19,7 @@ from robcal.errors import RobcalError
 # Modules under robcal.commands that provide ``register(sub, mock_sub)``. A module that is not
 # there yet is skipped, so areas can land independently.
 COMMAND_MODULES = ("solve", "tracker", "robot", "run", "export", "history", "mock_tracker",
-                   "mock_robot", "mock_modbus", "mock_serve")
+                   "mock_robot", "mock_modbus", "mock_serve", "mock_ur")
 
 
 def build_parser() -> argparse.ArgumentParser:

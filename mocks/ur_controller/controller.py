@@ -1,0 +1,1148 @@
+"""A protocol-level mock of a Universal Robots controller (CB3 3.x, e-Series 5.x).
+
+It listens where a real controller does, on the controller's fixed ports of its own loopback
+address (``127.0.0.N``, so several mocks run side by side):
+
+- **RTDE, 30004** (UR's "Real-Time Data Exchange (RTDE) Guide", protocol version 2): request
+  protocol version ``V``, controller version ``v``, output recipes ``O`` (frequency + names;
+  unknown or not-yet-existing names are ``NOT_FOUND``), input recipes ``I`` (ids 1, 2, 3… per
+  connection; a field another connection writes is ``IN_USE``), start ``S`` / pause ``P``,
+  data ``U`` both ways, text ``M`` from the client. After ``S`` every output recipe is sent at
+  its frequency on the controller's clock (at most 125 Hz on CB3, 500 Hz on e-Series); replies
+  always precede data, nothing is sent unprompted.
+- **Dashboard, 29999**: a welcome line, then one reply line per command line (``PolyscopeVersion``,
+  ``get serial number``, ``get robot model``, ``is in remote control``, ``running``,
+  ``programState``, ``robotmode``, ``safetystatus``, ``safetymode``, ``stop``, ``play``,
+  ``pause``, ``unlock protective stop``, ``close safety popup``, ``power on``, ``brake
+  release``, ``quit``…; anything else "could not understand").
+- **Script, 30003** (the secondary/real-time client port): a received ``def NAME():`` … ``end``
+  program replaces the running one (a real controller does the same). The program
+  ``rtde_control`` — the control script ``ur_rtde`` uploads — is checked against the protocol
+  this mock emulates (:mod:`.contract`) and then *emulated*: its main loop reads the command
+  id from ``input_int_register_0`` (+ the injected offset), runs the command, writes the
+  ready/done handshake to ``output_int_register_0``, results to ``output_int_register_1`` and
+  ``output_double_register_0..5`` and the async progress word to ``output_int_register_2``.
+  The commands served are those of :data:`.contract.COMMANDS`; any other id is logged as an
+  error and stops the program (a URScript runtime error), never a silent success.
+
+**The arm** is the simulated cell's (docs/cell.md): joints move on the mock's clock along UR's
+trapezoidal profiles (:mod:`.motion`); ``actual_q`` are the cell's joints, ``actual_TCP_pose``
+comes from the *nominal* model (what a factory-calibrated controller believes) composed with the
+active TCP offset, while the tracker mock sees the cell's true arm. Units on the wire are UR's
+(m, rad, rotation vectors); the cell works in mm.
+
+**Faults** (``cell.faults``, target ``"robot"``): ``protective_stop`` (during a move, at least
+``after_move_s`` of robot time into it: the arm stops, ``safety_status_bits`` bit 2, the
+program pauses inside its move), ``emergency_stop`` (bits 6 and 7,
+power off, program stopped), ``program_stop`` (the operator stops the program), ``stall`` (a
+time window without data packets), ``disconnect`` (every RTDE and dashboard connection is
+closed), ``refuse_script`` (a program upload is ignored; ``variant = "close"``: the script
+port closes the connection), ``remote_off`` (the pendant switched to local control: the
+dashboard says so and uploads are refused). Counted faults are consumed when they apply;
+``stall`` needs ``duration_s``.
+
+The mock never imports robcal.drivers: it is written from the protocol documents.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import json
+import logging
+import math
+import os
+import re
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robcal.errors import ConfigError, UnreachableError
+from robcal.mocks.ur_controller import contract
+from robcal.mocks.ur_controller.fields import INPUTS, OUTPUTS, TYPE_COUNT, TYPE_FORMATS, zero_of
+from robcal.mocks.ur_controller.motion import ROTATION_LEVER_M, Profile
+from robcal.geometry import Pose, exp_so3, log_so3
+
+log = logging.getLogger(__name__)
+
+RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
+
+# RTDE package types (the guide)
+V_REQ, V_CTRL, T_MSG, T_DATA, T_OUT, T_IN, T_START, T_PAUSE = (
+    ord("V"), ord("v"), ord("M"), ord("U"), ord("O"), ord("I"), ord("S"), ord("P"))
+
+# RTDE enumerations (the guide)
+RUNTIME_STOPPING, RUNTIME_STOPPED, RUNTIME_PLAYING, RUNTIME_PAUSING, RUNTIME_PAUSED = 0, 1, 2, 3, 4
+ROBOT_MODE_POWER_OFF, ROBOT_MODE_RUNNING = 3, 7
+SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP, SAFETY_MODE_ROBOT_EMERGENCY_STOP = 1, 3, 7
+SAFETY_BIT_NORMAL, SAFETY_BIT_PROTECTIVE, SAFETY_BIT_ROBOT_ESTOP, SAFETY_BIT_ESTOP = 0, 2, 6, 7
+
+_ROBOT_MODE_NAMES = {3: "POWER_OFF", 5: "IDLE", 7: "RUNNING"}
+_SAFETY_NAMES = {1: "NORMAL", 3: "PROTECTIVE_STOP", 7: "ROBOT_EMERGENCY_STOP"}
+_RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED"}
+
+
+def parse_version(text: str) -> tuple[int, int, int, int]:
+    """"5.11" or "5.11.1.108318" → (major, minor, bugfix, build); CB3 3.x and e-Series 5.x."""
+    parts = str(text).strip().split(".")
+    try:
+        nums = [int(p) for p in parts]
+    except ValueError:
+        nums = []
+    if not 2 <= len(nums) <= 4:
+        raise ValueError(f"version must look like 5.11 or 5.11.1.108318, not {text!r}")
+    nums += [0] * (4 - len(nums))
+    if nums[0] not in (3, 5):
+        raise ValueError(f"version {text!r}: the mock serves CB3 (3.x) and e-Series (5.x) controllers")
+    return nums[0], nums[1], nums[2], nums[3]
+
+
+@dataclass(frozen=True)
+class UrControllerConfig:
+    """The ``[mock.ur_rtde]`` table.
+
+    ``version``: what the controller reports (3.15, 5.11, 5.23, or a full a.b.c.d). ``host``: the
+    loopback address to listen on, or ``"auto"`` (the first 127.0.0.N, N ≥ 2, whose three ports
+    are free). ``time_scale``: robot seconds per wall second (default: the cell clock's, at most
+    8). ``rate_hz``: the controller cycle (default 125 on CB3, 500 on e-Series; a wall-clock
+    cycle is never shorter than 2 ms: with a time scale, one packet carries several robot
+    cycles). ``start_joints_deg``: put the arm there first. ``strict_contract``: refuse a control
+    script that differs from the protocol the mock emulates. ``control_port``: a JSON-lines side
+    channel for tests on the mock's address (0 = none): ``{"op": "state"}``, ``{"op": "fault",
+    "kind": …}``. ``program_start_s``: robot time a received program takes to start.
+    """
+
+    version: str = "5.11.1.108318"
+    host: str = "127.0.0.1"
+    time_scale: float | None = None
+    rate_hz: float | None = None
+    serial_number: str = "20185500570"
+    robot_model: str = "UR5"
+    remote_control: bool = True
+    strict_contract: bool = True
+    start_joints_deg: tuple[float, ...] | None = None
+    control_port: int = 0
+    program_start_s: float = 0.05
+    rtde_port: int = RTDE_PORT
+    dashboard_port: int = DASHBOARD_PORT
+    script_port: int = SCRIPT_PORT
+
+    def __post_init__(self) -> None:
+        parse_version(self.version)
+        if self.time_scale is not None and not (0 < self.time_scale <= 100):
+            raise ValueError("time_scale must be in (0, 100]")
+        if self.rate_hz is not None and not 1 <= self.rate_hz <= 500:
+            raise ValueError("rate_hz must be 1..500")
+        if not self.serial_number.isdigit():
+            raise ValueError("serial_number must be digits only (as a real controller reports it)")
+
+    @property
+    def versions(self) -> tuple[int, int, int, int]:
+        return parse_version(self.version)
+
+    @staticmethod
+    def from_table(table: dict[str, Any], *, where: str = "[mock.ur_rtde]") -> UrControllerConfig:
+        fields = {f.name for f in dataclasses.fields(UrControllerConfig)}
+        kw: dict[str, Any] = {}
+        for key, value in table.items():
+            if key not in fields:
+                raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
+            if key == "start_joints_deg":
+                value = tuple(float(v) for v in value)
+            if key == "version" and isinstance(value, float):
+                value = repr(value)
+            kw[key] = value
+        try:
+            return UrControllerConfig(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+
+# =============================================================================================
+# RTDE connections
+# =============================================================================================
+class _Recipe:
+    __slots__ = ("fmt", "freq", "id", "names", "next_t", "types")
+
+    def __init__(self, rid: int, names: list[str], types: list[str], freq: float = 0.0) -> None:
+        self.id = rid
+        self.names = names
+        self.types = types
+        self.fmt = struct.Struct(">B" + "".join(TYPE_FORMATS[t] for t in types))
+        self.freq = freq
+        self.next_t = -math.inf
+
+
+class _RtdeConn:
+    def __init__(self, cid: int, sock: socket.socket) -> None:
+        self.id = cid
+        self.sock = sock
+        self.lock = threading.Lock()
+        self.outputs: list[_Recipe] = []
+        self.inputs: dict[int, _Recipe] = {}
+        self.started = False
+        self.closed = False
+
+    def send(self, ptype: int, payload: bytes) -> None:
+        with self.lock:
+            self.send_locked(ptype, payload)
+
+    def send_locked(self, ptype: int, payload: bytes) -> None:
+        if self.closed:
+            return
+        try:
+            self.sock.sendall(struct.pack(">HB", len(payload) + 3, ptype) + payload)
+        except OSError:
+            self.close()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            with contextlib.suppress(OSError):
+                self.sock.shutdown(socket.SHUT_RDWR)
+            self.sock.close()
+
+
+def _recv_exact(sock: socket.socket, n: int, stopping: threading.Event) -> bytes | None:
+    buf = bytearray()
+    while len(buf) < n:
+        if stopping.is_set():
+            return None
+        try:
+            chunk = sock.recv(n - len(buf))
+        except TimeoutError:
+            continue
+        except OSError:
+            return None
+        if not chunk:
+            return None
+        buf += chunk
+    return bytes(buf)
+
+
+# =============================================================================================
+# Motion state
+# =============================================================================================
+class _Move:
+    """One movej/movel in progress (units: rad, m)."""
+
+    def __init__(self, kind: str, q0: NDArray[np.float64], profile: Profile, *,
+                 q1: NDArray[np.float64] | None = None, p0: Pose | None = None,
+                 p1: Pose | None = None, is_async: bool) -> None:
+        self.kind = kind  # "joint" | "linear"
+        self.q0 = q0
+        self.q1 = q1
+        self.p0 = p0
+        self.p1 = p1
+        self.profile = profile
+        self.t = 0.0
+        self.is_async = is_async
+        if kind == "linear":
+            assert p0 is not None and p1 is not None
+            self.dp = p1.translation_mm - p0.translation_mm
+            self.dr = log_so3(p0.rotation.T @ p1.rotation)
+
+        self.full = profile.length  # the planned path; a stop ends it earlier
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.profile.duration
+
+    def tcp_at(self, s: float) -> Pose:
+        assert self.p0 is not None
+        return Pose(self.p0.rotation @ exp_so3(s * self.dr), self.p0.translation_mm + s * self.dp)
+
+
+# =============================================================================================
+# The controller
+# =============================================================================================
+class UrController:
+    """The mock controller. ``start()`` binds its ports and starts its clock; ``close()``."""
+
+    def __init__(self, cell: Any, config: UrControllerConfig | None = None) -> None:
+        self.cell = cell
+        self.config = cfg = config or UrControllerConfig()
+        self.versions = cfg.versions
+        self.major, self.minor = self.versions[0], self.versions[1]
+        self.rate_hz = float(cfg.rate_hz or (125.0 if self.major <= 3 else 500.0))
+        cell_scale = float(getattr(cell.clock, "time_scale", 1.0))
+        self.time_scale = float(cfg.time_scale if cfg.time_scale is not None else min(cell_scale, 8.0))
+        self.kin = cell.robot.nominal
+        self._lock = threading.RLock()
+        self.stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._listeners: list[socket.socket] = []
+        self._rtde: list[_RtdeConn] = []
+        self._dash: list[socket.socket] = []
+        self._owners: dict[str, int] = {}  # input field → connection id
+        self._next_cid = 1
+        self.host = cfg.host
+        # controller state (UR units: m, rad)
+        self.t = 0.0
+        self.runtime_state = RUNTIME_STOPPED
+        self.robot_mode = ROBOT_MODE_RUNNING
+        self.safety_mode = SAFETY_MODE_NORMAL
+        self.safety_bits = 1 << SAFETY_BIT_NORMAL
+        self.remote_control = cfg.remote_control
+        self.program_name = "<unnamed>"
+        self.program_kind = ""  # "rtde_control" while the emulated control script runs
+        self._program_start_at: float | None = None
+        self._pending_program: tuple[str, str] | None = None
+        self.tcp_offset = np.zeros(6)
+        self.payload_kg = 0.0
+        self.inputs: dict[str, Any] = {n: zero_of(f.type) for n, f in INPUTS.items()}
+        self.out_int = [0] * 48
+        self.out_double = [0.0] * 48
+        self.move: _Move | None = None
+        self._stop_profile_decel: float | None = None
+        self.q_prev = np.array(cell.robot.joints_rad)
+        self.qd = np.zeros(6)
+        if cfg.start_joints_deg is not None:
+            cell.robot.set_joints(np.radians(cfg.start_joints_deg))
+            self.q_prev = np.array(cell.robot.joints_rad)
+        # emulated control script state
+        self.reg_offset_int = 0
+        self.reg_offset_float = 0
+        self.executing_cmd = False
+        self._blocked: str | None = None  # "move" | "stop": the script waits inside movel/stopl
+        self._async_wr = 0
+        self._async_id = 0
+        # logs for tests and the contract
+        self.recipe_log: list[dict[str, Any]] = []
+        self.command_log: list[int] = []
+        self.unknown_commands: list[int] = []
+        self.contract_problems: list[str] = []
+        self.scripts: list[dict[str, Any]] = []
+        self.dashboard_log: list[str] = []
+        self.packets_sent = 0
+        self.errors: list[str] = []
+        self.stalled = False
+        self._control_port = 0
+        self.last_program = ""
+
+    # ---- life cycle ---------------------------------------------------------------------
+    @property
+    def addresses(self) -> dict[str, Any]:
+        cfg = self.config
+        out: dict[str, Any] = {"host": self.host, "rtde": cfg.rtde_port, "dashboard": cfg.dashboard_port,
+                               "script": cfg.script_port, "version": ".".join(map(str, self.versions))}
+        if self._control_port:
+            out["control"] = self._control_port
+        return out
+
+    def start(self) -> UrController:
+        if self._listeners:
+            return self
+        cfg = self.config
+        ports = [cfg.rtde_port, cfg.dashboard_port, cfg.script_port]
+        if cfg.host == "auto":
+            self.host, socks = _bind_auto(ports)
+        else:
+            socks = [_bind(cfg.host, p) for p in ports]
+        self._listeners = socks
+        self._control_port = 0
+        handlers = [self._serve_rtde, self._serve_dashboard, self._serve_script]
+        if cfg.control_port:
+            ctl = _bind(self.host, cfg.control_port if cfg.control_port > 0 else 0)
+            self._control_port = ctl.getsockname()[1]
+            self._listeners.append(ctl)
+            handlers.append(self._serve_control)
+        for s, h in zip(self._listeners, handlers, strict=True):
+            self._spawn(self._accept_loop, s, h, name=f"accept-{s.getsockname()[1]}")
+        self._spawn(self._loop, name="cycle")
+        log.info("mock UR %s on %s (RTDE %d, dashboard %d, script %d), %g Hz, time scale %g",
+                 self.addresses["version"], self.host, *ports, self.rate_hz, self.time_scale)
+        return self
+
+    def close(self) -> None:
+        if self.stopping.is_set():
+            return
+        self.stopping.set()
+        for s in self._listeners:
+            with contextlib.suppress(OSError):
+                s.close()
+        with self._lock:
+            conns, dash = list(self._rtde), list(self._dash)
+        for c in conns:
+            c.close()
+        for d in dash:
+            with contextlib.suppress(OSError):
+                d.close()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(3.0)
+
+    def __enter__(self) -> UrController:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _spawn(self, target: Any, *args: Any, name: str) -> None:
+        def run() -> None:
+            try:
+                target(*args)
+            except Exception as exc:
+                if not self.stopping.is_set():
+                    log.exception("mock UR: %s failed", name)
+                    self.errors.append(f"{name}: {exc!r}")
+
+        t = threading.Thread(target=run, name=f"mock-ur-{name}", daemon=True)
+        self._threads = [x for x in self._threads if x.is_alive()]
+        self._threads.append(t)
+        t.start()
+
+    def _accept_loop(self, sock: socket.socket, handler: Any) -> None:
+        sock.settimeout(0.1)
+        while not self.stopping.is_set():
+            try:
+                conn, _ = sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(0.1)
+            self._spawn(handler, conn, name=f"conn-{sock.getsockname()[1]}")
+
+    # ---- RTDE -----------------------------------------------------------------------------
+    def _serve_rtde(self, sock: socket.socket) -> None:
+        with self._lock:
+            conn = _RtdeConn(self._next_cid, sock)
+            self._next_cid += 1
+            self._rtde.append(conn)
+        try:
+            while not self.stopping.is_set() and not conn.closed:
+                head = _recv_exact(sock, 3, self.stopping)
+                if head is None:
+                    return
+                size, ptype = struct.unpack(">HB", head)
+                body = _recv_exact(sock, size - 3, self.stopping) if size > 3 else b""
+                if body is None:
+                    return
+                self._rtde_request(conn, ptype, body)
+        finally:
+            conn.close()
+            with self._lock:
+                if conn in self._rtde:
+                    self._rtde.remove(conn)
+                for k in [k for k, v in self._owners.items() if v == conn.id]:
+                    del self._owners[k]
+
+    def _rtde_request(self, conn: _RtdeConn, ptype: int, body: bytes) -> None:
+        if ptype == V_REQ:
+            (ver,) = struct.unpack(">H", body[:2]) if len(body) >= 2 else (0,)
+            conn.send(V_REQ, struct.pack(">B", 1 if ver == 2 else 0))
+        elif ptype == V_CTRL:
+            conn.send(V_CTRL, struct.pack(">IIII", *self.versions))
+        elif ptype == T_OUT:
+            self._setup_outputs(conn, body)
+        elif ptype == T_IN:
+            self._setup_inputs(conn, body)
+        elif ptype == T_START:
+            with conn.lock:
+                ok = bool(conn.outputs)
+                conn.send_locked(T_START, struct.pack(">B", 1 if ok else 0))
+                conn.started = ok
+        elif ptype == T_PAUSE:
+            with conn.lock:
+                conn.started = False
+                conn.send_locked(T_PAUSE, struct.pack(">B", 1))
+        elif ptype == T_DATA:
+            self._data_in(conn, body)
+        elif ptype == T_MSG:
+            log.info("mock UR: RTDE text message from client %d: %r", conn.id, body)
+        else:
+            log.error("mock UR: RTDE package type %d (%r) is not in the protocol; ignored", ptype,
+                      chr(ptype) if 32 <= ptype < 127 else "?")
+
+    def _names(self, raw: bytes) -> list[str]:
+        return [n.strip() for n in raw.decode("utf-8", "replace").split(",") if n.strip()]
+
+    def _setup_outputs(self, conn: _RtdeConn, body: bytes) -> None:
+        (freq,) = struct.unpack(">d", body[:8])
+        names = self._names(body[8:])
+        types = []
+        for n in names:
+            f = OUTPUTS.get(n)
+            types.append(f.type if f is not None and f.available(self.major, self.minor) else "NOT_FOUND")
+        ok = "NOT_FOUND" not in types and names and 0 < freq <= self.rate_hz
+        with self._lock:
+            self.recipe_log.append({"conn": conn.id, "kind": "output", "names": names,
+                                    "frequency": freq, "ok": bool(ok)})
+        rid = 0
+        if ok:
+            rid = len(conn.outputs) + 1
+            conn.outputs.append(_Recipe(rid, names, types, freq))
+        elif names and "NOT_FOUND" not in types:
+            log.error("mock UR: output frequency %g Hz outside (0, %g]", freq, self.rate_hz)
+        conn.send(T_OUT, struct.pack(">B", rid) + ",".join(types).encode())
+
+    def _setup_inputs(self, conn: _RtdeConn, body: bytes) -> None:
+        names = self._names(body)
+        types = []
+        with self._lock:
+            for n in names:
+                f = INPUTS.get(n)
+                if f is None or not f.available(self.major, self.minor):
+                    types.append("NOT_FOUND")
+                elif self._owners.get(n, conn.id) != conn.id:
+                    types.append("IN_USE")
+                else:
+                    types.append(f.type)
+            ok = bool(names) and all(t not in ("NOT_FOUND", "IN_USE") for t in types)
+            if ok:
+                for n in names:
+                    self._owners[n] = conn.id
+            self.recipe_log.append({"conn": conn.id, "kind": "input", "names": names, "ok": ok,
+                                    "types": types})
+        rid = 0
+        if ok:
+            rid = len(conn.inputs) + 1
+            conn.inputs[rid] = _Recipe(rid, names, types)
+        conn.send(T_IN, struct.pack(">B", rid) + ",".join(types).encode())
+
+    def _data_in(self, conn: _RtdeConn, body: bytes) -> None:
+        if not body:
+            return
+        rec = conn.inputs.get(body[0])
+        if rec is None or len(body) != rec.fmt.size:
+            log.error("mock UR: data package for unknown input recipe %d (or %d bytes, expected %s)",
+                      body[0], len(body), rec.fmt.size if rec else "?")
+            return
+        vals = rec.fmt.unpack(body)[1:]
+        with self._lock:
+            i = 0
+            for n, t in zip(rec.names, rec.types, strict=True):
+                k = TYPE_COUNT.get(t, 1)
+                self.inputs[n] = list(vals[i:i + k]) if k > 1 else vals[i]
+                i += k
+
+    # ---- the cycle ------------------------------------------------------------------------
+    def _loop(self) -> None:
+        robot_dt = 1.0 / self.rate_hz
+        per_wall = max(1, math.ceil(0.002 * self.time_scale / robot_dt - 1e-9))
+        wall_dt = per_wall * robot_dt / self.time_scale
+        next_wall = time.monotonic()
+        while not self.stopping.is_set():
+            with self._lock:
+                self._faults_tick()
+                self._motion_tick(per_wall * robot_dt)
+                self.t += per_wall * robot_dt
+                self._script_tick()
+                q = self.cell.robot.joints_rad
+                self.qd = (q - self.q_prev) / (per_wall * robot_dt)
+                self.q_prev = q
+                stalled = self.cell.faults.active("robot", "stall") is not None
+                if stalled != self.stalled:
+                    log.warning("mock UR: data stream %s", "stalled" if stalled else "resumed")
+                    self.stalled = stalled
+                conns = [c for c in self._rtde if c.started]
+                state = self._state() if conns and not stalled else None
+            if state is not None:
+                for c in conns:
+                    self._publish(c, state)
+            next_wall += wall_dt
+            delay = next_wall - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.1:
+                next_wall = time.monotonic()  # fell behind (a loaded machine): do not burst
+
+    def _publish(self, conn: _RtdeConn, state: dict[str, Any]) -> None:
+        with conn.lock:
+            if not conn.started:
+                return
+            for r in conn.outputs:
+                if self.t + 1e-9 < r.next_t:
+                    continue
+                r.next_t = max(r.next_t + 1.0 / r.freq, self.t - 0.5 / r.freq)
+                vals: list[Any] = [r.id]
+                for n in r.names:
+                    v = state.get(n)
+                    if v is None:
+                        v = self._value(n, OUTPUTS[n].type)
+                    if isinstance(v, list | tuple | np.ndarray):
+                        vals.extend(v)
+                    else:
+                        vals.append(v)
+                conn.send_locked(T_DATA, r.fmt.pack(*vals))
+                self.packets_sent += 1
+
+    def _value(self, name: str, typ: str) -> Any:
+        m = re.fullmatch(r"output_(int|double)_register_(\d+)", name)
+        if m:
+            i = int(m.group(2))
+            return self.out_int[i] if m.group(1) == "int" else self.out_double[i]
+        if name in self.inputs:
+            return self.inputs[name]
+        return zero_of(typ)
+
+    def _state(self) -> dict[str, Any]:
+        q = self.cell.robot.joints_rad
+        tcp = self._tcp_pose(q)
+        target_q = q if self.move is None or self.move.q1 is None else self.move.q1
+        playing = self.runtime_state == RUNTIME_PLAYING
+        return {
+            "timestamp": self.t, "actual_q": q.tolist(), "target_q": np.asarray(target_q).tolist(),
+            "actual_qd": self.qd.tolist(), "target_qd": self.qd.tolist(),
+            "actual_TCP_pose": tcp, "target_TCP_pose": tcp,
+            "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
+            "safety_status": self.safety_mode, "safety_status_bits": self.safety_bits,
+            "runtime_state": self.runtime_state,
+            "robot_status_bits": (1 if self.robot_mode != ROBOT_MODE_POWER_OFF else 0) | (2 if playing else 0),
+            "speed_scaling": 1.0, "target_speed_fraction": 1.0, "payload": self.payload_kg,
+            "joint_mode": [253 if self.robot_mode == ROBOT_MODE_POWER_OFF else 255] * 6,
+            "joint_temperatures": [30.0] * 6, "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0,
+        }
+
+    def _tcp_pose(self, q: NDArray[np.float64]) -> list[float]:
+        flange = self.kin.fk(q)
+        return (flange @ Pose.from_ur(self.tcp_offset)).to_ur()
+
+    # ---- faults ---------------------------------------------------------------------------
+    def _faults_tick(self) -> None:
+        faults = self.cell.faults
+        m = self.move
+        if m is not None and not self.safety_bits & (1 << SAFETY_BIT_PROTECTIVE):
+            pending = faults.pending("robot", "protective_stop")
+            if pending and m.t >= float(pending[0].params.get("after_move_s", 0.0)) \
+                    and faults.take("robot", "protective_stop") is not None:
+                self._protective_stop("injected fault")
+        if faults.take("robot", "emergency_stop") is not None:
+            log.warning("mock UR: emergency stop")
+            self._halt_motion(decel_factor=20.0)
+            self.safety_bits = (1 << SAFETY_BIT_ROBOT_ESTOP) | (1 << SAFETY_BIT_ESTOP)
+            self.safety_mode = SAFETY_MODE_ROBOT_EMERGENCY_STOP
+            self.robot_mode = ROBOT_MODE_POWER_OFF
+            self._end_program(RUNTIME_STOPPED, "emergency stop")
+        if self.runtime_state == RUNTIME_PLAYING and faults.take("robot", "program_stop") is not None:
+            log.warning("mock UR: program stopped (as from the pendant)")
+            self._halt_motion()
+            self._end_program(RUNTIME_STOPPED, "program stopped")
+        if faults.take("robot", "disconnect") is not None:
+            log.warning("mock UR: dropping every RTDE and dashboard connection")
+            for c in list(self._rtde):
+                c.close()
+            for d in list(self._dash):
+                with contextlib.suppress(OSError):
+                    d.shutdown(socket.SHUT_RDWR)
+        if self.remote_control and faults.hit("robot", "remote_off") is not None:
+            log.warning("mock UR: the pendant switched to local control")
+            self.remote_control = False
+
+    def _protective_stop(self, why: str) -> None:
+        log.warning("mock UR: protective stop (%s)", why)
+        self._halt_motion(decel_factor=10.0)
+        self.safety_bits = 1 << SAFETY_BIT_PROTECTIVE
+        self.safety_mode = SAFETY_MODE_PROTECTIVE_STOP
+        if self.runtime_state == RUNTIME_PLAYING:
+            self.runtime_state = RUNTIME_PAUSED
+
+    def _halt_motion(self, decel_factor: float = 1.0) -> None:
+        m = self.move
+        if m is not None:
+            self._stop_profile_decel = None
+            ph = m.profile.phases[0]
+            m.profile.stop(m.t, max(ph.acc, 1e-6) * decel_factor)
+
+    def _end_program(self, state: int, why: str) -> None:
+        if self.runtime_state in (RUNTIME_PLAYING, RUNTIME_PAUSED):
+            log.info("mock UR: program %s ends: %s", self.program_name, why)
+        self.runtime_state = state
+        self.program_kind = "" if state == RUNTIME_STOPPED else self.program_kind
+        self._blocked = None
+        self.executing_cmd = False
+
+    # ---- motion ---------------------------------------------------------------------------
+    def _motion_tick(self, dt: float) -> None:
+        m = self.move
+        if m is None:
+            return
+        m.t += dt
+        d, _ = m.profile.at(m.t)
+        s = 1.0 if m.full <= 0 else min(1.0, d / m.full)
+        robot = self.cell.robot
+        try:
+            if m.kind == "joint":
+                assert m.q1 is not None
+                robot.set_joints(m.q0 + s * (m.q1 - m.q0))
+            else:
+                tcp = m.tcp_at(s)
+                flange = tcp @ Pose.from_ur(self.tcp_offset).inverse()
+                q = self.kin.ik(flange, robot.joints_rad)
+                if np.max(np.abs(q - robot.joints_rad)) > 0.2:
+                    raise UnreachableError("the linear path passes a singularity (joint jump)")
+                robot.set_joints(q)
+        except UnreachableError as exc:
+            self._runtime_error(f"{m.kind} move: {exc}")
+            self.move = None
+            return
+        if m.done:
+            self.move = None
+            self._move_finished(m)
+
+    def _start_move(self, kind: str, target: list[float], v: float, a: float, is_async: bool) -> None:
+        q0 = self.cell.robot.joints_rad
+        if self.move is not None:
+            self._kill_async_move()
+        if not (v > 0 and a > 0):
+            self._runtime_error(f"move with speed {v} and acceleration {a}")
+            return
+        try:
+            if kind in ("movej", "movej_ik"):
+                if kind == "movej_ik":
+                    flange = Pose.from_ur(target) @ Pose.from_ur(self.tcp_offset).inverse()
+                    q1 = self.kin.ik(flange, q0)
+                else:
+                    q1 = np.asarray(target, dtype=np.float64)
+                if not self.kin.within_limits(q1):
+                    raise UnreachableError("; ".join(self.kin.limit_violations(q1)))
+                prof = Profile(float(np.max(np.abs(q1 - q0))), v, a)
+                move = _Move("joint", q0, prof, q1=q1, is_async=is_async)
+            else:
+                p0 = Pose.from_ur(self._tcp_pose(q0))
+                p1 = (self.kin.fk(target) @ Pose.from_ur(self.tcp_offset) if kind == "movel_fk"
+                      else Pose.from_ur(target))
+                flange1 = p1 @ Pose.from_ur(self.tcp_offset).inverse()
+                self.kin.ik(flange1, q0)  # the target itself must be reachable
+                lin = float(np.linalg.norm(p1.translation_mm - p0.translation_mm)) / 1000.0
+                rot = float(np.linalg.norm(log_so3(p0.rotation.T @ p1.rotation)))
+                prof = Profile(max(lin, rot * ROTATION_LEVER_M), v, a)
+                move = _Move("linear", q0, prof, p0=p0, p1=p1, is_async=is_async)
+        except UnreachableError as exc:
+            self._runtime_error(f"{kind}: {exc}")
+            return
+        self.move = move
+        if is_async:
+            self._signal_async(0)
+        else:
+            self._blocked = "move"
+
+    def _move_finished(self, m: _Move) -> None:
+        if self.runtime_state != RUNTIME_PLAYING:
+            return  # a paused or stopped program stays inside its movel: no done, no progress
+        if m.is_async:
+            self._signal_async(-1)
+        if self._blocked in ("move", "stop"):
+            self._blocked = None
+            self._done()
+
+    def _kill_async_move(self) -> None:
+        if self.move is not None and self.move.is_async:
+            self._signal_async(-1)
+        self.move = None
+
+    def _runtime_error(self, text: str) -> None:
+        log.error("mock UR: runtime error in %s: %s", self.program_name, text)
+        self.errors.append(text)
+        self.move = None
+        self._end_program(RUNTIME_STOPPED, f"runtime error: {text}")
+
+    # ---- the emulated control script ------------------------------------------------------
+    def _in_int(self, i: int) -> int:
+        return int(self.inputs.get(f"input_int_register_{i + self.reg_offset_int}", 0))
+
+    def _in_double(self, i: int) -> float:
+        return float(self.inputs.get(f"input_double_register_{i + self.reg_offset_float}", 0.0))
+
+    def _in_doubles(self, i: int, n: int = 6) -> list[float]:
+        return [self._in_double(i + k) for k in range(n)]
+
+    def _set_out_int(self, i: int, v: int) -> None:
+        self.out_int[i + self.reg_offset_int] = int(v)
+
+    def _set_out_doubles(self, i: int, vals: Any) -> None:
+        for k, v in enumerate(vals):
+            self.out_double[i + k + self.reg_offset_float] = float(v)
+
+    def _ready(self) -> None:
+        self._set_out_int(0, 1)
+
+    def _done(self) -> None:
+        self._set_out_int(0, 2)
+
+    def _signal_async(self, value: int) -> None:
+        self._async_wr = 0 if self._async_wr >= 127 else self._async_wr + 1
+        if value == 0:
+            self._async_id = 0 if self._async_id >= 127 else self._async_id + 1
+        reg = self._async_wr * 65536 + self._async_id * 16777216
+        if value >= 0:
+            reg += min(value, 32767) + 32768
+        self._set_out_int(2, reg)
+
+    def _script_tick(self) -> None:
+        if self._pending_program is not None and self._program_start_at is not None \
+                and self.t >= self._program_start_at:
+            name, text = self._pending_program
+            self._pending_program = None
+            self._start_program(name, text)
+        if self.runtime_state != RUNTIME_PLAYING or self.program_kind != "rtde_control":
+            return
+        if self._blocked is not None:
+            return  # inside a sync movel/movej/stopl
+        cmd = self._in_int(0)
+        if cmd in contract.REALTIME:
+            self._unknown(cmd)
+        elif cmd == 0:
+            self.executing_cmd = False
+            self._ready()
+        elif not self.executing_cmd:
+            self.executing_cmd = True
+            self.command_log.append(cmd)
+            self._process(cmd)
+
+    def _unknown(self, cmd: int) -> None:
+        self.unknown_commands.append(cmd)
+        self._runtime_error(f"command {cmd} is not emulated by this mock "
+                            f"(it serves {sorted(contract.COMMANDS)})")
+
+    def _process(self, cmd: int) -> None:
+        if cmd not in contract.COMMANDS:
+            self._unknown(cmd)
+            return
+        name = contract.COMMANDS[cmd][0]
+        log.debug("mock UR: command %d (%s)", cmd, name)
+        if cmd in (1, 2, 3, 4):
+            self._start_move(name, self._in_doubles(0), self._in_double(6), self._in_double(7),
+                             self._in_int(1) == 1)
+            if self.runtime_state != RUNTIME_PLAYING or self._blocked is not None:
+                return
+        elif cmd in (33, 34):
+            decel, is_async = self._in_double(0), self._in_int(1) == 1
+            m = self.move
+            if m is not None:
+                if m.is_async:
+                    self._signal_async(-1)
+                    m.is_async = False
+                m.profile.stop(m.t, max(decel, 1e-3))
+                if is_async:
+                    self._signal_async(0)
+                    m.is_async = True
+                else:
+                    self._blocked = "stop"
+                    return
+        elif cmd == 29:
+            self.tcp_offset = np.array(self._in_doubles(0))
+        elif cmd == 17:
+            self.payload_kg = self._in_double(0)
+        elif cmd == 40:
+            self._set_out_doubles(0, self.tcp_offset)
+        elif cmd == 43:
+            self._set_out_doubles(0, self._tcp_pose(self.cell.robot.joints_rad))
+        elif cmd == 44:
+            q, tcp = self._in_doubles(0), self._in_doubles(6)
+            self._set_out_doubles(0, (self.kin.fk(q) @ Pose.from_ur(tcp)).to_ur())
+        elif cmd in (46, 30):
+            try:
+                flange = Pose.from_ur(self._in_doubles(0)) @ Pose.from_ur(self.tcp_offset).inverse()
+                seed = self._in_doubles(6) if cmd == 30 else self.cell.robot.joints_rad
+                self._set_out_doubles(0, self.kin.ik(flange, seed))
+            except UnreachableError as exc:
+                self._runtime_error(f"get_inverse_kin: {exc}")
+                return
+        elif cmd == 47:
+            steady = self.move is None and float(np.max(np.abs(self.qd))) < 1e-4
+            self._set_out_int(1, 1 if steady else 0)
+        elif cmd == 31:
+            self._protective_stop("protective_stop() from the script")
+        elif cmd == 255:
+            log.info("mock UR: stop script received")
+            self._halt_motion()
+            self.move = None
+            self._end_program(RUNTIME_STOPPED, "stop script")
+            return
+        if self.runtime_state == RUNTIME_PLAYING:
+            self._done()
+
+    # ---- programs (script port) -----------------------------------------------------------
+    def _serve_script(self, sock: socket.socket) -> None:
+        buf = ""
+        try:
+            while not self.stopping.is_set():
+                try:
+                    data = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                buf += data.decode("utf-8", "replace")
+                while True:
+                    prog, buf = _take_program(buf)
+                    if prog is None:
+                        break
+                    if not self._receive_program(prog, sock):
+                        return
+        finally:
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def _receive_program(self, text: str, sock: socket.socket) -> bool:
+        m = re.match(r"\s*def\s+(\w+)\s*\(\s*\)\s*:", text)
+        name = m.group(1) if m else "<statement>"
+        with self._lock:
+            rec: dict[str, Any] = {"name": name, "bytes": len(text.encode()), "t": self.t,
+                                   "accepted": False}
+            self.last_program = text
+            self.scripts.append(rec)
+            fault = self.cell.faults.hit("robot", "refuse_script")
+            if fault is not None or not self.remote_control:
+                why = "injected fault" if fault is not None else "the robot is in local control"
+                log.error("mock UR: program %s refused (%s)", name, why)
+                rec["refused"] = why
+                return not (fault is not None and fault.params.get("variant") == "close")
+            if m is None:
+                log.error("mock UR: a script statement outside a program is not emulated: %r", text[:80])
+                return True
+            if name == "rtde_control":
+                problems = contract.check_control_script(text)
+                rec["contract_problems"] = problems
+                if problems:
+                    self.contract_problems.extend(problems)
+                    for p in problems:
+                        log.error("mock UR: control script contract: %s", p)
+                    if self.config.strict_contract:
+                        return True
+            else:
+                log.error("mock UR: program %s is not emulated (only ur_rtde's rtde_control); "
+                          "it runs and ends at once", name)
+            rec["accepted"] = True
+            # a new program replaces the running one
+            self._halt_motion()
+            self.move = None
+            self._end_program(RUNTIME_STOPPED, f"replaced by {name}")
+            self._pending_program = (name, text)
+            self._program_start_at = self.t + self.config.program_start_s
+        return True
+
+    def _start_program(self, name: str, text: str) -> None:
+        if self.safety_bits & ((1 << SAFETY_BIT_PROTECTIVE) | (1 << SAFETY_BIT_ESTOP)) \
+                or self.robot_mode != ROBOT_MODE_RUNNING:
+            log.error("mock UR: program %s cannot start: robot not ready (safety bits %#x, mode %d)",
+                      name, self.safety_bits, self.robot_mode)
+            return
+        self.program_name = name
+        if name != "rtde_control":
+            self.runtime_state = RUNTIME_STOPPED
+            return
+        offs = contract.register_offsets(text)
+        self.reg_offset_int = offs.get("int", 0)
+        self.reg_offset_float = offs.get("float", 0)
+        self.program_kind = "rtde_control"
+        self.executing_cmd = False
+        self._blocked = None
+        self._async_wr = 0
+        self._async_id = 0
+        self._signal_async(-1)  # reset_async_progress()
+        self._ready()
+        self.runtime_state = RUNTIME_PLAYING
+        log.info("mock UR: control script running (register offsets int %d, float %d)",
+                 self.reg_offset_int, self.reg_offset_float)
+
+    # ---- dashboard ------------------------------------------------------------------------
+    def _serve_dashboard(self, sock: socket.socket) -> None:
+        with self._lock:
+            self._dash.append(sock)
+        buf = b""
+        try:
+            sock.sendall(b"Connected: Universal Robots Dashboard Server\n")
+            while not self.stopping.is_set():
+                try:
+                    data = sock.recv(4096)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    cmd = line.decode("utf-8", "replace").strip()
+                    reply, close = self._dashboard(cmd)
+                    sock.sendall(reply.encode() + b"\n")
+                    if close:
+                        return
+        except OSError:
+            return
+        finally:
+            with self._lock:
+                if sock in self._dash:
+                    self._dash.remove(sock)
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def _dashboard(self, cmd: str) -> tuple[str, bool]:
+        with self._lock:
+            self.dashboard_log.append(cmd)
+            v = self.versions
+            running = self.runtime_state == RUNTIME_PLAYING
+            low = cmd.lower()
+            if low == "polyscopeversion":
+                return f"URSoftware {v[0]}.{v[1]}.{v[2]}.{v[3]} (Jan 01 2024)", False
+            if low == "get serial number":
+                return self.config.serial_number, False
+            if low == "get robot model":
+                return self.config.robot_model, False
+            if low == "is in remote control":
+                return ("true" if self.remote_control else "false"), False
+            if low == "running":
+                return f"Program running: {'true' if running else 'false'}", False
+            if low == "programstate":
+                return f"{_RUNTIME_NAMES.get(self.runtime_state, 'STOPPED')} {self.program_name}", False
+            if low == "robotmode":
+                return f"Robotmode: {_ROBOT_MODE_NAMES.get(self.robot_mode, 'RUNNING')}", False
+            if low in ("safetystatus", "safetymode"):
+                return f"{'Safetystatus' if low == 'safetystatus' else 'Safetymode'}: " \
+                       f"{_SAFETY_NAMES.get(self.safety_mode, 'NORMAL')}", False
+            if low == "get loaded program":
+                return f"Loaded program: /programs/{self.program_name}.urp", False
+            if low == "stop":
+                self._halt_motion()
+                self.move = None
+                self._end_program(RUNTIME_STOPPED, "dashboard stop")
+                return "Stopped", False
+            if low == "pause":
+                if running:
+                    self._halt_motion()
+                    self.runtime_state = RUNTIME_PAUSED
+                    return "Pausing program", False
+                return "Failed to execute: pause", False
+            if low == "play":
+                if self.runtime_state == RUNTIME_PAUSED and not self.safety_bits & 0b10000100:
+                    self.runtime_state = RUNTIME_PLAYING
+                    return "Starting program", False
+                return "Failed to execute: play", False
+            if low == "unlock protective stop":
+                if self.safety_mode == SAFETY_MODE_PROTECTIVE_STOP:
+                    self.safety_mode = SAFETY_MODE_NORMAL
+                    self.safety_bits = 1 << SAFETY_BIT_NORMAL
+                    return "Protective stop releasing", False
+                return "Cannot unlock protective stop until 5s after occurrence. Always inspect " \
+                       "cause of protective stop before unlocking", False
+            if low == "close safety popup":
+                return "closing safety popup", False
+            if low == "close popup":
+                return "closing popup", False
+            if low == "power on":
+                if self.robot_mode == ROBOT_MODE_POWER_OFF and not self.safety_bits & (1 << SAFETY_BIT_ESTOP):
+                    self.robot_mode = 5
+                return "Powering on", False
+            if low == "brake release":
+                if self.robot_mode == 5:
+                    self.robot_mode = ROBOT_MODE_RUNNING
+                return "Brake releasing", False
+            if low == "quit":
+                return "Disconnected", True
+            return f"could not understand: '{cmd}'", False
+
+    # ---- side channel (tests) -------------------------------------------------------------
+    def _serve_control(self, sock: socket.socket) -> None:
+        buf = b""
+        try:
+            while not self.stopping.is_set():
+                try:
+                    data = sock.recv(4096)
+                except TimeoutError:
+                    continue
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    try:
+                        req = json.loads(line)
+                        out = self._control(req)
+                    except Exception as exc:
+                        out = {"error": repr(exc)}
+                    sock.sendall(json.dumps(out).encode() + b"\n")
+        except OSError:
+            return
+        finally:
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    def _control(self, req: dict[str, Any]) -> dict[str, Any]:
+        op = req.get("op")
+        if op == "state":
+            with self._lock:
+                return {"t": self.t, "runtime_state": self.runtime_state,
+                        "safety_status_bits": self.safety_bits, "robot_mode": self.robot_mode,
+                        "tcp_offset": self.tcp_offset.tolist(), "joints": self.cell.robot.joints_rad.tolist(),
+                        "recipes": self.recipe_log, "commands": self.command_log,
+                        "unknown_commands": self.unknown_commands, "contract_problems": self.contract_problems,
+                        "scripts": self.scripts, "dashboard": self.dashboard_log,
+                        "register_offsets": [self.reg_offset_int, self.reg_offset_float],
+                        "packets_sent": self.packets_sent, "errors": self.errors,
+                        "connections": len(self._rtde), "rate_hz": self.rate_hz,
+                        "time_scale": self.time_scale, "remote_control": self.remote_control,
+                        "cpu_s": time.process_time()}
+        if op == "program":
+            with self._lock:
+                return {"text": self.last_program}
+        if op == "fault":
+            params = {k: v for k, v in req.items() if k not in ("op", "kind", "count", "duration_s", "at_s")}
+            self.cell.faults.inject("robot", str(req["kind"]), count=int(req.get("count", 1)),
+                                    duration_s=req.get("duration_s"), at_s=req.get("at_s"), **params)
+            return {"ok": True}
+        return {"error": f"unknown op {op!r}"}
+
+
+# =============================================================================================
+# helpers
+# =============================================================================================
+def _take_program(buf: str) -> tuple[str | None, str]:
+    """A complete ``def NAME():`` … ``end`` program (the final ``end`` at column 0) or one
+    statement line from the front of ``buf``; (None, buf) while incomplete."""
+    stripped = buf.lstrip()
+    if not stripped:
+        return None, ""
+    if re.match(r"(def|sec)\s+\w+\s*\(", stripped):
+        m = re.search(r"\nend[ \t]*(?:\n|$)", stripped)
+        if m is None or (m.end() == len(stripped) and not stripped.endswith("\n")):
+            return None, buf
+        return stripped[: m.end()], stripped[m.end():]
+    if "\n" not in stripped:
+        return None, buf
+    line, rest = stripped.split("\n", 1)
+    return line, rest
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        s.bind((host, port))
+    except OSError as exc:
+        s.close()
+        raise OSError(exc.errno, f"mock UR: cannot listen on {host}:{port}: {exc.strerror}") from exc
+    s.listen(8)
+    return s
+
+
+def _bind_auto(ports: list[int]) -> tuple[str, list[socket.socket]]:
+    """The first 127.0.0.N (N = 2..254, starting at a per-process offset) where every port binds."""
+    start = os.getpid() % 200
+    for k in range(253):
+        host = f"127.0.0.{2 + (start + k) % 253}"
+        socks: list[socket.socket] = []
+        try:
+            for p in ports:
+                socks.append(_bind(host, p))
+            return host, socks
+        except OSError as exc:
+            for s in socks:
+                s.close()
+            if exc.errno not in (errno.EADDRINUSE, errno.EACCES):
+                raise
+    raise OSError(errno.EADDRINUSE, "mock UR: no free 127.0.0.N with ports "
+                  f"{', '.join(map(str, ports))}")

@@ -1,0 +1,74 @@
+"""Motion of the mock UR controller: trapezoidal velocity profiles along a path parameter.
+
+URScript's ``movej`` and ``movel`` move along a path with a trapezoidal speed profile
+(accelerate at ``a``, cruise at ``v``, decelerate at ``a``; a triangle when the path is short):
+for ``movej`` the path is the joint-space line and the leading joint runs the profile (rad/s,
+rad/s²), the others follow in proportion; for ``movel`` the TCP moves on a straight line and its
+orientation is interpolated along the same parameter (m/s, m/s²). The mock measures a ``movel``
+path as max(translation in m, rotation in rad × :data:`ROTATION_LEVER_M`), so a pure rotation
+turns at ``v / ROTATION_LEVER_M`` rad/s; that is this mock's model, not UR's specification.
+``stopl`` / ``stopj`` and a protective stop decelerate along the path to rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: a movel's rotation counts as a path of this many metres per radian (mock model)
+ROTATION_LEVER_M = 0.1
+
+
+@dataclass
+class _Phase:
+    t0: float
+    d0: float
+    v0: float
+    acc: float
+    dur: float
+
+
+class Profile:
+    """Distance along a path of ``length`` as a function of time since its start."""
+
+    def __init__(self, length: float, v: float, a: float) -> None:
+        if not (v > 0 and a > 0 and math.isfinite(v) and math.isfinite(a)):
+            raise ValueError(f"speed and acceleration must be positive (v={v!r}, a={a!r})")
+        self.length = max(0.0, float(length))
+        d = self.length
+        t_acc = v / a
+        if a * t_acc * t_acc >= d:  # triangle: never reaches v
+            t_acc = math.sqrt(d / a) if d > 0 else 0.0
+            v_peak = a * t_acc
+            t_cruise = 0.0
+        else:
+            v_peak = v
+            t_cruise = (d - a * t_acc * t_acc) / v
+        d_acc = 0.5 * a * t_acc * t_acc
+        self.phases = [
+            _Phase(0.0, 0.0, 0.0, a, t_acc),
+            _Phase(t_acc, d_acc, v_peak, 0.0, t_cruise),
+            _Phase(t_acc + t_cruise, d_acc + v_peak * t_cruise, v_peak, -a, t_acc),
+        ]
+        self.duration = 2.0 * t_acc + t_cruise
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(distance, speed) at ``t`` seconds after the start."""
+        if t <= 0:
+            return 0.0, 0.0
+        for ph in self.phases:
+            if t < ph.t0 + ph.dur:
+                dt = t - ph.t0
+                d = ph.d0 + ph.v0 * dt + 0.5 * ph.acc * dt * dt
+                return min(d, self.length), max(0.0, ph.v0 + ph.acc * dt)
+        return self.length, 0.0
+
+    def stop(self, t: float, decel: float) -> None:
+        """From ``t`` on, decelerate at ``decel`` to rest (the path ends where it stops)."""
+        d, v = self.at(t)
+        decel = max(float(decel), 1e-9)
+        t_stop = v / decel
+        self.phases = [ph for ph in self.phases if ph.t0 + ph.dur <= t]
+        self.phases.append(_Phase(t, d, v, -decel, t_stop))
+        self.length = min(self.length, d + 0.5 * v * t_stop)
+        self.duration = t + t_stop
