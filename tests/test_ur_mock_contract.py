@@ -73,7 +73,7 @@ def _close(a: list[float], b: list[float], tol: float = 1e-6) -> bool:
 
 
 def test_ur_rtde_session_works_against_the_mock(session: tuple[str, dict, dict]) -> None:
-    version, out, state = session
+    _, out, state = session
     assert "exception" not in out, out
     assert out["running"] is True and out["tcp0"] == [0.0] * 6
     assert out["moveL"] is True and out["moveJ"] is True and out["steady"] is True
@@ -81,9 +81,10 @@ def test_ur_rtde_session_works_against_the_mock(session: tuple[str, dict, dict])
     # the moveL reached its target: x +30 mm, z -20 mm, orientation unchanged
     assert out["after_moveL"][0] != pytest.approx(0.0)
     assert out["setTcp"] is True and out["tcp1"] == pytest.approx([0.0, 0.0, 0.05, 0.0, 0.0, 0.0])
-    # a TCP 50 mm along the flange z: the reported pose moved by 50 mm
-    moved = sum((a - b) ** 2 for a, b in zip(out["pose_tcp"][:3], out["fk"][:3], strict=False)) ** 0.5
-    assert moved == pytest.approx(0.05, abs=1e-6) or out["moveJ"]  # moveJ turned wrist 3 only
+    # a TCP 50 mm along the flange z: the reported pose moved by 50 mm (the moveJ in between
+    # turned wrist 3 only, about that same axis, so the flange origin stayed)
+    moved = sum((a - b) ** 2 for a, b in zip(out["pose_tcp"][:3], out["fk"][:3], strict=True)) ** 0.5
+    assert moved == pytest.approx(0.05, abs=1e-6)
     assert _close(out["pose_tcp"], out["fk_tcp"], 1e-9)
     assert out["async"] is True and out["running_async"] is True and out["after_stop"] is False
     assert out["running_end"] is False
@@ -117,7 +118,7 @@ def test_recipes_ur_rtde_asks_for_per_version(session: tuple[str, dict, dict]) -
 
 
 def test_uploaded_control_script_matches_the_emulated_protocol(session: tuple[str, dict, dict]) -> None:
-    version, _, state = session
+    _, _, state = session
     script = state["program"]
     assert script.startswith("def rtde_control():") and script.rstrip().endswith("end")
     assert 35_000 < len(script) < 60_000
@@ -226,7 +227,8 @@ r = rtde_receive.RTDEReceiveInterface(H)
 c = rtde_control.RTDEControlInterface(H)
 out['before'] = r.isProtectiveStopped()
 p = list(r.getActualTCPPose()); p[2] += 0.15
-ctl = so.create_connection((H, CTL)); ctl.sendall(b'{"op": "fault", "kind": "protective_stop", "after_move_s": 0.2}\\n')
+ctl = so.create_connection((H, CTL))
+ctl.sendall(b'{"op": "fault", "kind": "protective_stop", "after_move_s": 0.2}\\n')
 ctl.recv(100)
 t = time.monotonic(); out['moveL'] = c.moveL(p, 0.1, 0.5); out['t'] = time.monotonic() - t
 time.sleep(0.05); out['pstop'] = r.isProtectiveStopped(); out['bits'] = r.getSafetyStatusBits()

@@ -31,7 +31,7 @@ class MockUr:
                "--control-port", "-1", *args]
         if cell is not None:
             cmd += ["--cell", str(cell)]
-        self._log = open(log, "w") if log else subprocess.DEVNULL  # noqa: SIM115
+        self._log = open(log, "w") if log else subprocess.DEVNULL
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=self._log, text=True)
         line = self.proc.stdout.readline() if self.proc.stdout else ""
@@ -82,8 +82,8 @@ def run_client(code: str, host: str, timeout: float = 60.0) -> dict[str, Any]:
     prog = ("import json, sys, time\nimport rtde_control, rtde_receive, dashboard_client\n"
             f"H = {host!r}\nout = {{}}\ntry:\n" + textwrap.indent(textwrap.dedent(code), "    ")
             + "\nexcept Exception as exc:\n    out['exception'] = f'{type(exc).__name__}: {exc}'\n"
-            "print('RESULT ' + json.dumps(out), flush=True)\nsys.stdout.flush()\nos_exit = __import__('os')._exit\n"
-            "os_exit(0)\n")
+            "print('RESULT ' + json.dumps(out), flush=True)\n"
+            "__import__('os')._exit(0)  # skip ur_rtde's 500 ms disconnect sleeps\n")
     r = subprocess.run([sys.executable, "-c", prog], capture_output=True, text=True, timeout=timeout,
                        env=dict(os.environ))
     for line in r.stdout.splitlines():

@@ -65,10 +65,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.errors import ConfigError, UnreachableError
+from robcal.geometry import Pose, exp_so3, log_so3
 from robcal.mocks.ur_controller import contract
 from robcal.mocks.ur_controller.fields import INPUTS, OUTPUTS, TYPE_COUNT, TYPE_FORMATS, zero_of
 from robcal.mocks.ur_controller.motion import ROTATION_LEVER_M, Profile
-from robcal.geometry import Pose, exp_so3, log_so3
 
 log = logging.getLogger(__name__)
 
@@ -597,7 +597,8 @@ class UrController:
             "robot_mode": self.robot_mode, "safety_mode": self.safety_mode,
             "safety_status": self.safety_mode, "safety_status_bits": self.safety_bits,
             "runtime_state": self.runtime_state,
-            "robot_status_bits": (1 if self.robot_mode != ROBOT_MODE_POWER_OFF else 0) | (2 if playing else 0),
+            "robot_status_bits": (1 if self.robot_mode != ROBOT_MODE_POWER_OFF else 0)
+                                 | (2 if playing else 0),
             "speed_scaling": 1.0, "target_speed_fraction": 1.0, "payload": self.payload_kg,
             "joint_mode": [253 if self.robot_mode == ROBOT_MODE_POWER_OFF else 255] * 6,
             "joint_temperatures": [30.0] * 6, "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0,
@@ -1079,7 +1080,8 @@ class UrController:
                         "safety_status_bits": self.safety_bits, "robot_mode": self.robot_mode,
                         "tcp_offset": self.tcp_offset.tolist(), "joints": self.cell.robot.joints_rad.tolist(),
                         "recipes": self.recipe_log, "commands": self.command_log,
-                        "unknown_commands": self.unknown_commands, "contract_problems": self.contract_problems,
+                        "unknown_commands": self.unknown_commands,
+                        "contract_problems": self.contract_problems,
                         "scripts": self.scripts, "dashboard": self.dashboard_log,
                         "register_offsets": [self.reg_offset_int, self.reg_offset_float],
                         "packets_sent": self.packets_sent, "errors": self.errors,
