@@ -94,3 +94,22 @@ class AbortedError(RobcalError):
 
 class UnreachableError(SafetyError):
     """A pose cannot be reached by the arm (outside the workspace or joint limits)."""
+
+
+class ProtectiveStopError(RobotFaultError):
+    """The controller is in a protective stop (a collision, a safety limit, a stop input). The
+    operator inspects the cause and unlocks it on the pendant; robcal never unlocks it."""
+
+
+class EmergencyStopError(RobotFaultError):
+    """An emergency stop is active (the arm is powered off)."""
+
+
+class ProgramStoppedError(RobotFaultError):
+    """The controller program robcal drives through stopped or paused (stopped on the pendant,
+    a runtime error, or another program started)."""
+
+
+class RemoteControlError(RobotFaultError):
+    """The controller is in local control: it refuses commands from the network until the
+    pendant is switched to remote control."""

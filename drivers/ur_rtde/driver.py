@@ -1,0 +1,546 @@
+"""The ``ur-rtde`` driver: Universal Robots CB3 / e-Series controllers through ``ur_rtde`` 1.6.5.
+
+**Where ur_rtde runs.** ``ur_rtde``'s constructors hold the GIL while they wait for the
+controller, with no timeout on the RTDE handshake, so they run in a worker process of their own
+(:mod:`._worker`, started per connection) that this driver talks to over a socket pair with a
+deadline on every call. A controller that is absent, silent or half-open therefore costs a
+bounded wait (``port_timeout_s`` for the TCP pre-check of ports 30004, 29999 and 30003, then
+``connect_timeout_s`` for the handshake and script upload) and a clear message, and the
+procedure's own threads (Ctrl-C, the tracker, the journal) keep running meanwhile.
+
+**What happens at connect.** Dashboard (29999): version, serial number and model; on e-Series
+the robot must be in remote control (:class:`~robcal.errors.RemoteControlError` otherwise, for
+every host — ur_rtde itself skips that check for ``localhost``). RTDE (30004): the robot must be
+powered, brakes released, not protective- or emergency-stopped; the driver never unlocks,
+powers on or releases brakes: that is the operator's decision on the pendant. A program already
+running is refused unless ``replace_running_program`` (ur_rtde stops it and uploads its own
+control script to port 30003, which *replaces* whatever the robot was running). Then the TCP:
+with ``tcp = "zero"`` (default) the controller's TCP offset is read, set to zero for the
+session (so ``actual_TCP_pose`` is the flange, UR's ``tool0``) and restored at :meth:`close`;
+with ``tcp = "compose"`` it is left as it is and the flange is computed as
+``base_from_tcp · tcp⁻¹``. The identity (journaled) records which, and the user's offset.
+
+**Moves** are sent asynchronously (``moveL``/``moveJ`` with ``asynchronous=True``) and watched
+here: the async progress word (done when the operation id has changed and "running" is clear),
+``safety_status_bits`` (bit 2 protective stop, bits 5-7 emergency stops), ``runtime_state``
+(the control script must be PLAYING), and arrival at the target. So :meth:`stop` works from any
+thread (``stopL``/``stopJ``) and every fault is a typed :class:`~robcal.errors.RobotFaultError`
+subclass; the run stops resumably. UR's ``moveL`` takes one tool speed; it has no separate
+orientation speed, so ``max_angular_speed_rad_s`` of the safety envelope is not enforced by this
+back-end (the safety configuration of the controller limits it).
+
+**Readings** are one RTDE sample each: ``timestamp``, ``actual_TCP_pose``, ``actual_q`` read
+between two reads of the same timestamp (retried when a packet arrived in between), so pose,
+joints and the controller's time belong together. ur_rtde's getters keep returning the last
+values after its receive thread died, so every read checks that the controller timestamp
+advances: stuck for ``stall_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`.
+
+Units: UR metres and rotation vectors are converted here only (mm and rotation matrices inside).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from importlib.util import find_spec
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robcal.drivers.options import options_from_table
+from robcal.drivers.robot import (
+    Capabilities,
+    JointSample,
+    PoseSample,
+    Robot,
+    RobotStatus,
+    SafetyEnvelope,
+    SettledSample,
+)
+from robcal.errors import (
+    ConfigError,
+    ConnectionLostError,
+    DeviceTimeoutError,
+    EmergencyStopError,
+    ProgramStoppedError,
+    ProtectiveStopError,
+    ProtocolError,
+    RemoteControlError,
+    RobotFaultError,
+)
+from robcal.geometry import Pose, rotation_angle_rad
+
+log = logging.getLogger(__name__)
+
+PORTS = {"RTDE": 30004, "dashboard": 29999, "script": 30003}
+_PROTECTIVE = 1 << 2
+_ESTOPS = (1 << 5) | (1 << 6) | (1 << 7)
+_RUNTIME = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
+_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
+          4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
+INSTALL_HINT = ("the ur-rtde driver needs the ur_rtde package (pip install 'robcal[ur]'); it has "
+                "wheels for CPython 3.11 and 3.12 on x86-64 Linux only, so use one of those "
+                "Pythons for a UR robot")
+
+
+def ur_rtde_available() -> bool:
+    return find_spec("rtde_control") is not None and find_spec("rtde_receive") is not None
+
+
+@dataclass(frozen=True)
+class UrRtdeOptions:
+    """Options of the ``ur-rtde`` driver (the ``[robot.options]`` table).
+
+    ``host``: the controller's address (required). ``frequency_hz``: RTDE rate (-1: ur_rtde's
+    default, 125 Hz on CB3, 500 Hz on e-Series). ``tcp``: "zero" (set the TCP offset to zero for
+    the session, restore it at close) or "compose" (leave it, compute the flange).
+    ``replace_running_program``: allow ur_rtde to stop a program that is running at connect.
+    ``upper_range_registers``: use RTDE registers 24-47 (when a PLC owns 0-23; not on 5.23+,
+    where ur_rtde 1.6.5 reads the lower outputs regardless). Motion: ``accel_mm_s2`` (moveL),
+    ``joint_accel_rad_s2`` (moveJ), ``stop_decel_mm_s2`` / ``stop_decel_rad_s2`` (stopL/stopJ).
+    Arrival: ``arrive_tol_mm`` / ``arrive_tol_deg``. Time: ``port_timeout_s`` (TCP pre-check per
+    port), ``connect_timeout_s`` (handshake + upload), ``call_timeout_s`` (any other call),
+    ``stall_timeout_s`` (controller timestamp not advancing).
+    """
+
+    host: str = ""
+    frequency_hz: float = -1.0
+    tcp: str = "zero"
+    replace_running_program: bool = False
+    upper_range_registers: bool = False
+    accel_mm_s2: float = 1200.0
+    joint_accel_rad_s2: float = 1.4
+    stop_decel_mm_s2: float = 2000.0
+    stop_decel_rad_s2: float = 3.0
+    arrive_tol_mm: float = 0.05
+    arrive_tol_deg: float = 0.01
+    port_timeout_s: float = 2.0
+    connect_timeout_s: float = 20.0
+    call_timeout_s: float = 8.0
+    stall_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.host:
+            raise ValueError("host (the controller's address) is required")
+        if self.tcp not in ("zero", "compose"):
+            raise ValueError(f"tcp must be 'zero' or 'compose', not {self.tcp!r}")
+        if self.frequency_hz != -1.0 and not 1.0 <= self.frequency_hz <= 500.0:
+            raise ValueError("frequency_hz must be -1 (the controller's rate) or 1..500")
+        for name in ("accel_mm_s2", "joint_accel_rad_s2", "stop_decel_mm_s2", "stop_decel_rad_s2",
+                     "arrive_tol_mm", "arrive_tol_deg", "port_timeout_s", "connect_timeout_s",
+                     "call_timeout_s", "stall_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, not {v!r}")
+
+
+class _WorkerLink:
+    """The worker process and the JSON-lines link to it; one call at a time (thread-safe)."""
+
+    def __init__(self, host: str) -> None:
+        here, there = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock = here
+        self.lock = threading.Lock()
+        self.log_tail: deque[str] = deque(maxlen=40)
+        worker = Path(__file__).with_name("_worker.py")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-I", str(worker), "--fd", str(there.fileno())],
+            pass_fds=(there.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+        there.close()
+        self._next = 1
+        self._buf = b""
+        self._dead = False
+        self._reader = threading.Thread(target=self._drain, daemon=True, name=f"ur-rtde-log-{host}")
+        self._reader.start()
+
+    def _drain(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            line = line.rstrip()
+            if line:
+                self.log_tail.append(line)
+                log.debug("ur_rtde: %s", line)
+
+    def call(self, op: str, timeout_s: float, **args: Any) -> Any:
+        with self.lock:
+            if self._dead:
+                raise ConnectionLostError("ur-rtde: the ur_rtde worker is gone")
+            rid = self._next
+            self._next += 1
+            try:
+                self.sock.sendall(json.dumps({"id": rid, "op": op, "args": args}).encode() + b"\n")
+                deadline = time.monotonic() + timeout_s
+                while b"\n" not in self._buf:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise TimeoutError
+                    self.sock.settimeout(left)
+                    chunk = self.sock.recv(65536)
+                    if not chunk:
+                        raise ConnectionResetError("worker closed the link")
+                    self._buf += chunk
+            except TimeoutError:
+                self.kill()
+                raise DeviceTimeoutError(f"ur-rtde: {op} got no answer within {timeout_s:g} s") from None
+            except OSError as exc:
+                self.kill()
+                raise ConnectionLostError(f"ur-rtde: the ur_rtde worker died during {op} ({exc}); "
+                                          f"its last output: {self.last_output()}") from exc
+            line, _, self._buf = self._buf.partition(b"\n")
+        reply = json.loads(line)
+        if reply.get("id") != rid:
+            raise ProtocolError(f"ur-rtde: worker answered request {reply.get('id')}, not {rid}")
+        if reply.get("ok"):
+            return reply.get("result")
+        raise _WorkerFault(str(reply.get("kind")), str(reply.get("error")))
+
+    def last_output(self) -> str:
+        lines = [ln for ln in self.log_tail if ln.strip()]
+        return " | ".join(lines[-3:]) if lines else "(nothing)"
+
+    def kill(self) -> None:
+        self._dead = True
+        if self.proc.poll() is None:
+            self.proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(5)
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+    def finish(self, timeout_s: float = 5.0) -> None:
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            pass
+        self.kill()
+
+
+class _WorkerFault(Exception):
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+class UrRtdeRobot(Robot):
+    """The ``ur-rtde`` back-end. See the module docstring."""
+
+    name = "ur-rtde"
+
+    def __init__(self, options: UrRtdeOptions, *, envelope: SafetyEnvelope | None = None) -> None:
+        super().__init__(envelope)
+        if not ur_rtde_available():
+            raise ConfigError(f"robot driver 'ur-rtde': {INSTALL_HINT}")
+        self.options = options
+        self.capabilities = Capabilities(
+            cartesian_moves=True, joint_moves=True, streaming=False, native_rotation="ur_rotvec",
+            pose_resolution_mm=1e-9, angle_resolution_rad=1e-12, joint_resolution_rad=1e-12,
+            measured_pose=True, measured_joints=True, n_joints=6, max_state_rate_hz=500.0)
+        self._link: _WorkerLink | None = None
+        self._tcp_user = Pose.identity()
+        self._tcp_zeroed = False
+        self._last_t: float | None = None
+        self._last_change = 0.0
+        self._fault: BaseException | None = None
+        self._stop_requested = threading.Event()
+        self._moving: str | None = None  # "linear" | "joint" while a move runs
+        self.samples_read = 0
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
+                     where: str = "[robot]") -> UrRtdeRobot:
+        table = {k: v for k, v in dict(options).items() if k not in ("driver", "name")}
+        opts = options_from_table(UrRtdeOptions, table, where=where, driver="ur-rtde", required=("host",))
+        return cls(opts, envelope=envelope)
+
+    # ---- connect / close ------------------------------------------------------------------
+    def _connect_internal(self) -> dict[str, str]:
+        o = self.options
+        for what, port in PORTS.items():
+            try:
+                socket.create_connection((o.host, port), timeout=o.port_timeout_s).close()
+            except OSError as exc:
+                why = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+                raise ConnectionLostError(
+                    f"ur-rtde: no UR controller at {o.host}: its {what} port {port} is not reachable "
+                    f"({why} within {o.port_timeout_s:g} s); check the address, the network and that "
+                    "the controller is booted") from None
+        link = _WorkerLink(o.host)
+        self._link = link
+        self._fault = None
+        self._last_t = None
+        try:
+            info = link.call("connect", o.connect_timeout_s, host=o.host, frequency=o.frequency_hz,
+                             upper_range=o.upper_range_registers,
+                             replace_running_program=o.replace_running_program, tcp_mode=o.tcp)
+        except DeviceTimeoutError:
+            raise ConnectionLostError(
+                f"ur-rtde: the controller at {o.host} accepts connections but did not complete the "
+                f"RTDE handshake and control-script start within {o.connect_timeout_s:g} s (is it a UR "
+                f"controller? ur_rtde said: {link.last_output()})") from None
+        except _WorkerFault as exc:
+            link.kill()
+            self._link = None
+            raise self._connect_error(exc, link) from None
+        except BaseException:
+            link.kill()
+            self._link = None
+            raise
+        self._tcp_user = Pose.from_ur(info["tcp_user"])
+        self._tcp_zeroed = bool(info.get("tcp_zeroed"))
+        self._sample()  # the stream runs
+        tcp_txt = ", ".join(f"{v:.6g}" for v in info["tcp_user"])
+        return {
+            "controller": f"UR {info['version']}",
+            "model": str(info.get("model", "")),
+            "serial": str(info.get("serial", "")),
+            "tcp_mode": ("flange: TCP offset set to zero for the session, the user's restored at close"
+                         if self._tcp_zeroed else "flange computed from the controller's TCP pose and "
+                         "its TCP offset"),
+            "tcp_user_m_rotvec": f"[{tcp_txt}]",
+            "address": o.host,
+        }
+
+    def _connect_error(self, exc: _WorkerFault, link: _WorkerLink) -> Exception:
+        host = self.options.host
+        msg = str(exc)
+        if exc.kind == "remote_off":
+            return RemoteControlError(f"ur-rtde: the robot at {host} is in local control: switch the "
+                                      "pendant to remote control (e-Series: the icon at the top right)",
+                                      device=self.name)
+        if exc.kind == "protective_stop":
+            return ProtectiveStopError(f"ur-rtde: the robot at {host} is in a protective stop ({msg}): "
+                                       "inspect the cause and unlock it on the pendant", device=self.name)
+        if exc.kind == "emergency_stop":
+            return EmergencyStopError(f"ur-rtde: an emergency stop is active at {host} ({msg}): release "
+                                      "it, power on and release the brakes on the pendant", device=self.name)
+        if exc.kind == "not_ready":
+            return RobotFaultError(f"ur-rtde: the robot at {host} is not ready ({msg}): power it on and "
+                                   "release the brakes on the pendant", device=self.name)
+        if exc.kind == "program_running":
+            return ProgramStoppedError(
+                f"ur-rtde: a program is running on the robot at {host} ({msg}); ur_rtde would stop it "
+                "and upload its own control script: stop it on the pendant, or set "
+                "replace_running_program = true", device=self.name)
+        if exc.kind == "script":
+            return ProgramStoppedError(
+                f"ur-rtde: the controller at {host} did not run ur_rtde's control script ({msg}); it "
+                "refuses programs from the network when it is in local control, shows a popup, or a "
+                f"safety condition holds: check the pendant. ur_rtde said: {link.last_output()}",
+                device=self.name)
+        if exc.kind == "unsupported":
+            return ConfigError(f"ur-rtde: {msg}")
+        return ConnectionLostError(f"ur-rtde: connecting to {host} failed: {msg}")
+
+    def _close_internal(self) -> None:
+        link, self._link = self._link, None
+        if link is None:
+            return
+        try:
+            if not link._dead:
+                restore = self._tcp_user.to_ur() if self._tcp_zeroed else None
+                out = link.call("close", self.options.call_timeout_s, restore_tcp=restore)
+                if restore is not None and not out.get("tcp_restored"):
+                    log.warning("ur-rtde: could not restore the TCP offset %s on %s (%s): set it on the "
+                                "pendant", restore, self.options.host, out.get("error", "script not running"))
+        except Exception as exc:
+            log.warning("ur-rtde: closing the session on %s: %s", self.options.host, exc)
+        finally:
+            link.finish()
+
+    # ---- the worker -------------------------------------------------------------------------
+    def _call(self, op: str, **args: Any) -> Any:
+        if self._fault is not None:
+            raise self._fault
+        link = self._link
+        if link is None:
+            raise ConnectionLostError("ur-rtde: not connected")
+        try:
+            return link.call(op, self.options.call_timeout_s, **args)
+        except DeviceTimeoutError as exc:
+            self._fault = ConnectionLostError(f"ur-rtde: {exc} (the connection to {self.options.host} "
+                                              "is considered lost)")
+            raise self._fault from None
+        except ConnectionLostError as exc:
+            self._fault = exc
+            raise
+        except _WorkerFault as exc:
+            raise ProtocolError(f"ur-rtde: {op} failed: {exc}") from None
+
+    def _sample(self) -> dict[str, Any]:
+        s = self._call("sample")
+        now = time.monotonic()
+        t = float(s["t"])
+        if not s["connected"]:
+            self._fault = ConnectionLostError(f"ur-rtde: the RTDE connection to {self.options.host} was "
+                                              "lost (ur_rtde reports it disconnected)")
+            raise self._fault
+        if self._last_t is None or t != self._last_t:
+            self._last_t, self._last_change = t, now
+        elif now - self._last_change > self.options.stall_timeout_s:
+            self._fault = ConnectionLostError(
+                f"ur-rtde: the RTDE stream from {self.options.host} stalled: the controller timestamp "
+                f"stayed at {t:.3f} s for {now - self._last_change:.2f} s")
+            raise self._fault
+        self.samples_read += 1
+        s["t_mono"] = now
+        return s
+
+    def _check_safety(self, s: dict[str, Any], during: str) -> None:
+        bits = int(s["bits"])
+        host = self.options.host
+        if bits & _ESTOPS:
+            raise EmergencyStopError(f"ur-rtde: emergency stop at {host} {during} (safety status bits "
+                                     f"{bits:#x}); release it and restart on the pendant", device=self.name)
+        if bits & _PROTECTIVE:
+            raise ProtectiveStopError(f"ur-rtde: protective stop at {host} {during} (safety status bits "
+                                      f"{bits:#x}); inspect the cause and unlock it on the pendant, then "
+                                      "resume the run", device=self.name)
+        if int(s["mode"]) != 7:
+            m = int(s["mode"])
+            raise RobotFaultError(f"ur-rtde: robot mode {_MODES.get(m, m)} at {host} {during}",
+                                  device=self.name)
+        if int(s["runtime"]) != 2 or not s["program"]:
+            st = _RUNTIME.get(int(s["runtime"]), s["runtime"])
+            raise ProgramStoppedError(f"ur-rtde: the control program on {host} is {st} {during} (stopped "
+                                      "on the pendant, a runtime error, or another program took over); "
+                                      "reconnect to upload it again", device=self.name)
+
+    def _pose_of(self, s: dict[str, Any]) -> Pose:
+        p = Pose.from_ur(s["pose"])
+        return p if self._tcp_zeroed else p @ self._tcp_user.inverse()
+
+    # ---- reads -------------------------------------------------------------------------------
+    def _read_pose_internal(self) -> PoseSample:
+        s = self._sample()
+        return PoseSample(self._pose_of(s), t_monotonic_s=s["t_mono"], t_robot_s=float(s["t"]))
+
+    def _read_joints_internal(self) -> JointSample:
+        s = self._sample()
+        return JointSample(np.asarray(s["q"], dtype=np.float64), t_monotonic_s=s["t_mono"],
+                           t_robot_s=float(s["t"]))
+
+    def read_state(self) -> tuple[PoseSample, JointSample, RobotStatus]:
+        """Pose, joints and status from one RTDE sample."""
+        self._require_open()
+        s = self._sample()
+        return (PoseSample(self._pose_of(s), t_monotonic_s=s["t_mono"], t_robot_s=float(s["t"])),
+                JointSample(np.asarray(s["q"], dtype=np.float64), t_monotonic_s=s["t_mono"],
+                            t_robot_s=float(s["t"])), self._status_of(s))
+
+    def _status_of(self, s: dict[str, Any]) -> RobotStatus:
+        bits, mode, runtime = int(s["bits"]), int(s["mode"]), int(s["runtime"])
+        moving = bool(s["async_running"]) or float(np.max(np.abs(s["qd"]))) > 1e-4
+        err = ""
+        if runtime != 2:
+            err = f"control program {_RUNTIME.get(runtime, runtime)}"
+        return RobotStatus(enabled=mode == 7 and runtime == 2, moving=moving, error=bool(err),
+                           error_text=err, protective_stop=bool(bits & _PROTECTIVE),
+                           emergency_stop=bool(bits & _ESTOPS),
+                           mode=f"UR {_MODES.get(mode, mode)}, program {_RUNTIME.get(runtime, runtime)}")
+
+    def _status_internal(self) -> RobotStatus:
+        return self._status_of(self._sample())
+
+    # ---- moves -------------------------------------------------------------------------------
+    def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
+                              timeout_s: float) -> None:
+        cmd = target if self._tcp_zeroed else target @ self._tcp_user
+        a = (accel_mm_s2 or self.options.accel_mm_s2) / 1000.0
+        self._run_move("linear", "movel", {"pose": cmd.to_ur(), "v": speed_mm_s / 1000.0, "a": a},
+                       target, timeout_s)
+
+    def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
+                              accel_rad_s2: float | None, timeout_s: float) -> None:
+        if q_rad.size != 6:
+            raise RobotFaultError(f"ur-rtde: expected 6 joint values, got {q_rad.size}", device=self.name)
+        a = accel_rad_s2 or self.options.joint_accel_rad_s2
+        self._run_move("joint", "movej", {"q": q_rad.tolist(), "v": speed_rad_s, "a": a}, q_rad, timeout_s)
+
+    def _run_move(self, kind: str, op: str, args: dict[str, Any], target: Any, timeout_s: float) -> None:
+        s0 = self._sample()
+        self._check_safety(s0, "before the move")
+        self._stop_requested.clear()
+        deadline = time.monotonic() + timeout_s
+        self._moving = kind
+        try:
+            if not self._call(op, **args):
+                s = self._sample()
+                self._check_safety(s, f"when {op} was sent")
+                raise RobotFaultError(f"ur-rtde: the controller refused {op} {args} (target unreachable "
+                                      "or outside its safety limits? see the pendant's log)", device=self.name)
+            op_id = None
+            while True:
+                s = self._sample()
+                self._check_safety(s, "during the move")
+                if op_id is None and s["async_id"] != s0["async_id"]:
+                    op_id = s["async_id"]
+                if op_id is not None and not s["async_running"]:
+                    break
+                if time.monotonic() > deadline:
+                    self._stop_internal()
+                    raise DeviceTimeoutError(f"ur-rtde: move not finished within {timeout_s:g} s "
+                                             "(the robot was stopped)")
+                time.sleep(0.005)
+        finally:
+            self._moving = None
+        if self._stop_requested.is_set():
+            raise RobotFaultError("ur-rtde: the move was stopped before reaching its target",
+                                  device=self.name)
+        self._check_arrival(target, kind)
+
+    def _check_arrival(self, target: Any, kind: str) -> None:
+        o = self.options
+        if kind == "linear":
+            p = self._read_pose_internal().base_from_flange
+            dp = float(np.linalg.norm(p.translation_mm - target.translation_mm))
+            da = math.degrees(rotation_angle_rad(p.rotation.T @ target.rotation))
+            if dp > o.arrive_tol_mm or da > o.arrive_tol_deg:
+                raise RobotFaultError(f"ur-rtde: the move ended {dp:.3f} mm / {da:.4f}° from its target",
+                                      device=self.name)
+        else:
+            q = self._read_joints_internal().joints_rad
+            dq = float(np.degrees(np.max(np.abs(q - target))))
+            if dq > o.arrive_tol_deg:
+                raise RobotFaultError(f"ur-rtde: the move ended {dq:.4f}° from its joint target",
+                                      device=self.name)
+
+    def _stop_internal(self) -> None:
+        """stopL/stopJ now (a controlled stop along the path); from any thread."""
+        link = self._link
+        if link is None or link._dead:
+            return
+        self._stop_requested.set()
+        kind = self._moving or "linear"
+        decel = (self.options.stop_decel_mm_s2 / 1000.0 if kind == "linear"
+                 else self.options.stop_decel_rad_s2)
+        try:
+            link.call("stop", self.options.call_timeout_s, kind=kind, decel=decel)
+        except Exception as exc:
+            log.warning("ur-rtde: stop failed: %s", exc)
+
+    def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float = 0.01,
+                     ang_tol_rad: float = 2e-5, dwell_s: float = 0.5, n_avg: int = 10,
+                     poll_s: float = 0.02) -> SettledSample:
+        """The controller's steady flag (``isSteady``), then readings stable for ``dwell_s``."""
+        self._require_open()
+        deadline = time.monotonic() + timeout_s
+        while not self._call("steady"):
+            self._check_safety(self._sample(), "while settling")
+            if time.monotonic() > deadline:
+                raise DeviceTimeoutError(f"ur-rtde: the robot did not become steady within {timeout_s:g} s")
+            time.sleep(poll_s)
+        return super().wait_settled(timeout_s=max(0.1, deadline - time.monotonic()), pos_tol_mm=pos_tol_mm,
+                                    ang_tol_rad=ang_tol_rad, dwell_s=dwell_s, n_avg=n_avg, poll_s=poll_s)
