@@ -34,11 +34,12 @@ TRACKERS: dict[str, str] = {
 ROBOTS: dict[str, str] = {
     "kuka-rsi": "robcal.drivers.kuka_rsi:KukaRsiRobot",
     "modbus": "robcal.drivers.modbus.driver:ModbusRobot",
+    "ur-rtde": "robcal.drivers.ur_rtde.driver:UrRtdeRobot",
 }
 
 #: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are
 #: not implemented yet: naming one is a clear error, not an import failure.
-PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "ur-rtde", "piper-can", "cia402-can")
+PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "piper-can", "cia402-can")
 
 _GROUPS = {"tracker": "robcal.trackers", "robot": "robcal.robots"}
 

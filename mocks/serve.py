@@ -47,6 +47,7 @@ MOCK_TRACKERS: dict[str, str] = {
 MOCK_ROBOTS: dict[str, str] = {
     "kuka-rsi": "robcal.mocks.kuka_rsi_controller:start_mock",
     "modbus": "robcal.mocks.modbus_server:start_mock",
+    "ur-rtde": "robcal.mocks.ur_controller:start_mock",
 }
 
 

@@ -48,7 +48,10 @@ class Worker:
         import rtde_receive
 
         d = dashboard_client.DashboardClient(host)
-        d.connect(2000)
+        try:
+            d.connect(2000)
+        except Exception as exc:
+            raise Fault("dashboard", f"{type(exc).__name__}: {exc}") from exc
         self.d = d
         ver = str(d.polyscopeVersion()).strip()
         nums = [int(v) for v in ver.split(".") if v.isdigit()]
@@ -74,19 +77,37 @@ class Worker:
             raise Fault("protective_stop", f"safety status bits {bits:#x}")
         if self.r.getRobotMode() != 7:
             raise Fault("not_ready", f"robot mode {self.r.getRobotMode()} ({mode})")
-        if self.r.getRuntimeState() == 2 and not replace_running_program:
-            raise Fault("program_running", d.programState())
+        if self.r.getRuntimeState() == 2:
+            state = str(d.programState())
+            if "rtde_control" not in state:  # not ur_rtde's own script left by an earlier session
+                if not replace_running_program:
+                    raise Fault("program_running", state)
+                # stop it here: ur_rtde would ask it to stop through the registers, which a
+                # program that is not its control script never reads (a 300 s wait)
+                reply = d.stop() if hasattr(d, "stop") else None
+                for _ in range(100):
+                    if self.r.getRuntimeState() != 2:
+                        break
+                    time.sleep(0.02)
+                else:
+                    raise Fault("program_running", f"{state} (dashboard stop: {reply})")
         flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
         # the remote-control check is done above, for every host (ur_rtde skips it for localhost)
         flags |= rtde_control.RTDEControlInterface.FLAG_DISABLE_REMOTE_CONTROL_CHECK
         if upper_range:
             flags |= rtde_control.RTDEControlInterface.FLAG_UPPER_RANGE_REGISTERS
-        try:
-            self.c = rtde_control.RTDEControlInterface(host, frequency, flags)
-        except RuntimeError as exc:
-            raise Fault("script", str(exc)) from exc
-        except Exception as exc:  # ur_rtde raises logic_error for a script that does not start
-            raise Fault("script", str(exc)) from exc
+        for attempt in range(6):
+            try:
+                self.c = rtde_control.RTDEControlInterface(host, frequency, flags)
+                break
+            except Exception as exc:  # RuntimeError, or logic_error for a script that does not start
+                if "already in use" in str(exc):
+                    # the controller may not have noticed yet that an earlier session closed
+                    if attempt < 5:
+                        time.sleep(0.2)
+                        continue
+                    raise Fault("in_use", str(exc)) from exc
+                raise Fault("script", str(exc)) from exc
         if not self.c.isProgramRunning():
             raise Fault("script", "the control script is not running after the upload")
         info["tcp_user"] = list(self.c.getTCPOffset())

@@ -14,7 +14,8 @@ every host — ur_rtde itself skips that check for ``localhost``). RTDE (30004):
 powered, brakes released, not protective- or emergency-stopped; the driver never unlocks,
 powers on or releases brakes: that is the operator's decision on the pendant. A program already
 running is refused unless ``replace_running_program`` (ur_rtde stops it and uploads its own
-control script to port 30003, which *replaces* whatever the robot was running). Then the TCP:
+control script to port 30003, which *replaces* whatever the robot was running); ur_rtde's own
+``rtde_control`` left running by an earlier session (a crash, a lost link) is replaced. Then the TCP:
 with ``tcp = "zero"`` (default) the controller's TCP offset is read, set to zero for the
 session (so ``actual_TCP_pose`` is the flange, UR's ``tool0``) and restored at :meth:`close`;
 with ``tcp = "compose"`` it is left as it is and the flange is computed as
@@ -340,6 +341,15 @@ class UrRtdeRobot(Robot):
                 "refuses programs from the network when it is in local control, shows a popup, or a "
                 f"safety condition holds: check the pendant. ur_rtde said: {link.last_output()}",
                 device=self.name)
+        if exc.kind == "dashboard":
+            return ConnectionLostError(
+                f"ur-rtde: the controller at {host} accepts connections but its dashboard server "
+                f"(port 29999) did not answer ({msg}): is it a UR controller, and booted?")
+        if exc.kind == "in_use":
+            return RobotFaultError(
+                f"ur-rtde: the controller at {host} refuses the RTDE input registers ur_rtde needs: "
+                "another RTDE client or a fieldbus (EtherNet/IP, PROFINET, Modbus) owns them; free them "
+                "or set upper_range_registers = true", device=self.name)
         if exc.kind == "unsupported":
             return ConfigError(f"ur-rtde: {msg}")
         return ConnectionLostError(f"ur-rtde: connecting to {host} failed: {msg}")
@@ -479,8 +489,9 @@ class UrRtdeRobot(Robot):
             if not self._call(op, **args):
                 s = self._sample()
                 self._check_safety(s, f"when {op} was sent")
-                raise RobotFaultError(f"ur-rtde: the controller refused {op} {args} (target unreachable "
-                                      "or outside its safety limits? see the pendant's log)", device=self.name)
+                raise RobotFaultError(f"ur-rtde: the controller refused {op} {args} (target "
+                                      "unreachable or outside its safety limits? see the pendant's log)",
+                                      device=self.name)
             op_id = None
             while True:
                 s = self._sample()

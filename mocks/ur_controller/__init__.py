@@ -5,6 +5,11 @@ See :mod:`robcal.mocks.ur_controller.controller`. Run it in its own process
 for the controller, so a mock in the client's own process would never answer.
 """
 
-from robcal.mocks.ur_controller.controller import UrController, UrControllerConfig, parse_version
+from robcal.mocks.ur_controller.controller import (
+    UrController,
+    UrControllerConfig,
+    parse_version,
+    start_mock,
+)
 
-__all__ = ["UrController", "UrControllerConfig", "parse_version"]
+__all__ = ["UrController", "UrControllerConfig", "parse_version", "start_mock"]

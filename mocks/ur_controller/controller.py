@@ -322,7 +322,8 @@ class UrController:
         self.scripts: list[dict[str, Any]] = []
         self.dashboard_log: list[str] = []
         self.packets_sent = 0
-        self.errors: list[str] = []
+        self.errors: list[str] = []  # URScript runtime errors (the program stopped)
+        self.thread_errors: list[str] = []  # the mock itself failed
         self.stalled = False
         self._control_port = 0
         self.last_program = ""
@@ -392,7 +393,7 @@ class UrController:
             except Exception as exc:
                 if not self.stopping.is_set():
                     log.exception("mock UR: %s failed", name)
-                    self.errors.append(f"{name}: {exc!r}")
+                    self.thread_errors.append(f"{name}: {exc!r}")
 
         t = threading.Thread(target=run, name=f"mock-ur-{name}", daemon=True)
         self._threads = [x for x in self._threads if x.is_alive()]
@@ -915,7 +916,7 @@ class UrController:
                         return True
             else:
                 log.error("mock UR: program %s is not emulated (only ur_rtde's rtde_control); "
-                          "it runs and ends at once", name)
+                          "it runs, doing nothing, until it is stopped", name)
             rec["accepted"] = True
             # a new program replaces the running one
             self._halt_motion()
@@ -933,7 +934,8 @@ class UrController:
             return
         self.program_name = name
         if name != "rtde_control":
-            self.runtime_state = RUNTIME_STOPPED
+            self.program_kind = "other"
+            self.runtime_state = RUNTIME_PLAYING
             return
         offs = contract.register_offsets(text)
         self.reg_offset_int = offs.get("int", 0)
@@ -1085,6 +1087,7 @@ class UrController:
                         "scripts": self.scripts, "dashboard": self.dashboard_log,
                         "register_offsets": [self.reg_offset_int, self.reg_offset_float],
                         "packets_sent": self.packets_sent, "errors": self.errors,
+                        "thread_errors": self.thread_errors,
                         "connections": len(self._rtde), "rate_hz": self.rate_hz,
                         "time_scale": self.time_scale, "remote_control": self.remote_control,
                         "cpu_s": time.process_time()}
@@ -1097,6 +1100,36 @@ class UrController:
                                     duration_s=req.get("duration_s"), at_s=req.get("at_s"), **params)
             return {"ok": True}
         return {"error": f"unknown op {op!r}"}
+
+
+def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
+    """The mock registry's factory (:mod:`robcal.mocks.serve`): a UR controller on its own
+    loopback address (``[mock.ur_rtde].host``, default ``"auto"``: the first free 127.0.0.N);
+    the driver is pointed at it with the override ``{"host": ...}``."""
+    from robcal.mocks.serve import RunningMock
+
+    table = dict(table)
+    table.setdefault("host", "auto")
+    if request.loopback:
+        table["host"] = "auto"
+    cfg = UrControllerConfig.from_table(table, where=request.where)
+    if cell.robot.nominal.name != "ur5e":
+        raise request.error(f"the cell's robot is {cell.robot.nominal.name!r}; the UR mock needs a UR "
+                            "arm ([mock.robot].model = \"ur5e\")")
+    ctl = UrController(cell, cfg)
+    try:
+        ctl.start()
+    except OSError as exc:
+        raise request.error(str(exc)) from exc
+    a = ctl.addresses
+
+    def check() -> None:
+        if ctl.thread_errors:
+            raise RuntimeError(f"mock UR: {ctl.thread_errors[0]}")
+
+    return RunningMock(address=a, driver_options={"host": ctl.host}, close=ctl.close,
+                       text=f"UR {a['version']} on {ctl.host} (RTDE {a['rtde']}, dashboard "
+                            f"{a['dashboard']}, script {a['script']})", check=check, device=ctl)
 
 
 # =============================================================================================

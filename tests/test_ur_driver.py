@@ -1,0 +1,303 @@
+"""The ur-rtde driver against the mock UR controller (its own process, real sockets, the real
+ur_rtde 1.6.5 inside the driver's worker process)."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from ur_harness import HAVE_UR_RTDE, MockUr, needs_ur_rtde, run_client
+
+from robcal.drivers.registry import open_robot
+from robcal.drivers.robot import SafetyEnvelope
+from robcal.errors import (
+    ConfigError,
+    ConnectionLostError,
+    ProgramStoppedError,
+    ProtectiveStopError,
+    RemoteControlError,
+    RobotFaultError,
+    SafetyError,
+)
+from robcal.geometry import Pose, rotation_angle_rad
+from robcal.mocks.kinematics import nominal
+
+pytestmark = pytest.mark.timeout(180)
+
+UR5E = nominal("ur5e")
+
+
+def test_naming_ur_rtde_without_the_package_says_what_to_do(mocker) -> None:
+    import robcal.drivers.ur_rtde.driver as drv
+
+    mocker.patch.object(drv, "find_spec", return_value=None)
+    with pytest.raises(ConfigError) as err:
+        open_robot("ur-rtde", {"host": "127.0.0.1"})
+    assert "pip install 'robcal[ur]'" in str(err.value) and "3.11 and 3.12" in str(err.value)
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(ConfigError, match="option 'host' is required"):
+        open_robot("ur-rtde", {})
+    with pytest.raises(ConfigError, match="unknown option 'hots'"):
+        open_robot("ur-rtde", {"host": "127.0.0.2", "hots": 1})
+    with pytest.raises(ConfigError, match="tcp must be 'zero' or 'compose'"):
+        open_robot("ur-rtde", {"host": "127.0.0.2", "tcp": "keep"})
+
+
+@pytest.fixture(scope="module")
+def mock() -> MockUr:
+    if not HAVE_UR_RTDE:
+        pytest.skip("ur_rtde is not installed (the 'ur' extra)")
+    with MockUr("--version", "5.11") as m:
+        yield m
+
+
+def robot(mock: MockUr, **opts):
+    env = SafetyEnvelope(box_min_mm=(-900.0, -700.0, 0.0), box_max_mm=(900.0, 700.0, 1000.0),
+                         max_linear_speed_mm_s=300.0, max_joint_speed_rad_s=1.0)
+    return open_robot("ur-rtde", {"host": mock.host, **opts}, envelope=env)
+
+
+@needs_ur_rtde
+def test_reads_are_one_sample_in_mm_with_the_controller_clock(mock: MockUr) -> None:
+    with robot(mock) as r:
+        ident = r.identity
+        assert ident["controller"].startswith("UR 5.11") and ident["serial"] == "20185500570"
+        assert "TCP offset set to zero" in ident["tcp_mode"]
+        p1, q1 = r.read_pose(), r.read_joints()
+        time.sleep(0.05)
+        p2 = r.read_pose()
+        # the controller's timestamp, advancing
+        assert p1.t_robot_s is not None and p2.t_robot_s is not None and p2.t_robot_s > p1.t_robot_s
+        joints = np.array(mock.state()["joints"])
+        assert np.allclose(q1.joints_rad, joints, atol=1e-12)
+        # mm and a rotation matrix: the nominal UR5e tool0 at these joints
+        fk = UR5E.fk(joints)
+        assert np.allclose(p1.base_from_flange.translation_mm, fk.translation_mm, atol=1e-6)
+        assert rotation_angle_rad(p1.base_from_flange.rotation.T @ fk.rotation) < 1e-9
+
+
+@needs_ur_rtde
+def test_moves_reach_their_targets_and_settle(mock: MockUr) -> None:
+    with robot(mock) as r:
+        start = r.read_pose().base_from_flange
+        target = Pose(start.rotation, start.translation_mm + np.array([40.0, -25.0, 30.0]))
+        t0 = time.monotonic()
+        r.move_linear(target, speed_mm_s=150.0)
+        assert time.monotonic() - t0 > 0.3  # 57 mm at 150 mm/s on a trapezoid: not instant
+        s = r.wait_settled(dwell_s=0.1, n_avg=5, timeout_s=10)
+        assert np.linalg.norm(s.base_from_flange.translation_mm - target.translation_mm) < 1e-3
+        assert s.pose_spread_mm < 1e-6 and 2 <= s.n_samples <= 5
+        q = r.read_joints().joints_rad.copy()
+        q[5] += 0.25
+        r.move_joints(q, speed_rad_s=0.8)
+        assert np.allclose(r.read_joints().joints_rad, q, atol=1e-9)
+        assert not r.status().moving
+
+
+@needs_ur_rtde
+def test_envelope_and_speed_are_checked_before_anything_is_sent(mock: MockUr) -> None:
+    with robot(mock) as r:
+        before = len(mock.state()["commands"])
+        start = r.read_pose().base_from_flange
+        with pytest.raises(SafetyError, match="leaves the safety box"):
+            r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0, 0, 800.0])), speed_mm_s=50)
+        with pytest.raises(SafetyError, match="linear speed"):
+            r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0, 0, 10.0])), speed_mm_s=400)
+        with pytest.raises(SafetyError, match="joint speed"):
+            r.move_joints(r.read_joints().joints_rad, speed_rad_s=2.0)
+        assert len(mock.state()["commands"]) == before  # no command reached the controller
+
+
+@needs_ur_rtde
+def test_tcp_offset_is_zeroed_for_the_session_and_restored(mock: MockUr) -> None:
+    user_tcp = [0.0, 0.01, 0.12, 0.0, 0.0, 0.3]
+    assert run_client(f"c = rtde_control.RTDEControlInterface(H)\nc.setTcp({user_tcp})\nc.stopScript()\n",
+                      mock.host) == {}
+    # a program of the user's runs: refused unless replacing it is allowed
+    with socket.create_connection((mock.host, 30003), timeout=5) as s:
+        s.sendall(b"def palletizing():\n  textmsg(\"working\")\nend\n")
+    time.sleep(0.3)
+    with pytest.raises(ProgramStoppedError, match="a program is running"):
+        robot(mock).connect()
+    r = robot(mock, replace_running_program=True)
+    with r:
+        assert r.identity["tcp_user_m_rotvec"] == "[0, 0.01, 0.12, 0, 0, 0.3]"
+        assert mock.state()["tcp_offset"] == [0.0] * 6
+        flange = UR5E.fk(np.array(mock.state()["joints"]))
+        assert np.allclose(r.read_pose().base_from_flange.translation_mm, flange.translation_mm, atol=1e-6)
+    assert mock.state()["tcp_offset"] == pytest.approx(user_tcp)
+    # "compose": the TCP stays as the user set it, the flange is computed
+    with robot(mock, tcp="compose") as r:
+        assert mock.state()["tcp_offset"] == pytest.approx(user_tcp)
+        assert "computed" in r.identity["tcp_mode"]
+        flange = UR5E.fk(np.array(mock.state()["joints"]))
+        got = r.read_pose().base_from_flange
+        assert np.allclose(got.translation_mm, flange.translation_mm, atol=1e-6)
+        assert rotation_angle_rad(got.rotation.T @ flange.rotation) < 1e-9
+        start = got
+        target = Pose(start.rotation, start.translation_mm + np.array([0.0, 20.0, 0.0]))
+        r.move_linear(target, speed_mm_s=100.0)
+        assert np.linalg.norm(r.read_pose().base_from_flange.translation_mm - target.translation_mm) < 1e-3
+    assert run_client("c = rtde_control.RTDEControlInterface(H)\nc.setTcp([0.0]*6)\nc.stopScript()\n",
+                      mock.host) == {}
+
+
+@needs_ur_rtde
+def test_stop_from_another_thread_ends_the_move(mock: MockUr) -> None:
+    with robot(mock) as r:
+        start = r.read_pose().base_from_flange
+        target = Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 200.0]))
+        timer = threading.Timer(0.4, r.stop)
+        timer.start()
+        t0 = time.monotonic()
+        with pytest.raises(RobotFaultError, match="stopped before reaching its target"):
+            r.move_linear(target, speed_mm_s=50.0)
+        assert time.monotonic() - t0 < 2.0
+        timer.join()
+        p = r.read_pose().base_from_flange.translation_mm
+        assert 5.0 < p[2] - start.translation_mm[2] < 100.0  # stopped part way
+        time.sleep(0.1)
+        assert np.allclose(r.read_pose().base_from_flange.translation_mm, p, atol=1e-6)  # at rest
+
+
+@needs_ur_rtde
+def test_protective_stop_is_typed_and_never_unlocked_by_the_driver(mock: MockUr) -> None:
+    with robot(mock) as r:
+        start = r.read_pose().base_from_flange
+        mock.fault("protective_stop", after_move_s=0.2)
+        with pytest.raises(ProtectiveStopError, match="unlock it on the pendant"):
+            r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 150.0])),
+                          speed_mm_s=100)
+        st = r.status()
+        assert st.protective_stop and not st.ok
+    with pytest.raises(ProtectiveStopError, match="protective stop"):
+        robot(mock).connect()
+    assert "unlock protective stop" not in mock.state()["dashboard"]
+    # the operator unlocks on the pendant; then the session starts again
+    assert "releasing" in run_client("d = dashboard_client.DashboardClient(H); d.connect()\n"
+                                     "d.unlockProtectiveStop(); out['s'] = d.safetystatus() + ' releasing'\n",
+                                     mock.host)["s"]
+    with robot(mock) as r:
+        assert r.status().ok
+
+
+@needs_ur_rtde
+def test_stalled_stream_is_detected_within_a_second(mock: MockUr) -> None:
+    with robot(mock) as r:
+        r.read_pose()
+        mock.fault("stall", duration_s=3.0)
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionLostError, match="stalled") as err:
+            while time.monotonic() - t0 < 5.0:
+                r.read_pose()
+                time.sleep(0.02)
+        assert time.monotonic() - t0 < 1.0, err.value
+        with pytest.raises(ConnectionLostError):  # the driver stays faulted until reconnected
+            r.read_joints()
+    time.sleep(3.0)  # let the stall window end before the next test
+
+
+@needs_ur_rtde
+def test_dropped_connection_is_a_lost_connection(mock: MockUr) -> None:
+    with robot(mock) as r:
+        r.read_pose()
+        mock.fault("disconnect")
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionLostError):
+            while time.monotonic() - t0 < 5.0:
+                r.read_pose()
+                time.sleep(0.02)
+
+
+@needs_ur_rtde
+def test_remote_control_off_and_refused_upload_give_clear_errors() -> None:
+    with MockUr("--version", "5.11", "--local-control") as m:
+        with pytest.raises(RemoteControlError, match="local control: switch the pendant to remote"):
+            open_robot("ur-rtde", {"host": m.host}).connect()
+    with MockUr("--version", "5.11") as m:
+        m.fault("refuse_script")
+        t0 = time.monotonic()
+        with pytest.raises(ProgramStoppedError, match="did not run ur_rtde's control script") as err:
+            open_robot("ur-rtde", {"host": m.host}).connect()
+        assert time.monotonic() - t0 < 10.0
+        assert "Traceback" not in str(err.value)
+
+
+def _free_loopback() -> str:
+    for n in range(200, 250):
+        host = f"127.0.0.{n}"
+        with contextlib.suppress(OSError), socket.create_connection((host, 30004), timeout=0.2):
+            continue
+        return host
+    raise AssertionError("no free loopback address")
+
+
+@needs_ur_rtde
+def test_no_controller_fails_fast_with_a_clear_message() -> None:
+    host = _free_loopback()
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionLostError, match=f"no UR controller at {host}: its RTDE port 30004"):
+        open_robot("ur-rtde", {"host": host}).connect()
+    assert time.monotonic() - t0 < 3.0
+
+
+@needs_ur_rtde
+def test_a_silent_controller_costs_a_bounded_wait_and_freezes_nothing() -> None:
+    """Ports that accept but never answer: ur_rtde's constructor would block forever holding the
+    GIL; in the driver's worker process it blocks only the worker, which is killed."""
+    host = _free_loopback()
+    listeners = []
+    for port in (30004, 29999, 30003):
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
+        s.listen(4)
+        listeners.append(s)
+    ticks = []
+    stop = threading.Event()
+
+    def dashboard() -> None:  # a dashboard that answers, so the wait is in the RTDE handshake
+        listeners[1].settimeout(0.1)
+        replies = {"PolyscopeVersion": "URSoftware 5.11.1.108318 (Mar 22 2021)", "get serial number":
+                   "20185500570", "get robot model": "UR5", "is in remote control": "true",
+                   "robotmode": "Robotmode: RUNNING"}
+        while not stop.is_set():
+            try:
+                conn, _ = listeners[1].accept()
+            except (TimeoutError, OSError):
+                continue
+            with conn:
+                conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+                f = conn.makefile("r")
+                for line in f:
+                    conn.sendall(replies.get(line.strip(), "?").encode() + b"\n")
+
+    threading.Thread(target=dashboard, daemon=True).start()
+
+    def ticker() -> None:
+        while not stop.wait(0.05):
+            ticks.append(time.monotonic())
+
+    t = threading.Thread(target=ticker)
+    t.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionLostError,
+                           match="did not complete the RTDE handshake and control-script start within 3 s"):
+            open_robot("ur-rtde", {"host": host, "connect_timeout_s": 3.0}).connect()
+        elapsed = time.monotonic() - t0
+    finally:
+        stop.set()
+        t.join()
+        for s in listeners:
+            s.close()
+    assert 2.9 < elapsed < 6.0
+    # this process kept running meanwhile: no gap of the ticker longer than half a second
+    gaps = np.diff([t0, *[x for x in ticks if x > t0]])
+    assert len(gaps) > 20 and gaps.max() < 0.5
