@@ -306,7 +306,7 @@ class T2saTracker(Tracker):
             search_needs_guess=True)
 
     # ---- the exchange ----------------------------------------------------------------------
-    def command(self, name: str, *, timeout_s: float | None = None,
+    def command(self, name: str, /, *, timeout_s: float | None = None,
                 accept: Any = None, **values: Any) -> T2saReply:
         """Send the dialect's command ``name`` and return its (successful) reply; raise the
         typed error for an ``ERR-ddd`` or a non-OK ``ACK`` code."""

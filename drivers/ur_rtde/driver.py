@@ -91,6 +91,7 @@ _ESTOPS = (1 << 5) | (1 << 6) | (1 << 7)
 _RUNTIME = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 _MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
           4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
+ARRIVAL_WAIT_S = 0.3
 INSTALL_HINT = ("the ur-rtde driver needs the ur_rtde package (pip install 'robcal[ur]'); it has "
                 "wheels for CPython 3.11 and 3.12 on x86-64 Linux only, so use one of those "
                 "Pythons for a UR robot")
@@ -130,7 +131,7 @@ class UrRtdeOptions:
     port_timeout_s: float = 2.0
     connect_timeout_s: float = 20.0
     call_timeout_s: float = 8.0
-    stall_timeout_s: float = 0.5
+    stall_timeout_s: float = 0.8
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -513,20 +514,28 @@ class UrRtdeRobot(Robot):
         self._check_arrival(target, kind)
 
     def _check_arrival(self, target: Any, kind: str) -> None:
+        """The reading reaches the target. The control and the receive interface are two RTDE
+        connections, so the receive side may still show the packet before the one that said
+        "done": wait a few cycles (``ARRIVAL_WAIT_S``) before calling it a miss."""
         o = self.options
-        if kind == "linear":
-            p = self._read_pose_internal().base_from_flange
-            dp = float(np.linalg.norm(p.translation_mm - target.translation_mm))
-            da = math.degrees(rotation_angle_rad(p.rotation.T @ target.rotation))
-            if dp > o.arrive_tol_mm or da > o.arrive_tol_deg:
-                raise RobotFaultError(f"ur-rtde: the move ended {dp:.3f} mm / {da:.4f}° from its target",
-                                      device=self.name)
-        else:
-            q = self._read_joints_internal().joints_rad
-            dq = float(np.degrees(np.max(np.abs(q - target))))
-            if dq > o.arrive_tol_deg:
-                raise RobotFaultError(f"ur-rtde: the move ended {dq:.4f}° from its joint target",
-                                      device=self.name)
+        deadline = time.monotonic() + ARRIVAL_WAIT_S
+        while True:
+            if kind == "linear":
+                p = self._read_pose_internal().base_from_flange
+                dp = float(np.linalg.norm(p.translation_mm - target.translation_mm))
+                da = math.degrees(rotation_angle_rad(p.rotation.T @ target.rotation))
+                if dp <= o.arrive_tol_mm and da <= o.arrive_tol_deg:
+                    return
+                what = f"{dp:.3f} mm / {da:.4f}° from its target"
+            else:
+                q = self._read_joints_internal().joints_rad
+                dq = float(np.degrees(np.max(np.abs(q - target))))
+                if dq <= o.arrive_tol_deg:
+                    return
+                what = f"{dq:.4f}° from its joint target"
+            if time.monotonic() > deadline:
+                raise RobotFaultError(f"ur-rtde: the move ended {what}", device=self.name)
+            time.sleep(0.005)
 
     def _stop_internal(self) -> None:
         """stopL/stopJ now (a controlled stop along the path); from any thread."""
