@@ -24,7 +24,7 @@ from robcal.errors import (
     SafetyError,
 )
 from robcal.geometry import Pose, rotation_angle_rad
-from robcal.mocks.kinematics import nominal
+from robcal.kinematics import nominal
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -96,7 +96,7 @@ def test_moves_reach_their_targets_and_settle(mock: MockUr) -> None:
         q = r.read_joints().joints_rad.copy()
         q[5] += 0.25
         r.move_joints(q, speed_rad_s=0.8)
-        assert np.allclose(r.read_joints().joints_rad, q, atol=1e-9)
+        assert np.allclose(r.wait_settled(dwell_s=0.05, n_avg=2).joints_rad, q, atol=1e-9)
         assert not r.status().moving
 
 
@@ -143,7 +143,8 @@ def test_tcp_offset_is_zeroed_for_the_session_and_restored(mock: MockUr) -> None
         start = got
         target = Pose(start.rotation, start.translation_mm + np.array([0.0, 20.0, 0.0]))
         r.move_linear(target, speed_mm_s=100.0)
-        assert np.linalg.norm(r.read_pose().base_from_flange.translation_mm - target.translation_mm) < 1e-3
+        settled = r.wait_settled(dwell_s=0.05, n_avg=2).base_from_flange
+        assert np.linalg.norm(settled.translation_mm - target.translation_mm) < 1e-3
     assert run_client("c = rtde_control.RTDEControlInterface(H)\nc.setTcp([0.0]*6)\nc.stopScript()\n",
                       mock.host) == {}
 
