@@ -268,16 +268,18 @@ def test_a_silent_controller_costs_a_bounded_wait_and_freezes_nothing() -> None:
         replies = {"PolyscopeVersion": "URSoftware 5.11.1.108318 (Mar 22 2021)", "get serial number":
                    "20185500570", "get robot model": "UR5", "is in remote control": "true",
                    "robotmode": "Robotmode: RUNNING"}
+        def serve(conn: socket.socket) -> None:
+            with contextlib.suppress(OSError), conn:
+                conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+                for line in conn.makefile("r"):
+                    conn.sendall(replies.get(line.strip(), "?").encode() + b"\n")
+
         while not stop.is_set():
             try:
                 conn, _ = listeners[1].accept()
             except (TimeoutError, OSError):
                 continue
-            with conn:
-                conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
-                f = conn.makefile("r")
-                for line in f:
-                    conn.sendall(replies.get(line.strip(), "?").encode() + b"\n")
+            threading.Thread(target=serve, args=(conn,), daemon=True).start()
 
     threading.Thread(target=dashboard, daemon=True).start()
 

@@ -443,13 +443,13 @@ class UrRtdeRobot(Robot):
         return JointSample(np.asarray(s["q"], dtype=np.float64), t_monotonic_s=s["t_mono"],
                            t_robot_s=float(s["t"]))
 
-    def read_state(self) -> tuple[PoseSample, JointSample, RobotStatus]:
-        """Pose, joints and status from one RTDE sample."""
+    def read_state(self) -> dict[str, Any]:
+        """The controller's own values of one RTDE sample, in UR units (``robcal robot read``)."""
         self._require_open()
         s = self._sample()
-        return (PoseSample(self._pose_of(s), t_monotonic_s=s["t_mono"], t_robot_s=float(s["t"])),
-                JointSample(np.asarray(s["q"], dtype=np.float64), t_monotonic_s=s["t_mono"],
-                            t_robot_s=float(s["t"])), self._status_of(s))
+        return {"timestamp_s": float(s["t"]), "actual_TCP_pose_m_rotvec": [round(v, 7) for v in s["pose"]],
+                "safety_status_bits": int(s["bits"]), "runtime_state": _RUNTIME.get(int(s["runtime"])),
+                "robot_mode": _MODES.get(int(s["mode"])), "tcp_offset_zeroed": self._tcp_zeroed}
 
     def _status_of(self, s: dict[str, Any]) -> RobotStatus:
         bits, mode, runtime = int(s["bits"]), int(s["mode"]), int(s["runtime"])

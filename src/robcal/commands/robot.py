@@ -1,6 +1,9 @@
 """``robcal robot``: drive a real robot controller from the command line.
 
     robcal robot move --driver kuka-rsi --listen 0.0.0.0:49152 --pose 900,0,1200,180,0,180 --json
+    robcal robot move --driver ur-rtde --option host=192.168.1.20 --pose-convention ur_rotvec_mm_rad \
+        --pose=-491.9,-133.3,487.9,2.2214,2.2214,0
+    robcal robot read --driver ur-rtde --option host=192.168.1.20
 
 ``move`` waits for the controller (for RSI: its frames on HOST:PORT), moves the flange in a
 straight line to the pose (base frame, KUKA convention: X, Y, Z in mm, A, B, C in degrees),
@@ -33,6 +36,9 @@ def register(sub: Any, mock_sub: Any) -> None:
     m.add_argument("--listen", metavar="HOST:PORT",
                    help="RSI: the address in the ethernet XML (IP_NUMBER:PORT) to bind")
     m.add_argument("--pose", required=True, metavar="X,Y,Z,A,B,C", help="target flange pose")
+    m.add_argument("--pose-convention", choices=POSE_CONVENTIONS, default="kuka_abc_deg",
+                   help="how --pose and the printed pose read: kuka_abc_deg (X,Y,Z mm, A,B,C deg; "
+                        "default) or ur_rotvec_mm_rad (X,Y,Z mm, rx,ry,rz rotation vector in rad)")
     m.add_argument("--speed", type=float, default=50.0, metavar="MM_S",
                    help="linear speed, mm/s (default 50; at most 250, the default safety "
                         "envelope's max_linear_speed_mm_s: a faster move is refused, not slowed)")
@@ -61,8 +67,34 @@ def register(sub: Any, mock_sub: Any) -> None:
     r.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a driver option (repeatable), e.g. url=modbus://10.0.0.5:502, "
                         "profile=robcal-mailbox")
+    r.add_argument("--pose-convention", choices=POSE_CONVENTIONS, default="kuka_abc_deg",
+                   help="how the pose is printed (see robot move)")
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=_read)
+
+
+POSE_CONVENTIONS = ("kuka_abc_deg", "ur_rotvec_mm_rad")
+
+
+def _to_pose(vals: list[float], convention: str) -> Any:
+    from robcal.geometry import Pose
+
+    if convention == "ur_rotvec_mm_rad":
+        return Pose.from_ur([v / 1000.0 for v in vals[:3]] + vals[3:])
+    return Pose.from_kuka(*vals)
+
+
+def _from_pose(pose: Any, convention: str) -> list[float]:
+    if convention == "ur_rotvec_mm_rad":
+        ur = pose.to_ur()
+        return [round(v * 1000.0, 4) for v in ur[:3]] + [round(v, 6) for v in ur[3:]]
+    return [round(v, 4) for v in pose.to_kuka()]
+
+
+def _pose_text(vals: list[float], convention: str) -> str:
+    if convention == "ur_rotvec_mm_rad":
+        return "X {:.4f} Y {:.4f} Z {:.4f} mm  rx {:.6f} ry {:.6f} rz {:.6f} rad".format(*vals)
+    return "X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*vals)
 
 
 def _usage(p: argparse.ArgumentParser) -> int:
@@ -95,7 +127,6 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
 def _move(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_robot
     from robcal.drivers.robot import SafetyEnvelope
-    from robcal.geometry import Pose
 
     # every argument is checked before the driver waits for a controller
     x, y, z, a, b, c = _floats(args.pose, 6, "--pose")
@@ -108,14 +139,14 @@ def _move(args: argparse.Namespace) -> int:
                                 ("--cycle-ms", args.cycle_ms, "ms"),
                                 ("--connect-timeout", args.connect_timeout, "s")):
         check_number(option, value, unit=unit)
-    target = Pose.from_kuka(x, y, z, a, b, c)
+    target = _to_pose([x, y, z, a, b, c], args.pose_convention)
     robot = open_robot(args.driver, _options(args), where="robcal robot move")
     with robot:
         robot.move_linear(target, speed_mm_s=args.speed, timeout_s=args.timeout)
         reached = robot.wait_settled(timeout_s=10.0, pos_tol_mm=0.002, dwell_s=0.2, n_avg=10,
                                      poll_s=0.01).base_from_flange
         stats = robot.link_stats()
-    pose = [round(v, 4) for v in reached.to_kuka()]
+    pose = _from_pose(reached, args.pose_convention)
     out: dict[str, Any] = {"pose": pose}
     streaming = stats is not None and "cycles" in stats
     if streaming:
@@ -128,7 +159,7 @@ def _move(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        print("reached X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*pose))
+        print("reached " + _pose_text(pose, args.pose_convention))
         if not streaming and stats is not None:
             print("link: " + ", ".join(f"{k} {v}" for k, v in stats.items() if not isinstance(v, dict)))
         if streaming:
@@ -156,7 +187,7 @@ def _read(args: argparse.Namespace) -> int:
         raw = robot.read_state() if hasattr(robot, "read_state") else None
         caps = robot.capabilities
     out: dict[str, Any] = {
-        "pose": [round(v, 4) for v in pose.to_kuka()], "joints_deg": joints,
+        "pose": _from_pose(pose, args.pose_convention), "joints_deg": joints,
         "status": {"enabled": status.enabled, "moving": status.moving, "error": status.error,
                    "error_code": status.error_code, "error_text": status.error_text},
         "resolution": {"pose_mm": caps.pose_resolution_mm,
@@ -168,7 +199,7 @@ def _read(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print("pose X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*out["pose"]))
+    print("pose " + _pose_text(out["pose"], args.pose_convention))
     if joints is not None:
         print("joints " + " ".join(f"{q:.4f}" for q in joints) + " deg")
     st = out["status"]

@@ -1,0 +1,133 @@
+"""End to end: `robcal dry-run` of the shipped UR5e + T2SA configuration against the mocks in a
+separate process (the mock UR controller on its own 127.0.0.N, the T2SA tracker), through the
+production drivers (ur_rtde 1.6.5 in the ur-rtde driver's worker process), over real sockets."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from ur_harness import needs_ur_rtde
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "configs" / "ur5e_t2sa_dryrun.toml"
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400), needs_ur_rtde]
+
+
+def robcal(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "robcal", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def records(run: Path) -> list[dict]:
+    out = []
+    for line in (run / "journal.jsonl").read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return out
+
+
+def measured(run: Path) -> int:
+    return sum(1 for r in records(run) if r["type"] == "done" and isinstance(r.get("response"), dict)
+               and "phase" in r["response"])
+
+
+def with_faults(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "faulty.toml"
+    p.write_text(SHIPPED.read_text() + "\n" + text)
+    return p
+
+
+def test_shipped_ur5e_dry_run_recovers_the_truth(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    r = robcal("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    dry = res["dry_run"]
+    assert dry["truth_inside_95"] is True, dry
+    assert res["counts"] == {"home": 1, "x": 1, "y": 1, "z": 1, "tcp": 10, "sample": 5, "verify": 30}
+    assert res["verification"]["passed"] is True
+    start = next(rec for rec in records(out) if rec["type"] == "start")
+    robot = start["devices"]["robot"]
+    assert robot["controller"].startswith("UR 5.11") and "TCP offset set to zero" in robot["tcp_mode"]
+    assert robot["address"].startswith("127.0.0.")
+    print(f"UR5e dry-run wall time {wall:.1f} s, measuring {dry.get('wall_time_s', 0):.1f} s")
+
+
+def test_protective_stop_mid_run_stops_resumably_and_the_resume_completes(tmp_path: Path) -> None:
+    cfg = with_faults(tmp_path, """
+[[mock.faults]]
+target = "robot"
+kind = "protective_stop"
+at_s = 240.0
+""")
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 3, (r.returncode, r.stderr[-3000:])
+    assert "protective stop" in r.stderr and "resumable" in r.stderr and "Traceback" not in r.stderr
+    n = measured(out)
+    assert 0 < n < 49
+    faults = [rec for rec in records(out) if rec["type"] == "fault"]
+    assert faults and faults[-1]["error"] == "ProtectiveStopError"
+    assert not (out / "result.json").exists()
+    # the operator has inspected and unlocked it; the world without the fault, same configuration
+    r = robcal("dry-run", str(SHIPPED), "--out", str(out), "--resume", "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert sum(res["counts"].values()) == 49
+    assert any(f["error"] == "ProtectiveStopError" for f in res["faults"])
+    assert res["dry_run"]["truth_inside_95"] is True
+
+
+def test_stalled_stream_is_detected_and_stops_the_run(tmp_path: Path) -> None:
+    cfg = with_faults(tmp_path, """
+[[mock.faults]]
+target = "robot"
+kind = "stall"
+at_s = 240.0
+duration_s = 100.0
+""")
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 3, (r.returncode, r.stderr[-3000:])
+    assert "stalled" in r.stderr and "resumable" in r.stderr and "Traceback" not in r.stderr
+    faults = [rec for rec in records(out) if rec["type"] == "fault"]
+    assert faults[-1]["error"] == "ConnectionLostError" and "timestamp stayed" in faults[-1]["message"]
+
+
+def test_refused_script_upload_is_a_clear_error_before_anything_moves(tmp_path: Path) -> None:
+    cfg = with_faults(tmp_path, """
+[[mock.faults]]
+target = "robot"
+kind = "refuse_script"
+count = 1
+""")
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode != 0
+    assert "did not run ur_rtde's control script" in r.stderr and "Traceback" not in r.stderr
+    assert not (out / "journal.jsonl").exists() or measured(out) == 0
+
+
+def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(tmp_path: Path) -> None:
+    far = tmp_path / "far.toml"
+    far.write_text(SHIPPED.read_text()
+                   .replace("box_min_mm = [-800.0, -450.0, 250.0]", "box_min_mm = [-1300.0, -450.0, 250.0]")
+                   .replace("max_step_mm = 700.0", "max_step_mm = 1500.0")
+                   .replace("[-641.9, 16.7, 607.9, 2.22144, 2.22144, 0.0]",
+                            "[-1250.0, 16.7, 607.9, 2.22144, 2.22144, 0.0]"))
+    out = tmp_path / "b"
+    r = robcal("dry-run", str(far), "--out", str(out))
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "sample[3] is not reachable by a nominal ur5e" in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert not (out / "journal.jsonl").exists()
