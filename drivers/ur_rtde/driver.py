@@ -131,7 +131,7 @@ class UrRtdeOptions:
     port_timeout_s: float = 2.0
     connect_timeout_s: float = 20.0
     call_timeout_s: float = 8.0
-    stall_timeout_s: float = 0.8
+    stall_timeout_s: float = 0.6
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -359,9 +359,15 @@ class UrRtdeRobot(Robot):
         link, self._link = self._link, None
         if link is None:
             return
+        restore = self._tcp_user.to_ur() if self._tcp_zeroed else None
+        if self._fault is not None:  # the link is gone or stalled: ur_rtde would only wait
+            if restore is not None:
+                log.warning("ur-rtde: the link to %s was lost, so the TCP offset %s (m, rotation "
+                            "vector) was not restored: set it on the pendant", self.options.host, restore)
+            link.kill()
+            return
         try:
             if not link._dead:
-                restore = self._tcp_user.to_ur() if self._tcp_zeroed else None
                 out = link.call("close", self.options.call_timeout_s, restore_tcp=restore)
                 if restore is not None and not out.get("tcp_restored"):
                     log.warning("ur-rtde: could not restore the TCP offset %s on %s (%s): set it on the "
