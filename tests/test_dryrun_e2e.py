@@ -54,6 +54,53 @@ def with_faults(tmp_path: Path, text: str) -> Path:
     return p
 
 
+def _arm_worse_than_the_prior(tmp_path: Path, factor: float) -> Path:
+    """The shipped config with only the simulated arm changed ([mock.robot] joint offsets and
+    link errors × factor); the solver's [solver.robot_errors] prior stays as shipped."""
+    head, tail = SHIPPED.read_text().split("[mock.robot]", 1)
+    section, rest = tail.split("\n[", 1)
+    for key, base in (("joint_offset_sigma_deg", 0.01), ("link_error_sigma_mm", 0.1)):
+        assert f"{key} = {base}" in section, key
+        section = section.replace(f"{key} = {base}", f"{key} = {base * factor:g}")
+    p = tmp_path / "arm_worse.toml"
+    p.write_text(head + "[mock.robot]" + section + "\n[" + rest)
+    return p
+
+
+def test_shipped_dry_run_with_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path) -> None:
+    """Issue 11: with the arm 2× worse than [solver.robot_errors], the budget sees it in the
+    residuals, scales the prior, and the truth lies in the reported region (or the result says
+    plainly that it claims no coverage)."""
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0)), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = result_of(out)
+    sc = res["uncertainty_self_check"]
+    # the arm's errors are 2× the prior's σ: the variance scale is 4; on ~8 dof anything from
+    # 1.5 to 15 is a plausible estimate, and the kinematic term is scaled by it
+    assert 1.5 < sc["robot_prior"]["estimate"] < 15.0, sc
+    assert sc["robot_prior"]["scale_used"] == pytest.approx(sc["robot_prior"]["estimate"])
+    cov = np.array(res["covariance"])
+    kin = np.array(res["covariance_robot_kinematics"])
+    assert np.trace(cov) > 1.5 * (np.trace(kin) + np.trace(np.array(res["covariance_fit"])))
+    # the terminal says what happened, with the numbers
+    assert "uncertainty self-check:" in r.stdout and "LARGER than [solver.robot_errors]" in r.stdout
+    assert f"{sc['k']:.2f}" in r.stdout
+    dry = res["dry_run"]
+    if sc["coverage_claimed"]:
+        # d² of the truth computed here from the truth comparison's errors and the reported
+        # covariance, against the reported region
+        e = np.concatenate([np.radians(np.array(dry["base_error_rot_arcsec"]) / 3600.0),
+                            dry["base_error_xyz_mm"], dry["tcp_error_xyz_mm"]])
+        d2 = float(e @ np.linalg.solve(cov, e))
+        assert d2 == pytest.approx(dry["mahalanobis_d2"], rel=1e-3)
+        assert d2 <= res["region_d2_95"] and dry["truth_inside_95"] is True, (d2, res["region_d2_95"])
+    else:
+        assert "NO coverage probability is claimed" in r.stdout
+    html = (out / "report.html").read_text()
+    assert "The uncertainty checked against the residuals" in html
+
+
 def test_shipped_dry_run_recovers_the_truth_within_its_uncertainty(tmp_path: Path) -> None:
     out = tmp_path / "run"
     t0 = time.monotonic()

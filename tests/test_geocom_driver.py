@@ -42,7 +42,11 @@ def test_measure_equals_truth(cell: Any, server: GeoComServer) -> None:
         assert tr.crc_enabled and tr.precision == 15
         assert tr.identity.model == "TS60"
         tr.set_environment(Environment(21.0, 1005.0, 45.0))
-        assert tr.ppm is not None and 0 < tr.ppm < 30
+        # Leica's ΔD1 for 21 °C, 1005 hPa, 45 % worked out by hand (tests/test_geometry.py):
+        # 286.338 − (0.29535·1005/1.0768808 − 4.126e-4·45/1.0768808·10^1.395456) = 11.1309 ppm.
+        # GeoCOM takes the humidity as a wet-bulb temperature (Stull's formula, ±0.3 °C ≈ ±3 % RH
+        # ≈ ±0.03 ppm); a 1 K error in the temperature would be 0.95 ppm off
+        assert tr.ppm == pytest.approx(11.1309, abs=0.03)
         tr.search()
         m = tr.measure(duration_s=0.5)
     truth = cell.reflector_true_tracker_mm()

@@ -180,12 +180,15 @@ def test_polar_leica_convention_by_hand() -> None:
 
 # ---- atmosphere ------------------------------------------------------------------------------
 def test_leica_ppm_by_hand() -> None:
-    # 20 °C, 1013.25 hPa, 50 %: 1 + αt = 1.0732198; 0.29525·1013.25/1.0732198 = 278.75189;
+    # 20 °C, 1013.25 hPa, 50 %: 1 + αt = 1.0732198; 0.29535·1013.25/1.0732198 = 278.84630;
     # x = 150/257.3 + 0.7857 = 1.368677, 10^x = 23.37099; 4.126e-4·50/1.0732198·23.37099 = 0.44925
-    assert refractivity_ppm(20.0, 1013.25, 50.0) == pytest.approx(278.30264, abs=2e-5)
-    assert atmospheric_ppm(20.0, 1013.25, 50.0) == pytest.approx(286.338 - 278.30264, abs=2e-5)
-    # the reference atmosphere of the EDM (12 °C, 1013.25 hPa, 60 %) needs (almost) no correction
-    assert abs(atmospheric_ppm(12.0, 1013.25, 60.0)) < 0.2
+    assert refractivity_ppm(20.0, 1013.25, 50.0) == pytest.approx(278.39706, abs=2e-5)
+    assert atmospheric_ppm(20.0, 1013.25, 50.0) == pytest.approx(286.338 - 278.39706, abs=2e-5)
+    # 21 °C, 1005 hPa, 45 %: 1 + αt = 1.0768808; 0.29535·1005/1.0768808 = 275.63565; x = 1.395456,
+    # 10^x = 24.85742; 4.126e-4·45/1.0768808·24.85742 = 0.42858: ΔD1 = 286.338 − 275.20707
+    assert atmospheric_ppm(21.0, 1005.0, 45.0) == pytest.approx(11.13093, abs=2e-5)
+    # the reference atmosphere of the EDM (12 °C, 1013.25 hPa, 60 %) needs no correction
+    assert abs(atmospheric_ppm(12.0, 1013.25, 60.0)) < 0.002
     # data-sheet sensitivities: ≈ +1 ppm per °C, ≈ −0.27 ppm per hPa, humidity raises the correction
     assert atmospheric_ppm(21.0, 1013.25, 50.0) - atmospheric_ppm(20.0, 1013.25, 50.0) == pytest.approx(
         0.95, abs=0.05)

@@ -62,6 +62,16 @@ def true_point(tr: T2saTracker, cell: Any) -> None:
 def test_warm_up_then_measure(cell: Any, server: T2saServer, tracker: T2saTracker) -> None:
     assert server.mock.laser == "LON"  # the driver switched the laser on and waited
     tracker.set_environment(Environment(20.5, 1010.0, 40.0))
+    # the weather reached the instrument as sent, and the instrument corrects with it: against the
+    # cell's true air (20 °C, 1013.25 hPa, 50 %) its distances carry N(true) − N(configured) ppm,
+    # worked out by hand with Leica's formula (robcal.geometry.atmosphere):
+    # N(20, 1013.25, 50) = 278.39706; N(20.5, 1010, 40): 1 + αt = 1.0750503,
+    # 0.29535·1010/1.0750503 = 277.47863, x = 1.382093, 10^x = 24.10419,
+    # 4.126e-4·40/1.0750503·24.10419 = 0.37004 → 277.10859; difference 1.28846 ppm
+    assert "!SET_ENV:20.50;1010.00;40.0" in [t for _, d, t in server.mock.transcript if d == "rx"]
+    env = cell.tracker.environment
+    assert (env.temp_c, env.pressure_hpa, env.humidity_pct) == (20.5, 1010.0, 40.0)
+    assert cell.tracker.weather_ppm() == pytest.approx(1.28846, abs=2e-4)
     assert tracker.lock_state() is LockState.LOCKED
     true_point(tracker, cell)
     tracker.measure()
