@@ -30,8 +30,11 @@ beam_break     the EDM result (or LockIn) fails: 1285 with angles and no distanc
 no_target      ATR calls answer 8710 AUT_NO_TARGET, the EDM 1292 TMC_DIST_ERROR
 busy           the request is answered 1293 TMC_BUSY (TMC RPCs) or 13 SYSBUSY
 late_reply     the reply is held back ``delay_s`` simulated seconds (default 30)
-garble         the reply line is corrupted (junk inserted, not valid GeoCOM)
-truncate       the reply line is cut (at ``keep`` characters, default half), terminator kept
+garble         the reply line is corrupted so that it still looks valid: one digit of a value
+               is changed (``mode="digit"``, default; only the CRC can tell), or junk bytes
+               are inserted (``mode="junk"``, not valid GeoCOM)
+truncate       the reply line is cut (at ``keep`` characters, default half, always at least one
+               character short), terminator kept
 bad_crc        a CRC'd reply carries a wrong CRC; without CRC the request is answered 3101
 disconnect     the connection is closed instead of replying (a pty line loses the reply)
 asleep         the instrument sleeps: the next request wakes it and is answered 3108; while a
@@ -122,6 +125,17 @@ def _angle_between(hz1: float, v1: float, hz2: float, v2: float) -> float:
     return float(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
 
 
+def _change_a_digit(body: bytes) -> bytes:
+    """The reply with one digit of its last value changed (the line still parses: a corrupted
+    transmission only the CRC reveals). A reply without a digit after the ':' is returned with
+    its return code's last digit changed."""
+    colon = body.find(b":")
+    idx = [i for i in range(colon + 1, len(body)) if chr(body[i]).isdigit()]
+    i = idx[-1] if idx else colon - 1
+    d = body[i] - ord("0")
+    return body[:i] + bytes([ord("0") + (d + 5) % 10]) + body[i + 1:]
+
+
 def _rh_from_wet_bulb(t_c: float, tw_c: float, p_hpa: float) -> float:
     """Relative humidity (%) from a psychrometer (Magnus saturation pressure, γ = 6.6e-4/K)."""
     def es(t: float) -> float:
@@ -198,6 +212,8 @@ class GeoComMock:
         self.stopping = stopping or threading.Event()
         self.state = GeoComState(precision=precision)
         self.transcript: list[tuple[float, str, str]] = []
+        #: (fault kind, reply as it would have been, reply as sent) for every garble/truncate
+        self.faults_applied: list[tuple[str, bytes, bytes]] = []
         self._lock = threading.Lock()
         self._aim_at_reflector()
         self._handlers: dict[int, tuple[str, Callable[..., list[str]]]] = {
@@ -335,15 +351,23 @@ class GeoComMock:
             delay = float(getattr(late, "params", {}).get("delay_s", 30.0))
             log.info("geocom mock: holding the reply %.3g s (late_reply)", delay)
             sim_sleep(self.cell, delay, self.stopping)
-        if faults.take(TARGET, "garble") is not None:
+        garble = faults.take(TARGET, "garble")
+        if garble is not None:
+            before = reply
             body = reply[:-2]
-            cut = max(1, len(body) // 3)
-            reply = body[:cut] + b"#\xff~" + body[cut + 2:] + b"\r\n"
+            if getattr(garble, "params", {}).get("mode", "digit") == "junk":
+                cut = max(1, len(body) // 3)
+                reply = body[:cut] + b"#\xff~" + body[cut + 2:] + b"\r\n"
+            else:
+                reply = _change_a_digit(body) + b"\r\n"
+            self.faults_applied.append(("garble", before, reply))
         trunc = faults.take(TARGET, "truncate")
         if trunc is not None:
+            before = reply
             body = reply[:-2]
             keep = int(getattr(trunc, "params", {}).get("keep", len(body) // 2))
-            reply = body[:keep] + b"\r\n"
+            reply = body[:max(0, min(keep, len(body) - 1))] + b"\r\n"
+            self.faults_applied.append(("truncate", before, reply))
         self._send(link, reply)
 
     def _send(self, link: Link, data: bytes) -> None:

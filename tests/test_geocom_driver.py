@@ -14,7 +14,7 @@ from robcal.drivers.geocom import GeoComTracker
 from robcal.drivers.geocom.catalogue import IncMode, MeasurePrg, OnOff
 from robcal.drivers.registry import open_tracker
 from robcal.drivers.tracker import Environment, LockState
-from robcal.errors import BusyError, ConfigError, LicenceError, NoTargetError
+from robcal.errors import BeamBrokenError, BusyError, ConfigError, LicenceError, NoTargetError, ProtocolError
 from robcal.mocks.geocom_server import GeoComServer
 
 TOL_MM = 0.5  # far above the simulated noise (tens of µm), far below any protocol slip
@@ -80,7 +80,7 @@ def test_crc_off_when_the_instrument_lacks_it(cell: Any) -> None:
 def test_crc_on_demanded_but_missing_is_an_error(cell: Any) -> None:
     with GeoComServer(cell, crc_supported=False) as srv:
         tr = driver(srv.url, crc="on")
-        with pytest.raises(Exception, match="CRC"):
+        with pytest.raises(ProtocolError, match="crc = 'on' but the instrument does not answer CRC"):
             tr.connect()
         tr.close()
 
@@ -115,9 +115,8 @@ def test_distance_less_reply_is_never_a_point(server: GeoComServer) -> None:
     with driver(server.url) as tr:
         reply, vals = tr.call_raw("TMC_GetSimpleMea", 0, IncMode.AUTO_INC)  # no DoMeasure first
         assert reply.rc == 1285 and vals is not None and vals[2] == 0.0
-        with pytest.raises(Exception) as err:
+        with pytest.raises(BeamBrokenError, match="1285"):
             tr.call("TMC_GetSimpleMea", 0, IncMode.AUTO_INC)
-        assert type(err.value).__name__ == "BeamBrokenError"
 
 
 def test_lock_state_machine(cell: Any, server: GeoComServer) -> None:

@@ -59,18 +59,41 @@ def test_recovered_faults(kind: str, cell: Any, tracker: GeoComTracker) -> None:
 
 
 @pytest.mark.parametrize("keep", [5, 12, 20, 30, 40])
-def test_truncated_anywhere_is_never_a_point(keep: int, cell: Any, tracker: GeoComTracker) -> None:
-    for _ in range(4):  # hits each request of a measurement in turn
+def test_truncated_anywhere_is_never_a_point(keep: int, cell: Any, server: GeoComServer,
+                                             tracker: GeoComTracker) -> None:
+    for n in range(1, 5):  # hits each request of a measurement in turn
         cell.faults.inject("tracker", "truncate", keep=keep)
         assert_true_point(tracker, cell)
+        # the fault fired: a reply went out cut short (not longer than keep, shorter than it was)
+        assert len(server.mock.faults_applied) == n
+        kind, before, sent = server.mock.faults_applied[-1]
+        assert kind == "truncate" and len(sent) < len(before) and len(sent) <= keep + 2
+        assert before.startswith(sent[:-2])
 
 
-def test_garble_without_crc_is_still_detected(cell: Any, server: GeoComServer) -> None:
+def test_a_valid_looking_garble_is_caught_by_the_crc(cell: Any, server: GeoComServer,
+                                                     tracker: GeoComTracker) -> None:
+    """One digit of a value changed: the line still parses; the CRC catches it."""
+    assert tracker.crc_enabled
+    for n in range(1, 5):
+        cell.faults.inject("tracker", "garble")
+        assert_true_point(tracker, cell)
+        kind, before, sent = server.mock.faults_applied[-1]
+        assert kind == "garble" and len(sent) == len(before) and sent != before
+        diff = [i for i in range(len(sent)) if sent[i] != before[i]]
+        assert len(diff) == 1 and chr(sent[diff[0]]).isdigit() and chr(before[diff[0]]).isdigit()
+        assert len(server.mock.faults_applied) == n
+
+
+def test_junk_without_crc_is_still_detected(cell: Any, server: GeoComServer) -> None:
+    """Without the CRC only a garble that breaks the syntax can be detected (a changed digit
+    cannot: that is why the driver negotiates the CRC by default)."""
     with open_tracker("geocom", {"url": server.url, "timeout_s": 1.0, "crc": "off"}) as tr:
         assert not tr.crc_enabled
         for _ in range(4):
-            cell.faults.inject("tracker", "garble")
+            cell.faults.inject("tracker", "garble", mode="junk")
             assert_true_point(tr, cell)
+        assert [k for k, _, _ in server.mock.faults_applied] == ["garble"] * 4
 
 
 def test_persistent_busy_is_busy_error(cell: Any, tracker: GeoComTracker) -> None:
