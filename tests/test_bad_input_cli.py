@@ -84,12 +84,13 @@ def test_robot_move_arguments_checked_before_waiting_for_a_controller(
         args: list[str], name: str, capsys: pytest.CaptureFixture[str]) -> None:
     t0 = time.monotonic()
     rc, _, err = run(["robot", "move", "--listen", "127.0.0.1:0", "--pose", "900,0,1200,180,0,180",
-                      "--connect-timeout", "5", *args], capsys)
+                      "--connect-timeout", "120", *args], capsys)
     elapsed = time.monotonic() - t0
     assert rc == 2
     line = one_line_error(err)
     assert name in line
-    assert elapsed < 3.0, f"waited {elapsed:.1f} s for a controller before checking the arguments"
+    # waiting for a controller would take the 120 s connect timeout; loose for a busy machine
+    assert elapsed < 60.0, f"waited {elapsed:.1f} s for a controller before checking the arguments"
 
 
 def test_robot_move_help_tells_the_speed_limit_truly(capsys: pytest.CaptureFixture[str]) -> None:

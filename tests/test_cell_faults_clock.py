@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import threading
-import time
 
 import pytest
 
@@ -88,10 +87,10 @@ def test_config_scheduled_fault_reaches_the_tracker() -> None:
 
 def test_clock_scales_time_and_is_monotonic() -> None:
     clock = SimClock(50.0)
-    t0, w0 = clock.now(), time.monotonic()
-    clock.sleep(1.0)  # 1 simulated second = 20 ms of wall time
-    wall = time.monotonic() - w0
-    assert clock.now() - t0 >= 1.0 and wall < 0.5
+    t0 = clock.now()
+    clock.sleep(1.0)  # 1 simulated second = 20 ms of wall time (bench/, not a timed test)
+    assert clock.now() - t0 >= 1.0
+    assert clock.to_wall_s(1.0) == pytest.approx(0.02)
     clock.sleep_until(clock.now() + 0.5)
     assert clock.to_wall_s(5.0) == pytest.approx(0.1)
     before = clock.now()

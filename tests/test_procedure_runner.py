@@ -44,7 +44,9 @@ def test_full_plan_measures_every_point_and_journals_each_before_the_next_move(t
     # the measured tracker point is the true reflector (within noise)
     p = out.points[0]
     assert p.tracker["x_mm"] == pytest.approx(p.tracker_mm[0])
-    assert np.linalg.norm(p.tracker_mm - tracker.true_point()) < 5.0  # home (end) == home
+    # home (the plan ends at home): the fake's noise is N(0, 0.02² mm²) per axis, so the 3-D
+    # error exceeds 6σ = 0.12 mm with probability < 1e-7
+    assert np.linalg.norm(p.tracker_mm - tracker.true_point()) < 6 * tracker.sigma_mm
 
 
 def test_beam_break_is_reacquired_and_remeasured(tmp_path) -> None:

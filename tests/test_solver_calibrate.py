@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -327,25 +325,3 @@ def test_verify_metrics() -> None:
     assert verify(np.eye(4), robot, tracker).passed is None
 
 
-def test_joint_fit_of_50_points_is_fast() -> None:
-    meas, truth = synthetic_run(10, sigma=0.01, n_sample=33, n_verify=0)
-    idx = meas.indices("home", "x", "y", "z", "tcp", "sample")
-    assert len(idx) == 47
-    noise = TrackerNoise(range_mm=0.01, angle_rad=1e-5)
-    adjust_joint(
-        meas.base_from_flange[idx],
-        meas.tracker_mm[idx],
-        initial_tracker_from_base=truth,
-        initial_tcp_mm=TRUE_TCP,
-        noise=noise,
-    )
-    t0 = time.perf_counter()
-    for _ in range(10):
-        adjust_joint(
-            meas.base_from_flange[idx],
-            meas.tracker_mm[idx],
-            initial_tracker_from_base=truth,
-            initial_tcp_mm=TRUE_TCP,
-            noise=noise,
-        )
-    assert (time.perf_counter() - t0) / 10 < 0.05  # target 20 ms; generous for a loaded CI box

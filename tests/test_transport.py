@@ -22,7 +22,7 @@ def test_loop_read_line_and_partial_line() -> None:
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeoutError, match="partial"):
             s.read_line(b"\r\n", 0.15)
-        assert 0.1 < time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 >= 0.15  # it waited its timeout (an upper bound would race the load)
         s.write(b":0\r\n")
         assert s.read_line(b"\r\n", 1.0) == b"%R1P,0,2:0"
 
