@@ -161,7 +161,11 @@ class Dialect:
                     d[key][sub] = v
             else:
                 d[key] = value
-        if d["terminator"] not in ("\r\n", "\n", "\r"):
+        for table in ("replies", "names"):
+            for sub, v in d[table].items():
+                if not isinstance(v, str):
+                    raise ConfigError(f"{where}: {table}.{sub} must be a string, not {type(v).__name__}")
+        if not isinstance(d["terminator"], str) or d["terminator"] not in ("\r\n", "\n", "\r"):
             raise ConfigError(f"{where}: terminator must be CR/LF, LF or CR")
         for name, tmpl in d["commands"].items():
             if not isinstance(tmpl, str):

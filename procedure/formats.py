@@ -11,8 +11,10 @@ through :func:`json_ready` (numpy to lists, NaN/inf to null).
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,8 +44,28 @@ class Table:
     text: tuple[tuple[str, ...], ...]  # text columns per row
 
 
-def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -> Table:
-    """Read a CSV with a header; '#' lines and blank lines are skipped; extra columns are ignored."""
+_INT = re.compile(r"[-+]?\d+")
+
+
+def _decimal_comma_hint(fields: list[str], n_header: int) -> str:
+    """Why a row might have more fields than the header: decimal commas (``1555,4806``) or a
+    thousands separator (``1,409.4``) split one number into two fields."""
+    if len(fields) == 2 * n_header and all(_INT.fullmatch(f.strip()) for f in fields):
+        return ("; the file looks like it uses decimal commas (e.g. "
+                f"{fields[0].strip()},{fields[1].strip()} for {fields[0].strip()}.{fields[1].strip()}): "
+                "robcal reads '.' as the decimal mark and ',' as the separator")
+    for a, b in itertools.pairwise(fields):
+        if _INT.fullmatch(a.strip()) and re.fullmatch(r"\d{3}(\.\d*)?", b.strip()):
+            return (f"; {a.strip()},{b.strip()} looks like one number with a decimal comma or a "
+                    "thousands separator: write numbers with '.' decimals and no separators")
+    return ""
+
+
+def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = (), *,
+               other_format: dict[str, str] | None = None) -> Table:
+    """Read a CSV with a header; '#' lines and blank lines are skipped; extra header columns are
+    ignored, but every row must have as many fields as the header. ``other_format``: header
+    columns that mark another robcal format → the advice to give when one is present."""
     p = Path(path)
     try:
         raw = p.read_text(encoding="utf-8-sig")
@@ -55,7 +77,10 @@ def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -
     for lineno, line in enumerate(raw.splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
-        rows.append((lineno, next(csv.reader([line]))))
+        try:
+            rows.append((lineno, next(csv.reader([line]))))
+        except csv.Error as exc:
+            raise InputFileError(f"{path}:{lineno}: not a CSV row ({exc})") from None
     if not rows:
         raise InputFileError(f"{path}: empty file (expected a header line)")
     header_line, header = rows[0]
@@ -65,6 +90,9 @@ def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -
         if h in col_index:
             raise InputFileError(f"{path}:{header_line}: column {h!r} appears twice in the header")
         col_index[h] = i
+    for col, advice in (other_format or {}).items():
+        if col in col_index:
+            raise InputFileError(f"{path}:{header_line}: the header has {col!r}: {advice}")
     missing = [c for c in (*textual, *numeric) if c not in col_index]
     if missing:
         raise InputFileError(
@@ -79,6 +107,12 @@ def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -
             raise InputFileError(
                 f"{path}:{lineno}: {len(fields)} field(s), the header has {len(header)} "
                 f"(missing column {len(fields) + 1}, {header[len(fields)]!r})"
+            )
+        if len(fields) > len(header):
+            raise InputFileError(
+                f"{path}:{lineno}: {len(fields)} fields, the header has {len(header)}"
+                + (_decimal_comma_hint(fields, len(header)) or
+                   "; a decimal comma or a thousands separator in a number adds a field")
             )
         for k, name in enumerate(numeric):
             j = col_index[name]
@@ -101,7 +135,9 @@ def read_table(path: str, numeric: Sequence[str], textual: Sequence[str] = ()) -
 
 def read_pairs(path: str) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
     """(robot (n,3) mm in {B}, tracker (n,3) mm in {L}, file line of each row)."""
-    t = read_table(path, PAIR_COLUMNS)
+    advice = ("this is a measurements file (a run's measurements.csv); solve it with "
+              "robcal solve --measurements")
+    t = read_table(path, PAIR_COLUMNS, other_format={c: advice for c in ("phase", "robot_qw")})
     if t.numbers.shape[0] < 3:
         raise InputFileError(f"{path}: {t.numbers.shape[0]} point pair(s); a rigid fit needs at least 3")
     return t.numbers[:, :3], t.numbers[:, 3:6], t.lines
@@ -118,7 +154,13 @@ class MeasurementFile:
 
 def read_measurements(path: str) -> MeasurementFile:
     numeric = MEASUREMENT_COLUMNS[1:]
-    t = read_table(path, numeric, textual=("phase",))
+    try:
+        t = read_table(path, numeric, textual=("phase",))
+    except InputFileError as exc:
+        if "missing column" in str(exc) and _has_header(path, PAIR_COLUMNS):
+            raise InputFileError(f"{exc}; it looks like a point-pairs file: solve it with "
+                                 "robcal solve --pairs") from None
+        raise
     phase_col = t.columns.index("phase") + 1
     phases: list[str] = []
     for (ph,), line in zip(t.text, t.lines, strict=True):
@@ -143,6 +185,17 @@ def read_measurements(path: str) -> MeasurementFile:
         raise InputFileError(f"{path}: no data rows")
     return MeasurementFile(tuple(phases), t.numbers[:, 0:3], q / qn[:, None], t.numbers[:, 7:10], t.lines)
 
+
+
+def _has_header(path: str, columns: Sequence[str]) -> bool:
+    try:
+        with open(path, encoding="utf-8-sig") as fh:
+            for line in fh:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    return set(columns) <= {h.strip().lower() for h in line.split(",")}
+    except (OSError, UnicodeDecodeError):
+        return False
+    return False
 
 
 # ---- writing -------------------------------------------------------------------------------------

@@ -319,6 +319,7 @@ def fit_rigid(
     if x.shape != y.shape:
         raise SolverError(f"robot and tracker point counts differ: {x.shape[0]} vs {y.shape[0]}")
     check_geometry(x, "robot points")
+    check_geometry(y, "tracker points")
     n = x.shape[0]
     cov = _noise_cov(noise, y)
     w = weights_from_covariance(cov, what="tracker point")

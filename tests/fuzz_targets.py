@@ -1,4 +1,5 @@
-"""Every parser robcal runs on input from outside, as a fuzz target: bytes in, and either a
+"""Every parser robcal runs on input from outside (tracker replies, RSI frames, Modbus profiles
+and registers, the journal, configs, result.json, the CSV inputs), as a fuzz target: bytes in, and either a
 result or one of robcal's typed errors (:class:`~robcal.errors.RobcalError`) out. Anything else
 escaping is a bug. Used by the property tests (tests/test_fuzz_parsers.py, seconds) and by the
 long runs of bench/fuzz.py (>= 100 000 inputs per target).
@@ -173,6 +174,18 @@ def cell_config(data: bytes) -> object:
     return Cell.from_table(table, where="[mock]")
 
 
+def csv_pairs(data: bytes) -> object:
+    from robcal.procedure.formats import read_pairs
+
+    return read_pairs(str(_file("pairs.csv", data)))
+
+
+def csv_measurements(data: bytes) -> object:
+    from robcal.procedure.formats import read_measurements
+
+    return read_measurements(str(_file("measurements.csv", data)))
+
+
 def calibration(data: bytes) -> object:
     from robcal.procedure.check import load_calibration
 
@@ -233,6 +246,9 @@ def targets() -> list[Target]:
         Target("run_config", run_config, _read(*configs)),
         Target("cell_config", cell_config, _read(*cells)),
         Target("calibration", calibration, [_calibration_seed()]),
+        Target("csv_pairs", csv_pairs, _read(ROOT / "configs" / "examples" / "paper_table1_pairs.csv")),
+        Target("csv_measurements", csv_measurements,
+               _read(ROOT / "configs" / "examples" / "example_measurements.csv")),
     ]
 
 

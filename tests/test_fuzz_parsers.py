@@ -125,3 +125,10 @@ def test_a_megabyte_without_terminator_is_a_protocol_error_not_memory() -> None:
         done.set()
         t.join(10)
         srv.close()
+
+
+def test_inputs_the_fuzzer_found() -> None:
+    """Regression inputs from bench/fuzz.py runs (each once escaped as an untyped exception)."""
+    t = TARGETS["t2sa_dialect_file"]
+    for data in (b"[t2sa.replies]\npoint.r ='i)'\n", b"[t2sa.names]\ngroup = 3\n", b'terminator = 10\n'):
+        assert check(t, data) is None, data
