@@ -192,3 +192,27 @@ def test_stop_messages_name_the_command_that_resumes(tmp_path: Path) -> None:
     with pytest.raises(RunStopped) as info:
         execute(cfg, tmp_path / "r2", tracker=FakeTracker(robot), robot=robot, quiet=True)
     assert f"robcal run --resume {tmp_path / 'r2'}" in str(info.value)
+
+
+def test_report_on_a_dry_run_folder_keeps_the_truth_comparison(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from robcal.procedure.result import finish_run
+
+    # the fake robot reports no real joints: no kinematic budget (the arm's errors) here
+    text = SMALL.read_text()
+    start = text.index("[solver.robot_errors]")
+    small = tmp_path / "small.toml"
+    small.write_text(text[:start] + text[text.index("[mock]", start):])
+    cfg = load_config(small)
+    robot = FakeRobot(cfg.safety)
+    out = tmp_path / "dry"
+    outcome = execute(cfg, out, tracker=FakeTracker(robot), robot=robot, quiet=True,
+                      extra_provenance={"dry_run": True})
+    finish_run(cfg, outcome, extra={"dry_run": {"wall_time_s": 12.5, "base_error_mm": 9.0}})
+    rc, _, err = run(["report", str(out)], capsys)
+    assert rc == 0, err
+    res = json.loads((out / "result.json").read_text())
+    dry = res["dry_run"]
+    assert dry["wall_time_s"] == 12.5  # kept from the run
+    assert dry["base_error_mm"] != 9.0 and "truth_inside_95" in dry  # re-compared with the new solve
+    assert "truth" in (out / "report.html").read_text()

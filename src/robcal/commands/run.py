@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from robcal.commands.history import add_db_argument, record, stop_recorders
+from robcal.errors import RobcalError
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -138,8 +140,42 @@ def _report(args: argparse.Namespace) -> int:
     state = read_journal(run_dir / "journal.jsonl")
     outcome = RunOutcome(out_dir=run_dir, points=points_from_journal(run_dir / "journal.jsonl"),
                          devices=state.start.get("devices", {}), findings=[])
-    print(f"report: {finish_run(cfg, outcome)}")
+    print(f"report: {finish_run(cfg, outcome, extra=_kept_dry_run(cfg, state, run_dir))}")
     return 0
+
+
+def _kept_dry_run(cfg: Any, state: Any, run_dir: Path) -> Any:
+    """A re-solved dry-run keeps its comparison with the truth, against the new solve: the truth
+    comes from the [mock] table of CONFIG, or else of the configuration the journal names; if
+    neither has one, the earlier comparison is kept as it was (marked so)."""
+    from robcal.procedure.config import load_config
+    from robcal.procedure.journal import journal_kind
+    from robcal.procedure.result import truth_comparison
+
+    old: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError):
+        doc = json.loads((run_dir / "result.json").read_text(encoding="utf-8"))
+        old = doc.get("dry_run") or {} if isinstance(doc, dict) else {}
+    if journal_kind(state) != "dry-run" and not old:
+        return None
+    source = cfg if cfg.mock is not None else None
+    if source is None:
+        with contextlib.suppress(RobcalError, OSError):
+            journal_cfg = load_config(_config_for_resume(str(run_dir)))
+            source = journal_cfg if journal_cfg.mock is not None else None
+    if source is None:
+        return {"dry_run": {**old, "note": "from the original solve (no [mock] table to re-compare)"}} \
+            if old else None
+    truth = _cell_truth(source)
+
+    def extra(cal: Any, res: dict[str, Any]) -> dict[str, Any]:
+        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"],
+                               res.get("region_d2_95"))
+        if "wall_time_s" in old:
+            cmp["wall_time_s"] = old["wall_time_s"]
+        return {"dry_run": cmp}
+
+    return extra
 
 
 def register_check(sub: Any) -> None:
