@@ -123,6 +123,11 @@ def test_pose_that_does_not_fit_one_read_refused(tmp_path: Path) -> None:
     assert "[pose].values" in msg and "one read request holds at most 125" in msg
 
 
+def test_a_string_longer_than_one_read_refused(tmp_path: Path) -> None:
+    text = BASE + '[values.text]\naddress = 300\ntype = "string"\nlength = 126\n'
+    assert "126 registers do not fit one read request (at most 125)" in error_of(tmp_path, text)
+
+
 def test_pose_across_tables_refused(tmp_path: Path) -> None:
     text = BASE.replace("[values.c]\naddress = 10", '[values.c]\ntable = "input"\naddress = 10')
     assert "span several tables" in error_of(tmp_path, text)

@@ -319,6 +319,12 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
         values[vname] = ValueSpec(vname, table, address, vtype, order, sign, scale, unit, length,
                                   writable)
     _check_overlaps(vt, values)
+    for v in values.values():
+        limit = max_bits if v.table in BIT_TABLES else max_regs
+        if v.count > limit:
+            r = vt.sub(v.name)
+            assert r is not None
+            raise r.error("length", f"{v.count} registers do not fit one read request (at most {limit})")
 
     def names(rd: Reader, key: str, *, n: int | None = None, required: bool = False) -> tuple[str, ...]:
         v = rd.raw(key, None)
