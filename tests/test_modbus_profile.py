@@ -180,3 +180,14 @@ def test_unknown_shipped_profile_names_the_known_ones() -> None:
 def test_parse_error_names_the_file() -> None:
     with pytest.raises(ConfigError, match=r"x\.toml: not valid TOML"):
         parse_profile("[profile\n", file="x.toml")
+
+
+def test_shipped_modbus_configs_load() -> None:
+    from robcal.procedure.config import load_config, placeholders
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    dry = load_config(root / "kr16_modbus_dryrun.toml")
+    assert dry.robot.driver == "modbus" and dry.robot.options["profile"] == "robcal-mailbox"
+    site = root / "kr16_modbus_site.toml"
+    assert load_config(site).robot.driver == "modbus"
+    assert any("[robot.options].url" in p for p in placeholders(site))
