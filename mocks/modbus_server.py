@@ -415,8 +415,7 @@ class ModbusRobotMock:
             if f.params.get("when") != "moving" or moving:
                 if faults.take("robot", "modbus_drop") is not None:
                     log.info("modbus mock: dropping the connection (fault)")
-                    asyncio.get_running_loop().call_soon(lambda: asyncio.ensure_future(self._drop()))
-                    await asyncio.sleep(0.05)
+                    await self._drop()  # closed before any reply: this request stays unanswered
                     return ExcCodes.DEVICE_FAILURE
         for f in faults.pending("robot", "modbus_exception"):
             if f.params.get("when") != "moving" or moving:
