@@ -104,14 +104,6 @@ def kinematic_budget(model: str, joints_rad: np.ndarray, tracker_from_base: np.n
     return KinematicBudget(jac, w, sens, gs @ gs.T)
 
 
-def kinematic_covariance(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
-                         tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
-                         noise: TrackerNoise | None, prior: KinematicPrior) -> np.ndarray:
-    """9×9 covariance over (δθ rad, t mm, tcp mm) caused by the kinematic prior (linearised)."""
-    return kinematic_budget(model, joints_rad, tracker_from_base, tcp_mm, tracker_points_mm,
-                            noise, prior).covariance
-
-
 # ---- the budget checks itself against the residuals --------------------------------------------
 
 #: level of the self-check's two tests (noise model, kinematic prior)

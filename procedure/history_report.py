@@ -14,14 +14,9 @@ import html
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 from robcal import __version__
 from robcal.procedure.history import EWMA_L, EWMA_LAMBDA, ewma
-from robcal.procedure.report import _fig_to_png
+from robcal.procedure.report import fig_to_png, subplots
 
 
 def _t(utc: str) -> dt.datetime:
@@ -46,7 +41,7 @@ def _cell_figures(checks: list[dict[str, Any]], cals: list[dict[str, Any]]) -> l
     figs = []
     t, rmse = _series(checks, "rmse_mm")
     if rmse:
-        fig, ax = plt.subplots(figsize=(9, 3.4))
+        fig, ax = subplots(figsize=(9, 3.4))
         tm, mx = _series(checks, "max_error_mm")
         ax.plot(t, rmse, "o-", ms=3, lw=0.8, label="RMSE")
         ax.plot(tm, mx, "s", ms=3, color="tab:orange", label="max error")
@@ -65,7 +60,7 @@ def _cell_figures(checks: list[dict[str, Any]], cals: list[dict[str, Any]]) -> l
         ax.set_title("verification error of the checks", fontsize=10)
         ax.legend(fontsize=7, ncol=3)
         fig.autofmt_xdate()
-        figs.append(("verification error", _fig_to_png(fig)))
+        figs.append(("verification error", fig_to_png(fig)))
     for keys, title, unit in ((("base_shift_mm", "tcp_shift_mm"), "change since the calibration (cell frame)",
                                "mm"),
                               (("base_rot_arcsec",), "base rotation change since the calibration", "arcsec"),
@@ -73,7 +68,7 @@ def _cell_figures(checks: list[dict[str, Any]], cals: list[dict[str, Any]]) -> l
         series = [(k, *_series(checks, k)) for k in keys]
         if not any(s[2] for s in series):
             continue
-        fig, ax = plt.subplots(figsize=(9, 3.0))
+        fig, ax = subplots(figsize=(9, 3.0))
         for k, tt, vv in series:
             if vv:
                 ax.plot(tt, vv, "o-", ms=3, lw=0.8, label=k.replace("_mm", "").replace("_arcsec", ""))
@@ -86,7 +81,7 @@ def _cell_figures(checks: list[dict[str, Any]], cals: list[dict[str, Any]]) -> l
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7)
         fig.autofmt_xdate()
-        figs.append((title, _fig_to_png(fig)))
+        figs.append((title, fig_to_png(fig)))
     return figs
 
 

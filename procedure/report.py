@@ -14,26 +14,30 @@ import io
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 AXES = ("x", "y", "z")
 
 
-def _fig_to_png(fig: Any) -> bytes:
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float]) -> tuple[Figure, Any]:
+    """A figure and its axes through matplotlib's object API: no pyplot, no global backend (the
+    PNG is rendered by Agg when saved), so importing robcal never changes a caller's matplotlib
+    set-up and no figure outlives its function."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols)
+
+
+def fig_to_png(fig: Figure) -> bytes:
     buf = io.BytesIO()
     fig.tight_layout()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     return buf.getvalue()
 
 
 def _per_point_plot(ver: dict[str, Any], title: str) -> bytes:
     err = np.array(ver.get("errors_xyz_mm", []), dtype=float).reshape(-1, 3)
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = subplots(figsize=(8, 3.2))
     if len(err):
         idx = np.arange(1, len(err) + 1)
         w = 0.22
@@ -47,7 +51,7 @@ def _per_point_plot(ver: dict[str, Any], title: str) -> bytes:
     ax.set_ylabel("measured − transformed (mm)")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, ncol=4)
-    return _fig_to_png(fig)
+    return fig_to_png(fig)
 
 
 def _rmse_plot(result: dict[str, Any]) -> bytes:
@@ -58,7 +62,7 @@ def _rmse_plot(result: dict[str, Any]) -> bytes:
         v = result.get(key)
         if v and v.get("n_points", 0):
             rows.append((name, v["rmse_axis_mm"], v["rmse_mm"]))
-    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    fig, ax = subplots(figsize=(6.5, 3.2))
     w = 0.2
     for i, (name, axis_rmse, rmse3) in enumerate(rows):
         vals = [*axis_rmse, rmse3]
@@ -67,13 +71,13 @@ def _rmse_plot(result: dict[str, Any]) -> bytes:
     ax.set_ylabel("RMSE on verification points (mm)")
     ax.set_title("RMSE comparison (cf. paper Fig. 6)", fontsize=10)
     ax.legend(fontsize=7)
-    return _fig_to_png(fig)
+    return fig_to_png(fig)
 
 
 def _residual_plot(result: dict[str, Any]) -> bytes:
     res = np.array(result.get("residuals_mm", []), dtype=float).reshape(-1, 3)
     fit_idx = [i for i, lab in enumerate(result.get("point_labels", [])) if not lab.startswith("verify")]
-    fig, axs = plt.subplots(1, 2, figsize=(8, 3.0))
+    fig, axs = subplots(1, 2, figsize=(8, 3.0))
     if len(res):
         for k, axis in enumerate(AXES):
             axs[0].hist(res[:, k], bins=min(20, max(5, len(res) // 2)), alpha=0.5, label=axis)
@@ -88,7 +92,7 @@ def _residual_plot(result: dict[str, Any]) -> bytes:
     axs[1].set_xlabel("fit point (x: flagged outlier)")
     axs[1].set_ylabel("|residual| (mm)")
     fig.suptitle("Residuals of the fit", fontsize=10)
-    return _fig_to_png(fig)
+    return fig_to_png(fig)
 
 
 def _fmt(v: Any, nd: int = 4) -> str:

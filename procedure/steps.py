@@ -46,7 +46,6 @@ class Measure:
     index: int
     label: str
     repeat: int = 0
-    near_tracker_mm: tuple[float, float, float] | None = None  # where to search if the beam is lost
 
     def to_json(self) -> dict[str, Any]:
         return {"kind": "measure", "phase": self.phase, "index": self.index, "label": self.label,

@@ -208,5 +208,3 @@ BY_NAME: dict[str, Rpc] = {r.name: r for r in RPCS}
 
 #: Return codes whose reply carries the full value list (warnings included).
 DATA_CODES = frozenset({0, 1283, 1284})
-#: Return codes with angles but no valid distance: never a point.
-ANGLE_ONLY_CODES = frozenset({1285, 1288, 1289})

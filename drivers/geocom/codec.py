@@ -52,7 +52,6 @@ def crc16_arc(data: bytes | str) -> int:
 
 # ---- values -----------------------------------------------------------------------------------
 _INT_RE = re.compile(r"-?(?:0[xX][0-9A-Fa-f]+|\d+)\Z")
-_DEC_INT_RE = re.compile(r"-?\d+\Z")
 _DOUBLE_RE = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?\Z")
 _BYTE_RE = re.compile(r"'([0-9A-Fa-f]{2})'\Z")
 _INT_LIMITS = {Kind.SHORT: (-32768, 32767), Kind.LONG: (-(2**31), 2**31 - 1),

@@ -16,8 +16,7 @@ from collections.abc import Sequence
 from robcal import __version__
 from robcal.errors import RobcalError
 
-# Modules under robcal.commands that provide ``register(sub, mock_sub)``. A module that is not
-# there yet is skipped, so areas can land independently.
+# Modules under robcal.commands that provide ``register(sub, mock_sub)``, in the order of the help.
 COMMAND_MODULES = ("solve", "tracker", "robot", "run", "export", "history", "mock_tracker",
                    "mock_robot", "mock_modbus", "mock_serve", "mock_ur")
 
@@ -35,13 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     mock_sub = mock.add_subparsers(dest="mock_command", metavar="DEVICE")
     mock.set_defaults(func=lambda args: _missing(mock))
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"robcal.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"robcal.commands.{name}":
-                continue
-            raise
-        module.register(sub, mock_sub)
+        importlib.import_module(f"robcal.commands.{name}").register(sub, mock_sub)
     _verbose_everywhere(parser)
     return parser
 

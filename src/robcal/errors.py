@@ -88,10 +88,6 @@ class LicenceError(TrackerError):
     """The instrument lacks the licence or firmware for the requested function."""
 
 
-class AbortedError(RobcalError):
-    """The operator or the program aborted the operation."""
-
-
 class UnreachableError(SafetyError):
     """A pose cannot be reached by the arm (outside the workspace or joint limits)."""
 

@@ -47,10 +47,8 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def load_cell(path: str | None) -> Any:
-    try:
-        from robcal.mocks.cell import Cell
-    except ModuleNotFoundError as exc:
-        raise ConfigError("the simulated cell (robcal.mocks.cell) is not available") from exc
+    from robcal.mocks.cell import Cell
+
     return Cell.from_file(path) if path else Cell.default()
 
 
