@@ -122,10 +122,6 @@ class LineStream:
         self._buffer = bytearray()
 
     # ---- lifecycle ---------------------------------------------------------------------
-    @property
-    def is_open(self) -> bool:
-        return self._port is not None
-
     def open(self) -> LineStream:
         """Open (or re-open) the stream and discard anything already buffered."""
         if self._port is not None:

@@ -40,6 +40,11 @@ disconnect     the connection is closed instead of replying (a pty line loses th
 asleep         the instrument sleeps: the next request wakes it and is answered 3108; while a
                time-window fault is active every request is answered 3108
 =============  ==================================================================================
+
+Why one module of ~700 lines: it is one instrument. The RPC table, its handlers, the EDM and
+ATR state machines and the fault hooks all read and write the same instrument state under one
+lock, and the table is easier to check against the manual in one place; the parts that are not
+the instrument (the line servers, the pacing) are already in :mod:`robcal.mocks._serving`.
 """
 
 from __future__ import annotations
@@ -568,7 +573,6 @@ class GeoComMock:
     def _do_measure(self, cmd: int, mode: int) -> list[str]:
         if mode not in (0, 1, 2) or cmd not in (0, 1, 3, 4, 6, 8, 10, 11):
             raise _Rc(2)
-        e = self.state.edm
         if cmd in (0, 3):  # STOP / CLEAR
             self.state.edm = _Edm()
             return []
@@ -577,7 +581,6 @@ class GeoComMock:
         self._track()
         duration = EDM_TIME_S[self.state.meas_prg] * self.edm_time_scale
         now = self.cell.clock.now()
-        del e
         self.state.edm = _Edm(started_at=now, done_at=now + duration, duration_s=duration)
         return []
 

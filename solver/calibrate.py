@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from robcal.errors import SolverError
 from robcal.geometry import Pose, quat_wxyz_to_matrix, rotation_angle_rad
+from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver._gn import Model
 from robcal.solver.initial import InitialRotation, initial_rotation
 from robcal.solver.joint import JointFit, adjust_joint
@@ -50,16 +51,9 @@ from robcal.solver.verify import (
     verify,
 )
 
-FloatArray = NDArray[np.float64]
-
 PHASES = ("home", "x", "y", "z", "tcp", "sample", "verify")
 MIN_COUNTS = {"home": 1, "x": 1, "y": 1, "z": 1, "tcp": 3, "sample": 3, "verify": 0}
 
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -94,8 +88,8 @@ class Measurements:
         m[:, :3, 3] = t
         m[:, 3, 3] = 1.0
         object.__setattr__(self, "phases", phases)
-        object.__setattr__(self, "base_from_flange", _ro(m))
-        object.__setattr__(self, "tracker_mm", _ro(y))
+        object.__setattr__(self, "base_from_flange", readonly(m))
+        object.__setattr__(self, "tracker_mm", readonly(y))
 
     @classmethod
     def from_poses(
@@ -264,22 +258,15 @@ def _sequential(
     """Steps 2-4 with one rigid method: TCP from ``rotation``, fit, TCP again, fit again."""
     it = meas.indices("tcp")
     ismp = meas.indices("sample")
-    tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], rotation)
-    fit = fit_rigid(
-        meas.robot_points(tcp.tcp_mm)[ismp],
-        meas.tracker_mm[ismp],
-        method=method,
-        noise=noise,
-        reject_outliers=reject,
-    )
-    tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], fit.rotation)
-    fit = fit_rigid(
-        meas.robot_points(tcp.tcp_mm)[ismp],
-        meas.tracker_mm[ismp],
-        method=method,
-        noise=noise,
-        reject_outliers=reject,
-    )
+
+    def tcp_then_fit(r: FloatArray) -> tuple[TcpEstimate, RigidFit]:
+        tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], r)
+        fit = fit_rigid(meas.robot_points(tcp.tcp_mm)[ismp], meas.tracker_mm[ismp], method=method,
+                        noise=noise, reject_outliers=reject)
+        return tcp, fit
+
+    tcp, fit = tcp_then_fit(rotation)
+    tcp, fit = tcp_then_fit(fit.rotation)  # once more with the fitted rotation
     return Sequential(method, fit, tcp)
 
 
@@ -408,7 +395,7 @@ def calibrate(
             reference=method if joint is None else "joint",
             other="cayley (paper)",
         )
-        dtcp = _ro(paper.tcp_mm - tcp)
+        dtcp = readonly(paper.tcp_mm - tcp)
     else:
         check = failed_cross_check(
             "joint" if joint is not None else method, "cayley (paper)", paper_error or ""
@@ -421,9 +408,9 @@ def calibrate(
     }
     return Calibration(
         method=method,
-        tracker_from_base=_ro(tfb),
-        tcp_mm=_ro(tcp),
-        covariance=_ro(cov),
+        tracker_from_base=readonly(tfb),
+        tcp_mm=readonly(tcp),
+        covariance=readonly(cov),
         uncertainty=unc,
         joint=joint,
         initial=init,

@@ -15,17 +15,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
-
-FloatArray = NDArray[np.float64]
-
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
+from robcal.solver._arrays import FloatArray, readonly
 
 
 def _pts(a: ArrayLike, what: str) -> FloatArray:
@@ -141,13 +134,13 @@ def initial_rotation(
         return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
 
     return InitialRotation(
-        raw=_ro(raw),
-        rotation=_ro(rot),
+        raw=readonly(raw),
+        rotation=readonly(rot),
         orthogonality_error=float(np.abs(g - np.eye(3)).max()),
-        axis_angles_deg=_ro(
+        axis_angles_deg=readonly(
             [ang(raw[:, 0], raw[:, 1]), ang(raw[:, 1], raw[:, 2]), ang(raw[:, 2], raw[:, 0])]
         ),
-        column_corrections_deg=_ro([ang(raw[:, j], rot[:, j]) for j in range(3)]),
-        move_lengths_mm=_ro(lengths),
-        length_errors_mm=None if base_moves_mm is None else _ro(len_err),
+        column_corrections_deg=readonly([ang(raw[:, j], rot[:, j]) for j in range(3)]),
+        move_lengths_mm=readonly(lengths),
+        length_errors_mm=None if base_moves_mm is None else readonly(len_err),
     )

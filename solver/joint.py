@@ -13,25 +13,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.geometry import Pose
+from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
-from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
-from robcal.solver.rigid import TransformFit, as_points
-from robcal.solver.stats import Chi2Test, chi2_test
+from robcal.solver.outliers import DEFAULT_ALPHA, snoop
+from robcal.solver.rigid import TransformFit, as_points, transform_fit_fields
 from robcal.solver.tcp import flange_arrays
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
-
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -39,28 +30,8 @@ class JointFit(TransformFit):
     """Joint adjustment result. Residuals (n, 3) are measured − predicted tracker points (mm,
     tracker frame) for every input point; RMSE figures are over the used points."""
 
-    tracker_from_base: FloatArray
     tcp_mm: FloatArray
-    covariance: FloatArray
-    residuals_mm: FloatArray
-    errors_mm: FloatArray
-    rmse_mm: float
-    rmse_axis_mm: FloatArray
-    max_error_mm: float
-    outliers: tuple[int, ...]
-    used: BoolArray
-    variance_factor: float
-    dof: int
-    chi2: Chi2Test | None
-    outlier_test: OutlierTest
-    noise: TrackerNoise | None
-    iterations: int
     converged: bool
-
-    def correlation(self) -> FloatArray:
-        sd = np.sqrt(np.diag(self.covariance))
-        c: FloatArray = self.covariance / np.outer(sd, sd)
-        return c
 
     def as_dict(self) -> dict[str, Any]:
         return {**self.fit_dict(), "tcp_mm": self.tcp_mm.tolist(), "iterations": self.iterations,
@@ -126,29 +97,10 @@ def adjust_joint(
             f"{exc}; in the joint adjustment this means the flange orientations do not determine the "
             "TCP (or the points the base pose)"
         ) from None
-    resid = res.residuals[0]
-    errors = np.linalg.norm(resid, axis=1)
-    ru = resid[used]
-    tfb = np.eye(4)
-    tfb[:3, :3] = res.r[0]
-    tfb[:3, 3] = res.t[0]
     assert res.p is not None
     return JointFit(
-        tracker_from_base=_ro(tfb),
-        tcp_mm=_ro(res.p[0]),
-        covariance=_ro(0.5 * (c + c.T)),
-        residuals_mm=_ro(resid),
-        errors_mm=_ro(errors),
-        rmse_mm=float(np.sqrt(np.mean(np.sum(ru**2, axis=1)))),
-        rmse_axis_mm=_ro(np.sqrt(np.mean(ru**2, axis=0))),
-        max_error_mm=float(errors[used].max()),
-        outliers=tuple(int(i) for i in np.flatnonzero(test.flagged)),
-        used=np.array(used),
-        variance_factor=vf,
-        dof=dof,
-        chi2=chi2_test(cost, dof) if noise_known else None,
-        outlier_test=test,
-        noise=noise,
-        iterations=res.iterations,
+        tcp_mm=readonly(res.p[0]),
         converged=res.converged,
+        **transform_fit_fields(res, used, test, c, dof=dof, noise=noise, noise_known=noise_known,
+                               iterations=res.iterations),
     )

@@ -14,23 +14,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import SolverError
 from robcal.geometry import log_so3
+from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver._gn import Model, gauss_newton
 from robcal.solver.noise import TrackerNoise, inv3
 from robcal.solver.rigid import RigidFit, as_points, cayley_batch, kabsch_batch
 
-FloatArray = NDArray[np.float64]
-
 CHUNK = 2000
 
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -53,12 +47,12 @@ class MonteCarloResult:
 
     @property
     def std(self) -> FloatArray:
-        sd: FloatArray = _ro(np.sqrt(np.diag(self.covariance)))
+        sd: FloatArray = readonly(np.sqrt(np.diag(self.covariance)))
         return sd
 
     @property
     def std_ratio(self) -> FloatArray:
-        ratio: FloatArray = _ro(self.std / np.where(self.linear_std > 0, self.linear_std, np.nan))
+        ratio: FloatArray = readonly(self.std / np.where(self.linear_std > 0, self.linear_std, np.nan))
         return ratio
 
     @property
@@ -156,11 +150,11 @@ def run_monte_carlo(
     return MonteCarloResult(
         draws=draws,
         seed=seed,
-        mean_deviation=_ro(devs.mean(axis=0)),
-        covariance=_ro(np.cov(devs, rowvar=False)),
-        interval_95=_ro(np.quantile(devs, [0.025, 0.975], axis=0).T),
-        linear_std=_ro(lin),
-        deviations=_ro(devs) if keep else None,
+        mean_deviation=readonly(devs.mean(axis=0)),
+        covariance=readonly(np.cov(devs, rowvar=False)),
+        interval_95=readonly(np.quantile(devs, [0.025, 0.975], axis=0).T),
+        linear_std=readonly(lin),
+        deviations=readonly(devs) if keep else None,
     )
 
 

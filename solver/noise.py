@@ -17,11 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import SolverError
-
-FloatArray = NDArray[np.float64]
+from robcal.solver._arrays import FloatArray
 
 
 @dataclass(frozen=True)
@@ -49,10 +48,6 @@ class TrackerNoise:
     def isotropic(cls, sigma_mm: float) -> TrackerNoise:
         """The same σ (mm) along every axis, independent of the point's position."""
         return cls(isotropic_mm=sigma_mm)
-
-    @property
-    def is_isotropic(self) -> bool:
-        return self.range_mm == 0.0 and self.angle_rad == 0.0
 
     def covariance(self, points_mm: ArrayLike) -> FloatArray:
         """Covariance (mm²) of each point, shape (..., 3, 3), for points (..., 3) in {L}."""

@@ -19,14 +19,11 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy import stats
 
 from robcal.errors import DegenerateGeometryError
+from robcal.solver._arrays import BoolArray, FloatArray
 from robcal.solver._gn import GNResult, inverse_scaled
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 DEFAULT_ALPHA = 0.01
 _CHI2_3_MEDIAN = float(stats.chi2.median(3))

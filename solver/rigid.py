@@ -19,26 +19,19 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.geometry import Pose, log_so3, skew
+from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, inv3, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
 from robcal.solver.stats import Chi2Test, chi2_test
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
-
 METHODS = ("optimal", "kabsch", "cayley")
 
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 def as_points(a: ArrayLike, what: str) -> FloatArray:
@@ -129,8 +122,10 @@ def cayley_batch(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, 
 # ---- result --------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class TransformFit:
-    """What every fitted ``tracker_from_base`` offers (a mixin of the result dataclasses).
+    """What every fitted ``tracker_from_base`` holds and offers (the base of the result
+    dataclasses :class:`RigidFit` and :class:`~robcal.solver.joint.JointFit`).
 
     ``tracker_from_base`` (4×4, mm) maps base coordinates into the tracker frame;
     ``residuals_mm`` (n, 3); ``covariance`` over (δθ rad {L}, t mm, ...); ``variance_factor``.
@@ -150,6 +145,7 @@ class TransformFit:
     dof: int
     chi2: Chi2Test | None
     noise: TrackerNoise | None
+    iterations: int
 
     def fit_dict(self) -> dict[str, Any]:
         """The JSON-ready keys every fit has (docs/formats.md)."""
@@ -221,21 +217,6 @@ class RigidFit(TransformFit):
     """
 
     method: str
-    tracker_from_base: FloatArray
-    residuals_mm: FloatArray
-    errors_mm: FloatArray
-    rmse_mm: float
-    rmse_axis_mm: FloatArray
-    max_error_mm: float
-    outliers: tuple[int, ...]
-    used: BoolArray
-    covariance: FloatArray
-    variance_factor: float
-    dof: int
-    chi2: Chi2Test | None
-    outlier_test: OutlierTest
-    noise: TrackerNoise | None
-    iterations: int
     cayley_parameters: FloatArray | None = field(default=None)
 
     def as_dict(self) -> dict[str, Any]:
@@ -355,7 +336,6 @@ def fit_rigid(
 
     m = int(used.sum())
     dof = 3 * m - 6
-    resid = res.residuals[0]
     cost = float(res.cost[0])
     vf = cost / dof if dof > 0 else float("nan")
     s2 = 1.0 if noise_known else (vf if dof > 0 else float("nan"))
@@ -370,30 +350,44 @@ def fit_rigid(
     else:
         covariance = s2 * _cayley_covariance(x[used], y[used], cov[used])
 
+    return RigidFit(
+        method=method,
+        cayley_parameters=None if abc is None else readonly(abc),
+        **transform_fit_fields(res, used, test, covariance, dof=dof, noise=noise,
+                               noise_known=noise_known, iterations=iterations),
+    )
+
+
+def transform_fit_fields(res: GNResult, used: BoolArray, test: OutlierTest, covariance: FloatArray, *,
+                         dof: int, noise: TrackerNoise | None, noise_known: bool,
+                         iterations: int) -> dict[str, Any]:
+    """The :class:`TransformFit` fields of a fit, from its Gauss-Newton result (batch item 0):
+    the pose, residuals and their statistics over the ``used`` points, the symmetrised
+    ``covariance``, the variance factor and, with a known noise model, the χ² test."""
+    resid = res.residuals[0]
+    cost = float(res.cost[0])
     errors = np.linalg.norm(resid, axis=1)
     ru = resid[used]
     t_fb = np.eye(4)
     t_fb[:3, :3] = res.r[0]
     t_fb[:3, 3] = res.t[0]
-    return RigidFit(
-        method=method,
-        tracker_from_base=_ro(t_fb),
-        residuals_mm=_ro(resid),
-        errors_mm=_ro(errors),
-        rmse_mm=float(np.sqrt(np.mean(np.sum(ru**2, axis=1)))),
-        rmse_axis_mm=_ro(np.sqrt(np.mean(ru**2, axis=0))),
-        max_error_mm=float(errors[used].max()),
-        outliers=tuple(int(i) for i in np.flatnonzero(test.flagged)),
-        used=np.array(used),
-        covariance=_ro(0.5 * (covariance + covariance.T)),
-        variance_factor=vf,
-        dof=dof,
-        chi2=chi2_test(cost, dof) if noise_known else None,
-        outlier_test=test,
-        noise=noise,
-        iterations=iterations,
-        cayley_parameters=None if abc is None else _ro(abc),
-    )
+    return {
+        "tracker_from_base": readonly(t_fb),
+        "residuals_mm": readonly(resid),
+        "errors_mm": readonly(errors),
+        "rmse_mm": float(np.sqrt(np.mean(np.sum(ru**2, axis=1)))),
+        "rmse_axis_mm": readonly(np.sqrt(np.mean(ru**2, axis=0))),
+        "max_error_mm": float(errors[used].max()),
+        "outliers": tuple(int(i) for i in np.flatnonzero(test.flagged)),
+        "used": np.array(used),
+        "covariance": readonly(0.5 * (covariance + covariance.T)),
+        "variance_factor": cost / dof if dof > 0 else float("nan"),
+        "dof": dof,
+        "chi2": chi2_test(cost, dof) if noise_known else None,
+        "outlier_test": test,
+        "noise": noise,
+        "iterations": iterations,
+    }
 
 
 def _cayley_covariance(x: FloatArray, y: FloatArray, cov: FloatArray) -> FloatArray:

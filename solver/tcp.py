@@ -20,18 +20,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.geometry import Pose
-
-FloatArray = NDArray[np.float64]
-
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
+from robcal.solver._arrays import FloatArray, readonly
 
 
 def flange_arrays(base_from_flange: Sequence[Pose] | ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -153,13 +146,13 @@ def tcp_distance_principle(
     s2 = float(np.sum(res**2)) / dof if dof > 0 else float("nan")
     cov = s2 * (vt.T / s**2) @ vt
     return TcpEstimate(
-        tcp_mm=_ro(x),
+        tcp_mm=readonly(x),
         condition_number=cond,
-        singular_values=_ro(s),
-        weak_direction=_ro(weak),
-        residuals_mm=_ro(res),
+        singular_values=readonly(s),
+        weak_direction=readonly(weak),
+        residuals_mm=readonly(res),
         rmse_mm=float(np.sqrt(np.mean(np.sum(res**2, axis=1)))),
-        covariance=_ro(cov),
+        covariance=readonly(cov),
         n_poses=n,
         pairing=pairing,
     )

@@ -11,20 +11,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from robcal.errors import SolverError
-
-FloatArray = NDArray[np.float64]
+from robcal.solver._arrays import FloatArray, readonly
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 MDEG_PER_RAD = 180.0 / np.pi * 1000.0
 
-
-def _ro(a: ArrayLike) -> FloatArray:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -42,27 +36,23 @@ class Uncertainty:
 
     @property
     def rotation_std_arcsec(self) -> FloatArray:
-        return _ro(self.rotation_std_rad * ARCSEC_PER_RAD)
-
-    @property
-    def rotation_std_mdeg(self) -> FloatArray:
-        return _ro(self.rotation_std_rad * MDEG_PER_RAD)
+        return readonly(self.rotation_std_rad * ARCSEC_PER_RAD)
 
     @property
     def rotation_expanded_arcsec(self) -> FloatArray:
-        return _ro(self.k * self.rotation_std_rad * ARCSEC_PER_RAD)
+        return readonly(self.k * self.rotation_std_rad * ARCSEC_PER_RAD)
 
     @property
     def rotation_expanded_mdeg(self) -> FloatArray:
-        return _ro(self.k * self.rotation_std_rad * MDEG_PER_RAD)
+        return readonly(self.k * self.rotation_std_rad * MDEG_PER_RAD)
 
     @property
     def translation_expanded_mm(self) -> FloatArray:
-        return _ro(self.k * self.translation_std_mm)
+        return readonly(self.k * self.translation_std_mm)
 
     @property
     def tcp_expanded_mm(self) -> FloatArray | None:
-        return None if self.tcp_std_mm is None else _ro(self.k * self.tcp_std_mm)
+        return None if self.tcp_std_mm is None else readonly(self.k * self.tcp_std_mm)
 
     def as_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -85,4 +75,5 @@ def uncertainty_from_covariance(covariance: ArrayLike, *, k: float = 2.0) -> Unc
     if c.shape not in ((6, 6), (9, 9)):
         raise SolverError(f"covariance must be 6×6 or 9×9, got {c.shape}")
     sd = np.sqrt(np.clip(np.diag(c), 0.0, None))
-    return Uncertainty(float(k), _ro(sd[0:3]), _ro(sd[3:6]), _ro(sd[6:9]) if c.shape == (9, 9) else None)
+    return Uncertainty(float(k), readonly(sd[0:3]), readonly(sd[3:6]),
+                       readonly(sd[6:9]) if c.shape == (9, 9) else None)

@@ -6,20 +6,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy import stats
 
 from robcal.errors import SolverError
 from robcal.geometry import log_so3
+from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver.rigid import RigidFit, apply_rigid, as_points
-
-FloatArray = NDArray[np.float64]
-
-
-def _ro(a: ArrayLike) -> Any:
-    out = np.array(a, dtype=np.float64)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True)
@@ -81,10 +74,10 @@ def verify(
     en = np.linalg.norm(e, axis=1)
     ok = None if tolerance_mm is None else en <= tolerance_mm
     return Verification(
-        errors_xyz_mm=_ro(e),
-        errors_mm=_ro(en),
+        errors_xyz_mm=readonly(e),
+        errors_mm=readonly(en),
         rmse_mm=float(np.sqrt(np.mean(en**2))),
-        rmse_axis_mm=_ro(np.sqrt(np.mean(e**2, axis=0))),
+        rmse_axis_mm=readonly(np.sqrt(np.mean(e**2, axis=0))),
         mean_error_mm=float(en.mean()),
         max_error_mm=float(en.max()),
         max_index=int(np.argmax(en)),
@@ -153,7 +146,7 @@ def compare_poses(
     d = np.concatenate([dth, dt])
     stat = float(d @ np.linalg.pinv(c, rcond=1e-12, hermitian=True) @ d)
     thr = float(stats.chi2.ppf(1 - alpha, 6))
-    return CrossCheck(reference, other, _ro(dth), _ro(dt), stat, thr)
+    return CrossCheck(reference, other, readonly(dth), readonly(dt), stat, thr)
 
 
 def cross_check(reference: RigidFit, other: RigidFit, *, alpha: float = 0.01) -> CrossCheck:
@@ -169,5 +162,5 @@ def cross_check(reference: RigidFit, other: RigidFit, *, alpha: float = 0.01) ->
 
 
 def failed_cross_check(reference: str, other: str, error: str) -> CrossCheck:
-    nan3 = _ro(np.full(3, np.nan))
+    nan3 = readonly(np.full(3, np.nan))
     return CrossCheck(reference, other, nan3, nan3, float("nan"), float(stats.chi2.ppf(0.99, 6)), error)

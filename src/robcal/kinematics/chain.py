@@ -91,25 +91,19 @@ class Kinematics:
         self._origin_r = self._origins[:, :3, :3].copy()
         self._origin_t = self._origins[:, :3, 3].copy()
         self._tool = np.asarray(tool, dtype=np.float64)
-        lim = np.asarray(joint_limits_rad, dtype=np.float64).reshape(self.n_joints, 2)
-        lim.setflags(write=False)
-        self.joint_limits_rad: FloatArray = lim
-        sp = np.asarray(max_joint_speed_rad_s, dtype=np.float64).reshape(self.n_joints)
-        sp.setflags(write=False)
-        self.max_joint_speed_rad_s: FloatArray = sp
-        off = (np.zeros(self.n_joints) if joint_offsets_rad is None
-               else np.asarray(joint_offsets_rad, dtype=np.float64).reshape(self.n_joints))
-        off.setflags(write=False)
-        self.joint_offsets_rad: FloatArray = off
+        n = self.n_joints
+
+        def frozen(v: ArrayLike | None, fill: float, shape: tuple[int, ...] = (n,)) -> FloatArray:
+            a = np.full(shape, fill) if v is None else np.array(v, dtype=np.float64).reshape(shape)
+            a.setflags(write=False)
+            return a
+
+        self.joint_limits_rad: FloatArray = frozen(joint_limits_rad, 0.0, (n, 2))
+        self.max_joint_speed_rad_s: FloatArray = frozen(max_joint_speed_rad_s, 0.0)
+        self.joint_offsets_rad: FloatArray = frozen(joint_offsets_rad, 0.0)
         #: transmission (gear-ratio) factors: joint i turns by joint_scales[i]·q_i (+ its offset)
-        sc = (np.ones(self.n_joints) if joint_scales is None
-              else np.asarray(joint_scales, dtype=np.float64).reshape(self.n_joints))
-        sc.setflags(write=False)
-        self.joint_scales: FloatArray = sc
-        home = (np.zeros(self.n_joints) if home_joints_rad is None
-                else np.asarray(home_joints_rad, dtype=np.float64).reshape(self.n_joints))
-        home.setflags(write=False)
-        self.home_joints_rad: FloatArray = home
+        self.joint_scales: FloatArray = frozen(joint_scales, 1.0)
+        self.home_joints_rad: FloatArray = frozen(home_joints_rad, 0.0)
         self._closed_form = closed_form
         self._parent = parent
         self._dh: dict[str, list[float]] = {}
