@@ -37,3 +37,30 @@ def check_number(option: str, value: float | None, *, minimum: float = 0.0, incl
         lo = f">= {minimum:g}" if inclusive else f"> {minimum:g}"
         hi = f" and at most {maximum:g}" if maximum is not None else ""
         raise ConfigError(f"{option} {value:g}: expected a number {lo}{hi}{(' ' + unit) if unit else ''}")
+
+
+def serve_until_stopped() -> None:
+    """Block while a mock serves: until Ctrl-C, SIGTERM, or (when standard input is a pipe) the
+    pipe closes, so a mock started by a parent process (``robcal dry-run``) ends with it."""
+    import signal
+    import sys
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def watch_stdin() -> None:  # parent gone (pipe closed) → stop
+        try:
+            while sys.stdin.read(1024):
+                pass
+        except (OSError, ValueError):
+            pass
+        stop.set()
+
+    if not sys.stdin.isatty():
+        threading.Thread(target=watch_stdin, daemon=True, name="stdin-watch").start()
+    try:
+        while not stop.wait(0.2):
+            pass
+    except KeyboardInterrupt:
+        pass

@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import signal
-import sys
-import threading
 from typing import Any
+
+from robcal.commands import serve_until_stopped
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -40,7 +39,6 @@ def _serve(args: argparse.Namespace) -> int:
     robot_options = dict(cfg.robot.options)
     if args.robot_address:
         robot_options["listen"] = args.robot_address
-    stop = threading.Event()
     # a controller mock runs a hard real-time loop: no full collections in this process
     gc.collect()
     gc.freeze()
@@ -53,21 +51,5 @@ def _serve(args: argparse.Namespace) -> int:
         else:
             print(f"tracker ({cfg.tracker.driver}) mock: {mocks.texts['tracker']}")
             print(f"robot ({cfg.robot.driver}) mock: {mocks.texts['robot']}", flush=True)
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-
-        def watch_stdin() -> None:  # parent gone (pipe closed) → stop
-            try:
-                while sys.stdin.read(1024):
-                    pass
-            except (OSError, ValueError):
-                pass
-            stop.set()
-
-        if not sys.stdin.isatty():
-            threading.Thread(target=watch_stdin, daemon=True, name="stdin-watch").start()
-        try:
-            while not stop.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            pass
+        serve_until_stopped()
     return 0

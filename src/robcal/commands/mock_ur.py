@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import sys
-import threading
 from typing import Any
 
+from robcal.commands import serve_until_stopped
 from robcal.errors import ConfigError
 
 
@@ -58,27 +56,11 @@ def _mock_ur(args: argparse.Namespace) -> int:
         ctl.start()
     except OSError as exc:
         raise ConfigError(f"robcal mock ur: {exc}") from exc
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with ctl:
         a = ctl.addresses
         print(json.dumps(a) if args.json else
               f"mock UR {a['version']} on {a['host']}: RTDE {a['rtde']}, dashboard {a['dashboard']}, "
               f"script {a['script']}" + (f", control {a['control']}" if "control" in a else ""),
               flush=True)
-        if not sys.stdin.isatty():
-            def watch_stdin() -> None:
-                try:
-                    while sys.stdin.read(1024):
-                        pass
-                except (OSError, ValueError):
-                    pass
-                stop.set()
-
-            threading.Thread(target=watch_stdin, daemon=True, name="stdin-watch").start()
-        try:
-            while not stop.wait(0.2):
-                pass
-        except KeyboardInterrupt:
-            pass
+        serve_until_stopped()
     return 0
