@@ -112,7 +112,8 @@ def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[st
     return out
 
 
-def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any]) -> dict[str, Any]:
+def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],
+             journal: Path | None = None) -> dict[str, Any]:
     from robcal.procedure.iso9283 import evaluate_iso9283
     from robcal.procedure.plans import iso9283_poses
 
@@ -125,7 +126,7 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
     v = verify(tfb, robot, tracker, tolerance_mm=cfg.solver.tolerance_mm)
     mean = v.errors_xyz_mm.mean(axis=0)
     calib_ver = calibration.get("verification") or {}
-    drift = assess_drift(cfg, points, calibration)
+    drift = assess_drift(cfg, points, calibration, journal)
     recalibrate = (not v.passed) or bool(drift.get("beyond_tolerance"))
     return {
         "check": {
@@ -148,16 +149,45 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
     }
 
 
-def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any]) -> dict[str, Any]:
+def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],
+                 journal: Path | None = None) -> dict[str, Any]:
     """The change of the base (and TCP) since the calibration, with its significance
-    (procedure/drift.py); a fixed tracker is assumed unless the cell has monuments."""
-    from robcal.procedure.drift import assess, reference_from_run
+    (procedure/drift.py): in the cell frame when the monuments located the tracker both then
+    and now, else assuming a fixed tracker (and saying so)."""
+    from robcal.errors import RobcalError
+    from robcal.procedure.drift import Frame, assess, reference_from_run
+    from robcal.procedure.monuments import Location, locate_tracker, monuments_from_journal
     from robcal.procedure.result import noise_model
 
-    out = assess(points, calibration, noise=noise_model(cfg), tolerance_mm=cfg.solver.tolerance_mm,
-                 reference=reference_from_run(calibration), alpha=cfg.check.alpha)
-    out["tracker"] = ("assumed fixed since the calibration (no [cell.monuments]): a tracker that was "
-                      "moved shows as a moved base")
+    noise = noise_model(cfg)
+    then = now = None
+    tracker = ("assumed fixed since the calibration (no [cell.monuments]): a tracker that was "
+               "moved shows as a moved base")
+    location: dict[str, Any] | None = None
+    if cfg.cell is not None:
+        stored = (calibration.get("cell") or {}).get("location")
+        measured = monuments_from_journal(journal) if journal is not None and journal.exists() else {}
+        try:
+            if not stored:
+                raise RobcalError("the calibration has no monument location (made without [cell.monuments]?)")
+            loc_then = Location.from_json(stored)
+            loc_now = locate_tracker(cfg.cell, measured, noise)
+            then = Frame(loc_then.cell_from_tracker, loc_then.covariance)
+            now = Frame(loc_now.cell_from_tracker, loc_now.covariance)
+            location = loc_now.to_json()
+            tracker = (f"located from {len(loc_now.used)} monuments ({', '.join(loc_now.used)}), RMSE "
+                       f"{loc_now.rmse_mm:.3f} mm; the change is in the cell frame")
+            if loc_now.warnings:
+                tracker += "; " + "; ".join(loc_now.warnings)
+        except RobcalError as exc:
+            tracker = (f"NOT located from the monuments ({exc}): assumed fixed since the calibration; "
+                       "a moved tracker shows as a moved base")
+    out = assess(points, calibration, noise=noise, tolerance_mm=cfg.solver.tolerance_mm,
+                 reference=reference_from_run(calibration), frame_then=then, frame_now=now,
+                 alpha=cfg.check.alpha)
+    out["tracker"] = tracker
+    if location is not None:
+        out["tracker_location"] = location
     return out
 
 
@@ -178,7 +208,7 @@ def append_history(path: str | Path, result: dict[str, Any]) -> Path:
 
 def finish_check(cfg: RunConfig, outcome: Any, calibration: dict[str, Any],
                  history: str | Path | None, *, simulated: bool = False) -> tuple[dict[str, Any], Path]:
-    res = evaluate(cfg, outcome.points, calibration)
+    res = evaluate(cfg, outcome.points, calibration, Path(outcome.out_dir) / "journal.jsonl")
     res["devices"] = outcome.devices
     res["simulated"] = simulated
     out = write_json(res, Path(outcome.out_dir) / "check.json")

@@ -150,6 +150,7 @@ class RunConfig:
     raw: dict[str, Any] = field(repr=False)
     sha256: str = ""
     check: CheckConfig = field(default_factory=CheckConfig)
+    cell: Any = None                # MonumentsConfig (procedure/monuments.py) from [cell], or None
 
     def with_addresses(self, tracker_options: dict[str, Any],
                        robot_options: dict[str, Any]) -> RunConfig:
@@ -395,6 +396,16 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
                           "model the errors perturb)")
 
     check = _check_config(top.sub("check"), conv)
+    cell = None
+    if top.has("cell"):
+        from robcal.procedure.monuments import parse_monuments
+
+        cell_table = top.raw("cell")
+
+        def cell_pose(v: Any) -> Pose:
+            return _pose(Reader(cell_table, "[cell]", file), "base_in_cell_approx", conv, v)
+
+        cell = parse_monuments(cell_table, file=file, pose_of=cell_pose)
 
     mock = None
     if top.has("mock"):
@@ -405,7 +416,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
 
     return RunConfig(path=file, name=name, tracker=tracker, robot=robot, safety=safety,
                      procedure=procedure, solver=solver, mock=mock, raw=data,
-                     sha256=_canonical_hash(data), check=check)
+                     sha256=_canonical_hash(data), check=check, cell=cell)
 
 
 def _check_config(ck: Reader | None, conv: str) -> CheckConfig:

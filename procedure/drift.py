@@ -112,7 +112,8 @@ class Frame:
 
 
 def _pivot(cov6: np.ndarray, origin: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """A rigid error (δθ, δt about ``origin``) expressed about the pivot ``c``:
+    """A rigid error (δθ, δt about ``origin``: δy = δθ × (y − origin) + δt; for a pose's left
+    perturbation the origin is its translation) expressed about the pivot ``c``:
     δt_c = δt + δθ × (c − origin)."""
     a = np.eye(6)
     a[3:, :3] = -skew(c - origin)
@@ -202,7 +203,8 @@ def assess(points: list[MeasuredPoint], calibration: dict[str, Any], *, noise: T
         scale, scale_note = 1.0, "noise-model covariance (χ² test of the residuals passed)"
     cov = cov * scale
     # the frames' own uncertainty (monument fits) and the reference's (prediction fallback)
-    extra = _pivot(then.covariance, np.zeros(3), c) + _pivot(now.covariance, np.zeros(3), c)
+    extra = (_pivot(then.covariance, then.frame_from_tracker.translation_mm, c)
+             + _pivot(now.covariance, now.frame_from_tracker.translation_mm, c))
     if not ref_is_measured:
         r = then.frame_from_tracker.rotation
         blk = np.zeros((6, 6))
@@ -259,8 +261,7 @@ def assess(points: list[MeasuredPoint], calibration: dict[str, Any], *, noise: T
         "tcp_change_mm": None if d_p is None else float(np.linalg.norm(d_p)),
         "tcp_change_expanded_mm": None if d_p is None else (k * np.sqrt(np.diag(cov)[6:])).tolist(),
         "covariance": cov.tolist(),
-        "frame": "cell" if frame_now is not None and frame_then is not None and
-                 (np.any(then.covariance) or np.any(now.covariance)) else "tracker",
+        "frame": "cell" if frame_now is not None and frame_then is not None else "tracker",
     }
     out["refit"] = _refit(tfb, then, now, d_theta, d_t, c, cov, calibration, tcp, d_p)
     return out

@@ -24,7 +24,16 @@ from robcal.errors import ConfigError
 from robcal.geometry import Pose, exp_so3
 from robcal.procedure.config import GenerateConfig, ProcedureConfig, RunConfig
 from robcal.procedure.information import information, tcp_variance_sum
-from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, Step
+from robcal.procedure.steps import (
+    Checkpoint,
+    Measure,
+    MeasuredPoint,
+    MeasureFixed,
+    Move,
+    Note,
+    Settle,
+    Step,
+)
 
 Plan = Generator[Step, Any, list[MeasuredPoint]]
 
@@ -200,8 +209,75 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
         for t in targets["verify"]:
             points += yield from measure_at(t, proc, speed)
     yield Move(home.pose, "home (end)", speed)
+    if cfg.cell is not None:
+        yield from monument_plan(cfg, _aim_for_calibration(cfg, points))
     yield Note("procedure complete")
     return points
+
+
+def _tracker_from_base_now(points: list[MeasuredPoint], tcp_mm: np.ndarray) -> Pose | None:
+    """This session's tracker_from_base, roughly (an unweighted fit of its robot points), to aim
+    at the monuments; None when the points do not determine it (e.g. in the pre-flight)."""
+    from robcal.errors import RobcalError
+    from robcal.solver.rigid import fit_rigid
+
+    if len(points) < 3:
+        return None
+    try:
+        fit = fit_rigid(np.array([p.base_from_flange.apply(tcp_mm) for p in points]),
+                        np.array([p.tracker_mm for p in points]), method="kabsch")
+    except RobcalError:
+        return None
+    return fit.pose
+
+
+def _aim_for_calibration(cfg: RunConfig, points: list[MeasuredPoint]) -> dict[str, np.ndarray] | None:
+    """Where the nests are, from this run's points (a quick joint fit for base and TCP) and the
+    layout's ``[cell].base_in_cell_approx``."""
+    from robcal.errors import RobcalError
+    from robcal.procedure.monuments import approx_monuments_in_tracker
+    from robcal.solver.calibrate import Measurements, calibrate
+
+    mc = cfg.cell
+    if mc is None or mc.base_in_cell_approx is None:
+        return None
+    try:
+        meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
+                                       np.array([p.tracker_mm for p in points]))
+        cal = calibrate(meas)
+    except (RobcalError, ValueError, np.linalg.LinAlgError):
+        return None
+    return approx_monuments_in_tracker(mc, cal.pose, mc.base_in_cell_approx)
+
+
+def aim_for_check(cfg: RunConfig, points: list[MeasuredPoint],
+                  calibration: dict[str, Any] | None) -> dict[str, np.ndarray] | None:
+    """Where the nests are for a check: this check's robot points through the stored TCP give the
+    tracker's new place roughly; the stored ``cell_from_base`` gives the nests'."""
+    from robcal.procedure.monuments import approx_monuments_in_tracker
+
+    mc = cfg.cell
+    stored = ((calibration or {}).get("cell") or {}).get("cell_from_base")
+    if mc is None or stored is None:
+        return None
+    tfb = _tracker_from_base_now(points, np.asarray(calibration["tcp_mm"], dtype=float))  # type: ignore[index]
+    if tfb is None:
+        return None
+    return approx_monuments_in_tracker(mc, tfb, Pose.from_matrix(np.asarray(stored, dtype=float)))
+
+
+def monument_plan(cfg: RunConfig, aim: dict[str, np.ndarray] | None) -> Plan:
+    """Measure every monument (``[cell.monuments]``), aiming where ``aim`` puts it."""
+    mc = cfg.cell
+    out: dict[str, Any] = {}
+    if mc is None:
+        return out
+    yield Note(f"monuments: {len(mc.names)} fixed nests locate the tracker in the cell")
+    for name in mc.names:
+        near = None if aim is None or name not in aim else tuple(float(v) for v in aim[name])
+        out[name] = yield MeasureFixed(name, near, mc.search_radius_mm)  # type: ignore[arg-type]
+        yield Checkpoint(f"after monument {name}")
+    return out
 
 
 def check_targets(targets: dict[str, list[Target]]) -> dict[str, list[Target]]:
@@ -243,7 +319,8 @@ def iso9283_plan(cfg: RunConfig) -> Plan:
     return points
 
 
-def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
+def check_plan(cfg: RunConfig, targets: dict[str, list[Target]],
+               calibration: dict[str, Any] | None = None) -> Plan:
     """The scheduled recalibration check: measure home and the verification points with the
     robot, to compare with a stored calibration, then (with ``[check.iso9283]``) the ISO 9283
     cycles."""
@@ -255,6 +332,8 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     for t in targets["verify"]:
         points += yield from measure_at(t, proc, speed)
     points += yield from iso9283_plan(cfg)
+    if cfg.cell is not None:
+        yield from monument_plan(cfg, aim_for_check(cfg, points, calibration))
     yield Move(home.pose, "home (end)", speed)
     yield Note("check complete")
     return points

@@ -291,7 +291,8 @@ class Runner:
             raise RunStopped(f"journal step {seq} is {journaled.get('kind')!r} but the plan now "
                              f"asks for {step.to_json().get('kind')!r}: the plan changed")
         if not isinstance(step, Measure):
-            return None
+            # a step type that declares it replays its response (e.g. steps.MeasureFixed) gets it
+            return self.replay.responses.get(seq) if getattr(step, "replays_response", False) else None
         point = MeasuredPoint.from_json(self.replay.responses[seq])
         self.points.append(point)
         self._last_seen_tracker_mm = point.tracker_mm

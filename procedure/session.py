@@ -24,10 +24,11 @@ from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
+from robcal.procedure.monuments import monument_handler
 from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
 from robcal.procedure.preflight import kinematics_of, preflight
 from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.steps import MeasuredPoint, MeasureFixed
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +114,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             tracker: Tracker | None = None, robot: Robot | None = None,
             extra_provenance: dict[str, Any] | None = None, check: bool = False,
             devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None,
-            resume_hint: str | None = None, subscribers: Sequence[Subscriber] = ()) -> RunOutcome:
+            resume_hint: str | None = None, subscribers: Sequence[Subscriber] = (),
+            calibration: dict[str, Any] | None = None) -> RunOutcome:
     """Run (or resume) the full procedure and journal it into ``out_dir``.
 
     ``check=True``: the recalibration check instead (home and the verification points only).
@@ -123,6 +125,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     ``resume_hint``: the command line that resumes this run, for the stop messages.
     ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
     the history database's (:class:`robcal.procedure.history.StopRecorder`).
+    ``calibration``: for a check, the stored result (its TCP and ``cell_from_base`` aim the
+    tracker at the monuments).
     """
     out = Path(out_dir)
     jpath = out / JOURNAL
@@ -141,7 +145,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                               "(verify_poses or [procedure.verify_generate])")
 
     def plan() -> Plan:
-        return check_plan(cfg, targets) if check else full_calibration(cfg, targets)
+        return check_plan(cfg, targets, calibration) if check else full_calibration(cfg, targets)
 
     findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
     for f in findings:
@@ -176,5 +180,6 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                             progress=Progress(n_points, quiet=quiet),
                             subscribers=(log_records, *subscribers),
                             resume_hint=resume_hint or f"robcal run --resume {out}")
+            runner.handle(MeasureFixed, monument_handler(runner))
             points = runner.run(plan())
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets)

@@ -53,6 +53,26 @@ class Measure:
 
 
 @dataclass(frozen=True)
+class MeasureFixed:
+    """Aim the tracker at a fixed reflector (a monument) near ``near_tracker_mm`` (tracker frame),
+    search there and measure it; the robot does not move. Response: ``{"monument": name,
+    "reading": <tracker measurement> | None, "error": text | None}`` (journaled, replayed on resume)."""
+
+    name: str
+    near_tracker_mm: tuple[float, float, float] | None
+    radius_mm: float = 50.0
+    replays_response = True
+
+    @property
+    def label(self) -> str:
+        return f"monument {self.name}"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": "measure_fixed", "name": self.name, "label": self.label,
+                "near_tracker_mm": None if self.near_tracker_mm is None else list(self.near_tracker_mm)}
+
+
+@dataclass(frozen=True)
 class Checkpoint:
     """Everything before this point is on disk; a resume restarts after the last checkpoint."""
 

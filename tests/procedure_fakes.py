@@ -62,8 +62,10 @@ class FakeTracker(Tracker):
 
     def __init__(self, robot: FakeRobot, *, seed: int = 0, sigma_mm: float = 0.02,
                  beam_breaks: int = 0, tracker_from_base: Pose = TRUE_TRACKER_FROM_BASE,
-                 tcp_mm: np.ndarray = TRUE_TCP_MM):
+                 tcp_mm: np.ndarray = TRUE_TCP_MM, fixed_mm: dict[str, np.ndarray] | None = None):
         super().__init__()
+        self.fixed_mm = dict(fixed_mm or {})  # fixed reflectors (monuments), tracker frame
+        self.aim: np.ndarray | None = None
         self.tracker_from_base = tracker_from_base
         self.tcp_mm = np.asarray(tcp_mm, dtype=float)
         self.robot = robot
@@ -84,10 +86,23 @@ class FakeTracker(Tracker):
 
     def _search_internal(self, near, radius_mm):
         self.searches += 1
+        if near is not None:
+            self.aim = np.asarray(near, dtype=float)
+
+    def _point_to_internal(self, xyz_mm):
+        self.aim = np.asarray(xyz_mm, dtype=float)
+
+    def _target(self) -> np.ndarray:
+        """The fixed reflector the head points at (within 50 mm), else the robot's."""
+        if self.aim is not None and self.fixed_mm:
+            name = min(self.fixed_mm, key=lambda n: np.linalg.norm(self.fixed_mm[n] - self.aim))
+            if np.linalg.norm(self.fixed_mm[name] - self.aim) < 50.0:
+                return np.asarray(self.fixed_mm[name], dtype=float)
+        return self.true_point()
 
     def _measure_internal(self, duration_s, timeout_s):
         self.calls += 1
         if self.beam_breaks > 0:
             self.beam_breaks -= 1
             raise BeamBrokenError("beam interrupted", code=1, device="fake")
-        return Measurement(xyz_mm=self.true_point() + self.rng.normal(0, self.sigma_mm, 3))
+        return Measurement(xyz_mm=self._target() + self.rng.normal(0, self.sigma_mm, 3))

@@ -41,6 +41,16 @@ def register(sub: Any, mock_sub: Any) -> None:
     register_check(sub)
 
 
+def refuse_simulated_monuments(cfg: Any) -> None:
+    """The simulated cell has no monuments yet (docs/check.md): a dry-run with [cell.monuments]
+    would aim at nests that are not there."""
+    from robcal.errors import ConfigError
+
+    if cfg.cell is not None:
+        raise ConfigError(f"{cfg.path}: [cell.monuments]: the simulated cell has no monuments yet; "
+                          "dry-run this configuration without the [cell] table")
+
+
 def _config_for_resume(run_dir: str) -> str:
     from robcal.errors import ConfigError, InputFileError
     from robcal.procedure.journal import read_journal
@@ -104,6 +114,7 @@ def _dry_run(args: argparse.Namespace) -> int:
     from robcal.procedure.session import JOURNAL
 
     cfg = load_config(args.config)
+    refuse_simulated_monuments(cfg)
     if args.resume:
         if not args.out:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
@@ -218,6 +229,8 @@ def _check(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if not args.dry_run:
         refuse_placeholders(cfg)
+    else:
+        refuse_simulated_monuments(cfg)
     calibration = load_calibration(args.calibration)
     warnings = calibration_warnings(cfg, calibration)
     for w in warnings:
@@ -238,10 +251,11 @@ def _check(args: argparse.Namespace) -> int:
             with mocked(cfg, out) as live:
                 outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                                   devices_config=live, extra_provenance=prov, resume_hint=hint,
-                                  subscribers=subs)
+                                  subscribers=subs, calibration=calibration)
         else:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
-                              extra_provenance=prov, resume_hint=hint, subscribers=subs)
+                              extra_provenance=prov, resume_hint=hint, subscribers=subs,
+                              calibration=calibration)
     res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
     if args.json:
         stored = record(args, out, quiet=True)
