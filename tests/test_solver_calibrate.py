@@ -325,3 +325,25 @@ def test_verify_metrics() -> None:
     assert verify(np.eye(4), robot, tracker).passed is None
 
 
+
+
+@pytest.mark.slow
+def test_joint_fit_and_tcp_are_unbiased() -> None:
+    """Over 200 simulated runs the mean error of each of the 9 joint-fit parameters, and of the
+    distance-principle TCP, is within 3.5 standard errors of 0 (standard errors from the spread
+    of the runs themselves, not from the reported covariance). A bias of 0.3σ on one parameter
+    would show as 4.2 standard errors."""
+    sigma = 0.02
+    noise = TrackerNoise.isotropic(sigma)
+    devs, tcp_devs = [], []
+    for seed in range(200):
+        meas, truth = synthetic_run(500 + seed, sigma=sigma)
+        cal = calibrate(meas, noise=noise)
+        d_th = Rotation.from_matrix(truth[:3, :3] @ cal.tracker_from_base[:3, :3].T).as_rotvec()
+        devs.append(np.hstack([d_th, cal.tracker_from_base[:3, 3] - truth[:3, 3], cal.tcp_mm - TRUE_TCP]))
+        it = meas.indices("tcp")
+        est = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], TRUE_R.as_matrix())
+        tcp_devs.append(est.tcp_mm - TRUE_TCP)
+    for name, dev in (("joint fit (rot, t, tcp)", np.array(devs)), ("distance-principle TCP", np.array(tcp_devs))):
+        z = dev.mean(axis=0) / (dev.std(axis=0, ddof=1) / np.sqrt(len(dev)))
+        assert np.all(np.abs(z) < 3.5), (name, np.round(z, 2))
