@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from robcal.procedure.config import GenerateConfig, load_config
 from robcal.procedure.design import compare_with_paper, paper_tcp_set, predicted_sigmas
-from robcal.procedure.plans import axis_targets, resolve_targets
+from robcal.procedure.plans import axis_targets, generate_tcp_poses, resolve_targets
 
 DATA = Path(__file__).parent / "procedure_data"
 
@@ -62,3 +62,52 @@ def test_generated_tcp_poses_save_moves_against_the_paper_set() -> None:
     assert c.generated_sigmas["tcp_mm"] <= c.reference_sigmas["tcp_mm"]
     assert c.saved_moves == 10 - c.generated_moves_needed
     assert "moves saved" in c.sentence()
+
+
+def _mc_sigmas(poses, tcp, sigma, draws, seed):
+    """Empirical σ (root of the variance sum over 3 axes) of rotation (arcsec), translation and
+    TCP (mm) over ``draws`` noisy least-squares fits of the joint model (scipy, not robcal)."""
+    r_true = Rotation.from_euler("z", -150, degrees=True).as_matrix()
+    t_true = np.array([2900.0, -50.0, 750.0])
+    rng = np.random.default_rng(seed)
+    clean = np.array([r_true @ (p.rotation @ tcp + p.translation_mm) + t_true for p in poses])
+    x0 = np.r_[Rotation.from_matrix(r_true).as_rotvec(), t_true, tcp]
+    est = np.array([_fit(poses, clean + rng.normal(0, sigma, clean.shape), x0) for _ in range(draws)])
+    rot = Rotation.from_rotvec(est[:, :3]) * Rotation.from_matrix(r_true).inv()
+    dth = rot.as_rotvec()
+    return {"rotation_arcsec": float(np.sqrt(dth.var(axis=0).sum()) * 206264.806),
+            "translation_mm": float(np.sqrt(est[:, 3:6].var(axis=0).sum())),
+            "tcp_mm": float(np.sqrt(est[:, 6:].var(axis=0).sum()))}
+
+
+def test_moves_saved_hold_in_an_independent_monte_carlo() -> None:
+    """The generated set that "saves moves" is checked outside the product's predictor: a
+    Monte Carlo of scipy least-squares fits on the reference set (axis moves, samples, the
+    paper-style 10 TCP poses) and on the generated set (the same axis moves and samples, the
+    first n generated poses). Every reported parameter's predicted σ agrees with its Monte
+    Carlo σ, and the generated set's TCP σ is no worse than the reference's."""
+    cfg = load_config(DATA / "minimal.toml")
+    proc = cfg.procedure
+    sample = resolve_targets(proc)["sample"]
+    gen = GenerateConfig(count=10, region_min_mm=(1000, -300, 800), region_max_mm=(1400, 300, 1200),
+                         tilt_deg=30.0, seed=1)
+    c = compare_with_paper(proc, gen, sample)
+    assert c.generated_moves_needed is not None and c.saved_moves and c.saved_moves > 0
+    tcp = np.array([0.0, 0.0, 100.0])  # the guess compare_with_paper designs with
+    axes = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)]
+    common = axes + [t.pose for t in sample]
+    ref = common + paper_tcp_set(proc.home)
+    g = GenerateConfig(count=10, region_min_mm=gen.region_min_mm, region_max_mm=gen.region_max_mm,
+                       tilt_deg=gen.tilt_deg, seed=gen.seed, spin_deg=gen.spin_deg)
+    generated = common + generate_tcp_poses(g, proc.home, common=axes, tcp_guess_mm=tcp)[
+        :c.generated_moves_needed]
+    draws = 400  # the relative standard error of each σ is about 1/√(2·400) = 3.5 %
+    mc_ref = _mc_sigmas(ref, tcp, c.sigma_mm, draws, 11)
+    mc_gen = _mc_sigmas(generated, tcp, c.sigma_mm, draws, 12)
+    assert c.generated_sigmas is not None
+    for key in ("rotation_arcsec", "translation_mm", "tcp_mm"):
+        assert abs(mc_ref[key] / c.reference_sigmas[key] - 1) < 0.12, (key, mc_ref, c.reference_sigmas)
+        assert abs(mc_gen[key] / c.generated_sigmas[key] - 1) < 0.12, (key, mc_gen, c.generated_sigmas)
+    # the claim itself: n generated poses reach the reference TCP uncertainty (within the MC's
+    # resolution: 3 standard errors of the ratio of two σ estimates, 3·√2·3.5 % ≈ 15 %)
+    assert mc_gen["tcp_mm"] <= 1.15 * mc_ref["tcp_mm"], (mc_gen, mc_ref)

@@ -344,6 +344,7 @@ def test_joint_fit_and_tcp_are_unbiased() -> None:
         it = meas.indices("tcp")
         est = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], TRUE_R.as_matrix())
         tcp_devs.append(est.tcp_mm - TRUE_TCP)
-    for name, dev in (("joint fit (rot, t, tcp)", np.array(devs)), ("distance-principle TCP", np.array(tcp_devs))):
+    for name, dev in (("joint fit (rot, t, tcp)", np.array(devs)),
+                      ("distance-principle TCP", np.array(tcp_devs))):
         z = dev.mean(axis=0) / (dev.std(axis=0, ddof=1) / np.sqrt(len(dev)))
         assert np.all(np.abs(z) < 3.5), (name, np.round(z, 2))
