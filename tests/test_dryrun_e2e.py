@@ -222,15 +222,27 @@ def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Pat
     # same plan, every point once, in order
     assert [row["phase"] for row in rows] == [row["phase"] for row in ref_rows]
     assert final["point_labels"] == result_of(ref)["point_labels"]
-    # what was measured before each kill is used as measured, not measured again
+    # what was measured before each kill is used as measured, not measured again: the whole row
+    # (phase, the controller's flange pose, the tracker point) as journaled
     for before in (before_first, before_second):
         for m in before[:-1]:  # the last one may not have reached its checkpoint
             i = final["point_labels"].index(m["label"])
-            assert float(rows[i]["tracker_x"]) == pytest.approx(m["tracker"]["x_mm"], abs=1e-5)
-    # and the result agrees with the uninterrupted run within the reported uncertainty
-    sigma = np.array(final["uncertainty"]["translation_std_mm"])
-    d = np.array(final["tracker_from_base"])[:3, 3] - np.array(result_of(ref)["tracker_from_base"])[:3, 3]
-    assert np.all(np.abs(d) < 3 * sigma), (d, sigma)
+            expect = [m["phase"], *m["base_from_flange"]["translation_mm"],
+                      *m["base_from_flange"]["quat_wxyz"],
+                      m["tracker"]["x_mm"], m["tracker"]["y_mm"], m["tracker"]["z_mm"]]
+            got = [rows[i][c] for c in ("phase", "robot_x", "robot_y", "robot_z", "robot_qw", "robot_qx",
+                                        "robot_qy", "robot_qz", "tracker_x", "tracker_y", "tracker_z")]
+            assert got[0] == expect[0]
+            np.testing.assert_allclose([float(v) for v in got[1:]], expect[1:], atol=1e-6)
+    # and the result agrees with the uninterrupted run within the fit-only σ (tracker noise and
+    # repeatability): the robot's kinematic errors are common to both runs and cancel in the
+    # difference, so the headline σ (which includes them) would hide a resume error 5× larger
+    fit_u = final["uncertainty_fit"]
+    ref_res = result_of(ref)
+    d_t = np.array(final["tracker_from_base"])[:3, 3] - np.array(ref_res["tracker_from_base"])[:3, 3]
+    d_p = np.array(final["tcp_mm"]) - np.array(ref_res["tcp_mm"])
+    assert np.all(np.abs(d_t) < 3 * np.array(fit_u["translation_std_mm"])), (d_t, fit_u)
+    assert np.all(np.abs(d_p) < 3 * np.array(fit_u["tcp_std_mm"])), (d_p, fit_u)
     assert final["dry_run"]["truth_inside_95"] is True
 
 
