@@ -76,11 +76,13 @@ def test_device_options() -> None:
 
 
 def test_unreachable_is_connection_lost() -> None:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    with pytest.raises(ConnectionLostError):
-        LineStream(f"socket://127.0.0.1:{port}").open()
+    # a port held bound but not listening refuses connections, and nobody else can take it
+    # while the test runs (probing a free port and closing it again would race other tests)
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        with pytest.raises(ConnectionLostError):
+            LineStream(f"socket://127.0.0.1:{port}").open()
 
 
 def test_peer_closing_is_connection_lost_and_reopen_works() -> None:
