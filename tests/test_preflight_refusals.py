@@ -49,4 +49,5 @@ def test_an_axis_move_too_short_for_the_initial_rotation_is_refused(tmp_path: Pa
     def edit(raw: dict) -> None:
         raw["procedure"]["axis_distance_mm"] = 20.0
 
-    _refused(tmp_path, edit, ConfigError, r"axis_distance_mm = 20 mm is too short for the initial rotation \(at least 50 mm\)")
+    _refused(tmp_path, edit, ConfigError,
+             r"axis_distance_mm = 20 mm is too short for the initial rotation \(at least 50 mm\)")
