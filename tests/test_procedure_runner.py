@@ -197,3 +197,35 @@ def test_second_ctrl_c_aborts_at_once(tmp_path) -> None:
     assert robot.stops >= 1
     state = read_journal(tmp_path / "run/journal.jsonl")
     assert state.stops[-1]["reason"] == "aborted"
+
+
+def test_a_point_journaled_after_the_last_checkpoint_is_measured_again_on_resume(tmp_path) -> None:
+    """A crash between a measurement's record and its checkpoint: the resume replays what the
+    last checkpoint covers and measures that point again (once), with the new reading."""
+    cfg = load_config(DATA / "minimal.toml")
+    tracker, robot = _devices(cfg)
+    full = execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    path = tmp_path / "run/journal.jsonl"
+    lines = path.read_text().splitlines(keepends=True)
+    recs = [json.loads(line) for line in lines]
+    measured = [k for k, r in enumerate(recs) if r["type"] == "done" and isinstance(r.get("response"), dict)
+                and "phase" in r["response"]]
+    cut = measured[9]  # the 10th point's response is on disk, its checkpoint is not
+    assert "checkpoint" in [r["type"] for r in recs[cut + 1:cut + 3]]  # written after it
+    path.write_text("".join(lines[:cut + 1]))
+    label = recs[cut]["response"]["label"]
+    tracker2, robot2 = _devices(cfg, seed=1)  # another reading of the same point
+    out = execute(cfg, tmp_path / "run", tracker=tracker2, robot=robot2, resume=True, quiet=True)
+    labels = [p.label for p in out.points]
+    assert labels == [p.label for p in full.points] and labels.count(label) == 1
+    # the first 9 are the journaled readings; the 10th is the new one
+    for a, b in zip(out.points[:9], full.points[:9], strict=True):
+        np.testing.assert_array_equal(a.tracker_mm, b.tracker_mm)
+    assert not np.allclose(out.points[9].tracker_mm, full.points[9].tracker_mm, atol=1e-9)
+    assert np.linalg.norm(out.points[9].tracker_mm - full.points[9].tracker_mm) < 12 * tracker.sigma_mm
+    assert tracker2.calls >= 1
+    # on disk: the step was journaled twice, and the run's points use the later reading
+    from robcal.procedure.result import points_from_journal
+
+    again = points_from_journal(path)
+    np.testing.assert_array_equal(again[9].tracker_mm, out.points[9].tracker_mm)
