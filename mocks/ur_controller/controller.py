@@ -528,18 +528,31 @@ class UrController:
 
     # ---- the cycle ------------------------------------------------------------------------
     def _loop(self) -> None:
+        """The controller cycle. Robot time follows the wall clock (× the time scale) in whole
+        cycles of ``1 / rate_hz``; an iteration runs at most every 2 ms of wall time, so with a
+        time scale, or when this process was starved, one iteration advances several cycles and
+        its packets carry the newest state (the guide: a client may miss packets, never get stale
+        ones)."""
         robot_dt = 1.0 / self.rate_hz
-        per_wall = max(1, math.ceil(0.002 * self.time_scale / robot_dt - 1e-9))
-        wall_dt = per_wall * robot_dt / self.time_scale
-        next_wall = time.monotonic()
+        wall_per_cycle = robot_dt / self.time_scale
+        period = max(wall_per_cycle, 0.002)
+        t0 = time.monotonic()
+        cycles = 0
         while not self.stopping.is_set():
+            due = int((time.monotonic() - t0) / wall_per_cycle)
+            n = due - cycles
+            if n <= 0:
+                time.sleep(max(0.0, t0 + (cycles + 1) * wall_per_cycle - time.monotonic()))
+                continue
+            cycles = due
+            dt = n * robot_dt
             with self._lock:
                 self._faults_tick()
-                self._motion_tick(per_wall * robot_dt)
-                self.t += per_wall * robot_dt
+                self._motion_tick(dt)
+                self.t += dt
                 self._script_tick()
                 q = self.cell.robot.joints_rad
-                self.qd = (q - self.q_prev) / (per_wall * robot_dt)
+                self.qd = (q - self.q_prev) / dt
                 self.q_prev = q
                 stalled = self.cell.faults.active("robot", "stall") is not None
                 if stalled != self.stalled:
@@ -550,12 +563,7 @@ class UrController:
             if state is not None:
                 for c in conns:
                     self._publish(c, state)
-            next_wall += wall_dt
-            delay = next_wall - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.1:
-                next_wall = time.monotonic()  # fell behind (a loaded machine): do not burst
+            time.sleep(max(0.0, t0 + cycles * wall_per_cycle + period - time.monotonic()))
 
     def _publish(self, conn: _RtdeConn, state: dict[str, Any]) -> None:
         with conn.lock:
