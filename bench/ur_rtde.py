@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             out["mock_rate_hz"] = st["rate_hz"]
             p0, t0 = st["packets_sent"], time.monotonic()
             time.sleep(2.0)
-            out["mock_packets_per_s"] = round((mock.state()["packets_sent"] - p0) / (time.monotonic() - t0), 1)
+            sent = mock.state()["packets_sent"] - p0
+            out["mock_packets_per_s"] = round(sent / (time.monotonic() - t0), 1)
         finally:
             robot.close()
     finally:
