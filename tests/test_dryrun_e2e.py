@@ -54,10 +54,10 @@ def with_faults(tmp_path: Path, text: str) -> Path:
     return p
 
 
-def _arm_worse_than_the_prior(tmp_path: Path, factor: float) -> Path:
+def _arm_worse_than_the_prior(tmp_path: Path, factor: float, shipped: Path = SHIPPED) -> Path:
     """The shipped config with only the simulated arm changed ([mock.robot] joint offsets and
     link errors × factor); the solver's [solver.robot_errors] prior stays as shipped."""
-    head, tail = SHIPPED.read_text().split("[mock.robot]", 1)
+    head, tail = shipped.read_text().split("[mock.robot]", 1)
     section, rest = tail.split("\n[", 1)
     for key, base in (("joint_offset_sigma_deg", 0.01), ("link_error_sigma_mm", 0.1)):
         assert f"{key} = {base}" in section, key
@@ -67,12 +67,16 @@ def _arm_worse_than_the_prior(tmp_path: Path, factor: float) -> Path:
     return p
 
 
-def test_shipped_dry_run_with_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path) -> None:
+@pytest.mark.parametrize("shipped", [SHIPPED, ROOT / "configs" / "kr16_modbus_dryrun.toml"],
+                         ids=["kuka-rsi", "modbus"])
+def test_shipped_dry_run_with_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path,
+                                                                          shipped: Path) -> None:
     """Issue 11: with the arm 2× worse than [solver.robot_errors], the budget sees it in the
     residuals, scales the prior, and the truth lies in the reported region (or the result says
-    plainly that it claims no coverage)."""
+    plainly that it claims no coverage). The same cell through KUKA RSI and through Modbus."""
     out = tmp_path / "run"
-    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0)), "--out", str(out), "--quiet")
+    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0, shipped)), "--out", str(out),
+               "--quiet", "--no-db")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     sc = res["uncertainty_self_check"]
