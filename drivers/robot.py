@@ -13,6 +13,7 @@ are converted only inside a back-end.
 from __future__ import annotations
 
 import abc
+import contextlib
 import logging
 import math
 import time
@@ -136,6 +137,7 @@ class SafetyEnvelope:
     max_joint_speed_rad_s: float = 0.5
     max_step_mm: float = 2000.0
     joint_limits_rad: tuple[tuple[float, float], ...] | None = None
+    max_joint_accel_rad_s2: float | None = None
 
     def check_point(self, p_mm: NDArray[np.float64], what: str = "target") -> None:
         p = np.asarray(p_mm, dtype=np.float64).reshape(3)
@@ -194,6 +196,9 @@ class Robot(Device[dict[str, str]]):
     def __init__(self, envelope: SafetyEnvelope | None = None) -> None:
         super().__init__()
         self.envelope = envelope or SafetyEnvelope()
+        #: joint speed along straight-line moves (robcal.drivers.path_limits.PathLimiter), set
+        #: when the arm's nominal kinematics are known: move_linear lowers its speed to it
+        self.path_limit: Any = None
 
     @property
     def device_name(self) -> str:
@@ -222,6 +227,17 @@ class Robot(Device[dict[str, str]]):
             raise NotImplementedError(f"{self.name}: no Cartesian moves")
         _check_timing(self.name, timeout_s, accel_mm_s2)
         start = self._read_pose_internal().base_from_flange
+        self.envelope.check_point(target.translation_mm)
+        if self.path_limit is not None:
+            q0 = None
+            with contextlib.suppress(Exception):  # the IK from the pose when joints are not read
+                q = np.asarray(self._read_joints_internal().joints_rad, dtype=np.float64)
+                q0 = q if q.size == self.path_limit.kin.n_joints else None
+            ps = self.path_limit(start, target, speed_mm_s, accel_mm_s2=accel_mm_s2, q_start=q0,
+                                 what=f"{self.name} move to {np.round(target.translation_mm, 1).tolist()} mm")
+            if ps.lowered:
+                log.info("%s", ps.reason)
+            speed_mm_s, accel_mm_s2 = ps.speed_mm_s, ps.accel_mm_s2
         self.envelope.check_linear_move(start, target, speed_mm_s)
         log.info("move_linear to %s mm at %g mm/s", np.round(target.translation_mm, 3), speed_mm_s)
         self._move_linear_internal(target, speed_mm_s, accel_mm_s2, timeout_s)

@@ -314,6 +314,9 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
                                                      min_open=True)),
         max_step_mm=sf.number("max_step_mm", 2000.0, min=0.0, min_open=True),
         joint_limits_rad=limits,
+        max_joint_accel_rad_s2=(math.radians(sf.number("max_joint_accel_deg_s2", None, min=0.0,
+                                                       min_open=True))
+                                if sf.has("max_joint_accel_deg_s2") else None),
     )
     sf.done()
     if any(a >= b for a, b in zip(safety.box_min_mm, safety.box_max_mm, strict=True)):

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from robcal.drivers.path_limits import PathLimiter
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import nominal
@@ -42,9 +43,13 @@ class Finding:
     severity: str  # "warning" (refusals raise instead)
     code: str
     message: str
+    details: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        return {"severity": self.severity, "code": self.code, "message": self.message}
+        out: dict[str, Any] = {"severity": self.severity, "code": self.code, "message": self.message}
+        if self.details:
+            out["details"] = list(self.details)
+        return out
 
 
 @dataclass
@@ -128,6 +133,7 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                   f"{cfg.robot.model}: {exc}") from exc
             if env.joint_limits_rad is not None:
                 env.check_joints(q)
+        findings += joint_speed_findings(cfg, run.moves, path_limiter(cfg))
 
     if not tcp:
         return findings
@@ -163,6 +169,59 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                     f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
                                     f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
     return findings
+
+
+def path_limiter(cfg: RunConfig) -> PathLimiter | None:
+    """The joint-speed limiter for straight-line moves of the configured arm (None without a
+    ``[robot].model``): the pre-flight checks every planned move with it, and the session gives
+    it to the robot driver, whose move_linear applies it again from the pose it actually holds."""
+    kin = kinematics_of(cfg.robot.model)
+    if kin is None:
+        return None
+    env = cfg.safety
+    key = (cfg.robot.model, env, cfg.robot.accel_mm_s2, cfg.robot.move_timeout_s)
+    if key not in _LIMITERS:  # one per arm and limits: the run reuses the pre-flight's walks
+        _LIMITERS.clear()
+        _LIMITERS[key] = _new_limiter(cfg, kin)
+    return _LIMITERS[key]
+
+
+_LIMITERS: dict[Any, PathLimiter] = {}
+
+
+def _new_limiter(cfg: RunConfig, kin: Any) -> PathLimiter:
+    env = cfg.safety
+    return PathLimiter(kin, max_joint_speed_rad_s=env.max_joint_speed_rad_s,
+                       max_angular_speed_rad_s=env.max_angular_speed_rad_s,
+                       max_joint_accel_rad_s2=env.max_joint_accel_rad_s2,
+                       default_accel_mm_s2=cfg.robot.accel_mm_s2 or 1000.0,
+                       max_duration_s=cfg.robot.move_timeout_s)
+
+
+def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None) -> list[Finding]:
+    """Every planned straight-line move, from the previous target, along its whole path: a move
+    whose joints would exceed ``[safety].max_joint_speed_deg_s`` at its speed is slowed (a warning
+    naming it; the driver then runs at the lowered speed), one that cannot be driven is refused."""
+    if limiter is None:
+        return []
+    slowed: list[tuple[float, str]] = []
+    q = None
+    pairs = list(itertools.pairwise(moves))
+    for a, b in pairs:
+        speed = b.speed_mm_s or cfg.robot.speed_mm_s
+        ps = limiter(a.target, b.target, speed, accel_mm_s2=cfg.robot.accel_mm_s2, q_start=q,
+                     what=f"[procedure] move {a.label} → {b.label}")
+        q = ps.joints_end_rad
+        if ps.lowered:
+            slowed.append((ps.speed_mm_s / speed, ps.reason))
+    if not slowed:
+        return []
+    worst = min(slowed)[1]
+    return [Finding("warning", "joint_speed",
+                    f"{len(slowed)} of {len(pairs)} moves slowed to keep every joint within "
+                    f"[safety].max_joint_speed_deg_s = {math.degrees(cfg.safety.max_joint_speed_rad_s):g} "
+                    f"along its straight line (details in the journal); the slowest: {worst}",
+                    tuple(r for _, r in slowed))]
 
 
 def _point_sigma_mm(cfg: RunConfig) -> float | None:

@@ -26,7 +26,7 @@ from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.monuments import monument_handler
 from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
-from robcal.procedure.preflight import kinematics_of, preflight
+from robcal.procedure.preflight import kinematics_of, path_limiter, preflight
 from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
 from robcal.procedure.steps import MeasuredPoint, MeasureFixed
 
@@ -159,6 +159,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     refusal = robot.capabilities.calibration_refusal
     if refusal:  # before any device is opened, so nothing moves
         raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
+    if getattr(robot, "path_limit", None) is None:
+        robot.path_limit = path_limiter(cfg)  # joint speed along every straight-line move
     with tracker, robot:
         devices = identify(tracker, robot)
         state = None
