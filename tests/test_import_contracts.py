@@ -30,7 +30,8 @@ STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
 #: the driver layer's shared modules; every other robcal.drivers.* module is a concrete driver
 DRIVER_INTERFACES = frozenset({"robcal.drivers", "robcal.drivers.device", "robcal.drivers.robot",
                                "robcal.drivers.tracker", "robcal.drivers.registry",
-                               "robcal.drivers.options", "robcal.drivers.transport"})
+                               "robcal.drivers.options", "robcal.drivers.transport",
+                               "robcal.drivers.path_limits"})
 
 
 def _module_name(path: Path) -> str:
