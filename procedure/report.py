@@ -271,7 +271,7 @@ def _self_check_html(result: dict[str, Any]) -> str:
         t = sc.get(key) or {}
         if not t:
             continue
-        lo, hi = (t.get("interval_95") or [float("nan"), float("nan")])[:2]
+        lo, hi = (float("nan") if v is None else v for v in (t.get("interval_95") or [None, None])[:2])
         p = t.get("p_value")
         rows.append([name, t.get("estimate"), f"{lo:.3g} … {hi:.3g}", t.get("dof"),
                      "—" if p is None else f"{p:.3g}",
