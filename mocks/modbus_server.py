@@ -49,7 +49,6 @@ import struct
 import threading
 import time
 import tomllib
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,10 +57,18 @@ import numpy as np
 from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
-from scipy.spatial.transform import Rotation
 
 from robcal.errors import ConfigError, UnreachableError
-from robcal.geometry import Pose
+from robcal.geometry import (
+    Pose,
+    kuka_abc_deg_to_matrix,
+    matrix_to_kuka_abc_deg,
+    matrix_to_quat_wxyz,
+    matrix_to_rotvec,
+    quat_wxyz_to_matrix,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+)
 
 log = logging.getLogger(__name__)
 
@@ -209,28 +216,23 @@ class MockProfile:
 
 def rotation_to_values(rotation: str, r: np.ndarray) -> list[float]:
     """The rotation matrix in the profile's convention, radians (quaternion: components)."""
-    rot = Rotation.from_matrix(r)
     if rotation in ("abc", "rpy", "wpr"):
-        with warnings.catch_warnings():  # at B = ±90° scipy sets C = 0: still the same matrix
-            warnings.simplefilter("ignore", UserWarning)
-            a, b, c = rot.as_euler("ZYX")
+        a, b, c = (math.radians(x) for x in matrix_to_kuka_abc_deg(r))  # C = 0 at B = ±90°
         return [a, b, c] if rotation == "abc" else [c, b, a]  # A, B, C / roll, pitch, yaw
     if rotation == "rotvec":
-        return list(rot.as_rotvec())
-    x, y, z, w = rot.as_quat()
-    if w < 0:
-        x, y, z, w = -x, -y, -z, -w
-    return [w, x, y, z]
+        return [float(x) for x in matrix_to_rotvec(r)]
+    return [float(x) for x in matrix_to_quat_wxyz(r)]
 
 
 def rotation_from_values(rotation: str, v: list[float]) -> np.ndarray:
     if rotation == "abc":
-        return Rotation.from_euler("ZYX", v).as_matrix()
+        return kuka_abc_deg_to_matrix(*(math.degrees(x) for x in v))
     if rotation in ("rpy", "wpr"):
-        return Rotation.from_euler("ZYX", [v[2], v[1], v[0]]).as_matrix()
+        return kuka_abc_deg_to_matrix(math.degrees(v[2]), math.degrees(v[1]), math.degrees(v[0]))
     if rotation == "rotvec":
-        return Rotation.from_rotvec(v).as_matrix()
-    return Rotation.from_quat([v[1], v[2], v[3], v[0]]).as_matrix()
+        return rotvec_to_matrix(v)
+    q = np.asarray(v, dtype=np.float64)
+    return quat_wxyz_to_matrix(q / np.linalg.norm(q))  # registers round: normalise, as scipy did
 
 
 # ---- the device -------------------------------------------------------------------------------
@@ -543,7 +545,7 @@ class ModbusRobotMock:
             return
         start_pose = self.cell.robot.flange_nominal()
         dist = float(np.linalg.norm(target.translation_mm - start_pose.translation_mm))
-        ang = float(np.linalg.norm(Rotation.from_matrix(target.rotation @ start_pose.rotation.T).as_rotvec()))
+        ang = rotation_angle_rad(target.rotation @ start_pose.rotation.T)
         qmax = np.asarray(self.cell.robot.nominal.max_joint_speed_rad_s, dtype=float)
         t_joint = float(np.max(np.abs(q1 - q0) / qmax))
         self._duration = max(dist / max(speed, 1e-6), ang / self.angular_speed, t_joint, 0.02) * 1.5
