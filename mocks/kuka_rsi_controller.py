@@ -14,8 +14,9 @@ time: a Python driver cannot answer much faster), e.g. ``cycle_ms = 12, time_sca
 every 4 ms wall with IPOC += 12, a 3× fast dry run whose robot dynamics are those of 12 ms.
 
 Per cycle k: send frame k; accept the first ``<Sen>`` reply whose ``Type`` equals ``sen_type``
-and whose ``IPOC`` equals frame k's, if it arrives before frame k+1 is due; otherwise the cycle
-is *late*: the late count grows (``Delay D``, total or consecutive), each RECEIVE element
+and whose ``IPOC`` equals frame k's, if it *arrived* before frame k+1 is due (the kernel's
+receive stamp, SO_TIMESTAMPNS, not the time the mock got round to reading it); otherwise the
+cycle is *late*: the late count grows (``Delay D``, total or consecutive), each RECEIVE element
 follows its ``HOLDON`` (1: last value again, 0: zero) and at ``timeout`` late cycles RSI stops:
 no more frames, state ``"error"`` ("RSI stopped: execution error").
 
@@ -33,9 +34,16 @@ a time-window fault from :meth:`active` applies to every frame in the window):
 ``drop`` (frame not sent), ``delay`` (frame sent ``delay_ms`` later, default 1.5 cycles),
 ``duplicate`` (sent twice), ``reorder`` (held back and sent after the next frame),
 ``malformed`` (cut in half: broken XML, no IPOC; ``variant="attr"`` breaks an attribute but
-keeps the IPOC), ``missing_ipoc`` (well-formed, no ``<IPOC>``), ``controller_stop`` (the
-controller stops RSI now: no more frames, state ``"error"``). Wrong ``Sen Type`` replies are
-not accepted (counted in ``wrong_sen_type``) and so count as late.
+keeps the IPOC; ``variant="entity"`` adds a DTD with an entity declaration), ``missing_ipoc``
+(well-formed, no ``<IPOC>``), ``controller_stop`` (the controller stops RSI now: no more
+frames, state ``"error"``), ``lose_reply`` (this cycle's reply is lost on the way back: the
+cycle is late, the correction held). Wrong ``Sen Type`` replies are not accepted (counted in
+``wrong_sen_type``) and so count as late.
+
+Clock. The controller thread runs at SCHED_FIFO ``rt_priority`` where the PC allows it. When
+it could not send a frame on time (a starved process), the schedule slips: the next frame is due
+a full period after this one left, never in a burst, so the driver always has a whole cycle to
+answer and a slow mock stretches robot time instead of blaming the driver.
 
 This module encodes and parses the wire format itself: it must not import robcal.drivers.
 """
@@ -46,8 +54,11 @@ import dataclasses
 import gc
 import logging
 import math
+import os
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from collections import deque
@@ -59,7 +70,14 @@ from defusedxml.ElementTree import fromstring as _safe_fromstring
 from numpy.typing import NDArray
 
 from robcal.errors import ConfigError, RobcalError
-from robcal.geometry import Pose, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg, rotation_angle_rad
+from robcal.geometry import (
+    Pose,
+    exp_so3,
+    kuka_abc_deg_to_matrix,
+    log_so3,
+    matrix_to_kuka_abc_deg,
+    rotation_angle_rad,
+)
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +128,7 @@ class RsiControllerConfig:
     following_error_deg: float = 0.5
     lag_cycles: int = 1
     start_joints_deg: tuple[float, ...] | None = None
+    rt_priority: int = 60
 
     def __post_init__(self) -> None:
         if self.cycle_ms not in (4, 12):
@@ -125,6 +144,8 @@ class RsiControllerConfig:
             raise ValueError(f"unknown send elements {bad}; known: {', '.join(_KNOWN_SEND)}")
         if not 0 <= self.precision <= 9:
             raise ValueError("precision must be 0..9")
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError("rt_priority must be 0..99")
         if self.timeout < 1 or self.lag_cycles < 0:
             raise ValueError("timeout must be >= 1 and lag_cycles >= 0")
 
@@ -167,6 +188,18 @@ class CycleRecord:
     q_act_rad: NDArray[np.float64] = field(default_factory=lambda: np.zeros(6))
 
 
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value
+
+
+def _kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's receive time (CLOCK_REALTIME ns) of a datagram, from SO_TIMESTAMPNS, or 0."""
+    for level, kind, data in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack_from("qq", data)
+            return int(sec * 1_000_000_000 + nsec)
+    return 0
+
+
 def _fmt(v: float, decimals: int) -> str:
     s = f"{v:.{decimals}f}"
     return "0." + "0" * decimals if s.startswith("-") and float(s) == 0.0 else s
@@ -202,6 +235,7 @@ class KukaRsiController:
         self.late_sends = 0  # frames sent more than half a period behind schedule
         self.ipoc = self.config.ipoc_start
         self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._stop_evt = threading.Event()
         self._done_evt = threading.Event()
         self._thread: threading.Thread | None = None
@@ -221,6 +255,10 @@ class KukaRsiController:
         family = socket.AF_INET6 if ":" in self._bind[0] else socket.AF_INET
         s = socket.socket(family, socket.SOCK_DGRAM)
         s.bind(self._bind)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:
+            log.warning("mock kuka-rsi: no kernel receive timestamps; replies judged by read time")
         self._sock = s
 
     def start(self) -> KukaRsiController:
@@ -229,6 +267,8 @@ class KukaRsiController:
         if self._sock is None:
             self._open_socket()
         self.state = "running"
+        # another thread of this process (a tracker mock, a test) must hand over the GIL quickly
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
         self._thread = threading.Thread(target=self._run, name="mock-kuka-rsi", daemon=True)
         self._thread.start()
         return self
@@ -252,6 +292,47 @@ class KukaRsiController:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def wait_for(self, predicate: Any, timeout: float = 10.0) -> bool:
+        """Wait (on the controller's cycles, not on a clock) until ``predicate(self)`` is true
+        after some cycle; False when RSI ended or ``timeout`` passed first. Tests trigger
+        faults this way: at a point of the motion, not after a guessed number of seconds."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not predicate(self):
+                if self._done_evt.is_set() or self.state != "running":
+                    return bool(predicate(self))
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.1))
+            return True
+
+    def wait_cycles(self, n: int, timeout: float = 10.0) -> bool:
+        """Wait until ``n`` more controller cycles have passed."""
+        target = self.cycles + n
+        return self.wait_for(lambda ctl: ctl.cycles >= target, timeout)
+
+    def commanded(self) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """The correction the controller applied in each recorded cycle (KUKA units, RKorr or
+        AKorr): the reply's value when one arrived in time, else the held previous one (HOLDON),
+        so a late cycle shows as a repeated row; and per cycle whether a reply was accepted.
+        Needs ``record=True``."""
+        rows: list[tuple[float, ...]] = []
+        last: tuple[float, ...] = (0.0,) * 6
+        with self._cond:
+            hist = list(self.history)
+        cart = any(h.rkorr is not None for h in hist)
+        holds = self.config.holdon_rkorr if cart else self.config.holdon_akorr
+        for h in hist:
+            val = h.rkorr if cart else h.akorr
+            if h.accepted and val is not None:
+                last = tuple(val)
+            elif not holds:
+                last = (0.0,) * 6
+            rows.append(last)
+        accepted = np.array([h.accepted for h in hist], dtype=bool)
+        return np.array(rows, dtype=np.float64).reshape(-1, 6), accepted
 
     def wait_done(self, timeout: float) -> str:
         """Wait until RSI ended ("finished" or "error"); returns the state."""
@@ -335,6 +416,13 @@ class KukaRsiController:
         self.state = "error"
 
     def _run(self) -> None:
+        prio = self.config.rt_priority
+        if prio > 0:
+            try:  # this thread only (Linux: the calling thread's policy)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as exc:
+                log.info("mock kuka-rsi: no real-time priority (%s); its frames may leave late "
+                         "on a busy PC (that stretches robot time, it does not blame the driver)", exc)
         try:
             self._run_body()
         except Exception as exc:  # a mock bug must show up, not hang the driver silently
@@ -431,10 +519,7 @@ class KukaRsiController:
             d = np.clip(rk_total[:3], -c.poscorr_limit_mm, c.poscorr_limit_mm)
             r_c = r_req
             if ang_req > c.poscorr_max_rot_deg:
-                from scipy.spatial.transform import Rotation
-
-                rv = Rotation.from_matrix(r_req).as_rotvec()
-                r_c = Rotation.from_rotvec(rv * (c.poscorr_max_rot_deg / ang_req)).as_matrix()
+                r_c = exp_so3(log_so3(r_req) * (c.poscorr_max_rot_deg / ang_req))
             ak_c = np.clip(ak_total, -c.axiscorr_limit_deg, c.axiscorr_limit_deg)
             if (d != rk_total[:3]).any() or r_c is not r_req or (ak_c != ak_total).any():
                 self.clamped += 1
@@ -485,8 +570,14 @@ class KukaRsiController:
                 pose_cmd = kin.fk(q_cmd)
                 fk_cache[1] = q_cmd.copy()
 
-        t_next = time.monotonic()
+        # Schedule (wall clock, ns): frame k is due at t_due; its reply must *arrive* (kernel
+        # receive stamp) before t_due + period. A frame the mock could only send late (a starved
+        # process) slips the schedule: the next frame is due a full period after this one
+        # left, never in a burst, so the driver always gets a whole period to answer.
+        period_ns = int(period * 1e9)
+        t_due = time.time_ns()
         first = True
+        buf = bytearray(65536)
         while not self._stop_evt.is_set() and self.state == "running":
             ipoc = self.ipoc
             # ---- faults on the way out, then send frame k ----
@@ -501,18 +592,30 @@ class KukaRsiController:
                 frame = self._frame(ipoc, pose_act, pose_cmd, q_act, q_cmd)
                 f = take("malformed")
                 if f is not None:
-                    if getattr(f, "params", {}).get("variant") == "attr":
+                    variant = getattr(f, "params", {}).get("variant")
+                    if variant == "attr":
                         frame = frame.replace(b'Y="', b'Y=', 1)
+                    elif variant == "entity":  # well-formed, IPOC intact, but with a DTD
+                        dtd = b'<!DOCTYPE Rob [<!ENTITY e "x">]>'
+                        frame = dtd + frame.replace(b"</Rob>", b"<U>&e;</U></Rob>")
                     else:
                         frame = frame[: len(frame) // 2]
             first = False
-            now = time.monotonic()
-            out: list[tuple[float, bytes]] = []
+            lose_reply = take("lose_reply") is not None
+            now = time.time_ns()
+            lag_ns = now - t_due
+            if lag_ns > self.max_send_lag_s * 1e9:
+                self.max_send_lag_s = lag_ns / 1e9
+            if lag_ns > period_ns // 2:
+                self.late_sends += 1
+                t_due = now  # slip: this cycle starts now, its reply gets a full period
+            deadline = t_due + period_ns
+            out: list[tuple[int, bytes]] = []
             if take("drop") is None:
                 f = take("delay")
-                if f is not None:
+                if f is not None:  # the network delays the frame; the controller's clock does not
                     ms = float(getattr(f, "params", {}).get("delay_ms", 1.5 * c.cycle_ms / time_scale))
-                    out.append((now + ms / 1000.0, frame))
+                    out.append((now + int(ms * 1e6), frame))
                 elif take("reorder") is not None and held is None:
                     held = frame
                 else:
@@ -525,69 +628,74 @@ class KukaRsiController:
             deferred.extend(out)
             deferred.sort(key=lambda x: x[0])
             self.frames_sent += 1
-            lag_s = now - t_next
-            if lag_s > self.max_send_lag_s:
-                self.max_send_lag_s = lag_s
-            if lag_s > 0.5 * period:
-                self.late_sends += 1
-            t_next += period
-            if t_next < now - period:  # far behind (suspended): restart the schedule
-                t_next = now + period
             # ---- wait for this cycle's reply until the next frame is due ----
             accepted: _Reply | None = None
             while True:
-                now = time.monotonic()
+                now = time.time_ns()
                 while deferred and deferred[0][0] <= now:
                     _, data = deferred.pop(0)
                     try:
                         sock.sendto(data, send_to)
                     except OSError:
                         pass  # nobody listening yet: the same as a lost datagram
-                remaining = t_next - now
-                if remaining <= 0:
-                    break
-                wake = min(remaining, deferred[0][0] - now) if deferred else remaining
-                if not poller.poll(max(0.0, wake) * 1000.0):
-                    continue
-                try:
-                    data, _peer = sock.recvfrom(65536)
-                except OSError:
-                    continue
-                if accepted is not None:
-                    self.replies_ignored += 1
-                    continue
-                reply = self._parse_reply(data, ipoc)
-                if reply is not None:
-                    accepted = reply
-                    have_reply = True
-                    self.replies_accepted += 1
-                    if c.delay_counts == "consecutive":
-                        self.late_count = 0
-                    with self._lock:
-                        apply(reply)
-                    if self.record:
-                        self.history.append(CycleRecord(ipoc, True, reply.rkorr, reply.akorr,
-                                                        reply.stop, q_act.copy()))
-                    if self.state != "running":
+                remaining = deadline - now
+                if remaining > 0:
+                    wake = min(remaining, deferred[0][0] - now) if deferred else remaining
+                    if not poller.poll(max(0.0, wake / 1e6)):
+                        continue
+                # read what is there (at the deadline too: a starved mock still reads replies
+                # that arrived in time, and judges them by their kernel receive stamp)
+                while True:
+                    try:
+                        n, anc, _fl, _peer = sock.recvmsg_into([buf], 64, socket.MSG_DONTWAIT)
+                    except (BlockingIOError, InterruptedError):
                         break
+                    except OSError:
+                        break
+                    t_arr = _kernel_stamp_ns(anc) or time.time_ns()
+                    if accepted is not None or t_arr > deadline or lose_reply:
+                        self.replies_ignored += 1
+                        continue
+                    reply = self._parse_reply(bytes(buf[:n]), ipoc)
+                    if reply is not None:
+                        accepted = reply
+                        have_reply = True
+                        self.replies_accepted += 1
+                        if c.delay_counts == "consecutive":
+                            self.late_count = 0
+                        with self._cond:
+                            apply(accepted)
+                            if self.record:
+                                self.history.append(CycleRecord(ipoc, True, accepted.rkorr,
+                                                                accepted.akorr, accepted.stop,
+                                                                q_act.copy()))
+                            self._cond.notify_all()
+                        if self.state != "running":
+                            break
+                if remaining <= 0 or self.state != "running":
+                    break
             if self.state != "running":
                 break
             if accepted is None:
                 if have_reply or c.count_late_before_first_reply:
                     self.late_count += 1
                     self.late_total += 1
-                with self._lock:
+                with self._cond:
                     apply(None)
-                if self.record:
-                    self.history.append(CycleRecord(ipoc, False, None, None, False, q_act.copy()))
+                    if self.record:
+                        self.history.append(CycleRecord(ipoc, False, None, None, False, q_act.copy()))
+                    self._cond.notify_all()
                 if self.late_count >= c.timeout and self.state == "running":
                     self._fail(f"RSI stopped: execution error, {self.late_count} late packets "
                                f"(Timeout {c.timeout})")
             self.cycles += 1
             self.ipoc = ipoc + step
+            t_due = deadline
             if self.cycles % 64 == 0 and not gc.isenabled():
                 gc.collect(1)  # the process owner disabled gc (robcal mock kuka-rsi does)
         self._done_evt.set()
+        with self._cond:
+            self._cond.notify_all()
 
 
 def _compose_relative(total: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:

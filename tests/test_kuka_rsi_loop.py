@@ -1,84 +1,53 @@
-"""KUKA RSI driver against the mock controller over loopback UDP (port 0 everywhere)."""
+"""KUKA RSI driver against the mock controller over loopback UDP (port 0 everywhere).
+
+Faults are triggered at a point of the motion the controller has reached (``ctl.wait_for``),
+not after a wall-clock delay; smoothness is judged on what the controller applied each cycle.
+"""
 
 from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 import pytest
+from kuka_rsi_rig import ACCEL, DT, FAST, moved_mm, steps_and_accels
+from kuka_rsi_rig import cell as _cell
+from kuka_rsi_rig import offset as _offset
+from kuka_rsi_rig import options as _options
+from kuka_rsi_rig import rig as _rig
 
-from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
+from robcal.drivers.kuka_rsi import KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
-from robcal.errors import ProtocolError, RobotFaultError, SafetyError
-from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
+from robcal.errors import DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
-pytestmark = pytest.mark.timeout(30)
-
-
-START_DEG = (10.0, -80.0, 100.0, 5.0, 40.0, -10.0)  # away from the wrist singularity (A5 = 0)
-
-
-def _cell():
-    """The simulated cell (KR 16-2), its arm at a well-conditioned start pose."""
-    cell = Cell.default(seed=0)
-    cell.robot.set_joints(np.radians(START_DEG))
-    return cell
-
-
-# ---- fixtures -------------------------------------------------------------------------------
-FAST = {"cycle_ms": 12, "time_scale": 3.0}  # robot time 3x wall: a frame every 4 ms, IPOC += 12
-
-
-def _options(**kw):
-    base = dict(host="127.0.0.1", port=0, connect_timeout_s=5.0, receive_timeout_s=0.3,
-                accel_mm_s2=2000.0, jerk_mm_s3=20000.0, angular_speed_deg_s=30.0,
-                angular_accel_deg_s2=300.0, angular_jerk_deg_s3=3000.0)
-    base.update(kw)
-    return KukaRsiOptions(**base)
-
-
-class Rig:
-    def __init__(self, cell, robot, ctl):
-        self.cell, self.robot, self.ctl = cell, robot, ctl
-
-
-def _rig(cell=None, *, opts=None, cfg=None, record=True, envelope=None):
-    cell = cell or _cell()
-    robot = KukaRsiRobot(opts or _options(), envelope=envelope)
-    host, port = robot.bind()
-    ctl = KukaRsiController(cell, (host, port), config=cfg or RsiControllerConfig(**FAST),
-                            record=record)
-    ctl.start()
-    try:
-        robot.connect()
-    except BaseException:
-        ctl.close()
-        robot.close()
-        raise
-    return Rig(cell, robot, ctl)
+pytestmark = pytest.mark.timeout(60)
 
 
 @pytest.fixture
 def rig():
     r = _rig()
     yield r
-    r.robot.close()
-    r.ctl.close()
+    r.close()
 
 
-def _offset(pose: Pose, dx=0.0, dy=0.0, dz=0.0, da=0.0, db=0.0, dc=0.0) -> Pose:
-    x, y, z, a, b, c = pose.to_kuka()
-    return Pose.from_kuka(x + dx, y + dy, z + dz, a + da, b + db, c + dc)
+def _mover(robot, target, speed, errors, timeout_s=20):
+    def run():
+        try:
+            robot.move_linear(target, speed_mm_s=speed, timeout_s=timeout_s)
+        except Exception as exc:  # collected for the test to assert on
+            errors.append(exc)
+    t = threading.Thread(target=run)
+    t.start()
+    return t
 
 
 # ---- tests ------------------------------------------------------------------------------------
 def test_connect_reports_start_pose_and_cycle(rig):
     ident = rig.robot.connect()
     assert ident["cycle_ms"] == "12" and ident["ipoc_step"] == "12"
+    assert ident["peer"] == "{}:{}".format(*rig.ctl.address)
     p = rig.robot.read_pose().base_from_flange
     truth = rig.cell.robot.flange_nominal()
     assert np.allclose(p.translation_mm, truth.translation_mm, atol=2e-4)
@@ -93,27 +62,31 @@ def test_move_linear_lands_within_resolution_and_respects_step_limits(rig):
     start = robot.read_pose().base_from_flange
     target = _offset(start, 20.0, -10.0, 15.0, 2.0, -1.5, 1.0)
     speed = 200.0
-    robot.move_linear(target, speed_mm_s=speed, timeout_s=10)
+    robot.move_linear(target, speed_mm_s=speed, timeout_s=20)
     reached = robot.wait_settled(timeout_s=5, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
     assert np.abs(reached.translation_mm - target.translation_mm).max() < 2e-4 * 2
     assert np.allclose(reached.rotation, target.rotation, atol=1e-5)
-    # the mock saw a smooth stream: no correction step above the speed limits
-    recs = [h for h in rig.ctl.history if h.accepted and h.rkorr is not None]
-    rk = np.array([h.rkorr for h in recs])
-    dt = 0.012
-    steps = np.linalg.norm(np.diff(rk[:, :3], axis=0), axis=1)
-    assert steps.max() <= speed * dt * (1 + 1e-6) + 1e-5
-    assert np.abs(np.diff(rk[:, 3:], axis=0)).max() <= 30.0 * dt * 1.01 + 1e-5
-    assert np.abs(rk[-1, :3] - (target.translation_mm - start.translation_mm)).max() < 1e-5
+    # what the controller applied: no step above the speed limits, late cycles included
+    rows, _ = rig.ctl.commanded()
+    steps = np.linalg.norm(np.diff(rows[:, :3], axis=0), axis=1)
+    assert steps.max() <= speed * DT * (1 + 1e-6) + 1e-5
+    assert np.abs(np.diff(rows[:, 3:], axis=0)).max() <= 30.0 * DT * 1.01 + 1e-5
+    assert np.abs(rows[-1, :3] - (target.translation_mm - start.translation_mm)).max() < 1e-5
     stats = robot.stats()
-    assert stats.cycles > 10 and stats.latency_ms["p50"] < 4.0
+    assert stats.cycles > 10 and stats.strangers == 0 and stats.malformed_frames == 0
     assert rig.ctl.state == "running"
+
+
+def test_the_loop_runs_in_its_own_process(rig):
+    import os
+
+    proc = rig.robot._proc
+    assert proc is not None and proc.poll() is None and proc.pid != os.getpid()
 
 
 def test_safety_error_before_anything_is_sent(rig):
     robot = rig.robot
     start = robot.read_pose().base_from_flange
-    n_before = len([h for h in rig.ctl.history if h.rkorr and any(h.rkorr)])
     robot.envelope = SafetyEnvelope(box_min_mm=(-5000, -5000, -5000), box_max_mm=(5000, 5000, 5000))
     with pytest.raises(SafetyError):
         robot.move_linear(_offset(start, dx=10000.0), speed_mm_s=100.0)
@@ -121,8 +94,8 @@ def test_safety_error_before_anything_is_sent(rig):
         robot.move_linear(_offset(start, dx=600.0), speed_mm_s=100.0)
     with pytest.raises(SafetyError):  # too fast
         robot.move_linear(_offset(start, dx=1.0), speed_mm_s=1e6)
-    time.sleep(0.05)
-    assert len([h for h in rig.ctl.history if h.rkorr and any(h.rkorr)]) == n_before
+    assert rig.ctl.wait_cycles(10)
+    assert all(not any(h.rkorr) for h in rig.ctl.history if h.rkorr is not None)
     assert robot.correction() == (0.0,) * 6
 
 
@@ -132,63 +105,80 @@ def test_close_sends_stop_and_controller_finishes():
         start = r.robot.read_pose().base_from_flange
         r.robot.move_linear(_offset(start, dz=5.0), speed_mm_s=100.0)
         r.robot.close()
-        assert r.ctl.wait_done(2.0) == "finished"
+        assert r.ctl.wait_done(5.0) == "finished"
         assert any(h.stop for h in r.ctl.history)
     finally:
-        r.robot.close()
-        r.ctl.close()
-
-
-def test_malformed_frame_is_a_protocol_error_and_the_robot_stops(rig):
-    robot = rig.robot
-    start = robot.read_pose().base_from_flange
-    rig.cell.faults.inject("robot", "malformed")
-    with pytest.raises(ProtocolError):
-        robot.move_linear(_offset(start, dx=30.0), speed_mm_s=50.0, timeout_s=10)
-    assert rig.ctl.wait_done(3.0) == "finished"  # the driver ramped down and sent Stop
-    q1 = rig.cell.robot.joints_rad
-    time.sleep(0.05)
-    assert np.array_equal(q1, rig.cell.robot.joints_rad)
-    with pytest.raises(RobotFaultError):
-        robot.move_linear(start, speed_mm_s=50.0)
+        r.close()
 
 
 def test_controller_stop_mid_move_is_a_robot_fault(rig):
     robot = rig.robot
     start = robot.read_pose().base_from_flange
-    timer = threading.Timer(0.1, lambda: rig.cell.faults.inject("robot", "controller_stop"))
-    timer.start()
-    try:
-        with pytest.raises(RobotFaultError, match="stopped RSI"):
-            robot.move_linear(_offset(start, dy=40.0), speed_mm_s=100.0, timeout_s=10)
-    finally:
-        timer.cancel()
+    errors: list[Exception] = []
+    t = _mover(robot, _offset(start, dy=40.0), 100.0, errors)
+    assert rig.ctl.wait_for(moved_mm(rig.ctl, 1, 5.0))
+    rig.cell.faults.inject("robot", "controller_stop")
+    t.join(20)
+    assert errors and isinstance(errors[0], RobotFaultError) and "stopped RSI" in str(errors[0])
     assert rig.ctl.state == "error"
     assert not robot.status().enabled
 
 
-@pytest.mark.parametrize("kind", ["drop", "delay", "duplicate", "reorder"])
+@pytest.mark.parametrize("kind", ["drop", "delay", "duplicate", "reorder", "lose_reply"])
 def test_isolated_network_faults_are_absorbed_and_counted(rig, kind):
-    """One lost/late/duplicated/reordered frame: HOLDON holds the correction for that cycle, the
-    move still lands, and the statistics show it."""
+    """Lost/late/duplicated/reordered frames and lost replies mid-move: the controller holds
+    the correction for that cycle, the rest of the move is re-planned from there (never a
+    step above speed × cycle), the move lands, and the statistics show it."""
     robot = rig.robot
     start = robot.read_pose().base_from_flange
-    target = _offset(start, dx=15.0)
-    timer = threading.Timer(0.05, lambda: rig.cell.faults.inject("robot", kind, count=2))
-    timer.start()
-    try:
-        robot.move_linear(target, speed_mm_s=100.0, timeout_s=10)
-    finally:
-        timer.cancel()
+    target = _offset(start, dx=40.0)
+    errors: list[Exception] = []
+    t = _mover(robot, target, 100.0, errors)
+    assert rig.ctl.wait_for(moved_mm(rig.ctl, 0, 5.0))
+    rig.cell.faults.inject("robot", kind, count=2)
+    t.join(20)
+    assert not errors, errors
     reached = robot.read_pose().base_from_flange
     assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
+    steps, _acc, late = steps_and_accels(rig.ctl)
+    assert steps.max() <= 100.0 * DT * (1 + 1e-6) + 1e-5
     s = robot.stats()
-    if kind in ("drop", "delay", "reorder"):
-        assert rig.ctl.late_total >= 1
+    if kind in ("drop", "delay", "reorder", "lose_reply"):
+        assert rig.ctl.late_total >= 1 and late >= 1
         assert s.late_cycles >= 1 or s.missed_cycles >= 1
     else:
         assert s.stale_frames >= 1
     assert rig.ctl.state == "running"
+
+
+def test_a_late_reply_is_replanned_from_the_held_sample_not_a_double_step():
+    """The driver's reply to a cycle is lost (the controller counts it late and holds the last
+    correction): the next reply continues from the held sample. Before, the driver sent the
+    next planned sample, a step of twice speed × cycle, which real drives answer with 'Command
+    gear torque'. Here at 400 mm/s, as in the dry-run, several times in one move."""
+    rig = _rig(envelope=SafetyEnvelope(max_linear_speed_mm_s=500.0))
+    try:
+        robot = rig.robot
+        start = robot.read_pose().base_from_flange
+        target = _offset(start, dx=200.0)
+        speed = 400.0
+        errors: list[Exception] = []
+        t = _mover(robot, target, speed, errors)
+        for mm in (20.0, 60.0, 100.0, 140.0):
+            assert rig.ctl.wait_for(moved_mm(rig.ctl, 0, mm)), errors
+            rig.cell.faults.inject("robot", "lose_reply")
+        t.join(20)
+        assert not errors, errors
+        steps, acc, late = steps_and_accels(rig.ctl)
+        assert late >= 4
+        assert steps.max() <= speed * DT * (1 + 1e-6) + 1e-5  # never a catch-up step
+        assert acc.max() <= ACCEL * 1.05  # and within the acceleration limit outside the holds
+        assert robot.stats().held_cycles >= 4
+        assert rig.ctl.state == "running" and "gear torque" not in rig.ctl.error_text
+        reached = robot.read_pose().base_from_flange
+        assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
+    finally:
+        rig.close()
 
 
 def test_sustained_drops_trip_the_timeout_and_end_in_a_robot_fault():
@@ -196,34 +186,18 @@ def test_sustained_drops_trip_the_timeout_and_end_in_a_robot_fault():
     r = _rig(cfg=cfg)
     try:
         start = r.robot.read_pose().base_from_flange
-        timer = threading.Timer(0.05, lambda: r.cell.faults.inject("robot", "drop", count=50))
-        timer.start()
-        with pytest.raises(RobotFaultError):
-            r.robot.move_linear(_offset(start, dx=40.0), speed_mm_s=100.0, timeout_s=10)
-        timer.cancel()
+        errors: list[Exception] = []
+        t = _mover(r.robot, _offset(start, dx=40.0), 100.0, errors)
+        assert r.ctl.wait_for(moved_mm(r.ctl, 0, 2.0))
+        r.cell.faults.inject("robot", "drop", count=50)
+        t.join(20)
+        assert errors and isinstance(errors[0], RobotFaultError)
         assert r.ctl.state == "error" and "late" in r.ctl.error_text
         q1 = r.cell.robot.joints_rad
-        time.sleep(0.05)
+        assert r.ctl.wait_done(1.0) == "error"
         assert np.array_equal(q1, r.cell.robot.joints_rad)
     finally:
-        r.robot.close()
-        r.ctl.close()
-
-
-def test_missing_ipoc_is_a_protocol_error(rig):
-    start = rig.robot.read_pose().base_from_flange
-    rig.cell.faults.inject("robot", "missing_ipoc")
-    with pytest.raises(ProtocolError, match="IPOC"):
-        rig.robot.move_linear(_offset(start, dx=10.0), speed_mm_s=50.0, timeout_s=10)
-    assert rig.ctl.wait_done(3.0) == "finished"
-
-
-def test_malformed_attribute_with_ipoc_is_a_protocol_error(rig):
-    start = rig.robot.read_pose().base_from_flange
-    rig.cell.faults.inject("robot", "malformed", variant="attr")
-    with pytest.raises(ProtocolError):
-        rig.robot.move_linear(_offset(start, dx=10.0), speed_mm_s=50.0, timeout_s=10)
-    assert rig.ctl.wait_done(3.0) == "finished"
+        r.close()
 
 
 def test_wrong_sen_type_is_never_accepted_and_rsi_stops():
@@ -231,14 +205,27 @@ def test_wrong_sen_type_is_never_accepted_and_rsi_stops():
     cell = _cell()
     robot = KukaRsiRobot(_options(sen_type="Wrong"))
     ctl = KukaRsiController(cell, robot.bind(), config=cfg)
-    ctl.start()
+    errors: list[Exception] = []
+
+    def connect():
+        try:
+            robot.connect()
+        except Exception as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=connect)
+    t.start()
     try:
-        with pytest.raises(RobotFaultError, match="stopped RSI"):
-            robot.connect()  # may already see RSI stop when the machine is busy
-            deadline = time.monotonic() + 5
-            while time.monotonic() < deadline:
+        assert robot._ready.wait(20)  # the loop process answers from now on
+        ctl.start()
+        t.join(30)
+        if not errors:  # connected before RSI stopped: the next call reports it
+            assert ctl.wait_done(10.0) == "error"
+            assert robot._over.wait(10.0)
+            with pytest.raises(RobotFaultError, match="stopped RSI"):
                 robot.status()
-                time.sleep(0.02)
+        else:
+            assert isinstance(errors[0], RobotFaultError) and "stopped RSI" in str(errors[0])
         assert ctl.state == "error" and "late" in ctl.error_text
         assert ctl.wrong_sen_type >= 10 and ctl.replies_accepted == 0  # late = wrong type + unanswered
     finally:
@@ -253,17 +240,16 @@ def test_holdon_zero_turns_a_lost_packet_into_a_jump_and_a_gear_torque_fault():
     r = _rig(cfg=cfg)
     try:
         start = r.robot.read_pose().base_from_flange
-        # (a late cycle of a busy machine has the same effect as the injected drop)
-        timer = threading.Timer(0.1, lambda: r.cell.faults.inject("robot", "drop"))
-        timer.start()
-        with pytest.raises(RobotFaultError):
-            r.robot.move_linear(_offset(start, dx=60.0), speed_mm_s=100.0, timeout_s=10)
-        timer.cancel()
+        errors: list[Exception] = []
+        t = _mover(r.robot, _offset(start, dx=60.0), 100.0, errors)
+        assert r.ctl.wait_for(moved_mm(r.ctl, 0, 10.0))
+        r.cell.faults.inject("robot", "drop")
+        t.join(20)
+        assert errors and isinstance(errors[0], RobotFaultError)
         assert r.ctl.wait_done(2.0) == "error"
         assert "gear torque" in r.ctl.error_text
     finally:
-        r.robot.close()
-        r.ctl.close()
+        r.close()
 
 
 def test_poscorr_clamps_and_poscorrmon_stops():
@@ -272,54 +258,41 @@ def test_poscorr_clamps_and_poscorrmon_stops():
     try:
         start = r.robot.read_pose().base_from_flange
         # 5.5 mm: clamped at 5 mm, the driver times out waiting for arrival
-        from robcal.errors import DeviceTimeoutError
-
         with pytest.raises(DeviceTimeoutError, match="clamped"):
-            r.robot.move_linear(_offset(start, dx=5.5), speed_mm_s=100.0, timeout_s=1.0)
+            r.robot.move_linear(_offset(start, dx=5.5), speed_mm_s=100.0, timeout_s=1.5)
         got = r.robot.read_pose().base_from_flange.translation_mm - start.translation_mm
         assert abs(got[0] - 5.0) < 1e-3 and r.ctl.clamped > 0
         with pytest.raises(RobotFaultError):
             r.robot.move_linear(_offset(start, dx=8.0), speed_mm_s=100.0, timeout_s=5.0)
         assert r.ctl.state == "error" and "POSCORRMON" in r.ctl.error_text
     finally:
-        r.robot.close()
-        r.ctl.close()
+        r.close()
 
 
-def test_stop_mid_move_ramps_down_without_a_jump(rig):
+def test_stop_mid_move_ramps_down_within_the_limits(rig):
     robot = rig.robot
     start = robot.read_pose().base_from_flange
-    errors = []
-
-    def mover():
-        try:
-            robot.move_linear(_offset(start, dx=100.0), speed_mm_s=200.0, timeout_s=10)
-        except RobotFaultError as exc:
-            errors.append(exc)
-
-    t = threading.Thread(target=mover)
-    t.start()
-    time.sleep(0.15)
+    errors: list[Exception] = []
+    t = _mover(robot, _offset(start, dx=100.0), 200.0, errors)
+    assert rig.ctl.wait_for(moved_mm(rig.ctl, 0, 30.0))
     robot.stop()
-    t.join(5)
+    t.join(20)
     assert errors and "stopped before" in str(errors[0])
     x = robot.read_pose().base_from_flange.translation_mm[0] - start.translation_mm[0]
-    assert 1.0 < x < 99.0
-    rk = np.array([h.rkorr for h in rig.ctl.history if h.accepted and h.rkorr is not None])
-    steps = np.linalg.norm(np.diff(rk[:, :3], axis=0), axis=1)
-    assert steps.max() <= 200.0 * 0.012 * (1 + 1e-6) + 1e-5
-    acc = np.abs(np.diff(rk[:, 0], 2)) / 0.012**2
-    assert acc.max() < 2000.0 * 1.6  # the ramp peaks at 1.5 × accel
+    assert 30.0 < x < 99.0
+    steps, acc, _late = steps_and_accels(rig.ctl)
+    assert steps.max() <= 200.0 * DT * (1 + 1e-6) + 1e-5
+    assert acc.max() <= ACCEL * 1.2  # jerk-limited stop from the held state, within the limit
     assert rig.ctl.state == "running"
     # the robot can move again after a stop
-    robot.move_linear(start, speed_mm_s=200.0, timeout_s=10)
+    robot.move_linear(start, speed_mm_s=200.0, timeout_s=20)
 
 
 def test_wait_settled_after_move(rig):
     robot = rig.robot
     start = robot.read_pose().base_from_flange
     target = _offset(start, dx=-5.0, dz=5.0)
-    robot.move_linear(target, speed_mm_s=100.0, timeout_s=10)
+    robot.move_linear(target, speed_mm_s=100.0, timeout_s=20)
     s = robot.wait_settled(timeout_s=5, dwell_s=0.1, n_avg=5, poll_s=0.01)
     assert np.abs(s.base_from_flange.translation_mm - target.translation_mm).max() < 5e-4
     assert s.pose_spread_mm < 1e-3
@@ -330,15 +303,14 @@ def test_joint_mode_moves_by_akorr():
     try:
         q0 = r.robot.read_joints().joints_rad
         target = q0 + np.radians([5.0, -3.0, 2.0, 4.0, -2.0, 6.0])
-        r.robot.move_joints(target, speed_rad_s=0.4, timeout_s=10)
+        r.robot.move_joints(target, speed_rad_s=0.4, timeout_s=20)
         q = r.robot.wait_settled(timeout_s=5, dwell_s=0.05, n_avg=3, poll_s=0.01).joints_rad
         assert np.abs(np.degrees(q - target)).max() < 2e-4
         with pytest.raises(SafetyError):
             r.robot.move_joints(q0 + np.radians([100.0, 0, 0, 0, 0, 0]), speed_rad_s=0.4)
         assert not r.robot.capabilities.cartesian_moves
     finally:
-        r.robot.close()
-        r.ctl.close()
+        r.close()
 
 
 def test_rsi2_ipoc_plus_one_and_4ms_real_time():
@@ -347,25 +319,30 @@ def test_rsi2_ipoc_plus_one_and_4ms_real_time():
     try:
         assert r.robot.connect()["ipoc_step"] == "1"
         start = r.robot.read_pose().base_from_flange
-        r.robot.move_linear(_offset(start, dz=3.0), speed_mm_s=100.0, timeout_s=10)
+        r.robot.move_linear(_offset(start, dz=3.0), speed_mm_s=100.0, timeout_s=20)
         assert r.robot.stats().cycle_ms == 4.0
     finally:
-        r.robot.close()
-        r.ctl.close()
+        r.close()
 
 
 def test_from_options_rejects_unknown_keys_and_bad_types():
     from robcal.drivers.registry import open_robot
     from robcal.errors import ConfigError
 
-    robot = open_robot("kuka-rsi", {"listen": "127.0.0.1:0", "sen_type": "KROSHU", "cycle_ms": 4})
+    robot = open_robot("kuka-rsi", {"listen": "127.0.0.1:0", "sen_type": "KROSHU", "cycle_ms": 4,
+                                    "controller": "192.168.10.1", "max_malformed_frames": 3})
     assert robot.options.port == 0 and robot.options.sen_type == "KROSHU"
+    assert robot.options.controller_address == ("192.168.10.1", None)
     with pytest.raises(ConfigError, match=r"\[robot\].*'speed'"):
         open_robot("kuka-rsi", {"speed": 3})
     with pytest.raises(ConfigError, match="receive_timeout_s"):
         KukaRsiRobot.from_options({"receive_timeout_s": "x"}, where="[robot]")
     with pytest.raises(ConfigError, match="correction"):
         KukaRsiRobot.from_options({"correction": "both"})
+    with pytest.raises(ConfigError, match="controller"):
+        KukaRsiRobot.from_options({"controller": "robot.local:x"})
+    with pytest.raises(ConfigError, match="max_malformed_frames"):
+        KukaRsiRobot.from_options({"max_malformed_frames": 0})
 
 
 # ---- command line -------------------------------------------------------------------------

@@ -6,9 +6,10 @@ Bytes only, no sockets, no threads, so it is testable against the golden transcr
 - **The reply path** (runs every cycle on the real-time thread): :func:`extract_ipoc` finds the
   ``<IPOC>`` by a bytes search (no DOM, no regex compile per call), :class:`ReplyTemplate` holds
   preformatted reply bodies so a reply is ``body + b"<IPOC>" + digits + tail``.
-- **The state** (runs after the reply is sent): :func:`parse_rob` parses the untrusted
-  ``<Rob>`` datagram with :mod:`defusedxml` (no DTD, no entity expansion, no external
-  references) into a :class:`RobFrame` of plain floats, in KUKA units (mm, degrees).
+- **The state**: :func:`parse_rob` parses the untrusted ``<Rob>`` datagram with expat directly,
+  refusing what :mod:`defusedxml` refuses (any DTD, entity declarations, external references),
+  into a :class:`RobFrame` of plain floats, in KUKA units (mm, degrees). It is fast enough
+  (~30 µs) to check every frame *before* it is answered: a malformed frame is never answered.
 
 Units on the wire: X, Y, Z in mm; A, B, C and axis angles in degrees (KUKA A-B-C is
 ``R = Rz(A)·Ry(B)·Rx(C)``). The driver converts to mm/rad; nothing here does.
@@ -16,11 +17,11 @@ Units on the wire: X, Y, Z in mm; A, B, C and axis angles in degrees (KUKA A-B-C
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from xml.etree.ElementTree import Element
-
-from defusedxml import DefusedXmlException
-from defusedxml.ElementTree import fromstring
+from typing import Any
+from xml.parsers import expat
 
 from robcal.errors import ProtocolError
 
@@ -90,53 +91,126 @@ class RobFrame:
     raw: bytes = b""
 
 
-def _floats(el: Element, keys: tuple[str, ...], raw: bytes) -> tuple[float, ...]:
+class _Element:
+    """A child of ``<Rob>``: tag, attributes, text (the frame is flat)."""
+
+    __slots__ = ("attrib", "tag", "text")
+
+    def __init__(self, tag: str, attrib: dict[str, str]) -> None:
+        self.tag = tag
+        self.attrib = attrib
+        self.text = ""
+
+    def get(self, key: str, default: str | None = None) -> str | None:
+        return self.attrib.get(key, default)
+
+
+def _refuse(what: str) -> Callable[..., None]:
+    def handler(*_args: object) -> None:
+        raise _Refused(what)
+    return handler
+
+
+class _Refused(Exception):
+    pass
+
+
+def _flat_parse(data: bytes) -> tuple[str, dict[str, str], list[_Element]]:
+    """Parse with expat directly (no DOM; ~4× faster than ElementTree), refusing what
+    defusedxml refuses: any DTD, entity declarations, external references."""
+    parser = expat.ParserCreate()
+    parser.SetParamEntityParsing(expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    parser.StartDoctypeDeclHandler = _refuse("a DTD")
+    parser.EntityDeclHandler = _refuse("an entity declaration")
+    parser.UnparsedEntityDeclHandler = _refuse("an entity declaration")
+    parser.ExternalEntityRefHandler = _refuse("an external reference")
+    root: list[Any] = []
+    children: list[_Element] = []
+    depth = 0
+    current: list[_Element | None] = [None]
+
+    def start(tag: str, attrs: dict[str, str]) -> None:
+        nonlocal depth
+        depth += 1
+        if depth == 1:
+            root.extend((tag, attrs))
+        elif depth == 2:
+            el = _Element(tag, attrs)
+            children.append(el)
+            current[0] = el
+
+    def end(_tag: str) -> None:
+        nonlocal depth
+        if depth == 2:
+            current[0] = None
+        depth -= 1
+
+    def text(chunk: str) -> None:
+        el = current[0]
+        if el is not None and depth == 2:
+            el.text += chunk
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.CharacterDataHandler = text
+    try:
+        parser.Parse(data, True)
+    except _Refused as exc:
+        raise ProtocolError(f"RSI frame refused: it contains {exc}", raw=data) from None
+    except expat.ExpatError as exc:
+        raise ProtocolError(f"RSI frame is not well-formed XML: {exc}", raw=data) from None
+    if not root:
+        raise ProtocolError("RSI frame has no root element", raw=data)
+    return root[0], root[1], children
+
+
+def _floats(el: _Element, keys: tuple[str, ...], raw: bytes) -> tuple[float, ...]:
     out = []
     for k in keys:
         v = el.get(k)
         if v is None:
             break
         try:
-            out.append(float(v))
-        except ValueError as exc:
-            raise ProtocolError(f"RSI frame: <{el.tag} {k}={v!r}> is not a number", raw=raw) from exc
+            f = float(v)
+        except ValueError:
+            f = math.nan
+        if not math.isfinite(f):
+            raise ProtocolError(f"RSI frame: <{el.tag} {k}={v!r}> is not a number", raw=raw)
+        out.append(f)
     return tuple(out)
 
 
 def parse_rob(data: bytes) -> RobFrame:
-    """Parse an untrusted ``<Rob Type="KUKA">`` datagram.
+    """Parse an untrusted ``<Rob Type="KUKA">`` datagram (~30 µs: cheap enough to check every
+    frame before it is answered).
 
     Raises :class:`~robcal.errors.ProtocolError` (with ``raw``) for anything that is not a
-    well-formed ``<Rob>`` element with a decimal ``<IPOC>``; DTDs and entities are refused.
-    Attribute names of the root are matched case-insensitively (KUKA writes ``Type``, the old
-    ROS simulator ``TYPE``); elements are found by name, not position.
+    well-formed ``<Rob>`` element with a decimal ``<IPOC>`` and numeric pose/axis values; DTDs,
+    entity declarations and external references are refused. Attribute names of the root are
+    matched case-insensitively (KUKA writes ``Type``, the old ROS simulator ``TYPE``); elements
+    are found by name, not position.
     """
     if len(data) > MAX_FRAME_BYTES:
         raise ProtocolError(f"RSI frame of {len(data)} bytes is too long", raw=data[:200])
-    try:
-        root = fromstring(data, forbid_dtd=True, forbid_entities=True, forbid_external=True)
-    except DefusedXmlException as exc:
-        raise ProtocolError(f"RSI frame refused ({type(exc).__name__}): {exc}", raw=data) from exc
-    except Exception as exc:  # ParseError and friends from expat
-        raise ProtocolError(f"RSI frame is not well-formed XML: {exc}", raw=data) from exc
-    if root.tag != "Rob":
-        raise ProtocolError(f"RSI frame root is <{root.tag}>, expected <Rob>", raw=data)
-    rob_type = next((v for k, v in root.attrib.items() if k.lower() == "type"), "")
+    root_tag, root_attrib, children = _flat_parse(bytes(data))
+    if root_tag != "Rob":
+        raise ProtocolError(f"RSI frame root is <{root_tag}>, expected <Rob>", raw=data)
+    rob_type = next((v for k, v in root_attrib.items() if k.lower() == "type"), "")
     ipoc: int | None = None
     delay: int | None = None
     cart: dict[str, tuple[float, ...]] = {}
     axes: dict[str, tuple[float, ...]] = {}
     other: dict[str, str | dict[str, str]] = {}
-    for el in root:
+    for el in children:
         tag = el.tag
         if tag == "IPOC":
             text = (el.text or "").strip()
-            if not text.isdigit():
+            if not text.isdigit() or not text.isascii():
                 raise ProtocolError(f"RSI frame: IPOC {text!r} is not a decimal number", raw=data)
             ipoc = int(text)
         elif tag == "Delay":
-            d = el.get("D", "")
-            if not d.strip().isdigit():
+            d = el.get("D", "") or ""
+            if not d.strip().isdigit() or not d.isascii():
                 raise ProtocolError(f"RSI frame: <Delay D={d!r}> is not a count", raw=data)
             delay = int(d)
         elif ("X" in el.attrib and tag in ("RIst", "RSol")) or set(el.attrib) >= set(CART_KEYS):

@@ -27,9 +27,14 @@ class KukaRsiOptions:
     when the profile has been sent and ``RIst``/``AIPos`` are within ``arrive_tol_*`` of the
     target. Timing: ``connect_timeout_s`` for the first frame, ``receive_timeout_s`` of silence
     that means RSI stopped; ``max_late_cycles``: fault when the controller's late count grows by
-    more than this (None: leave it to the controller's ``Timeout``). Real time: ``rt_priority``
-    (SCHED_FIFO priority of the loop thread, 0 = leave the scheduler alone), ``cpu`` (pin the loop
-    thread), ``switch_interval_s`` (interpreter thread switch interval while connected).
+    more than this (None: leave it to the controller's ``Timeout``). Peers: ``controller``
+    (``"HOST"`` or ``"HOST:PORT"``: only this sender is the controller; None: the first peer
+    that sends a well-formed frame, then locked); datagrams from anyone else are dropped and
+    counted. ``max_malformed_frames``: the session fails after this many malformed frames in a
+    row from the controller (each one is dropped, counted and not answered). Real time (the loop
+    runs in its own process): ``rt_priority`` (its SCHED_FIFO priority, 0 = leave the scheduler
+    alone; refused without CAP_SYS_NICE / an rtprio limit, which is logged), ``cpu`` (pin it),
+    ``lock_memory`` (mlockall where the memlock limit allows it).
     """
 
     host: str = "0.0.0.0"
@@ -56,9 +61,11 @@ class KukaRsiOptions:
     connect_timeout_s: float = 10.0
     receive_timeout_s: float = 1.0
     max_late_cycles: int | None = None
-    rt_priority: int = 0
+    controller: str | None = None
+    max_malformed_frames: int = 5
+    rt_priority: int = 70
     cpu: int | None = None
-    switch_interval_s: float = 0.0005
+    lock_memory: bool = True
 
     def __post_init__(self) -> None:
         if self.correction not in ("cartesian", "joint"):
@@ -70,8 +77,7 @@ class KukaRsiOptions:
         for name in ("corr_limit_mm", "corr_limit_deg", "axis_corr_limit_deg", "accel_mm_s2",
                      "jerk_mm_s3", "angular_speed_deg_s", "angular_accel_deg_s2",
                      "angular_jerk_deg_s3", "joint_accel_deg_s2", "joint_jerk_deg_s3",
-                     "arrive_tol_mm", "arrive_tol_deg", "connect_timeout_s", "receive_timeout_s",
-                     "switch_interval_s"):
+                     "arrive_tol_mm", "arrive_tol_deg", "connect_timeout_s", "receive_timeout_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, not {v!r}")
@@ -79,6 +85,39 @@ class KukaRsiOptions:
             raise ValueError("reply_decimals must be 0..9")
         if not 0 <= self.rt_priority <= 99:
             raise ValueError("rt_priority must be 0..99")
+        if not (isinstance(self.max_malformed_frames, int) and self.max_malformed_frames >= 1):
+            raise ValueError("max_malformed_frames must be a count >= 1")
+        if self.controller is not None:
+            controller_address(self.controller)
+
+    @property
+    def controller_address(self) -> tuple[str | None, int | None]:
+        """(host, port or None) of the configured controller, or (None, None)."""
+        if self.controller is None:
+            return None, None
+        return controller_address(self.controller)
+
+
+def controller_address(text: str) -> tuple[str, int | None]:
+    """``"HOST"``, ``"HOST:PORT"`` or ``"[v6]:PORT"`` → (host, port or None)."""
+    t = str(text).strip()
+    if t.startswith("["):
+        host, _, rest = t[1:].partition("]")
+        port = rest[1:] if rest.startswith(":") else ""
+    elif t.count(":") == 1:
+        host, _, port = t.partition(":")
+    else:
+        host, port = t, ""
+    if not host or (port and not port.isdigit()) or (port and not 0 < int(port) <= 65535):
+        raise ValueError(f"controller must be HOST or HOST:PORT, not {text!r}")
+    try:
+        import ipaddress
+
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"controller must be a numeric IP address (the RSI interface's), "
+                         f"not {host!r}") from None
+    return host, int(port) if port else None
 
 
 def parse_hostport(text: str, where: str) -> tuple[str, int]:

@@ -11,24 +11,27 @@ A move is a fixed geometric path (a straight line with a slerp of the orientatio
 line in joint space) timed by a jerk-limited profile of the path parameter. The limits are
 explicit parameters (:class:`PathLimits`): speed, acceleration and jerk of each path component,
 so that a caller (the pre-flight, a joint-speed check) can time the same path without a robot.
-:func:`to_kuka_rows` converts states to the wire's KUKA units (mm, degrees A-B-C) in one place.
+:func:`to_kuka_rows` converts states to the wire's KUKA units (mm, degrees A-B-C) in one place;
+the loop process only formats those rows.
 """
 
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
-from robcal.drivers.kuka_rsi.codec import ReplyTemplate
-from robcal.drivers.kuka_rsi.trajectory import sample_times, smooth_stop, unit_profile
+from robcal.drivers.kuka_rsi.trajectory import sample_times, unit_profile
 from robcal.errors import SafetyError
-from robcal.geometry import Pose, exp_so3, log_so3
+from robcal.geometry import (
+    Pose,
+    exp_so3,
+    kuka_abc_deg_to_matrix_many,
+    log_so3,
+    matrix_to_kuka_abc_deg_many,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -44,38 +47,14 @@ class PathLimits:
     jerk: tuple[float, ...]
 
 
-class Plan:
-    """A move as the loop plays it: one preformatted reply body per cycle."""
-
-    __slots__ = ("bodies", "done", "final_state", "index", "interrupted", "kind", "states", "target")
-
-    def __init__(self, bodies: list[bytes], states: FloatArray, kind: str, target: Any) -> None:
-        self.bodies = bodies
-        self.states = states  # (n, 6) internal correction state per cycle
-        self.index = 0  # bodies sent so far (advanced by the loop only)
-        self.done = threading.Event()
-        self.kind = kind  # "move" or "stop"
-        self.target = target
-        self.final_state = states[-1].copy()
-        self.interrupted = False
-
-
 def to_kuka_rows(states: FloatArray, correction: str) -> FloatArray:
     """Correction states → KUKA units per row: X Y Z mm, A B C deg (``R = Rz(A)·Ry(B)·Rx(C)``,
     intrinsic Z-Y'-X''), or A1..A6 deg."""
     states = np.atleast_2d(np.asarray(states, dtype=np.float64))
     if correction == "cartesian":
-        abc = Rotation.from_rotvec(states[:, 3:]).as_euler("ZYX", degrees=True)
+        abc = matrix_to_kuka_abc_deg_many(exp_so3(states[:, 3:]))
         return np.concatenate([states[:, :3], abc], axis=1)
     return np.degrees(states)
-
-
-def bodies_of(template: ReplyTemplate, states: FloatArray, correction: str) -> list[bytes]:
-    """Reply bodies for a whole plan, vectorised."""
-    rows = to_kuka_rows(states, correction).tolist()
-    if correction == "cartesian":
-        return [template.body(rkorr=tuple(r)) for r in rows]
-    return [template.body(akorr=tuple(r)) for r in rows]
 
 
 def korr_kwargs(state: FloatArray, correction: str) -> dict[str, tuple[float, ...]]:
@@ -125,8 +104,8 @@ def linear_states(start: Pose, s0: FloatArray, target: Pose, limits: PathLimits,
     s[-1] = 1.0
     states = np.empty((s.size, 6))
     states[:, :3] = s0[:3] + s[:, None] * (s1[:3] - s0[:3])
-    r = r0[None] @ Rotation.from_rotvec(s[:, None] * dr[None, :]).as_matrix() @ start.rotation.T
-    states[:, 3:] = Rotation.from_matrix(r).as_rotvec()
+    r = r0[None] @ exp_so3(s[:, None] * dr[None, :]) @ start.rotation.T
+    states[:, 3:] = log_so3(r)
     states[-1] = s1
     return states
 
@@ -140,7 +119,7 @@ def joint_states(s0: FloatArray, s1: FloatArray, limits: PathLimits, dt: float) 
     return s0[None, :] + s[:, None] * (s1 - s0)[None, :]
 
 
-def stop_states(cur: FloatArray, prev: FloatArray, accel: FloatArray, dt: float) -> FloatArray:
-    """A ramp to rest from ``cur`` moving at ``(cur - prev) / dt``, along the same direction."""
-    vel = (cur - prev) / dt
-    return smooth_stop(cur, vel, accel, dt)
+def state_of_kuka_row(row: FloatArray) -> FloatArray:
+    """The inverse of :func:`to_kuka_rows` for one Cartesian row (X Y Z mm, A B C deg)."""
+    rv = log_so3(kuka_abc_deg_to_matrix_many(np.asarray(row[3:6], dtype=np.float64)))
+    return np.concatenate([np.asarray(row[:3], dtype=np.float64), rv])

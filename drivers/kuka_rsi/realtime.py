@@ -1,48 +1,51 @@
-"""Process-wide real-time settings for the RSI loop and kernel receive timestamps.
+"""Real-time settings of the RSI loop's process and kernel receive timestamps.
 
-While an RSI session runs: garbage collection frozen and disabled (young-generation collections
-are run by the loop between cycles), a short interpreter switch interval; the loop asks for
-SCHED_FIFO and a CPU mask when configured.
+The loop process asks for SCHED_FIFO (``rt_priority``), a CPU mask (``cpu``) and locked memory
+(``mlockall``); each refusal is returned as a sentence saying how to grant it, which the driver
+logs as a warning. SO_TIMESTAMPNS gives the kernel's receive time of a datagram, from which the
+reply latency is measured (it includes waking the loop).
 """
 
 from __future__ import annotations
 
-import gc
+import ctypes
+import ctypes.util
+import os
 import socket
 import struct
-import sys
-import threading
-from typing import Any
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux value (SO_TIMESTAMPNS_OLD)
 
 
-_RT_LOCK = threading.Lock()
-_RT_STATE: dict[str, Any] = {"users": 0, "gc_enabled": True, "interval": 0.005}
-
-
-def realtime_enter(switch_interval_s: float) -> None:
-    """Process-wide settings while any RSI driver is connected (reference-counted): gc frozen
-    and disabled, a short interpreter switch interval."""
-    with _RT_LOCK:
-        if _RT_STATE["users"] == 0:
-            _RT_STATE["gc_enabled"] = gc.isenabled()
-            _RT_STATE["interval"] = sys.getswitchinterval()
-            gc.collect()
-            gc.freeze()
-            gc.disable()
-        _RT_STATE["users"] += 1
-        sys.setswitchinterval(min(switch_interval_s, sys.getswitchinterval()))
-
-
-def realtime_exit() -> None:
-    with _RT_LOCK:
-        _RT_STATE["users"] -= 1
-        if _RT_STATE["users"] == 0:
-            sys.setswitchinterval(_RT_STATE["interval"])
-            gc.unfreeze()
-            if _RT_STATE["gc_enabled"]:
-                gc.enable()
+def apply_realtime(rt_priority: int, cpu: int | None, lock_memory: bool) -> tuple[list[str], bool, bool]:
+    """Real-time settings of the calling process: (warnings, SCHED_FIFO on, memory locked)."""
+    notes: list[str] = []
+    fifo = locked = False
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError as exc:
+            notes.append(f"cannot pin the RSI loop to CPU {cpu} ({exc})")
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+            fifo = True
+        except (OSError, AttributeError) as exc:
+            notes.append(
+                f"no real-time priority for the RSI loop (SCHED_FIFO {rt_priority} refused: {exc}); it "
+                "runs at normal priority and replies will be late when the PC is busy. Grant it: "
+                "CAP_SYS_NICE (setcap cap_sys_nice+ep on the Python binary) or an rtprio limit in "
+                "/etc/security/limits.conf (docs/kuka-rsi.md)")
+    if lock_memory:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
+            err = ctypes.get_errno()
+            notes.append(f"cannot lock the RSI loop's memory (mlockall: {os.strerror(err)}); page "
+                         "faults may delay replies. Raise the memlock limit (ulimit -l, "
+                         "limits.conf) or grant CAP_IPC_LOCK (docs/kuka-rsi.md)")
+        else:
+            locked = True
+    return notes, fifo, locked
 
 
 def kernel_stamp_ns(anc: list[tuple[int, int, bytes]]) -> int:

@@ -22,10 +22,15 @@ class RsiStats:
     already waiting). ``stale_frames``: frames not answered because a newer one was waiting
     (drained), or an older/equal IPOC arrived (duplicate, reordered).
     ``latency_ms``: percentiles of the reply latency on this host, from the kernel's receive
-    timestamp of the datagram (SO_TIMESTAMPNS: includes waking up the loop thread and taking the
-    GIL) to the reply handed to the kernel (p50, p90, p99, p99.9, max). ``slow_replies``:
-    replies that took longer than half a cycle. ``max_gc_ms``: the longest young-generation
-    collection the loop ran.
+    timestamp of the datagram (SO_TIMESTAMPNS: includes waking up the loop process) to the
+    reply handed to the kernel (p50, p90, p99, p99.9, max). ``slow_replies``: replies that took
+    longer than half a cycle. ``max_gc_ms``: the longest young-generation collection the loop
+    ran. ``strangers``: datagrams from senders other than the locked controller (dropped).
+    ``malformed_frames``: datagrams without a readable IPOC, not well-formed, with a DTD/entity
+    or non-numeric values (dropped, not answered). ``held_cycles``: cycles the controller held
+    the previous correction (a late or lost reply) after which the rest of the motion was
+    re-planned from the held sample. ``rt_priority``: the SCHED_FIFO priority the loop got (0:
+    none); ``memory_locked``: mlockall succeeded.
     """
 
     cycles: int
@@ -37,6 +42,11 @@ class RsiStats:
     latency_ms: dict[str, float]
     max_gc_ms: float
     delay_d: int | None
+    strangers: int = 0
+    malformed_frames: int = 0
+    held_cycles: int = 0
+    rt_priority: int = 0
+    memory_locked: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
