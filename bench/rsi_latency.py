@@ -43,8 +43,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-load", action="store_true", help="no busy-loop subprocess")
     ap.add_argument("--rt-priority", type=int, default=80, help="driver loop SCHED_FIFO priority (0: off)")
     ap.add_argument("--mock-rt-priority", type=int, default=70, help="mock SCHED_FIFO priority (0: off)")
-    ap.add_argument("--switch-interval", type=float, default=0.0005,
-                    help="interpreter switch interval while connected, s")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -56,9 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     if drv_cpu is not None:
         os.sched_setaffinity(0, {drv_cpu})
     robot = KukaRsiRobot(KukaRsiOptions(host="127.0.0.1", port=0, rt_priority=args.rt_priority,
-                                        cpu=drv_cpu, receive_timeout_s=1.0,
-                                        switch_interval_s=args.switch_interval,
-                                        connect_timeout_s=20.0))
+                                        cpu=drv_cpu, receive_timeout_s=1.0, connect_timeout_s=20.0))
     host, port = robot.bind()
     procs: list[subprocess.Popen[bytes]] = []
     load = None

@@ -138,7 +138,7 @@ def test_isolated_network_faults_are_absorbed_and_counted(rig, kind):
     rig.cell.faults.inject("robot", kind, count=2)
     t.join(20)
     assert not errors, errors
-    reached = robot.read_pose().base_from_flange
+    reached = robot.wait_settled(timeout_s=10, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
     assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
     steps, _acc, late = steps_and_accels(rig.ctl)
     assert steps.max() <= 100.0 * DT * (1 + 1e-6) + 1e-5
@@ -175,7 +175,7 @@ def test_a_late_reply_is_replanned_from_the_held_sample_not_a_double_step():
         assert acc.max() <= ACCEL * 1.05  # and within the acceleration limit outside the holds
         assert robot.stats().held_cycles >= 4
         assert rig.ctl.state == "running" and "gear torque" not in rig.ctl.error_text
-        reached = robot.read_pose().base_from_flange
+        reached = robot.wait_settled(timeout_s=10, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
         assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
     finally:
         rig.close()

@@ -92,7 +92,7 @@ def test_a_stranger_flood_never_steers_stalls_or_ends_the_session():
                 break
         t.join(20)
         assert not errors, errors
-        reached = robot.read_pose().base_from_flange
+        reached = robot.wait_settled(timeout_s=10, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
         assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
         steps, _acc, _late = steps_and_accels(ctl)
         assert steps.max() <= 150.0 * DT * (1 + 1e-6) + 1e-5
@@ -161,7 +161,7 @@ def test_one_malformed_frame_is_dropped_counted_and_not_answered(variant):
             r.cell.faults.inject("robot", "malformed", **({"variant": variant} if variant else {}))
         t.join(20)
         assert not errors, errors  # the move went on
-        reached = robot.read_pose().base_from_flange
+        reached = robot.wait_settled(timeout_s=10, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
         assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
         s = robot.stats()
         assert s.malformed_frames == 1
