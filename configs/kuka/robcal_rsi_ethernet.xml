@@ -7,7 +7,8 @@
      ONLYSEND FALSE: the robot expects an answer every cycle.
      SEND (robot -> PC), in this order, IPOC appended by RSI: RIst (actual Cartesian pose, in the
      program's $BASE/$TOOL: run with $TOOL = $NULLFRAME so it is the flange), RSol, AIPos, ASPos,
-     Delay (late-packet count).
+     Delay (late-packet count; keep it: the driver reads from its growth which reply came late,
+     and continues the motion from the correction the controller held instead of skipping ahead).
      RECEIVE (PC -> robot): Stop (BOOL, HOLDON 0, wired to a Stop object in ExitMoveCorr mode),
      RKorr.X..C (DOUBLE, HOLDON 1, to POSCORR), AKorr.A1..A6 (DOUBLE, HOLDON 1, to AXISCORR).
      HOLDON="1" on the absolute corrections is essential: with 0 a single late packet resets the

@@ -301,16 +301,21 @@ class KukaRsiRobot(Robot):
                     proc.kill()
                     proc.wait()
             self._proc = None
-        for conn in (self._cmd, self._evt):
-            if conn is not None:
-                try:
-                    conn.close()
-                except OSError:
-                    pass
+        if self._cmd is not None:
+            try:
+                self._cmd.close()
+            except OSError:
+                pass
         self._cmd = None
+        # the event listener ends on the pipe's EOF (the process has gone); close after it
         if self._evt_thread is not None:
             self._evt_thread.join(timeout=2.0)
             self._evt_thread = None
+        if self._evt is not None:
+            try:
+                self._evt.close()
+            except OSError:
+                pass
         self._evt = None
         if self._sock is not None:
             self._sock.close()
@@ -322,7 +327,7 @@ class KukaRsiRobot(Robot):
         while True:
             try:
                 msg = evt.recv()
-            except (EOFError, OSError, ValueError):
+            except (EOFError, OSError, ValueError, TypeError):
                 break
             try:
                 self._on_event(msg)

@@ -471,7 +471,9 @@ class RsiLoop:
                 self._event("error", "fault",
                             f"kuka-rsi: no RSI frame for {self.cfg.receive_timeout_s:g} s: the controller "
                             f"stopped RSI (late-packet Timeout, E-stop, program stop); last IPOC "
-                            f"{self.last_ipoc}, controller late count {d}")
+                            f"{self.last_ipoc}, controller late count {d} (session totals: "
+                            f"{self.strangers} stranger, {self.malformed} malformed, {self.stale} "
+                            "stale datagrams)")
             self._event("over", self.finishing)
 
     def run(self) -> None:

@@ -42,6 +42,8 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--start-joints", metavar="A1,...,A6",
                    help="put the arm here (degrees) before RSI starts (default: the cell's joints)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    p.add_argument("--rt-priority", type=int, default=60, metavar="N",
+                   help="SCHED_FIFO priority of the controller thread where permitted (0: off)")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
     p.set_defaults(func=_mock_kuka_rsi)
 
@@ -58,7 +60,8 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
     try:
         cfg = RsiControllerConfig(cycle_ms=args.cycle_ms, time_scale=args.time_scale,
                                   ipoc_step=args.ipoc_step, sen_type=args.sen_type,
-                                  timeout=args.timeout, precision=args.precision, mode=args.mode)
+                                  timeout=args.timeout, precision=args.precision, mode=args.mode,
+                                  rt_priority=args.rt_priority)
     except ValueError as exc:
         raise ConfigError(f"robcal mock kuka-rsi: {exc}") from exc
     cell = load_cell(args.cell)
