@@ -153,3 +153,17 @@ def test_drivers_never_import_procedure_or_mocks() -> None:
                                    "robcal.drivers", "robcal.mocks", "robcal.procedure"])
 def test_no_layer_imports_the_command_line(layer: str) -> None:
     assert _violations(layer, set(), forbidden={"robcal.cli", "robcal.commands"}) == []
+
+
+def test_poses_come_from_the_geometry_layer() -> None:
+    """``robcal.solver.poses`` only re-exports :mod:`robcal.geometry` for older branches: code in
+    the tree imports the geometry layer itself."""
+    bad = []
+    for folder in PACKAGES:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            mod = _module_name(path)
+            if mod == "robcal.solver.poses":
+                continue
+            bad += [f"{path.relative_to(ROOT)}:{line}: imports {t}" for line, t in _imports(mod, path)
+                    if _under(t, {"robcal.solver.poses"})]
+    assert bad == []
