@@ -49,6 +49,7 @@ from robcal.mocks.cell_config import inject_fault, read_obstacle, read_pose, rea
 from robcal.mocks.clock import SimClock
 from robcal.mocks.faults import Fault, FaultInjector
 from robcal.mocks.kinematics import perturbed
+from robcal.mocks.monuments import read_monuments
 from robcal.mocks.sim_robot import SimRobot
 from robcal.mocks.sim_tracker import (
     REFLECTOR_CONSTANTS_MM,
@@ -186,6 +187,9 @@ class Cell:
         reflector = rt.choice("reflector", "RRR1.5", list(REFLECTOR_CONSTANTS_MM))
         static = rt.vector("static_reflector_mm", 3, None)
         rt.done()
+        # monuments: the nests in a cell frame, and the tracker perhaps set up anew (mocks/monuments.py)
+        self.monuments, t_fb = read_monuments(r.sub("monuments"), t_fb, self.seed)
+        self._static_is_nest = False
 
         # ---- tracker ----------------------------------------------------------------------
         spec = read_tracker_spec(r.sub("tracker"), reflector, where, file)
@@ -293,6 +297,25 @@ class Cell:
             if not np.all(np.isfinite(p)):
                 raise ValueError(f"set_static_reflector: not finite: {xyz_mm!r}")
             self._static_reflector = p
+
+    def aim_head(self, direction: ArrayLike) -> None:
+        """A mock tracker turned its head to ``direction`` (tracker frame): with monuments, a nest
+        within the capture angle is the reflector it now sees (on its stand, facing the tracker);
+        turning away from the nests gives the robot's reflector back."""
+        with self._lock:
+            d = np.asarray(direction, dtype=float)
+            nest = None if self.monuments is None else self.monuments.nest_near(d)
+            if nest is not None:
+                self._static_reflector, self._static_is_nest = nest, True
+            elif self._static_is_nest:
+                self._static_reflector, self._static_is_nest = None, False
+
+    def bump_monument(self, name: str, offset_mm: ArrayLike) -> None:
+        """Inject a fault: knock the nest ``name`` by ``offset_mm`` (cell frame)."""
+        if self.monuments is None:
+            raise ValueError("this cell has no [mock.monuments]")
+        with self._lock:
+            self.monuments.bump(name, np.asarray(offset_mm, dtype=float))
 
     def _facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float:
         """Angle between the reflector's axis and the direction back to the tracker (rad)."""

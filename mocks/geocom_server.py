@@ -511,6 +511,9 @@ class GeoComMock:
         self.state.locked = False
         self._slew_to(hz, v)
         self.state.aimed = False
+        aim = getattr(self.cell, "aim_head", None)
+        if aim is not None:  # with monuments, pointing at a nest brings its reflector into view
+            aim(polar_to_xyz(hz, v, 1000.0))
         if atr_mode == 1:
             if not self.state.atr:
                 raise _Rc(8714)

@@ -117,23 +117,37 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
     from robcal.procedure.iso9283 import evaluate_iso9283
     from robcal.procedure.plans import iso9283_poses
 
-    iso = evaluate_iso9283(cfg, points, calibration, iso9283_poses(cfg))
+    all_points = points
     points = [p for p in points if p.phase in ("home", "verify")]
+    drift = assess_drift(cfg, points, calibration, journal)
+    # with the tracker located from the monuments, the stored base is predicted through its new
+    # place: tracker_from_base now = tracker_from_cell (located) · cell_from_base (stored)
     tfb = np.asarray(calibration["tracker_from_base"], dtype=float)
+    stored_cfb = (calibration.get("cell_frame") or {}).get("cell_from_base")
+    located = (drift.get("tracker_location") or {}).get("cell_from_tracker")
+    predicted_through = "the stored tracker_from_base (tracker assumed fixed)"
+    if located is not None and stored_cfb is not None:
+        from robcal.geometry import Pose
+
+        tfb = (Pose.from_matrix(np.asarray(located, dtype=float)).inverse()
+               @ Pose.from_matrix(np.asarray(stored_cfb, dtype=float))).matrix
+        predicted_through = "the tracker located from the monuments and the stored cell_from_base"
+    effective = {**calibration, "tracker_from_base": tfb.tolist()}
+    iso = evaluate_iso9283(cfg, all_points, effective, iso9283_poses(cfg))
     tcp = np.asarray(calibration["tcp_mm"], dtype=float)
     robot = np.array([p.base_from_flange.apply(tcp) for p in points])
     tracker = np.array([p.tracker_mm for p in points])
     v = verify(tfb, robot, tracker, tolerance_mm=cfg.solver.tolerance_mm)
     mean = v.errors_xyz_mm.mean(axis=0)
     calib_ver = calibration.get("verification") or {}
-    drift = assess_drift(cfg, points, calibration, journal)
     recalibrate = (not v.passed) or bool(drift.get("beyond_tolerance"))
     return {
         "check": {
             "calibration": calibration["_path"], "calibration_sha256": calibration["_sha256"],
             "calibration_created_utc": calibration.get("created_utc"),
             "labels": [p.label for p in points], **v.as_dict(),
-            "mean_error_xyz_mm": mean.tolist(),
+            "mean_error_xyz_mm": mean.tolist(), "predicted_through": predicted_through,
+            "tracker_from_base_used": tfb.tolist(),
             "calibration_verification_rmse_mm": calib_ver.get("rmse_mm"),
             "warnings": list(calibration.get("_warnings", [])),
             "verdict": ("recalibrate" if recalibrate else "holds") + f": RMSE {v.rmse_mm:.4f} mm, max "
@@ -156,6 +170,7 @@ def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[
     and now, else assuming a fixed tracker (and saying so)."""
     from robcal.errors import RobcalError
     from robcal.procedure.drift import Frame, assess, reference_from_run
+    from robcal.procedure.iso9283 import tracker_noise
     from robcal.procedure.monuments import Location, locate_tracker, monuments_from_journal
     from robcal.procedure.result import noise_model
 
@@ -165,13 +180,13 @@ def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[
                "moved shows as a moved base")
     location: dict[str, Any] | None = None
     if cfg.cell is not None:
-        stored = (calibration.get("cell") or {}).get("location")
+        stored = (calibration.get("cell_frame") or {}).get("location")
         measured = monuments_from_journal(journal) if journal is not None and journal.exists() else {}
         try:
             if not stored:
                 raise RobcalError("the calibration has no monument location (made without [cell.monuments]?)")
             loc_then = Location.from_json(stored)
-            loc_now = locate_tracker(cfg.cell, measured, noise)
+            loc_now = locate_tracker(cfg.cell, measured, tracker_noise(cfg))
             then = Frame(loc_then.cell_from_tracker, loc_then.covariance)
             now = Frame(loc_now.cell_from_tracker, loc_now.covariance)
             location = loc_now.to_json()

@@ -361,12 +361,17 @@ def record_from_result(path: str | Path, *, cell: str | None = None) -> dict[str
     prov = res.get("provenance") or {}
     dx, dy, dz = _mean_xyz(v.get("errors_xyz_mm"))
     keep = ("tracker_from_base", "tcp_mm", "covariance", "uncertainty", "cell_from_base",
-            "cell_from_base_covariance", "tracker_from_base_kuka", "dry_run")
+            "tracker_from_base_kuka", "dry_run")
     summary = {k: res[k] for k in keep if k in res}
     summary["verification"] = {k: val for k, val in v.items() if k != "errors_xyz_mm"}
+    cf = res.get("cell_frame")
+    if isinstance(cf, dict):
+        keys = ("located", "cell_from_base", "cell_from_base_covariance", "warnings")
+        summary["cell_frame"] = {k: cf.get(k) for k in keys}
     return {
         "uid": "calibration:" + _sha256(p), "kind": "calibration", "source": "run",
-        "cell": cell or res.get("cell") or res.get("name") or p.parent.name,
+        "cell": cell or (res.get("cell") if isinstance(res.get("cell"), str) else None) or res.get("name")
+        or p.parent.name,
         "utc": res.get("created_utc") or _utc_now(), "robcal_version": res.get("robcal_version"),
         "config_path": prov.get("config_path"), "config_sha256": prov.get("config_sha256"),
         "calibration_sha256": _sha256(p), "run_dir": str(p.parent.resolve()),

@@ -166,7 +166,8 @@ def locate_tracker(cfg: MonumentsConfig, measured: dict[str, np.ndarray],
         warnings.append(f"monument(s) {', '.join(bumped)} moved (bumped nest?): measured "
                         + ", ".join(f"{n} {np.linalg.norm(fit.residuals_mm[names.index(n)]):.3f} mm off"
                                     for n in bumped) + "; left out of the tracker's location")
-    chi2_ok = None if fit.chi2 is None else bool(fit.chi2.passed)
+    # only the upper tail: residuals larger than the noise explains (smaller ones are no defect)
+    chi2_ok = None if fit.chi2 is None else bool(fit.chi2.passed or fit.chi2.variance_factor <= 1.0)
     if chi2_ok is False and not bumped:
         three = "; with 3 nests a moved one cannot be named: add a fourth" if len(names) == 3 else ""
         warnings.append(f"the monuments do not fit together within their uncertainty (χ² test failed){three}")

@@ -257,7 +257,7 @@ def aim_for_check(cfg: RunConfig, points: list[MeasuredPoint],
     from robcal.procedure.monuments import approx_monuments_in_tracker
 
     mc = cfg.cell
-    stored = ((calibration or {}).get("cell") or {}).get("cell_from_base")
+    stored = ((calibration or {}).get("cell_frame") or {}).get("cell_from_base")
     if mc is None or stored is None:
         return None
     tfb = _tracker_from_base_now(points, np.asarray(calibration["tcp_mm"], dtype=float))  # type: ignore[index]

@@ -249,9 +249,9 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
                        getattr(outcome, "targets", None))
     if cfg.cell is not None:
-        res["cell"] = cell_section(cfg, out, cal, res)
-        if res["cell"].get("cell_from_base") is not None:
-            res["cell_from_base"] = res["cell"]["cell_from_base"]
+        res["cell_frame"] = cell_section(cfg, out, cal, res)
+        if res["cell_frame"].get("cell_from_base") is not None:
+            res["cell_from_base"] = res["cell_frame"]["cell_from_base"]
     if extra:
         res.update(extra(cal, res) if callable(extra) else extra)
     write_json(res, out / "result.json")
@@ -262,12 +262,13 @@ def cell_section(cfg: RunConfig, out: Path, cal: Calibration, res: dict[str, Any
     """With ``[cell.monuments]``: the tracker located from the monuments this run measured, and
     ``cell_from_base`` (the robot base in the cell frame) with its covariance from both fits."""
     from robcal.errors import RobcalError
+    from robcal.procedure.iso9283 import tracker_noise
     from robcal.procedure.monuments import cell_from_base, locate_tracker, monuments_from_journal
 
     measured = monuments_from_journal(out / "journal.jsonl") if (out / "journal.jsonl").exists() else {}
     seen = {k: v.tolist() for k, v in measured.items()}
     try:
-        loc = locate_tracker(cfg.cell, measured, noise_model(cfg))
+        loc = locate_tracker(cfg.cell, measured, tracker_noise(cfg))
     except RobcalError as exc:
         return {"located": False, "reason": str(exc), "measured": seen}
     cov6 = np.asarray(res["covariance"], dtype=float)[:6, :6]

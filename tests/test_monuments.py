@@ -73,7 +73,7 @@ def test_the_calibration_stores_cell_from_base_with_its_covariance(calibrated):
     import json
 
     res = json.loads((calibrated[0] / "result.json").read_text())
-    cell = res["cell"]
+    cell = res["cell_frame"]
     assert cell["located"] and sorted(cell["location"]["used"]) == sorted(NESTS)
     got = Pose.from_matrix(cell["cell_from_base"])
     cov = np.asarray(cell["cell_from_base_covariance"])
@@ -88,8 +88,9 @@ def test_a_tracker_set_up_anew_is_not_a_moved_base(tmp_path, calibrated):
     d = res["drift"]
     assert d["tracker"].startswith("located from 5 monuments") and d["frame"] == "cell"
     assert d["verdict_short"] == "not moved", d["verdict"]
-    # the verification itself (through the stored tracker_from_base) sees the moved tracker
-    assert res["check"]["passed"] is False
+    # the verification predicts through the located tracker and the stored cell_from_base
+    assert res["check"]["passed"] is True and "monuments" in res["check"]["predicted_through"]
+    assert res["exit_code"] == 0
 
 
 def test_a_real_0p2_mm_base_shift_in_the_cell_is_seen(tmp_path, calibrated):

@@ -42,13 +42,13 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def refuse_simulated_monuments(cfg: Any) -> None:
-    """The simulated cell has no monuments yet (docs/check.md): a dry-run with [cell.monuments]
+    """A dry-run with [cell.monuments] needs nests in the simulated cell ([mock.monuments]), or it
     would aim at nests that are not there."""
     from robcal.errors import ConfigError
 
-    if cfg.cell is not None:
-        raise ConfigError(f"{cfg.path}: [cell.monuments]: the simulated cell has no monuments yet; "
-                          "dry-run this configuration without the [cell] table")
+    if cfg.cell is not None and not (cfg.mock or {}).get("monuments"):
+        raise ConfigError(f"{cfg.path}: [cell.monuments] but the simulated cell has none: add "
+                          "[mock.monuments] (docs/cell.md) or dry-run without the [cell] table")
 
 
 def _config_for_resume(run_dir: str) -> str:
