@@ -41,9 +41,9 @@ def test_a_nest_in_view_is_what_the_tracker_sees_and_bumps_move_it():
     robot = c.reflector_true_tracker_mm()
     c.aim_head(m.tracker_mm("M1") * 0.999)
     assert np.allclose(c.reflector_true_tracker_mm(), m.tracker_mm("M1"))
-    assert np.allclose(m.points_cell_mm["M2"], np.asarray(NESTS["M2"]) + [0.0, 0.0, 1.0])
+    assert np.allclose(m.points_cell_mm["M2"], np.asarray(NESTS["M2"]) + np.array([0.0, 0.0, 1.0]))
     c.bump_monument("M1", [0.5, 0.0, 0.0])
-    assert np.allclose(m.points_cell_mm["M1"], np.asarray(NESTS["M1"]) + [0.5, 0.0, 0.0])
+    assert np.allclose(m.points_cell_mm["M1"], np.asarray(NESTS["M1"]) + np.array([0.5, 0.0, 0.0]))
     c.aim_head(robot)  # back to the robot: its reflector again
     assert np.allclose(c.reflector_true_tracker_mm(), robot)
     assert m.cell_from_base.translation_mm[1] == pytest.approx(500.2)
