@@ -34,6 +34,7 @@ class MockProcess:
     proc: subprocess.Popen[str]
     log_path: Path | None = None
     addresses: dict[str, Any] | None = None
+    config_path: str | None = None
 
     def wait_ready(self, timeout_s: float = MOCK_READY_TIMEOUT_S) -> dict[str, Any]:
         """Wait for the child's address line (once) and return the addresses."""
@@ -53,11 +54,20 @@ class MockProcess:
                 break
         sel.close()
         if not line:
+            exited = proc.poll()
             self.stop()
             err = ""
             if self.log_path and self.log_path.exists():
-                tail = self.log_path.read_text(encoding="utf-8").strip().splitlines()
-                err = tail[-1] if tail else ""
+                tail = self.log_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+                errors = [t for t in tail if t.startswith("robcal: error: ")]
+                err = errors[-1].removeprefix("robcal: error: ") if errors else (tail[-1] if tail else "")
+            if exited is not None and err:
+                # the mock process refused its configuration: that is a config error, say so
+                raise ConfigError(err if self.config_path is None or err.startswith(self.config_path)
+                                  else f"{self.config_path}: {err}")
+            if exited is not None:
+                raise RobcalError(f"the mock devices exited (code {exited}) before starting"
+                                  + (f"; see {self.log_path}" if self.log_path else ""))
             raise RobcalError(f"the mock devices did not start within {timeout_s:g} s"
                               + (f": {err}" if err else ""))
         try:
@@ -110,7 +120,7 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
     finally:
         if log_path:
             log_fh.close()  # type: ignore[union-attr]
-    mp = MockProcess(proc, Path(log_path) if log_path else None)
+    mp = MockProcess(proc, Path(log_path) if log_path else None, config_path=str(config_path))
     if wait:
         mp.wait_ready()
     return mp

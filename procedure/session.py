@@ -20,7 +20,7 @@ import numpy as np
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, UnreachableError
+from robcal.errors import ConfigError, SafetyError, UnreachableError
 from robcal.geometry import Pose
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
@@ -45,8 +45,10 @@ class RunOutcome:
 
 
 def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
-    tracker = open_tracker(cfg.tracker.driver, dict(cfg.tracker.options))
-    robot = open_robot(cfg.robot.driver, dict(cfg.robot.options), envelope=cfg.safety)
+    tracker = open_tracker(cfg.tracker.driver, dict(cfg.tracker.options),
+                           where=f"{cfg.path}: [tracker.options]")
+    robot = open_robot(cfg.robot.driver, dict(cfg.robot.options), envelope=cfg.safety,
+                       where=f"{cfg.path}: [robot.options]")
     return tracker, robot
 
 
@@ -147,7 +149,12 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     def plan() -> Plan:
         return check_plan(cfg, targets, calibration) if check else full_calibration(cfg, targets)
 
-    findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
+    try:
+        findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
+    except (SafetyError, ConfigError) as exc:
+        if str(exc).startswith(str(cfg.path)):
+            raise
+        raise type(exc)(f"{cfg.path}: pre-flight: {exc}") from exc
     for f in findings:
         log.warning("pre-flight: %s", f.message)
 

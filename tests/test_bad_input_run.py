@@ -216,3 +216,47 @@ def test_report_on_a_dry_run_folder_keeps_the_truth_comparison(tmp_path: Path,
     assert dry["wall_time_s"] == 12.5  # kept from the run
     assert dry["base_error_mm"] != 9.0 and "truth_inside_95" in dry  # re-compared with the new solve
     assert "truth" in (out / "report.html").read_text()
+
+
+def test_a_mock_config_error_is_a_config_error_naming_the_file(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    import time
+
+    bad = tmp_path / "bad_mock.toml"
+    bad.write_text(SMALL.read_text().replace("[mock.kuka_rsi]", "[mock.kuka_rsi]\nbogus_key = 1", 1))
+    t0 = time.monotonic()
+    rc, _, err = run(["dry-run", str(bad), "--out", str(tmp_path / "out")], capsys)
+    assert rc == 2
+    line = error_line(err)
+    assert line.startswith(f"robcal: error: {bad}") and "[mock.kuka_rsi]" in line and "bogus_key" in line
+    assert "did not start" not in line
+    assert time.monotonic() - t0 < 45
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_missing_table_is_named_as_written(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "no_robot.toml"
+    text = (DATA / "minimal.toml").read_text()
+    start = text.index("[robot]")
+    cfg.write_text(text[:start] + text[text.index("[safety]"):])
+    rc, _, err = run(["run", str(cfg)], capsys)
+    assert rc == 2
+    assert f"{cfg}: [robot]: missing" in error_line(err)
+
+
+def test_driver_option_and_preflight_errors_name_the_file_and_table(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    opt = tmp_path / "opt.toml"
+    opt.write_text((DATA / "minimal.toml").read_text().replace('listen = "127.0.0.1:0"',
+                                                               'listen = "127.0.0.1:0"\nbogus = 1'))
+    rc, _, err = run(["run", str(opt), "--out", str(tmp_path / "a")], capsys)
+    assert rc == 2
+    line = error_line(err)
+    assert f"{opt}: [robot.options]: unknown option 'bogus'" in line
+    far = tmp_path / "far.toml"
+    far.write_text((DATA / "minimal.toml").read_text().replace("[1400.0, 300.0, 1200.0, 0.0, 90.0, 0.0]",
+                                                               "[1900.0, 300.0, 1200.0, 0.0, 90.0, 0.0]"))
+    rc, _, err = run(["run", str(far), "--out", str(tmp_path / "b")], capsys)
+    assert rc == 2
+    line = error_line(err)
+    assert line.startswith(f"robcal: error: {far}: pre-flight:") and "sample[2]" in line

@@ -57,7 +57,7 @@ def test_hash_ignores_layout_but_not_values(tmp_path: Path) -> None:
          r"\[procedure\]\.tcp_poses\[1\]: expected a list of 6 finite numbers"),
         (lambda d: d["solver"].update(method="magic"),
          r"\[solver\]\.method: expected one of 'optimal', 'cayley', 'kabsch', got 'magic'"),
-        (lambda d: d.pop("robot"), r"cell\.toml: robot: missing \(a table is required\)"),
+        (lambda d: d.pop("robot"), r"cell\.toml: \[robot\]: missing \(a table is required\)"),
         (lambda d: d["robot"].update(speed_mm_s=900.0), r"\[robot\]\.speed_mm_s: expected <= \[safety\]"),
         (lambda d: d.update(extra={}), r"cell\.toml: extra: unknown key"),
         (lambda d: d["procedure"].pop("sample_poses"), r"sample_poses .* or sample_generate"),

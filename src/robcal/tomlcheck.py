@@ -54,11 +54,13 @@ class Reader:
     def sub(self, key: str, *, required: bool = False) -> Reader | None:
         """A sub-table ``[where.key]`` (None when absent and not required)."""
         self._seen.add(key)
-        if key not in self.table:
-            if required:
-                raise self.error(key, "missing (a table is required)")
-            return None
         inner = self.where[1:-1] if self.where.startswith("[") and self.where.endswith("]") else self.where
+        if key not in self.table:
+            if required:  # named as the user writes it: [robot], [mock.kuka_rsi]
+                name = f"[{inner}.{key}]" if inner else f"[{key}]"
+                prefix = f"{self.file}: " if self.file else ""
+                raise ConfigError(f"{prefix}{name}: missing (a table is required)")
+            return None
         return Reader(self.table[key], f"[{inner}.{key}]" if inner else f"[{key}]", self.file,
                       self.source)
 
