@@ -54,6 +54,8 @@ class MockProcess:
                 break
         sel.close()
         if not line:
+            with contextlib.suppress(subprocess.TimeoutExpired):  # EOF on stdout: it is exiting
+                proc.wait(timeout=5.0 if time.monotonic() < deadline else 0.1)
             exited = proc.poll()
             self.stop()
             err = ""
