@@ -24,6 +24,9 @@ from robcal.solver.noise import TrackerNoise, inv3
 from robcal.solver.rigid import RigidFit, as_points, cayley_batch, kabsch_batch
 
 CHUNK = 2000
+#: at most this many simulated points (draws × n) per batch, so the memory of a batch stays
+#: fixed whatever the number of points (50 points: 2000 draws per batch, 10⁵ points: 1)
+POINTS_PER_CHUNK = 100_000
 
 
 
@@ -117,7 +120,7 @@ def run_monte_carlo(
     devs = np.empty((draws, k))
     done = 0
     while done < draws:
-        b = min(CHUNK, draws - done)
+        b = min(CHUNK, draws - done, max(1, POINTS_PER_CHUNK // n))
         ys = yhat[None] + _draw_noise(rng, chol, b)
         if method == "kabsch":
             r, t = kabsch_batch(model.f, ys)

@@ -459,8 +459,9 @@ def fit_rigid_batch(
     out_r = np.empty((y.shape[0], 3, 3))
     out_t = np.empty((y.shape[0], 3))
     model = Model(f=x)
-    for s in range(0, y.shape[0], 2000):
-        yb = y[s : s + 2000]
+    step = max(1, min(2000, 100_000 // x.shape[0]))  # draws per batch: ≤ 10⁵ points at a time
+    for s in range(0, y.shape[0], step):
+        yb = y[s : s + step]
         if noise is None:
             w = np.broadcast_to(np.eye(3), (*yb.shape, 3))
             r0, t0 = kabsch_batch(x, yb)
@@ -470,8 +471,8 @@ def fit_rigid_batch(
             ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)
             r0, t0 = kabsch_batch(x, yb, ws)
         res = gauss_newton(model, yb, w, r0, t0, max_iter=10)
-        out_r[s : s + 2000] = res.r
-        out_t[s : s + 2000] = res.t
+        out_r[s : s + step] = res.r
+        out_t[s : s + step] = res.t
     return out_r, out_t
 
 

@@ -94,3 +94,19 @@ def test_cayley_covariance_in_closed_form_matches_finite_differences() -> None:
     for i in range(15):
         big[3 * i:3 * i + 3, 3 * i:3 * i + 3] = cov[i]
     np.testing.assert_allclose(_cayley_covariance(x, y, cov), g @ big @ g.T, rtol=1e-5, atol=1e-14)
+
+
+def test_monte_carlo_of_a_large_fit_batches_by_points_not_draws() -> None:
+    """100 Monte Carlo draws of a 2·10⁴-point fit: each batch holds at most 10⁵ simulated
+    points, so the peak stays within the per-pair bound (2000 draws at once would need 0.5 GB
+    for the draws alone and several times that for the Gauss-Newton arrays)."""
+    from robcal.solver import monte_carlo_rigid
+
+    n = 20_000
+    _, robot, y = _pairs(n)
+    noise = TrackerNoise(range_mm=0.01, angle_rad=10e-6)
+    fit = fit_rigid(robot, y, noise=noise)
+    out = {}
+    peak = _peak(lambda: out.setdefault("mc", monte_carlo_rigid(fit, robot, draws=100, seed=1)))
+    assert peak < BYTES_PER_PAIR * N, f"{peak / 1e6:.0f} MB"
+    assert out["mc"].draws == 100 and np.all(np.isfinite(out["mc"].std_ratio))
