@@ -131,3 +131,37 @@ def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(tmp_path
     assert "sample[3] is not reachable by a nominal ur5e" in r.stderr, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     assert not (out / "journal.jsonl").exists()
+
+
+def test_mock_serve_starts_the_ur_mock_and_the_cli_reads_and_moves_it() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SHIPPED), "--json",
+                             "--loopback"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        line = json.loads(proc.stdout.readline())
+        host = line["driver_options"]["robot"]["host"]
+        assert host.startswith("127.0.0.") and line["robot"]["rtde"] == 30004
+        r = robcal("robot", "read", "--driver", "ur-rtde", "--option", f"host={host}",
+                   "--pose-convention", "ur_rotvec_mm_rad", "--json", timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        got = json.loads(r.stdout)
+        # the cell's home: joints 0, -90, 90, -90, -90, 0 deg; UR5e tool0 at (-491.9, -133.3, 487.9) mm
+        assert got["joints_deg"] == pytest.approx([0.0, -90.0, 90.0, -90.0, -90.0, 0.0], abs=1e-3)
+        assert got["pose"][:3] == pytest.approx([-491.9, -133.3, 487.9], abs=1e-3)
+        assert got["values"]["runtime_state"] == "PLAYING" and got["values"]["safety_status_bits"] == 1
+        r = robcal("robot", "move", "--driver", "ur-rtde", "--option", f"host={host}",
+                   "--pose-convention", "ur_rotvec_mm_rad", "--pose=-450,-133.3,520,2.22144,2.22144,0",
+                   "--speed", "100", "--json", timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert json.loads(r.stdout)["pose"][:3] == pytest.approx([-450.0, -133.3, 520.0], abs=0.01)
+        r = robcal("robot", "move", "--driver", "ur-rtde", "--option", f"host={host}",
+                   "--pose-convention", "ur_rotvec_mm_rad", "--pose=-450,-133.3,5200,2.22144,2.22144,0",
+                   timeout=60)
+        assert r.returncode == 2 and "safety box" in r.stderr and "Traceback" not in r.stderr
+        proc.stdin.close()
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -6,7 +6,8 @@ have no timeout), so in the procedure's own process a silent or half-open contro
 freeze every thread, Ctrl-C included. Here they can only freeze this worker, which the driver
 kills when its deadline passes.
 
-Protocol: one JSON object per line on the socket given as ``--fd``: a request ``{"id": n, "op":
+Protocol: one JSON object per line on each of two sockets (``--fd`` control calls,
+``--sample-fd`` readings): a request ``{"id": n, "op":
 …, "args": {…}}``, a reply ``{"id": n, "ok": true, "result": …}`` or ``{"id": n, "ok": false,
 "kind": …, "error": …}``. Requests are served one after another. This file imports only the
 standard library and ``ur_rtde`` (it starts quickly, and runs with ``python -I``); all unit
@@ -19,6 +20,7 @@ from __future__ import annotations
 import json
 import socket
 import sys
+import threading
 import time
 import traceback
 from typing import Any
@@ -171,18 +173,15 @@ class Worker:
         return out
 
 
-def main() -> int:
-    fd = int(sys.argv[sys.argv.index("--fd") + 1])
-    sock = socket.socket(fileno=fd)
+def serve(sock: socket.socket, w: Worker, ops: tuple[str, ...]) -> None:
+    """Answer the requests on ``sock`` one after another."""
     rd = sock.makefile("r", encoding="utf-8")
-    w = Worker()
     for line in rd:
         req = json.loads(line)
         op, args = req.get("op"), req.get("args") or {}
         reply: dict[str, Any] = {"id": req.get("id")}
         try:
-            fn = getattr(w, op) if op in ("connect", "sample", "movel", "movej", "stop", "steady",
-                                           "set_tcp", "close") else None
+            fn = getattr(w, op) if op in ops else None
             if fn is None:
                 raise Fault("protocol", f"unknown worker operation {op!r}")
             if w.c is None and op not in ("connect", "close"):
@@ -196,6 +195,19 @@ def main() -> int:
         sock.sendall((json.dumps(reply) + "\n").encode())
         if op == "close":
             break
+
+
+def main() -> int:
+    """Two links: ``--fd`` for the control calls (served in order; some block for a while inside
+    ur_rtde, e.g. ``isSteady`` waiting for the script), ``--sample-fd`` for readings, served by
+    their own thread so a stalled stream is seen while a control call still waits."""
+    fd = int(sys.argv[sys.argv.index("--fd") + 1])
+    sfd = int(sys.argv[sys.argv.index("--sample-fd") + 1])
+    w = Worker()
+    sampler = threading.Thread(target=serve, args=(socket.socket(fileno=sfd), w, ("sample",)),
+                               daemon=True, name="sample")
+    sampler.start()
+    serve(socket.socket(fileno=fd), w, ("connect", "movel", "movej", "stop", "steady", "set_tcp", "close"))
     sys.stdout.flush()
     sys.stderr.flush()
     # skip ur_rtde's destructors (each disconnect sleeps 500 ms); the OS closes the sockets

@@ -148,23 +148,77 @@ class UrRtdeOptions:
                 raise ValueError(f"{name} must be a positive number, not {v!r}")
 
 
+class _Channel:
+    """One JSON-lines socket to the worker; one call at a time (thread-safe)."""
+
+    def __init__(self, sock: socket.socket, link: _WorkerLink) -> None:
+        self.sock = sock
+        self.link = link
+        self.lock = threading.Lock()
+        self._next = 1
+        self._buf = b""
+
+    def call(self, op: str, timeout_s: float, watch: Any = None, **args: Any) -> Any:
+        """Send one request and wait for its reply. ``watch`` is called every 0.1 s while
+        waiting (it may raise, abandoning the call: the driver is then faulted)."""
+        link = self.link
+        with self.lock:
+            if link.dead:
+                raise ConnectionLostError("ur-rtde: the ur_rtde worker is gone")
+            rid = self._next
+            self._next += 1
+            try:
+                self.sock.sendall(json.dumps({"id": rid, "op": op, "args": args}).encode() + b"\n")
+                deadline = time.monotonic() + timeout_s
+                while b"\n" not in self._buf:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise TimeoutError
+                    self.sock.settimeout(min(left, 0.1) if watch is not None else left)
+                    try:
+                        chunk = self.sock.recv(65536)
+                    except TimeoutError:
+                        if watch is not None and time.monotonic() < deadline:
+                            watch()
+                            continue
+                        raise
+                    if not chunk:
+                        raise ConnectionResetError("worker closed the link")
+                    self._buf += chunk
+            except TimeoutError:
+                link.kill()
+                raise DeviceTimeoutError(f"ur-rtde: {op} got no answer within {timeout_s:g} s") from None
+            except OSError as exc:
+                link.kill()
+                raise ConnectionLostError(f"ur-rtde: the ur_rtde worker died during {op} ({exc}); "
+                                          f"its last output: {link.last_output()}") from exc
+            line, _, self._buf = self._buf.partition(b"\n")
+        reply = json.loads(line)
+        if reply.get("id") != rid:
+            raise ProtocolError(f"ur-rtde: worker answered request {reply.get('id')}, not {rid}")
+        if reply.get("ok"):
+            return reply.get("result")
+        raise _WorkerFault(str(reply.get("kind")), str(reply.get("error")))
+
+
 class _WorkerLink:
-    """The worker process and the JSON-lines link to it; one call at a time (thread-safe)."""
+    """The worker process and its two channels: control calls and readings."""
 
     def __init__(self, host: str) -> None:
         here, there = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock = here
-        self.lock = threading.Lock()
+        s_here, s_there = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.dead = False
         self.log_tail: deque[str] = deque(maxlen=40)
         worker = Path(__file__).with_name("_worker.py")
+        fds = (there.fileno(), s_there.fileno())
         self.proc = subprocess.Popen(
-            [sys.executable, "-I", str(worker), "--fd", str(there.fileno())],
-            pass_fds=(there.fileno(),), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            [sys.executable, "-I", str(worker), "--fd", str(fds[0]), "--sample-fd", str(fds[1])],
+            pass_fds=fds, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
         there.close()
-        self._next = 1
-        self._buf = b""
-        self._dead = False
+        s_there.close()
+        self.control = _Channel(here, self)
+        self.readings = _Channel(s_here, self)
         self._reader = threading.Thread(target=self._drain, daemon=True, name=f"ur-rtde-log-{host}")
         self._reader.start()
 
@@ -177,50 +231,21 @@ class _WorkerLink:
                 log.debug("ur_rtde: %s", line)
 
     def call(self, op: str, timeout_s: float, **args: Any) -> Any:
-        with self.lock:
-            if self._dead:
-                raise ConnectionLostError("ur-rtde: the ur_rtde worker is gone")
-            rid = self._next
-            self._next += 1
-            try:
-                self.sock.sendall(json.dumps({"id": rid, "op": op, "args": args}).encode() + b"\n")
-                deadline = time.monotonic() + timeout_s
-                while b"\n" not in self._buf:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        raise TimeoutError
-                    self.sock.settimeout(left)
-                    chunk = self.sock.recv(65536)
-                    if not chunk:
-                        raise ConnectionResetError("worker closed the link")
-                    self._buf += chunk
-            except TimeoutError:
-                self.kill()
-                raise DeviceTimeoutError(f"ur-rtde: {op} got no answer within {timeout_s:g} s") from None
-            except OSError as exc:
-                self.kill()
-                raise ConnectionLostError(f"ur-rtde: the ur_rtde worker died during {op} ({exc}); "
-                                          f"its last output: {self.last_output()}") from exc
-            line, _, self._buf = self._buf.partition(b"\n")
-        reply = json.loads(line)
-        if reply.get("id") != rid:
-            raise ProtocolError(f"ur-rtde: worker answered request {reply.get('id')}, not {rid}")
-        if reply.get("ok"):
-            return reply.get("result")
-        raise _WorkerFault(str(reply.get("kind")), str(reply.get("error")))
+        return self.control.call(op, timeout_s, **args)
 
     def last_output(self) -> str:
         lines = [ln for ln in self.log_tail if ln.strip()]
         return " | ".join(lines[-3:]) if lines else "(nothing)"
 
     def kill(self) -> None:
-        self._dead = True
+        self.dead = True
         if self.proc.poll() is None:
             self.proc.kill()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self.proc.wait(5)
-        with contextlib.suppress(OSError):
-            self.sock.close()
+        for ch in (self.control, self.readings):
+            with contextlib.suppress(OSError):
+                ch.sock.close()
 
     def finish(self, timeout_s: float = 5.0) -> None:
         try:
@@ -367,7 +392,7 @@ class UrRtdeRobot(Robot):
             link.kill()
             return
         try:
-            if not link._dead:
+            if not link.dead:
                 out = link.call("close", self.options.call_timeout_s, restore_tcp=restore)
                 if restore is not None and not out.get("tcp_restored"):
                     log.warning("ur-rtde: could not restore the TCP offset %s on %s (%s): set it on the "
@@ -385,7 +410,7 @@ class UrRtdeRobot(Robot):
         if link is None:
             raise ConnectionLostError("ur-rtde: not connected")
         try:
-            return link.call(op, self.options.call_timeout_s, **args)
+            return link.control.call(op, self.options.call_timeout_s, watch=self._watch, **args)
         except DeviceTimeoutError as exc:
             self._fault = ConnectionLostError(f"ur-rtde: {exc} (the connection to {self.options.host} "
                                               "is considered lost)")
@@ -396,8 +421,27 @@ class UrRtdeRobot(Robot):
         except _WorkerFault as exc:
             raise ProtocolError(f"ur-rtde: {op} failed: {exc}") from None
 
+    def _watch(self) -> None:
+        """While a control call waits inside ur_rtde: the stream must keep running."""
+        self._sample()
+
     def _sample(self) -> dict[str, Any]:
-        s = self._call("sample")
+        if self._fault is not None:
+            raise self._fault
+        link = self._link
+        if link is None:
+            raise ConnectionLostError("ur-rtde: not connected")
+        try:
+            s = link.readings.call("sample", self.options.call_timeout_s)
+        except DeviceTimeoutError as exc:
+            self._fault = ConnectionLostError(f"ur-rtde: {exc} (the connection to {self.options.host} "
+                                              "is considered lost)")
+            raise self._fault from None
+        except ConnectionLostError as exc:
+            self._fault = exc
+            raise
+        except _WorkerFault as exc:
+            raise ProtocolError(f"ur-rtde: sample failed: {exc}") from None
         now = time.monotonic()
         t = float(s["t"])
         if not s["connected"]:
@@ -546,7 +590,7 @@ class UrRtdeRobot(Robot):
     def _stop_internal(self) -> None:
         """stopL/stopJ now (a controlled stop along the path); from any thread."""
         link = self._link
-        if link is None or link._dead:
+        if link is None or link.dead:
             return
         self._stop_requested.set()
         kind = self._moving or "linear"

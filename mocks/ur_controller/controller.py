@@ -688,8 +688,12 @@ class UrController:
                 tcp = m.tcp_at(s)
                 flange = tcp @ Pose.from_ur(self.tcp_offset).inverse()
                 q = self.kin.ik(flange, robot.joints_rad)
-                if np.max(np.abs(q - robot.joints_rad)) > 0.2:
-                    raise UnreachableError("the linear path passes a singularity (joint jump)")
+                # a joint faster than its limit: the straight line passes close to a singularity
+                # (a real controller stops with "joint speed limit"); 1.5× the limit over this step
+                limit = 1.5 * np.asarray(self.kin.max_joint_speed_rad_s) * dt + 0.02
+                if np.any(np.abs(q - robot.joints_rad) > limit):
+                    raise UnreachableError("the linear path passes close to a singularity (a joint "
+                                           "would exceed its speed limit)")
                 robot.set_joints(q)
         except UnreachableError as exc:
             self._runtime_error(f"{m.kind} move: {exc}")
