@@ -240,13 +240,16 @@ def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Pat
             np.testing.assert_allclose([float(v) for v in got[1:]], expect[1:], atol=1e-6)
     # and the result agrees with the uninterrupted run within the fit-only σ (tracker noise and
     # repeatability): the robot's kinematic errors are common to both runs and cancel in the
-    # difference, so the headline σ (which includes them) would hide a resume error 5× larger
+    # difference, so the headline σ (which includes them) would hide a resume error 5× larger.
+    # The points measured after a resume draw fresh noise (the restarted mocks), so the
+    # difference has at most √2 × the fit's σ: 3√2 σ per component (a 0.5 mm shift is > 10 σ)
     fit_u = final["uncertainty_fit"]
     ref_res = result_of(ref)
+    lim = 3 * np.sqrt(2.0)
     d_t = np.array(final["tracker_from_base"])[:3, 3] - np.array(ref_res["tracker_from_base"])[:3, 3]
     d_p = np.array(final["tcp_mm"]) - np.array(ref_res["tcp_mm"])
-    assert np.all(np.abs(d_t) < 3 * np.array(fit_u["translation_std_mm"])), (d_t, fit_u)
-    assert np.all(np.abs(d_p) < 3 * np.array(fit_u["tcp_std_mm"])), (d_p, fit_u)
+    assert np.all(np.abs(d_t) < lim * np.array(fit_u["translation_std_mm"])), (d_t, fit_u)
+    assert np.all(np.abs(d_p) < lim * np.array(fit_u["tcp_std_mm"])), (d_p, fit_u)
     assert final["dry_run"]["truth_inside_95"] is True
 
 
