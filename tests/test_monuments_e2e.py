@@ -88,3 +88,31 @@ def test_a_0p2_mm_base_move_is_found_with_the_tracker_set_up_anew(tmp_path, cali
     d = check(tmp_path, calibration, "moved", placement=7, moved=[0.0, 0.2, 0.0])["drift"]
     assert d["verdict_short"] == "moved, significant", d["verdict"]
     assert d["shift_xyz_mm"][1] == pytest.approx(0.2, abs=max(0.05, d["shift_expanded_mm"][1]))
+
+
+def test_exit_codes_of_an_unattended_check(tmp_path, calibration):
+    """0 holds (above), 4 recalibrate, 3 a device fault (and the history says so), 2 bad input."""
+    from robcal.procedure.history import History
+
+    # 3: the beam stays broken beyond the retries: the check stops, resumable, and is recorded
+    p = config(tmp_path, "fault", placement=5)
+    fault = '\n[[mock.faults]]\ntarget = "tracker"\nkind = "beam_break"\ncount = 50\n'
+    p.write_text(p.read_text() + fault)
+    db = tmp_path / "h.sqlite"
+    r = robcal("check", str(p), "--calibration", str(calibration), "--dry-run", "--out",
+               str(tmp_path / "fault"), "--quiet", "--db", str(db))
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert "resum" in r.stderr
+    with History(str(db)) as h:
+        (rec,) = h.rows()
+    assert rec["exit_code"] == 3 and rec["verdict"].startswith("device fault: ")
+    assert rec["source"] == "stopped"
+    # 4: the base moved beyond the tolerance
+    res = check(tmp_path, calibration, "far", placement=5, moved=[0.9, 0.0, 0.0])
+    assert res["exit_code"] == 4
+    assert res["drift"]["verdict_short"] == "moved beyond the tolerance: recalibrate"
+    # 2: bad input, before anything moves
+    r = robcal("check", str(config(tmp_path, "bad")), "--calibration", str(tmp_path / "missing.json"),
+               "--dry-run", "--out", str(tmp_path / "bad"), "--quiet", "--no-db")
+    assert r.returncode == 2 and "cannot read the calibration" in r.stderr
+    assert not (tmp_path / "bad").exists()
