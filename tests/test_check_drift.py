@@ -122,3 +122,33 @@ def test_summary_json_for_a_mes(tmp_path, calibrated):
     assert js["moved"] == "moved beyond the tolerance: recalibrate"
     assert js["max_displacement_mm"] == pytest.approx(0.8, abs=0.05)
     assert json.loads(json.dumps(js, allow_nan=False)) == js
+
+
+def test_a_tcp_change_is_measured_where_the_check_turns_the_flange(tmp_path):
+    """Verification poses with clearly different flange orientations make a TCP change
+    observable: a reflector 0.3 mm off its calibrated place on the flange is measured."""
+    text = (DATA / "minimal.toml").read_text()
+    start = text.index("[procedure.verify_generate]")
+    end = text.index("[procedure.settle]")
+    poses = ("verify_poses = [\n  [1100.0, -300.0, 900.0, 20.0, 80.0, 10.0],\n"
+             "  [1100.0, 300.0, 900.0, -20.0, 70.0, -10.0],\n  [1300.0, -200.0, 1100.0, 30.0, 90.0, 40.0],\n"
+             "  [1300.0, 200.0, 1100.0, -30.0, 75.0, -40.0],\n  [1000.0, 0.0, 1200.0, 0.0, 65.0, 25.0],\n"
+             "  [1250.0, 0.0, 800.0, 10.0, 95.0, -30.0],\n  [1200.0, 100.0, 1000.0, 60.0, 60.0, 60.0],\n"
+             "  [1150.0, -100.0, 950.0, -60.0, 100.0, -60.0],\n]\n")
+    text = text[:start].replace("[procedure]\n", "[procedure]\n" + poses, 1) + text[end:]
+    p = tmp_path / "turning.toml"
+    p.write_text(text)
+    cfg = load_config(p)
+    robot = FakeRobot(cfg.safety)
+    cal = execute(cfg, tmp_path / "cal", tracker=FakeTracker(robot, seed=40), robot=robot, quiet=True)
+    finish_run(cfg, cal)
+    robot = FakeRobot(cfg.safety)
+    moved_tcp = TRUE_TCP_MM + np.array([0.0, 0.3, 0.0])
+    out = execute(cfg, tmp_path / "chk", tracker=FakeTracker(robot, seed=41, tcp_mm=moved_tcp), robot=robot,
+                  quiet=True, check=True)
+    d, _ = finish_check(cfg, out, load_calibration(tmp_path / "cal" / "result.json"), None)
+    d = d["drift"]
+    assert d["tcp_observable"] is True and d["test"]["dof"] == 9
+    assert d["significant"]
+    assert d["tcp_change_xyz_mm"] == pytest.approx([0.0, 0.3, 0.0], abs=0.08)
+    assert d["refit"]["tcp_mm"] == pytest.approx(list(moved_tcp), abs=0.3)
