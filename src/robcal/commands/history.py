@@ -128,8 +128,12 @@ def _history(args: argparse.Namespace) -> int:
 _WIDTH = {"utc": 20, "cell": 16, "kind": 11, "passed": 6, "moved": 22}
 
 
+def _w(c: str) -> int:
+    return max(_WIDTH.get(c, 9), len(c))
+
+
 def _head(c: str) -> str:
-    return c.ljust(_WIDTH.get(c, 9))
+    return c.ljust(_w(c))
 
 
 def _cell(c: str, v: Any) -> str:
@@ -141,4 +145,4 @@ def _cell(c: str, v: Any) -> str:
         s = f"{v:.1f}" if c.endswith("arcsec") else f"{v:.4f}"
     else:
         s = str(v)
-    return s if c == "verdict" else s[:_WIDTH.get(c, 9)].ljust(_WIDTH.get(c, 9))
+    return s if c == "verdict" else s[:_w(c)].ljust(_w(c))
