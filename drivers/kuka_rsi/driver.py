@@ -222,6 +222,7 @@ class KukaRsiRobot(Robot):
         host, port = self.bind()
         assert self._sock is not None
         self._proc, self._cmd, self._evt, self._shared = start_process(self._sock, self._loop_config())
+        log.info("kuka-rsi: waiting for the controller's frames on UDP %s:%d", host, port)
         self._evt_thread = threading.Thread(target=self._events, name=f"kuka-rsi-events-{port}",
                                             daemon=True)
         self._evt_thread.start()
