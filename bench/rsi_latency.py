@@ -79,6 +79,15 @@ def _procedure_work(stop: threading.Event, folder: Path, counts: dict[str, int])
     return threads
 
 
+def _steal_ms() -> float:
+    """Hypervisor steal time of all CPUs so far (ms; /proc/stat, Linux guests), or nan."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return float(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=400.0, help="seconds (default 400: 100 000 cycles)")
@@ -108,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = {"journal": 0, "solve": 0, "report": 0}
     moves = 0
     load0 = os.getloadavg()
+    steal0 = _steal_ms()
     with tempfile.TemporaryDirectory() as tmp:
         try:
             with robot:
@@ -140,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             for p in busy:
                 p.wait()
     load1 = os.getloadavg()
+    steal = _steal_ms() - steal0
     mock_counters: dict[str, object] = {}
     for line in out.decode().splitlines():
         if line.startswith("{"):
@@ -150,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         "procedure_work": counts, "real_time": {"rt_priority": stats.rt_priority,
                                                 "memory_locked": stats.memory_locked},
         "load_avg_start_end": [round(load0[0], 2), round(load1[0], 2)],
+        "hypervisor_steal_ms": round(steal, 1),
         "late_replies_controller": mock_counters.get("late"),
         "late_cycles_driver_view": stats.late_cycles, "missed_cycles": stats.missed_cycles,
         "held_cycles": stats.held_cycles, "stale_frames": stats.stale_frames,
@@ -166,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         q = result["latency_ms"]
         print(f"RSI bench: {stats.cycles} cycles at {stats.cycle_ms} ms in {args.duration:g} s, {moves} "
               f"moves; {args.busy} busy process(es); procedure work {counts}; load average "
-              f"{result['load_avg_start_end'][0]} → {result['load_avg_start_end'][1]}")
+              f"{result['load_avg_start_end'][0]} → {result['load_avg_start_end'][1]}, hypervisor steal "
+              f"{result['hypervisor_steal_ms']:g} ms")
         print(f"loop real time: SCHED_FIFO {stats.rt_priority or 'refused/off'}, memory locked: "
               f"{stats.memory_locked}")
         print(f"late replies (controller count): {result['late_replies_controller']}  held: "

@@ -611,9 +611,11 @@ class KukaRsiController:
                 t_due = now  # slip: this cycle starts now, its reply gets a full period
             deadline = t_due + period_ns
             out: list[tuple[int, bytes]] = []
+            delayed = False
             if take("drop") is None:
                 f = take("delay")
                 if f is not None:  # the network delays the frame; the controller's clock does not
+                    delayed = True
                     ms = float(getattr(f, "params", {}).get("delay_ms", 1.5 * c.cycle_ms / time_scale))
                     out.append((now + int(ms * 1e6), frame))
                 elif take("reorder") is not None and held is None:
@@ -638,6 +640,15 @@ class KukaRsiController:
                         sock.sendto(data, send_to)
                     except OSError:
                         pass  # nobody listening yet: the same as a lost datagram
+                    if data is frame and not delayed:
+                        t_sent = time.time_ns()
+                        if t_sent - t_due > period_ns // 2:
+                            # the mock itself was held up between building and sending: this
+                            # cycle starts when the frame left (the driver gets a full period)
+                            self.late_sends += 1
+                            t_due = t_sent
+                            deadline = t_sent + period_ns
+                    now = time.time_ns()
                 remaining = deadline - now
                 if remaining > 0:
                     wake = min(remaining, deferred[0][0] - now) if deferred else remaining
