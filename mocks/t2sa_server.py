@@ -218,15 +218,23 @@ class T2saMock:
         x, y, z, r = _nums(args, 4)
         if not self._ready():
             raise _Err(338, f"Instrument not ready: laser {self.laser}")
+        self._aim(np.array([x, y, z]))
         sim_sleep(self.cell, 1.5, self.stopping)
         if not self.cell.tracker.search(near_xyz_mm=np.array([x, y, z]), radius_mm=r):
             raise _Err(306, "Target not found")
         return "Target found"
 
     def _move(self, args: str | None, link: Link) -> str:
-        _nums(args, 3)
+        x, y, z = _nums(args, 3)
+        self._aim(np.array([x, y, z]))
         sim_sleep(self.cell, 0.5, self.stopping)
         return "READY"
+
+    def _aim(self, xyz: np.ndarray) -> None:
+        """The head turns towards ``xyz``: with monuments, a nest there comes into view."""
+        aim = getattr(self.cell, "aim_head", None)
+        if aim is not None and np.linalg.norm(xyz) > 0:
+            aim(xyz)
 
     def _lock_state(self, args: str | None, link: Link) -> str:
         return {"locked": "LOCKED", "prediction": "PREDICTION"}.get(self.cell.tracker.lock_state(), "NONE")
