@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import selectors
 import subprocess
 import sys
@@ -174,6 +175,49 @@ def leave_nothing_on_refusal(out_dir: str | Path) -> Iterator[None]:
         raise
 
 
+#: How a mock device reports why it stopped: a log line ``robcal.mocks.<module>: mock <device>:
+#: <reason>`` whose reason says it stopped (the RSI mock: "... - RSI stopped").
+_MOCK_LINE = re.compile(r"robcal\.mocks\.[\w.]+: (?P<text>mock [\w-]+: .*\bstopped\b.*)$")
+
+
+def mock_stop_reasons(log_path: str | Path, *, since: float = 0.0) -> list[str]:
+    """The stop reasons the mock devices wrote to ``log_path`` (their log) at or after ``since``
+    (``time.time()``), oldest first."""
+    out = []
+    try:
+        lines = Path(log_path).read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        m = _MOCK_LINE.search(line)
+        if not m:
+            continue
+        try:
+            stamp = time.mktime(time.strptime(line[:19], "%Y-%m-%d %H:%M:%S"))
+        except ValueError:
+            stamp = since
+        if stamp + 1.0 >= since:
+            out.append(m.group("text"))
+    return out
+
+
+def explain_mock_stop(out_dir: str | Path, exc: RobcalError, since: float) -> RobcalError:
+    """A run stopped by a fault while the mocks ran: journal what the mock devices said about it
+    and return the error with the mock's reason appended (the driver's own text kept)."""
+    reasons = mock_stop_reasons(Path(out_dir) / "mocks.log", since=since)
+    if not reasons:
+        return exc
+    from robcal.procedure.journal import Journal
+
+    jpath = Path(out_dir) / "journal.jsonl"
+    if jpath.exists():
+        with Journal(jpath) as j:
+            j.append({"type": "note", "source": "mocks.log", "text": f"the mock devices: {reasons[-1]}"})
+    new = type(exc)(f"{exc}; the mock devices said: {reasons[-1]} (mocks.log)")
+    new.__cause__ = exc
+    return new
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
             resume: bool = False, quiet: bool = False,
             subscribers: Sequence[Any] = ()) -> tuple[Path, list[str]]:
@@ -196,10 +240,13 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     truth = truth_of(cfg)
     t0 = time.monotonic()
     hint = resume_command("dry-run", out_dir, config=cfg.path)
-    with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir) as live:
-        outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
-                          subscribers=subscribers,
-                          resume_hint=hint)
+    started = time.time()
+    try:
+        with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir) as live:
+            outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
+                              subscribers=subscribers, resume_hint=hint)
+    except RobcalError as exc:
+        raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
     holder: dict[str, Any] = {}
 

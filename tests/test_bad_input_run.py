@@ -260,3 +260,46 @@ def test_driver_option_and_preflight_errors_name_the_file_and_table(
     assert rc == 2
     line = error_line(err)
     assert line.startswith(f"robcal: error: {far}: pre-flight:") and "sample[2]" in line
+
+
+def test_a_fault_in_a_dry_run_carries_the_mock_devices_reason(tmp_path: Path) -> None:
+    import time
+
+    from robcal.procedure.dryrun import explain_mock_stop, mock_stop_reasons
+
+    out = tmp_path / "run"
+    journal(out, DATA / "minimal.toml")
+    now = time.time()
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now))
+    old = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now - 3600))
+    (out / "mocks.log").write_text(
+        f"{old},100 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: an earlier run - RSI stopped\n"
+        f"{stamp},200 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: ready on 127.0.0.1:4000\n"
+        f"{stamp},300 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: Command gear torque A3: "
+        "following error 0.646° (discontinuous correction) - RSI stopped\n")
+    assert mock_stop_reasons(out / "mocks.log", since=now - 1) == [
+        "mock kuka-rsi: Command gear torque A3: following error 0.646° (discontinuous correction)"
+        " - RSI stopped"]
+    err = explain_mock_stop(out, RunStopped("robot move failed at step 6: kuka-rsi: no RSI frame for 1 s"),
+                            now - 1)
+    assert isinstance(err, RunStopped) and err.exit_code == 3
+    assert "no RSI frame for 1 s" in str(err) and "following error 0.646°" in str(err)
+    notes = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
+    assert notes[-1]["type"] == "note" and "following error 0.646°" in notes[-1]["text"]
+
+
+def test_a_robot_fault_on_hardware_says_where_to_look_and_what_the_link_showed(tmp_path: Path) -> None:
+    from robcal.commands.run import on_hardware
+    from robcal.errors import RobotFaultError
+
+    journal(tmp_path, DATA / "minimal.toml")
+    with open(tmp_path / "journal.jsonl", "a") as fh:
+        stats = {"cycles": 5000, "late_cycles": 7, "missed_cycles": 2, "latency_ms": {"p99": 1.36}}
+        fh.write(json.dumps({"type": "link_stats", "robot": stats}) + "\n")
+    with pytest.raises(RunStopped) as info, on_hardware(tmp_path):
+        try:
+            raise RobotFaultError("kuka-rsi: no RSI frame for 1 s")
+        except RobotFaultError as exc:
+            raise RunStopped("robot move failed at step 6: kuka-rsi: no RSI frame for 1 s") from exc
+    text = str(info.value)
+    assert "message window" in text and "late cycles 7" in text and "latency p99 1.36 ms" in text

@@ -281,6 +281,9 @@ at_s = 150.0
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     assert "resumable" in r.stderr and "Traceback" not in r.stderr
+    # the mock controller's own reason, in the error and the journal
+    assert "the mock devices said: mock kuka-rsi: RSI stopped by the controller" in r.stderr
+    assert "fault injection: controller_stop" in (out / "journal.jsonl").read_text()
     got = measured(out)
     assert 0 < len(got) < 20
     assert not (out / "result.json").exists()

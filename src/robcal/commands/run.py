@@ -87,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
         refuse_foreign_resume(out / JOURNAL, "run", cfg.sha256)
     else:
         out = Path(args.out) if args.out else default_out_dir(cfg)
-    with leave_nothing_on_refusal(out):
+    with leave_nothing_on_refusal(out), on_hardware(out):
         outcome = execute(cfg, out, resume=bool(args.resume), quiet=args.quiet,
                           resume_hint=resume_command("run", out),
                           subscribers=stop_recorders(args, "calibration", cfg.name, out))
@@ -209,6 +209,57 @@ def register_check(sub: Any) -> None:
     p.set_defaults(func=_check)
 
 
+@contextlib.contextmanager
+def on_hardware(out: Path) -> Any:
+    """A run on real devices stopped by a robot fault: say where the controller's own reason is
+    and what the link statistics showed (the last ``link_stats`` of the journal)."""
+    from robcal.errors import DeviceTimeoutError, RobotFaultError
+    from robcal.procedure.runner import RunStopped
+
+    try:
+        yield
+    except RunStopped as exc:
+        if not isinstance(exc.__cause__, RobotFaultError | DeviceTimeoutError):
+            raise
+        hint = "the controller's message window (KUKA smartPAD, UR log tab) says why it stopped"
+        stats = _last_link_stats(out / "journal.jsonl")
+        if stats:
+            hint += f"; the link showed {stats}"
+        raise RunStopped(f"{exc}; {hint}") from exc.__cause__
+
+
+def _last_link_stats(journal: Path) -> str:
+    try:
+        lines = journal.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        with contextlib.suppress(ValueError):
+            rec = json.loads(line)
+            if (isinstance(rec, dict) and rec.get("type") == "link_stats"
+                    and isinstance(rec.get("robot"), dict)):
+                st = rec["robot"]
+                keys = ("cycles", "late_cycles", "missed_cycles", "stale_frames", "malformed_frames",
+                        "strangers", "requests", "errors", "reconnects")
+                parts = [f"{k.replace('_', ' ')} {st[k]}" for k in keys if isinstance(st.get(k), int)]
+                lat = st.get("latency_ms")
+                if isinstance(lat, dict) and isinstance(lat.get("p99"), int | float):
+                    parts.append(f"latency p99 {lat['p99']:.2f} ms")
+                return ", ".join(parts)
+    return ""
+
+
+@contextlib.contextmanager
+def explained(out: Path, started: float) -> Any:
+    """A fault while the mocks ran carries the mock devices' own reason (procedure.dryrun)."""
+    from robcal.procedure.dryrun import explain_mock_stop
+
+    try:
+        yield
+    except RobcalError as exc:
+        raise explain_mock_stop(out, exc, started) from exc.__cause__
+
+
 def _check(args: argparse.Namespace) -> int:
     import time
 
@@ -246,9 +297,10 @@ def _check(args: argparse.Namespace) -> int:
                           dry_run=args.dry_run)
     prov = {"check": True, "calibration": str(args.calibration)}
     subs = stop_recorders(args, "check", cfg.name, out)
+    started = time.time()
     with leave_nothing_on_refusal(out):
         if args.dry_run:
-            with mocked(cfg, out) as live:
+            with explained(out, started), mocked(cfg, out) as live:
                 outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                                   devices_config=live, extra_provenance=prov, resume_hint=hint,
                                   subscribers=subs, calibration=calibration)
