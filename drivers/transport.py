@@ -229,6 +229,11 @@ class LineStream:
                 port.timeout = min(remaining, 0.5)
                 waiting = port.in_waiting
                 chunk = port.read(max(1, min(waiting, _CHUNK)))
+                if chunk and len(chunk) < _CHUNK:
+                    # socket:// reports in_waiting as 0/1: take whatever else has arrived at once
+                    # instead of one byte per call (a flood costs one read per chunk, not per byte)
+                    port.timeout = 0
+                    chunk += port.read(_CHUNK - len(chunk))
             except (OSError, serial.SerialException) as exc:
                 raise ConnectionLostError(f"{self.url}: link lost while reading: {exc}") from exc
             if chunk:
