@@ -28,7 +28,7 @@ from robcal.geometry import Pose
 from robcal.kinematics import nominal
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Plan
-from robcal.procedure.steps import Measure, MeasuredPoint, Move, Settle, pose_to_json
+from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md
@@ -66,7 +66,9 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
 
     A settle is answered as if the robot had reached the last move's target exactly; a
     measurement with a point at that flange pose (the flange position standing in for the
-    tracker's). A plan that moves nowhere before it settles or measures is refused.
+    tracker's); a checkpoint or a note needs nothing. A plan that settles or measures before it
+    moves anywhere, or that yields a step type the simulation does not know (it could move the
+    robot unchecked: add it here when adding it to the runner), is refused.
     """
     run = SimulatedRun()
     response: Any = None
@@ -90,6 +92,9 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
                                          repeat=step.repeat, base_from_flange=pose,
                                          joints_rad=np.zeros(0), tracker_mm=pose.translation_mm.copy(),
                                          robot={"simulated": True}, tracker={"simulated": True})
+        elif not isinstance(step, Checkpoint | Note):
+            raise ConfigError(f"the pre-flight cannot check a {type(step).__name__} step "
+                              f"({step!r}): it does not know what it does")
     raise ConfigError(f"the plan did not end within {max_steps} steps")
 
 

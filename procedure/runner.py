@@ -137,12 +137,12 @@ def log_records(record: Record) -> None:
 
 
 class Runner:
-    """Executes a plan. ``subscribers`` get every record after the journal (default: the log);
-    ``progress`` is the shorthand for adding a :class:`Progress` bar."""
+    """Executes a plan. Every record goes to the journal, then the log, then ``subscribers`` (a
+    history database, a UI); ``progress`` is the shorthand for adding a :class:`Progress` bar."""
 
     def __init__(self, cfg: RunConfig, tracker: Tracker, robot: Robot, journal: Journal, *,
                  replay: JournalState | None = None, progress: Progress | None = None,
-                 subscribers: Iterable[Subscriber] = (log_records,),
+                 subscribers: Iterable[Subscriber] = (),
                  sleep: Callable[[float], None] = time.sleep,
                  resume_hint: str = "robcal run --resume RUN_DIR") -> None:
         self.cfg = cfg
@@ -150,7 +150,7 @@ class Runner:
         self.robot = robot
         self.journal = journal
         self.replay = replay
-        self.subscribers: list[Subscriber] = [JournalSubscriber(journal), *subscribers]
+        self.subscribers: list[Subscriber] = [JournalSubscriber(journal), log_records, *subscribers]
         if progress is not None:
             self.subscribers.append(progress)
         self.sleep = sleep

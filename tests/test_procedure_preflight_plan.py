@@ -77,3 +77,25 @@ def test_the_run_refuses_a_plan_whose_added_move_leaves_the_box_before_any_motio
         session.execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
     assert robot.moves == 0 and not (tmp_path / "run" / "journal.jsonl").exists()
 
+
+
+def test_a_step_type_the_preflight_cannot_simulate_is_refused_before_motion() -> None:
+    from dataclasses import dataclass
+
+    from robcal.errors import ConfigError
+
+    @dataclass(frozen=True)
+    class MoveJoints:  # a step that would move the robot in a way the pre-flight cannot check
+        joints_deg: tuple[float, ...]
+
+        def to_json(self) -> dict:
+            return {"kind": "move_joints", "joints_deg": list(self.joints_deg)}
+
+    def plan(cfg, targets):
+        points = yield from full_calibration(cfg, targets)
+        yield MoveJoints((0.0, -90.0, 90.0, 0.0, 0.0, 0.0))
+        return points
+
+    cfg = load_config(DATA / "minimal.toml")
+    with pytest.raises(ConfigError, match="cannot check a MoveJoints step"):
+        preflight(cfg, plan(cfg, resolve_targets(cfg.procedure)))
