@@ -66,9 +66,10 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
 
     A settle is answered as if the robot had reached the last move's target exactly; a
     measurement with a point at that flange pose (the flange position standing in for the
-    tracker's); a checkpoint or a note needs nothing. A plan that settles or measures before it
-    moves anywhere, or that yields a step type the simulation does not know (it could move the
-    robot unchecked: add it here when adding it to the runner), is refused.
+    tracker's); a checkpoint, a note or a step type that declares ``moves_robot = False`` (e.g.
+    a tracker-only measurement) is answered with None. A plan that settles or measures before it
+    moves anywhere, or that yields another step type (it could move the robot unchecked: teach
+    it to this function when adding it to the runner), is refused.
     """
     run = SimulatedRun()
     response: Any = None
@@ -92,7 +93,7 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
                                          repeat=step.repeat, base_from_flange=pose,
                                          joints_rad=np.zeros(0), tracker_mm=pose.translation_mm.copy(),
                                          robot={"simulated": True}, tracker={"simulated": True})
-        elif not isinstance(step, Checkpoint | Note):
+        elif not (isinstance(step, Checkpoint | Note) or getattr(type(step), "moves_robot", True) is False):
             raise ConfigError(f"the pre-flight cannot check a {type(step).__name__} step "
                               f"({step!r}): it does not know what it does")
     raise ConfigError(f"the plan did not end within {max_steps} steps")
