@@ -4,6 +4,7 @@ afterwards."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import time
@@ -113,3 +114,47 @@ def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> N
         regs = c.read_holding_registers(128, 8)
         c.close()
         assert regs is not None and regs[0] == 1  # map_version
+
+
+def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
+    """RTDE packets a stranger may send (too short, wrong sizes, unknown types, random bytes):
+    the mock answers a good client afterwards and no serving thread failed."""
+    import struct
+
+    from robcal.mocks.ur_controller.controller import (
+        T_DATA,
+        T_IN,
+        T_OUT,
+        T_START,
+        V_REQ,
+        UrController,
+        UrControllerConfig,
+    )
+
+    def pkt(ptype: int, body: bytes) -> bytes:
+        return struct.pack(">HB", len(body) + 3, ptype) + body
+
+    with UrController(cell, UrControllerConfig(host="auto")) as ctl:
+        address = (ctl.host, ctl.config.rtde_port)
+        rng = np.random.default_rng(2)
+        bad = [pkt(T_OUT, b""), pkt(T_OUT, b"\x00\x01"), pkt(T_OUT, struct.pack(">d", float("nan")) + b"x"),
+               pkt(T_IN, b"\xff" * 40), pkt(T_DATA, b"\x07"), pkt(T_START, b""), pkt(V_REQ, b""),
+               pkt(0, b"zz"), struct.pack(">HB", 2, V_REQ), struct.pack(">HB", 65535, T_DATA) + b"\x01" * 100,
+               rng.integers(0, 256, 5000, dtype=np.uint8).tobytes()]
+        for data in bad:
+            with socket.create_connection(address, timeout=5) as s:
+                s.sendall(data)
+                time.sleep(0.05)
+        for port, flood in ((ctl.config.dashboard_port, b"x" * 1_000_000),
+                            (ctl.config.script_port, b"def f():\n" + b"  y = 1\n" * 700_000)):
+            with socket.create_connection((ctl.host, port), timeout=5) as s, \
+                    contextlib.suppress(OSError):
+                s.sendall(flood)  # the mock closes the connection part-way
+        time.sleep(0.3)
+        with socket.create_connection(address, timeout=5) as s:
+            s.sendall(pkt(V_REQ, struct.pack(">H", 2)))
+            head = s.recv(3)
+            size, ptype = struct.unpack(">HB", head)
+            body = s.recv(size - 3)
+        assert ptype == V_REQ and body == b"\x01"
+        assert ctl.thread_errors == []

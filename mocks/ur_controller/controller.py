@@ -73,6 +73,10 @@ from robcal.mocks.ur_controller.motion import ROTATION_LEVER_M, Profile
 log = logging.getLogger(__name__)
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
+#: Bounds on what a client may send without an end: a control script is tens of kB; a dashboard
+#: command a few bytes. More is garbage, and the connection is closed (memory stays bounded).
+MAX_PROGRAM_CHARS = 4_000_000
+MAX_DASHBOARD_LINE = 8192
 
 # RTDE package types (the guide)
 V_REQ, V_CTRL, T_MSG, T_DATA, T_OUT, T_IN, T_START, T_PAUSE = (
@@ -428,7 +432,14 @@ class UrController:
                 body = _recv_exact(sock, size - 3, self.stopping) if size > 3 else b""
                 if body is None:
                     return
-                self._rtde_request(conn, ptype, body)
+                try:
+                    self._rtde_request(conn, ptype, body)
+                except (struct.error, ValueError, IndexError, KeyError) as exc:
+                    # a package that does not follow the guide (too short, bad fields): the
+                    # controller drops that client; the mock keeps serving everyone else
+                    log.error("mock UR: malformed RTDE package type %d from client %d (%s); "
+                              "connection closed", ptype, conn.id, exc)
+                    return
         finally:
             conn.close()
             with self._lock:
@@ -890,6 +901,10 @@ class UrController:
                 if not data:
                     return
                 buf += data.decode("utf-8", "replace")
+                if len(buf) > MAX_PROGRAM_CHARS:  # no program end in sight: not a program
+                    log.error("mock UR: %d characters on the script port without a complete "
+                              "program; connection closed", len(buf))
+                    return
                 while True:
                     prog, buf = _take_program(buf)
                     if prog is None:
@@ -980,6 +995,10 @@ class UrController:
                 if not data:
                     return
                 buf += data
+                if b"\n" not in buf and len(buf) > MAX_DASHBOARD_LINE:
+                    log.error("mock UR: dashboard line longer than %d bytes; connection closed",
+                              MAX_DASHBOARD_LINE)
+                    return
                 while b"\n" in buf:
                     line, buf = buf.split(b"\n", 1)
                     cmd = line.decode("utf-8", "replace").strip()
