@@ -8,6 +8,11 @@ Record types (field ``type``):
 - ``checkpoint``: everything up to ``seq`` is complete; a resume restarts after it.
 - ``fault``: an error met at a step (beam break, robot fault), with what was done about it.
 - ``note``: free text. ``stop``: why the run ended (completed, interrupted, fault).
+- ``link_stats``: the robot link's statistics at the end of a session (``Robot.link_stats()``;
+  only from back-ends that keep them).
+
+The records are the runner's (:mod:`robcal.procedure.runner`): the journal is its first
+subscriber and fsyncs each one before the runner goes on.
 
 A SIGKILL can leave the last line truncated; :func:`read_journal` ignores an incomplete last
 line (and only that: a malformed line elsewhere is an error naming the line).
