@@ -144,6 +144,48 @@ def _modbus_values():  # type: ignore[no-untyped-def]
     return _VALUES
 
 
+class _Sink:
+    """A socket stand-in for the mock's RTDE connection: replies are dropped."""
+
+    def sendall(self, data: bytes) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def shutdown(self, how: int) -> None:
+        pass
+
+
+_UR: list[object] = []
+
+
+def ur_rtde_packets(data: bytes) -> object:
+    """RTDE packets as a client (or a stranger) sends them to the UR mock: every package is
+    handled or refused the way the mock's connection loop does (a malformed one closes that
+    client); nothing else may escape."""
+    import struct
+
+    from robcal.mocks.ur_controller import controller as urc
+
+    if not _UR:
+        from robcal.mocks.cell import Cell
+
+        _UR.append(urc.UrController(Cell.default(seed=0, robot="ur5e")))
+    ctl = _UR[0]
+    conn = urc._RtdeConn(1, _Sink())  # type: ignore[arg-type]
+    i = 0
+    while i + 3 <= len(data) and not conn.closed:
+        size, ptype = struct.unpack(">HB", data[i:i + 3])
+        body = data[i + 3:i + max(size, 3)]
+        i += max(size, 3)
+        try:
+            ctl._rtde_request(conn, ptype, body)  # type: ignore[attr-defined]
+        except (struct.error, ValueError, IndexError, KeyError):
+            conn.close()  # what the mock's loop does with a malformed package
+    return conn
+
+
 # ---- files ---------------------------------------------------------------------------------
 
 def journal(data: bytes) -> object:
@@ -246,6 +288,11 @@ def targets() -> list[Target]:
         Target("run_config", run_config, _read(*configs)),
         Target("cell_config", cell_config, _read(*cells)),
         Target("calibration", calibration, [_calibration_seed()]),
+        Target("ur_rtde_packets", ur_rtde_packets,
+               [b"\x00\x05V\x00\x02", b"\x00\x03v",
+                b"\x00\x22O" + bytes.fromhex("407f400000000000") + b"timestamp,actual_q,actual_TCP_pose"[:22]
+                + b"\x00\x03S",
+                b"\x00\x1bIinput_double_register_24\x00\x05U\x01\x00"]),
         Target("csv_pairs", csv_pairs, _read(ROOT / "configs" / "examples" / "paper_table1_pairs.csv")),
         Target("csv_measurements", csv_measurements,
                _read(ROOT / "configs" / "examples" / "example_measurements.csv")),
