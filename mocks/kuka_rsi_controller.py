@@ -45,6 +45,9 @@ it could not send a frame on time (a starved process), the schedule slips: the n
 a full period after this one left, never in a burst, so the driver always has a whole cycle to
 answer and a slow mock stretches robot time instead of blaming the driver.
 
+Why one module of ~740 lines: one device; its per-cycle loop and the arm dynamics share the
+cycle's state (one closure), and the wire format must stay apart from the driver's codec.
+
 This module encodes and parses the wire format itself: it must not import robcal.drivers.
 """
 

@@ -30,6 +30,10 @@ brought the arm to rest within the limits and sent Stop. After that the driver s
 ``$TOOL = $NULLFRAME`` (and ``$BASE = $NULLFRAME`` for the robot root frame), which is the setup
 this driver documents (docs/kuka-rsi.md); ``AIPos`` are the axis angles. Both are actual values.
 
+Why one module of ~600 lines: it is one class, the Robot side of one state machine (life cycle
+of the loop process, its events, readings, moves); the pieces that stand alone (options,
+planning, statistics, the loop, the codec) are modules of their own.
+
 KUKA mm / degrees / A-B-C are converted only in this package (:mod:`.planner` for corrections).
 """
 

@@ -36,6 +36,10 @@ parent going away replaces the playback by a jerk-limited stop from the held sta
 (:class:`~robcal.drivers.kuka_rsi.trajectory.Stopper`, the configured acceleration and jerk per
 component); after a fault, and on close, ``<Stop>1</Stop>`` follows once the arm is at rest.
 
+Why one module of ~550 lines: the loop process imports only this module (and the codec,
+ruckig, numpy), so everything it runs is here: the shared-memory layout, the per-cycle state
+machine and the process entry point.
+
 Shared memory (:class:`Shared`) holds the newest frame (seqlock), the counters, the latency ring
 and the plan rows; a pipe carries the few commands and events.
 """
@@ -491,13 +495,16 @@ class RsiLoop:
         while not self.quit:
             events = poller.poll(50)
             for fd, _ev in events:
-                if fd == sfd and not self.over:
-                    self.on_datagrams()
-                elif fd == cfd:
-                    self.on_command()
-                    if self.cmd is None:
-                        poller.unregister(cfd)
-                        cfd = -1
+                try:
+                    if fd == sfd and not self.over:
+                        self.on_datagrams()
+                    elif fd == cfd:
+                        self.on_command()
+                        if self.cmd is None:
+                            poller.unregister(cfd)
+                            cfd = -1
+                except Exception as exc:  # a bug in one cycle: stop within the limits, then Stop
+                    self._fault("lost", f"kuka-rsi: real-time loop error: {exc!r}")
             self.tick_timeout()
             if self.over and self.cmd is None:
                 return  # the parent is gone and the session has ended
