@@ -231,8 +231,8 @@ def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Pat
     for before in (before_first, before_second):
         for m in before[:-1]:  # the last one may not have reached its checkpoint
             i = final["point_labels"].index(m["label"])
-            expect = [m["phase"], *m["base_from_flange"]["translation_mm"],
-                      *m["base_from_flange"]["quat_wxyz"],
+            flange = m["robot"]["base_from_flange"]  # the settled reading the plan was answered with
+            expect = [m["phase"], *flange["translation_mm"], *flange["quat_wxyz"],
                       m["tracker"]["x_mm"], m["tracker"]["y_mm"], m["tracker"]["z_mm"]]
             got = [rows[i][c] for c in ("phase", "robot_x", "robot_y", "robot_z", "robot_qw", "robot_qx",
                                         "robot_qy", "robot_qz", "tracker_x", "tracker_y", "tracker_z")]
