@@ -17,6 +17,7 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import (
     ConfigError,
     ConnectionLostError,
+    EmergencyStopError,
     ProgramStoppedError,
     ProtectiveStopError,
     RemoteControlError,
@@ -304,3 +305,27 @@ def test_a_silent_controller_costs_a_bounded_wait_and_freezes_nothing() -> None:
     # this process kept running meanwhile: no gap of the ticker longer than half a second
     gaps = np.diff([t0, *[x for x in ticks if x > t0]])
     assert len(gaps) > 20 and gaps.max() < 0.5
+
+
+@needs_ur_rtde
+def test_program_stopped_and_emergency_stop_are_typed() -> None:
+    with MockUr("--version", "5.11") as m:
+        r = open_robot("ur-rtde", {"host": m.host})
+        with r:
+            start = r.read_pose().base_from_flange
+            m.fault("program_stop")  # the operator stops the program on the pendant
+            time.sleep(0.2)
+            with pytest.raises(ProgramStoppedError, match=r"control program on \S+ is STOPPED"):
+                r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 20.0])),
+                              speed_mm_s=50)
+        with open_robot("ur-rtde", {"host": m.host}) as r:  # a new session uploads the script again
+            m.fault("emergency_stop")
+            time.sleep(0.2)
+            st = r.status()
+            assert st.emergency_stop and not st.ok
+            with pytest.raises(EmergencyStopError, match="emergency stop"):
+                r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 20.0])),
+                              speed_mm_s=50)
+        with pytest.raises(EmergencyStopError, match="release it, power on and release the brakes"):
+            open_robot("ur-rtde", {"host": m.host}).connect()
+        assert not {"power on", "brake release"} & set(m.state()["dashboard"])

@@ -68,7 +68,7 @@ def test_protective_stop_mid_run_stops_resumably_and_the_resume_completes(tmp_pa
 [[mock.faults]]
 target = "robot"
 kind = "protective_stop"
-at_s = 240.0
+params = { after_moves = 20, after_move_s = 0.1 }
 """)
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
@@ -93,8 +93,7 @@ def test_stalled_stream_is_detected_and_stops_the_run(tmp_path: Path) -> None:
 [[mock.faults]]
 target = "robot"
 kind = "stall"
-at_s = 240.0
-duration_s = 100.0
+params = { after_moves = 20, for_s = 40.0 }
 """)
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")

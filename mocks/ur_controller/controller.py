@@ -31,15 +31,16 @@ comes from the *nominal* model (what a factory-calibrated controller believes) c
 active TCP offset, while the tracker mock sees the cell's true arm. Units on the wire are UR's
 (m, rad, rotation vectors); the cell works in mm.
 
-**Faults** (``cell.faults``, target ``"robot"``): ``protective_stop`` (during a move, at least
-``after_move_s`` of robot time into it: the arm stops, ``safety_status_bits`` bit 2, the
-program pauses inside its move), ``emergency_stop`` (bits 6 and 7,
-power off, program stopped), ``program_stop`` (the operator stops the program), ``stall`` (a
-time window without data packets), ``disconnect`` (every RTDE and dashboard connection is
-closed), ``refuse_script`` (a program upload is ignored; ``variant = "close"``: the script
-port closes the connection), ``remote_off`` (the pendant switched to local control: the
-dashboard says so and uploads are refused). Counted faults are consumed when they apply;
-``stall`` needs ``duration_s``.
+**Faults** (``cell.faults``, target ``"robot"``; a counted fault with ``after_moves = N``
+waits until the controller has started N moves, an event rather than a time):
+``protective_stop`` (during a move, at least ``after_move_s`` of robot time into it: the arm
+stops, ``safety_status_bits`` bit 2, the program pauses inside its move), ``emergency_stop``
+(bits 6 and 7, power off, program stopped), ``program_stop`` (the operator stops the program),
+``stall`` (no data packets: in a time window given by ``duration_s``, or counted, for
+``for_s`` seconds of robot time), ``disconnect`` (every RTDE and dashboard connection is
+closed), ``refuse_script`` (a program upload is ignored; ``variant = "close"``: the script port
+closes the connection), ``remote_off`` (the pendant switched to local control: the dashboard
+says so and uploads are refused). Counted faults are consumed when they apply.
 
 The mock never imports robcal.drivers: it is written from the protocol documents.
 """
@@ -331,6 +332,8 @@ class UrController:
         self.stalled = False
         self._control_port = 0
         self.last_program = ""
+        self.moves_started = 0
+        self._stall_until = -math.inf
 
     # ---- life cycle ---------------------------------------------------------------------
     @property
@@ -565,7 +568,8 @@ class UrController:
                 q = self.cell.robot.joints_rad
                 self.qd = (q - self.q_prev) / dt
                 self.q_prev = q
-                stalled = self.cell.faults.active("robot", "stall") is not None
+                stalled = (self.cell.faults.active("robot", "stall") is not None
+                           or self.t < self._stall_until)
                 if stalled != self.stalled:
                     log.warning("mock UR: data stream %s", "stalled" if stalled else "resumed")
                     self.stalled = stalled
@@ -629,26 +633,38 @@ class UrController:
         return (flange @ Pose.from_ur(self.tcp_offset)).to_ur()
 
     # ---- faults ---------------------------------------------------------------------------
+    def _take(self, kind: str) -> Any:
+        """A pending counted fault of ``kind`` that is due: its ``at_s`` (cell time) has come and,
+        with ``after_moves = N``, the controller has started N moves (an event, not a time)."""
+        faults = self.cell.faults
+        pending = [f for f in faults.pending("robot", kind) if f.duration_s is None]
+        if not pending or self.moves_started < int(pending[0].params.get("after_moves", 0)):
+            return None
+        return faults.take("robot", kind)
+
     def _faults_tick(self) -> None:
         faults = self.cell.faults
         m = self.move
         if m is not None and not self.safety_bits & (1 << SAFETY_BIT_PROTECTIVE):
             pending = faults.pending("robot", "protective_stop")
             if pending and m.t >= float(pending[0].params.get("after_move_s", 0.0)) \
-                    and faults.take("robot", "protective_stop") is not None:
+                    and self._take("protective_stop") is not None:
                 self._protective_stop("injected fault")
-        if faults.take("robot", "emergency_stop") is not None:
+        f = self._take("stall")
+        if f is not None:  # a counted stall: no data packets for for_s of robot time
+            self._stall_until = self.t + float(f.params.get("for_s", 3.0))
+        if self._take("emergency_stop") is not None:
             log.warning("mock UR: emergency stop")
             self._halt_motion(decel_factor=20.0)
             self.safety_bits = (1 << SAFETY_BIT_ROBOT_ESTOP) | (1 << SAFETY_BIT_ESTOP)
             self.safety_mode = SAFETY_MODE_ROBOT_EMERGENCY_STOP
             self.robot_mode = ROBOT_MODE_POWER_OFF
             self._end_program(RUNTIME_STOPPED, "emergency stop")
-        if self.runtime_state == RUNTIME_PLAYING and faults.take("robot", "program_stop") is not None:
+        if self.runtime_state == RUNTIME_PLAYING and self._take("program_stop") is not None:
             log.warning("mock UR: program stopped (as from the pendant)")
             self._halt_motion()
             self._end_program(RUNTIME_STOPPED, "program stopped")
-        if faults.take("robot", "disconnect") is not None:
+        if self._take("disconnect") is not None:
             log.warning("mock UR: dropping every RTDE and dashboard connection")
             for c in list(self._rtde):
                 c.close()
@@ -746,6 +762,7 @@ class UrController:
             self._runtime_error(f"{kind}: {exc}")
             return
         self.move = move
+        self.moves_started += 1
         if is_async:
             self._signal_async(0)
         else:
