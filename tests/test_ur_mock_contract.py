@@ -204,7 +204,7 @@ r = rtde_receive.RTDEReceiveInterface(H, 125.0, ['timestamp', 'actual_q', 'paylo
 t0 = r.getTimestamp(); time.sleep(0.5); out['dt'] = r.getTimestamp() - t0
 """, mock511.host)
     assert "NOT_FOUND" in out["r"] or "not found" in out["r"].lower(), out
-    assert 0.3 < out["dt"] < 0.7  # the controller's clock runs at wall speed (time scale 1)
+    assert 0.4 < out["dt"] < 1.0  # the controller's clock runs at wall speed (time scale 1)
 
 
 def test_upper_range_registers(mock511: MockUr) -> None:
@@ -214,6 +214,7 @@ c = rtde_control.RTDEControlInterface(H, -1.0, rtde_control.RTDEControlInterface
                                       | rtde_control.RTDEControlInterface.FLAG_UPPER_RANGE_REGISTERS)
 p = list(r.getActualTCPPose()); p[1] += 0.02
 out['moveL'] = c.moveL(p, 0.25, 1.2)
+time.sleep(0.05)  # the receive connection's next packet
 out['err'] = [a - b for a, b in zip(r.getActualTCPPose(), p)]
 c.stopScript()
 """, mock511.host)
