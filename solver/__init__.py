@@ -6,6 +6,7 @@ See docs/solver.md for the mathematics and the conventions.
 
 from robcal.geometry import Pose
 from robcal.solver.calibrate import Calibration, Measurements, Sequential, calibrate
+from robcal.solver.identify import Identification, identify
 from robcal.solver.initial import InitialRotation, initial_rotation, orthonormalize
 from robcal.solver.joint import JointFit, adjust_joint
 from robcal.solver.montecarlo import MonteCarloResult, monte_carlo_rigid, run_monte_carlo
@@ -22,6 +23,7 @@ __all__ = [
     "Calibration",
     "Chi2Test",
     "CrossCheck",
+    "Identification",
     "InitialRotation",
     "JointFit",
     "Measurements",
@@ -42,6 +44,7 @@ __all__ = [
     "cross_check",
     "fit_rigid",
     "fit_rigid_batch",
+    "identify",
     "initial_rotation",
     "monte_carlo_rigid",
     "orthonormalize",

@@ -1,0 +1,549 @@
+"""Kinematic identification: the arm's geometric errors jointly with the base pose and the TCP.
+
+The model extends the joint adjustment (:mod:`robcal.solver.joint`): tracker point i is
+
+    y_i = R · FK(q_i; x) · p + t
+
+with (R, t) = tracker_from_base, p the TCP (mm, flange frame), q_i the recorded joints and x the
+arm's geometric errors in the parametrisation of :meth:`robcal.kinematics.Kinematics.with_errors`
+(joint zero offsets rad, link-vector shifts mm, two axis tilts rad per joint; the uncertainty
+budget and the simulated arm use the same vector). That vector is redundant by construction
+(e.g. the first origin's shift is a base translation, the tool shift a TCP shift, a shift along
+two parallel axes is one shift), so the parameters are chosen from the data, observability first:
+
+1. The whitened Jacobian A (rows Lᵀ J with W = L Lᵀ the tracker's polar-noise weights) is
+   evaluated at the base + TCP fit on the nominal arm. The kinematic columns are scaled by their
+   prior σ (so a column's squared norm is information in units of 1/prior variance) and the base
+   and TCP columns, which are always estimated, are projected out.
+2. A parameter is *redundant* when the base, the TCP and the parameters before it in the
+   vector's order (joint offsets, link shifts, tilts: so a redundant set keeps its most
+   meaningful member, e.g. the A2 zero offset rather than an A1 tilt) reproduce its column to
+   ``structural_rtol`` of the largest column (Gram-Schmidt): no pose set identifies it. Of the
+   rest, QR with column pivoting picks greedily; |R_jj|² is the information parameter j adds to
+   those already chosen, in prior units, and a parameter is *poorly observed* when
+   |R_jj|² < ``info_threshold`` (the data would tell less than the
+   prior does, scaled: with the default 10 an identified parameter's conditional σ is at most
+   prior σ / √10 ≈ 0.32 prior σ). Both are fixed to nominal (zero error) and reported by name;
+   the right singular vectors of the small singular values name the unidentifiable combinations.
+3. Weighted Gauss-Newton over (δθ, δt, δp, x_identified) with the gross-error test of
+   :mod:`robcal.solver.outliers` (data snooping on normalised residuals), the Jacobian of the
+   kinematic part by central differences of the batched forward kinematics.
+4. Covariances: the fit's own (noise: (Aᵀ A)⁻¹, scaled by the variance factor when the noise is
+   unknown) and that of the fixed parameters' prior propagated through the fit
+   (G diag(σ_fixed²) Gᵀ with G = (Aᵀ A)⁻¹ Aᵀ A_fixed): their sum is what the truth is inside.
+   The redundant parameters are in that budget too: a first-origin shift moves the identified
+   base by exactly that shift, a tool shift the TCP, so the budget says how far the identified
+   base is from the drawn one; :func:`kinematic_base` gives the frame they are absorbed into.
+
+The condition number and the Borm-Menq observability index O₁ = (σ₁···σ_k)^(1/k) / √m are those
+of the whitened, scaled Jacobian of the identified parameters (base rotation scaled by 1 mrad,
+translations and TCP by 1 mm, kinematics by their prior σ), m = 3 × the points used.
+
+Elastic deflection (gravity, payload) and thermal growth are not in the model: they appear in
+the residuals as pose-dependent (elastic: correlated with the gravity torque on A2/A3) or
+time-dependent (thermal: drift along the measurement order) structure, which the self-check
+of the budget and the verification points see as a variance larger than the noise model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike
+
+from robcal.errors import DegenerateGeometryError, SolverError
+from robcal.geometry import Pose, exp_so3, rotations_about_axes, skew
+from robcal.kinematics import Kinematics
+from robcal.solver._arrays import BoolArray, FloatArray, readonly
+from robcal.solver._gn import GNResult
+from robcal.solver.joint import JointFit, adjust_joint
+from robcal.solver.noise import TrackerNoise, weights_from_covariance
+from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
+
+#: default threshold on a parameter's conditional information in prior units (see module doc)
+INFO_THRESHOLD = 10.0
+#: relative size of |R_jj| below which a parameter is structurally redundant
+STRUCTURAL_RTOL = 1e-7
+#: scales of the always-estimated parameters for the condition number: rad, mm, mm
+_BASE_SCALES = np.array([1e-3] * 3 + [1.0] * 3 + [1.0] * 3)
+_FD_STEP = {"offset": 1e-6, "shift": 1e-4, "tilt": 1e-6}  # central differences: rad, mm, rad
+_AXES = "xyz"
+
+
+def parameter_names(arm: Kinematics) -> list[str]:
+    """Names of the entries of :meth:`Kinematics.with_errors`'s vector, in its order."""
+    n = arm.n_joints
+    names = [f"j{i + 1}.offset_rad" for i in range(n)]
+    names += [f"j{i + 1}.origin.{c}_mm" for i in range(n) for c in _AXES]
+    names += [f"tool.{c}_mm" for c in _AXES]
+    names += [f"j{i + 1}.tilt_{c}_rad" for i in range(n) for c in "uv"]
+    return names
+
+
+def parameter_kinds(arm: Kinematics) -> list[str]:
+    n = arm.n_joints
+    return ["offset"] * n + ["shift"] * (3 * (n + 1)) + ["tilt"] * (2 * n)
+
+
+def prior_sigmas(arm: Kinematics, *, joint_offset_rad: float, link_mm: float,
+                 axis_tilt_rad: float = 0.0) -> FloatArray:
+    """The prior σ of every error entry (with_errors order) from three per-kind σ."""
+    by_kind = {"offset": joint_offset_rad, "shift": link_mm, "tilt": axis_tilt_rad}
+    return np.array([by_kind[k] for k in parameter_kinds(arm)], dtype=np.float64)
+
+
+def fk_batch(arm: Kinematics, q_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """base_from_flange of every joint vector at once: rotations (n, 3, 3), origins (n, 3) mm."""
+    g = arm.geometry
+    q = np.asarray(q_rad, dtype=np.float64).reshape(-1, arm.n_joints)
+    theta = q * np.asarray(arm.joint_scales) + g["joint_offsets_rad"]
+    n = q.shape[0]
+    r = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    p = np.zeros((n, 3))
+    for i in range(arm.n_joints):
+        o = g["origins"][i]
+        p = p + r @ o[:3, 3]
+        r = r @ o[:3, :3]
+        rot = rotations_about_axes(np.broadcast_to(g["axes"][i], (n, 3)), theta[:, i])
+        r = r @ rot
+    tool = g["tool"]
+    return r @ tool[:3, :3], p + r @ tool[:3, 3]
+
+
+def kinematic_base(nominal: Kinematics, tracker_from_base: Pose, errors: ArrayLike) -> Pose:
+    """The base frame a first-joint zero offset and a first-origin shift are absorbed into.
+
+    Joint 1's zero offset δ₁ and its origin's shift s₁ are indistinguishable from a base pose
+    error for every measurement through the arm: ``tracker_from_base · Trans(s₁) · O₁ ·
+    Rot(a₁, δ₁) · O₁⁻¹`` with O₁ the nominal first origin and a₁ the first axis. The other first-
+    joint errors (axis tilts) are not exactly a base error and are not absorbed here.
+    """
+    x = np.asarray(errors, dtype=np.float64)
+    n = nominal.n_joints
+    g = nominal.geometry
+    o1 = g["origins"][0]
+    shift = np.eye(4)
+    shift[:3, 3] = x[n:n + 3]
+    rot = np.eye(4)
+    rot[:3, :3] = rotations_about_axes(g["axes"][:1], np.array([x[0]]))[0]
+    m = tracker_from_base.matrix @ shift @ o1 @ rot @ np.linalg.inv(o1)
+    return Pose.from_matrix(m)
+
+
+@dataclass(frozen=True)
+class Observability:
+    """Which error parameters the poses identify (at the linearisation point of the analysis)."""
+
+    identified: BoolArray  # over the with_errors vector
+    reason: tuple[str, ...]  # per entry: "identified", "redundant", "poorly observed", "zero prior"
+    information: FloatArray  # |R_jj|² in pivot order mapped back per entry (prior units); 0 if zero prior
+    combinations: tuple[dict[str, Any], ...]  # unidentifiable combinations (small singular values)
+    info_threshold: float
+    structural_rtol: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Result of :func:`identify`. Parameter vector order: δθ (rad, tracker frame), t (mm), TCP
+    (mm, flange frame), then the identified error entries (``identified_names``)."""
+
+    nominal: Kinematics
+    tracker_from_base: Pose
+    tcp_mm: FloatArray
+    errors: FloatArray  # the full with_errors vector, fixed entries 0
+    names: tuple[str, ...]
+    observability: Observability
+    covariance_fit: FloatArray  # (9 + k)²: tracker noise (and repeatability) only
+    covariance_unidentified: FloatArray  # (9 + k)²: the fixed parameters' prior through the fit
+    sensitivity_fixed: FloatArray  # (9 + k, n_fixed): d estimate / d fixed error
+    residuals_mm: FloatArray  # (n, 3) measured − predicted, tracker frame
+    used: BoolArray
+    outliers: OutlierTest = field(repr=False)
+    dof: int
+    variance_factor: float
+    noise_known: bool
+    condition_number: float
+    observability_index: float
+    iterations: int
+    converged: bool
+    start: JointFit = field(repr=False)
+
+    @property
+    def identified_names(self) -> list[str]:
+        return [nm for nm, ok in zip(self.names, self.observability.identified, strict=True) if ok]
+
+    @property
+    def fixed(self) -> dict[str, str]:
+        """Every fixed parameter with the reason."""
+        return {nm: why for nm, why, ok in zip(self.names, self.observability.reason,
+                                                self.observability.identified, strict=True) if not ok}
+
+    @property
+    def covariance(self) -> FloatArray:
+        """Fit covariance plus the fixed parameters' budget: what the truth lies inside."""
+        c: FloatArray = self.covariance_fit + self.covariance_unidentified
+        return c
+
+    @property
+    def model(self) -> Kinematics:
+        """The identified arm (nominal with the identified errors)."""
+        return self.nominal.with_errors(self.errors, name=f"{self.nominal.name} (identified)")
+
+    @property
+    def sigma(self) -> FloatArray:
+        s: FloatArray = np.sqrt(np.diag(self.covariance))
+        return s
+
+    @property
+    def joint_offsets_deg(self) -> FloatArray:
+        """Identified joint zero offsets per axis (deg): add to the controller's mastering."""
+        return np.degrees(self.errors[:self.nominal.n_joints])
+
+    @property
+    def rmse_mm(self) -> float:
+        r = self.residuals_mm[self.used]
+        return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+    def predict(self, joints_rad: ArrayLike) -> FloatArray:
+        """Tracker-frame points (n, 3) of the TCP at ``joints_rad`` by the identified model."""
+        rf, pf = fk_batch(self.model, np.asarray(joints_rad, dtype=np.float64))
+        b = np.einsum("nij,j->ni", rf, self.tcp_mm) + pf
+        out: FloatArray = self.tracker_from_base.apply(b)
+        return out
+
+    def corrected_target(self, base_from_flange: Pose, q_seed_rad: ArrayLike | None = None) -> Pose:
+        """The compensation for controllers that accept no model change: the nominal-model target
+        to command so that the real (identified) arm's flange reaches ``base_from_flange``."""
+        q = self.model.ik(base_from_flange, q_seed_rad)
+        return self.nominal.fk(q)
+
+    def as_dict(self) -> dict[str, Any]:
+        n = self.nominal.n_joints
+        sig = self.sigma
+        ident = self.identified_names
+        return {
+            "tracker_from_base": {"matrix": self.tracker_from_base.matrix.tolist()},
+            "tcp_mm": self.tcp_mm.tolist(),
+            "sigma_rotation_rad": sig[0:3].tolist(), "sigma_translation_mm": sig[3:6].tolist(),
+            "sigma_tcp_mm": sig[6:9].tolist(),
+            "identified": {nm: {"value": float(v), "sigma": float(s)}
+                           for nm, v, s in zip(ident, self.errors[self.observability.identified], sig[9:],
+                                               strict=True)},
+            "joint_zero_offsets_deg": self.joint_offsets_deg.tolist(),
+            "joint_zero_offsets_sigma_deg": [
+                float(np.degrees(sig[9 + ident.index(f"j{i + 1}.offset_rad")]))
+                if f"j{i + 1}.offset_rad" in ident else None for i in range(n)],
+            "error_vector": {"names": list(self.names), "values": self.errors.tolist()},
+            "fixed": self.fixed,
+            "unidentifiable_combinations": list(self.observability.combinations),
+            "info_threshold": self.observability.info_threshold,
+            "condition_number": self.condition_number,
+            "observability_index_o1": self.observability_index,
+            "rmse_mm": self.rmse_mm, "dof": self.dof, "variance_factor": self.variance_factor,
+            "points_used": int(self.used.sum()), "points_flagged": int(self.outliers.flagged.sum()),
+            "iterations": self.iterations, "converged": self.converged,
+        }
+
+
+class _Chain:
+    """Forward kinematics of many error vectors at once, the with_errors parametrisation applied
+    to the nominal geometry directly (tests check it against :meth:`Kinematics.with_errors`)."""
+
+    def __init__(self, nominal: Kinematics) -> None:
+        g = nominal.geometry
+        self.nj = nominal.n_joints
+        self.o_r = g["origins"][:, :3, :3]
+        self.o_t = g["origins"][:, :3, 3]
+        self.axes = g["axes"]
+        self.tool_r = g["tool"][:3, :3]
+        self.tool_t = g["tool"][:3, 3]
+        self.offsets = g["joint_offsets_rad"]
+        self.scales = np.asarray(nominal.joint_scales, dtype=np.float64)
+        us, vs = [], []
+        for a in self.axes:  # the tilt directions of with_errors
+            u = np.cross(a, [1.0, 0.0, 0.0])
+            if np.linalg.norm(u) < 0.5:
+                u = np.cross(a, [0.0, 1.0, 0.0])
+            u /= np.linalg.norm(u)
+            us.append(u)
+            vs.append(np.cross(a, u))
+        self.u = np.array(us)
+        self.v = np.array(vs)
+
+    def fk(self, xs: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """xs (V, 6n + 3) error vectors, q (n, joints): flange rotations (V, n, 3, 3), origins (V, n, 3)."""
+        nj = self.nj
+        nv, n = xs.shape[0], q.shape[0]
+        off = xs[:, :nj]
+        shifts = xs[:, nj:nj + 3 * (nj + 1)].reshape(nv, nj + 1, 3)
+        tilts = xs[:, nj + 3 * (nj + 1):].reshape(nv, nj, 2)
+        ru = rotations_about_axes(np.broadcast_to(self.u, (nv, nj, 3)), tilts[..., 0])
+        rv = rotations_about_axes(np.broadcast_to(self.v, (nv, nj, 3)), tilts[..., 1])
+        axes = np.einsum("vjab,vjbc,jc->vja", ru, rv, self.axes)
+        theta = (q * self.scales + self.offsets)[None] + off[:, None, :]  # (V, n, nj)
+        r = np.broadcast_to(np.eye(3), (nv, n, 3, 3)).copy()
+        p = np.zeros((nv, n, 3))
+        for i in range(nj):
+            t_i = self.o_t[i][None] + shifts[:, i]  # (V, 3)
+            p = p + np.einsum("vnab,vb->vna", r, t_i)
+            r = r @ self.o_r[i]
+            rot = rotations_about_axes(np.broadcast_to(axes[:, i, None, :], (nv, n, 3)), theta[..., i])
+            r = r @ rot
+        tt = self.tool_t[None] + shifts[:, nj]
+        return r @ self.tool_r, p + np.einsum("vnab,vb->vna", r, tt)
+
+
+class _Problem:
+    """Predictions and Jacobians of y = R·FK(q; x)·p + t for the identified entries."""
+
+    def __init__(self, nominal: Kinematics, q: FloatArray, identified: BoolArray) -> None:
+        self.nominal = nominal
+        self.q = q
+        self.kinds = parameter_kinds(nominal)
+        self.chain = _Chain(nominal)
+
+    def jacobian(self, r: FloatArray, x: FloatArray, p: FloatArray,
+                 cols: Sequence[int]) -> tuple[FloatArray, FloatArray]:
+        """(prediction R·b (n, 3), d prediction / d [δθ, δt, δp, x_cols] (n, 3, 9 + len(cols))),
+        the kinematic columns by central differences (every perturbed arm in one batch)."""
+        xs = np.repeat(x[None], 1 + 2 * len(cols), axis=0)
+        h = np.array([_FD_STEP[self.kinds[j]] for j in cols])
+        for c, j in enumerate(cols):
+            xs[1 + 2 * c, j] += h[c]
+            xs[2 + 2 * c, j] -= h[c]
+        rf, pf = self.chain.fk(xs, self.q)
+        b = np.einsum("vnij,j->vni", rf, p) + pf
+        u = b[0] @ r.T
+        n = b.shape[1]
+        j = np.empty((n, 3, 9 + len(cols)))
+        j[..., 0:3] = -skew(u)
+        j[..., 3:6] = np.eye(3)
+        j[..., 6:9] = np.einsum("ij,njk->nik", r, rf[0])
+        if cols:
+            db = (b[1::2] - b[2::2]) / (2.0 * h[:, None, None])  # (k, n, 3)
+            j[..., 9:] = np.einsum("ij,knj->nik", r, db)
+        return u, j
+
+
+def _whiten(j: FloatArray, lw: FloatArray, mask: BoolArray) -> FloatArray:
+    """Rows Lᵀ J over the masked points, (3m, k)."""
+    a = np.einsum("nji,njk->nik", lw, j)[mask]
+    out: FloatArray = a.reshape(-1, j.shape[-1])
+    return out
+
+
+def analyse(a_base: FloatArray, a_kin: FloatArray, prior: FloatArray, names: Sequence[str], *,
+            info_threshold: float = INFO_THRESHOLD, structural_rtol: float = STRUCTURAL_RTOL,
+            max_combinations: int = 12) -> Observability:
+    """Observability of the kinematic columns ``a_kin`` (whitened, unscaled) given the always-
+    estimated ``a_base`` (whitened): pivoted QR on the prior-scaled, base-projected columns."""
+    m = a_kin.shape[1]
+    reason = ["zero prior"] * m
+    info = np.zeros(m)
+    ident = np.zeros(m, dtype=bool)
+    live = np.flatnonzero(prior > 0)
+    combos: list[dict[str, Any]] = []
+    if live.size:
+        qb, _ = np.linalg.qr(a_base)
+        s = a_kin[:, live] * prior[live]
+        s = s - qb @ (qb.T @ s)
+        # structural redundancy first, in the preference order of the vector (joint offsets, then
+        # link shifts, then tilts): a column that the base, the TCP and the columns kept before it
+        # reproduce exactly is redundant, so a redundant set keeps its most meaningful member
+        top = float(np.max(np.linalg.norm(s, axis=0)))
+        basis = np.zeros((s.shape[0], 0))
+        keep = []
+        for col in range(s.shape[1]):
+            v = s[:, col] - basis @ (basis.T @ s[:, col])
+            nv = float(np.linalg.norm(v))
+            if nv <= structural_rtol * top:
+                reason[live[col]] = "redundant"
+                continue
+            keep.append(col)
+            basis = np.column_stack([basis, v / nv])
+        # then the information threshold, greedily (pivoted QR: |R_jj| non-increasing)
+        _, rr, piv = scipy.linalg.qr(s[:, keep], mode="economic", pivoting=True)
+        d = np.abs(np.diag(rr))
+        for pos, kc in enumerate(piv):
+            e = live[keep[kc]]
+            dj = d[pos] if pos < d.size else 0.0
+            info[e] = dj * dj
+            if dj * dj < info_threshold:
+                reason[e] = "poorly observed"
+            else:
+                reason[e] = "identified"
+                ident[e] = True
+        _, sv, vt = np.linalg.svd(s, full_matrices=False)
+        for k in np.flatnonzero(sv * sv < info_threshold)[::-1][:max_combinations]:
+            v = vt[k]
+            big = np.flatnonzero(np.abs(v) >= 0.2)
+            combos.append({
+                "information": float(sv[k] ** 2),
+                "redundant": bool(sv[k] <= structural_rtol * sv[0]),
+                "combination": {names[live[i]]: round(float(v[i]), 3)
+                                for i in big[np.argsort(-np.abs(v[big]))]},
+            })
+    ident.setflags(write=False)
+    return Observability(ident, tuple(reason), readonly(info), tuple(combos), info_threshold,
+                         structural_rtol)
+
+
+def identify(
+    nominal: Kinematics,
+    joints_rad: ArrayLike,
+    tracker_mm: ArrayLike,
+    *,
+    prior_sigma: ArrayLike,
+    initial_tracker_from_base: ArrayLike | Pose,
+    initial_tcp_mm: ArrayLike,
+    noise: TrackerNoise | None = None,
+    reject_outliers: bool = False,
+    alpha: float = DEFAULT_ALPHA,
+    info_threshold: float = INFO_THRESHOLD,
+    structural_rtol: float = STRUCTURAL_RTOL,
+    max_iter: int = 20,
+) -> Identification:
+    """Identify base pose, TCP and the arm's observable geometric errors (see the module doc).
+
+    ``joints_rad`` (n, joints) are the recorded joints of every measured pose, ``tracker_mm``
+    (n, 3) the tracker points; ``prior_sigma`` the σ of every entry of the with_errors vector
+    (:func:`prior_sigmas`; a zero σ fixes the entry). The start is the joint adjustment of base +
+    TCP on the nominal arm from the given initial values.
+    """
+    q = np.asarray(joints_rad, dtype=np.float64)
+    y = np.asarray(tracker_mm, dtype=np.float64)
+    nj = nominal.n_joints
+    if q.ndim != 2 or q.shape[1] != nj:
+        raise SolverError(f"identify: joints must have shape (n, {nj}), got {q.shape}")
+    if y.shape != (q.shape[0], 3):
+        raise SolverError(f"identify: {q.shape[0]} joint vectors but tracker points of shape {y.shape}")
+    prior = np.asarray(prior_sigma, dtype=np.float64).reshape(-1)
+    if prior.shape != (nominal.n_error_parameters,) or np.any(~np.isfinite(prior)) or np.any(prior < 0):
+        raise SolverError(f"identify: prior_sigma must be {nominal.n_error_parameters} finite values >= 0")
+    n = q.shape[0]
+    names = parameter_names(nominal)
+    rf0, pf0 = fk_batch(nominal, q)
+    flanges = np.zeros((n, 4, 4))
+    flanges[:, :3, :3], flanges[:, :3, 3], flanges[:, 3, 3] = rf0, pf0, 1.0
+    start = adjust_joint(flanges, y, initial_tracker_from_base=initial_tracker_from_base,
+                         initial_tcp_mm=initial_tcp_mm, noise=noise, reject_outliers=True, alpha=alpha)
+    noise_known = noise is not None
+    cov = np.broadcast_to(np.eye(3), (n, 3, 3)).copy() if noise is None else noise.covariance(y)
+    w = weights_from_covariance(cov, what="tracker point")
+    lw: FloatArray = np.asarray(np.linalg.cholesky(w), dtype=np.float64)  # W = L Lᵀ: whitened residual Lᵀ r
+
+    r0 = start.tracker_from_base[:3, :3].copy()
+    t0 = start.tracker_from_base[:3, 3].copy()
+    p0 = np.asarray(start.tcp_mm, dtype=np.float64)
+    x0 = np.zeros(nominal.n_error_parameters)
+    allp = _Problem(nominal, q, np.ones(nominal.n_error_parameters, dtype=bool))
+    _, j_all = allp.jacobian(r0, x0, p0, list(range(nominal.n_error_parameters)))
+    a_all = _whiten(j_all, lw, np.asarray(start.used, dtype=bool))
+    obs = analyse(a_all[:, :9], a_all[:, 9:], prior, names, info_threshold=info_threshold,
+                  structural_rtol=structural_rtol)
+    cols = [int(c) for c in np.flatnonzero(obs.identified)]
+    fixed = [int(c) for c in np.flatnonzero(~obs.identified)]
+    prob = _Problem(nominal, q, obs.identified)
+    k = 9 + len(cols)
+
+    def fit_on(mask: BoolArray) -> GNResult:
+        return _gauss_newton(prob, y, w, lw, r0, t0, p0, x0, cols, mask, max_iter=max_iter)
+
+    try:
+        first = fit_on(np.ones(n, dtype=bool))
+        test = snoop(fit_on, first, w, cov, noise_known=noise_known, min_points=min(n, k + 3), alpha=alpha)
+        used = ~test.flagged if reject_outliers else np.ones(n, dtype=bool)
+        if test.last_fit is not None and test.last_mask is not None and np.array_equal(test.last_mask, used):
+            res = test.last_fit
+        else:
+            res = fit_on(used)
+    except DegenerateGeometryError as exc:
+        raise DegenerateGeometryError(f"kinematic identification: {exc}") from None
+    assert res.p is not None
+    r, t, p = res.r[0], res.t[0], res.p[0]
+    x = _x_of(res)
+    m = int(used.sum())
+    dof = 3 * m - k
+    cost = float(res.cost[0])
+    vf = cost / dof if dof > 0 else float("nan")
+    s2 = 1.0 if noise_known else vf
+    a = _whiten(res.jacobian[0], lw, used)
+    d = np.concatenate([_BASE_SCALES, prior[cols]])
+    u_, sv, vt = np.linalg.svd(a * d, full_matrices=False)
+    if sv[-1] <= 1e-12 * sv[0]:
+        raise DegenerateGeometryError("kinematic identification: the points used do not determine the "
+                                      "identified parameters (singular information matrix)")
+    c_fit = s2 * (vt.T / (sv * sv)) @ vt * d[:, None] * d[None, :]
+    if fixed:
+        _, j_fix = allp.jacobian(r, x, p, fixed)
+        a_fix = _whiten(j_fix[..., 9:], lw, used)
+        g = (c_fit / s2) @ (a.T @ a_fix)
+        c_unid = g @ np.diag(prior[fixed] ** 2) @ g.T
+    else:
+        g = np.zeros((k, 0))
+        c_unid = np.zeros((k, k))
+    cond = float(sv[0] / sv[-1])
+    o1 = float(np.exp(np.mean(np.log(sv))) / np.sqrt(a.shape[0]))
+    del u_
+    return Identification(
+        nominal=nominal, tracker_from_base=Pose(r, t), tcp_mm=readonly(p), errors=readonly(x),
+        names=tuple(names), observability=obs, covariance_fit=readonly(c_fit),
+        covariance_unidentified=readonly(c_unid), sensitivity_fixed=readonly(g),
+        residuals_mm=readonly(res.residuals[0]), used=used, outliers=test, dof=dof,
+        variance_factor=vf, noise_known=noise_known, condition_number=cond, observability_index=o1,
+        iterations=res.iterations, converged=res.converged, start=start,
+    )
+
+
+@dataclass(frozen=True)
+class _KinGN(GNResult):
+    x: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+
+def _x_of(res: GNResult) -> FloatArray:
+    assert isinstance(res, _KinGN)
+    return res.x
+
+
+def _gauss_newton(prob: _Problem, y: FloatArray, w: FloatArray, lw: FloatArray, r0: FloatArray,
+                  t0: FloatArray, p0: FloatArray, x0: FloatArray, cols: list[int], mask: BoolArray, *,
+                  max_iter: int) -> _KinGN:
+    """Gauss-Newton on the whitened, column-scaled system over the points in ``mask``."""
+    r, t, p, x = r0.copy(), t0.copy(), p0.copy(), x0.copy()
+    it = 0
+    converged = False
+    scale = max(float(np.abs(y).max()), 1.0)
+    lever = np.array([1.0 if prob.kinds[c] == "shift" else scale for c in cols])
+    for it in range(1, max_iter + 1):  # noqa: B007
+        u, j = prob.jacobian(r, x, p, cols)
+        res = y - u - t
+        a = _whiten(j, lw, mask)
+        b = np.einsum("nji,nj->ni", lw, res)[mask].reshape(-1)
+        d = np.sqrt(np.maximum(np.sum(a * a, axis=0), 1e-300))
+        z, *_ = np.linalg.lstsq(a / d, b, rcond=1e-12)
+        delta = z / d
+        r = exp_so3(delta[0:3]) @ r
+        t = t + delta[3:6]
+        p = p + delta[6:9]
+        x[cols] += delta[9:]
+        step = float(np.abs(delta[0:3]).max() * scale + np.abs(delta[3:9]).max())
+        if cols:
+            step += float(np.abs(delta[9:] * lever).max())
+        if step < 1e-9:
+            converged = True
+            break
+    u, j = prob.jacobian(r, x, p, cols)
+    res = y - u - t
+    a = _whiten(j, lw, mask)
+    wr = np.einsum("nij,nj->ni", w, res)
+    cost = float(np.einsum("ni,ni->", res[mask], wr[mask]))
+    return _KinGN(r=r[None], t=t[None], p=p[None], residuals=res[None], jacobian=j[None],
+                  normal=(a.T @ a)[None], cost=np.array([cost]), iterations=it, converged=converged, x=x)
+
+
+__all__ = ["INFO_THRESHOLD", "STRUCTURAL_RTOL", "Identification", "Observability", "analyse", "fk_batch",
+           "identify", "kinematic_base", "parameter_names", "prior_sigmas"]
