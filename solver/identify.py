@@ -312,9 +312,9 @@ class _Problem:
         the kinematic columns by central differences (every perturbed arm in one batch)."""
         xs = np.repeat(x[None], 1 + 2 * len(cols), axis=0)
         h = np.array([_FD_STEP[self.kinds[j]] for j in cols])
-        for c, j in enumerate(cols):
-            xs[1 + 2 * c, j] += h[c]
-            xs[2 + 2 * c, j] -= h[c]
+        for c, col in enumerate(cols):
+            xs[1 + 2 * c, col] += h[c]
+            xs[2 + 2 * c, col] -= h[c]
         rf, pf = self.chain.fk(xs, self.q)
         b = np.einsum("vnij,j->vni", rf, p) + pf
         u = b[0] @ r.T
