@@ -4,7 +4,7 @@ so do ``TYPE_CHECKING`` imports) and fails naming the file, the line and the imp
 it. docs/architecture.md draws the same graph.
 
     robcal.errors ← robcal.geometry ← robcal.kinematics
-                  ↖ robcal.solver (numpy, scipy, geometry)
+                  ↖ robcal.solver (numpy, scipy, geometry, kinematics)
     drivers  → geometry, errors, tomlcheck, net         (never procedure, never mocks)
     mocks    → geometry, kinematics, errors, tomlcheck, net, solver   (never drivers)
     procedure → solver, geometry, kinematics, the driver interfaces and registry
@@ -113,7 +113,9 @@ def test_the_walker_sees_lazy_relative_and_from_imports(tmp_path: Path) -> None:
 
 
 def test_solver_imports_only_numpy_scipy_geometry_and_errors() -> None:
-    assert _violations("robcal.solver", {"robcal.geometry", "robcal.errors"},
+    # robcal.kinematics too (the kinematic identification fits the arm model's error vector): it
+    # is itself pure (numpy, geometry, errors; test_kinematics_imports_only_geometry_and_errors keeps it so)
+    assert _violations("robcal.solver", {"robcal.geometry", "robcal.errors", "robcal.kinematics"},
                        third_party={"numpy", "scipy"}) == []
 
 
