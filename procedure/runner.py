@@ -148,8 +148,8 @@ class Runner:
         self.cfg = cfg
         self.tracker = tracker
         self.robot = robot
-        self.journal = journal
         self.replay = replay
+        # records reach the journal only through emit(), as the first subscriber
         self.subscribers: list[Subscriber] = [JournalSubscriber(journal), log_records, *subscribers]
         if progress is not None:
             self.subscribers.append(progress)
