@@ -76,6 +76,14 @@ class GenerateConfig:
 
 
 @dataclass(frozen=True)
+class KinematicsConfig:
+    """``[procedure.kinematics]``: identify the arm's geometric errors with the base and the TCP
+    from every measured pose (procedure/kinematics.py, solver/identify.py)."""
+
+    info_threshold: float = 10.0   # a parameter's information in prior units below this: fixed
+
+
+@dataclass(frozen=True)
 class ProcedureConfig:
     pose_convention: str
     home: Pose
@@ -88,6 +96,7 @@ class ProcedureConfig:
     verify_generate: GenerateConfig | None
     repeats: int
     settle: SettleConfig
+    kinematics: KinematicsConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -339,6 +348,12 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
                                                              min_open=True)),
                           n_avg=st.integer("n_avg", 10, min=1))
     st.done()
+    kinematics = None
+    kn = pr.sub("kinematics")
+    if kn is not None:
+        kinematics = KinematicsConfig(info_threshold=kn.number("info_threshold", 10.0, min=0.0,
+                                                               min_open=True))
+        kn.done()
     procedure = ProcedureConfig(
         pose_convention=conv,
         home=home,
@@ -351,6 +366,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         verify_generate=_generate(pr, "verify_generate", run_seed + 2),
         repeats=pr.integer("repeats", 1, min=1),
         settle=settle,
+        kinematics=kinematics,
     )
     pr.done()
     for what, given, gen in (("tcp_poses", procedure.tcp_poses, procedure.tcp_generate),
@@ -397,6 +413,10 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
     if robot_errors is not None and robot.model is None:
         raise ConfigError(f"{file}: [solver.robot_errors] needs [robot].model (the nominal kinematic "
                           "model the errors perturb)")
+    if kinematics is not None and robot_errors is None:
+        raise ConfigError(f"{file}: [procedure.kinematics] needs [solver.robot_errors] (the prior σ of "
+                          "the arm's errors scales the identifiability test and the fixed parameters' "
+                          "budget) and [robot].model")
 
     check = _check_config(top.sub("check"), conv)
     cell = None

@@ -139,6 +139,12 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
                                                    "point (cf. paper Fig. 5)")
         pngs["rmse"] = _rmse_plot(result)
     pngs["residuals"] = _residual_plot(result)
+    kv = (result.get("kinematics") or {}).get("verification") or {}
+    if kv.get("points"):
+        pngs["verify_base_tcp"] = _per_point_plot(kv["base_tcp_only"], "Base + TCP only (nominal arm): "
+                                                  "error per verification point")
+        pngs["verify_kinematics"] = _per_point_plot(kv["identified"], "With the identified kinematics: "
+                                                    "error per verification point")
     for name, data in pngs.items():
         (plots_dir / f"{name}.png").write_bytes(data)
 
@@ -236,6 +242,7 @@ p_tracker = R · p_base + t.</p>
 {img('verify_initial')}{img('verify_optimized')}{img('rmse')}
 <h2>Fit residuals and gross errors</h2>
 {img('residuals')}{out_html}
+{_kinematics_html(result, img('verify_base_tcp') + img('verify_kinematics'))}
 {cross_html}
 {('<h2>Pre-flight warnings</h2>' + pre_html) if pre_html else ''}
 {fault_html}
@@ -245,6 +252,20 @@ p_tracker = R · p_base + t.</p>
     path = out / "report.html"
     path.write_text(doc, encoding="utf-8")
     return path
+
+
+def _kinematics_html(result: dict[str, Any], plots: str) -> str:
+    """``[procedure.kinematics]``: identified zero offsets, what was fixed, verification both ways."""
+    k = result.get("kinematics")
+    if not k:
+        return ""
+    sig = k.get("joint_zero_offsets_sigma_deg") or []
+    rows = [[f"A{i + 1}", _fmt(v, 5), "fixed" if i >= len(sig) or sig[i] is None else _fmt(sig[i], 5)]
+            for i, v in enumerate(k.get("joint_zero_offsets_deg", []))]
+    fixed = ", ".join(f"{n} ({why})" for n, why in (k.get("fixed") or {}).items())
+    return (f"<h2>Kinematic identification</h2><p>{html.escape(str(k.get('summary', '')))}</p>"
+            + _table(rows, ["axis", "zero offset (deg)", "1σ (deg)"])
+            + f'<p class="small">fixed to nominal: {html.escape(fixed)}</p>' + plots)
 
 
 def _chi2_html(result: dict[str, Any]) -> str:

@@ -114,6 +114,10 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
     res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading))
+    if cfg.procedure.kinematics is not None:
+        from robcal.procedure.kinematics import kinematics_section
+
+        res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading))
     if cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design import compare_with_paper
         from robcal.procedure.plans import resolve_targets

@@ -1,0 +1,87 @@
+"""``[procedure.kinematics]`` on the shipped dry-run's procedure, measured in the simulated cell
+in-process (no sockets; the cell's arm has the shipped mock's drawn geometric errors): the
+identification's section of result.json, the verification both ways, the config's refusals."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robcal.errors import ConfigError
+from robcal.mocks.serve import build_cell
+from robcal.procedure.config import load_config, parse_config
+from robcal.procedure.kinematics import kinematics_section
+from robcal.procedure.plans import resolve_targets
+from robcal.procedure.result import noise_model, solve_points
+from robcal.procedure.steps import MeasuredPoint, pose_to_json
+
+SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_dryrun.toml"
+
+
+def _raw() -> dict:
+    raw = copy.deepcopy(load_config(SHIPPED).raw)
+    raw["solver"]["monte_carlo"] = 0
+    raw["procedure"]["kinematics"] = {"info_threshold": 10.0}
+    return raw
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = parse_config(_raw(), file="kin-test")
+    cell = build_cell(copy.deepcopy(cfg.mock))
+    targets = resolve_targets(cfg.procedure)
+    points = []
+    for phase in ("axis", "tcp", "sample", "verify"):
+        for t in targets[phase]:
+            q = cell.robot.move_to(t.pose)
+            cell.clock.advance(2.0)
+            r = cell.tracker.measure(cfg.tracker.measure_duration_s)
+            assert r.status == "ok", r.message
+            flange = cell.robot.flange_nominal()
+            rec = {"base_from_flange": pose_to_json(flange), "joints_rad": list(q)}
+            points.append(MeasuredPoint(t.phase, t.index, t.label, 0, flange, np.asarray(q),
+                                        np.asarray(r.xyz_mm), rec, {}))
+    fit = [p for p in points if p.phase != "verify"]
+    cal = solve_points(cfg, fit)
+    return cfg, points, cal, cell.truth
+
+
+def test_result_section_names_fixed_parameters_and_gives_offsets(run) -> None:
+    cfg, points, cal, _truth = run
+    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    assert len(k["joint_zero_offsets_deg"]) == 6
+    assert k["fixed"]["j1.offset_rad"] == "redundant"
+    assert k["fixed"]["tool.x_mm"] == "redundant"
+    assert k["condition_number"] > 1.0
+    assert len(k["identified"]) >= 1
+    assert all(v["sigma"] > 0 for v in k["identified"].values())
+    model = k["identified_model"]
+    assert np.array(model["origins"]).shape == (6, 4, 4) and np.array(model["tool"]).shape == (4, 4)
+    assert "verification RMSE" in k["summary"]
+
+
+def test_verification_on_fresh_points_improves_with_the_identified_kinematics(run) -> None:
+    cfg, points, cal, _truth = run
+    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    v = k["verification"]
+    assert v["points"] == sum(p.phase == "verify" for p in points) > 0
+    # the verification points are not in the fit: the identified model predicts them better
+    assert v["identified"]["rmse_mm"] < v["base_tcp_only"]["rmse_mm"]
+    print(k["summary"])
+
+
+def test_kinematics_needs_the_prior() -> None:
+    raw = _raw()
+    raw["solver"].pop("robot_errors")
+    with pytest.raises(ConfigError, match=r"\[procedure.kinematics\] needs \[solver.robot_errors\]"):
+        parse_config(raw, file="kin-test")
+
+
+def test_kinematics_threshold_must_be_positive() -> None:
+    raw = _raw()
+    raw["procedure"]["kinematics"]["info_threshold"] = 0.0
+    with pytest.raises(ConfigError, match="info_threshold"):
+        parse_config(raw, file="kin-test")
