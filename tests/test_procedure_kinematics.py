@@ -85,3 +85,14 @@ def test_kinematics_threshold_must_be_positive() -> None:
     raw["procedure"]["kinematics"]["info_threshold"] = 0.0
     with pytest.raises(ConfigError, match="info_threshold"):
         parse_config(raw, file="kin-test")
+
+
+def test_report_shows_the_identification_and_both_verifications(run, tmp_path) -> None:
+    from robcal.procedure.report import write_report
+
+    cfg, points, cal, _truth = run
+    res = cal.as_dict() | {"name": "kin", "kinematics": kinematics_section(cfg, points, cal, noise_model(cfg))}
+    html = write_report(res, tmp_path).read_text(encoding="utf-8")
+    assert "Kinematic identification" in html and "j1.offset_rad (redundant)" in html
+    assert (tmp_path / "plots" / "verify_base_tcp.png").stat().st_size > 1000
+    assert (tmp_path / "plots" / "verify_kinematics.png").stat().st_size > 1000
