@@ -91,7 +91,8 @@ def test_report_shows_the_identification_and_both_verifications(run, tmp_path) -
     from robcal.procedure.report import write_report
 
     cfg, points, cal, _truth = run
-    res = cal.as_dict() | {"name": "kin", "kinematics": kinematics_section(cfg, points, cal, noise_model(cfg))}
+    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    res = cal.as_dict() | {"name": "kin", "kinematics": k}
     html = write_report(res, tmp_path).read_text(encoding="utf-8")
     assert "Kinematic identification" in html and "j1.offset_rad (redundant)" in html
     assert (tmp_path / "plots" / "verify_base_tcp.png").stat().st_size > 1000
