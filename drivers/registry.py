@@ -32,6 +32,7 @@ TRACKERS: dict[str, str] = {
 }
 
 ROBOTS: dict[str, str] = {
+    "cia402-can": "robcal.drivers.cia402_can.driver:Cia402Robot",
     "kuka-rsi": "robcal.drivers.kuka_rsi:KukaRsiRobot",
     "modbus": "robcal.drivers.modbus.driver:ModbusRobot",
     "ur-rtde": "robcal.drivers.ur_rtde.driver:UrRtdeRobot",
@@ -39,7 +40,7 @@ ROBOTS: dict[str, str] = {
 
 #: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are
 #: not implemented yet: naming one is a clear error, not an import failure.
-PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "piper-can", "cia402-can")
+PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "piper-can")
 
 _GROUPS = {"tracker": "robcal.trackers", "robot": "robcal.robots"}
 

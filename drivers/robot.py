@@ -40,7 +40,11 @@ class Capabilities:
     ``measured_joints``: True when the reading comes from encoders (actual), False when it is
     the commanded set-point. ``calibration_refusal``: why the readings are unfit for a
     calibration (too coarse; "" when fit): ``robcal run`` refuses such a robot before it moves,
-    reading and moving stay possible.
+    reading and moving stay possible. ``pose_from_fk``: for a joint-level controller (CiA 402
+    drives), the kinematic model whose forward kinematics of the measured joints is the reported
+    pose ("" when the controller reports its own pose). ``joint_space_paths``: a Cartesian move is
+    inverse kinematics plus a joint move, so the path between the end points is not a straight
+    line (the driver checks points along it against the safety envelope).
     """
 
     cartesian_moves: bool
@@ -55,6 +59,8 @@ class Capabilities:
     n_joints: int = 6
     max_state_rate_hz: float = 0.0
     calibration_refusal: str = ""
+    pose_from_fk: str = ""
+    joint_space_paths: bool = False
 
     def quantisation_sigma_mm(self, lever_mm: float) -> float:
         """σ per axis (mm) that rounding the reported pose to its resolution adds to a point
