@@ -1,0 +1,185 @@
+"""The cia402-can driver, unchanged, against the six-drive mock on python-can's virtual bus:
+the connect sequence, moves, typed faults that halt every joint, dropped frames, limits."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import time
+
+import numpy as np
+import pytest
+
+from robcal.drivers.cia402_can.driver import Cia402Robot, DriveFaultError, HeartbeatLostError
+from robcal.drivers.registry import open_robot
+from robcal.drivers.robot import SafetyEnvelope
+from robcal.errors import ConfigError, SafetyError
+from robcal.geometry import Pose
+from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
+from robcal.mocks.cell import Cell
+
+_channels = itertools.count()
+CPR = [2.0**20] * 6
+
+
+def options(channel: str, **extra) -> dict:
+    return {"interface": "virtual", "channel": channel, "model": "kr16_2", "counts_per_rev": CPR,
+            "heartbeat_ms": 20, **extra}
+
+
+@pytest.fixture
+def rig():
+    cell = Cell.default(seed=0, robot="kr16_2")
+    cell.clock.time_scale = 20.0
+    channel = f"drv{next(_channels)}-{time.monotonic_ns()}"
+    mock = Cia402ArmMock(cell, axes_from({}, {"sign": [1, -1, 1, 1, -1, 1]}, 6, "t"),
+                         {"interface": "virtual", "channel": channel}).start()
+    robots: list[Cia402Robot] = []
+
+    def make(**extra) -> Cia402Robot:
+        r = open_robot("cia402-can", options(channel, sign=[1, -1, 1, 1, -1, 1], **extra),
+                       envelope=SafetyEnvelope(max_joint_speed_rad_s=1.0))
+        robots.append(r)
+        return r
+    try:
+        yield cell, mock, make
+    finally:
+        for r in robots:
+            r.close()
+        mock.stop()
+
+
+def test_connect_walks_the_state_machine_and_reads_the_cell_joints(rig) -> None:
+    cell, mock, make = rig
+    mock.drives[2].fault(0x2310)        # a drive still in Fault from before: reset on connect
+    r = make()
+    ident = r.connect()
+    assert ident["node_ids"] == "1,2,3,4,5,6"
+    assert all(d.state == "operation_enabled" and d.mode == 1 for d in mock.drives)
+    assert [d.raw(0x1017) for d in mock.drives] == [20] * 6
+    js = r.read_joints().joints_rad
+    np.testing.assert_allclose(js, cell.robot.joints_rad, atol=1e-5)
+    assert r.capabilities.pose_from_fk == "kr16_2" and r.capabilities.joint_space_paths
+    np.testing.assert_allclose(r.read_pose().base_from_flange.translation_mm,
+                               cell.robot.flange_nominal().translation_mm, atol=0.02)
+
+
+def test_joint_and_cartesian_moves_arrive_together(rig) -> None:
+    cell, _, make = rig
+    r = make()
+    r.connect()
+    q0 = r.read_joints().joints_rad
+    q1 = q0 + np.radians([10.0, -5.0, 4.0, 20.0, 15.0, -30.0])
+    r.move_joints(q1, speed_rad_s=0.8)
+    np.testing.assert_allclose(cell.robot.joints_rad, q1, atol=2e-5)
+    np.testing.assert_allclose(r.read_joints().joints_rad, q1, atol=2e-5)
+    start = r.read_pose().base_from_flange
+    target = Pose(start.rotation, start.translation_mm + np.array([40.0, -25.0, 30.0]))
+    r.move_linear(target, speed_mm_s=200.0)
+    got = cell.robot.flange_nominal()
+    np.testing.assert_allclose(got.translation_mm, target.translation_mm, atol=0.02)
+    s = r.wait_settled(dwell_s=0.02, n_avg=2)
+    np.testing.assert_allclose(s.base_from_flange.translation_mm, target.translation_mm, atol=0.02)
+    assert r.link_stats()["moves"] == 2
+
+
+def test_a_drive_fault_mid_move_halts_every_joint(rig) -> None:
+    cell, mock, make = rig
+    r = make()
+    r.connect()
+    q0 = r.read_joints().joints_rad
+    cell.faults.inject("robot", "drive_fault", joint=4, code=0x2310, when="moving")
+    with pytest.raises(DriveFaultError) as ei:
+        r.move_joints(q0 + np.radians([30.0] * 6), speed_rad_s=0.5)
+    assert ei.value.joint == 4 and ei.value.node_id == 4 and ei.value.code == 0x2310
+    assert "over-current" in str(ei.value) and "every joint halted" in str(ei.value)
+    time.sleep(0.1)
+    assert not any(d.moving for d in mock.drives)
+    assert all(d.controlword & 0x100 for i, d in enumerate(mock.drives) if i != 3)
+    assert r.status().error
+    with pytest.raises(DriveFaultError):    # stored: every later call says it again
+        r.read_joints()
+    r.close()
+    r2 = make()
+    r2.connect()                           # a new session resets the fault and carries on
+    assert mock.drives[3].state == "operation_enabled"
+    r2.move_joints(q0, speed_rad_s=0.8)
+    np.testing.assert_allclose(cell.robot.joints_rad, q0, atol=2e-5)
+
+
+def test_a_lost_heartbeat_is_a_typed_fault_that_halts_the_others(rig) -> None:
+    cell, mock, make = rig
+    r = make()
+    r.connect()
+    q0 = r.read_joints().joints_rad
+    cell.faults.inject("robot", "heartbeat_lost", joint=2, when="moving")
+    with pytest.raises(HeartbeatLostError) as ei:
+        r.move_joints(q0 + np.radians([40.0, 0, 0, 40.0, 0, 40.0]), speed_rad_s=0.3, timeout_s=20.0)
+    assert ei.value.node_id == 2 and "no heartbeat" in str(ei.value)
+    time.sleep(0.1)
+    assert not any(d.moving for d in mock.drives)
+
+
+def test_dropped_frames_are_ridden_out(rig) -> None:
+    cell, mock, make = rig
+    r = make()
+    r.connect()
+    q0 = r.read_joints().joints_rad
+    cell.faults.inject("robot", "can_drop", at_s=0.0, duration_s=1e6, rate=0.05)
+    for k in range(3):
+        q = q0 + np.radians([5.0 * (k + 1)] * 6)
+        r.move_joints(q, speed_rad_s=1.0)
+        np.testing.assert_allclose(cell.robot.joints_rad, q, atol=2e-5)
+    assert mock.dropped_frames > 0
+
+
+def test_limits_are_refused_before_anything_is_sent(rig) -> None:
+    _, mock, make = rig
+    r = make(joint_limits_deg=[[-170, 170], [-185, 35], [-120, 156], [-185, 185], [-60, 60], [-350, 350]])
+    r.connect()
+    q0 = r.read_joints().joints_rad
+    moves = r.link_stats()["moves"]
+    with pytest.raises(SafetyError, match=r"joint A5 .* outside its limits \[-60.0°, 60.0°\]"):
+        r.move_joints(q0 + np.radians([0, 0, 0, 0, 70.0, 0]), speed_rad_s=0.5)
+    assert r.link_stats()["moves"] == moves
+    # the limits went to the drive as its software position limits (counts; A5's sign is -1)
+    sixty = round(math.radians(60.0) * 2**20 / (2 * math.pi))
+    assert (mock.drives[4].raw(0x607D, 1), mock.drives[4].raw(0x607D, 2)) == (-sixty, sixty)
+
+
+@pytest.mark.parametrize("extra, message", [
+    ({"bogus": 1}, "unknown option 'bogus'"),
+    ({"counts_per_rev": [1.0] * 5}, "counts_per_rev"),
+    ({"sign": [1, 1, 1, 1, 1, 2]}, "'sign' must hold 1 or -1"),
+    ({"node_ids": [1, 1, 2, 3, 4, 5]}, "node_ids"),
+    ({"model": "nope"}, "unknown robot model 'nope'"),
+])
+def test_bad_options_are_one_line_errors(extra: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message) as ei:
+        open_robot("cia402-can", {**options("unused"), **extra}, where="[robot.options]")
+    assert str(ei.value).startswith("[robot.options]")
+
+
+def test_dh_model_matches_the_named_model() -> None:
+    """UR5e standard DH (Universal Robots' published table) gives the same FK as robcal's ur5e."""
+    from robcal.kinematics import nominal
+
+    dh = {"dh_a_mm": [0, -425.0, -392.2, 0, 0, 0], "dh_alpha_deg": [90, 0, 0, 90, -90, 0],
+          "dh_d_mm": [162.5, 0, 0, 133.3, 99.7, 99.6], "dh_theta_deg": [0] * 6,
+          "joint_limits_deg": [[-360, 360]] * 6, "max_joint_speed_deg_s": 180.0}
+    r = open_robot("cia402-can", {**options("unused"), "model": "", **dh})
+    q = np.radians([10.0, -80.0, 70.0, -60.0, 45.0, 30.0])
+    np.testing.assert_allclose(r.kin.fk(q).translation_mm, nominal("ur5e").fk(q).translation_mm, atol=1e-6)
+
+
+@pytest.mark.skipif(not os.path.exists("/sys/class/net/vcan0"), reason="no vcan0 (SocketCAN) device")
+def test_socketcan_vcan0() -> None:  # pragma: no cover - opt-in, needs a vcan device
+    cell = Cell.default(seed=0, robot="kr16_2")
+    cell.clock.time_scale = 20.0
+    with Cia402ArmMock(cell, axes_from({}, {}, 6, "t"), {"interface": "socketcan", "channel": "vcan0"}):
+        r = open_robot("cia402-can", {**options("vcan0"), "interface": "socketcan"})
+        with r:
+            q0 = r.read_joints().joints_rad
+            r.move_joints(q0 + 0.1, speed_rad_s=0.5)
+            np.testing.assert_allclose(cell.robot.joints_rad, q0 + 0.1, atol=2e-5)
