@@ -35,12 +35,13 @@ ROBOTS: dict[str, str] = {
     "cia402-can": "robcal.drivers.cia402_can.driver:Cia402Robot",
     "kuka-rsi": "robcal.drivers.kuka_rsi:KukaRsiRobot",
     "modbus": "robcal.drivers.modbus.driver:ModbusRobot",
+    "piper-can": "robcal.drivers.piper_can.driver:PiperRobot",
     "ur-rtde": "robcal.drivers.ur_rtde.driver:UrRtdeRobot",
 }
 
 #: Back-ends whose mapping onto the Robot interface is designed (docs/robots.md) but which are
 #: not implemented yet: naming one is a clear error, not an import failure.
-PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp", "piper-can")
+PLANNED_ROBOTS: tuple[str, ...] = ("kuka-kvp",)
 
 _GROUPS = {"tracker": "robcal.trackers", "robot": "robcal.robots"}
 

@@ -48,6 +48,7 @@ MOCK_ROBOTS: dict[str, str] = {
     "cia402-can": "robcal.mocks.can.cia402_arm:start_mock",
     "kuka-rsi": "robcal.mocks.kuka_rsi_controller:start_mock",
     "modbus": "robcal.mocks.modbus_server:start_mock",
+    "piper-can": "robcal.mocks.can.piper_controller:start_mock",
     "ur-rtde": "robcal.mocks.ur_controller:start_mock",
 }
 

@@ -18,13 +18,14 @@ from collections.abc import Callable
 
 from robcal.kinematics.chain import IK_TOL_MM, IK_TOL_RAD, ClosedForm, Kinematics
 from robcal.kinematics.kr16 import kr16_2
+from robcal.kinematics.piper import piper
 from robcal.kinematics.ur import ur5e
 
 #: Constructors of the nominal arms by short name.
-MODELS: dict[str, Callable[[], Kinematics]] = {"kr16_2": kr16_2, "ur5e": ur5e}
+MODELS: dict[str, Callable[[], Kinematics]] = {"kr16_2": kr16_2, "piper": piper, "ur5e": ur5e}
 
 #: ISO 9283 pose repeatability RP of the real arms (data sheets), mm.
-REPEATABILITY_MM = {"kr16_2": 0.04, "ur5e": 0.03}
+REPEATABILITY_MM = {"kr16_2": 0.04, "piper": 0.1, "ur5e": 0.03}
 
 
 def nominal(model: str) -> Kinematics:
@@ -36,4 +37,4 @@ def nominal(model: str) -> Kinematics:
 
 
 __all__ = ["IK_TOL_MM", "IK_TOL_RAD", "MODELS", "REPEATABILITY_MM", "ClosedForm", "Kinematics", "kr16_2",
-           "nominal", "ur5e"]
+           "nominal", "piper", "ur5e"]

@@ -1,0 +1,1 @@
+"""The AgileX PiPER's controller over CAN through python-can (``driver = "piper-can"``)."""

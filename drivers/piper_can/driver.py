@@ -1,0 +1,374 @@
+"""The ``piper-can`` robot driver: the AgileX PiPER's own controller over CAN.
+
+The PiPER plans its moves itself; robcal sends targets and reads feedback (AgileX piper_sdk,
+protocol V2; python-can carries the frames, whose 8-byte payloads are packed here with
+``struct``: big-endian int32 in 0.001 mm and 0.001°):
+
+- connect: the bus (``interface``, ``channel``, ``bitrate``, ``[robot.options.bus]``), a
+  ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints);
+  resume (0x150 0x02), motors enabled (0x471 7 0x02), CAN command mode (0x151);
+- reads: the pose is one feedback cycle's three frames (0x2A2, 0x2A3, 0x2A4 in order after the
+  call), never a mix of two cycles; the joints likewise;
+- moves: 0x151 (CAN mode, MOVE L or MOVE J, speed %), then the three target frames; done when
+  ``motion_status`` went to "moving" and back to "arrived" (or the arm was already there) and
+  the reported pose is within ``arrive_tol_mm`` / ``arrive_tol_deg``;
+- faults: an arm status other than normal (e-stop, no solution, limit, collision, …) is a
+  :class:`PiperFaultError`; feedback older than ``feedback_timeout_s`` is a
+  :class:`~robcal.errors.ConnectionLostError`; stop is the emergency stop frame (0x150 0x01).
+
+**The Euler convention** of RX, RY, RZ is not documented by AgileX; ``euler`` chooses
+``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the convention of piper_sdk's forward-kinematics
+helper; default) or ``intrinsic_xyz`` (R = Rx·Ry·Rz). A wrong choice is made visible at
+connect: with ``model`` (default ``piper``) the reported pose is compared with the model's
+forward kinematics of the reported joints; a rotation that disagrees by more than
+``check_tol_deg`` while the other convention agrees is a :class:`~robcal.errors.ConfigError`
+that names the convention to use.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from robcal.drivers.options import options_from_table
+from robcal.drivers.robot import (
+    Capabilities,
+    JointSample,
+    PoseSample,
+    Robot,
+    RobotStatus,
+    SafetyEnvelope,
+)
+from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, RobotFaultError
+from robcal.geometry import Pose, rotation_angle_rad
+from robcal.kinematics import nominal
+
+log = logging.getLogger(__name__)
+
+EULER = {"extrinsic_xyz": "xyz", "intrinsic_xyz": "XYZ"}
+
+#: arm status codes (0x2A1 byte 1), piper_sdk's texts
+ARM_STATUS = {0x00: "normal", 0x01: "emergency stop", 0x02: "no inverse-kinematics solution",
+              0x03: "singularity", 0x04: "target angle beyond a limit", 0x05: "joint communication error",
+              0x06: "joint brake not released", 0x07: "collision", 0x08: "over-speed while teaching",
+              0x09: "joint status abnormal", 0x0A: "other error", 0x0B: "teach record",
+              0x0C: "teach execution", 0x0D: "teach pause", 0x0E: "controller over-temperature",
+              0x0F: "release resistor over-temperature"}
+MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02
+
+
+class PiperFaultError(RobotFaultError):
+    """The PiPER reports an arm status other than normal (``code``: the status byte)."""
+
+
+@dataclass(frozen=True)
+class PiperOptions:
+    """Options of ``driver = "piper-can"`` (docs/can.md)."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 1_000_000
+    bus: dict[str, Any] | None = None
+    euler: str = "extrinsic_xyz"
+    model: str = "piper"
+    check_tol_deg: float = 0.5
+    full_speed_mm_s: float = 200.0
+    full_speed_deg_s: float = 180.0
+    feedback_timeout_s: float = 0.2
+    start_timeout_s: float = 0.5
+    arrive_tol_mm: float = 0.01
+    arrive_tol_deg: float = 0.01
+    poll_s: float = 0.005
+
+    def __post_init__(self) -> None:
+        if self.euler not in EULER:
+            raise ValueError(f"option 'euler' must be one of {', '.join(EULER)}, not {self.euler!r}")
+        for name in ("check_tol_deg", "full_speed_mm_s", "full_speed_deg_s", "feedback_timeout_s",
+                     "start_timeout_s", "arrive_tol_mm", "arrive_tol_deg", "poll_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, not {v!r}")
+
+
+def encode_pose(pose: Pose, euler: str) -> list[bytes]:
+    """The payloads of 0x152, 0x153, 0x154 for ``pose`` (base_from_flange, mm)."""
+    rx, ry, rz = Rotation.from_matrix(pose.rotation).as_euler(EULER[euler], degrees=True)
+    v = [round(x * 1000.0) for x in (*pose.translation_mm, rx, ry, rz)]
+    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
+
+
+def decode_pose(payloads: list[bytes], euler: str) -> Pose:
+    v = [x for p in payloads for x in struct.unpack(">ii", p)]
+    r = Rotation.from_euler(EULER[euler], [x / 1000.0 for x in v[3:]], degrees=True).as_matrix()
+    return Pose(r, np.array([x / 1000.0 for x in v[:3]]))
+
+
+def encode_joints(q_rad: NDArray[np.float64]) -> list[bytes]:
+    v = [round(math.degrees(x) * 1000.0) for x in q_rad]
+    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
+
+
+class _Feedback(can.Listener):
+    """Decodes the feedback frames; a triple (pose or joints) is complete when its three frames
+    arrived in order within one cycle."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.status: tuple[int, ...] | None = None
+        self.t_status = 0.0
+        self.pose: tuple[list[bytes], float] | None = None
+        self.joints: tuple[list[bytes], float] | None = None
+        self._partial: dict[int, list[bytes]] = {0x2A2: [], 0x2A5: []}
+
+    def on_message_received(self, msg: can.Message) -> None:
+        cid = msg.arbitration_id
+        if msg.is_extended_id or len(msg.data) != 8 or not 0x2A1 <= cid <= 0x2A7:
+            return
+        data = bytes(msg.data)
+        now = time.monotonic()
+        with self.cond:
+            if cid == 0x2A1:
+                self.status = struct.unpack(">BBBBBBH", data)
+                self.t_status = now
+            else:
+                base = 0x2A2 if cid <= 0x2A4 else 0x2A5
+                part = self._partial[base]
+                k = cid - base
+                if k == 0:
+                    part[:] = [data]
+                elif len(part) == k:
+                    part.append(data)
+                    if k == 2:
+                        if base == 0x2A2:
+                            self.pose = (list(part), now)
+                        else:
+                            self.joints = (list(part), now)
+                        part.clear()
+                else:
+                    part.clear()  # a frame of this cycle was lost: wait for the next cycle
+            self.cond.notify_all()
+
+
+class PiperRobot(Robot):
+    """The ``piper-can`` back-end; see the module docstring."""
+
+    name = "piper-can"
+
+    def __init__(self, options: PiperOptions, *, envelope: SafetyEnvelope | None = None) -> None:
+        super().__init__(envelope)
+        self.options = options
+        try:
+            self.kin = nominal(options.model) if options.model else None
+        except ValueError as exc:
+            raise ConfigError(f"option 'model': {exc}") from exc
+        self.capabilities = Capabilities(
+            cartesian_moves=True, joint_moves=True, streaming=False,
+            native_rotation=f"euler_{options.euler}_deg", pose_resolution_mm=0.001,
+            angle_resolution_rad=math.radians(0.001), joint_resolution_rad=math.radians(0.001),
+            measured_pose=True, measured_joints=True, n_joints=6)
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._fb = _Feedback()
+        self._stats = {"moves": 0, "frames_sent": 0}
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
+                     where: str = "[robot.options]") -> PiperRobot:
+        o = options_from_table(PiperOptions, options, where=where, driver="piper-can",
+                               types={"bus": (dict,)})
+        try:
+            return cls(o, envelope=envelope)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from exc
+
+    # ---- life cycle ---------------------------------------------------------------------------
+    def _connect_internal(self) -> dict[str, str]:
+        o = self.options
+        kw: dict[str, Any] = {"interface": o.interface, "channel": o.channel, "bitrate": o.bitrate,
+                              **(o.bus or {})}
+        try:
+            self._bus = can.Bus(**kw)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise ConnectionLostError(f"piper-can: cannot open the CAN bus {o.interface} {o.channel!r}: "
+                                      f"{exc}") from exc
+        self._fb = _Feedback()
+        self._notifier = can.Notifier(self._bus, [self._fb], timeout=0.05)
+        try:
+            self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
+            self._send(0x150, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))      # resume
+            self._send(0x471, bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0]))   # enable all motors
+            self._mode(MOVE_J, 10)
+            q = self._read_joints_internal().joints_rad
+            pose = self._read_pose_internal().base_from_flange
+            self._check_convention(q, pose)
+        except BaseException:
+            self._shutdown()
+            raise
+        return {"driver": "piper-can", "bus": f"{o.interface} {o.channel}", "euler": o.euler,
+                "joints_deg": ",".join(f"{v:.3f}" for v in np.degrees(q))}
+
+    def _check_convention(self, q: NDArray[np.float64], reported: Pose) -> None:
+        """The reported pose against FK of the reported joints: a wrong Euler convention shows
+        as a rotation mismatch that the other convention removes."""
+        if self.kin is None:
+            return
+        fk = self.kin.fk(q)
+        dp = float(np.linalg.norm(fk.translation_mm - reported.translation_mm))
+        da = math.degrees(rotation_angle_rad(fk.rotation.T @ reported.rotation))
+        if da <= self.options.check_tol_deg:
+            if dp > 2.0:
+                log.warning("piper-can: reported position %.2f mm from the %s model's FK", dp, self.kin.name)
+            return
+        payloads = encode_pose(reported, self.options.euler)
+        better = []
+        for name in EULER:
+            alt = decode_pose(payloads, name)
+            if math.degrees(rotation_angle_rad(fk.rotation.T @ alt.rotation)) <= self.options.check_tol_deg:
+                better.append(name)
+        hint = (f"with euler = {better[0]!r} it agrees: set [robot.options].euler" if better
+                else "no supported convention agrees: check the model and the joint zero positions")
+        raise ConfigError(f"piper-can: the reported flange rotation differs by {da:.2f}° from the "
+                          f"{self.kin.name} model's forward kinematics of the reported joints with "
+                          f"euler = {self.options.euler!r}; {hint}")
+
+    def _shutdown(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._notifier = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def _close_internal(self) -> None:
+        self._shutdown()
+
+    # ---- frames ---------------------------------------------------------------------------------
+    def _send(self, can_id: int, data: bytes) -> None:
+        assert self._bus is not None
+        try:
+            self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        except can.CanError as exc:
+            raise ConnectionLostError(f"piper-can: sending 0x{can_id:03X} failed: {exc}") from exc
+        self._stats["frames_sent"] += 1
+
+    def _mode(self, move_mode: int, speed_pct: int) -> None:
+        self._send(0x151, bytes([0x01, move_mode, max(1, min(100, speed_pct)), 0, 0, 0, 0, 0]))
+
+    def _wait_feedback(self, after: float, timeout_s: float) -> tuple[int, ...]:
+        deadline = time.monotonic() + timeout_s
+        with self._fb.cond:
+            while self._fb.status is None or self._fb.t_status < after:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ConnectionLostError(f"piper-can: no status frame (0x2A1) for {timeout_s:g} s: "
+                                              "is the arm powered, the bitrate right?")
+                self._fb.cond.wait(left)
+            return self._fb.status
+
+    def _triple(self, which: str) -> tuple[list[bytes], float]:
+        t0 = time.monotonic()
+        deadline = t0 + self.options.feedback_timeout_s
+        with self._fb.cond:
+            while True:
+                got = getattr(self._fb, which)
+                if got is not None and got[1] >= t0:
+                    return got  # type: ignore[no-any-return]
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ConnectionLostError(f"piper-can: no complete {which} feedback for "
+                                              f"{self.options.feedback_timeout_s:g} s")
+                self._fb.cond.wait(left)
+
+    # ---- reads -----------------------------------------------------------------------------------
+    def _status_internal(self) -> RobotStatus:
+        st = self._wait_feedback(time.monotonic(), self.options.feedback_timeout_s)
+        ctrl, arm, mode, _teach, motion, _traj, err = st
+        bad = arm not in (0x00, 0x0B, 0x0C, 0x0D)
+        return RobotStatus(enabled=ctrl == 0x01 and not bad, moving=motion == 0x01, error=bad,
+                           error_code=arm if bad else None,
+                           error_text=f"{ARM_STATUS.get(arm, f'status 0x{arm:02X}')} (error code {err})"
+                           if bad else "", emergency_stop=arm == 0x01, mode=f"move mode {mode}")
+
+    def _read_pose_internal(self) -> PoseSample:
+        payloads, t = self._triple("pose")
+        return PoseSample(decode_pose(payloads, self.options.euler), t_monotonic_s=t)
+
+    def _read_joints_internal(self) -> JointSample:
+        payloads, t = self._triple("joints")
+        v = [x for p in payloads for x in struct.unpack(">ii", p)]
+        return JointSample(np.radians(np.array(v) / 1000.0), t_monotonic_s=t)
+
+    def link_stats(self) -> dict[str, Any]:
+        return dict(self._stats)
+
+    # ---- moves -------------------------------------------------------------------------------------
+    def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
+                              timeout_s: float) -> None:
+        pct = math.ceil(100.0 * speed_mm_s / self.options.full_speed_mm_s)
+        self._raise_status()
+        self._mode(MOVE_L, pct)
+        for cid, data in zip((0x152, 0x153, 0x154), encode_pose(target, self.options.euler), strict=True):
+            self._send(cid, data)
+        self._wait_arrival(lambda: self._pose_error(target), timeout_s)
+
+    def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
+                              accel_rad_s2: float | None, timeout_s: float) -> None:
+        pct = math.ceil(100.0 * math.degrees(speed_rad_s) / self.options.full_speed_deg_s)
+        self._raise_status()
+        self._mode(MOVE_J, pct)
+        for cid, data in zip((0x155, 0x156, 0x157), encode_joints(q_rad), strict=True):
+            self._send(cid, data)
+
+        def err() -> tuple[float, float]:
+            q = self._read_joints_internal().joints_rad
+            return 0.0, math.degrees(float(np.abs(q - q_rad).max()))
+        self._wait_arrival(err, timeout_s)
+
+    def _pose_error(self, target: Pose) -> tuple[float, float]:
+        p = self._read_pose_internal().base_from_flange
+        return (float(np.linalg.norm(p.translation_mm - target.translation_mm)),
+                math.degrees(rotation_angle_rad(p.rotation.T @ target.rotation)))
+
+    def _raise_status(self) -> None:
+        st = self._status_internal()
+        if st.error:
+            raise PiperFaultError(f"piper-can: {st.error_text}", code=st.error_code, device=self.name)
+
+    def _wait_arrival(self, error: Any, timeout_s: float) -> None:
+        o = self.options
+        self._stats["moves"] += 1
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        started = False
+        while True:
+            st = self._status_internal()
+            if st.error:
+                raise PiperFaultError(f"piper-can: {st.error_text}", code=st.error_code, device=self.name)
+            started = started or st.moving
+            dp, da = error()
+            close = dp <= o.arrive_tol_mm and da <= o.arrive_tol_deg
+            if not st.moving and close:
+                return
+            now = time.monotonic()
+            if not started and now - t0 > o.start_timeout_s and not close:
+                self._stop_internal()
+                raise DeviceTimeoutError("piper-can: the arm did not start the move (is it in CAN "
+                                         "command mode, enabled, the target reachable?)")
+            if now > deadline:
+                self._stop_internal()
+                raise DeviceTimeoutError(f"piper-can: the move did not finish within {timeout_s:g} s")
+            time.sleep(o.poll_s)
+
+    def _stop_internal(self) -> None:
+        if self._bus is not None:
+            self._send(0x150, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
