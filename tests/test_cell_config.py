@@ -31,7 +31,7 @@ CELLS = Path(__file__).resolve().parents[1] / "configs" / "cells"
     ({"tracker": {"min_range_m": 70.0}}, r"\[mock\.tracker\]\.min_range_m: must be below max_range_m"),
     ({"tracker": {"configured_reflector": "RRR2"}}, r"configured_reflector: expected one of 'RRR1\.5'"),
     ({"tracker": 3}, r"\[mock\.tracker\]: expected a table, got int"),
-    ({"robot": {"model": "kr17"}}, r"\[mock\.robot\]\.model: expected one of 'kr16_2', 'ur5e', got 'kr17'"),
+    ({"robot": {"model": "kr17"}}, r"\[mock\.robot\]\.model: expected one of 'kr16_2', 'piper', 'ur5e', got 'kr17'"),
     ({"robot": {"home_joints_deg": [0, 0, 0]}}, r"\[mock\.robot\]\.home_joints_deg: expected a list of 6"),
     ({"robot": {"home_joints_deg": [0, -90, 90, 0, 140, 0]}},
      r"\[mock\.robot\]\.home_joints_deg: outside the joint limits: joint 5 = 140"),

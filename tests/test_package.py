@@ -47,5 +47,5 @@ def test_planned_robot_driver_is_a_clear_error() -> None:
     from robcal.drivers.registry import resolve
     from robcal.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"'piper-can' is designed .* not implemented"):
-        resolve("robot", "piper-can")
+    with pytest.raises(ConfigError, match=r"'kuka-kvp' is designed .* not implemented"):
+        resolve("robot", "kuka-kvp")

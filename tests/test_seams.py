@@ -88,8 +88,8 @@ def test_a_registered_mock_gets_its_table_and_the_run_needs_and_returns_driver_o
         assert line["driver_options"]["robot"] == {"host": "127.0.0.5"}
         assert line["driver_options"]["tracker"]["url"].startswith("socket://127.0.0.1:")
         assert ms.texts["robot"] == "on 127.0.0.5"
-    with pytest.raises(ConfigError, match=r"\[robot\].driver 'piper-can': no mock for it"):
-        serve.start_all({"seed": 1}, tracker_driver="geocom", robot_driver="piper-can")
+    with pytest.raises(ConfigError, match=r"\[robot\].driver 'kuka-kvp': no mock for it"):
+        serve.start_all({"seed": 1}, tracker_driver="geocom", robot_driver="kuka-kvp")
 
 
 def test_mock_serve_loopback_chooses_the_rsi_address_and_says_so() -> None:

@@ -144,7 +144,7 @@ class Cia402Options:
     heartbeat_ms: int = 50
     heartbeat_timeout_ms: int = 0
     sdo_timeout_s: float = 0.5
-    pdo_timeout_s: float = 0.1
+    pdo_timeout_s: float = 0.25
     state_timeout_s: float = 2.0
     ack_timeout_s: float = 0.2
     poll_s: float = 0.01
@@ -472,7 +472,7 @@ class Cia402Robot(Robot):
 
     def _watch(self) -> None:
         o = self.options
-        timeout = (o.heartbeat_timeout_ms or 3 * o.heartbeat_ms + 50) / 1000.0
+        timeout = (o.heartbeat_timeout_ms or max(5 * o.heartbeat_ms, 500)) / 1000.0
         while not self._closing.wait(min(0.02, timeout / 4)):
             now = time.monotonic()
             for j in self._joints:

@@ -19,10 +19,11 @@ protocol V2; python-can carries the frames, whose 8-byte payloads are packed her
 **The Euler convention** of RX, RY, RZ is not documented by AgileX; ``euler`` chooses
 ``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the convention of piper_sdk's forward-kinematics
 helper; default) or ``intrinsic_xyz`` (R = Rx·Ry·Rz). A wrong choice is made visible at
-connect: with ``model`` (default ``piper``) the reported pose is compared with the model's
-forward kinematics of the reported joints; a rotation that disagrees by more than
-``check_tol_deg`` while the other convention agrees is a :class:`~robcal.errors.ConfigError`
-that names the convention to use.
+connect and after every move: with ``model`` (default ``piper``) the reported pose is compared
+with the model's forward kinematics of the reported joints; a rotation that disagrees by more
+than ``check_tol_deg`` while the other convention agrees is a
+:class:`~robcal.errors.ConfigError` that names the convention to use (the run stops at the
+first pose that tells them apart: a rotation about one axis only reads the same in both).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ class PiperOptions:
     check_tol_deg: float = 0.5
     full_speed_mm_s: float = 200.0
     full_speed_deg_s: float = 180.0
-    feedback_timeout_s: float = 0.2
+    feedback_timeout_s: float = 0.5
     start_timeout_s: float = 0.5
     arrive_tol_mm: float = 0.01
     arrive_tol_deg: float = 0.01
@@ -358,6 +359,8 @@ class PiperRobot(Robot):
             dp, da = error()
             close = dp <= o.arrive_tol_mm and da <= o.arrive_tol_deg
             if not st.moving and close:
+                self._check_convention(self._read_joints_internal().joints_rad,
+                                       self._read_pose_internal().base_from_flange)
                 return
             now = time.monotonic()
             if not started and now - t0 > o.start_timeout_s and not close:

@@ -30,7 +30,8 @@ _D = (123.0, 0.0, 0.0, 250.75, 0.0, 91.0)
 def piper() -> Kinematics:
     """AgileX PiPER (nominal, modified DH from piper_sdk). Joints J1..J6 in rad."""
     origins = [tf(rx(math.radians(al))) @ tf(None, [a, 0.0, 0.0]) @ tf(rz(math.radians(off)))
-               @ tf(None, [0.0, 0.0, d]) for a, al, off, d in zip(_A, _ALPHA_DEG, _OFFSET_DEG, _D, strict=True)]
+               @ tf(None, [0.0, 0.0, d])
+               for a, al, off, d in zip(_A, _ALPHA_DEG, _OFFSET_DEG, _D, strict=True)]
     axes = [[0.0, 0.0, 1.0]] * 6
     limits = np.radians([[-150, 150], [0, 180], [-170, 0], [-100, 100], [-70, 70], [-120, 120]])
     speeds = np.radians([180.0] * 6)
