@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """CAN link figures: the cia402-can driver against the six-drive CiA 402 mock.
 
-    python bench/can.py [--bus virtual|udp_multicast] [--moves 20] [--reads 300] [--time-scale 20]
+    python bench/can_bus.py [--bus virtual|udp_multicast] [--moves 20] [--reads 300] [--time-scale 20]
 
 ``virtual``: python-can's in-process bus (driver and mock share the interpreter, as in the unit
 tests); ``udp_multicast``: the bus between two processes of a dry-run (the mock runs as
@@ -82,7 +82,7 @@ def main() -> int:
         q_home = robot.read_joints().joints_rad
         moves, settles, syncs = [], [], []
         for k in range(args.moves):
-            q = q_home + np.radians(rng.uniform(5, 20, 6) * (1 if k % 2 else -1)) * (k % 2)
+            q = q_home + (np.radians(rng.uniform(5, 20, 6)) if k % 2 else 0.0)  # out and back
             s0 = robot.link_stats()["syncs"]
             t = time.perf_counter()
             robot.move_joints(q, speed_rad_s=0.5)
