@@ -116,9 +116,24 @@ def test_a_lost_heartbeat_is_a_typed_fault_that_halts_the_others(rig) -> None:
     cell.faults.inject("robot", "heartbeat_lost", joint=2, when="moving")
     with pytest.raises(HeartbeatLostError) as ei:
         r.move_joints(q0 + np.radians([40.0, 0, 0, 40.0, 0, 40.0]), speed_rad_s=0.3, timeout_s=20.0)
-    assert ei.value.node_id == 2 and "no heartbeat" in str(ei.value)
+    # whichever notices first: the heartbeat watchdog or the SYNC the drive no longer answers
+    assert ei.value.node_id == 2
+    assert "no heartbeat" in str(ei.value) or "no TPDO after SYNC" in str(ei.value)
     time.sleep(0.1)
     assert not any(d.moving for d in mock.drives)
+
+
+def test_bus_off_is_a_lost_heartbeat_of_every_drive(rig) -> None:
+    cell, mock, make = rig
+    r = make()
+    r.connect()
+    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=60.0)  # 3 s of wall time
+    end = time.monotonic() + 3.0
+    with pytest.raises(HeartbeatLostError, match=r"no heartbeat from drive|no TPDO after SYNC"):
+        while time.monotonic() < end:
+            r.read_joints()
+            time.sleep(0.02)
+    assert mock.dropped_frames > 0
 
 
 def test_dropped_frames_are_ridden_out(rig) -> None:

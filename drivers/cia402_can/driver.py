@@ -18,7 +18,8 @@ explicitly and checked at each step: fault reset (bit 7 edge) if in Fault, shutd
 enabled.
 
 - **Reads** send one SYNC and wait for every drive's TPDO1 sampled on it: the joints of one
-  instant. A missing answer (a dropped frame) is asked for once more, then it is a timeout.
+  instant. A missing answer (a dropped frame) is asked for once more; a drive silent twice is
+  a :class:`HeartbeatLostError` (and every joint is halted).
 - **Moves**: the joints are time-synchronised (every drive's profile velocity and
   acceleration scaled so all arrive together, at most the requested joint speed); per drive
   the target and the set-point handshake go out by RPDO (bit 4 rising with bit 5 "change set
@@ -108,7 +109,8 @@ class DriveFaultError(RobotFaultError):
 
 
 class HeartbeatLostError(RobotFaultError):
-    """A drive's heartbeat stopped (power, cable, bus-off); every joint was halted."""
+    """A drive went silent: its heartbeat stopped or it answered no SYNC (power, cable,
+    bus-off); every joint was halted."""
 
     def __init__(self, message: str, *, joint: int, node_id: int) -> None:
         super().__init__(message, device="cia402-can")
@@ -529,9 +531,13 @@ class Cia402Robot(Robot):
                 if all(j.t_rx >= t0 for j in self._joints):
                     return [j.statusword for j in self._joints], [j.counts for j in self._joints], t0
             self._stats["sync_retries"] += 1
-        missing = [j.name for j in self._joints if j.t_rx < t0]
-        raise DeviceTimeoutError(f"cia402-can: no TPDO after SYNC from drive {', '.join(missing)} within "
-                                 f"{self.options.pdo_timeout_s:g} s (twice)")
+        missing = [j for j in self._joints if j.t_rx < t0]
+        self._set_fault(HeartbeatLostError(
+            f"cia402-can: no TPDO after SYNC from drive {', '.join(j.name for j in missing)} within "
+            f"{self.options.pdo_timeout_s:g} s (twice): power, cable, bus-off?; every joint halted",
+            joint=missing[0].index + 1, node_id=missing[0].node.id))
+        self._raise_fault()
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def _check_words(self, sws: list[int]) -> None:
         for j, sw in zip(self._joints, sws, strict=True):
