@@ -18,7 +18,7 @@ explicitly and checked at each step: fault reset (bit 7 edge) if in Fault, shutd
 enabled.
 
 - **Reads** send one SYNC and wait for every drive's TPDO1 sampled on it: the joints of one
-  instant. A missing answer (a dropped frame) is asked for once more; a drive silent twice is
+  instant. A missing answer (a dropped frame) is asked for again; a drive silent three times is
   a :class:`HeartbeatLostError` (and every joint is halted).
 - **Moves**: the joints are time-synchronised (every drive's profile velocity and
   acceleration scaled so all arrive together, at most the requested joint speed); per drive
@@ -146,7 +146,7 @@ class Cia402Options:
     heartbeat_ms: int = 50
     heartbeat_timeout_ms: int = 0
     sdo_timeout_s: float = 0.5
-    pdo_timeout_s: float = 0.25
+    pdo_timeout_s: float = 0.3
     state_timeout_s: float = 2.0
     ack_timeout_s: float = 0.2
     poll_s: float = 0.01
@@ -475,10 +475,21 @@ class Cia402Robot(Robot):
     def _watch(self) -> None:
         o = self.options
         timeout = (o.heartbeat_timeout_ms or max(5 * o.heartbeat_ms, 500)) / 1000.0
-        while not self._closing.wait(min(0.02, timeout / 4)):
+        period = min(0.02, timeout / 4)
+        last = time.monotonic()
+        suspects: set[int] = set()
+        while not self._closing.wait(period):
             now = time.monotonic()
+            starved, last = now - last > period + 0.1, now
+            if starved:  # this process did not run for a while: let the bus thread catch up first
+                suspects.clear()
+                continue
             for j in self._joints:
-                if now - j.last_heartbeat > timeout and self._fault is None:
+                if now - j.last_heartbeat <= timeout:
+                    suspects.discard(j.index)
+                elif j.index not in suspects:  # silent on two consecutive looks: lost
+                    suspects.add(j.index)
+                elif self._fault is None:
                     self._set_fault(HeartbeatLostError(
                         f"cia402-can: no heartbeat from drive {j.name} for {timeout * 1000:.0f} ms "
                         "(power, cable, bus-off?); every joint halted", joint=j.index + 1, node_id=j.node.id))
@@ -516,7 +527,7 @@ class Cia402Robot(Robot):
     def _snapshot(self) -> tuple[list[int], list[int], float]:
         """One SYNC, every drive's TPDO1 sampled on it: (statuswords, counts, host time)."""
         assert self._network is not None
-        for _attempt in range(2):
+        for _attempt in range(3):
             with self._cond:
                 t0 = time.monotonic()
                 self._network.sync.transmit()
@@ -534,7 +545,7 @@ class Cia402Robot(Robot):
         missing = [j for j in self._joints if j.t_rx < t0]
         self._set_fault(HeartbeatLostError(
             f"cia402-can: no TPDO after SYNC from drive {', '.join(j.name for j in missing)} within "
-            f"{self.options.pdo_timeout_s:g} s (twice): power, cable, bus-off?; every joint halted",
+            f"{self.options.pdo_timeout_s:g} s (three SYNCs): power, cable, bus-off?; every joint halted",
             joint=missing[0].index + 1, node_id=missing[0].node.id))
         self._raise_fault()
         raise AssertionError("unreachable")  # pragma: no cover
