@@ -57,7 +57,9 @@ params = { joint = 3, code = 0x2310, when = "moving" }
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
-    assert "A3 (node 3) EMCY 0x2310" in r.stderr and "Traceback" not in r.stderr
+    # the EMCY frame names it, or (the EMCY lost on the UDP bus) the drive's Fault state and 0x603F
+    assert "A3 (node 3)" in r.stderr and "0x2310" in r.stderr and "over-current" in r.stderr
+    assert "Traceback" not in r.stderr
     faults = [rec for rec in journal(out) if rec["type"] == "fault"]
     assert [f["error"] for f in faults] == ["DriveFaultError"]
     measured = [rec for rec in journal(out) if rec["type"] == "step" and rec["step"]["kind"] == "measure"]
