@@ -51,8 +51,8 @@ def test_drive_fault_mid_run_stops_and_the_resume_completes(tmp_path: Path) -> N
 [[mock.faults]]
 target = "robot"
 kind = "drive_fault"
-at_s = 60.0
-params = { joint = 3, code = 0x2310, when = "moving" }
+at_s = 0.0
+params = { joint = 3, code = 0x2310, when = "moving", after_moves = 12 }   # during the 12th move
 """)
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")

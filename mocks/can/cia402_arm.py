@@ -20,9 +20,10 @@ canopen's own node classes and the bus through python-can.
 
 **Faults** (``cell.faults``, target "robot"): ``drive_fault`` (params ``joint`` 1-based, default
 1; ``code`` the CiA 402 error code, default 0x8611 following error; ``when = "moving"`` only
-while a move runs): the drive enters Fault, stops, sets 0x603F and sends an EMCY;
-``heartbeat_lost`` (params ``joint``, ``when``): the drive goes silent (no heartbeat, PDO or
-SDO answer) for the rest of the session; ``can_drop`` (counted: the next ``count`` frames the
+while a move runs; ``after_moves = N`` not before the arm's N-th move, an event rather than a
+time): the drive enters Fault, stops, sets 0x603F and sends an EMCY; ``heartbeat_lost``
+(params ``joint``, ``when``, ``after_moves``): the drive goes silent (no heartbeat, PDO or SDO
+answer) for the rest of the session; ``can_drop`` (counted: the next ``count`` frames the
 mock would receive are lost; a window with ``params.rate`` drops that fraction of them);
 ``bus_off`` (window): the mock's CAN controller is off the bus for ``duration_s``: nothing in,
 nothing out, heartbeats included.
@@ -288,6 +289,8 @@ class MockDrive:
             self.fault(ERR_LIMIT)
             return
         self.setpoint_ack = True
+        if self.index == 0:
+            self.arm.moves += 1
         if cw & 0x100:
             return  # halted: taken, not started
         self._advance(now)
@@ -440,6 +443,8 @@ class Cia402ArmMock:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self._bus_was_off = False
+        #: set-points the arm has taken (joint 1's), for faults that wait for the N-th move
+        self.moves = 0
 
     def start(self) -> Cia402ArmMock:
         self.network.connect(**self.bus_kwargs)
@@ -505,7 +510,8 @@ class Cia402ArmMock:
         moving = any(d.moving for d in self.drives)
         for kind in ("drive_fault", "heartbeat_lost"):
             pending = faults.pending("robot", kind)
-            if not pending or (pending[0].params.get("when") == "moving" and not moving):
+            if not pending or (pending[0].params.get("when") == "moving" and not moving) \
+                    or int(pending[0].params.get("after_moves", 0)) > self.moves:
                 continue
             f = faults.take("robot", kind)
             if f is None:
