@@ -184,8 +184,13 @@ def assess(points: list[MeasuredPoint], calibration: dict[str, Any], *, noise: T
         cov = np.linalg.inv(nmat)
         return cov @ rhs, cov, jac
 
-    x, cov, jac = solve(True)
-    tcp_observable = bool(np.sqrt(np.max(np.diag(cov)[6:])) < TCP_OBSERVABLE_FRACTION * tolerance_mm)
+    try:
+        x, cov, jac = solve(True)
+        var_p = np.diag(cov)[6:]
+        tcp_observable = bool(np.all(var_p > 0) and
+                              np.sqrt(np.max(var_p)) < TCP_OBSERVABLE_FRACTION * tolerance_mm)
+    except np.linalg.LinAlgError:  # one flange orientation throughout: δp is δt
+        tcp_observable = False
     if not tcp_observable:
         x, cov, jac = solve(False)
     p = x.size
