@@ -37,12 +37,14 @@ from robcal.errors import SafetyError, UnreachableError
 from robcal.geometry import Pose, exp_so3, log_so3
 
 #: Samples per mm of path / per degree of rotation, and their bounds.
-SAMPLES_PER_MM = 0.25
-SAMPLES_PER_DEG = 0.5
-MIN_SAMPLES, MAX_SAMPLES = 12, 240
+SAMPLES_PER_MM = 0.1
+SAMPLES_PER_DEG = 0.25
+MIN_SAMPLES, MAX_SAMPLES = 8, 96
 #: A move whose start is this close to a move already checked (same target, speed) reuses that
 #: result: the run does not repeat the pre-flight's IK walk while the RSI loop streams.
 REUSE_MM, REUSE_RAD = 0.5, 1e-3
+#: Segments of the coarse walk looked at closely (the fastest ones), and the steps in each.
+REFINE_SEGMENTS, REFINE_STEPS = 2, 6
 #: Largest joint step between neighbouring samples: a larger one is a branch flip.
 MAX_SAMPLE_STEP_RAD = math.radians(10.0)
 #: Margin kept below each joint limit (the numerical derivative misses a little of the peak).
@@ -117,6 +119,24 @@ class PathLimiter:
             out.append(qk)
         return np.array(out), length, theta
 
+    def _segment_peak(self, start: Pose, target: Pose, k: int, n: int,
+                      q_k: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The largest joint rate per unit path inside segment ``k`` of ``n``, sampled finely."""
+        p0, p1 = start.translation_mm, target.translation_mm
+        w = log_so3(start.rotation.T @ target.rotation)
+        q = q_k
+        out = np.zeros_like(q_k)
+        m = REFINE_STEPS
+        for i in range(1, m + 1):
+            s = (k + i / m) / n
+            try:
+                qi = self.kin.ik(Pose(start.rotation @ exp_so3(w * s), p0 + (p1 - p0) * s), q)
+            except UnreachableError:
+                break  # the coarse walk reached both ends: keep what was sampled
+            out = np.maximum(out, np.abs(qi - q) * n * m)
+            q = qi
+        return out
+
     def __call__(self, start: Pose, target: Pose, speed_mm_s: float, *,
                  accel_mm_s2: float | None = None, q_start: NDArray[np.float64] | None = None,
                  what: str = "move") -> PathSpeed:
@@ -138,6 +158,10 @@ class PathLimiter:
         n = qs.shape[0] - 1
         dq_ds = np.abs(np.diff(qs, axis=0)) * n  # (n, joints) rad per unit path
         peak = dq_ds.max(axis=0)
+        # the coarse walk averages over a segment: look closer where the rates peak
+        worst = np.argsort((dq_ds / self.max_qd).max(axis=1))[-REFINE_SEGMENTS:]
+        for k in worst:
+            peak = np.maximum(peak, self._segment_peak(start, target, int(k), n, qs[k]))
         if not np.any(peak > 0):
             return PathSpeed(speed_mm_s, accel_mm_s2, False, joints_end_rad=qs[-1])
         rate_asked = min(speed_mm_s / length if length > 0 else math.inf,
