@@ -31,15 +31,21 @@ def cell() -> Cell:
     return c
 
 
-def abuse(address: tuple[str, int]) -> None:
-    """Random bytes, a 1 MB line, lines of NULs, many connections at once (held open)."""
+def abuse(srv: Any) -> None:
+    """Random bytes, a 1 MB line, lines of NULs, many connections at once (held open); each
+    abuse on its own connection (a device may hang up on garbage)."""
+    address = srv.address
     rng = np.random.default_rng(1)
-    with socket.create_connection(address, timeout=5) as s:
-        s.sendall(rng.integers(0, 256, 200_000, dtype=np.uint8).tobytes())
-        s.sendall(b"%R1Q,5008:" + b"9" * 1_000_000 + b"\r\n")  # a megabyte, then its end
-        s.sendall(b"\x00" * 5000 + b"\n" + b"\xff\xfe\r\n" * 100)
-        s.sendall(b"A" * 3 * MAX_LINE_BYTES)  # and one that never ends
-        time.sleep(0.2)
+    for data in (b"%R1Q,5008:" + b"9" * 1_000_000 + b"\r\n",  # a megabyte, then its end
+                 rng.integers(0, 256, 200_000, dtype=np.uint8).tobytes(),
+                 b"\x00" * 5000 + b"\n" + b"\xff\xfe\r\n" * 100,
+                 b"A" * 3 * MAX_LINE_BYTES):  # and one that never ends
+        with socket.create_connection(address, timeout=5) as s, contextlib.suppress(OSError):
+            s.sendall(data)
+            time.sleep(0.1)
+    deadline = time.monotonic() + 20.0
+    while srv.overlong_lines < 1 and time.monotonic() < deadline:  # the server reads at its pace
+        time.sleep(0.05)
     held = []
     try:
         for _ in range(4 * MAX_CONNECTIONS):
@@ -68,7 +74,7 @@ def measured(url: str, dialect: str, **opts: Any) -> np.ndarray:
 def test_tracker_mocks_survive_garbage_and_floods(cell: Cell, make: Callable[[Cell], Any], dialect: str,
                                                   opts: dict[str, Any]) -> None:
     with make(cell) as srv:
-        abuse(srv.address)
+        abuse(srv)
         assert srv.overlong_lines >= 1
         xyz = measured(srv.url, dialect, **opts)
         assert np.linalg.norm(xyz - cell.reflector_true_tracker_mm()) < 0.5
