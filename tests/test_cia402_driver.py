@@ -198,3 +198,39 @@ def test_socketcan_vcan0() -> None:  # pragma: no cover - opt-in, needs a vcan d
             q0 = r.read_joints().joints_rad
             r.move_joints(q0 + 0.1, speed_rad_s=0.5)
             np.testing.assert_allclose(cell.robot.joints_rad, q0 + 0.1, atol=2e-5)
+
+
+def test_driver_frames_on_the_wire(rig) -> None:
+    """What the driver puts on the bus, byte for byte per CiA 301: NMT start of node 1 is
+    ``01 01`` on 0x000; a read is a SYNC (0x080, no data); a set-point is RPDO1 on 0x201 with
+    the controlword little-endian then the target (i32 LE): ``2F 00`` + target, then the
+    bit-4 edge ``3F 00`` + target; a halt sets bit 8 (``2F 01``)."""
+    import can
+
+    cell, mock, make = rig
+    channel = mock.bus_kwargs["channel"]
+    with can.Bus(interface="virtual", channel=channel) as sniff:
+        r = make()
+        r.connect()
+        r.read_joints()
+        q0 = r.read_joints().joints_rad
+        q1 = q0.copy()
+        q1[0] += 10000 * 2 * math.pi / 2**20   # joint 1 by exactly 10 000 counts
+        r.move_joints(q1, speed_rad_s=0.5)
+        r.stop()
+        frames = []
+        for _ in range(100_000):  # drain what was sent (heartbeats keep coming: no blocking wait)
+            m = sniff.recv(0.0)
+            if m is None:
+                break
+            frames.append((m.arbitration_id, bytes(m.data)))
+    assert (0x000, bytes.fromhex("0101")) in frames
+    assert (0x080, b"") in frames
+    target = (10000).to_bytes(4, "little", signed=True)
+    rpdo = [d for cid, d in frames if cid == 0x201]
+    i = rpdo.index(bytes.fromhex("2F00") + target)
+    assert rpdo[i + 1] == bytes.fromhex("3F00") + target
+    assert rpdo[-1] == bytes.fromhex("2F01") + target
+    # the SDO set-up wrote profile-position mode: 2F 60 60 00 01 on 0x601, acknowledged on 0x581
+    assert (0x601, bytes.fromhex("2F60600001000000")) in frames
+    assert (0x581, bytes.fromhex("6060600000000000")) in frames
