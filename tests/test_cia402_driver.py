@@ -207,7 +207,7 @@ def test_driver_frames_on_the_wire(rig) -> None:
     bit-4 edge ``3F 00`` + target; a halt sets bit 8 (``2F 01``)."""
     import can
 
-    cell, mock, make = rig
+    _, mock, make = rig
     channel = mock.bus_kwargs["channel"]
     with can.Bus(interface="virtual", channel=channel) as sniff:
         r = make()
