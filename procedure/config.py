@@ -12,6 +12,7 @@ the convention named by ``pose_convention`` (default KUKA: X, Y, Z mm, A, B, C d
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -81,6 +82,19 @@ class KinematicsConfig:
     from every measured pose (procedure/kinematics.py, solver/identify.py)."""
 
     info_threshold: float = 10.0   # a parameter's information in prior units below this: fixed
+    #: extra poses chosen for the identification (procedure/kindesign.py), measured after the
+    #: sample points; 0 identifies from the other phases' poses alone
+    count: int = 24
+    region_min_mm: tuple[float, float, float] | None = None   # default: the [safety] box
+    region_max_mm: tuple[float, float, float] | None = None
+    tilt_deg: float = 20.0   # the flange axis within this of home's (the reflector keeps facing the tracker)
+    turn_deg: float = 60.0   # the flange orientation within this of home's
+    seed: int = 0
+    #: candidates within this of home (mm): half of [safety].max_step_mm, so that any two of them,
+    #: and home, are one allowed step apart
+    radius_mm: float = float("inf")
+    model: str = ""                                  # [robot].model
+    prior: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [solver.robot_errors]: deg, mm, deg
 
 
 @dataclass(frozen=True)
@@ -351,8 +365,18 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
     kinematics = None
     kn = pr.sub("kinematics")
     if kn is not None:
-        kinematics = KinematicsConfig(info_threshold=kn.number("info_threshold", 10.0, min=0.0,
-                                                               min_open=True))
+        count = kn.integer("count", 24, min=0)
+        # default region: the safety box (every candidate is also checked against it and the reach)
+        region = [_vec3(kn, "region_min_mm") if kn.has("region_min_mm") else safety.box_min_mm,
+                  _vec3(kn, "region_max_mm") if kn.has("region_max_mm") else safety.box_max_mm]
+        if count > 0 and any(a >= b for a, b in zip(region[0], region[1], strict=True)):
+            raise kn.error("region_min_mm", "expected each component below region_max_mm")
+        kinematics = KinematicsConfig(
+            info_threshold=kn.number("info_threshold", 10.0, min=0.0, min_open=True), count=count,
+            region_min_mm=region[0], region_max_mm=region[1],
+            tilt_deg=kn.number("tilt_deg", 20.0, min=0.0, max=90.0),
+            turn_deg=kn.number("turn_deg", 60.0, min=0.0, max=180.0),
+            seed=kn.integer("seed", run_seed + 3))
         kn.done()
     procedure = ProcedureConfig(
         pose_convention=conv,
@@ -417,6 +441,12 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         raise ConfigError(f"{file}: [procedure.kinematics] needs [solver.robot_errors] (the prior σ of "
                           "the arm's errors scales the identifiability test and the fixed parameters' "
                           "budget) and [robot].model")
+    if kinematics is not None and robot_errors is not None:
+        kinematics = dataclasses.replace(kinematics, model=str(robot.model),
+                                         radius_mm=safety.max_step_mm / 2.0, prior=(
+            robot_errors.joint_offset_sigma_deg, robot_errors.link_error_sigma_mm,
+            robot_errors.axis_tilt_sigma_deg))
+        procedure = dataclasses.replace(procedure, kinematics=kinematics)
 
     check = _check_config(top.sub("check"), conv)
     cell = None

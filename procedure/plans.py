@@ -158,6 +158,13 @@ def resolve_targets(proc: ProcedureConfig,
     else:
         sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
                                     phase="sample", accept=accept)
+    if proc.kinematics is not None and proc.kinematics.count > 0:
+        # the identification's poses, measured after the sample points (procedure/kindesign.py)
+        from robcal.procedure.kindesign import generate_kinematics_poses
+
+        sample = sample + generate_kinematics_poses(
+            proc.kinematics, proc.home, accept=accept,
+            common=[t.pose for t in axes] + list(tcp) + sample)
     if proc.verify_poses:
         verify = list(proc.verify_poses)
     elif proc.verify_generate is not None:

@@ -329,6 +329,17 @@ class _Problem:
         return u, j
 
 
+def design_jacobian(nominal: Kinematics, joints_rad: ArrayLike, tcp_mm: ArrayLike) -> FloatArray:
+    """d (TCP point in the base frame) / d (δθ, δt, δp, every error entry) at the nominal arm,
+    (n, 3, 9 + 6 joints + 3): for designing poses before the tracker is placed (with isotropic
+    noise the information does not depend on tracker_from_base, so R = I here)."""
+    q = np.asarray(joints_rad, dtype=np.float64).reshape(-1, nominal.n_joints)
+    prob = _Problem(nominal, q, np.ones(nominal.n_error_parameters, dtype=bool))
+    return prob.jacobian(np.eye(3), np.zeros(nominal.n_error_parameters),
+                         np.asarray(tcp_mm, dtype=np.float64).reshape(3),
+                         list(range(nominal.n_error_parameters)))[1]
+
+
 def _whiten(j: FloatArray, lw: FloatArray, mask: BoolArray) -> FloatArray:
     """Rows Lᵀ J over the masked points, (3m, k)."""
     a = np.einsum("nji,njk->nik", lw, j)[mask]
@@ -545,5 +556,6 @@ def _gauss_newton(prob: _Problem, y: FloatArray, w: FloatArray, lw: FloatArray, 
                   normal=(a.T @ a)[None], cost=np.array([cost]), iterations=it, converged=converged, x=x)
 
 
-__all__ = ["INFO_THRESHOLD", "STRUCTURAL_RTOL", "Identification", "Observability", "analyse", "fk_batch",
+__all__ = ["INFO_THRESHOLD", "STRUCTURAL_RTOL", "Identification", "Observability", "analyse",
+           "design_jacobian", "fk_batch",
            "identify", "kinematic_base", "parameter_names", "prior_sigmas"]

@@ -16,6 +16,7 @@ from robcal.procedure.config import load_config, parse_config
 from robcal.procedure.kinematics import kinematics_section
 from robcal.procedure.plans import resolve_targets
 from robcal.procedure.result import noise_model, solve_points
+from robcal.procedure.session import reach_filter
 from robcal.procedure.steps import MeasuredPoint, pose_to_json
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_dryrun.toml"
@@ -24,7 +25,7 @@ SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_dryrun.
 def _raw() -> dict:
     raw = copy.deepcopy(load_config(SHIPPED).raw)
     raw["solver"]["monte_carlo"] = 0
-    raw["procedure"]["kinematics"] = {"info_threshold": 10.0}
+    raw["procedure"]["kinematics"] = {"info_threshold": 10.0, "count": 24}
     return raw
 
 
@@ -32,7 +33,7 @@ def _raw() -> dict:
 def run():
     cfg = parse_config(_raw(), file="kin-test")
     cell = build_cell(copy.deepcopy(cfg.mock))
-    targets = resolve_targets(cfg.procedure)
+    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg))
     points = []
     for phase in ("axis", "tcp", "sample", "verify"):
         for t in targets[phase]:
@@ -69,8 +70,11 @@ def test_verification_on_fresh_points_improves_with_the_identified_kinematics(ru
     v = k["verification"]
     assert v["points"] == sum(p.phase == "verify" for p in points) > 0
     # the verification points are not in the fit: the identified model predicts them better
-    assert v["identified"]["rmse_mm"] < v["base_tcp_only"]["rmse_mm"]
+    assert v["identified"]["rmse_mm"] < v["base_tcp_only"]["rmse_mm"] / 3.0
     print(k["summary"])
+    truth = run[3].tracker_from_base.translation_mm
+    print("base error identified", np.linalg.norm(np.array(k["tracker_from_base"]["matrix"])[:3, 3] - truth),
+          "base+TCP", np.linalg.norm(np.asarray(cal.tracker_from_base)[:3, 3] - truth))
 
 
 def test_kinematics_needs_the_prior() -> None:
@@ -97,3 +101,33 @@ def test_report_shows_the_identification_and_both_verifications(run, tmp_path) -
     assert "Kinematic identification" in html and "j1.offset_rad (redundant)" in html
     assert (tmp_path / "plots" / "verify_base_tcp.png").stat().st_size > 1000
     assert (tmp_path / "plots" / "verify_kinematics.png").stat().st_size > 1000
+
+
+def test_designed_poses_stay_in_the_envelope_and_inform_more_than_a_spread(run) -> None:
+    """The identification's design: every pose inside the box, reachable, flange axis within
+    tilt_deg of home's; its A-criterion beats the 30 verification points spread over the volume
+    (more poses, home orientation) added to the same common poses."""
+    from robcal.procedure.kindesign import generate_kinematics_poses, predicted_trace
+
+    cfg = run[0]
+    kin = cfg.procedure.kinematics
+    accept = reach_filter(cfg)
+    base = resolve_targets(cfg.procedure.__class__(**{**vars(cfg.procedure), "kinematics": None}),
+                           accept=accept)
+    common = [t.pose for ph in ("axis", "tcp", "sample") for t in base[ph]]
+    poses = generate_kinematics_poses(kin, cfg.procedure.home, accept=accept, common=common)
+    assert len(poses) == kin.count == 24
+    lo, hi = np.array(cfg.safety.box_min_mm), np.array(cfg.safety.box_max_mm)
+    z_home = cfg.procedure.home.rotation[:, 2]
+    for p in poses:
+        assert np.all(p.translation_mm >= lo) and np.all(p.translation_mm <= hi)
+        assert accept(p)
+        assert np.degrees(np.arccos(np.clip(p.rotation[:, 2] @ z_home, -1, 1))) <= kin.tilt_deg + 1e-9
+        turn = np.arccos(np.clip((np.trace(cfg.procedure.home.rotation.T @ p.rotation) - 1) / 2, -1, 1))
+        assert np.degrees(turn) <= kin.turn_deg + 1e-9
+        reach = np.linalg.norm(p.translation_mm - cfg.procedure.home.translation_mm)
+        assert reach <= cfg.safety.max_step_mm / 2
+    tcp = np.array([0.0, 0.0, 100.0])
+    spread = [t.pose for t in base["verify"]]
+    assert predicted_trace(kin, common + poses, tcp) < predicted_trace(kin, common + spread, tcp)
+    assert predicted_trace(kin, common + poses, tcp) < predicted_trace(kin, common, tcp)

@@ -1,0 +1,157 @@
+"""Poses for the kinematic identification: greedy A-optimal over every identified parameter.
+
+The TCP design (:func:`robcal.procedure.plans.generate_tcp_poses`) scores a pose set by the
+predicted TCP variance of the base + TCP fit. The identification's design scores it by the
+Bayesian A-criterion over *every* parameter the identification reports: base rotation (in
+mrad), base translation and TCP (mm) and the arm's error entries (in units of their prior σ):
+
+    minimise  trace (H + P)⁻¹,   H = Σ_i J_iᵀ J_i / σ²,   P = blockdiag(ε I₉, I_m)
+
+J_i the Jacobian of pose i's TCP point over (δθ, δt, δp, errors) at the nominal arm
+(:func:`robcal.solver.identify.design_jacobian`, scaled as above), σ an isotropic tracker σ
+(with isotropic noise the information does not depend on where the tracker stands). The prior
+term P keeps redundant entries from dominating the trace: an entry no pose can identify adds
+exactly 1 whatever the poses, so the design spends its poses on what can be learnt. Candidates
+are seeded random joint vectors around home's (:data:`JOINT_SPREAD_DEG`) whose flange lies in
+``[procedure.kinematics]``'s region (default the safety box) and passes the same filter as every
+generated pose (inside the safety box, reachable by the nominal arm from home), within half of
+``[safety].max_step_mm`` of home (so any two of them are one allowed step apart), with the flange
+axis within ``tilt_deg`` of home's, so a reflector that faces the tracker at home still does
+(a retro-reflector accepts about ±30°) and the whole orientation within ``turn_deg`` of home's
+(KUKA RSI corrects at most 80° from the pose at its start by default). Each greedy step
+is a rank-3 update (Woodbury), so the selection costs O(candidates · count) small solves.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from robcal.errors import ConfigError, UnreachableError
+from robcal.geometry import Pose
+from robcal.kinematics import Kinematics, nominal
+from robcal.procedure.config import KinematicsConfig
+from robcal.solver.identify import design_jacobian, prior_sigmas
+
+_BASE_SCALES = np.array([1e-3] * 3 + [1.0] * 6)
+#: candidates: joints drawn uniformly within ± this of home (deg, per axis; clipped to the limits),
+#: so every candidate is a configuration next to home's (no branch flips), wrist turned widely
+JOINT_SPREAD_DEG = (60.0, 35.0, 35.0, 60.0, 40.0, 75.0, 75.0)
+#: the fifth joint at least this far from 0 (the wrist singularity of a spherical wrist) on
+#: home's side, so the straight moves between designed poses stay clear of it
+WRIST_CLEARANCE_RAD = math.radians(20.0)
+
+
+def _scaled_prior(kin: KinematicsConfig) -> tuple[Kinematics, np.ndarray]:
+    nom = nominal(kin.model)
+    off, link, tilt = kin.prior
+    sig = prior_sigmas(nom, joint_offset_rad=math.radians(off), link_mm=link,
+                       axis_tilt_rad=math.radians(tilt))
+    return nom, sig
+
+
+def _rows(nom: Kinematics, sig: np.ndarray, joints: np.ndarray, tcp: np.ndarray,
+          sigma_mm: float) -> np.ndarray:
+    """Scaled Jacobian rows per pose, (n, 3, 9 + live entries)."""
+    j = design_jacobian(nom, joints, tcp)
+    live = sig > 0
+    d = np.concatenate([_BASE_SCALES, sig[live]])
+    out: np.ndarray = np.concatenate([j[..., :9], j[..., 9:][..., live]], axis=-1) * d / sigma_mm
+    return out
+
+
+def _joints(nom: Kinematics, poses: Sequence[Pose]) -> np.ndarray:
+    out = []
+    for p in poses:
+        try:
+            out.append(nom.ik(p, nom.home_joints_rad))
+        except UnreachableError:
+            continue
+    return np.array(out).reshape(-1, nom.n_joints)
+
+
+def predicted_trace(kin: KinematicsConfig, poses: Sequence[Pose], tcp_mm: np.ndarray,
+                    sigma_mm: float = 0.02) -> float:
+    """trace (H + P)⁻¹ of a pose set (the design criterion, scaled units)."""
+    nom, sig = _scaled_prior(kin)
+    a = _rows(nom, sig, _joints(nom, poses), tcp_mm, sigma_mm).reshape(-1, 9 + int((sig > 0).sum()))
+    h = a.T @ a + _prior_info(sig)
+    return float(np.trace(np.linalg.inv(h)))
+
+
+def _prior_info(sig: np.ndarray) -> np.ndarray:
+    m = int((sig > 0).sum())
+    return np.diag(np.concatenate([np.full(9, 1e-6), np.ones(m)]))
+
+
+def generate_kinematics_poses(kin: KinematicsConfig, home: Pose, *,
+                              accept: Callable[[Pose], bool] | None = None,
+                              common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
+                              sigma_mm: float = 0.02, candidates: int = 100) -> list[Pose]:
+    """``kin.count`` flange poses chosen greedily to minimise trace (H + P)⁻¹ given ``common``."""
+    if kin.count == 0:
+        return []
+    assert kin.region_min_mm is not None and kin.region_max_mm is not None
+    nom, sig = _scaled_prior(kin)
+    rng = np.random.default_rng(kin.seed)
+    lo, hi = np.asarray(kin.region_min_mm), np.asarray(kin.region_max_mm)
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    q_home = nom.ik(home, nom.home_joints_rad)
+    spread = np.radians(JOINT_SPREAD_DEG[:nom.n_joints])
+    lim = nom.joint_limits_rad
+    cos_tilt = math.cos(math.radians(kin.tilt_deg))
+    cos_turn = math.cos(math.radians(kin.turn_deg))
+    cands: list[Pose] = []
+    qs: list[np.ndarray] = []
+    tries = 0
+    while len(cands) < candidates and tries < candidates * 100:
+        tries += 1
+        q = np.clip(q_home + rng.uniform(-1.0, 1.0, nom.n_joints) * spread, lim[:, 0], lim[:, 1])
+        if nom.n_joints == 6 and (q[4] * q_home[4] <= 0 or abs(q[4]) < WRIST_CLEARANCE_RAD):
+            continue  # the wrist stays on home's side of A5 = 0 (straight moves avoid the singularity)
+        pose = nom.fk(q)
+        if np.any(pose.translation_mm < lo) or np.any(pose.translation_mm > hi):
+            continue
+        if float(np.linalg.norm(pose.translation_mm - home.translation_mm)) > kin.radius_mm:
+            continue  # every move between designed poses stays one allowed step
+        if np.trace(home.rotation.T @ pose.rotation) < 1.0 + 2.0 * cos_turn:
+            continue  # within turn_deg of home's orientation (a streaming driver's correction limit)
+        if float(pose.rotation[:, 2] @ home.rotation[:, 2]) < cos_tilt:
+            continue  # the reflector (on the flange axis) would face too far from home's direction
+        if accept is None or accept(pose):
+            cands.append(pose)
+            qs.append(q)
+    if len(cands) < kin.count:
+        raise ConfigError(f"[procedure.kinematics]: only {len(cands)} reachable candidate poses found in "
+                          f"the region, {kin.count} asked")
+    q = np.array(qs)
+    a = _rows(nom, sig, q, tcp, sigma_mm)  # (nc, 3, k)
+    k = a.shape[-1]
+    h = _prior_info(sig)
+    qc = _joints(nom, common)
+    if qc.shape[0]:
+        ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, k)
+        h = h + ac.T @ ac
+    c = np.linalg.inv(h)
+    chosen: list[int] = []
+    for _ in range(kin.count):
+        m = a @ c  # (nc, 3, k)
+        s = np.eye(3) + np.einsum("nik,njk->nij", m, a)
+        gain = np.einsum("nij,nji->n", np.linalg.inv(s), np.einsum("nik,njk->nij", m, m))
+        gain[chosen] = -np.inf
+        best = int(np.argmax(gain))
+        chosen.append(best)
+        mb, sb = m[best], s[best]
+        c = c - mb.T @ np.linalg.solve(sb, mb)
+    # visit order: from the one nearest home, nearest neighbour next (short moves, like every
+    # generated set; the pre-flight still checks each step against [safety].max_step_mm)
+    from robcal.procedure.plans import _short_tour
+
+    picked = sorted((cands[i] for i in chosen),
+                    key=lambda p: float(np.linalg.norm(p.translation_mm - home.translation_mm)))
+    return _short_tour(picked)
+
+
+__all__ = ["generate_kinematics_poses", "predicted_trace"]
