@@ -366,3 +366,22 @@ def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, s
     assert d["verdict_short"] == "moved, significant", d["verdict"]
     assert d["shift_xyz_mm"][1] == pytest.approx(0.2, abs=0.05)
     assert not (tmp_path / "history.sqlite").exists()  # --no-db
+
+
+def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: Path) -> None:
+    """The shipped [procedure.kinematics] dry-run through the production drivers and mocks: the
+    designed poses are measured, the identification names what it fixed, and the 30 fresh
+    verification points are predicted ≥ 2× better with the identified kinematics than with
+    base + TCP only (the cell's arm errors dominate the latter; measured 0.033 vs 0.123 mm)."""
+    cfg = ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml"
+    out = tmp_path / "run"
+    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = result_of(out)
+    k = res["kinematics"]
+    assert res["counts"]["sample"] == 5 + 12
+    assert k["fixed"]["j1.offset_rad"] == "redundant" and len(k["identified"]) >= 4
+    v = k["verification"]
+    assert v["points"] == 30
+    assert v["identified"]["rmse_mm"] * 2.0 < v["base_tcp_only"]["rmse_mm"]
+    assert "Kinematic identification" in (out / "report.html").read_text(encoding="utf-8")
