@@ -60,25 +60,41 @@ class DesignComparison:
     generated_sigmas: dict[str, float] | None
     saved_moves: int | None
     sigma_mm: float
+    candidates_tried: int = 0
 
     def to_json(self) -> dict[str, Any]:
         return dict(vars(self))
 
     def sentence(self) -> str:
+        ref, gen = self.reference_sigmas, self.generated_sigmas
         if self.generated_moves_needed is None:
-            return ("generated TCP poses could not reach the paper set's predicted TCP uncertainty "
-                    f"({self.reference_sigmas['tcp_mm'] * 1000:.1f} µm) within the candidates tried")
-        return (f"generated TCP poses reach the paper-style set's predicted TCP uncertainty "
-                f"({self.reference_sigmas['tcp_mm'] * 1000:.1f} µm at σ = {self.sigma_mm * 1000:.0f} µm, "
-                f"{self.reference_moves} TCP poses) with {self.generated_moves_needed} poses: "
-                f"{self.saved_moves} moves saved")
+            out = ("generated TCP poses do not reach the paper-style set's predicted uncertainty on every "
+                   "reported parameter, so no moves are saved")
+            if gen is not None:
+                out += (f" (with all {self.candidates_tried} generated: rotation "
+                        f"{gen['rotation_arcsec']:.2f}″, translation {gen['translation_mm'] * 1000:.1f} µm, "
+                        f"TCP {gen['tcp_mm'] * 1000:.1f} µm; paper-style set: {ref['rotation_arcsec']:.2f}″, "
+                        f"{ref['translation_mm'] * 1000:.1f} µm, {ref['tcp_mm'] * 1000:.1f} µm at "
+                        f"σ = {self.sigma_mm * 1000:.0f} µm)")
+            return out
+        return (f"generated TCP poses reach the paper-style set's predicted uncertainty on every reported "
+                f"parameter (rotation {ref['rotation_arcsec']:.2f}″, translation "
+                f"{ref['translation_mm'] * 1000:.1f} µm, TCP {ref['tcp_mm'] * 1000:.1f} µm at "
+                f"σ = {self.sigma_mm * 1000:.0f} µm, {self.reference_moves} TCP poses) with "
+                f"{self.generated_moves_needed} poses: {self.saved_moves} moves saved")
+
+
+#: the reported parameters a generated set must match or beat before it may claim saved moves
+DESIGN_KEYS = ("rotation_arcsec", "translation_mm", "tcp_mm")
 
 
 def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[Target], *,
                        sigma_mm: float = 0.02, tcp_guess_mm: np.ndarray | None = None,
                        accept: Any = None) -> DesignComparison:
-    """How many generated TCP poses give the same predicted TCP uncertainty as the paper's set
-    (10 poses in 5 pairs), with the same axis moves and sample points around them."""
+    """How many generated TCP poses give the same or better predicted uncertainty as the paper's
+    set (10 poses in 5 pairs) on every reported parameter (base rotation, base translation, TCP),
+    with the same axis moves and sample points around them; none when no count does (the TCP
+    alone is not the criterion: fewer poses that match the TCP σ can leave the base worse)."""
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else tcp_guess_mm
     common = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)] + [t.pose for t in sample]
     ref = paper_tcp_set(proc.home)
@@ -89,9 +105,11 @@ def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[
                        spin_deg=gen.spin_deg)
     # greedy selection is nested: the first n of the full greedy list are the greedy n-set
     poses = generate_tcp_poses(g, proc.home, accept=accept, common=axes, tcp_guess_mm=tcp)
+    s: dict[str, float] | None = None
     for n in range(1, len(poses) + 1):
         s = predicted_sigmas(common + poses[:n], tcp, sigma_mm)
-        if s["tcp_mm"] <= ref_s["tcp_mm"]:
-            return DesignComparison(len(ref), ref_s, n, s, len(ref) - n, sigma_mm)
-    return DesignComparison(len(ref), ref_s, None, None, None, sigma_mm)
+        # "moves saved" only at equal or better predicted uncertainty on every reported parameter
+        if all(s[k] <= ref_s[k] for k in DESIGN_KEYS):
+            return DesignComparison(len(ref), ref_s, n, s, len(ref) - n, sigma_mm, len(poses))
+    return DesignComparison(len(ref), ref_s, None, s, None, sigma_mm, len(poses))
 

@@ -334,17 +334,25 @@ def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path)
             proc.wait()
 
 
-def test_generated_poses_dry_run_says_how_many_moves_it_saves(tmp_path: Path) -> None:
+def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tmp_path: Path) -> None:
+    """The generated-poses dry-run says whether its poses save moves: only at equal or better
+    predicted uncertainty on every reported parameter (the 6 generated TCP poses match the paper
+    set's TCP σ but leave the base worse, so none are saved)."""
     cfg = ROOT / "configs" / "kr16_geocom_generated_dryrun.toml"
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "moves saved" in r.stdout
     res = result_of(out)
     design = res["design"]
+    assert f"design: {design['summary']}" in r.stdout
     assert res["counts"]["tcp"] == 6 and res["counts"]["sample"] == 5
-    assert design["reference_moves"] == 10 and design["saved_moves"] >= 1
-    assert design["generated_sigmas"]["tcp_mm"] <= design["reference_sigmas"]["tcp_mm"]
+    assert design["reference_moves"] == 10
+    ref, gen = design["reference_sigmas"], design["generated_sigmas"]
+    if design["saved_moves"] is not None:
+        assert all(gen[k] <= ref[k] for k in ("rotation_arcsec", "translation_mm", "tcp_mm"))
+    else:
+        assert "no moves are saved" in design["summary"]
+        assert any(gen[k] > ref[k] for k in ("rotation_arcsec", "translation_mm", "tcp_mm"))
     assert res["dry_run"]["truth_inside_95"] is True
 
 
