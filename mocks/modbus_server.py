@@ -36,6 +36,10 @@ program does not run, so a register trigger is stored but never acknowledged). O
 
 Heartbeat: when the profile has one, a move stops (result "stopped", the heartbeat error code)
 when the counter has not changed for ``timeout_s`` of wall time while the arm moves.
+
+Why one module of ~670 lines: one device. It reads the profile and packs registers on its own
+(it must not share the driver's codec), and its register tables, its motion and its fault
+injection share one state.
 """
 
 from __future__ import annotations

@@ -19,6 +19,10 @@ for both except for the identity column, placeholders and the migration lock. Th
 versioned (``robcal_schema.version``); :data:`MIGRATIONS` upgrades an older database in one
 transaction under a lock (``BEGIN IMMEDIATE`` / ``pg_advisory_xact_lock``), so two processes
 opening a new database at once create it once. A database newer than this robcal is refused.
+
+Why one module of ~620 lines: one store with two back-ends (SQLite and PostgreSQL) behind one
+schema and its migrations, plus the functions that turn a run folder or a check.json into a
+row; splitting the dialect from the schema would spread each table's definition over two files.
 """
 
 from __future__ import annotations

@@ -43,6 +43,9 @@ Elastic deflection (gravity, payload) and thermal growth are not in the model: t
 the residuals as pose-dependent (elastic: correlated with the gravity torque on A2/A3) or
 time-dependent (thermal: drift along the measurement order) structure, which the self-check
 of the budget and the verification points see as a variance larger than the noise model.
+
+Why one module of ~560 lines: one estimator. The parameter naming, the observability analysis,
+the batched forward kinematics and the Gauss-Newton loop are its parts and are tested together.
 """
 
 from __future__ import annotations

@@ -32,6 +32,10 @@ enabled.
   back) and raise :class:`DriveFaultError` / :class:`HeartbeatLostError` on the call in
   progress and on every later one. A new connection (a resumed run) resets the fault.
 - **Stop** is the same halt on all drives.
+
+Why one module of ~730 lines: one class, the Robot side of six drives that share one bus, one
+SYNC clock and one fault path (a fault on any drive halts all of them); the options, the
+state-machine decoding and the typed faults at its top are what that class needs.
 """
 
 from __future__ import annotations

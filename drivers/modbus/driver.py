@@ -30,6 +30,10 @@ synchronous TCP client does the Modbus; this module only decides what to read an
   solver adds to its noise model as q/√12) and, for a map too coarse for calibration, the
   reason and what to use instead (``calibration_refusal``; ``robcal run`` refuses it, reading
   works).
+
+Why one module of ~700 lines: one class and its typed Modbus exceptions; the move protocol
+(target block, trigger, sequence counter, busy/arrived), reconnection and the interrupted-move
+rule share the link's state. The register map and its codec are in profile.py and codec.py.
 """
 
 from __future__ import annotations

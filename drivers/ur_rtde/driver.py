@@ -37,6 +37,10 @@ values after its receive thread died, so every read checks that the controller t
 advances: stuck for ``stall_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`.
 
 Units: UR metres and rotation vectors are converted here only (mm and rotation matrices inside).
+
+Why one module of ~620 lines: one class, the Robot side of one controller session (the worker
+process link, the TCP-offset handling, the fault mapping and the stall watchdog share its
+state); the worker that holds ur_rtde itself is _worker.py.
 """
 
 from __future__ import annotations

@@ -27,6 +27,10 @@ answer) for the rest of the session; ``can_drop`` (counted: the next ``count`` f
 mock would receive are lost; a window with ``params.rate`` drops that fraction of them);
 ``bus_off`` (window): the mock's CAN controller is off the bus for ``duration_s``: nothing in,
 nothing out, heartbeats included.
+
+Why one module of ~620 lines: six drives and the arm they make share one object dictionary
+layout, one bus and one cell; the trapezoid and the per-drive state machine are small classes
+here because nothing else uses them.
 """
 
 from __future__ import annotations

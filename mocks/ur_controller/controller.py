@@ -43,6 +43,11 @@ closes the connection), ``remote_off`` (the pendant switched to local control: t
 says so and uploads are refused). Counted faults are consumed when they apply.
 
 The mock never imports robcal.drivers: it is written from the protocol documents.
+
+Why one module of ~1200 lines: it is one controller. The RTDE, dashboard and script servers and
+the emulated control-script registers all read and write one state (robot and safety mode,
+program state, the move in progress, the arm) under one lock; the version tables, the script
+contract and the motion profile already live in fields.py, contract.py and motion.py.
 """
 
 from __future__ import annotations
