@@ -158,14 +158,13 @@ def test_no_layer_imports_the_command_line(layer: str) -> None:
 
 
 def test_poses_come_from_the_geometry_layer() -> None:
-    """``robcal.solver.poses`` only re-exports :mod:`robcal.geometry` for older branches: code in
-    the tree imports the geometry layer itself."""
+    """Poses have one home, :mod:`robcal.geometry`: the old ``robcal.solver.poses`` is gone and
+    nothing in the tree imports it."""
+    assert not (ROOT / "solver" / "poses.py").exists()
     bad = []
     for folder in PACKAGES:
         for path in sorted((ROOT / folder).rglob("*.py")):
             mod = _module_name(path)
-            if mod == "robcal.solver.poses":
-                continue
             bad += [f"{path.relative_to(ROOT)}:{line}: imports {t}" for line, t in _imports(mod, path)
                     if _under(t, {"robcal.solver.poses"})]
     assert bad == []
