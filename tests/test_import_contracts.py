@@ -193,8 +193,7 @@ def _resolve(package: str, level: int, name: str | None) -> str:
 def _literal_import(node: ast.Call, package: str) -> str | None:
     """The module of ``importlib.import_module("literal")`` / ``__import__("literal")``."""
     func = node.func
-    name = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) \
-        else None
+    name = func.id if isinstance(func, ast.Name) else getattr(func, "attr", None)
     if name not in ("import_module", "__import__") or not node.args:
         return None
     arg = node.args[0]
