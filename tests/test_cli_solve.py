@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from robcal.cli import main
 
@@ -79,8 +80,32 @@ def test_pairs_methods_and_noise_options(method: str, capsys: pytest.CaptureFixt
     assert rc == 0
     d = json.loads(out)
     assert d["method"] == method
-    assert d["chi2"] is not None
-    assert d["noise"]["angle_rad"] == pytest.approx(1e-5)
+    assert d["noise"] == pytest.approx({"range_mm": 0.01, "angle_rad": 1e-5, "isotropic_mm": 0.4})
+    # χ² recomputed here from the file and the reported pose: r = y − (R x + t), each point
+    # weighted by its own covariance σ_r² u uᵀ + (ρ σ_a)² e_h e_hᵀ + (r σ_a)² e_v e_vᵀ + σ_iso² I
+    pts = np.loadtxt(PAIRS, delimiter=",", comments="#", skiprows=4)[:, 1:]
+    x, y = pts[:, :3], pts[:, 3:]
+    t = np.array(d["tracker_from_base"])
+    r = y - (x @ t[:3, :3].T + t[:3, 3])
+    np.testing.assert_allclose(d["residuals_mm"], r, atol=1e-9)
+    cost = 0.0
+    for p, ri in zip(y, r, strict=True):
+        rng, rho = np.linalg.norm(p), np.hypot(p[0], p[1])
+        u = p / rng
+        e_h = np.array([-p[1], p[0], 0.0]) / rho
+        e_v = np.cross(u, e_h)
+        cov = (0.01**2 * np.outer(u, u) + (rho * 1e-5) ** 2 * np.outer(e_h, e_h)
+               + (rng * 1e-5) ** 2 * np.outer(e_v, e_v) + 0.4**2 * np.eye(3))
+        cost += ri @ np.linalg.solve(cov, ri)
+    dof = 3 * 30 - 6
+    c = d["chi2"]
+    assert c["dof"] == dof and c["cost"] == pytest.approx(cost, rel=1e-9)
+    assert c["variance_factor"] == pytest.approx(cost / dof, rel=1e-9)
+    cdf = scipy.stats.chi2.cdf(cost, dof)
+    assert c["p_value"] == pytest.approx(2 * min(cdf, 1 - cdf), rel=1e-9)
+    lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], dof) / dof
+    assert c["acceptance_variance_factor"] == pytest.approx([lo, hi], rel=1e-9)
+    assert c["passed"] is (c["p_value"] >= 0.05)
 
 
 def test_reject_outliers_option(capsys: pytest.CaptureFixture[str]) -> None:
