@@ -3,6 +3,7 @@ true reflector within noise; CRC and precision negotiation; warnings; the lock s
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -14,7 +15,15 @@ from robcal.drivers.geocom import GeoComTracker
 from robcal.drivers.geocom.catalogue import IncMode, MeasurePrg, OnOff
 from robcal.drivers.registry import open_tracker
 from robcal.drivers.tracker import Environment, LockState
-from robcal.errors import BeamBrokenError, BusyError, ConfigError, LicenceError, NoTargetError, ProtocolError
+from robcal.errors import (
+    BeamBrokenError,
+    BusyError,
+    ConfigError,
+    ConnectionLostError,
+    LicenceError,
+    NoTargetError,
+    ProtocolError,
+)
 from robcal.mocks.geocom_server import GeoComServer
 
 TOL_MM = 0.5  # far above the simulated noise (tens of µm), far below any protocol slip
@@ -147,8 +156,21 @@ def test_options_are_strict() -> None:
     assert GeoComTracker.from_options({"url": "loop://", "crc": True}).options.crc == "on"
 
 
-def test_close_is_idempotent(server: GeoComServer) -> None:
+def _connections_become(server: GeoComServer, n: int) -> bool:
+    deadline = time.monotonic() + 2.0
+    while server.connections != n and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return server.connections == n
+
+
+def test_close_is_idempotent(server: GeoComServer, mocker: Any) -> None:
     tr = driver(server.url)
     tr.connect()
+    assert _connections_become(server, 1)
+    released = mocker.spy(tr, "_close_internal")
     tr.close()
+    assert _connections_become(server, 0)  # the instrument saw the link end
     tr.close()
+    assert released.call_count == 1  # the second close touched nothing
+    with pytest.raises(ConnectionLostError, match="not connected"):
+        _ = tr.identity
