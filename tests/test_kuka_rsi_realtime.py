@@ -22,20 +22,39 @@ def _child(code: str) -> dict:
 
 
 @pytest.mark.skipif(not LINUX, reason="needs Linux schedstat")
-def test_probe_counts_cpu_time_and_voluntary_switches():
+def test_probe_counts_cpu_time_run_delay_and_switches():
+    """The child pins itself to one CPU and reads the kernel's figures itself around each probe
+    read; a forked spinner on the same CPU then makes it wait for the CPU (run delay) and
+    preempts it (involuntary switches) while it spins 50 ms of CPU time."""
     r = _child(
-        "import json, time\n"
+        "import json, os, resource, time\n"
         "from robcal.drivers.kuka_rsi.realtime import SchedProbe\n"
-        "p = SchedProbe(); a = p.read()\n"
+        "def kernel():\n"
+        "    with open('/proc/thread-self/schedstat') as f: ex, rd = map(int, f.read().split()[:2])\n"
+        "    u = resource.getrusage(resource.RUSAGE_THREAD)\n"
+        "    return rd, ex, u.ru_nvcsw, u.ru_nivcsw\n"
+        "cpu = max(os.sched_getaffinity(0)); os.sched_setaffinity(0, {cpu})\n"
+        "p = SchedProbe(); k0 = kernel(); a = p.read(); k1 = kernel()\n"
+        "t0 = time.monotonic(); pid = os.fork()\n"
+        "if pid == 0:  # a spinner that ends itself, should this child die before killing it\n"
+        "    while time.monotonic() - t0 < 2.0: pass\n"
+        "    os._exit(0)\n"
         "t = time.process_time()\n"
         "while time.process_time() - t < 0.05: pass\n"
+        "os.kill(pid, 9); os.waitpid(pid, 0)\n"
         "for _ in range(20): time.sleep(0.001)\n"
-        "b = p.read(); print(json.dumps({'a': a, 'b': b, 'cpu': p.cpu()}))\n")
-    (rd0, ex0, vol0, _inv0), (rd1, ex1, vol1, _inv1) = r["a"], r["b"]
+        "k2 = kernel(); b = p.read(); k3 = kernel()\n"
+        "print(json.dumps({'k': [k0, k1, k2, k3], 'a': a, 'b': b, 'cpu': p.cpu(), 'pinned': cpu}))\n")
+    k0, k1, k2, k3 = r["k"]
+    for lo, got, hi in ((k0, r["a"], k1), (k2, r["b"], k3)):  # the kernel's own figures, in order
+        assert all(x <= y <= z for x, y, z in zip(lo, got, hi, strict=True)), (lo, got, hi)
+    (rd0, ex0, vol0, inv0), (rd1, ex1, vol1, inv1) = r["a"], r["b"]
     assert ex1 - ex0 >= 40_000_000  # ≥ 40 ms of the 50 ms spin counted as CPU time (ns)
     assert vol1 - vol0 >= 20  # each sleep is a voluntary switch
-    assert rd1 >= rd0 >= 0
-    assert r["cpu"] >= 0
+    # sharing one CPU with the spinner, it waited about as long as it ran (~50 ms): ≥ 20 ms
+    assert rd1 - rd0 >= 20_000_000, rd1 - rd0
+    assert inv1 - inv0 >= 1  # the spinner preempted it
+    assert r["cpu"] == r["pinned"]
 
 
 @pytest.mark.skipif(not LINUX, reason="needs Linux sched_setattr")
