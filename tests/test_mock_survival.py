@@ -23,6 +23,20 @@ from robcal.mocks.t2sa_server import T2saServer
 REFLECTOR = np.array([2100.0, -1300.0, 350.0])
 
 
+def tol_mm(cell: Cell, duration_s: float = 0.2) -> float:
+    """5σ of a reading's 3D error from the configured tracker spec (µm; σ = a + b·d at
+    base_measurement_s, scaled by √(base/T) within its clip): the range and two transverse noise
+    terms, and the held systematics (range offset and scale, V index; collimation, trunnion tilt
+    and Hz eccentricity move the point across the line of sight by (c + i·cosV + e·sinV)·d)."""
+    s, d_m = cell.tracker.spec, float(np.linalg.norm(REFLECTOR)) / 1000.0
+    k = min(max((s.base_measurement_s / duration_s) ** 0.5, s.noise_floor_ratio), s.noise_max_ratio)
+    noise = ((s.range_sigma_um + s.range_sigma_um_per_m * d_m) * k) ** 2 \
+        + 2 * ((s.transverse_sigma_um + s.transverse_sigma_um_per_m * d_m) * k) ** 2
+    held = s.range_offset_sigma_um**2 + (s.range_scale_sigma_ppm * d_m) ** 2 \
+        + (s.v_index_sigma_urad * d_m) ** 2 + 2 * (s.axis_error_sigma_urad * d_m) ** 2
+    return 5e-3 * float(np.sqrt(noise + s.systematics_scale**2 * held))
+
+
 @pytest.fixture
 def cell() -> Cell:
     c = Cell.default(seed=5, time_scale=500.0)
@@ -77,7 +91,7 @@ def test_tracker_mocks_survive_garbage_and_floods(cell: Cell, make: Callable[[Ce
         abuse(srv)
         assert srv.overlong_lines >= 1
         xyz = measured(srv.url, dialect, **opts)
-        assert np.linalg.norm(xyz - cell.reflector_true_tracker_mm()) < 0.5
+        assert np.linalg.norm(xyz - cell.reflector_true_tracker_mm()) < tol_mm(cell)
         srv.check()  # no serving thread died
         assert srv.connections <= 1
 
@@ -93,7 +107,7 @@ def test_connections_beyond_the_limit_are_closed_not_served(cell: Cell) -> None:
             for c in held:
                 c.close()
         time.sleep(0.3)
-        assert np.linalg.norm(measured(srv.url, "geocom") - cell.reflector_true_tracker_mm()) < 0.5
+        assert np.linalg.norm(measured(srv.url, "geocom") - cell.reflector_true_tracker_mm()) < tol_mm(cell)
 
 
 def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> None:
