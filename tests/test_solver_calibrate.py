@@ -216,14 +216,17 @@ def test_calibrate_recovers_truth_and_reports_everything() -> None:
     assert cal.outliers == ()
     assert cal.verification is not None and cal.verification.passed
     assert cal.verification.n_points == 6
-    assert cal.paper is not None and cal.paper_verification is not None
-    assert cal.initial_verification is not None
+    assert cal.paper is not None
+    assert cal.paper_verification is not None and cal.initial_verification is not None
+    # the paper's sequential solution and the initial (R0) one are checked on the same 6 points
+    assert cal.paper_verification.n_points == cal.initial_verification.n_points == 6
+    assert cal.paper_verification.tolerance_mm == 0.1
     # R0 was close to the truth
     assert angle_between(cal.initial.rotation, truth[:3, :3]) < np.radians(0.05)
     assert cal.monte_carlo is not None and cal.monte_carlo.agrees
     u = cal.uncertainty
     np.testing.assert_allclose(u.translation_expanded_mm, 2 * sd[3:6])
-    assert u.tcp_expanded_mm is not None
+    np.testing.assert_allclose(u.tcp_expanded_mm, 2 * sd[6:9])
     np.testing.assert_allclose(u.rotation_expanded_arcsec, 2 * np.degrees(sd[:3]) * 3600)
     d = cal.as_dict()
     for key in (
