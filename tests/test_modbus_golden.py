@@ -91,13 +91,18 @@ def test_requests_and_replies_match_the_specification(tmp_path: Path,
             with pytest.raises(IllegalAddressError):
                 robot._request("read", "holding", 300, 1, ["nothing"])
 
-    pdus = []
+    pdus, tids = [], []
     for sending, adu in frames:
         tid, proto = int.from_bytes(adu[0:2], "big"), adu[2:4]
         length, unit = int.from_bytes(adu[4:6], "big"), adu[6]
         assert proto == b"\x00\x00" and length == len(adu) - 6 and unit == 1, adu.hex()
-        assert tid > 0
+        tids.append(tid)
         pdus.append((">" if sending else "<", adu[7:]))
+    # four transactions, each request answered before the next; the server copies the request's
+    # transaction identifier into its response (Modbus TCP implementation guide, MBAP header), and
+    # the client gives each request its own
+    assert [sending for sending, _ in frames] == [True, False] * 4
+    assert tids[1::2] == tids[0::2] and len(set(tids[0::2])) == 4, tids
     assert (">", g[("fc16", ">")]) == pdus[0]
     assert ("<", g[("fc16", "<")]) == pdus[1]
     assert (">", g[("fc03", ">")]) == pdus[4]
