@@ -95,11 +95,11 @@ def test_clock_scales_time_and_is_monotonic() -> None:
     assert clock.to_wall_s(5.0) == pytest.approx(0.1)
     before = clock.now()
     assert clock.advance(100.0) >= before + 100.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="cannot go back"):
         clock.advance(-1.0)
     clock.time_scale = 1.0  # continuous across a change of scale
     assert clock.now() >= before + 100.0 and clock.time_scale == 1.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="positive finite"):
         SimClock(0.0)
     seen: list[list[float]] = [[] for _ in range(4)]
 

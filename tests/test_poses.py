@@ -106,7 +106,7 @@ def test_invalid_input_raises() -> None:
     with pytest.raises(SolverError, match="4×4"):
         Pose.from_matrix(np.eye(3))
     p = Pose()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         p.rotation[0, 0] = 2.0
 
 

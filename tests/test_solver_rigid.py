@@ -80,7 +80,13 @@ def test_table1_cayley_is_worse_than_optimal() -> None:
     robot, tracker = table1()
     fit = fit_rigid(robot, tracker, method="cayley")
     assert fit.rmse_mm > 0.6728 + 0.05  # the base is rotated ~150°, where Cayley is poor
+    # the paper's (a, b, c) are (v_x, −v_y, v_z) of the Cayley/Gibbs vector v = tan(θ/2)·n of the
+    # fitted rotation (θ n its rotation vector)
     assert fit.cayley_parameters is not None
+    a, b, c = fit.cayley_parameters
+    rotvec = Rotation.from_matrix(fit.rotation).as_rotvec()
+    theta = np.linalg.norm(rotvec)
+    np.testing.assert_allclose([a, -b, c], np.tan(theta / 2) * rotvec / theta, rtol=1e-9)
 
 
 def test_table1_outliers_listed_but_kept_unless_rejected() -> None:
@@ -138,7 +144,7 @@ def test_fit_result_is_frozen_and_readonly() -> None:
     assert isinstance(fit, RigidFit)
     with pytest.raises(AttributeError):
         fit.rmse_mm = 0.0  # type: ignore[misc]
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         fit.tracker_from_base[0, 0] = 1.0
     assert fit.covariance.shape == (6, 6)
     np.testing.assert_allclose(fit.covariance, fit.covariance.T)
