@@ -56,7 +56,8 @@ def test_check_exit_0_when_the_calibration_holds(tmp_path: Path, fakes: dict,
     res = json.loads((d / "check.json").read_text())
     assert res["exit_code"] == 0 and res["check"]["passed"] is True
     assert res["check"]["verdict"] in out  # the terminal says it
-    assert fakes["robot"].moves > 0
+    # home, the 6 verification points of [procedure.verify_generate] (count = 6), home at the end
+    assert fakes["robot"].moves == 1 + 6 + 1
 
 
 def test_check_exit_4_when_the_base_moved(tmp_path: Path, fakes: dict,
