@@ -397,8 +397,13 @@ def test_cli_robot_move_json(capsys):
     assert result.get("rc") == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert abs(out["pose"][0] - (x + 10)) < 2e-4 and abs(out["pose"][1] - (y - 5)) < 2e-4
-    assert out["late_cycles"] >= 0 and set(out["latency_ms"]) >= {"p50", "p99", "p99.9", "max"}
     assert ctl is not None and ctl.state == "finished"
+    # the driver counts the growth of the controller's <Delay D>: never more than the controller
+    # itself counted late
+    assert isinstance(out["late_cycles"], int) and 0 <= out["late_cycles"] <= ctl.late_total
+    lat = out["latency_ms"]
+    assert list(lat) == ["p50", "p90", "p99", "p99.9", "max"]  # as documented (RsiStats)
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["p99.9"] <= lat["max"], lat
 
 
 def test_cli_robot_move_fault_exits_nonzero(capsys):
