@@ -150,7 +150,11 @@ def test_target_block_with_a_gap_refused(tmp_path: Path) -> None:
     assert "leave gaps" in error_of(tmp_path, text)
     fixed = text.replace("address = 108", "address = 106").replace("address = 110", "address = 108")
     fixed = fixed.replace("address = 112", "address = 110")
-    assert load_profile(write(tmp_path, fixed)).move is not None
+    move = load_profile(write(tmp_path, fixed)).move
+    assert move is not None  # the gap closed, the same [move] loads as written
+    assert move.target == ("tx", "ty", "tz", "ta", "tb", "tc")
+    assert (move.trigger, move.trigger_value) == ("coil", "go")
+    assert move.block[:6] == move.target  # one contiguous FC16 block now
 
 
 def test_read_only_table_cannot_be_written(tmp_path: Path) -> None:

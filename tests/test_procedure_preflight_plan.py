@@ -54,7 +54,7 @@ def _with_extra_move(pose: Pose, label: str):
 def test_a_move_added_to_a_plan_is_checked_by_the_preflight() -> None:
     cfg = load_config(DATA / "minimal.toml")
     targets = resolve_targets(cfg.procedure)
-    assert preflight(cfg, full_calibration(cfg, targets)) is not None  # the shipped plan passes
+    assert preflight(cfg, full_calibration(cfg, targets)) == []  # the shipped plan passes, unwarned
     outside = Pose.from_kuka(1200.0, 0.0, 1650.0, 0.0, 90.0, 0.0)  # z above box_max 1600
     with pytest.raises(SafetyError, match=r"target extra\[0\].*axis z"):
         preflight(cfg, _with_extra_move(outside, "extra[0]")(cfg, targets))
