@@ -44,7 +44,13 @@ def test_result_section_names_fixed_parameters_and_gives_offsets(run) -> None:
     assert k["fixed"]["j1.offset_rad"] == "redundant"
     assert k["fixed"]["tool.x_mm"] == "redundant"
     assert k["condition_number"] > 1.0
-    assert len(k["identified"]) >= 1
+    # every parameter of the model (per joint: the zero offset, the origin's x/y/z, two axis
+    # tilts; the tool's x/y/z) is either identified or named as fixed, never both
+    every = {f"j{j}.{p}" for j in range(1, 7)
+             for p in ("offset_rad", "origin.x_mm", "origin.y_mm", "origin.z_mm", "tilt_u_rad", "tilt_v_rad")}
+    every |= {"tool.x_mm", "tool.y_mm", "tool.z_mm"}
+    assert set(k["identified"]) | set(k["fixed"]) == every and not set(k["identified"]) & set(k["fixed"])
+    assert k["identified"] and set(k["fixed"].values()) <= {"redundant", "zero prior", "poorly observed"}
     assert all(v["sigma"] > 0 for v in k["identified"].values())
     model = k["identified_model"]
     assert np.array(model["origins"]).shape == (6, 4, 4) and np.array(model["tool"]).shape == (4, 4)
