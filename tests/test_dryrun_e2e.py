@@ -1,9 +1,14 @@
 """End to end: `robcal dry-run` against the mocks in separate processes, over real sockets.
 
-These run the production drivers (GeoCOM over TCP, KUKA RSI over UDP) against the mock
-devices started by `robcal mock serve`, and compare with the simulated cell's truth.
+These run the production drivers (GeoCOM over TCP; KUKA RSI over UDP or Modbus TCP) against the
+mock devices started by `robcal mock serve`, and compare with the simulated cell's truth.
 The shipped configs/kr16_geocom_dryrun.toml itself runs once, with all but one core busy, in
 tests/test_kuka_rsi_busy_e2e.py, which checks its result, report and offline re-solve too.
+
+The scenarios that do not depend on the robot's link (a recalibration check, a kill and resume,
+beam breaks, an arm worse than its prior) run on the same 20-point cell driven through Modbus
+(``FAST``: its mock runs at the cell clock's 20×, where RSI is bound to 3× by its 4 ms wall
+cycle: docs/cell.md); the RSI-specific ones (the controller's own stop) on ``SMALL``.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from cli_runs import measured, result_of, robcal, with_text
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
 SMALL = Path(__file__).parent / "procedure_data" / "dryrun_small.toml"
+FAST = Path(__file__).parent / "procedure_data" / "modbus_small.toml"
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -42,22 +48,33 @@ def _arm_worse_than_the_prior(tmp_path: Path, factor: float, shipped: Path = SHI
     return p
 
 
-@pytest.mark.parametrize("shipped", [SHIPPED, ROOT / "configs" / "kr16_modbus_dryrun.toml"],
-                         ids=["kuka-rsi", "modbus"])
-def test_shipped_dry_run_with_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path,
-                                                                          shipped: Path) -> None:
+def test_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path) -> None:
     """Issue 11: with the arm 2× worse than [solver.robot_errors], the budget sees it in the
     residuals, scales the prior, and the truth lies in the reported region (or the result says
-    plainly that it claims no coverage). The same cell through KUKA RSI and through Modbus."""
+    plainly that it claims no coverage). The statistics of the self-check over many cells are in
+    tests/test_uncertainty_coverage.py; this run shows it through the drivers, the CLI and the
+    report."""
     out = tmp_path / "run"
-    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0, shipped)), "--out", str(out),
+    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0, FAST)), "--out", str(out),
                "--quiet", "--no-db")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     sc = res["uncertainty_self_check"]
-    # the arm's errors are 2× the prior's σ: the variance scale is 4; on ~8 dof anything from
-    # 1.5 to 15 is a plausible estimate, and the kinematic term is scaled by it
-    assert 1.5 < sc["robot_prior"]["estimate"] < 15.0, sc
+    # the arm's errors are 2× the prior's σ: the variance scale is 4. The estimate is a
+    # variance ratio on ν (Satterthwaite) degrees of freedom, ŝ ~ 4·χ²_ν/ν: 4 lies inside the
+    # 99 % interval computed here from ŝ and ν, and the reported 95 % interval is that same
+    # interval at 95 % (recomputed here, not read back)
+    from scipy.stats import chi2
+
+    prior = sc["robot_prior"]
+    est, nu = prior["estimate"], prior["dof"]
+    assert 2.0 < nu < 40.0, prior
+    lo99, hi99 = nu * est / chi2.ppf(0.995, nu), nu * est / chi2.ppf(0.005, nu)
+    assert lo99 < 4.0 < hi99, (lo99, hi99, prior)
+    np.testing.assert_allclose(prior["interval_95"], [nu * est / chi2.ppf(0.975, nu),
+                                                      nu * est / chi2.ppf(0.025, nu)], rtol=1e-6)
+    # the prior was judged too small (the 1× prior is outside the interval), and scaled by ŝ
+    assert prior["rejected"] is True and prior["interval_95"][0] > 1.0, prior
     assert sc["robot_prior"]["scale_used"] == pytest.approx(sc["robot_prior"]["estimate"])
     cov = np.array(res["covariance"])
     kin = np.array(res["covariance_robot_kinematics"])
@@ -101,16 +118,17 @@ def _kill_after(cmd: list[str], run_dir: Path, n_points: int, timeout: float = 1
 
 @pytest.fixture(scope="module")
 def small_ref(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One uninterrupted small dry-run, shared by the tests that compare with it."""
+    """One uninterrupted run of the 20-point cell (Modbus), shared by the tests that compare
+    with it."""
     ref = tmp_path_factory.mktemp("small") / "ref"
-    r = robcal("dry-run", str(SMALL), "--out", str(ref), "--quiet")
+    r = robcal("dry-run", str(FAST), "--out", str(ref), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     return ref
 
 
 def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, small_ref: Path) -> None:
     history = tmp_path / "history.csv"
-    r = robcal("check", str(SMALL), "--calibration", str(small_ref / "result.json"), "--dry-run",
+    r = robcal("check", str(FAST), "--calibration", str(small_ref / "result.json"), "--dry-run",
                "--out", str(tmp_path / "c1"), "--history", str(history), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.startswith("check: holds")
@@ -120,7 +138,7 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
     moved["provenance"]["config_sha256"] = "0" * 64  # and made with another configuration
     bad = tmp_path / "moved.json"
     bad.write_text(json.dumps(moved))
-    r = robcal("check", str(SMALL), "--calibration", str(bad), "--dry-run",
+    r = robcal("check", str(FAST), "--calibration", str(bad), "--dry-run",
                "--out", str(tmp_path / "c2"), "--history", str(history), "--quiet")
     assert r.returncode == 4, r.stderr[-2000:]
     assert r.stdout.startswith("check: recalibrate")
@@ -151,7 +169,7 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
 def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Path, small_ref: Path) -> None:
     ref = small_ref
     run = tmp_path / "killed"
-    cmd = ["dry-run", str(SMALL), "--out", str(run), "--quiet"]
+    cmd = ["dry-run", str(FAST), "--out", str(run), "--quiet"]
     _kill_after(cmd, run, 3)
     before_first = measured(run)
     _kill_after([*cmd, "--resume"], run, 12)
@@ -194,7 +212,7 @@ def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Pat
 
 
 def test_beam_breaks_mid_run_are_reacquired_and_nothing_is_lost(tmp_path: Path) -> None:
-    cfg = with_text(tmp_path, SMALL, """
+    cfg = with_text(tmp_path, FAST, """
 [[mock.faults]]
 target = "tracker"
 kind = "beam_break"
@@ -235,22 +253,27 @@ at_s = 150.0
     assert any(f["error"] == "RobotFaultError" for f in res["faults"])
 
 
-def test_bad_config_and_unreachable_target_are_refused_before_motion(tmp_path: Path) -> None:
+def test_bad_config_and_unreachable_target_are_refused_before_motion(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Through main() in this process (the CLI's own exit code and stderr, no child Python)."""
+    from robcal.cli import main
+
     bad = tmp_path / "bad.toml"
     bad.write_text(SMALL.read_text().replace("axis_distance_mm = 300.0", "axis_distance_mm = \"far\""))
-    r = robcal("dry-run", str(bad), "--out", str(tmp_path / "a"))
-    assert r.returncode == 2
-    assert "bad.toml: [procedure].axis_distance_mm: expected a finite number" in r.stderr
-    assert "Traceback" not in r.stderr
+    assert main(["dry-run", str(bad), "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml: [procedure].axis_distance_mm: expected a finite number" in err
+    assert "Traceback" not in err
     far = tmp_path / "far.toml"
     far.write_text(SMALL.read_text()
                    .replace("box_max_mm = [1500.0, 600.0, 1700.0]", "box_max_mm = [2600.0, 600.0, 1700.0]")
                    .replace("max_step_mm = 800.0", "max_step_mm = 2000.0")
                    .replace("[916.832, 200.0, 1391.0, 180.0, 60.0, 180.0]",
                             "[2500.0, 200.0, 1391.0, 180.0, 60.0, 180.0]"))
-    r = robcal("dry-run", str(far), "--out", str(tmp_path / "b"))
-    assert r.returncode == 2, r.stderr
-    assert "sample[3] is not reachable by a nominal kr16_2" in r.stderr
+    assert main(["dry-run", str(far), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "sample[3] is not reachable by a nominal kr16_2" in err, err
+    assert "Traceback" not in err
     assert not (tmp_path / "b" / "journal.jsonl").exists()
 
 
@@ -299,7 +322,7 @@ def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tm
 def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, small_ref: Path) -> None:
     """The simulated base moved 0.2 mm along the tracker's y since the calibration: within the
     tolerance, so the check holds, but the drift is reported as significant and measured."""
-    text = SMALL.read_text()
+    text = FAST.read_text()
     assert "translation_mm = [4006.2, 1449.3, 620.6]" in text
     shifted = tmp_path / "shifted.toml"
     shifted.write_text(text.replace("translation_mm = [4006.2, 1449.3, 620.6]",
