@@ -55,3 +55,27 @@ def with_text(tmp_path: Path, base: Path, extra: str, name: str = "faulty.toml")
     p = tmp_path / name
     p.write_text(base.read_text() + "\n" + extra)
     return p
+
+
+def through_modbus(tmp_path: Path, base: Path, name: str = "modbus.toml") -> Path:
+    """A copy of a KUKA RSI dry-run config ``base`` with the robot driven through Modbus TCP (the
+    robcal-mailbox profile) instead: the same cell, procedure, safety and solver. For the tests
+    of what does not depend on the robot's link (identification, designed poses): the Modbus mock
+    runs at the cell clock's rate, RSI at 3× (bound by its 4 ms wall cycle, docs/cell.md)."""
+    text = base.read_text()
+
+    def table(name: str) -> tuple[int, int]:
+        start = text.index(f"\n[{name}]") + 1
+        end = text.find("\n[", start + 1)
+        return start, len(text) if end < 0 else end + 1
+
+    assert text.count('driver = "kuka-rsi"') == 1, base
+    text = text.replace('driver = "kuka-rsi"', 'driver = "modbus"')
+    a, b = table("robot.options")
+    text = (text[:a] + '[robot.options]\nurl = "modbus://127.0.0.1:502"  # replaced by the mock\'s address\n'
+            'profile = "robcal-mailbox"\n\n' + text[b:])
+    a, b = table("mock.kuka_rsi")
+    text = text[:a] + "[mock.modbus]\nlatency_ms = 1.0\n" + text[b:]
+    p = tmp_path / name
+    p.write_text(text)
+    return p

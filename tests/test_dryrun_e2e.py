@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import measured, result_of, robcal, with_text
+from cli_runs import measured, result_of, robcal, through_modbus, with_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
@@ -300,8 +300,9 @@ def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path)
 def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tmp_path: Path) -> None:
     """The generated-poses dry-run says whether its poses save moves: only at equal or better
     predicted uncertainty on every reported parameter (the 6 generated TCP poses match the paper
-    set's TCP σ but leave the base worse, so none are saved)."""
-    cfg = ROOT / "configs" / "kr16_geocom_generated_dryrun.toml"
+    set's TCP σ but leave the base worse, so none are saved). The shipped config with the robot
+    through Modbus (the design does not depend on the link; RSI runs at 3×)."""
+    cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_generated_dryrun.toml")
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
@@ -345,8 +346,9 @@ def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: 
     verification points are predicted ≥ 2× better with the identified kinematics than with
     base + TCP only (the cell's arm errors dominate the latter; measured 0.031 vs 0.121 mm), and
     the identified base is ≥ 3× closer to the truth (re-expressed in the identified model) than
-    the base + TCP fit's, the truth inside the identification's 95 % region."""
-    cfg = ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml"
+    the base + TCP fit's, the truth inside the identification's 95 % region. The shipped config
+    with the robot through Modbus (identification does not depend on the link; RSI runs at 3×)."""
+    cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml")
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
