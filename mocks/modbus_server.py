@@ -283,7 +283,7 @@ class ModbusRobotMock:
         self._last_heartbeat: Any = None
         self._heartbeat_wall = time.monotonic()
         self.stats = {"requests": 0, "exceptions": 0, "drops": 0, "moves": 0, "rejected": 0,
-                      "preempted": 0}
+                      "preempted": 0, "stopped": 0}
         self.moves: list[dict[str, Any]] = []  # every accepted move (for tests)
 
     # ---- life cycle ----------------------------------------------------------------------------
@@ -591,6 +591,7 @@ class ModbusRobotMock:
 
     def _stop_motion(self) -> None:
         if self._moving:
+            self.stats["stopped"] += 1  # a stop request that found a move in progress (for tests)
             self._halt()
             self._finish(result=int(self.profile.move.get("result_stopped", 3)), error=0,
                          text="stopped", in_position=False)

@@ -47,7 +47,7 @@ def no_leaked_threads():
     """Every test must stop the threads it starts (mock servers, RSI loops)."""
     before = set(threading.enumerate())
     yield
-    deadline = 5.0
+    deadline = 30.0  # a poll, not a bound: stopping threads of a loaded machine may take a while
     import time
 
     t0 = time.monotonic()

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from robcal.drivers.cia402_can.driver import Cia402Robot, DriveFaultError, HeartbeatLostError
 from robcal.drivers.registry import open_robot
@@ -94,9 +95,9 @@ def test_a_drive_fault_mid_move_halts_every_joint(rig) -> None:
         r.move_joints(q0 + np.radians([30.0] * 6), speed_rad_s=0.5)
     assert ei.value.joint == 4 and ei.value.node_id == 4 and ei.value.code == 0x2310
     assert "over-current" in str(ei.value) and "every joint halted" in str(ei.value)
-    time.sleep(0.1)
-    assert not any(d.moving for d in mock.drives)
-    assert all(d.controlword & 0x100 for i, d in enumerate(mock.drives) if i != 3)
+    # the driver halts the others (controlword bit 8) as it reports the fault: wait for the frames
+    wait_until(lambda: all(d.controlword & 0x100 for i, d in enumerate(mock.drives) if i != 3)
+               and not any(d.moving for d in mock.drives), "every drive halted and at rest")
     assert r.status().error
     with pytest.raises(DriveFaultError):    # stored: every later call says it again
         r.read_joints()
@@ -119,20 +120,19 @@ def test_a_lost_heartbeat_is_a_typed_fault_that_halts_the_others(rig) -> None:
     # whichever notices first: the heartbeat watchdog or the SYNC the drive no longer answers
     assert ei.value.node_id == 2
     assert "no heartbeat" in str(ei.value) or "no TPDO after SYNC" in str(ei.value)
-    time.sleep(0.1)
-    assert not any(d.moving for d in mock.drives)
+    # halted by the driver (controlword bit 8), not merely at the end of the move
+    wait_until(lambda: all(d.controlword & 0x100 for i, d in enumerate(mock.drives) if i != 1)
+               and not any(d.moving for d in mock.drives), "every other drive halted and at rest")
 
 
 def test_bus_off_is_a_lost_heartbeat_of_every_drive(rig) -> None:
     cell, mock, make = rig
     r = make()
     r.connect()
-    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=60.0)  # 3 s of wall time
-    end = time.monotonic() + 3.0
+    # bus-off until the test ends (not a window the driver must notice in before it closes)
+    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
     with pytest.raises(HeartbeatLostError, match=r"no heartbeat from drive|no TPDO after SYNC"):
-        while time.monotonic() < end:
-            r.read_joints()
-            time.sleep(0.02)
+        wait_until(lambda: r.read_joints() is None, "a lost heartbeat")  # read_joints raises it
     assert mock.dropped_frames > 0
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -124,12 +123,15 @@ def test_drop_mid_move_is_never_repeated_nor_taken_as_done(cell: Cell) -> None:
     with ModbusRobotMock(cell, "robcal-mailbox") as mock, robot_for(mock, "robcal-mailbox") as robot:
         start = robot.read_pose().base_from_flange
         target = offset(start, -150.0, 0.0, 0.0)
+        # a move of 150 mm at 5 mm/s in real time (45 s with the mock's margin) cannot end on its
+        # own while the driver reconnects, however loaded the machine: the stop is the driver's
+        cell.clock.time_scale = 1.0
         cell.faults.inject("robot", "modbus_drop", when="moving")
         with pytest.raises(MoveInterruptedError, match="not repeated"):
-            robot.move_linear(target, speed_mm_s=30.0)
+            robot.move_linear(target, speed_mm_s=5.0)
         assert mock.stats["moves"] == 1 and mock.stats["drops"] == 1
-        time.sleep(0.1)
-        assert not mock._moving  # the driver stopped it after reconnecting
+        assert mock.stats["stopped"] == 1  # the driver stopped the move in progress after reconnecting
+        assert not mock._moving
         here = cell.robot.flange_nominal().translation_mm
         assert np.linalg.norm(here - target.translation_mm) > 1.0  # short of the target
         robot.read_pose()  # the link works again
