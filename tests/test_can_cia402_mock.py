@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import itertools
 import math
-import threading
 import time
 
 import can
 import canopen
-import numpy as np
 import pytest
+from waiting import DEADLINE_S
 
 from robcal.mocks.can.cia402_arm import Axis, Cia402ArmMock, Trapezoid, axes_from, eds_path
 from robcal.mocks.cell import Cell
@@ -36,7 +35,8 @@ def arm():
         mock.stop()
 
 
-def wait_for(pred, timeout_s=2.0):
+def wait_for(pred, timeout_s=DEADLINE_S):
+    """True once ``pred()`` holds (a generous deadline, not a bound: False only if it never does)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         if pred():
@@ -101,6 +101,9 @@ def test_profile_position_handshake_and_trapezoid(arm) -> None:
     node.sdo[0x6083].raw = 200_000
     node.sdo[0x6084].raw = 200_000
     node.sdo[0x607A].raw = 75_000
+    # the cell's clock all but stopped: it moves when the test advances it, so what the drive
+    # reports is read at a known simulated time however slowly this machine answers
+    cell.clock.time_scale = 1e-9
     t0 = cell.clock.now()
     node.sdo[0x6040].raw = 0x1F           # new set-point
     sw = node.sdo[0x6041].raw
@@ -111,10 +114,11 @@ def test_profile_position_handshake_and_trapezoid(arm) -> None:
     profile = Trapezoid(0.0, 75_000.0, 0.0, 100_000.0, 200_000.0, 200_000.0)
     assert profile.duration == pytest.approx(0.5 + 0.25 + 0.5)   # 0.5 s ramps, 0.25 s cruise
     assert profile.at(0.25)[0] == pytest.approx(6250.0) and profile.at(0.625) == (37_500.0, 100_000.0)
-    assert wait_for(lambda: cell.clock.now() - t0 > 0.625, 5.0)
-    mid = node.sdo[0x6064].raw
-    assert 25_000 < mid < 50_000
-    assert wait_for(lambda: node.sdo[0x6041].raw & 0x0400, 5.0)
+    cell.clock.advance(0.625)
+    assert wait_for(lambda: node.sdo[0x6064].raw == 37_500)  # the mock's next tick, exactly halfway
+    assert not node.sdo[0x6041].raw & 0x0400
+    cell.clock.advance(0.625 + 0.01)
+    assert wait_for(lambda: node.sdo[0x6041].raw & 0x0400)
     assert node.sdo[0x6064].raw == 75_000
     assert cell.robot.joints_rad[0] == pytest.approx(75_000 * 2 * math.pi / 2**20)
     assert cell.clock.now() - t0 >= profile.duration - 0.05
@@ -137,23 +141,25 @@ def test_target_outside_the_software_limits_faults_with_emcy(arm) -> None:
 def test_heartbeat_at_the_written_period_and_silence_when_lost(arm) -> None:
     cell, mock, net, _ = arm
     node = net.add_node(4, str(eds_path()))
-    beats: list[float] = []
-    lock = threading.Lock()
-
-    def on_beat(state: int) -> None:
-        with lock:
-            beats.append(time.monotonic())
-    node.nmt.add_heartbeat_callback(on_beat)
+    live = net.add_node(5, str(eds_path()))  # a drive that keeps beating: the silence's yardstick
+    beats: list[int] = []
+    live_beats: list[int] = []
+    node.nmt.add_heartbeat_callback(beats.append)
+    live.nmt.add_heartbeat_callback(live_beats.append)
     node.sdo[0x1017].raw = 20
+    live.sdo[0x1017].raw = 20
+    # produced at the written period (the mock's producer; a period measured here would measure
+    # this machine's load) and received
+    assert mock.drives[3].heartbeat_period_s == pytest.approx(0.020)
     assert wait_for(lambda: len(beats) >= 6)
-    with lock:
-        gaps = np.diff(beats[-5:])
-    assert 0.005 < float(np.median(gaps)) < 0.06
     cell.faults.inject("robot", "heartbeat_lost", joint=4)
-    assert wait_for(lambda: mock.drives[3].dead)
-    time.sleep(0.1)
-    n = len(beats)
-    time.sleep(0.15)
+    assert wait_for(lambda: mock.drives[3].dead and mock.drives[3].heartbeat_silent)
+    # frames reach this network in the order sent: once the live drive has beaten again, every
+    # beat the lost drive sent is in; then ten more live beats, and none from the lost one
+    k = len(live_beats)
+    assert wait_for(lambda: len(live_beats) > k)
+    n, k = len(beats), len(live_beats)
+    assert wait_for(lambda: len(live_beats) >= k + 10)
     assert len(beats) == n
     with pytest.raises(canopen.SdoCommunicationError):
         node.sdo.RESPONSE_TIMEOUT = 0.1
@@ -170,14 +176,14 @@ def test_sync_pdo_after_nmt_start_and_dropped_frames(arm) -> None:
     node.nmt.state = "OPERATIONAL"
     got: list[tuple[int, int]] = []
     node.tpdo[1].add_callback(lambda m: got.append((m.map[0].raw, m.map[1].raw)))
-    time.sleep(0.02)
-    net.sync.transmit()
+    net.sync.transmit()          # after the NMT start on the same bus: the mock sees them in order
     assert wait_for(lambda: len(got) == 1)
     assert got[0][0] & 0x4F == 0x40   # switch on disabled, from the mapped statusword
     cell.faults.inject("robot", "can_drop", count=1)
     net.sync.transmit()          # lost on the way into the mock
-    time.sleep(0.05)
-    assert len(got) == 1 and mock.dropped_frames == 1
+    assert wait_for(lambda: mock.dropped_frames == 1)
+    node.sdo[0x6041].raw  # noqa: B018 - a round trip: whatever the mock sent before its reply is in
+    assert len(got) == 1
     net.sync.transmit()
     assert wait_for(lambda: len(got) == 2)
 

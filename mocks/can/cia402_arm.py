@@ -338,8 +338,25 @@ class MockDrive:
         network.add_node(self.node)
         network.subscribe(0, self._on_nmt)
 
-    def detach(self) -> None:
+    def stop_heartbeat(self) -> None:
+        self._heartbeat_task = getattr(self.node.nmt, "_send_task", None)  # canopen's producer
         self.node.nmt.stop_heartbeat()
+
+    @property
+    def heartbeat_period_s(self) -> float | None:
+        """The period the drive produces its heartbeat at, None when it produces none (tests)."""
+        task = getattr(self.node.nmt, "_send_task", None)
+        return None if task is None else float(task.period)
+
+    @property
+    def heartbeat_silent(self) -> bool:
+        """No heartbeat producer runs and the stopped one has sent its last frame (python-can's
+        cyclic task returns from ``stop()`` before its thread does; for tests)."""
+        thread = getattr(getattr(self, "_heartbeat_task", None), "thread", None)
+        return self.heartbeat_period_s is None and (thread is None or not thread.is_alive())
+
+    def detach(self) -> None:
+        self.stop_heartbeat()
         net = self.node.network
         for cob, cb in self._rpdo_subs:
             net.unsubscribe(cob, cb)
@@ -532,7 +549,7 @@ class Cia402ArmMock:
                 if d.dead:
                     continue
                 if off:
-                    d.node.nmt.stop_heartbeat()
+                    d.stop_heartbeat()
                 else:
                     d.node.nmt.start_heartbeat(d.raw(0x1017))
 
