@@ -242,6 +242,7 @@ class TcpLineServer(_Server):
         self._links: list[SocketLink] = []
         self._links_lock = threading.Lock()
         self.refused_connections = 0
+        self.accepted_connections = 0  # served (refused ones not counted)
         self.overlong_lines = 0
 
     @property
@@ -301,6 +302,7 @@ class TcpLineServer(_Server):
             link = SocketLink(conn)
             with self._links_lock:
                 self._links.append(link)
+                self.accepted_connections += 1
             self._spawn(self._serve, conn, link, name="conn")
 
     def _serve(self, conn: socket.socket, link: SocketLink) -> None:

@@ -324,6 +324,13 @@ class ModbusRobotMock:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    @property
+    def connections(self) -> int:
+        """Client connections the server holds now (for tests: a closed one is gone once the
+        server has noticed)."""
+        srv = self._server
+        return 0 if srv is None else len(srv.active_connections)
+
     def drop_connections(self) -> int:
         """Close every client connection now (from any thread); returns how many."""
         if self._loop is None:

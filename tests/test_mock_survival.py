@@ -7,12 +7,14 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from robcal.drivers.registry import open_tracker
 from robcal.mocks._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
@@ -43,10 +45,9 @@ def abuse(srv: Any) -> None:
         with socket.create_connection(address, timeout=5) as s, contextlib.suppress(OSError):
             s.sendall(data)
             time.sleep(0.1)
-    deadline = time.monotonic() + 20.0
-    while srv.overlong_lines < 1 and time.monotonic() < deadline:  # the server reads at its pace
-        time.sleep(0.05)
+    wait_until(lambda: srv.overlong_lines >= 1, "an overlong line counted")  # the server reads at its pace
     held = []
+    seen = srv.accepted_connections + srv.refused_connections
     try:
         for _ in range(4 * MAX_CONNECTIONS):
             try:
@@ -55,11 +56,12 @@ def abuse(srv: Any) -> None:
                 continue
             c.sendall(os.urandom(64))
             held.append(c)
-        time.sleep(0.3)
+        wait_until(lambda: srv.accepted_connections + srv.refused_connections >= seen + len(held),
+                   "the server took or refused every connection")
     finally:
         for c in held:
             c.close()
-    time.sleep(0.3)  # the server notices the closed connections
+    wait_until(lambda: srv.connections == 0, "the server noticed the closed connections")
 
 
 def measured(url: str, dialect: str, **opts: Any) -> np.ndarray:
@@ -86,13 +88,12 @@ def test_connections_beyond_the_limit_are_closed_not_served(cell: Cell) -> None:
     with GeoComServer(cell) as srv:
         held = [socket.create_connection(srv.address, timeout=2) for _ in range(MAX_CONNECTIONS + 5)]
         try:
-            time.sleep(0.3)
+            wait_until(lambda: srv.refused_connections >= 5, "the connections beyond the limit refused")
             assert srv.connections == MAX_CONNECTIONS
-            assert srv.refused_connections >= 5
         finally:
             for c in held:
                 c.close()
-        time.sleep(0.3)
+        wait_until(lambda: srv.connections == 0, "the server noticed the closed connections")
         assert np.linalg.norm(measured(srv.url, "geocom") - cell.reflector_true_tracker_mm()) < 0.5
 
 
@@ -106,7 +107,7 @@ def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> N
         with socket.create_connection(address, timeout=5) as s:
             s.sendall(os.urandom(100_000))
             s.sendall(b"\x00\x01\x00\x00\xff\xff\x01\x03" + b"\x00" * 1_000_000)  # MBAP length 65535
-            time.sleep(0.2)
+        wait_until(lambda: mock.connections == 0, "the garbage connection gone")
         held = []
         for _ in range(50):
             try:
@@ -115,8 +116,8 @@ def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> N
                 pass
         for c in held:
             c.close()
-        time.sleep(0.3)
-        c = ModbusClient(host="127.0.0.1", port=mock.port, unit_id=1, timeout=5.0, auto_open=True)
+        wait_until(lambda: mock.connections == 0, "the flood's connections gone")
+        c = ModbusClient(host="127.0.0.1", port=mock.port, unit_id=1, timeout=30.0, auto_open=True)
         regs = c.read_holding_registers(128, 8)
         c.close()
         assert regs is not None and regs[0] == 1  # map_version
@@ -156,8 +157,10 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
             with socket.create_connection((ctl.host, port), timeout=5) as s, \
                     contextlib.suppress(OSError):
                 s.sendall(flood)  # the mock closes the connection part-way
-        time.sleep(0.3)
-        with socket.create_connection(address, timeout=5) as s:
+        # every connection's serving thread has ended (a failure in one is recorded by then)
+        wait_until(lambda: not [t for t in threading.enumerate() if t.name.startswith("mock-ur-conn")],
+                   "the mock done with the bad connections")
+        with socket.create_connection(address, timeout=30) as s:
             s.sendall(pkt(V_REQ, struct.pack(">H", 2)))
             head = s.recv(3)
             size, ptype = struct.unpack(">HB", head)
