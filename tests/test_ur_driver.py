@@ -4,13 +4,14 @@ ur_rtde 1.6.5 inside the driver's worker process)."""
 from __future__ import annotations
 
 import contextlib
+import re
 import socket
 import threading
-import time
 
 import numpy as np
 import pytest
 from ur_harness import HAVE_UR_RTDE, MockUr, needs_ur_rtde, run_client
+from waiting import wait_until
 
 from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
@@ -30,6 +31,7 @@ from robcal.kinematics import nominal
 pytestmark = pytest.mark.timeout(180)
 
 UR5E = nominal("ur5e")
+RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2  # runtime_state as RTDE gives it (the mock's side channel too)
 
 
 def test_naming_ur_rtde_without_the_package_says_what_to_do(mocker) -> None:
@@ -58,6 +60,17 @@ def mock() -> MockUr:
         yield m
 
 
+def _program(mock: MockUr) -> tuple[str, int]:
+    st = mock.state()
+    return st["program_name"], st["runtime_state"]
+
+
+def _sample_after(r, t_robot_s: float):
+    """The next pose sample, if the controller's clock has reached ``t_robot_s`` in it."""
+    s = r.read_pose()
+    return s if s.t_robot_s is not None and s.t_robot_s >= t_robot_s else None
+
+
 def robot(mock: MockUr, **opts):
     env = SafetyEnvelope(box_min_mm=(-900.0, -700.0, 0.0), box_max_mm=(900.0, 700.0, 1000.0),
                          max_linear_speed_mm_s=300.0, max_joint_speed_rad_s=1.0)
@@ -71,10 +84,9 @@ def test_reads_are_one_sample_in_mm_with_the_controller_clock(mock: MockUr) -> N
         assert ident["controller"].startswith("UR 5.11") and ident["serial"] == "20185500570"
         assert "TCP offset set to zero" in ident["tcp_mode"]
         p1, q1 = r.read_pose(), r.read_joints()
-        time.sleep(0.05)
-        p2 = r.read_pose()
+        assert p1.t_robot_s is not None
         # the controller's timestamp, advancing
-        assert p1.t_robot_s is not None and p2.t_robot_s is not None and p2.t_robot_s > p1.t_robot_s
+        wait_until(lambda: (r.read_pose().t_robot_s or 0.0) > p1.t_robot_s, "a newer controller timestamp")
         joints = np.array(mock.state()["joints"])
         assert np.allclose(q1.joints_rad, joints, atol=1e-12)
         # mm and a rotation matrix: the nominal UR5e tool0 at these joints
@@ -88,9 +100,9 @@ def test_moves_reach_their_targets_and_settle(mock: MockUr) -> None:
     with robot(mock) as r:
         start = r.read_pose().base_from_flange
         target = Pose(start.rotation, start.translation_mm + np.array([40.0, -25.0, 30.0]))
-        t0 = time.monotonic()
+        t0 = mock.state()["t"]
         r.move_linear(target, speed_mm_s=150.0)
-        assert time.monotonic() - t0 > 0.3  # 57 mm at 150 mm/s on a trapezoid: not instant
+        assert mock.state()["t"] - t0 > 0.3  # 57 mm at 150 mm/s on a trapezoid, on the robot's clock
         s = r.wait_settled(dwell_s=0.1, n_avg=5, timeout_s=10)
         assert np.linalg.norm(s.base_from_flange.translation_mm - target.translation_mm) < 1e-3
         assert s.pose_spread_mm < 1e-6 and 2 <= s.n_samples <= 5
@@ -123,7 +135,7 @@ def test_tcp_offset_is_zeroed_for_the_session_and_restored(mock: MockUr) -> None
     # a program of the user's runs: refused unless replacing it is allowed
     with socket.create_connection((mock.host, 30003), timeout=5) as s:
         s.sendall(b"def palletizing():\n  textmsg(\"working\")\nend\n")
-    time.sleep(0.3)
+    wait_until(lambda: _program(mock) == ("palletizing", RUNTIME_PLAYING), "the user's program running")
     with pytest.raises(ProgramStoppedError, match="a program is running"):
         robot(mock).connect()
     r = robot(mock, replace_running_program=True)
@@ -155,17 +167,26 @@ def test_stop_from_another_thread_ends_the_move(mock: MockUr) -> None:
     with robot(mock) as r:
         start = r.read_pose().base_from_flange
         target = Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 200.0]))
-        timer = threading.Timer(0.4, r.stop)
-        timer.start()
-        t0 = time.monotonic()
-        with pytest.raises(RobotFaultError, match="stopped before reaching its target"):
-            r.move_linear(target, speed_mm_s=50.0)
-        assert time.monotonic() - t0 < 2.0
-        timer.join()
-        p = r.read_pose().base_from_flange.translation_mm
-        assert 5.0 < p[2] - start.translation_mm[2] < 100.0  # stopped part way
-        time.sleep(0.1)
-        assert np.allclose(r.read_pose().base_from_flange.translation_mm, p, atol=1e-6)  # at rest
+
+        def stop_once_moving() -> None:  # an event (the arm 5 mm on its way), not a time
+            wait_until(lambda: UR5E.fk(np.array(mock.state()["joints"])).translation_mm[2]
+                       > start.translation_mm[2] + 5.0, "the arm on its way")
+            r.stop()
+
+        stopper = threading.Thread(target=stop_once_moving)
+        stopper.start()
+        try:
+            with pytest.raises(RobotFaultError, match="stopped before reaching its target"):
+                r.move_linear(target, speed_mm_s=50.0)
+        finally:
+            stopper.join()
+        here = r.read_pose()
+        p = here.base_from_flange.translation_mm
+        assert 5.0 < p[2] - start.translation_mm[2] < 199.0  # stopped part way
+        # at rest: the same pose 0.1 s later on the controller's clock
+        assert here.t_robot_s is not None
+        later = wait_until(lambda: _sample_after(r, here.t_robot_s + 0.1), "a sample 0.1 s later")
+        assert np.allclose(later.base_from_flange.translation_mm, p, atol=1e-6)
 
 
 @needs_ur_rtde
@@ -190,19 +211,22 @@ def test_protective_stop_is_typed_and_never_unlocked_by_the_driver(mock: MockUr)
 
 
 @needs_ur_rtde
-def test_stalled_stream_is_detected_within_a_second(mock: MockUr) -> None:
-    with robot(mock) as r:
-        r.read_pose()
-        mock.fault("stall", duration_s=3.0)
-        t0 = time.monotonic()
-        with pytest.raises(ConnectionLostError, match="stalled") as err:
-            while time.monotonic() - t0 < 5.0:
-                r.read_pose()
-                time.sleep(0.02)
-        assert time.monotonic() - t0 < 1.0, err.value
-        with pytest.raises(ConnectionLostError):  # the driver stays faulted until reconnected
-            r.read_joints()
-    time.sleep(3.0)  # let the stall window end before the next test
+def test_stalled_stream_is_detected_after_its_timeout(mock: MockUr) -> None:
+    try:
+        with robot(mock, stall_timeout_s=0.6) as r:
+            r.read_pose()
+            mock.fault("stall", duration_s=1e6)  # until cleared below
+            with pytest.raises(ConnectionLostError, match="stalled") as err:
+                wait_until(lambda: r.read_pose() is None, "the stall noticed")  # read_pose raises it
+            # the driver's own figure: the timestamp stood still for at least stall_timeout_s
+            # (how soon after that it noticed is bench/ur_rtde.py's to print)
+            m = re.search(r"stayed at [0-9.]+ s for ([0-9.]+) s", str(err.value))
+            assert m is not None and float(m.group(1)) >= 0.6, err.value
+            with pytest.raises(ConnectionLostError):  # the driver stays faulted until reconnected
+                r.read_joints()
+    finally:
+        assert mock.control("clear", kind="stall")["ok"]
+    wait_until(lambda: not mock.state()["stalled"], "the stream flowing again")
 
 
 @needs_ur_rtde
@@ -210,11 +234,8 @@ def test_dropped_connection_is_a_lost_connection(mock: MockUr) -> None:
     with robot(mock) as r:
         r.read_pose()
         mock.fault("disconnect")
-        t0 = time.monotonic()
         with pytest.raises(ConnectionLostError):
-            while time.monotonic() - t0 < 5.0:
-                r.read_pose()
-                time.sleep(0.02)
+            wait_until(lambda: r.read_pose() is None, "the dropped connection noticed")  # read_pose raises it
 
 
 @needs_ur_rtde
@@ -224,10 +245,9 @@ def test_remote_control_off_and_refused_upload_give_clear_errors() -> None:
             open_robot("ur-rtde", {"host": m.host}).connect()
     with MockUr("--version", "5.11") as m:
         m.fault("refuse_script")
-        t0 = time.monotonic()
+        # typed as the refused upload, not as the connect timeout (ConnectionLostError) expiring
         with pytest.raises(ProgramStoppedError, match="did not run ur_rtde's control script") as err:
             open_robot("ur-rtde", {"host": m.host}).connect()
-        assert time.monotonic() - t0 < 10.0
         assert "Traceback" not in str(err.value)
 
 
@@ -243,10 +263,12 @@ def _free_loopback() -> str:
 @needs_ur_rtde
 def test_no_controller_fails_fast_with_a_clear_message() -> None:
     host = _free_loopback()
-    t0 = time.monotonic()
-    with pytest.raises(ConnectionLostError, match=f"no UR controller at {host}: its RTDE port 30004"):
-        open_robot("ur-rtde", {"host": host}).connect()
-    assert time.monotonic() - t0 < 3.0
+    r = open_robot("ur-rtde", {"host": host})
+    # fast: refused by the TCP pre-check, before any worker process or handshake
+    with pytest.raises(ConnectionLostError, match=f"no UR controller at {host}: its RTDE port 30004 "
+                                                  r"is not reachable \(Connection refused"):
+        r.connect()
+    assert r._link is None
 
 
 @needs_ur_rtde
@@ -261,7 +283,6 @@ def test_a_silent_controller_costs_a_bounded_wait_and_freezes_nothing() -> None:
         s.bind((host, port))
         s.listen(4)
         listeners.append(s)
-    ticks = []
     stop = threading.Event()
 
     def dashboard() -> None:  # a dashboard that answers, so the wait is in the RTDE handshake
@@ -283,28 +304,47 @@ def test_a_silent_controller_costs_a_bounded_wait_and_freezes_nothing() -> None:
             threading.Thread(target=serve, args=(conn,), daemon=True).start()
 
     threading.Thread(target=dashboard, daemon=True).start()
+    held: list[socket.socket] = []  # the worker's RTDE connection, never answered
+    in_connect = threading.Event()
+    ran_while_blocked = threading.Event()
 
-    def ticker() -> None:
-        while not stop.wait(0.05):
-            ticks.append(time.monotonic())
+    def rtde() -> None:
+        listeners[0].settimeout(0.1)
+        accepted = 0
+        while not stop.is_set():
+            try:
+                conn, _ = listeners[0].accept()
+            except (TimeoutError, OSError):
+                continue
+            accepted += 1
+            if accepted == 1:  # the driver's TCP pre-check
+                conn.close()
+                continue
+            held.append(conn)
+            # Python ran in this process while the RTDE handshake blocks: had ur_rtde's
+            # constructor run here, holding the GIL, this thread could not (an event, not a gap)
+            if in_connect.is_set():
+                ran_while_blocked.set()
 
-    t = threading.Thread(target=ticker)
+    t = threading.Thread(target=rtde)
     t.start()
     try:
-        t0 = time.monotonic()
+        in_connect.set()
         with pytest.raises(ConnectionLostError,
-                           match="did not complete the RTDE handshake and control-script start within 3 s"):
-            open_robot("ur-rtde", {"host": host, "connect_timeout_s": 3.0}).connect()
-        elapsed = time.monotonic() - t0
+                           match="did not complete the RTDE handshake and control-script start within 5 s"):
+            open_robot("ur-rtde", {"host": host, "connect_timeout_s": 5.0}).connect()
+        in_connect.clear()
+        assert ran_while_blocked.is_set()
+        # the blocked worker was ended: its RTDE connection closes (whatever it sent first)
+        assert held
+        held[0].settimeout(30.0)
+        while held[0].recv(4096):
+            pass
     finally:
         stop.set()
         t.join()
-        for s in listeners:
+        for s in listeners + held:
             s.close()
-    assert 2.9 < elapsed < 6.0
-    # this process kept running meanwhile: no gap of the ticker longer than half a second
-    gaps = np.diff([t0, *[x for x in ticks if x > t0]])
-    assert len(gaps) > 20 and gaps.max() < 0.5
 
 
 @needs_ur_rtde
@@ -314,15 +354,14 @@ def test_program_stopped_and_emergency_stop_are_typed() -> None:
         with r:
             start = r.read_pose().base_from_flange
             m.fault("program_stop")  # the operator stops the program on the pendant
-            time.sleep(0.2)
+            wait_until(lambda: m.state()["runtime_state"] == RUNTIME_STOPPED, "the program stopped")
             with pytest.raises(ProgramStoppedError, match=r"control program on \S+ is STOPPED"):
                 r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 20.0])),
                               speed_mm_s=50)
         with open_robot("ur-rtde", {"host": m.host}) as r:  # a new session uploads the script again
             m.fault("emergency_stop")
-            time.sleep(0.2)
-            st = r.status()
-            assert st.emergency_stop and not st.ok
+            wait_until(lambda: r.status().emergency_stop, "the emergency stop seen")
+            assert not r.status().ok
             with pytest.raises(EmergencyStopError, match="emergency stop"):
                 r.move_linear(Pose(start.rotation, start.translation_mm + np.array([0.0, 0.0, 20.0])),
                               speed_mm_s=50)

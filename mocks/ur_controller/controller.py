@@ -131,7 +131,9 @@ class UrControllerConfig:
     cycles). ``start_joints_deg``: put the arm there first. ``strict_contract``: refuse a control
     script that differs from the protocol the mock emulates. ``control_port``: a JSON-lines side
     channel for tests on the mock's address (0 = none): ``{"op": "state"}``, ``{"op": "fault",
-    "kind": …}``. ``program_start_s``: robot time a received program takes to start.
+    "kind": …}``, ``{"op": "clear", "kind": …}`` (ends the robot faults of that kind: a stall
+    window lasts until a test clears it, not for a time the test must wait out).
+    ``program_start_s``: robot time a received program takes to start.
     """
 
     version: str = "5.11.1.108318"
@@ -1125,6 +1127,7 @@ class UrController:
                         "thread_errors": self.thread_errors,
                         "connections": len(self._rtde), "rate_hz": self.rate_hz,
                         "time_scale": self.time_scale, "remote_control": self.remote_control,
+                        "stalled": self.stalled, "program_name": self.program_name,
                         "cpu_s": time.process_time()}
         if op == "program":
             with self._lock:
@@ -1134,6 +1137,13 @@ class UrController:
             self.cell.faults.inject("robot", str(req["kind"]), count=int(req.get("count", 1)),
                                     duration_s=req.get("duration_s"), at_s=req.get("at_s"), **params)
             return {"ok": True}
+        if op == "clear":
+            kind = str(req["kind"])
+            with self._lock:
+                n = sum(self.cell.faults.cancel(f) for f in self.cell.faults.pending("robot", kind))
+                if kind == "stall":
+                    self._stall_until = -math.inf
+            return {"ok": True, "cleared": n}
         return {"error": f"unknown op {op!r}"}
 
 
