@@ -5,7 +5,6 @@ through, so an unexpected exception fails these tests)."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
@@ -80,17 +79,14 @@ def test_report_on_a_journal_without_config_path(tmp_path: Path, capsys: pytest.
     (["--accel", "-5"], "--accel"),
     (["--connect-timeout", "0"], "--connect-timeout"),
 ])
+@pytest.mark.timeout(100)  # waiting for a controller would take the 120 s connect timeout: a hang guard
 def test_robot_move_arguments_checked_before_waiting_for_a_controller(
         args: list[str], name: str, capsys: pytest.CaptureFixture[str]) -> None:
-    t0 = time.monotonic()
     rc, _, err = run(["robot", "move", "--listen", "127.0.0.1:0", "--pose", "900,0,1200,180,0,180",
                       "--connect-timeout", "120", *args], capsys)
-    elapsed = time.monotonic() - t0
     assert rc == 2
     line = one_line_error(err)
     assert name in line
-    # waiting for a controller would take the 120 s connect timeout; loose for a busy machine
-    assert elapsed < 60.0, f"waited {elapsed:.1f} s for a controller before checking the arguments"
 
 
 def test_robot_move_help_tells_the_speed_limit_truly(capsys: pytest.CaptureFixture[str]) -> None:

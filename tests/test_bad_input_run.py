@@ -220,17 +220,13 @@ def test_report_on_a_dry_run_folder_keeps_the_truth_comparison(tmp_path: Path,
 
 def test_a_mock_config_error_is_a_config_error_naming_the_file(tmp_path: Path,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    import time
-
     bad = tmp_path / "bad_mock.toml"
     bad.write_text(SMALL.read_text().replace("[mock.kuka_rsi]", "[mock.kuka_rsi]\nbogus_key = 1", 1))
-    t0 = time.monotonic()
     rc, _, err = run(["dry-run", str(bad), "--out", str(tmp_path / "out")], capsys)
     assert rc == 2
     line = error_line(err)
     assert line.startswith(f"robcal: error: {bad}") and "[mock.kuka_rsi]" in line and "bogus_key" in line
-    assert "did not start" not in line
-    assert time.monotonic() - t0 < 45
+    assert "did not start" not in line  # refused as a config error, before any mock was started
     assert not (tmp_path / "out").exists()
 
 

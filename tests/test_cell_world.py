@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
@@ -270,10 +271,13 @@ def test_mocks_in_threads_share_one_cell() -> None:
     errors: list[BaseException] = []
     statuses: list[str] = []
 
-    def run(fn) -> None:
+    rounds = [0] * 4
+
+    def run(j: int, fn) -> None:
         try:
             while not stop.is_set():
                 fn()
+                rounds[j] += 1
         except BaseException as e:  # pragma: no cover - reported below
             errors.append(e)
 
@@ -283,13 +287,13 @@ def test_mocks_in_threads_share_one_cell() -> None:
             lambda: cell.tracker.lock_state(),
             lambda: cell.robot.set_joints(home + np.radians(rng.uniform(-2, 2, 6))),
             lambda: cell.faults.hit("tracker", "garble")]
-    threads = [threading.Thread(target=run, args=(j,)) for j in jobs]
+    threads = [threading.Thread(target=run, args=(i, j)) for i, j in enumerate(jobs)]
     for t in threads:
         t.start()
-    import time
-
-    time.sleep(0.3)
-    stop.set()
+    try:  # side by side until every job has run 20 times (a count, not a time)
+        wait_until(lambda: min(rounds) >= 20 or errors, "20 rounds of every job")
+    finally:
+        stop.set()
     for t in threads:
         t.join(5.0)
     assert not errors, errors

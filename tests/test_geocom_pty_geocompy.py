@@ -4,7 +4,6 @@ the published geocompy 1.0.0 talks to the mock over TCP."""
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import numpy as np
@@ -40,11 +39,11 @@ def test_pty_byte_timing_follows_the_baud_rate() -> None:
     cell = real_cell_or_standin(seed=1, time_scale=1.0)  # wire time in real time
     with GeoComPtyServer(cell, baudrate=9600) as srv, \
             open_tracker("geocom", {"url": f"{srv.url}?baudrate=9600", "timeout_s": 3.0, "crc": "off"}) as tr:
-        t0 = time.monotonic()
+        t0 = cell.clock.now()  # the clock the mock paces the wire on
         tr.call("COM_NullProc")  # request and reply at 10 bits per byte
-        elapsed = time.monotonic() - t0
+        wire_s = cell.clock.now() - t0
         n = len(f"%R1Q,0,{tr._trid}:\r\n") + len(f"%R1P,0,{tr._trid}:0\r\n")
-    assert elapsed >= 0.9 * n * 10 / 9600
+    assert wire_s >= 0.9 * n * 10 / 9600
 
 
 @pytest.mark.parametrize("checksum", [False, True])

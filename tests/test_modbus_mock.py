@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pyModbusTCP.client import ModbusClient
+from waiting import DEADLINE_S
 
 from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
@@ -36,7 +37,7 @@ def client(mock: ModbusRobotMock) -> ModbusClient:
     return ModbusClient(host="127.0.0.1", port=mock.port, unit_id=1, timeout=5.0, auto_open=True)
 
 
-def wait_for(pred, timeout_s: float = 10.0) -> None:
+def wait_for(pred, timeout_s: float = DEADLINE_S) -> None:
     deadline = time.monotonic() + timeout_s
     while not pred():
         assert time.monotonic() < deadline, "condition not reached"
@@ -88,8 +89,7 @@ def test_mailbox_move_with_sequence_number(cell: Cell) -> None:
         assert np.allclose(got, target, atol=0.0006)  # quantised to 1 µm
         assert np.allclose(cell.robot.flange_nominal().translation_mm, target, atol=1e-6)
         # the same number again is not a new command
-        assert c.write_multiple_registers(130, [1, 41])
-        time.sleep(0.05)
+        assert c.write_multiple_registers(130, [1, 41])  # answered after the mock's write hook ran
         assert mock.stats["moves"] == 1
         c.close()
 

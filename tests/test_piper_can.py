@@ -11,6 +11,7 @@ import time
 import can
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from robcal.drivers.piper_can.driver import PiperFaultError, decode_pose, encode_joints, encode_pose
 from robcal.drivers.registry import open_robot
@@ -115,9 +116,8 @@ def test_arm_fault_and_emergency_stop_are_typed(rig) -> None:
     r2.connect()          # a new session resumes (0x150 0x02)
     assert not r2.status().error
     r2.stop()             # the emergency stop frame
-    time.sleep(0.05)
-    st = r2.status()
-    assert st.emergency_stop and st.error
+    wait_until(lambda: r2.status().emergency_stop, "the emergency stop reported")
+    assert r2.status().error
 
 
 def test_feedback_with_a_lost_frame_is_never_mixed(rig) -> None:
@@ -139,11 +139,9 @@ def test_silence_is_a_lost_connection(rig) -> None:
     cell, make = rig
     _, r = make()
     r.connect()
-    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=100.0)
+    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)  # till the end
     with pytest.raises(ConnectionLostError, match="no complete pose feedback"):
-        for _ in range(50):
-            r.read_pose()
-            time.sleep(0.01)
+        wait_until(lambda: r.read_pose() is None, "the silence noticed")  # read_pose raises it
 
 
 def test_mock_registry_serves_a_piper_on_a_host_local_bus() -> None:

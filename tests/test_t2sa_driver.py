@@ -4,7 +4,6 @@ unsolicited events, busy, dialect files, and every injected fault."""
 from __future__ import annotations
 
 import socket
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 from test_geocom_standin_cell import real_cell_or_standin
+from waiting import wait_until
 
 from robcal.drivers.registry import open_tracker
 from robcal.drivers.t2sa import Dialect, T2saTracker
@@ -95,10 +95,8 @@ def test_busy_while_measuring(cell: Any) -> None:
         with socket.create_connection(srv.address, timeout=2) as s:
             s.sendall(b"!MEAS_SINGLE_POINT:A;ROBCAL;P9\r\n")
             f = s.makefile("rb")
-            deadline = time.monotonic() + 2.0
-            while not (srv.mock._worker and srv.mock._worker.is_alive()):  # wait for the state
-                assert time.monotonic() < deadline
-                time.sleep(0.001)
+            wait_until(lambda: srv.mock._worker and srv.mock._worker.is_alive(), "the measurement running",
+                       poll_s=0.001)
             with pytest.raises(BusyError) as err:
                 tr.command("status")
             assert err.value.code == 201

@@ -9,7 +9,6 @@ from __future__ import annotations
 import re
 import socket
 import threading
-import time
 from collections.abc import Iterator
 
 import pytest
@@ -92,12 +91,10 @@ def stock() -> Iterator[StockT2sa]:
 
 
 def test_default_dialect_measures_against_a_stock_server(stock: StockT2sa) -> None:
-    t0 = time.monotonic()
     with open_tracker("t2sa", {"url": stock.url, "timeout_s": 60.0}) as tr:
         m = tr.measure(duration_s=1.0)
-    # no command waited for an answer that never comes (that would take the 60 s timeout; the
-    # bound is loose so a busy machine does not matter)
-    assert time.monotonic() - t0 < 30.0
+    # no command waited for an answer that never comes: none the stock server leaves unanswered
+    # was sent (checked below), so no wait on the 60 s timeout
     assert tuple(m.xyz_mm) == POINT
     assert not any(line.startswith(("!MODE", "!SET_", "!FIND", "!MOVEXYZ", "?LOCK"))
                    for line in stock.received), stock.received
@@ -105,11 +102,10 @@ def test_default_dialect_measures_against_a_stock_server(stock: StockT2sa) -> No
 
 def test_an_unanswered_extension_names_the_command_and_its_dialect_key(stock: StockT2sa) -> None:
     with open_tracker("t2sa", {"url": stock.url, "timeout_s": 0.5, "extensions": True}) as tr:
-        t0 = time.monotonic()
         with pytest.raises(DeviceTimeoutError) as info:
             tr.measure(duration_s=1.0, timeout_s=0.5)
-        assert time.monotonic() - t0 < 15.0  # the driver's 0.5 s, not the transport's 30 s default
     text = str(info.value)
+    assert "within 0.5 s" in text  # the driver's 0.5 s, not the transport's 30 s default
     assert "'!MODE:STAT;1000'" in text and "commands.measure_mode" in text
 
 

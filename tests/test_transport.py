@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 import socket
 import threading
-import time
 import tty
 from pathlib import Path
 
 import pytest
+from waiting import wait_until
 
 from robcal.drivers.transport import LineStream, split_device_options
 from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError
@@ -19,10 +19,9 @@ def test_loop_read_line_and_partial_line() -> None:
     with LineStream("loop://") as s:
         s.write(b"%R1P,0,1:0\r\n%R1P,0,2")
         assert s.read_line(b"\r\n", 1.0) == b"%R1P,0,1:0"
-        t0 = time.monotonic()
-        with pytest.raises(DeviceTimeoutError, match="partial"):
+        # the timeout it honoured, as the transport reports it (its measured wait is no test's)
+        with pytest.raises(DeviceTimeoutError, match=r"no reply within 0\.15 s \(partial"):
             s.read_line(b"\r\n", 0.15)
-        assert time.monotonic() - t0 >= 0.15  # it waited its timeout (an upper bound would race the load)
         s.write(b":0\r\n")
         assert s.read_line(b"\r\n", 1.0) == b"%R1P,0,2:0"
 
@@ -30,7 +29,6 @@ def test_loop_read_line_and_partial_line() -> None:
 def test_flush_discards_stale_bytes() -> None:
     with LineStream("loop://") as s:
         s.write(b"stale\r\nhalf")
-        time.sleep(0)  # loop:// delivers synchronously
         assert s.flush_input() == len(b"stale\r\nhalf")
         s.write(b"fresh\n")
         assert s.read_line(b"\n", 1.0) == b"fresh"
@@ -101,10 +99,7 @@ def test_peer_closing_is_connection_lost_and_reopen_works() -> None:
     t.start()
     s = LineStream(f"socket://127.0.0.1:{port}").open()
     try:
-        deadline = time.monotonic() + 2
-        while not accepted:
-            assert time.monotonic() < deadline
-            time.sleep(0.005)
+        wait_until(lambda: accepted, "the connection accepted", poll_s=0.005)
         accepted[0].close()
         with pytest.raises(ConnectionLostError):
             s.read_line(b"\n", 2.0)

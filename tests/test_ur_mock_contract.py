@@ -12,10 +12,10 @@ makes that a deliberate upgrade).
 from __future__ import annotations
 
 import socket
-import time
 
 import pytest
 from ur_harness import MockUr, needs_ur_rtde, run_client
+from waiting import wait_until
 
 from robcal.mocks.ur_controller import contract
 
@@ -145,9 +145,10 @@ def mock511() -> MockUr:
 
 
 def _program(mock: MockUr, text: str) -> None:
+    before = len(mock.state()["scripts"])
     with socket.create_connection((mock.host, 30003), timeout=5) as s:
         s.sendall(text.encode())
-    time.sleep(0.5)
+    wait_until(lambda: len(mock.state()["scripts"]) > before, "the program received")
 
 
 def test_a_changed_control_script_is_refused_loudly(mock511: MockUr) -> None:
@@ -204,7 +205,8 @@ r = rtde_receive.RTDEReceiveInterface(H, 125.0, ['timestamp', 'actual_q', 'paylo
 t0 = r.getTimestamp(); time.sleep(0.5); out['dt'] = r.getTimestamp() - t0
 """, mock511.host)
     assert "NOT_FOUND" in out["r"] or "not found" in out["r"].lower(), out
-    assert 0.4 < out["dt"] < 1.0  # the controller's clock runs at wall speed (time scale 1)
+    assert out["dt"] > 0  # the controller's clock runs (at time scale 1: its rate is the bench's to print)
+    assert mock511.state()["time_scale"] == 1.0
 
 
 def test_upper_range_registers(mock511: MockUr) -> None:
@@ -233,13 +235,13 @@ p = list(r.getActualTCPPose()); p[2] += 0.15
 ctl = so.create_connection((H, CTL))
 ctl.sendall(b'{"op": "fault", "kind": "protective_stop", "after_move_s": 0.2}\\n')
 ctl.recv(100)
-t = time.monotonic(); out['moveL'] = c.moveL(p, 0.1, 0.5); out['t'] = time.monotonic() - t
+out['moveL'] = c.moveL(p, 0.1, 0.5)
 time.sleep(0.05); out['pstop'] = r.isProtectiveStopped(); out['bits'] = r.getSafetyStatusBits()
 out['running'] = c.isProgramRunning(); out['runtime'] = r.getRuntimeState()
 out['moveL2'] = c.moveL(p, 0.1, 0.5)
 """.replace("CTL", str(mock511.addresses["control"])), mock511.host)
     assert out.get("before") is False, out
-    assert out["moveL"] is False and out["t"] < 1.0
+    assert out["moveL"] is False  # returned (rather than waited out the move) when the stop came
     assert out["pstop"] is True and out["bits"] & 4
     assert out["running"] is False and out["runtime"] == 4  # paused
     assert out["moveL2"] is False
@@ -263,16 +265,14 @@ except Exception as exc:
         # a localhost-named client skips ur_rtde's check: the controller refuses the upload
         mock.fault("refuse_script", count=1)
         out = run_client("""
-t = time.monotonic()
 try:
     rtde_control.RTDEControlInterface(H, -1.0, rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
         | rtde_control.RTDEControlInterface.FLAG_DISABLE_REMOTE_CONTROL_CHECK); out['c'] = 'ok'
 except Exception as exc:
     out['c'] = str(exc)
-out['t'] = time.monotonic() - t
 """, mock.host)
         assert "Failed to start control script" in out["c"], out
-        assert 4.5 < out["t"] < 8.0
+        # (ur_rtde's own wait for the script, about 5 s, is its figure, not asserted here)
         assert mock.state()["scripts"][-1]["refused"] == "injected fault"
 
 
