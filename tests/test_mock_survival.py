@@ -107,7 +107,9 @@ def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> N
         with socket.create_connection(address, timeout=5) as s:
             s.sendall(os.urandom(100_000))
             s.sendall(b"\x00\x01\x00\x00\xff\xff\x01\x03" + b"\x00" * 1_000_000)  # MBAP length 65535
-        wait_until(lambda: mock.connections == 0, "the garbage connection gone")
+        # pymodbus decodes (and logs) the megabyte frame by frame: 1.5 s idle, far more on a
+        # loaded machine; a poll, so only a mock that never recovers waits this out
+        wait_until(lambda: mock.connections == 0, "the garbage connection gone", timeout_s=150.0)
         held = []
         for _ in range(50):
             try:
