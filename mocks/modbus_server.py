@@ -283,7 +283,7 @@ class ModbusRobotMock:
         self._last_heartbeat: Any = None
         self._heartbeat_wall = time.monotonic()
         self.stats = {"requests": 0, "exceptions": 0, "drops": 0, "moves": 0, "rejected": 0,
-                      "preempted": 0}
+                      "preempted": 0, "stopped": 0}
         self.moves: list[dict[str, Any]] = []  # every accepted move (for tests)
 
     # ---- life cycle ----------------------------------------------------------------------------
@@ -323,6 +323,13 @@ class ModbusRobotMock:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    @property
+    def connections(self) -> int:
+        """Client connections the server holds now (for tests: a closed one is gone once the
+        server has noticed)."""
+        srv = self._server
+        return 0 if srv is None else len(srv.active_connections)
 
     def drop_connections(self) -> int:
         """Close every client connection now (from any thread); returns how many."""
@@ -591,6 +598,7 @@ class ModbusRobotMock:
 
     def _stop_motion(self) -> None:
         if self._moving:
+            self.stats["stopped"] += 1  # a stop request that found a move in progress (for tests)
             self._halt()
             self._finish(result=int(self.profile.move.get("result_stopped", 3)), error=0,
                          text="stopped", in_position=False)
