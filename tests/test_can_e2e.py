@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from cli_runs import journal, result_of, robcal
+from inproc import robcal_inproc
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_cia402_dryrun.toml"
@@ -61,20 +62,21 @@ params = { joint = 3, code = 0x2310, when = "moving", after_moves = 12 }   # dur
     assert res["dry_run"]["truth_inside_95"] is True
 
 
-def test_preflight_refuses_a_target_outside_a_joint_limit(tmp_path: Path) -> None:
+def test_preflight_refuses_a_target_outside_a_joint_limit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "limits.toml"
     cfg.write_text(SMALL.read_text().replace(
         "[safety]\n", "[safety]\njoint_limits_deg = [[-10, 10], [-185, 35], [-120, 156], [-350, 350], "
                       "[-130, 130], [-350, 350]]\n", 1))
+    assert "joint_limits_deg = [[-10, 10]" in cfg.read_text()
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out))
+    r = robcal_inproc(capsys, "dry-run", str(cfg), "--out", str(out))
     assert r.returncode == 2, r.stderr[-2000:]
     assert "joint A1 target" in r.stderr and "outside its limits [-10.0°, 10.0°]" in r.stderr
     assert "Traceback" not in r.stderr
     assert not (out / "journal.jsonl").exists()
 
 
-def test_robot_read_and_move_commission_the_arm(tmp_path: Path) -> None:
+def test_robot_read_and_move_commission_the_arm(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     serve = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SMALL), "--json",
                               "--loopback"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              stdin=subprocess.PIPE)
@@ -86,17 +88,18 @@ def test_robot_read_and_move_commission_the_arm(tmp_path: Path) -> None:
         opts = ["--option", f"interface={bus['interface']}", "--option", f"channel={bus['channel']}",
                 "--option", f"bus={json.dumps(bus['bus'])}", "--option", "model=kr16_2",
                 "--option", "counts_per_rev=[1048576,1048576,1048576,1048576,1048576,1048576]"]
-        r = robcal("robot", "read", "--driver", "cia402-can", *opts, "--json", timeout=60)
+        r = robcal_inproc(capsys, "robot", "read", "--driver", "cia402-can", *opts, "--json")
         assert r.returncode == 0, r.stderr[-2000:]
         read = json.loads(r.stdout)
         assert read["joints_deg"] == pytest.approx([0.0, -90.0, 90.0, 0.0, 30.0, 0.0], abs=1e-3)
         assert read["values"]["A1 (node 1)"]["state"] == "operation_enabled"
         x, y, z, a, b, c = read["pose"]
         target = f"{x + 20},{y - 10},{z + 15},{a},{b},{c}"
-        r = robcal("robot", "move", "--driver", "cia402-can", *opts, "--pose", target, "--speed", "100",
-                   "--json", timeout=60)
+        r = robcal_inproc(capsys, "robot", "move", "--driver", "cia402-can", *opts, "--pose", target,
+                          "--speed", "100", "--json")
         assert r.returncode == 0, r.stderr[-2000:]
-        r = robcal("robot", "read", "--driver", "cia402-can", *opts, "--json", timeout=60)
+        r = robcal_inproc(capsys, "robot", "read", "--driver", "cia402-can", *opts, "--json")
+        assert r.returncode == 0, r.stderr[-2000:]
         got = json.loads(r.stdout)["pose"]
         assert got[:3] == pytest.approx([x + 20, y - 10, z + 15], abs=0.02)
     finally:
