@@ -138,9 +138,13 @@ def default_out_dir(cfg: RunConfig) -> Path:
 def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[RunConfig, dict[str, Any]]]]:
     """Start the config's mocks in a child process; yield a function that waits until they
     listen and returns the config pointed at them plus the provenance to journal (so the
-    caller can do its pre-flight while the mocks start). The mocks stop when the block ends."""
+    caller can do its pre-flight while the mocks start). The mocks stop when the block ends.
+    The drivers are built first (no connection): a config they refuse starts no mock."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
+    from robcal.procedure.session import refuse_devices
+
+    refuse_devices(cfg)  # a bad driver config is refused before the mocks start
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     with start_mocks(cfg.path, wait=False, log_path=Path(out_dir) / "mocks.log") as mocks:
 

@@ -53,6 +53,17 @@ def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
     return tracker, robot
 
 
+def refuse_devices(cfg: RunConfig) -> None:
+    """Build the configured drivers (building connects nothing) and refuse what no device address
+    can mend: bad driver options, a profile with an error, a robot whose readings are unfit for a
+    calibration. Called first, before targets are designed, the pre-flight runs or a dry-run's
+    mocks start, so a bad config is refused before anything starts."""
+    _, robot = build_devices(cfg)
+    refusal = robot.capabilities.calibration_refusal
+    if refusal:
+        raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
+
+
 def identify(tracker: Tracker, robot: Robot) -> dict[str, Any]:
     ident = tracker.connect()
     robot_ident = robot.connect()
@@ -138,6 +149,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     if not resume and jpath.exists():
         raise ConfigError(f"{out}: already holds a run ({JOURNAL}); use --resume to continue it "
                           "or choose another --out folder")
+    if tracker is None or robot is None:
+        refuse_devices(cfg)  # before any target is designed (and before the journal's folder)
     out.mkdir(parents=True, exist_ok=True)
 
     designs: dict[str, Any] = {}

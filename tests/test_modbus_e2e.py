@@ -91,7 +91,10 @@ params = { when = "moving" }
     assert res["dry_run"]["truth_inside_95"] is True
 
 
-def test_profile_with_an_error_is_refused_before_anything_moves(tmp_path: Path) -> None:
+def test_profile_with_an_error_is_refused_before_anything_moves(tmp_path: Path, capsys) -> None:
+    """In-process (robcal.cli.main): the drivers are built before the targets, the pre-flight and
+    the mocks, so the refusal starts nothing (no output folder, not even the mocks' log)."""
+    from robcal.cli import main
     from robcal.drivers.modbus.profile import profile_path
 
     text, _ = profile_path("robcal-mailbox")
@@ -101,16 +104,20 @@ def test_profile_with_an_error_is_refused_before_anything_moves(tmp_path: Path) 
     cfg = tmp_path / "bad.toml"
     cfg.write_text(SMALL.read_text().replace('profile = "robcal-mailbox"', f'profile = "{bad}"'))
     out = tmp_path / "a"
-    r = robcal("dry-run", str(cfg), "--out", str(out))
-    assert r.returncode == 2, r.stderr
+    rc = main(["dry-run", str(cfg), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
     want = f"bad_map.toml:{line}: [values.ty].address: 'ty' (holding registers 141-142) overlaps 'tx'"
-    assert want in r.stderr
-    assert "Traceback" not in r.stderr
+    assert want in err
+    assert "Traceback" not in err
     assert not (out / "journal.jsonl").exists()
+    assert not out.exists()  # refused before the mocks started (they would have left mocks.log)
     # a map too coarse for calibration: refused with the reason and what to use instead
     coarse = tmp_path / "coarse.toml"
     coarse.write_text(SMALL.read_text().replace('profile = "robcal-mailbox"', 'profile = "ur-modbus"'))
-    r = robcal("dry-run", str(coarse), "--out", str(tmp_path / "b"))
-    assert r.returncode == 2, r.stderr
-    assert "too coarse for calibration" in r.stderr and "ur-rtde" in r.stderr
+    rc = main(["dry-run", str(coarse), "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "too coarse for calibration" in err and "ur-rtde" in err
     assert not (tmp_path / "b" / "journal.jsonl").exists()
+    assert not (tmp_path / "b").exists()
