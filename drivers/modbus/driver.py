@@ -38,12 +38,14 @@ rule share the link's state. The register map and its codec are in profile.py an
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import math
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,6 +77,7 @@ from robcal.errors import (
     DeviceError,
     DeviceTimeoutError,
     ProtocolError,
+    RobcalError,
     RobotFaultError,
 )
 from robcal.geometry import (
@@ -128,8 +131,29 @@ class DeviceBusyError(ModbusExceptionError):
 
 
 class MoveInterruptedError(ConnectionLostError):
-    """The connection dropped while a move was in flight; the robot was stopped (as far as the
-    link allowed) and the move is not repeated: resume the run to re-issue it."""
+    """The link failed while a move was in flight (dropped, reset, no reply, device gone). The
+    driver commanded the stop as far as the link allowed and says which of :data:`STOP_OUTCOMES`
+    holds; the move is not repeated: resume the run to re-issue it."""
+
+
+#: What a fault during a move (or a close) could do about the stop, in the words the error uses
+STOP_CONFIRMED = "stopped, confirmed"
+STOP_SENT = "stop sent, not confirmed"
+STOP_NOT_SENT = "could not send the stop: the robot may still be moving — check it"
+STOP_OUTCOMES = (STOP_CONFIRMED, STOP_SENT, STOP_NOT_SENT)
+
+
+class _Client(ModbusTcpClient):
+    """pymodbus's client, counting the requests that left through the socket: after a failed
+    request this tells "sent, no answer" from "never sent"."""
+
+    sent = 0
+
+    def send(self, request: bytes, addr: tuple | None = None) -> int:  # type: ignore[override]
+        n = super().send(request, addr)
+        if n:
+            self.sent += 1
+        return int(n or 0)
 
 
 _EXC_CLASS: dict[int, type[ModbusExceptionError]] = {1: IllegalFunctionError, 2: IllegalAddressError,
@@ -149,7 +173,8 @@ class ModbusOptions:
     command must be acknowledged this fast (is the robot program running?). ``start_timeout_s``:
     a coil-triggered move must show busy (or be at the target) this fast. ``arrive_tol_mm`` /
     ``arrive_tol_deg``: how close the actual pose must be to the target after a move (0: three
-    steps of the map's resolution, at least 0.01 mm / 0.001°).
+    steps of the map's resolution, at least 0.01 mm / 0.001°). ``stop_confirm_s``: after a
+    fault, how long the stop's read-back waits for the robot to report standing still.
     """
 
     url: str = ""
@@ -163,6 +188,7 @@ class ModbusOptions:
     start_timeout_s: float = positive(2.0)
     arrive_tol_mm: float = non_negative(0.0)
     arrive_tol_deg: float = non_negative(0.0)
+    stop_confirm_s: float = positive(2.0)
 
     def __post_init__(self) -> None:
         if not self.url:
@@ -192,6 +218,12 @@ def parse_url(url: str, default_port: int, where: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _link_text(exc: BaseException, timeout_s: float) -> str:
+    if isinstance(exc, ModbusIOException):
+        return f"no reply within {timeout_s:g} s"
+    return f"connection closed or reset ({exc})" if str(exc) else "connection closed or reset"
+
+
 class ModbusRobot(Robot):
     """The ``modbus`` back-end; see the module docstring."""
 
@@ -214,7 +246,8 @@ class ModbusRobot(Robot):
             joint_resolution_rad=p.joint_resolution_rad, measured_pose=True, measured_joints=True,
             n_joints=len(p.joints) or 6, calibration_refusal=p.calibration_refusal())
         self._lock = threading.RLock()
-        self._client: ModbusTcpClient | None = None
+        self._client: _Client | None = None
+        self._hb_lock = threading.Lock()
         self._in_move = False
         self._snapshot: dict[str, Any] | None = None
         self._snap_pose: PoseSample | None = None
@@ -239,8 +272,8 @@ class ModbusRobot(Robot):
         return cls(opts, envelope=envelope, where=where)
 
     # ---- link ---------------------------------------------------------------------------------
-    def _open_client(self) -> ModbusTcpClient:
-        c = ModbusTcpClient(self.host, port=self.port, timeout=self.options.timeout_s, retries=0,
+    def _open_client(self) -> _Client:
+        c = _Client(self.host, port=self.port, timeout=self.options.timeout_s, retries=0,
                             reconnect_delay=0, reconnect_delay_max=0)
         if not c.connect():
             c.close()
@@ -267,8 +300,15 @@ class ModbusRobot(Robot):
                                           f"expects {want:g}: this controller does not serve this map")
             else:
                 self._read_values([self.profile.pose])  # the map answers
+            if self.profile.heartbeat is not None:
+                # a *changed* value before anything else: a robot program counts the heartbeat's
+                # age from its own start (docs/modbus.md), and may hold our last session's value
+                hb = self.profile.heartbeat.value
+                self._hb_count = int(self._read_values([(hb,)])[hb])
+                self._beat()
         except BaseException:
-            self._client.close()
+            if self._client is not None:
+                self._client.close()
             self._client = None
             raise
         if self.profile.heartbeat is not None:
@@ -279,28 +319,46 @@ class ModbusRobot(Robot):
         return ident
 
     def _close_internal(self) -> None:
+        """Stop the heartbeat, write the stop and read it back (best effort: one connection
+        attempt, never raises: a close after a fault must not hide the fault), close the link."""
         self._hb_stop.set()
         if self._hb_thread is not None:
             self._hb_thread.join(2.0)
             self._hb_thread = None
+        try:
+            if self.profile.move is not None and self.profile.move.stop is not None:
+                outcome = self._command_stop(patient=False)
+                (log.info if outcome == STOP_CONFIRMED else log.warning)("modbus close: %s", outcome)
+        except Exception as exc:  # never over the original error
+            log.warning("modbus close: stop failed: %s", exc)
         with self._lock:
             if self._client is not None:
                 self._client.close()
                 self._client = None
+
+    def _beat(self) -> None:
+        """Write the next heartbeat value now (a change the robot program sees)."""
+        hb = self.profile.heartbeat
+        assert hb is not None
+        with self._hb_lock:
+            self._hb_count = (self._hb_count + 1) % 65536
+            n = self._hb_count
+        self._write_values((hb.value,), {hb.value: n}, verify=False)
 
     def _heartbeat(self) -> None:
         hb = self.profile.heartbeat
         assert hb is not None
         spec = self.profile.values[hb.value]
         while not self._hb_stop.wait(hb.period_s):
-            self._hb_count = (self._hb_count + 1) % 65536
+            with self._hb_lock:
+                self._hb_count = (self._hb_count + 1) % 65536
+                n = self._hb_count
             try:
                 with self._lock:
                     c = self._client
                     if c is None or not c.connected:
                         continue
-                    c.write_register(spec.address, encode(spec, self._hb_count)[0],
-                                     device_id=self.device_id)
+                    c.write_register(spec.address, encode(spec, n)[0], device_id=self.device_id)
             except Exception as exc:  # the main path reports link problems
                 log.debug("modbus heartbeat: %s", exc)
 
@@ -351,20 +409,21 @@ class ModbusRobot(Robot):
                     self._rtt.append(time.perf_counter() - t0)
                     self.stats_counts["requests"] += 1
                 except (ConnectionException, ModbusIOException, OSError) as exc:
-                    in_move = self._in_move
+                    if self._in_move or not idempotent:
+                        # the move's fault path commands the stop and says whether it arrived
+                        if self._client is not None:
+                            self._client.close()
+                            self._client = None
+                        raise MoveInterruptedError(
+                            f"modbus: the link failed during a move ({op} of {what}: "
+                            f"{_link_text(exc, self.options.timeout_s)}; profile {self.profile.name}); "
+                            "the move is not repeated (resume the run to re-issue it)") from exc
                     drops += 1
                     if drops > 3:  # a peer that accepts and drops again: not a passing glitch
                         raise ConnectionLostError(
                             f"modbus: {op} of {what} failed {drops} times with the link re-established "
                             f"in between ({exc}); profile {self.profile.name}") from exc
                     self._reconnect(exc)
-                    if in_move or not idempotent:
-                        self._in_move = False
-                        self._stop_after_drop()
-                        raise MoveInterruptedError(
-                            f"modbus: the link dropped during a move ({op} {what}, profile "
-                            f"{self.profile.name}); reconnected and stopped the robot; the move is "
-                            "not repeated (resume the run to re-issue it)") from exc
                     continue
             if not rr.isError():
                 return rr
@@ -400,11 +459,88 @@ class ModbusRobot(Robot):
             return c.write_register(address, int(arg[0]), device_id=dev)
         return c.write_registers(address, [int(v) for v in arg], device_id=dev)
 
-    def _stop_after_drop(self) -> None:
-        try:
-            self._send_stop()
-        except Exception as exc:
-            log.warning("modbus: stop after the dropped link failed: %s", exc)
+    def _command_stop(self, *, confirm: bool = True, patient: bool = True) -> str:
+        """Write the stop and (``confirm``) read the robot's state back; one of
+        :data:`STOP_OUTCOMES`. Never raises. A link that is down is re-opened (``patient``:
+        with back-off for ``reconnect_s``, else one attempt); a request that left the socket
+        and got no answer counts as sent."""
+        mv = self.profile.move
+        if mv is None or mv.stop is None:
+            return STOP_NOT_SENT
+        spec = self.profile.values[mv.stop]
+        regs = encode(spec, mv.stop_value)
+        sent = answered = False
+        with self._lock:
+            for _ in range(3):
+                try:
+                    self._ensure_link(patient)
+                    c = self._client
+                    assert c is not None
+                    before = c.sent
+                    try:
+                        rr = self._call("write", spec.table, spec.address, regs)
+                    except (ConnectionException, ModbusIOException, OSError) as exc:
+                        sent = sent or c.sent > before
+                        log.warning("modbus: stop: %s", _link_text(exc, self.options.timeout_s))
+                        self._drop_client()
+                        if sent:
+                            break
+                        continue
+                    sent = True
+                    answered = not rr.isError()
+                    if not answered:
+                        log.warning("modbus: stop answered with exception %s",
+                                    getattr(rr, "exception_code", "?"))
+                    break
+                except Exception as exc:  # cannot connect
+                    log.warning("modbus: stop: %s", exc)
+                    self._drop_client()
+                    break
+        if not sent:
+            return STOP_NOT_SENT
+        if not confirm:
+            return STOP_SENT
+        return STOP_CONFIRMED if self._confirm_stopped() else STOP_SENT
+
+    def _confirm_stopped(self) -> bool:
+        """Read busy back until the robot reports standing still (``stop_confirm_s``)."""
+        busy = self.profile.status.busy
+        if busy is None:
+            return False
+        deadline = time.monotonic() + self.options.stop_confirm_s
+        spec = self.profile.values[busy]
+        while True:
+            try:
+                with self._lock:
+                    self._ensure_link(False)
+                    rr = self._call("read", spec.table, spec.address, spec.count)
+                if rr.isError():
+                    return False
+                data = rr.bits if spec.table in BIT_TABLES else rr.registers
+                if not decode(spec, data[: spec.count]):
+                    return True
+            except Exception as exc:
+                log.warning("modbus: reading the stop back: %s", exc)
+                self._drop_client()
+                return False
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(self.options.poll_s)
+
+    def _ensure_link(self, patient: bool) -> None:
+        if self._client is not None and self._client.connected:
+            return
+        if patient:
+            self._reconnect(ConnectionException("link down"))
+        else:
+            self._drop_client()
+            self._client = self._open_client()
+
+    def _drop_client(self) -> None:
+        with self._lock:
+            if self._client is not None:
+                self._client.close()
+                self._client = None
 
     # ---- values ---------------------------------------------------------------------------------
     def _read_values(self, groups: list[tuple[str, ...]]) -> dict[str, Any]:
@@ -532,20 +668,13 @@ class ModbusRobot(Robot):
         return JointSample(np.array([float(values[n]) * self.profile.factor(n) for n in self.profile.joints]))
 
     # ---- moves ----------------------------------------------------------------------------------
-    def _send_stop(self) -> None:
+    def _stop_internal(self) -> None:
         mv = self.profile.move
         if mv is None or mv.stop is None:
             return
-        self._write_values((mv.stop,), {mv.stop: mv.stop_value}, verify=False)
-
-    def _stop_internal(self) -> None:
-        with self._lock:
-            was = self._in_move
-            self._in_move = False
-            try:
-                self._send_stop()
-            finally:
-                self._in_move = was
+        outcome = self._command_stop(confirm=False, patient=False)
+        if outcome == STOP_NOT_SENT:
+            raise ConnectionLostError(f"modbus: {outcome} (profile {self.profile.name})")
 
     def _arrive_tolerances(self) -> tuple[float, float]:
         o, c = self.options, self.capabilities
@@ -583,21 +712,19 @@ class ModbusRobot(Robot):
             seq = max(int(before[mv.trigger_value]), int(before[mv.done])) % 65535 + 1
             names = (mv.command, mv.trigger_value) if with_trigger else (mv.trigger_value,)
             values[mv.trigger_value] = seq
-            self._in_move = True
-            try:
+            if p.heartbeat is not None:
+                self._beat()  # fresh for the robot program's watchdog as the move starts
+            with self._moving():
                 self._write_values(tuple(n for n in names if n), values, verify=False, idempotent=False)
                 self._wait_sequence(seq, deadline, timeout_s)
-            finally:
-                self._in_move = False
         else:
             self._write_values((mv.trigger_value,), {mv.trigger_value: False}, verify=True)
-            self._in_move = True
-            try:
+            if p.heartbeat is not None:
+                self._beat()
+            with self._moving():
                 self._write_values((mv.trigger_value,), {mv.trigger_value: True}, verify=False,
                                    idempotent=False)
                 self._wait_flags(target, deadline, timeout_s)
-            finally:
-                self._in_move = False
         # 3. arrived?
         tol_mm, tol_rad = self._arrive_tolerances()
         self._wait_arrived(target, tol_mm=tol_mm, tol_deg=math.degrees(tol_rad), deadline=-math.inf,
@@ -605,13 +732,35 @@ class ModbusRobot(Robot):
                                f"modbus: the move ended {gap} (tolerance {tol_mm:g} mm / "
                                f"{math.degrees(tol_rad):g}°; profile {p.name})", device="modbus"))
 
-    def _timeout(self, timeout_s: float, what: str) -> DeviceTimeoutError:
+    @contextlib.contextmanager
+    def _moving(self) -> Iterator[None]:
+        """A move in flight: any error (the device's exception, its own fault, a timeout, the
+        link) commands the stop, and the error says which of :data:`STOP_OUTCOMES` holds."""
+        self._in_move = True
         try:
-            self._send_stop()
-        except Exception as exc:
-            log.warning("modbus: stop after the timeout failed: %s", exc)
-        return DeviceTimeoutError(f"modbus: {what} within {timeout_s:g} s; the robot was stopped "
-                                  f"(profile {self.profile.name})")
+            yield
+        except BaseException as exc:
+            self._in_move = False
+            outcome = self._command_stop()
+            if isinstance(exc, RobcalError):
+                err: BaseException = exc
+            elif isinstance(exc, Exception):
+                err = MoveInterruptedError(f"modbus: the move failed ({type(exc).__name__}: {exc}; "
+                                           f"profile {self.profile.name}); the move is not repeated")
+            else:  # KeyboardInterrupt and the like: stopped, then passed on unchanged
+                log.warning("modbus: %s during a move: %s", type(exc).__name__, outcome)
+                raise
+            err.args = (f"{err}; {outcome}",)
+            err.stop_outcome = outcome  # type: ignore[attr-defined]
+            if err is exc:
+                raise
+            raise err from exc
+        finally:
+            self._in_move = False
+
+    def _timeout(self, timeout_s: float, what: str) -> DeviceTimeoutError:
+        """The move's fault path (:meth:`_moving`) commands the stop and adds its outcome."""
+        return DeviceTimeoutError(f"modbus: {what} within {timeout_s:g} s (profile {self.profile.name})")
 
     def _wait_sequence(self, seq: int, deadline: float, timeout_s: float) -> None:
         p = self.profile
