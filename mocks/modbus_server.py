@@ -34,8 +34,20 @@ default the profile's ``error_unreachable``), ``program_stopped`` (window: the r
 program does not run, so a register trigger is stored but never acknowledged). Options
 ``latency_ms`` and ``busy_rate`` set the same behaviour for the whole session.
 
-Heartbeat: when the profile has one, a move stops (result "stopped", the heartbeat error code)
-when the counter has not changed for ``timeout_s`` of wall time while the arm moves.
+More link and device faults (counted; with ``when = "moving"`` the first one waits for a
+request during a move, the rest follow whatever the arm does): ``modbus_reset`` (each request
+is served, then the connection is closed instead of answered), ``modbus_freeze`` (each request
+is served and its reply withheld until :meth:`ModbusRobotMock.thaw` or ``params.s``, default
+5 s of wall time), ``modbus_die`` (the device process dies: every connection and the listener
+close, nothing more is served), ``robot_fault`` (the robot faults on its own during the next
+move, ``params.at`` of the way through, default 0.3: result ``params.result``, default 4,
+error ``params.code``, default 3). ``received`` logs what robcal wrote: ``("stop", 1)``,
+``("trigger", seq)``, ``("heartbeat", n)``.
+
+Heartbeat (docs/modbus.md, as configs/modbus/robcal_mailbox.script does): the watchdog counts
+the heartbeat's age in wall time from the mock's start or the last *change* of the value; a
+move running while the age exceeds ``timeout_s`` stops (result "stopped", the heartbeat error
+code), so a move triggered on a stale heartbeat stops at once.
 
 Why one module of ~670 lines: one device. It reads the profile and packs registers on its own
 (it must not share the driver's codec), and its register tables, its motion and its fault
@@ -285,6 +297,9 @@ class ModbusRobotMock:
         self.stats = {"requests": 0, "exceptions": 0, "drops": 0, "moves": 0, "rejected": 0,
                       "preempted": 0}
         self.moves: list[dict[str, Any]] = []  # every accepted move (for tests)
+        self.received: list[tuple[str, int]] = []  # stop, trigger and heartbeat writes, in order
+        self._thaw = threading.Event()
+        self._dead = False
 
     # ---- life cycle ----------------------------------------------------------------------------
     @property
@@ -341,6 +356,17 @@ class ModbusRobotMock:
                 c.close()
         self.stats["drops"] += 1
         return len(conns)
+
+    def thaw(self) -> None:
+        """End a ``modbus_freeze``: withheld replies go out (to whoever still listens)."""
+        self._thaw.set()
+
+    async def _die(self) -> None:
+        self._dead = True
+        await self._drop()
+        srv = self._server
+        if srv is not None and srv.transport is not None:
+            srv.transport.close()  # the listener: connecting is refused from now on
 
     async def _shutdown(self) -> None:
         if self._server is not None:
@@ -406,6 +432,9 @@ class ModbusRobotMock:
             return ExcCodes.ILLEGAL_FUNCTION
         if fc == 5 and values is None:
             return None  # pymodbus reads the coil back after a single-coil write
+        if self._dead:
+            await self._drop()
+            return ExcCodes.DEVICE_FAILURE
         self.stats["requests"] += 1
         faults = self.cell.faults
         latency = self.latency_s
@@ -423,6 +452,32 @@ class ModbusRobotMock:
                     log.info("modbus mock: dropping the connection (fault)")
                     await self._drop()  # closed before any reply: this request stays unanswered
                     return ExcCodes.DEVICE_FAILURE
+        for f in faults.pending("robot", "modbus_die"):
+            if f.params.get("when") != "moving" or moving:
+                if faults.take("robot", "modbus_die") is not None:
+                    log.info("modbus mock: the device dies (fault)")
+                    await self._die()
+                    return ExcCodes.DEVICE_FAILURE
+        link = None
+        for kind in ("modbus_reset", "modbus_freeze"):
+            for f in faults.pending("robot", kind):
+                if (f.params.get("when") != "moving" or moving or f.taken) and faults.take("robot", kind):
+                    link = f
+                    break
+        if link is not None:  # served first, then the reply is lost
+            with self._lock:
+                if values is None:
+                    self._publish(table, start, address, count, regs)
+                    ret = None
+                else:
+                    ret = self._write(table, start, address, values, regs)
+            if link.kind == "modbus_reset":
+                await self._drop()
+                return ret
+            deadline = time.monotonic() + float(link.params.get("s", 5.0))
+            while not self._thaw.is_set() and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            return ret
         for f in faults.pending("robot", "modbus_exception"):
             if f.params.get("when") != "moving" or moving:
                 if faults.take("robot", "modbus_exception") is not None:
@@ -462,15 +517,21 @@ class ModbusRobotMock:
         p = self.profile
         hb = p.values.get(p.heartbeat.get("value", ""))
         if hb is not None and hb in hit:
-            self._heartbeat_wall = time.monotonic()
+            beat = int(unpack(hb, reg(hb)))
+            self.received.append(("heartbeat", beat))
+            if beat != self._last_heartbeat:  # only a change resets the watchdog
+                self._last_heartbeat = beat
+                self._heartbeat_wall = time.monotonic()
         stop = p.get("stop")
         stop_value = int(p.move.get("stop_value", 1))
         if stop is not None and stop in hit and int(unpack(stop, reg(stop))) == stop_value:
+            self.received.append(("stop", stop_value))
             self._stop_motion()
             new[stop.address] = 0  # acted on: the controller clears the stop request
         trig = p.values.get(p.move.get("trigger_value", ""))
         if p.move.get("trigger") == "register" and trig is not None and trig in hit:
             seq = int(unpack(trig, reg(trig)))
+            self.received.append(("trigger", seq))
             if seq != self.seq and self.cell.faults.active("robot", "program_stopped") is None:
                 cmd = p.get("command")
                 code = int(unpack(cmd, reg(cmd))) if cmd is not None else int(p.move.get("command_linear", 1))
@@ -493,12 +554,14 @@ class ModbusRobotMock:
         self._bits[("coil", address)] = value
         stop = p.get("stop")
         if stop is not None and stop.table == "coil" and stop.address == address and value:
+            self.received.append(("stop", 1))
             self._stop_motion()
             self._bits[("coil", address)] = False
         trig = p.values.get(p.move.get("trigger_value", ""))
         if (p.move.get("trigger") == "coil" and trig is not None and trig.table == "coil"
                 and trig.address == address and value and not prev):
             self.seq += 1
+            self.received.append(("trigger", self.seq))
             self._start_move(self.seq, int(p.move.get("command_linear", 1)))
 
     # ---- motion --------------------------------------------------------------------------------
@@ -555,7 +618,6 @@ class ModbusRobotMock:
         self._duration = max(dist / max(speed, 1e-6), ang / self.angular_speed, t_joint, 0.02) * 1.5
         self._q0, self._q1, self._t0 = q0, q1, self.cell.clock.now()
         self._moving = True
-        self._heartbeat_wall = time.monotonic()
         self.result, self.error, self.error_text = 0, 0, ""
         self.stats["moves"] += 1
         self.moves.append({"seq": seq, "target_mm": target.translation_mm.tolist(), "speed_mm_s": speed,
@@ -571,6 +633,13 @@ class ModbusRobotMock:
                          error=int(hb.get("error_code", 0)), text="heartbeat lost", in_position=False)
             return
         s = (self.cell.clock.now() - self._t0) / self._duration
+        for f in self.cell.faults.pending("robot", "robot_fault"):
+            if s >= float(f.params.get("at", 0.3)) and self.cell.faults.take("robot", "robot_fault"):
+                self._halt()
+                code = int(f.params.get("code", 3))
+                self._finish(result=int(f.params.get("result", 4)), error=code,
+                             text="protective stop" if code == 3 else f"fault {code}", in_position=False)
+                return
         if s >= 1.0:
             self.cell.robot.set_joints(self._q1)
             self._moving = False
