@@ -215,7 +215,12 @@ class MailboxPeer:
         self._note("died", "")
         self._dead = True
         self._halt.set()  # the program is gone with the process: the arm stays where it is
-        self.server._service.socket.close()  # connecting is refused from now on
+        listener = self.server._service.socket
+        try:  # as when the process exits: connecting is refused from now on (a plain close
+            listener.shutdown(socket.SHUT_RDWR)  # waits for the server thread's poll to end)
+        except OSError:
+            pass
+        listener.close()
         threading.Thread(target=self.server.stop, daemon=True).start()
         for s in list(self._sockets.values()):
             try:
