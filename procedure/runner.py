@@ -15,8 +15,9 @@ are not journaled. A resume replays the journal up to its last checkpoint
 
 - a beam break or lost target while measuring: search (near the last point seen), re-measure,
   at most ``[tracker].max_retries`` times; each attempt is journaled;
-- a robot fault or timeout while moving or settling: stop the robot, journal it, raise
-  :class:`RunStopped` (the journal stays resumable);
+- a robot fault or timeout while moving or settling: command the stop, journal it, raise
+  :class:`RunStopped` (the journal stays resumable); the driver's error says whether the stop
+  arrived (Modbus: "stopped, confirmed", "stop sent, not confirmed" or "could not send the stop");
 - Ctrl-C: the first stops the robot and ends the run cleanly at once (resumable); a second one
   while stopping aborts immediately.
 """
@@ -350,7 +351,8 @@ class Runner:
                                  "error": type(exc).__name__, "message": str(exc)})
             if self._interrupts:
                 raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}") from exc
-            raise RunStopped(f"robot {what} failed at step {seq}: {exc}; the robot was stopped and "
+            # the driver's error says whether its stop arrived; the runner only commanded one
+            raise RunStopped(f"robot {what} failed at step {seq}: {exc}; a stop was commanded and "
                              f"the journal is resumable ({self.resume_hint})") from exc
 
     def _safe_stop(self) -> None:

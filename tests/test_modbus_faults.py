@@ -196,8 +196,7 @@ def test_first_move_after_connecting_on_a_watchdog_counting_from_its_start(targe
     program's start, docs/modbus.md): the heartbeat written on connect and before the trigger
     keeps the first move alive; without those writes the same move stops with error 5."""
     profile = fast_heartbeat(tmp_path)
-    t = make(target, **({} if target == "mock" else {"hb_timeout_s": 0.3})) if target == "peer" \
-        else MockTarget(profile)
+    t = MockTarget(profile) if target == "mock" else PeerTarget(hb_timeout_s=0.3)
     try:
         wait_for(lambda: t.hb_age_s() > 0.35, "the watchdog's age passes its timeout")
         with open_robot("modbus", {"url": t.url, "profile": profile, **FAST}) as robot:
