@@ -15,17 +15,23 @@ synchronous TCP client does the Modbus; this module only decides what to read an
   retried with back-off for ``busy_retry_s`` first.
 - **A dropped connection** is re-established with exponential back-off (``reconnect_s`` in
   all). A read is then repeated (reads are idempotent). A move that was in flight is **not**:
-  the driver reconnects, stops the robot and raises :class:`MoveInterruptedError`, so the
-  runner journals the fault and a resume re-issues the move deliberately; an interrupted move is
-  never repeated silently nor taken as done.
+  a link failure during a move raises :class:`MoveInterruptedError`, so the runner journals the
+  fault and a resume re-issues the move deliberately; an interrupted move is never repeated
+  silently nor taken as done.
+- **Every fault during a move commands the stop** (:meth:`ModbusRobot._moving`): the stop is
+  written (the link re-opened first if needed) and ``busy`` read back, and the error ends with
+  one of :data:`STOP_OUTCOMES` ("stopped, confirmed", "stop sent, not confirmed", "could not
+  send the stop: …"), keeping its type. ``close`` writes the stop and reads it back too, best
+  effort, never raising.
 - **Moves**: target block (with speed and command when adjacent), read back, then the trigger:
   a rising edge on a coil (written 0, then 1), or a new sequence number in a register whose
   echo (``ack``, then ``done``) ties the robot's answer to this command. The result and error
   codes are reported with the profile's texts. The move then has to have arrived: the actual
   pose within ``arrive_tol_mm`` / ``arrive_tol_deg`` of the target (default three steps of the
   map's resolution, at least 0.01 mm / 0.001°).
-- **Heartbeat**: when the profile has one, a thread writes an incrementing counter every
-  ``period_s`` while connected.
+- **Heartbeat**: when the profile has one, the driver writes a changed counter on connect,
+  immediately before every trigger, and (a thread) every ``period_s`` while connected: a robot
+  program's watchdog counts the age from its own start (docs/modbus.md).
 - **Resolution**: ``capabilities`` carries the map's pose resolution (the quantisation the
   solver adds to its noise model as q/√12) and, for a map too coarse for calibration, the
   reason and what to use instead (``calibration_refusal``; ``robcal run`` refuses it, reading
@@ -741,7 +747,8 @@ class ModbusRobot(Robot):
             yield
         except BaseException as exc:
             self._in_move = False
-            outcome = self._command_stop()
+            # Ctrl-C and the like: one attempt, no back-off (the operator wants out now)
+            outcome = self._command_stop(patient=isinstance(exc, Exception))
             if isinstance(exc, RobcalError):
                 err: BaseException = exc
             elif isinstance(exc, Exception):
