@@ -191,7 +191,8 @@ def wait_for(cond: Any, what: str, limit_s: float = 5.0) -> None:
 
 
 @pytest.mark.parametrize("target", ["mock", "peer"])
-def test_first_move_after_connecting_on_a_watchdog_counting_from_its_start(target: str, tmp_path: Any) -> None:
+def test_first_move_after_connecting_on_a_watchdog_counting_from_its_start(target: str,
+                                                                           tmp_path: Any) -> None:
     """The robot program's watchdog has long expired before robcal connects (it counts from the
     program's start, docs/modbus.md): the heartbeat written on connect and before the trigger
     keeps the first move alive; without those writes the same move stops with error 5."""

@@ -155,7 +155,7 @@ class _Client(ModbusTcpClient):
 
     sent = 0
 
-    def send(self, request: bytes, addr: tuple | None = None) -> int:  # type: ignore[override]
+    def send(self, request: bytes, addr: tuple[str, int] | None = None) -> int:
         n = super().send(request, addr)
         if n:
             self.sent += 1

@@ -58,11 +58,11 @@ class _Handler(DataHandler):
         super().__init__(data_bank=DataBank(h_regs_size=256))
         self.peer = peer
 
-    def read_h_regs(self, address, count, srv_info):  # noqa: ANN001, ANN201 (pyModbusTCP's API)
+    def read_h_regs(self, address, count, srv_info):
         return self.peer._serve(lambda: super(_Handler, self).read_h_regs(address, count, srv_info),
                                 srv_info, address, count, None)
 
-    def write_h_regs(self, address, words_l, srv_info):  # noqa: ANN001, ANN201
+    def write_h_regs(self, address, words_l, srv_info):
         return self.peer._serve(lambda: super(_Handler, self).write_h_regs(address, words_l, srv_info),
                                 srv_info, address, len(words_l), list(words_l))
 
@@ -80,7 +80,7 @@ class _Server(ModbusServer):
         try:
             self._evt_running.set()
             self._service.serve_forever(poll_interval=0.02)
-        except Exception:  # noqa: S110 - the listener was closed under it (fault "die")
+        except Exception:
             pass
         finally:
             self._evt_running.clear()
@@ -173,7 +173,7 @@ class MailboxPeer:
         return self.get(BUSY) == 1
 
     # ---- requests (the server's threads) ---------------------------------------------------------
-    def _serve(self, serve, srv_info, address: int, count: int, words: list[int] | None):  # noqa: ANN001, ANN202
+    def _serve(self, serve, srv_info, address: int, count: int, words: list[int] | None):
         if self._dead:
             raise OSError("the device process is gone")
         if not (FIRST <= address and address + count - 1 <= LAST):
@@ -281,7 +281,7 @@ class MailboxPeer:
                 continue
             mseq, p0, p1, t0, duration = move
             s = min((now - t0) / duration, 1.0)
-            self.pose = [a + (b - a) * s for a, b in zip(p0, p1)]
+            self.pose = [a + (b - a) * s for a, b in zip(p0, p1, strict=True)]
             self._publish()
             if self.armed == "fault" and s >= 1 / 3:
                 self.armed = None
