@@ -45,6 +45,7 @@ rule share the link's state. The register map and its codec are in profile.py an
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import logging
 import math
@@ -149,19 +150,6 @@ STOP_NOT_SENT = "could not send the stop: the robot may still be moving — chec
 STOP_OUTCOMES = (STOP_CONFIRMED, STOP_SENT, STOP_NOT_SENT)
 
 
-class _Client(ModbusTcpClient):
-    """pymodbus's client, counting the requests that left through the socket: after a failed
-    request this tells "sent, no answer" from "never sent"."""
-
-    sent = 0
-
-    def send(self, request: bytes, addr: tuple[str, int] | None = None) -> int:
-        n = super().send(request, addr)
-        if n:
-            self.sent += 1
-        return int(n or 0)
-
-
 _EXC_CLASS: dict[int, type[ModbusExceptionError]] = {1: IllegalFunctionError, 2: IllegalAddressError,
                                                      3: IllegalValueError, 4: DeviceFailureError,
                                                      6: DeviceBusyError}
@@ -224,6 +212,24 @@ def parse_url(url: str, default_port: int, where: str) -> tuple[str, int]:
     return host, int(port)
 
 
+@functools.cache
+def _counting(base: type[ModbusTcpClient]) -> type[ModbusTcpClient]:
+    """pymodbus's client (whatever ``ModbusTcpClient`` names: tests trace it) calling
+    ``on_sent`` for each request that left through the socket: after a failed request this
+    tells "sent, no answer" from "never sent"."""
+
+    class Counting(base):  # type: ignore[valid-type,misc]
+        on_sent: Any = None
+
+        def send(self, request: bytes, addr: tuple[str, int] | None = None) -> int:
+            n = super().send(request, addr)
+            if n and self.on_sent is not None:
+                self.on_sent()
+            return int(n or 0)
+
+    return Counting
+
+
 def _link_text(exc: BaseException, timeout_s: float) -> str:
     if isinstance(exc, ModbusIOException):
         return f"no reply within {timeout_s:g} s"
@@ -252,7 +258,8 @@ class ModbusRobot(Robot):
             joint_resolution_rad=p.joint_resolution_rad, measured_pose=True, measured_joints=True,
             n_joints=len(p.joints) or 6, calibration_refusal=p.calibration_refusal())
         self._lock = threading.RLock()
-        self._client: _Client | None = None
+        self._client: ModbusTcpClient | None = None
+        self._sent = 0  # requests that left through a socket (see _counting)
         self._hb_lock = threading.Lock()
         self._in_move = False
         self._snapshot: dict[str, Any] | None = None
@@ -278,14 +285,18 @@ class ModbusRobot(Robot):
         return cls(opts, envelope=envelope, where=where)
 
     # ---- link ---------------------------------------------------------------------------------
-    def _open_client(self) -> _Client:
-        c = _Client(self.host, port=self.port, timeout=self.options.timeout_s, retries=0,
-                            reconnect_delay=0, reconnect_delay_max=0)
+    def _open_client(self) -> ModbusTcpClient:
+        c = _counting(ModbusTcpClient)(self.host, port=self.port, timeout=self.options.timeout_s,
+                                       retries=0, reconnect_delay=0, reconnect_delay_max=0)
+        c.on_sent = self._count_sent
         if not c.connect():
             c.close()
             raise ConnectionLostError(f"modbus: cannot connect to {self.host}:{self.port} "
                                       f"(profile {self.profile.name})")
         return c
+
+    def _count_sent(self) -> None:
+        self._sent += 1
 
     def _connect_internal(self) -> dict[str, str]:
         self._client = self._open_client()
@@ -480,13 +491,11 @@ class ModbusRobot(Robot):
             for _ in range(3):
                 try:
                     self._ensure_link(patient)
-                    c = self._client
-                    assert c is not None
-                    before = c.sent
+                    before = self._sent
                     try:
                         rr = self._call("write", spec.table, spec.address, regs)
                     except (ConnectionException, ModbusIOException, OSError) as exc:
-                        sent = sent or c.sent > before
+                        sent = sent or self._sent > before
                         log.warning("modbus: stop: %s", _link_text(exc, self.options.timeout_s))
                         self._drop_client()
                         if sent:
