@@ -288,7 +288,7 @@ class ModbusRobot(Robot):
     def _open_client(self) -> ModbusTcpClient:
         c = _counting(ModbusTcpClient)(self.host, port=self.port, timeout=self.options.timeout_s,
                                        retries=0, reconnect_delay=0, reconnect_delay_max=0)
-        c.on_sent = self._count_sent
+        c.on_sent = self._count_sent  # type: ignore[attr-defined]
         if not c.connect():
             c.close()
             raise ConnectionLostError(f"modbus: cannot connect to {self.host}:{self.port} "
