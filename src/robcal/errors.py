@@ -4,9 +4,19 @@ Every error robcal raises on purpose derives from :class:`RobcalError`, and wher
 exception fits, also from that builtin (so ``except TimeoutError`` keeps working). The command
 line prints ``str(error)`` of a :class:`RobcalError` and exits non-zero: messages must name the
 file, line, field or device and what was expected.
+
+Exit codes (``exit_code``, the same for every command): 2 bad input (configuration, option,
+data file, a target outside the safety envelope), 3 a device fault (a device answered with an
+error, did not answer, dropped its link or broke its protocol: :class:`DeviceError` and its
+robot and tracker faults, :class:`DeviceTimeoutError`, :class:`ConnectionLostError`,
+:class:`ProtocolError`); ``robcal check`` adds 4 (recalibrate), Ctrl-C is 130.
 """
 
+
 from __future__ import annotations
+
+#: a device fault: the exit code of every error a device caused (not the input)
+EXIT_DEVICE_FAULT = 3
 
 
 class RobcalError(Exception):
@@ -38,6 +48,8 @@ class SafetyError(RobcalError):
 class DeviceError(RobcalError):
     """The device answered with an error code. ``code`` is the device's own number."""
 
+    exit_code = EXIT_DEVICE_FAULT
+
     def __init__(self, message: str, *, code: int | None = None, device: str = "") -> None:
         super().__init__(message)
         self.code = code
@@ -47,13 +59,19 @@ class DeviceError(RobcalError):
 class DeviceTimeoutError(RobcalError, TimeoutError):
     """The device did not answer within the deadline."""
 
+    exit_code = EXIT_DEVICE_FAULT
+
 
 class ConnectionLostError(RobcalError, ConnectionError):
     """The link to the device dropped or could not be opened."""
 
+    exit_code = EXIT_DEVICE_FAULT
+
 
 class ProtocolError(RobcalError):
     """Bytes on the wire did not follow the protocol. ``raw`` holds the offending frame."""
+
+    exit_code = EXIT_DEVICE_FAULT
 
     def __init__(self, message: str, *, raw: bytes | str | None = None) -> None:
         super().__init__(message)

@@ -8,7 +8,7 @@
 ``move`` waits for the controller (for RSI: its frames on HOST:PORT), moves the flange in a
 straight line to the pose (base frame, KUKA convention: X, Y, Z in mm, A, B, C in degrees),
 prints the reached pose and the cycle statistics, and closes the link (RSI: ``<Stop>1</Stop>``
-ends ``RSI_MOVECORR``). Any fault exits non-zero with a one-line message.
+ends ``RSI_MOVECORR``). A device fault exits 3, bad input 2, each with a one-line message.
 """
 
 from __future__ import annotations
