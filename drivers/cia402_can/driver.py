@@ -31,7 +31,12 @@ enabled.
   ``heartbeat_timeout_ms`` halt all drives at once (controlword bit 8 by RPDO to each, back to
   back) and raise :class:`DriveFaultError` / :class:`HeartbeatLostError` on the call in
   progress and on every later one. A new connection (a resumed run) resets the fault.
-- **Stop** is the same halt on all drives.
+- **Stop** is the same halt on all drives. **Close** leaves every drive it can still reach
+  halted, disabled (Ready to switch on / Switch on disabled; a drive in Fault stays so) and NMT
+  pre-operational, after a fault too; what fails is recorded in ``close_report``, not raised.
+- **The drives watch the master**: robcal produces a heartbeat (0x700 + ``master_node_id``) and
+  each drive whose object dictionary offers 0x1016 consumes it, with 0x6007 = 1 (fault) where
+  offered: robcal dead, the drives fault and stop on their own.
 
 Why one module of ~730 lines: one class, the Robot side of six drives that share one bus, one
 SYNC clock and one fault path (a fault on any drive halts all of them); the options, the
@@ -149,6 +154,10 @@ class Cia402Options:
     eds: str = ""
     heartbeat_ms: int = 50
     heartbeat_timeout_ms: int = non_negative(0)
+    heartbeat_consumer: bool = True
+    master_node_id: int = 127
+    master_heartbeat_ms: int = non_negative(0)
+    consumer_heartbeat_ms: int = non_negative(0)
     sdo_timeout_s: float = positive(0.5)
     pdo_timeout_s: float = positive(0.3)
     state_timeout_s: float = positive(2.0)
@@ -168,6 +177,22 @@ class Cia402Options:
             raise ValueError(f"heartbeat_ms must be 1..65535, not {self.heartbeat_ms}")
         if self.bitrate <= 0:
             raise ValueError(f"bitrate must be > 0, not {self.bitrate}")
+        if not 1 <= self.master_node_id <= 127:
+            raise ValueError(f"master_node_id must be 1..127, not {self.master_node_id}")
+        if self.master_heartbeat_ms > 65535 or self.consumer_heartbeat_ms > 65535:
+            raise ValueError("master_heartbeat_ms and consumer_heartbeat_ms must be at most 65535")
+
+    @property
+    def master_period_ms(self) -> int:
+        """The master's producer heartbeat period (ms)."""
+        return self.master_heartbeat_ms or self.heartbeat_ms
+
+    @property
+    def consumer_ms(self) -> int:
+        """The consumer heartbeat time written to each drive (ms): the master silent this long
+        is a heartbeat event there (default 10 periods, at least 1 s: a busy PC must not trip
+        it)."""
+        return self.consumer_heartbeat_ms or max(10 * self.master_period_ms, 1000)
 
 
 def _numbers(v: Any, n: int, key: str, *, kind: type = float) -> list[Any]:
@@ -213,6 +238,7 @@ class _Joint:
     t_rx: float = 0.0
     target: int = 0
     last_heartbeat: float = 0.0
+    consumer: bool = False
 
     @property
     def name(self) -> str:
@@ -242,6 +268,9 @@ class Cia402Robot(Robot):
                                  "node_ids", kind=int)
         if len(set(self.node_ids)) != n or not all(1 <= i <= 127 for i in self.node_ids):
             raise ConfigError(f"option 'node_ids' must be {n} different ids 1..127, got {self.node_ids}")
+        if o.heartbeat_consumer and o.master_node_id in self.node_ids:
+            raise ConfigError(f"option 'master_node_id' = {o.master_node_id} is a drive's node id "
+                              f"({self.node_ids}); the master's heartbeat needs an id of its own")
         self.cpr = _numbers(o.counts_per_rev, n, "counts_per_rev")
         if not all(c > 0 for c in self.cpr):
             raise ConfigError("option 'counts_per_rev': every value must be > 0")
@@ -275,6 +304,10 @@ class Cia402Robot(Robot):
         self._watchdog: threading.Thread | None = None
         self._closing = threading.Event()
         self._stats = {"moves": 0, "syncs": 0, "sync_retries": 0, "setpoint_resends": 0, "emcy": 0}
+        self._producer: Any = None
+        #: what close() could not do, one line per drive and step (also logged): a failure while
+        #: making the drives safe is recorded, never raised over the error that ended the session
+        self.close_report: list[str] = []
 
     @classmethod
     def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
@@ -306,7 +339,11 @@ class Cia402Robot(Robot):
         self._network = net
         self._fault = None
         self._closing.clear()
+        self.close_report = []
         try:
+            if o.heartbeat_consumer:  # the master's heartbeat, consumed by every drive (0x1016)
+                self._producer = net.send_periodic(0x700 + o.master_node_id, [0x05],
+                                                   o.master_period_ms / 1000.0)
             self._joints = []
             for i, nid in enumerate(self.node_ids):
                 node = canopen.RemoteNode(nid, eds)
@@ -328,8 +365,10 @@ class Cia402Robot(Robot):
         except BaseException:
             self._shutdown_network()
             raise
+        consumers = [str(j.node.id) for j in self._joints if j.consumer]
         return {"driver": "cia402-can", "bus": f"{o.interface} {o.channel}", "model": self.kin.name,
                 "node_ids": ",".join(str(i) for i in self.node_ids),
+                "heartbeat_consumer": ",".join(consumers) or "none",
                 "joints_deg": ",".join(f"{v:.3f}" for v in np.degrees(q))}
 
     def _sdo(self, j: _Joint, what: str, fn: Any) -> Any:
@@ -353,6 +392,8 @@ class Cia402Robot(Robot):
 
         write(0x6060, None, 1, "profile-position mode")
         write(0x1017, None, o.heartbeat_ms, "producer heartbeat time")
+        if o.heartbeat_consumer:
+            self._setup_consumer(j)
         write(0x6067, None, o.position_window_counts, "position window")
         lo, hi = sorted((j.to_counts(j.lo_rad), j.to_counts(j.hi_rad)))
         write(0x607D, 1, lo, "software position limit min")
@@ -389,6 +430,48 @@ class Cia402Robot(Robot):
         node.nmt.add_heartbeat_callback(lambda state, j=j: self._on_heartbeat(j, state))
         node.emcy.add_callback(lambda err, j=j: self._on_emcy(j, err))
         j.last_heartbeat = time.monotonic()
+
+    def _setup_consumer(self, j: _Joint) -> None:
+        """Consumer heartbeat time 0x1016 sub 1 = the master's node id and the consumer time,
+        where the drive's object dictionary offers it, and the abort connection option 0x6007 =
+        1 (fault) where offered: the drive then faults and stops on its own when the master's
+        heartbeat stops (robcal killed, PC hung, cable pulled). A drive without 0x1016 is
+        logged and named in the identity (``heartbeat_consumer``)."""
+        o, od, sdo = self.options, j.node.object_dictionary, j.node.sdo
+        j.consumer = False
+        if 0x1016 not in od or 1 not in getattr(od[0x1016], "subindices", {}):
+            log.warning("cia402-can: drive %s: its EDS has no consumer heartbeat time 0x1016: it will "
+                        "not stop on its own if robcal dies", j.name)
+            return
+        value = (o.master_node_id << 16) | o.consumer_ms
+        try:
+            sdo[0x1016][1].raw = value
+        except canopen.SdoAbortedError as exc:
+            if exc.code in (0x06020000, 0x06090011):  # object / sub-index does not exist
+                log.warning("cia402-can: drive %s has no consumer heartbeat time 0x1016 (SDO abort "
+                            "0x%08X): it will not stop on its own if robcal dies", j.name, exc.code)
+                return
+            raise ConfigError(f"cia402-can: drive {j.name} refused consumer heartbeat time (0x1016:1) "
+                              f"= 0x{value:08X}: SDO abort 0x{exc.code:08X} ({exc})") from exc
+        except canopen.SdoCommunicationError as exc:
+            raise DeviceTimeoutError(f"cia402-can: drive {j.name} does not answer SDO (consumer "
+                                     f"heartbeat time): {exc}") from exc
+        j.consumer = True
+        if 0x6007 in od and od[0x6007].writable:
+            try:
+                sdo[0x6007].raw = 1  # fault: the drive stops with its fault reaction
+            except canopen.SdoAbortedError as exc:
+                log.warning("cia402-can: drive %s refused abort connection option 0x6007 = 1: %s "
+                            "(its own reaction to a heartbeat event applies)", j.name, exc)
+
+    def _producer_stop(self) -> None:
+        """Stop the master's heartbeat (close; a test's dying master)."""
+        task, self._producer = self._producer, None
+        if task is not None:
+            try:
+                task.stop()
+            except Exception:  # pragma: no cover - the bus is going anyway
+                log.exception("stopping the master heartbeat")
 
     def _enable(self, j: _Joint) -> None:
         """Walk the state machine to Operation enabled, checking each state."""
@@ -430,6 +513,7 @@ class Cia402Robot(Robot):
         if self._watchdog is not None and self._watchdog is not threading.current_thread():
             self._watchdog.join(timeout=1.0)
         self._watchdog = None
+        self._producer_stop()
         net, self._network = self._network, None
         if net is not None:
             try:
@@ -438,16 +522,79 @@ class Cia402Robot(Robot):
                 log.exception("CAN bus shutdown")
 
     def _close_internal(self) -> None:
-        if self._network is not None and self._fault is None:
-            try:
-                self._halt_all()
-                for j in self._joints:
-                    self._controlword_sdo(j, 0x07)  # disable operation: the brakes hold the arm
-                for j in self._joints:
-                    j.node.nmt.state = "PRE-OPERATIONAL"
-            except Exception as exc:  # pragma: no cover - closing: say it, go on
-                log.warning("cia402-can: closing: %s", exc)
+        if self._network is not None:
+            self._closing.set()  # no new fault from here: the watchdog and callbacks stand down
+            self._make_safe()
         self._shutdown_network()
+
+    def _make_safe(self) -> None:
+        """Leave every drive it can still reach in its safe state, after a fault too, per drive
+        and best effort: halt (controlword bit 8), wait for standstill, disable operation (0x07:
+        the drive stops and the brakes hold) and shutdown (0x06: Ready to switch on, power
+        stage off), or disable voltage (0x00: Switch on disabled) from any other state; a drive
+        in Fault stays in Fault (it is already without torque; the next connect reads and resets
+        it). Then its heartbeat consumer off (a clean stop of the master is no heartbeat event)
+        and NMT pre-operational (no PDO moves it). A drive silent for the heartbeat timeout is
+        not reachable: it is named in :attr:`close_report`, and its own consumer stops it when
+        the master's heartbeat ends. Every failed step is recorded there and logged, not raised."""
+        o = self.options
+        timeout = (o.heartbeat_timeout_ms or max(5 * o.heartbeat_ms, 500)) / 1000.0
+        now = time.monotonic()
+
+        def note(j: _Joint, what: str, exc: BaseException | str) -> None:
+            line = f"{j.name}: {what}: {exc}"
+            self.close_report.append(line)
+            log.warning("cia402-can: closing: %s", line)
+
+        reach: list[_Joint] = []
+        for j in self._joints:
+            if now - j.last_heartbeat > timeout:
+                note(j, "not reachable", f"no heartbeat for {now - j.last_heartbeat:.1f} s; left to "
+                     "its own heartbeat consumer" if j.consumer else
+                     f"no heartbeat for {now - j.last_heartbeat:.1f} s")
+            else:
+                reach.append(j)
+        for j in reach:  # halt first, back to back: every joint stops at once
+            try:
+                self._rpdo(j, CW_ENABLE | CW_CHANGE_IMMEDIATELY | CW_HALT, j.target)
+            except Exception as exc:
+                note(j, "halt", exc)
+        disabled: list[_Joint] = []
+        for j in reach:
+            try:
+                self._disable(j)
+                disabled.append(j)
+            except Exception as exc:
+                note(j, "disable", exc)
+        for j in disabled:
+            if j.consumer:
+                try:
+                    j.node.sdo[0x1016][1].raw = 0
+                except Exception as exc:
+                    note(j, "heartbeat consumer off", exc)
+        for j in self._joints:
+            try:
+                j.node.nmt.state = "PRE-OPERATIONAL"
+            except Exception as exc:
+                note(j, "NMT pre-operational", exc)
+
+    def _disable(self, j: _Joint) -> None:
+        state = state_of(self._statusword(j))
+        if state == "fault":
+            return
+        if state == "operation_enabled":  # halted: wait for standstill before taking power away
+            deadline = time.monotonic() + self.options.state_timeout_s
+            while not self._statusword(j) & SW_TARGET_REACHED and time.monotonic() < deadline:
+                time.sleep(0.005)
+            self._controlword_sdo(j, 0x07)  # disable operation: the brakes hold the arm
+        self._controlword_sdo(j, 0x06)      # shutdown: Ready to switch on
+        state = state_of(self._statusword(j))
+        if state not in ("ready_to_switch_on", "switch_on_disabled", "fault"):
+            self._controlword_sdo(j, 0x00)  # disable voltage: Switch on disabled
+            state = state_of(self._statusword(j))
+        if state not in ("ready_to_switch_on", "switch_on_disabled", "fault"):
+            raise RobotFaultError(f"cia402-can: drive {j.name} still in {state.replace('_', ' ')} after "
+                                  "shutdown and disable voltage", device=self.name)
 
     # ---- bus events ------------------------------------------------------------------------------
     def _on_tpdo(self, j: _Joint, m: Any) -> None:

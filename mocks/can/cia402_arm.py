@@ -28,6 +28,12 @@ mock would receive are lost; a window with ``params.rate`` drops that fraction o
 ``bus_off`` (window): the mock's CAN controller is off the bus for ``duration_s``: nothing in,
 nothing out, heartbeats included.
 
+**Heartbeat consumer** (CiA 301 0x1016, in the EDS): an entry (producer node id << 16 | time ms)
+the driver writes is monitored from the producer's first heartbeat on; a heartbeat missing for
+longer than the time is a heartbeat event: EMCY 0x8130 and the reaction of the abort connection
+option code 0x6007 (0 none, 1 Fault, 2 disable voltage, 3 quick stop). ``flicker_counts``: an
+encoder at rest reports its position plus 0 or that many counts (per read, the cell's RNG).
+
 Why one module of ~620 lines: six drives and the arm they make share one object dictionary
 layout, one bus and one cell; the trapezoid and the per-drive state machine are small classes
 here because nothing else uses them.
@@ -39,6 +45,7 @@ import logging
 import math
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -71,6 +78,8 @@ STATE_WORDS = {"switch_on_disabled": SW_SWITCH_ON_DISABLED, "ready_to_switch_on"
 
 ERR_FOLLOWING = 0x8611
 ERR_LIMIT = 0x8612
+#: CiA 301 emergency code of a heartbeat event (a consumed heartbeat missed its time)
+ERR_HEARTBEAT = 0x8130
 
 
 def eds_path() -> Path:
@@ -189,19 +198,29 @@ class MockDrive:
     error_code: int = 0
     dead: bool = False
     sync_count: int = 0
+    #: heartbeat consumer (0x1016): subindex -> (producer node id, time ms); the last heartbeat
+    #: of each producer (monotonic s, None until the first one: CiA 301 starts monitoring then)
+    consumer: dict[int, tuple[int, int]] = field(default_factory=dict)
+    consumer_last: dict[int, float | None] = field(default_factory=dict)
+    #: set on a heartbeat event (a consumed heartbeat missed its time): for tests to wait on
+    consumer_timeout: threading.Event = field(default_factory=threading.Event)
+    heartbeat_events: int = 0
 
     def __post_init__(self) -> None:
         self.node = canopen.LocalNode(self.axis.node_id, str(eds_path()))
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
         self._rpdo_subs: list[tuple[int, Any]] = []
+        self._consumer_subs: list[tuple[int, Any]] = []
 
     # ---- object dictionary ---------------------------------------------------------------
     def _on_read(self, *, index: int, subindex: int, od: Any) -> int | None:
         with self.arm.lock:
             if index == 0x6041:
                 return self.statusword()
-            if index in (0x6064, 0x6062):
+            if index == 0x6064:
+                return round(self.position) + self.arm.flicker(self)
+            if index == 0x6062:
                 return round(self.position)
             if index == 0x606C:
                 return round(self.speed)
@@ -219,6 +238,64 @@ class MockDrive:
                 self._controlword(int.from_bytes(data, "little"))
             elif index == 0x6060:
                 self.mode = int.from_bytes(data, "little", signed=True)
+            elif index == 0x1016 and subindex >= 1:
+                v = int.from_bytes(data, "little")
+                nid, ms = (v >> 16) & 0xFF, v & 0xFFFF
+                if nid and ms and 1 <= nid <= 127:
+                    self.consumer[subindex] = (nid, ms)
+                else:
+                    self.consumer.pop(subindex, None)  # node id or time 0: the entry is unused
+                self._subscribe_consumer()
+
+    # ---- heartbeat consumer (CiA 301 0x1016) ---------------------------------------------
+    def _subscribe_consumer(self) -> None:
+        net = self.node.network
+        for cob, cb in self._consumer_subs:
+            net.unsubscribe(cob, cb)
+        self._consumer_subs = []
+        self.consumer_last = {}
+        for nid in sorted({nid for nid, _ in self.consumer.values()}):
+            self.consumer_last[nid] = None
+
+            def on_heartbeat(can_id: int, data: bytes, timestamp: float, nid: int = nid) -> None:
+                if not self.dead and len(data) >= 1:
+                    self.consumer_last[nid] = time.monotonic()
+            net.subscribe(0x700 + nid, on_heartbeat)
+            self._consumer_subs.append((0x700 + nid, on_heartbeat))
+
+    def check_consumer(self, now: float) -> None:
+        """A heartbeat event when a monitored producer (seen at least once) has been silent for
+        longer than its consumer time: an EMCY 0x8130 and the drive's reaction by its abort
+        connection option code 0x6007 (CiA 402: 0 none, 1 fault, 2 disable voltage, 3 quick
+        stop). Monitoring of that producer restarts with its next heartbeat."""
+        if self.dead:
+            return
+        for nid, ms in self.consumer.values():
+            last = self.consumer_last.get(nid)
+            if last is None or now - last <= ms / 1000.0:
+                continue
+            self.consumer_last[nid] = None
+            self.heartbeat_events += 1
+            log.warning("mock drive %d: no heartbeat from node %d for %d ms: heartbeat event",
+                        self.axis.node_id, nid, ms)
+            self._abort_connection()
+            self.consumer_timeout.set()
+
+    def _abort_connection(self) -> None:
+        try:
+            option = self.raw(0x6007)
+        except KeyError:
+            option = 1
+        if option == 1 or self.state == "fault":
+            if self.state != "fault":
+                self.fault(ERR_HEARTBEAT)
+            return
+        self.node.emcy.send(ERR_HEARTBEAT, 0x11)
+        if option == 2:
+            self._set_state("switch_on_disabled")
+        elif option == 3 and self.state == "operation_enabled":
+            self._halt(self.arm.cell.clock.now())
+            self._set_state("quick_stop_active")
 
     def raw(self, index: int, subindex: int = 0) -> int:
         obj = self.node.object_dictionary[index]
@@ -319,7 +396,8 @@ class MockDrive:
         self.error_code = code
         self.following_error = self.following_error or code == ERR_FOLLOWING
         self.setpoint_ack = False
-        self.node.emcy.send(code, 0x01 | (0x20 if code >> 8 == 0x86 else 0))
+        comm = 0x10 if code >> 8 == 0x81 else 0  # error register bit 4: communication error
+        self.node.emcy.send(code, 0x01 | comm | (0x20 if code >> 8 == 0x86 else 0))
 
     def _advance(self, now: float) -> None:
         if self.profile is None:
@@ -344,6 +422,9 @@ class MockDrive:
         for cob, cb in self._rpdo_subs:
             net.unsubscribe(cob, cb)
         self._rpdo_subs = []
+        for cob, cb in self._consumer_subs:
+            net.unsubscribe(cob, cb)
+        self._consumer_subs = []
         net.unsubscribe(0, self._on_nmt)
         self.node.tpdo.stop()
         self.node.remove_network()
@@ -449,6 +530,20 @@ class Cia402ArmMock:
         self._bus_was_off = False
         #: set-points the arm has taken (joint 1's), for faults that wait for the N-th move
         self.moves = 0
+        #: encoder flicker at standstill: a drive at rest reports its position plus 0 or this
+        #: many counts (drawn per read from the cell's RNG), as a real encoder sitting on a count
+        #: edge does; ``flickers`` counts the reads that were off by it
+        self.flicker_counts = 0
+        self.flickers = 0
+
+    def flicker(self, d: MockDrive) -> int:
+        """The flicker of drive ``d``'s position actual now (0 while it moves)."""
+        if not self.flicker_counts or d.moving or d.speed != 0.0:
+            return 0
+        if self.cell.rng.random() < 0.5:
+            return 0
+        self.flickers += 1
+        return int(self.flicker_counts)
 
     def start(self) -> Cia402ArmMock:
         self.network.connect(**self.bus_kwargs)
@@ -497,6 +592,9 @@ class Cia402ArmMock:
                     now = self.cell.clock.now()
                     self._faults()
                     self._update(now)
+                    wall = time.monotonic()
+                    for d in self.drives:
+                        d.check_consumer(wall)
                     for d in self.drives:
                         d.send_event_pdos(now)
         except BaseException as exc:  # stored, re-raised by check()
@@ -555,7 +653,7 @@ class Cia402ArmMock:
         return self.network.dropped
 
 
-MOCK_OPTIONS = ("node_ids", "counts_per_rev", "sign", "zero_counts", "tick_ms")
+MOCK_OPTIONS = ("node_ids", "counts_per_rev", "sign", "zero_counts", "tick_ms", "flicker_counts")
 
 
 def free_udp_port() -> int:
@@ -611,7 +709,9 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
             bus["bitrate"] = opts["bitrate"]
         bus.update(opts.get("bus", {}))
     tick = float(table.get("tick_ms", 2.0)) / 1000.0
-    mock = Cia402ArmMock(cell, axes, bus, tick_s=tick).start()
+    mock = Cia402ArmMock(cell, axes, bus, tick_s=tick)
+    mock.flicker_counts = int(table.get("flicker_counts", 0))
+    mock.start()
     ids = ", ".join(str(a.node_id) for a in axes)
     address = {"interface": bus["interface"], "channel": bus["channel"],
                "node_ids": [a.node_id for a in axes],
