@@ -105,4 +105,5 @@ def open_robot(name: str, options: dict[str, Any], *, envelope: Any = None,
                where: str = "[robot]") -> Robot:
     """Build (not connect) the robot driver ``name`` from its option table."""
     robot: Robot = resolve("robot", name).from_options(options, envelope=envelope, where=where)
+    robot.check_arrival_tolerances(where)  # no tolerance below the declared resolution and noise
     return robot

@@ -46,6 +46,12 @@ class Capabilities:
     pose ("" when the controller reports its own pose). ``joint_space_paths``: a Cartesian move is
     inverse kinematics plus a joint move, so the path between the end points is not a straight
     line (the driver checks points along it against the safety envelope).
+    ``standstill_noise_mm`` / ``standstill_noise_rad``: the largest change of the reported pose
+    (position mm, rotation angle rad) between two readings of the arm at rest (an encoder
+    flickering one count, the controller's rounding); None: one quantum on each of the three
+    axes at once, √3 × the resolution. No settle or arrival tolerance may be below
+    :meth:`min_pos_tol_mm` / :meth:`min_ang_tol_rad` (the larger of resolution and noise): the
+    arm could never hold it (:func:`check_tolerance`).
     """
 
     cartesian_moves: bool
@@ -62,6 +68,28 @@ class Capabilities:
     calibration_refusal: str = ""
     pose_from_fk: str = ""
     joint_space_paths: bool = False
+    standstill_noise_mm: float | None = None
+    standstill_noise_rad: float | None = None
+
+    def noise_mm(self) -> float:
+        """The declared standstill noise of the position (mm), √3 quanta when not declared."""
+        if self.standstill_noise_mm is not None:
+            return self.standstill_noise_mm
+        return math.sqrt(3.0) * self.pose_resolution_mm
+
+    def noise_rad(self) -> float:
+        """The declared standstill noise of the rotation (rad), √3 quanta when not declared."""
+        if self.standstill_noise_rad is not None:
+            return self.standstill_noise_rad
+        return math.sqrt(3.0) * self.angle_resolution_rad
+
+    def min_pos_tol_mm(self) -> float:
+        """The least position tolerance (settle, arrival) the arm can hold at rest (mm)."""
+        return max(self.pose_resolution_mm, self.noise_mm())
+
+    def min_ang_tol_rad(self) -> float:
+        """The least rotation tolerance (settle, arrival) the arm can hold at rest (rad)."""
+        return max(self.angle_resolution_rad, self.noise_rad())
 
     def quantisation_sigma_mm(self, lever_mm: float) -> float:
         """σ per axis (mm) that rounding the reported pose to its resolution adds to a point
@@ -69,6 +97,29 @@ class Capabilities:
         a rotation error δθ moves the point by δθ × r, whose per-axis RMS is (2/3)^½·|r|·σ_θ."""
         qp, qa = self.pose_resolution_mm, self.angle_resolution_rad
         return math.sqrt(qp**2 / 12.0 + (2.0 / 3.0) * (lever_mm * qa) ** 2 / 12.0)
+
+
+def check_tolerance(caps: Capabilities, driver: str, key: str, value: float, *, angle: bool = False,
+                    unit: str = "") -> None:
+    """Refuse a settle or arrival tolerance below what the driver declares (``key`` names the
+    setting as the user wrote it, e.g. ``[procedure.settle].pos_tol_mm``; ``value`` in mm, or
+    in rad with ``angle``, shown in ``unit`` "deg" or "rad"): a :class:`ConfigError` with both
+    numbers. The arm at rest would never read within it (docs/robots.md)."""
+    if angle:
+        floor, res, noise = caps.min_ang_tol_rad(), caps.angle_resolution_rad, caps.noise_rad()
+        scale = math.degrees(1.0) if unit == "deg" else 1.0
+        unit = unit or "rad"
+    else:
+        floor, res, noise = caps.min_pos_tol_mm(), caps.pose_resolution_mm, caps.noise_mm()
+        scale, unit = 1.0, "mm"
+    if value >= floor * (1 - 1e-9):
+        return
+    what = "angle resolution" if angle else "resolution"
+    text = (f"{key} = {value * scale:.6g} is below the {driver} driver's declared {what} "
+            f"{res * scale:.3g} {unit}")
+    if noise > res:
+        text += f" and standstill noise {noise * scale:.3g} {unit}"
+    raise ConfigError(f"{text}: use at least {floor * scale:.3g} {unit}")
 
 
 @dataclass(frozen=True)
@@ -264,11 +315,20 @@ class Robot(Device[dict[str, str]]):
         if self._open:
             self._stop_internal()
 
-    def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float = 0.01,
-                     ang_tol_rad: float = 2e-5, dwell_s: float = 0.5, n_avg: int = 10,
+    def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float | None = None,
+                     ang_tol_rad: float | None = None, dwell_s: float = 0.5, n_avg: int = 10,
                      poll_s: float = 0.02) -> SettledSample:
         """Wait until the controller says not moving and readings stay within tolerance for
-        ``dwell_s``; return the average of the last ``n_avg`` readings with their spread."""
+        ``dwell_s``; return the average of the last ``n_avg`` readings with their spread.
+        Tolerances default to 0.01 mm / 2e-5 rad or the driver's least (:meth:`Capabilities.
+        min_pos_tol_mm`), whichever is larger; one below the least is a :class:`ConfigError`."""
+        caps = self.capabilities
+        if pos_tol_mm is None:
+            pos_tol_mm = max(0.01, caps.min_pos_tol_mm())
+        if ang_tol_rad is None:
+            ang_tol_rad = max(2e-5, caps.min_ang_tol_rad())
+        check_tolerance(caps, self.name, "settle pos_tol_mm", pos_tol_mm)
+        check_tolerance(caps, self.name, "settle ang_tol_rad", ang_tol_rad, angle=True)
         self._require_open()
         deadline = time.monotonic() + timeout_s
         window: list[tuple[PoseSample, JointSample]] = []
@@ -334,6 +394,19 @@ class Robot(Device[dict[str, str]]):
             time.sleep(poll_s)
 
     # ---- optional ---------------------------------------------------------------------------
+    def check_arrival_tolerances(self, where: str) -> None:
+        """Refuse arrival tolerance options (``arrive_tol_mm`` / ``arrive_tol_deg`` of the
+        driver's ``options``, where it has them; 0 = the driver's own default) below the
+        declared resolution and standstill noise (:func:`check_tolerance`); called by
+        :func:`robcal.drivers.registry.open_robot` for every back-end."""
+        o = getattr(self, "options", None)
+        mm, deg = getattr(o, "arrive_tol_mm", None), getattr(o, "arrive_tol_deg", None)
+        if isinstance(mm, (int, float)) and mm > 0:
+            check_tolerance(self.capabilities, self.name, f"{where}.arrive_tol_mm", float(mm))
+        if isinstance(deg, (int, float)) and deg > 0:
+            check_tolerance(self.capabilities, self.name, f"{where}.arrive_tol_deg", math.radians(deg),
+                            angle=True, unit="deg")
+
     def link_stats(self) -> dict[str, Any] | None:
         """Statistics of the link to the controller since connect, JSON-ready, or None when the
         back-end keeps none (the default). Streaming back-ends report at least ``cycles``,

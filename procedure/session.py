@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from robcal.drivers.registry import open_robot, open_tracker
-from robcal.drivers.robot import Robot
+from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError, UnreachableError
 from robcal.geometry import Pose
@@ -51,6 +51,19 @@ def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
     robot = open_robot(cfg.robot.driver, dict(cfg.robot.options), envelope=cfg.safety,
                        where=f"{cfg.path}: [robot.options]")
     return tracker, robot
+
+
+def check_settle_tolerances(cfg: RunConfig, robot: Robot) -> None:
+    """Refuse ``[procedure.settle]`` tolerances below the robot driver's declared resolution and
+    standstill noise (:meth:`Capabilities.min_pos_tol_mm`): the arm at rest would never read
+    within them and every settle would time out. Before any device is opened."""
+    st, caps = cfg.procedure.settle, robot.capabilities
+    try:
+        check_tolerance(caps, robot.name, "[procedure.settle].pos_tol_mm", st.pos_tol_mm)
+        check_tolerance(caps, robot.name, "[procedure.settle].ang_tol_deg", st.ang_tol_rad, angle=True,
+                        unit="deg")
+    except ConfigError as exc:
+        raise ConfigError(f"{cfg.path}: {exc}") from exc
 
 
 def identify(tracker: Tracker, robot: Robot) -> dict[str, Any]:
@@ -170,6 +183,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     refusal = robot.capabilities.calibration_refusal
     if refusal:  # before any device is opened, so nothing moves
         raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
+    check_settle_tolerances(cfg, robot)
     if getattr(robot, "path_limit", None) is None:
         robot.path_limit = path_limiter(cfg)  # joint speed along every straight-line move
     with tracker, robot:

@@ -295,7 +295,11 @@ class Cia402Robot(Robot):
             pose_resolution_mm=max(2 * math.pi / c for c in self.cpr) * reach,
             angle_resolution_rad=max(2 * math.pi / c for c in self.cpr),
             joint_resolution_rad=res, measured_pose=True, measured_joints=True, n_joints=n,
-            pose_from_fk=self.kin.name, joint_space_paths=True)
+            pose_from_fk=self.kin.name, joint_space_paths=True,
+            # an encoder at rest may flicker one count: on every joint at once, each at the
+            # arm's reach (a bound: the levers of the joints are at most the reach)
+            standstill_noise_mm=sum(2 * math.pi / c for c in self.cpr) * reach,
+            standstill_noise_rad=sum(2 * math.pi / c for c in self.cpr))
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._fault: RobotFaultError | None = None

@@ -143,8 +143,12 @@ def _move(args: argparse.Namespace) -> int:
     robot = open_robot(args.driver, _options(args), where="robcal robot move")
     with robot:
         robot.move_linear(target, speed_mm_s=args.speed, timeout_s=args.timeout)
-        reached = robot.wait_settled(timeout_s=10.0, pos_tol_mm=0.002, dwell_s=0.2, n_avg=10,
-                                     poll_s=0.01).base_from_flange
+        # the settle tolerances come from the driver: never below its declared resolution and
+        # standstill noise (a one-count encoder flicker would never settle), at least 2 µm / 20 µrad
+        caps = robot.capabilities
+        reached = robot.wait_settled(timeout_s=10.0, pos_tol_mm=max(0.002, caps.min_pos_tol_mm()),
+                                     ang_tol_rad=max(2e-5, caps.min_ang_tol_rad()), dwell_s=0.2,
+                                     n_avg=10, poll_s=0.01).base_from_flange
         stats = robot.link_stats()
     pose = _from_pose(reached, args.pose_convention)
     out: dict[str, Any] = {"pose": pose}
