@@ -38,7 +38,7 @@ from robcal.geometry import (
     rot_y,
     rot_z,
     rotation_about,
-    rotations_about_axes,
+    skew,
 )
 
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
@@ -90,6 +90,13 @@ class Kinematics:
         self._axes = ax / np.linalg.norm(ax, axis=1, keepdims=True)
         self._origin_r = self._origins[:, :3, :3].copy()
         self._origin_t = self._origins[:, :3, 3].copy()
+        # pure functions of the geometry, for the hot paths (_frames runs in every IK iteration):
+        # the axes' cross-product matrices K and K² (Rodrigues, as rotations_about_axes), and
+        # which origins turn at all (a product with an exact identity is skipped: same bits)
+        self._axis_k = skew(self._axes)
+        self._axis_k2 = self._axis_k @ self._axis_k
+        self._origin_turns = [not np.array_equal(o, np.eye(3)) for o in self._origin_r]
+        self._origin_shifts = [bool(np.any(t != 0.0)) for t in self._origin_t]
         self._tool = np.asarray(tool, dtype=np.float64)
         n = self.n_joints
 
@@ -124,25 +131,37 @@ class Kinematics:
     def _frames(self, q: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray]:
         """Joint frames (rotation, origin) in the base frame, before each joint's own rotation,
         and base_from_flange (4×4)."""
+        rs, ps, m = self._frames_arrays(q)
+        return list(zip(rs, ps, strict=True)), m
+
+    def _frames_arrays(self, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """As :meth:`_frames`: joint frame rotations (n, 3, 3), origins (n, 3), base_from_flange."""
         theta = q * self.joint_scales + self.joint_offsets_rad
-        rots = rotations_about_axes(self._axes, theta)  # every joint's own rotation at once
+        # every joint's own rotation at once: rotations_about_axes(axes, theta) with K, K² cached
+        c, s = np.cos(theta), np.sin(theta)
+        rots = np.eye(3) + s[:, None, None] * self._axis_k + (1.0 - c)[:, None, None] * self._axis_k2
+        n = self.n_joints
+        rs = np.empty((n, 3, 3))
+        ps = np.empty((n, 3))
         r = np.eye(3)
         p = np.zeros(3)
-        frames = []
-        for i in range(self.n_joints):
-            p = p + r @ self._origin_t[i]
-            r = r @ self._origin_r[i]
-            frames.append((r, p))
+        for i in range(n):
+            if self._origin_shifts[i]:
+                p = p + r @ self._origin_t[i]
+            if self._origin_turns[i]:
+                r = r @ self._origin_r[i]
+            rs[i] = r
+            ps[i] = p
             r = r @ rots[i]
         m = np.empty((4, 4))
         m[:3, :3] = r @ self._tool[:3, :3]
         m[:3, 3] = p + r @ self._tool[:3, 3]
         m[3] = (0.0, 0.0, 0.0, 1.0)
-        return frames, m
+        return rs, ps, m
 
     def fk_matrix(self, q_rad: ArrayLike) -> FloatArray:
         """base_from_flange as a 4×4 matrix (mm)."""
-        return self._frames(self._check_q(q_rad))[1]
+        return self._frames_arrays(self._check_q(q_rad))[2]
 
     def fk(self, q_rad: ArrayLike) -> Pose:
         """base_from_flange at joints ``q_rad``."""
@@ -151,21 +170,23 @@ class Kinematics:
 
     def joint_positions_mm(self, q_rad: ArrayLike) -> FloatArray:
         """(n + 1, 3) positions in the base frame: every joint origin, then the flange origin."""
-        frames, flange = self._frames(self._check_q(q_rad))
-        return np.array([f[1] for f in frames] + [flange[:3, 3]])
+        _, ps, flange = self._frames_arrays(self._check_q(q_rad))
+        return np.concatenate([ps, flange[None, :3, 3]])
 
     def jacobian(self, q_rad: ArrayLike) -> FloatArray:
         """(6, n) geometric Jacobian of the flange in the base frame: rows [v (mm/rad); ω]."""
         return self._jacobian(self._check_q(q_rad))[0]
 
     def _jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        frames, flange = self._frames(q)
-        p = flange[:3, 3]
+        rs, ps, flange = self._frames_arrays(q)
+        # every column at once: w_i = R_i a_i s_i, v_i = w_i × (p − o_i)
+        w = (rs @ self._axes[:, :, None])[:, :, 0] * self.joint_scales[:, None]
+        d = flange[:3, 3] - ps
         j = np.empty((6, self.n_joints))
-        for i, (r, o) in enumerate(frames):
-            w = r @ self._axes[i] * self.joint_scales[i]
-            j[:3, i] = np.cross(w, p - o)
-            j[3:, i] = w
+        j[0] = w[:, 1] * d[:, 2] - w[:, 2] * d[:, 1]
+        j[1] = w[:, 2] * d[:, 0] - w[:, 0] * d[:, 2]
+        j[2] = w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]
+        j[3:] = w.T
         return j, flange
 
     # ---- limits -------------------------------------------------------------------------
@@ -268,7 +289,7 @@ class Kinematics:
         return best
 
     def _residual(self, q: FloatArray, target: FloatArray) -> tuple[float, float]:
-        m = self._frames(q)[1]
+        m = self._frames_arrays(q)[2]
         dp = float(np.linalg.norm(target[:3, 3] - m[:3, 3]))
         dr = float(np.linalg.norm(log_so3(target[:3, :3] @ m[:3, :3].T)))
         return dp, dr
