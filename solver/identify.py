@@ -364,26 +364,61 @@ class _Chain:
         self.v = np.array(vs)
 
     def fk(self, xs: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """xs (V, 6n + 3) error vectors, q (n, joints): flange rotations (V, n, 3, 3), origins (V, n, 3)."""
+        """xs (V, 6n + 3) error vectors, q (n, joints): flange rotations (V, n, 3, 3), origins (V, n, 3).
+
+        A vector that equals ``xs[0]`` in every entry of the joints before joint i (the finite
+        differences' perturbed vectors differ from it in one entry) shares ``xs[0]``'s chain up
+        to joint i: it is copied from there, not recomputed, so a batch of V perturbed vectors
+        costs about half of V chains."""
         nj = self.nj
         nv, n = xs.shape[0], q.shape[0]
         off = xs[:, :nj]
         shifts = xs[:, nj:nj + 3 * (nj + 1)].reshape(nv, nj + 1, 3)
         tilts = xs[:, nj + 3 * (nj + 1):].reshape(nv, nj, 2)
+        # the chain step each entry enters at (joint i: its offset, origin shift and tilts; the
+        # tool shift at step nj); a vector's first differing step from xs[0] (nj + 1: none)
+        step = np.concatenate([np.arange(nj), np.repeat(np.arange(nj + 1), 3), np.repeat(np.arange(nj), 2)])
+        differs = xs != xs[:1]
+        first = np.where(differs, step[None], nj + 1).min(axis=1)
+        first[0] = 0
+        order = np.argsort(first, kind="stable")  # xs[0] first, then by the step they depart at
+        ends = np.searchsorted(first[order], np.arange(nj + 2), side="right")  # active per step
+        off, shifts, tilts = off[order], shifts[order], tilts[order]
         ru = rotations_about_axes(np.broadcast_to(self.u, (nv, nj, 3)), tilts[..., 0])
         rv = rotations_about_axes(np.broadcast_to(self.v, (nv, nj, 3)), tilts[..., 1])
         axes = np.einsum("vjab,vjbc,jc->vja", ru, rv, self.axes)
+        k1 = skew(axes)  # (V, nj, 3, 3): Rodrigues per vector and joint, as rotations_about_axes
+        k2 = k1 @ k1
         theta = (q * self.scales + self.offsets)[None] + off[:, None, :]  # (V, n, nj)
-        r = np.broadcast_to(np.eye(3), (nv, n, 3, 3)).copy()
-        p = np.zeros((nv, n, 3))
+        r = np.empty((nv, n, 3, 3))
+        p = np.empty((nv, n, 3))
+        r[0] = np.eye(3)
+        p[0] = 0.0
+        act = 1
         for i in range(nj):
-            t_i = self.o_t[i][None] + shifts[:, i]  # (V, 3)
-            p = p + np.einsum("vnab,vb->vna", r, t_i)
-            r = r @ self.o_r[i]
-            rot = rotations_about_axes(np.broadcast_to(axes[:, i, None, :], (nv, n, 3)), theta[..., i])
-            r = r @ rot
-        tt = self.tool_t[None] + shifts[:, nj]
-        return r @ self.tool_r, p + np.einsum("vnab,vb->vna", r, tt)
+            e = int(ends[i])
+            r[act:e] = r[0]  # these equal xs[0] before joint i: its chain so far
+            p[act:e] = p[0]
+            act = e
+            t_i = self.o_t[i][None] + shifts[:e, i]  # (e, 3)
+            p[:e] = p[:e] + np.einsum("vnab,vb->vna", r[:e], t_i)
+            r[:e] = r[:e] @ self.o_r[i]
+            th = theta[:e, :, i]
+            c, s_ = np.cos(th), np.sin(th)
+            rot = (np.eye(3) + s_[..., None, None] * k1[:e, None, i]
+                   + (1.0 - c)[..., None, None] * k2[:e, None, i])
+            r[:e] = r[:e] @ rot
+        e = int(ends[nj])
+        r[act:e] = r[0]
+        p[act:e] = p[0]
+        tt = self.tool_t[None] + shifts[:e, nj]
+        rf = np.empty((nv, n, 3, 3))
+        pf = np.empty((nv, n, 3))
+        rf[order[:e]] = r[:e] @ self.tool_r
+        pf[order[:e]] = p[:e] + np.einsum("vnab,vb->vna", r[:e], tt)
+        rf[order[e:]] = rf[0]  # equal to xs[0] in every entry
+        pf[order[e:]] = pf[0]
+        return rf, pf
 
 
 class _Problem:
