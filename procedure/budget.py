@@ -34,6 +34,7 @@ from robcal.errors import ConfigError, DegenerateGeometryError
 from robcal.geometry import skew
 from robcal.kinematics import nominal
 from robcal.solver import TrackerNoise
+from robcal.solver.identify import fk_batch
 
 
 @dataclass(frozen=True)
@@ -99,9 +100,8 @@ def kinematic_budget(model: str, joints_rad: np.ndarray, tracker_from_base: np.n
             continue
         errors = np.zeros(nom.n_error_parameters)
         errors[k] = sigma
-        arm = nom.with_errors(errors)
-        ms = np.array([arm.fk_matrix(qi) for qi in q])
-        moved = ms[:, :3, :3] @ p + ms[:, :3, 3]
+        rf, pf = fk_batch(nom.with_errors(errors), q)  # every point's flange at once
+        moved = rf @ p + pf
         columns.append((moved - nominal_pts) @ r.T)
     sens = np.stack(columns, axis=-1) if columns else np.zeros((n, 3, 0))
     gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, sens))  # (9, m): the fit's response
