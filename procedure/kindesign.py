@@ -190,15 +190,17 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
         q = np.clip(q_home + rng.uniform(-1.0, 1.0, nom.n_joints) * spread, lim[:, 0], lim[:, 1])
         if nom.n_joints == 6 and (q[4] * q_home[4] <= 0 or abs(q[4]) < WRIST_CLEARANCE_RAD):
             continue  # the wrist stays on home's side of A5 = 0 (straight moves avoid the singularity)
-        pose = nom.fk(q)
-        if np.any(pose.translation_mm < lo) or np.any(pose.translation_mm > hi):
+        m = nom.fk_matrix(q)  # the Pose (and its checks) only for the candidates that pass
+        rot, pos = m[:3, :3], m[:3, 3]
+        if np.any(pos < lo) or np.any(pos > hi):
             continue
-        if float(np.linalg.norm(pose.translation_mm - home.translation_mm)) > kin.radius_mm:
+        if float(np.linalg.norm(pos - home.translation_mm)) > kin.radius_mm:
             continue  # every move between designed poses stays one allowed step
-        if np.trace(home.rotation.T @ pose.rotation) < 1.0 + 2.0 * cos_turn:
+        if np.trace(home.rotation.T @ rot) < 1.0 + 2.0 * cos_turn:
             continue  # within turn_deg of home's orientation (a streaming driver's correction limit)
-        if float(pose.rotation[:, 2] @ home.rotation[:, 2]) < cos_tilt:
+        if float(rot[:, 2] @ home.rotation[:, 2]) < cos_tilt:
             continue  # the reflector (on the flange axis) would face too far from home's direction
+        pose = Pose(rot, pos)
         if accept is None or accept(pose):
             cands.append(pose)
             qs.append(q)
