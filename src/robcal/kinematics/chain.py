@@ -65,6 +65,13 @@ def tf(rot: FloatArray | None = None, trans: ArrayLike | None = None) -> FloatAr
 rx, ry, rz = rot_x, rot_y, rot_z  # short names for the models' closed forms
 
 
+def _cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """a × b of two 3-vectors: numpy.cross's arithmetic without its per-call overhead."""
+    a0, a1, a2 = (float(c) for c in np.asarray(a, dtype=np.float64))
+    b0, b1, b2 = (float(c) for c in np.asarray(b, dtype=np.float64))
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 class Kinematics:
     """A serial revolute arm. Lengths mm, angles rad; ``fk`` returns ``base_from_flange``."""
 
@@ -179,6 +186,10 @@ class Kinematics:
 
     def _jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
         rs, ps, flange = self._frames_arrays(q)
+        return self._jacobian_of(rs, ps, flange), flange
+
+    def _jacobian_of(self, rs: FloatArray, ps: FloatArray, flange: FloatArray) -> FloatArray:
+        """The Jacobian from :meth:`_frames_arrays`' output."""
         # every column at once: w_i = R_i a_i s_i, v_i = w_i × (p − o_i)
         w = (rs @ self._axes[:, :, None])[:, :, 0] * self.joint_scales[:, None]
         d = flange[:3, 3] - ps
@@ -187,7 +198,7 @@ class Kinematics:
         j[1] = w[:, 2] * d[:, 0] - w[:, 0] * d[:, 2]
         j[2] = w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]
         j[3:] = w.T
-        return j, flange
+        return j
 
     # ---- limits -------------------------------------------------------------------------
     def within_limits(self, q_rad: ArrayLike, tol_rad: float = 1e-9) -> bool:
@@ -324,22 +335,23 @@ class Kinematics:
         j, m = self._jacobian(q)
         e = err(m)
         cost = float(e @ e)
+        tiny = 1e-9 * np.eye(self.n_joints)
         for _ in range(max_iter):
             if math.sqrt(cost) < 1e-10:
                 return q
             jw = j * w[:, None]
             a = jw.T @ jw
             g = jw.T @ e
-            dq = np.linalg.solve(a + lam * (np.diag(np.diag(a)) + 1e-9 * np.eye(self.n_joints)), g)
+            dq = np.linalg.solve(a + lam * (np.diag(np.diag(a)) + tiny), g)
             step = float(np.max(np.abs(dq)))
             if step > 0.5:
                 dq *= 0.5 / step
             q_new = q + dq
-            j_new, m_new = self._jacobian(q_new)
+            rs, ps, m_new = self._frames_arrays(q_new)  # the Jacobian only if the step is taken
             e_new = err(m_new)
             c_new = float(e_new @ e_new)
             if c_new < cost:
-                q, j, e, cost = q_new, j_new, e_new, c_new
+                q, j, e, cost = q_new, self._jacobian_of(rs, ps, m_new), e_new, c_new
                 lam = max(lam / 10.0, 1e-12)
                 if step < 1e-14:
                     break
@@ -393,11 +405,11 @@ class Kinematics:
         axes = []
         for i in range(n):
             a = self._axes[i]
-            u = np.cross(a, [1.0, 0.0, 0.0])
+            u = _cross3(a, (1.0, 0.0, 0.0))
             if np.linalg.norm(u) < 0.5:
-                u = np.cross(a, [0.0, 1.0, 0.0])
+                u = _cross3(a, (0.0, 1.0, 0.0))
             u /= np.linalg.norm(u)
-            v = np.cross(a, u)
+            v = _cross3(a, u)
             axes.append(rotation_about(u, tilts[i, 0]) @ rotation_about(v, tilts[i, 1]) @ a)
         return Kinematics(
             name or f"{self.name} (true)", origins, axes, tool, self.joint_limits_rad,
