@@ -247,9 +247,11 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
     c_perp = max(cost - float(comp @ comp), 0.0)
     d_perp = dof - lam.size
 
+    comp2 = comp**2  # nll runs some 300 times per check (Nelder-Mead)
+
     def nll(a: float, b: float) -> float:
         v = a + b * lam2
-        return 0.5 * float(np.sum(np.log(v) + comp**2 / v) + d_perp * np.log(a) + c_perp / a)
+        return 0.5 * float(np.sum(np.log(v) + comp2 / v) + d_perp * np.log(a) + c_perp / a)
 
     def fit(a_fixed: float | None, b_fixed: float | None) -> tuple[float, float, float]:
         """Maximum likelihood over the scales not fixed: (a, b, −log L)."""

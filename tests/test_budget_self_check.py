@@ -72,11 +72,16 @@ def test_the_expected_cost_is_the_propagated_one() -> None:
     """E[rᵀWr] under the stated model (a = b = 1) is what the self-check says it expects."""
     jac, w, sigma, sens, h, budget = _problem(1)
     rng = np.random.default_rng(3)
-    costs, expected = [], None
+    costs, draws = [], []
     for _ in range(400):
         r = _residuals(rng, jac, w, sigma, sens, h, 1.0, 1.0)
         costs.append(float(np.einsum("na,nab,nb->", r, w, r)))
-        expected = self_check(budget, r, np.linalg.inv(h), noise_known=True).expected_cost
+        draws.append(r)
+    # what the self-check expects is a property of the budget, not of the draw (the residuals
+    # enter only the estimates): asked on the first and the last draw it says the same
+    first, expected = (self_check(budget, r, np.linalg.inv(h), noise_known=True).expected_cost
+                       for r in (draws[0], draws[-1]))
+    assert first == expected, (first, expected)
     sd = np.std(costs) / np.sqrt(len(costs))
     assert abs(np.mean(costs) - expected) < 4 * sd, (np.mean(costs), expected, sd)
     assert expected > 3 * N - 9  # the prior's errors show in the residuals
