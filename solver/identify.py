@@ -347,6 +347,7 @@ class _Chain:
         self.nj = nominal.n_joints
         self.o_r = g["origins"][:, :3, :3]
         self.o_t = g["origins"][:, :3, 3]
+        self.o_r_turns = [not np.array_equal(o, np.eye(3)) for o in self.o_r]
         self.axes = g["axes"]
         self.tool_r = g["tool"][:3, :3]
         self.tool_t = g["tool"][:3, 3]
@@ -384,6 +385,9 @@ class _Chain:
         order = np.argsort(first, kind="stable")  # xs[0] first, then by the step they depart at
         ends = np.searchsorted(first[order], np.arange(nj + 2), side="right")  # active per step
         off, shifts, tilts = off[order], shifts[order], tilts[order]
+        # per vector and joint: its own rotation there (offset or a tilt differ from xs[0]'s)
+        turns_own = (off != off[:1]) | np.any(tilts != tilts[:1], axis=2)
+        turns_own[0] = True
         ru = rotations_about_axes(np.broadcast_to(self.u, (nv, nj, 3)), tilts[..., 0])
         rv = rotations_about_axes(np.broadcast_to(self.v, (nv, nj, 3)), tilts[..., 1])
         axes = np.einsum("vjab,vjbc,jc->vja", ru, rv, self.axes)
@@ -399,15 +403,24 @@ class _Chain:
             e = int(ends[i])
             r[act:e] = r[0]  # these equal xs[0] before joint i: its chain so far
             p[act:e] = p[0]
-            act = e
             t_i = self.o_t[i][None] + shifts[:e, i]  # (e, 3)
             p[:e] = p[:e] + np.einsum("vnab,vb->vna", r[:e], t_i)
-            r[:e] = r[:e] @ self.o_r[i]
-            th = theta[:e, :, i]
+            if self.o_r_turns[i]:  # a product with an exact identity is skipped: same bits
+                r[:e] = r[:e] @ self.o_r[i]
+            # joint i's rotation: computed for xs[0] and the vectors whose offset or tilts of
+            # joint i differ from its; the others turn by xs[0]'s
+            own = np.flatnonzero(turns_own[:e, i])
+            same = np.flatnonzero(~turns_own[1:e, i]) + 1
+            th = theta[own, :, i]
             c, s_ = np.cos(th), np.sin(th)
-            rot = (np.eye(3) + s_[..., None, None] * k1[:e, None, i]
-                   + (1.0 - c)[..., None, None] * k2[:e, None, i])
-            r[:e] = r[:e] @ rot
+            rot = (np.eye(3) + s_[..., None, None] * k1[own, None, i]
+                   + (1.0 - c)[..., None, None] * k2[own, None, i])
+            if same.size:
+                sl = _as_slice(same)
+                r[sl] = r[sl] @ rot[0]
+            sl = _as_slice(own)
+            r[sl] = r[sl] @ rot
+            act = e
         e = int(ends[nj])
         r[act:e] = r[0]
         p[act:e] = p[0]
@@ -419,6 +432,13 @@ class _Chain:
         rf[order[e:]] = rf[0]  # equal to xs[0] in every entry
         pf[order[e:]] = pf[0]
         return rf, pf
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A sorted index array as a slice when it is a contiguous range (a view, not a copy)."""
+    if idx.size and int(idx[-1]) - int(idx[0]) + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 class _Problem:
