@@ -24,6 +24,7 @@ nominal parent, or from the seed and a fixed set of starts. A pose that cannot b
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -40,6 +41,11 @@ from robcal.geometry import (
     rotation_about,
     skew,
 )
+
+#: the IK's answers by (arm, target, seed) bytes, oldest first (:meth:`Kinematics.ik`)
+_IK_CACHE: dict[tuple[object, bytes, bytes], tuple[FloatArray | None, str | None]] = {}
+_IK_CACHE_SIZE = 20_000
+_IK_LOCK = threading.Lock()
 
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
 IK_TOL_MM = 1e-7
@@ -121,6 +127,13 @@ class Kinematics:
         self._closed_form = closed_form
         self._parent = parent
         self._dh: dict[str, list[float]] = {}
+        # everything the IK depends on, for its cache (:func:`_ik_cached`): two arms with equal
+        # keys solve every pose identically (the closed form is the model module's function)
+        self._ik_key: tuple[object, ...] = (
+            b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in (
+                self._origins, self._axes, self._tool, self.joint_limits_rad, self.joint_offsets_rad,
+                self.joint_scales)),
+            closed_form, None if parent is None else parent._ik_key)
 
     def __repr__(self) -> str:
         kind = "perturbed" if self._parent is not None else "nominal"
@@ -236,9 +249,30 @@ class Kinematics:
 
         The returned joints are within the limits and their FK matches the target to
         ``IK_TOL_MM`` / ``IK_TOL_RAD``. Raises :class:`UnreachableError` with the reason.
+        A pure function of the arm, the target and the seed: the answers are cached (a plan's
+        seeded poses are solved again from the same seeds by every simulated cell, the
+        pre-flight and the run).
         """
         seed = self.home_joints_rad if q_seed_rad is None else self._check_q(q_seed_rad, "seed")
         target = base_from_flange.matrix
+        key = (self._ik_key, np.ascontiguousarray(target, dtype=np.float64).tobytes(),
+               np.ascontiguousarray(seed, dtype=np.float64).tobytes())
+        hit = _IK_CACHE.get(key)
+        if hit is None:
+            try:
+                hit = (self._ik(target, seed), None)
+            except UnreachableError as exc:
+                hit = (None, str(exc))
+            with _IK_LOCK:
+                _IK_CACHE[key] = hit
+                while len(_IK_CACHE) > _IK_CACHE_SIZE:
+                    del _IK_CACHE[next(iter(_IK_CACHE))]  # the oldest entry
+        q, reason = hit
+        if q is None:
+            raise UnreachableError(reason)
+        return q.copy()
+
+    def _ik(self, target: FloatArray, seed: FloatArray) -> FloatArray:
         reasons: list[str] = []
         cands = self._analytic(target, seed, reasons)
         if cands is None and self._parent is not None:
