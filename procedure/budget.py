@@ -34,6 +34,7 @@ from robcal.errors import ConfigError, DegenerateGeometryError
 from robcal.geometry import skew
 from robcal.kinematics import nominal
 from robcal.solver import TrackerNoise
+from robcal.solver.identify import fk_batch
 
 
 @dataclass(frozen=True)
@@ -99,9 +100,8 @@ def kinematic_budget(model: str, joints_rad: np.ndarray, tracker_from_base: np.n
             continue
         errors = np.zeros(nom.n_error_parameters)
         errors[k] = sigma
-        arm = nom.with_errors(errors)
-        ms = np.array([arm.fk_matrix(qi) for qi in q])
-        moved = ms[:, :3, :3] @ p + ms[:, :3, 3]
+        rf, pf = fk_batch(nom.with_errors(errors), q)  # every point's flange at once
+        moved = rf @ p + pf
         columns.append((moved - nominal_pts) @ r.T)
     sens = np.stack(columns, axis=-1) if columns else np.zeros((n, 3, 0))
     gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, sens))  # (9, m): the fit's response
@@ -247,9 +247,11 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
     c_perp = max(cost - float(comp @ comp), 0.0)
     d_perp = dof - lam.size
 
+    comp2 = comp**2  # nll runs some 300 times per check (Nelder-Mead)
+
     def nll(a: float, b: float) -> float:
         v = a + b * lam2
-        return 0.5 * float(np.sum(np.log(v) + comp**2 / v) + d_perp * np.log(a) + c_perp / a)
+        return 0.5 * float(np.sum(np.log(v) + comp2 / v) + d_perp * np.log(a) + c_perp / a)
 
     def fit(a_fixed: float | None, b_fixed: float | None) -> tuple[float, float, float]:
         """Maximum likelihood over the scales not fixed: (a, b, −log L)."""

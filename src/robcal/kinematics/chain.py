@@ -24,6 +24,7 @@ nominal parent, or from the seed and a fixed set of starts. A pose that cannot b
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -38,8 +39,13 @@ from robcal.geometry import (
     rot_y,
     rot_z,
     rotation_about,
-    rotations_about_axes,
+    skew,
 )
+
+#: the IK's answers by (arm, target, seed) bytes, oldest first (:meth:`Kinematics.ik`)
+_IK_CACHE: dict[tuple[object, bytes, bytes], tuple[FloatArray | None, str | None]] = {}
+_IK_CACHE_SIZE = 20_000
+_IK_LOCK = threading.Lock()
 
 #: IK acceptance: position residual (mm) and rotation residual (rad) of the returned solution.
 IK_TOL_MM = 1e-7
@@ -63,6 +69,13 @@ def tf(rot: FloatArray | None = None, trans: ArrayLike | None = None) -> FloatAr
 
 
 rx, ry, rz = rot_x, rot_y, rot_z  # short names for the models' closed forms
+
+
+def _cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """a × b of two 3-vectors: numpy.cross's arithmetic without its per-call overhead."""
+    a0, a1, a2 = (float(c) for c in np.asarray(a, dtype=np.float64))
+    b0, b1, b2 = (float(c) for c in np.asarray(b, dtype=np.float64))
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 class Kinematics:
@@ -90,6 +103,13 @@ class Kinematics:
         self._axes = ax / np.linalg.norm(ax, axis=1, keepdims=True)
         self._origin_r = self._origins[:, :3, :3].copy()
         self._origin_t = self._origins[:, :3, 3].copy()
+        # pure functions of the geometry, for the hot paths (_frames runs in every IK iteration):
+        # the axes' cross-product matrices K and K² (Rodrigues, as rotations_about_axes), and
+        # which origins turn at all (a product with an exact identity is skipped: same bits)
+        self._axis_k = skew(self._axes)
+        self._axis_k2 = self._axis_k @ self._axis_k
+        self._origin_turns = [not np.array_equal(o, np.eye(3)) for o in self._origin_r]
+        self._origin_shifts = [bool(np.any(t != 0.0)) for t in self._origin_t]
         self._tool = np.asarray(tool, dtype=np.float64)
         n = self.n_joints
 
@@ -107,6 +127,13 @@ class Kinematics:
         self._closed_form = closed_form
         self._parent = parent
         self._dh: dict[str, list[float]] = {}
+        # everything the IK depends on, for its cache (:func:`_ik_cached`): two arms with equal
+        # keys solve every pose identically (the closed form is the model module's function)
+        self._ik_key: tuple[object, ...] = (
+            b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in (
+                self._origins, self._axes, self._tool, self.joint_limits_rad, self.joint_offsets_rad,
+                self.joint_scales)),
+            closed_form, None if parent is None else parent._ik_key)
 
     def __repr__(self) -> str:
         kind = "perturbed" if self._parent is not None else "nominal"
@@ -124,25 +151,37 @@ class Kinematics:
     def _frames(self, q: FloatArray) -> tuple[list[tuple[FloatArray, FloatArray]], FloatArray]:
         """Joint frames (rotation, origin) in the base frame, before each joint's own rotation,
         and base_from_flange (4×4)."""
+        rs, ps, m = self._frames_arrays(q)
+        return list(zip(rs, ps, strict=True)), m
+
+    def _frames_arrays(self, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """As :meth:`_frames`: joint frame rotations (n, 3, 3), origins (n, 3), base_from_flange."""
         theta = q * self.joint_scales + self.joint_offsets_rad
-        rots = rotations_about_axes(self._axes, theta)  # every joint's own rotation at once
+        # every joint's own rotation at once: rotations_about_axes(axes, theta) with K, K² cached
+        c, s = np.cos(theta), np.sin(theta)
+        rots = np.eye(3) + s[:, None, None] * self._axis_k + (1.0 - c)[:, None, None] * self._axis_k2
+        n = self.n_joints
+        rs = np.empty((n, 3, 3))
+        ps = np.empty((n, 3))
         r = np.eye(3)
         p = np.zeros(3)
-        frames = []
-        for i in range(self.n_joints):
-            p = p + r @ self._origin_t[i]
-            r = r @ self._origin_r[i]
-            frames.append((r, p))
+        for i in range(n):
+            if self._origin_shifts[i]:
+                p = p + r @ self._origin_t[i]
+            if self._origin_turns[i]:
+                r = r @ self._origin_r[i]
+            rs[i] = r
+            ps[i] = p
             r = r @ rots[i]
         m = np.empty((4, 4))
         m[:3, :3] = r @ self._tool[:3, :3]
         m[:3, 3] = p + r @ self._tool[:3, 3]
         m[3] = (0.0, 0.0, 0.0, 1.0)
-        return frames, m
+        return rs, ps, m
 
     def fk_matrix(self, q_rad: ArrayLike) -> FloatArray:
         """base_from_flange as a 4×4 matrix (mm)."""
-        return self._frames(self._check_q(q_rad))[1]
+        return self._frames_arrays(self._check_q(q_rad))[2]
 
     def fk(self, q_rad: ArrayLike) -> Pose:
         """base_from_flange at joints ``q_rad``."""
@@ -151,22 +190,28 @@ class Kinematics:
 
     def joint_positions_mm(self, q_rad: ArrayLike) -> FloatArray:
         """(n + 1, 3) positions in the base frame: every joint origin, then the flange origin."""
-        frames, flange = self._frames(self._check_q(q_rad))
-        return np.array([f[1] for f in frames] + [flange[:3, 3]])
+        _, ps, flange = self._frames_arrays(self._check_q(q_rad))
+        return np.concatenate([ps, flange[None, :3, 3]])
 
     def jacobian(self, q_rad: ArrayLike) -> FloatArray:
         """(6, n) geometric Jacobian of the flange in the base frame: rows [v (mm/rad); ω]."""
         return self._jacobian(self._check_q(q_rad))[0]
 
     def _jacobian(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
-        frames, flange = self._frames(q)
-        p = flange[:3, 3]
+        rs, ps, flange = self._frames_arrays(q)
+        return self._jacobian_of(rs, ps, flange), flange
+
+    def _jacobian_of(self, rs: FloatArray, ps: FloatArray, flange: FloatArray) -> FloatArray:
+        """The Jacobian from :meth:`_frames_arrays`' output."""
+        # every column at once: w_i = R_i a_i s_i, v_i = w_i × (p − o_i)
+        w = (rs @ self._axes[:, :, None])[:, :, 0] * self.joint_scales[:, None]
+        d = flange[:3, 3] - ps
         j = np.empty((6, self.n_joints))
-        for i, (r, o) in enumerate(frames):
-            w = r @ self._axes[i] * self.joint_scales[i]
-            j[:3, i] = np.cross(w, p - o)
-            j[3:, i] = w
-        return j, flange
+        j[0] = w[:, 1] * d[:, 2] - w[:, 2] * d[:, 1]
+        j[1] = w[:, 2] * d[:, 0] - w[:, 0] * d[:, 2]
+        j[2] = w[:, 0] * d[:, 1] - w[:, 1] * d[:, 0]
+        j[3:] = w.T
+        return j
 
     # ---- limits -------------------------------------------------------------------------
     def within_limits(self, q_rad: ArrayLike, tol_rad: float = 1e-9) -> bool:
@@ -204,9 +249,30 @@ class Kinematics:
 
         The returned joints are within the limits and their FK matches the target to
         ``IK_TOL_MM`` / ``IK_TOL_RAD``. Raises :class:`UnreachableError` with the reason.
+        A pure function of the arm, the target and the seed: the answers are cached (a plan's
+        seeded poses are solved again from the same seeds by every simulated cell, the
+        pre-flight and the run).
         """
         seed = self.home_joints_rad if q_seed_rad is None else self._check_q(q_seed_rad, "seed")
         target = base_from_flange.matrix
+        key = (self._ik_key, np.ascontiguousarray(target, dtype=np.float64).tobytes(),
+               np.ascontiguousarray(seed, dtype=np.float64).tobytes())
+        hit = _IK_CACHE.get(key)
+        if hit is None:
+            try:
+                hit = (self._ik(target, seed), None)
+            except UnreachableError as exc:
+                hit = (None, str(exc))
+            with _IK_LOCK:
+                _IK_CACHE[key] = hit
+                while len(_IK_CACHE) > _IK_CACHE_SIZE:
+                    del _IK_CACHE[next(iter(_IK_CACHE))]  # the oldest entry
+        q, reason = hit
+        if q is None:
+            raise UnreachableError(reason)
+        return q.copy()
+
+    def _ik(self, target: FloatArray, seed: FloatArray) -> FloatArray:
         reasons: list[str] = []
         cands = self._analytic(target, seed, reasons)
         if cands is None and self._parent is not None:
@@ -268,7 +334,7 @@ class Kinematics:
         return best
 
     def _residual(self, q: FloatArray, target: FloatArray) -> tuple[float, float]:
-        m = self._frames(q)[1]
+        m = self._frames_arrays(q)[2]
         dp = float(np.linalg.norm(target[:3, 3] - m[:3, 3]))
         dr = float(np.linalg.norm(log_so3(target[:3, :3] @ m[:3, :3].T)))
         return dp, dr
@@ -303,22 +369,23 @@ class Kinematics:
         j, m = self._jacobian(q)
         e = err(m)
         cost = float(e @ e)
+        tiny = 1e-9 * np.eye(self.n_joints)
         for _ in range(max_iter):
             if math.sqrt(cost) < 1e-10:
                 return q
             jw = j * w[:, None]
             a = jw.T @ jw
             g = jw.T @ e
-            dq = np.linalg.solve(a + lam * (np.diag(np.diag(a)) + 1e-9 * np.eye(self.n_joints)), g)
+            dq = np.linalg.solve(a + lam * (np.diag(np.diag(a)) + tiny), g)
             step = float(np.max(np.abs(dq)))
             if step > 0.5:
                 dq *= 0.5 / step
             q_new = q + dq
-            j_new, m_new = self._jacobian(q_new)
+            rs, ps, m_new = self._frames_arrays(q_new)  # the Jacobian only if the step is taken
             e_new = err(m_new)
             c_new = float(e_new @ e_new)
             if c_new < cost:
-                q, j, e, cost = q_new, j_new, e_new, c_new
+                q, j, e, cost = q_new, self._jacobian_of(rs, ps, m_new), e_new, c_new
                 lam = max(lam / 10.0, 1e-12)
                 if step < 1e-14:
                     break
@@ -372,11 +439,11 @@ class Kinematics:
         axes = []
         for i in range(n):
             a = self._axes[i]
-            u = np.cross(a, [1.0, 0.0, 0.0])
+            u = _cross3(a, (1.0, 0.0, 0.0))
             if np.linalg.norm(u) < 0.5:
-                u = np.cross(a, [0.0, 1.0, 0.0])
+                u = _cross3(a, (0.0, 1.0, 0.0))
             u /= np.linalg.norm(u)
-            v = np.cross(a, u)
+            v = _cross3(a, u)
             axes.append(rotation_about(u, tilts[i, 0]) @ rotation_about(v, tilts[i, 1]) @ a)
         return Kinematics(
             name or f"{self.name} (true)", origins, axes, tool, self.joint_limits_rad,
