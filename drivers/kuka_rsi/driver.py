@@ -22,8 +22,15 @@ controller holds (:mod:`.loop`). :meth:`close` stops any motion within the limit
 ``<Stop>1</Stop>`` (an RSI ``Stop`` object in ExitMoveCorr mode ends ``RSI_MOVECORR``).
 
 **Errors.** A fault of the loop (no frame for ``receive_timeout_s``, too many malformed frames
-in a row, ``max_late_cycles``) is raised by the next public call; the loop has then already
-brought the arm to rest within the limits and sent Stop. After that the driver stays faulted
+in a row, ``max_late_cycles``) is raised by the next public call; the loop brings the arm to rest
+within the limits and then sends Stop, and the error ends with one of the stop outcomes
+(:mod:`robcal.drivers.stop_outcome`, docs/robots.md): "stopped, confirmed" when Stop left and
+the controller's frames then ended (RSI_MOVECORR over: the only read-back RSI has), "stop sent,
+not confirmed" when Stop left and frames kept coming, "could not send the stop" when the frames
+had stopped first (a reply is the only way to send anything: the controller's own stop or fault,
+a lost link; the KRC's late-packet Timeout stops RSI on its own, which this PC cannot see). A
+move timeout stops the move within the limits (no Stop: the session goes on) and is confirmed
+when the controller has applied the stop's last sample. After a fault the driver stays faulted
 (moves refused, reads allowed) until it is closed and connected again.
 
 **Readings.** ``RIst`` is the flange pose in the base frame when the KRL program runs with
@@ -86,6 +93,7 @@ from robcal.drivers.robot import (
     RobotStatus,
     SafetyEnvelope,
 )
+from robcal.drivers.stop_outcome import STOP_CONFIRMED, STOP_NOT_SENT, STOP_SENT, with_stop_outcome
 from robcal.errors import (
     ConnectionLostError,
     DeviceTimeoutError,
@@ -166,6 +174,7 @@ class KukaRsiRobot(Robot):
         self._error_reported = False
         self._session_over = False  # the controller stopped sending (after Stop or a fault)
         self._finish_requested = False
+        self._stop_sent = False  # the loop sent <Stop>1</Stop> (event "stop_sent")
         self._shared: Shared | None = None
         self._cmd: Any = None
         self._evt: Any = None
@@ -386,6 +395,8 @@ class KukaRsiRobot(Robot):
                 self._current = None
                 cur.rejected = True
                 cur.done.set()
+        elif kind == "stop_sent":
+            self._stop_sent = True
         elif kind == "over":
             self._session_over = True
             self._over.set()
@@ -402,8 +413,19 @@ class KukaRsiRobot(Robot):
             return
         if not self._error_reported:
             self._error_reported = True
+            with_stop_outcome(err, self._outcome_after_fault())
             raise err
         # already reported once: reads go on, motion is refused (see _check_can_move)
+
+    def _outcome_after_fault(self) -> str:
+        """After a loop fault: wait (bounded) for the loop's stop within the limits, its Stop and
+        the end of the controller's frames; which of the stop outcomes holds."""
+        proc = self._proc
+        if not self._over.is_set() and proc is not None and proc.poll() is None:
+            self._over.wait(5.0 + self.options.receive_timeout_s)
+        if not self._stop_sent:
+            return STOP_NOT_SENT  # the frames had ended: no reply left to carry it
+        return STOP_CONFIRMED if self._over.is_set() else STOP_SENT
 
     def _check_can_move(self) -> None:
         self._raise_loop_error()
@@ -571,8 +593,10 @@ class KukaRsiRobot(Robot):
         while not move.done.wait(0.01):
             self._raise_loop_error()
             if time.monotonic() > deadline:
-                self.stop()
-                raise DeviceTimeoutError(f"kuka-rsi: move not finished within {timeout_s:g} s")
+                outcome = self._stop_move(move)
+                self._raise_loop_error()
+                raise with_stop_outcome(DeviceTimeoutError(
+                    f"kuka-rsi: move not finished within {timeout_s:g} s"), outcome)
         self._raise_loop_error()
         if move.rejected:
             self._check_can_move()
@@ -590,9 +614,11 @@ class KukaRsiRobot(Robot):
             self._check_can_move()
             return False
 
-        def fail(gap: str, _no_start: bool) -> DeviceTimeoutError:
-            return DeviceTimeoutError(f"kuka-rsi: the correction was applied but the robot "
-                                      f"reports {gap} (limits clamped by the RSI context?)")
+        def fail(gap: str, _no_start: bool) -> BaseException:
+            # the plan is complete: the controller applied its last sample and holds it
+            return with_stop_outcome(DeviceTimeoutError(
+                f"kuka-rsi: the correction was applied but the robot reports {gap} (limits "
+                "clamped by the RSI context?)"), STOP_CONFIRMED)
 
         self._wait_arrived(target, tol_mm=o.arrive_tol_mm, tol_deg=o.arrive_tol_deg, deadline=deadline,
                            poll=check, fail=fail)
@@ -604,5 +630,13 @@ class KukaRsiRobot(Robot):
         cur = self._current
         if cur is None:
             return
-        self._send("stop")
+        self._stop_move(cur)
+
+    def _stop_move(self, cur: _Move) -> str:
+        """Stop ``cur`` within the limits along its path: confirmed when the loop reports the
+        controller applied the stop's last sample (``rest``), sent when the request reached the
+        loop but no rest came within 5 s or the session ended, not sent when the loop is gone."""
+        if self._proc is None or self._session_over or not self._send("stop"):
+            return STOP_NOT_SENT
         cur.done.wait(5.0)
+        return STOP_CONFIRMED if cur.done.is_set() and not self._session_over else STOP_SENT

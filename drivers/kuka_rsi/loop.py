@@ -34,7 +34,8 @@ sample.
 **Stops.** A stop request, a driver-side fault (malformed frames, ``max_late_cycles``) or the
 parent going away replaces the playback by a jerk-limited stop from the held state
 (:class:`~robcal.drivers.kuka_rsi.trajectory.Stopper`, the configured acceleration and jerk per
-component); after a fault, and on close, ``<Stop>1</Stop>`` follows once the arm is at rest.
+component); after a fault, and on close, ``<Stop>1</Stop>`` follows once the arm is at rest
+(the parent hears ``stop_sent`` with the first reply that carries it).
 
 Why one module of ~550 lines: the loop process imports only this module (and the codec,
 ruckig, numpy), so everything it runs is here: the shared-memory layout, the per-cycle state
@@ -211,6 +212,7 @@ class RsiLoop:
         self.over = False
         self.quit = False
         self.start_sent = False
+        self.stop_announced = False  # "stop_sent" told the parent (the first <Stop>1</Stop> left)
         self.stranger_seen: set[tuple[str, int]] = set()
         # local statistics, published after each reply
         self.cycles = self.late = self.missed = self.stale = self.slow = 0
@@ -420,6 +422,9 @@ class RsiLoop:
         self.sock.sendto(self.template.reply(body, ipoc), self.peer)
         t_sent = time.time_ns()
         # ---- off the reply path ----
+        if self.finishing and self.sent is None and self.cfg.stop_element and not self.stop_announced:
+            self.stop_announced = True  # that reply carried <Stop>1</Stop> (the arm at rest)
+            self._event("stop_sent", ipoc)
         dt_ns = t_sent - t_arrival if t_arrival else time.perf_counter_ns() - t0
         sh = self.sh
         sh.lat[self.cycles % LAT_RING] = dt_ns

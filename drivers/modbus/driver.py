@@ -78,6 +78,13 @@ from robcal.drivers.robot import (
     SafetyEnvelope,
     pose_gap,
 )
+from robcal.drivers.stop_outcome import (  # the one vocabulary (docs/robots.md); tests import it here
+    STOP_CONFIRMED,
+    STOP_NOT_SENT,
+    STOP_OUTCOMES,  # noqa: F401
+    STOP_SENT,
+    with_stop_outcome,
+)
 from robcal.errors import (
     ConfigError,
     ConnectionLostError,
@@ -143,11 +150,6 @@ class MoveInterruptedError(ConnectionLostError):
     holds; the move is not repeated: resume the run to re-issue it."""
 
 
-#: What a fault during a move (or a close) could do about the stop, in the words the error uses
-STOP_CONFIRMED = "stopped, confirmed"
-STOP_SENT = "stop sent, not confirmed"
-STOP_NOT_SENT = "could not send the stop: the robot may still be moving — check it"
-STOP_OUTCOMES = (STOP_CONFIRMED, STOP_SENT, STOP_NOT_SENT)
 
 
 _EXC_CLASS: dict[int, type[ModbusExceptionError]] = {1: IllegalFunctionError, 2: IllegalAddressError,
@@ -766,8 +768,7 @@ class ModbusRobot(Robot):
             else:  # KeyboardInterrupt and the like: stopped, then passed on unchanged
                 log.warning("modbus: %s during a move: %s", type(exc).__name__, outcome)
                 raise
-            err.args = (f"{err}; {outcome}",)
-            err.stop_outcome = outcome  # type: ignore[attr-defined]
+            with_stop_outcome(err, outcome)
             if err is exc:
                 raise
             raise err from exc
