@@ -26,7 +26,14 @@ here: the async progress word (done when the operation id has changed and "runni
 ``safety_status_bits`` (bit 2 protective stop, bits 5-7 emergency stops), ``runtime_state``
 (the control script must be PLAYING), and arrival at the target. So :meth:`stop` works from any
 thread (``stopL``/``stopJ``) and every fault is a typed :class:`~robcal.errors.RobotFaultError`
-subclass; the run stops resumably. UR's ``moveL`` takes one tool speed; it has no separate
+subclass; the run stops resumably. **Every fault during a move** ends with one of the stop
+outcomes (:mod:`robcal.drivers.stop_outcome`, docs/robots.md): with the RTDE link alive,
+``stopL``/``stopJ`` (not after the controller's own protective/emergency stop or a stopped
+program: the arm is already stopping) and the receive interface read back until ``actual_qd``
+is zero ("stopped, confirmed"); with the link lost (stalled stream, dropped connection, the
+worker gone) the program is stopped through a fresh dashboard connection (``stop``, then
+``programState`` read back). :meth:`close` stops the control script, after a fault too (then
+through the dashboard). UR's ``moveL`` takes one tool speed; it has no separate
 orientation speed, so ``max_angular_speed_rad_s`` of the safety envelope is not enforced by this
 back-end (the safety configuration of the controller limits it).
 
@@ -73,6 +80,7 @@ from robcal.drivers.robot import (
     SafetyEnvelope,
     SettledSample,
 )
+from robcal.drivers.stop_outcome import STOP_CONFIRMED, STOP_NOT_SENT, STOP_SENT, with_stop_outcome
 from robcal.errors import (
     ConfigError,
     ConnectionLostError,
@@ -82,6 +90,7 @@ from robcal.errors import (
     ProtectiveStopError,
     ProtocolError,
     RemoteControlError,
+    RobcalError,
     RobotFaultError,
 )
 from robcal.geometry import Pose
@@ -95,6 +104,8 @@ _RUNTIME = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED"
 _MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
           4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
 ARRIVAL_WAIT_S = 0.3
+STOP_CONFIRM_S = 1.0  # after a fault: how long the read-back waits for actual_qd = 0 (wall s)
+STANDSTILL_RAD_S = 1e-4
 INSTALL_HINT = ("the ur-rtde driver needs the ur_rtde package (pip install 'robcal[ur]'); it has "
                 "wheels for CPython 3.11 and 3.12 on x86-64 Linux only, so use one of those "
                 "Pythons for a UR robot")
@@ -281,6 +292,7 @@ class UrRtdeRobot(Robot):
         self._fault: BaseException | None = None
         self._stop_requested = threading.Event()
         self._moving: str | None = None  # "linear" | "joint" while a move runs
+        self._script_stopped = False  # the program was stopped through the dashboard
         self.samples_read = 0
 
     @classmethod
@@ -305,6 +317,7 @@ class UrRtdeRobot(Robot):
         link = _WorkerLink(o.host)
         self._link = link
         self._fault = None
+        self._script_stopped = False
         self._last_t = None
         try:
             info = link.call("connect", o.connect_timeout_s, host=o.host, frequency=o.frequency_hz,
@@ -388,6 +401,10 @@ class UrRtdeRobot(Robot):
                 log.warning("ur-rtde: the link to %s was lost, so the TCP offset %s (m, rotation "
                             "vector) was not restored: set it on the pendant", self.options.host, restore)
             link.kill()
+            if not self._script_stopped:  # the control script must not outlive the session
+                outcome = self._dashboard_stop()
+                (log.info if outcome == STOP_CONFIRMED else log.warning)(
+                    "ur-rtde close after a fault: dashboard stop: %s", outcome)
             return
         try:
             if not link.dead:
@@ -535,31 +552,109 @@ class UrRtdeRobot(Robot):
         deadline = time.monotonic() + timeout_s
         self._moving = kind
         try:
-            if not self._call(op, **args):
-                s = self._sample()
-                self._check_safety(s, f"when {op} was sent")
-                raise RobotFaultError(f"ur-rtde: the controller refused {op} {args} (target "
-                                      "unreachable or outside its safety limits? see the pendant's log)",
-                                      device=self.name)
-            op_id = None
-            while True:
-                s = self._sample()
-                self._check_safety(s, "during the move")
-                if op_id is None and s["async_id"] != s0["async_id"]:
-                    op_id = s["async_id"]
-                if op_id is not None and not s["async_running"]:
-                    break
-                if time.monotonic() > deadline:
-                    self._stop_internal()
-                    raise DeviceTimeoutError(f"ur-rtde: move not finished within {timeout_s:g} s "
-                                             "(the robot was stopped)")
-                time.sleep(0.005)
+            self._watch_move(kind, op, args, s0, deadline, timeout_s)
+        except RobcalError as exc:
+            with_stop_outcome(exc, self._stop_after_fault(kind, exc))
+            raise
         finally:
             self._moving = None
         if self._stop_requested.is_set():
             raise RobotFaultError("ur-rtde: the move was stopped before reaching its target",
                                   device=self.name)
-        self._check_arrival(target)
+        try:
+            self._check_arrival(target)
+        except RobcalError as exc:
+            with_stop_outcome(exc, self._stop_after_fault(kind, exc))
+            raise
+
+    def _watch_move(self, kind: str, op: str, args: dict[str, Any], s0: dict[str, Any], deadline: float,
+                    timeout_s: float) -> None:
+        if not self._call(op, **args):
+            s = self._sample()
+            self._check_safety(s, f"when {op} was sent")
+            raise RobotFaultError(f"ur-rtde: the controller refused {op} {args} (target "
+                                  "unreachable or outside its safety limits? see the pendant's log)",
+                                  device=self.name)
+        op_id = None
+        while True:
+            s = self._sample()
+            self._check_safety(s, "during the move")
+            if op_id is None and s["async_id"] != s0["async_id"]:
+                op_id = s["async_id"]
+            if op_id is not None and not s["async_running"]:
+                break
+            if time.monotonic() > deadline:
+                raise DeviceTimeoutError(f"ur-rtde: move not finished within {timeout_s:g} s")
+            time.sleep(0.005)
+
+    # ---- the stop after a fault ---------------------------------------------------------------
+    def _stop_after_fault(self, kind: str, exc: BaseException) -> str:
+        """Stop the arm after ``exc`` ended a move, as far as the link allows; one of the stop
+        outcomes (docs/robots.md). Never raises."""
+        link = self._link
+        if self._fault is not None or link is None or link.dead:
+            return self._dashboard_stop()  # the RTDE link is lost: the dashboard is a link of its own
+        # the controller's own stop: the arm is stopping already and the script is paused or
+        # stopped (stopL would wait for it); else stopL/stopJ through ur_rtde
+        own = isinstance(exc, (ProtectiveStopError, EmergencyStopError, ProgramStoppedError)) or (
+            type(exc) is RobotFaultError and "robot mode" in str(exc))
+        sent = own
+        if not own:
+            decel = (self.options.stop_decel_mm_s2 / 1000.0 if kind == "linear"
+                     else self.options.stop_decel_rad_s2)
+            try:
+                link.call("stop", self.options.call_timeout_s, kind=kind, decel=decel)
+                sent = True
+            except DeviceTimeoutError:  # asked, no answer: the link is now considered lost
+                self._fault = ConnectionLostError(f"ur-rtde: stop got no answer from {self.options.host}")
+                return STOP_SENT
+            except Exception as e:
+                log.warning("ur-rtde: stop after a fault failed: %s", e)
+        if sent and self._standstill():
+            return STOP_CONFIRMED
+        if own:  # not standing still: stop the program as well
+            return self._dashboard_stop()
+        return STOP_SENT if sent else self._dashboard_stop()
+
+    def _standstill(self) -> bool:
+        """The receive interface reports every joint at rest (``actual_qd``) within
+        ``STOP_CONFIRM_S``."""
+        end = time.monotonic() + STOP_CONFIRM_S
+        while True:
+            try:
+                s = self._sample()
+            except Exception:
+                return False
+            if not s["async_running"] and float(np.max(np.abs(s["qd"]))) <= STANDSTILL_RAD_S:
+                return True
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.01)
+
+    def _dashboard_stop(self) -> str:
+        """``stop`` on a fresh dashboard connection (29999), then ``programState`` read back:
+        confirmed when the controller says STOPPED. Never raises."""
+        o = self.options
+        t = min(o.call_timeout_s, 2.0)
+        sent = False
+        try:
+            with socket.create_connection((o.host, PORTS["dashboard"]), timeout=o.port_timeout_s) as sock:
+                sock.settimeout(t)
+                rd = sock.makefile("r", encoding="utf-8", errors="replace")
+                rd.readline()  # the welcome line
+                sock.sendall(b"stop\n")
+                sent = True
+                reply = rd.readline().strip()
+                if not reply.lower().startswith("stopped"):
+                    log.warning("ur-rtde: dashboard stop answered %r", reply)
+                    return STOP_SENT
+                self._script_stopped = True
+                sock.sendall(b"programState\n")
+                state = rd.readline().strip()
+                return STOP_CONFIRMED if state.upper().startswith("STOPPED") else STOP_SENT
+        except OSError as exc:
+            log.warning("ur-rtde: dashboard stop on %s: %s", o.host, exc)
+            return STOP_SENT if sent else STOP_NOT_SENT
 
     def _check_arrival(self, target: Any) -> None:
         """The reading reaches the target. The control and the receive interface are two RTDE
