@@ -30,7 +30,12 @@ enabled.
   (0x603F read for the code), following error (SW bit 13), or a heartbeat missing for
   ``heartbeat_timeout_ms`` halt all drives at once (controlword bit 8 by RPDO to each, back to
   back) and raise :class:`DriveFaultError` / :class:`HeartbeatLostError` on the call in
-  progress and on every later one. A new connection (a resumed run) resets the fault.
+  progress and on every later one. A new connection (a resumed run) resets the fault. The error
+  ends with one of the stop outcomes (:mod:`robcal.drivers.stop_outcome`, docs/robots.md): the
+  halt's RPDOs are unacknowledged frames, so it is "stopped, confirmed" only when a SYNC read
+  back shows every drive in Fault or halted at standstill (SW bit 10) within ``STOP_CONFIRM_S``;
+  "stop sent, not confirmed" when a drive stays silent or moving; "could not send the stop" when
+  the bus refused the frames.
 - **Stop** is the same halt on all drives. **Close** leaves every drive it can still reach
   halted, disabled (Ready to switch on / Switch on disabled; a drive in Fault stays so) and NMT
   pre-operational, after a fault too; what fails is recorded in ``close_report``, not raised.
@@ -67,6 +72,13 @@ from robcal.drivers.robot import (
     RobotStatus,
     SafetyEnvelope,
 )
+from robcal.drivers.stop_outcome import (
+    STOP_CONFIRMED,
+    STOP_NOT_SENT,
+    STOP_SENT,
+    outcome_of,
+    with_stop_outcome,
+)
 from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.geometry import Pose
 from robcal.kinematics import Kinematics, nominal
@@ -87,6 +99,7 @@ CW_NEW_SETPOINT = 0x10
 CW_CHANGE_IMMEDIATELY = 0x20
 CW_HALT = 0x100
 CW_FAULT_RESET = 0x80
+STOP_CONFIRM_S = 1.0  # after a fault: how long SYNC reads wait for every drive halted (wall s)
 
 #: CiA 402 error codes the messages name (the rest: canopen's CiA 301 classes)
 ERROR_TEXT = {0x8611: "following error", 0x8612: "reference limit (software position limit)",
@@ -652,14 +665,45 @@ class Cia402Robot(Robot):
             self._fault = exc
             self._cond.notify_all()
         log.error("%s", exc)
+        self._halt_sent = False
         try:
             self._halt_all()
+            self._halt_sent = True
         except Exception:  # the fault is what is reported
             log.exception("halt after a fault")
 
     def _raise_fault(self) -> None:
-        if self._fault is not None:
-            raise self._fault
+        f = self._fault
+        if f is not None:
+            if outcome_of(f) is None:  # the first time it is raised: on the caller's thread
+                with_stop_outcome(f, self._halt_outcome())
+            raise f
+
+    def _halt_outcome(self) -> str:
+        """Whether the halt after the fault holds: SYNC read-backs until every drive answers in
+        Fault or halted at standstill (target reached, SW bit 10), for ``STOP_CONFIRM_S``."""
+        if not getattr(self, "_halt_sent", False) or self._network is None:
+            return STOP_NOT_SENT
+        end = time.monotonic() + STOP_CONFIRM_S
+        while True:
+            with self._cond:
+                t0 = time.monotonic()
+                try:
+                    self._network.sync.transmit()
+                except Exception:
+                    return STOP_SENT
+                deadline = t0 + self.options.pdo_timeout_s
+                while not all(j.t_rx >= t0 for j in self._joints):
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                if all(j.t_rx >= t0 and (state_of(j.statusword) == "fault"
+                                         or j.statusword & SW_TARGET_REACHED) for j in self._joints):
+                    return STOP_CONFIRMED
+            if time.monotonic() > end:
+                return STOP_SENT
+            time.sleep(0.01)
 
     # ---- PDO I/O ------------------------------------------------------------------------------------
     def _rpdo(self, j: _Joint, cw: int, target: int) -> None:
