@@ -316,6 +316,8 @@ class Cia402Robot(Robot):
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._fault: RobotFaultError | None = None
+        self._halt_sent = False  # the halt after the fault went out on the bus
+        self._halt_tried = threading.Event()  # ... and that was tried
         self._network: canopen.Network | None = None
         self._joints: list[_Joint] = []
         self._watchdog: threading.Thread | None = None
@@ -663,14 +665,17 @@ class Cia402Robot(Robot):
             if self._fault is not None:
                 return
             self._fault = exc
+            self._halt_sent = False
+            self._halt_tried.clear()
             self._cond.notify_all()
         log.error("%s", exc)
-        self._halt_sent = False
         try:
             self._halt_all()
             self._halt_sent = True
         except Exception:  # the fault is what is reported
             log.exception("halt after a fault")
+        finally:
+            self._halt_tried.set()
 
     def _raise_fault(self) -> None:
         f = self._fault
@@ -682,7 +687,11 @@ class Cia402Robot(Robot):
     def _halt_outcome(self) -> str:
         """Whether the halt after the fault holds: SYNC read-backs until every drive answers in
         Fault or halted at standstill (target reached, SW bit 10), for ``STOP_CONFIRM_S``."""
-        if not getattr(self, "_halt_sent", False) or self._network is None:
+        with self._cond:  # the fault's thread is sending it (under this lock: wait releases it)
+            end = time.monotonic() + STOP_CONFIRM_S
+            while not self._halt_tried.is_set() and time.monotonic() < end:
+                self._cond.wait(0.02)
+        if not self._halt_sent or self._network is None:
             return STOP_NOT_SENT
         end = time.monotonic() + STOP_CONFIRM_S
         while True:

@@ -676,8 +676,8 @@ class UrRtdeRobot(Robot):
     def _stop_internal(self) -> None:
         """stopL/stopJ now (a controlled stop along the path); from any thread."""
         link = self._link
-        if link is None or link.dead:
-            return
+        if link is None or link.dead or self._fault is not None:
+            return  # lost: ur_rtde would only wait (a move's fault path used the dashboard)
         self._stop_requested.set()
         kind = self._moving or "linear"
         decel = (self.options.stop_decel_mm_s2 / 1000.0 if kind == "linear"
