@@ -47,12 +47,12 @@ def rig():
     peers: list[Cia402Peer] = []
     robots: list[Cia402Robot] = []
 
-    def peer(**kw) -> Cia402Peer:
+    def peer(up: bool = True, **kw) -> Cia402Peer:
         p = Cia402Peer({"interface": "virtual", "channel": channel}, counts=START,
                        **{"time_scale": 4.0, **kw}).start()
         peers.append(p)
-        # power-on: every drive's boot-up message out and its self-test done
-        wait_until(lambda: all(d.state == SWITCH_ON_DISABLED for d in p.drives), "the drives up")
+        if up:  # power-on: every drive's boot-up message out and its self-test done
+            wait_until(lambda: all(d.state == SWITCH_ON_DISABLED for d in p.drives), "the drives up")
         return p
 
     def make(**extra) -> Cia402Robot:
@@ -269,3 +269,33 @@ def test_the_peers_sdo_server_segmented_and_aborts(rig) -> None:
         assert abort_of(struct.pack("<BHBb", 0x2F, 0x6060, 0, 3)) == 0x06090030   # a mode not offered
         # the mapping of a valid PDO is not changed (CiA 301): PDO invalid and sub 0 = 0 first
         assert abort_of(struct.pack("<BHBB", 0x2F, 0x1A00, 0, 0)) == 0x08000022
+
+
+def test_a_fault_seen_only_in_the_statusword_is_a_drive_fault(rig) -> None:
+    """A drive whose EMCY is off (0x1014 bit 31, CiA 301) and whose fault reaction takes a while
+    (a slow quick stop ramp 0x6085): the driver sees Fault reaction active (x0xx 1111, CiA 402)
+    in the statusword, not an EMCY, and reports the drive's fault (0x603F), not "an unknown
+    state"."""
+    peer, make = rig
+    p = peer()
+    d4 = p.drive(4)
+    for key, value in (((0x1014, 0), 0x80000084), ((0x6085, 0), 20_000)):
+        d4.od[key].value = d4.od[key].default = value
+    r = make()
+    err = _fault_mid_move(p, r)
+    assert (err.joint, err.code) == (4, 0x2310) and "over-current" in str(err), err
+    assert "fault reaction active" in str(err) or "in fault" in str(err)
+    r.close()
+    wait_until(lambda: d4.state == FAULT, "drive 4 in Fault after its fault reaction")
+    assert all(d.state in SAFE for d in p.drives if d.node != 4)
+
+
+def test_connect_waits_for_a_drive_still_in_its_self_test(rig) -> None:
+    """CiA 402: Not ready to switch on → Switch on disabled is the drive's own transition (1); a
+    shutdown sent before it is not a transition. The driver waits for it (state_timeout_s)."""
+    peer, make = rig
+    p = peer(up=False, self_test_s=0.5)
+    r = make()
+    r.connect()
+    assert all(d.state == ENABLED for d in p.drives)
+    assert all(walk(p, d.node)[0] == (0x06, SWITCH_ON_DISABLED, READY) for d in p.drives)

@@ -76,9 +76,11 @@ log = logging.getLogger(__name__)
 GENERIC_EDS = "cia402_generic.eds"
 
 # statusword states (mask, value): CiA 402
-STATES = (("fault", 0x4F, 0x08), ("switch_on_disabled", 0x4F, 0x40), ("ready_to_switch_on", 0x6F, 0x21),
-          ("switched_on", 0x6F, 0x23), ("operation_enabled", 0x6F, 0x27), ("quick_stop_active", 0x6F, 0x07),
-          ("not_ready_to_switch_on", 0x4F, 0x00))
+STATES = (("fault", 0x4F, 0x08), ("fault_reaction_active", 0x4F, 0x0F), ("switch_on_disabled", 0x4F, 0x40),
+          ("ready_to_switch_on", 0x6F, 0x21), ("switched_on", 0x6F, 0x23), ("operation_enabled", 0x6F, 0x27),
+          ("quick_stop_active", 0x6F, 0x07), ("not_ready_to_switch_on", 0x4F, 0x00))
+#: the drive has a fault: reacting to it (stopping) or stopped in Fault
+FAULTED = ("fault", "fault_reaction_active")
 SW_TARGET_REACHED = 1 << 10
 SW_SETPOINT_ACK = 1 << 12
 SW_FOLLOWING_ERROR = 1 << 13
@@ -479,8 +481,15 @@ class Cia402Robot(Robot):
 
     def _enable(self, j: _Joint) -> None:
         """Walk the state machine to Operation enabled, checking each state."""
-        sw = self._statusword(j)
-        if state_of(sw) == "fault":
+        state = state_of(self._statusword(j))
+        if state in ("not_ready_to_switch_on", "fault_reaction_active"):
+            # CiA 402: still in its self-test (transition 1 is the drive's own) or stopping on its
+            # fault reaction: it takes no controlword until it leaves that state
+            self._wait_state(j, ("switch_on_disabled", "fault", "ready_to_switch_on", "switched_on",
+                                 "operation_enabled", "quick_stop_active"),
+                             f"waiting in {state.replace('_', ' ')}")
+            state = state_of(self._statusword(j))
+        if state == "fault":
             code = self._sdo(j, "reading the error code", lambda: j.node.sdo[0x603F].raw)
             log.warning("drive %s in Fault (0x%04X %s): resetting", j.name, code, error_text(code))
             self._controlword_sdo(j, 0x00)
@@ -584,7 +593,7 @@ class Cia402Robot(Robot):
 
     def _disable(self, j: _Joint) -> None:
         state = state_of(self._statusword(j))
-        if state == "fault":
+        if state in FAULTED:  # stopping on its fault reaction, then Fault: no command takes it
             return
         if state == "operation_enabled":  # halted: wait for standstill before taking power away
             deadline = time.monotonic() + self.options.state_timeout_s
@@ -703,7 +712,7 @@ class Cia402Robot(Robot):
 
     def _check_words(self, sws: list[int]) -> None:
         for j, sw in zip(self._joints, sws, strict=True):
-            if state_of(sw) == "fault" or sw & SW_FOLLOWING_ERROR:
+            if state_of(sw) in FAULTED or sw & SW_FOLLOWING_ERROR:
                 try:
                     code = int(j.node.sdo[0x603F].raw)
                 except Exception:
@@ -730,7 +739,7 @@ class Cia402Robot(Robot):
         states = [state_of(s) for s in sws]
         enabled = all(s == "operation_enabled" for s in states)
         moving = not all(s & SW_TARGET_REACHED for s in sws)
-        err = any(s == "fault" for s in states)
+        err = any(s in FAULTED for s in states)
         return RobotStatus(enabled=enabled, moving=moving and enabled, error=err,
                            error_text="; ".join(f"{j.name}: {s}" for j, s in
                                                 zip(self._joints, states, strict=True)

@@ -65,8 +65,10 @@ CiA 402 (drive profile):
 ``log`` records what arrived and what it did, in order: ``("nmt", node, command, old, new)``,
 ``("controlword", node, cw, old_state, new_state)``, ``("halt", node)`` (bit 8 rising),
 ``("0x1016", node, value)``, ``("heartbeat_event", node, producer)``, ``("fault", node, code)``,
-``("boot", node)``. Faults the test arms: ``arm_fault(node, code, at_fraction)`` (the drive
-faults when that share of its current move is done), ``fault(node, code)`` now.
+``("boot", node)``. ``self_test_s``: how long a drive stays Not ready to switch on after
+power-on or reset (transition 1 is the drive's own). Faults the test arms: ``arm_fault(node,
+code, at_fraction)`` (the drive faults when that share of its current move is done),
+``fault(node, code)`` now.
 """
 
 from __future__ import annotations
@@ -495,10 +497,10 @@ class Cia402Peer:
 
     def __init__(self, bus: dict[str, Any], node_ids: list[int] | None = None, *,
                  counts: list[int] | None = None, consumer: bool | set[int] = True,
-                 time_scale: float = 1.0, tick_s: float = 0.004) -> None:
+                 time_scale: float = 1.0, tick_s: float = 0.004, self_test_s: float = 0.005) -> None:
         ids = node_ids or [1, 2, 3, 4, 5, 6]
         self.bus_kwargs = bus
-        self.time_scale, self.tick_s = time_scale, tick_s
+        self.time_scale, self.tick_s, self.self_test_s = time_scale, tick_s, self_test_s
         self._lock = threading.RLock()
         self._send_lock = threading.Lock()
         self._t0 = time.monotonic()
@@ -588,7 +590,7 @@ class Cia402Peer:
         if not communication_only:
             d.state, d.cw, d.vel, d.ack, d.queued = NOT_READY, 0, 0.0, False, None
             d.setpoint = round(d.pos)
-            d.ready_at = time.monotonic() + 0.005
+            d.ready_at = time.monotonic() + self.self_test_s
         d.nmt = NMT_BOOT
         self._send(0x700 + d.node, bytes([NMT_BOOT]))
         self.record("boot", d.node)
