@@ -193,3 +193,23 @@ def test_axis_scaling_sign_and_zero() -> None:
     assert a.to_rad(100) == 0.0
     assert a.to_rad(100 + 1024) == pytest.approx(-math.pi / 2)
     assert a.to_counts(-math.pi / 2) == pytest.approx(1124)
+
+
+def test_one_rpdo_with_a_new_target_and_the_set_point_edge_takes_that_target(arm) -> None:
+    """The objects of one PDO arrive together (CiA 301): controlword 0x3F (bit 4 rising) and a
+    new target 0x607A in the same RPDO1 take that target, not the one before (found by the
+    standard-written peer, tests/peers/cia402_peer.py)."""
+    import struct
+
+    _, mock, net, channel = arm
+    node = net.add_node(1, str(eds_path()))
+    enable(node)
+    node.nmt.state = "OPERATIONAL"
+    node.sdo[0x6041].raw  # noqa: B018 - a round trip: the NMT start is in before the RPDOs
+    with can.Bus(interface="virtual", channel=channel) as raw:
+        for cw, target in ((0x2F, 0), (0x3F, 40_000)):
+            raw.send(can.Message(arbitration_id=0x201, is_extended_id=False,
+                                 data=struct.pack("<Hi", cw, target)))
+    assert wait_for(lambda: node.sdo[0x6041].raw & 0x1000)        # acknowledged
+    assert wait_for(lambda: node.sdo[0x6064].raw == 40_000 and node.sdo[0x6041].raw & 0x0400)
+    assert mock.drives[0].raw(0x607A) == 40_000

@@ -469,13 +469,17 @@ class MockDrive:
         def on_message(can_id: int, data: bytes, timestamp: float) -> None:
             if self.dead or self.node.nmt.state != "OPERATIONAL":
                 return
-            offset = 0
+            offset, parts = 0, []
             for var in m.map:
                 n = len(var.od) // 8
                 if offset + n > len(data):
                     return
-                self.node.set_data(var.index, var.subindex, bytes(data[offset:offset + n]))
+                parts.append((var.index, var.subindex, bytes(data[offset:offset + n])))
                 offset += n
+            # the PDO's objects arrive together (CiA 301): the controlword acts last, on the
+            # target that came with it in the same frame
+            for index, subindex, part in sorted(parts, key=lambda p: p[0] == 0x6040):
+                self.node.set_data(index, subindex, part)
         return on_message
 
     def on_sync(self) -> None:
