@@ -213,3 +213,16 @@ def test_one_rpdo_with_a_new_target_and_the_set_point_edge_takes_that_target(arm
     assert wait_for(lambda: node.sdo[0x6041].raw & 0x1000)        # acknowledged
     assert wait_for(lambda: node.sdo[0x6064].raw == 40_000 and node.sdo[0x6041].raw & 0x0400)
     assert mock.drives[0].raw(0x607A) == 40_000
+
+
+def test_quick_stop_ends_in_switch_on_disabled(arm) -> None:
+    """CiA 402: quick stop (0x0B) from Operation enabled → Quick stop active, and with the quick
+    stop option code 0x605A = 2 (the default) → Switch on disabled once stopped (transition 12);
+    enable operation does not return from it (transition 16 is for codes 5-8 only)."""
+    _, _, net, _ = arm
+    node = net.add_node(2, str(eds_path()))
+    enable(node)
+    node.sdo[0x6040].raw = 0x0B
+    assert wait_for(lambda: node.sdo[0x6041].raw & 0x4F == 0x40)
+    node.sdo[0x6040].raw = 0x0F
+    assert node.sdo[0x6041].raw & 0x4F == 0x40

@@ -343,7 +343,8 @@ class MockDrive:
             if st in ("ready_to_switch_on", "operation_enabled", "switched_on"):
                 self._set_state("switched_on")
         elif cw & 0x8F == 0x0F:  # enable operation
-            if st in ("switched_on", "ready_to_switch_on", "operation_enabled", "quick_stop_active"):
+            if st in ("switched_on", "ready_to_switch_on", "operation_enabled") or (
+                    st == "quick_stop_active" and 5 <= self.raw(0x605A) <= 8):  # 16: codes 5-8 only
                 self._set_state("operation_enabled")
         if self.state != "operation_enabled" or self.mode != 1:
             return
@@ -658,6 +659,8 @@ class Cia402ArmMock:
     def _update(self, now: float) -> None:
         for d in self.drives:
             d._advance(now)
+            if d.state == "quick_stop_active" and not d.moving and not 5 <= d.raw(0x605A) <= 8:
+                d.state = "switch_on_disabled"  # CiA 402 transition 12: quick stop option code 0-4
         q = np.array([a.to_rad(d.position) for a, d in zip(self.axes, self.drives, strict=True)])
         try:
             self.cell.robot.set_joints(q)
