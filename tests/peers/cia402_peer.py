@@ -59,8 +59,8 @@ CiA 402 (drive profile):
   for 0x6068 ms, or at rest after halt; bit 8 halt stops on 0x6084 (halt option code 0x605D =
   1) and stays in Operation enabled, its release resumes the set-point; software position
   limits 0x607D clamp a set-point (bit 11 internal limit active); following error window /
-  time 0x6065 / 0x6066 (the motion is ideal, so never exceeded unless ``lag_counts`` injects a
-  lag).
+  time 0x6065 / 0x6066 are stored (the driver does not write them) and never exceeded: the
+  motion is ideal, position actual = position demand.
 
 ``log`` records what arrived and what it did, in order: ``("nmt", node, command, old, new)``,
 ``("controlword", node, cw, old_state, new_state)``, ``("halt", node)`` (bit 8 rising),
@@ -234,7 +234,6 @@ class Drive:
     hb_next: float = 0.0
     hb_last: dict[int, float] = field(default_factory=dict)   # producer -> last heartbeat (wall)
     armed: tuple[int, float] | None = None
-    lag_counts: int = 0
 
     def __post_init__(self) -> None:
         self.od = _dictionary(self.node, consumer=self.consumer)
@@ -249,8 +248,7 @@ class Drive:
         if index == 0x6041:
             od[(0x6041, 0)].value = self.statusword()
         elif index in (0x6064, 0x6062):
-            od[(index, 0)].value = round(self.pos) - (self.lag_counts if self.vel else 0)
-            od[(0x6062, 0)].value = round(self.pos)
+            od[(0x6064, 0)].value = od[(0x6062, 0)].value = round(self.pos)
         elif index == 0x606C:
             od[(0x606C, 0)].value = round(self.vel)
         elif index == 0x6061:
