@@ -343,7 +343,8 @@ class MockDrive:
             if st in ("ready_to_switch_on", "operation_enabled", "switched_on"):
                 self._set_state("switched_on")
         elif cw & 0x8F == 0x0F:  # enable operation
-            if st in ("switched_on", "ready_to_switch_on", "operation_enabled", "quick_stop_active"):
+            if st in ("switched_on", "ready_to_switch_on", "operation_enabled") or (
+                    st == "quick_stop_active" and 5 <= self.raw(0x605A) <= 8):  # 16: codes 5-8 only
                 self._set_state("operation_enabled")
         if self.state != "operation_enabled" or self.mode != 1:
             return
@@ -469,13 +470,17 @@ class MockDrive:
         def on_message(can_id: int, data: bytes, timestamp: float) -> None:
             if self.dead or self.node.nmt.state != "OPERATIONAL":
                 return
-            offset = 0
+            offset, parts = 0, []
             for var in m.map:
                 n = len(var.od) // 8
                 if offset + n > len(data):
                     return
-                self.node.set_data(var.index, var.subindex, bytes(data[offset:offset + n]))
+                parts.append((var.index, var.subindex, bytes(data[offset:offset + n])))
                 offset += n
+            # the PDO's objects arrive together (CiA 301): the controlword acts last, on the
+            # target that came with it in the same frame
+            for index, subindex, part in sorted(parts, key=lambda p: p[0] == 0x6040):
+                self.node.set_data(index, subindex, part)
         return on_message
 
     def on_sync(self) -> None:
@@ -654,6 +659,8 @@ class Cia402ArmMock:
     def _update(self, now: float) -> None:
         for d in self.drives:
             d._advance(now)
+            if d.state == "quick_stop_active" and not d.moving and not 5 <= d.raw(0x605A) <= 8:
+                d.state = "switch_on_disabled"  # CiA 402 transition 12: quick stop option code 0-4
         q = np.array([a.to_rad(d.position) for a, d in zip(self.axes, self.drives, strict=True)])
         try:
             self.cell.robot.set_joints(q)
