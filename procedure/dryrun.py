@@ -129,9 +129,27 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
     return mp
 
 
-def default_out_dir(cfg: RunConfig) -> Path:
+#: Run folders this process made (:func:`default_out_dir`): a refusal removes them again.
+_MADE: set[Path] = set()
+
+
+def default_out_dir(cfg: RunConfig, *, prefix: str = "") -> Path:
+    """A new run folder ``runs/<prefix><config>-<time>``, made here and exclusively (``os.mkdir``):
+    two commands started in the same second get ``…-<time>`` and ``…-<time>-2`` (then -3, …),
+    never one folder. The one place that names default run folders (run, dry-run, check)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{Path(cfg.path).stem}-{stamp}"
+    base = Path("runs") / f"{prefix}{Path(cfg.path).stem}-{stamp}"
+    base.parent.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while True:
+        path = base if n == 1 else base.with_name(f"{base.name}-{n}")
+        try:
+            os.mkdir(path)
+        except FileExistsError:
+            n += 1
+            continue
+        _MADE.add(path.resolve())
+        return path
 
 
 @contextlib.contextmanager
@@ -164,7 +182,7 @@ def leave_nothing_on_refusal(out_dir: str | Path) -> Iterator[None]:
     holding only ``mocks.log`` would look like a run. A folder that existed before keeps what it
     had (only the mocks.log this attempt made is removed)."""
     out = Path(out_dir)
-    existed = out.exists()
+    existed = out.exists() and out.resolve() not in _MADE  # a default folder made for this run
     log_existed = (out / "mocks.log").exists()
     try:
         yield

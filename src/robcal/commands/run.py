@@ -109,7 +109,7 @@ def _cell_truth(cfg: Any) -> Any:
 def _dry_run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import default_out_dir, dry_run
+    from robcal.procedure.dryrun import default_out_dir, dry_run, leave_nothing_on_refusal
     from robcal.procedure.journal import refuse_foreign_resume
     from robcal.procedure.session import JOURNAL
 
@@ -120,8 +120,9 @@ def _dry_run(args: argparse.Namespace) -> int:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "dry-run", cfg.sha256)
     out = Path(args.out) if args.out else default_out_dir(cfg)
-    report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
-                              subscribers=stop_recorders(args, "calibration", cfg.name, out))
+    with leave_nothing_on_refusal(out):
+        report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
+                                  subscribers=stop_recorders(args, "calibration", cfg.name, out))
     for line in summary:
         print(line)
     print(f"report: {report}")
@@ -263,7 +264,7 @@ def _check(args: argparse.Namespace) -> int:
         load_calibration,
     )
     from robcal.procedure.config import load_config, refuse_placeholders
-    from robcal.procedure.dryrun import leave_nothing_on_refusal, mocked
+    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
     from robcal.procedure.session import JOURNAL, execute
 
@@ -282,8 +283,7 @@ def _check(args: argparse.Namespace) -> int:
         if not args.out:
             raise ConfigError("robcal check --resume: give the folder to continue with --out DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "check", cfg.sha256, dry_run=args.dry_run)
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"check-{Path(cfg.path).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else default_out_dir(cfg, prefix="check-")
     hint = resume_command("check", out, config=cfg.path, calibration=args.calibration,
                           dry_run=args.dry_run)
     prov = {"check": True, "calibration": str(args.calibration)}
