@@ -226,6 +226,8 @@ def mock_stop_reasons(log_path: str | Path, *, since: float = 0.0) -> list[str]:
 def explain_mock_stop(out_dir: str | Path, exc: RobcalError, since: float) -> RobcalError:
     """A run stopped by a fault while the mocks ran: journal what the mock devices said about it
     and return the error with the mock's reason appended (the driver's own text kept)."""
+    if getattr(exc, "signum", None) is not None:  # runner.RunInterrupted: a signal, not a mock fault
+        return exc
     reasons = mock_stop_reasons(Path(out_dir) / "mocks.log", since=since)
     if not reasons:
         return exc

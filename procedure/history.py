@@ -570,7 +570,8 @@ def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
 # ---- a run that stopped: a subscriber to the runner's records ------------------------------------
 class StopRecorder:
     """Records a run or check that a device fault (or the operator) stopped, so an unattended
-    check that never finished still shows in the history (exit code 3, or 130 when aborted).
+    check that never finished still shows in the history (exit code 3 for a device fault, 130 /
+    143 when SIGINT / SIGTERM interrupted it).
 
     A subscriber to the runner's records (``execute(..., subscribers=[StopRecorder(...)])``): it
     counts the faults (beam breaks, retries) and, on a ``stop`` record that is not ``completed``,
@@ -587,7 +588,7 @@ class StopRecorder:
         kind = record.get("type")
         if kind == "fault":
             self.faults.append({k: record.get(k) for k in ("seq", "during", "error", "message")})
-        elif kind == "stop" and record.get("reason") in ("stopped", "aborted"):
+        elif kind == "stop" and record.get("reason") in ("stopped", "interrupted", "aborted"):
             self.stored, self.message = self.store(record)
 
     def store(self, stop: dict[str, Any]) -> tuple[bool, str]:
@@ -599,17 +600,27 @@ class StopRecorder:
             start = dict(read_journal(jpath).start or {})
         except (RobcalError, OSError):
             pass
-        aborted = stop.get("reason") == "aborted"
+        reason = stop.get("reason")
+        interrupted = reason in ("interrupted", "aborted")
+        sig = str(stop.get("signal") or "SIGINT")
+        exit_code = int(stop.get("exit_code") or 130) if interrupted else 3
         utc = _utc_now()
-        msg = str(stop.get("message") or stop.get("reason"))
+        msg = str(stop.get("message") or reason)
+        if reason == "interrupted":
+            verdict = f"interrupted ({sig}): the robot was stopped; resumable"
+        elif reason == "aborted":
+            verdict = f"aborted ({sig} twice): stopped at once; resumable"
+        else:
+            verdict = f"device fault: {msg}"
         rec = {
             "uid": "stop:" + hashlib.sha256(f"{self.out_dir.resolve()}|{utc}|{msg}".encode()).hexdigest(),
             "kind": self.kind, "cell": self.cell, "utc": utc, "source": "stopped",
             "robcal_version": __version__, "config_path": start.get("config_path"),
             "config_sha256": start.get("config_sha256"), "run_dir": str(self.out_dir.resolve()),
-            "devices": start.get("devices"), "passed": None, "exit_code": 130 if aborted else 3,
-            "verdict": ("aborted by the operator" if aborted else f"device fault: {msg}")[:500],
-            "data": {"stop": {k: stop.get(k) for k in ("reason", "message")}, "faults": self.faults[-50:],
+            "devices": start.get("devices"), "passed": None, "exit_code": exit_code,
+            "verdict": verdict[:500],
+            "data": {"stop": {k: stop.get(k) for k in ("reason", "signal", "message")},
+                     "faults": self.faults[-50:],
                      "resumable": True},
         }
         try:

@@ -18,8 +18,9 @@ are not journaled. A resume replays the journal up to its last checkpoint
 - a robot fault or timeout while moving or settling: command the stop, journal it, raise
   :class:`RunStopped` (the journal stays resumable); the driver's error says whether the stop
   arrived (Modbus: "stopped, confirmed", "stop sent, not confirmed" or "could not send the stop");
-- Ctrl-C: the first stops the robot and ends the run cleanly at once (resumable); a second one
-  while stopping aborts immediately.
+- Ctrl-C (SIGINT) or SIGTERM: the first stops the robot and ends the run cleanly at once
+  (:class:`RunInterrupted`: a ``stop`` record with reason ``interrupted`` and the signal, exit
+  130 / 143, resumable); a second one while stopping aborts immediately (reason ``aborted``).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Measurement, Tracker
-from robcal.errors import BeamBrokenError, ConfigError, NoTargetError, RobcalError
+from robcal.errors import BeamBrokenError, ConfigError, NoTargetError, RobcalError, Terminated
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState
 from robcal.procedure.plans import Plan
@@ -62,6 +63,17 @@ class RunStopped(RobcalError):
     command: ``robcal run --resume``, ``robcal dry-run ... --resume`` or ``robcal check ... --resume``)."""
 
     exit_code = 3
+
+
+class RunInterrupted(RunStopped):
+    """The operator (SIGINT, Ctrl-C) or the system (SIGTERM) interrupted the run: the robot was
+    told to stop, the journal is resumable; exit 128 + the signal (130, 143)."""
+
+    def __init__(self, message: str, signum: int = signal.SIGINT) -> None:
+        super().__init__(message)
+        self.signum = int(signum)
+        self.signal_name = signal.Signals(signum).name
+        self.exit_code = 128 + self.signum
 
 
 Record = dict[str, Any]
@@ -159,6 +171,7 @@ class Runner:
         self.seq = 0
         self.points: list[MeasuredPoint] = []
         self._interrupts = 0
+        self._signum = int(signal.SIGINT)  # the signal that interrupted the run
         self._last_seen_tracker_mm: np.ndarray | None = None
         self._settled: dict[str, Any] | None = None
         self._acquired = False
@@ -192,40 +205,54 @@ class Runner:
 
     # ---- signal handling ------------------------------------------------------------------
     def _on_sigint(self, signum: int, frame: FrameType | None) -> None:
+        """SIGINT and SIGTERM: stop the robot, end the run at the next step (resumable)."""
         self._interrupts += 1
+        if self._interrupts == 1:
+            self._signum = int(signum)
         if self._interrupts >= 2:
-            raise KeyboardInterrupt
-        log.warning("interrupt: stopping the robot; press Ctrl-C again to abort at once")
+            raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+        log.warning("%s: stopping the robot; press Ctrl-C again to abort at once",
+                    signal.Signals(signum).name)
         try:
             self.robot.stop()
         except Exception:
             log.exception("robot stop failed")
 
+    def _interrupted(self) -> RunInterrupted:
+        who = "the operator" if self._signum == signal.SIGINT else "the system"
+        return RunInterrupted(f"interrupted by {who} ({signal.Signals(self._signum).name}); the robot "
+                              f"was told to stop; resume with {self.resume_hint}", self._signum)
+
     def _check_interrupt(self) -> None:
         if self._interrupts:
-            raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}")
+            raise self._interrupted()
 
     # ---- main loop ------------------------------------------------------------------------
     def run(self, plan: Plan) -> list[MeasuredPoint]:
         """Set the tracker up, execute the plan, journal the robot link's statistics at the end
         (also when the run stops)."""
         self._prepare_tracker()
-        installed = False
+        prev: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
-            prev = signal.signal(signal.SIGINT, self._on_sigint)
-            installed = True
+            prev = {sig: signal.signal(sig, self._on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             return self._run(plan)
+        except RunInterrupted as exc:
+            self.emit({"type": "stop", "reason": "interrupted", "signal": exc.signal_name,
+                       "exit_code": exc.exit_code, "message": str(exc)})
+            raise
         except RunStopped as exc:
             self.emit({"type": "stop", "reason": "stopped", "message": str(exc)})
             raise
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             self._safe_stop()
-            self.emit({"type": "stop", "reason": "aborted"})
+            name = getattr(exc, "signal_name", signal.Signals(self._signum).name)
+            self.emit({"type": "stop", "reason": "aborted", "signal": name,
+                       "exit_code": getattr(exc, "exit_code", 130)})
             raise
         finally:
-            if installed:
-                signal.signal(signal.SIGINT, prev)
+            for sig, handler in prev.items():
+                signal.signal(sig, handler)
             self._journal_link_stats()
             self.emit({"type": "end"})
 
@@ -350,7 +377,7 @@ class Runner:
             self.emit({"type": "fault", "seq": seq, "during": what,
                                  "error": type(exc).__name__, "message": str(exc)})
             if self._interrupts:
-                raise RunStopped(f"interrupted by the operator; resume with {self.resume_hint}") from exc
+                raise self._interrupted() from exc
             # the driver's error says whether its stop arrived; the runner only commanded one
             raise RunStopped(f"robot {what} failed at step {seq}: {exc}; a stop was commanded and "
                              f"the journal is resumable ({self.resume_hint})") from exc

@@ -95,3 +95,65 @@ def test_a_refused_run_leaves_no_default_folder(tmp_path, capsys, monkeypatch):
     bad.write_text("{}")
     assert main(["check", str(CFG), "--calibration", str(bad), "--quiet", "--no-db"]) == 2
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+# ---- 2: SIGINT / SIGTERM: stop, journal, record, 130 / 143, resumable --------------------------
+def _journal(d: Path) -> list[dict]:
+    return [json.loads(line) for line in (d / "journal.jsonl").read_text().splitlines()]
+
+
+def test_sigint_is_an_interrupted_check_exit_130_recorded_and_resumable(tmp_path, fakes, capsys):
+    cal, out, db = _calibration(tmp_path), tmp_path / "chk", tmp_path / "h.sqlite"
+    fakes["signum"] = signal.SIGINT
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(out), "--quiet",
+               "--db", str(db)])
+    _, err = capsys.readouterr()
+    assert rc == 130, err
+    assert "device fault" not in err and "--resume" in err and "Traceback" not in err
+    assert fakes["robot"].stops >= 1  # the robot was told to stop
+    stops = [r for r in _journal(out) if r["type"] == "stop"]
+    assert stops and stops[-1]["reason"] == "interrupted" and stops[-1]["signal"] == "SIGINT"
+    with History(str(db)) as h:
+        rows = h.rows()
+    assert len(rows) == 1 and rows[0]["exit_code"] == 130 and "SIGINT" in rows[0]["verdict"]
+    assert "device fault" not in rows[0]["verdict"]
+    fakes["signum"] = None
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(out), "--quiet",
+               "--db", str(db), "--resume"])
+    assert rc == 0, capsys.readouterr().err
+
+
+_CHILD = textwrap.dedent("""
+    import signal, sys
+    sys.path.insert(0, {tests!r})
+    from procedure_fakes import FakeRobot
+    from test_check_records import SignallingTracker
+    from robcal.procedure import session
+    from robcal.cli import main
+
+    def build(cfg):
+        robot = FakeRobot(cfg.safety)
+        return SignallingTracker(robot, signal.SIGTERM), robot
+
+    session.build_devices = build
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_sigterm_stops_journals_and_records_the_check_exit_143(tmp_path):
+    cal, out, db = _calibration(tmp_path), tmp_path / "chk", tmp_path / "h.sqlite"
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD.format(tests=str(HERE)))
+    p = subprocess.run([sys.executable, str(script), "check", str(CFG), "--calibration", str(cal),
+                        "--out", str(out), "--quiet", "--db", str(db)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 143, p.stderr
+    assert "Traceback" not in p.stderr and "--resume" in p.stderr
+    recs = _journal(out)
+    assert any(r["type"] == "done" for r in recs)  # it had measured
+    stops = [r for r in recs if r["type"] == "stop"]
+    assert stops and stops[-1]["reason"] == "interrupted" and stops[-1]["signal"] == "SIGTERM"
+    with History(str(db)) as h:
+        rows = h.rows()
+    assert len(rows) == 1 and rows[0]["exit_code"] == 143
+    assert json.loads(rows[0]["data"])["resumable"] is True

@@ -182,7 +182,7 @@ def test_first_ctrl_c_stops_the_robot_and_ends_resumably(tmp_path) -> None:
         execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
     assert robot.stops >= 1 and robot.moves == 6  # stopped at once, no further move
     state = read_journal(tmp_path / "run/journal.jsonl")
-    assert state.stops[-1]["reason"] == "stopped"
+    assert state.stops[-1]["reason"] == "interrupted" and state.stops[-1]["signal"] == "SIGINT"
     r2 = FakeRobot(cfg.safety)
     out = execute(cfg, tmp_path / "run", tracker=FakeTracker(r2), robot=r2, resume=True, quiet=True)
     assert len(out.points) == N_POINTS

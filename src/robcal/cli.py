@@ -72,8 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RobcalError as exc:
         print(f"robcal: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("robcal: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # a second Ctrl-C, or SIGTERM outside the runner (Terminated)
+        print(f"robcal: interrupted ({getattr(exc, 'signal_name', 'SIGINT')})", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 130))
     except BrokenPipeError:
         return 0

@@ -9,7 +9,8 @@ Exit codes (``exit_code``, the same for every command): 2 bad input (configurati
 data file, a target outside the safety envelope), 3 a device fault (a device answered with an
 error, did not answer, dropped its link or broke its protocol: :class:`DeviceError` and its
 robot and tracker faults, :class:`DeviceTimeoutError`, :class:`ConnectionLostError`,
-:class:`ProtocolError`); ``robcal check`` adds 4 (recalibrate), Ctrl-C is 130.
+:class:`ProtocolError`); ``robcal check`` adds 4 (recalibrate); an interrupted command exits
+128 + the signal: 130 for Ctrl-C (SIGINT), 143 for SIGTERM.
 """
 
 
@@ -17,6 +18,14 @@ from __future__ import annotations
 
 #: a device fault: the exit code of every error a device caused (not the input)
 EXIT_DEVICE_FAULT = 3
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, delivered as an interrupt to the main thread (a scheduler or systemd stopping a
+    run or check): handled like Ctrl-C, exit 143 instead of 130."""
+
+    signal_name = "SIGTERM"
+    exit_code = 143
 
 
 class RobcalError(Exception):

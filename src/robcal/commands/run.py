@@ -13,6 +13,35 @@ from robcal.commands.history import add_db_argument, record, stop_recorders
 from robcal.errors import RobcalError
 
 
+def terminable(func: Any) -> Any:
+    """While a run, dry-run or check command runs, SIGTERM arrives in the main thread as an
+    interrupt (:class:`robcal.errors.Terminated`, exit 143) instead of ending the process with no
+    cleanup: the runner then stops the robot and journals the stop like Ctrl-C (procedure/runner.py),
+    and outside the runner the mocks and the folder of a refused command are cleaned up."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(args: argparse.Namespace) -> Any:
+        import signal
+        import threading
+
+        from robcal.errors import Terminated
+
+        if threading.current_thread() is not threading.main_thread():
+            return func(args)
+
+        def _raise(signum: int, frame: Any) -> None:
+            raise Terminated
+
+        prev = signal.signal(signal.SIGTERM, _raise)
+        try:
+            return func(args)
+        finally:
+            signal.signal(signal.SIGTERM, prev)
+
+    return wrapper
+
+
 def register(sub: Any, mock_sub: Any) -> None:
     p = sub.add_parser("run", help="run the calibration procedure on real devices",
                        description="Run the calibration procedure configured in CONFIG against "
@@ -25,7 +54,7 @@ def register(sub: Any, mock_sub: Any) -> None:
                         "the one the journal names)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_db_argument(p)
-    p.set_defaults(func=_run)
+    p.set_defaults(func=terminable(_run))
 
     d = sub.add_parser("dry-run", help="run the same procedure against the mock devices",
                        description="Start the configured mocks on loopback (one simulated cell, "
@@ -36,7 +65,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     add_db_argument(d)
-    d.set_defaults(func=_dry_run)
+    d.set_defaults(func=terminable(_dry_run))
     register_report(sub)
     register_check(sub)
 
@@ -198,7 +227,7 @@ def register_check(sub: Any) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the outcome as one JSON object (for a plant's MES) instead of text")
     add_db_argument(p)
-    p.set_defaults(func=_check)
+    p.set_defaults(func=terminable(_check))
 
 
 @contextlib.contextmanager
