@@ -32,8 +32,10 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import sqlite3
 import time
+import urllib.parse
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -128,22 +130,101 @@ def default_url(near: str | Path | None = None) -> str:
     return str(base / DEFAULT_NAME)
 
 
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
+_SECRET_KEYS = ("password", "sslpassword", "passfile")
+URL_FORMS = "a path, sqlite:///ABS/PATH, sqlite:REL/PATH or postgresql://USER@HOST/DB"
+
+
+def parse_url(url: str) -> tuple[str, str]:
+    """``--db URL`` → (``"sqlite"``, the file's path) or (``"postgresql"``, the URL), before
+    anything opens it; anything else is a :class:`ConfigError` naming the forms:
+
+    - a plain path (``runs/history.sqlite``), ``sqlite:REL/PATH`` (relative to the working folder),
+      ``sqlite:///ABS/PATH`` (absolute; ``sqlite:////ABS/PATH`` too);
+    - ``postgresql://…`` or ``postgres://…`` (a libpq URL).
+
+    Refused: another scheme (``mysql://``), a libpq keyword string (``host=… dbname=…``: write it
+    as a URL), ``sqlite://NAME`` (a host part: SQLite has none; today's meaning would be
+    ``/NAME``), a SQLite URL with no path."""
+    shown = describe_url(url)
+    u = url.strip()
+    if not u:
+        raise ConfigError(f"--db {url!r}: empty; expected {URL_FORMS}")
+    m = _SCHEME.match(u)
+    if m and len(m.group(1)) > 1:  # a one-letter "scheme" would be a Windows drive
+        scheme = m.group(1).lower()
+        if scheme in ("postgresql", "postgres"):
+            if not u[len(scheme) + 1:].startswith("//"):
+                raise ConfigError(f"--db {shown!r}: expected postgresql://USER@HOST/DB")
+            return "postgresql", u
+        if scheme != "sqlite":
+            raise ConfigError(f"--db {shown!r}: unknown scheme {scheme + '://'!r}; expected {URL_FORMS}")
+        rest = u[len("sqlite:"):]
+        if rest.startswith("//"):
+            path = rest[2:]
+            if not path.startswith("/"):
+                raise ConfigError(f"--db {shown!r}: sqlite:// with a host part ({path.split('/')[0]!r});"
+                                  f" expected sqlite:///ABS/PATH or sqlite:REL/PATH")
+            path = "/" + path.lstrip("/")
+        else:
+            path = rest
+        if not path.strip("/"):
+            raise ConfigError(f"--db {shown!r}: no file path; expected {URL_FORMS}")
+        return "sqlite", path
+    if re.match(r"^\w+\s*=", u):
+        raise ConfigError(f"--db {shown!r}: a libpq keyword string is not accepted; write it as a URL "
+                          "(postgresql://USER@HOST:PORT/DB?sslmode=…)")
+    return "sqlite", u
+
+
+def check_url(url: str, *, write: bool = True) -> tuple[str, str]:
+    """:func:`parse_url`, and for a SQLite file that will be written: its folder can be made
+    and written (checked before a run or check starts, so a finished check never fails to be
+    stored for it). Errors name the URL (exit 2)."""
+    kind, target = parse_url(url)
+    if kind != "sqlite" or not write:
+        return kind, target
+    shown = describe_url(url)
+    p = Path(target)
+    if p.is_dir():
+        raise ConfigError(f"--db {shown!r}: {p} is a folder; expected a database file")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"--db {shown!r}: {parent} is not a folder (a regular file is in the path)")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(f"--db {shown!r}: {p if p.exists() else parent} is not writable")
+    return kind, target
+
+
 def describe_url(url: str) -> str:
-    """The URL without a password, for messages."""
-    if "://" in url and "@" in url.split("://", 1)[1]:
-        scheme, rest = url.split("://", 1)
-        cred, host = rest.rsplit("@", 1)
-        return f"{scheme}://{cred.split(':', 1)[0]}@{host}"
-    return url
+    """The URL without a password (the userinfo's, and ``password=`` in the query string), for
+    messages."""
+    out = url
+    if "://" in out and "@" in out.split("://", 1)[1].split("/", 1)[0]:
+        scheme, rest = out.split("://", 1)
+        netloc, sep, tail = rest.partition("/")
+        cred, host = netloc.rsplit("@", 1)
+        out = f"{scheme}://{cred.split(':', 1)[0]}@{host}{sep}{tail}"
+    keys = "|".join(_SECRET_KEYS)
+    out = re.sub(rf"(?i)([?&]({keys})=)[^&#]*", r"\1***", out)
+    return re.sub(rf"(?i)(\b({keys})\s*=\s*)('[^']*'|\S+)", r"\1***", out)
 
 
 class History:
     """One open history database. Use as a context manager or call :meth:`close`."""
 
-    def __init__(self, url: str, *, migrate: bool = True, target_version: int | None = None) -> None:
+    def __init__(self, url: str, *, migrate: bool = True, target_version: int | None = None,
+                 readonly: bool = False) -> None:
+        """``readonly``: for reading (``robcal history``): never creates, migrates or writes (a
+        SQLite file opened ``mode=ro``, a PostgreSQL session READ ONLY), so a reader never waits
+        behind a writer; a database that does not exist is an error."""
         self.url = url
         self._where = describe_url(url)
-        if url.startswith(("postgresql://", "postgres://")):
+        self.readonly = readonly
+        kind, target = parse_url(url)
+        if kind == "postgresql":
             self.dialect = _PG
             try:
                 import psycopg
@@ -152,26 +233,51 @@ class History:
                                    "'robcal[postgres]')") from exc
             try:
                 self._conn: Any = psycopg.connect(url, autocommit=True, connect_timeout=10)
+                if readonly:
+                    self._conn.execute("SET SESSION CHARACTERISTICS AS TRANSACTION READ ONLY")
             except psycopg.Error as exc:
-                raise HistoryError(f"{self._where}: cannot connect: {_one_line(exc)}") from exc
+                raise HistoryError(f"{self._where}: cannot connect: "
+                                   f"{describe_url(_one_line(exc))}") from exc
             self._errors: tuple[type[BaseException], ...] = (psycopg.Error,)
         else:
             self.dialect = _SQLITE
-            path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else (
-                url[len("sqlite:"):] if url.startswith("sqlite:") else url)
-            if not path:
-                raise ConfigError(f"history database {url!r}: expected sqlite:///PATH, a path or "
-                                  "postgresql://…")
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            path = Path(target)
             try:
-                self._conn = sqlite3.connect(path, timeout=60.0, isolation_level=None)
-                self._conn.execute("PRAGMA busy_timeout = 60000")
-                self._wal()
+                if readonly:
+                    if not path.is_file():
+                        raise HistoryError(f"{self._where}: no such history database"
+                                           + (" (a folder)" if path.is_dir() else ""))
+                    uri = "file:" + urllib.parse.quote(str(path.resolve())) + "?mode=ro"
+                    self._conn = sqlite3.connect(uri, uri=True, timeout=60.0, isolation_level=None)
+                    self._conn.execute("PRAGMA busy_timeout = 60000")
+                else:
+                    check_url(url)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    self._conn = sqlite3.connect(path, timeout=60.0, isolation_level=None)
+                    self._conn.execute("PRAGMA busy_timeout = 60000")
+                    self._wal()
             except sqlite3.Error as exc:
                 raise HistoryError(f"{self._where}: cannot open: {exc}") from exc
+            except OSError as exc:
+                raise HistoryError(f"{self._where}: cannot open: {exc.strerror or exc}") from exc
             self._errors = (sqlite3.Error,)
-        if migrate:
+        if readonly:
+            self._check_readable()
+        elif migrate:
             self.migrate(target_version)
+
+    def _check_readable(self) -> None:
+        """A reader's schema check, without a write transaction."""
+        try:
+            rows = self._query("SELECT version FROM robcal_schema")
+        except HistoryError as exc:
+            self.close()
+            raise HistoryError(f"{self._where}: not a robcal history database ({exc})") from None
+        current = _schema_version(rows[0][0] if rows else 0, self._where)
+        if current > SCHEMA_VERSION:
+            self.close()
+            raise HistoryError(f"{self._where}: schema version {current} was written by a newer "
+                               f"robcal (this one knows up to {SCHEMA_VERSION}); upgrade robcal")
 
     def _wal(self, timeout_s: float = 60.0) -> None:
         """WAL journal (persistent in the file): readers never block the writer; a second writer
@@ -239,7 +345,7 @@ class History:
             rows = self._query("SELECT version FROM robcal_schema")
         except HistoryError:  # no schema table yet (autocommit: nothing to roll back)
             return 0
-        return int(rows[0][0]) if rows else 0
+        return _schema_version(rows[0][0], self._where) if rows else 0
 
     def migrate(self, target: int | None = None) -> int:
         """Bring the schema to ``target`` (default the newest); returns the version reached."""
@@ -251,7 +357,7 @@ class History:
             cur.execute("CREATE TABLE IF NOT EXISTS robcal_schema (version INTEGER NOT NULL)")
             cur.execute("SELECT version FROM robcal_schema")
             row = cur.fetchone()
-            current = int(row[0]) if row else 0
+            current = _schema_version(row[0], self._where) if row else 0
             if row is None:
                 cur.execute("INSERT INTO robcal_schema (version) VALUES (0)")
             if current > SCHEMA_VERSION:
@@ -329,6 +435,19 @@ class History:
 
     def cells(self) -> list[str]:
         return [r[0] for r in self._query("SELECT DISTINCT cell FROM records ORDER BY cell")]
+
+
+def _schema_version(v: Any, where: str) -> int:
+    """``robcal_schema.version`` as an int, or a one-line error (a hand-edited or foreign table)."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        try:
+            if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+                return int(v)
+        except ValueError:
+            pass
+        raise HistoryError(f"{where}: robcal_schema.version is {v!r:.40}, not an integer: not a "
+                           "database robcal wrote (or it was edited)")
+    return v
 
 
 def _one_line(exc: BaseException) -> str:

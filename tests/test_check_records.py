@@ -157,3 +157,89 @@ def test_sigterm_stops_journals_and_records_the_check_exit_143(tmp_path):
         rows = h.rows()
     assert len(rows) == 1 and rows[0]["exit_code"] == 143
     assert json.loads(rows[0]["data"])["resumable"] is True
+
+
+# ---- 3: --db URLs are parsed first; readers never create a database ---------------------------
+@pytest.mark.parametrize("url", ["mysql://u@h/db", "host=plant-db dbname=robcal",
+                                 "sqlite://relative.sqlite", "sqlite:///", "sqlite:", ""])
+def test_a_bad_db_url_is_refused_before_any_motion(tmp_path, fakes, capsys, monkeypatch, url):
+    monkeypatch.chdir(tmp_path)
+    cal = _calibration(tmp_path)
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(tmp_path / "c"),
+               "--quiet", "--db", url])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "robot" not in fakes and not (tmp_path / "c").exists()  # nothing moved
+    assert "Traceback" not in err and "--db" in err
+    assert not Path("/relative.sqlite").exists()
+
+
+@pytest.mark.parametrize("form", ["plain", "sqlite:///abs", "sqlite:rel"])
+def test_the_sqlite_url_forms(tmp_path, monkeypatch, form):
+    from robcal.procedure.history import parse_url
+
+    monkeypatch.chdir(tmp_path)
+    url = {"plain": "h.sqlite", "sqlite:///abs": f"sqlite://{tmp_path}/h.sqlite",
+           "sqlite:rel": "sqlite:h.sqlite"}[form]
+    assert parse_url(url) == ("sqlite", str(tmp_path / "h.sqlite") if form == "sqlite:///abs"
+                              else "h.sqlite")
+    with History(url) as db:
+        db.add({"uid": "x", "kind": "check", "cell": "c", "utc": "2026-01-01T00:00:00Z"})
+    assert (tmp_path / "h.sqlite").exists()
+    assert parse_url("postgresql://u@h/db")[0] == "postgresql"
+
+
+def test_reading_the_history_never_creates_a_database(tmp_path, capsys):
+    typo = tmp_path / "histroy.sqlite"
+    for extra in ([], ["--json"], ["--csv"], ["--report", str(tmp_path / "r.html")]):
+        rc = main(["history", "--db", str(typo), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and "no such history database" in err, err
+    assert not typo.exists() and not (tmp_path / "r.html").exists()
+
+
+def test_a_password_in_the_query_string_is_redacted():
+    from robcal.procedure.history import describe_url
+
+    assert "s3cret" not in describe_url("postgresql://u:s3cret@h/db")
+    d = describe_url("postgresql://u@h/db?sslmode=require&password=s3cret")
+    assert "s3cret" not in d and "sslmode=require" in d and "password=" in d
+
+
+# ---- 4: readers never write: no wait behind a writer ------------------------------------------
+def test_a_reader_does_not_wait_behind_a_writer(tmp_path, capsys):
+    import sqlite3
+    import threading
+
+    db = tmp_path / "h.sqlite"
+    with History(str(db)) as h:
+        h.add({"uid": "x", "kind": "check", "cell": "c", "utc": "2026-01-01T00:00:00Z"})
+        assert h._query("PRAGMA journal_mode")[0][0] == "wal"
+    writer = sqlite3.connect(db, isolation_level=None)
+    writer.execute("BEGIN IMMEDIATE")  # a check recording its row
+    result: dict = {}
+    t = threading.Thread(target=lambda: result.update(rc=main(["history", "--db", str(db), "--json"])))
+    try:
+        t.start()
+        t.join(10.0)
+        assert not t.is_alive(), "the reader waited for the writer's lock"
+    finally:
+        writer.execute("ROLLBACK")
+        writer.close()
+        t.join()
+    assert result["rc"] == 0
+    assert json.loads(capsys.readouterr().out)[0]["uid"] == "x"
+    before = db.stat().st_mtime_ns
+    assert main(["history", "--db", f"sqlite:{db}"]) == 0
+    assert db.stat().st_mtime_ns == before
+
+
+# ---- 6 (the database part): a --db that cannot be written is refused before the check ----------
+def test_a_db_under_a_regular_file_is_refused_before_the_check(tmp_path, fakes, capsys):
+    (tmp_path / "file").write_text("x")
+    cal = _calibration(tmp_path)
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(tmp_path / "c"),
+               "--quiet", "--db", str(tmp_path / "file" / "h.sqlite")])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and "not a folder" in err and "robot" not in fakes

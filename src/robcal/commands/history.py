@@ -24,6 +24,20 @@ def add_db_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-db", action="store_true", help="do not record in the history database")
 
 
+def refuse_bad_db(args: argparse.Namespace, out: Any) -> None:
+    """Before a run, dry-run or check moves anything: the history URL parses and, for SQLite,
+    its folder can be written (exit 2 naming it), so a finished run is never left unrecorded
+    for a URL that could never work."""
+    from pathlib import Path
+
+    from robcal.procedure.history import check_url, default_url
+
+    if getattr(args, "no_db", False):
+        return
+    near = Path(out) if out is not None else Path("runs") / "new"
+    check_url(args.db if args.db is not None else default_url(near))
+
+
 def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> str | None:
     """After a run or check: store its outcome (a database problem is a warning: the files are
     written). Returns the message (printed unless ``quiet``; a warning always goes to stderr)."""
@@ -31,7 +45,7 @@ def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> st
 
     if getattr(args, "no_db", False):
         return None
-    ok, msg = record_quietly(args.db or default_url(run_dir), run_dir)
+    ok, msg = record_quietly(args.db if args.db is not None else default_url(run_dir), run_dir)
     if not ok or not quiet:
         print(msg, file=sys.stdout if ok else sys.stderr)
     return msg
@@ -43,7 +57,7 @@ def stop_recorders(args: argparse.Namespace, kind: str, cell: str, run_dir: Any)
 
     if getattr(args, "no_db", False):
         return []
-    return [StopRecorder(args.db or default_url(run_dir), kind=kind, cell=cell, out_dir=run_dir)]
+    return [StopRecorder(args.db if args.db is not None else default_url(run_dir), kind=kind, cell=cell, out_dir=run_dir)]
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -77,7 +91,7 @@ def _history(args: argparse.Namespace) -> int:
         records_from_csv,
     )
 
-    url = args.db or default_url()
+    url = args.db if args.db is not None else default_url()
     since = normalise_since(args.since) if args.since else None
     if args.record:
         recs = [record_from_file(d, cell=args.cell) for d in args.record]
@@ -92,7 +106,7 @@ def _history(args: argparse.Namespace) -> int:
         print(f"history: imported {n} new of {len(recs)} rows from {args.import_csv} into "
               f"{describe_url(url)}")
         return 0
-    with History(url) as db:
+    with History(url, readonly=True) as db:  # a reader never creates or writes the database
         rows = db.rows(cell=args.cell, since=since, kind=args.kind)
     if args.report:
         from robcal.procedure.history_report import write_history_report

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from robcal.commands.history import add_db_argument, record, stop_recorders
+from robcal.commands.history import add_db_argument, record, refuse_bad_db, stop_recorders
 from robcal.errors import RobcalError
 
 
@@ -112,6 +112,7 @@ def _run(args: argparse.Namespace) -> int:
         config = args.config
     cfg = load_config(config)
     refuse_placeholders(cfg)
+    refuse_bad_db(args, out if args.resume else args.out)
     if args.resume:  # before any device is opened
         refuse_foreign_resume(out / JOURNAL, "run", cfg.sha256)
     else:
@@ -144,6 +145,7 @@ def _dry_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     refuse_simulated_monuments(cfg)
+    refuse_bad_db(args, args.out)
     if args.resume:
         if not args.out:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
@@ -308,6 +310,7 @@ def _check(args: argparse.Namespace) -> int:
     for w in warnings:
         print(f"robcal: warning: {w}", file=sys.stderr)
     calibration["_warnings"] = warnings
+    refuse_bad_db(args, args.out)
     if args.resume:
         if not args.out:
             raise ConfigError("robcal check --resume: give the folder to continue with --out DIR")
