@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from robcal import __version__
-from robcal.errors import InputFileError
+from robcal.errors import ConfigError, InputFileError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.formats import write_json
 from robcal.procedure.steps import MeasuredPoint
@@ -95,9 +95,56 @@ def _numbers(p: Path, key: str, value: Any, shape: tuple[int, ...]) -> np.ndarra
     return np.asarray(value, dtype=float)
 
 
+def calibration_identity(calibration: dict[str, Any]) -> dict[str, Any]:
+    """Which robot (driver, model) and cell a stored calibration was made for: its
+    ``provenance.robot`` / ``provenance.cell`` (written since issue 22), else the configuration
+    its provenance names when that file is still there with the same SHA-256, else its ``name``."""
+    prov = calibration.get("provenance")
+    prov = prov if isinstance(prov, dict) else {}
+    robot = prov.get("robot") if isinstance(prov.get("robot"), dict) else {}
+    ident = {"driver": robot.get("driver"), "model": robot.get("model"),
+             "cell": prov.get("cell") if isinstance(prov.get("cell"), str) else None,
+             "source": f"{calibration['_path']} provenance"}
+    if ident["driver"] is None and isinstance(prov.get("config_path"), str):
+        from robcal.errors import RobcalError
+        from robcal.procedure.config import load_config
+
+        try:
+            made = load_config(prov["config_path"])
+        except (RobcalError, OSError):
+            made = None
+        if made is not None and made.sha256 == prov.get("config_sha256"):
+            ident.update(driver=made.robot.driver, model=made.robot.model, cell=ident["cell"] or made.name,
+                         source=f"{made.path}, the configuration that made {calibration['_path']}")
+    if ident["cell"] is None and isinstance(calibration.get("name"), str):
+        ident["cell"] = calibration["name"]
+    return ident
+
+
+def refuse_foreign_calibration(cfg: RunConfig, calibration: dict[str, Any]) -> None:
+    """A calibration of another robot (driver or model) or another cell is refused before
+    anything moves (exit 2): its base and TCP say nothing about this robot. Naming both."""
+    ident = calibration_identity(calibration)
+    mine = {"driver": cfg.robot.driver, "model": cfg.robot.model, "cell": cfg.name}
+    what = {"driver": "robot driver", "model": "robot model", "cell": "cell ([run].name)"}
+    diffs = [f"{what[k]} {ident[k]!r} vs {mine[k]!r}" for k in ("driver", "model", "cell")
+             if ident[k] not in (None, "") and mine[k] not in (None, "") and ident[k] != mine[k]]
+    if diffs:
+        raise ConfigError(f"{calibration['_path']} is a calibration of another robot or cell: "
+                          f"{'; '.join(diffs)} (the calibration's, from {ident['source']}, vs "
+                          f"{cfg.path}'s); check it with the configuration of that robot")
+
+
 def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[str]:
     """What is suspicious but not wrong about checking ``calibration`` with ``cfg``."""
     out = []
+    ver = calibration.get("verification")
+    if isinstance(ver, dict) and ver.get("n_points") and ver.get("passed") is False:
+        rmse = ver.get("rmse_mm")
+        out.append(f"{calibration['_path']}: the calibration's own verification failed"
+                   + (f" (RMSE {rmse:.4f} mm" if isinstance(rmse, int | float) else " (")
+                   + f", tolerance {ver.get('tolerance_mm')} mm): a check that 'holds' only says "
+                   "the cell still matches a calibration that never met its tolerance")
     prov = calibration.get("provenance")
     made_with = prov.get("config_sha256") if isinstance(prov, dict) else None
     if made_with is None:
@@ -152,7 +199,9 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
             "warnings": list(calibration.get("_warnings", [])),
             "verdict": ("recalibrate" if recalibrate else "holds") + f": RMSE {v.rmse_mm:.4f} mm, max "
                        f"{v.max_error_mm:.4f} mm (tolerance {cfg.solver.tolerance_mm:g} mm on every point)"
-                       + ("; base moved beyond the tolerance" if v.passed and recalibrate else ""),
+                       + ("; base moved beyond the tolerance" if v.passed and recalibrate else "")
+                       + ("; but the calibration's own verification failed" if calib_ver.get("n_points")
+                          and calib_ver.get("passed") is False else ""),
         },
         "drift": drift,
         "iso9283": iso,

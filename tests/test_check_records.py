@@ -243,3 +243,41 @@ def test_a_db_under_a_regular_file_is_refused_before_the_check(tmp_path, fakes, 
     err = capsys.readouterr().err
     assert rc == 2, err
     assert "Traceback" not in err and "not a folder" in err and "robot" not in fakes
+
+
+# ---- 5: a calibration of another robot is refused; one whose verification failed is flagged --
+ROOT = HERE.parent
+
+
+@pytest.mark.parametrize("how", ["provenance", "config file"])
+def test_a_calibration_of_another_robot_is_refused_before_motion(tmp_path, fakes, capsys, how):
+    from robcal.procedure.config import load_config
+
+    if how == "provenance":  # what robcal writes into result.json now
+        prov = {"robot": {"driver": "ur-rtde", "model": "ur5e"}, "cell": "UR5e cell"}
+    else:  # an older result.json: the configuration it names (with its sha256) says which robot
+        ur = load_config(ROOT / "configs" / "ur5e_t2sa_dryrun.toml")
+        prov = {"config_path": str(ROOT / "configs" / "ur5e_t2sa_dryrun.toml"), "config_sha256": ur.sha256}
+    cal = _calibration(tmp_path, provenance=prov)
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(tmp_path / "c"), "--quiet",
+               "--no-db"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "robot" not in fakes and not (tmp_path / "c").exists()
+    assert "kuka-rsi" in err and ("ur-rtde" in err or "ur" in err) and str(cal) in err
+
+
+def test_a_calibration_whose_verification_failed_is_flagged_and_recorded(tmp_path, fakes, capsys):
+    cal = _calibration(tmp_path, verification={"passed": False, "n_points": 6, "rmse_mm": 0.9,
+                                               "max_error_mm": 1.4, "tolerance_mm": 0.5})
+    db = tmp_path / "h.sqlite"
+    rc = main(["check", str(CFG), "--calibration", str(cal), "--out", str(tmp_path / "c"), "--quiet",
+               "--db", str(db)])
+    err = capsys.readouterr().err
+    assert rc == 0, err  # the points agree with it, but it never met its tolerance
+    assert "verification failed" in err
+    res = json.loads((tmp_path / "c" / "check.json").read_text())
+    assert any("verification failed" in w for w in res["check"]["warnings"])
+    assert "verification failed" in res["check"]["verdict"]
+    with History(str(db), readonly=True) as h:
+        assert "verification failed" in h.rows()[0]["verdict"]

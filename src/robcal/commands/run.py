@@ -293,6 +293,7 @@ def _check(args: argparse.Namespace) -> int:
         check_summary_lines,
         finish_check,
         load_calibration,
+        refuse_foreign_calibration,
     )
     from robcal.procedure.config import load_config, refuse_placeholders
     from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
@@ -306,6 +307,7 @@ def _check(args: argparse.Namespace) -> int:
     else:
         refuse_simulated_monuments(cfg)
     calibration = load_calibration(args.calibration)
+    refuse_foreign_calibration(cfg, calibration)
     warnings = calibration_warnings(cfg, calibration)
     for w in warnings:
         print(f"robcal: warning: {w}", file=sys.stderr)
