@@ -31,6 +31,7 @@ import csv
 import hashlib
 import itertools
 import json
+import math
 import os
 import re
 import sqlite3
@@ -581,41 +582,68 @@ def records_from_csv(path: str | Path, *, cell: str | None = None) -> list[dict[
     except OSError as exc:
         raise InputFileError(f"{p}: cannot read: {exc.strerror or exc}") from exc
     out = []
-    with fh:
-        reader = csv.reader(fh)
-        head = next(reader, None)
-        if head is None or tuple(h.strip() for h in head) != CSV_HEADER:
-            raise InputFileError(f"{p}: line 1: expected the header {','.join(CSV_HEADER)}")
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(CSV_HEADER):
-                raise InputFileError(f"{p}: line {line_no}: expected {len(CSV_HEADER)} fields, "
-                                     f"got {len(row)}")
-            d = dict(zip(CSV_HEADER, row, strict=True))
+    try:
+        with fh:
+            out = _csv_rows(p, fh, cell)
+    except UnicodeDecodeError as exc:
+        raise InputFileError(f"{p}: not UTF-8 text (byte {exc.start}): expected a robcal check "
+                             "--history drift log") from None
+    return out
+
+
+_CSV_NUMBERS = ("rmse_mm", "max_error_mm", "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm")
+_CSV_NONNEGATIVE = ("rmse_mm", "max_error_mm", "tolerance_mm")
+
+
+def _csv_rows(p: Path, fh: Any, cell: str | None) -> list[dict[str, Any]]:
+    out = []
+    reader = csv.reader(fh)
+    head = next(reader, None)
+    if head is None or tuple(h.strip() for h in head) != CSV_HEADER:
+        raise InputFileError(f"{p}: line 1: expected the header {','.join(CSV_HEADER)}")
+    for line_no, row in enumerate(reader, start=2):
+        if not row:
+            continue
+        if len(row) != len(CSV_HEADER):
+            raise InputFileError(f"{p}: line {line_no}: expected {len(CSV_HEADER)} fields, "
+                                 f"got {len(row)}")
+        d = dict(zip(CSV_HEADER, row, strict=True))
+        nums = {}
+        for k in _CSV_NUMBERS:
             try:
-                nums = {k: float(d[k]) for k in ("rmse_mm", "max_error_mm", "mean_dx_mm", "mean_dy_mm",
-                                                 "mean_dz_mm", "tolerance_mm")}
-                n_points = int(d["n_points"])
-            except ValueError as exc:
-                raise InputFileError(f"{p}: line {line_no}: not a number ({exc})") from exc
-            if d["passed"] not in ("yes", "no"):
-                raise InputFileError(f"{p}: line {line_no}: column passed: expected yes or no, "
-                                     f"got {d['passed']!r}")
-            utc = d["utc"].strip()
-            try:
-                time.strptime(utc, "%Y-%m-%dT%H:%M:%SZ")
-            except ValueError as exc:
-                raise InputFileError(f"{p}: line {line_no}: column utc: expected "
-                                     f"YYYY-MM-DDTHH:MM:SSZ, got {utc!r}") from exc
-            passed = d["passed"] == "yes"
-            out.append({
-                "uid": "csv:" + hashlib.sha256(",".join(row).encode()).hexdigest(), "kind": "check",
-                "source": f"csv-import {p.name}", "cell": cell or Path(d["config"]).stem, "utc": utc,
-                "config_path": d["config"], "calibration_sha256": d["calibration_sha256"],
-                "n_points": n_points, "passed": passed, **nums,
-                "verdict": "holds" if passed else "recalibrate", "exit_code": 0 if passed else 4,
-            })
+                nums[k] = float(d[k])
+            except ValueError:
+                raise InputFileError(f"{p}: line {line_no}: not a number (column {k}: "
+                                     f"{d[k]!r:.40})") from None
+            if not math.isfinite(nums[k]) or (k in _CSV_NONNEGATIVE and nums[k] < 0):
+                raise InputFileError(f"{p}: line {line_no}: column {k}: expected a finite"
+                                     f"{' non-negative' if k in _CSV_NONNEGATIVE else ''} number, "
+                                     f"got {d[k]!r:.40}")
+        try:
+            n_points = int(d["n_points"])
+        except ValueError:
+            raise InputFileError(f"{p}: line {line_no}: column n_points: expected a whole number, "
+                                 f"got {d['n_points']!r:.40}") from None
+        if n_points < 0:
+            raise InputFileError(f"{p}: line {line_no}: column n_points: expected a count (0 or "
+                                 f"more), got {n_points}")
+        if d["passed"] not in ("yes", "no"):
+            raise InputFileError(f"{p}: line {line_no}: column passed: expected yes or no, "
+                                 f"got {d['passed']!r}")
+        utc = d["utc"].strip()
+        try:
+            time.strptime(utc, "%Y-%m-%dT%H:%M:%SZ")
+        except ValueError as exc:
+            raise InputFileError(f"{p}: line {line_no}: column utc: expected "
+                                 f"YYYY-MM-DDTHH:MM:SSZ, got {utc!r}") from exc
+        passed = d["passed"] == "yes"
+        out.append({
+            "uid": "csv:" + hashlib.sha256(",".join(row).encode()).hexdigest(), "kind": "check",
+            "source": f"csv-import {p.name}", "cell": cell or Path(d["config"]).stem, "utc": utc,
+            "config_path": d["config"], "calibration_sha256": d["calibration_sha256"],
+            "n_points": n_points, "passed": passed, **nums,
+            "verdict": "holds" if passed else "recalibrate", "exit_code": 0 if passed else 4,
+        })
     return out
 
 
@@ -655,7 +683,10 @@ class Ewma:
     """An EWMA control chart of a series (Montgomery, *Introduction to Statistical Quality
     Control*, ch. 9): ``z_i = λ x_i + (1 − λ) z_{i−1}``, ``z_0 = μ0``, limits
     ``μ0 ± L σ √(λ/(2−λ) · (1 − (1−λ)^{2i}))``. μ0 and σ (mean moving range / 1.128) come from the
-    first ``baseline`` values (the period after the calibration, taken as in control)."""
+    first ``baseline`` values (the period after the calibration, taken as in control). σ = 0
+    (identical baseline values, e.g. a cell whose checks repeat to the printed digit) gives no
+    control limits (NaN) and nothing out of control, and ``note`` says so: a zero-width band
+    would mark every later rounding difference."""
 
     z: list[float]
     lower: list[float]
@@ -663,6 +694,8 @@ class Ewma:
     center: float
     sigma: float
     out_of_control: list[bool]
+    #: why there are no limits (a zero spread), else ""
+    note: str = ""
 
 
 def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
@@ -674,6 +707,15 @@ def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
     mu = sum(base) / len(base)
     mr = [abs(b - a) for a, b in itertools.pairwise(base)]
     sigma = (sum(mr) / len(mr)) / 1.128 if mr else 0.0
+    if not sigma > 0.0:  # identical baseline values (or one): no spread, so no control limits
+        z, prev = [], mu
+        for v in vals:
+            prev = lam * v + (1 - lam) * prev
+            z.append(prev)
+        nan = float("nan")
+        why = ("no control limits: the baseline checks have no spread (σ = 0)" if mr else
+               "no control limits: one check gives no spread")
+        return Ewma(z, [nan] * len(vals), [nan] * len(vals), mu, 0.0, [False] * len(vals), why)
     z, lo, hi, out = [], [], [], []
     prev = mu
     for i, v in enumerate(vals, start=1):

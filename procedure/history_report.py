@@ -52,6 +52,8 @@ def _cell_figures(checks: list[dict[str, Any]], cals: list[dict[str, Any]]) -> l
         ax.plot(t, e.z, color="tab:purple", lw=1.2, label=f"EWMA λ={EWMA_LAMBDA:g}")
         ax.plot(t, e.upper, color="tab:purple", lw=0.7, ls="--", label=f"EWMA limits (L={EWMA_L:g})")
         ax.plot(t, e.lower, color="tab:purple", lw=0.7, ls="--")
+        if e.note:
+            ax.text(0.01, 0.02, e.note, transform=ax.transAxes, fontsize=7, color="tab:purple")
         bad = [(ti, zi) for ti, zi, o in zip(t, e.z, e.out_of_control, strict=True) if o]
         if bad:
             ax.plot(*zip(*bad, strict=True), "x", color="tab:red", ms=7, label="out of control")
@@ -125,6 +127,12 @@ def write_history_report(rows: list[dict[str, Any]], path: str | Path, *, title:
             parts.append(f"<p>(the last 200 of {len(mine)} records)</p>")
     style = ("body{font-family:sans-serif;max-width:1000px;margin:2em auto}img{max-width:100%}"
              "table{border-collapse:collapse;font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px}")
-    p.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>robcal history</title>"
-                 f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n", encoding="utf-8")
+    try:
+        p.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>robcal history</title>"
+                     f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n",
+                     encoding="utf-8")
+    except OSError as exc:
+        from robcal.errors import InputFileError
+
+        raise InputFileError(f"--report {p}: cannot write: {exc.strerror or exc}") from None
     return p

@@ -281,3 +281,85 @@ def test_a_calibration_whose_verification_failed_is_flagged_and_recorded(tmp_pat
     assert "verification failed" in res["check"]["verdict"]
     with History(str(db), readonly=True) as h:
         assert "verification failed" in h.rows()[0]["verdict"]
+
+
+# ---- 6: one-line errors (exit 2), not tracebacks ----------------------------------------------
+def _db_with_a_row(tmp_path: Path) -> Path:
+    db = tmp_path / "h.sqlite"
+    with History(str(db)) as h:
+        h.add({"uid": "x", "kind": "check", "cell": "a very long cell name, line 9", "utc": "2026-01-01T00:00:00Z",
+               "rmse_mm": 0.1, "passed": True, "data": {"k": 1}})
+    return db
+
+
+def test_a_schema_version_that_is_not_an_integer_is_one_line(tmp_path, capsys):
+    import sqlite3
+
+    db = _db_with_a_row(tmp_path)
+    with sqlite3.connect(db) as c:
+        c.execute("UPDATE robcal_schema SET version = 'two'")
+    log = tmp_path / "d.csv"
+    log.write_text(HEAD + "2026-01-01T00:00:00Z,c.toml,ab,6,0.1,0.2,0,0,0,0.5,yes\n")
+    for argv in (["history", "--db", str(db)], ["history", "--db", str(db), "--import-csv", str(log)]):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and "not an integer" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("where", ["missing/r.html", "file/r.html"])
+def test_history_report_into_a_missing_folder_is_one_line(tmp_path, capsys, where):
+    db = _db_with_a_row(tmp_path)
+    (tmp_path / "file").write_text("x")
+    rc = main(["history", "--db", str(db), "--report", str(tmp_path / where)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "r.html" in err, err
+
+
+HEAD = "utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean_dx_mm,mean_dy_mm,mean_dz_mm,tolerance_mm,passed\n"
+
+
+def test_import_csv_not_utf8_is_one_line(tmp_path, capsys):
+    log = tmp_path / "d.csv"
+    log.write_bytes(HEAD.encode() + "2026-01-01T00:00:00Z,c\xe9ll.toml,ab,6,0.1,0.2,0,0,0,0.5,yes\n".encode("latin-1"))
+    rc = main(["history", "--db", str(tmp_path / "h.sqlite"), "--import-csv", str(log)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "UTF-8" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("col,value", [("rmse_mm", "nan"), ("max_error_mm", "inf"), ("rmse_mm", "-0.1"),
+                                       ("n_points", "-3"), ("tolerance_mm", "Infinity")])
+def test_import_csv_refuses_nan_inf_and_negatives(tmp_path, capsys, col, value):
+    row = dict(zip(HEAD.strip().split(","), "2026-01-01T00:00:00Z,c.toml,ab,6,0.1,0.2,0,0,0,0.5,yes".split(","),
+                   strict=True))
+    row[col] = value
+    log = tmp_path / "d.csv"
+    log.write_text(HEAD + ",".join(row.values()) + "\n")
+    db = tmp_path / "h.sqlite"
+    rc = main(["history", "--db", str(db), "--import-csv", str(log)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "line 2" in err and col in err, err
+    if db.exists():
+        assert main(["history", "--db", str(db), "--json"]) == 0
+        out = capsys.readouterr().out
+        assert "Infinity" not in out and "NaN" not in out
+
+
+# ---- 7: the EWMA of identical checks, whole cell names, --csv uid and data ---------------------
+def test_ewma_of_identical_checks_has_no_limits_and_nothing_out_of_control():
+    from robcal.procedure.history import ewma
+
+    e = ewma([0.1234, 0.1234, 0.1234])
+    assert e.out_of_control == [False, False, False]
+    assert e.sigma == 0.0 and "no control limits" in e.note
+
+
+def test_the_table_shows_whole_cell_names_and_csv_has_uid_and_data(tmp_path, capsys):
+    db = _db_with_a_row(tmp_path)
+    assert main(["history", "--db", str(db)]) == 0
+    assert "a very long cell name, line 9" in capsys.readouterr().out
+    assert main(["history", "--db", str(db), "--csv"]) == 0
+    import csv
+    import io
+
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert rows[0]["uid"] == "x" and json.loads(rows[0]["data"]) == {"k": 1}

@@ -14,7 +14,7 @@ SHOWN = ("utc", "cell", "kind", "passed", "rmse_mm", "max_error_mm", "base_shift
 EXPORTED = ("id", "utc", "cell", "kind", "passed", "exit_code", "verdict", "moved", "n_points", "rmse_mm",
             "max_error_mm", "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm", "base_shift_mm",
             "base_rot_arcsec", "tcp_shift_mm", "ap_mm", "rp_mm", "simulated", "robcal_version",
-            "config_sha256", "calibration_sha256", "config_path", "run_dir", "devices", "source")
+            "config_sha256", "calibration_sha256", "config_path", "run_dir", "devices", "source", "uid", "data")
 
 
 def add_db_argument(p: argparse.ArgumentParser) -> None:
@@ -140,6 +140,8 @@ def _history(args: argparse.Namespace) -> int:
 
 
 _WIDTH = {"utc": 20, "cell": 16, "kind": 11, "passed": 6, "moved": 22}
+#: columns never cut: a cell name is what --cell takes, so the table shows it whole
+_WHOLE = ("verdict", "cell")
 
 
 def _w(c: str) -> int:
@@ -159,4 +161,4 @@ def _cell(c: str, v: Any) -> str:
         s = f"{v:.1f}" if c.endswith("arcsec") else f"{v:.4f}"
     else:
         s = str(v)
-    return s if c == "verdict" else s[:_w(c)].ljust(_w(c))
+    return s.ljust(_w(c)) if c in _WHOLE else s[:_w(c)].ljust(_w(c))
