@@ -228,6 +228,19 @@ def csv_measurements(data: bytes) -> object:
     return read_measurements(str(_file("measurements.csv", data)))
 
 
+def csv_history(data: bytes) -> object:
+    """A ``robcal check --history`` drift log, as ``robcal history --import-csv`` reads it."""
+    from robcal.procedure.history import records_from_csv
+
+    return records_from_csv(_file("drift.csv", data))
+
+
+_DRIFT_LOG = (b"utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean_dx_mm,mean_dy_mm,"
+              b"mean_dz_mm,tolerance_mm,passed\n"
+              b"2026-01-01T02:30:00Z,configs/kr16_geocom_site.toml,0123456789abcdef,6,0.10000,0.20000,"
+              b"0.01000,-0.02000,0.00500,0.5,yes\n")
+
+
 def calibration(data: bytes) -> object:
     from robcal.procedure.check import load_calibration
 
@@ -296,6 +309,7 @@ def targets() -> list[Target]:
         Target("csv_pairs", csv_pairs, _read(ROOT / "configs" / "examples" / "paper_table1_pairs.csv")),
         Target("csv_measurements", csv_measurements,
                _read(ROOT / "configs" / "examples" / "example_measurements.csv")),
+        Target("csv_history", csv_history, [_DRIFT_LOG]),
     ]
 
 
