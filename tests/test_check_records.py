@@ -287,8 +287,8 @@ def test_a_calibration_whose_verification_failed_is_flagged_and_recorded(tmp_pat
 def _db_with_a_row(tmp_path: Path) -> Path:
     db = tmp_path / "h.sqlite"
     with History(str(db)) as h:
-        h.add({"uid": "x", "kind": "check", "cell": "a very long cell name, line 9", "utc": "2026-01-01T00:00:00Z",
-               "rmse_mm": 0.1, "passed": True, "data": {"k": 1}})
+        h.add({"uid": "x", "kind": "check", "cell": "a very long cell name, line 9",
+               "utc": "2026-01-01T00:00:00Z", "rmse_mm": 0.1, "passed": True, "data": {"k": 1}})
     return db
 
 
@@ -315,12 +315,14 @@ def test_history_report_into_a_missing_folder_is_one_line(tmp_path, capsys, wher
     assert rc == 2 and "Traceback" not in err and "r.html" in err, err
 
 
-HEAD = "utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean_dx_mm,mean_dy_mm,mean_dz_mm,tolerance_mm,passed\n"
+HEAD = ("utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean_dx_mm,mean_dy_mm,mean_dz_mm,"
+        "tolerance_mm,passed\n")
 
 
 def test_import_csv_not_utf8_is_one_line(tmp_path, capsys):
     log = tmp_path / "d.csv"
-    log.write_bytes(HEAD.encode() + "2026-01-01T00:00:00Z,c\xe9ll.toml,ab,6,0.1,0.2,0,0,0,0.5,yes\n".encode("latin-1"))
+    line = "2026-01-01T00:00:00Z,c\xe9ll.toml,ab,6,0.1,0.2,0,0,0,0.5,yes\n"
+    log.write_bytes(HEAD.encode() + line.encode("latin-1"))
     rc = main(["history", "--db", str(tmp_path / "h.sqlite"), "--import-csv", str(log)])
     err = capsys.readouterr().err
     assert rc == 2 and "UTF-8" in err and "Traceback" not in err, err
@@ -329,8 +331,8 @@ def test_import_csv_not_utf8_is_one_line(tmp_path, capsys):
 @pytest.mark.parametrize("col,value", [("rmse_mm", "nan"), ("max_error_mm", "inf"), ("rmse_mm", "-0.1"),
                                        ("n_points", "-3"), ("tolerance_mm", "Infinity")])
 def test_import_csv_refuses_nan_inf_and_negatives(tmp_path, capsys, col, value):
-    row = dict(zip(HEAD.strip().split(","), "2026-01-01T00:00:00Z,c.toml,ab,6,0.1,0.2,0,0,0,0.5,yes".split(","),
-                   strict=True))
+    good = "2026-01-01T00:00:00Z,c.toml,ab,6,0.1,0.2,0,0,0,0.5,yes"
+    row = dict(zip(HEAD.strip().split(","), good.split(","), strict=True))
     row[col] = value
     log = tmp_path / "d.csv"
     log.write_text(HEAD + ",".join(row.values()) + "\n")

@@ -14,7 +14,8 @@ SHOWN = ("utc", "cell", "kind", "passed", "rmse_mm", "max_error_mm", "base_shift
 EXPORTED = ("id", "utc", "cell", "kind", "passed", "exit_code", "verdict", "moved", "n_points", "rmse_mm",
             "max_error_mm", "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm", "base_shift_mm",
             "base_rot_arcsec", "tcp_shift_mm", "ap_mm", "rp_mm", "simulated", "robcal_version",
-            "config_sha256", "calibration_sha256", "config_path", "run_dir", "devices", "source", "uid", "data")
+            "config_sha256", "calibration_sha256", "config_path", "run_dir", "devices", "source",
+            "uid", "data")
 
 
 def add_db_argument(p: argparse.ArgumentParser) -> None:
@@ -57,7 +58,8 @@ def stop_recorders(args: argparse.Namespace, kind: str, cell: str, run_dir: Any)
 
     if getattr(args, "no_db", False):
         return []
-    return [StopRecorder(args.db if args.db is not None else default_url(run_dir), kind=kind, cell=cell, out_dir=run_dir)]
+    url = args.db if args.db is not None else default_url(run_dir)
+    return [StopRecorder(url, kind=kind, cell=cell, out_dir=run_dir)]
 
 
 def register(sub: Any, mock_sub: Any) -> None:
