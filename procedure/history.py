@@ -31,9 +31,12 @@ import csv
 import hashlib
 import itertools
 import json
+import math
 import os
+import re
 import sqlite3
 import time
+import urllib.parse
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -128,22 +131,101 @@ def default_url(near: str | Path | None = None) -> str:
     return str(base / DEFAULT_NAME)
 
 
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
+_SECRET_KEYS = ("password", "sslpassword", "passfile")
+URL_FORMS = "a path, sqlite:///ABS/PATH, sqlite:REL/PATH or postgresql://USER@HOST/DB"
+
+
+def parse_url(url: str) -> tuple[str, str]:
+    """``--db URL`` → (``"sqlite"``, the file's path) or (``"postgresql"``, the URL), before
+    anything opens it; anything else is a :class:`ConfigError` naming the forms:
+
+    - a plain path (``runs/history.sqlite``), ``sqlite:REL/PATH`` (relative to the working folder),
+      ``sqlite:///ABS/PATH`` (absolute; ``sqlite:////ABS/PATH`` too);
+    - ``postgresql://…`` or ``postgres://…`` (a libpq URL).
+
+    Refused: another scheme (``mysql://``), a libpq keyword string (``host=… dbname=…``: write it
+    as a URL), ``sqlite://NAME`` (a host part: SQLite has none; today's meaning would be
+    ``/NAME``), a SQLite URL with no path."""
+    shown = describe_url(url)
+    u = url.strip()
+    if not u:
+        raise ConfigError(f"--db {url!r}: empty; expected {URL_FORMS}")
+    m = _SCHEME.match(u)
+    if m and len(m.group(1)) > 1:  # a one-letter "scheme" would be a Windows drive
+        scheme = m.group(1).lower()
+        if scheme in ("postgresql", "postgres"):
+            if not u[len(scheme) + 1:].startswith("//"):
+                raise ConfigError(f"--db {shown!r}: expected postgresql://USER@HOST/DB")
+            return "postgresql", u
+        if scheme != "sqlite":
+            raise ConfigError(f"--db {shown!r}: unknown scheme {scheme + '://'!r}; expected {URL_FORMS}")
+        rest = u[len("sqlite:"):]
+        if rest.startswith("//"):
+            path = rest[2:]
+            if not path.startswith("/"):
+                raise ConfigError(f"--db {shown!r}: sqlite:// with a host part ({path.split('/')[0]!r});"
+                                  f" expected sqlite:///ABS/PATH or sqlite:REL/PATH")
+            path = "/" + path.lstrip("/")
+        else:
+            path = rest
+        if not path.strip("/"):
+            raise ConfigError(f"--db {shown!r}: no file path; expected {URL_FORMS}")
+        return "sqlite", path
+    if re.match(r"^\w+\s*=", u):
+        raise ConfigError(f"--db {shown!r}: a libpq keyword string is not accepted; write it as a URL "
+                          "(postgresql://USER@HOST:PORT/DB?sslmode=…)")
+    return "sqlite", u
+
+
+def check_url(url: str, *, write: bool = True) -> tuple[str, str]:
+    """:func:`parse_url`, and for a SQLite file that will be written: its folder can be made
+    and written (checked before a run or check starts, so a finished check never fails to be
+    stored for it). Errors name the URL (exit 2)."""
+    kind, target = parse_url(url)
+    if kind != "sqlite" or not write:
+        return kind, target
+    shown = describe_url(url)
+    p = Path(target)
+    if p.is_dir():
+        raise ConfigError(f"--db {shown!r}: {p} is a folder; expected a database file")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"--db {shown!r}: {parent} is not a folder (a regular file is in the path)")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(f"--db {shown!r}: {p if p.exists() else parent} is not writable")
+    return kind, target
+
+
 def describe_url(url: str) -> str:
-    """The URL without a password, for messages."""
-    if "://" in url and "@" in url.split("://", 1)[1]:
-        scheme, rest = url.split("://", 1)
-        cred, host = rest.rsplit("@", 1)
-        return f"{scheme}://{cred.split(':', 1)[0]}@{host}"
-    return url
+    """The URL without a password (the userinfo's, and ``password=`` in the query string), for
+    messages."""
+    out = url
+    if "://" in out and "@" in out.split("://", 1)[1].split("/", 1)[0]:
+        scheme, rest = out.split("://", 1)
+        netloc, sep, tail = rest.partition("/")
+        cred, host = netloc.rsplit("@", 1)
+        out = f"{scheme}://{cred.split(':', 1)[0]}@{host}{sep}{tail}"
+    keys = "|".join(_SECRET_KEYS)
+    out = re.sub(rf"(?i)([?&]({keys})=)[^&#]*", r"\1***", out)
+    return re.sub(rf"(?i)(\b({keys})\s*=\s*)('[^']*'|\S+)", r"\1***", out)
 
 
 class History:
     """One open history database. Use as a context manager or call :meth:`close`."""
 
-    def __init__(self, url: str, *, migrate: bool = True, target_version: int | None = None) -> None:
+    def __init__(self, url: str, *, migrate: bool = True, target_version: int | None = None,
+                 readonly: bool = False) -> None:
+        """``readonly``: for reading (``robcal history``): never creates, migrates or writes (a
+        SQLite file opened ``mode=ro``, a PostgreSQL session READ ONLY), so a reader never waits
+        behind a writer; a database that does not exist is an error."""
         self.url = url
         self._where = describe_url(url)
-        if url.startswith(("postgresql://", "postgres://")):
+        self.readonly = readonly
+        kind, target = parse_url(url)
+        if kind == "postgresql":
             self.dialect = _PG
             try:
                 import psycopg
@@ -152,26 +234,51 @@ class History:
                                    "'robcal[postgres]')") from exc
             try:
                 self._conn: Any = psycopg.connect(url, autocommit=True, connect_timeout=10)
+                if readonly:
+                    self._conn.execute("SET SESSION CHARACTERISTICS AS TRANSACTION READ ONLY")
             except psycopg.Error as exc:
-                raise HistoryError(f"{self._where}: cannot connect: {_one_line(exc)}") from exc
+                raise HistoryError(f"{self._where}: cannot connect: "
+                                   f"{describe_url(_one_line(exc))}") from exc
             self._errors: tuple[type[BaseException], ...] = (psycopg.Error,)
         else:
             self.dialect = _SQLITE
-            path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else (
-                url[len("sqlite:"):] if url.startswith("sqlite:") else url)
-            if not path:
-                raise ConfigError(f"history database {url!r}: expected sqlite:///PATH, a path or "
-                                  "postgresql://…")
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            path = Path(target)
             try:
-                self._conn = sqlite3.connect(path, timeout=60.0, isolation_level=None)
-                self._conn.execute("PRAGMA busy_timeout = 60000")
-                self._wal()
+                if readonly:
+                    if not path.is_file():
+                        raise HistoryError(f"{self._where}: no such history database"
+                                           + (" (a folder)" if path.is_dir() else ""))
+                    uri = "file:" + urllib.parse.quote(str(path.resolve())) + "?mode=ro"
+                    self._conn = sqlite3.connect(uri, uri=True, timeout=60.0, isolation_level=None)
+                    self._conn.execute("PRAGMA busy_timeout = 60000")
+                else:
+                    check_url(url)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    self._conn = sqlite3.connect(path, timeout=60.0, isolation_level=None)
+                    self._conn.execute("PRAGMA busy_timeout = 60000")
+                    self._wal()
             except sqlite3.Error as exc:
                 raise HistoryError(f"{self._where}: cannot open: {exc}") from exc
+            except OSError as exc:
+                raise HistoryError(f"{self._where}: cannot open: {exc.strerror or exc}") from exc
             self._errors = (sqlite3.Error,)
-        if migrate:
+        if readonly:
+            self._check_readable()
+        elif migrate:
             self.migrate(target_version)
+
+    def _check_readable(self) -> None:
+        """A reader's schema check, without a write transaction."""
+        try:
+            rows = self._query("SELECT version FROM robcal_schema")
+        except HistoryError as exc:
+            self.close()
+            raise HistoryError(f"{self._where}: not a robcal history database ({exc})") from None
+        current = _schema_version(rows[0][0] if rows else 0, self._where)
+        if current > SCHEMA_VERSION:
+            self.close()
+            raise HistoryError(f"{self._where}: schema version {current} was written by a newer "
+                               f"robcal (this one knows up to {SCHEMA_VERSION}); upgrade robcal")
 
     def _wal(self, timeout_s: float = 60.0) -> None:
         """WAL journal (persistent in the file): readers never block the writer; a second writer
@@ -239,7 +346,7 @@ class History:
             rows = self._query("SELECT version FROM robcal_schema")
         except HistoryError:  # no schema table yet (autocommit: nothing to roll back)
             return 0
-        return int(rows[0][0]) if rows else 0
+        return _schema_version(rows[0][0], self._where) if rows else 0
 
     def migrate(self, target: int | None = None) -> int:
         """Bring the schema to ``target`` (default the newest); returns the version reached."""
@@ -251,7 +358,7 @@ class History:
             cur.execute("CREATE TABLE IF NOT EXISTS robcal_schema (version INTEGER NOT NULL)")
             cur.execute("SELECT version FROM robcal_schema")
             row = cur.fetchone()
-            current = int(row[0]) if row else 0
+            current = _schema_version(row[0], self._where) if row else 0
             if row is None:
                 cur.execute("INSERT INTO robcal_schema (version) VALUES (0)")
             if current > SCHEMA_VERSION:
@@ -329,6 +436,19 @@ class History:
 
     def cells(self) -> list[str]:
         return [r[0] for r in self._query("SELECT DISTINCT cell FROM records ORDER BY cell")]
+
+
+def _schema_version(v: Any, where: str) -> int:
+    """``robcal_schema.version`` as an int, or a one-line error (a hand-edited or foreign table)."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        try:
+            if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+                return int(v)
+        except ValueError:
+            pass
+        raise HistoryError(f"{where}: robcal_schema.version is {v!r:.40}, not an integer: not a "
+                           "database robcal wrote (or it was edited)")
+    return v
 
 
 def _one_line(exc: BaseException) -> str:
@@ -462,41 +582,68 @@ def records_from_csv(path: str | Path, *, cell: str | None = None) -> list[dict[
     except OSError as exc:
         raise InputFileError(f"{p}: cannot read: {exc.strerror or exc}") from exc
     out = []
-    with fh:
-        reader = csv.reader(fh)
-        head = next(reader, None)
-        if head is None or tuple(h.strip() for h in head) != CSV_HEADER:
-            raise InputFileError(f"{p}: line 1: expected the header {','.join(CSV_HEADER)}")
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(CSV_HEADER):
-                raise InputFileError(f"{p}: line {line_no}: expected {len(CSV_HEADER)} fields, "
-                                     f"got {len(row)}")
-            d = dict(zip(CSV_HEADER, row, strict=True))
+    try:
+        with fh:
+            out = _csv_rows(p, fh, cell)
+    except UnicodeDecodeError as exc:
+        raise InputFileError(f"{p}: not UTF-8 text (byte {exc.start}): expected a robcal check "
+                             "--history drift log") from None
+    return out
+
+
+_CSV_NUMBERS = ("rmse_mm", "max_error_mm", "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm")
+_CSV_NONNEGATIVE = ("rmse_mm", "max_error_mm", "tolerance_mm")
+
+
+def _csv_rows(p: Path, fh: Any, cell: str | None) -> list[dict[str, Any]]:
+    out = []
+    reader = csv.reader(fh)
+    head = next(reader, None)
+    if head is None or tuple(h.strip() for h in head) != CSV_HEADER:
+        raise InputFileError(f"{p}: line 1: expected the header {','.join(CSV_HEADER)}")
+    for line_no, row in enumerate(reader, start=2):
+        if not row:
+            continue
+        if len(row) != len(CSV_HEADER):
+            raise InputFileError(f"{p}: line {line_no}: expected {len(CSV_HEADER)} fields, "
+                                 f"got {len(row)}")
+        d = dict(zip(CSV_HEADER, row, strict=True))
+        nums = {}
+        for k in _CSV_NUMBERS:
             try:
-                nums = {k: float(d[k]) for k in ("rmse_mm", "max_error_mm", "mean_dx_mm", "mean_dy_mm",
-                                                 "mean_dz_mm", "tolerance_mm")}
-                n_points = int(d["n_points"])
-            except ValueError as exc:
-                raise InputFileError(f"{p}: line {line_no}: not a number ({exc})") from exc
-            if d["passed"] not in ("yes", "no"):
-                raise InputFileError(f"{p}: line {line_no}: column passed: expected yes or no, "
-                                     f"got {d['passed']!r}")
-            utc = d["utc"].strip()
-            try:
-                time.strptime(utc, "%Y-%m-%dT%H:%M:%SZ")
-            except ValueError as exc:
-                raise InputFileError(f"{p}: line {line_no}: column utc: expected "
-                                     f"YYYY-MM-DDTHH:MM:SSZ, got {utc!r}") from exc
-            passed = d["passed"] == "yes"
-            out.append({
-                "uid": "csv:" + hashlib.sha256(",".join(row).encode()).hexdigest(), "kind": "check",
-                "source": f"csv-import {p.name}", "cell": cell or Path(d["config"]).stem, "utc": utc,
-                "config_path": d["config"], "calibration_sha256": d["calibration_sha256"],
-                "n_points": n_points, "passed": passed, **nums,
-                "verdict": "holds" if passed else "recalibrate", "exit_code": 0 if passed else 4,
-            })
+                nums[k] = float(d[k])
+            except ValueError:
+                raise InputFileError(f"{p}: line {line_no}: not a number (column {k}: "
+                                     f"{d[k]!r:.40})") from None
+            if not math.isfinite(nums[k]) or (k in _CSV_NONNEGATIVE and nums[k] < 0):
+                raise InputFileError(f"{p}: line {line_no}: column {k}: expected a finite"
+                                     f"{' non-negative' if k in _CSV_NONNEGATIVE else ''} number, "
+                                     f"got {d[k]!r:.40}")
+        try:
+            n_points = int(d["n_points"])
+        except ValueError:
+            raise InputFileError(f"{p}: line {line_no}: column n_points: expected a whole number, "
+                                 f"got {d['n_points']!r:.40}") from None
+        if n_points < 0:
+            raise InputFileError(f"{p}: line {line_no}: column n_points: expected a count (0 or "
+                                 f"more), got {n_points}")
+        if d["passed"] not in ("yes", "no"):
+            raise InputFileError(f"{p}: line {line_no}: column passed: expected yes or no, "
+                                 f"got {d['passed']!r}")
+        utc = d["utc"].strip()
+        try:
+            time.strptime(utc, "%Y-%m-%dT%H:%M:%SZ")
+        except ValueError as exc:
+            raise InputFileError(f"{p}: line {line_no}: column utc: expected "
+                                 f"YYYY-MM-DDTHH:MM:SSZ, got {utc!r}") from exc
+        passed = d["passed"] == "yes"
+        out.append({
+            "uid": "csv:" + hashlib.sha256(",".join(row).encode()).hexdigest(), "kind": "check",
+            "source": f"csv-import {p.name}", "cell": cell or Path(d["config"]).stem, "utc": utc,
+            "config_path": d["config"], "calibration_sha256": d["calibration_sha256"],
+            "n_points": n_points, "passed": passed, **nums,
+            "verdict": "holds" if passed else "recalibrate", "exit_code": 0 if passed else 4,
+        })
     return out
 
 
@@ -536,7 +683,10 @@ class Ewma:
     """An EWMA control chart of a series (Montgomery, *Introduction to Statistical Quality
     Control*, ch. 9): ``z_i = λ x_i + (1 − λ) z_{i−1}``, ``z_0 = μ0``, limits
     ``μ0 ± L σ √(λ/(2−λ) · (1 − (1−λ)^{2i}))``. μ0 and σ (mean moving range / 1.128) come from the
-    first ``baseline`` values (the period after the calibration, taken as in control)."""
+    first ``baseline`` values (the period after the calibration, taken as in control). σ = 0
+    (identical baseline values, e.g. a cell whose checks repeat to the printed digit) gives no
+    control limits (NaN) and nothing out of control, and ``note`` says so: a zero-width band
+    would mark every later rounding difference."""
 
     z: list[float]
     lower: list[float]
@@ -544,6 +694,8 @@ class Ewma:
     center: float
     sigma: float
     out_of_control: list[bool]
+    #: why there are no limits (a zero spread), else ""
+    note: str = ""
 
 
 def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
@@ -555,6 +707,15 @@ def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
     mu = sum(base) / len(base)
     mr = [abs(b - a) for a, b in itertools.pairwise(base)]
     sigma = (sum(mr) / len(mr)) / 1.128 if mr else 0.0
+    if not sigma > 0.0:  # identical baseline values (or one): no spread, so no control limits
+        z, prev = [], mu
+        for v in vals:
+            prev = lam * v + (1 - lam) * prev
+            z.append(prev)
+        nan = float("nan")
+        why = ("no control limits: the baseline checks have no spread (σ = 0)" if mr else
+               "no control limits: one check gives no spread")
+        return Ewma(z, [nan] * len(vals), [nan] * len(vals), mu, 0.0, [False] * len(vals), why)
     z, lo, hi, out = [], [], [], []
     prev = mu
     for i, v in enumerate(vals, start=1):
@@ -570,7 +731,8 @@ def ewma(x: Sequence[float], *, lam: float = EWMA_LAMBDA, L: float = EWMA_L,
 # ---- a run that stopped: a subscriber to the runner's records ------------------------------------
 class StopRecorder:
     """Records a run or check that a device fault (or the operator) stopped, so an unattended
-    check that never finished still shows in the history (exit code 3, or 130 when aborted).
+    check that never finished still shows in the history (exit code 3 for a device fault, 130 /
+    143 when SIGINT / SIGTERM interrupted it).
 
     A subscriber to the runner's records (``execute(..., subscribers=[StopRecorder(...)])``): it
     counts the faults (beam breaks, retries) and, on a ``stop`` record that is not ``completed``,
@@ -587,7 +749,7 @@ class StopRecorder:
         kind = record.get("type")
         if kind == "fault":
             self.faults.append({k: record.get(k) for k in ("seq", "during", "error", "message")})
-        elif kind == "stop" and record.get("reason") in ("stopped", "aborted"):
+        elif kind == "stop" and record.get("reason") in ("stopped", "interrupted", "aborted"):
             self.stored, self.message = self.store(record)
 
     def store(self, stop: dict[str, Any]) -> tuple[bool, str]:
@@ -599,17 +761,27 @@ class StopRecorder:
             start = dict(read_journal(jpath).start or {})
         except (RobcalError, OSError):
             pass
-        aborted = stop.get("reason") == "aborted"
+        reason = stop.get("reason")
+        interrupted = reason in ("interrupted", "aborted")
+        sig = str(stop.get("signal") or "SIGINT")
+        exit_code = int(stop.get("exit_code") or 130) if interrupted else 3
         utc = _utc_now()
-        msg = str(stop.get("message") or stop.get("reason"))
+        msg = str(stop.get("message") or reason)
+        if reason == "interrupted":
+            verdict = f"interrupted ({sig}): the robot was stopped; resumable"
+        elif reason == "aborted":
+            verdict = f"aborted ({sig} twice): stopped at once; resumable"
+        else:
+            verdict = f"device fault: {msg}"
         rec = {
             "uid": "stop:" + hashlib.sha256(f"{self.out_dir.resolve()}|{utc}|{msg}".encode()).hexdigest(),
             "kind": self.kind, "cell": self.cell, "utc": utc, "source": "stopped",
             "robcal_version": __version__, "config_path": start.get("config_path"),
             "config_sha256": start.get("config_sha256"), "run_dir": str(self.out_dir.resolve()),
-            "devices": start.get("devices"), "passed": None, "exit_code": 130 if aborted else 3,
-            "verdict": ("aborted by the operator" if aborted else f"device fault: {msg}")[:500],
-            "data": {"stop": {k: stop.get(k) for k in ("reason", "message")}, "faults": self.faults[-50:],
+            "devices": start.get("devices"), "passed": None, "exit_code": exit_code,
+            "verdict": verdict[:500],
+            "data": {"stop": {k: stop.get(k) for k in ("reason", "signal", "message")},
+                     "faults": self.faults[-50:],
                      "resumable": True},
         }
         try:

@@ -9,8 +9,37 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from robcal.commands.history import add_db_argument, record, stop_recorders
+from robcal.commands.history import add_db_argument, record, refuse_bad_db, stop_recorders
 from robcal.errors import RobcalError
+
+
+def terminable(func: Any) -> Any:
+    """While a run, dry-run or check command runs, SIGTERM arrives in the main thread as an
+    interrupt (:class:`robcal.errors.Terminated`, exit 143) instead of ending the process with no
+    cleanup: the runner then stops the robot and journals the stop like Ctrl-C (procedure/runner.py),
+    and outside the runner the mocks and the folder of a refused command are cleaned up."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(args: argparse.Namespace) -> Any:
+        import signal
+        import threading
+
+        from robcal.errors import Terminated
+
+        if threading.current_thread() is not threading.main_thread():
+            return func(args)
+
+        def _raise(signum: int, frame: Any) -> None:
+            raise Terminated
+
+        prev = signal.signal(signal.SIGTERM, _raise)
+        try:
+            return func(args)
+        finally:
+            signal.signal(signal.SIGTERM, prev)
+
+    return wrapper
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -25,7 +54,7 @@ def register(sub: Any, mock_sub: Any) -> None:
                         "the one the journal names)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_db_argument(p)
-    p.set_defaults(func=_run)
+    p.set_defaults(func=terminable(_run))
 
     d = sub.add_parser("dry-run", help="run the same procedure against the mock devices",
                        description="Start the configured mocks on loopback (one simulated cell, "
@@ -36,7 +65,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     add_db_argument(d)
-    d.set_defaults(func=_dry_run)
+    d.set_defaults(func=terminable(_dry_run))
     register_report(sub)
     register_check(sub)
 
@@ -83,6 +112,7 @@ def _run(args: argparse.Namespace) -> int:
         config = args.config
     cfg = load_config(config)
     refuse_placeholders(cfg)
+    refuse_bad_db(args, out if args.resume else args.out)
     if args.resume:  # before any device is opened
         refuse_foreign_resume(out / JOURNAL, "run", cfg.sha256)
     else:
@@ -109,19 +139,21 @@ def _cell_truth(cfg: Any) -> Any:
 def _dry_run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import default_out_dir, dry_run
+    from robcal.procedure.dryrun import default_out_dir, dry_run, leave_nothing_on_refusal
     from robcal.procedure.journal import refuse_foreign_resume
     from robcal.procedure.session import JOURNAL
 
     cfg = load_config(args.config)
     refuse_simulated_monuments(cfg)
+    refuse_bad_db(args, args.out)
     if args.resume:
         if not args.out:
             raise ConfigError("robcal dry-run --resume: give the folder to continue with --out RUN_DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "dry-run", cfg.sha256)
     out = Path(args.out) if args.out else default_out_dir(cfg)
-    report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
-                              subscribers=stop_recorders(args, "calibration", cfg.name, out))
+    with leave_nothing_on_refusal(out):
+        report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
+                                  subscribers=stop_recorders(args, "calibration", cfg.name, out))
     for line in summary:
         print(line)
     print(f"report: {report}")
@@ -197,7 +229,7 @@ def register_check(sub: Any) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the outcome as one JSON object (for a plant's MES) instead of text")
     add_db_argument(p)
-    p.set_defaults(func=_check)
+    p.set_defaults(func=terminable(_check))
 
 
 @contextlib.contextmanager
@@ -261,9 +293,10 @@ def _check(args: argparse.Namespace) -> int:
         check_summary_lines,
         finish_check,
         load_calibration,
+        refuse_foreign_calibration,
     )
     from robcal.procedure.config import load_config, refuse_placeholders
-    from robcal.procedure.dryrun import leave_nothing_on_refusal, mocked
+    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
     from robcal.procedure.session import JOURNAL, execute
 
@@ -274,16 +307,17 @@ def _check(args: argparse.Namespace) -> int:
     else:
         refuse_simulated_monuments(cfg)
     calibration = load_calibration(args.calibration)
+    refuse_foreign_calibration(cfg, calibration)
     warnings = calibration_warnings(cfg, calibration)
     for w in warnings:
         print(f"robcal: warning: {w}", file=sys.stderr)
     calibration["_warnings"] = warnings
+    refuse_bad_db(args, args.out)
     if args.resume:
         if not args.out:
             raise ConfigError("robcal check --resume: give the folder to continue with --out DIR")
         refuse_foreign_resume(Path(args.out) / JOURNAL, "check", cfg.sha256, dry_run=args.dry_run)
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"check-{Path(cfg.path).stem}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = Path(args.out) if args.out else default_out_dir(cfg, prefix="check-")
     hint = resume_command("check", out, config=cfg.path, calibration=args.calibration,
                           dry_run=args.dry_run)
     prov = {"check": True, "calibration": str(args.calibration)}
