@@ -17,7 +17,7 @@ import pytest
 
 from robcal.cli import main
 from robcal.geometry import Pose
-from robcal.procedure.exports import ExportRefused, render
+from robcal.procedure.exports import ExportOptions, ExportRefused, render
 
 NUM = r"(-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)"
 
@@ -104,7 +104,8 @@ def parse_ros(files: dict[str, str]) -> list[dict[str, tuple[np.ndarray, np.ndar
             q = [float(a[k]) for k in ("qw", "qx", "qy", "qz")]
             sh[(a["frame-id"], a["child-frame-id"])] = (
                 quat_wxyz_matrix(*q), 1000.0 * np.array([float(a[k]) for k in "xyz"]))
-    blocks = re.findall(r"frame_id: (\w+)\}\n\s+child_frame_id: (\w+)\n.*?translation: \{x: " + NUM
+    blocks = re.findall(r"frame_id: \"([\w/]+)\"\}\n\s+child_frame_id: \"([\w/]+)\"\n"
+                        r".*?translation: \{x: " + NUM
                         + ", y: " + NUM + ", z: " + NUM + r"\}\n\s+rotation: \{x: " + NUM + ", y: "
                         + NUM + ", z: " + NUM + ", w: " + NUM + r"\}", files["robcal_tf.yaml"], re.S)
     for parent, child, *v in blocks:
@@ -254,7 +255,7 @@ def test_ros_by_hand():
     joint = next(j for j in ET.fromstring(files["robcal_frames.urdf.xacro"]).iter("joint")
                  if j.find("child").get("link") == "tracker")
     assert numbers(joint.find("origin").get("rpy")) == pytest.approx([math.pi / 2, 0, math.pi / 2], abs=1e-12)
-    assert "child_frame_id: tracker" in files["robcal_tf.yaml"]
+    assert 'child_frame_id: "tracker"' in files["robcal_tf.yaml"]  # quoted: `null` stays a name
 
 
 def test_same_kuka_and_ur_strings_as_result_json():
@@ -309,7 +310,7 @@ def test_cli_export(tmp_path, capsys):
     assert main(["export", str(run), "--format", "ur", "--force", "--out", str(tmp_path / "o")]) == 0
     assert (tmp_path / "o" / "robcal_ur.script").exists()
     assert main(["export", str(tmp_path / "nowhere"), "--format", "ur"]) == 2
-    assert "cannot read the result" in capsys.readouterr().err
+    assert "cannot read the" in capsys.readouterr().err
 
 
 def test_cell_frame_exported_when_the_result_has_one():
@@ -321,3 +322,271 @@ def test_cell_frame_exported_when_the_result_has_one():
     f = parse_fanuc(render(res, "fanuc")["ROBCAL_FRAMES.LS"])
     close(f["UFRAME2"], cell_from_base.inverse().rotation, cell_from_base.inverse().translation_mm)
     close(f["UTOOL1"], np.eye(3), [11.92, -7.935, 95.366])
+
+
+# ---- issue 22 items 9-12: names, parent frames, k, strict reading, all-or-nothing writing ---------
+EVIL = "b$(touch PWNED)"
+
+
+def _run_dir(tmp_path, res: dict, name: str = "run"):
+    run = tmp_path / name
+    run.mkdir()
+    (run / "result.json").write_text(json.dumps(res))
+    return run
+
+
+def _run_script_with_stub_ros2(tmp_path, script_text: str) -> list[list[str]]:
+    """Run robcal_static_tf.sh with bash in tmp_path, ``ros2`` a stub recording its arguments."""
+    import os
+    import shutil
+    import subprocess
+
+    stub_dir = tmp_path / "stub"
+    stub_dir.mkdir()
+    log = tmp_path / "ros2.log"
+    (stub_dir / "ros2").write_text(f"#!/bin/sh\nfor a in \"$@\"; do printf '%s\\0' \"$a\"; done >> {log}\n"
+                                   f"printf '\\n' >> {log}\n")
+    (stub_dir / "ros2").chmod(0o755)
+    script = tmp_path / "robcal_static_tf.sh"
+    script.write_text(script_text)
+    env = {"PATH": f"{stub_dir}:{os.path.dirname(shutil.which('printf') or '/usr/bin/printf')}:/usr/bin:/bin"}
+    r = subprocess.run(["bash", str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stderr
+    calls = [line.split("\0")[:-1] for line in log.read_text().split("\n") if line]
+    return calls
+
+
+@pytest.mark.parametrize(("option", "value"), [
+    ("--base-link", EVIL), ("--base-link", "base link"), ("--base-link", 'base"link'),
+    ("--flange-link", ""), ("--flange-link", "0tool"), ("--base-link", "/base_link"),
+    ("--base-link", "a//b"), ("--flange-link", "tool0\n")])
+def test_ros_frame_names_follow_the_ros_rules(tmp_path, capsys, option, value):
+    run = _run_dir(tmp_path, result_for(HAND))
+    assert main(["export", str(run), "--format", "ros", option, value]) == 2
+    err = capsys.readouterr().err
+    assert option in err and "letters, digits and underscores" in err and "Traceback" not in err
+    assert not (run / "export").exists()
+    assert not (tmp_path / "PWNED").exists()
+
+
+def test_valid_namespaced_names_reach_ros2_intact(tmp_path, capsys):
+    run = _run_dir(tmp_path, result_for(HAND))
+    assert main(["export", str(run), "--format", "ros", "--base-link", "cell_1/base_link",
+                 "--flange-link", "arm/tool0", "--out", str(tmp_path / "o")]) == 0
+    calls = _run_script_with_stub_ros2(tmp_path, (tmp_path / "o" / "robcal_static_tf.sh").read_text())
+    pairs = {(c[c.index("--frame-id") + 1], c[c.index("--child-frame-id") + 1]) for c in calls}
+    assert pairs == {("cell_1/base_link", "tracker"), ("arm/tool0", "reflector")}
+
+
+def test_ros_writer_quotes_every_value_even_unchecked_ones(tmp_path):
+    """Defence in depth: the writer itself quotes (shlex) and escapes (XML), so even a name that
+    bypassed the check cannot run a command or break the URDF."""
+    import defusedxml.ElementTree as DET
+
+    from robcal.procedure.exports import WRITERS, ExportOptions, frames_of
+
+    flange = 'fl "ange" <&> \'x\''
+    files = WRITERS["ros"](frames_of(result_for(HAND)), ["prov"],
+                           ExportOptions(base_link=EVIL, flange_link=flange))
+    calls = _run_script_with_stub_ros2(tmp_path, files["robcal_static_tf.sh"])
+    assert not (tmp_path / "PWNED").exists()
+    frame_ids = [c[c.index("--frame-id") + 1] for c in calls]
+    assert sorted(frame_ids) == sorted([EVIL, flange])
+    root = DET.fromstring(files["robcal_frames.urdf.xacro"])
+    assert {j.find("parent").get("link") for j in root.iter("joint")} == {EVIL, flange}
+    ids = re.findall(r"\{frame_id: (\"(?:[^\"\\]|\\.)*\")", files["robcal_tf.yaml"])
+    assert sorted(json.loads(s) for s in ids) == sorted([EVIL, flange])
+
+
+# ---- item 10: the parent frame of the base frame, per robot model ------------------------------
+def ur_result(bft: Pose) -> dict:
+    res = result_for(bft)
+    res["provenance"]["devices"]["robot"] = {"controller": "UR 5.11.1.108318", "model": "UR5"}
+    return res
+
+
+def test_ur_export_lands_on_ur_description_base_not_base_link():
+    # ur_description (ur.urdf.xacro): joint base_link-base_fixed_joint, parent base_link, child
+    # base, origin xyz="0 0 0" rpy="0 0 ${pi}": base_link_from_base = Rz(π). The controller's
+    # Base frame (the one result.json's tracker_from_base refers to) is ur_description's `base`.
+    base_link_from_base = Pose(rz(math.pi), [0.0, 0.0, 0.0])
+    bft = Pose(rz(0.7) @ rx(0.2), [2280.0, -140.0, 35.0])
+    res = ur_result(bft)
+    tracker_from_base = np.asarray(res["tracker_from_base"])
+    files = render(res, "ros")
+    for parsed in parse_ros(files):
+        (parent, R, t), = [(p, *v) for (p, c), v in parsed.items() if c == "tracker"]
+        exported = Pose(R, t)
+        if parent == "base":
+            base_link_from_tracker = base_link_from_base @ exported
+        else:
+            assert parent == "base_link", parent
+            base_link_from_tracker = exported
+        # tracker_from_base = tracker_from_base_link · base_link_from_base
+        got = (base_link_from_tracker.inverse() @ base_link_from_base).matrix
+        assert np.abs(got - tracker_from_base).max() < 1e-6
+    assert "ur_description" in files["robcal_static_tf.sh"]
+    # asked for base_link explicitly, the half turn is applied to it
+    files = render(res, "ros", options=ExportOptions(base_link="base_link"))
+    for parsed in parse_ros(files):
+        R, t = parsed[("base_link", "tracker")]
+        got = (Pose(R, t).inverse() @ base_link_from_base).matrix
+        assert np.abs(got - tracker_from_base).max() < 1e-6
+
+
+def test_kuka_export_keeps_base_link():
+    files = render(result_for(HAND), "ros")
+    for parsed in parse_ros(files):
+        assert ("base_link", "tracker") in parsed
+
+
+# ---- item 11: the coverage factor is the result's --------------------------------------------
+def _with_k(k: float, where: str = "uncertainty") -> dict:
+    res = result_for(HAND)
+    if where == "uncertainty":
+        res["uncertainty"]["k"] = k
+    else:
+        res["uncertainty_self_check"] = {"k": k}
+    return res
+
+
+@pytest.mark.parametrize("fmt", ["kuka", "ur", "abb", "fanuc", "ros"])
+@pytest.mark.parametrize("where", ["uncertainty", "uncertainty_self_check"])
+def test_exports_state_the_results_coverage_factor(fmt, where):
+    for text in render(_with_k(2.3712345, where), fmt).values():
+        assert "expanded uncertainty (k=2.37)" in text
+        assert "(k=2)" not in text
+
+
+def test_report_prints_k_to_two_decimals(tmp_path):
+    from robcal.procedure.report import write_report
+
+    res = _with_k(2.2276616965606144)
+    v = res["verification"]
+    v.update(rmse_axis_mm=[0.1, 0.05, 0.07], errors_mm=[0.1, 0.2, 0.23], errors_xyz_mm=[[0.1, 0, 0]] * 3)
+    res["uncertainty"].update(translation_std_mm=[0.3, 0.1, 0.2], rotation_std_arcsec=[20, 40, 40],
+                              tcp_std_mm=[0.1, 0.1, 0.3])
+    text = write_report(res, tmp_path).read_text()
+    assert "k=2.23 x" in text and "2.2276616965606144" not in text
+
+
+# ---- item 12: numbers in range, strict reading, all-or-nothing writing -------------------------
+@pytest.mark.parametrize(("fmt", "args", "words"), [
+    ("kuka", ["--base-number", "33"], ["--base-number", "BASE_DATA", "1–32"]),
+    ("kuka", ["--base-number", "99999"], ["--base-number", "1–32"]),
+    ("kuka", ["--tool-number", "17"], ["--tool-number", "TOOL_DATA", "1–16"]),
+    ("fanuc", ["--base-number", "10"], ["--base-number", "UFRAME", "1–9"]),
+    ("fanuc", ["--tool-number", "11"], ["--tool-number", "UTOOL", "1–10"]),
+    ("fanuc", ["--fanuc-pr", "99999"], ["--fanuc-pr", "PR", "1–100"]),
+    ("fanuc", ["--fanuc-pr", "100"], ["--fanuc-pr", "1–100"]),  # two frames: PR[100], PR[101]
+])
+def test_frame_numbers_in_the_controllers_range(tmp_path, capsys, fmt, args, words):
+    run = _run_dir(tmp_path, result_for(HAND))
+    assert main(["export", str(run), "--format", fmt, *args]) == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+    assert not (run / "export").exists()
+
+
+def test_frame_numbers_at_the_top_of_the_range_pass(tmp_path):
+    run = _run_dir(tmp_path, result_for(HAND))
+    assert main(["export", str(run), "--format", "kuka", "--base-number", "32", "--tool-number", "16"]) == 0
+    assert main(["export", str(run), "--format", "fanuc", "--base-number", "9", "--tool-number", "10",
+                 "--fanuc-pr", "99"]) == 0
+    # a cell frame needs a second base number: 32 + 1 is out of range
+    res = result_for(HAND)
+    res["cell_from_base"] = np.eye(4).tolist()
+    run2 = _run_dir(tmp_path, res, "run2")
+    assert main(["export", str(run2), "--format", "kuka", "--base-number", "32"]) == 2
+
+
+def test_out_that_is_a_file_is_refused_before_writing(tmp_path, capsys):
+    run = _run_dir(tmp_path, result_for(HAND))
+    (tmp_path / "afile").write_text("x")
+    assert main(["export", str(run), "--format", "ros", "--out", str(tmp_path / "afile")]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "not a folder" in err and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_ros_target_that_is_a_folder_writes_nothing(tmp_path, capsys):
+    run = _run_dir(tmp_path, result_for(HAND))
+    out = tmp_path / "o"
+    (out / "robcal_tf.yaml").mkdir(parents=True)
+    assert main(["export", str(run), "--format", "ros", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "robcal_tf.yaml" in err and "folder" in err
+    assert sorted(p.name for p in out.iterdir()) == ["robcal_tf.yaml"]  # nothing else written
+
+
+def test_read_only_out_folder_is_refused(tmp_path, capsys):
+    import os
+
+    if os.geteuid() == 0:
+        # root writes anywhere: simulate the read-only folder by failing the temporary folder
+        pytest.skip("running as root: permissions are not enforced")
+    run = _run_dir(tmp_path, result_for(HAND))
+    out = tmp_path / "ro"
+    out.mkdir()
+    out.chmod(0o555)
+    try:
+        assert main(["export", str(run), "--format", "ros", "--out", str(out)]) == 2
+        assert "cannot write" in capsys.readouterr().err
+        assert list(out.iterdir()) == []
+    finally:
+        out.chmod(0o755)
+
+
+def test_a_failure_while_writing_leaves_no_files(tmp_path, capsys, monkeypatch):
+    """Root ignores permissions, so the write failure is injected: nothing reaches --out."""
+    from pathlib import Path
+
+    run = _run_dir(tmp_path, result_for(HAND))
+    out = tmp_path / "o"
+    real = Path.write_text
+    calls = {"n": 0}
+
+    def flaky(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(28, "No space left on device")
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "write_text", flaky)
+    assert main(["export", str(run), "--format", "ros", "--out", str(out)]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize(("edit", "words"), [
+    (lambda r: r["verification"].update(passed="false"), ["verification.passed", "true or false"]),
+    (lambda r: r.update(tcp_mm=[1.0, float("nan"), 2.0]), ["result.json", "tcp_mm[1]", "finite"]),
+    (lambda r: r.update(base_from_tracker=np.eye(4).tolist()),
+     ["base_from_tracker", "tracker_from_base", "inverse"]),
+])
+def test_result_read_strictly(tmp_path, capsys, edit, words):
+    res = result_for(HAND)
+    edit(res)
+    run = _run_dir(tmp_path, res)
+    assert main(["export", str(run), "--format", "kuka"]) == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+    assert "Traceback" not in err
+
+
+def test_stored_base_from_tracker_that_agrees_passes(tmp_path):
+    res = result_for(HAND)
+    res["base_from_tracker"] = HAND.matrix.tolist()
+    assert main(["export", str(_run_dir(tmp_path, res)), "--format", "kuka"]) == 0
+
+
+def test_passed_true_over_tolerance_is_not_exported_as_passed(tmp_path, capsys):
+    res = result_for(HAND)
+    res["verification"].update(max_error_mm=0.9, tolerance_mm=0.5, passed=True)
+    run = _run_dir(tmp_path, res)
+    assert main(["export", str(run), "--format", "kuka"]) == 2
+    assert "FAILED" in capsys.readouterr().err
+    assert main(["export", str(run), "--format", "kuka", "--force"]) == 0
+    text = (run / "export" / "robcal_kuka.dat").read_text()
+    assert "PASSED" not in text and "verification FAILED" in text

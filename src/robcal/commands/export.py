@@ -21,24 +21,26 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--format", required=True, choices=FORMATS, help="the target")
     p.add_argument("--out", metavar="DIR", help="output folder (default RUN_DIR/export)")
     p.add_argument("--base-number", type=int, default=1, metavar="N",
-                   help="KUKA BASE_DATA[N] / FANUC UFRAME[N] of the first base frame (default 1)")
+                   help="KUKA BASE_DATA[N] (1-32) / FANUC UFRAME[N] (1-9) of the first base frame "
+                        "(default 1)")
     p.add_argument("--tool-number", type=int, default=1, metavar="N",
-                   help="KUKA TOOL_DATA[N] / FANUC UTOOL[N] of the tool (default 1)")
+                   help="KUKA TOOL_DATA[N] (1-16) / FANUC UTOOL[N] (1-10) of the tool (default 1)")
     p.add_argument("--fanuc-pr", type=int, default=81, metavar="N",
-                   help="first FANUC position register the program may overwrite (default 81)")
-    p.add_argument("--base-link", default="base_link", help="ROS parent of the base frame")
-    p.add_argument("--flange-link", default="tool0", help="ROS parent of the reflector frame")
+                   help="first FANUC position register PR[N] (1-100) the program may overwrite "
+                        "(default 81)")
+    p.add_argument("--base-link", default=None, metavar="NAME",
+                   help="ROS parent of the base frame (default: the link that is the controller's "
+                        "base frame: 'base' for a UR (ur_description), else 'base_link')")
+    p.add_argument("--flange-link", default="tool0", metavar="NAME",
+                   help="ROS parent of the reflector frame (default tool0)")
     p.add_argument("--force", action="store_true", help="export even if the verification failed")
     p.set_defaults(func=_export)
 
 
 def _export(args: argparse.Namespace) -> int:
-    from robcal.errors import ConfigError
     from robcal.procedure.exports import ExportOptions, export, load_result, verification_state
 
-    for name in ("base_number", "tool_number", "fanuc_pr"):
-        if getattr(args, name) < 1:
-            raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a number ≥ 1")
+    # ranges and ROS names are checked by render() (procedure/exports.py: check_options)
     opts = ExportOptions(base_number=args.base_number, tool_number=args.tool_number,
                          fanuc_pr=args.fanuc_pr, base_link=args.base_link, flange_link=args.flange_link)
     ok, text = verification_state(load_result(args.run_dir)[0])
