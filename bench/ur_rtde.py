@@ -34,7 +34,8 @@ class Mock:
     def __init__(self, version: str) -> None:
         self.proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "ur", "--host", "auto",
                                       "--json", "--control-port", "-1", "--version", version,
-                                      "--time-scale", "1"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      "--time-scale", "1", "--exit-on-stdin-close"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)
         assert self.proc.stdout is not None
         self.addr = json.loads(self.proc.stdout.readline())

@@ -193,7 +193,13 @@ def start_all(mock: dict[str, Any], *, tracker_driver: str, robot_driver: str,
             name = table_name(driver)
             request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
                                   driver_options=dict(options or {}), loopback=loopback)
-            running = factory(cell, devices.get(name, {}), request)
+            try:
+                running = factory(cell, devices.get(name, {}), request)
+            except OSError as exc:
+                hint = ("" if loopback else "; without --loopback the mocks use the configuration's "
+                        "own addresses and interfaces (--loopback: free loopback ones, a virtual bus)")
+                raise ConfigError(f"{file or 'config'}: [mock.{name}]: the {driver} {kind} mock "
+                                  f"could not start: {exc.strerror or exc}{hint}") from exc
             ms._closers.append(running.close)
             ms.addresses[kind] = running.address
             ms.driver_options[kind] = running.driver_options

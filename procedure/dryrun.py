@@ -110,7 +110,9 @@ def start_mocks(config_path: str, *, robot_address: str | None = None,
     """Start ``robcal mock serve`` in a child process (and by default wait for its address
     line). The child's log (stderr) goes to ``log_path`` (or is discarded). ``loopback``: the
     mocks choose free loopback addresses (their JSON line's ``driver_options`` say which)."""
-    args = [sys.executable, "-m", "robcal", "-v", "mock", "serve", config_path, "--json"]
+    # the child ends when this process closes its stdin (or dies): --exit-on-stdin-close
+    args = [sys.executable, "-m", "robcal", "-v", "mock", "serve", config_path, "--json",
+            "--exit-on-stdin-close"]
     if loopback:
         args.append("--loopback")
     if robot_address:

@@ -94,7 +94,8 @@ def test_a_registered_mock_gets_its_table_and_the_run_needs_and_returns_driver_o
 
 def test_mock_serve_loopback_chooses_the_rsi_address_and_says_so() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SMALL), "--json",
-                             "--loopback"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             "--loopback", "--exit-on-stdin-close"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     try:
         assert proc.stdout is not None and proc.stdin is not None

@@ -28,7 +28,7 @@ class MockUr:
 
     def __init__(self, *args: str, cell: str | Path | None = None, log: Path | None = None) -> None:
         cmd = [sys.executable, "-m", "robcal", "-v", "mock", "ur", "--host", "auto", "--json",
-               "--control-port", "-1", *args]
+               "--control-port", "-1", "--exit-on-stdin-close", *args]
         if cell is not None:
             cmd += ["--cell", str(cell)]
         self._log = open(log, "w") if log else subprocess.DEVNULL

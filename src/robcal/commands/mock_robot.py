@@ -4,7 +4,8 @@
 
 The mock sends ``<Rob>`` frames to HOST:PORT every cycle and moves the simulated cell's arm by
 the corrections it receives; it runs until RSI ends (``Stop``, late-packet Timeout, a limit, an
-injected fault), ``--duration`` passes, or Ctrl-C. Exit 0 when RSI ended with Stop (or the
+injected fault), ``--duration`` passes, Ctrl-C or SIGTERM (``--exit-on-stdin-close``: also when
+standard input closes). Exit 0 when RSI ended with Stop (or the
 duration passed), non-zero when it stopped with an error.
 """
 
@@ -15,6 +16,7 @@ import json
 import time
 from typing import Any
 
+from robcal.commands import StopSignals, add_lifetime_options
 from robcal.errors import ConfigError, RobotFaultError
 from robcal.net import parse_hostport
 
@@ -49,6 +51,7 @@ def register(sub: Any, mock_sub: Any) -> None:
                    help="write per-cycle timing at the end (numpy int64 rows: IPOC, frame due, frame "
                         "sent, reply deadline, accepted reply's kernel receive stamp or 0; "
                         "CLOCK_REALTIME ns): what bench/rsi_latency.py classifies late cycles with")
+    add_lifetime_options(p)
     p.set_defaults(func=_mock_kuka_rsi)
 
 
@@ -96,10 +99,11 @@ def _mock_kuka_rsi(args: argparse.Namespace) -> int:
         print(f"mock kuka-rsi: sending to {ctl.send_to[0]}:{ctl.send_to[1]} from "
               f"{ctl.address[0]}:{ctl.address[1]} every {cfg.cycle_ms} ms", flush=True)
         try:
-            while ctl.state == "running":
-                if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                    break
-                ctl.wait_done(0.1)
+            with StopSignals(exit_on_stdin_close=args.exit_on_stdin_close) as stop:
+                while ctl.state == "running" and not stop.event.is_set():
+                    if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                        break
+                    ctl.wait_done(0.1)
         except KeyboardInterrupt:
             pass
         state = ctl.state

@@ -7,7 +7,7 @@ import gc
 import json
 from typing import Any
 
-from robcal.commands import serve_until_stopped
+from robcal.commands import add_lifetime_options, serve_until_stopped
 
 
 def register(sub: Any, mock_sub: Any) -> None:
@@ -15,8 +15,8 @@ def register(sub: Any, mock_sub: Any) -> None:
         "serve", help="start every mock a run configuration needs (one simulated cell)",
         description="Start the tracker and robot mocks the CONFIG's [tracker] and [robot] "
         "drivers need, on loopback, sharing the simulated cell of its [mock] table; print their "
-        "addresses (one JSON line with --json) and serve until interrupted or until standard "
-        "input closes.")
+        "addresses (one JSON line with --json) and serve until SIGINT/SIGTERM (or, with "
+        "--exit-on-stdin-close, until standard input closes).")
     p.add_argument("config", help="a run configuration with a [mock] table")
     p.add_argument("--robot-address", metavar="HOST:PORT",
                    help="where the robot driver listens (RSI: the mock controller sends there); "
@@ -25,6 +25,7 @@ def register(sub: Any, mock_sub: Any) -> None:
                    help="choose free loopback addresses for what the mocks must know of the drivers "
                         "(a dry-run); the JSON line's driver_options say which")
     p.add_argument("--json", action="store_true", help="print the addresses as one JSON line")
+    add_lifetime_options(p)
     p.set_defaults(func=_serve)
 
 
@@ -51,5 +52,5 @@ def _serve(args: argparse.Namespace) -> int:
         else:
             print(f"tracker ({cfg.tracker.driver}) mock: {mocks.texts['tracker']}")
             print(f"robot ({cfg.robot.driver}) mock: {mocks.texts['robot']}", flush=True)
-        serve_until_stopped()
+        serve_until_stopped(exit_on_stdin_close=args.exit_on_stdin_close)
     return 0

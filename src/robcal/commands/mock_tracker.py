@@ -4,11 +4,10 @@ cell."""
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from typing import Any
 
+from robcal.commands import add_lifetime_options, serve_until_stopped
 from robcal.errors import ConfigError
 from robcal.net import parse_hostport
 
@@ -26,6 +25,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the default cell")
     p.add_argument("--time-scale", type=float, default=None,
                    help="simulated seconds per wall second (default: the cell's, 1 for the default cell)")
+    add_lifetime_options(p)
     p.set_defaults(func=_serve)
 
 
@@ -60,25 +60,17 @@ def _serve(args: argparse.Namespace) -> int:
     from robcal.mocks.serve import MockRequest, mock_factory
 
     factory = mock_factory("tracker", args.dialect)
-    done = threading.Event()
-
-    def _stop(signum: int, frame: Any) -> None:
-        done.set()
-
-    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         server = factory(cell, {"host": host, "port": port},
                          MockRequest(driver=args.dialect, where="robcal mock tracker", standalone=True))
-        try:
-            url = server.driver_options["url"]
-            print(url, flush=True)
-            print(f"robcal: {args.dialect} mock tracker serving on {url} (Ctrl-C stops)",
-                  file=sys.stderr, flush=True)
-            while not done.wait(0.5):
-                server.check()
-        finally:
-            server.close()
+    except OSError as exc:
+        raise ConfigError(f"--listen {args.listen}: cannot listen there: {exc.strerror or exc}") from exc
+    try:
+        url = server.driver_options["url"]
+        print(url, flush=True)
+        print(f"robcal: {args.dialect} mock tracker serving on {url} (Ctrl-C stops)",
+              file=sys.stderr, flush=True)
+        serve_until_stopped(exit_on_stdin_close=args.exit_on_stdin_close, check=server.check)
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        server.close()
     return 0

@@ -3,8 +3,8 @@
     robcal mock ur --host 127.0.0.2 --version 5.11 [--cell cell.toml] [--time-scale 4]
 
 It listens on the controller's fixed ports of HOST (RTDE 30004, dashboard 29999, script 30003),
-prints one line with its addresses (JSON with ``--json``) and serves until interrupted, until
-standard input closes (when it is a pipe) or until SIGTERM. The arm is the simulated cell's
+prints one line with its addresses (JSON with ``--json``) and serves until SIGINT or SIGTERM
+(with ``--exit-on-stdin-close`` also until standard input closes). The arm is the simulated cell's
 (``--cell``: a TOML file with a ``[mock]`` table; default: a UR5e test cell). Each mock needs a
 loopback address of its own (127.0.0.N): ``--host auto`` takes the first free one.
 """
@@ -15,7 +15,7 @@ import argparse
 import json
 from typing import Any
 
-from robcal.commands import serve_until_stopped
+from robcal.commands import add_lifetime_options, serve_until_stopped
 from robcal.errors import ConfigError
 
 
@@ -35,6 +35,7 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--control-port", type=int, default=0, metavar="N",
                    help="a JSON-lines test side channel on HOST:N (state, fault injection)")
     p.add_argument("--json", action="store_true", help="print the addresses as one JSON line")
+    add_lifetime_options(p)
     p.set_defaults(func=_mock_ur)
 
 
@@ -62,5 +63,5 @@ def _mock_ur(args: argparse.Namespace) -> int:
               f"mock UR {a['version']} on {a['host']}: RTDE {a['rtde']}, dashboard {a['dashboard']}, "
               f"script {a['script']}" + (f", control {a['control']}" if "control" in a else ""),
               flush=True)
-        serve_until_stopped()
+        serve_until_stopped(exit_on_stdin_close=args.exit_on_stdin_close)
     return 0
