@@ -234,6 +234,35 @@ def calibration(data: bytes) -> object:
     return load_calibration(_file("result.json", data))
 
 
+def export_result(data: bytes) -> object:
+    """``robcal export``'s strict reading of a result.json, then every format rendered."""
+    from robcal.procedure.exports import FORMATS, load_result, render
+
+    res, sha, _ = load_result(_file("result.json", data))
+    return [render(res, fmt, sha256=sha, force=True) for fmt in FORMATS]
+
+
+def export_names(data: bytes) -> object:
+    """``--base-link`` / ``--flange-link`` (two lines of text): refused, or a ROS export whose
+    URDF parses and whose shell script names exactly those frames."""
+    import json
+    import shlex
+
+    import defusedxml.ElementTree as DET
+
+    from robcal.procedure.exports import ExportOptions, render
+
+    base, _, flange = data.decode("utf-8", "replace").partition("\n")
+    files = render(json.loads(_calibration_seed()), "ros",
+                   options=ExportOptions(base_link=base, flange_link=flange))
+    DET.fromstring(files["robcal_frames.urdf.xacro"])
+    for line in files["robcal_static_tf.sh"].splitlines():
+        if line.startswith("ros2 "):
+            args = shlex.split(line)
+            assert args[-1] == "&" and args[args.index("--frame-id") + 1] in (base, flange, "base_link")
+    return files
+
+
 # ---- seeds ---------------------------------------------------------------------------------
 
 def _read(*paths: Path) -> list[bytes]:
@@ -288,6 +317,8 @@ def targets() -> list[Target]:
         Target("run_config", run_config, _read(*configs)),
         Target("cell_config", cell_config, _read(*cells)),
         Target("calibration", calibration, [_calibration_seed()]),
+        Target("export_result", export_result, [_calibration_seed()]),
+        Target("export_names", export_names, [b"base_link\ntool0", b"cell_1/base_link\narm/tool0"]),
         Target("ur_rtde_packets", ur_rtde_packets,
                [b"\x00\x05V\x00\x02", b"\x00\x03v",
                 b"\x00\x22O" + bytes.fromhex("407f400000000000") + b"timestamp,actual_q,actual_TCP_pose"[:22]
