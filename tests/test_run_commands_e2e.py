@@ -39,7 +39,8 @@ kind = "modbus_drop"
 at_s = 60.0
 params = { when = "moving" }
 """)
-    proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(world), "--json"],
+    proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(world), "--json",
+                             "--exit-on-stdin-close"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None

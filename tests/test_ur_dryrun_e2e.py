@@ -149,7 +149,7 @@ def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(tmp_path
 
 def test_mock_serve_starts_the_ur_mock_and_the_cli_reads_and_moves_it(capsys: pytest.CaptureFixture[str]) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SHIPPED), "--json",
-                             "--loopback"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             "--loopback", "--exit-on-stdin-close"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     try:
         assert proc.stdout is not None and proc.stdin is not None
