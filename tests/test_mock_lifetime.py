@@ -9,7 +9,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -36,8 +35,10 @@ def test_mock_ur_with_stdin_from_dev_null_serves_until_sigterm() -> None:
     proc = _start_ur()
     try:
         _first_line(proc)
-        time.sleep(1.5)
-        assert proc.poll() is None, "the mock ended although nobody stopped it"
+        # its input is at EOF from the start: it must not end on that (a negative wait: it can
+        # only fail if the mock ends, never by the machine being slow)
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(timeout=1.5)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:

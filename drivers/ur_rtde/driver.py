@@ -106,6 +106,7 @@ _MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTI
 ARRIVAL_WAIT_S = 0.3
 STOP_CONFIRM_S = 1.0  # after a fault: how long the read-back waits for actual_qd = 0 (wall s)
 STANDSTILL_RAD_S = 1e-4
+PROGRAM_STOP_CAUSE_S = 0.2  # a program seen stopped: how long to look for its safety cause (wall s)
 INSTALL_HINT = ("the ur-rtde driver needs the ur_rtde package (pip install 'robcal[ur]'); it has "
                 "wheels for CPython 3.11 and 3.12 on x86-64 Linux only, so use one of those "
                 "Pythons for a UR robot")
@@ -475,6 +476,8 @@ class UrRtdeRobot(Robot):
         return s
 
     def _check_safety(self, s: dict[str, Any], during: str) -> None:
+        if (int(s["runtime"]) != 2 or not s["program"]) and not int(s["bits"]) & (_ESTOPS | _PROTECTIVE):
+            s = self._cause_of_program_stop(s)
         bits = int(s["bits"])
         host = self.options.host
         if bits & _ESTOPS:
@@ -493,6 +496,24 @@ class UrRtdeRobot(Robot):
             raise ProgramStoppedError(f"ur-rtde: the control program on {host} is {st} {during} (stopped "
                                       "on the pendant, a runtime error, or another program took over); "
                                       "reconnect to upload it again", device=self.name)
+
+    def _cause_of_program_stop(self, s: dict[str, Any]) -> dict[str, Any]:
+        """The program was seen not running with no safety stop in the same sample: the control
+        interface (program running) and the receive interface (safety bits, mode) are two RTDE
+        streams, so a protective or emergency stop that paused the program can show there a few
+        packets later. Read a few more samples (at most ``PROGRAM_STOP_CAUSE_S``) and return the
+        first that names a safety stop or a robot mode other than RUNNING, else the last."""
+        end = time.monotonic() + PROGRAM_STOP_CAUSE_S
+        while time.monotonic() < end:
+            time.sleep(0.01)
+            try:
+                nxt = self._sample()
+            except RobcalError:
+                break
+            s = nxt
+            if int(s["bits"]) & (_ESTOPS | _PROTECTIVE) or int(s["mode"]) != 7:
+                break
+        return s
 
     def _pose_of(self, s: dict[str, Any]) -> Pose:
         p = Pose.from_ur(s["pose"])
