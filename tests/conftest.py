@@ -31,6 +31,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    worker, count = os.environ.get("PYTEST_XDIST_WORKER"), os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if worker and count and worker.startswith("gw") and worker[2:].isdigit():
+        # each pytest-xdist worker's UR mocks on their own 127.0.0.N (mocks/ur_controller)
+        i, n = int(worker[2:]), max(1, int(count))
+        lo = 2 + i * 253 // n
+        os.environ.setdefault("ROBCAL_MOCK_UR_HOSTS", f"{lo}-{1 + (i + 1) * 253 // n}")
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     where = os.path.abspath(robcal.__file__)
     installed = "site-packages" in where.split(os.sep)

@@ -1209,11 +1209,28 @@ def _bind(host: str, port: int) -> socket.socket:
     return s
 
 
+def _auto_range() -> tuple[int, int]:
+    """The N of 127.0.0.N that ``host = "auto"`` may take: 2..254, or ``ROBCAL_MOCK_UR_HOSTS``
+    ("LO-HI", e.g. one half of the range per parallel test worker, so that a driver of one
+    worker that reconnects after its mock ended never reaches another worker's new mock)."""
+    text = os.environ.get("ROBCAL_MOCK_UR_HOSTS", "")
+    try:
+        lo, hi = (int(v) for v in text.split("-")) if text else (2, 254)
+    except ValueError:
+        raise ValueError(f"ROBCAL_MOCK_UR_HOSTS={text!r}: expected LO-HI within 2-254") from None
+    if not 2 <= lo <= hi <= 254:
+        raise ValueError(f"ROBCAL_MOCK_UR_HOSTS={text!r}: expected LO-HI within 2-254")
+    return lo, hi
+
+
 def _bind_auto(ports: list[int]) -> tuple[str, list[socket.socket]]:
-    """The first 127.0.0.N (N = 2..254, starting at a per-process offset) where every port binds."""
-    start = os.getpid() % 200
-    for k in range(253):
-        host = f"127.0.0.{2 + (start + k) % 253}"
+    """The first 127.0.0.N (N in :func:`_auto_range`, from a random start, so that a new mock
+    rarely takes the address a mock just left) where every port binds."""
+    lo, hi = _auto_range()
+    n = hi - lo + 1
+    start = int.from_bytes(os.urandom(2), "little") % n
+    for k in range(n):
+        host = f"127.0.0.{lo + (start + k) % n}"
         socks: list[socket.socket] = []
         try:
             for p in ports:
