@@ -5,6 +5,7 @@ sockets on the mock's own 127.0.0.N, bounded timeouts."""
 
 from __future__ import annotations
 
+import itertools
 import socket
 
 import pytest
@@ -94,3 +95,60 @@ def test_close_ends_the_dashboard_connections() -> None:
         c.close()
         assert eof(s)
     assert c.thread_errors == []
+
+
+def ask(s: socket.socket, cmd: str) -> str:
+    s.sendall(cmd.encode() + b"\n")
+    return read_line(s).decode().rstrip("\n")
+
+
+def test_program_replies_name_the_loaded_program_one_way(ctl: UrController) -> None:
+    """UR's dashboard server: ``get loaded program`` is ``No program loaded`` before any program,
+    ``programState`` is ``STOPPED`` then, ``isProgramSaved`` is ``true|false <program>``; once a
+    program runs every reply names it by the same path."""
+    with dial(ctl) as s:
+        assert read_line(s) == WELCOME
+        assert ask(s, "get loaded program") == "No program loaded"
+        assert ask(s, "programState") == "STOPPED"
+        assert ask(s, "isProgramSaved").split()[0] in ("true", "false")
+        with ctl._lock:
+            ctl._start_program("rtde_control_like", "")
+        loaded = ask(s, "get loaded program")
+        assert loaded.startswith("Loaded program: ")
+        path = loaded.removeprefix("Loaded program: ")
+        assert path == "/programs/rtde_control_like.urp"
+        assert ask(s, "programState") == f"PLAYING {path}"
+        saved = ask(s, "isProgramSaved")
+        assert saved in (f"true {path}", f"false {path}")
+        assert "could not understand" not in saved
+
+
+def test_a_starved_mock_skips_packets_and_stays_on_the_recipe_grid() -> None:
+    """A 125 Hz recipe on a 500 Hz controller: packets every 8 ms of robot time. When the mock
+    is starved (one iteration advances 7 cycles instead of 1) the missed packets are dropped
+    and the stream resumes on the 8 ms grid: never two packets closer than the period."""
+    import struct
+
+    from robcal.mocks.ur_controller.controller import _Recipe, _RtdeConn
+
+    c = UrController(Cell.default(seed=3, robot="ur5e"),
+                     UrControllerConfig(host="auto", version="5.11.0.0", time_scale=1.0))
+    a, b = socket.socketpair()
+    with a, b:
+        conn = _RtdeConn(1, a)
+        conn.outputs.append(_Recipe(1, ["timestamp"], ["DOUBLE"], 125.0))
+        conn.started = True
+        c._rtde.append(conn)
+        assert c.rate_hz == 500.0
+        for n in [1] * 9 + [7] + [1] * 20 + [5] + [1] * 20:
+            c._cycle(n, normal_cycles=1)
+        b.settimeout(5.0)
+        data = b""
+        want = c.packets_sent * 12  # header 3 + recipe id 1 + double 8
+        while len(data) < want:
+            data += b.recv(65536)
+    stamps = [struct.unpack(">d", data[i + 4:i + 12])[0] for i in range(0, len(data), 12)]
+    assert len(stamps) >= 8
+    gaps = [round((t1 - t0) * 1000, 6) for t0, t1 in itertools.pairwise(stamps)]
+    assert min(gaps) >= 8.0, gaps
+    assert all(round(t * 1000, 6) % 8.0 == 0 for t in stamps), stamps

@@ -8,13 +8,16 @@ address (``127.0.0.N``, so several mocks run side by side):
   unknown or not-yet-existing names are ``NOT_FOUND``), input recipes ``I`` (ids 1, 2, 3… per
   connection; a field another connection writes is ``IN_USE``), start ``S`` / pause ``P``,
   data ``U`` both ways, text ``M`` from the client. After ``S`` every output recipe is sent at
-  its frequency on the controller's clock (at most 125 Hz on CB3, 500 Hz on e-Series); replies
-  always precede data, nothing is sent unprompted.
+  its frequency on the controller's clock (at most 125 Hz on CB3, 500 Hz on e-Series), on the
+  recipe's period grid: a starved mock drops the packets it missed, never sends them closer
+  together than the period; replies always precede data, nothing is sent unprompted.
 - **Dashboard, 29999**: a welcome line, then one reply line per command line (``PolyscopeVersion``,
   ``get serial number``, ``get robot model``, ``is in remote control``, ``running``,
-  ``programState``, ``robotmode``, ``safetystatus``, ``safetymode``, ``stop``, ``play``,
-  ``pause``, ``unlock protective stop``, ``close safety popup``, ``power on``, ``brake
-  release``, ``quit``…; anything else "could not understand").
+  ``programState``, ``isProgramSaved``, ``get loaded program`` — all three name the loaded
+  program by one path, ``/programs/NAME.urp``; ``No program loaded`` / ``STOPPED`` before
+  any —, ``robotmode``, ``safetystatus``, ``safetymode``, ``stop``, ``play``, ``pause``,
+  ``unlock protective stop``, ``close safety popup``, ``power on``, ``brake release``,
+  ``quit``…; anything else "could not understand").
 - **Script, 30003** (the secondary/real-time client port): a received ``def NAME():`` … ``end``
   program replaces the running one (a real controller does the same). The program
   ``rtde_control`` — the control script ``ur_rtde`` uploads — is checked against the protocol
@@ -337,6 +340,7 @@ class UrController:
         self.safety_bits = 1 << SAFETY_BIT_NORMAL
         self.remote_control = cfg.remote_control
         self.program_name = "<unnamed>"
+        self.loaded_program: str | None = None  # the path every dashboard reply names it by
         self.program_kind = ""  # "rtde_control" while the emulated control script runs
         self._program_start_at: float | None = None
         self._pending_program: tuple[str, str] | None = None
@@ -601,6 +605,7 @@ class UrController:
         robot_dt = 1.0 / self.rate_hz
         wall_per_cycle = robot_dt / self.time_scale
         period = max(wall_per_cycle, 0.002)
+        normal = max(1, round(period / wall_per_cycle))  # cycles a punctual iteration advances
         t0 = time.monotonic()
         cycles = 0
         while not self.stopping.is_set():
@@ -610,35 +615,52 @@ class UrController:
                 time.sleep(max(0.0, t0 + (cycles + 1) * wall_per_cycle - time.monotonic()))
                 continue
             cycles = due
-            dt = n * robot_dt
-            with self._lock:
-                self._faults_tick()
-                self._motion_tick(dt)
-                self.t += dt
-                self._script_tick()
-                q = self.cell.robot.joints_rad
-                self.qd = (q - self.q_prev) / dt
-                self.q_prev = q
-                stalled = (self.cell.faults.active("robot", "stall") is not None
-                           or self.t < self._stall_until)
-                if stalled != self.stalled:
-                    log.warning("mock UR: data stream %s", "stalled" if stalled else "resumed")
-                    self.stalled = stalled
-                conns = [c for c in self._rtde if c.started]
-                state = self._state() if conns and not stalled else None
-            if state is not None:
-                for c in conns:
-                    self._publish(c, state)
+            self._cycle(n, normal_cycles=normal)
             time.sleep(max(0.0, t0 + cycles * wall_per_cycle + period - time.monotonic()))
 
-    def _publish(self, conn: _RtdeConn, state: dict[str, Any]) -> None:
+    def _cycle(self, n: int, *, normal_cycles: int = 1) -> None:
+        """Advance ``n`` controller cycles at once and send the packets that are due.
+        ``normal_cycles`` is what a punctual iteration advances (1, or more with a time scale);
+        an iteration advancing more was starved, and the packets it missed are dropped."""
+        robot_dt = 1.0 / self.rate_hz
+        dt = n * robot_dt
+        with self._lock:
+            self._faults_tick()
+            self._motion_tick(dt)
+            self.t += dt
+            self._script_tick()
+            q = self.cell.robot.joints_rad
+            self.qd = (q - self.q_prev) / dt
+            self.q_prev = q
+            stalled = (self.cell.faults.active("robot", "stall") is not None
+                       or self.t < self._stall_until)
+            if stalled != self.stalled:
+                log.warning("mock UR: data stream %s", "stalled" if stalled else "resumed")
+                self.stalled = stalled
+            conns = [c for c in self._rtde if c.started]
+            state = self._state() if conns and not stalled else None
+        if state is not None:
+            for c in conns:
+                self._publish(c, state, late_s=normal_cycles * robot_dt)
+
+    def _publish(self, conn: _RtdeConn, state: dict[str, Any], *, late_s: float) -> None:
+        """Send each recipe whose packet is due. A recipe's packets lie on its period grid
+        (multiples of ``1 / frequency`` of robot time): a packet goes out when the cycle reaches
+        its grid point, or at most ``late_s`` (one punctual iteration) after it. A starved mock,
+        later than that, drops the packets it missed and resumes at the next grid point, as a
+        controller skips packets and never sends them closer together than the period."""
+        tol = 1e-6  # s: float drift of the summed cycles
         with conn.lock:
             if not conn.started:
                 return
             for r in conn.outputs:
-                if self.t + 1e-9 < r.next_t:
+                if self.t + tol < r.next_t:
                     continue
-                r.next_t = max(r.next_t + 1.0 / r.freq, self.t - 0.5 / r.freq)
+                step = 1.0 / r.freq
+                k = math.floor((self.t + tol) / step)  # the grid point at or before now
+                r.next_t = (k + 1) * step
+                if self.t - k * step >= late_s - tol:
+                    continue  # starved past this grid point: its packet is dropped
                 vals: list[Any] = [r.id]
                 for n in r.names:
                     v = state.get(n)
@@ -1027,6 +1049,7 @@ class UrController:
                       name, self.safety_bits, self.robot_mode)
             return
         self.program_name = name
+        self.loaded_program = f"/programs/{name}.urp"
         if name != "rtde_control":
             self.program_kind = "other"
             self.runtime_state = RUNTIME_PLAYING
@@ -1062,15 +1085,20 @@ class UrController:
                 return ("true" if self.remote_control else "false"), False
             if low == "running":
                 return f"Program running: {'true' if running else 'false'}", False
+            loaded = self.loaded_program
             if low == "programstate":
-                return f"{_RUNTIME_NAMES.get(self.runtime_state, 'STOPPED')} {self.program_name}", False
+                state = _RUNTIME_NAMES.get(self.runtime_state, "STOPPED")
+                return (f"{state} {loaded}" if loaded else "STOPPED"), False
+            if low == "isprogramsaved":
+                # the mock's programs are never edited on its pendant: always saved
+                return (f"true {loaded}" if loaded else "false"), False
             if low == "robotmode":
                 return f"Robotmode: {_ROBOT_MODE_NAMES.get(self.robot_mode, 'RUNNING')}", False
             if low in ("safetystatus", "safetymode"):
                 return f"{'Safetystatus' if low == 'safetystatus' else 'Safetymode'}: " \
                        f"{_SAFETY_NAMES.get(self.safety_mode, 'NORMAL')}", False
             if low == "get loaded program":
-                return f"Loaded program: /programs/{self.program_name}.urp", False
+                return (f"Loaded program: {loaded}" if loaded else "No program loaded"), False
             if low == "stop":
                 self._halt_motion()
                 self.move = None
