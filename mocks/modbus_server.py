@@ -15,8 +15,13 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Ce
 - **writes** (FC5/6/15/16) land in the block; a write covering a trigger starts a move: a rising
   edge on the trigger coil, or a new number in the trigger register (the mailbox protocol:
   ack, then done with the same number). A target the nominal arm cannot reach (inverse
-  kinematics, joint limits) is rejected with the profile's ``error_unreachable`` code. A new
-  target while moving stops the arm, then starts the next move (as the igus/CPR iRC does);
+  kinematics, joint limits) is rejected with the profile's ``error_unreachable`` code, an
+  unknown command with ``error_unknown_command``. With a coil trigger a new target while moving
+  stops the arm, then starts the next move (as the igus/CPR iRC does); with a register trigger
+  a new number while moving is taken once the move has finished (done = its number), and
+  result and error keep the previous command's values until then (docs/modbus.md, as
+  configs/modbus/robcal_mailbox.script does). An FC6 reply is the echo of the request, also
+  for a stop the mock then clears;
 - **motion** runs on the cell's clock (scaled simulated time): a smooth joint-space profile whose
   duration follows the speed register, the angular speed and the arm's joint speed limits;
   busy while it runs;
@@ -437,8 +442,10 @@ class ModbusRobotMock:
         table = _TABLE_OF_FC.get(fc)
         if table is None:
             return ExcCodes.ILLEGAL_FUNCTION
-        if fc == 5 and values is None:
-            return None  # pymodbus reads the coil back after a single-coil write
+        if fc in (5, 6) and values is None:
+            # pymodbus reads the coil / register back after a single write to build the reply:
+            # left as written, so the reply is the echo of the request (Modbus spec 6.5, 6.6)
+            return None
         if self._dead:
             await self._drop()
             return ExcCodes.DEVICE_FAILURE
@@ -531,26 +538,41 @@ class ModbusRobotMock:
                 self._heartbeat_wall = time.monotonic()
         stop = p.get("stop")
         stop_value = int(p.move.get("stop_value", 1))
-        if stop is not None and stop in hit and int(unpack(stop, reg(stop))) == stop_value:
+        stopping = stop is not None and stop in hit and int(unpack(stop, reg(stop))) == stop_value
+        self._store(new, values, address)  # the request as written: an FC6 reply echoes it
+        if stopping:
+            assert stop is not None
             self.received.append(("stop", stop_value))
+            # acted on: the controller clears the stop request (reads show 0, see _publish)
+            self._shadow.update({a: 0 for a in range(stop.address, stop.address + stop.count)})
             self._stop_motion()
-            new[stop.address] = 0  # acted on: the controller clears the stop request
         trig = p.values.get(p.move.get("trigger_value", ""))
         if p.move.get("trigger") == "register" and trig is not None and trig in hit:
             seq = int(unpack(trig, reg(trig)))
             self.received.append(("trigger", seq))
-            if seq != self.seq and self.cell.faults.active("robot", "program_stopped") is None:
-                cmd = p.get("command")
-                code = int(unpack(cmd, reg(cmd))) if cmd is not None else int(p.move.get("command_linear", 1))
-                self._store(new, values, address)
-                self.seq = seq
-                self._start_move(seq, code)
+            if self.cell.faults.active("robot", "program_stopped") is not None:
                 return None
-        self._store(new, values, address)
+            if self._moving:  # taken when the running move has finished (done_seq = its number)
+                self._pending = seq if seq != self.seq else None
+            elif seq != self.seq:
+                self._take(seq)
         return None
 
+    _pending: int | None = None  # a number written while a move ran, not yet taken
+
+    def _take(self, seq: int) -> None:
+        """Take the register-triggered command ``seq``: its command code, target and speed as
+        the registers hold them now (robcal_mailbox.script reads them when it takes it)."""
+        p = self.profile
+        cmd = p.get("command")
+        code = (int(unpack(cmd, self._written(cmd))) if cmd is not None
+                else int(p.move.get("command_linear", 1)))
+        self._pending = None
+        self.seq = seq
+        self._start_move(seq, code)
+
     def _store(self, new: dict[int, int], values: list[Any], address: int) -> None:
-        """What pymodbus stores after this hook: the request's values (edited in place)."""
+        """What pymodbus stores after this hook: the request's values."""
         for a, x in new.items():
             values[a - address] = x
         self._shadow.update(new)
@@ -596,16 +618,20 @@ class ModbusRobotMock:
 
     def _start_move(self, seq: int, command: int) -> None:
         p = self.profile
-        if self._moving:  # a new target while moving: stop, then start the next move
+        if self._moving:  # coil trigger: a new target while moving stops, then starts the next
             self._halt()
             self.stats["preempted"] += 1
         self.ack = seq
         unreachable = int(p.move.get("error_unreachable", 1))
         rejected = p.move.get("result_rejected", 2)
+        if command != int(p.move.get("command_linear", 1)):
+            self.stats["rejected"] += 1
+            self._finish(result=int(rejected), error=int(p.move.get("error_unknown_command", unreachable)),
+                         text="unknown command", in_position=False)
+            log.info("modbus mock: command %d rejected: unknown command %d", seq, command)
+            return
         kin = self.cell.faults.take("robot", "kinematics_error")
         try:
-            if command != int(p.move.get("command_linear", 1)):
-                raise ValueError(f"unknown command {command}")
             target, speed = self._target()
             if kin is not None:
                 raise UnreachableError(f"injected kinematics error {kin.params.get('code', unreachable)}")
@@ -625,7 +651,10 @@ class ModbusRobotMock:
         self._duration = max(dist / max(speed, 1e-6), ang / self.angular_speed, t_joint, 0.02) * 1.5
         self._q0, self._q1, self._t0 = q0, q1, self.cell.clock.now()
         self._moving = True
-        self.result, self.error, self.error_text = 0, 0, ""
+        if p.move.get("trigger") != "register":
+            # a coil-triggered robot reports its current state; a register mailbox keeps the
+            # previous command's result and error until done names the new one (docs/modbus.md)
+            self.result, self.error, self.error_text = 0, 0, ""
         self.stats["moves"] += 1
         self.moves.append({"seq": seq, "target_mm": target.translation_mm.tolist(), "speed_mm_s": speed,
                            "t_sim_s": self._t0})
@@ -676,6 +705,8 @@ class ModbusRobotMock:
         self.result, self.error, self.error_text = result, error, text
         self._in_position = in_position
         self.done = self.seq
+        if self._pending is not None:  # the number written while the move ran: taken now
+            self._take(self._pending)
 
     _in_position = True
 
@@ -725,6 +756,11 @@ class ModbusRobotMock:
             i = v.address - start
             if 0 <= i and i + v.count <= len(regs):
                 regs[i: i + v.count] = pack(v, x)
+        stop = self.profile.get("stop")
+        if stop is not None and stop.table == table:  # a stop acted on reads back cleared
+            i = stop.address - start
+            if 0 <= i and i + stop.count <= len(regs):
+                regs[i: i + stop.count] = self._written(stop)
 
 
 MOCK_OPTIONS = ("profile", "host", "port", "latency_ms", "busy_rate", "angular_speed_deg_s",

@@ -176,3 +176,88 @@ def test_ur_modbus_pose_quantised_to_the_map(cell: Cell) -> None:
         assert np.allclose(np.array(raw[3:]) * 1e-3, rv, atol=0.0005 + 1e-9)
         assert not c.write_single_register(400, 0) and c.last_except == 2  # read-only map
         c.close()
+
+
+def mailbox_target(c: ModbusClient, pose_mm_deg: list[float], speed_mm_s: float) -> None:
+    block = [round(speed_mm_s * 10)]
+    for i, v in enumerate(pose_mm_deg):
+        block += words32(round(v * (1000 if i < 3 else 1e4)))
+    assert c.write_multiple_registers(139, block)
+
+
+def test_mailbox_unknown_command_is_error_6(cell: Cell) -> None:
+    """docs/modbus.md: error_code 6 = unknown command (as robcal_mailbox.script writes)."""
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock:
+        c = client(mock)
+        mailbox_target(c, list(cell.robot.flange_nominal().to_kuka()), 100.0)
+        assert c.write_multiple_registers(130, [7, 12])  # command 7 does not exist
+        wait_for(lambda: c.read_holding_registers(134, 1) == [12])
+        assert c.read_holding_registers(137, 2) == [2, 6]  # rejected, unknown command
+        assert mock.stats["moves"] == 0
+        c.close()
+
+
+def test_fc6_stop_write_is_answered_with_the_echo_of_the_request(cell: Cell) -> None:
+    """Modbus Application Protocol 6.6: the normal response to FC6 is an echo of the request,
+    even though the robot clears the stop register once it has acted on it."""
+    import socket
+
+    with ModbusRobotMock(cell, "robcal-mailbox") as mock, \
+            socket.create_connection(("127.0.0.1", mock.port), timeout=5.0) as s:
+        pdu = bytes([0x06, 0x00, 0x84, 0x00, 0x01])  # write 132 (stop) = 1
+        s.sendall(bytes([0x00, 0x07, 0x00, 0x00, 0x00, len(pdu) + 1, 0x01]) + pdu)
+        reply = b""
+        while len(reply) < 7 + len(pdu):
+            chunk = s.recv(64)
+            assert chunk, "the mock closed the connection"
+            reply += chunk
+        assert reply == bytes([0x00, 0x07, 0x00, 0x00, 0x00, len(pdu) + 1, 0x01]) + pdu
+        c = client(mock)
+        assert c.read_holding_registers(132, 1) == [0]  # acted on: cleared
+        c.close()
+
+
+@pytest.mark.parametrize("device", ["mock", "peer"])
+def test_mailbox_new_number_while_busy_waits_for_the_move_to_finish(cell: Cell, device: str) -> None:
+    """docs/modbus.md (as robcal_mailbox.script does): a new number written while a move runs
+    is taken after that move has finished (done_seq = its number); the move is not pre-empted.
+    result and error are not cleared when a command is taken: they hold the previous command's
+    until done_seq names the new one. 0 is a valid number like any other. The mock and the peer
+    written from the document (tests/peers/modbus_mailbox_peer.py) agree."""
+    from peers.modbus_mailbox_peer import MailboxPeer
+
+    dev = (ModbusRobotMock(cell, "robcal-mailbox") if device == "mock"
+           else MailboxPeer(time_scale=20.0))
+    with dev:
+        c = ModbusClient(host="127.0.0.1", port=dev.port, unit_id=1, timeout=5.0, auto_open=True)
+        if device == "mock":
+            x, y, z, a, b, cc = cell.robot.flange_nominal().to_kuka()
+        else:
+            x, y, z, a, b, cc = dev.pose
+        beat = iter(range(1, 100))
+        assert c.write_single_register(129, next(beat))
+        assert c.write_multiple_registers(130, [9, 3])  # unknown command: result 2, error 6
+        wait_for(lambda: c.read_holding_registers(134, 1) == [3])
+        assert c.read_holding_registers(137, 2) == [2, 6]
+        far = [x - 150.0, y, z - 80.0, a, b, cc]
+        mailbox_target(c, far, 15.0)  # slow: still moving when the next number comes
+        assert c.write_single_register(129, next(beat))
+        assert c.write_multiple_registers(130, [1, 4])
+        wait_for(lambda: c.read_holding_registers(133, 1) == [4])
+        near = [x - 20.0, y + 10.0, z, a, b, cc]
+        mailbox_target(c, near, 200.0)
+        assert c.write_multiple_registers(130, [1, 0])  # 0: a new number too, written while busy
+        busy_regs = c.read_holding_registers(133, 6)  # ack, done, busy, in_position, result, error
+        assert busy_regs[:3] == [4, 3, 1]  # move 4 runs; 0 waits
+        assert busy_regs[4:6] == [2, 6]  # the previous command's result and error, not cleared
+        wait_for(lambda: c.read_holding_registers(134, 1) == [0])
+        assert c.read_holding_registers(137, 2) == [1, 0]  # 0 reached its target
+        got = np.array([s32(*c.read_holding_registers(152 + 2 * i, 2)) for i in range(3)]) / 1000.0
+        assert np.allclose(got, near[:3], atol=0.0006)
+        if device == "mock":
+            assert mock_moves(dev) == [4, 0] and dev.stats["preempted"] == 0
+        c.close()
+
+
+def mock_moves(mock: ModbusRobotMock) -> list[int]:
+    return [m["seq"] for m in mock.moves]

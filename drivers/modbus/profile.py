@@ -89,8 +89,9 @@ class MoveSpec:
     part of it, else before it (FC6/FC16). ``stop`` / ``stop_value``: the stop command.
     ``result_success`` / ``result_rejected`` / ``result_stopped``: the result codes of a move
     that reached its target / was refused / was stopped before it;
-    ``error_unreachable``: the error code the controller reports for a target it cannot reach
-    (the mock uses it). ``max_speed_mm_s``: 100 % for a speed given in percent.
+    ``error_unreachable``: the error code the controller reports for a target it cannot reach,
+    ``error_unknown_command``: for a command it does not know (the mock uses both).
+    ``max_speed_mm_s``: 100 % for a speed given in percent.
     """
 
     target: tuple[str, ...]
@@ -109,6 +110,7 @@ class MoveSpec:
     result_rejected: int | None = None
     result_stopped: int | None = None
     error_unreachable: int | None = None
+    error_unknown_command: int | None = None
     block: tuple[str, ...] = ()  # target (+ command, speed when adjacent): one FC16
 
 
@@ -412,6 +414,8 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
             result_stopped=mv.integer("result_stopped", 0, min=0) if mv.has("result_stopped") else None,
             error_unreachable=(mv.integer("error_unreachable", 0, min=0)
                                if mv.has("error_unreachable") else None),
+            error_unknown_command=(mv.integer("error_unknown_command", 0, min=0)
+                                   if mv.has("error_unknown_command") else None),
         )
         mv.done()
         tv = values[trig]

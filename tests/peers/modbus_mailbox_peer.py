@@ -5,7 +5,11 @@ does in URScript): holding registers 128-191 on pyModbusTCP's server, a control 
 publishes the flange pose, takes a command when a new number appears in 131, stops on 132 = 1,
 and keeps the heartbeat watchdog as docs/modbus.md defines it ("Heartbeat and watchdog"): the
 age of register 129 counts from the program's start or from the value's last change, and a move
-running while the age exceeds 2 s stops with result 3, error 5.
+running while the age exceeds 2 s stops with result 3, error 5. The sequence number's rules
+(docs/modbus.md): any change of 131 is a command, 0 included; a number written while a move
+runs is taken when that move has finished; result and error are written only when a command
+ends (not cleared when it is taken); command codes other than 1 end at once with result 2,
+error 6.
 
 It shares **no** code with robcal or robcal's mocks (no robcal import): its own register
 layout, int32 packing, motion (a straight line at the speed register's speed, A, B, C
