@@ -113,6 +113,7 @@ class _Val:
     unit: str
     length: int
     writable: bool
+    byte_order: str = "high_first"  # a string's two characters per register: or "low_first"
 
     @property
     def count(self) -> int:
@@ -134,7 +135,8 @@ def pack(v: _Val, x: float | int | str) -> list[int]:
     profile's word/byte order. Values out of range saturate (a controller clamps)."""
     if v.type == "string":
         data = str(x).encode("ascii", "replace")[: 2 * v.length].ljust(2 * v.length, b"\0")
-        return [data[i] << 8 | data[i + 1] for i in range(0, len(data), 2)]
+        hi, lo = (1, 0) if v.byte_order == "low_first" else (0, 1)
+        return [data[i + hi] << 8 | data[i + lo] for i in range(0, len(data), 2)]
     if v.type == "float32":
         raw = struct.pack(">f", float(x) / v.scale)
     else:
@@ -154,7 +156,8 @@ def pack(v: _Val, x: float | int | str) -> list[int]:
 
 def unpack(v: _Val, regs: list[int]) -> float | int | str:
     if v.type == "string":
-        return b"".join(struct.pack(">H", r) for r in regs).rstrip(b"\0 ").decode("ascii", "replace")
+        fmt = "<H" if v.byte_order == "low_first" else ">H"
+        return b"".join(struct.pack(fmt, r) for r in regs).rstrip(b"\0 ").decode("ascii", "replace")
     raw = _unorder(regs, v.order)
     if v.type == "float32":
         return struct.unpack(">f", raw)[0] * v.scale
@@ -219,7 +222,7 @@ class MockProfile:
                                   t.get("word_order", df.get("word_order", "ABCD")),
                                   t.get("signedness", df.get("signedness", "twos_complement")),
                                   float(t.get("scale", 1.0)), t.get("unit", ""), int(t.get("length", 1)),
-                                  bool(t.get("writable", False)))
+                                  bool(t.get("writable", False)), t.get("byte_order", "high_first"))
         self.pose = list(d["pose"]["values"])
         self.rotation = d["pose"].get("rotation", "abc")
         self.joints = list(d.get("joints", {}).get("values", []))

@@ -3,6 +3,7 @@ against the golden registers; it never sees the driver."""
 
 from __future__ import annotations
 
+import struct
 import time
 from pathlib import Path
 
@@ -261,3 +262,24 @@ def test_mailbox_new_number_while_busy_waits_for_the_move_to_finish(cell: Cell, 
 
 def mock_moves(mock: ModbusRobotMock) -> list[int]:
     return [m["seq"] for m in mock.moves]
+
+
+@pytest.mark.parametrize(("order", "want"), [("high_first", [0x4142, 0x4300]),
+                                             ("low_first", [0x4241, 0x0043])])
+def test_mock_string_byte_order(order: str, want: list[int]) -> None:
+    v = _Val("t", "input", 0, "string", "ABCD", "twos_complement", 1.0, "text", 2, False, order)
+    assert pack(v, "ABC") == want
+    assert unpack(v, want) == "ABC"
+
+
+def test_igus_error_text_is_low_byte_first(cell: Cell) -> None:
+    with ModbusRobotMock(cell, "igus-rebel") as mock:
+        c = client(mock)
+        x, y, z, a, b, cc = cell.robot.flange_nominal().to_kuka()
+        igus_target(c, [x + 5000.0, y, z, a, b, cc], 100.0)
+        assert c.write_single_coil(50, False) and c.write_single_coil(50, True)
+        wait_for(lambda: c.read_input_registers(95, 1) == [22])
+        regs = c.read_input_registers(400, 32)
+        text = b"".join(struct.pack("<H", r) for r in regs).rstrip(b"\0").decode()
+        assert text == mock.error_text and len(text) > 3
+        c.close()

@@ -195,3 +195,27 @@ def test_shipped_modbus_configs_load() -> None:
     site = root / "kr16_modbus_site.toml"
     assert load_config(site).robot.driver == "modbus"
     assert any("[robot.options].url" in p for p in placeholders(site))
+
+
+TEXT = '[values.t]\naddress = 20\ntype = "string"\nlength = 2\nunit = "text"\n'
+
+
+def test_string_byte_order_defaults_to_high_byte_first_and_igus_is_low_first(tmp_path: Path) -> None:
+    """igus's manual gives its strings least significant byte first: the profile says so with
+    the string's ``byte_order``; without it a string is high byte first, as before."""
+    from robcal.drivers.modbus.codec import decode, encode
+
+    plain = load_profile(write(tmp_path, BASE + TEXT)).values["t"]
+    assert plain.byte_order == "high_first"
+    assert encode(plain, "AB") == [0x4142, 0] and decode(plain, [0x4142, 0x4300]) == "ABC"
+    low = load_profile(write(tmp_path, BASE + TEXT + 'byte_order = "low_first"\n')).values["t"]
+    assert low.byte_order == "low_first"
+    assert encode(low, "ABC") == [0x4241, 0x0043] and decode(low, [0x4241, 0x0043]) == "ABC"
+    igus = load_profile("igus-rebel").values["error_text"]
+    assert igus.type == "string" and igus.byte_order == "low_first"
+
+
+def test_byte_order_is_for_strings_only(tmp_path: Path) -> None:
+    on_int = BASE.replace('[values.x]\n', '[values.x]\nbyte_order = "low_first"\n')
+    assert "byte_order" in error_of(tmp_path, on_int)
+    assert "byte_order" in error_of(tmp_path, BASE + TEXT + 'byte_order = "middle"\n')

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pymodbus.client import ModbusTcpClient
 
 TYPES = ("int16", "uint16", "int32", "uint32", "float32", "string", "bool")
+BYTE_ORDERS = ("high_first", "low_first")  # of a string's two characters in each register
 WORD_ORDERS = ("ABCD", "CDAB", "BADC", "DCBA")
 SIGNEDNESS = ("twos_complement", "sign_magnitude")
 BIT_TABLES = ("coil", "discrete_input")
@@ -53,6 +54,7 @@ class ValueSpec:
     unit: str = ""
     length: int = 1  # registers of a string
     writable: bool = False
+    byte_order: str = "high_first"  # a string's characters: "high_first" or "low_first" in each register
 
     @property
     def count(self) -> int:
@@ -107,7 +109,8 @@ def decode(spec: ValueSpec, regs: list[int] | list[bool]) -> float | int | str |
     if len(words) != spec.count:
         raise ValueError(f"{spec.name}: expected {spec.count} registers, got {len(words)}")
     if spec.type == "string":
-        text = b"".join(w.to_bytes(2, "big") for w in words)
+        text = b"".join(w.to_bytes(2, "little" if spec.byte_order == "low_first" else "big")
+                        for w in words)
         return text.rstrip(b"\x00 ").decode("ascii", errors="replace")
     if spec.word_order in ("BADC", "DCBA"):
         words = _swap_bytes(words)
@@ -133,7 +136,8 @@ def encode(spec: ValueSpec, value: float | int | str | bool) -> list[int]:
     if spec.type == "string":
         data = str(value).encode("ascii", errors="replace")[: 2 * spec.length]
         data = data.ljust(2 * spec.length, b"\x00")
-        return [int.from_bytes(data[i: i + 2], "big") for i in range(0, len(data), 2)]
+        bo = "little" if spec.byte_order == "low_first" else "big"
+        return [int.from_bytes(data[i: i + 2], bo) for i in range(0, len(data), 2)]
     order = _pymodbus_order(spec.word_order)
     v = float(value)
     if not math.isfinite(v):

@@ -35,6 +35,7 @@ from pathlib import Path
 
 from robcal.drivers.modbus.codec import (
     BIT_TABLES,
+    BYTE_ORDERS,
     SIGNEDNESS,
     TABLES,
     TYPES,
@@ -318,12 +319,17 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
         length = r.integer("length", 1, min=1) if vtype == "string" else 1
         if vtype != "string" and r.has("length"):
             raise r.error("length", "only a 'string' value has a length (in registers)")
+        if vtype != "string" and r.has("byte_order"):
+            raise r.error("byte_order", "only a 'string' value has a byte order (word_order is for "
+                                        "32-bit values)")
+        byte_order = (r.choice("byte_order", "high_first", BYTE_ORDERS) if vtype == "string"
+                      else "high_first")
         writable = r.boolean("writable", False)
         if writable and table in ("input", "discrete_input"):
             raise r.error("writable", f"{_TABLE_NAMES[table]} are read-only in Modbus")
         r.done()
         values[vname] = ValueSpec(vname, table, address, vtype, order, sign, scale, unit, length,
-                                  writable)
+                                  writable, byte_order)
     _check_overlaps(vt, values)
     for v in values.values():
         limit = max_bits if v.table in BIT_TABLES else max_regs
