@@ -1,7 +1,8 @@
 """Register values ⇄ numbers for one value of a Modbus profile (the driver side).
 
 A value occupies one register (int16, uint16), two (int32, uint32, float32), ``length``
-registers (string, two ASCII bytes each, high byte first) or one bit (coil, discrete input).
+registers (string, two ASCII bytes each, high byte first unless the value's ``byte_order`` is
+``low_first``) or one bit (coil, discrete input).
 Inside a register the bytes are big-endian (the Modbus rule); 32-bit values come in one of four
 orders of their bytes A (most significant) … D:
 
@@ -136,8 +137,8 @@ def encode(spec: ValueSpec, value: float | int | str | bool) -> list[int]:
     if spec.type == "string":
         data = str(value).encode("ascii", errors="replace")[: 2 * spec.length]
         data = data.ljust(2 * spec.length, b"\x00")
-        bo = "little" if spec.byte_order == "low_first" else "big"
-        return [int.from_bytes(data[i: i + 2], bo) for i in range(0, len(data), 2)]
+        little = spec.byte_order == "low_first"
+        return [int.from_bytes(data[i: i + 2], "little" if little else "big") for i in range(0, len(data), 2)]
     order = _pymodbus_order(spec.word_order)
     v = float(value)
     if not math.isfinite(v):
