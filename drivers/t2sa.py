@@ -104,6 +104,9 @@ DEFAULT_DIALECT: dict[str, Any] = {
         "laser_warming": r"WARM, (?P<seconds>\d+(?:\.\d+)?) seconds",
         "laser_off": r"LOFF",
         "lock": r"(?P<state>LOCKED|PREDICTION|NONE)",
+        # an ERR whose code is in no class but whose text says the instrument is not ready
+        # (e.g. "ERR-200 T2SA not ready: Laser status WARM") is a NotReadyError too
+        "not_ready": r"(?i).*\bnot ready\b.*",
     },
     "codes": {
         "ok": [300, 104, 106, 111],
@@ -127,6 +130,7 @@ COMMAND_FIELDS: dict[str, tuple[str, ...]] = {
 REPLY_GROUPS: dict[str, tuple[str, ...]] = {
     "ack": ("code",), "err": ("code",), "event": ("code",), "point": ("x", "y", "z", "valid"),
     "ready": (), "laser_on": (), "laser_warming": ("seconds",), "laser_off": (), "lock": ("state",),
+    "not_ready": (),
 }
 
 
@@ -353,7 +357,15 @@ class T2saTracker(Tracker):
         self._stream.write(line.encode("ascii", "replace") + term)
         deadline = time.monotonic() + timeout
         unanswered = f"t2sa: no reply to {line!r} within {timeout:.3g} s"
-        if key:
+        if key == "measure":
+            n = self.spec.names
+            unanswered += (f" (dialect key commands.measure; a measurement the server leaves "
+                           f"unanswered usually names a collection, group or point it does not "
+                           f"accept: check names.collection ({n['collection']!r}), names.group "
+                           f"({n['group']!r}) and names.point_prefix ({n['point_prefix']!r}) in a "
+                           f"dialect file against the SA job, and timeout_s against the "
+                           f"single-point profile's measurement time)")
+        elif key:
             unanswered += (f" (dialect key commands.{key}; a server that does not know a command "
                            f"leaves it unanswered: blank commands.{key} in a dialect file"
                            + (" or set extensions = false" if key in ROBCAL_EXTENSIONS else "") + ")")
@@ -388,6 +400,9 @@ class T2saTracker(Tracker):
         if c in codes["busy"]:
             return BusyError(text, code=c, device="t2sa")
         if c in codes["not_ready"]:
+            return NotReadyError(text, code=c, device="t2sa")
+        if not reply.ok and c not in codes["no_target"] | codes["beam"] | codes["licence"] \
+                and self.spec.replies["not_ready"].fullmatch(reply.body):
             return NotReadyError(text, code=c, device="t2sa")
         if c in codes["no_target"]:
             return NoTargetError(text, code=c, device="t2sa")
@@ -495,7 +510,10 @@ class T2saTracker(Tracker):
         _, xyz, valid = result
         if not valid:
             raise BeamBrokenError(f"t2sa: point {name} flagged invalid: {reply.body!r}", device="t2sa")
-        return Measurement(xyz_mm=xyz, duration_s=duration_s, environment=self._environment,
+        # the measurement time robcal sent (measure_mode), or None: stock T2SA measures for
+        # the SA single-point profile's time, which robcal neither sets nor knows
+        sent = duration_s if self.spec.commands.get("measure_mode") else None
+        return Measurement(xyz_mm=xyz, duration_s=sent, environment=self._environment,
                            status="ok")
 
     def _abort_internal(self) -> None:

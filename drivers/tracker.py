@@ -72,7 +72,7 @@ class Measurement:
     distance_mm: float | None = None
     sigma_xyz_mm: NDArray[np.float64] | None = None
     face: int = 1
-    duration_s: float = 0.0
+    duration_s: float | None = 0.0  # the measurement time used; None: the instrument's own, unknown
     t_host_s: float = field(default_factory=time.time)
     t_monotonic_s: float = field(default_factory=time.monotonic)
     t_device_s: float | None = None

@@ -20,7 +20,8 @@ def register(sub: Any, mock_sub: Any) -> None:
     m.add_argument("--url", required=True,
                    help="pyserial URL: socket://HOST:PORT, /dev/ttyUSB0[?baudrate=N], rfc2217://..., spy://...")
     m.add_argument("--dialect", required=True, choices=names("tracker"))
-    m.add_argument("--duration", type=float, default=1.0, help="measurement time, s (default 1)")
+    m.add_argument("--duration", type=float, default=None,
+                   help="measurement time, s (default: the driver's, 1 s, where the instrument takes one)")
     m.add_argument("--timeout", type=float, default=30.0, help="per-request timeout, wall s (default 30)")
     m.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (repeatable), e.g. --option crc=off; values parsed as JSON "
@@ -32,16 +33,23 @@ def register(sub: Any, mock_sub: Any) -> None:
 def _measure(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_tracker
 
-    check_number("--duration", args.duration, inclusive=True, unit="s")
+    if args.duration is not None:
+        check_number("--duration", args.duration, inclusive=True, unit="s")
     check_number("--timeout", args.timeout, unit="s")
     options: dict[str, Any] = {"url": args.url, "timeout_s": args.timeout, **parse_kv_options(args.option)}
     tracker = open_tracker(args.dialect, options, where=f"--dialect {args.dialect}")
     with tracker:
         ident = tracker.identity
-        m = tracker.measure(duration_s=args.duration, timeout_s=args.timeout)
+        if args.duration is None:
+            m = tracker.measure(timeout_s=args.timeout)
+        else:
+            m = tracker.measure(duration_s=args.duration, timeout_s=args.timeout)
     if args.json:
         doc = m.to_json()
         doc["dialect"] = args.dialect
+        # duration_s: the measurement time the driver sent (null: none sent, the instrument's
+        # own); requested_duration_s: --duration (null when not given)
+        doc["requested_duration_s"] = args.duration
         doc["instrument"] = {"model": ident.model, "serial": ident.serial, "firmware": ident.firmware,
                              "url": ident.url}
         print(json.dumps(doc))
