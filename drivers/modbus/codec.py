@@ -1,7 +1,8 @@
 """Register values ⇄ numbers for one value of a Modbus profile (the driver side).
 
 A value occupies one register (int16, uint16), two (int32, uint32, float32), ``length``
-registers (string, two ASCII bytes each, high byte first) or one bit (coil, discrete input).
+registers (string, two ASCII bytes each, high byte first unless the value's ``byte_order`` is
+``low_first``) or one bit (coil, discrete input).
 Inside a register the bytes are big-endian (the Modbus rule); 32-bit values come in one of four
 orders of their bytes A (most significant) … D:
 
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 from pymodbus.client import ModbusTcpClient
 
 TYPES = ("int16", "uint16", "int32", "uint32", "float32", "string", "bool")
+BYTE_ORDERS = ("high_first", "low_first")  # of a string's two characters in each register
 WORD_ORDERS = ("ABCD", "CDAB", "BADC", "DCBA")
 SIGNEDNESS = ("twos_complement", "sign_magnitude")
 BIT_TABLES = ("coil", "discrete_input")
@@ -53,6 +55,7 @@ class ValueSpec:
     unit: str = ""
     length: int = 1  # registers of a string
     writable: bool = False
+    byte_order: str = "high_first"  # a string's characters: "high_first" or "low_first" in each register
 
     @property
     def count(self) -> int:
@@ -107,7 +110,8 @@ def decode(spec: ValueSpec, regs: list[int] | list[bool]) -> float | int | str |
     if len(words) != spec.count:
         raise ValueError(f"{spec.name}: expected {spec.count} registers, got {len(words)}")
     if spec.type == "string":
-        text = b"".join(w.to_bytes(2, "big") for w in words)
+        text = b"".join(w.to_bytes(2, "little" if spec.byte_order == "low_first" else "big")
+                        for w in words)
         return text.rstrip(b"\x00 ").decode("ascii", errors="replace")
     if spec.word_order in ("BADC", "DCBA"):
         words = _swap_bytes(words)
@@ -133,7 +137,8 @@ def encode(spec: ValueSpec, value: float | int | str | bool) -> list[int]:
     if spec.type == "string":
         data = str(value).encode("ascii", errors="replace")[: 2 * spec.length]
         data = data.ljust(2 * spec.length, b"\x00")
-        return [int.from_bytes(data[i: i + 2], "big") for i in range(0, len(data), 2)]
+        little = spec.byte_order == "low_first"
+        return [int.from_bytes(data[i: i + 2], "little" if little else "big") for i in range(0, len(data), 2)]
     order = _pymodbus_order(spec.word_order)
     v = float(value)
     if not math.isfinite(v):

@@ -35,6 +35,7 @@ from pathlib import Path
 
 from robcal.drivers.modbus.codec import (
     BIT_TABLES,
+    BYTE_ORDERS,
     SIGNEDNESS,
     TABLES,
     TYPES,
@@ -89,8 +90,9 @@ class MoveSpec:
     part of it, else before it (FC6/FC16). ``stop`` / ``stop_value``: the stop command.
     ``result_success`` / ``result_rejected`` / ``result_stopped``: the result codes of a move
     that reached its target / was refused / was stopped before it;
-    ``error_unreachable``: the error code the controller reports for a target it cannot reach
-    (the mock uses it). ``max_speed_mm_s``: 100 % for a speed given in percent.
+    ``error_unreachable``: the error code the controller reports for a target it cannot reach,
+    ``error_unknown_command``: for a command it does not know (the mock uses both).
+    ``max_speed_mm_s``: 100 % for a speed given in percent.
     """
 
     target: tuple[str, ...]
@@ -109,6 +111,7 @@ class MoveSpec:
     result_rejected: int | None = None
     result_stopped: int | None = None
     error_unreachable: int | None = None
+    error_unknown_command: int | None = None
     block: tuple[str, ...] = ()  # target (+ command, speed when adjacent): one FC16
 
 
@@ -316,12 +319,17 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
         length = r.integer("length", 1, min=1) if vtype == "string" else 1
         if vtype != "string" and r.has("length"):
             raise r.error("length", "only a 'string' value has a length (in registers)")
+        if vtype != "string" and r.has("byte_order"):
+            raise r.error("byte_order", "only a 'string' value has a byte order (word_order is for "
+                                        "32-bit values)")
+        byte_order = (r.choice("byte_order", "high_first", BYTE_ORDERS) if vtype == "string"
+                      else "high_first")
         writable = r.boolean("writable", False)
         if writable and table in ("input", "discrete_input"):
             raise r.error("writable", f"{_TABLE_NAMES[table]} are read-only in Modbus")
         r.done()
         values[vname] = ValueSpec(vname, table, address, vtype, order, sign, scale, unit, length,
-                                  writable)
+                                  writable, byte_order)
     _check_overlaps(vt, values)
     for v in values.values():
         limit = max_bits if v.table in BIT_TABLES else max_regs
@@ -412,6 +420,8 @@ def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
             result_stopped=mv.integer("result_stopped", 0, min=0) if mv.has("result_stopped") else None,
             error_unreachable=(mv.integer("error_unreachable", 0, min=0)
                                if mv.has("error_unreachable") else None),
+            error_unknown_command=(mv.integer("error_unknown_command", 0, min=0)
+                                   if mv.has("error_unknown_command") else None),
         )
         mv.done()
         tv = values[trig]
