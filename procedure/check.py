@@ -145,6 +145,14 @@ def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[st
                    + (f" (RMSE {rmse:.4f} mm" if isinstance(rmse, int | float) else " (")
                    + f", tolerance {ver.get('tolerance_mm')} mm): a check that 'holds' only says "
                    "the cell still matches a calibration that never met its tolerance")
+    beside = Path(calibration["_path"]).parent / "measurements.csv"
+    if not beside.exists() or not isinstance(calibration.get("point_labels"), list):
+        why = (f"no measurements.csv beside it ({beside})" if not beside.exists()
+               else "no point_labels in it to match its measurements.csv by")
+        out.append(f"{calibration['_path']}: {why}: the drift is compared with the calibration's "
+                   "prediction, not its measured points, so the arm's kinematic residuals add to the "
+                   "scatter and only larger changes are significant; give --calibration the "
+                   "result.json inside the calibration's whole run folder")
     prov = calibration.get("provenance")
     made_with = prov.get("config_sha256") if isinstance(prov, dict) else None
     if made_with is None:

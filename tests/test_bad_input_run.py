@@ -73,10 +73,13 @@ def test_check_warns_about_a_calibration_from_another_configuration(tmp_path: Pa
 
     cfg = load_config(SMALL)
     same = load_calibration(calibration(tmp_path, provenance={"config_sha256": cfg.sha256}))
-    assert calibration_warnings(cfg, same) == []
+    def warnings(cal):  # a bare result.json also warns that the drift falls back to the prediction
+        return [w for w in calibration_warnings(cfg, cal) if "measurements.csv" not in w]
+
+    assert warnings(same) == []
     other = load_calibration(calibration(tmp_path, provenance={"config_sha256": "f" * 64,
                                                                "config_path": "other.toml"}))
-    (w,) = calibration_warnings(cfg, other)
+    (w,) = warnings(other)
     assert "another configuration" in w and "other.toml" in w and "ffffffffffff" in w
 
 

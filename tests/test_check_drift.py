@@ -15,7 +15,7 @@ import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.check import finish_check, load_calibration
+from robcal.procedure.check import calibration_warnings, finish_check, load_calibration
 from robcal.procedure.config import load_config
 from robcal.procedure.result import finish_run
 from robcal.procedure.session import execute
@@ -98,6 +98,13 @@ def test_without_reference_measurements_the_prediction_is_used_and_said(tmp_path
     shutil.copy(calibrated / "result.json", bare / "result.json")
     d = run_check(tmp_path, bare, seed=3)["drift"]
     assert d["assessed"] and "prediction" in d["reference"]
+    # and the check says so loudly, before anything moves (stderr, check.json's warnings)
+    cfg = load_config(DATA / "minimal.toml")
+    (w,) = [w for w in calibration_warnings(cfg, load_calibration(bare / "result.json"))
+            if "measurements.csv" in w]
+    assert str(bare / "result.json") in w and "prediction" in w and "run folder" in w
+    assert not [w for w in calibration_warnings(cfg, load_calibration(calibrated / "result.json"))
+                if "measurements.csv" in w]
     assert d["verdict_short"] == "not moved"
     d = run_check(tmp_path, bare, seed=4, moved=shift(dz=1.0), name="b")["drift"]
     assert d["verdict_short"] == "moved beyond the tolerance: recalibrate"
