@@ -19,6 +19,7 @@ import math
 from typing import Any, TypeVar
 
 from robcal.errors import ConfigError
+from robcal.tomlcheck import unknown_key_error
 
 T = TypeVar("T")
 
@@ -80,8 +81,8 @@ def options_from_table(cls: type[T], table: dict[str, Any], *, where: str, drive
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(table) - set(fields))
     if unknown:
-        known = ", ".join(sorted([*fields, *extra_known]))
-        raise ConfigError(f"{where}: unknown option {unknown[0]!r} for driver {driver!r} (known: {known})")
+        raise unknown_key_error(where, unknown[0], [*fields, *extra_known],
+                                what=f"unknown option for driver {driver!r}")
     for key in required:
         if key not in table:
             raise ConfigError(f"{where}: option {key!r} is required for driver {driver!r}")

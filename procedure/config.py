@@ -27,7 +27,7 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
-from robcal.tomlcheck import Reader
+from robcal.tomlcheck import Reader, remember_source
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")
 
@@ -288,14 +288,17 @@ def load_config(path: str | Path) -> RunConfig:
     except OSError as exc:
         raise ConfigError(f"{file}: cannot read: {exc.strerror or exc}") from exc
     try:
-        data = tomllib.loads(text.decode("utf-8"))
+        source = text.decode("utf-8")
+        data = tomllib.loads(source)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
-    return parse_config(data, file=file)
+    remember_source(file, source)  # the key's line in every error about this file
+    return parse_config(data, file=file, source=source)
 
 
-def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
-    top = Reader(data, "", file)
+def parse_config(data: dict[str, Any], *, file: str = "<config>",
+                 source: str | None = None) -> RunConfig:
+    top = Reader(data, "", file, source)
 
     run = top.sub("run") or Reader({}, "[run]", file)
     name = run.string("name", Path(file).stem)
@@ -343,6 +346,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
                      else None),
         move_timeout_s=rb.number("move_timeout_s", 120.0, min=0.0, min_open=True),
     )
+    rb.known("accel_mm_s2")
     rb.done()
 
     sf = top.sub("safety", required=True)
@@ -365,6 +369,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
                                                        min_open=True))
                                 if sf.has("max_joint_accel_deg_s2") else None),
     )
+    sf.known("joint_limits_deg", "max_joint_accel_deg_s2")
     sf.done()
     if any(a >= b for a, b in zip(safety.box_min_mm, safety.box_max_mm, strict=True)):
         raise sf.error("box_min_mm", "expected each component below box_max_mm")
@@ -405,6 +410,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
             if kn.has("target_base_mm") else None,
             target_base_arcsec=kn.number("target_base_arcsec", None, min=0.0, min_open=True)
             if kn.has("target_base_arcsec") else None)
+        kn.known("region_min_mm", "region_max_mm", "target_base_mm", "target_base_arcsec")
         kn.done()
     procedure = ProcedureConfig(
         pose_convention=conv,
@@ -493,6 +499,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>") -> RunConfig:
         mock = copy.deepcopy(top.raw("mock"))
         if not isinstance(mock, dict):
             raise top.error("mock", "expected a table (the simulated cell)")
+    top.known("cell", "mock")
     top.done()
 
     return RunConfig(path=file, name=name, tracker=tracker, robot=robot, safety=safety,
@@ -510,6 +517,7 @@ def _check_config(ck: Reader | None, conv: str) -> CheckConfig:
             cycles=it.integer("cycles", 30, min=2),
             cube_side_mm=it.number("cube_side_mm", 400.0, min=0.0, min_open=True),
             centre=_pose(it, "centre", conv, it.raw("centre")) if it.has("centre") else None)
+        it.known("centre")
         it.done()
     out = CheckConfig(alpha=ck.number("alpha", 0.01, min=0.0, max=0.5, min_open=True), iso9283=iso)
     ck.done()

@@ -28,6 +28,7 @@ from robcal.errors import ConfigError, DegenerateGeometryError
 from robcal.geometry import Pose, exp_so3, log_so3
 from robcal.solver import TrackerNoise
 from robcal.solver.rigid import fit_rigid
+from robcal.tomlcheck import unknown_key_error
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ def parse_monuments(table: dict[str, Any] | None, *, file: str,
     known = {"monuments", "monument_sigma_mm", "base_in_cell_approx", "search_radius_mm"}
     for k in table:
         if k not in known:
-            raise ConfigError(f"{where}: unknown key {k!r}; expected one of {', '.join(sorted(known))}")
+            raise unknown_key_error("[cell]", k, known, file=file)
     mons = table.get("monuments")
     if not isinstance(mons, dict) or len(mons) < 3:
         raise ConfigError(f"{where}.monuments: expected at least 3 named points NAME = [x, y, z] (mm, "

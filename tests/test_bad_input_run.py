@@ -251,7 +251,8 @@ def test_driver_option_and_preflight_errors_name_the_file_and_table(
     rc, _, err = run(["run", str(opt), "--out", str(tmp_path / "a")], capsys)
     assert rc == 2
     line = error_line(err)
-    assert f"{opt}: [robot.options]: unknown option 'bogus'" in line
+    no = opt.read_text().splitlines().index("bogus = 1") + 1
+    assert f"{opt}:{no}: [robot.options].bogus: unknown option for driver 'kuka-rsi'" in line
     far = tmp_path / "far.toml"
     far.write_text((DATA / "minimal.toml").read_text().replace("[1400.0, 300.0, 1200.0, 0.0, 90.0, 0.0]",
                                                                "[1900.0, 300.0, 1200.0, 0.0, 90.0, 0.0]"))

@@ -164,7 +164,7 @@ def test_limits_are_refused_before_anything_is_sent(rig) -> None:
 
 
 @pytest.mark.parametrize("extra, message", [
-    ({"bogus": 1}, "unknown option 'bogus'"),
+    ({"bogus": 1}, r"\.bogus: unknown option"),
     ({"counts_per_rev": [1.0] * 5}, "counts_per_rev"),
     ({"sign": [1, 1, 1, 1, 1, 2]}, "'sign' must hold 1 or -1"),
     ({"node_ids": [1, 1, 2, 3, 4, 5]}, "node_ids"),

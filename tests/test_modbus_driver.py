@@ -185,7 +185,7 @@ def test_bad_options_and_urls() -> None:
         parse_url("http://x:1", 502, "w")
     with pytest.raises(ConfigError, match="option 'url' is required"):
         ModbusRobot.from_options({"profile": "robcal-mailbox"})
-    with pytest.raises(ConfigError, match="unknown option 'porfile'"):
+    with pytest.raises(ConfigError, match=r"\.porfile: unknown option"):
         ModbusRobot.from_options({"url": "h:1", "porfile": "x"})
     with pytest.raises(ConfigError, match="unknown Modbus profile"):
         ModbusRobot.from_options({"url": "h:1", "profile": "nope"})

@@ -46,7 +46,7 @@ def test_naming_ur_rtde_without_the_package_says_what_to_do(mocker) -> None:
 def test_options_are_checked() -> None:
     with pytest.raises(ConfigError, match="option 'host' is required"):
         open_robot("ur-rtde", {})
-    with pytest.raises(ConfigError, match="unknown option 'hots'"):
+    with pytest.raises(ConfigError, match=r"\.hots: unknown option"):
         open_robot("ur-rtde", {"host": "127.0.0.2", "hots": 1})
     with pytest.raises(ConfigError, match="tcp must be 'zero' or 'compose'"):
         open_robot("ur-rtde", {"host": "127.0.0.2", "tcp": "keep"})

@@ -4,6 +4,12 @@ Used for every configuration robcal reads (run configs, the simulated cell, Modb
 profiles). Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number
 >= 0, got -1``; a reader given the file's text (``source``) adds the line of the key
 (``profiles/x.toml:42: [values.x].type: ...``), found by :func:`line_of`.
+
+An unknown key is refused the same way wherever the table is read (a :class:`Reader`, a
+driver's option table, a mock's table, ``[cell]``): :func:`unknown_key_error` names the file,
+the key's line, the table and key and every key the table takes. A file read through
+:func:`remember_source` (``load_config`` does) gets its lines also where only the file name and
+table reach the check (``where="cells/a.toml: [robot.options]"``).
 """
 
 from __future__ import annotations
@@ -21,6 +27,39 @@ from robcal.errors import ConfigError
 def _show(v: Any) -> str:
     s = repr(v)
     return s if len(s) <= 60 else s[:57] + "..."
+
+
+#: the text of configuration files read so far (file name as given -> text), for the line of a
+#: key where only "FILE: [table]" reaches the check (driver options, mock tables)
+_SOURCES: dict[str, str] = {}
+_WHERE = re.compile(r"^(?P<file>.+?): (?P<table>\[.*)$")
+
+
+def remember_source(file: str, text: str) -> None:
+    """Keep ``text`` as the source of ``file``, for line numbers in later errors."""
+    _SOURCES[str(file)] = text
+
+
+def source_of(file: str | None) -> str | None:
+    return _SOURCES.get(str(file)) if file is not None else None
+
+
+def unknown_key_error(where: str, key: str, known: Sequence[str] | set[str], *,
+                      file: str | None = None, source: str | None = None,
+                      what: str = "unknown key") -> ConfigError:
+    """``FILE:LINE: [table].key: unknown key (known keys here: a, b, c)``. ``where`` is the
+    table (``"[check]"``) or ``"FILE: [table]"``; the line comes from ``source`` or the text
+    :func:`remember_source` kept for the file."""
+    m = _WHERE.match(where) if file is None else None
+    if m:
+        file, where = m.group("file"), m.group("table")
+    if source is None:
+        source = source_of(file)
+    line = line_of(source, where, key) if source is not None else None
+    prefix = f"{file}{f':{line}' if line else ''}: " if file else ""
+    path = f"{where}.{key}" if where else key
+    names = ", ".join(sorted(set(known))) or "none"
+    return ConfigError(f"{prefix}{path}: {what} (known keys here: {names})")
 
 
 class Reader:
@@ -43,7 +82,8 @@ class Reader:
         return f"{self.where}.{key}" if self.where else key
 
     def error(self, key: str | None, msg: str) -> ConfigError:
-        line = line_of(self.source, self.where, key) if self.source is not None else None
+        source = self.source if self.source is not None else source_of(self.file)
+        line = line_of(source, self.where, key) if source is not None else None
         prefix = f"{self.file}{f':{line}' if line else ''}: " if self.file else ""
         return ConfigError(f"{prefix}{self.path(key)}: {msg}")
 
@@ -76,11 +116,16 @@ class Reader:
             raise self.error(key, f"expected an array of tables ([[{name}]]), got {_show(v)}")
         return [Reader(t, f"[[{name}]] #{i + 1}", self.file, self.source) for i, t in enumerate(v)]
 
+    def known(self, *keys: str) -> None:
+        """Declare keys the table takes that were not read (optional keys read only when
+        present), so that ``done()`` accepts them and lists them among the known keys."""
+        self._seen.update(keys)
+
     def done(self) -> None:
         extra = sorted(set(self.table) - self._seen)
         if extra:
-            known = ", ".join(sorted(self._seen)) or "none"
-            raise self.error(extra[0], f"unknown key (known keys here: {known})")
+            raise unknown_key_error(self.where, extra[0], self._seen, file=self.file or None,
+                                    source=self.source)
 
     def rest(self) -> dict[str, Any]:
         """Every key not read yet (an option table forwarded whole to a driver, which checks it)."""
