@@ -7,6 +7,7 @@ import contextlib
 import re
 import socket
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,6 +51,26 @@ def test_options_are_checked() -> None:
         open_robot("ur-rtde", {"host": "127.0.0.2", "hots": 1})
     with pytest.raises(ConfigError, match="tcp must be 'zero' or 'compose'"):
         open_robot("ur-rtde", {"host": "127.0.0.2", "tcp": "keep"})
+
+
+@pytest.mark.parametrize("host", ["127.0.0.2:30004", "[::1]:30004", "[::1]", "ur5e:30004",
+                                  "tcp://127.0.0.2", "127.0.0.2 ", ""])
+def test_host_with_a_port_or_url_is_refused_naming_the_key(tmp_path: Path, host: str) -> None:
+    """The driver talks to the controller's fixed ports; ``host = "127.0.0.2:30004"`` used to pass
+    a dry-run unchecked (issue 22 item 17). Refused with the file, the table and the key."""
+    with pytest.raises(ConfigError) as err:
+        open_robot("ur-rtde", {"host": host}, where=f"{tmp_path}/cell.toml: [robot.options]")
+    msg = str(err.value)
+    assert msg.startswith(f"{tmp_path}/cell.toml: [robot.options]: ") and "host" in msg
+    if host:
+        assert "without a port" in msg and repr(host) in msg
+
+
+@pytest.mark.parametrize("host", ["127.0.0.2", "::1", "fe80::1%eth0", "ur5e", "ur-5e.cell3.plant.example"])
+def test_host_names_and_addresses_are_accepted(host: str) -> None:
+    from robcal.drivers.ur_rtde.driver import UrRtdeOptions
+
+    assert UrRtdeOptions(host=host).host == host
 
 
 @pytest.fixture(scope="module")

@@ -53,9 +53,11 @@ state); the worker that holds ur_rtde itself is _worker.py.
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
 import logging
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -150,11 +152,27 @@ class UrRtdeOptions:
     def __post_init__(self) -> None:
         if not self.host:
             raise ValueError("host (the controller's address) is required")
+        if not _host_only(self.host):
+            raise ValueError(f"option 'host' must be a host name or an IP address without a port "
+                             f"(the driver uses the controller's own RTDE, dashboard and script "
+                             f"ports), not {self.host!r}")
         if self.tcp not in ("zero", "compose"):
             raise ValueError(f"tcp must be 'zero' or 'compose', not {self.tcp!r}")
         if self.frequency_hz != -1.0 and not 1.0 <= self.frequency_hz <= 500.0:
             raise ValueError("frequency_hz must be -1 (the controller's rate) or 1..500")
         check_numbers(self)
+
+
+_HOSTNAME = re.compile(r"^(?=.{1,253}$)(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?$")
+
+
+def _host_only(host: str) -> bool:
+    """``host`` is an IPv4/IPv6 address or an RFC 1123 host name: no port, no brackets, no URL."""
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return bool(_HOSTNAME.match(host))
 
 
 class _Channel:
