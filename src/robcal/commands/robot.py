@@ -97,6 +97,15 @@ def _pose_text(vals: list[float], convention: str) -> str:
     return "X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*vals)
 
 
+def _value_text(v: Any) -> str:
+    """A decoded value as read: a float with every digit it carries (repr precision, rounded to
+    15 significant digits so that a scaled register, 1234567 × 0.001, prints as 1234.567, not
+    1234.57 nor 1234.5670000000002)."""
+    if isinstance(v, float) and math.isfinite(v):
+        return repr(float(f"{v:.15g}"))
+    return str(v)
+
+
 def _usage(p: argparse.ArgumentParser) -> int:
     p.print_help(sys.stderr)
     return 2
@@ -213,6 +222,5 @@ def _read(args: argparse.Namespace) -> int:
     if caps.calibration_refusal:
         print(f"note: {caps.calibration_refusal}")
     if raw is not None:
-        print("values: " + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in raw.items()))
+        print("values: " + ", ".join(f"{k}={_value_text(v)}" for k, v in raw.items()))
     return 0
