@@ -169,11 +169,45 @@ def test_limits_are_refused_before_anything_is_sent(rig) -> None:
     ({"sign": [1, 1, 1, 1, 1, 2]}, "'sign' must hold 1 or -1"),
     ({"node_ids": [1, 1, 2, 3, 4, 5]}, "node_ids"),
     ({"model": "nope"}, "unknown robot model 'nope'"),
+    ({"eds": "/nonexistent/drive.eds"}, "option 'eds': no such file '/nonexistent/drive.eds'"),
 ])
 def test_bad_options_are_one_line_errors(extra: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message) as ei:
         open_robot("cia402-can", {**options("unused"), **extra}, where="[robot.options]")
-    assert str(ei.value).startswith("[robot.options]")
+    msg = str(ei.value)
+    assert msg.startswith("[robot.options]") and msg.count("[robot.options]") == 1
+    assert "Error:" not in msg  # no bare ValueError: / FileNotFoundError: prefix
+
+
+@pytest.mark.parametrize("driver, line, message", [
+    ("cia402-can", "node_ids = [1, 2, 3]", r"^{file}: \[mock.cia402_can\]: node_ids must be a list of 6"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
+    ("cia402-can", "flicker_counts = \"x\"",
+     r"^{file}:\d+: \[mock.cia402_can\]\.flicker_counts: expected an integer"),
+    ("piper-can", "feedback_ms = \"fast\"",
+     r"^{file}:\d+: \[mock.piper_can\]\.feedback_ms: expected a finite number"),
+])
+def test_bad_mock_tables_name_the_table_once(tmp_path, driver: str, line: str, message: str) -> None:
+    """The CAN mocks' errors used to repeat their table name (``[mock.cia402_can]:
+    [mock.cia402_can]: …``) or surface Python's own text (``could not convert …``)."""
+    import re
+    import tomllib
+
+    from robcal.mocks.serve import MockRequest, mock_factory, table_name
+    from robcal.tomlcheck import remember_source
+
+    name = table_name(driver)
+    file = str(tmp_path / "cell.toml")
+    remember_source(file, f"[mock.{name}]\n{line}\n")
+    table = tomllib.loads(line)
+    request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
+                          driver_options=options("unused") if driver == "cia402-can" else {})
+    with pytest.raises(ConfigError) as ei:
+        mock_factory("robot", driver)(Cell.default(robot="kr16_2" if driver == "cia402-can" else "piper"),
+                                      table, request).close()
+    msg = str(ei.value)
+    assert re.match(message.format(file=re.escape(file)), msg), msg
+    assert msg.count(f"[mock.{name}]") == 1
 
 
 def test_dh_model_matches_the_named_model() -> None:

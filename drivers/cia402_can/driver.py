@@ -56,6 +56,7 @@ import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import can
@@ -336,6 +337,9 @@ class Cia402Robot(Robot):
         types: dict[str, tuple[type, ...]] = {k: (list,) for k in _LISTS}
         types["bus"] = (dict,)
         o = options_from_table(Cia402Options, options, where=where, driver="cia402-can", types=types)
+        if o.eds and not Path(o.eds).is_file():  # refused now, not as a FileNotFoundError at connect
+            raise ConfigError(f"{where}: option 'eds': no such file {o.eds!r} (the drives' EDS; "
+                              "leave it out for the generic CiA 402 one)")
         try:
             return cls(o, envelope=envelope)
         except ConfigError as exc:
@@ -367,7 +371,11 @@ class Cia402Robot(Robot):
                                                    o.master_period_ms / 1000.0)
             self._joints = []
             for i, nid in enumerate(self.node_ids):
-                node = canopen.RemoteNode(nid, eds)
+                try:
+                    node = canopen.RemoteNode(nid, eds)
+                except (OSError, ValueError, KeyError) as exc:  # unreadable or malformed EDS
+                    raise ConfigError(f"cia402-can: option 'eds' {eds!r}: cannot load the EDS: "
+                                      f"{getattr(exc, 'strerror', None) or exc}") from exc
                 node.sdo.RESPONSE_TIMEOUT = o.sdo_timeout_s
                 node.sdo.MAX_RETRIES = 2
                 net.add_node(node)

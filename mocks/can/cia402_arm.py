@@ -54,6 +54,8 @@ from typing import Any
 import canopen
 import numpy as np
 
+from robcal.tomlcheck import Reader
+
 log = logging.getLogger(__name__)
 
 EDS_NAME = "cia402_drive.eds"
@@ -698,7 +700,8 @@ def axes_from(table: dict[str, Any], driver: dict[str, Any], n: int, where: str)
     def get(key: str, default: list[Any]) -> list[Any]:
         v = table.get(key, driver.get(key, default))
         if not isinstance(v, list) or len(v) != n:
-            raise ValueError(f"{where}: {key} must be a list of {n} values, got {v!r}")
+            raise ValueError(f"{f'{where}: ' if where else ''}{key} must be a list of {n} values, "
+                             f"got {v!r}")
         return v
     ids = get("node_ids", list(range(1, n + 1)))
     cpr = get("counts_per_rev", [2.0**20] * n)
@@ -718,10 +721,15 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     if unknown:
         raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
     opts = request.driver_options
-    try:
-        axes = axes_from(table, opts, cell.robot.nominal.n_joints, request.where)
+    try:  # request.error names the file and table once
+        axes = axes_from(table, opts, cell.robot.nominal.n_joints, "")
     except (TypeError, ValueError) as exc:
         raise request.error(str(exc)) from exc
+    if any(a.sign not in (1, -1) for a in axes):
+        raise request.error(f"sign must hold 1 or -1 per joint, got {[a.sign for a in axes]}")
+    r = Reader(table, request.where, request.file)
+    tick_ms = r.number("tick_ms", 2.0, min=0.0, min_open=True)
+    flicker = r.integer("flicker_counts", 0, min=0)
     overrides: dict[str, Any] = {}
     if request.loopback:
         port = free_udp_port()
@@ -732,9 +740,8 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
         if opts.get("bitrate"):
             bus["bitrate"] = opts["bitrate"]
         bus.update(opts.get("bus", {}))
-    tick = float(table.get("tick_ms", 2.0)) / 1000.0
-    mock = Cia402ArmMock(cell, axes, bus, tick_s=tick)
-    mock.flicker_counts = int(table.get("flicker_counts", 0))
+    mock = Cia402ArmMock(cell, axes, bus, tick_s=tick_ms / 1000.0)
+    mock.flicker_counts = flicker
     mock.start()
     ids = ", ".join(str(a.node_id) for a in axes)
     address = {"interface": bus["interface"], "channel": bus["channel"],

@@ -39,6 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from robcal.geometry import Pose
+from robcal.tomlcheck import Reader
 
 log = logging.getLogger(__name__)
 
@@ -266,10 +267,13 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     else:
         bus = {"interface": opts.get("interface", "virtual"), "channel": opts.get("channel", "robcal"),
                **opts.get("bus", {})}
+    r = Reader(table, request.where, request.file)  # a bad value names the file, line and key
+    euler = r.string("euler", str(opts.get("euler", "extrinsic_xyz")))
+    feedback_ms = r.number("feedback_ms", 5.0, min=0.0, min_open=True)
+    full_speed = r.number("full_speed_deg_s", 180.0, min=0.0, min_open=True)
     try:
-        mock = PiperMock(cell, bus, euler=str(table.get("euler", opts.get("euler", "extrinsic_xyz"))),
-                         feedback_ms=float(table.get("feedback_ms", 5.0)),
-                         full_speed_deg_s=float(table.get("full_speed_deg_s", 180.0))).start()
+        mock = PiperMock(cell, bus, euler=euler, feedback_ms=feedback_ms,
+                         full_speed_deg_s=full_speed).start()
     except (TypeError, ValueError) as exc:
         raise request.error(str(exc)) from exc
     address = {"interface": bus["interface"], "channel": bus["channel"], "controller": "PiPER (mock)"}
