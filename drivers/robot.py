@@ -276,6 +276,13 @@ class Robot(Device[dict[str, str]]):
         self._require_open()
         return self._read_joints_internal()
 
+    def read_pose_and_joints(self) -> tuple[PoseSample, JointSample]:
+        """The flange pose and the joints of one reading (a back-end that samples its drives on
+        a SYNC takes both from the same SYNC's PDOs); NotImplementedError when the back-end
+        reads no joints."""
+        self._require_open()
+        return self._read_pose_and_joints_internal()
+
     # ---- moves ----------------------------------------------------------------------------
     def move_linear(self, target: Pose, *, speed_mm_s: float, accel_mm_s2: float | None = None,
                     timeout_s: float = 120.0) -> None:
@@ -341,7 +348,7 @@ class Robot(Device[dict[str, str]]):
             if st.error or st.protective_stop or st.emergency_stop:
                 raise RobotFaultError(f"{self.name}: robot fault while settling: {st.error_text}",
                                       code=st.error_code, device=self.name)
-            sample = (self._read_pose_internal(), self._read_joints_internal())
+            sample = self._read_pose_and_joints_internal()
             if st.moving or (window and not _within(window[0], sample, pos_tol_mm, ang_tol_rad)):
                 window = []
                 window_start = now
@@ -427,6 +434,11 @@ class Robot(Device[dict[str, str]]):
 
     @abc.abstractmethod
     def _stop_internal(self) -> None: ...
+
+    def _read_pose_and_joints_internal(self) -> tuple[PoseSample, JointSample]:
+        """Both of one reading; the default reads them one after the other (a back-end whose pose
+        and joints come from one sample overrides it)."""
+        return self._read_pose_internal(), self._read_joints_internal()
 
     def _move_linear_internal(self, target: Pose, speed_mm_s: float, accel_mm_s2: float | None,
                               timeout_s: float) -> None:

@@ -51,6 +51,56 @@ def rig():
         mock.stop()
 
 
+def test_pose_and_joints_come_from_one_sync(rig) -> None:
+    """``robcal robot read`` took the pose and the joints of a CAN arm from two SYNCs (issue 22
+    item 17): a moving arm gave a pose that was not the FK of the joints printed beside it."""
+    _, _, make = rig
+    r = make()
+    r.connect()
+    before = r.link_stats()["syncs"]
+    pose, joints = r.read_pose_and_joints()
+    assert r.link_stats()["syncs"] == before + 1
+    assert pose.t_monotonic_s == joints.t_monotonic_s
+    np.testing.assert_array_equal(pose.base_from_flange.matrix, r.kin.fk(joints.joints_rad).matrix)
+
+
+def test_robot_read_takes_pose_and_joints_from_one_reading(monkeypatch, capsys) -> None:
+    import json
+
+    import robcal.drivers.registry as registry
+    from robcal.cli import main
+    from robcal.drivers.robot import JointSample, PoseSample
+    from robcal.geometry import Pose
+
+    class OneSync:
+        """A robot whose separate reads would come from different SYNCs."""
+        capabilities = open_robot("cia402-can", options("unused")).capabilities
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def read_pose(self):
+            raise AssertionError("a second SYNC for the pose")
+
+        def read_joints(self):
+            raise AssertionError("a second SYNC for the joints")
+
+        def read_pose_and_joints(self):
+            return (PoseSample(Pose.identity(), t_monotonic_s=1.0),
+                    JointSample(np.radians([1.0, 2, 3, 4, 5, 6]), t_monotonic_s=1.0))
+
+        def status(self):
+            from robcal.drivers.robot import RobotStatus
+            return RobotStatus(enabled=True, moving=False)
+
+    monkeypatch.setattr(registry, "open_robot", lambda *a, **k: OneSync())
+    assert main(["robot", "read", "--driver", "cia402-can", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["joints_deg"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+
+
 def test_connect_walks_the_state_machine_and_reads_the_cell_joints(rig) -> None:
     cell, mock, make = rig
     mock.drives[2].fault(0x2310)        # a drive still in Fault from before: reset on connect

@@ -33,6 +33,9 @@ class _Robot:
     def read_joints(self) -> Any:
         raise NotImplementedError
 
+    def read_pose_and_joints(self) -> Any:  # no joints: robot read falls back to the pose alone
+        raise NotImplementedError
+
     def status(self) -> RobotStatus:
         return RobotStatus(enabled=True, moving=False, error=False)
 

@@ -814,8 +814,13 @@ class Cia402Robot(Robot):
         return JointSample(self._joints_of(counts), t_monotonic_s=t0)
 
     def _read_pose_internal(self) -> PoseSample:
+        return self._read_pose_and_joints_internal()[0]
+
+    def _read_pose_and_joints_internal(self) -> tuple[PoseSample, JointSample]:
+        """One SYNC: the joints from its TPDOs and the pose through the arm's kinematics from the
+        same counts."""
         js = self._read_joints_internal()
-        return PoseSample(self.kin.fk(js.joints_rad), t_monotonic_s=js.t_monotonic_s)
+        return PoseSample(self.kin.fk(js.joints_rad), t_monotonic_s=js.t_monotonic_s), js
 
     def read_state(self) -> dict[str, Any]:
         """Per drive: state, statusword, position counts (for ``robcal robot read``)."""

@@ -191,11 +191,12 @@ def _read(args: argparse.Namespace) -> int:
         opts["listen"] = args.listen
     robot = open_robot(args.driver, opts, where="robcal robot read")
     with robot:
-        pose = robot.read_pose().base_from_flange
-        try:
-            joints: list[float] | None = [round(math.degrees(q), 4) for q in robot.read_joints().joints_rad]
+        try:  # both from one reading (a CAN arm: one SYNC's PDOs), not two
+            pose_sample, joint_sample = robot.read_pose_and_joints()
+            joints: list[float] | None = [round(math.degrees(q), 4) for q in joint_sample.joints_rad]
         except NotImplementedError:
-            joints = None
+            pose_sample, joints = robot.read_pose(), None
+        pose = pose_sample.base_from_flange
         status = robot.status()
         raw = robot.read_state() if hasattr(robot, "read_state") else None
         caps = robot.capabilities
