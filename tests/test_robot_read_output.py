@@ -45,7 +45,8 @@ class _Robot:
                 "big": 98765432.1, "map_version": 1, "busy": False}
 
 
-def test_values_keep_their_digits(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+def test_values_keep_their_digits(monkeypatch: pytest.MonkeyPatch,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
     import robcal.drivers.registry as registry
     from robcal.cli import main
 
