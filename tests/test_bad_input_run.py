@@ -73,10 +73,13 @@ def test_check_warns_about_a_calibration_from_another_configuration(tmp_path: Pa
 
     cfg = load_config(SMALL)
     same = load_calibration(calibration(tmp_path, provenance={"config_sha256": cfg.sha256}))
-    assert calibration_warnings(cfg, same) == []
+    def warnings(cal):  # a bare result.json also warns that the drift falls back to the prediction
+        return [w for w in calibration_warnings(cfg, cal) if "measurements.csv" not in w]
+
+    assert warnings(same) == []
     other = load_calibration(calibration(tmp_path, provenance={"config_sha256": "f" * 64,
                                                                "config_path": "other.toml"}))
-    (w,) = calibration_warnings(cfg, other)
+    (w,) = warnings(other)
     assert "another configuration" in w and "other.toml" in w and "ffffffffffff" in w
 
 
@@ -248,7 +251,8 @@ def test_driver_option_and_preflight_errors_name_the_file_and_table(
     rc, _, err = run(["run", str(opt), "--out", str(tmp_path / "a")], capsys)
     assert rc == 2
     line = error_line(err)
-    assert f"{opt}: [robot.options]: unknown option 'bogus'" in line
+    no = opt.read_text().splitlines().index("bogus = 1") + 1
+    assert f"{opt}:{no}: [robot.options].bogus: unknown option for driver 'kuka-rsi'" in line
     far = tmp_path / "far.toml"
     far.write_text((DATA / "minimal.toml").read_text().replace("[1400.0, 300.0, 1200.0, 0.0, 90.0, 0.0]",
                                                                "[1900.0, 300.0, 1200.0, 0.0, 90.0, 0.0]"))

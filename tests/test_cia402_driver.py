@@ -51,6 +51,56 @@ def rig():
         mock.stop()
 
 
+def test_pose_and_joints_come_from_one_sync(rig) -> None:
+    """``robcal robot read`` took the pose and the joints of a CAN arm from two SYNCs (issue 22
+    item 17): a moving arm gave a pose that was not the FK of the joints printed beside it."""
+    _, _, make = rig
+    r = make()
+    r.connect()
+    before = r.link_stats()["syncs"]
+    pose, joints = r.read_pose_and_joints()
+    assert r.link_stats()["syncs"] == before + 1
+    assert pose.t_monotonic_s == joints.t_monotonic_s
+    np.testing.assert_array_equal(pose.base_from_flange.matrix, r.kin.fk(joints.joints_rad).matrix)
+
+
+def test_robot_read_takes_pose_and_joints_from_one_reading(monkeypatch, capsys) -> None:
+    import json
+
+    import robcal.drivers.registry as registry
+    from robcal.cli import main
+    from robcal.drivers.robot import JointSample, PoseSample
+    from robcal.geometry import Pose
+
+    class OneSync:
+        """A robot whose separate reads would come from different SYNCs."""
+        capabilities = open_robot("cia402-can", options("unused")).capabilities
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def read_pose(self):
+            raise AssertionError("a second SYNC for the pose")
+
+        def read_joints(self):
+            raise AssertionError("a second SYNC for the joints")
+
+        def read_pose_and_joints(self):
+            return (PoseSample(Pose.identity(), t_monotonic_s=1.0),
+                    JointSample(np.radians([1.0, 2, 3, 4, 5, 6]), t_monotonic_s=1.0))
+
+        def status(self):
+            from robcal.drivers.robot import RobotStatus
+            return RobotStatus(enabled=True, moving=False)
+
+    monkeypatch.setattr(registry, "open_robot", lambda *a, **k: OneSync())
+    assert main(["robot", "read", "--driver", "cia402-can", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["joints_deg"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+
+
 def test_connect_walks_the_state_machine_and_reads_the_cell_joints(rig) -> None:
     cell, mock, make = rig
     mock.drives[2].fault(0x2310)        # a drive still in Fault from before: reset on connect
@@ -164,16 +214,50 @@ def test_limits_are_refused_before_anything_is_sent(rig) -> None:
 
 
 @pytest.mark.parametrize("extra, message", [
-    ({"bogus": 1}, "unknown option 'bogus'"),
+    ({"bogus": 1}, r"\.bogus: unknown option"),
     ({"counts_per_rev": [1.0] * 5}, "counts_per_rev"),
     ({"sign": [1, 1, 1, 1, 1, 2]}, "'sign' must hold 1 or -1"),
     ({"node_ids": [1, 1, 2, 3, 4, 5]}, "node_ids"),
     ({"model": "nope"}, "unknown robot model 'nope'"),
+    ({"eds": "/nonexistent/drive.eds"}, "option 'eds': no such file '/nonexistent/drive.eds'"),
 ])
 def test_bad_options_are_one_line_errors(extra: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message) as ei:
         open_robot("cia402-can", {**options("unused"), **extra}, where="[robot.options]")
-    assert str(ei.value).startswith("[robot.options]")
+    msg = str(ei.value)
+    assert msg.startswith("[robot.options]") and msg.count("[robot.options]") == 1
+    assert "Error:" not in msg  # no bare ValueError: / FileNotFoundError: prefix
+
+
+@pytest.mark.parametrize("driver, line, message", [
+    ("cia402-can", "node_ids = [1, 2, 3]", r"^{file}: \[mock.cia402_can\]: node_ids must be a list of 6"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
+    ("cia402-can", "flicker_counts = \"x\"",
+     r"^{file}:\d+: \[mock.cia402_can\]\.flicker_counts: expected an integer"),
+    ("piper-can", "feedback_ms = \"fast\"",
+     r"^{file}:\d+: \[mock.piper_can\]\.feedback_ms: expected a finite number"),
+])
+def test_bad_mock_tables_name_the_table_once(tmp_path, driver: str, line: str, message: str) -> None:
+    """The CAN mocks' errors used to repeat their table name (``[mock.cia402_can]:
+    [mock.cia402_can]: …``) or surface Python's own text (``could not convert …``)."""
+    import re
+    import tomllib
+
+    from robcal.mocks.serve import MockRequest, mock_factory, table_name
+    from robcal.tomlcheck import remember_source
+
+    name = table_name(driver)
+    file = str(tmp_path / "cell.toml")
+    remember_source(file, f"[mock.{name}]\n{line}\n")
+    table = tomllib.loads(line)
+    request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
+                          driver_options=options("unused") if driver == "cia402-can" else {})
+    with pytest.raises(ConfigError) as ei:
+        mock_factory("robot", driver)(Cell.default(robot="kr16_2" if driver == "cia402-can" else "piper"),
+                                      table, request).close()
+    msg = str(ei.value)
+    assert re.match(message.format(file=re.escape(file)), msg), msg
+    assert msg.count(f"[mock.{name}]") == 1
 
 
 def test_dh_model_matches_the_named_model() -> None:

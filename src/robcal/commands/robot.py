@@ -97,6 +97,15 @@ def _pose_text(vals: list[float], convention: str) -> str:
     return "X {:.4f} Y {:.4f} Z {:.4f} mm  A {:.4f} B {:.4f} C {:.4f} deg".format(*vals)
 
 
+def _value_text(v: Any) -> str:
+    """A decoded value as read: a float with every digit it carries (repr precision, rounded to
+    15 significant digits so that a scaled register, 1234567 × 0.001, prints as 1234.567, not
+    1234.57 nor 1234.5670000000002)."""
+    if isinstance(v, float) and math.isfinite(v):
+        return repr(float(f"{v:.15g}"))
+    return str(v)
+
+
 def _usage(p: argparse.ArgumentParser) -> int:
     p.print_help(sys.stderr)
     return 2
@@ -182,11 +191,12 @@ def _read(args: argparse.Namespace) -> int:
         opts["listen"] = args.listen
     robot = open_robot(args.driver, opts, where="robcal robot read")
     with robot:
-        pose = robot.read_pose().base_from_flange
-        try:
-            joints: list[float] | None = [round(math.degrees(q), 4) for q in robot.read_joints().joints_rad]
+        try:  # both from one reading (a CAN arm: one SYNC's PDOs), not two
+            pose_sample, joint_sample = robot.read_pose_and_joints()
+            joints: list[float] | None = [round(math.degrees(q), 4) for q in joint_sample.joints_rad]
         except NotImplementedError:
-            joints = None
+            pose_sample, joints = robot.read_pose(), None
+        pose = pose_sample.base_from_flange
         status = robot.status()
         raw = robot.read_state() if hasattr(robot, "read_state") else None
         caps = robot.capabilities
@@ -213,6 +223,5 @@ def _read(args: argparse.Namespace) -> int:
     if caps.calibration_refusal:
         print(f"note: {caps.calibration_refusal}")
     if raw is not None:
-        print("values: " + ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                                     for k, v in raw.items()))
+        print("values: " + ", ".join(f"{k}={_value_text(v)}" for k, v in raw.items()))
     return 0
