@@ -31,7 +31,8 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Ce
 **Faults** (``cell.faults``, target "robot"; counted ones are consumed, windows last
 ``duration_s`` of simulated time): ``modbus_exception`` (the next request gets exception
 ``params.code``, default 04; ``params.when = "moving"`` only while a move runs),
-``modbus_busy`` (window: each request answered 06 with probability ``params.rate``, default
+``params.after_moves = N``: only once more than N moves have begun, a place in the run
+that does not depend on the machine's speed as ``at_s`` does), ``modbus_busy`` (window: each request answered 06 with probability ``params.rate``, default
 0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
 next request, or with ``when = "moving"`` the next one during a move, closes every client
 connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
@@ -291,6 +292,7 @@ class ModbusRobotMock:
         self._bits: dict[tuple[str, int], bool] = {}
         self._shadow: dict[int, int] = {}  # holding registers as the client wrote them
         self._moving = False
+        self.moves_started = 0  # moves begun this session (a fault's params.after_moves)
         self._q0 = self._q1 = cell.robot.joints_rad
         self._t0 = 0.0
         self._duration = 0.0
@@ -440,6 +442,15 @@ class ModbusRobotMock:
         return out[0], out[1], out[2], out[3]
 
     # ---- request handling ------------------------------------------------------------------------
+
+    def _armed(self, f: Any, moving: bool) -> bool:
+        """A counted link fault applies to this request: with ``params.when = "moving"`` only
+        during a move, with ``params.after_moves = N`` only once more than N moves have begun (a
+        place in the run that does not depend on how fast the machine is, unlike ``at_s``)."""
+        if f.params.get("when") == "moving" and not moving:
+            return False
+        return "after_moves" not in f.params or self.moves_started > int(f.params["after_moves"])
+
     async def _action(self, fc: int, start: int, address: int, count: int, regs: list[int],
                       values: list[int] | list[bool] | None) -> ExcCodes | None:
         table = _TABLE_OF_FC.get(fc)
@@ -464,13 +475,13 @@ class ModbusRobotMock:
             self._advance()
             moving = self._moving
         for f in faults.pending("robot", "modbus_drop"):
-            if f.params.get("when") != "moving" or moving:
+            if self._armed(f, moving):
                 if faults.take("robot", "modbus_drop") is not None:
                     log.info("modbus mock: dropping the connection (fault)")
                     await self._drop()  # closed before any reply: this request stays unanswered
                     return ExcCodes.DEVICE_FAILURE
         for f in faults.pending("robot", "modbus_die"):
-            if f.params.get("when") != "moving" or moving:
+            if self._armed(f, moving):
                 if faults.take("robot", "modbus_die") is not None:
                     log.info("modbus mock: the device dies (fault)")
                     await self._die()
@@ -496,7 +507,7 @@ class ModbusRobotMock:
                 await asyncio.sleep(0.01)
             return ret
         for f in faults.pending("robot", "modbus_exception"):
-            if f.params.get("when") != "moving" or moving:
+            if self._armed(f, moving):
                 if faults.take("robot", "modbus_exception") is not None:
                     self.stats["exceptions"] += 1
                     return ExcCodes(int(f.params.get("code", 4)))
@@ -654,6 +665,7 @@ class ModbusRobotMock:
         self._duration = max(dist / max(speed, 1e-6), ang / self.angular_speed, t_joint, 0.02) * 1.5
         self._q0, self._q1, self._t0 = q0, q1, self.cell.clock.now()
         self._moving = True
+        self.moves_started += 1
         if p.move.get("trigger") != "register":
             # a coil-triggered robot reports its current state; a register mailbox keeps the
             # previous command's result and error until done names the new one (docs/modbus.md)

@@ -262,7 +262,8 @@ def test_bad_config_and_unreachable_target_are_refused_before_motion(
     bad.write_text(SMALL.read_text().replace("axis_distance_mm = 300.0", "axis_distance_mm = \"far\""))
     assert main(["dry-run", str(bad), "--out", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err
-    assert "bad.toml: [procedure].axis_distance_mm: expected a finite number" in err
+    line = 1 + bad.read_text().splitlines().index('axis_distance_mm = "far"')
+    assert f"bad.toml:{line}: [procedure].axis_distance_mm: expected a finite number" in err, err
     assert "Traceback" not in err
     far = tmp_path / "far.toml"
     far.write_text(SMALL.read_text()

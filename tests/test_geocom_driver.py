@@ -147,7 +147,7 @@ def test_missing_licence(cell: Any) -> None:
 
 
 def test_options_are_strict() -> None:
-    with pytest.raises(ConfigError, match=r"\[tracker\.x\].*'baud'"):
+    with pytest.raises(ConfigError, match=r"\[tracker\.x\]\.baud: unknown option"):
         GeoComTracker.from_options({"url": "loop://", "baud": 9600}, where="[tracker.x]")
     with pytest.raises(ConfigError, match="url"):
         GeoComTracker.from_options({})

@@ -335,7 +335,7 @@ def test_from_options_rejects_unknown_keys_and_bad_types():
                                     "controller": "192.168.10.1", "max_malformed_frames": 3})
     assert robot.options.port == 0 and robot.options.sen_type == "KROSHU"
     assert robot.options.controller_address == ("192.168.10.1", None)
-    with pytest.raises(ConfigError, match=r"\[robot\].*'speed'"):
+    with pytest.raises(ConfigError, match=r"\[robot\]\.speed: unknown option"):
         open_robot("kuka-rsi", {"speed": 3})
     with pytest.raises(ConfigError, match="receive_timeout_s"):
         KukaRsiRobot.from_options({"receive_timeout_s": "x"}, where="[robot]")

@@ -63,9 +63,8 @@ def test_dropped_connection_mid_move_is_resumable_and_nothing_is_measured_twice(
 [[mock.faults]]
 target = "robot"
 kind = "modbus_drop"
-at_s = 150.0
-params = { when = "moving" }
-""")  # ~1 s of wall time into the run at SMALL's time_scale 100: a few points measured before
+params = { when = "moving", after_moves = 6 }
+""")  # in the 7th move (after home, x, y and z were measured), whatever the machine's load
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])

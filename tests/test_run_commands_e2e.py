@@ -36,8 +36,7 @@ def site(tmp_path: Path) -> Iterator[Path]:
 [[mock.faults]]
 target = "robot"
 kind = "modbus_drop"
-at_s = 60.0
-params = { when = "moving" }
+params = { when = "moving", after_moves = 2 }
 """)
     proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(world), "--json",
                              "--exit-on-stdin-close"],

@@ -176,7 +176,7 @@ def test_dialect_validation(tmp_path: Path) -> None:
     bad.write_text("[t2sa\n")
     with pytest.raises(ConfigError, match=r"bad\.toml"):
         Dialect.from_file(bad)
-    with pytest.raises(ConfigError, match=r"\[tracker\].*'port'"):
+    with pytest.raises(ConfigError, match=r"\[tracker\]\.port: unknown option"):
         T2saTracker.from_options({"url": "loop://", "port": 1})
 
 
