@@ -343,9 +343,10 @@ def _run_script_with_stub_ros2(tmp_path, script_text: str) -> list[list[str]]:
 
     stub_dir = tmp_path / "stub"
     stub_dir.mkdir()
-    log = tmp_path / "ros2.log"
-    (stub_dir / "ros2").write_text(f"#!/bin/sh\nfor a in \"$@\"; do printf '%s\\0' \"$a\"; done >> {log}\n"
-                                   f"printf '\\n' >> {log}\n")
+    calls_dir = tmp_path / "ros2-calls"
+    calls_dir.mkdir()
+    # one file per call, written whole: the script may start its publishers side by side
+    (stub_dir / "ros2").write_text(f"#!/bin/sh\nprintf '%s\\0' \"$@\" > \"$(mktemp -p {calls_dir} call.XXXXXX)\"\n")
     (stub_dir / "ros2").chmod(0o755)
     script = tmp_path / "robcal_static_tf.sh"
     script.write_text(script_text)
@@ -353,8 +354,7 @@ def _run_script_with_stub_ros2(tmp_path, script_text: str) -> list[list[str]]:
     r = subprocess.run(["bash", str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 0, r.stderr
-    calls = [line.split("\0")[:-1] for line in log.read_text().split("\n") if line]
-    return calls
+    return [f.read_text().split("\0")[:-1] for f in sorted(calls_dir.iterdir())]
 
 
 @pytest.mark.parametrize(("option", "value"), [
