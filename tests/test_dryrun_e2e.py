@@ -280,8 +280,8 @@ def test_bad_config_and_unreachable_target_are_refused_before_motion(
 
 def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SMALL), "--json",
-                             "--robot-address", "127.0.0.1:9", "--exit-on-stdin-close"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--robot-address", "127.0.0.1:9", "--exit-on-stdin-close"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
         addresses = json.loads(line)

@@ -346,7 +346,8 @@ def _run_script_with_stub_ros2(tmp_path, script_text: str) -> list[list[str]]:
     calls_dir = tmp_path / "ros2-calls"
     calls_dir.mkdir()
     # one file per call, written whole: the script may start its publishers side by side
-    (stub_dir / "ros2").write_text(f"#!/bin/sh\nprintf '%s\\0' \"$@\" > \"$(mktemp -p {calls_dir} call.XXXXXX)\"\n")
+    (stub_dir / "ros2").write_text("#!/bin/sh\n"
+                                   f"printf '%s\\0' \"$@\" > \"$(mktemp -p {calls_dir} call.XXXXXX)\"\n")
     (stub_dir / "ros2").chmod(0o755)
     script = tmp_path / "robcal_static_tf.sh"
     script.write_text(script_text)

@@ -125,5 +125,5 @@ def test_check_tolerance_defaults_the_noise_to_one_quantum_per_axis() -> None:
                         measured_pose=True, measured_joints=True)
     assert caps.min_pos_tol_mm() == pytest.approx(0.01 * math.sqrt(3))
     check_tolerance(caps, "x", "k", 0.0174)
-    with pytest.raises(ConfigError, match="k = 0.017 is below the x driver's declared resolution 0.01 mm"):
+    with pytest.raises(ConfigError, match=r"k = 0\.017 is below the x driver's declared resolution 0\.01 mm"):
         check_tolerance(caps, "x", "k", 0.017)
