@@ -336,10 +336,23 @@ class ModbusRobotMock:
             return
         self._stopped = True
         loop = self._loop
-        with contextlib.suppress(RuntimeError):
-            asyncio.run_coroutine_threadsafe(self._shutdown(), loop).result(5.0)
+        # pymodbus closes every connection it serves first: on a loaded machine that has taken
+        # more than 5 s. Wait up to 30 s; past that, say so and leave the daemon thread behind
+        # rather than fail the caller (stopping a mock is never the device's fault).
+        try:
+            fut = asyncio.run_coroutine_threadsafe(self._shutdown(), loop)
+        except RuntimeError:  # the loop has ended already
+            fut = None
+        if fut is not None:
+            try:
+                fut.result(30.0)
+            except TimeoutError:
+                log.warning("modbus mock (%s): the server did not shut down within 30 s", self.profile.name)
+                fut.cancel()
+            except RuntimeError:
+                pass
         if self._thread is not None:
-            self._thread.join(5.0)
+            self._thread.join(10.0)
 
     close = stop
 
