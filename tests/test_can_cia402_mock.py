@@ -11,7 +11,7 @@ import time
 import can
 import canopen
 import pytest
-from waiting import DEADLINE_S
+from waiting import wait_until
 
 from robcal.mocks.can.cia402_arm import Axis, Cia402ArmMock, Trapezoid, axes_from, eds_path
 from robcal.mocks.cell import Cell
@@ -34,15 +34,6 @@ def arm():
         net.disconnect()
         mock.stop()
 
-
-def wait_for(pred, timeout_s=DEADLINE_S):
-    """True once ``pred()`` holds (a generous deadline, not a bound: False only if it never does)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.002)
-    return False
 
 
 def test_eds_is_shipped_and_has_the_profile_position_objects() -> None:
@@ -115,10 +106,10 @@ def test_profile_position_handshake_and_trapezoid(arm) -> None:
     assert profile.duration == pytest.approx(0.5 + 0.25 + 0.5)   # 0.5 s ramps, 0.25 s cruise
     assert profile.at(0.25)[0] == pytest.approx(6250.0) and profile.at(0.625) == (37_500.0, 100_000.0)
     cell.clock.advance(0.625)
-    assert wait_for(lambda: node.sdo[0x6064].raw == 37_500)  # the mock's next tick, exactly halfway
+    wait_until(lambda: node.sdo[0x6064].raw == 37_500)  # the mock's next tick, exactly halfway
     assert not node.sdo[0x6041].raw & 0x0400
     cell.clock.advance(0.625 + 0.01)
-    assert wait_for(lambda: node.sdo[0x6041].raw & 0x0400)
+    wait_until(lambda: node.sdo[0x6041].raw & 0x0400)
     assert node.sdo[0x6064].raw == 75_000
     assert cell.robot.joints_rad[0] == pytest.approx(75_000 * 2 * math.pi / 2**20)
     assert cell.clock.now() - t0 >= profile.duration - 0.05
@@ -134,7 +125,7 @@ def test_target_outside_the_software_limits_faults_with_emcy(arm) -> None:
     node.sdo[0x607A].raw = 5000
     node.sdo[0x6040].raw = 0x1F
     assert node.sdo[0x6041].raw & 0x4F == 0x08
-    assert wait_for(lambda: got == [0x8612])
+    wait_until(lambda: got == [0x8612])
     assert mock.drives[0].position == 0.0
 
 
@@ -151,15 +142,15 @@ def test_heartbeat_at_the_written_period_and_silence_when_lost(arm) -> None:
     # produced at the written period (the mock's producer; a period measured here would measure
     # this machine's load) and received
     assert mock.drives[3].heartbeat_period_s == pytest.approx(0.020)
-    assert wait_for(lambda: len(beats) >= 6)
+    wait_until(lambda: len(beats) >= 6)
     cell.faults.inject("robot", "heartbeat_lost", joint=4)
-    assert wait_for(lambda: mock.drives[3].dead and mock.drives[3].heartbeat_silent)
+    wait_until(lambda: mock.drives[3].dead and mock.drives[3].heartbeat_silent)
     # frames reach this network in the order sent: once the live drive has beaten again, every
     # beat the lost drive sent is in; then ten more live beats, and none from the lost one
     k = len(live_beats)
-    assert wait_for(lambda: len(live_beats) > k)
+    wait_until(lambda: len(live_beats) > k)
     n, k = len(beats), len(live_beats)
-    assert wait_for(lambda: len(live_beats) >= k + 10)
+    wait_until(lambda: len(live_beats) >= k + 10)
     assert len(beats) == n
     with pytest.raises(canopen.SdoCommunicationError):
         node.sdo.RESPONSE_TIMEOUT = 0.1
@@ -177,15 +168,15 @@ def test_sync_pdo_after_nmt_start_and_dropped_frames(arm) -> None:
     got: list[tuple[int, int]] = []
     node.tpdo[1].add_callback(lambda m: got.append((m.map[0].raw, m.map[1].raw)))
     net.sync.transmit()          # after the NMT start on the same bus: the mock sees them in order
-    assert wait_for(lambda: len(got) == 1)
+    wait_until(lambda: len(got) == 1)
     assert got[0][0] & 0x4F == 0x40   # switch on disabled, from the mapped statusword
     cell.faults.inject("robot", "can_drop", count=1)
     net.sync.transmit()          # lost on the way into the mock
-    assert wait_for(lambda: mock.dropped_frames == 1)
+    wait_until(lambda: mock.dropped_frames == 1)
     node.sdo[0x6041].raw  # noqa: B018 - a round trip: whatever the mock sent before its reply is in
     assert len(got) == 1
     net.sync.transmit()
-    assert wait_for(lambda: len(got) == 2)
+    wait_until(lambda: len(got) == 2)
 
 
 def test_axis_scaling_sign_and_zero() -> None:
@@ -210,8 +201,8 @@ def test_one_rpdo_with_a_new_target_and_the_set_point_edge_takes_that_target(arm
         for cw, target in ((0x2F, 0), (0x3F, 40_000)):
             raw.send(can.Message(arbitration_id=0x201, is_extended_id=False,
                                  data=struct.pack("<Hi", cw, target)))
-    assert wait_for(lambda: node.sdo[0x6041].raw & 0x1000)        # acknowledged
-    assert wait_for(lambda: node.sdo[0x6064].raw == 40_000 and node.sdo[0x6041].raw & 0x0400)
+    wait_until(lambda: node.sdo[0x6041].raw & 0x1000)        # acknowledged
+    wait_until(lambda: node.sdo[0x6064].raw == 40_000 and node.sdo[0x6041].raw & 0x0400)
     assert mock.drives[0].raw(0x607A) == 40_000
 
 
@@ -223,6 +214,6 @@ def test_quick_stop_ends_in_switch_on_disabled(arm) -> None:
     node = net.add_node(2, str(eds_path()))
     enable(node)
     node.sdo[0x6040].raw = 0x0B
-    assert wait_for(lambda: node.sdo[0x6041].raw & 0x4F == 0x40)
+    wait_until(lambda: node.sdo[0x6041].raw & 0x4F == 0x40)
     node.sdo[0x6040].raw = 0x0F
     assert node.sdo[0x6041].raw & 0x4F == 0x40

@@ -19,6 +19,7 @@ from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
 from robcal.mocks.cell import Cell
+from waiting import wait_until
 
 _channels = itertools.count()
 CPR = [2.0**20] * 6
@@ -29,15 +30,6 @@ def options(channel: str, **extra) -> dict:
     return {"interface": "virtual", "channel": channel, "model": "kr16_2", "counts_per_rev": CPR,
             "heartbeat_ms": 20, **extra}
 
-
-def wait_for(pred, timeout_s: float = 5.0) -> bool:
-    """Wait for a condition the mock's threads make true (no fixed sleep before an assert)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.002)
-    return bool(pred())
 
 
 @pytest.fixture
@@ -73,8 +65,8 @@ def test_close_after_a_drive_fault_leaves_every_drive_disabled_and_pre_operation
     healthy = [d for i, d in enumerate(mock.drives) if i != 3]
     assert all(d.state in SAFE for d in healthy), [d.state for d in mock.drives]
     assert mock.drives[3].state == "fault"       # a faulted drive keeps its fault (no reset on close)
-    assert wait_for(lambda: all(d.node.nmt.state == "PRE-OPERATIONAL" for d in mock.drives)), \
-        [d.node.nmt.state for d in mock.drives]
+    wait_until(lambda: all(d.node.nmt.state == "PRE-OPERATIONAL" for d in mock.drives),
+               "every drive NMT pre-operational")
     assert not any(d.moving for d in mock.drives)
 
 
@@ -89,7 +81,7 @@ def test_close_after_a_lost_drive_makes_the_others_safe_and_records_the_unreacha
     r.close()
     others = [d for i, d in enumerate(mock.drives) if i != 1]
     assert all(d.state in SAFE for d in others), [d.state for d in mock.drives]
-    assert wait_for(lambda: all(d.node.nmt.state == "PRE-OPERATIONAL" for d in others))
+    wait_until(lambda: all(d.node.nmt.state == "PRE-OPERATIONAL" for d in others))
     assert any("A2 (node 2)" in line for line in r.close_report), r.close_report
 
 
@@ -110,7 +102,7 @@ def test_the_drives_consume_the_masters_heartbeat_and_fault_when_it_stops(rig) -
             errors.append(exc)
     t = threading.Thread(target=move)
     t.start()
-    assert wait_for(lambda: all(d.moving for d in mock.drives))
+    wait_until(lambda: all(d.moving for d in mock.drives))
     r._producer_stop()                            # the master dies (its heartbeat stops)
     assert all(d.consumer_timeout.wait(5.0) for d in mock.drives)
     t.join(10.0)
