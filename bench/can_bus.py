@@ -52,8 +52,8 @@ def main() -> int:
     opts = {"model": "kr16_2", "counts_per_rev": CPR}
     mock = proc = None
     if args.bus == "virtual":
-        from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-        from robcal.mocks.cell import Cell
+        from robcal.mocks.cell.world import Cell
+        from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 
         cell = Cell.default(seed=0, robot="kr16_2")
         cell.clock.time_scale = args.time_scale

@@ -11,18 +11,18 @@ from typing import Any
 
 #: Every name ``robcal.mocks`` offers, and the module it comes from.
 _EXPORTS = {
-    "Cell": "robcal.mocks.cell",
-    "CellTruth": "robcal.mocks.cell",
-    "Fault": "robcal.mocks.cell",
-    "FaultInjector": "robcal.mocks.cell",
-    "SimReading": "robcal.mocks.cell",
-    "SimRobot": "robcal.mocks.cell",
-    "SimTracker": "robcal.mocks.cell",
-    "TrackerSystematics": "robcal.mocks.cell",
-    "Weather": "robcal.mocks.cell",
+    "Cell": "robcal.mocks.cell.world",
+    "CellTruth": "robcal.mocks.cell.world",
+    "Fault": "robcal.mocks.cell.world",
+    "FaultInjector": "robcal.mocks.cell.world",
+    "SimReading": "robcal.mocks.cell.world",
+    "SimRobot": "robcal.mocks.cell.world",
+    "SimTracker": "robcal.mocks.cell.world",
+    "TrackerSystematics": "robcal.mocks.cell.world",
+    "Weather": "robcal.mocks.cell.world",
     "polar_to_xyz": "robcal.geometry",
     "xyz_to_polar": "robcal.geometry",
-    "SimClock": "robcal.mocks.clock",
+    "SimClock": "robcal.mocks.cell.clock",
     "Kinematics": "robcal.kinematics",
 }
 

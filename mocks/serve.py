@@ -38,20 +38,20 @@ from typing import Any
 
 from robcal import net
 from robcal.errors import ConfigError
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
 from robcal.tomlcheck import unknown_key_error
 
 #: driver name -> "module:factory" of the mock that plays it (the factory signature above)
 MOCK_TRACKERS: dict[str, str] = {
-    "geocom": "robcal.mocks.geocom_server:start_mock",
-    "t2sa": "robcal.mocks.t2sa_server:start_mock",
+    "geocom": "robcal.mocks.devices.geocom_server:start_mock",
+    "t2sa": "robcal.mocks.devices.t2sa_server:start_mock",
 }
 MOCK_ROBOTS: dict[str, str] = {
-    "cia402-can": "robcal.mocks.can.cia402_arm:start_mock",
-    "kuka-rsi": "robcal.mocks.kuka_rsi_controller:start_mock",
-    "modbus": "robcal.mocks.modbus_server:start_mock",
-    "piper-can": "robcal.mocks.can.piper_controller:start_mock",
-    "ur-rtde": "robcal.mocks.ur_controller:start_mock",
+    "cia402-can": "robcal.mocks.devices.can.cia402_arm:start_mock",
+    "kuka-rsi": "robcal.mocks.devices.kuka_rsi_controller:start_mock",
+    "modbus": "robcal.mocks.devices.modbus_server:start_mock",
+    "piper-can": "robcal.mocks.devices.can.piper_controller:start_mock",
+    "ur-rtde": "robcal.mocks.devices.ur_controller:start_mock",
 }
 
 

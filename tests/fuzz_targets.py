@@ -166,10 +166,10 @@ def ur_rtde_packets(data: bytes) -> object:
     client); nothing else may escape."""
     import struct
 
-    from robcal.mocks.ur_controller import controller as urc
+    from robcal.mocks.devices.ur_controller import controller as urc
 
     if not _UR:
-        from robcal.mocks.cell import Cell
+        from robcal.mocks.cell.world import Cell
 
         _UR.append(urc.UrController(Cell.default(seed=0, robot="ur5e")))
     ctl = _UR[0]
@@ -204,7 +204,7 @@ def cell_config(data: bytes) -> object:
     """The [mock] table of a dry-run config: the simulated cell's strict reader."""
     import tomllib
 
-    from robcal.mocks.cell import Cell
+    from robcal.mocks.cell.world import Cell
 
     try:
         doc = tomllib.loads(data.decode("utf-8"))

@@ -11,8 +11,8 @@ import numpy as np
 
 from robcal.drivers.kuka_rsi import KukaRsiOptions, KukaRsiRobot
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
-from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
 START_DEG = (10.0, -80.0, 100.0, 5.0, 40.0, -10.0)  # away from the wrist singularity (A5 = 0)
 FAST = {"cycle_ms": 12, "time_scale": 3.0}  # robot time 3x wall: a frame every 4 ms, IPOC += 12

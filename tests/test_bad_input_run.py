@@ -272,10 +272,11 @@ def test_a_fault_in_a_dry_run_carries_the_mock_devices_reason(tmp_path: Path) ->
     now = time.time()
     stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now))
     old = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now - 3600))
+    logger = "robcal.mocks.devices.kuka_rsi_controller"
     (out / "mocks.log").write_text(
-        f"{old},100 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: an earlier run - RSI stopped\n"
-        f"{stamp},200 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: ready on 127.0.0.1:4000\n"
-        f"{stamp},300 INFO robcal.mocks.kuka_rsi_controller: mock kuka-rsi: Command gear torque A3: "
+        f"{old},100 INFO {logger}: mock kuka-rsi: an earlier run - RSI stopped\n"
+        f"{stamp},200 INFO {logger}: mock kuka-rsi: ready on 127.0.0.1:4000\n"
+        f"{stamp},300 INFO {logger}: mock kuka-rsi: Command gear torque A3: "
         "following error 0.646° (discontinuous correction) - RSI stopped\n")
     assert mock_stop_reasons(out / "mocks.log", since=now - 1) == [
         "mock kuka-rsi: Command gear torque A3: following error 0.646° (discontinuous correction)"

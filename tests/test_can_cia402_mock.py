@@ -13,8 +13,8 @@ import canopen
 import pytest
 from waiting import wait_until
 
-from robcal.mocks.can.cia402_arm import Axis, Cia402ArmMock, Trapezoid, axes_from, eds_path
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Axis, Cia402ArmMock, Trapezoid, axes_from, eds_path
 
 _channels = itertools.count()
 

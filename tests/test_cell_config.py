@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from robcal.errors import ConfigError
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
 
 CELLS = Path(__file__).resolve().parents[1] / "configs" / "cells"
 

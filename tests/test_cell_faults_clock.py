@@ -7,8 +7,8 @@ import threading
 
 import pytest
 
-from robcal.mocks.cell import Cell, FaultInjector
-from robcal.mocks.clock import SimClock
+from robcal.mocks.cell.clock import SimClock
+from robcal.mocks.cell.world import Cell, FaultInjector
 
 
 def test_counted_faults_are_consumed_once_each() -> None:

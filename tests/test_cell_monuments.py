@@ -8,7 +8,7 @@ import pytest
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
 
 NESTS = {"M1": [-500.0, -1500.0, 200.0], "M2": [3500.0, -1200.0, 0.0], "M3": [3000.0, 3000.0, 1500.0]}
 

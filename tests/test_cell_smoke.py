@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from robcal.mocks.cell import Cell, SimReading, polar_to_xyz, xyz_to_polar
+from robcal.mocks.cell.world import Cell, SimReading, polar_to_xyz, xyz_to_polar
 
 
 def test_default_cell_contract() -> None:

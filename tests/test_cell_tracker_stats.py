@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from robcal.mocks.cell import Cell, polar_to_xyz, refractivity_ppm, xyz_to_polar
+from robcal.mocks.cell.world import Cell, polar_to_xyz, refractivity_ppm, xyz_to_polar
 
 POINT = np.array([3000.0, 2000.0, -500.0])  # mm, tracker frame: a reflector on a stand ~3.6 m away
 
@@ -117,7 +117,7 @@ def test_weather_error_about_one_ppm_per_kelvin() -> None:
     assert ppm == pytest.approx(refractivity_ppm(cell.tracker.true_weather())
                                 - refractivity_ppm(cell.tracker.environment))
     # the documented sensitivities: ≈ −0.95 ppm/°C, ≈ +0.27 ppm/hPa
-    from robcal.mocks.cell import Weather
+    from robcal.mocks.cell.world import Weather
     d_t = refractivity_ppm(Weather(21.0)) - refractivity_ppm(Weather(20.0))
     d_p = refractivity_ppm(Weather(20.0, 1014.25)) - refractivity_ppm(Weather(20.0))
     assert -1.05 < d_t < -0.85 and 0.24 < d_p < 0.30

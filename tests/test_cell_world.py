@@ -11,7 +11,7 @@ import pytest
 from waiting import wait_until
 
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
 
 POSE_B = np.radians([25.0, -80.0, 95.0, 0.0, 10.0, 0.0])  # a second pose of the KR 16-2
 

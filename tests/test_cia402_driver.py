@@ -17,8 +17,8 @@ from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import ConfigError, SafetyError
 from robcal.geometry import Pose
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 
 _channels = itertools.count()
 CPR = [2.0**20] * 6

@@ -12,14 +12,14 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 from robcal.cli import main
 from robcal.drivers.cia402_can.driver import Cia402Robot, DriveFaultError, HeartbeatLostError
 from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.cell import Cell
-from waiting import wait_until
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 
 _channels = itertools.count()
 CPR = [2.0**20] * 6

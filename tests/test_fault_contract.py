@@ -44,8 +44,8 @@ from robcal.errors import (
     RobotFaultError,
 )
 from robcal.geometry import Pose
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 
 
 class Case:

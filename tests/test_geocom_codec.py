@@ -12,7 +12,7 @@ from test_geocom_standin_cell import StandinCell
 from robcal.drivers.geocom import codec
 from robcal.drivers.geocom.catalogue import RPCS, Field, Kind
 from robcal.errors import ProtocolError
-from robcal.mocks.geocom_server import GeoComMock, crc16
+from robcal.mocks.devices.geocom_server import GeoComMock, crc16
 
 
 def value_for(f: Field) -> st.SearchStrategy[Any]:

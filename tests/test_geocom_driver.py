@@ -24,7 +24,7 @@ from robcal.errors import (
     NoTargetError,
     ProtocolError,
 )
-from robcal.mocks.geocom_server import GeoComServer
+from robcal.mocks.devices.geocom_server import GeoComServer
 
 TOL_MM = 0.5  # far above the simulated noise (tens of µm), far below any protocol slip
 

@@ -20,7 +20,7 @@ from robcal.errors import (
     NoTargetError,
     NotReadyError,
 )
-from robcal.mocks.geocom_server import GeoComServer
+from robcal.mocks.devices.geocom_server import GeoComServer
 
 TOL_MM = 0.5
 SCALE = 500.0

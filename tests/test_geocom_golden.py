@@ -12,7 +12,7 @@ import pytest
 from test_geocom_standin_cell import real_cell_or_standin
 
 from robcal.drivers.geocom import codec
-from robcal.mocks.geocom_server import GeoComServer
+from robcal.mocks.devices.geocom_server import GeoComServer
 
 GOLDEN = Path(__file__).parent / "golden" / "geocom"
 FILES = sorted(GOLDEN.glob("*.txt"))

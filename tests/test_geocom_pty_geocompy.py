@@ -11,7 +11,7 @@ import pytest
 from test_geocom_standin_cell import real_cell_or_standin
 
 from robcal.drivers.registry import open_tracker
-from robcal.mocks.geocom_server import GeoComPtyServer, GeoComServer
+from robcal.mocks.devices.geocom_server import GeoComPtyServer, GeoComServer
 
 TOL_MM = 0.5
 

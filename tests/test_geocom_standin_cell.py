@@ -1,4 +1,4 @@
-"""A stand-in for ``robcal.mocks.cell.Cell`` with just the API the tracker mocks use.
+"""A stand-in for ``robcal.mocks.cell.world.Cell`` with just the API the tracker mocks use.
 
 Used only until the real cell lands (then the tests switch to ``Cell.default()``): a static
 reflector, polar noise, a scaled clock and the ``faults`` contract of docs/architecture.md.
@@ -19,7 +19,7 @@ import numpy as np
 def real_cell_or_standin(seed: int = 0, time_scale: float = 200.0) -> Any:
     """``Cell.default()`` with a fast clock if the cell exists, else the stand-in."""
     try:
-        from robcal.mocks.cell import Cell  # type: ignore[import-not-found]
+        from robcal.mocks.cell.world import Cell  # type: ignore[import-not-found]
     except ImportError:
         return StandinCell(seed=seed, time_scale=time_scale)
     return Cell.default(seed=seed, time_scale=time_scale)

@@ -371,8 +371,8 @@ def test_each_rule_refuses_its_synthetic_violation(layer: str, tmp_path: Path) -
 
 @pytest.mark.parametrize(("mod", "text", "target"), [
     ("robcal.procedure.fake", "from robcal.drivers import geocom\n", "robcal.drivers.geocom"),
-    ("robcal.procedure.fake", "def f():\n    from robcal.mocks.cell import Cell\n",
-     "robcal.mocks.cell"),
+    ("robcal.procedure.fake", "def f():\n    from robcal.mocks.cell.world import Cell\n",
+     "robcal.mocks.cell.world"),
     ("robcal.procedure.fake", "import robcal.drivers.kuka_rsi.codec\n",
      "robcal.drivers.kuka_rsi.codec"),
     ("robcal.procedure.fake", 'from importlib import import_module\n'

@@ -12,7 +12,7 @@ from robcal.errors import UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import kr16_2, nominal, ur5e
 from robcal.kinematics.kr16 import kuka6_ik
-from robcal.mocks.kinematics import perturbed
+from robcal.mocks.cell.kinematics import perturbed
 
 
 def _ry(a: float) -> np.ndarray:
@@ -133,7 +133,7 @@ def test_joint_limits_respected_or_unreachable() -> None:
         with pytest.raises(UnreachableError, match=f"violate the joint limits .*{joint} ="):
             k.ik(target, np.radians(q_deg))
     with pytest.raises(UnreachableError, match="joint 5"):
-        from robcal.mocks.cell import Cell
+        from robcal.mocks.cell.world import Cell
         Cell.default().robot.set_joints(np.radians([0, -90, 90, 0, 140, 0]))
 
 

@@ -14,7 +14,7 @@ import pytest
 from robcal.drivers.kuka_rsi.codec import ReplyTemplate, extract_delay, extract_ipoc, parse_rob
 from robcal.errors import ProtocolError
 from robcal.geometry import Pose
-from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+from robcal.mocks.devices.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
 pytestmark = pytest.mark.timeout(10)
 

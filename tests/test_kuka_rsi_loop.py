@@ -22,7 +22,7 @@ from kuka_rsi_rig import rig as _rig
 from robcal.drivers.kuka_rsi import KukaRsiRobot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import DeviceTimeoutError, RobotFaultError, SafetyError
-from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+from robcal.mocks.devices.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
 pytestmark = pytest.mark.timeout(60)
 

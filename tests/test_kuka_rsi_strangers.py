@@ -24,7 +24,7 @@ from kuka_rsi_rig import rig as _rig
 
 from robcal.drivers.kuka_rsi import KukaRsiRobot
 from robcal.errors import ProtocolError
-from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+from robcal.mocks.devices.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
 pytestmark = pytest.mark.timeout(60)
 

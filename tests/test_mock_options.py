@@ -8,9 +8,9 @@ import re
 import pytest
 
 from robcal.errors import ConfigError
-from robcal.mocks.cell import Cell
-from robcal.mocks.geocom_server import GeoComServer
-from robcal.mocks.t2sa_server import T2saServer
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.geocom_server import GeoComServer
+from robcal.mocks.devices.t2sa_server import T2saServer
 
 
 @pytest.mark.parametrize(("cls", "where"), [(GeoComServer, "[mock.geocom]"), (T2saServer, "[mock.t2sa]")])

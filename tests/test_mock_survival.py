@@ -17,10 +17,10 @@ import pytest
 from waiting import wait_until
 
 from robcal.drivers.registry import open_tracker
-from robcal.mocks._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
-from robcal.mocks.cell import Cell
-from robcal.mocks.geocom_server import GeoComServer
-from robcal.mocks.t2sa_server import T2saServer
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
+from robcal.mocks.devices.geocom_server import GeoComServer
+from robcal.mocks.devices.t2sa_server import T2saServer
 
 REFLECTOR = np.array([2100.0, -1300.0, 350.0])
 
@@ -114,7 +114,7 @@ def test_connections_beyond_the_limit_are_closed_not_served(cell: Cell) -> None:
 def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> None:
     from pyModbusTCP.client import ModbusClient
 
-    from robcal.mocks.modbus_server import ModbusRobotMock
+    from robcal.mocks.devices.modbus_server import ModbusRobotMock
 
     with ModbusRobotMock(cell, "robcal-mailbox") as mock:
         address = ("127.0.0.1", mock.port)
@@ -144,7 +144,7 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
     the mock answers a good client afterwards and no serving thread failed."""
     import struct
 
-    from robcal.mocks.ur_controller.controller import (
+    from robcal.mocks.devices.ur_controller.controller import (
         T_DATA,
         T_IN,
         T_OUT,

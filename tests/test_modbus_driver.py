@@ -22,8 +22,8 @@ from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import ConfigError, DeviceTimeoutError, ProtocolError, RobotFaultError
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
-from robcal.mocks.modbus_server import ModbusRobotMock
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.modbus_server import ModbusRobotMock
 
 
 @pytest.fixture

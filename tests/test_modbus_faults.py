@@ -32,8 +32,8 @@ from robcal.drivers.modbus.profile import profile_path
 from robcal.drivers.registry import open_robot
 from robcal.errors import RobcalError, RobotFaultError
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
-from robcal.mocks.modbus_server import ModbusRobotMock
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.modbus_server import ModbusRobotMock
 from robcal.procedure.runner import Runner, RunStopped
 
 FAST = {"timeout_s": 0.2, "reconnect_s": 0.3, "stop_confirm_s": 1.0, "ack_timeout_s": 1.0}

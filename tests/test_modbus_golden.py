@@ -12,8 +12,8 @@ from pymodbus.client import ModbusTcpClient
 
 from robcal.drivers.modbus import driver as modbus_driver
 from robcal.drivers.modbus.driver import IllegalAddressError, ModbusRobot
-from robcal.mocks.cell import Cell
-from robcal.mocks.modbus_server import ModbusRobotMock
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.modbus_server import ModbusRobotMock
 
 GOLDEN = Path(__file__).parent / "golden" / "modbus" / "spec_examples.txt"
 

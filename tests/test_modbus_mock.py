@@ -13,8 +13,8 @@ from pyModbusTCP.client import ModbusClient
 from waiting import DEADLINE_S
 
 from robcal.geometry import Pose
-from robcal.mocks.cell import Cell
-from robcal.mocks.modbus_server import ModbusRobotMock, _Val, pack, unpack
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.modbus_server import ModbusRobotMock, _Val, pack, unpack
 
 GOLDEN = Path(__file__).parent / "golden" / "modbus" / "registers.txt"
 

@@ -18,8 +18,8 @@ from robcal.drivers.registry import open_robot
 from robcal.errors import ConfigError, ConnectionLostError
 from robcal.geometry import Pose
 from robcal.kinematics import nominal
-from robcal.mocks.can.piper_controller import PiperMock
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.piper_controller import PiperMock
 
 _channels = itertools.count()
 

@@ -17,7 +17,7 @@ from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Tracker, TrackerCapabilities
 from robcal.errors import ConfigError
 from robcal.mocks import serve
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "procedure_data" / "dryrun_small.toml"
@@ -41,7 +41,7 @@ def test_cli_choices_come_from_the_registries(monkeypatch: pytest.MonkeyPatch) -
     from robcal.cli import build_parser
 
     monkeypatch.setitem(registry.TRACKERS, "newdialect", "robcal.drivers.t2sa:T2saTracker")
-    monkeypatch.setitem(serve.MOCK_TRACKERS, "newdialect", "robcal.mocks.t2sa_server:start_mock")
+    monkeypatch.setitem(serve.MOCK_TRACKERS, "newdialect", "robcal.mocks.devices.t2sa_server:start_mock")
     parser = build_parser()
     args = parser.parse_args(["tracker", "measure", "--url", "loop://", "--dialect", "newdialect"])
     assert args.dialect == "newdialect"

@@ -17,8 +17,8 @@ from robcal.cli import main
 from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import Capabilities, check_tolerance
 from robcal.errors import ConfigError
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 from robcal.procedure.config import load_config
 from robcal.procedure.session import build_devices, check_settle_tolerances
 

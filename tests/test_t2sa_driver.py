@@ -26,7 +26,7 @@ from robcal.errors import (
     NotReadyError,
     ProtocolError,
 )
-from robcal.mocks.t2sa_server import T2saServer
+from robcal.mocks.devices.t2sa_server import T2saServer
 
 TOL_MM = 0.5
 SCALE = 500.0

@@ -12,7 +12,7 @@ import pytest
 from test_geocom_standin_cell import real_cell_or_standin
 
 from robcal.drivers.t2sa import Dialect
-from robcal.mocks.t2sa_server import T2saServer
+from robcal.mocks.devices.t2sa_server import T2saServer
 
 GOLDEN = Path(__file__).parent / "golden" / "t2sa"
 FILES = sorted(GOLDEN.glob("*.txt"))

@@ -17,7 +17,7 @@ import pytest
 from ur_harness import MockUr, needs_ur_rtde, run_client
 from waiting import wait_until
 
-from robcal.mocks.ur_controller import contract
+from robcal.mocks.devices.ur_controller import contract
 
 pytestmark = [needs_ur_rtde, pytest.mark.timeout(240)]
 

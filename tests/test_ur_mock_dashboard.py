@@ -1,4 +1,4 @@
-"""The UR mock's dashboard (port 29999) on the shared line server (mocks/_serving.py), byte for
+"""The UR mock's dashboard (port 29999) on the shared line server (mocks/devices/_serving.py), byte for
 byte as a dashboard client sees it: the welcome line, one reply line per command line (CR LF or
 LF), ``quit``, an endless line closing the connection, the ``disconnect`` fault dropping it. Raw
 sockets on the mock's own 127.0.0.N, bounded timeouts."""
@@ -10,8 +10,8 @@ import socket
 
 import pytest
 
-from robcal.mocks.cell import Cell
-from robcal.mocks.ur_controller.controller import UrController, UrControllerConfig
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.ur_controller.controller import UrController, UrControllerConfig
 
 WELCOME = b"Connected: Universal Robots Dashboard Server\n"
 
@@ -129,7 +129,7 @@ def test_a_starved_mock_skips_packets_and_stays_on_the_recipe_grid() -> None:
     and the stream resumes on the 8 ms grid: never two packets closer than the period."""
     import struct
 
-    from robcal.mocks.ur_controller.controller import _Recipe, _RtdeConn
+    from robcal.mocks.devices.ur_controller.controller import _Recipe, _RtdeConn
 
     c = UrController(Cell.default(seed=3, robot="ur5e"),
                      UrControllerConfig(host="auto", version="5.11.0.0", time_scale=1.0))

@@ -16,7 +16,7 @@ complement, or **sign-magnitude** (bit 15, or bit 31, is the sign; Niryo's conve
 the profile says so. A scaled value is ``raw × scale`` in the value's unit; encoding rounds to
 the nearest raw step and refuses a value that does not fit the type.
 
-The mock (robcal.mocks.modbus_server) has its own struct-based codec, so a bug here is not
+The mock (robcal.mocks.devices.modbus_server) has its own struct-based codec, so a bug here is not
 shared with it; both are checked against the same golden registers (tests/golden/modbus).
 """
 

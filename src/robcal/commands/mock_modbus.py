@@ -56,7 +56,7 @@ def _check_free(host: str, port: int, listen: str) -> None:
 def _mock_modbus(args: argparse.Namespace) -> int:
     from robcal.commands.mock_robot import load_cell
     from robcal.errors import ConfigError
-    from robcal.mocks.modbus_server import ModbusRobotMock
+    from robcal.mocks.devices.modbus_server import ModbusRobotMock
 
     host, port = parse_hostport(args.listen, what="--listen", default_host="127.0.0.1")
     check_number("--latency-ms", args.latency_ms, inclusive=True, unit="ms")

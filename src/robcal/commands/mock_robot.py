@@ -56,13 +56,13 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def load_cell(path: str | None) -> Any:
-    from robcal.mocks.cell import Cell
+    from robcal.mocks.cell.world import Cell
 
     return Cell.from_file(path) if path else Cell.default()
 
 
 def _mock_kuka_rsi(args: argparse.Namespace) -> int:
-    from robcal.mocks.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
+    from robcal.mocks.devices.kuka_rsi_controller import KukaRsiController, RsiControllerConfig
 
     try:
         cfg = RsiControllerConfig(cycle_ms=args.cycle_ms, time_scale=args.time_scale,

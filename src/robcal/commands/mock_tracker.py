@@ -43,7 +43,7 @@ def _xyz(text: str) -> list[float]:
 def _serve(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from robcal.mocks.cell import Cell
+    from robcal.mocks.cell.world import Cell
 
     host, port = parse_hostport(args.listen, what="--listen")
     if args.time_scale is not None and not args.time_scale > 0:

@@ -40,8 +40,8 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def _mock_ur(args: argparse.Namespace) -> int:
-    from robcal.mocks.cell import Cell
-    from robcal.mocks.ur_controller import UrController, UrControllerConfig
+    from robcal.mocks.cell.world import Cell
+    from robcal.mocks.devices.ur_controller import UrController, UrControllerConfig
 
     try:
         cfg = UrControllerConfig(version=args.version, host=args.host, time_scale=args.time_scale,

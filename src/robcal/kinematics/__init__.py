@@ -5,7 +5,7 @@ forward kinematics (``fk`` → ``base_from_flange``), the geometric Jacobian, jo
 joint speeds, the data sheets' repeatability, and inverse kinematics nearest a seed (closed form
 where the arm has one, with the numeric polish near the wrist singularity). The pre-flight, the
 uncertainty budget and the simulated cell all use these; the simulated cell adds only what is
-simulated (an arm with drawn geometric errors, :mod:`robcal.mocks.kinematics`).
+simulated (an arm with drawn geometric errors, :mod:`robcal.mocks.cell.kinematics`).
 
 A new robot model: one module here with a ``name() -> Kinematics`` constructor (and, if the arm
 has one, its :data:`~robcal.kinematics.chain.ClosedForm` IK), plus a line in :data:`MODELS` and

@@ -418,7 +418,7 @@ class Kinematics:
         perpendicular to each joint axis: ``u = a × x̂`` (or ``a × ŷ`` when a ∥ x̂) normalised,
         then ``v = a × u``; the axis becomes ``Rot(u, t₁)·Rot(v, t₂)·a``). The result solves its
         IK numerically from this arm's closed-form branches. A simulated arm draws the vector
-        (robcal.mocks.kinematics.perturbed); the uncertainty budget displaces one entry at a
+        (robcal.mocks.cell.kinematics.perturbed); the uncertainty budget displaces one entry at a
         time.
         """
         n = self.n_joints

@@ -44,7 +44,7 @@ asleep         the instrument sleeps: the next request wakes it and is answered 
 Why one module of ~700 lines: it is one instrument. The RPC table, its handlers, the EDM and
 ATR state machines and the fault hooks all read and write the same instrument state under one
 lock, and the table is easier to check against the manual in one place; the parts that are not
-the instrument (the line servers, the pacing) are already in :mod:`robcal.mocks._serving`.
+the instrument (the line servers, the pacing) are already in :mod:`robcal.mocks.devices._serving`.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from robcal.geometry import atmospheric_ppm, polar_to_xyz, xyz_to_polar
-from robcal.mocks._serving import Link, PtyLineServer, TcpLineServer, sim_sleep
+from robcal.mocks.devices._serving import Link, PtyLineServer, TcpLineServer, sim_sleep
 from robcal.tomlcheck import Reader
 
 log = logging.getLogger(__name__)
@@ -191,7 +191,7 @@ class GeoComState:
 
 class GeoComMock:
     """The GeoCOM instrument logic; serve it with :class:`GeoComServer` (TCP) or
-    :class:`GeoComPtyServer` (a pseudo-terminal). ``cell`` is a :class:`robcal.mocks.cell.Cell`
+    :class:`GeoComPtyServer` (a pseudo-terminal). ``cell`` is a :class:`robcal.mocks.cell.world.Cell`
     (or anything with the same API)."""
 
     def __init__(self, cell: Any, *, precision: int = 7, crc_supported: bool = True,

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from robcal.mocks._serving import Link, TcpLineServer, sim_sleep
+from robcal.mocks.devices._serving import Link, TcpLineServer, sim_sleep
 from robcal.tomlcheck import Reader
 
 log = logging.getLogger(__name__)

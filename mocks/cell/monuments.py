@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robcal.geometry import FloatArray, Pose, rotation_about
-from robcal.mocks.cell_config import read_pose
+from robcal.mocks.cell.config import read_pose
 from robcal.tomlcheck import Reader
 
 #: how close to a nest's direction the head must point for the nest to be in the ATR's view

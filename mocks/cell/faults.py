@@ -7,7 +7,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from robcal.mocks.clock import SimClock
+from robcal.mocks.cell.clock import SimClock
 
 
 @dataclass

@@ -252,7 +252,7 @@ MOCK_OPTIONS = ("euler", "feedback_ms", "full_speed_deg_s")
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     """The mock registry's factory: the PiPER controller on the driver's bus, or for a dry-run
     (``request.loopback``) on a host-local udp_multicast bus (as the CiA 402 mock)."""
-    from robcal.mocks.can.cia402_arm import LOOPBACK_GROUP, free_udp_port
+    from robcal.mocks.devices.can.cia402_arm import LOOPBACK_GROUP, free_udp_port
     from robcal.mocks.serve import RunningMock
 
     unknown = sorted(set(table) - set(MOCK_OPTIONS))

@@ -1,6 +1,6 @@
 """The cell's TOML ``[mock]`` sub-tables, read through the strict reader (:mod:`robcal.tomlcheck`):
 poses, the tracker spec, occlusions and faults. Every error names the file, the table and the
-key. The tables are described in docs/cell.md; :class:`robcal.mocks.cell.Cell` calls these in a
+key. The tables are described in docs/cell.md; :class:`robcal.mocks.cell.world.Cell` calls these in a
 fixed order (the seeded draws do not depend on which keys are given).
 """
 
@@ -12,9 +12,9 @@ import numpy as np
 
 from robcal.errors import SolverError
 from robcal.geometry import Pose, kuka_abc_deg_to_matrix, quat_wxyz_to_matrix, rotvec_to_matrix
-from robcal.mocks.faults import FaultInjector
-from robcal.mocks.occlusion import Obstacle
-from robcal.mocks.sim_tracker import REFLECTOR_CONSTANTS_MM, TrackerSpec
+from robcal.mocks.cell.faults import FaultInjector
+from robcal.mocks.cell.occlusion import Obstacle
+from robcal.mocks.cell.sim_tracker import REFLECTOR_CONSTANTS_MM, TrackerSpec
 from robcal.tomlcheck import Reader
 
 

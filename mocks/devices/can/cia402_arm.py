@@ -1,7 +1,7 @@
 """Six CiA 402 servo drives on one CAN bus: the joints of the simulated arm.
 
 Each drive is a :class:`canopen.LocalNode` with the object dictionary of the shipped EDS file
-(``mocks/can/cia402_drive.eds``): canopen's SDO server answers the driver's reads and writes
+(``mocks/devices/can/cia402_drive.eds``): canopen's SDO server answers the driver's reads and writes
 (aborts included: a write to a read-only object is ``0x06010002``), its NMT slave follows the
 NMT commands and produces the heartbeat at the period the driver writes to 0x1017, its PDO
 maps are the ones the driver configures through SDO (re-read from the object dictionary on
@@ -86,7 +86,7 @@ ERR_HEARTBEAT = 0x8130
 
 def eds_path() -> Path:
     """The shipped EDS file of the simulated drive."""
-    return Path(str(resources.files("robcal.mocks.can").joinpath(EDS_NAME)))
+    return Path(str(resources.files("robcal.mocks.devices.can").joinpath(EDS_NAME)))
 
 
 @dataclass

@@ -52,7 +52,7 @@ the emulated control-script registers all read and write one state (robot and sa
 program state, the move in progress, the arm) under one lock; the version tables, the script
 contract and the motion profile already live in fields.py, contract.py and motion.py. The two
 line protocols (the dashboard, the tests' JSON side channel) are served by the shared
-:class:`~robcal.mocks._serving.TcpLineServer` on the sockets bound here; RTDE (binary packages)
+:class:`~robcal.mocks.devices._serving.TcpLineServer` on the sockets bound here; RTDE (binary packages)
 and the script port (whole programs, up to ``MAX_PROGRAM_CHARS``, not lines of at most
 ``MAX_LINE_BYTES``) keep their own receive loops.
 """
@@ -79,16 +79,16 @@ from numpy.typing import NDArray
 
 from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose, exp_so3, log_so3
-from robcal.mocks._serving import Link, SocketLink, TcpLineServer
-from robcal.mocks.ur_controller import contract
-from robcal.mocks.ur_controller.fields import INPUTS, OUTPUTS, TYPE_COUNT, TYPE_FORMATS, zero_of
-from robcal.mocks.ur_controller.motion import ROTATION_LEVER_M, Profile
+from robcal.mocks.devices._serving import Link, SocketLink, TcpLineServer
+from robcal.mocks.devices.ur_controller import contract
+from robcal.mocks.devices.ur_controller.fields import INPUTS, OUTPUTS, TYPE_COUNT, TYPE_FORMATS, zero_of
+from robcal.mocks.devices.ur_controller.motion import ROTATION_LEVER_M, Profile
 
 log = logging.getLogger(__name__)
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
 #: Bounds on what a client may send without an end: a control script is tens of kB; a dashboard
-#: command a few bytes (a line is at most mocks/_serving.py's MAX_LINE_BYTES). More is garbage,
+#: command a few bytes (a line is at most mocks/devices/_serving.py's MAX_LINE_BYTES). More is garbage,
 #: and the connection is closed (memory stays bounded).
 MAX_PROGRAM_CHARS = 4_000_000
 
@@ -242,7 +242,7 @@ class _ControlProtocol:
 
 class _DashboardProtocol:
     """The dashboard server's side of the line protocol, served by the shared
-    :class:`~robcal.mocks._serving.TcpLineServer`: a welcome line, then one reply line per
+    :class:`~robcal.mocks.devices._serving.TcpLineServer`: a welcome line, then one reply line per
     command line; ``quit`` closes the connection after its reply."""
 
     def __init__(self, controller: UrController) -> None:
@@ -406,7 +406,7 @@ class UrController:
             socks = [_bind(cfg.host, p) for p in ports]
         self._listeners = socks
         self._control_port = 0
-        # the line protocols on the shared line server (mocks/_serving.py), RTDE and programs here
+        # the line protocols on the shared line server (mocks/devices/_serving.py), RTDE and programs here
         servers = {"dashboard": TcpLineServer(_DashboardProtocol(self), listener=socks[1],
                                               name="mock-ur-dashboard", overlong="close")}
         if cfg.control_port:

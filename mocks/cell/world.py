@@ -4,7 +4,7 @@ A :class:`Cell` holds a robot (nominal kinematics the controller believes in, a 
 tracker sees, repeatability noise), the true ``tracker_from_base`` and TCP, a reflector, obstacles
 and occlusion windows, a laser tracker model (polar noise from a data-sheet spec, held per-instance
 systematics, weather error, warm-up, lock states, outliers), a :class:`FaultInjector` and a scaled
-:class:`~robcal.mocks.clock.SimClock`. Mocks (GeoCOM/T2SA servers, the RSI controller, ...) run in
+:class:`~robcal.mocks.cell.clock.SimClock`. Mocks (GeoCOM/T2SA servers, the RSI controller, ...) run in
 their own threads and share one cell; every public method here is thread-safe.
 
 Units: mm, rad, simulated seconds. Poses are ``a_from_b`` (``p_a = R p_b + t``). The tracker frame
@@ -15,11 +15,11 @@ zenith angle, slope distance d, and ``x = d·sinV·sinHz, y = d·sinV·cosHz, z 
 Ground truth is read from :attr:`Cell.truth`, never through a device protocol. The model and
 the TOML ``[mock]`` table are described in docs/cell.md.
 
-The parts live in their own modules and are re-exported here (``from robcal.mocks.cell import
-Cell, SimReading, ...`` is the stable API of docs/architecture.md): :mod:`~robcal.mocks.weather`,
-:mod:`~robcal.mocks.faults`, :mod:`~robcal.mocks.sim_robot`, :mod:`~robcal.mocks.occlusion`,
-:mod:`~robcal.mocks.sim_tracker`, and the ``[mock]`` sub-table readers in
-:mod:`~robcal.mocks.cell_config`. This module builds the world from them, in a fixed order of
+The parts live in their own modules and are re-exported here (``from robcal.mocks.cell.world import
+Cell, SimReading, ...`` is the stable API of docs/architecture.md): :mod:`~robcal.mocks.cell.weather`,
+:mod:`~robcal.mocks.cell.faults`, :mod:`~robcal.mocks.cell.sim_robot`, :mod:`~robcal.mocks.cell.occlusion`,
+:mod:`~robcal.mocks.cell.sim_tracker`, and the ``[mock]`` sub-table readers in
+:mod:`~robcal.mocks.cell.config`. This module builds the world from them, in a fixed order of
 seeded draws.
 """
 
@@ -45,19 +45,19 @@ from robcal.geometry import (
     xyz_to_polar,
 )
 from robcal.kinematics import Kinematics
-from robcal.mocks.cell_config import inject_fault, read_obstacle, read_pose, read_tracker_spec
-from robcal.mocks.clock import SimClock
-from robcal.mocks.faults import Fault, FaultInjector
-from robcal.mocks.kinematics import perturbed
-from robcal.mocks.monuments import read_monuments
-from robcal.mocks.sim_robot import SimRobot
-from robcal.mocks.sim_tracker import (
+from robcal.mocks.cell.clock import SimClock
+from robcal.mocks.cell.config import inject_fault, read_obstacle, read_pose, read_tracker_spec
+from robcal.mocks.cell.faults import Fault, FaultInjector
+from robcal.mocks.cell.kinematics import perturbed
+from robcal.mocks.cell.monuments import read_monuments
+from robcal.mocks.cell.sim_robot import SimRobot
+from robcal.mocks.cell.sim_tracker import (
     REFLECTOR_CONSTANTS_MM,
     SimReading,
     SimTracker,
     TrackerSystematics,
 )
-from robcal.mocks.weather import Weather, refractivity_ppm
+from robcal.mocks.cell.weather import Weather, refractivity_ppm
 from robcal.tomlcheck import Reader
 
 __all__ = [
@@ -190,7 +190,7 @@ class Cell:
         reflector = rt.choice("reflector", "RRR1.5", list(REFLECTOR_CONSTANTS_MM))
         static = rt.vector("static_reflector_mm", 3, None)
         rt.done()
-        # monuments: the nests in a cell frame, and the tracker perhaps set up anew (mocks/monuments.py)
+        # monuments: the nests in a cell frame, and the tracker perhaps set up anew (mocks/cell/monuments.py)
         self.monuments, t_fb = read_monuments(r.sub("monuments"), t_fb, self.seed)
         self._static_is_nest = False
 

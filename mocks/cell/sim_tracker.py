@@ -2,7 +2,7 @@
 systematics, weather error, warm-up, lock states, occlusion and outliers (:class:`SimTracker`).
 
 Units mm, rad, simulated seconds; polar values in Leica's convention (:mod:`robcal.geometry.polar`).
-The tracker belongs to a :class:`~robcal.mocks.cell.Cell` and shares its lock, clock and faults.
+The tracker belongs to a :class:`~robcal.mocks.cell.world.Cell` and shares its lock, clock and faults.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robcal.geometry import FloatArray, polar_to_xyz, xyz_to_polar
-from robcal.mocks.occlusion import Obstacle, segment_segment_distance
-from robcal.mocks.weather import Weather, refractivity_ppm
+from robcal.mocks.cell.occlusion import Obstacle, segment_segment_distance
+from robcal.mocks.cell.weather import Weather, refractivity_ppm
 
 if TYPE_CHECKING:
-    from robcal.mocks.cell import Cell
+    from robcal.mocks.cell.world import Cell
 
 _TWO_PI = 2.0 * math.pi
 

@@ -3,7 +3,7 @@
 It is what the KRC does once ``RSI_ON(#ABSOLUTE, #IPO_FAST)`` and ``RSI_MOVECORR()`` run: a UDP
 *client* that sends a ``<Rob Type="KUKA">`` frame every cycle to the sensor's address, from a
 monotonic clock, never waiting for replies, and applies the corrections it gets back to the
-arm of a :class:`robcal.mocks.cell.Cell` (so the tracker mock sees the true arm while ``RIst``
+arm of a :class:`robcal.mocks.cell.world.Cell` (so the tracker mock sees the true arm while ``RIst``
 reports the nominal kinematics, as a real controller does).
 
 Timing. Robot time advances one cycle (``cycle_ms``, 4 or 12) per frame; ``IPOC`` advances by

@@ -5,7 +5,7 @@ path): the profile is data. It does **not** use the driver's loader or value cod
 TOML itself (leniently: the driver's loader is the strict one) and packs registers with
 ``struct``, so a codec bug is not shared by both sides. A new profile gets a mock for free.
 
-The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Cell`):
+The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.world.Cell`):
 
 - **reads** (FC1-4): the pymodbus simulator's ``action`` hook writes the live state into the
   register block *before* each read is served: pose (``cell.robot.flange_nominal()``, what the

@@ -1,11 +1,11 @@
 """The mock Universal Robots controller (RTDE 30004, dashboard 29999, script 30003).
 
-See :mod:`robcal.mocks.ur_controller.controller`. Run it in its own process
+See :mod:`robcal.mocks.devices.ur_controller.controller`. Run it in its own process
 (``robcal mock ur --host 127.0.0.N``): ``ur_rtde``'s constructors hold the GIL while they wait
 for the controller, so a mock in the client's own process would never answer.
 """
 
-from robcal.mocks.ur_controller.controller import (
+from robcal.mocks.devices.ur_controller.controller import (
     UrController,
     UrControllerConfig,
     parse_version,
