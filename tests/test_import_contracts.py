@@ -16,7 +16,13 @@ library, the layer's own modules, and the root module ``robcal`` itself (it hold
                                    numpy, scipy and the device libraries (serial, can, canopen,
                                    pymodbus, ruckig, ur_rtde's rtde_control / rtde_receive /
                                    dashboard_client)
-    robcal.mocks                 → geometry, kinematics, errors, tomlcheck, net
+    robcal.mocks                 → mocks.cell, geometry, kinematics, errors, tomlcheck, net
+                                   (the package and the mock registry, robcal.mocks.serve)
+    robcal.mocks.cell            → geometry, kinematics, errors, tomlcheck    numpy, scipy
+                                   (the simulated cell: never a device, never the registry)
+    robcal.mocks.devices         → geometry, kinematics, errors, tomlcheck, net and the mock
+                                   registry's module robcal.mocks.serve (never the cell's modules:
+                                   a device draws from the Cell it is handed)
                                    numpy, scipy, can, canopen, pymodbus, defusedxml
     robcal.procedure             → solver, geometry, kinematics, errors, tomlcheck and the
                                    driver interfaces (never a concrete driver, never mocks)
@@ -163,7 +169,10 @@ RULES: tuple[Rule, ...] = (
     _rule("robcal.drivers", "geometry", "kinematics", "errors", "tomlcheck", "net",
           third_party=[*NUMERIC, "serial", "can", "canopen", "pymodbus", "ruckig",
                        "rtde_control", "rtde_receive", "dashboard_client"]),
-    _rule("robcal.mocks", "geometry", "kinematics", "errors", "tomlcheck", "net",
+    _rule("robcal.mocks", "mocks.cell", "geometry", "kinematics", "errors", "tomlcheck", "net"),
+    _rule("robcal.mocks.cell", "geometry", "kinematics", "errors", "tomlcheck", third_party=NUMERIC),
+    _rule("robcal.mocks.devices", "geometry", "kinematics", "errors", "tomlcheck", "net",
+          modules=frozenset({"robcal.mocks.serve"}),
           third_party=[*NUMERIC, "can", "canopen", "pymodbus", "defusedxml"]),
     _rule("robcal.procedure", "solver", "geometry", "kinematics", "errors", "tomlcheck",
           modules=DRIVER_INTERFACES, third_party=[*NUMERIC, "matplotlib", "psycopg"]),
@@ -339,8 +348,13 @@ SYNTHETIC = {
                       4, "robcal.drivers.robot"),  # a TYPE_CHECKING import
     "robcal.drivers": ("robcal.drivers.fake", "from ..procedure import session\n",
                        1, "robcal.procedure.session"),  # a relative import
-    "robcal.mocks": ("robcal.mocks.fake", 'codec = __import__("robcal.drivers.geocom.codec")\n',
-                     1, "robcal.drivers.geocom.codec"),  # __import__ with a literal
+    "robcal.mocks": ("robcal.mocks.fake", "import numpy\n", 1, "numpy"),
+    "robcal.mocks.cell": ("robcal.mocks.cell.fake",
+                          "def lazy():\n    from robcal.mocks import serve\n    return serve\n",
+                          2, "robcal.mocks.serve"),  # the cell reaching up to the registry
+    "robcal.mocks.devices": ("robcal.mocks.devices.fake",
+                             'codec = __import__("robcal.drivers.geocom.codec")\n',
+                             1, "robcal.drivers.geocom.codec"),  # __import__ with a literal
     "robcal.procedure": ("robcal.procedure.fake",
                          "from robcal.drivers.robot import Robot\n"
                          "from robcal.drivers import registry\n"
@@ -377,8 +391,12 @@ def test_each_rule_refuses_its_synthetic_violation(layer: str, tmp_path: Path) -
      "robcal.drivers.kuka_rsi.codec"),
     ("robcal.procedure.fake", 'from importlib import import_module\n'
                               'm = import_module(".mocks.serve", "robcal")\n', "robcal.mocks.serve"),
-    ("robcal.mocks.sub.fake", "from ...drivers.modbus import codec\n",
+    ("robcal.mocks.devices.sub.fake", "from ....drivers.modbus import codec\n",
      "robcal.drivers.modbus.codec"),
+    ("robcal.mocks.devices.fake", "from robcal.mocks.cell.world import Cell\n",
+     "robcal.mocks.cell.world"),
+    ("robcal.mocks.cell.fake", "from robcal.mocks.devices import geocom_server\n",
+     "robcal.mocks.devices.geocom_server"),
     ("robcal.drivers.geocom.fake", "from ...mocks import cell\n", "robcal.mocks.cell"),
     ("robcal.drivers.fake", "import robcal.solver\n", "robcal.solver"),
     ("robcal.solver.fake", "import matplotlib.pyplot\n", "matplotlib.pyplot"),

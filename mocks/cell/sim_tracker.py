@@ -2,25 +2,27 @@
 systematics, weather error, warm-up, lock states, occlusion and outliers (:class:`SimTracker`).
 
 Units mm, rad, simulated seconds; polar values in Leica's convention (:mod:`robcal.geometry.polar`).
-The tracker belongs to a :class:`~robcal.mocks.cell.world.Cell` and shares its lock, clock and faults.
+The tracker belongs to a :class:`~robcal.mocks.cell.world.Cell` and shares its lock, clock and faults;
+it sees the cell through :class:`CellView` (the cell's public methods) and imports nothing of it.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from robcal.geometry import FloatArray, polar_to_xyz, xyz_to_polar
+from robcal.mocks.cell.clock import SimClock
+from robcal.mocks.cell.faults import FaultInjector
 from robcal.mocks.cell.occlusion import Obstacle, segment_segment_distance
+from robcal.mocks.cell.sim_robot import SimRobot
 from robcal.mocks.cell.weather import Weather, refractivity_ppm
-
-if TYPE_CHECKING:
-    from robcal.mocks.cell.world import Cell
 
 _TWO_PI = 2.0 * math.pi
 
@@ -125,17 +127,36 @@ class TrackerSpec:
     max_range_m: float = 60.0
 
 
+class CellView(Protocol):
+    """What the tracker sees of the cell that holds it: only the cell's public members
+    (:class:`robcal.mocks.cell.world.Cell` is one), so this module imports nothing of the world."""
+
+    @property
+    def clock(self) -> SimClock: ...
+    @property
+    def faults(self) -> FaultInjector: ...
+    @property
+    def truth(self) -> Any: ...  # its CellTruth
+    @property
+    def robot(self) -> SimRobot: ...
+
+    def reflector_pose(self) -> tuple[FloatArray, FloatArray | None]: ...
+    def reflector_true_tracker_mm(self) -> FloatArray: ...
+    def facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float: ...
+
+
 class SimTracker:
     """The laser tracker: polar noise, held systematics, weather, warm-up, lock states, faults."""
 
-    def __init__(self, cell: Cell, spec: TrackerSpec, systematics: TrackerSystematics,
-                 obstacles: Sequence[Obstacle], rng: np.random.Generator) -> None:
+    def __init__(self, cell: CellView, spec: TrackerSpec, systematics: TrackerSystematics,
+                 obstacles: Sequence[Obstacle], rng: np.random.Generator,
+                 lock: threading.RLock) -> None:
         self._cell = cell
         self.spec = spec
         self._sys = systematics
         self._obstacles = list(obstacles)
         self._rng = rng
-        self._lock = cell._lock
+        self._lock = lock  # the cell's: the tracker and the robot move under one lock
         self._env = Weather(spec.configured_temp_c, spec.configured_pressure_hpa,
                             spec.configured_humidity_pct)
         self._reflector = spec.reflector
@@ -147,7 +168,7 @@ class SimTracker:
         self._locked_at = -math.inf  # when the automatic re-lock caught the reflector again
         self._started = False
 
-    def _start(self) -> None:
+    def start(self) -> None:
         """Initial lock (called once the cell is fully built)."""
         with self._lock:
             now = self._cell.clock.now()
@@ -267,7 +288,7 @@ class SimTracker:
         for i, ob in enumerate(self._obstacles):
             if ob.kind == "window" and ob.start_s <= now and ob.end_s > t0:
                 return False, f"occlusion window {ob.name or i + 1} ({ob.start_s:g}..{ob.end_s:g} s)"
-        p, r_tf = cell._reflector_pose() if pose is None else pose
+        p, r_tf = cell.reflector_pose() if pose is None else pose
         d = float(np.linalg.norm(p))
         if not self.spec.min_range_m * 1000.0 <= d <= self.spec.max_range_m * 1000.0:
             return False, (f"reflector at {d / 1000.0:.3f} m, outside the range "
@@ -276,7 +297,7 @@ class SimTracker:
             if ob.kind != "window" and ob.start_s <= now and ob.end_s > t0 and ob.blocks(p):
                 return False, f"beam blocked by obstacle {ob.name or i + 1} ({ob.kind})"
         if r_tf is not None:  # on the robot (a reflector on a stand faces the tracker)
-            off = cell._facing_angle_rad(p, r_tf)
+            off = cell.facing_angle_rad(p, r_tf)
             half = cell.truth.acceptance_half_angle_rad
             if off > half:
                 return False, (f"reflector faces away: {math.degrees(off):.1f}° off the beam, "
@@ -292,7 +313,7 @@ class SimTracker:
     def _update(self, now: float, t0: float | None = None,
                 hard_reason: str | None = None) -> tuple[bool, str, FloatArray]:
         """Advance the lock state machine to ``now``; returns (visible, reason, true reflector)."""
-        pose = self._cell._reflector_pose()
+        pose = self._cell.reflector_pose()
         p = pose[0]
         vis, why = self._visible(now, t0, pose)
         if hard_reason is not None:
@@ -349,7 +370,7 @@ class SimTracker:
             if self._cell.faults.take("tracker", "no_target") is not None:
                 self._state, self._lost_reason = "none", "no_target"
                 return False
-            pose = self._cell._reflector_pose()
+            pose = self._cell.reflector_pose()
             p = pose[0]
             vis, _ = self._visible(now, None, pose)
             near_ok = near_xyz_mm is None or float(

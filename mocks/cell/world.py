@@ -224,12 +224,13 @@ class Cell:
             a.setflags(write=False)
         self.robot = SimRobot(nominal, true, home, rep, link_radius, np.random.default_rng(rep_ss),
                               self._lock)
-        self.tracker = SimTracker(self, spec, systematics, obstacles, np.random.default_rng(noise_ss))
+        self.tracker = SimTracker(self, spec, systematics, obstacles, np.random.default_rng(noise_ss),
+                                  self._lock)
         if static is not None:
             self._static_reflector = static
         for fr in fault_specs:
             inject_fault(fr, self.faults)
-        self.tracker._start()
+        self.tracker.start()
 
     # ---- constructors -----------------------------------------------------------------------
     @classmethod
@@ -276,9 +277,9 @@ class Cell:
     # ---- world ------------------------------------------------------------------------------
     def reflector_true_tracker_mm(self) -> FloatArray:
         """True reflector centre now, tracker frame (mm)."""
-        return self._reflector_pose()[0]
+        return self.reflector_pose()[0]
 
-    def _reflector_pose(self) -> tuple[FloatArray, FloatArray | None]:
+    def reflector_pose(self) -> tuple[FloatArray, FloatArray | None]:
         """(true reflector centre, tracker frame mm; rotation tracker_from_flange or None when the
         reflector is on a stand)."""
         with self._lock:
@@ -320,7 +321,7 @@ class Cell:
         with self._lock:
             self.monuments.bump(name, np.asarray(offset_mm, dtype=float))
 
-    def _facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float:
+    def facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float:
         """Angle between the reflector's axis and the direction back to the tracker (rad)."""
         axis = r_tf @ self.truth.reflector_facing_flange
         back = -p_tracker_mm / max(float(np.linalg.norm(p_tracker_mm)), 1e-12)
