@@ -166,21 +166,23 @@ def ur_rtde_packets(data: bytes) -> object:
     client); nothing else may escape."""
     import struct
 
+    from robcal.mocks.devices._serving import SocketLink
     from robcal.mocks.devices.ur_controller import controller as urc
+    from robcal.mocks.devices.ur_controller.rtde import RtdeConn
 
     if not _UR:
         from robcal.mocks.cell.world import Cell
 
         _UR.append(urc.UrController(Cell.default(seed=0, robot="ur5e")))
     ctl = _UR[0]
-    conn = urc._RtdeConn(1, _Sink())  # type: ignore[arg-type]
+    conn = RtdeConn(1, SocketLink(_Sink()))  # type: ignore[arg-type]
     i = 0
     while i + 3 <= len(data) and not conn.closed:
         size, ptype = struct.unpack(">HB", data[i:i + 3])
         body = data[i + 3:i + max(size, 3)]
         i += max(size, 3)
         try:
-            ctl._rtde_request(conn, ptype, body)  # type: ignore[attr-defined]
+            ctl.rtde.request(conn, ptype, body)  # type: ignore[attr-defined]
         except (struct.error, ValueError, IndexError, KeyError):
             conn.close()  # what the mock's loop does with a malformed package
     return conn

@@ -144,15 +144,8 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
     the mock answers a good client afterwards and no serving thread failed."""
     import struct
 
-    from robcal.mocks.devices.ur_controller.controller import (
-        T_DATA,
-        T_IN,
-        T_OUT,
-        T_START,
-        V_REQ,
-        UrController,
-        UrControllerConfig,
-    )
+    from robcal.mocks.devices.ur_controller import UrController, UrControllerConfig
+    from robcal.mocks.devices.ur_controller.rtde import T_DATA, T_IN, T_OUT, T_START, V_REQ
 
     def pkt(ptype: int, body: bytes) -> bytes:
         return struct.pack(">HB", len(body) + 3, ptype) + body
@@ -174,7 +167,8 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
                     contextlib.suppress(OSError):
                 s.sendall(flood)  # the mock closes the connection part-way
         # every connection's serving thread has ended (a failure in one is recorded by then)
-        wait_until(lambda: not [t for t in threading.enumerate() if t.name.startswith("mock-ur-conn")],
+        wait_until(lambda: not [t for t in threading.enumerate()
+                                if t.name.startswith("mock-ur-") and t.name.endswith("-conn")],
                    "the mock done with the bad connections")
         with socket.create_connection(address, timeout=30) as s:
             s.sendall(pkt(V_REQ, struct.pack(">H", 2)))

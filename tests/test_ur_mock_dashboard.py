@@ -11,7 +11,7 @@ import socket
 import pytest
 
 from robcal.mocks.cell.world import Cell
-from robcal.mocks.devices.ur_controller.controller import UrController, UrControllerConfig
+from robcal.mocks.devices.ur_controller import UrController, UrControllerConfig
 
 WELCOME = b"Connected: Universal Robots Dashboard Server\n"
 
@@ -111,8 +111,8 @@ def test_program_replies_name_the_loaded_program_one_way(ctl: UrController) -> N
         assert ask(s, "get loaded program") == "No program loaded"
         assert ask(s, "programState") == "STOPPED"
         assert ask(s, "isProgramSaved").split()[0] in ("true", "false")
-        with ctl._lock:
-            ctl._start_program("rtde_control_like", "")
+        with ctl.lock:
+            ctl.script.start_program("rtde_control_like", "")
         loaded = ask(s, "get loaded program")
         assert loaded.startswith("Loaded program: ")
         path = loaded.removeprefix("Loaded program: ")
@@ -129,16 +129,17 @@ def test_a_starved_mock_skips_packets_and_stays_on_the_recipe_grid() -> None:
     and the stream resumes on the 8 ms grid: never two packets closer than the period."""
     import struct
 
-    from robcal.mocks.devices.ur_controller.controller import _Recipe, _RtdeConn
+    from robcal.mocks.devices._serving import SocketLink
+    from robcal.mocks.devices.ur_controller.rtde import Recipe, RtdeConn
 
     c = UrController(Cell.default(seed=3, robot="ur5e"),
                      UrControllerConfig(host="auto", version="5.11.0.0", time_scale=1.0))
     a, b = socket.socketpair()
     with a, b:
-        conn = _RtdeConn(1, a)
-        conn.outputs.append(_Recipe(1, ["timestamp"], ["DOUBLE"], 125.0))
+        conn = RtdeConn(1, SocketLink(a))
+        conn.outputs.append(Recipe(1, ["timestamp"], ["DOUBLE"], 125.0))
         conn.started = True
-        c._rtde.append(conn)
+        c.rtde.conns[id(conn.link)] = conn
         assert c.rate_hz == 500.0
         for n in [1] * 9 + [7] + [1] * 20 + [5] + [1] * 20:
             c._cycle(n, normal_cycles=1)

@@ -12,10 +12,10 @@ operation.
 bound, for a device on fixed ports), sets ``ready`` once listening, exposes ``url``
 (``socket://127.0.0.1:<port>``) and ``address``, and ``close_connections()`` (a dropped link);
 a line longer than ``MAX_LINE_BYTES`` is dropped, or with ``overlong="close"`` ends the
-connection (after the complete lines before it). ``PtyLineServer`` exposes the slave device
-path as ``url`` and paces every byte it writes (and reads) at 10 bits per byte of the configured
-baud rate, on the cell's clock. Both are context managers; ``stop()`` may be called any number
-of times.
+connection (after the complete lines before it). A binary protocol brings its own ``framer``
+(the UR mock's RTDE port). ``PtyLineServer`` exposes the slave device path as ``url`` and paces
+every byte it writes (and reads) at 10 bits per byte of the configured baud rate, on the cell's
+clock. Both are context managers; ``stop()`` may be called any number of times.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import threading
 import time
 import tty
 import warnings
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Protocol
 
@@ -59,6 +60,16 @@ class Link(Protocol):
 
 class LineDevice(Protocol):
     def handle(self, line: bytes, link: Link) -> None: ...
+
+
+class Framer(Protocol):
+    """Received bytes → complete frames (:class:`LineBuffer`: lines; a binary protocol brings its
+    own, e.g. the UR mock's RTDE packages). ``overlong``: frames dropped as too long since the
+    server last looked (the server resets it)."""
+
+    overlong: int
+
+    def feed(self, data: bytes) -> list[bytes]: ...
 
 
 def sim_sleep(cell: Any, sim_s: float, stopping: threading.Event | None = None) -> None:
@@ -224,13 +235,16 @@ class LineBuffer:
 
 class TcpLineServer(_Server):
     """Serve ``device`` on TCP; one thread per client connection, clients one after another
-    or side by side (the device serialises them)."""
+    or side by side (the device serialises them). The device gets one call per received frame:
+    a line by default; ``framer`` makes a fresh framer per connection for a protocol whose frames
+    are not lines (:class:`Framer`). A device with ``disconnected(link)`` hears of every ended
+    connection (to drop what it kept for it)."""
 
     kind = "tcp"
 
     def __init__(self, device: LineDevice, *, host: str = "127.0.0.1", port: int = 0,
                  name: str = "mock", listener: socket.socket | None = None,
-                 overlong: str = "drop") -> None:
+                 overlong: str = "drop", framer: Callable[[], Framer] = LineBuffer) -> None:
         super().__init__(device, name=name)
         if overlong not in ("drop", "close"):
             raise ValueError(f"overlong must be 'drop' or 'close', not {overlong!r}")
@@ -238,6 +252,7 @@ class TcpLineServer(_Server):
         self._port = port
         self._listener = listener
         self._overlong = overlong
+        self._framer = framer
         self._sock: socket.socket | None = None
         self._links: list[SocketLink] = []
         self._links_lock = threading.Lock()
@@ -306,7 +321,7 @@ class TcpLineServer(_Server):
             self._spawn(self._serve, conn, link, name="conn")
 
     def _serve(self, conn: socket.socket, link: SocketLink) -> None:
-        buffer = LineBuffer()
+        buffer = self._framer()
         try:
             connected = getattr(self.device, "connected", None)
             if connected is not None:
@@ -328,14 +343,18 @@ class TcpLineServer(_Server):
                         return
                     self.device.handle(line, link)
                 if overlong and self._overlong == "close":
-                    log.error("%s: a line longer than %d bytes; connection closed", self.name,
-                              buffer.max_line)
+                    what = (f"a line longer than {buffer.max_line} bytes"
+                            if isinstance(buffer, LineBuffer) else "an overlong frame")
+                    log.error("%s: %s; connection closed", self.name, what)
                     return
         finally:
             link.close()
             with self._links_lock:
                 if link in self._links:
                     self._links.remove(link)
+            disconnected = getattr(self.device, "disconnected", None)
+            if disconnected is not None:
+                disconnected(link)
 
     def _stop(self) -> None:
         if self._sock is not None:

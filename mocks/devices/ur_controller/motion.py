@@ -15,6 +15,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
+from robcal.geometry import Pose, exp_so3, log_so3
+
 #: a movel's rotation counts as a path of this many metres per radian (mock model)
 ROTATION_LEVER_M = 0.1
 
@@ -72,3 +77,33 @@ class Profile:
         self.phases.append(_Phase(t, d, v, -decel, t_stop))
         self.length = min(self.length, d + 0.5 * v * t_stop)
         self.duration = t + t_stop
+
+
+class Move:
+    """One movej/movel in progress (units: rad, m)."""
+
+    def __init__(self, kind: str, q0: NDArray[np.float64], profile: Profile, *,
+                 q1: NDArray[np.float64] | None = None, p0: Pose | None = None,
+                 p1: Pose | None = None, is_async: bool) -> None:
+        self.kind = kind  # "joint" | "linear"
+        self.q0 = q0
+        self.q1 = q1
+        self.p0 = p0
+        self.p1 = p1
+        self.profile = profile
+        self.t = 0.0
+        self.is_async = is_async
+        if kind == "linear":
+            assert p0 is not None and p1 is not None
+            self.dp = p1.translation_mm - p0.translation_mm
+            self.dr = log_so3(p0.rotation.T @ p1.rotation)
+
+        self.full = profile.length  # the planned path; a stop ends it earlier
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.profile.duration
+
+    def tcp_at(self, s: float) -> Pose:
+        assert self.p0 is not None
+        return Pose(self.p0.rotation @ exp_so3(s * self.dr), self.p0.translation_mm + s * self.dp)
