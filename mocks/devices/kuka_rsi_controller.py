@@ -46,8 +46,10 @@ schedule), the schedule slips: that frame's reply is due a full period after it 
 next frame then, never in a burst, so the driver always has a whole cycle to answer and a slow
 mock stretches robot time instead of blaming the driver.
 
-Why one module of ~740 lines: one device; its per-cycle loop and the arm dynamics share the
-cycle's state (one closure), and the wire format must stay apart from the driver's codec.
+The loop runs cycle by cycle in named steps (:class:`_CycleLoop`); the arm's dynamics, the
+corrections' monitors and limits, are :mod:`robcal.mocks.devices.kuka_rsi_servo`. Why one module
+of ~770 lines beside it: one device, whose frames, replies, schedule and faults share each
+cycle's state, and whose wire format must stay apart from the driver's codec.
 
 This module encodes and parses the wire format itself: it must not import robcal.drivers.
 """
@@ -65,7 +67,6 @@ import struct
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,15 +74,9 @@ import numpy as np
 from defusedxml.ElementTree import fromstring as _safe_fromstring
 from numpy.typing import NDArray
 
-from robcal.errors import ConfigError, RobcalError
-from robcal.geometry import (
-    Pose,
-    exp_so3,
-    kuka_abc_deg_to_matrix,
-    log_so3,
-    matrix_to_kuka_abc_deg,
-    rotation_angle_rad,
-)
+from robcal.errors import ConfigError
+from robcal.geometry import Pose, matrix_to_kuka_abc_deg
+from robcal.mocks.devices.kuka_rsi_servo import RsiServo
 
 log = logging.getLogger(__name__)
 
@@ -463,309 +458,273 @@ class KukaRsiController:
             self._done_evt.set()
 
     def _run_body(self) -> None:
-        c = self.config
-        cell = self.cell
-        kin = cell.robot.nominal
-        sock = self._sock
-        assert sock is not None
-        poller = select.poll()
-        poller.register(sock.fileno(), select.POLLIN)
+        _CycleLoop(self).run()
+
+
+@dataclass
+class _Cycle:
+    """One cycle's frame and times (CLOCK_REALTIME ns): ``due0`` when it was due, ``deadline``
+    by when its reply must arrive, ``t_sent`` when the frame left, ``t_acc`` the accepted
+    reply's receive stamp."""
+
+    ipoc: int
+    frame: bytes
+    lose_reply: bool
+    due0: int = 0
+    deadline: int = 0
+    counted: bool = False  # already counted as a late send
+    delayed: bool = False  # the network delays the frame (a fault)
+    t_sent: int = 0
+    t_acc: int = 0
+    accepted: _Reply | None = None
+
+
+class _CycleLoop:
+    """The controller's loop for one RSI run, cycle by cycle: :meth:`_frame_out` (frame k with
+    its faults), :meth:`_send` (the schedule and the network's faults), :meth:`_await_reply`
+    (this cycle's reply until the next frame is due, judged by its kernel receive stamp),
+    :meth:`_accept` or :meth:`_late` (the arm advanced, :class:`RsiServo`).
+
+    Schedule (wall clock, ns): frame k is due at ``t_due``; its reply must *arrive* before
+    ``t_due + period``. A frame the mock could only send late (a starved process) slips the
+    schedule: the next frame is due a full period after this one left, never in a burst, so the
+    driver always gets a whole period to answer."""
+
+    def __init__(self, ctl: KukaRsiController) -> None:
+        self.ctl = ctl
+        c = self.c = ctl.config
+        cell = ctl.cell
+        self.kin = cell.robot.nominal
+        assert ctl._sock is not None
+        self.sock = ctl._sock
+        self.poller = select.poll()
+        self.poller.register(self.sock.fileno(), select.POLLIN)
         if c.time_scale is not None:
-            time_scale = c.time_scale
+            self.time_scale = c.time_scale
         else:  # the cell's clock, but never a frame more often than every 4 ms of wall time
             cell_scale = float(getattr(getattr(cell, "clock", None), "time_scale", 1.0) or 1.0)
-            time_scale = min(cell_scale, c.cycle_ms / 4.0)
+            self.time_scale = min(cell_scale, c.cycle_ms / 4.0)
         dt = c.cycle_ms / 1000.0  # robot seconds per cycle
-        period = dt / time_scale  # wall seconds per frame
-        step = c.ipoc_step if c.ipoc_step is not None else c.cycle_ms
-        vmax = np.asarray(kin.max_joint_speed_rad_s, dtype=np.float64)
-        amax = math.radians(c.max_joint_accel_deg_s2)
-        ferr = math.radians(c.following_error_deg)
-        limits = np.asarray(kin.joint_limits_rad, dtype=np.float64)
-
-        if c.start_joints_deg is not None:
-            cell.robot.set_joints(np.radians(np.asarray(c.start_joints_deg, dtype=np.float64)))
-        q_start = np.asarray(cell.robot.joints_rad, dtype=np.float64).copy()
-        pose_start = kin.fk(q_start)
-        q_act = q_start.copy()
-        v_act = np.zeros_like(q_act)
-        q_cmd = q_start.copy()
-        pose_act = pose_start
-        pose_cmd = pose_start
-        lag: deque[NDArray[np.float64]] = deque([q_start.copy()] * c.lag_cycles, maxlen=c.lag_cycles or 1)
-        rk_total = np.zeros(6)  # KUKA units: mm, deg (A, B, C)
-        ak_total = np.zeros(6)
-        rk_last = np.zeros(6)  # last received value of each element (absolute) / increment
-        ak_last = np.zeros(6)
-        have_reply = False
-        ik_cache: list[Any] = [None, q_start]
-        fk_cache: list[Any] = [q_start.copy(), q_start.copy()]
-        held: bytes | None = None  # a frame held back for "reorder"
-        deferred: list[tuple[float, bytes]] = []
-        send_to = self.send_to
-        faults = getattr(cell, "faults", None)
-
-        def take(kind: str) -> Any:
-            if faults is None:
-                return None
-            f = faults.take("robot", kind)
-            if f is None:
-                f = faults.active("robot", kind)
-            return f
-
-        def apply(reply: _Reply | None) -> None:
-            """Advance the arm one cycle with this cycle's reply (None: late)."""
-            nonlocal q_cmd, q_act, v_act, pose_act, pose_cmd, rk_total, ak_total, rk_last, ak_last
-            if reply is not None and reply.stop:
-                v_act[:] = 0.0
-                self.state = "finished"
-                return
-            rk_in = reply.rkorr if reply is not None else None
-            ak_in = reply.akorr if reply is not None else None
-            rk_val = np.array(rk_in) if rk_in is not None else (rk_last if c.holdon_rkorr else np.zeros(6))
-            ak_val = np.array(ak_in) if ak_in is not None else (ak_last if c.holdon_akorr else np.zeros(6))
-            rk_last, ak_last = rk_val, ak_val
-            if c.mode == "absolute":
-                rk_total, ak_total = rk_val, ak_val
-            else:
-                rk_total = _compose_relative(rk_total, rk_val)
-                ak_total = ak_total + ak_val
-            # POSCORRMON / AXISCORRMON: stop on the requested correction
-            r_req = kuka_abc_deg_to_matrix(*rk_total[3:])
-            ang_req = math.degrees(rotation_angle_rad(r_req))
-            if (float(np.linalg.norm(rk_total[:3])) > c.poscorrmon_max_trans_mm
-                    or ang_req > c.poscorrmon_max_rot_deg):
-                self._fail(f"POSCORRMON: correction {np.round(rk_total, 3).tolist()} exceeds MaxTrans "
-                           f"{c.poscorrmon_max_trans_mm:g} mm / MaxRotAngle {c.poscorrmon_max_rot_deg:g}°"
-                           " - RSI stopped")
-                v_act[:] = 0.0
-                return
-            if np.any(np.abs(ak_total) > c.axiscorrmon_max_deg):
-                i = int(np.argmax(np.abs(ak_total)))
-                self._fail(f"AXISCORRMON: A{i + 1} correction {ak_total[i]:.3f}° exceeds Max "
-                           f"{c.axiscorrmon_max_deg:g}° - RSI stopped")
-                v_act[:] = 0.0
-                return
-            # POSCORR / AXISCORR: clamp
-            d = np.clip(rk_total[:3], -c.poscorr_limit_mm, c.poscorr_limit_mm)
-            r_c = r_req
-            if ang_req > c.poscorr_max_rot_deg:
-                r_c = exp_so3(log_so3(r_req) * (c.poscorr_max_rot_deg / ang_req))
-            ak_c = np.clip(ak_total, -c.axiscorr_limit_deg, c.axiscorr_limit_deg)
-            if (d != rk_total[:3]).any() or r_c is not r_req or (ak_c != ak_total).any():
-                self.clamped += 1
-            # commanded axes (IK only when the correction changed)
-            key = (d.tobytes(), r_c.tobytes(), ak_c.tobytes())
-            if key == ik_cache[0]:
-                q_base = ik_cache[1]
-            elif rk_total.any():
-                target = Pose(r_c @ pose_start.rotation, pose_start.translation_mm + d)
-                try:
-                    q_base = np.asarray(kin.ik(target, q_cmd - np.radians(ak_c)), dtype=np.float64)
-                except RobcalError as exc:
-                    self._fail(f"workspace error: corrected pose not reachable ({exc}) - RSI stopped")
-                    v_act[:] = 0.0
-                    return
-            else:
-                q_base = q_start
-            ik_cache[0], ik_cache[1] = key, q_base
-            q_new = q_base + np.radians(ak_c)
-            out = (q_new < limits[:, 0]) | (q_new > limits[:, 1])
-            if out.any():
-                i = int(np.argmax(out))
-                self._fail(f"software limit switch A{i + 1} ({math.degrees(q_new[i]):.2f}°) - RSI stopped")
-                v_act[:] = 0.0
-                return
-            q_cmd = q_new
-            # servo: lag, then rate- and acceleration-limited following
-            if c.lag_cycles:
-                q_srv = lag[0]
-                lag.append(q_cmd.copy())
-            else:
-                q_srv = q_cmd
-            v_des = np.clip((q_srv - q_act) / dt, -vmax, vmax)
-            v_act = np.clip(v_des, v_act - amax * dt, v_act + amax * dt)
-            q_act = q_act + v_act * dt
-            fe = np.abs(q_srv - q_act)
-            if np.any(fe > ferr):
-                i = int(np.argmax(fe))
-                self._fail(f"1073 Command gear torque A{i + 1}: following error "
-                           f"{math.degrees(fe[i]):.3f}° (discontinuous correction) - RSI stopped")
-                v_act[:] = 0.0
-                return
-            if not np.array_equal(q_act, fk_cache[0]):
-                cell.robot.set_joints(q_act)
-                pose_act = kin.fk(q_act)
-                fk_cache[0] = q_act.copy()
-            if not np.array_equal(q_cmd, fk_cache[1]):
-                pose_cmd = kin.fk(q_cmd)
-                fk_cache[1] = q_cmd.copy()
-
-        # Schedule (wall clock, ns): frame k is due at t_due; its reply must *arrive* (kernel
-        # receive stamp) before t_due + period. A frame the mock could only send late (a starved
-        # process) slips the schedule: the next frame is due a full period after this one
-        # left, never in a burst, so the driver always gets a whole period to answer.
-        period_ns = int(period * 1e9)
+        period = dt / self.time_scale  # wall seconds per frame
+        self.step = c.ipoc_step if c.ipoc_step is not None else c.cycle_ms
+        self.servo = RsiServo(c, self.kin, cell.robot, dt, ctl._fail)
+        self.have_reply = False
+        self.held: bytes | None = None  # a frame held back for "reorder"
+        self.deferred: list[tuple[int, bytes]] = []
+        self.faults = getattr(cell, "faults", None)
+        self.period_ns = int(period * 1e9)
         # a frame that left more than 1/16 cycle behind its schedule starts its cycle when it
         # left: the driver is never charged for the mock's own lateness (a real KRC sends on time)
-        slip_ns = period_ns // 16
-        t_due = time.time_ns()
-        first = True
-        buf = bytearray(65536)
-        ready: tuple[int, bytes] | None = None  # the next frame, built while waiting for the deadline
-        while not self._stop_evt.is_set() and self.state == "running":
-            if self._armed:
-                self._fire_armed()
-            ipoc = self.ipoc
-            prebuilt, ready = ready, None
-            # ---- faults on the way out, then send frame k ----
-            if take("controller_stop") is not None:
-                self._fail("RSI stopped by the controller (fault injection: controller_stop)")
+        self.slip_ns = self.period_ns // 16
+        self.t_due = 0
+        self.first = True
+        self.buf = bytearray(65536)
+        self.ready: tuple[int, bytes] | None = None  # the next frame, built while waiting
+
+    def take(self, kind: str) -> Any:
+        if self.faults is None:
+            return None
+        f = self.faults.take("robot", kind)
+        if f is None:
+            f = self.faults.active("robot", kind)
+        return f
+
+    def run(self) -> None:
+        ctl = self.ctl
+        self.t_due = time.time_ns()
+        while not ctl._stop_evt.is_set() and ctl.state == "running":
+            if ctl._armed:
+                ctl._fire_armed()
+            ipoc = ctl.ipoc
+            prebuilt, self.ready = self.ready, None
+            if self.take("controller_stop") is not None:
+                ctl._fail("RSI stopped by the controller (fault injection: controller_stop)")
                 break
-            if first and c.short_first_frame:
-                frame = f'<Rob {c.type_attr}="{c.rob_type}"><IPOC>{ipoc}</IPOC></Rob>'.encode()
-            elif take("missing_ipoc") is not None:
-                frame = self._frame(ipoc, pose_act, pose_cmd, q_act, q_cmd, with_ipoc=False)
+            frame = self._frame_out(ipoc, prebuilt)
+            self.first = False
+            cyc = _Cycle(ipoc, frame, self.take("lose_reply") is not None)
+            self._send(cyc)
+            ctl.frames_sent += 1
+            self._await_reply(cyc)
+            if ctl.state != "running":
+                break
+            if cyc.accepted is None:
+                self._late(cyc)
+            if ctl.timing is not None:
+                ctl.timing.append((ipoc, cyc.due0, cyc.t_sent, cyc.deadline, cyc.t_acc))
+            ctl.cycles += 1
+            ctl.ipoc = ipoc + self.step
+            self.t_due = cyc.deadline
+        ctl._done_evt.set()
+        with ctl._cond:
+            ctl._cond.notify_all()
+
+    def _frame_out(self, ipoc: int, prebuilt: tuple[int, bytes] | None) -> bytes:
+        """Frame k as it leaves: the first one short (a fault of some controllers), without its
+        IPOC, or cut / broken (``malformed``)."""
+        c, ctl, s = self.c, self.ctl, self.servo
+        if self.first and c.short_first_frame:
+            return f'<Rob {c.type_attr}="{c.rob_type}"><IPOC>{ipoc}</IPOC></Rob>'.encode()
+        if self.take("missing_ipoc") is not None:
+            return ctl._frame(ipoc, s.pose_act, s.pose_cmd, s.q_act, s.q_cmd, with_ipoc=False)
+        if prebuilt is not None and prebuilt[0] == ipoc:
+            frame = prebuilt[1]
+        else:
+            frame = ctl._frame(ipoc, s.pose_act, s.pose_cmd, s.q_act, s.q_cmd)
+        f = self.take("malformed")
+        if f is not None:
+            variant = getattr(f, "params", {}).get("variant")
+            if variant == "attr":
+                frame = frame.replace(b'Y="', b'Y=', 1)
+            elif variant == "entity":  # well-formed, IPOC intact, but with a DTD
+                dtd = b'<!DOCTYPE Rob [<!ENTITY e "x">]>'
+                frame = dtd + frame.replace(b"</Rob>", b"<U>&e;</U></Rob>")
             else:
-                if prebuilt is not None and prebuilt[0] == ipoc:
-                    frame = prebuilt[1]
-                else:
-                    frame = self._frame(ipoc, pose_act, pose_cmd, q_act, q_cmd)
-                f = take("malformed")
-                if f is not None:
-                    variant = getattr(f, "params", {}).get("variant")
-                    if variant == "attr":
-                        frame = frame.replace(b'Y="', b'Y=', 1)
-                    elif variant == "entity":  # well-formed, IPOC intact, but with a DTD
-                        dtd = b'<!DOCTYPE Rob [<!ENTITY e "x">]>'
-                        frame = dtd + frame.replace(b"</Rob>", b"<U>&e;</U></Rob>")
-                    else:
-                        frame = frame[: len(frame) // 2]
-            first = False
-            lose_reply = take("lose_reply") is not None
-            now = time.time_ns()
-            due0 = t_due
-            t_sent = t_acc = 0
-            lag_ns = now - t_due
-            if lag_ns > self.max_send_lag_s * 1e9:
-                self.max_send_lag_s = lag_ns / 1e9
-            counted = lag_ns > period_ns // 2
-            if counted:
-                self.late_sends += 1
-            if lag_ns > slip_ns:
-                t_due = now  # slip: this cycle starts now, its reply gets a full period
-            deadline = t_due + period_ns
-            out: list[tuple[int, bytes]] = []
-            delayed = False
-            if take("drop") is None:
-                f = take("delay")
-                if f is not None:  # the network delays the frame; the controller's clock does not
-                    delayed = True
-                    ms = float(getattr(f, "params", {}).get("delay_ms", 1.5 * c.cycle_ms / time_scale))
-                    out.append((now + int(ms * 1e6), frame))
-                elif take("reorder") is not None and held is None:
-                    held = frame
-                else:
+                frame = frame[: len(frame) // 2]
+        return frame
+
+    def _send(self, cyc: _Cycle) -> None:
+        """Schedule this cycle (a late send slips it) and queue the frame as the network's faults
+        have it: dropped, delayed, held back, duplicated."""
+        ctl, c, frame = self.ctl, self.c, cyc.frame
+        now = time.time_ns()
+        cyc.due0 = self.t_due
+        lag_ns = now - self.t_due
+        if lag_ns > ctl.max_send_lag_s * 1e9:
+            ctl.max_send_lag_s = lag_ns / 1e9
+        cyc.counted = lag_ns > self.period_ns // 2
+        if cyc.counted:
+            ctl.late_sends += 1
+        if lag_ns > self.slip_ns:
+            self.t_due = now  # slip: this cycle starts now, its reply gets a full period
+        cyc.deadline = self.t_due + self.period_ns
+        out: list[tuple[int, bytes]] = []
+        if self.take("drop") is None:
+            f = self.take("delay")
+            if f is not None:  # the network delays the frame; the controller's clock does not
+                cyc.delayed = True
+                ms = float(getattr(f, "params", {}).get("delay_ms", 1.5 * c.cycle_ms / self.time_scale))
+                out.append((now + int(ms * 1e6), frame))
+            elif self.take("reorder") is not None and self.held is None:
+                self.held = frame
+            else:
+                out.append((now, frame))
+                if self.take("duplicate") is not None:
                     out.append((now, frame))
-                    if take("duplicate") is not None:
-                        out.append((now, frame))
-                    if held is not None and frame is not held:
-                        out.append((now, held))
-                        held = None
-            deferred.extend(out)
-            deferred.sort(key=lambda x: x[0])
-            self.frames_sent += 1
-            # ---- wait for this cycle's reply until the next frame is due ----
-            accepted: _Reply | None = None
-            while True:
-                now = time.time_ns()
-                while deferred and deferred[0][0] <= now:
-                    _, data = deferred.pop(0)
-                    try:
-                        sock.sendto(data, send_to)
-                    except OSError:
-                        pass  # nobody listening yet: the same as a lost datagram
-                    if data is frame:
-                        t_sent = time.time_ns()
-                    if data is frame and not delayed:
-                        if t_sent - t_due > slip_ns:
-                            # the mock itself was held up between building and sending: this
-                            # cycle starts when the frame left (the driver gets a full period)
-                            if not counted and t_sent - due0 > period_ns // 2:
-                                self.late_sends += 1
-                            t_due = t_sent
-                            deadline = t_sent + period_ns
-                    now = time.time_ns()
-                remaining = deadline - now
-                if remaining > 0:
-                    wake = min(remaining, deferred[0][0] - now) if deferred else remaining
-                    # poll() counts whole milliseconds, rounded up (2.3 ms → 3 ms): the frame
-                    # would leave up to 1 ms late every cycle. Poll whole ms, sleep the rest.
-                    if wake >= 1_000_000:
-                        if not poller.poll(wake // 1_000_000):
-                            continue
-                    else:
-                        time.sleep(max(0, wake) / 1e9)
+                if self.held is not None and frame is not self.held:
+                    out.append((now, self.held))
+                    self.held = None
+        self.deferred.extend(out)
+        self.deferred.sort(key=lambda x: x[0])
+
+    def _send_due(self, cyc: _Cycle) -> None:
+        """Send every queued datagram whose time has come; the frame leaving late (the mock held
+        up between building and sending it) starts its cycle when it left."""
+        ctl = self.ctl
+        now = time.time_ns()
+        while self.deferred and self.deferred[0][0] <= now:
+            _, data = self.deferred.pop(0)
+            try:
+                self.sock.sendto(data, ctl.send_to)
+            except OSError:
+                pass  # nobody listening yet: the same as a lost datagram
+            if data is cyc.frame:
+                cyc.t_sent = time.time_ns()
+            if data is cyc.frame and not cyc.delayed and cyc.t_sent - self.t_due > self.slip_ns:
+                # the driver gets a full period from when the frame left
+                if not cyc.counted and cyc.t_sent - cyc.due0 > self.period_ns // 2:
+                    ctl.late_sends += 1
+                self.t_due = cyc.t_sent
+                cyc.deadline = cyc.t_sent + self.period_ns
+            now = time.time_ns()
+
+    def _await_reply(self, cyc: _Cycle) -> None:
+        """Wait for this cycle's reply until the next frame is due, sending what is queued."""
+        ctl = self.ctl
+        while True:
+            self._send_due(cyc)
+            now = time.time_ns()
+            remaining = cyc.deadline - now
+            if remaining > 0:
+                wake = min(remaining, self.deferred[0][0] - now) if self.deferred else remaining
+                # poll() counts whole milliseconds, rounded up (2.3 ms → 3 ms): the frame
+                # would leave up to 1 ms late every cycle. Poll whole ms, sleep the rest.
+                if wake >= 1_000_000:
+                    if not self.poller.poll(wake // 1_000_000):
                         continue
-                # read what is there (at the deadline too: a starved mock still reads replies
-                # that arrived in time, and judges them by their kernel receive stamp)
-                while True:
-                    try:
-                        n, anc, _fl, _peer = sock.recvmsg_into([buf], 64, socket.MSG_DONTWAIT)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        break
-                    t_arr = _kernel_stamp_ns(anc) or time.time_ns()
-                    if accepted is not None or t_arr > deadline or lose_reply:
-                        self.replies_ignored += 1
-                        continue
-                    reply = self._parse_reply(bytes(buf[:n]), ipoc)
-                    if reply is not None:
-                        accepted = reply
-                        t_acc = t_arr
-                        have_reply = True
-                        self.replies_accepted += 1
-                        if c.delay_counts == "consecutive":
-                            self.late_count = 0
-                        with self._cond:
-                            apply(accepted)
-                            if self.record:
-                                self.history.append(CycleRecord(ipoc, True, accepted.rkorr,
-                                                                accepted.akorr, accepted.stop,
-                                                                q_act.copy()))
-                            self._cond.notify_all()
-                        if self.state != "running":
-                            break
-                        # the arm's state for the next frame is known now: build it before
-                        # the deadline, so that it leaves on time (a KRC's frames do)
-                        ready = (ipoc + step, self._frame(ipoc + step, pose_act, pose_cmd, q_act, q_cmd))
-                        if self.cycles % 64 == 0 and not gc.isenabled():
-                            gc.collect(1)  # the process owner disabled gc (robcal mock kuka-rsi does)
-                if remaining <= 0 or self.state != "running":
-                    break
-            if self.state != "running":
-                break
-            if accepted is None:
-                if have_reply or c.count_late_before_first_reply:
-                    self.late_count += 1
-                    self.late_total += 1
-                with self._cond:
-                    apply(None)
-                    if self.record:
-                        self.history.append(CycleRecord(ipoc, False, None, None, False, q_act.copy()))
-                    self._cond.notify_all()
-                if self.late_count >= c.timeout and self.state == "running":
-                    self._fail(f"RSI stopped: execution error, {self.late_count} late packets "
-                               f"(Timeout {c.timeout})")
-            if self.timing is not None:
-                self.timing.append((ipoc, due0, t_sent, deadline, t_acc))
-            self.cycles += 1
-            self.ipoc = ipoc + step
-            t_due = deadline
-        self._done_evt.set()
-        with self._cond:
-            self._cond.notify_all()
+                else:
+                    time.sleep(max(0, wake) / 1e9)
+                    continue
+            # read what is there (at the deadline too: a starved mock still reads replies
+            # that arrived in time, and judges them by their kernel receive stamp)
+            self._read_replies(cyc)
+            if remaining <= 0 or ctl.state != "running":
+                return
+
+    def _read_replies(self, cyc: _Cycle) -> None:
+        ctl, buf = self.ctl, self.buf
+        while True:
+            try:
+                n, anc, _fl, _peer = self.sock.recvmsg_into([buf], 64, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            t_arr = _kernel_stamp_ns(anc) or time.time_ns()
+            if cyc.accepted is not None or t_arr > cyc.deadline or cyc.lose_reply:
+                ctl.replies_ignored += 1
+                continue
+            reply = ctl._parse_reply(bytes(buf[:n]), cyc.ipoc)
+            if reply is None:
+                continue
+            cyc.accepted = reply
+            cyc.t_acc = t_arr
+            self._accept(cyc, reply)
+            if ctl.state != "running":
+                return
+            # the arm's state for the next frame is known now: build it before the deadline,
+            # so that it leaves on time (a KRC's frames do)
+            s, nxt = self.servo, cyc.ipoc + self.step
+            self.ready = (nxt, ctl._frame(nxt, s.pose_act, s.pose_cmd, s.q_act, s.q_cmd))
+            if ctl.cycles % 64 == 0 and not gc.isenabled():
+                gc.collect(1)  # the process owner disabled gc (robcal mock kuka-rsi does)
+
+    def _apply(self, reply: _Reply | None) -> None:
+        ctl = self.ctl
+        self.servo.apply(reply)
+        ctl.clamped = self.servo.clamped
+        if self.servo.finished:
+            ctl.state = "finished"
+
+    def _accept(self, cyc: _Cycle, reply: _Reply) -> None:
+        """This cycle's reply, in time: the arm advances with it."""
+        ctl = self.ctl
+        self.have_reply = True
+        ctl.replies_accepted += 1
+        if self.c.delay_counts == "consecutive":
+            ctl.late_count = 0
+        with ctl._cond:
+            self._apply(reply)
+            if ctl.record:
+                ctl.history.append(CycleRecord(cyc.ipoc, True, reply.rkorr, reply.akorr,
+                                               reply.stop, self.servo.q_act.copy()))
+            ctl._cond.notify_all()
+
+    def _late(self, cyc: _Cycle) -> None:
+        """No reply in time: the late count grows, the arm advances on HOLDON, and at
+        ``timeout`` late cycles RSI stops."""
+        ctl, c = self.ctl, self.c
+        if self.have_reply or c.count_late_before_first_reply:
+            ctl.late_count += 1
+            ctl.late_total += 1
+        with ctl._cond:
+            self._apply(None)
+            if ctl.record:
+                ctl.history.append(CycleRecord(cyc.ipoc, False, None, None, False, self.servo.q_act.copy()))
+            ctl._cond.notify_all()
+        if ctl.late_count >= c.timeout and ctl.state == "running":
+            ctl._fail(f"RSI stopped: execution error, {ctl.late_count} late packets "
+                      f"(Timeout {c.timeout})")
 
 
 def _short_fair_slice(slice_ns: int = 100_000) -> bool:
@@ -785,13 +744,6 @@ def _short_fair_slice(slice_ns: int = 100_000) -> bool:
         return int(libc.syscall(nr, 0, attr, 0)) == 0
     except (OSError, AttributeError):
         return False
-
-
-def _compose_relative(total: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
-    """#RELATIVE: translation increments add; rotation increments compose (about base axes)."""
-    r = kuka_abc_deg_to_matrix(*inc[3:]) @ kuka_abc_deg_to_matrix(*total[3:])
-    a, b, c = matrix_to_kuka_abc_deg(r)
-    return np.array([*(total[:3] + inc[:3]), a, b, c])
 
 
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
