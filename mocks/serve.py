@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import importlib
 import socket
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,7 +38,6 @@ from typing import Any
 from robcal import net
 from robcal.errors import ConfigError
 from robcal.mocks.cell.world import Cell
-from robcal.tomlcheck import unknown_key_error
 
 #: driver name -> "module:factory" of the mock that plays it (the factory signature above)
 MOCK_TRACKERS: dict[str, str] = {
@@ -113,18 +111,6 @@ def mock_factory(kind: str, driver: str) -> MockFactory:
     module_name, _, fn = table[driver].partition(":")
     factory: MockFactory = getattr(importlib.import_module(module_name), fn)
     return factory
-
-
-def refuse_unknown_keys(factory: MockFactory, table: dict[str, Any], request: MockRequest) -> None:
-    """A factory whose module lists its table's keys (``MOCK_OPTIONS``) has an unknown key refused
-    here, the way every config table is (:func:`robcal.tomlcheck.unknown_key_error`: the file,
-    the key's line, the complete list)."""
-    known = getattr(sys.modules.get(getattr(factory, "__module__", ""), None), "MOCK_OPTIONS", None)
-    if known is None:
-        return
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise unknown_key_error(request.where, unknown[0], known, file=request.file)
 
 
 def free_udp_address(host: str = "127.0.0.1") -> str:
@@ -208,7 +194,6 @@ def start_all(mock: dict[str, Any], *, tracker_driver: str, robot_driver: str,
             request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
                                   driver_options=dict(options or {}), loopback=loopback)
             table = devices.get(name, {})
-            refuse_unknown_keys(factory, table, request)
             try:
                 running = factory(cell, table, request)
             except OSError as exc:

@@ -230,8 +230,11 @@ def test_bad_options_are_one_line_errors(extra: dict, message: str) -> None:
 
 
 @pytest.mark.parametrize("driver, line, message", [
-    ("cia402-can", "node_ids = [1, 2, 3]", r"^{file}: \[mock.cia402_can\]: node_ids must be a list of 6"),
-    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
+    ("cia402-can", "node_ids = [1, 2, 3]",
+     r"^{file}:\d+: \[mock.cia402_can\]\.node_ids: expected a list of 6 integers in \[1, 127\]"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]",
+     r"^{file}:\d+: \[mock.cia402_can\]\.sign: expected a list of 6 integers in \[-1, 1\]"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 0]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
     ("cia402-can", "flicker_counts = \"x\"",
      r"^{file}:\d+: \[mock.cia402_can\]\.flicker_counts: expected an integer"),
     ("piper-can", "feedback_ms = \"fast\"",

@@ -56,7 +56,6 @@ This module encodes and parses the wire format itself: it must not import robcal
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 import logging
 import math
@@ -77,6 +76,7 @@ from numpy.typing import NDArray
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, matrix_to_kuka_abc_deg
 from robcal.mocks.devices.kuka_rsi_servo import RsiServo
+from robcal.tomlcheck import Option, Reader, build_options, dataclass_options
 
 log = logging.getLogger(__name__)
 
@@ -149,23 +149,27 @@ class RsiControllerConfig:
             raise ValueError("timeout must be >= 1 and lag_cycles >= 0")
 
     @staticmethod
-    def from_table(table: dict[str, Any], *, where: str = "[mock.kuka_rsi]") -> RsiControllerConfig:
-        fields = {f.name: f for f in dataclasses.fields(RsiControllerConfig)}
-        kw: dict[str, Any] = {}
-        for key, value in table.items():
-            if key not in fields:
-                raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
-            if key == "start_joints_deg" and isinstance(value, list | tuple):
-                value = tuple(float(v) for v in value)
-            if key == "send_elements":
-                if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-                    raise ConfigError(f"{where}: send_elements must be a list of element names")
-                value = tuple(value)
-            kw[key] = value
-        try:
-            return RsiControllerConfig(**kw)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: {exc}") from exc
+    def from_table(table: dict[str, Any], *, where: str = "[mock.kuka_rsi]",
+                   file: str | None = None) -> RsiControllerConfig:
+        """The ``[mock.kuka_rsi]`` table through the strict reader (:data:`RSI_OPTIONS`)."""
+        return build_options(RsiControllerConfig, Reader(table, where, file), RSI_OPTIONS)
+
+
+#: what each key of ``[mock.kuka_rsi]`` takes (the kinds from the fields; the bounds here, the
+#: checks across fields in ``__post_init__``)
+RSI_OPTIONS = dataclass_options(
+    RsiControllerConfig,
+    time_scale=Option("number", min=0.0, min_open=True),
+    ipoc_step=Option("integer", min=1),
+    precision=Option("integer", min=0, max=9),
+    mode=Option("choice", choices=("absolute", "relative")),
+    timeout=Option("integer", min=1),
+    delay_counts=Option("choice", choices=("total", "consecutive")),
+    max_joint_accel_deg_s2=Option("number", min=0.0, min_open=True),
+    following_error_deg=Option("number", min=0.0, min_open=True),
+    lag_cycles=Option("integer", min=0),
+    rt_priority=Option("integer", min=0, max=99),
+)
 
 
 @dataclass
@@ -758,7 +762,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     if listen is None:
         raise ConfigError("the kuka-rsi mock controller needs the driver's address "
                           "(--robot-address HOST:PORT)")
-    rcfg = RsiControllerConfig.from_table(table, where=request.where)
+    rcfg = RsiControllerConfig.from_table(table, where=request.where, file=request.file)
     ctl = KukaRsiController(cell, parse_hostport(listen, "--robot-address"), config=rcfg)
     ctl.start()
     return RunningMock(address={"listen": listen, "controller": "kuka-rsi mock"},

@@ -91,6 +91,7 @@ from robcal.geometry import (
     rotation_angle_rad,
     rotvec_to_matrix,
 )
+from robcal.tomlcheck import Option, Reader, read_options
 
 log = logging.getLogger(__name__)
 
@@ -791,8 +792,14 @@ class ModbusRobotMock:
                 regs[i: i + stop.count] = self._written(stop)
 
 
-MOCK_OPTIONS = ("profile", "host", "port", "latency_ms", "busy_rate", "angular_speed_deg_s",
-                "default_speed_mm_s", "device_id")
+#: what each key of ``[mock.modbus]`` takes (the defaults are :class:`ModbusRobotMock`'s)
+MODBUS_OPTIONS = {
+    "profile": Option("string"), "host": Option("string"), "port": Option("integer", min=0, max=65535),
+    "latency_ms": Option("number", min=0.0), "busy_rate": Option("number", min=0.0, max=1.0),
+    "angular_speed_deg_s": Option("number", min=0.0, min_open=True),
+    "default_speed_mm_s": Option("number", min=0.0, min_open=True),
+    "device_id": Option("integer", min=0, max=255),
+}
 
 
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
@@ -801,10 +808,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     defaults to the driver's (``[robot.options].profile``)."""
     from robcal.mocks.serve import RunningMock
 
-    opts = dict(table)
-    unknown = sorted(set(opts) - set(MOCK_OPTIONS))
-    if unknown:
-        raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
+    opts = read_options(Reader(table, request.where, request.file), MODBUS_OPTIONS)
     opts.setdefault("profile", str(request.driver_options.get("profile", "robcal-mailbox")))
     try:
         mock = ModbusRobotMock(cell, **opts)

@@ -1,7 +1,11 @@
 """Strict reading of TOML tables: every key checked, unknown keys refused, errors name the key.
 
 Used for every configuration robcal reads (run configs, the simulated cell, Modbus register
-profiles). Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number
+profiles, every mock's option table). A table declared key by key (:class:`Option`,
+:func:`read_options`; :func:`dataclass_options` and :func:`build_options` for a dataclass) is
+read through the same :class:`Reader`.
+
+Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number
 >= 0, got -1``; a reader given the file's text (``source``) adds the line of the key
 (``profiles/x.toml:42: [values.x].type: ...``), found by :func:`line_of`.
 
@@ -14,14 +18,18 @@ table reach the check (``where="cells/a.toml: [robot.options]"``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 
 from robcal.errors import ConfigError
+
+T = TypeVar("T")
 
 
 def _show(v: Any) -> str:
@@ -154,15 +162,16 @@ class Reader:
             raise self.error(key, f"expected a number{_range_text(min, max, min_open)}, got {_show(v)}")
         return f
 
-    def integer(self, key: str, default: int, *, min: int | None = None) -> int:
+    def integer(self, key: str, default: int, *, min: int | None = None,
+                max: int | None = None) -> int:
         self._seen.add(key)
         if key not in self.table:
             return default
         v = self.table[key]
         if isinstance(v, bool) or not isinstance(v, int):
             raise self.error(key, f"expected an integer, got {_show(v)}")
-        if min is not None and v < min:
-            raise self.error(key, f"expected an integer >= {min}, got {v}")
+        if (min is not None and v < min) or (max is not None and v > max):
+            raise self.error(key, f"expected an integer{_range_text(min, max, False)}, got {v}")
         return int(v)
 
     def boolean(self, key: str, default: bool) -> bool:
@@ -225,6 +234,110 @@ class Reader:
                 raise self.error(f"{key}[{i}]", f"expected a list of {n} finite {what}, got {_show(item)}")
             out.append(np.asarray(item, dtype=np.float64))
         return out
+
+
+# ---- declared option tables (the mocks' tables) -------------------------------------------
+@dataclass(frozen=True)
+class Option:
+    """What one key of a declared option table takes. ``kind``: ``"number"``, ``"integer"``,
+    ``"boolean"``, ``"string"``, ``"choice"`` (one of ``choices``), ``"text"`` (a string, or a
+    number written as its text: a version ``5.11``), ``"numbers"`` / ``"integers"`` /
+    ``"strings"`` (a list, of ``length`` items when given; read as a tuple). ``min`` / ``max`` /
+    ``min_open`` bound a number, an integer or every item of a list of numbers."""
+
+    kind: str
+    min: float | None = None
+    max: float | None = None
+    min_open: bool = False
+    choices: tuple[str, ...] = ()
+    length: int | None = None
+
+    def read(self, r: Reader, key: str) -> Any:
+        v = r.raw(key)
+        if self.kind == "number":
+            return r.number(key, None, min=self.min, max=self.max, min_open=self.min_open)
+        if self.kind == "integer":
+            return r.integer(key, 0, min=None if self.min is None else int(self.min),
+                             max=None if self.max is None else int(self.max))
+        if self.kind == "boolean":
+            return r.boolean(key, False)
+        if self.kind == "string":
+            return r.string(key, "")
+        if self.kind == "choice":
+            return r.choice(key, "", self.choices)
+        if self.kind == "text":
+            if isinstance(v, str):
+                return v
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+                return repr(v)
+            raise r.error(key, f"expected a string or a number, got {_show(v)}")
+        if self.kind in ("numbers", "integers", "strings"):
+            return self._items(r, key, v)
+        raise ValueError(f"Option kind {self.kind!r} is not one of the kinds Option reads")
+
+    def _items(self, r: Reader, key: str, v: Any) -> tuple[Any, ...]:
+        item = {"numbers": "finite numbers", "integers": "integers", "strings": "strings"}[self.kind]
+        count = "" if self.length is None else f"{self.length} "
+        wanted = f"expected a list of {count}{item}{_range_text(self.min, self.max, self.min_open)}"
+        if not isinstance(v, list) or (self.length is not None and len(v) != self.length):
+            raise r.error(key, f"{wanted}, got {_show(v)}")
+        for x in v:
+            if self.kind == "strings":
+                ok = isinstance(x, str)
+            else:
+                number = int if self.kind == "integers" else int | float
+                ok = (not isinstance(x, bool) and isinstance(x, number) and math.isfinite(x)
+                      and (self.min is None or x > self.min or (x == self.min and not self.min_open))
+                      and (self.max is None or x <= self.max))
+            if not ok:
+                raise r.error(key, f"{wanted}, got {_show(v)}")
+        return tuple(float(x) if self.kind == "numbers" else x for x in v)
+
+
+def read_options(r: Reader, spec: Mapping[str, Option]) -> dict[str, Any]:
+    """The keys of ``spec`` that the table holds, each read by its :class:`Option` (a bad value:
+    the reader's error, naming the file, line and key and what was expected), every other key
+    refused (:meth:`Reader.done`). Absent keys are left out: their defaults belong to what the
+    options build (a dataclass, a constructor)."""
+    out: dict[str, Any] = {}
+    for key, opt in spec.items():
+        if r.has(key):
+            out[key] = opt.read(r, key)
+        else:
+            r.known(key)
+    r.done()
+    return out
+
+
+_KINDS = {"int": "integer", "float": "number", "bool": "boolean", "str": "string",
+          "tuple[float, ...]": "numbers", "tuple[int, ...]": "integers", "tuple[str, ...]": "strings"}
+
+
+def dataclass_options(cls: type, **special: Option) -> dict[str, Option]:
+    """The option spec of a dataclass's fields, each field's kind from its annotation (``int``,
+    ``float``, ``bool``, ``str``, ``tuple[float, ...]``…, each perhaps ``| None``); ``special``
+    gives a field its bounds or choices (or another kind)."""
+    out: dict[str, Option] = {}
+    for f in dataclasses.fields(cls):
+        if f.name in special:
+            out[f.name] = special[f.name]
+            continue
+        text = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        kind = _KINDS.get(text.removesuffix(" | None"))
+        if kind is None:
+            raise TypeError(f"{cls.__name__}.{f.name}: no option kind for the annotation {text!r}")
+        out[f.name] = Option(kind)
+    return out
+
+
+def build_options(cls: type[T], r: Reader, spec: Mapping[str, Option]) -> T:
+    """``cls(**read_options(r, spec))``; the class's own checks (a ValueError or TypeError of its
+    ``__post_init__``) are reported as the reader's errors, naming the file and table."""
+    kw = read_options(r, spec)
+    try:
+        return cls(**kw)
+    except (TypeError, ValueError) as exc:
+        raise r.error(None, str(exc)) from exc
 
 
 _HEADER = re.compile(r"^\s*(\[\[?)\s*([^\[\]#]+?)\s*\]\]?\s*(#.*)?$")

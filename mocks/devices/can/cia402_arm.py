@@ -54,7 +54,7 @@ from typing import Any
 import canopen
 import numpy as np
 
-from robcal.tomlcheck import Reader
+from robcal.tomlcheck import Option, Reader, read_options
 
 log = logging.getLogger(__name__)
 
@@ -679,7 +679,15 @@ class Cia402ArmMock:
         return self.network.dropped
 
 
-MOCK_OPTIONS = ("node_ids", "counts_per_rev", "sign", "zero_counts", "tick_ms", "flicker_counts")
+def mock_options(n: int) -> dict[str, Option]:
+    """What each key of ``[mock.cia402_can]`` takes, for an arm of ``n`` joints (the drives'
+    scaling defaults to the driver's, :func:`axes_from`)."""
+    return {"node_ids": Option("integers", min=1, max=127, length=n),
+            "counts_per_rev": Option("numbers", min=0.0, min_open=True, length=n),
+            "sign": Option("integers", min=-1, max=1, length=n),
+            "zero_counts": Option("integers", length=n),
+            "tick_ms": Option("number", min=0.0, min_open=True),
+            "flicker_counts": Option("integer", min=0)}
 
 
 def free_udp_port() -> int:
@@ -717,19 +725,19 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     driver at it)."""
     from robcal.mocks.serve import RunningMock
 
-    unknown = sorted(set(table) - set(MOCK_OPTIONS))
-    if unknown:
-        raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
+    n = cell.robot.nominal.n_joints
+    own = read_options(Reader(table, request.where, request.file), mock_options(n))
     opts = request.driver_options
-    try:  # request.error names the file and table once
-        axes = axes_from(table, opts, cell.robot.nominal.n_joints, "")
+    scaling = {k: list(v) for k, v in own.items()
+               if k in ("node_ids", "counts_per_rev", "sign", "zero_counts")}
+    try:  # the driver's scaling where the table has none; request.error names the file and table
+        axes = axes_from(scaling, opts, n, "")
     except (TypeError, ValueError) as exc:
         raise request.error(str(exc)) from exc
     if any(a.sign not in (1, -1) for a in axes):
         raise request.error(f"sign must hold 1 or -1 per joint, got {[a.sign for a in axes]}")
-    r = Reader(table, request.where, request.file)
-    tick_ms = r.number("tick_ms", 2.0, min=0.0, min_open=True)
-    flicker = r.integer("flicker_counts", 0, min=0)
+    tick_ms = float(own.get("tick_ms", 2.0))
+    flicker = int(own.get("flicker_counts", 0))
     overrides: dict[str, Any] = {}
     if request.loopback:
         port = free_udp_port()

@@ -39,7 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from robcal.geometry import Pose
-from robcal.tomlcheck import Reader
+from robcal.tomlcheck import Option, Reader, read_options
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +246,9 @@ class PiperMock:
         return frames
 
 
-MOCK_OPTIONS = ("euler", "feedback_ms", "full_speed_deg_s")
+#: what each key of ``[mock.piper_can]`` takes
+PIPER_OPTIONS = {"euler": Option("string"), "feedback_ms": Option("number", min=0.0, min_open=True),
+                 "full_speed_deg_s": Option("number", min=0.0, min_open=True)}
 
 
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
@@ -255,9 +257,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     from robcal.mocks.devices.can.cia402_arm import LOOPBACK_GROUP, free_udp_port
     from robcal.mocks.serve import RunningMock
 
-    unknown = sorted(set(table) - set(MOCK_OPTIONS))
-    if unknown:
-        raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
+    own = read_options(Reader(table, request.where, request.file), PIPER_OPTIONS)
     opts = request.driver_options
     overrides: dict[str, Any] = {}
     if request.loopback:
@@ -267,10 +267,9 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     else:
         bus = {"interface": opts.get("interface", "virtual"), "channel": opts.get("channel", "robcal"),
                **opts.get("bus", {})}
-    r = Reader(table, request.where, request.file)  # a bad value names the file, line and key
-    euler = r.string("euler", str(opts.get("euler", "extrinsic_xyz")))
-    feedback_ms = r.number("feedback_ms", 5.0, min=0.0, min_open=True)
-    full_speed = r.number("full_speed_deg_s", 180.0, min=0.0, min_open=True)
+    euler = own.get("euler", str(opts.get("euler", "extrinsic_xyz")))
+    feedback_ms = own.get("feedback_ms", 5.0)
+    full_speed = own.get("full_speed_deg_s", 180.0)
     try:
         mock = PiperMock(cell, bus, euler=euler, feedback_ms=feedback_ms,
                          full_speed_deg_s=full_speed).start()

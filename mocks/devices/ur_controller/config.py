@@ -3,14 +3,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import os
 import socket
 from dataclasses import dataclass
 from typing import Any
 
-from robcal.errors import ConfigError
+from robcal.tomlcheck import Option, Reader, build_options, dataclass_options
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
 
@@ -76,21 +75,25 @@ class UrControllerConfig:
         return parse_version(self.version)
 
     @staticmethod
-    def from_table(table: dict[str, Any], *, where: str = "[mock.ur_rtde]") -> UrControllerConfig:
-        fields = {f.name for f in dataclasses.fields(UrControllerConfig)}
-        kw: dict[str, Any] = {}
-        for key, value in table.items():
-            if key not in fields:
-                raise ConfigError(f"{where}: unknown key {key!r}; known: {', '.join(sorted(fields))}")
-            if key == "start_joints_deg":
-                value = tuple(float(v) for v in value)
-            if key == "version" and isinstance(value, float):
-                value = repr(value)
-            kw[key] = value
-        try:
-            return UrControllerConfig(**kw)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: {exc}") from exc
+    def from_table(table: dict[str, Any], *, where: str = "[mock.ur_rtde]",
+                   file: str | None = None) -> UrControllerConfig:
+        """The ``[mock.ur_rtde]`` table through the strict reader (:data:`UR_OPTIONS`)."""
+        return build_options(UrControllerConfig, Reader(table, where, file), UR_OPTIONS)
+
+
+#: what each key of ``[mock.ur_rtde]`` takes (the kinds from the fields; the bounds here)
+UR_OPTIONS = dataclass_options(
+    UrControllerConfig,
+    version=Option("text"),  # 5.11 in TOML is a number: read as its text
+    time_scale=Option("number", min=0.0, max=100.0, min_open=True),
+    rate_hz=Option("number", min=1.0, max=500.0),
+    start_joints_deg=Option("numbers", length=6),
+    program_start_s=Option("number", min=0.0),
+    rtde_port=Option("integer", min=1, max=65535),
+    dashboard_port=Option("integer", min=1, max=65535),
+    script_port=Option("integer", min=1, max=65535),
+    control_port=Option("integer", min=-1, max=65535),
+)
 
 
 def bind(host: str, port: int) -> socket.socket:

@@ -492,7 +492,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     table.setdefault("host", "auto")
     if request.loopback:
         table["host"] = "auto"
-    cfg = UrControllerConfig.from_table(table, where=request.where)
+    cfg = UrControllerConfig.from_table(table, where=request.where, file=request.file)
     if cell.robot.nominal.name != "ur5e":
         raise request.error(f"the cell's robot is {cell.robot.nominal.name!r}; the UR mock needs a UR "
                             "arm ([mock.robot].model = \"ur5e\")")
