@@ -32,7 +32,6 @@ import logging
 import re
 import threading
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,6 +62,7 @@ from robcal.errors import (
     RobcalError,
     TrackerError,
 )
+from robcal.tomlcheck import read_toml
 
 log = logging.getLogger(__name__)
 
@@ -230,16 +230,8 @@ class Dialect:
 
     @classmethod
     def from_file(cls, path: str | Path, *, extensions: bool = False) -> Dialect:
-        p = Path(path)
-        try:
-            doc = tomllib.loads(p.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"{p}: cannot read the T2SA dialect file: {exc}") from exc
-        except UnicodeDecodeError:
-            raise ConfigError(f"{p}: the T2SA dialect file is not UTF-8 text") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-        return cls.load(doc.get("t2sa", doc), where=str(p), extensions=extensions)
+        doc, _ = read_toml(path, "the T2SA dialect file")
+        return cls.load(doc.get("t2sa", doc), where=str(Path(path)), extensions=extensions)
 
 
 #: The longest reply line taken (characters); a point result is under 100.

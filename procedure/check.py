@@ -39,14 +39,13 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     """Read and validate a stored calibration (a robcal ``result.json``) before anything moves:
     ``tracker_from_base`` a finite 4×4 rigid transform (orthonormal rotation, det +1, last row
     0 0 0 1), ``tcp_mm`` three finite numbers. Each failure names the file and the key."""
+    from robcal.tomlcheck import read_text
+
     p = Path(path)
+    text = read_text(p, "the calibration (a robcal result.json)", error=InputFileError)
+    raw = text.encode("utf-8")  # the file's bytes again (UTF-8 round-trips): its hash below
     try:
-        raw = p.read_bytes()
-        data = json.loads(raw.decode("utf-8"))
-    except OSError as exc:
-        raise InputFileError(f"{p}: cannot read the calibration: {exc.strerror or exc}") from exc
-    except UnicodeDecodeError:
-        raise InputFileError(f"{p}: not UTF-8 text: expected a robcal result.json") from None
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
     except RecursionError:

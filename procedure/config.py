@@ -16,7 +16,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
-from robcal.tomlcheck import Reader, remember_source
+from robcal.tomlcheck import Reader, read_toml, remember_source
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")
 
@@ -281,17 +280,8 @@ def _canonical_hash(data: dict[str, Any]) -> str:
 
 def load_config(path: str | Path) -> RunConfig:
     """Read and validate a run configuration file."""
-    p = Path(path)
-    file = str(p)
-    try:
-        text = p.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"{file}: cannot read: {exc.strerror or exc}") from exc
-    try:
-        source = text.decode("utf-8")
-        data = tomllib.loads(source)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
+    file = str(Path(path))
+    data, source = read_toml(file, "the run configuration")
     remember_source(file, source)  # the key's line in every error about this file
     return parse_config(data, file=file, source=source)
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -43,7 +42,7 @@ from robcal.drivers.modbus.codec import (
     ValueSpec,
 )
 from robcal.errors import ConfigError
-from robcal.tomlcheck import Reader
+from robcal.tomlcheck import Reader, parse_toml, read_text
 
 #: unit → (kind, factor to robcal's internal unit: mm, rad, mm/s, s)
 UNITS: dict[str, tuple[str, float]] = {
@@ -228,10 +227,7 @@ def profile_path(name_or_path: str) -> tuple[str, str]:
     """(the file's text, its display name) for a shipped profile name or a file path."""
     p = Path(name_or_path)
     if name_or_path.endswith(".toml") or p.exists():
-        try:
-            return p.read_text(encoding="utf-8"), str(p)
-        except OSError as exc:
-            raise ConfigError(f"Modbus profile {name_or_path}: cannot read: {exc.strerror or exc}") from exc
+        return read_text(p, "the Modbus profile"), str(p)
     res = resources.files("robcal.drivers.modbus") / "profiles" / f"{name_or_path}.toml"
     if not res.is_file():
         raise ConfigError(f"unknown Modbus profile {name_or_path!r}: not a file, and not one of the "
@@ -246,10 +242,7 @@ def load_profile(name_or_path: str) -> Profile:
 
 
 def parse_profile(text: str, *, file: str = "<profile>") -> Profile:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
+    data = parse_toml(text, file)
     top = Reader(data, "", file, text)
     pr = top.sub("profile", required=True)
     assert pr is not None

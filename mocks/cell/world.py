@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import threading
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +57,7 @@ from robcal.mocks.cell.sim_tracker import (
     TrackerSystematics,
 )
 from robcal.mocks.cell.weather import Weather, refractivity_ppm
-from robcal.tomlcheck import Reader
+from robcal.tomlcheck import Reader, read_toml
 
 __all__ = [
     "REFLECTOR_CONSTANTS_MM",
@@ -243,13 +242,7 @@ class Cell:
     def from_file(cls, path: str | Path) -> Cell:
         """A cell from a TOML file with a ``[mock]`` table."""
         p = Path(path)
-        try:
-            with p.open("rb") as fh:
-                doc = tomllib.load(fh)
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read the cell file: {e.strerror or e}") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: not valid TOML: {e}") from e
+        doc, _ = read_toml(p, "the cell file")
         if "mock" not in doc:
             raise ConfigError(f"{p}: no [mock] table (the simulated cell is described there)")
         return cls(doc["mock"], where="[mock]", file=str(p))

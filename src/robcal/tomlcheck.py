@@ -3,7 +3,8 @@
 Used for every configuration robcal reads (run configs, the simulated cell, Modbus register
 profiles, every mock's option table). A table declared key by key (:class:`Option`,
 :func:`read_options`; :func:`dataclass_options` and :func:`build_options` for a dataclass) is
-read through the same :class:`Reader`.
+read through the same :class:`Reader`. :func:`read_text` / :func:`read_toml` read a file for
+every layer: an unreadable file, one that is not UTF-8 or not TOML is an error naming it.
 
 Messages look like ``cells/a.toml: [mock.tracker].range_sigma_um: expected a number
 >= 0, got -1``; a reader given the file's text (``source``) adds the line of the key
@@ -21,8 +22,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -68,6 +71,39 @@ def unknown_key_error(where: str, key: str, known: Sequence[str] | set[str], *,
     path = f"{where}.{key}" if where else key
     names = ", ".join(sorted(set(known))) or "none"
     return ConfigError(f"{prefix}{path}: {what} (known keys here: {names})")
+
+
+def read_text(path: str | Path, what: str, *,
+              error: Callable[[str], Exception] = ConfigError) -> str:
+    """The UTF-8 text of the file ``path``. A file that cannot be read, or is not UTF-8 text, is
+    an ``error`` (a :class:`~robcal.errors.ConfigError` unless told) naming the file and what it
+    was to be: ``cells/a.toml: cannot read the cell file: No such file or directory``,
+    ``x.json: not UTF-8 text (expected the calibration)``."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise error(f"{p}: cannot read {what}: {exc.strerror or exc}") from exc
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{p}: not UTF-8 text at byte {exc.start} (expected {what})") from None
+
+
+def read_toml(path: str | Path, what: str) -> tuple[dict[str, Any], str]:
+    """(the TOML document, its text) of the file ``path`` (:func:`read_text`); text that is not
+    TOML is a :class:`~robcal.errors.ConfigError` naming the file and tomllib's line and column."""
+    text = read_text(path, what)
+    return parse_toml(text, str(Path(path))), text
+
+
+def parse_toml(text: str, file: str) -> dict[str, Any]:
+    """The TOML document ``text`` (of ``file``); not TOML: a :class:`~robcal.errors.ConfigError`
+    naming the file and tomllib's line and column."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{file}: not valid TOML: {exc}") from exc
 
 
 class Reader:
