@@ -3,8 +3,10 @@
 ``driver = "geocom"`` in a config resolves to a lazily imported ``module:Class``; names never
 come from arbitrary dotted paths. Outside packages can add drivers through the entry-point
 groups ``robcal.trackers`` and ``robcal.robots``. Each driver class is built with
-``Class.from_options(options: dict, *, envelope=None, where="[tracker]")``, which must reject
-unknown keys with a :class:`~robcal.errors.ConfigError` naming ``where`` and the key.
+``Class.from_options(options: dict, *, envelope=None, where="[tracker]")`` (declared on
+:class:`~robcal.drivers.tracker.Tracker` and :class:`~robcal.drivers.robot.Robot`), which must
+reject unknown keys with a :class:`~robcal.errors.ConfigError` naming ``where`` and the key.
+The mock registry names the same devices; tests/test_registries.py keeps the two in step.
 
 Adding a driver is one line here (docs/architecture.md, "How to add a driver"): the CLI's
 ``--dialect`` / ``--driver`` choices and the mock registry (:mod:`robcal.mocks.serve`) read

@@ -19,7 +19,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -250,6 +250,17 @@ class Robot(Device[dict[str, str]]):
     capabilities: Capabilities
 
     device_kind = "robot"
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
+                     where: str = "[robot]") -> Self:
+        """Build (not connect) the driver from its option table (``[robot.options]``) and the
+        safety envelope every move is checked against: an unknown key or a bad value is a
+        :class:`~robcal.errors.ConfigError` naming ``where`` and the key
+        (:func:`robcal.drivers.options.options_from_table`). The registry
+        (:func:`robcal.drivers.registry.open_robot`) builds every robot this way; each registered
+        driver implements it."""
+        raise NotImplementedError(f"{cls.__name__} is not built from an option table")
 
     def __init__(self, envelope: SafetyEnvelope | None = None) -> None:
         super().__init__()

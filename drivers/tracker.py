@@ -14,6 +14,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -145,6 +146,15 @@ class Tracker(Device[TrackerIdentity]):
 
     dialect: str = "abstract"
     device_kind = "tracker"
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any], *, where: str = "[tracker]") -> Self:
+        """Build (not connect) the driver from its option table (``[tracker.options]``): an
+        unknown key or a bad value is a :class:`~robcal.errors.ConfigError` naming ``where`` and
+        the key (:func:`robcal.drivers.options.options_from_table`). The registry
+        (:func:`robcal.drivers.registry.open_tracker`) builds every tracker this way; each
+        registered driver implements it."""
+        raise NotImplementedError(f"{cls.__name__} is not built from an option table")
 
     @property
     def device_name(self) -> str:
