@@ -41,7 +41,7 @@ from robcal.solver.joint import JointFit, adjust_joint
 from robcal.solver.montecarlo import MonteCarloResult, run_monte_carlo
 from robcal.solver.noise import TrackerNoise
 from robcal.solver.rigid import METHODS, RigidFit, fit_rigid
-from robcal.solver.tcp import TcpEstimate, flange_arrays, tcp_distance_principle
+from robcal.solver.tcp import FlangePoses, TcpEstimate, flange_arrays, tcp_distance_principle
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
 from robcal.solver.verify import (
     CrossCheck,
@@ -93,7 +93,7 @@ class Measurements:
 
     @classmethod
     def from_poses(
-        cls, phases: Sequence[str], base_from_flange: Sequence[Pose] | ArrayLike, tracker_mm: ArrayLike
+        cls, phases: Sequence[str], base_from_flange: FlangePoses, tracker_mm: ArrayLike
     ) -> Measurements:
         r, t = flange_arrays(base_from_flange)
         m = np.zeros((r.shape[0], 4, 4))

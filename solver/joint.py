@@ -8,7 +8,6 @@ is over (δθ rad in {L}, t mm in {L}, p mm in {E}).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +21,7 @@ from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, snoop
 from robcal.solver.rigid import TransformFit, as_points, transform_fit_fields
-from robcal.solver.tcp import flange_arrays
+from robcal.solver.tcp import FlangePoses, flange_arrays
 
 
 @dataclass(frozen=True)
@@ -38,13 +37,13 @@ class JointFit(TransformFit):
                 "converged": self.converged}
 
 
-def joint_model(base_from_flange: Sequence[Pose] | ArrayLike) -> Model:
+def joint_model(base_from_flange: FlangePoses) -> Model:
     r_e, p_e = flange_arrays(base_from_flange)
     return Model(f=p_e, e=r_e)
 
 
 def adjust_joint(
-    base_from_flange: Sequence[Pose] | ArrayLike,
+    base_from_flange: FlangePoses,
     tracker_mm: ArrayLike,
     *,
     initial_tracker_from_base: ArrayLike | Pose,

@@ -23,12 +23,19 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
-from robcal.geometry import Pose
+from robcal.geometry import Pose, Poses
 from robcal.solver._arrays import FloatArray, readonly
 
+#: what the solver takes as the flange poses ``base_from_flange``: a :class:`~robcal.geometry.Poses`
+#: stack, a sequence of :class:`~robcal.geometry.Pose` or homogeneous matrices (n, 4, 4), mm
+FlangePoses = Poses | Sequence[Pose] | ArrayLike
 
-def flange_arrays(base_from_flange: Sequence[Pose] | ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """(rotations (n, 3, 3), positions (n, 3) mm) from Poses or an (n, 4, 4) array."""
+
+def flange_arrays(base_from_flange: FlangePoses) -> tuple[FloatArray, FloatArray]:
+    """(rotations (n, 3, 3), positions (n, 3) mm) of the flange poses: a ``Poses`` stack as it
+    is (validated when it was built), a sequence of ``Pose`` or an (n, 4, 4) array."""
+    if isinstance(base_from_flange, Poses):
+        return np.array(base_from_flange.rotation), np.array(base_from_flange.translation_mm)
     if isinstance(base_from_flange, Sequence) and base_from_flange and isinstance(base_from_flange[0], Pose):
         poses = [p for p in base_from_flange if isinstance(p, Pose)]
         if len(poses) != len(base_from_flange):
@@ -38,7 +45,8 @@ def flange_arrays(base_from_flange: Sequence[Pose] | ArrayLike) -> tuple[FloatAr
         return r, t
     m = np.asarray(base_from_flange, dtype=np.float64)
     if m.ndim != 3 or m.shape[1:] != (4, 4):
-        raise SolverError(f"base_from_flange: expected Poses or an (n, 4, 4) array, got shape {m.shape}")
+        raise SolverError("base_from_flange: expected Poses, a sequence of Pose or an (n, 4, 4) array, "
+                          f"got shape {m.shape}")
     r = m[:, :3, :3]
     if not np.all(np.isfinite(m)):
         raise SolverError("base_from_flange: non-finite entries")
@@ -84,7 +92,7 @@ class TcpEstimate:
 
 
 def tcp_distance_principle(
-    base_from_flange: Sequence[Pose] | ArrayLike,
+    base_from_flange: FlangePoses,
     tracker_mm: ArrayLike,
     tracker_rotation: ArrayLike,
     *,

@@ -351,3 +351,21 @@ def test_joint_fit_and_tcp_are_unbiased() -> None:
                       ("distance-principle TCP", np.array(tcp_devs))):
         z = dev.mean(axis=0) / (dev.std(axis=0, ddof=1) / np.sqrt(len(dev)))
         assert np.all(np.abs(z) < 3.5), (name, np.round(z, 2))
+
+
+def test_the_solver_takes_a_stack_of_poses() -> None:
+    """A ``Poses`` stack is what the solver computes on: the same TCP and the same measurements
+    as from the list of ``Pose`` or the (n, 4, 4) matrices, the truth recovered."""
+    from robcal.geometry import Poses
+
+    meas, _ = synthetic_run(1, sigma=0.0)
+    it = meas.indices("tcp")
+    matrices = meas.base_from_flange[it]
+    stack = Poses.from_matrix(matrices)
+    est = tcp_distance_principle(stack, meas.tracker_mm[it], TRUE_R.as_matrix())
+    np.testing.assert_allclose(est.tcp_mm, TRUE_TCP, atol=1e-8)
+    from_list = tcp_distance_principle(list(stack), meas.tracker_mm[it], TRUE_R.as_matrix())
+    assert np.array_equal(est.tcp_mm, from_list.tcp_mm)
+    again = Measurements.from_poses(list(meas.phases), Poses.from_matrix(meas.base_from_flange),
+                                    meas.tracker_mm)
+    assert np.array_equal(again.base_from_flange, meas.base_from_flange)
