@@ -31,14 +31,15 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.wo
 **Faults** (``cell.faults``, target "robot"; counted ones are consumed, windows last
 ``duration_s`` of simulated time): ``modbus_exception`` (the next request gets exception
 ``params.code``, default 04; ``params.when = "moving"`` only while a move runs;
-``params.after_moves = N``: only once more than N moves have begun, a place in the run that
-does not depend on the machine's speed as ``at_s`` does), ``modbus_busy`` (window: each
-request answered 06 with probability ``params.rate``, default 0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
-next request, or with ``when = "moving"`` the next one during a move, closes every client
-connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
-default the profile's ``error_unreachable``), ``program_stopped`` (window: the robot
-program does not run, so a register trigger is stored but never acknowledged). Options
-``latency_ms`` and ``busy_rate`` set the same behaviour for the whole session.
+``params.after_moves = N``: only once more than N moves have begun, a place in the run that does
+not depend on the machine's speed as ``at_s`` does), ``modbus_busy`` (window: each request
+answered 06 with probability ``params.rate``, default 0.5), ``modbus_latency`` (window:
+``params.ms`` added to every reply), ``modbus_drop`` (the next request, or with
+``when = "moving"`` the next one during a move, closes every client connection unanswered),
+``kinematics_error`` (the next move is rejected with ``params.code``, default the profile's
+``error_unreachable``), ``program_stopped`` (window: the robot program does not run, so a
+register trigger is stored but never acknowledged). Options ``latency_ms`` and ``busy_rate`` set
+the same behaviour for the whole session.
 
 More link and device faults (counted; with ``when = "moving"`` the first one waits for a
 request during a move, the rest follow whatever the arm does): ``modbus_reset`` (each request
