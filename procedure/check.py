@@ -11,8 +11,6 @@ to a history CSV, so drift shows over time. Nothing is refitted.
 from __future__ import annotations
 
 import csv
-import hashlib
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from robcal import __version__
-from robcal.errors import ConfigError, InputFileError
+from robcal.errors import ConfigError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.formats import write_json
 from robcal.procedure.steps import MeasuredPoint
@@ -33,66 +31,6 @@ EXIT_RECALIBRATE = 4
 
 HISTORY_HEADER = ["utc", "config", "calibration_sha256", "n_points", "rmse_mm", "max_error_mm",
                   "mean_dx_mm", "mean_dy_mm", "mean_dz_mm", "tolerance_mm", "passed"]
-
-
-def load_calibration(path: str | Path) -> dict[str, Any]:
-    """Read and validate a stored calibration (a robcal ``result.json``) before anything moves:
-    ``tracker_from_base`` a finite 4×4 rigid transform (orthonormal rotation, det +1, last row
-    0 0 0 1), ``tcp_mm`` three finite numbers. Each failure names the file and the key."""
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-        data = json.loads(raw.decode("utf-8"))
-    except OSError as exc:
-        raise InputFileError(f"{p}: cannot read the calibration: {exc.strerror or exc}") from exc
-    except UnicodeDecodeError:
-        raise InputFileError(f"{p}: not UTF-8 text: expected a robcal result.json") from None
-    except json.JSONDecodeError as exc:
-        raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
-    except RecursionError:
-        raise InputFileError(f"{p}: JSON nested too deeply: expected a robcal result.json") from None
-    if not isinstance(data, dict):
-        raise InputFileError(f"{p}: expected a JSON object (a robcal result.json), found "
-                             f"{type(data).__name__}")
-    for key in ("tracker_from_base", "tcp_mm"):
-        if key not in data:
-            raise InputFileError(f"{p}: no {key!r}: expected a robcal result.json")
-    m = _numbers(p, "tracker_from_base", data["tracker_from_base"], (4, 4))
-    tcp = _numbers(p, "tcp_mm", data["tcp_mm"], (3,))
-    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise InputFileError(f"{p}: tracker_from_base[3] must be [0, 0, 0, 1], found {m[3].tolist()}")
-    r = m[:3, :3]
-    dev = float(np.abs(r.T @ r - np.eye(3)).max())
-    if dev > RIGID_TOL or np.linalg.det(r) <= 0:
-        raise InputFileError(f"{p}: tracker_from_base: the rotation part is not a rotation "
-                             f"(|RᵀR − I| = {dev:.2g}, det {np.linalg.det(r):.6g}; expected "
-                             f"orthonormal within {RIGID_TOL:g}, det +1)")
-    data["tracker_from_base"], data["tcp_mm"] = m.tolist(), tcp.tolist()
-    data["_sha256"] = hashlib.sha256(raw).hexdigest()
-    data["_path"] = str(p)
-    return data
-
-
-#: How far from orthonormal a stored rotation may be (the JSON keeps 17 significant digits).
-RIGID_TOL = 1e-6
-
-
-def _numbers(p: Path, key: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a finite float array of ``shape``, or an error naming ``key[i][j]``."""
-    want = "×".join(map(str, shape))
-
-    def walk(v: Any, depth: int, where: str) -> None:
-        if depth == len(shape):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                raise InputFileError(f"{p}: {where}: expected a finite number, found {v!r:.40}")
-            return
-        if not isinstance(v, list) or len(v) != shape[depth]:
-            raise InputFileError(f"{p}: {where}: expected {want} numbers, found {v!r:.60}")
-        for i, item in enumerate(v):
-            walk(item, depth + 1, f"{where}[{i}]")
-
-    walk(value, 0, key)
-    return np.asarray(value, dtype=float)
 
 
 def calibration_identity(calibration: dict[str, Any]) -> dict[str, Any]:
@@ -169,8 +107,8 @@ def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[st
 
 def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],
              journal: Path | None = None) -> dict[str, Any]:
+    from robcal.procedure.generate import iso9283_poses
     from robcal.procedure.iso9283 import evaluate_iso9283
-    from robcal.procedure.plans import iso9283_poses
 
     all_points = points
     points = [p for p in points if p.phase in ("home", "verify")]
@@ -227,9 +165,8 @@ def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[
     and now, else assuming a fixed tracker (and saying so)."""
     from robcal.errors import RobcalError
     from robcal.procedure.drift import Frame, assess, reference_from_run
-    from robcal.procedure.iso9283 import tracker_noise
     from robcal.procedure.monuments import Location, locate_tracker, monuments_from_journal
-    from robcal.procedure.result import noise_model
+    from robcal.procedure.result import noise_model, tracker_noise
 
     noise = noise_model(cfg)
     then = now = None

@@ -17,8 +17,8 @@ import numpy as np
 
 from robcal.geometry import Pose, exp_so3
 from robcal.procedure.config import GenerateConfig, ProcedureConfig
+from robcal.procedure.generate import Target, axis_targets, generate_tcp_poses
 from robcal.procedure.information import information
-from robcal.procedure.plans import Target, axis_targets, generate_tcp_poses
 
 
 def predicted_sigmas(poses: list[Pose], tcp_mm: np.ndarray, sigma_mm: float) -> dict[str, float]:

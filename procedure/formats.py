@@ -5,12 +5,14 @@
 and the reader; the phases are the solver's (:data:`robcal.solver.calibrate.PHASES`). A pairs
 file (``robcal solve --pairs``) has :data:`PAIR_COLUMNS`. Reading is strict: bad input raises
 :class:`~robcal.errors.InputFileError` naming the file, the line and the column. JSON output goes
-through :func:`json_ready` (numpy to lists, NaN/inf to null).
+through :func:`json_ready` (numpy to lists, NaN/inf to null). A stored calibration (a
+``result.json``) is read back by :func:`load_calibration`, validated before anything moves.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import itertools
 import json
 import math
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import InputFileError
+from robcal.geometry import Pose
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver.calibrate import PHASES
 
@@ -240,3 +243,68 @@ def write_json(obj: Any, path: str | Path) -> Path:
     p = Path(path)
     p.write_text(dumps_json(obj) + "\n", encoding="utf-8")
     return p
+
+
+def kuka_frame(pose: Pose) -> dict[str, float]:
+    x, y, z, a, b, c = pose.to_kuka()
+    return {"x_mm": x, "y_mm": y, "z_mm": z, "a_deg": a, "b_deg": b, "c_deg": c}
+
+
+def load_calibration(path: str | Path) -> dict[str, Any]:
+    """Read and validate a stored calibration (a robcal ``result.json``) before anything moves:
+    ``tracker_from_base`` a finite 4×4 rigid transform (orthonormal rotation, det +1, last row
+    0 0 0 1), ``tcp_mm`` three finite numbers. Each failure names the file and the key."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+        data = json.loads(raw.decode("utf-8"))
+    except OSError as exc:
+        raise InputFileError(f"{p}: cannot read the calibration: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError:
+        raise InputFileError(f"{p}: not UTF-8 text: expected a robcal result.json") from None
+    except json.JSONDecodeError as exc:
+        raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
+    except RecursionError:
+        raise InputFileError(f"{p}: JSON nested too deeply: expected a robcal result.json") from None
+    if not isinstance(data, dict):
+        raise InputFileError(f"{p}: expected a JSON object (a robcal result.json), found "
+                             f"{type(data).__name__}")
+    for key in ("tracker_from_base", "tcp_mm"):
+        if key not in data:
+            raise InputFileError(f"{p}: no {key!r}: expected a robcal result.json")
+    m = _numbers(p, "tracker_from_base", data["tracker_from_base"], (4, 4))
+    tcp = _numbers(p, "tcp_mm", data["tcp_mm"], (3,))
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise InputFileError(f"{p}: tracker_from_base[3] must be [0, 0, 0, 1], found {m[3].tolist()}")
+    r = m[:3, :3]
+    dev = float(np.abs(r.T @ r - np.eye(3)).max())
+    if dev > RIGID_TOL or np.linalg.det(r) <= 0:
+        raise InputFileError(f"{p}: tracker_from_base: the rotation part is not a rotation "
+                             f"(|RᵀR − I| = {dev:.2g}, det {np.linalg.det(r):.6g}; expected "
+                             f"orthonormal within {RIGID_TOL:g}, det +1)")
+    data["tracker_from_base"], data["tcp_mm"] = m.tolist(), tcp.tolist()
+    data["_sha256"] = hashlib.sha256(raw).hexdigest()
+    data["_path"] = str(p)
+    return data
+
+
+#: How far from orthonormal a stored rotation may be (the JSON keeps 17 significant digits).
+RIGID_TOL = 1e-6
+
+
+def _numbers(p: Path, key: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a finite float array of ``shape``, or an error naming ``key[i][j]``."""
+    want = "×".join(map(str, shape))
+
+    def walk(v: Any, depth: int, where: str) -> None:
+        if depth == len(shape):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise InputFileError(f"{p}: {where}: expected a finite number, found {v!r:.40}")
+            return
+        if not isinstance(v, list) or len(v) != shape[depth]:
+            raise InputFileError(f"{p}: {where}: expected {want} numbers, found {v!r:.60}")
+        for i, item in enumerate(v):
+            walk(item, depth + 1, f"{where}[{i}]")
+
+    walk(value, 0, key)
+    return np.asarray(value, dtype=float)

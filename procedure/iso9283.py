@@ -25,25 +25,13 @@ import numpy as np
 
 from robcal.geometry import Pose
 from robcal.procedure.config import RunConfig
+from robcal.procedure.result import tracker_noise
 from robcal.procedure.steps import MeasuredPoint
-from robcal.solver import TrackerNoise
 
 # E[χ₃] + 3·sd(χ₃): the RP of isotropic Gaussian noise of σ = 1 per axis
 _CHI3_MEAN = 2.0 * math.sqrt(2.0 / math.pi)
 RP_PER_SIGMA = _CHI3_MEAN + 3.0 * math.sqrt(3.0 - _CHI3_MEAN ** 2)
 RESOLVE_FRACTION = 0.5
-
-
-def tracker_noise(cfg: RunConfig) -> TrackerNoise | None:
-    """The tracker's own noise from ``[solver.noise]`` (without the robot's repeatability)."""
-    n = cfg.solver.noise
-    if n is None:
-        return None
-    if n.sigma_mm is not None:
-        return TrackerNoise(isotropic_mm=n.sigma_mm)
-    if not (n.range_sigma_mm or n.angle_sigma_rad):
-        return None
-    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad)
 
 
 def evaluate_iso9283(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],

@@ -1,6 +1,6 @@
 """Poses for the kinematic identification: greedy A-optimal over every identified parameter.
 
-The TCP design (:func:`robcal.procedure.plans.generate_tcp_poses`) scores a pose set by the
+The TCP design (:func:`robcal.procedure.generate.generate_tcp_poses`) scores a pose set by the
 predicted TCP variance of the base + TCP fit. The identification's design scores it by the
 Bayesian A-criterion over *every* parameter the identification reports: base rotation (in
 mrad), base translation and TCP (mm) and the arm's error entries (in units of their prior σ):
@@ -35,6 +35,7 @@ from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import Kinematics, nominal
 from robcal.procedure.config import KinematicsConfig
+from robcal.procedure.generate import short_tour
 from robcal.solver.identify import analyse, design_jacobian, parameter_names, prior_sigmas
 from robcal.solver.uncertainty import ARCSEC_PER_RAD
 
@@ -240,11 +241,9 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
             "raise count, widen the region (or [safety].max_step_mm) or relax the target")
     # visit order: from the one nearest home, nearest neighbour next (short moves, like every
     # generated set; the pre-flight still checks each step against [safety].max_step_mm)
-    from robcal.procedure.plans import _short_tour
-
     picked = sorted((cands[i] for i in chosen),
                     key=lambda p: float(np.linalg.norm(p.translation_mm - home.translation_mm)))
-    return KinematicsDesign(_short_tour(picked), predicted, sigma_mm, needed, redundant)
+    return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant)
 
 
 __all__ = ["KinematicsDesign", "design_kinematics", "generate_kinematics_poses", "predicted_trace"]

@@ -24,7 +24,9 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.kinematics import nominal
+from robcal.procedure.compare import compare_with_truth
 from robcal.procedure.config import RunConfig
+from robcal.procedure.formats import kuka_frame
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import Calibration
 from robcal.solver.identify import Identification, identify, prior_sigmas
@@ -85,8 +87,8 @@ def model_data(ident: Identification) -> dict[str, Any]:
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                        noise: Any, *, design: Any = None) -> dict[str, Any]:
     """result.json's ``kinematics``: the identification, the model, the verification both ways,
-    and the pose design (``design``, the run's :class:`~robcal.procedure.kindesign.KinematicsDesign`;
-    made again from the config when not given, e.g. by ``robcal report``)."""
+    and the pose design (``design``, the run's :class:`~robcal.procedure.kindesign.KinematicsDesign`,
+    handed in by whoever resolved the targets; no ``design`` key without it)."""
     ident = identify_run(cfg, points, cal, noise)
     ver = verification(points, cal, ident)
     out = ident.as_dict() | {"identified_model": model_data(ident), "verification": ver}
@@ -97,15 +99,7 @@ def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibra
     if ver["points"]:
         s += (f"; verification RMSE {ver['identified']['rmse_mm']:.4f} mm with the identified "
               f"kinematics, {ver['base_tcp_only']['rmse_mm']:.4f} mm base + TCP only")
-    from robcal.procedure.plans import resolve_targets
-    from robcal.procedure.result import kuka_frame
-    from robcal.procedure.session import reach_filter
-
     out["tracker_from_base_kuka"] = kuka_frame(ident.tracker_from_base)
-    if design is None and cfg.procedure.kinematics is not None and cfg.procedure.kinematics.count > 0:
-        designs: dict[str, Any] = {}
-        resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
-        design = designs["kinematics"]
     if design is not None:
         out["design"] = design.as_dict() | {"summary": design.summary(cfg.procedure.kinematics)}
     out["summary"] = s
@@ -124,7 +118,6 @@ def truth_comparison(section: dict[str, Any], truth: Any, cal: Calibration,
     (``cal``) comparison with the drawn truth; the improvement factor divides the smaller of that
     fit's errors against either truth by the identification's against the re-expressed one.
     """
-    from robcal.procedure.result import compare_with_truth
     from robcal.solver.identify import reexpress
 
     red = [nm for nm, why in section["fixed"].items() if why == "redundant"]

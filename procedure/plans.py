@@ -14,16 +14,14 @@ Every measurement is followed by a checkpoint, so a resume restarts with a move.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator, Iterable
-from dataclasses import dataclass
+from collections.abc import Generator
 from typing import Any
 
 import numpy as np
 
-from robcal.errors import ConfigError
-from robcal.geometry import Pose, exp_so3
-from robcal.procedure.config import GenerateConfig, ProcedureConfig, RunConfig
-from robcal.procedure.information import information, tcp_variance_sum
+from robcal.geometry import Pose
+from robcal.procedure.config import ProcedureConfig, RunConfig
+from robcal.procedure.generate import Target, iso9283_poses
 from robcal.procedure.steps import (
     Checkpoint,
     Measure,
@@ -36,151 +34,6 @@ from robcal.procedure.steps import (
 )
 
 Plan = Generator[Step, Any, list[MeasuredPoint]]
-
-
-@dataclass(frozen=True)
-class Target:
-    phase: str
-    index: int
-    pose: Pose
-
-    @property
-    def label(self) -> str:
-        return f"{self.phase}[{self.index}]"
-
-
-def axis_targets(home: Pose, distance_mm: float) -> list[Target]:
-    """Home and the three axis-move end points (+X, +Y, +Z of the base frame, orientation held)."""
-    out = [Target("home", 0, home)]
-    for i, axis in enumerate("xyz"):
-        d = np.zeros(3)
-        d[i] = distance_mm
-        out.append(Target(axis, 0, Pose(home.rotation, home.translation_mm + d)))
-    return out
-
-
-def generate_positions(gen: GenerateConfig, orientation: np.ndarray, *, phase: str,
-                       accept: Callable[[Pose], bool] | None = None,
-                       candidates: int = 150) -> list[Pose]:
-    """Spread ``gen.count`` positions over the region (farthest-point selection among seeded
-    random candidates), flange orientation ``orientation`` tilted by up to ``gen.tilt_deg``."""
-    rng = np.random.default_rng(gen.seed)
-    lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
-    cands: list[Pose] = []
-    tries = 0
-    while len(cands) < candidates and tries < candidates * 20:
-        tries += 1
-        p = lo + rng.random(3) * (hi - lo)
-        r = orientation @ _tilt(rng, gen.tilt_deg)
-        pose = Pose(r, p)
-        if accept is None or accept(pose):
-            cands.append(pose)
-    if len(cands) < gen.count:
-        raise ConfigError(f"[procedure].{phase}_generate: only {len(cands)} reachable candidate "
-                          f"poses found in the region, {gen.count} asked")
-    pts = np.array([c.translation_mm for c in cands])
-    chosen = [int(np.argmin(np.linalg.norm(pts - (lo + hi) / 2, axis=1)))]
-    dmin = np.linalg.norm(pts - pts[chosen[0]], axis=1)
-    while len(chosen) < gen.count:
-        k = int(np.argmax(dmin))
-        chosen.append(k)
-        dmin = np.minimum(dmin, np.linalg.norm(pts - pts[k], axis=1))
-    return _short_tour([cands[k] for k in chosen])
-
-
-def _short_tour(poses: list[Pose]) -> list[Pose]:
-    """Visit order: nearest neighbour from the first (the one nearest the region's centre), so
-    consecutive moves stay short."""
-    left = list(range(1, len(poses)))
-    order = [0]
-    while left:
-        here = poses[order[-1]].translation_mm
-        k = min(left, key=lambda j: float(np.linalg.norm(poses[j].translation_mm - here)))
-        left.remove(k)
-        order.append(k)
-    return [poses[k] for k in order]
-
-
-def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    if max_deg <= 0:
-        return np.eye(3)
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    return exp_so3(axis * np.radians(max_deg) * np.sqrt(rng.random()))
-
-
-def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
-                       accept: Callable[[Pose], bool] | None = None,
-                       common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
-                       candidates: int = 300) -> list[Pose]:
-    """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
-    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the
-    flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
-    ``common`` poses measured anyway (home and axis moves)."""
-    rng = np.random.default_rng(gen.seed)
-    lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
-    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
-    cands: list[Pose] = []
-    tries = 0
-    while len(cands) < candidates and tries < candidates * 20:
-        tries += 1
-        spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(gen.spin_deg)])
-        pose = Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
-        if accept is None or accept(pose):
-            cands.append(pose)
-    if len(cands) < max(gen.count, 3):
-        raise ConfigError(f"[procedure].tcp_generate: only {len(cands)} reachable candidate poses "
-                          f"found, {gen.count} asked")
-    base = information(common, tcp)
-    each = [information([c], tcp) for c in cands]
-    chosen: list[int] = []
-    h = base.copy()
-    while len(chosen) < gen.count:
-        # regularised until the set determines everything, then the true A-criterion
-        reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)
-        scores = [np.inf if k in chosen else tcp_variance_sum(h + each[k] + reg)
-                  for k in range(len(cands))]
-        k = int(np.argmin(scores))
-        chosen.append(k)
-        h = h + each[k]
-    return [cands[k] for k in chosen]
-
-
-def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
-                    designs: dict[str, Any] | None = None) -> dict[str, list[Target]]:
-    """All targets of the procedure by phase, generated ones included (deterministic).
-    ``designs`` receives the identification's pose design (``"kinematics"``) when there is one."""
-    axes = axis_targets(proc.home, proc.axis_distance_mm)
-    tcp = list(proc.tcp_poses) or generate_tcp_poses(
-        proc.tcp_generate, proc.home, accept=accept,  # type: ignore[arg-type]
-        common=[t.pose for t in axes])
-    if proc.sample_poses:
-        sample = list(proc.sample_poses)
-    else:
-        sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
-                                    phase="sample", accept=accept)
-    if proc.kinematics is not None and proc.kinematics.count > 0:
-        # the identification's poses, measured after the sample points (procedure/kindesign.py)
-        from robcal.procedure.kindesign import design_kinematics
-
-        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
-                               common=[t.pose for t in axes] + list(tcp) + sample)
-        sample = sample + kd.poses
-        if designs is not None:
-            designs["kinematics"] = kd
-    if proc.verify_poses:
-        verify = list(proc.verify_poses)
-    elif proc.verify_generate is not None:
-        verify = generate_positions(proc.verify_generate, proc.home.rotation, phase="verify",
-                                    accept=accept)
-    else:
-        verify = []
-    return {
-        "axis": axes,
-        "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],
-        "sample": [Target("sample", i, p) for i, p in enumerate(sample)],
-        "verify": [Target("verify", i, p) for i, p in enumerate(verify)],
-    }
 
 
 def measure_at(target: Target, proc: ProcedureConfig, speed_mm_s: float) -> Plan:
@@ -293,21 +146,6 @@ def monument_plan(cfg: RunConfig, aim: dict[str, np.ndarray] | None) -> Plan:
 def check_targets(targets: dict[str, list[Target]]) -> dict[str, list[Target]]:
     """The targets of a recalibration check: home and the verification points."""
     return {"axis": targets["axis"][:1], "tcp": [], "sample": [], "verify": targets["verify"]}
-
-
-def iso9283_poses(cfg: RunConfig) -> list[Pose]:
-    """The ISO 9283 test poses P1…P5 (flange poses, base frame): P1 the cube's centre, P2…P5 on
-    the diagonal plane through the cube's ±X edges (C1-C2-C7-C8), each 10 % of the cube's
-    diagonal from its corner, i.e. c + 0.8·h·(±1, ±1, ±1) with the Y and Z signs equal:
-    P2 (+,+,+), P3 (−,+,+), P4 (−,−,−), P5 (+,−,−); the orientation of P1 throughout."""
-    iso = cfg.check.iso9283
-    if iso is None:
-        return []
-    centre = iso.centre or cfg.procedure.home
-    h = iso.cube_side_mm / 2.0
-    c = centre.translation_mm
-    signs = [(1, 1, 1), (-1, 1, 1), (-1, -1, -1), (1, -1, -1)]
-    return [centre] + [Pose(centre.rotation, c + 0.8 * h * np.array(sg, dtype=float)) for sg in signs]
 
 
 def iso9283_plan(cfg: RunConfig) -> Plan:

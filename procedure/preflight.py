@@ -25,9 +25,9 @@ import numpy as np
 from robcal.drivers.path_limits import PathLimiter
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
-from robcal.kinematics import nominal
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Plan
+from robcal.procedure.reach import kinematics_of
 from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
 from robcal.solver.tcp import tcp_distance_principle
 
@@ -97,16 +97,6 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
             raise ConfigError(f"the pre-flight cannot check a {type(step).__name__} step "
                               f"({step!r}): it does not know what it does")
     raise ConfigError(f"the plan did not end within {max_steps} steps")
-
-
-def kinematics_of(model: str | None) -> Any:
-    """The nominal kinematic model named by ``[robot].model`` (None when not given)."""
-    if model is None:
-        return None
-    try:
-        return nominal(model)
-    except (KeyError, ValueError) as exc:
-        raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
 
 
 def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:

@@ -11,17 +11,32 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
-from robcal.geometry import Pose, log_so3
+from robcal.geometry import Pose
 from robcal.procedure.budget import KinematicPrior, describe, kinematic_budget, self_check
+from robcal.procedure.compare import truth_comparison
 from robcal.procedure.config import RunConfig
-from robcal.procedure.formats import write_json, write_measurements_csv
+from robcal.procedure.formats import kuka_frame, write_json, write_measurements_csv
 from robcal.procedure.journal import read_journal
+from robcal.procedure.reach import reach_filter
 from robcal.procedure.report import write_report
 from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.targets import resolve_targets
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+
+
+def tracker_noise(cfg: RunConfig) -> TrackerNoise | None:
+    """The tracker's own noise from ``[solver.noise]`` (without the robot's repeatability)."""
+    n = cfg.solver.noise
+    if n is None:
+        return None
+    if n.sigma_mm is not None:
+        return TrackerNoise(isotropic_mm=n.sigma_mm)
+    if not (n.range_sigma_mm or n.angle_sigma_rad):
+        return None
+    return TrackerNoise(range_mm=n.range_sigma_mm, angle_rad=n.angle_sigma_rad)
 
 
 def noise_model(cfg: RunConfig, reading_sigma_mm: float = 0.0) -> TrackerNoise | None:
@@ -65,11 +80,6 @@ def solve_points(cfg: RunConfig, points: list[MeasuredPoint],
         lever = float(np.linalg.norm(fit(reading_sigma_mm(devices, 0.0), 0).tcp_mm))
         return fit(reading_sigma_mm(devices, lever), cfg.solver.monte_carlo)
     return fit(reading_sigma_mm(devices, 0.0), cfg.solver.monte_carlo)
-
-
-def kuka_frame(pose: Pose) -> dict[str, float]:
-    x, y, z, a, b, c = pose.to_kuka()
-    return {"x_mm": x, "y_mm": y, "z_mm": z, "a_deg": a, "b_deg": b, "c_deg": c}
 
 
 def controller_frames(cal: Calibration) -> dict[str, str]:
@@ -118,18 +128,21 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
     res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading))
-    if cfg.procedure.kinematics is not None:
+    kin = cfg.procedure.kinematics
+    if targets is None and (cfg.procedure.tcp_generate is not None or (kin is not None and kin.count > 0)):
+        # not handed the run's targets (e.g. robcal report): resolve them again (deterministic)
+        designs = {}
+        targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
+    if kin is not None:
         from robcal.procedure.kinematics import kinematics_section
 
         res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
                                                design=(designs or {}).get("kinematics"))
     if cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design import compare_with_paper
-        from robcal.procedure.plans import resolve_targets
-        from robcal.procedure.session import reach_filter
 
         accept = reach_filter(cfg)
-        sample = (targets or resolve_targets(cfg.procedure, accept=accept))["sample"]
+        sample = targets["sample"]  # type: ignore[index]
         # the number of poses needed does not depend on σ (isotropic design), only the σ quoted
         cmp = compare_with_paper(cfg.procedure, cfg.procedure.tcp_generate, sample,
                                  sigma_mm=0.02, tcp_guess_mm=cal.tcp_mm, accept=accept)
@@ -219,45 +232,6 @@ def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
     return out
 
 
-def truth_comparison(cal: Calibration, truth_tracker_from_base: Pose,
-                     truth_tcp_mm: np.ndarray, covariance: Any = None,
-                     region_d2_95: float | None = None) -> dict[str, Any]:
-    """Estimate − truth, and whether the truth lies in the reported 95 % region: d² ≤
-    ``region_d2_95`` (the result's own threshold; χ²₉(0.95) when not given)."""
-    return compare_with_truth(cal.tracker_from_base, cal.tcp_mm, truth_tracker_from_base, truth_tcp_mm,
-                              cal.covariance if covariance is None else covariance, region_d2_95)
-
-
-def compare_with_truth(tracker_from_base: Any, tcp_mm: Any, truth_tracker_from_base: Pose, truth_tcp_mm: Any,
-                       covariance: Any, region_d2_95: float | None = None) -> dict[str, Any]:
-    """:func:`truth_comparison` of any estimate (a 4×4 ``tracker_from_base`` and a TCP) with its
-    9×9 covariance (δθ rad tracker frame, translation mm, TCP mm)."""
-    m = np.asarray(tracker_from_base, dtype=float)
-    d_theta = log_so3(truth_tracker_from_base.rotation @ m[:3, :3].T)  # R_true = exp([δθ]×) R̂
-    d_t = truth_tracker_from_base.translation_mm - m[:3, 3]
-    d_p = np.asarray(truth_tcp_mm, dtype=float) - np.asarray(tcp_mm, dtype=float)
-    e = np.concatenate([d_theta, d_t, d_p])
-    cov = np.asarray(covariance, dtype=float)
-    d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
-    d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
-    thr9 = float(chi2_dist.ppf(0.95, 9)) if region_d2_95 is None else float(region_d2_95)
-    # the 6-dof region with the same widening (F(6, ν) against F(9, ν) through the same ν)
-    thr6 = float(chi2_dist.ppf(0.95, 6)) * thr9 / float(chi2_dist.ppf(0.95, 9))
-    return {
-        "base_error_mm": float(np.linalg.norm(d_t)),
-        "base_error_arcsec": float(np.linalg.norm(d_theta) * ARCSEC_PER_RAD),
-        "base_error_xyz_mm": d_t.tolist(),
-        "base_error_rot_arcsec": (d_theta * ARCSEC_PER_RAD).tolist(),
-        "tcp_error_mm": float(np.linalg.norm(d_p)),
-        "tcp_error_xyz_mm": d_p.tolist(),
-        "mahalanobis_d2": d2,
-        "region_d2_95": thr9,
-        "truth_inside_95": bool(d2 <= thr9),
-        "base_mahalanobis_d2": d2_base,
-        "base_truth_inside_95": bool(d2_base <= thr6),
-    }
-
-
 def dry_run_comparison(truth: Any, *, wall_time_s: float | None = None) -> Any:
     """The ``extra`` of :func:`finish_run` for a simulated cell: result.json's ``dry_run``, the
     estimate against ``truth`` (``tracker_from_base``, ``tcp_mm``; with ``robot_nominal`` and
@@ -298,7 +272,6 @@ def cell_section(cfg: RunConfig, out: Path, cal: Calibration, res: dict[str, Any
     """With ``[cell.monuments]``: the tracker located from the monuments this run measured, and
     ``cell_from_base`` (the robot base in the cell frame) with its covariance from both fits."""
     from robcal.errors import RobcalError
-    from robcal.procedure.iso9283 import tracker_noise
     from robcal.procedure.monuments import cell_from_base, locate_tracker, monuments_from_journal
 
     measured = monuments_from_journal(out / "journal.jsonl") if (out / "journal.jsonl").exists() else {}

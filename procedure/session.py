@@ -9,27 +9,25 @@ different devices, replays the journal up to its last checkpoint and continues l
 
 from __future__ import annotations
 
-import functools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, SafetyError, UnreachableError
-from robcal.geometry import Pose
+from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.monuments import monument_handler
-from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
-from robcal.procedure.preflight import kinematics_of, path_limiter, preflight
+from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration
+from robcal.procedure.preflight import path_limiter, preflight
+from robcal.procedure.reach import reach_filter
 from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
 from robcal.procedure.steps import MeasuredPoint, MeasureFixed
+from robcal.procedure.targets import resolve_targets
 
 log = logging.getLogger(__name__)
 
@@ -116,45 +114,6 @@ SESSION_KEYS = frozenset({"url", "listen", "peer", "address", "port", "start_pos
 
 def _identity(ident: Any) -> dict[str, Any]:
     return {k: v for k, v in dict(ident or {}).items() if k not in SESSION_KEYS}
-
-
-def reach_filter(cfg: RunConfig) -> Callable[[Pose], bool]:
-    """For generated poses: inside the safety box and, with a ``[robot].model``, reachable by
-    the nominal arm (IK from home) within the joint limits."""
-    model = cfg.robot.model
-    if model is not None:
-        kinematics_of(model)  # an unknown model is refused here, as before
-    lo, hi = np.asarray(cfg.safety.box_min_mm), np.asarray(cfg.safety.box_max_mm)
-
-    def accept(pose: Pose) -> bool:
-        p = pose.translation_mm
-        if not (np.all(p >= lo) and np.all(p <= hi)):
-            return False
-        if model is None:
-            return True
-        return _reachable_from_home(model, pose.matrix.tobytes())
-
-    return accept
-
-
-@functools.lru_cache(maxsize=4)
-def _nominal_arm(model: str) -> Any:
-    return kinematics_of(model)
-
-
-@functools.lru_cache(maxsize=1 << 16)
-def _reachable_from_home(model: str, base_from_flange: bytes) -> bool:
-    """Whether the nominal arm ``model`` reaches the flange pose (4×4 float64 bytes) by IK from
-    home. A pure function of its arguments, cached: a plan's poses are generated from seeds, so
-    the same candidates are screened again whenever the plan is resolved (the run, its result's
-    design section, the pre-flight)."""
-    kin = _nominal_arm(model)
-    m = np.frombuffer(base_from_flange, dtype=np.float64).reshape(4, 4)
-    try:
-        kin.ik(Pose(m[:3, :3], m[:3, 3]), kin.home_joints_rad)
-    except UnreachableError:
-        return False
-    return True
 
 
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,

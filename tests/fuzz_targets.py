@@ -242,7 +242,7 @@ _DRIFT_LOG = (b"utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean
 
 
 def calibration(data: bytes) -> object:
-    from robcal.procedure.check import load_calibration
+    from robcal.procedure.formats import load_calibration
 
     return load_calibration(_file("result.json", data))
 

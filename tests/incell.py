@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 
 from robcal.mocks.serve import build_cell
-from robcal.procedure.plans import resolve_targets
-from robcal.procedure.session import reach_filter
+from robcal.procedure.reach import reach_filter
 from robcal.procedure.steps import MeasuredPoint, pose_to_json
+from robcal.procedure.targets import resolve_targets
 
 
 def measure_in_cell(cfg: Any) -> tuple[list[MeasuredPoint], Any]:

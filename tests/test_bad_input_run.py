@@ -69,7 +69,8 @@ def test_check_refuses_a_broken_calibration_before_anything_moves(
 
 
 def test_check_warns_about_a_calibration_from_another_configuration(tmp_path: Path) -> None:
-    from robcal.procedure.check import calibration_warnings, load_calibration
+    from robcal.procedure.check import calibration_warnings
+    from robcal.procedure.formats import load_calibration
 
     cfg = load_config(SMALL)
     same = load_calibration(calibration(tmp_path, provenance={"config_sha256": cfg.sha256}))

@@ -15,8 +15,9 @@ import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.check import calibration_warnings, finish_check, load_calibration
+from robcal.procedure.check import calibration_warnings, finish_check
 from robcal.procedure.config import load_config
+from robcal.procedure.formats import load_calibration
 from robcal.procedure.result import finish_run
 from robcal.procedure.session import execute
 

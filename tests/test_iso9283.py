@@ -13,8 +13,8 @@ from procedure_fakes import FakeRobot, FakeTracker
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
 from robcal.procedure.config import load_config, parse_config
+from robcal.procedure.generate import iso9283_poses
 from robcal.procedure.iso9283 import RP_PER_SIGMA, evaluate_iso9283
-from robcal.procedure.plans import iso9283_poses
 from robcal.procedure.steps import MeasuredPoint
 
 DATA = Path(__file__).parent / "procedure_data"
@@ -89,7 +89,8 @@ def test_config_is_checked(tmp_path):
 
 
 def test_a_check_runs_the_iso_cycles_and_reports_ap_rp(tmp_path):
-    from robcal.procedure.check import check_summary_lines, finish_check, load_calibration
+    from robcal.procedure.check import check_summary_lines, finish_check
+    from robcal.procedure.formats import load_calibration
     from robcal.procedure.result import finish_run
     from robcal.procedure.session import execute
 

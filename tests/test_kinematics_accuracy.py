@@ -43,7 +43,7 @@ def _measure(seed: int | None = None, **kinematics):
 
 
 def _drawn(cal, truth) -> dict:
-    from robcal.procedure.result import truth_comparison as base_tcp_truth
+    from robcal.procedure.compare import truth_comparison as base_tcp_truth
 
     return base_tcp_truth(cal, truth.tracker_from_base, truth.tcp_mm)
 

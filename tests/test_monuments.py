@@ -13,8 +13,9 @@ from procedure_fakes import TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.check import finish_check, load_calibration
+from robcal.procedure.check import finish_check
 from robcal.procedure.config import load_config
+from robcal.procedure.formats import load_calibration
 from robcal.procedure.monuments import locate_tracker, propagate
 from robcal.procedure.result import finish_run
 from robcal.procedure.session import execute

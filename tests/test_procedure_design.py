@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from robcal.procedure.config import GenerateConfig, load_config
 from robcal.procedure.design import compare_with_paper, paper_tcp_set, predicted_sigmas
-from robcal.procedure.plans import axis_targets, generate_tcp_poses, resolve_targets
+from robcal.procedure.generate import axis_targets, generate_tcp_poses
+from robcal.procedure.targets import resolve_targets
 
 DATA = Path(__file__).parent / "procedure_data"
 

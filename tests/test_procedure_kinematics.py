@@ -15,9 +15,9 @@ from incell import measure_in_cell
 from robcal.errors import ConfigError
 from robcal.procedure.config import load_config, parse_config
 from robcal.procedure.kinematics import kinematics_section
-from robcal.procedure.plans import resolve_targets
+from robcal.procedure.reach import reach_filter
 from robcal.procedure.result import noise_model, solve_points
-from robcal.procedure.session import reach_filter
+from robcal.procedure.targets import resolve_targets
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_kinematics_dryrun.toml"
 

@@ -13,9 +13,10 @@ from robcal.errors import SafetyError
 from robcal.geometry import Pose
 from robcal.procedure import session
 from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.plans import full_calibration, resolve_targets
+from robcal.procedure.plans import full_calibration
 from robcal.procedure.preflight import preflight, simulate
 from robcal.procedure.steps import Measure, Move
+from robcal.procedure.targets import resolve_targets
 
 DATA = Path(__file__).parent / "procedure_data"
 

@@ -12,9 +12,9 @@ from procedure_fakes import FakeRobot, FakeTracker
 from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.config import load_config, parse_config
 from robcal.procedure.journal import read_journal
-from robcal.procedure.plans import resolve_targets
 from robcal.procedure.runner import RunStopped
 from robcal.procedure.session import execute
+from robcal.procedure.targets import resolve_targets
 
 DATA = Path(__file__).parent / "procedure_data"
 N_POINTS = 4 + 6 + 5 + 6

@@ -30,9 +30,9 @@ from scipy.spatial.transform import Rotation
 
 from robcal.mocks.serve import build_cell
 from robcal.procedure.config import RunConfig, load_config, parse_config
-from robcal.procedure.plans import resolve_targets
 from robcal.procedure.result import headline_covariance, solve_points
 from robcal.procedure.steps import MeasuredPoint, pose_to_json
+from robcal.procedure.targets import resolve_targets
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_dryrun.toml"
 

@@ -292,11 +292,11 @@ def _check(args: argparse.Namespace) -> int:
         check_summary_json,
         check_summary_lines,
         finish_check,
-        load_calibration,
         refuse_foreign_calibration,
     )
     from robcal.procedure.config import load_config, refuse_placeholders
     from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
+    from robcal.procedure.formats import load_calibration
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
     from robcal.procedure.session import JOURNAL, execute
 
