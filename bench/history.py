@@ -35,7 +35,7 @@ def make(i: int, cell: str) -> dict:
 
 
 def _writer(url: str, cells: list[str], per_cell: int) -> None:
-    from robcal.procedure.history import History
+    from robcal.procedure.history.history import History
 
     with History(url) as db:
         for i in range(per_cell):
@@ -44,8 +44,8 @@ def _writer(url: str, cells: list[str], per_cell: int) -> None:
 
 
 def bench(url: str, n: int, writers: int, label: str) -> None:
-    from robcal.procedure.history import History, describe_url
-    from robcal.procedure.history_report import write_history_report
+    from robcal.procedure.history.history import History, describe_url
+    from robcal.procedure.history.history_report import write_history_report
 
     cells = [f"cell{k:02d}" for k in range(20)]
     per_cell = n // len(cells) // 2

@@ -69,7 +69,7 @@ EXAMPLE = ROOT / "configs" / "examples" / "example_measurements.csv"
 
 def _procedure_work(stop: threading.Event, folder: Path, counts: dict[str, int]) -> list[threading.Thread]:
     """Journal fsyncs, the solver and a report figure, each in a loop in this process."""
-    from robcal.procedure.journal import Journal
+    from robcal.procedure.setup.journal import Journal
 
     def journal() -> None:
         with Journal(folder / "journal.jsonl") as j:

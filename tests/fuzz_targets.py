@@ -189,13 +189,13 @@ def ur_rtde_packets(data: bytes) -> object:
 # ---- files ---------------------------------------------------------------------------------
 
 def journal(data: bytes) -> object:
-    from robcal.procedure.journal import read_journal
+    from robcal.procedure.setup.journal import read_journal
 
     return read_journal(_file("journal.jsonl", data))
 
 
 def run_config(data: bytes) -> object:
-    from robcal.procedure.config import load_config
+    from robcal.procedure.setup.config import load_config
 
     return load_config(_file("config.toml", data))
 
@@ -217,20 +217,20 @@ def cell_config(data: bytes) -> object:
 
 
 def csv_pairs(data: bytes) -> object:
-    from robcal.procedure.formats import read_pairs
+    from robcal.procedure.outputs.formats import read_pairs
 
     return read_pairs(str(_file("pairs.csv", data)))
 
 
 def csv_measurements(data: bytes) -> object:
-    from robcal.procedure.formats import read_measurements
+    from robcal.procedure.outputs.formats import read_measurements
 
     return read_measurements(str(_file("measurements.csv", data)))
 
 
 def csv_history(data: bytes) -> object:
     """A ``robcal check --history`` drift log, as ``robcal history --import-csv`` reads it."""
-    from robcal.procedure.history import records_from_csv
+    from robcal.procedure.history.history import records_from_csv
 
     return records_from_csv(_file("drift.csv", data))
 
@@ -242,14 +242,14 @@ _DRIFT_LOG = (b"utc,config,calibration_sha256,n_points,rmse_mm,max_error_mm,mean
 
 
 def calibration(data: bytes) -> object:
-    from robcal.procedure.formats import load_calibration
+    from robcal.procedure.outputs.formats import load_calibration
 
     return load_calibration(_file("result.json", data))
 
 
 def export_result(data: bytes) -> object:
     """``robcal export``'s strict reading of a result.json, then every format rendered."""
-    from robcal.procedure.exports import FORMATS, load_result, render
+    from robcal.procedure.outputs.exports import FORMATS, load_result, render
 
     res, sha, _ = load_result(_file("result.json", data))
     return [render(res, fmt, sha256=sha, force=True) for fmt in FORMATS]
@@ -263,7 +263,7 @@ def export_names(data: bytes) -> object:
 
     import defusedxml.ElementTree as DET
 
-    from robcal.procedure.exports import ExportOptions, render
+    from robcal.procedure.outputs.exports import ExportOptions, render
 
     base, _, flange = data.decode("utf-8", "replace").partition("\n")
     files = render(json.loads(_calibration_seed()), "ros",

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 
 from robcal.mocks.serve import build_cell
-from robcal.procedure.reach import reach_filter
-from robcal.procedure.steps import MeasuredPoint, pose_to_json
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.setup.steps import MeasuredPoint, pose_to_json
 
 
 def measure_in_cell(cfg: Any) -> tuple[list[MeasuredPoint], Any]:

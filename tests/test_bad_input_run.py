@@ -13,9 +13,9 @@ import pytest
 from procedure_fakes import FakeRobot, FakeTracker
 
 from robcal.cli import main
-from robcal.procedure.config import load_config
-from robcal.procedure.runner import RunStopped
-from robcal.procedure.session import execute
+from robcal.procedure.run.runner import RunStopped
+from robcal.procedure.run.session import execute
+from robcal.procedure.setup.config import load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).parent / "procedure_data"
@@ -69,8 +69,8 @@ def test_check_refuses_a_broken_calibration_before_anything_moves(
 
 
 def test_check_warns_about_a_calibration_from_another_configuration(tmp_path: Path) -> None:
-    from robcal.procedure.check import calibration_warnings
-    from robcal.procedure.formats import load_calibration
+    from robcal.procedure.check.check import calibration_warnings
+    from robcal.procedure.outputs.formats import load_calibration
 
     cfg = load_config(SMALL)
     same = load_calibration(calibration(tmp_path, provenance={"config_sha256": cfg.sha256}))
@@ -200,7 +200,7 @@ def test_stop_messages_name_the_command_that_resumes(tmp_path: Path) -> None:
 
 def test_report_on_a_dry_run_folder_keeps_the_truth_comparison(tmp_path: Path,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    from robcal.procedure.result import finish_run
+    from robcal.procedure.outputs.result import finish_run
 
     # the fake robot reports no real joints: no kinematic budget (the arm's errors) here
     text = SMALL.read_text()
@@ -266,7 +266,7 @@ def test_driver_option_and_preflight_errors_name_the_file_and_table(
 def test_a_fault_in_a_dry_run_carries_the_mock_devices_reason(tmp_path: Path) -> None:
     import time
 
-    from robcal.procedure.dryrun import explain_mock_stop, mock_stop_reasons
+    from robcal.procedure.run.dryrun import explain_mock_stop, mock_stop_reasons
 
     out = tmp_path / "run"
     journal(out, DATA / "minimal.toml")

@@ -14,7 +14,7 @@ import pytest
 
 from robcal.errors import DegenerateGeometryError
 from robcal.kinematics import nominal
-from robcal.procedure.budget import KinematicPrior, kinematic_budget
+from robcal.procedure.outputs.budget import KinematicPrior, kinematic_budget
 
 HOME = np.radians([0.0, -90.0, 90.0, 0.0, 45.0, 0.0])
 TCP = np.array([0.0, 0.0, 150.0])

@@ -1,4 +1,4 @@
-"""The budget's self-check (procedure/budget.py) on a linear model where the truth is known.
+"""The budget's self-check (procedure/outputs/budget.py) on a linear model where the truth is known.
 
 A fit of 9 parameters to 40 points; the residuals carry tracker noise with variance scale a
 and "kinematic" errors S ε, ε ~ N(0, b I), along 10 smooth patterns. The self-check must
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robcal.procedure.budget import KinematicBudget, self_check
+from robcal.procedure.outputs.budget import KinematicBudget, self_check
 
 pytestmark = pytest.mark.slow  # about 15 s of CPU
 

@@ -15,11 +15,11 @@ import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.check import calibration_warnings, finish_check
-from robcal.procedure.config import load_config
-from robcal.procedure.formats import load_calibration
-from robcal.procedure.result import finish_run
-from robcal.procedure.session import execute
+from robcal.procedure.check.check import calibration_warnings, finish_check
+from robcal.procedure.outputs.formats import load_calibration
+from robcal.procedure.outputs.result import finish_run
+from robcal.procedure.run.session import execute
+from robcal.procedure.setup.config import load_config
 
 DATA = Path(__file__).parent / "procedure_data"
 
@@ -112,7 +112,7 @@ def test_without_reference_measurements_the_prediction_is_used_and_said(tmp_path
 
 
 def test_check_json_and_history_carry_the_drift(tmp_path, calibrated):
-    from robcal.procedure.history import record_from_check
+    from robcal.procedure.history.history import record_from_check
 
     res = run_check(tmp_path, calibrated, seed=11, moved=shift(dy=0.2), name="h")
     path = tmp_path / "h11" / "check.json"
@@ -122,7 +122,7 @@ def test_check_json_and_history_carry_the_drift(tmp_path, calibrated):
 
 
 def test_summary_json_for_a_mes(tmp_path, calibrated):
-    from robcal.procedure.check import check_summary_json
+    from robcal.procedure.check.check import check_summary_json
 
     res = run_check(tmp_path, calibrated, seed=12, moved=shift(dx=0.8), name="j")
     js = check_summary_json(res, tmp_path / "j12" / "check.json", None)

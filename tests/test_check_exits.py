@@ -13,7 +13,7 @@ import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.cli import main
-from robcal.procedure import session
+from robcal.procedure.run import session
 
 DATA = Path(__file__).parent / "procedure_data"
 CFG = DATA / "minimal.toml"

@@ -18,8 +18,8 @@ import pytest
 from procedure_fakes import TRUE_TCP_MM, TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.cli import main
-from robcal.procedure import session
-from robcal.procedure.history import History
+from robcal.procedure.history.history import History
+from robcal.procedure.run import session
 
 HERE = Path(__file__).parent
 DATA = HERE / "procedure_data"
@@ -80,8 +80,8 @@ def test_two_checks_in_the_same_second_get_two_folders(tmp_path, fakes, capsys, 
 
 
 def test_default_run_folder_is_made_exclusively(tmp_path, monkeypatch):
-    from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import default_out_dir
+    from robcal.procedure.run.dryrun import default_out_dir
+    from robcal.procedure.setup.config import load_config
 
     monkeypatch.chdir(tmp_path)
     cfg = load_config(CFG)
@@ -128,7 +128,7 @@ _CHILD = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from procedure_fakes import FakeRobot
     from test_check_records import SignallingTracker
-    from robcal.procedure import session
+    from robcal.procedure.run import session
     from robcal.cli import main
 
     def build(cfg):
@@ -176,7 +176,7 @@ def test_a_bad_db_url_is_refused_before_any_motion(tmp_path, fakes, capsys, monk
 
 @pytest.mark.parametrize("form", ["plain", "sqlite:///abs", "sqlite:rel"])
 def test_the_sqlite_url_forms(tmp_path, monkeypatch, form):
-    from robcal.procedure.history import parse_url
+    from robcal.procedure.history.history import parse_url
 
     monkeypatch.chdir(tmp_path)
     url = {"plain": "h.sqlite", "sqlite:///abs": f"sqlite://{tmp_path}/h.sqlite",
@@ -199,7 +199,7 @@ def test_reading_the_history_never_creates_a_database(tmp_path, capsys):
 
 
 def test_a_password_in_the_query_string_is_redacted():
-    from robcal.procedure.history import describe_url
+    from robcal.procedure.history.history import describe_url
 
     assert "s3cret" not in describe_url("postgresql://u:s3cret@h/db")
     d = describe_url("postgresql://u@h/db?sslmode=require&password=s3cret")
@@ -251,7 +251,7 @@ ROOT = HERE.parent
 
 @pytest.mark.parametrize("how", ["provenance", "config file"])
 def test_a_calibration_of_another_robot_is_refused_before_motion(tmp_path, fakes, capsys, how):
-    from robcal.procedure.config import load_config
+    from robcal.procedure.setup.config import load_config
 
     if how == "provenance":  # what robcal writes into result.json now
         prov = {"robot": {"driver": "ur-rtde", "model": "ur5e"}, "cell": "UR5e cell"}
@@ -348,7 +348,7 @@ def test_import_csv_refuses_nan_inf_and_negatives(tmp_path, capsys, col, value):
 
 # ---- 7: the EWMA of identical checks, whole cell names, --csv uid and data ---------------------
 def test_ewma_of_identical_checks_has_no_limits_and_nothing_out_of_control():
-    from robcal.procedure.history import ewma
+    from robcal.procedure.history.history import ewma
 
     e = ewma([0.1234, 0.1234, 0.1234])
     assert e.out_of_control == [False, False, False]

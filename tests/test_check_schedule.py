@@ -43,7 +43,7 @@ def test_service_runs_a_valid_check_command():
     env = dict(x.split("=", 1) for x in shlex.split(svc["Service"]["Environment"].replace("%i", "cell3")))
     assert Path(env["ROBCAL_HISTORY_DB"]) == cell / "history.sqlite"
     # robcal run --out CELL/calibration records beside its folder: the same database
-    from robcal.procedure.history import DEFAULT_NAME
+    from robcal.procedure.history.history import DEFAULT_NAME
     assert cal.parent.parent / DEFAULT_NAME == Path(env["ROBCAL_HISTORY_DB"])
     # an RSI cell's real-time loop needs these (docs/kuka-rsi.md)
     assert svc["Service"]["LimitRTPRIO"] == "80" and svc["Service"]["LimitMEMLOCK"] == "infinity"

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config
+from robcal.procedure.setup.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -79,7 +79,7 @@ def refusal(path: Path) -> str:
     """Everything a dry-run checks before the first move: the configuration, the drivers'
     options, the mocks' tables."""
     from robcal.mocks.serve import start_all
-    from robcal.procedure.session import refuse_devices
+    from robcal.procedure.run.session import refuse_devices
 
     with pytest.raises(ConfigError) as exc:
         cfg = load_config(path)

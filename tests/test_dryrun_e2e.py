@@ -151,7 +151,7 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
         rows = list(csv.DictReader(fh))
     assert [row["passed"] for row in rows] == ["yes", "no"]
     # both checks are in the history database beside their folders, with provenance
-    from robcal.procedure.history import History
+    from robcal.procedure.history.history import History
 
     with History(str(tmp_path / "history.sqlite")) as db:
         recs = db.rows()

@@ -17,7 +17,7 @@ import pytest
 
 from robcal.cli import main
 from robcal.geometry import Pose
-from robcal.procedure.exports import ExportOptions, ExportRefused, render
+from robcal.procedure.outputs.exports import ExportOptions, ExportRefused, render
 
 NUM = r"(-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)"
 
@@ -259,8 +259,8 @@ def test_ros_by_hand():
 
 
 def test_same_kuka_and_ur_strings_as_result_json():
-    from robcal.procedure.exports import kuka_frame_literal, ur_pose_literal
-    from robcal.procedure.result import controller_frames
+    from robcal.procedure.outputs.exports import kuka_frame_literal, ur_pose_literal
+    from robcal.procedure.outputs.result import controller_frames
 
     class Cal:
         pose = HAND.inverse()
@@ -385,7 +385,7 @@ def test_ros_writer_quotes_every_value_even_unchecked_ones(tmp_path):
     bypassed the check cannot run a command or break the URDF."""
     import defusedxml.ElementTree as DET
 
-    from robcal.procedure.exports import WRITERS, ExportOptions, frames_of
+    from robcal.procedure.outputs.exports import WRITERS, ExportOptions, frames_of
 
     flange = 'fl "ange" <&> \'x\''
     files = WRITERS["ros"](frames_of(result_for(HAND)), ["prov"],
@@ -461,7 +461,7 @@ def test_exports_state_the_results_coverage_factor(fmt, where):
 
 
 def test_report_prints_k_to_two_decimals(tmp_path):
-    from robcal.procedure.report import write_report
+    from robcal.procedure.outputs.report import write_report
 
     res = _with_k(2.2276616965606144)
     v = res["verification"]

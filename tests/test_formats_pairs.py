@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from robcal.geometry import Pose
-from robcal.procedure.formats import (
+from robcal.procedure.outputs.formats import (
     MEASUREMENT_COLUMNS,
     dumps_json,
     read_measurements,
     read_pairs,
     write_measurements_csv,
 )
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver.calibrate import PHASES
 from robcal.solver.pairs import fit_pairs
 

@@ -73,7 +73,7 @@ def test_seeds_are_valid_inputs(name: str) -> None:
 
 def test_journal_torn_last_line_is_ignored_and_only_that(tmp_path) -> None:
     from robcal.errors import InputFileError
-    from robcal.procedure.journal import read_journal
+    from robcal.procedure.setup.journal import read_journal
 
     good = [{"type": "start", "config_path": "c.toml", "devices": {}},
             {"type": "step", "seq": 0, "step": {"kind": "note"}},

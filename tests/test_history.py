@@ -12,7 +12,7 @@ import pytest
 
 from robcal.cli import main
 from robcal.errors import ConfigError, InputFileError
-from robcal.procedure.history import (
+from robcal.procedure.history.history import (
     SCHEMA_VERSION,
     History,
     HistoryError,
@@ -157,7 +157,7 @@ def test_records_from_result_and_check(tmp_path):
 
 # ---- CSV import of today's drift log -----------------------------------------------------------
 def test_csv_drift_log_from_robcal_check_imports_once(tmp_path, db_url):
-    from robcal.procedure.check import append_history
+    from robcal.procedure.check.check import append_history
 
     log = tmp_path / "drift.csv"
     for i, (rmse, ok) in enumerate([(0.11, True), (0.62, False)]):
@@ -256,10 +256,10 @@ def test_unreachable_postgres_is_a_one_line_error(tmp_path, capsys):
 def test_a_check_stopped_by_a_robot_fault_is_in_the_history(tmp_path, db_url):
     from procedure_fakes import FakeRobot, FakeTracker
 
-    from robcal.procedure.config import load_config
-    from robcal.procedure.history import StopRecorder
-    from robcal.procedure.runner import RunStopped
-    from robcal.procedure.session import execute
+    from robcal.procedure.history.history import StopRecorder
+    from robcal.procedure.run.runner import RunStopped
+    from robcal.procedure.run.session import execute
+    from robcal.procedure.setup.config import load_config
 
     cfg = load_config(Path(__file__).parent / "procedure_data" / "minimal.toml")
     robot = FakeRobot(cfg.safety, fail_on_move=3)

@@ -20,7 +20,14 @@ library, the layer's own modules, and the root module ``robcal`` itself (it hold
                                    numpy, scipy, can, canopen, pymodbus, defusedxml
     robcal.procedure             → solver, geometry, kinematics, errors, tomlcheck and the
                                    driver interfaces (never a concrete driver, never mocks)
-                                   numpy, scipy, matplotlib, psycopg
+                                   numpy, scipy, matplotlib, psycopg; each of its rooms may
+                                   import that much and the rooms below it, never one above:
+      robcal.procedure.setup     → (no other room)
+      robcal.procedure.design    → setup
+      robcal.procedure.outputs   → setup, design
+      robcal.procedure.check     → setup, design, outputs
+      robcal.procedure.history   → setup, outputs
+      robcal.procedure.run       → setup, design, outputs
     robcal.commands              → every layer but robcal.cli                 numpy
     robcal.cli                   → every layer
     robcal.__main__              → robcal.cli
@@ -152,6 +159,18 @@ def _rule(layer: str, *robcal: str, third_party: Sequence[str] = (),
 
 
 NUMERIC = ("numpy", "scipy")
+#: what every module of robcal.procedure may import from outside it
+PROCEDURE_OUTSIDE = ("solver", "geometry", "kinematics", "errors", "tomlcheck")
+PROCEDURE_THIRD = (*NUMERIC, "matplotlib", "psycopg")
+#: the rooms of robcal.procedure and the rooms below each (docs/architecture.md "procedure/")
+PROCEDURE_ROOMS: dict[str, tuple[str, ...]] = {
+    "setup": (),
+    "design": ("setup",),
+    "outputs": ("setup", "design"),
+    "check": ("setup", "design", "outputs"),
+    "history": ("setup", "outputs"),
+    "run": ("setup", "design", "outputs"),
+}
 RULES: tuple[Rule, ...] = (
     _rule("robcal"),
     _rule("robcal.errors"),
@@ -165,8 +184,10 @@ RULES: tuple[Rule, ...] = (
                        "rtde_control", "rtde_receive", "dashboard_client"]),
     _rule("robcal.mocks", "geometry", "kinematics", "errors", "tomlcheck", "net",
           third_party=[*NUMERIC, "can", "canopen", "pymodbus", "defusedxml"]),
-    _rule("robcal.procedure", "solver", "geometry", "kinematics", "errors", "tomlcheck",
-          modules=DRIVER_INTERFACES, third_party=[*NUMERIC, "matplotlib", "psycopg"]),
+    _rule("robcal.procedure", *PROCEDURE_OUTSIDE, modules=DRIVER_INTERFACES, third_party=PROCEDURE_THIRD),
+    *(_rule(f"robcal.procedure.{room}", *PROCEDURE_OUTSIDE, *(f"procedure.{r}" for r in below),
+            modules=DRIVER_INTERFACES, third_party=PROCEDURE_THIRD)
+      for room, below in PROCEDURE_ROOMS.items()),
     _rule("robcal.commands", "errors", "tomlcheck", "net", "geometry", "kinematics", "solver",
           "drivers", "mocks", "procedure", third_party=["numpy"]),
     _rule("robcal.cli", "errors", "tomlcheck", "net", "geometry", "kinematics", "solver",
@@ -337,8 +358,8 @@ SYNTHETIC = {
                       "from typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n"
                       "    from robcal.drivers.robot import Robot\n",
                       4, "robcal.drivers.robot"),  # a TYPE_CHECKING import
-    "robcal.drivers": ("robcal.drivers.fake", "from ..procedure import session\n",
-                       1, "robcal.procedure.session"),  # a relative import
+    "robcal.drivers": ("robcal.drivers.fake", "from ..procedure.run import session\n",
+                       1, "robcal.procedure.run.session"),  # a relative import
     "robcal.mocks": ("robcal.mocks.fake", 'codec = __import__("robcal.drivers.geocom.codec")\n',
                      1, "robcal.drivers.geocom.codec"),  # __import__ with a literal
     "robcal.procedure": ("robcal.procedure.fake",
@@ -346,10 +367,33 @@ SYNTHETIC = {
                          "from robcal.drivers import registry\n"
                          "from robcal.drivers.t2sa import T2saTracker\n",
                          3, "robcal.drivers.t2sa"),  # a concrete driver beside two interfaces
+    # each room of robcal.procedure refuses a room above it (or beside it)
+    "robcal.procedure.setup": ("robcal.procedure.setup.fake",
+                               "def lazy():\n"
+                               "    from robcal.procedure.design.targets import resolve_targets\n",
+                               2, "robcal.procedure.design.targets"),
+    "robcal.procedure.design": ("robcal.procedure.design.fake",
+                                "from robcal.procedure.setup import config\n"
+                                "from ..outputs.result import noise_model\n",
+                                2, "robcal.procedure.outputs.result"),
+    "robcal.procedure.outputs": ("robcal.procedure.outputs.fake",
+                                 "from ..design import reach\nfrom robcal.procedure.run import session\n",
+                                 2, "robcal.procedure.run.session"),
+    "robcal.procedure.check": ("robcal.procedure.check.fake",
+                               "from robcal.procedure.outputs.result import noise_model\n"
+                               "from robcal.procedure.run.plans import check_plan\n",
+                               2, "robcal.procedure.run.plans"),
+    "robcal.procedure.history": ("robcal.procedure.history.fake",
+                                 "from robcal.procedure.check.check import append_history\n",
+                                 1, "robcal.procedure.check.check"),
+    "robcal.procedure.run": ("robcal.procedure.run.fake",
+                             "from robcal.procedure.outputs.result import finish_run\n"
+                             "from robcal.procedure.history import history\n",
+                             2, "robcal.procedure.history.history"),
     "robcal.commands": ("robcal.commands.fake", "from robcal.cli import main\n", 1, "robcal.cli"),
     "robcal.cli": ("robcal.cli", "import argparse\nimport numpy\n", 2, "numpy"),
-    "robcal.__main__": ("robcal.__main__", "from robcal.procedure import session\n",
-                        1, "robcal.procedure.session"),
+    "robcal.__main__": ("robcal.__main__", "from robcal.procedure.run import session\n",
+                        1, "robcal.procedure.run.session"),
 }
 
 
@@ -392,16 +436,17 @@ def test_allowed_imports_pass_the_checker() -> None:
     text = ("from __future__ import annotations\nimport json\nimport numpy as np\n"
             "from robcal import __version__\nfrom robcal.drivers.robot import Robot\n"
             "from robcal.drivers import registry, tracker\nfrom robcal.solver import tcp\n"
-            "from . import steps\nfrom .journal import Journal\n"
+            "from ..setup import steps\nfrom ..setup.journal import Journal\nfrom . import plans\n"
+            "from robcal.procedure.design.targets import resolve_targets\n"
             'import importlib\nimportlib.import_module("robcal.geometry")\n')
-    assert check("robcal.procedure.fake", text, RULES) == []
+    assert check("robcal.procedure.run.fake", text, RULES) == []
     assert check("robcal.drivers.geocom.fake", "from ..t2sa import T2saTracker\n"
                  "from robcal.drivers.geocom import codec\n", RULES) == []
 
 
 def test_the_walker_reads_a_real_module() -> None:
-    found = {t for _, t in imports("robcal.procedure.session",
-                                   MODULES["robcal.procedure.session"].read_text("utf-8"))}
+    found = {t for _, t in imports("robcal.procedure.run.session",
+                                   MODULES["robcal.procedure.run.session"].read_text("utf-8"))}
     assert "robcal.drivers.registry" in found
 
 

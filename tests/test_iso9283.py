@@ -12,10 +12,10 @@ from procedure_fakes import FakeRobot, FakeTracker
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.generate import iso9283_poses
-from robcal.procedure.iso9283 import RP_PER_SIGMA, evaluate_iso9283
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.check.iso9283 import RP_PER_SIGMA, evaluate_iso9283
+from robcal.procedure.design.generate import iso9283_poses
+from robcal.procedure.setup.config import load_config, parse_config
+from robcal.procedure.setup.steps import MeasuredPoint
 
 DATA = Path(__file__).parent / "procedure_data"
 
@@ -89,10 +89,10 @@ def test_config_is_checked(tmp_path):
 
 
 def test_a_check_runs_the_iso_cycles_and_reports_ap_rp(tmp_path):
-    from robcal.procedure.check import check_summary_lines, finish_check
-    from robcal.procedure.formats import load_calibration
-    from robcal.procedure.result import finish_run
-    from robcal.procedure.session import execute
+    from robcal.procedure.check.check import check_summary_lines, finish_check
+    from robcal.procedure.outputs.formats import load_calibration
+    from robcal.procedure.outputs.result import finish_run
+    from robcal.procedure.run.session import execute
 
     cfg = config(tmp_path, "[check.iso9283]\ncycles = 4\ncube_side_mm = 200.0\n")
     robot = FakeRobot(cfg.safety)

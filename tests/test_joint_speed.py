@@ -16,11 +16,11 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import SafetyError
 from robcal.geometry import Pose, exp_so3, log_so3
 from robcal.kinematics import nominal
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.preflight import joint_speed_findings, path_limiter
-from robcal.procedure.reach import reach_filter
-from robcal.procedure.steps import Move
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run.preflight import joint_speed_findings, path_limiter
+from robcal.procedure.setup.config import load_config, parse_config
+from robcal.procedure.setup.steps import Move
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"

@@ -21,9 +21,9 @@ import pytest
 from incell import measure_in_cell
 from scipy import stats
 
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.kinematics import kinematics_section, truth_comparison
-from robcal.procedure.result import noise_model, solve_points
+from robcal.procedure.outputs.kinematics import kinematics_section, truth_comparison
+from robcal.procedure.outputs.result import noise_model, solve_points
+from robcal.procedure.setup.config import load_config, parse_config
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_kinematics_dryrun.toml"
 
@@ -43,7 +43,7 @@ def _measure(seed: int | None = None, **kinematics):
 
 
 def _drawn(cal, truth) -> dict:
-    from robcal.procedure.compare import truth_comparison as base_tcp_truth
+    from robcal.procedure.outputs.compare import truth_comparison as base_tcp_truth
 
     return base_tcp_truth(cal, truth.tracker_from_base, truth.tcp_mm)
 

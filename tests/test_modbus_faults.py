@@ -34,7 +34,7 @@ from robcal.errors import RobcalError, RobotFaultError
 from robcal.geometry import Pose
 from robcal.mocks.cell import Cell
 from robcal.mocks.modbus_server import ModbusRobotMock
-from robcal.procedure.runner import Runner, RunStopped
+from robcal.procedure.run.runner import Runner, RunStopped
 
 FAST = {"timeout_s": 0.2, "reconnect_s": 0.3, "stop_confirm_s": 1.0, "ack_timeout_s": 1.0}
 
@@ -108,7 +108,7 @@ FAULTS = {
 
 
 def resumable(robot: ModbusRobot, exc: BaseException) -> RunStopped:
-    """What the runner's guard (procedure/runner.py) makes of the error raised in a move."""
+    """What the runner's guard (procedure/run/runner.py) makes of the error raised in a move."""
     stub = types.SimpleNamespace(robot=robot, _interrupts=0, resume_hint="robcal run --resume R",
                                  emit=lambda rec: None)
     stub._safe_stop = lambda: Runner._safe_stop(stub)  # type: ignore[arg-type]

@@ -187,7 +187,7 @@ def test_parse_error_names_the_file() -> None:
 
 
 def test_shipped_modbus_configs_load() -> None:
-    from robcal.procedure.config import load_config, placeholders
+    from robcal.procedure.setup.config import load_config, placeholders
 
     root = Path(__file__).resolve().parents[1] / "configs"
     dry = load_config(root / "kr16_modbus_dryrun.toml")

@@ -22,11 +22,11 @@ import pytest
 
 from robcal.geometry import Pose, exp_so3, kuka_abc_deg_to_matrix, matrix_to_kuka_abc_deg
 from robcal.mocks.serve import build_cell
-from robcal.procedure.compare import truth_comparison
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.result import reading_sigma_mm, solve_points
-from robcal.procedure.steps import MeasuredPoint, pose_to_json
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.compare import truth_comparison
+from robcal.procedure.outputs.result import reading_sigma_mm, solve_points
+from robcal.procedure.setup.config import load_config, parse_config
+from robcal.procedure.setup.steps import MeasuredPoint, pose_to_json
 
 SMALL = Path(__file__).parent / "procedure_data" / "modbus_small.toml"
 Q_MM, Q_RAD = 0.05, 5e-4

@@ -13,12 +13,12 @@ from procedure_fakes import TRUE_TRACKER_FROM_BASE, FakeRobot, FakeTracker
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.check import finish_check
-from robcal.procedure.config import load_config
-from robcal.procedure.formats import load_calibration
-from robcal.procedure.monuments import locate_tracker, propagate
-from robcal.procedure.result import finish_run
-from robcal.procedure.session import execute
+from robcal.procedure.check.check import finish_check
+from robcal.procedure.outputs.formats import load_calibration
+from robcal.procedure.outputs.result import finish_run
+from robcal.procedure.run.session import execute
+from robcal.procedure.setup.config import load_config
+from robcal.procedure.setup.monuments import locate_tracker, propagate
 from robcal.solver import TrackerNoise
 
 DATA = Path(__file__).parent / "procedure_data"
@@ -109,7 +109,7 @@ def test_a_bumped_nest_is_named_and_left_out(tmp_path, calibrated):
 
 
 def test_three_nests_cannot_name_the_bumped_one():
-    from robcal.procedure.monuments import parse_monuments
+    from robcal.procedure.setup.monuments import parse_monuments
 
     three = {k: NESTS[k] for k in ("M1", "M2", "M3")}
     mc = parse_monuments({"monuments": three, "monument_sigma_mm": 0.005}, file="x.toml")
@@ -122,7 +122,7 @@ def test_three_nests_cannot_name_the_bumped_one():
 
 
 def test_location_recovers_the_placement_within_its_uncertainty():
-    from robcal.procedure.monuments import parse_monuments
+    from robcal.procedure.setup.monuments import parse_monuments
 
     mc = parse_monuments({"monuments": NESTS, "monument_sigma_mm": 0.0}, file="x.toml")
     inside = 0

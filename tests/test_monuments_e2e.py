@@ -111,7 +111,7 @@ def test_a_0p2_mm_base_move_is_found_with_the_tracker_set_up_anew(tmp_path, cali
 def test_exit_codes_of_an_unattended_check(tmp_path, calibration, capsys):
     """0 holds (above), 4 recalibrate, 3 a device fault (and the history says so), 2 bad input."""
     from robcal.cli import main
-    from robcal.procedure.history import History
+    from robcal.procedure.history.history import History
 
     # 3: the beam stays broken beyond the retries: the check stops, resumable, and is recorded
     p = config(tmp_path, "fault", placement=5)

@@ -11,8 +11,8 @@ import pytest
 from procedure_fakes import FakeRobot, FakeTracker
 
 from robcal.errors import ConfigError, SafetyError
-from robcal.procedure import session
-from robcal.procedure.config import load_config, parse_config
+from robcal.procedure.run import session
+from robcal.procedure.setup.config import load_config, parse_config
 
 DATA = Path(__file__).parent / "procedure_data"
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config, parse_config
+from robcal.procedure.setup.config import load_config, parse_config
 
 DATA = Path(__file__).parent / "procedure_data"
 

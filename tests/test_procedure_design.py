@@ -8,10 +8,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from robcal.procedure.config import GenerateConfig, load_config
-from robcal.procedure.design import compare_with_paper, paper_tcp_set, predicted_sigmas
-from robcal.procedure.generate import axis_targets, generate_tcp_poses
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.design import compare_with_paper, paper_tcp_set, predicted_sigmas
+from robcal.procedure.design.generate import axis_targets, generate_tcp_poses
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.setup.config import GenerateConfig, load_config
 
 DATA = Path(__file__).parent / "procedure_data"
 

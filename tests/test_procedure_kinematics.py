@@ -13,11 +13,11 @@ import pytest
 from incell import measure_in_cell
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.kinematics import kinematics_section
-from robcal.procedure.reach import reach_filter
-from robcal.procedure.result import noise_model, solve_points
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.kinematics import kinematics_section
+from robcal.procedure.outputs.result import noise_model, solve_points
+from robcal.procedure.setup.config import load_config, parse_config
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_kinematics_dryrun.toml"
 
@@ -85,7 +85,7 @@ def test_kinematics_threshold_must_be_positive() -> None:
 
 
 def test_report_shows_the_identification_and_both_verifications(run, tmp_path) -> None:
-    from robcal.procedure.report import write_report
+    from robcal.procedure.outputs.report import write_report
 
     cfg, points, cal, _truth = run
     k = kinematics_section(cfg, points, cal, noise_model(cfg))
@@ -100,7 +100,7 @@ def test_designed_poses_stay_in_the_envelope_and_inform_more_than_a_spread(run) 
     """The identification's design: every pose inside the box, reachable, flange axis within
     tilt_deg of home's; its A-criterion beats the 30 verification points spread over the volume
     (more poses, home orientation) added to the same common poses."""
-    from robcal.procedure.kindesign import generate_kinematics_poses, predicted_trace
+    from robcal.procedure.design.kindesign import generate_kinematics_poses, predicted_trace
 
     cfg = run[0]
     kin = cfg.procedure.kinematics

@@ -11,12 +11,12 @@ from procedure_fakes import FakeRobot, FakeTracker
 
 from robcal.errors import SafetyError
 from robcal.geometry import Pose
-from robcal.procedure import session
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.plans import full_calibration
-from robcal.procedure.preflight import preflight, simulate
-from robcal.procedure.steps import Measure, Move
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run import session
+from robcal.procedure.run.plans import full_calibration
+from robcal.procedure.run.preflight import preflight, simulate
+from robcal.procedure.setup.config import load_config, parse_config
+from robcal.procedure.setup.steps import Measure, Move
 
 DATA = Path(__file__).parent / "procedure_data"
 

@@ -10,11 +10,11 @@ import pytest
 from procedure_fakes import FakeRobot, FakeTracker
 
 from robcal.errors import ConfigError, SafetyError
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.journal import read_journal
-from robcal.procedure.runner import RunStopped
-from robcal.procedure.session import execute
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run.runner import RunStopped
+from robcal.procedure.run.session import execute
+from robcal.procedure.setup.config import load_config, parse_config
+from robcal.procedure.setup.journal import read_journal
 
 DATA = Path(__file__).parent / "procedure_data"
 N_POINTS = 4 + 6 + 5 + 6
@@ -225,7 +225,7 @@ def test_a_point_journaled_after_the_last_checkpoint_is_measured_again_on_resume
     assert np.linalg.norm(out.points[9].tracker_mm - full.points[9].tracker_mm) < 12 * tracker.sigma_mm
     assert tracker2.calls >= 1
     # on disk: the step was journaled twice, and the run's points use the later reading
-    from robcal.procedure.result import points_from_journal
+    from robcal.procedure.outputs.result import points_from_journal
 
     again = points_from_journal(path)
     np.testing.assert_array_equal(again[9].tracker_mm, out.points[9].tracker_mm)

@@ -12,12 +12,12 @@ from typing import Any
 import pytest
 from procedure_fakes import FakeRobot, FakeTracker
 
-from robcal.procedure.config import load_config
-from robcal.procedure.journal import Journal
-from robcal.procedure.plans import full_calibration
-from robcal.procedure.runner import Progress, Runner, RunStopped
-from robcal.procedure.steps import Note
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run.plans import full_calibration
+from robcal.procedure.run.runner import Progress, Runner, RunStopped
+from robcal.procedure.setup.config import load_config
+from robcal.procedure.setup.journal import Journal
+from robcal.procedure.setup.steps import Note
 
 DATA = Path(__file__).parent / "procedure_data"
 N_POINTS = 4 + 6 + 5 + 6

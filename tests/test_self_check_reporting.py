@@ -11,9 +11,9 @@ import pytest
 from scipy import stats
 from test_uncertainty_coverage import _config, _simulate
 
-from robcal.procedure.report import _self_check_html
-from robcal.procedure.result import headline_covariance, solve_points
-from robcal.procedure.summary import summary_lines
+from robcal.procedure.outputs.report import _self_check_html
+from robcal.procedure.outputs.result import headline_covariance, solve_points
+from robcal.procedure.outputs.summary import summary_lines
 
 
 def _headline(robot: dict[str, float], seed: int) -> dict:

@@ -19,8 +19,8 @@ from robcal.drivers.robot import Capabilities, check_tolerance
 from robcal.errors import ConfigError
 from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
 from robcal.mocks.cell import Cell
-from robcal.procedure.config import load_config
-from robcal.procedure.session import build_devices, check_settle_tolerances
+from robcal.procedure.run.session import build_devices, check_settle_tolerances
+from robcal.procedure.setup.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 _channels = itertools.count()

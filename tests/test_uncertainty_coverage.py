@@ -29,10 +29,10 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from robcal.mocks.serve import build_cell
-from robcal.procedure.config import RunConfig, load_config, parse_config
-from robcal.procedure.result import headline_covariance, solve_points
-from robcal.procedure.steps import MeasuredPoint, pose_to_json
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.result import headline_covariance, solve_points
+from robcal.procedure.setup.config import RunConfig, load_config, parse_config
+from robcal.procedure.setup.steps import MeasuredPoint, pose_to_json
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_dryrun.toml"
 

@@ -1,5 +1,5 @@
 """``robcal export RUN_DIR --format kuka|ur|abb|fanuc|ros``: the calibration in a controller's
-own format (procedure/exports.py, docs/exports.md)."""
+own format (procedure/outputs/exports.py, docs/exports.md)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 
 
 def register(sub: Any, mock_sub: Any) -> None:
-    from robcal.procedure.exports import FORMATS
+    from robcal.procedure.outputs.exports import FORMATS
 
     p = sub.add_parser("export", help="write the calibration in a controller's format",
                        description="Write the base frame (the tracker or cell frame in the robot base) "
@@ -38,9 +38,9 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from robcal.procedure.exports import ExportOptions, export, load_result, verification_state
+    from robcal.procedure.outputs.exports import ExportOptions, export, load_result, verification_state
 
-    # ranges and ROS names are checked by render() (procedure/exports.py: check_options)
+    # ranges and ROS names are checked by render() (procedure/outputs/exports.py: check_options)
     opts = ExportOptions(base_number=args.base_number, tool_number=args.tool_number,
                          fanuc_pr=args.fanuc_pr, base_link=args.base_link, flange_link=args.flange_link)
     ok, text = verification_state(load_result(args.run_dir)[0])

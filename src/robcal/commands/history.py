@@ -1,4 +1,4 @@
-"""``robcal history``: the calibration and check history of one or many cells (procedure/history.py,
+"""``robcal history``: the calibration and check history of one or many cells (procedure/history/history.py,
 docs/check.md)."""
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def refuse_bad_db(args: argparse.Namespace, out: Any) -> None:
     for a URL that could never work."""
     from pathlib import Path
 
-    from robcal.procedure.history import check_url, default_url
+    from robcal.procedure.history.history import check_url, default_url
 
     if getattr(args, "no_db", False):
         return
@@ -42,7 +42,7 @@ def refuse_bad_db(args: argparse.Namespace, out: Any) -> None:
 def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> str | None:
     """After a run or check: store its outcome (a database problem is a warning: the files are
     written). Returns the message (printed unless ``quiet``; a warning always goes to stderr)."""
-    from robcal.procedure.history import default_url, record_quietly
+    from robcal.procedure.history.history import default_url, record_quietly
 
     if getattr(args, "no_db", False):
         return None
@@ -54,7 +54,7 @@ def record(args: argparse.Namespace, run_dir: Any, *, quiet: bool = False) -> st
 
 def stop_recorders(args: argparse.Namespace, kind: str, cell: str, run_dir: Any) -> list[Any]:
     """The runner subscriber that records a stopped run or check (none with --no-db)."""
-    from robcal.procedure.history import StopRecorder, default_url
+    from robcal.procedure.history.history import StopRecorder, default_url
 
     if getattr(args, "no_db", False):
         return []
@@ -84,7 +84,7 @@ def register(sub: Any, mock_sub: Any) -> None:
 
 
 def _history(args: argparse.Namespace) -> int:
-    from robcal.procedure.history import (
+    from robcal.procedure.history.history import (
         History,
         default_url,
         describe_url,
@@ -111,7 +111,7 @@ def _history(args: argparse.Namespace) -> int:
     with History(url, readonly=True) as db:  # a reader never creates or writes the database
         rows = db.rows(cell=args.cell, since=since, kind=args.kind)
     if args.report:
-        from robcal.procedure.history_report import write_history_report
+        from robcal.procedure.history.history_report import write_history_report
 
         path = write_history_report(rows, args.report, title=args.cell or "")
         print(f"report: {path} ({len(rows)} records)")

@@ -32,7 +32,7 @@ def register(sub: Any, mock_sub: Any) -> None:
 def _serve(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
     from robcal.mocks.serve import start_all
-    from robcal.procedure.config import load_config
+    from robcal.procedure.setup.config import load_config
 
     cfg = load_config(args.config)
     if cfg.mock is None:

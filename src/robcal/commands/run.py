@@ -16,7 +16,7 @@ from robcal.errors import RobcalError
 def terminable(func: Any) -> Any:
     """While a run, dry-run or check command runs, SIGTERM arrives in the main thread as an
     interrupt (:class:`robcal.errors.Terminated`, exit 143) instead of ending the process with no
-    cleanup: the runner then stops the robot and journals the stop like Ctrl-C (procedure/runner.py),
+    cleanup: the runner then stops the robot and journals the stop like Ctrl-C (procedure/run/runner.py),
     and outside the runner the mocks and the folder of a refused command are cleaned up."""
     import functools
 
@@ -82,7 +82,7 @@ def refuse_simulated_monuments(cfg: Any) -> None:
 
 def _config_for_resume(run_dir: str) -> str:
     from robcal.errors import ConfigError, InputFileError
-    from robcal.procedure.journal import read_journal
+    from robcal.procedure.setup.journal import read_journal
 
     j = Path(run_dir) / "journal.jsonl"
     if not j.exists():
@@ -96,12 +96,12 @@ def _config_for_resume(run_dir: str) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
-    from robcal.procedure.config import load_config, refuse_placeholders
-    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal
-    from robcal.procedure.journal import refuse_foreign_resume, resume_command
-    from robcal.procedure.result import finish_run
-    from robcal.procedure.session import JOURNAL, execute
-    from robcal.procedure.summary import summary_lines
+    from robcal.procedure.outputs.result import finish_run
+    from robcal.procedure.outputs.summary import summary_lines
+    from robcal.procedure.run.dryrun import default_out_dir, leave_nothing_on_refusal
+    from robcal.procedure.run.session import JOURNAL, execute
+    from robcal.procedure.setup.config import load_config, refuse_placeholders
+    from robcal.procedure.setup.journal import refuse_foreign_resume, resume_command
 
     if args.resume:
         config = args.config or _config_for_resume(args.resume)
@@ -138,10 +138,10 @@ def _cell_truth(cfg: Any) -> Any:
 
 def _dry_run(args: argparse.Namespace) -> int:
     from robcal.errors import ConfigError
-    from robcal.procedure.config import load_config
-    from robcal.procedure.dryrun import default_out_dir, dry_run, leave_nothing_on_refusal
-    from robcal.procedure.journal import refuse_foreign_resume
-    from robcal.procedure.session import JOURNAL
+    from robcal.procedure.run.dryrun import default_out_dir, dry_run, leave_nothing_on_refusal
+    from robcal.procedure.run.session import JOURNAL
+    from robcal.procedure.setup.config import load_config
+    from robcal.procedure.setup.journal import refuse_foreign_resume
 
     cfg = load_config(args.config)
     refuse_simulated_monuments(cfg)
@@ -173,10 +173,10 @@ def register_report(sub: Any) -> None:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from robcal.procedure.config import load_config
-    from robcal.procedure.journal import read_journal
-    from robcal.procedure.result import finish_run, points_from_journal
-    from robcal.procedure.session import RunOutcome
+    from robcal.procedure.outputs.result import finish_run, points_from_journal
+    from robcal.procedure.run.session import RunOutcome
+    from robcal.procedure.setup.config import load_config
+    from robcal.procedure.setup.journal import read_journal
 
     run_dir = Path(args.run_dir)
     cfg = load_config(args.config or _config_for_resume(args.run_dir))
@@ -191,9 +191,9 @@ def _kept_dry_run(cfg: Any, state: Any, run_dir: Path) -> Any:
     """A re-solved dry-run keeps its comparison with the truth, against the new solve: the truth
     comes from the [mock] table of CONFIG, or else of the configuration the journal names; if
     neither has one, the earlier comparison is kept as it was (marked so)."""
-    from robcal.procedure.config import load_config
-    from robcal.procedure.journal import journal_kind
-    from robcal.procedure.result import dry_run_comparison
+    from robcal.procedure.outputs.result import dry_run_comparison
+    from robcal.procedure.setup.config import load_config
+    from robcal.procedure.setup.journal import journal_kind
 
     old: dict[str, Any] = {}
     with contextlib.suppress(OSError, ValueError):
@@ -237,7 +237,7 @@ def on_hardware(out: Path) -> Any:
     """A run on real devices stopped by a robot fault: say where the controller's own reason is
     and what the link statistics showed (the last ``link_stats`` of the journal)."""
     from robcal.errors import DeviceTimeoutError, RobotFaultError
-    from robcal.procedure.runner import RunStopped
+    from robcal.procedure.run.runner import RunStopped
 
     try:
         yield
@@ -274,8 +274,8 @@ def _last_link_stats(journal: Path) -> str:
 
 @contextlib.contextmanager
 def explained(out: Path, started: float) -> Any:
-    """A fault while the mocks ran carries the mock devices' own reason (procedure.dryrun)."""
-    from robcal.procedure.dryrun import explain_mock_stop
+    """A fault while the mocks ran carries the mock devices' own reason (robcal.procedure.run.dryrun)."""
+    from robcal.procedure.run.dryrun import explain_mock_stop
 
     try:
         yield
@@ -287,18 +287,18 @@ def _check(args: argparse.Namespace) -> int:
     import time
 
     from robcal.errors import ConfigError
-    from robcal.procedure.check import (
+    from robcal.procedure.check.check import (
         calibration_warnings,
         check_summary_json,
         check_summary_lines,
         finish_check,
         refuse_foreign_calibration,
     )
-    from robcal.procedure.config import load_config, refuse_placeholders
-    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
-    from robcal.procedure.formats import load_calibration
-    from robcal.procedure.journal import refuse_foreign_resume, resume_command
-    from robcal.procedure.session import JOURNAL, execute
+    from robcal.procedure.outputs.formats import load_calibration
+    from robcal.procedure.run.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
+    from robcal.procedure.run.session import JOURNAL, execute
+    from robcal.procedure.setup.config import load_config, refuse_placeholders
+    from robcal.procedure.setup.journal import refuse_foreign_resume, resume_command
 
     # everything is validated before the first connection or move
     cfg = load_config(args.config)

@@ -3,10 +3,10 @@
     robcal solve --pairs FILE.csv          robot_x,robot_y,robot_z,tracker_x,tracker_y,tracker_z
     robcal solve --measurements FILE.csv   phase,robot_x..z,robot_qw..qz,tracker_x..z
 
-Formats and output keys: docs/formats.md. The files are read by :mod:`robcal.procedure.formats`
+Formats and output keys: docs/formats.md. The files are read by :mod:`robcal.procedure.outputs.formats`
 (bad input raises InputFileError naming the file, the line and the column, which the CLI prints
 as one line), fitted by :func:`robcal.solver.pairs.fit_pairs` or
-:func:`robcal.solver.calibrate.calibrate`, and described by :mod:`robcal.procedure.summary`.
+:func:`robcal.solver.calibrate.calibrate`, and described by :mod:`robcal.procedure.outputs.summary`.
 """
 
 from __future__ import annotations
@@ -110,8 +110,8 @@ def _fail(path: str, exc: SolverError) -> InputFileError:
 
 
 def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
-    from robcal.procedure.formats import dumps_json, read_pairs
-    from robcal.procedure.summary import pairs_summary
+    from robcal.procedure.outputs.formats import dumps_json, read_pairs
+    from robcal.procedure.outputs.summary import pairs_summary
     from robcal.solver.pairs import fit_pairs
 
     robot, tracker, lines = read_pairs(args.pairs)
@@ -132,8 +132,8 @@ def _run_pairs(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
 
 
 def _run_measurements(args: argparse.Namespace, noise: Any, out: TextIO) -> int:
-    from robcal.procedure.formats import dumps_json, read_measurements
-    from robcal.procedure.summary import calibration_summary
+    from robcal.procedure.outputs.formats import dumps_json, read_measurements
+    from robcal.procedure.outputs.summary import calibration_summary
     from robcal.solver.calibrate import Measurements, calibrate
 
     m = read_measurements(args.measurements)

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from robcal.geometry import Pose
-from robcal.procedure.config import ProcedureConfig, RunConfig
-from robcal.procedure.generate import Target, iso9283_poses
-from robcal.procedure.steps import (
+from robcal.procedure.design.generate import Target, iso9283_poses
+from robcal.procedure.setup.config import ProcedureConfig, RunConfig
+from robcal.procedure.setup.steps import (
     Checkpoint,
     Measure,
     MeasuredPoint,
@@ -98,7 +98,7 @@ def _aim_for_calibration(cfg: RunConfig, points: list[MeasuredPoint]) -> dict[st
     """Where the nests are, from this run's points (a quick joint fit for base and TCP) and the
     layout's ``[cell].base_in_cell_approx``."""
     from robcal.errors import RobcalError
-    from robcal.procedure.monuments import approx_monuments_in_tracker
+    from robcal.procedure.setup.monuments import approx_monuments_in_tracker
     from robcal.solver.calibrate import Measurements, calibrate
 
     mc = cfg.cell
@@ -117,7 +117,7 @@ def aim_for_check(cfg: RunConfig, points: list[MeasuredPoint],
                   calibration: dict[str, Any] | None) -> dict[str, np.ndarray] | None:
     """Where the nests are for a check: this check's robot points through the stored TCP give the
     tracker's new place roughly; the stored ``cell_from_base`` gives the nests'."""
-    from robcal.procedure.monuments import approx_monuments_in_tracker
+    from robcal.procedure.setup.monuments import approx_monuments_in_tracker
 
     mc = cfg.cell
     stored = ((calibration or {}).get("cell_frame") or {}).get("cell_from_base")

@@ -19,9 +19,9 @@ import numpy as np
 
 from robcal import __version__
 from robcal.errors import ConfigError
-from robcal.procedure.config import RunConfig
-from robcal.procedure.formats import write_json
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.outputs.formats import write_json
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver.verify import verify
 
 # exit codes of `robcal check` (stable; docs/check.md): 0 the calibration holds, 4 recalibrate,
@@ -45,7 +45,7 @@ def calibration_identity(calibration: dict[str, Any]) -> dict[str, Any]:
              "source": f"{calibration['_path']} provenance"}
     if ident["driver"] is None and isinstance(prov.get("config_path"), str):
         from robcal.errors import RobcalError
-        from robcal.procedure.config import load_config
+        from robcal.procedure.setup.config import load_config
 
         try:
             made = load_config(prov["config_path"])
@@ -107,8 +107,8 @@ def calibration_warnings(cfg: RunConfig, calibration: dict[str, Any]) -> list[st
 
 def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],
              journal: Path | None = None) -> dict[str, Any]:
-    from robcal.procedure.generate import iso9283_poses
-    from robcal.procedure.iso9283 import evaluate_iso9283
+    from robcal.procedure.check.iso9283 import evaluate_iso9283
+    from robcal.procedure.design.generate import iso9283_poses
 
     all_points = points
     points = [p for p in points if p.phase in ("home", "verify")]
@@ -161,12 +161,12 @@ def evaluate(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str,
 def assess_drift(cfg: RunConfig, points: list[MeasuredPoint], calibration: dict[str, Any],
                  journal: Path | None = None) -> dict[str, Any]:
     """The change of the base (and TCP) since the calibration, with its significance
-    (procedure/drift.py): in the cell frame when the monuments located the tracker both then
+    (procedure/check/drift.py): in the cell frame when the monuments located the tracker both then
     and now, else assuming a fixed tracker (and saying so)."""
     from robcal.errors import RobcalError
-    from robcal.procedure.drift import Frame, assess, reference_from_run
-    from robcal.procedure.monuments import Location, locate_tracker, monuments_from_journal
-    from robcal.procedure.result import noise_model, tracker_noise
+    from robcal.procedure.check.drift import Frame, assess, reference_from_run
+    from robcal.procedure.outputs.result import noise_model, tracker_noise
+    from robcal.procedure.setup.monuments import Location, locate_tracker, monuments_from_journal
 
     noise = noise_model(cfg)
     then = now = None
@@ -236,7 +236,7 @@ def check_summary_lines(res: dict[str, Any]) -> list[str]:
         lines.append(f"drift: not assessed: {drift.get('reason')}")
     if drift.get("tracker"):
         lines.append(f"tracker: {drift['tracker']}")
-    from robcal.procedure.iso9283 import iso_lines
+    from robcal.procedure.check.iso9283 import iso_lines
 
     return lines + iso_lines(res.get("iso9283"))
 

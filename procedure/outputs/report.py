@@ -164,7 +164,7 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
                    f' 3D RMSE {v["rmse_mm"]:.4f} mm, max {v["max_error_mm"]:.4f} mm on {v["n_points"]} points'
                    f' ({tol_s})</p>')
     unc = result.get("uncertainty") or {}
-    from robcal.procedure.exports import coverage_factor
+    from robcal.procedure.outputs.exports import coverage_factor
 
     k_value = coverage_factor(result)
     k = "?" if k_value is None else f"{k_value:.2f}"  # the k the expanded figures were computed at

@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from robcal.geometry import Pose
-from robcal.procedure.config import RunConfig
-from robcal.procedure.result import tracker_noise
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.outputs.result import tracker_noise
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 
 # E[χ₃] + 3·sd(χ₃): the RP of isotropic Gaussian noise of σ = 1 per axis
 _CHI3_MEAN = 2.0 * math.sqrt(2.0 / math.pi)

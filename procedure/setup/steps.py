@@ -62,7 +62,7 @@ class MeasureFixed:
     near_tracker_mm: tuple[float, float, float] | None
     radius_mm: float = 50.0
     replays_response = True
-    moves_robot = False  # the pre-flight lets it through (procedure/preflight.py simulate)
+    moves_robot = False  # the pre-flight lets it through (procedure/run/preflight.py simulate)
 
     @property
     def label(self) -> str:

@@ -2,7 +2,7 @@
 
 ``execute`` is what ``robcal run`` and ``robcal dry-run`` share: it connects the configured
 drivers, identifies them, checks the plan before any motion, runs it through the
-:class:`~robcal.procedure.runner.Runner` (journaling every step), and writes the run's outputs.
+:class:`~robcal.procedure.run.runner.Runner` (journaling every step), and writes the run's outputs.
 A resume (``resume=True``) reads ``RUN_DIR/journal.jsonl``, refuses a changed configuration or
 different devices, replays the journal up to its last checkpoint and continues live.
 """
@@ -19,15 +19,15 @@ from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError
-from robcal.procedure.config import RunConfig
-from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
-from robcal.procedure.monuments import monument_handler
-from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.preflight import path_limiter, preflight
-from robcal.procedure.reach import reach_filter
-from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
-from robcal.procedure.steps import MeasuredPoint, MeasureFixed
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
+from robcal.procedure.run.preflight import path_limiter, preflight
+from robcal.procedure.run.runner import Progress, Runner, Subscriber, log_records
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
+from robcal.procedure.setup.monuments import monument_handler
+from robcal.procedure.setup.steps import MeasuredPoint, MeasureFixed
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +130,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     drivers at its mocks this way, while they start).
     ``resume_hint``: the command line that resumes this run, for the stop messages.
     ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
-    the history database's (:class:`robcal.procedure.history.StopRecorder`).
+    the history database's (:class:`robcal.procedure.history.history.StopRecorder`).
     ``calibration``: for a check, the stored result (its TCP and ``cell_from_base`` aim the
     tracker at the monuments).
     """

@@ -15,7 +15,7 @@ scale's own degrees of freedom. The propagation:
     δparams = G S ε,   G = (Jᵀ W J)⁻¹ Jᵀ W,   ε ~ N(0, I),
 
 with J the joint model's Jacobian over (δθ rad, t mm, p mm) at the estimate (the same model as
-:mod:`robcal.procedure.information`), W the fit's weights, and S the sensitivity of the tracker
+:mod:`robcal.procedure.design.information`), W the fit's weights, and S the sensitivity of the tracker
 points at the measured joint configurations to each geometric error parameter at its 1σ size
 (joint zero offsets, link-vector shifts, axis tilts: the error vector of
 :meth:`robcal.kinematics.Kinematics.with_errors`, each entry displaced alone). The kinematic

@@ -11,7 +11,7 @@ Record types (field ``type``):
 - ``link_stats``: the robot link's statistics at the end of a session (``Robot.link_stats()``;
   only from back-ends that keep them).
 
-The records are the runner's (:mod:`robcal.procedure.runner`): the journal is its first
+The records are the runner's (:mod:`robcal.procedure.run.runner`): the journal is its first
 subscriber and fsyncs each one before the runner goes on.
 
 A SIGKILL can leave the last line truncated; :func:`read_journal` ignores an incomplete last

@@ -39,10 +39,10 @@ import numpy as np
 from robcal.drivers.robot import Robot
 from robcal.drivers.tracker import Measurement, Tracker
 from robcal.errors import BeamBrokenError, ConfigError, NoTargetError, RobcalError, Terminated
-from robcal.procedure.config import RunConfig
-from robcal.procedure.journal import Journal, JournalState
-from robcal.procedure.plans import Plan
-from robcal.procedure.steps import (
+from robcal.procedure.run.plans import Plan
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.journal import Journal, JournalState
+from robcal.procedure.setup.steps import (
     Checkpoint,
     Measure,
     MeasuredPoint,

@@ -16,7 +16,7 @@ import numpy as np
 from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import nominal
-from robcal.procedure.config import RunConfig
+from robcal.procedure.setup.config import RunConfig
 
 
 def kinematics_of(model: str | None) -> Any:

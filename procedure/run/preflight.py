@@ -25,10 +25,10 @@ import numpy as np
 from robcal.drivers.path_limits import PathLimiter
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
-from robcal.procedure.config import RunConfig
-from robcal.procedure.plans import Plan
-from robcal.procedure.reach import kinematics_of
-from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+from robcal.procedure.design.reach import kinematics_of
+from robcal.procedure.run.plans import Plan
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md

@@ -97,10 +97,10 @@ def _point_sigma_mm(noise: NoiseConfig | None) -> float:
 @dataclass(frozen=True)
 class KinematicsConfig:
     """``[procedure.kinematics]``: identify the arm's geometric errors with the base and the TCP
-    from every measured pose (procedure/kinematics.py, solver/identify.py)."""
+    from every measured pose (procedure/outputs/kinematics.py, solver/identify.py)."""
 
     info_threshold: float = 10.0   # a parameter's information in prior units below this: fixed
-    #: extra poses chosen for the identification (procedure/kindesign.py), measured after the
+    #: extra poses chosen for the identification (procedure/design/kindesign.py), measured after the
     #: sample points; 0 identifies from the other phases' poses alone
     count: int = 24
     region_min_mm: tuple[float, float, float] | None = None   # default: the [safety] box
@@ -149,7 +149,7 @@ class NoiseConfig:
 
 @dataclass(frozen=True)
 class RobotErrorPrior:
-    """The robot's kinematic errors for the uncertainty budget (1σ; see procedure/budget.py)."""
+    """The robot's kinematic errors for the uncertainty budget (1σ; see procedure/outputs/budget.py)."""
 
     joint_offset_sigma_deg: float
     link_error_sigma_mm: float
@@ -197,7 +197,7 @@ class RunConfig:
     raw: dict[str, Any] = field(repr=False)
     sha256: str = ""
     check: CheckConfig = field(default_factory=CheckConfig)
-    cell: Any = None                # MonumentsConfig (procedure/monuments.py) from [cell], or None
+    cell: Any = None                # MonumentsConfig (procedure/setup/monuments.py) from [cell], or None
 
     def with_addresses(self, tracker_options: dict[str, Any],
                        robot_options: dict[str, Any]) -> RunConfig:
@@ -485,7 +485,7 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>",
     check = _check_config(top.sub("check"), conv)
     cell = None
     if top.has("cell"):
-        from robcal.procedure.monuments import parse_monuments
+        from robcal.procedure.setup.monuments import parse_monuments
 
         cell_table = top.raw("cell")
 

@@ -24,10 +24,10 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.kinematics import nominal
-from robcal.procedure.compare import compare_with_truth
-from robcal.procedure.config import RunConfig
-from robcal.procedure.formats import kuka_frame
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.outputs.compare import compare_with_truth
+from robcal.procedure.outputs.formats import kuka_frame
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import Calibration
 from robcal.solver.identify import Identification, identify, prior_sigmas
 
@@ -87,7 +87,7 @@ def model_data(ident: Identification) -> dict[str, Any]:
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                        noise: Any, *, design: Any = None) -> dict[str, Any]:
     """result.json's ``kinematics``: the identification, the model, the verification both ways,
-    and the pose design (``design``, the run's :class:`~robcal.procedure.kindesign.KinematicsDesign`,
+    and the pose design (``design``, the run's :class:`~robcal.procedure.design.kindesign.KinematicsDesign`,
     handed in by whoever resolved the targets; no ``design`` key without it)."""
     ident = identify_run(cfg, points, cal, noise)
     ver = verification(points, cal, ident)

@@ -1,6 +1,6 @@
 """Poses for the kinematic identification: greedy A-optimal over every identified parameter.
 
-The TCP design (:func:`robcal.procedure.generate.generate_tcp_poses`) scores a pose set by the
+The TCP design (:func:`robcal.procedure.design.generate.generate_tcp_poses`) scores a pose set by the
 predicted TCP variance of the base + TCP fit. The identification's design scores it by the
 Bayesian A-criterion over *every* parameter the identification reports: base rotation (in
 mrad), base translation and TCP (mm) and the arm's error entries (in units of their prior σ):
@@ -34,8 +34,8 @@ import numpy as np
 from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import Kinematics, nominal
-from robcal.procedure.config import KinematicsConfig
-from robcal.procedure.generate import short_tour
+from robcal.procedure.design.generate import short_tour
+from robcal.procedure.setup.config import KinematicsConfig
 from robcal.solver.identify import analyse, design_jacobian, parameter_names, prior_sigmas
 from robcal.solver.uncertainty import ARCSEC_PER_RAD
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from robcal.errors import InputFileError
 from robcal.geometry import Pose
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver.calibrate import PHASES
 
 PAIR_COLUMNS = ("robot_x", "robot_y", "robot_z", "tracker_x", "tracker_y", "tracker_z")

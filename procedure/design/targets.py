@@ -1,7 +1,7 @@
 """All targets of a procedure by phase: the configured poses, or the generated ones.
 
-:func:`resolve_targets` joins the generators (:mod:`robcal.procedure.generate`) and the
-identification's design (:mod:`robcal.procedure.kindesign`); it is deterministic, so whoever needs
+:func:`resolve_targets` joins the generators (:mod:`robcal.procedure.design.generate`) and the
+identification's design (:mod:`robcal.procedure.design.kindesign`); it is deterministic, so whoever needs
 the run's targets or its designs again resolves them again from the config.
 """
 
@@ -11,9 +11,9 @@ from collections.abc import Callable
 from typing import Any
 
 from robcal.geometry import Pose
-from robcal.procedure.config import ProcedureConfig
-from robcal.procedure.generate import Target, axis_targets, generate_positions, generate_tcp_poses
-from robcal.procedure.kindesign import design_kinematics
+from robcal.procedure.design.generate import Target, axis_targets, generate_positions, generate_tcp_poses
+from robcal.procedure.design.kindesign import design_kinematics
+from robcal.procedure.setup.config import ProcedureConfig
 
 
 def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
@@ -30,7 +30,7 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
         sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
                                     phase="sample", accept=accept)
     if proc.kinematics is not None and proc.kinematics.count > 0:
-        # the identification's poses, measured after the sample points (procedure/kindesign.py)
+        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
         kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
                                common=[t.pose for t in axes] + list(tcp) + sample)
         sample = sample + kd.poses

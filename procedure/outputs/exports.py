@@ -465,7 +465,7 @@ def load_result(path: str | Path) -> tuple[dict[str, Any], str, Path]:
     finite and rigid, ``tcp_mm`` three finite numbers, a stored ``base_from_tracker`` the inverse
     of ``tracker_from_base`` (1e-6), the verification's numbers numbers and ``passed`` a JSON
     boolean. Every refusal names the file and the key."""
-    from robcal.procedure.formats import load_calibration
+    from robcal.procedure.outputs.formats import load_calibration
 
     p = Path(path)
     if p.is_dir():

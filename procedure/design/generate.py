@@ -14,8 +14,8 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.config import GenerateConfig, RunConfig
-from robcal.procedure.information import information, tcp_variance_sum
+from robcal.procedure.design.information import information, tcp_variance_sum
+from robcal.procedure.setup.config import GenerateConfig, RunConfig
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ averaged in; with only 3 nests a bumped one shows as a failed χ² test but cann
 The calibration run measures the monuments too and stores ``cell_from_base`` (the robot base in
 the cell frame) with its covariance from both fits. A check locates the tracker again and
 compares the base in the cell frame: the tracker's new placement cancels, and both monument
-fits' uncertainty enters the drift test (procedure/drift.py).
+fits' uncertainty enters the drift test (procedure/check/drift.py).
 
 Covariances of a pose are over (δθ rad, δt mm), left perturbation ``R = exp([δθ]×) R̂``, in the
 pose's target frame; compositions propagate them by numerical differentiation (12 → 6).
@@ -250,7 +250,7 @@ def monument_handler(runner: Any) -> Any:
 
 def monuments_from_journal(journal_path: Any) -> dict[str, np.ndarray]:
     """The measured monuments of a run or check (tracker frame, mm), by name (the last wins)."""
-    from robcal.procedure.journal import read_journal
+    from robcal.procedure.setup.journal import read_journal
 
     out: dict[str, np.ndarray] = {}
     for rec in read_journal(journal_path).records:

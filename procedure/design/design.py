@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.config import GenerateConfig, ProcedureConfig
-from robcal.procedure.generate import Target, axis_targets, generate_tcp_poses
-from robcal.procedure.information import information
+from robcal.procedure.design.generate import Target, axis_targets, generate_tcp_poses
+from robcal.procedure.design.information import information
+from robcal.procedure.setup.config import GenerateConfig, ProcedureConfig
 
 
 def predicted_sigmas(poses: list[Pose], tcp_mm: np.ndarray, sigma_mm: float) -> dict[str, float]:

@@ -1,7 +1,7 @@
 """``robcal history --report FILE.html``: the trend of each cell drawn, self-contained.
 
 Per cell, over time: the checks' verification RMSE and maximum error against the tolerance with
-an EWMA control chart of the RMSE (:func:`robcal.procedure.history.ewma`), the change of the
+an EWMA control chart of the RMSE (:func:`robcal.procedure.history.history.ewma`), the change of the
 base and TCP since the calibration (where the checks measured it), and ISO 9283 AP/RP (where
 measured). Calibrations are drawn as vertical lines. Nothing is recomputed but the EWMA.
 """
@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from robcal import __version__
-from robcal.procedure.history import EWMA_L, EWMA_LAMBDA, ewma
-from robcal.procedure.report import fig_to_png, subplots
+from robcal.procedure.history.history import EWMA_L, EWMA_LAMBDA, ewma
+from robcal.procedure.outputs.report import fig_to_png, subplots
 
 
 def _t(utc: str) -> dt.datetime:

@@ -45,7 +45,7 @@ from scipy.stats import chi2
 
 from robcal.errors import InputFileError
 from robcal.geometry import Pose, skew
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
 
 ALPHA = 0.01

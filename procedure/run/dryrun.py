@@ -3,7 +3,7 @@
 ``robcal dry-run CONFIG`` starts ``robcal mock serve CONFIG --loopback`` as a separate process
 (the mocks share one simulated cell there), applies the driver option overrides it prints (each
 mock says how to point its driver at it: :mod:`robcal.mocks.serve`; nothing here knows a
-particular driver), runs :func:`robcal.procedure.session.execute`, and compares the result
+particular driver), runs :func:`robcal.procedure.run.session.execute`, and compares the result
 with the cell's truth. The caller rebuilds the truth from the config's ``[mock]`` table and
 seed (the cell is deterministic), never read through a device protocol. The mock process exits when
 its standard input closes, so a killed dry-run leaves no mock behind.
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from robcal.errors import ConfigError, RobcalError
-from robcal.procedure.config import RunConfig
+from robcal.procedure.setup.config import RunConfig
 
 MOCK_READY_TIMEOUT_S = 60.0
 
@@ -162,7 +162,7 @@ def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[R
     The drivers are built first (no connection): a config they refuse starts no mock."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    from robcal.procedure.session import refuse_devices
+    from robcal.procedure.run.session import refuse_devices
 
     refuse_devices(cfg)  # a bad driver config is refused before the mocks start
     Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -233,7 +233,7 @@ def explain_mock_stop(out_dir: str | Path, exc: RobcalError, since: float) -> Ro
     reasons = mock_stop_reasons(Path(out_dir) / "mocks.log", since=since)
     if not reasons:
         return exc
-    from robcal.procedure.journal import Journal
+    from robcal.procedure.setup.journal import Journal
 
     jpath = Path(out_dir) / "journal.jsonl"
     if jpath.exists():
@@ -255,13 +255,13 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
 
     Returns the report path and a few summary lines for the terminal.
     """
-    from robcal.procedure.result import dry_run_comparison, finish_run
-    from robcal.procedure.session import execute
-    from robcal.procedure.summary import summary_lines
+    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
+    from robcal.procedure.outputs.summary import summary_lines
+    from robcal.procedure.run.session import execute
 
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    from robcal.procedure.journal import resume_command
+    from robcal.procedure.setup.journal import resume_command
 
     truth = truth_of(cfg)
     t0 = time.monotonic()

@@ -756,7 +756,7 @@ class StopRecorder:
         start: dict[str, Any] = {}
         jpath = self.out_dir / "journal.jsonl"
         try:
-            from robcal.procedure.journal import read_journal
+            from robcal.procedure.setup.journal import read_journal
 
             start = dict(read_journal(jpath).start or {})
         except (RobcalError, OSError):

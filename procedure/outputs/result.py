@@ -12,15 +12,15 @@ from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
 from robcal.geometry import Pose
-from robcal.procedure.budget import KinematicPrior, describe, kinematic_budget, self_check
-from robcal.procedure.compare import truth_comparison
-from robcal.procedure.config import RunConfig
-from robcal.procedure.formats import kuka_frame, write_json, write_measurements_csv
-from robcal.procedure.journal import read_journal
-from robcal.procedure.reach import reach_filter
-from robcal.procedure.report import write_report
-from robcal.procedure.steps import MeasuredPoint
-from robcal.procedure.targets import resolve_targets
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.budget import KinematicPrior, describe, kinematic_budget, self_check
+from robcal.procedure.outputs.compare import truth_comparison
+from robcal.procedure.outputs.formats import kuka_frame, write_json, write_measurements_csv
+from robcal.procedure.outputs.report import write_report
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.journal import read_journal
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
 
@@ -84,9 +84,9 @@ def solve_points(cfg: RunConfig, points: list[MeasuredPoint],
 
 def controller_frames(cal: Calibration) -> dict[str, str]:
     """The result in the controllers' own formats, from the same code as ``robcal export``
-    (procedure/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
+    (procedure/outputs/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
     (m, rotation vector)."""
-    from robcal.procedure.exports import kuka_frame_literal, ur_pose_literal
+    from robcal.procedure.outputs.exports import kuka_frame_literal, ur_pose_literal
 
     base_from_tracker = cal.pose.inverse()
     reflector = Pose(np.eye(3), cal.tcp_mm)
@@ -134,12 +134,12 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
         designs = {}
         targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
     if kin is not None:
-        from robcal.procedure.kinematics import kinematics_section
+        from robcal.procedure.outputs.kinematics import kinematics_section
 
         res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
                                                design=(designs or {}).get("kinematics"))
     if cfg.procedure.tcp_generate is not None:
-        from robcal.procedure.design import compare_with_paper
+        from robcal.procedure.design.design import compare_with_paper
 
         accept = reach_filter(cfg)
         sample = targets["sample"]  # type: ignore[index]
@@ -163,7 +163,7 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     """The covariance a user should rely on, with its components and the reason.
 
     - With ``[solver.robot_errors]``: the fit's covariance plus the robot's kinematic errors
-      propagated through the fit (procedure/budget.py).
+      propagated through the fit (procedure/outputs/budget.py).
     - Else, with a noise model whose χ² test says the residuals are larger than it explains:
       the model covariance scaled by the a-posteriori variance factor (conservative).
     - Else: the fit's covariance as it is.
@@ -235,13 +235,14 @@ def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
 def dry_run_comparison(truth: Any, *, wall_time_s: float | None = None) -> Any:
     """The ``extra`` of :func:`finish_run` for a simulated cell: result.json's ``dry_run``, the
     estimate against ``truth`` (``tracker_from_base``, ``tcp_mm``; with ``robot_nominal`` and
-    ``robot_true`` also the identified kinematics, :func:`robcal.procedure.kinematics.truth_comparison`)."""
+    ``robot_true`` also the identified kinematics,
+    :func:`robcal.procedure.outputs.kinematics.truth_comparison`)."""
 
     def extra(cal: Calibration, res: dict[str, Any]) -> dict[str, Any]:
         cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"],
                                res.get("region_d2_95"))
         if res.get("kinematics") and getattr(truth, "robot_true", None) is not None:
-            from robcal.procedure.kinematics import truth_comparison as kin_truth
+            from robcal.procedure.outputs.kinematics import truth_comparison as kin_truth
 
             cmp["kinematics"] = kin_truth(res["kinematics"], truth, cal, cmp)
         if wall_time_s is not None:
@@ -272,7 +273,7 @@ def cell_section(cfg: RunConfig, out: Path, cal: Calibration, res: dict[str, Any
     """With ``[cell.monuments]``: the tracker located from the monuments this run measured, and
     ``cell_from_base`` (the robot base in the cell frame) with its covariance from both fits."""
     from robcal.errors import RobcalError
-    from robcal.procedure.monuments import cell_from_base, locate_tracker, monuments_from_journal
+    from robcal.procedure.setup.monuments import cell_from_base, locate_tracker, monuments_from_journal
 
     measured = monuments_from_journal(out / "journal.jsonl") if (out / "journal.jsonl").exists() else {}
     seen = {k: v.tolist() for k, v in measured.items()}
