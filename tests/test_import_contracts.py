@@ -459,3 +459,63 @@ def test_poses_come_from_the_geometry_layer() -> None:
                                   is_package=path.name == "__init__.py")
            if _under(t, "robcal.solver.poses")]
     assert bad == []
+
+
+# ---------------------------------------------------------------------------------------------
+# no import loop inside robcal.procedure (the room rules order the rooms; this covers a room's
+# own modules too). Other folders are not held to it yet (mocks/ has a loop of its own: issue 23)
+
+def import_loops(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _graph_under(prefix: str) -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for mod, path in MODULES.items():
+        if _under(mod, prefix):
+            found = imports(mod, path.read_text(encoding="utf-8"), is_package=path.name == "__init__.py")
+            graph[mod] = {t for _, t in found if _under(t, prefix) and t in MODULES and t != mod}
+    return graph
+
+
+def test_no_import_loop_inside_the_procedure() -> None:
+    assert import_loops(_graph_under("robcal.procedure")) == []
+
+
+def test_the_loop_finder_finds_a_loop() -> None:
+    """The two loops the procedure once had (a lazy import each way counts) and a clean chain."""
+    graph = {"plans": {"kindesign", "steps"}, "kindesign": {"plans"}, "steps": set(),
+             "result": {"kinematics"}, "kinematics": {"session"}, "session": {"result"}}
+    assert import_loops(graph) == [["kindesign", "plans"], ["kinematics", "result", "session"]]
+    assert import_loops({"a": {"b"}, "b": {"c"}, "c": set()}) == []
