@@ -201,13 +201,18 @@ def test_stop_from_another_thread_ends_the_move(mock: MockUr) -> None:
                 r.move_linear(target, speed_mm_s=50.0)
         finally:
             stopper.join()
-        here = r.read_pose()
-        p = here.base_from_flange.translation_mm
+        # the arm comes to rest (the same pose 0.1 s later on the controller's clock; on a loaded
+        # machine the read may still fall in the stop's deceleration) part way to the target
+        def at_rest():
+            here = r.read_pose()
+            assert here.t_robot_s is not None
+            later = wait_until(lambda: _sample_after(r, here.t_robot_s + 0.1), "a sample 0.1 s later")
+            same = np.allclose(later.base_from_flange.translation_mm, here.base_from_flange.translation_mm,
+                               atol=1e-6)
+            return later if same else None
+
+        p = wait_until(at_rest, "the arm at rest after the stop").base_from_flange.translation_mm
         assert 5.0 < p[2] - start.translation_mm[2] < 199.0  # stopped part way
-        # at rest: the same pose 0.1 s later on the controller's clock
-        assert here.t_robot_s is not None
-        later = wait_until(lambda: _sample_after(r, here.t_robot_s + 0.1), "a sample 0.1 s later")
-        assert np.allclose(later.base_from_flange.translation_mm, p, atol=1e-6)
 
 
 @needs_ur_rtde
