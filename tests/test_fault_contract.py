@@ -32,11 +32,13 @@ from waiting import wait_until
 
 from robcal.drivers.cia402_can.driver import DriveFaultError, HeartbeatLostError
 from robcal.drivers.modbus.driver import DeviceFailureError, MoveInterruptedError
+from robcal.drivers.piper_can.driver import PiperFaultError
 from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.stop_outcome import STOP_CONFIRMED, STOP_NOT_SENT, STOP_OUTCOMES, STOP_SENT
 from robcal.errors import (
     ConnectionLostError,
+    DeviceTimeoutError,
     ProgramStoppedError,
     ProtectiveStopError,
     ProtocolError,
@@ -45,6 +47,7 @@ from robcal.errors import (
 )
 from robcal.geometry import Pose
 from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
+from robcal.mocks.can.piper_controller import PiperMock
 from robcal.mocks.cell import Cell
 
 
@@ -149,10 +152,15 @@ def cia402(fault: str) -> tuple[Any, BaseException, bool | None]:
             cell.faults.inject("robot", "drive_fault", joint=4, code=0x2310, when="moving")
         elif fault == "heartbeat_lost":
             cell.faults.inject("robot", "heartbeat_lost", joint=2, when="moving")
-        elif fault == "bus_off":
-            cell.faults.inject("robot", "bus_off", at_s=cell.clock.now() + 0.5, duration_s=1e9)
+        elif fault == "bus_off":  # from the first moving cycle (a fixed time raced the SDO set-up)
+            def when_moving() -> None:
+                if wait_until(lambda: any(d.profile is not None for d in mock.drives), "a drive moving"):
+                    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
+            threading.Thread(target=when_moving, daemon=True).start()
+        speed, timeout_s = (0.02, 0.5) if fault == "move_timeout" else (0.5, 20.0)  # ~26 s at 20×
         with pytest.raises(RobcalError) as ei:
-            robot.move_joints(q0 + np.radians([30.0, 0, 0, 30.0, 0, 30.0]), speed_rad_s=0.5, timeout_s=20.0)
+            robot.move_joints(q0 + np.radians([30.0, 0, 0, 30.0, 0, 30.0]), speed_rad_s=speed,
+                              timeout_s=timeout_s)
         silent = {"drive_fault": 3, "heartbeat_lost": 1}.get(fault)  # the faulted drive's index
         reachable = [d for i, d in enumerate(mock.drives) if i != silent]
         if fault == "bus_off":
@@ -161,6 +169,49 @@ def cia402(fault: str) -> tuple[Any, BaseException, bool | None]:
             halted = bool(wait_until(lambda: all(d.controlword & 0x100 for d in reachable),
                                      "the halt on every reachable drive"))
         return robot, ei.value, halted
+    finally:
+        robot.close()
+        mock.stop()
+
+
+# ---- AgileX PiPER -----------------------------------------------------------------------------------
+def piper(fault: str) -> tuple[Any, BaseException, bool | None]:
+    """A joint move of the PiPER mock (2× clock, ~2 s of wall time) with the fault: the arm refuses
+    the target (J6 beyond its limit: arm status 0x04), the move's frames lost on the bus, the
+    bus silent both ways from the first moving cycle (frozen), the controller gone (dies), the
+    arm's own collision stop. The mock's ``control_log`` is the evidence: the emergency stop
+    arriving (or not), and close's motor disable after it."""
+    cell = Cell.default(seed=0, robot="piper")
+    cell.clock.time_scale = 2.0
+    channel = f"contract-piper{next(_channels)}-{time.monotonic_ns()}"
+    mock = PiperMock(cell, {"interface": "virtual", "channel": channel}).start()
+    robot = open_robot("piper-can", {"interface": "virtual", "channel": channel})
+    try:
+        robot.connect()
+        q0 = robot.read_joints().joints_rad
+        step = np.radians([30.0, 20.0, -20.0, 30.0, 20.0, 30.0])
+        if fault == "refused":
+            step = np.radians([0.0, 0.0, 0.0, 0.0, 0.0, 200.0])
+        elif fault == "frames_lost":
+            cell.faults.inject("robot", "can_drop", count=4)  # 0x151 and the three target frames
+        elif fault == "collision":
+            cell.faults.inject("robot", "piper_fault", status=0x07)  # on the first moving cycle
+        elif fault in ("frozen", "dies"):
+            def when_moving() -> None:
+                if wait_until(lambda: mock._plan is not None, "the PiPER mock moving"):
+                    if fault == "frozen":
+                        cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
+                    else:
+                        mock.stop()
+            threading.Thread(target=when_moving, daemon=True).start()
+        with pytest.raises(RobcalError) as ei:
+            robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=30.0)
+        during = [name for name, _moving in mock.control_log[2:]]  # after connect's resume + enable
+        robot.close()
+        after = [name for name, _moving in mock.control_log[2:]]
+        if fault not in ("frozen", "dies"):  # the safe close: the stop again, the motors disabled
+            assert after[-2:] == ["estop", "disable"], mock.control_log
+        return robot, ei.value, "estop" in during
     finally:
         robot.close()
         mock.stop()
@@ -188,6 +239,13 @@ CASES = [
     Case("cia402-can", "drive_fault", DriveFaultError, STOP_CONFIRMED, lambda: cia402("drive_fault")),
     Case("cia402-can", "heartbeat_lost", HeartbeatLostError, STOP_SENT, lambda: cia402("heartbeat_lost")),
     Case("cia402-can", "bus_off", HeartbeatLostError, STOP_SENT, lambda: cia402("bus_off")),
+    Case("cia402-can", "move_timeout", DeviceTimeoutError, STOP_CONFIRMED, lambda: cia402("move_timeout")),
+    # PiPER: CAN has no connection to reset; the controller answers no request (feedback only)
+    Case("piper-can", "refused", PiperFaultError, STOP_CONFIRMED, lambda: piper("refused")),
+    Case("piper-can", "frames_lost", DeviceTimeoutError, STOP_CONFIRMED, lambda: piper("frames_lost")),
+    Case("piper-can", "frozen", ConnectionLostError, STOP_SENT, lambda: piper("frozen")),
+    Case("piper-can", "dies", ConnectionLostError, STOP_SENT, lambda: piper("dies")),
+    Case("piper-can", "collision", PiperFaultError, STOP_CONFIRMED, lambda: piper("collision")),
 ]
 
 

@@ -35,7 +35,8 @@ enabled.
   halt's RPDOs are unacknowledged frames, so it is "stopped, confirmed" only when a SYNC read
   back shows every drive in Fault or halted at standstill (SW bit 10) within ``STOP_CONFIRM_S``;
   "stop sent, not confirmed" when a drive stays silent or moving; "could not send the stop" when
-  the bus refused the frames.
+  the bus refused the frames. A move timeout halts every joint the same way and its
+  :class:`~robcal.errors.DeviceTimeoutError` ends with the outcome of the same read-back.
 - **Stop** is the same halt on all drives. **Close** leaves every drive it can still reach
   halted, disabled (Ready to switch on / Switch on disabled; a drive in Fault stays so) and NMT
   pre-operational, after a fault too; what fails is recorded in ``close_report``, not raised.
@@ -710,6 +711,22 @@ class Cia402Robot(Robot):
                 self._cond.wait(0.02)
         if not self._halt_sent or self._network is None:
             return STOP_NOT_SENT
+        return self._confirm_halt()
+
+    def _halt_and_confirm(self) -> str:
+        """Halt every drive (a move timeout, no fault) and read back whether it holds."""
+        try:
+            self._halt_all()
+        except Exception:
+            log.exception("halt after a move timeout")
+            return STOP_NOT_SENT
+        return self._confirm_halt()
+
+    def _confirm_halt(self) -> str:
+        """SYNC read-backs until every drive answers in Fault or halted at standstill (target
+        reached, SW bit 10), for ``STOP_CONFIRM_S``: confirmed, else sent."""
+        if self._network is None:
+            return STOP_SENT
         end = time.monotonic() + STOP_CONFIRM_S
         while True:
             with self._cond:
@@ -911,10 +928,10 @@ class Cia402Robot(Robot):
                 break
             now = time.monotonic()
             if now > deadline:
-                self._halt_all()
                 late = [j.name for j, a in zip(self._joints, acked, strict=True) if not a]
-                raise DeviceTimeoutError(f"cia402-can: set-point not acknowledged by drive "
-                                         f"{', '.join(late)}")
+                raise with_stop_outcome(DeviceTimeoutError(
+                    f"cia402-can: set-point not acknowledged by drive {', '.join(late)}; every joint "
+                    "halted"), self._halt_and_confirm())
             if now - sent > o.ack_timeout_s:  # a lost RPDO: the edge again
                 for j, t, a in zip(self._joints, targets, acked, strict=True):
                     if not a:
@@ -937,9 +954,9 @@ class Cia402Robot(Robot):
                 return
             now = time.monotonic()
             if now > deadline:
-                self._halt_all()
-                raise DeviceTimeoutError(f"cia402-can: the move did not finish within {timeout_s:g} s; "
-                                         "every joint halted")
+                raise with_stop_outcome(DeviceTimeoutError(
+                    f"cia402-can: the move did not finish within {timeout_s:g} s; every joint halted"),
+                    self._halt_and_confirm())
             if acks and now - sent > o.ack_timeout_s:  # a lost falling edge of bit 4: again
                 for j, t, sw in zip(self._joints, targets, sws, strict=True):
                     if sw & SW_SETPOINT_ACK:

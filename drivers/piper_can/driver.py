@@ -15,6 +15,15 @@ protocol V2; python-can carries the frames, whose 8-byte payloads are packed her
 - faults: an arm status other than normal (e-stop, no solution, limit, collision, …) is a
   :class:`PiperFaultError`; feedback older than ``feedback_timeout_s`` is a
   :class:`~robcal.errors.ConnectionLostError`; stop is the emergency stop frame (0x150 0x01).
+  Every fault during a move (the arm refusing the target, the move not taken, a send refused by
+  the bus, the feedback gone silent, the arm's own fault, a move timeout) sends the emergency
+  stop and reads the feedback back: the error ends with "stopped, confirmed" when a status frame
+  after the stop shows the arm out of normal (stopped, or in its own fault) and its joints stand
+  still over three feedback cycles (within ``STANDSTILL_COUNTS``), "stop sent, not confirmed"
+  when no such feedback comes within ``STOP_CONFIRM_S``, "could not send the stop" when the bus
+  refused the frame (:mod:`robcal.drivers.stop_outcome`, docs/robots.md). Close after a fault
+  sends the emergency stop again and disables the motors (0x471 7 0x01); the next connect
+  resumes and enables them.
 
 **The Euler convention** of RX, RY, RZ is not documented by AgileX; ``euler`` chooses
 ``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the convention of piper_sdk's forward-kinematics
@@ -28,11 +37,13 @@ first pose that tells them apart: a rotation about one axis only reads the same 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import struct
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,7 +61,14 @@ from robcal.drivers.robot import (
     RobotStatus,
     SafetyEnvelope,
 )
-from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, RobotFaultError
+from robcal.drivers.stop_outcome import (
+    STOP_CONFIRMED,
+    STOP_NOT_SENT,
+    STOP_SENT,
+    outcome_of,
+    with_stop_outcome,
+)
+from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, RobcalError, RobotFaultError
 from robcal.geometry import Pose, rotation_angle_rad
 from robcal.kinematics import nominal
 
@@ -66,6 +84,12 @@ ARM_STATUS = {0x00: "normal", 0x01: "emergency stop", 0x02: "no inverse-kinemati
               0x0C: "teach execution", 0x0D: "teach pause", 0x0E: "controller over-temperature",
               0x0F: "release resistor over-temperature"}
 MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02
+ESTOP = bytes([0x01, 0, 0, 0, 0, 0, 0, 0])           # 0x150: emergency stop
+RESUME = bytes([0x02, 0, 0, 0, 0, 0, 0, 0])          # 0x150: resume
+MOTORS_ON = bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0])    # 0x471: all motors enabled
+MOTORS_OFF = bytes([0x07, 0x01, 0, 0, 0, 0, 0, 0])   # 0x471: all motors disabled
+STOP_CONFIRM_S = 1.0  # after a fault: how long the feedback is read for the arm at rest (wall s)
+STANDSTILL_COUNTS = 2  # joint feedback counts (0.001°) between cycles that still mean "at rest"
 
 
 class PiperFaultError(RobotFaultError):
@@ -177,6 +201,7 @@ class PiperRobot(Robot):
         self._notifier: can.Notifier | None = None
         self._fb = _Feedback()
         self._stats = {"moves": 0, "frames_sent": 0}
+        self._faulted = False  # a fault during a move this session: close disables the motors
 
     @classmethod
     def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
@@ -199,11 +224,12 @@ class PiperRobot(Robot):
             raise ConnectionLostError(f"piper-can: cannot open the CAN bus {o.interface} {o.channel!r}: "
                                       f"{exc}") from exc
         self._fb = _Feedback()
+        self._faulted = False
         self._notifier = can.Notifier(self._bus, [self._fb], timeout=0.05)
         try:
             self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
-            self._send(0x150, bytes([0x02, 0, 0, 0, 0, 0, 0, 0]))      # resume
-            self._send(0x471, bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0]))   # enable all motors
+            self._send(0x150, RESUME)
+            self._send(0x471, MOTORS_ON)
             self._mode(MOVE_J, 10)
             q = self._read_joints_internal().joints_rad
             pose = self._read_pose_internal().base_from_flange
@@ -247,11 +273,21 @@ class PiperRobot(Robot):
             self._bus = None
 
     def _close_internal(self) -> None:
-        self._shutdown()
+        """After a fault: the emergency stop once more and the motors disabled, where the bus
+        still takes frames (never raises)."""
+        try:
+            if self._faulted and self._bus is not None:
+                self._send(0x150, ESTOP)
+                self._send(0x471, MOTORS_OFF)
+        except ConnectionLostError as exc:
+            log.warning("piper-can: close after a fault could not disable the motors: %s", exc)
+        finally:
+            self._shutdown()
 
     # ---- frames ---------------------------------------------------------------------------------
     def _send(self, can_id: int, data: bytes) -> None:
-        assert self._bus is not None
+        if self._bus is None:
+            raise ConnectionLostError(f"piper-can: sending 0x{can_id:03X} failed: the bus is closed")
         try:
             self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
         except can.CanError as exc:
@@ -313,19 +349,76 @@ class PiperRobot(Robot):
                               timeout_s: float) -> None:
         pct = math.ceil(100.0 * speed_mm_s / self.options.full_speed_mm_s)
         self._raise_status()
-        self._mode(MOVE_L, pct)
-        for cid, data in zip((0x152, 0x153, 0x154), encode_pose(target, self.options.euler), strict=True):
-            self._send(cid, data)
-        self._wait_arrival(target, timeout_s)
+        with self._stop_on_fault():
+            self._mode(MOVE_L, pct)
+            for cid, data in zip((0x152, 0x153, 0x154), encode_pose(target, self.options.euler),
+                                 strict=True):
+                self._send(cid, data)
+            self._wait_arrival(target, timeout_s)
+        self._check_convention(self._read_joints_internal().joints_rad,
+                               self._read_pose_internal().base_from_flange)
 
     def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
                               accel_rad_s2: float | None, timeout_s: float) -> None:
         pct = math.ceil(100.0 * math.degrees(speed_rad_s) / self.options.full_speed_deg_s)
         self._raise_status()
-        self._mode(MOVE_J, pct)
-        for cid, data in zip((0x155, 0x156, 0x157), encode_joints(q_rad), strict=True):
-            self._send(cid, data)
-        self._wait_arrival(q_rad, timeout_s)
+        with self._stop_on_fault():
+            self._mode(MOVE_J, pct)
+            for cid, data in zip((0x155, 0x156, 0x157), encode_joints(q_rad), strict=True):
+                self._send(cid, data)
+            self._wait_arrival(q_rad, timeout_s)
+        self._check_convention(self._read_joints_internal().joints_rad,
+                               self._read_pose_internal().base_from_flange)
+
+    @contextlib.contextmanager
+    def _stop_on_fault(self) -> Iterator[None]:
+        """A fault from the first frame of a move to its arrival: the emergency stop, read back;
+        the error ends with the outcome."""
+        try:
+            yield
+        except RobcalError as exc:
+            if outcome_of(exc) is None:
+                with_stop_outcome(exc, self._stop_and_confirm())
+            raise
+
+    def _stop_and_confirm(self) -> str:
+        """The emergency stop, then the feedback read for the arm at rest (see the module
+        docstring): one of the stop outcomes."""
+        self._faulted = True
+        t0 = time.monotonic()
+        try:
+            self._send(0x150, ESTOP)
+        except ConnectionLostError as exc:
+            log.error("%s", exc)
+            return STOP_NOT_SENT
+        return STOP_CONFIRMED if self._at_rest_after(t0) else STOP_SENT
+
+    def _at_rest_after(self, t0: float) -> bool:
+        """A status frame after ``t0`` with the arm status out of normal, and three joint
+        feedback cycles after it within ``STANDSTILL_COUNTS`` of each other, within
+        ``STOP_CONFIRM_S``."""
+        deadline = t0 + STOP_CONFIRM_S
+        prev: tuple[int, ...] | None = None
+        t_prev = t0
+        still = 0
+        with self._fb.cond:
+            while True:
+                st, j = self._fb.status, self._fb.joints
+                stopped = st is not None and self._fb.t_status > t0 and st[1] != 0x00
+                if stopped and j is not None and j[1] > t_prev:
+                    counts = tuple(x for p in j[0] for x in struct.unpack(">ii", p))
+                    if prev is not None and max(abs(a - b) for a, b in zip(counts, prev, strict=True)) \
+                            <= STANDSTILL_COUNTS:
+                        still += 1
+                    else:
+                        still = 0
+                    prev, t_prev = counts, j[1]
+                    if still >= 3:
+                        return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._fb.cond.wait(left)
 
     def _raise_status(self) -> None:
         st = self._status_internal()
@@ -346,7 +439,6 @@ class PiperRobot(Robot):
             return st.moving
 
         def fail(_gap: str, no_start: bool) -> DeviceTimeoutError:
-            self._stop_internal()
             if no_start:
                 return DeviceTimeoutError("piper-can: the arm did not start the move (is it in CAN "
                                           "command mode, enabled, the target reachable?)")
@@ -354,9 +446,7 @@ class PiperRobot(Robot):
 
         self._wait_arrived(target, tol_mm=o.arrive_tol_mm, tol_deg=o.arrive_tol_deg, deadline=t0 + timeout_s,
                            start_by=t0 + o.start_timeout_s, poll=moving, fail=fail, poll_s=o.poll_s)
-        self._check_convention(self._read_joints_internal().joints_rad,
-                               self._read_pose_internal().base_from_flange)
 
     def _stop_internal(self) -> None:
         if self._bus is not None:
-            self._send(0x150, bytes([0x01, 0, 0, 0, 0, 0, 0, 0]))
+            self._send(0x150, ESTOP)

@@ -23,7 +23,8 @@ does not import the driver.
 **Faults** (``cell.faults``, target "robot"): ``piper_fault`` (params ``status`` the arm status
 code, default 0x07 collision; ``when = "moving"``): the arm stops, status and error code stay
 set until a resume (0x150 0x02); ``can_drop`` (counted: the next frames into the mock are
-lost); ``bus_off`` (window: nothing in, nothing out).
+lost); ``bus_off`` (window: nothing in, nothing out). ``control_log`` records the emergency
+stop, resume and motor enable/disable frames that arrived (and whether the arm was moving).
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ class PiperMock:
         self.bus: can.BusABC | None = None
         self.dropped = 0
         self.received = 0
+        #: the control frames taken, in order: ("estop" | "resume" | "enable" | "disable", moving)
+        self.control_log: list[tuple[str, bool]] = []
 
     # ---- life cycle ----------------------------------------------------------------------
     def start(self) -> PiperMock:
@@ -140,6 +143,10 @@ class PiperMock:
                 self._on_frame(msg.arbitration_id, bytes(msg.data))
 
     def _on_frame(self, can_id: int, d: bytes) -> None:
+        if can_id == 0x150 and d[0] in (0x01, 0x02):
+            self.control_log.append(("estop" if d[0] == 0x01 else "resume", self._plan is not None))
+        elif can_id == 0x471 and d[0] in (7, 0xFF) and d[1] in (0x01, 0x02):
+            self.control_log.append(("enable" if d[1] == 0x02 else "disable", self._plan is not None))
         if can_id == 0x150:
             if d[0] == 0x01:
                 self._plan = None
