@@ -1,18 +1,22 @@
 """Issue 21: one stop contract over every back-end (docs/robots.md, "Faults during a move").
 
-For each back-end × the fault classes its mock can inject, a move is interrupted and the test
-checks: (1) the stop / halt was commanded where the link allowed it (the mock's own log or state
-shows it arriving, or shows that nothing could arrive); (2) the error ends with exactly one of
-the three outcomes of :mod:`robcal.drivers.stop_outcome`, the true one, also on
-``exc.stop_outcome``; (3) it is a RobcalError, which the runner's guard turns into a resumable
-``RunStopped``. The harnesses are the back-ends' own (tests/kuka_rsi_rig.py, tests/ur_harness.py,
-tests/test_modbus_faults.py, tests/test_cia402_driver.py's rig); faults fire on the devices'
-events (a point of the motion, "when moving"), never after a guessed delay.
+For each back-end × fault class a move is interrupted, against robcal's mock and, where one
+exists, against a peer written from the protocol's public document that shares no code with
+robcal or its mocks (Modbus: tests/peers/modbus_mailbox_peer.py from docs/modbus.md; KUKA RSI:
+tests/peers/rsi_peer.py from KUKA's RSI description, a process of its own; CiA 402:
+tests/peers/cia402_peer.py from CiA 301/402; UR is driven by the real ur_rtde client against
+the mock, tests/test_ur_driver.py). The test checks: (1) the stop / halt was commanded where the
+link allowed it: the device's own log shows it arriving (the peer's log, or the mock's), or the
+error says it could not be sent; (2) the error ends with exactly one of the three outcomes of
+:mod:`robcal.drivers.stop_outcome`, the true one, also on ``exc.stop_outcome``; (3) it is a
+RobcalError, which the runner's guard turns into a resumable ``RunStopped``. Faults fire on the
+devices' events (a point of the motion, "when moving"), never after a guessed delay.
 """
 
 from __future__ import annotations
 
 import itertools
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -24,9 +28,12 @@ from kuka_rsi_rig import moved_mm
 from kuka_rsi_rig import offset as rsi_offset
 from kuka_rsi_rig import options as rsi_options
 from kuka_rsi_rig import rig as rsi_rig
+from peers.cia402_peer import Cia402Peer
+from rsi_peer_rig import PeerRig
 from test_modbus_faults import FAST as MODBUS_FAST
-from test_modbus_faults import MockTarget, resumable
+from test_modbus_faults import make as modbus_target
 from test_modbus_faults import offset as modbus_offset
+from test_modbus_faults import resumable
 from ur_harness import HAVE_UR_RTDE, MockUr
 from waiting import wait_until
 
@@ -50,19 +57,50 @@ from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
 from robcal.mocks.can.piper_controller import PiperMock
 from robcal.mocks.cell import Cell
 
+Run = Callable[[str, str], tuple[Any, BaseException, bool | None]]
+
 
 class Case:
-    """One fault on one back-end: ``run()`` returns (robot, the error, the evidence that the stop
-    arrived: True / False as the device saw it, None where the device cannot tell)."""
+    """One fault on one back-end against one device (``target``: "mock" or "peer"): ``run``
+    returns (robot, the error, the evidence that the stop arrived: True / False as the device's
+    own log shows it, None where nothing could arrive and the device cannot tell)."""
 
-    def __init__(self, backend: str, fault: str, error: type[BaseException], outcome: str,
-                 run: Callable[[], tuple[Any, BaseException, bool | None]]) -> None:
-        self.backend, self.fault, self.error, self.outcome, self.run = backend, fault, error, outcome, run
+    def __init__(self, backend: str, fault: str, error: type[BaseException], outcome: str, run: Run,
+                 target: str = "mock") -> None:
+        self.backend, self.fault, self.error, self.outcome = backend, fault, error, outcome
+        self.target, self._run = target, run
+
+    def run(self) -> tuple[Any, BaseException, bool | None]:
+        return self._run(self.fault, self.target)
+
+    @property
+    def id(self) -> str:
+        return f"{self.backend}-{self.fault}-{self.target}"
 
 
-# ---- Modbus (robcal's mock; the peer is tests/test_modbus_faults.py's) -------------------------
-def modbus(fault: str) -> tuple[Any, BaseException, bool | None]:
-    t = MockTarget()
+def when(cond: Callable[[], Any], action: Callable[[], Any]) -> threading.Event:
+    """Run ``action`` on a thread of its own as soon as ``cond()`` holds (a point of the motion);
+    setting the returned event gives up."""
+    cancel = threading.Event()
+
+    def watch() -> None:
+        while not cancel.is_set():
+            if cond():
+                action()
+                return
+            cancel.wait(0.002)
+    threading.Thread(target=watch, daemon=True).start()
+    return cancel
+
+
+def bus_off_now(cell: Cell) -> None:
+    """The mock's bus silent both ways from now on."""
+    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
+
+
+# ---- Modbus (the peer: tests/peers/modbus_mailbox_peer.py, pyModbusTCP) --------------------------
+def modbus(fault: str, target: str) -> tuple[Any, BaseException, bool | None]:
+    t = modbus_target(target)
     try:
         robot = open_robot("modbus", {"url": t.url, "profile": "robcal-mailbox", **MODBUS_FAST})
         with pytest.raises(RobcalError) as ei, robot:
@@ -75,24 +113,46 @@ def modbus(fault: str) -> tuple[Any, BaseException, bool | None]:
         t.close()
 
 
-# ---- KUKA RSI -------------------------------------------------------------------------------------
-def rsi(fault: str) -> tuple[Any, BaseException, bool | None]:
-    opts = {"malformed": {"max_malformed_frames": 4}, "late": {"max_late_cycles": 3}}.get(fault, {})
-    r = rsi_rig(opts=rsi_options(**opts))
+# ---- KUKA RSI (the peer: tests/peers/rsi_peer.py, its own process and log) ----------------------------
+#: the contract's fault → (the mock's injection, the peer's --fault); a fault fires once the
+#: correction has moved 2 mm
+RSI_FAULTS = {"controller_stop": ("controller_stop", "rsi_stop"), "lost_link": ("drop", "freeze"),
+              "die": (None, "die"), "malformed": ("malformed", "malformed"), "late": ("lose_reply", "lose")}
+RSI_COUNT = {"lost_link": 10**6, "malformed": 4, "late": 4}  # malformed: at the driver's threshold
+RSI_OPTS = {"malformed": {"max_malformed_frames": 4}, "late": {"max_late_cycles": 3}}
+
+
+def rsi(fault: str, target: str) -> tuple[Any, BaseException, bool | None]:
+    opts = rsi_options(**RSI_OPTS.get(fault, {}))
+    mock_kind, peer_kind = RSI_FAULTS[fault]
+    count = RSI_COUNT.get(fault, 1)
+    if target == "peer":
+        with tempfile.TemporaryDirectory() as folder:
+            p = PeerRig(folder, opts=opts, fault=peer_kind, after_mm=2.0, count=count)
+            try:
+                start = p.robot.read_pose().base_from_flange
+                with pytest.raises(RobcalError) as ei:
+                    p.robot.move_linear(rsi_offset(start, dx=40.0), speed_mm_s=50.0)
+                p.robot.close()
+                assert p.events("fault"), p.events()[-5:]  # the fault fired where it was armed
+                arrived = p.stop_arrived()
+                if fault == "die":
+                    assert not p.alive and p.events()[-1]["event"] == "fault"  # killed: nothing after
+                if arrived:  # RSI_MOVECORR ended by the Stop, nothing sent after it
+                    assert not any(e["event"] == "late" and e["ipoc"] > p.events("stop")[0]["ipoc"]
+                                   for e in p.events("late"))
+                return p.robot, ei.value, arrived
+            finally:
+                p.close()
+    r = rsi_rig(opts=opts)
     try:
         robot, ctl = r.robot, r.ctl
         start = robot.read_pose().base_from_flange
         at = moved_mm(ctl, 0, 2.0)
-        if fault == "controller_stop":
-            ctl.inject_when(at, "controller_stop")
-        elif fault == "lost_link":
-            ctl.inject_when(at, "drop", count=10**6)  # no frames from here on
-        elif fault == "malformed":
-            ctl.inject_when(at, "malformed", count=4)  # at the threshold, then good frames again
-        elif fault == "late":
-            ctl.inject_when(at, "lose_reply", count=4)  # the controller counts 4 late cycles
-        elif fault == "die":
+        if mock_kind is None:
             threading.Thread(target=lambda: ctl.wait_for(at) and ctl.close(), daemon=True).start()
+        else:
+            ctl.inject_when(at, mock_kind, count=count)
         with pytest.raises(RobcalError) as ei:
             robot.move_linear(rsi_offset(start, dx=40.0), speed_mm_s=50.0)
         stop_seen = any(h.stop for h in ctl.history)  # <Stop>1</Stop> accepted by the controller
@@ -104,7 +164,7 @@ def rsi(fault: str) -> tuple[Any, BaseException, bool | None]:
 
 
 # ---- UR RTDE ---------------------------------------------------------------------------------------
-def ur(fault: str) -> tuple[Any, BaseException, bool | None]:
+def ur(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
     if not HAVE_UR_RTDE:
         pytest.skip("ur_rtde is not installed (the 'ur' extra)")
     env = SafetyEnvelope(box_min_mm=(-900.0, -700.0, 0.0), box_max_mm=(900.0, 700.0, 1000.0),
@@ -131,51 +191,71 @@ def ur(fault: str) -> tuple[Any, BaseException, bool | None]:
         return robot, ei.value, own or "stop" in [c.lower() for c in st["dashboard"]]
 
 
-# ---- CiA 402 ----------------------------------------------------------------------------------------
+# ---- CiA 402 (the peer: tests/peers/cia402_peer.py, raw python-can frames) ---------------------------
 _channels = itertools.count()
+CPR = 2**20
+PEER_START = [round(v / 360.0 * CPR) for v in (0.0, -90.0, 90.0, 0.0, 30.0, 0.0)]
 
 
-def cia402(fault: str) -> tuple[Any, BaseException, bool | None]:
-    cell = Cell.default(seed=0, robot="kr16_2")
-    cell.clock.time_scale = 20.0
+def cia402(fault: str, target: str) -> tuple[Any, BaseException, bool | None]:
     channel = f"contract{next(_channels)}-{time.monotonic_ns()}"
-    sign = [1, -1, 1, 1, -1, 1]
-    mock = Cia402ArmMock(cell, axes_from({}, {"sign": sign}, 6, "t"),
-                         {"interface": "virtual", "channel": channel}).start()
-    robot = open_robot("cia402-can", {"interface": "virtual", "channel": channel, "model": "kr16_2",
-                                      "counts_per_rev": [2.0**20] * 6, "heartbeat_ms": 20, "sign": sign},
-                       envelope=SafetyEnvelope(max_joint_speed_rad_s=1.0))
+    bus = {"interface": "virtual", "channel": channel}
+    options: dict[str, Any] = {**bus, "model": "kr16_2", "counts_per_rev": [float(CPR)] * 6,
+                               "heartbeat_ms": 20}
+    if target == "peer":
+        peer = Cia402Peer(bus, counts=PEER_START, time_scale=2.0).start()
+        wait_until(lambda: all(d.state == "switch on disabled" for d in peer.drives), "the drives up")
+        drives: list[Any] = peer.drives
+        stop_device = peer.stop
+        moving = lambda: any(d.vel for d in peer.drives)  # noqa: E731
+        halted_ = lambda d: bool(peer.events("halt", d.node))  # noqa: E731 (the peer's own log)
+    else:
+        cell = Cell.default(seed=0, robot="kr16_2")
+        cell.clock.time_scale = 20.0
+        options["sign"] = sign = [1, -1, 1, 1, -1, 1]
+        mock = Cia402ArmMock(cell, axes_from({}, {"sign": sign}, 6, "t"), bus).start()
+        drives, stop_device = mock.drives, mock.stop
+        moving = lambda: any(d.profile is not None for d in mock.drives)  # noqa: E731
+        halted_ = lambda d: bool(d.controlword & 0x100)  # noqa: E731
+    robot = open_robot("cia402-can", options, envelope=SafetyEnvelope(max_joint_speed_rad_s=1.0))
+    watch = threading.Event()
     try:
         robot.connect()
         q0 = robot.read_joints().joints_rad
         if fault == "drive_fault":
-            cell.faults.inject("robot", "drive_fault", joint=4, code=0x2310, when="moving")
-        elif fault == "heartbeat_lost":
-            cell.faults.inject("robot", "heartbeat_lost", joint=2, when="moving")
+            if target == "peer":
+                peer.arm_fault(4, 0x2310, at_fraction=0.3)
+            else:
+                cell.faults.inject("robot", "drive_fault", joint=4, code=0x2310, when="moving")
+        elif fault == "heartbeat_lost":  # drive 2 goes silent
+            if target == "peer":
+                watch = when(moving, lambda: peer.silence(2))
+            else:
+                cell.faults.inject("robot", "heartbeat_lost", joint=2, when="moving")
         elif fault == "bus_off":  # from the first moving cycle (a fixed time raced the SDO set-up)
-            def when_moving() -> None:
-                if wait_until(lambda: any(d.profile is not None for d in mock.drives), "a drive moving"):
-                    cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
-            threading.Thread(target=when_moving, daemon=True).start()
+            watch = when(moving, peer.bus_off if target == "peer" else lambda: bus_off_now(cell))
+        elif fault == "die":
+            watch = when(moving, stop_device)
         speed, timeout_s = (0.02, 0.5) if fault == "move_timeout" else (0.5, 20.0)  # ~26 s at 20×
         with pytest.raises(RobcalError) as ei:
             robot.move_joints(q0 + np.radians([30.0, 0, 0, 30.0, 0, 30.0]), speed_rad_s=speed,
                               timeout_s=timeout_s)
-        silent = {"drive_fault": 3, "heartbeat_lost": 1}.get(fault)  # the faulted drive's index
-        reachable = [d for i, d in enumerate(mock.drives) if i != silent]
-        if fault == "bus_off":
-            halted: bool | None = None  # frames dropped by the mock's controller: nothing can arrive
+        silent = {"drive_fault": 4, "heartbeat_lost": 2}.get(fault)  # the faulted drive's node
+        reachable = [d for i, d in enumerate(drives) if i + 1 != silent]
+        if fault in ("bus_off", "die"):
+            halted: bool | None = None  # no frame reaches a drive: nothing can arrive
         else:
-            halted = bool(wait_until(lambda: all(d.controlword & 0x100 for d in reachable),
+            halted = bool(wait_until(lambda: all(halted_(d) for d in reachable),
                                      "the halt on every reachable drive"))
         return robot, ei.value, halted
     finally:
+        watch.set()
         robot.close()
-        mock.stop()
+        stop_device()
 
 
 # ---- AgileX PiPER -----------------------------------------------------------------------------------
-def piper(fault: str) -> tuple[Any, BaseException, bool | None]:
+def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
     """A joint move of the PiPER mock (2× clock, ~2 s of wall time) with the fault: the arm refuses
     the target (J6 beyond its limit: arm status 0x04), the move's frames lost on the bus, the
     bus silent both ways from the first moving cycle (frozen), the controller gone (dies), the
@@ -186,6 +266,7 @@ def piper(fault: str) -> tuple[Any, BaseException, bool | None]:
     channel = f"contract-piper{next(_channels)}-{time.monotonic_ns()}"
     mock = PiperMock(cell, {"interface": "virtual", "channel": channel}).start()
     robot = open_robot("piper-can", {"interface": "virtual", "channel": channel})
+    watch = threading.Event()
     try:
         robot.connect()
         q0 = robot.read_joints().joints_rad
@@ -196,14 +277,10 @@ def piper(fault: str) -> tuple[Any, BaseException, bool | None]:
             cell.faults.inject("robot", "can_drop", count=4)  # 0x151 and the three target frames
         elif fault == "collision":
             cell.faults.inject("robot", "piper_fault", status=0x07)  # on the first moving cycle
-        elif fault in ("frozen", "dies"):
-            def when_moving() -> None:
-                if wait_until(lambda: mock._plan is not None, "the PiPER mock moving"):
-                    if fault == "frozen":
-                        cell.faults.inject("robot", "bus_off", at_s=cell.clock.now(), duration_s=1e9)
-                    else:
-                        mock.stop()
-            threading.Thread(target=when_moving, daemon=True).start()
+        elif fault == "frozen":
+            watch = when(lambda: mock._plan is not None, lambda: bus_off_now(cell))
+        elif fault == "dies":
+            watch = when(lambda: mock._plan is not None, mock.stop)
         with pytest.raises(RobcalError) as ei:
             robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=30.0)
         during = [name for name, _moving in mock.control_log[2:]]  # after connect's resume + enable
@@ -213,43 +290,50 @@ def piper(fault: str) -> tuple[Any, BaseException, bool | None]:
             assert after[-2:] == ["estop", "disable"], mock.control_log
         return robot, ei.value, "estop" in during
     finally:
+        watch.set()
         robot.close()
         mock.stop()
 
 
+MOCK_AND_PEER = ("mock", "peer")
 CASES = [
     # the device answers with an error / reports its own fault; the link drops once, resets on
     # every request, freezes, the device process dies
-    Case("modbus", "exception", DeviceFailureError, STOP_CONFIRMED, lambda: modbus("exception")),
-    Case("modbus", "drop", MoveInterruptedError, STOP_CONFIRMED, lambda: modbus("drop")),
-    Case("modbus", "reset", MoveInterruptedError, STOP_SENT, lambda: modbus("reset")),
-    Case("modbus", "freeze", MoveInterruptedError, STOP_SENT, lambda: modbus("freeze")),
-    Case("modbus", "die", MoveInterruptedError, STOP_NOT_SENT, lambda: modbus("die")),
-    Case("modbus", "fault", RobotFaultError, STOP_CONFIRMED, lambda: modbus("fault")),
+    *(Case("modbus", f, e, o, modbus, t) for f, e, o in (
+        ("exception", DeviceFailureError, STOP_CONFIRMED),
+        ("drop", MoveInterruptedError, STOP_CONFIRMED),
+        ("reset", MoveInterruptedError, STOP_SENT),
+        ("freeze", MoveInterruptedError, STOP_SENT),
+        ("die", MoveInterruptedError, STOP_NOT_SENT),
+        ("fault", RobotFaultError, STOP_CONFIRMED)) for t in MOCK_AND_PEER),
     # RSI: no request/reply, a reply is the only way to send: Stop needs the controller's frames
-    Case("kuka-rsi", "controller_stop", RobotFaultError, STOP_NOT_SENT, lambda: rsi("controller_stop")),
-    Case("kuka-rsi", "lost_link", RobotFaultError, STOP_NOT_SENT, lambda: rsi("lost_link")),
-    Case("kuka-rsi", "die", RobotFaultError, STOP_NOT_SENT, lambda: rsi("die")),
-    Case("kuka-rsi", "malformed", ProtocolError, STOP_CONFIRMED, lambda: rsi("malformed")),
-    Case("kuka-rsi", "late", RobotFaultError, STOP_CONFIRMED, lambda: rsi("late")),
-    Case("ur-rtde", "protective_stop", ProtectiveStopError, STOP_CONFIRMED, lambda: ur("protective_stop")),
-    Case("ur-rtde", "program_stop", ProgramStoppedError, STOP_CONFIRMED, lambda: ur("program_stop")),
-    Case("ur-rtde", "stall", ConnectionLostError, STOP_CONFIRMED, lambda: ur("stall")),
-    Case("ur-rtde", "disconnect", ConnectionLostError, STOP_CONFIRMED, lambda: ur("disconnect")),
-    Case("cia402-can", "drive_fault", DriveFaultError, STOP_CONFIRMED, lambda: cia402("drive_fault")),
-    Case("cia402-can", "heartbeat_lost", HeartbeatLostError, STOP_SENT, lambda: cia402("heartbeat_lost")),
-    Case("cia402-can", "bus_off", HeartbeatLostError, STOP_SENT, lambda: cia402("bus_off")),
-    Case("cia402-can", "move_timeout", DeviceTimeoutError, STOP_CONFIRMED, lambda: cia402("move_timeout")),
+    *(Case("kuka-rsi", f, e, o, rsi, t) for f, e, o in (
+        ("controller_stop", RobotFaultError, STOP_NOT_SENT),
+        ("lost_link", RobotFaultError, STOP_NOT_SENT),
+        ("die", RobotFaultError, STOP_NOT_SENT),
+        ("malformed", ProtocolError, STOP_CONFIRMED),
+        ("late", RobotFaultError, STOP_CONFIRMED)) for t in MOCK_AND_PEER),
+    # UR: the real ur_rtde client against the mock is the independent side (no peer of our own)
+    *(Case("ur-rtde", f, e, STOP_CONFIRMED, ur) for f, e in (
+        ("protective_stop", ProtectiveStopError), ("program_stop", ProgramStoppedError),
+        ("stall", ConnectionLostError), ("disconnect", ConnectionLostError))),
+    *(Case("cia402-can", f, e, o, cia402, t) for f, e, o in (
+        ("drive_fault", DriveFaultError, STOP_CONFIRMED),
+        ("heartbeat_lost", HeartbeatLostError, STOP_SENT),
+        ("bus_off", HeartbeatLostError, STOP_SENT),
+        ("die", HeartbeatLostError, STOP_SENT),
+        ("move_timeout", DeviceTimeoutError, STOP_CONFIRMED)) for t in MOCK_AND_PEER),
     # PiPER: CAN has no connection to reset; the controller answers no request (feedback only)
-    Case("piper-can", "refused", PiperFaultError, STOP_CONFIRMED, lambda: piper("refused")),
-    Case("piper-can", "frames_lost", DeviceTimeoutError, STOP_CONFIRMED, lambda: piper("frames_lost")),
-    Case("piper-can", "frozen", ConnectionLostError, STOP_SENT, lambda: piper("frozen")),
-    Case("piper-can", "dies", ConnectionLostError, STOP_SENT, lambda: piper("dies")),
-    Case("piper-can", "collision", PiperFaultError, STOP_CONFIRMED, lambda: piper("collision")),
+    *(Case("piper-can", f, e, o, piper) for f, e, o in (
+        ("refused", PiperFaultError, STOP_CONFIRMED),
+        ("frames_lost", DeviceTimeoutError, STOP_CONFIRMED),
+        ("frozen", ConnectionLostError, STOP_SENT),
+        ("dies", ConnectionLostError, STOP_SENT),
+        ("collision", PiperFaultError, STOP_CONFIRMED))),
 ]
 
 
-@pytest.mark.parametrize("case", CASES, ids=[f"{c.backend}-{c.fault}" for c in CASES])
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_a_fault_during_a_move_stops_and_tells_the_truth(case: Case) -> None:
     robot, exc, arrived = case.run()
     assert isinstance(exc, case.error), f"{type(exc).__name__}: {exc}"

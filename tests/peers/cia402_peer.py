@@ -68,7 +68,9 @@ CiA 402 (drive profile):
 ``("boot", node)``. ``self_test_s``: how long a drive stays Not ready to switch on after
 power-on or reset (transition 1 is the drive's own). Faults the test arms: ``arm_fault(node,
 code, at_fraction)`` (the drive faults when that share of its current move is done),
-``fault(node, code)`` now.
+``fault(node, code)`` now, ``silence(node)`` (the drive loses its power: no frame in or out,
+no motion; logged ``("silent", node)``), ``bus_off()`` (the wire fails: no frame in or out, the
+drives go on by themselves; logged ``("bus_off",)``).
 """
 
 from __future__ import annotations
@@ -513,6 +515,8 @@ class Cia402Peer:
         self._by_id = {d.node: d for d in self.drives}
         self._bus: can.BusABC | None = None
         self._threads: list[threading.Thread] = []
+        self._silent: set[int] = set()  # drives without power (silence())
+        self._off = False  # the wire failed (bus_off())
 
     # ---- life ------------------------------------------------------------------------------------
     def start(self) -> Cia402Peer:
@@ -563,9 +567,21 @@ class Cia402Peer:
         with self._lock:
             self._by_id[node].fault(code)
 
+    def silence(self, node: int) -> None:
+        """The drive loses its power: from now on it neither sends nor takes a frame, nor moves."""
+        with self._lock:
+            self._silent.add(node)
+            self.log.append(("silent", node))
+
+    def bus_off(self) -> None:
+        """The wire fails: no frame reaches the drives, none leaves them; they go on by themselves."""
+        with self._lock:
+            self._off = True
+            self.log.append(("bus_off",))
+
     # ---- frames ----------------------------------------------------------------------------------
     def _send(self, cob: int, data: bytes) -> None:
-        if self._bus is None:
+        if self._bus is None or self._off or (cob >= 0x080 and cob & 0x7F in self._silent):
             return
         with self._send_lock:
             try:
@@ -602,29 +618,30 @@ class Cia402Peer:
                 m = self._bus.recv(0.05)
             except can.CanError:
                 continue
-            if m is None or m.is_error_frame or m.is_remote_frame or m.is_extended_id:
+            if m is None or m.is_error_frame or m.is_remote_frame or m.is_extended_id or self._off:
                 continue
             with self._lock:
                 self._frame(m.arbitration_id, bytes(m.data))
 
     def _frame(self, cob: int, data: bytes) -> None:
+        live = [d for d in self.drives if d.node not in self._silent]
         if cob == 0x000:
             if len(data) >= 2:
-                for d in self.drives:
+                for d in live:
                     if data[1] in (0, d.node):
                         self._nmt(d, data[0])
             return
         if cob == 0x080:
-            for d in self.drives:
+            for d in live:
                 self._sync(d)
             return
         if 0x700 < cob <= 0x77F:
-            for d in self.drives:
+            for d in live:
                 if any((d.get_raw(0x1016, s) >> 16) & 0xFF == cob - 0x700
                        for s in range(1, 2) if (0x1016, s) in d.od):
                     d.hb_last[cob - 0x700] = time.monotonic()
             return
-        for d in self.drives:
+        for d in live:
             if cob == 0x600 + d.node:
                 if d.nmt in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL) and len(data) == 8:
                     self._sdo(d, data)
@@ -720,6 +737,8 @@ class Cia402Peer:
                 dt, last = t - last, t
                 wall = time.monotonic()
                 for d in self.drives:
+                    if d.node in self._silent:
+                        continue
                     if d.state == NOT_READY and wall >= d.ready_at:
                         d.state = SWITCH_ON_DISABLED            # 1: self-test done
                     d.advance(dt)
