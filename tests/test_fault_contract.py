@@ -259,8 +259,8 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
     """A joint move of the PiPER mock (2× clock, ~2 s of wall time) with the fault: the arm refuses
     the target (J6 beyond its limit: arm status 0x04), the move's frames lost on the bus, the
     bus silent both ways from the first moving cycle (frozen), the controller gone (dies), the
-    arm's own collision stop. The mock's ``control_log`` is the evidence: the emergency stop
-    arriving (or not), and close's motor disable after it."""
+    arm's own collision stop, a move timeout. The mock's ``control_log`` is the evidence: the
+    emergency stop arriving (or not), and close's motor disable after it."""
     cell = Cell.default(seed=0, robot="piper")
     cell.clock.time_scale = 2.0
     channel = f"contract-piper{next(_channels)}-{time.monotonic_ns()}"
@@ -281,8 +281,8 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
             watch = when(lambda: mock._plan is not None, lambda: bus_off_now(cell))
         elif fault == "dies":
             watch = when(lambda: mock._plan is not None, mock.stop)
-        with pytest.raises(RobcalError) as ei:
-            robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=30.0)
+        with pytest.raises(RobcalError) as ei:  # the move takes ~2 s of wall time
+            robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=0.3 if fault == "move_timeout" else 30.0)
         during = [name for name, _moving in mock.control_log[2:]]  # after connect's resume + enable
         robot.close()
         after = [name for name, _moving in mock.control_log[2:]]
@@ -329,7 +329,8 @@ CASES = [
         ("frames_lost", DeviceTimeoutError, STOP_CONFIRMED),
         ("frozen", ConnectionLostError, STOP_SENT),
         ("dies", ConnectionLostError, STOP_SENT),
-        ("collision", PiperFaultError, STOP_CONFIRMED))),
+        ("collision", PiperFaultError, STOP_CONFIRMED),
+        ("move_timeout", DeviceTimeoutError, STOP_CONFIRMED))),
 ]
 
 
