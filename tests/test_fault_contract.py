@@ -288,6 +288,9 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
         after = [name for name, _moving in mock.control_log[2:]]
         if fault not in ("frozen", "dies"):  # the safe close: the stop again, the motors disabled
             assert after[-2:] == ["estop", "disable"], mock.control_log
+        if fault in ("frozen", "dies"):  # the mock's bus silent / the mock gone: nothing can arrive
+            assert "estop" not in during
+            return robot, ei.value, None
         return robot, ei.value, "estop" in during
     finally:
         watch.set()
@@ -343,12 +346,13 @@ def test_a_fault_during_a_move_stops_and_tells_the_truth(case: Case) -> None:
     assert [o for o in STOP_OUTCOMES if o in msg] == [case.outcome], msg
     assert msg.endswith(case.outcome), msg
     assert exc.stop_outcome == case.outcome  # type: ignore[attr-defined]
-    # (1) commanded where the link allowed it: what the device saw agrees with the claim
+    # (1) commanded where the link allowed it: what the device's own log shows agrees with the
+    # claim (None: no device could hear it, the bus silent or the device gone)
     if arrived is not None:
         if case.outcome == STOP_NOT_SENT:
             assert not arrived, f"{case.backend}: the stop arrived, yet the error says it could not be sent"
-        elif case.outcome == STOP_CONFIRMED:
-            assert arrived, f"{case.backend}: 'confirmed', yet the device never saw the stop"
+        else:  # sent (confirmed or not) where the device could hear it: its log shows it arriving
+            assert arrived, f"{case.backend}: {case.outcome!r}, yet the device never saw the stop"
     # (3) resumable: the runner's guard makes a RunStopped of it that keeps the outcome
     stopped = resumable(robot, exc)
     assert "resumable" in str(stopped) and case.outcome in str(stopped)
