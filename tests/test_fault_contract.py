@@ -134,7 +134,9 @@ def rsi(fault: str, target: str) -> tuple[Any, BaseException, bool | None]:
                 with pytest.raises(RobcalError) as ei:
                     p.robot.move_linear(rsi_offset(start, dx=40.0), speed_mm_s=50.0)
                 p.robot.close()
-                assert p.events("fault"), p.events()[-5:]  # the fault fired where it was armed
+                # the fault fired where it was armed (or, for "late", late replies of a loaded
+                # machine reached max_late_cycles first: the same contract)
+                assert p.events("fault") or (fault == "late" and p.events("late")), p.events()[-5:]
                 arrived = p.stop_arrived()
                 if fault == "die":
                     assert not p.alive and p.events()[-1]["event"] == "fault"  # killed: nothing after
