@@ -411,7 +411,7 @@ def test_cli_robot_move_fault_exits_nonzero(capsys):
 
     rc = main(["robot", "move", "--listen", "127.0.0.1:0", "--pose", "1,2,3,0,0,0",
                "--connect-timeout", "0.3"])
-    assert rc != 0 and "no RSI frame" in capsys.readouterr().err
+    assert rc == 3 and "no RSI frame" in capsys.readouterr().err  # a device fault (README)
     rc = main(["robot", "move", "--pose", "1,2,3", "--connect-timeout", "0.3"])
     assert rc == 2 and "--pose" in capsys.readouterr().err
 

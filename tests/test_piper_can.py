@@ -157,3 +157,21 @@ def test_mock_registry_serves_a_piper_on_a_host_local_bus() -> None:
         r = open_robot("piper-can", dict(over))
         with r:
             np.testing.assert_allclose(r.read_joints().joints_rad, ms.cell.robot.joints_rad, atol=2e-5)
+
+
+def test_robot_move_against_a_colliding_arm_exits_3_and_says_the_stop_held(rig, capsys) -> None:
+    """A device fault in `robcal robot move` exits 3 (README's table), and the one-line error ends
+    with the stop's outcome: the emergency stop read back from the feedback (issue 21)."""
+    from robcal.cli import main
+
+    cell, make = rig
+    mock, _unused = make()  # the mock on a fresh channel; its driver is not connected
+    cell.faults.inject("robot", "piper_fault", status=0x07)  # on the first moving cycle
+    x, y, z, a, b, c = cell.robot.flange_nominal().to_kuka()
+    rc = main(["robot", "move", "--driver", "piper-can", "--option", "interface=virtual",
+               "--option", f"channel={mock.bus_kwargs['channel']}", "--pose", f"{x + 10},{y},{z},{a},{b},{c}",
+               "--speed", "30"])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert "collision" in err and err.rstrip().endswith("stopped, confirmed") and "Traceback" not in err
+    assert [name for name, _ in mock.control_log][-2:] == ["estop", "disable"], mock.control_log
