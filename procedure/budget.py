@@ -326,16 +326,54 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
                         float(a_use), float(nu_a))
     prior_t = ScaleTest("prior", b_hat, interval(b_hat, nu_b_hat), nu_b_hat, p_prior, bool(rej_prior),
                         float(b_use), float(nu_b))
-    c_fit = a_use * np.asarray(cov_fit_unit, dtype=float)
-    c_kin = b_use * budget.covariance
+    reg = scaled_region(cov_fit_unit, budget.covariance, noise_t, prior_t)
+    total, dof_eff, k = reg.covariance, reg.dof_eff, reg.k
+    region, claimed = reg.region_d2_95, reg.coverage_claimed
+    expected = float(dof + np.sum(lam2))
+    verdict = _verdict(noise_t, prior_t, noise_known, have_prior, claimed, dof_eff)
+    return SelfCheck(alpha, dof, int(d_perp), expected, cost, noise_t, prior_t, total, dof_eff, k,
+                     region, claimed, verdict)
+
+
+@dataclass(frozen=True)
+class ScaledRegion:
+    """A covariance built from two terms with the scales a self-check estimated
+    (:func:`scaled_region`): ``covariance`` = a · C_fit + b · C_prior, its effective degrees of
+    freedom, the coverage factor k = t₀.₉₇₅(ν_eff), the 95 % region d² ≤ ``region_d2_95`` =
+    p·F₀.₉₅(p, ν_eff) over its p parameters, and whether a coverage probability is claimed."""
+
+    covariance: np.ndarray
+    dof_eff: float
+    k: float
+    region_d2_95: float
+    coverage_claimed: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"dof_eff": None if not np.isfinite(self.dof_eff) else self.dof_eff, "k": self.k,
+                "region_d2_95": self.region_d2_95, "coverage_claimed": self.coverage_claimed}
+
+
+def scaled_region(cov_fit_unit: np.ndarray, cov_prior: np.ndarray, noise: ScaleTest,
+                  prior: ScaleTest) -> ScaledRegion:
+    """a · C_fit + b · C_prior with the scales (and their degrees of freedom) of a self-check's
+    two tests (``noise.used``/``used_dof``, ``prior.used``/``used_dof``), the Welch-Satterthwaite
+    ν_eff of the sum, k and the 95 % region. :func:`self_check` makes the headline covariance
+    with it; the kinematic identification applies the same scales to its own two terms (the fit,
+    and the prior of the entries it leaves fixed), so both results widen alike."""
+    from scipy import stats
+
+    c_fit = noise.used * np.asarray(cov_fit_unit, dtype=float)
+    c_kin = prior.used * np.asarray(cov_prior, dtype=float)
+    nu_a, nu_b = noise.used_dof, prior.used_dof
     total = c_fit + c_kin
+    m = total.shape[0]
     # Welch-Satterthwaite for the region: in the space whitened by the total covariance, the
-    # fractions f of the 9 dimensions' variance that each scaled term carries give
-    # d² ≈ χ²₉ / (f_fit·χ²_νa/νa + f_kin·χ²_νb/νb), i.e. 9·F(9, ν_eff) with
+    # fractions f of the m dimensions' variance that each scaled term carries give
+    # d² ≈ χ²_m / (f_fit·χ²_νa/νa + f_kin·χ²_νb/νb), i.e. m·F(m, ν_eff) with
     # ν_eff = 1 / (f_fit²/νa + f_kin²/νb).
     tinv = np.linalg.pinv(total, hermitian=True)
-    f_fit = float(np.trace(tinv @ c_fit)) / 9.0
-    f_kin = float(np.trace(tinv @ c_kin)) / 9.0
+    f_fit = float(np.trace(tinv @ c_fit)) / m
+    f_kin = float(np.trace(tinv @ c_kin)) / m
     denom = (f_fit**2 / nu_a if np.isfinite(nu_a) and nu_a > 0 else 0.0) + (
         f_kin**2 / nu_b if np.isfinite(nu_b) and nu_b > 0 else 0.0)
     if (nu_a <= 0 and f_fit > 0) or (nu_b <= 0 and f_kin > 1e-12):
@@ -343,15 +381,12 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
     dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
     if np.isfinite(dof_eff):
         k = float(stats.t.ppf(0.975, max(dof_eff, 1.0)))
-        region = float(9 * stats.f.ppf(0.95, 9, max(dof_eff, 1.0)))
+        region = float(m * stats.f.ppf(0.95, m, max(dof_eff, 1.0)))
     else:
         k = 2.0
-        region = float(stats.chi2.ppf(0.95, 9))
+        region = float(stats.chi2.ppf(0.95, m))
     claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
-    expected = float(dof + np.sum(lam2))
-    verdict = _verdict(noise_t, prior_t, noise_known, have_prior, claimed, dof_eff)
-    return SelfCheck(alpha, dof, int(d_perp), expected, cost, noise_t, prior_t, total, dof_eff, k,
-                     region, claimed, verdict)
+    return ScaledRegion(total, dof_eff, k, region, claimed)
 
 
 def _verdict(noise: ScaleTest, prior: ScaleTest, noise_known: bool, have_prior: bool, claimed: bool,

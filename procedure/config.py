@@ -117,6 +117,9 @@ class KinematicsConfig:
     #: and rotation (largest axis, arcsec) are reached; ``count`` is then the most poses allowed
     target_base_mm: float | None = None
     target_base_arcsec: float | None = None
+    #: stop adding poses once the expected (median) gain over the base + TCP fit, translation and
+    #: rotation, is reached (procedure/kingain.py)
+    target_gain: float | None = None
     #: the isotropic point σ (mm per axis) the design predicts with: from [solver.noise]
     point_sigma_mm: float = 0.02
 
@@ -409,8 +412,10 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>",
             target_base_mm=kn.number("target_base_mm", None, min=0.0, min_open=True)
             if kn.has("target_base_mm") else None,
             target_base_arcsec=kn.number("target_base_arcsec", None, min=0.0, min_open=True)
-            if kn.has("target_base_arcsec") else None)
-        kn.known("region_min_mm", "region_max_mm", "target_base_mm", "target_base_arcsec")
+            if kn.has("target_base_arcsec") else None,
+            target_gain=kn.number("target_gain", None, min=1.0, min_open=True)
+            if kn.has("target_gain") else None)
+        kn.known("region_min_mm", "region_max_mm", "target_base_mm", "target_base_arcsec", "target_gain")
         kn.done()
     procedure = ProcedureConfig(
         pose_convention=conv,

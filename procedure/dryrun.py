@@ -290,14 +290,23 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     ]
     kin = holder.get("kinematics")
     if kin:
-        m, imp = kin["model_frame"], kin["base_improvement"]
+        m, nf, imp = kin["model_frame"], kin["nominal_frame"], kin["base_improvement"]
+        pg = (((res.get("kinematics") or {}).get("design") or {}).get("predicted_gain")) or {}
+        predicted = ""
+        if pg:
+            gt, gr = pg["gain_translation"], pg["gain_rotation"]
+            predicted = (f" (predicted before motion {gt['p50']:.1f}×/{gr['p50']:.1f}×, 90 % of cells "
+                         f"{gt['p05']:.1f}-{gt['p95']:.1f}×/{gr['p05']:.1f}-{gr['p95']:.1f}×)")
         lines.append(
             f"identified kinematics vs truth (re-expressed in the identified model): base "
             f"{m['base_error_mm'] * 1000:.1f} µm, {m['base_error_arcsec']:.2f} arcsec, "
-            f"{imp['translation']:.1f}×/{imp['rotation']:.1f}× closer than the base + TCP fit; TCP "
-            f"{m['tcp_error_mm'] * 1000:.1f} µm; truth inside its 95 % region: "
+            f"{imp['translation']:.1f}×/{imp['rotation']:.1f}× closer than the base + TCP fit"
+            f"{predicted}; TCP "
+            f"{m['tcp_error_mm'] * 1000:.1f} µm; truth inside the model-frame 95 % region: "
             f"{'yes' if m['truth_inside_95'] else 'NO'} (d² {m['mahalanobis_d2']:.1f}, limit "
-            f"{m['region_d2_95']:.1f})")
+            f"{m['region_d2_95']:.1f}); drawn truth inside the nominal-frame one: "
+            f"{'yes' if nf['truth_inside_95'] else 'NO'} (d² {nf['mahalanobis_d2']:.1f}, limit "
+            f"{nf['region_d2_95']:.1f})")
     if design:
         lines.append(f"design: {design['summary']}")
     return report, lines

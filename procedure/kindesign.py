@@ -35,6 +35,7 @@ from robcal.errors import ConfigError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import Kinematics, nominal
 from robcal.procedure.config import KinematicsConfig
+from robcal.procedure.kingain import GainPrediction, predict_gain
 from robcal.solver.identify import analyse, design_jacobian, parameter_names, prior_sigmas
 from robcal.solver.uncertainty import ARCSEC_PER_RAD
 
@@ -117,19 +118,28 @@ class KinematicsDesign:
     point_sigma_mm: float
     needed: int | None
     redundant: list[str] = field(default_factory=list)
+    #: the base + TCP fit's predicted base error and the expected gain (procedure/kingain.py)
+    gain: GainPrediction | None = None
 
     def summary(self, kin: KinematicsConfig) -> str:
         p = self.predicted[len(self.poses) - 1] if self.poses else {}
         s = (f"{len(self.poses)} poses designed for the identification; predicted 1σ (point σ "
              f"{self.point_sigma_mm:.3f} mm): base {p.get('base_mm', float('nan')):.3f} mm, "
              f"{p.get('base_arcsec', float('nan')):.1f} arcsec, TCP {p.get('tcp_mm', float('nan')):.3f} mm")
-        if kin.target_base_mm is not None or kin.target_base_arcsec is not None:
+        if _targeted(kin):
             s += f" (target {_target_text(kin)}: reached with {self.needed})"
+        if self.gain is not None:
+            s += "; " + self.gain.text()
         return s
 
     def as_dict(self) -> dict[str, Any]:
         return {"poses": len(self.poses), "point_sigma_mm": self.point_sigma_mm, "needed": self.needed,
-                "predicted_by_count": self.predicted, "redundant_left_out": self.redundant}
+                "predicted_by_count": self.predicted, "redundant_left_out": self.redundant,
+                "predicted_gain": None if self.gain is None else self.gain.as_dict()}
+
+
+def _targeted(kin: KinematicsConfig) -> bool:
+    return kin.target_base_mm is not None or kin.target_base_arcsec is not None or kin.target_gain is not None
 
 
 def _target_text(kin: KinematicsConfig) -> str:
@@ -138,12 +148,15 @@ def _target_text(kin: KinematicsConfig) -> str:
         parts.append(f"base {kin.target_base_mm:g} mm")
     if kin.target_base_arcsec is not None:
         parts.append(f"{kin.target_base_arcsec:g} arcsec")
+    if kin.target_gain is not None:
+        parts.append(f"expected gain {kin.target_gain:g}×")
     return " and ".join(parts)
 
 
-def _meets(kin: KinematicsConfig, p: dict[str, float]) -> bool:
+def _meets(kin: KinematicsConfig, p: dict[str, float], gain: GainPrediction | None) -> bool:
     return ((kin.target_base_mm is None or p["base_mm"] <= kin.target_base_mm)
-            and (kin.target_base_arcsec is None or p["base_arcsec"] <= kin.target_base_arcsec))
+            and (kin.target_base_arcsec is None or p["base_arcsec"] <= kin.target_base_arcsec)
+            and (kin.target_gain is None or (gain is not None and min(gain.expected) >= kin.target_gain)))
 
 
 def _predicted(c: np.ndarray) -> dict[str, float]:
@@ -218,7 +231,13 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     chosen: list[int] = []
     predicted: list[dict[str, float]] = []
     needed = None
-    targeted = kin.target_base_mm is not None or kin.target_base_arcsec is not None
+    targeted = _targeted(kin)
+    expect: GainPrediction | None = None
+
+    def gain_of(chosen_now: list[int]) -> GainPrediction:
+        return predict_gain(nom, sig, np.concatenate([qc, q[chosen_now]]), tcp, sigma_mm,
+                            info_threshold=kin.info_threshold, seed=kin.seed)
+
     for _ in range(kin.count):
         m = a @ c  # (nc, 3, k)
         s = np.eye(3) + np.einsum("nik,njk->nij", m, a)
@@ -229,14 +248,20 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
         mb, sb = m[best], s[best]
         c = c - mb.T @ np.linalg.solve(sb, mb)
         predicted.append(_predicted(c))
-        if targeted and _meets(kin, predicted[-1]):
+        if kin.target_gain is not None:  # the gain only where a target asks for it at every count
+            expect = gain_of(chosen)
+        if targeted and _meets(kin, predicted[-1], expect):
             needed = len(chosen)
             break
+    if expect is None:
+        expect = gain_of(chosen)
     if targeted and needed is None:
         p = predicted[-1]
         raise ConfigError(
-            f"[procedure.kinematics]: target {_target_text(kin)} (predicted 1σ) not reached with count = "
-            f"{kin.count} poses: they reach base {p['base_mm']:.3f} mm, {p['base_arcsec']:.1f} arcsec; "
+            f"[procedure.kinematics]: target {_target_text(kin)} (predicted 1σ, expected gain) not reached "
+            f"with count = {kin.count} poses: they reach base {p['base_mm']:.3f} mm, "
+            f"{p['base_arcsec']:.1f} arcsec, expected gain "
+            f"{expect.expected[0]:.1f}×/{expect.expected[1]:.1f}×; "
             "raise count, widen the region (or [safety].max_step_mm) or relax the target")
     # visit order: from the one nearest home, nearest neighbour next (short moves, like every
     # generated set; the pre-flight still checks each step against [safety].max_step_mm)
@@ -244,7 +269,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
 
     picked = sorted((cands[i] for i in chosen),
                     key=lambda p: float(np.linalg.norm(p.translation_mm - home.translation_mm)))
-    return KinematicsDesign(_short_tour(picked), predicted, sigma_mm, needed, redundant)
+    return KinematicsDesign(_short_tour(picked), predicted, sigma_mm, needed, redundant, expect)
 
 
 __all__ = ["KinematicsDesign", "design_kinematics", "generate_kinematics_poses", "predicted_trace"]

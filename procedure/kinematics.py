@@ -17,6 +17,7 @@ name), and for controllers that accept no model change the compensation
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -24,9 +25,10 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.kinematics import nominal
+from robcal.procedure.budget import ScaleTest, SelfCheck, scaled_region
 from robcal.procedure.config import RunConfig
 from robcal.procedure.steps import MeasuredPoint
-from robcal.solver import Calibration
+from robcal.solver import Calibration, uncertainty_from_covariance
 from robcal.solver.identify import Identification, identify, prior_sigmas
 
 
@@ -82,14 +84,74 @@ def model_data(ident: Identification) -> dict[str, Any]:
             "tool": g["tool"].tolist(), "joint_offsets_rad": g["joint_offsets_rad"].tolist()}
 
 
+def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identification, dict[str, Any]]:
+    """The identification with the base + TCP fit's self-check applied to its covariances, in
+    both frames, and what that gave (result.json ``kinematics.self_check``).
+
+    The identification's two terms are the fit's (tracker noise and repeatability) and the
+    fixed entries' prior through the fit: in the model frame the poorly observed entries', in the
+    nominal frame all of them (the redundant ones rename the frames: their size leaves no trace
+    in the identification's residuals). The noise scale a is the identification's variance
+    factor (its own residuals, on their 3m − k dof); the prior scale b, with its degrees of
+    freedom, is the one the self-check estimated from the base + TCP fit's residuals on the
+    nominal arm (where the arm's errors do show); :func:`robcal.procedure.budget.scaled_region`
+    combines them exactly as for the headline result (Student-t k, p·F region, no coverage
+    claimed below ν_eff = 3). Without a check (a sequential headline method) the covariances
+    stay as stated."""
+    if check is None:
+        return ident, {"applied": False, "reason": "no self-check (the headline method is not the joint fit)"}
+    s2 = ident.noise_scale if ident.noise_known else ident.variance_factor
+    unit = np.asarray(ident.covariance_fit) / max(float(s2), 1e-300)
+    # the noise scale from the identification's own residuals (the arm's modelled errors fitted:
+    # what is left is the noise and what the model leaves out), χ²-distributed on its dof
+    vf = float(ident.variance_factor)
+    noise = ScaleTest("noise", vf, (vf, vf), float(ident.dof), float(ident.noise_p_value),
+                      bool(ident.noise_known and ident.noise_p_value < check.alpha), vf, float(ident.dof))
+    a, b = noise.used, check.prior.used
+    scaled = dataclasses.replace(ident, covariance_fit=a * unit,
+                                 covariance_poorly_observed=b * np.asarray(ident.covariance_poorly_observed),
+                                 covariance_unidentified=b * np.asarray(ident.covariance_unidentified))
+    frames = {
+        "model_frame": scaled_region(unit[:9, :9], np.asarray(ident.covariance_poorly_observed)[:9, :9],
+                                     noise, check.prior),
+        "nominal_frame": scaled_region(unit[:9, :9], np.asarray(ident.covariance_unidentified)[:9, :9],
+                                       noise, check.prior),
+    }
+    return scaled, {"applied": True, "noise_scale_used": a, "prior_scale_used": b,
+                    "noise_dof": float(ident.dof),
+                    "prior_dof": check.prior.as_dict()["dof_used"],
+                    "source": ("noise scale: the identification's variance factor (its residuals, on "
+                               "their dof); prior scale: the base + TCP fit's self-check "
+                               "(uncertainty_self_check)"),
+                    **{k: v.as_dict() for k, v in frames.items()},
+                    "_regions": frames}
+
+
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
-                       noise: Any, *, design: Any = None) -> dict[str, Any]:
+                       noise: Any, *, design: Any = None, check: SelfCheck | None = None) -> dict[str, Any]:
     """result.json's ``kinematics``: the identification, the model, the verification both ways,
     and the pose design (``design``, the run's :class:`~robcal.procedure.kindesign.KinematicsDesign`;
-    made again from the config when not given, e.g. by ``robcal report``)."""
+    made again from the config when not given, e.g. by ``robcal report``). ``check``: the base +
+    TCP fit's self-check (computed here when not given), applied to both frames' covariances
+    (:func:`checked`)."""
     ident = identify_run(cfg, points, cal, noise)
+    if check is None and cal.joint is not None:
+        from robcal.procedure.result import budget_self_check
+
+        check = budget_self_check(cfg, points, cal, noise)[1]
+    stated = ident
+    ident, sc = checked(ident, check)
+    regions = sc.pop("_regions", None)
     ver = verification(points, cal, ident)
     out = ident.as_dict() | {"identified_model": model_data(ident), "verification": ver}
+    out["covariance_base_tcp_as_stated"] = stated.covariance_model_frame[:9, :9].tolist()
+    out["covariance_base_tcp_nominal_frame_as_stated"] = stated.covariance[:9, :9].tolist()
+    out["self_check"] = sc
+    if regions is not None:
+        for frame, key in (("model_frame", "uncertainty"), ("nominal_frame", "uncertainty_nominal_frame")):
+            reg = regions[frame]
+            out[key] = uncertainty_from_covariance(reg.covariance, k=reg.k).as_dict() | {
+                "region_d2_95": reg.region_d2_95, "coverage_claimed": reg.coverage_claimed}
     n_id, n_fix = len(ident.identified_names), len(ident.fixed)
     s = (f"kinematics: {n_id} error parameters identified, {n_fix} fixed to nominal "
          f"(condition number {ident.condition_number:.3g}); fit RMSE {ident.rmse_mm:.4f} mm "
@@ -106,7 +168,7 @@ def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibra
         designs: dict[str, Any] = {}
         resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
         design = designs["kinematics"]
-    if design is not None:
+    if design:  # False: no design section (a caller that only wants the identification)
         out["design"] = design.as_dict() | {"summary": design.summary(cfg.procedure.kinematics)}
     out["summary"] = s
     return out
@@ -130,10 +192,12 @@ def truth_comparison(section: dict[str, Any], truth: Any, cal: Calibration,
     red = [nm for nm, why in section["fixed"].items() if why == "redundant"]
     tr = reexpress(truth.robot_nominal, truth.robot_true, truth.tracker_from_base, truth.tcp_mm, red)
     est, tcp = np.asarray(section["tracker_from_base"]["matrix"]), np.asarray(section["tcp_mm"])
-    model = compare_with_truth(est, tcp, tr.tracker_from_base, tr.tcp_mm, section["covariance_base_tcp"])
+    model = compare_with_truth(est, tcp, tr.tracker_from_base, tr.tcp_mm, section["covariance_base_tcp"],
+                               section["uncertainty"].get("region_d2_95"))
     model["reexpressed_rms_mm"] = tr.rms_mm
     drawn = compare_with_truth(est, tcp, truth.tracker_from_base, truth.tcp_mm,
-                               section["covariance_base_tcp_nominal_frame"])
+                               section["covariance_base_tcp_nominal_frame"],
+                               section["uncertainty_nominal_frame"].get("region_d2_95"))
     bt_model = compare_with_truth(cal.tracker_from_base, cal.tcp_mm, tr.tracker_from_base, tr.tcp_mm,
                                   cal.covariance)
     e_bt = min(base_tcp["base_error_mm"], bt_model["base_error_mm"])
@@ -147,4 +211,4 @@ def truth_comparison(section: dict[str, Any], truth: Any, cal: Calibration,
     }
 
 
-__all__ = ["identify_run", "kinematics_section", "model_data", "truth_comparison", "verification"]
+__all__ = ["checked", "identify_run", "kinematics_section", "model_data", "truth_comparison", "verification"]

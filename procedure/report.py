@@ -266,7 +266,13 @@ def _kinematics_html(result: dict[str, Any], plots: str) -> str:
     rows = [[f"A{i + 1}", _fmt(v, 5), "fixed" if i >= len(sig) or sig[i] is None else _fmt(sig[i], 5)]
             for i, v in enumerate(k.get("joint_zero_offsets_deg", []))]
     fixed = ", ".join(f"{n} ({why})" for n, why in (k.get("fixed") or {}).items())
+    from robcal.procedure.summary import kinematics_region_lines
+
+    regions = "".join(f"<li>{html.escape(line.strip())}</li>" for line in kinematics_region_lines(k))
+    gain = ((k.get("design") or {}).get("summary") or "")
     return (f"<h2>Kinematic identification</h2><p>{html.escape(str(k.get('summary', '')))}</p>"
+            + (f"<p>Design: {html.escape(gain)}</p>" if gain else "")
+            + f"<p>Identified base and TCP, expanded uncertainty in both frames:</p><ul>{regions}</ul>"
             + _table(rows, ["axis", "zero offset (deg)", "1σ (deg)"])
             + f'<p class="small">fixed to nominal: {html.escape(fixed)}</p>' + plots)
 

@@ -12,7 +12,14 @@ from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
 from robcal.geometry import Pose, log_so3
-from robcal.procedure.budget import KinematicPrior, describe, kinematic_budget, self_check
+from robcal.procedure.budget import (
+    KinematicBudget,
+    KinematicPrior,
+    SelfCheck,
+    describe,
+    kinematic_budget,
+    self_check,
+)
 from robcal.procedure.config import RunConfig
 from robcal.procedure.formats import write_json, write_measurements_csv
 from robcal.procedure.journal import read_journal
@@ -117,12 +124,14 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     })
     reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
-    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading))
+    kept: dict[str, Any] = {}
+    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading, keep=kept))
     if cfg.procedure.kinematics is not None:
         from robcal.procedure.kinematics import kinematics_section
 
         res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
-                                               design=(designs or {}).get("kinematics"))
+                                               design=(designs or {}).get("kinematics"),
+                                               check=kept.get("self_check"))
     if cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design import compare_with_paper
         from robcal.procedure.plans import resolve_targets
@@ -146,7 +155,8 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
 
 
 def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
-                        cal: Calibration, *, reading_sigma_mm: float = 0.0) -> dict[str, Any]:
+                        cal: Calibration, *, reading_sigma_mm: float = 0.0,
+                        keep: dict[str, Any] | None = None) -> dict[str, Any]:
     """The covariance a user should rely on, with its components and the reason.
 
     - With ``[solver.robot_errors]``: the fit's covariance plus the robot's kinematic errors
@@ -154,6 +164,9 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     - Else, with a noise model whose χ² test says the residuals are larger than it explains:
       the model covariance scaled by the a-posteriori variance factor (conservative).
     - Else: the fit's covariance as it is.
+
+    ``keep`` receives the self-check (``"self_check"``: a :class:`SelfCheck`, None when there is
+    none), which the kinematic identification scales its covariances with.
     """
     cov_fit = np.asarray(cal.covariance, dtype=float)
     fit = cal.joint if cal.joint is not None else cal.sequential.fit
@@ -164,24 +177,14 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     region = float(chi2_dist.ppf(0.95, 9))
     k = 2.0
     if prior is not None and cfg.robot.model is not None:
-        idx = [i for i, p in enumerate(points) if p.phase != "verify"]
         noise = noise_model(cfg, reading_sigma_mm)
-        budget = kinematic_budget(
-            cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
-            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
-            KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
-                           prior.axis_tilt_sigma_deg))
+        budget, check = budget_self_check(cfg, points, cal, noise)
         cov_kin = budget.covariance
         out["covariance_robot_kinematics"] = cov_kin.tolist()
         out["uncertainty_robot_kinematics"] = uncertainty_from_covariance(cov_kin).as_dict()
-        if cal.joint is not None:
-            # the budget checks itself against the residuals of the joint fit (the points it used)
-            used = np.asarray(cal.joint.used, dtype=bool)
-            sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
-                               _kin_cov_of(budget, used))
-            unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
-            check = self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
-                               noise_known=noise is not None)
+        if keep is not None:
+            keep["self_check"] = check
+        if check is not None:
             total = check.covariance
             k, region = check.k, check.region_d2_95
             out["uncertainty_self_check"] = check.as_dict()
@@ -206,6 +209,30 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
                 "uncertainty": uncertainty_from_covariance(total, k=k).as_dict() | {"basis": policy},
                 "covariance_policy": policy, "region_d2_95": region})
     return out
+
+
+def budget_self_check(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
+                      noise: TrackerNoise | None) -> tuple[KinematicBudget, SelfCheck | None]:
+    """The kinematic budget of the base + TCP fit and its self-check against the joint fit's
+    residuals (None for a sequential method: only the joint fit has the budget's model)."""
+    prior = cfg.solver.robot_errors
+    assert prior is not None and cfg.robot.model is not None
+    idx = [i for i, p in enumerate(points) if p.phase != "verify"]
+    budget = kinematic_budget(
+        cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
+        cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
+        KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
+                       prior.axis_tilt_sigma_deg))
+    if cal.joint is None:
+        return budget, None
+    # the budget checks itself against the residuals of the joint fit (the points it used)
+    used = np.asarray(cal.joint.used, dtype=bool)
+    sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
+                       _kin_cov_of(budget, used))
+    cov_fit = np.asarray(cal.covariance, dtype=float)
+    unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
+    return budget, self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
+                              noise_known=noise is not None)
 
 
 def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:

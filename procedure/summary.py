@@ -48,11 +48,38 @@ def summary_lines(res: dict[str, Any]) -> list[str]:
             lines.append(
                 "with the identified kinematics (its own base frame): tracker_from_base X {x_mm:.3f} Y "
                 "{y_mm:.3f} Z {z_mm:.3f} mm, A {a_deg:.4f} B {b_deg:.4f} C {c_deg:.4f} deg".format(**k)
-                + "; TCP " + ", ".join(f"{c:.3f}" for c in kin["tcp_mm"]) + " mm; expanded uncertainty "
-                f"(k={u['k']:.0f}): base " + "/".join(f"{v:.3f}" for v in u["translation_expanded_mm"])
-                + " mm, rotation " + "/".join(f"{v:.1f}" for v in u["rotation_expanded_arcsec"])
-                + " arcsec, TCP " + "/".join(f"{v:.3f}" for v in u["tcp_expanded_mm"]) + " mm")
+                + "; TCP " + ", ".join(f"{c:.3f}" for c in kin["tcp_mm"]) + " mm")
+            lines += kinematics_region_lines(kin)
     return [line for line in lines if line]
+
+
+#: which of the identification's two regions a user reads (docs/solver.md, "Two frames")
+FRAME_READERS = {
+    "uncertainty": ("model frame", "for a controller given the identified model or robcal's compensation"),
+    "uncertainty_nominal_frame": ("nominal frame", "a controller on its nominal model must read this one: "
+                                                   "its base is the nominal first joint's"),
+}
+
+
+def kinematics_region_lines(kin: dict[str, Any]) -> list[str]:
+    """The identification's expanded uncertainty (95 %) in both frames, each saying who reads it."""
+    out = []
+    for key, (frame, who) in FRAME_READERS.items():
+        u = kin.get(key)
+        if not u:
+            continue
+        d2 = u.get("region_d2_95")
+        line = (f"  95 % region, {frame} ({who}): k={u['k']:.2f}, base "
+                + "/".join(f"{v:.3f}" for v in u["translation_expanded_mm"]) + " mm, rotation "
+                + "/".join(f"{v:.1f}" for v in u["rotation_expanded_arcsec"]) + " arcsec, TCP "
+                + "/".join(f"{v:.3f}" for v in u["tcp_expanded_mm"]) + " mm"
+                + ("" if d2 is None else f" (d² ≤ {d2:.1f})"))
+        if u.get("coverage_claimed") is False:
+            line += "; NO coverage probability claimed (fewer than 3 effective dof)"
+        out.append(line)
+    if not (kin.get("self_check") or {}).get("applied", False):
+        out.append("  (the identification's regions are as stated: not checked against the residuals)")
+    return out
 
 
 def _f(v: float, nd: int = 4) -> str:
