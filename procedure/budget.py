@@ -228,13 +228,14 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
 
     ct = _whiten(budget.weights)
     n = ct.shape[0]
-    jw = np.einsum("nab,nbk->nak", ct, budget.jacobian).reshape(3 * n, 9)
+    n_par = budget.jacobian.shape[-1]  # 9 (base + TCP); more for the identification's own check
+    jw = np.einsum("nab,nbk->nak", ct, budget.jacobian).reshape(3 * n, n_par)
     aw = np.einsum("nab,nbm->nam", ct, budget.sensitivity).reshape(3 * n, -1)
     z = np.einsum("nab,nb->na", ct, np.asarray(residuals_mm, dtype=float)).ravel()
     q, _ = np.linalg.qr(jw)
     z = z - q @ (q.T @ z)
     bmat = aw - q @ (q.T @ aw)
-    dof = 3 * n - 9
+    dof = 3 * n - n_par
     if bmat.shape[1]:
         u, lam, _ = np.linalg.svd(bmat, full_matrices=False)
         keep = lam > 1e-6 * max(float(lam.max()), 1e-300)
@@ -357,26 +358,34 @@ def scaled_region(cov_fit_unit: np.ndarray, cov_prior: np.ndarray, noise: ScaleT
                   prior: ScaleTest) -> ScaledRegion:
     """a · C_fit + b · C_prior with the scales (and their degrees of freedom) of a self-check's
     two tests (``noise.used``/``used_dof``, ``prior.used``/``used_dof``), the Welch-Satterthwaite
-    ν_eff of the sum, k and the 95 % region. :func:`self_check` makes the headline covariance
-    with it; the kinematic identification applies the same scales to its own two terms (the fit,
-    and the prior of the entries it leaves fixed), so both results widen alike."""
+    ν_eff of the sum, k and the 95 % region: :func:`scaled_terms` with these two terms.
+    :func:`self_check` makes the headline covariance with it."""
+    return scaled_terms([(cov_fit_unit, noise), (cov_prior, prior)])
+
+
+def scaled_terms(terms: list[tuple[np.ndarray, ScaleTest]]) -> ScaledRegion:
+    """Σ scale_i · C_i over terms (C_i, the :class:`ScaleTest` whose ``used`` scale and
+    ``used_dof`` apply to it), the Welch-Satterthwaite ν_eff of the sum, k = t₀.₉₇₅(ν_eff) and the
+    95 % region p·F₀.₉₅(p, ν_eff) over its p parameters; no coverage claimed below
+    MIN_DOF_FOR_COVERAGE. The first term is the fit's (a zero-dof fit term with any share
+    makes ν_eff 0); the kinematic identification combines its terms the same way."""
     from scipy import stats
 
-    c_fit = noise.used * np.asarray(cov_fit_unit, dtype=float)
-    c_kin = prior.used * np.asarray(cov_prior, dtype=float)
-    nu_a, nu_b = noise.used_dof, prior.used_dof
-    total = c_fit + c_kin
+    scaled = [t.used * np.asarray(c, dtype=float) for c, t in terms]
+    total = scaled[0]
+    for c in scaled[1:]:
+        total = total + c
     m = total.shape[0]
     # Welch-Satterthwaite for the region: in the space whitened by the total covariance, the
     # fractions f of the m dimensions' variance that each scaled term carries give
-    # d² ≈ χ²_m / (f_fit·χ²_νa/νa + f_kin·χ²_νb/νb), i.e. m·F(m, ν_eff) with
-    # ν_eff = 1 / (f_fit²/νa + f_kin²/νb).
+    # d² ≈ χ²_m / Σ f_i·χ²_νi/νi, i.e. m·F(m, ν_eff) with ν_eff = 1 / Σ f_i²/νi.
     tinv = np.linalg.pinv(total, hermitian=True)
-    f_fit = float(np.trace(tinv @ c_fit)) / m
-    f_kin = float(np.trace(tinv @ c_kin)) / m
-    denom = (f_fit**2 / nu_a if np.isfinite(nu_a) and nu_a > 0 else 0.0) + (
-        f_kin**2 / nu_b if np.isfinite(nu_b) and nu_b > 0 else 0.0)
-    if (nu_a <= 0 and f_fit > 0) or (nu_b <= 0 and f_kin > 1e-12):
+    fs = [float(np.trace(tinv @ c)) / m for c in scaled]
+    nus = [t.used_dof for _, t in terms]
+    denom = 0.0
+    for f, nu in zip(fs, nus, strict=True):
+        denom = denom + (f**2 / nu if np.isfinite(nu) and nu > 0 else 0.0)
+    if any(nu <= 0 and f > (0.0 if i == 0 else 1e-12) for i, (f, nu) in enumerate(zip(fs, nus, strict=True))):
         denom = np.inf
     dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
     if np.isfinite(dof_eff):
@@ -387,6 +396,16 @@ def scaled_region(cov_fit_unit: np.ndarray, cov_prior: np.ndarray, noise: ScaleT
         region = float(stats.chi2.ppf(0.95, m))
     claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
     return ScaledRegion(total, dof_eff, k, region, claimed)
+
+
+def propagated(jacobian: np.ndarray, weights: np.ndarray, sensitivity: np.ndarray) -> KinematicBudget:
+    """A :class:`KinematicBudget` of any weighted least-squares fit: ``sensitivity`` (n, 3, m)
+    propagated through the fit of ``jacobian`` (n, 3, p) with ``weights`` (n, 3, 3): covariance
+    (G S)(G S)ᵀ, G = (Jᵀ W J)⁻¹ Jᵀ W."""
+    wj = weights @ jacobian
+    h = np.einsum("nak,nal->kl", jacobian, wj)
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, sensitivity))
+    return KinematicBudget(jacobian, weights, sensitivity, gs @ gs.T)
 
 
 def _verdict(noise: ScaleTest, prior: ScaleTest, noise_known: bool, have_prior: bool, claimed: bool,

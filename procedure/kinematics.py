@@ -25,11 +25,11 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.kinematics import nominal
-from robcal.procedure.budget import ScaleTest, SelfCheck, scaled_region
+from robcal.procedure.budget import ScaleTest, SelfCheck, propagated, scaled_terms, self_check
 from robcal.procedure.config import RunConfig
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import Calibration, uncertainty_from_covariance
-from robcal.solver.identify import Identification, identify, prior_sigmas
+from robcal.solver.identify import Identification, identify, parameter_kinds, prior_sigmas
 
 
 def identify_run(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
@@ -84,47 +84,78 @@ def model_data(ident: Identification) -> dict[str, Any]:
             "tool": g["tool"].tolist(), "joint_offsets_rad": g["joint_offsets_rad"].tolist()}
 
 
-def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identification, dict[str, Any]]:
-    """The identification with the base + TCP fit's self-check applied to its covariances, in
-    both frames, and what that gave (result.json ``kinematics.self_check``).
+#: what the identification's own self-check calls its two scales (terminal, report)
+_CHECK_TERMS = ("noise σ × {a:.2f}, the fixed entries' σ × {b:.2f} (test of their stated σ: p = {p:.2g})"
+                "{claim}")
 
-    The identification's two terms are the fit's (tracker noise and repeatability) and the
-    fixed entries' prior through the fit: in the model frame the poorly observed entries', in the
-    nominal frame all of them (the redundant ones rename the frames: their size leaves no trace
-    in the identification's residuals). The noise scale a is the identification's variance
-    factor (its own residuals, on their 3m − k dof); the prior scale b, with its degrees of
-    freedom, is the one the self-check estimated from the base + TCP fit's residuals on the
-    nominal arm (where the arm's errors do show); :func:`robcal.procedure.budget.scaled_region`
-    combines them exactly as for the headline result (Student-t k, p·F region, no coverage
-    claimed below ν_eff = 3). Without a check (a sequential headline method) the covariances
-    stay as stated."""
-    if check is None:
-        return ident, {"applied": False, "reason": "no self-check (the headline method is not the joint fit)"}
+
+def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identification, dict[str, Any]]:
+    """The identification with self-checked covariances in both frames, and what the checks gave
+    (result.json ``kinematics.self_check``); docs/solver.md, "Honest in both frames".
+
+    The same self-check as the base + TCP fit's (:func:`robcal.procedure.budget.self_check`),
+    run on the identification's own residuals: its fit is the identification's (base, TCP and
+    the identified entries), its "prior" the entries it leaves fixed that leave a trace there:
+    the poorly observed ones at their prior σ, and the ones the prior omits (zero σ, e.g. axis
+    tilts) at the prior's σ of their kind, so that an arm with errors the prior does not list
+    widens the region instead of leaving the truth outside it. It gives the noise scale a and
+    that prior scale b with their degrees of freedom. The redundant entries only rename the
+    frames and leave no trace in these residuals: their budget (the nominal frame's extra term)
+    takes the prior scale of the base + TCP fit's self-check (``check``), where the arm's errors
+    do show. :func:`robcal.procedure.budget.scaled_terms` combines the terms as for the headline
+    result (Welch-Satterthwaite ν_eff, Student-t k, p·F region, no coverage claimed below
+    ν_eff = 3)."""
+    obs = ident.observability
+    fixed = [int(i) for i in np.flatnonzero(~np.asarray(obs.identified))]
+    kinds = parameter_kinds(ident.nominal)
+    prior = np.asarray(ident.prior_sigma)
+
+    def kind_sigma(kind: str) -> float:
+        same = [prior[i] for i, k in enumerate(kinds) if (k == "shift") == (kind == "shift")]
+        return float(max(same, default=0.0))
+
+    sig = np.array([prior[i] if prior[i] > 0 else kind_sigma(kinds[i]) for i in fixed])
+    why = [obs.reason[i] for i in fixed]
+    poor = [c for c, w in enumerate(why) if w == "poorly observed"]
+    extra = [c for c, w in enumerate(why) if w == "zero prior" and sig[c] > 0]
+    red = [c for c, w in enumerate(why) if w == "redundant"]
+    used = np.asarray(ident.used, dtype=bool)
+    jac, wts = np.asarray(ident.jacobian)[used], np.asarray(ident.weights)[used]
+    jf = np.asarray(ident.jacobian_fixed)[used]
     s2 = ident.noise_scale if ident.noise_known else ident.variance_factor
     unit = np.asarray(ident.covariance_fit) / max(float(s2), 1e-300)
-    # the noise scale from the identification's own residuals (the arm's modelled errors fitted:
-    # what is left is the noise and what the model leaves out), χ²-distributed on its dof
-    vf = float(ident.variance_factor)
-    noise = ScaleTest("noise", vf, (vf, vf), float(ident.dof), float(ident.noise_p_value),
-                      bool(ident.noise_known and ident.noise_p_value < check.alpha), vf, float(ident.dof))
-    a, b = noise.used, check.prior.used
-    scaled = dataclasses.replace(ident, covariance_fit=a * unit,
-                                 covariance_poorly_observed=b * np.asarray(ident.covariance_poorly_observed),
-                                 covariance_unidentified=b * np.asarray(ident.covariance_unidentified))
+    s_extra = jf[..., extra] * sig[extra]
+    own = self_check(propagated(jac, wts, np.concatenate([jf[..., poor] * sig[poor], s_extra], axis=-1)),
+                     np.asarray(ident.residuals_mm)[used], unit, noise_known=ident.noise_known)
+    c_extra = propagated(jac, wts, s_extra).covariance
+    c_poor_nominal = propagated(jac, wts, jf[..., poor] * sig[poor]).covariance
+    g = np.asarray(ident.sensitivity_fixed)[:, red]
+    c_red = g @ np.diag(sig[red] ** 2) @ g.T
+    c_model = np.asarray(ident.covariance_poorly_observed) + c_extra
+    c_nominal = c_poor_nominal + c_extra
+    red_scale = check.prior if check is not None else ScaleTest(
+        "prior", 1.0, (1.0, 1.0), float("inf"), float("nan"), False, 1.0, float("inf"))
+    a, b, b_red = own.noise.used, own.prior.used, red_scale.used
+    scaled = dataclasses.replace(ident, covariance_fit=a * unit, covariance_poorly_observed=b * c_model,
+                                 covariance_unidentified=b * c_nominal + b_red * c_red)
+    q = slice(0, 9)
     frames = {
-        "model_frame": scaled_region(unit[:9, :9], np.asarray(ident.covariance_poorly_observed)[:9, :9],
-                                     noise, check.prior),
-        "nominal_frame": scaled_region(unit[:9, :9], np.asarray(ident.covariance_unidentified)[:9, :9],
-                                       noise, check.prior),
+        "model_frame": scaled_terms([(unit[q, q], own.noise), (c_model[q, q], own.prior)]),
+        "nominal_frame": scaled_terms([(unit[q, q], own.noise), (c_nominal[q, q], own.prior),
+                                       (c_red[q, q], red_scale)]),
     }
-    return scaled, {"applied": True, "noise_scale_used": a, "prior_scale_used": b,
-                    "noise_dof": float(ident.dof),
-                    "prior_dof": check.prior.as_dict()["dof_used"],
-                    "source": ("noise scale: the identification's variance factor (its residuals, on "
-                               "their dof); prior scale: the base + TCP fit's self-check "
-                               "(uncertainty_self_check)"),
-                    **{k: v.as_dict() for k, v in frames.items()},
-                    "_regions": frames}
+    claim = "" if all(f.coverage_claimed for f in frames.values()) else "; NO coverage probability claimed"
+    p_val = own.prior.p_value if np.isfinite(own.prior.p_value) else float("nan")
+    return scaled, {
+        "applied": True,
+        "identification": own.as_dict() | {
+            "entries": {ident.names[fixed[c]]: float(sig[c]) for c in poor + extra},
+            "summary": _CHECK_TERMS.format(a=np.sqrt(a), b=np.sqrt(b), p=p_val, claim=claim)},
+        "redundant_prior_scale": b_red,
+        "redundant_prior_scale_source": ("the base + TCP fit's self-check (uncertainty_self_check)"
+                                         if check is not None else "none (stated prior)"),
+        **{k: v.as_dict() for k, v in frames.items()},
+        "_regions": frames}
 
 
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
@@ -135,23 +166,22 @@ def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibra
     TCP fit's self-check (computed here when not given), applied to both frames' covariances
     (:func:`checked`)."""
     ident = identify_run(cfg, points, cal, noise)
-    if check is None and cal.joint is not None:
+    if check is None and cal.joint is not None and cfg.solver.robot_errors is not None:
         from robcal.procedure.result import budget_self_check
 
         check = budget_self_check(cfg, points, cal, noise)[1]
     stated = ident
     ident, sc = checked(ident, check)
-    regions = sc.pop("_regions", None)
+    regions = sc.pop("_regions")
     ver = verification(points, cal, ident)
     out = ident.as_dict() | {"identified_model": model_data(ident), "verification": ver}
     out["covariance_base_tcp_as_stated"] = stated.covariance_model_frame[:9, :9].tolist()
     out["covariance_base_tcp_nominal_frame_as_stated"] = stated.covariance[:9, :9].tolist()
     out["self_check"] = sc
-    if regions is not None:
-        for frame, key in (("model_frame", "uncertainty"), ("nominal_frame", "uncertainty_nominal_frame")):
-            reg = regions[frame]
-            out[key] = uncertainty_from_covariance(reg.covariance, k=reg.k).as_dict() | {
-                "region_d2_95": reg.region_d2_95, "coverage_claimed": reg.coverage_claimed}
+    for frame, key in (("model_frame", "uncertainty"), ("nominal_frame", "uncertainty_nominal_frame")):
+        reg = regions[frame]
+        out[key] = uncertainty_from_covariance(reg.covariance, k=reg.k).as_dict() | {
+            "region_d2_95": reg.region_d2_95, "coverage_claimed": reg.coverage_claimed}
     n_id, n_fix = len(ident.identified_names), len(ident.fixed)
     s = (f"kinematics: {n_id} error parameters identified, {n_fix} fixed to nominal "
          f"(condition number {ident.condition_number:.3g}); fit RMSE {ident.rmse_mm:.4f} mm "

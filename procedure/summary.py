@@ -77,8 +77,9 @@ def kinematics_region_lines(kin: dict[str, Any]) -> list[str]:
         if u.get("coverage_claimed") is False:
             line += "; NO coverage probability claimed (fewer than 3 effective dof)"
         out.append(line)
-    if not (kin.get("self_check") or {}).get("applied", False):
-        out.append("  (the identification's regions are as stated: not checked against the residuals)")
+    sc = (kin.get("self_check") or {}).get("identification") or {}
+    if sc.get("summary"):
+        out.append("  identification self-check (its residuals): " + sc["summary"])
     return out
 
 

@@ -220,6 +220,12 @@ class Identification:
     sensitivity_fixed: FloatArray  # (9 + k, n_fixed): d estimate / d fixed error
     prior_sigma: FloatArray  # the prior σ of every with_errors entry (rad, mm)
     covariance_poorly_observed: FloatArray  # (9 + k)²: the poorly observed entries' budget, model frame
+    #: at the solution, per point: d point / d (δθ, δt, δp, identified) (n, 3, 9 + k), the fit's
+    #: weights (n, 3, 3) and d point / d every fixed entry (n, 3, n_fixed; rad, mm): what a
+    #: self-check of the identification's residuals needs (procedure/kinematics.py)
+    jacobian: FloatArray = field(repr=False)
+    weights: FloatArray = field(repr=False)
+    jacobian_fixed: FloatArray = field(repr=False)
     residuals_mm: FloatArray  # (n, 3) measured − predicted, tracker frame
     used: BoolArray
     outliers: OutlierTest = field(repr=False)
@@ -643,9 +649,11 @@ def identify(
         a_fix = _whiten(j_fix[..., 9:], lw, used)
         g = (c_fit / s2) @ (a.T @ a_fix)
         c_unid = g @ np.diag(prior[fixed] ** 2) @ g.T
+        j_fixed = j_fix[..., 9:]
     else:
         g = np.zeros((k, 0))
         c_unid = np.zeros((k, k))
+        j_fixed = np.zeros((n, 3, 0))
     c_poor = _poorly_observed_budget(obs, a_all, prior, fixed, g)
     cond = float(sv[0] / sv[-1])
     o1 = float(np.exp(np.mean(np.log(sv))) / np.sqrt(a.shape[0]))
@@ -655,6 +663,7 @@ def identify(
         names=tuple(names), observability=obs, covariance_fit=readonly(c_fit),
         covariance_unidentified=readonly(c_unid), sensitivity_fixed=readonly(g),
         prior_sigma=readonly(prior.copy()), covariance_poorly_observed=readonly(c_poor),
+        jacobian=readonly(res.jacobian[0]), weights=readonly(w), jacobian_fixed=readonly(j_fixed),
         residuals_mm=readonly(res.residuals[0]), used=used, outliers=test, dof=dof,
         variance_factor=vf, noise_known=noise_known, noise_p_value=p_noise, noise_scale=noise_scale,
         condition_number=cond, observability_index=o1,
