@@ -37,12 +37,12 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from robcal.mocks.serve import build_cell
-from robcal.procedure.config import RunConfig, load_config, parse_config
-from robcal.procedure.kinematics import kinematics_section
-from robcal.procedure.plans import resolve_targets
-from robcal.procedure.result import noise_model, solve_points
-from robcal.procedure.session import reach_filter
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.kinematics import kinematics_section
+from robcal.procedure.outputs.result import noise_model, solve_points
+from robcal.procedure.setup.config import RunConfig, load_config, parse_config
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver.identify import reexpress
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_kinematics_dryrun.toml"
@@ -116,7 +116,7 @@ def _cells(world: int) -> list[dict[str, Any]]:
     for s in range(n):
         points, truth = _measure(cfg, targets, SEED0 + 1000 * world + s)
         cal = solve_points(cfg, points)
-        sec = kinematics_section(cfg, points, cal, noise_model(cfg), design=False)
+        sec = kinematics_section(cfg, points, cal, noise_model(cfg))
         red = [nm for nm, why in sec["fixed"].items() if why == "redundant"]
         tr = reexpress(truth.robot_nominal, truth.robot_true, truth.tracker_from_base, truth.tcp_mm, red,
                        samples=100)

@@ -1,6 +1,6 @@
 """The identification's gain over the base + TCP fit, predicted before motion (issue 24).
 
-The prediction (procedure/kingain.py) is made from the config alone: the poses, the prior of
+The prediction (procedure/design/kingain.py) is made from the config alone: the poses, the prior of
 ``[solver.robot_errors]`` and the design's point σ. It is checked against what the dry-run
 measures, on held-out cells: the shipped kinematics config with ``[mock].seed`` values no other
 test uses (so the arm's errors, the tracker's and the noise are drawn anew, from the same
@@ -22,13 +22,14 @@ from scipy import stats
 from test_kinematics_coverage import _measure
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config, parse_config
-from robcal.procedure.kindesign import design_kinematics
-from robcal.procedure.kinematics import kinematics_section, truth_comparison
-from robcal.procedure.plans import axis_targets, resolve_targets
-from robcal.procedure.result import noise_model, solve_points
-from robcal.procedure.result import truth_comparison as base_tcp_truth
-from robcal.procedure.session import reach_filter
+from robcal.procedure.design.generate import axis_targets
+from robcal.procedure.design.kindesign import design_kinematics
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.outputs.compare import truth_comparison as base_tcp_truth
+from robcal.procedure.outputs.kinematics import kinematics_section, truth_comparison
+from robcal.procedure.outputs.result import noise_model, solve_points
+from robcal.procedure.setup.config import load_config, parse_config
 
 SHIPPED = Path(__file__).resolve().parents[1] / "configs" / "kr16_geocom_kinematics_dryrun.toml"
 #: held-out mock seeds (no other test uses them)
@@ -55,7 +56,7 @@ def test_predicted_gain_agrees_with_the_measured_one_on_held_out_cells() -> None
     for seed in SEEDS:
         points, truth = _measure(cfg, targets, seed)
         cal = solve_points(cfg, points)
-        sec = kinematics_section(cfg, points, cal, noise_model(cfg), design=False)
+        sec = kinematics_section(cfg, points, cal, noise_model(cfg))
         cmp = truth_comparison(sec, truth, cal, base_tcp_truth(cal, truth.tracker_from_base, truth.tcp_mm))
         for key in measured:
             measured[key].append(cmp["base_improvement"][key])

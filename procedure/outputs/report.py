@@ -164,7 +164,7 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> Path:
                    f' 3D RMSE {v["rmse_mm"]:.4f} mm, max {v["max_error_mm"]:.4f} mm on {v["n_points"]} points'
                    f' ({tol_s})</p>')
     unc = result.get("uncertainty") or {}
-    from robcal.procedure.exports import coverage_factor
+    from robcal.procedure.outputs.exports import coverage_factor
 
     k_value = coverage_factor(result)
     k = "?" if k_value is None else f"{k_value:.2f}"  # the k the expanded figures were computed at
@@ -266,7 +266,7 @@ def _kinematics_html(result: dict[str, Any], plots: str) -> str:
     rows = [[f"A{i + 1}", _fmt(v, 5), "fixed" if i >= len(sig) or sig[i] is None else _fmt(sig[i], 5)]
             for i, v in enumerate(k.get("joint_zero_offsets_deg", []))]
     fixed = ", ".join(f"{n} ({why})" for n, why in (k.get("fixed") or {}).items())
-    from robcal.procedure.summary import kinematics_region_lines
+    from robcal.procedure.outputs.summary import kinematics_region_lines
 
     regions = "".join(f"<li>{html.escape(line.strip())}</li>" for line in kinematics_region_lines(k))
     gain = ((k.get("design") or {}).get("summary") or "")

@@ -1,6 +1,6 @@
 """What the identification is predicted to gain over the base + TCP fit, before anything moves.
 
-The design (:mod:`robcal.procedure.kindesign`) predicts the identification's σ. What a user
+The design (:mod:`robcal.procedure.design.kindesign`) predicts the identification's σ. What a user
 also needs is the other side: how far the plain base + TCP fit on the nominal arm will be off,
 the arm's errors absorbed into the base and the TCP, and so the gain. Both follow from the
 prior alone (``[solver.robot_errors]``, the design's point σ from ``[solver.noise]``) and the
@@ -14,7 +14,7 @@ S the points' sensitivities to every error entry at its prior σ
 G_bt y (G = the fit's least-squares operator on the base + TCP columns J); the identification's
 by G_id y over J and the entries the observability rules identify (:func:`~robcal.solver.identify.analyse`
 on the same rows, the run's ``info_threshold``). The truths are those a dry-run compares with
-(:func:`robcal.procedure.kinematics.truth_comparison`): the drawn base (nominal frame) and the
+(:func:`robcal.procedure.outputs.kinematics.truth_comparison`): the drawn base (nominal frame) and the
 base of the identified model, which differs from it by D x_red (the redundant entries
 re-expressed in the base, the TCP and the kept entries: a least-squares fit of their columns,
 exact because they are redundant).

@@ -2,34 +2,32 @@
 
 ``execute`` is what ``robcal run`` and ``robcal dry-run`` share: it connects the configured
 drivers, identifies them, checks the plan before any motion, runs it through the
-:class:`~robcal.procedure.runner.Runner` (journaling every step), and writes the run's outputs.
+:class:`~robcal.procedure.run.runner.Runner` (journaling every step), and writes the run's outputs.
 A resume (``resume=True``) reads ``RUN_DIR/journal.jsonl``, refuses a changed configuration or
 different devices, replays the journal up to its last checkpoint and continues live.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, SafetyError, UnreachableError
-from robcal.geometry import Pose
-from robcal.procedure.config import RunConfig
-from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
-from robcal.procedure.monuments import monument_handler
-from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
-from robcal.procedure.preflight import kinematics_of, path_limiter, preflight
-from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
-from robcal.procedure.steps import MeasuredPoint, MeasureFixed
+from robcal.errors import ConfigError, SafetyError
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
+from robcal.procedure.run.preflight import path_limiter, preflight
+from robcal.procedure.run.runner import Progress, Runner, Subscriber, log_records
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
+from robcal.procedure.setup.monuments import monument_handler
+from robcal.procedure.setup.steps import MeasuredPoint, MeasureFixed
 
 log = logging.getLogger(__name__)
 
@@ -118,45 +116,6 @@ def _identity(ident: Any) -> dict[str, Any]:
     return {k: v for k, v in dict(ident or {}).items() if k not in SESSION_KEYS}
 
 
-def reach_filter(cfg: RunConfig) -> Callable[[Pose], bool]:
-    """For generated poses: inside the safety box and, with a ``[robot].model``, reachable by
-    the nominal arm (IK from home) within the joint limits."""
-    model = cfg.robot.model
-    if model is not None:
-        kinematics_of(model)  # an unknown model is refused here, as before
-    lo, hi = np.asarray(cfg.safety.box_min_mm), np.asarray(cfg.safety.box_max_mm)
-
-    def accept(pose: Pose) -> bool:
-        p = pose.translation_mm
-        if not (np.all(p >= lo) and np.all(p <= hi)):
-            return False
-        if model is None:
-            return True
-        return _reachable_from_home(model, pose.matrix.tobytes())
-
-    return accept
-
-
-@functools.lru_cache(maxsize=4)
-def _nominal_arm(model: str) -> Any:
-    return kinematics_of(model)
-
-
-@functools.lru_cache(maxsize=1 << 16)
-def _reachable_from_home(model: str, base_from_flange: bytes) -> bool:
-    """Whether the nominal arm ``model`` reaches the flange pose (4×4 float64 bytes) by IK from
-    home. A pure function of its arguments, cached: a plan's poses are generated from seeds, so
-    the same candidates are screened again whenever the plan is resolved (the run, its result's
-    design section, the pre-flight)."""
-    kin = _nominal_arm(model)
-    m = np.frombuffer(base_from_flange, dtype=np.float64).reshape(4, 4)
-    try:
-        kin.ik(Pose(m[:3, :3], m[:3, 3]), kin.home_joints_rad)
-    except UnreachableError:
-        return False
-    return True
-
-
 def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet: bool = False,
             tracker: Tracker | None = None, robot: Robot | None = None,
             extra_provenance: dict[str, Any] | None = None, check: bool = False,
@@ -171,7 +130,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     drivers at its mocks this way, while they start).
     ``resume_hint``: the command line that resumes this run, for the stop messages.
     ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
-    the history database's (:class:`robcal.procedure.history.StopRecorder`).
+    the history database's (:class:`robcal.procedure.history.history.StopRecorder`).
     ``calibration``: for a check, the stored result (its TCP and ``cell_from_base`` aim the
     tracker at the monuments).
     """

@@ -15,7 +15,7 @@ scale's own degrees of freedom. The propagation:
     δparams = G S ε,   G = (Jᵀ W J)⁻¹ Jᵀ W,   ε ~ N(0, I),
 
 with J the joint model's Jacobian over (δθ rad, t mm, p mm) at the estimate (the same model as
-:mod:`robcal.procedure.information`), W the fit's weights, and S the sensitivity of the tracker
+:mod:`robcal.procedure.design.information`), W the fit's weights, and S the sensitivity of the tracker
 points at the measured joint configurations to each geometric error parameter at its 1σ size
 (joint zero offsets, link-vector shifts, axis tilts: the error vector of
 :meth:`robcal.kinematics.Kinematics.with_errors`, each entry displaced alone). The kinematic
@@ -33,6 +33,8 @@ import numpy as np
 from robcal.errors import ConfigError, DegenerateGeometryError
 from robcal.geometry import skew
 from robcal.kinematics import nominal
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
 from robcal.solver.identify import fk_batch
 
@@ -443,3 +445,40 @@ def describe(prior: KinematicPrior) -> dict[str, Any]:
     return {"joint_offset_sigma_deg": prior.joint_offset_sigma_deg,
             "link_error_sigma_mm": prior.link_error_sigma_mm,
             "axis_tilt_sigma_deg": prior.axis_tilt_sigma_deg}
+
+
+# ---- the run's budget and its check (outputs.result, outputs.kinematics) ----------------------
+
+def budget_self_check(cfg: RunConfig, points: list[MeasuredPoint], cal: Any,
+                      noise: TrackerNoise | None) -> tuple[KinematicBudget, SelfCheck | None]:
+    """The kinematic budget of the base + TCP fit and its self-check against the joint fit's
+    residuals (None for a sequential method: only the joint fit has the budget's model)."""
+    prior = cfg.solver.robot_errors
+    assert prior is not None and cfg.robot.model is not None
+    idx = [i for i, p in enumerate(points) if p.phase != "verify"]
+    budget = kinematic_budget(
+        cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
+        cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
+        KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
+                       prior.axis_tilt_sigma_deg))
+    if cal.joint is None:
+        return budget, None
+    # the budget checks itself against the residuals of the joint fit (the points it used)
+    used = np.asarray(cal.joint.used, dtype=bool)
+    sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
+                       _kin_cov_of(budget, used))
+    cov_fit = np.asarray(cal.covariance, dtype=float)
+    unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
+    return budget, self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
+                              noise_known=noise is not None)
+
+
+def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
+    """The kinematic covariance of the fit on the ``used`` points only (as the fit made it)."""
+    if used.all():
+        return np.asarray(budget.covariance)
+    wj = budget.weights[used] @ budget.jacobian[used]
+    h = np.einsum("nak,nal->kl", budget.jacobian[used], wj)
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, budget.sensitivity[used]))
+    out: np.ndarray = gs @ gs.T
+    return out

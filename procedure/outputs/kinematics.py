@@ -25,9 +25,18 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.kinematics import nominal
-from robcal.procedure.budget import ScaleTest, SelfCheck, propagated, scaled_terms, self_check
-from robcal.procedure.config import RunConfig
-from robcal.procedure.steps import MeasuredPoint
+from robcal.procedure.outputs.budget import (
+    ScaleTest,
+    SelfCheck,
+    budget_self_check,
+    propagated,
+    scaled_terms,
+    self_check,
+)
+from robcal.procedure.outputs.compare import compare_with_truth
+from robcal.procedure.outputs.formats import kuka_frame
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import Calibration, uncertainty_from_covariance
 from robcal.solver.identify import Identification, identify, parameter_kinds, prior_sigmas
 
@@ -93,7 +102,7 @@ def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identificat
     """The identification with self-checked covariances in both frames, and what the checks gave
     (result.json ``kinematics.self_check``); docs/solver.md, "Honest in both frames".
 
-    The same self-check as the base + TCP fit's (:func:`robcal.procedure.budget.self_check`),
+    The same self-check as the base + TCP fit's (:func:`robcal.procedure.outputs.budget.self_check`),
     run on the identification's own residuals: its fit is the identification's (base, TCP and
     the identified entries), its "prior" the entries it leaves fixed that leave a trace there:
     the poorly observed ones at their prior σ, and the ones the prior omits (zero σ, e.g. axis
@@ -102,7 +111,7 @@ def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identificat
     that prior scale b with their degrees of freedom. The redundant entries only rename the
     frames and leave no trace in these residuals: their budget (the nominal frame's extra term)
     takes the prior scale of the base + TCP fit's self-check (``check``), where the arm's errors
-    do show. :func:`robcal.procedure.budget.scaled_terms` combines the terms as for the headline
+    do show. :func:`robcal.procedure.outputs.budget.scaled_terms` combines the terms as for the headline
     result (Welch-Satterthwaite ν_eff, Student-t k, p·F region, no coverage claimed below
     ν_eff = 3)."""
     obs = ident.observability
@@ -161,14 +170,12 @@ def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identificat
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                        noise: Any, *, design: Any = None, check: SelfCheck | None = None) -> dict[str, Any]:
     """result.json's ``kinematics``: the identification, the model, the verification both ways,
-    and the pose design (``design``, the run's :class:`~robcal.procedure.kindesign.KinematicsDesign`;
-    made again from the config when not given, e.g. by ``robcal report``). ``check``: the base +
+    and the pose design (``design``, the run's :class:`~robcal.procedure.design.kindesign.KinematicsDesign`,
+    handed in by whoever resolved the targets; no ``design`` key without it). ``check``: the base +
     TCP fit's self-check (computed here when not given), applied to both frames' covariances
     (:func:`checked`)."""
     ident = identify_run(cfg, points, cal, noise)
     if check is None and cal.joint is not None and cfg.solver.robot_errors is not None:
-        from robcal.procedure.result import budget_self_check
-
         check = budget_self_check(cfg, points, cal, noise)[1]
     stated = ident
     ident, sc = checked(ident, check)
@@ -189,16 +196,8 @@ def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibra
     if ver["points"]:
         s += (f"; verification RMSE {ver['identified']['rmse_mm']:.4f} mm with the identified "
               f"kinematics, {ver['base_tcp_only']['rmse_mm']:.4f} mm base + TCP only")
-    from robcal.procedure.plans import resolve_targets
-    from robcal.procedure.result import kuka_frame
-    from robcal.procedure.session import reach_filter
-
     out["tracker_from_base_kuka"] = kuka_frame(ident.tracker_from_base)
-    if design is None and cfg.procedure.kinematics is not None and cfg.procedure.kinematics.count > 0:
-        designs: dict[str, Any] = {}
-        resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
-        design = designs["kinematics"]
-    if design:  # False: no design section (a caller that only wants the identification)
+    if design is not None:
         out["design"] = design.as_dict() | {"summary": design.summary(cfg.procedure.kinematics)}
     out["summary"] = s
     return out
@@ -216,7 +215,6 @@ def truth_comparison(section: dict[str, Any], truth: Any, cal: Calibration,
     (``cal``) comparison with the drawn truth; the improvement factor divides the smaller of that
     fit's errors against either truth by the identification's against the re-expressed one.
     """
-    from robcal.procedure.result import compare_with_truth
     from robcal.solver.identify import reexpress
 
     red = [nm for nm, why in section["fixed"].items() if why == "redundant"]
