@@ -10,6 +10,7 @@ different devices, replays the journal up to its last checkpoint and continues l
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,8 +165,13 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         raise type(exc)(f"{cfg.path}: pre-flight: {exc}") from exc
     for f in findings:
         log.warning("pre-flight: %s", f.message)
-    if "kinematics" in designs and not check:  # the identification's design: what it will give
-        log.info("pre-flight: %s", designs["kinematics"].summary(cfg.procedure.kinematics))
+    if "kinematics" in designs and not check:  # the identification's design: what it will give,
+        # the predicted gain included, printed before anything moves (the log with --quiet)
+        line = "pre-flight: " + designs["kinematics"].summary(cfg.procedure.kinematics)
+        if quiet:
+            log.info(line)
+        else:
+            print(line, file=sys.stderr, flush=True)
 
     if devices_config is not None:
         cfg, more = devices_config()
