@@ -14,8 +14,8 @@ from robcal.drivers.modbus.profile import load_profile
 from robcal.drivers.t2sa import Dialect
 from robcal.errors import ConfigError, InputFileError
 from robcal.mocks.cell.world import Cell
-from robcal.procedure.check import load_calibration
-from robcal.procedure.config import load_config
+from robcal.procedure.outputs.formats import load_calibration
+from robcal.procedure.setup.config import load_config
 
 # (reader, the error it raises, what the message calls the file, whether it is TOML)
 READERS: dict[str, tuple[Callable[[Path], Any], type[Exception], str, bool]] = {
