@@ -28,6 +28,7 @@ library, the layer's own modules, and the root module ``robcal`` itself (it hold
       robcal.procedure.check     → setup, design, outputs
       robcal.procedure.history   → setup, outputs
       robcal.procedure.run       → setup, design, outputs
+      robcal.procedure.commission → setup, design, outputs, run
     robcal.commands              → every layer but robcal.cli                 numpy
     robcal.cli                   → every layer
     robcal.__main__              → robcal.cli
@@ -170,6 +171,7 @@ PROCEDURE_ROOMS: dict[str, tuple[str, ...]] = {
     "check": ("setup", "design", "outputs"),
     "history": ("setup", "outputs"),
     "run": ("setup", "design", "outputs"),
+    "commission": ("setup", "design", "outputs", "run"),
 }
 RULES: tuple[Rule, ...] = (
     _rule("robcal"),
@@ -390,6 +392,10 @@ SYNTHETIC = {
                              "from robcal.procedure.outputs.result import finish_run\n"
                              "from robcal.procedure.history import history\n",
                              2, "robcal.procedure.history.history"),
+    "robcal.procedure.commission": ("robcal.procedure.commission.fake",
+                                    "from robcal.procedure.run.plans import full_calibration\n"
+                                    "from robcal.procedure.check.check import finish_check\n",
+                                    2, "robcal.procedure.check.check"),
     "robcal.commands": ("robcal.commands.fake", "from robcal.cli import main\n", 1, "robcal.cli"),
     "robcal.cli": ("robcal.cli", "import argparse\nimport numpy\n", 2, "numpy"),
     "robcal.__main__": ("robcal.__main__", "from robcal.procedure.run import session\n",
