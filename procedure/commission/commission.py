@@ -13,6 +13,7 @@ is ``<out>.init.jsonl``.
 from __future__ import annotations
 
 import math
+import re
 import time
 import tomllib
 from collections.abc import Callable
@@ -58,6 +59,7 @@ class Settings:
     pose_convention: str
     tcp_guess_mm: np.ndarray
     tcp_why: str
+    facing_flange: np.ndarray | None = None
     box: tuple[np.ndarray, np.ndarray] | None = None
     box_size_mm: float = 700.0
     speed_mm_s: float = 250.0
@@ -91,6 +93,11 @@ class Commissioned:
 
 def _why(s: Settings, key: str, default: str = "default") -> str:
     return "asked" if key in s.asked else default
+
+
+def pose_key(p: Pose) -> tuple[float, ...]:
+    """A designed target's identity, the same before and after its values are written (rounded)."""
+    return tuple(float(v) for v in np.round(p.translation_mm, 2))
 
 
 def pose_values(p: Pose, convention: str) -> list[float]:
@@ -138,7 +145,7 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
         lo, hi, box_why = holder["box"]
         tcp = s.tcp_guess_mm
         trk = sv.tracker_in_base_mm(tcp)
-        sight = sight_model(trk, sv.home, tcp, s.acceptance_deg, s.range_m)
+        sight = sight_model(trk, sv.home, tcp, s.acceptance_deg, s.range_m, s.facing_flange)
         say(f"home: flange {np.round(sv.home.translation_mm, 1).tolist()} mm, joints "
             f"{np.round(np.degrees(sv.joints_rad), 2).tolist()} deg; the tracker sees the reflector at "
             f"{sv.distance_mm / 1000:.3f} m and stands at {np.round(trk, 0).tolist()} mm in the base frame")
@@ -147,27 +154,26 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
                   f"tracker at home and the tracker be within its range "
                   f"({s.range_m[0]:g}-{s.range_m[1]:g} m, --range-m) of the whole box; move the tracker "
                   "or turn the reflector, or choose a home where it faces the tracker")
-        blocked: set[bytes] = set()
-        screen.skip = lambda p: p.matrix.tobytes() in blocked
-        visited: set[bytes] = set()
-        for _round in range(4):
+        blocked: set[tuple[float, ...]] = set()
+        screen.skip = lambda p: pose_key(p) in blocked
+        visited: set[tuple[float, ...]] = set()
+        for _round in range(12):
             screen.tally.clear()
             designed = design_targets(sv.home, screen, n_tcp=s.n_tcp, n_sample=s.n_sample,
                                       n_verify=s.n_verify, seed=s.seed, tcp_guess_mm=tcp, advice=advice)
             text = render_config(s, sv, designed, (lo, hi, box_why), out_name)
             cfg = parse_config(tomllib.loads(text), file=out_name, source=text)
             targets = resolve_targets(cfg.procedure)
-            try:
-                findings = preflight(cfg, full_calibration(cfg, targets))
-            except (SafetyError, ConfigError) as exc:
-                raise type(exc)(f"the designed procedure fails its pre-flight: {exc}") from exc
+            findings = _preflight(cfg, targets, blocked, say)
+            if findings is None:
+                continue  # a target whose move the pre-flight refused was dropped: design again
             for t in targets["axis"]:
                 why = sight.why_not(t.pose)
                 if why:
                     raise ConfigError(f"the tracker would not see the axis move {t.label} ({why}): {advice}")
             if not s.check_sight:
                 break
-            if _round == 0 and not ask(f"visit all {sum(map(len, targets.values()))} targets at "
+            if not visited and not ask(f"visit all {sum(map(len, targets.values()))} targets at "
                                        f"{s.low_speed_mm_s:g} mm/s and measure each once (--check-sight)?"):
                 raise Declined("robcal init: the operator declined the sight check; nothing written")
             lost = sight_tour(cfg, targets, tracker, robot, journal, s.low_speed_mm_s, visited)
@@ -175,7 +181,7 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
                 break
             if any(t.phase == "home" or t.phase in "xyz" for t, _ in lost):
                 raise ConfigError(f"the tracker does not see the axis moves ({lost[0][1]}): {advice}")
-            blocked.update(t.pose.matrix.tobytes() for t, _ in lost)
+            blocked.update(pose_key(t.pose) for t, _ in lost)
             seen = len(visited) - len(blocked)
             if seen < len(blocked):
                 raise ConfigError(f"the tracker saw only {seen} of the {len(visited)} targets visited: "
@@ -183,7 +189,8 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
             say(f"sight check: {len(lost)} target(s) not seen ({lost[0][0].label}: {lost[0][1]}); "
                 "replaced, visiting the new ones")
         else:
-            raise ConfigError("the sight check kept losing targets after 3 replacements: " + advice)
+            raise ConfigError("the design kept losing targets (pre-flight or sight check) after 12 rounds: "
+                              + advice)
         predicted = predict(cfg, targets, sv.tracker_from_base(tcp), tcp, sv.joints_rad)
         journal.append({"type": "designed", "predicted": predicted,
                         "counts": {k: len(v) for k, v in targets.items()}})
@@ -197,20 +204,40 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
     return Commissioned(text, cfg, predicted, lines)
 
 
+_MOVE = re.compile(r"move (?P<a>[^ ]+(?: [^→]*?)?) → (?P<b>[^:]+):")
+
+
+def _preflight(cfg: RunConfig, targets: dict[str, list[Any]], blocked: set[tuple[float, ...]],
+               say: Callable[[str], None]) -> list[Any] | None:
+    """The run's pre-flight on the designed plan. A move it refuses whose end (or else start) is
+    a designed target drops that target (None: design again); any other refusal is final."""
+    try:
+        return preflight(cfg, full_calibration(cfg, targets))
+    except (SafetyError, ConfigError) as exc:
+        m = _MOVE.search(str(exc))
+        by_label = {t.label: t for ph in ("tcp", "sample", "verify") for t in targets[ph]}
+        for label in (m.group("b"), m.group("a")) if m else ():
+            if label.strip() in by_label:
+                blocked.add(pose_key(by_label[label.strip()].pose))
+                say(f"pre-flight: dropped {label.strip()} ({str(exc).split(': ', 1)[-1]}); designing again")
+                return None
+        raise type(exc)(f"the designed procedure fails its pre-flight: {exc}") from exc
+
+
 def predicted_line(p: dict[str, float]) -> str:
     return (f"# predicted 1σ (root of the three axes): base {p['translation_mm'] * 1000:.1f} µm, "
             f"{p['rotation_arcsec']:.2f}″; TCP {p['tcp_mm'] * 1000:.1f} µm")
 
 
 def sight_tour(cfg: RunConfig, targets: dict[str, list[Any]], tracker: Tracker, robot: Robot,
-               journal: Journal, speed: float, visited: set[bytes]) -> list[tuple[Any, str]]:
+               journal: Journal, speed: float, visited: set[tuple[float, ...]]) -> list[tuple[Any, str]]:
     """Visit the plan's targets not visited yet, in the plan's order (the pre-flight checked its
     steps), at ``speed``; measure each once. Returns the targets the tracker did not see."""
     by_label = {t.label: t for ts in targets.values() for t in ts}
     lost = []
     for m in simulate(full_calibration(cfg, targets)).moves:
         t = by_label.get(m.label)
-        key = m.target.matrix.tobytes()
+        key = pose_key(m.target)
         if t is None or key in visited:
             robot.move_linear(m.target, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
             continue
@@ -255,9 +282,9 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
     if sv.environment is not None:
         e = sv.environment
         env.comment = "measured by the tracker's weather station at home"
-        env.add("temperature_c", round(e.temperature_c, 2), "measured").add(
-            "pressure_hpa", round(e.pressure_hpa, 2), "measured").add("humidity_pct", round(e.humidity_pct, 1),
-                                                                      "measured")
+        env.add("temperature_c", round(e.temperature_c, 2), "measured")
+        env.add("pressure_hpa", round(e.pressure_hpa, 2), "measured")
+        env.add("humidity_pct", round(e.humidity_pct, 1), "measured")
     else:
         eb = _base(s, "tracker.environment")
         env.comment = ("the tracker reported no weather: " + (f"{bw}" if eb else
@@ -279,7 +306,7 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
     sf.add("max_linear_speed_mm_s", s.max_linear_speed_mm_s, _why(s, "max_linear_speed", bw))
     sf.add("max_step_mm", s.max_step_mm or float(math.ceil(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))),
            _why(s, "max_step") if s.max_step_mm else "designed: the box's diagonal")
-    sf.add("max_joint_speed_deg_s", s.max_joint_speed_deg_s, _why(s, "max_joint_speed", bw))
+    sf.add("max_joint_speed_deg_s", round(s.max_joint_speed_deg_s, 6), _why(s, "max_joint_speed", bw))
     tables.append(sf)
     q = ", ".join(f"{v:.3f}" for v in np.degrees(sv.joints_rad))
     pr = Table("procedure", "the targets are flange poses in the base frame, designed around home")
@@ -289,7 +316,8 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
     pr.add("tcp_poses", [pose_values(p, conv) for p in d.tcp],
            f"designed: turns about the reflector's axis, tilts up to {d.tcp_tilt_deg:g}°, within "
            f"{d.tcp_spread_mm:g} mm of home")
-    pr.add("sample_poses", [pose_values(p, conv) for p in d.sample], "designed: spread over the box, home orientation")
+    pr.add("sample_poses", [pose_values(p, conv) for p in d.sample],
+           "designed: spread over the box, home orientation")
     if d.verify:
         pr.add("verify_poses", [pose_values(p, conv) for p in d.verify],
                "designed: spread over the box, home orientation")
@@ -303,10 +331,12 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
     tables += raw_tables("solver", sv_t, f"the solver ({bw if so else 'default'})")
     from robcal.kinematics import REPEATABILITY_MM
 
+    rep = round(REPEATABILITY_MM.get(s.model, 0.05) / 3.62, 4)
     noise = so.get("noise") or {"range_sigma_mm": 0.006, "angle_sigma_urad": 5.0,
-                                "repeatability_sigma_mm": round(REPEATABILITY_MM.get(s.model, 0.05) / 3.62, 4)}
-    tables += raw_tables("solver.noise", noise, "the tracker's noise (1σ) and the arm's repeatability "
-                         f"({bw if so.get('noise') else 'default: an AT500-class tracker, the maker RP / 3.62'})")
+                                "repeatability_sigma_mm": rep}
+    source = bw if so.get("noise") else "default: an AT500-class tracker, the maker's RP / 3.62"
+    tables += raw_tables("solver.noise", noise,
+                         f"the tracker's noise (1σ) and the arm's repeatability ({source})")
     errors = so.get("robot_errors") or {"joint_offset_sigma_deg": 0.01, "link_error_sigma_mm": 0.1}
     tables += raw_tables("solver.robot_errors", errors, "the uncalibrated arm's geometry, type-B prior (1σ) "
                          f"({bw if so.get('robot_errors') else 'default'})")

@@ -10,8 +10,9 @@ operator's answers, before anything moves again:
   point (home orientation) the nominal arm reaches within its limits and clear of singularities.
 - :class:`SightModel`: the tracker where the survey put it; a target is visible when its reflector
   lies within the tracker's range and faces it within the acceptance cone less a margin. The
-  reflector's axis (flange frame) is taken as the direction to the tracker at home: the operator
-  aimed it there (``--check-sight`` confirms on the real cell).
+  reflector's axis (flange frame) is the one the operator gives (``--facing``, as mounted), else
+  the direction to the tracker at home (the operator aimed it there); ``--check-sight`` confirms
+  on the real cell.
 - :func:`design_targets`: the design code's generators (:mod:`robcal.procedure.design.generate`)
   with a filter that adds the tracker's view to the box and reach; TCP poses turn about the
   reflector's axis (so it keeps facing the tracker) and tilt within the cone. A tracker that can
@@ -132,11 +133,25 @@ class SightModel:
 
 
 def sight_model(tracker_mm: np.ndarray, home: Pose, tcp_mm: np.ndarray, acceptance_deg: float,
-                range_m: tuple[float, float]) -> SightModel:
+                range_m: tuple[float, float], facing_flange: np.ndarray | None = None) -> SightModel:
+    """The tracker's view. ``facing_flange``: the reflector's axis in the flange frame as mounted
+    (asked); None: the direction to the tracker at home (the operator aimed it there). A home
+    where the given axis is already outside the cone is refused."""
     b = home.apply(tcp_mm)
     u = (tracker_mm - b) / float(np.linalg.norm(tracker_mm - b))
-    return SightModel(tracker_mm, home.rotation.T @ u, tcp_mm, acceptance_deg - SIGHT_MARGIN_DEG,
-                      (range_m[0] * 1000.0, range_m[1] * 1000.0))
+    if facing_flange is None:
+        facing = home.rotation.T @ u
+    else:
+        facing = np.asarray(facing_flange, dtype=float) / float(np.linalg.norm(facing_flange))
+    model = SightModel(tracker_mm, facing, tcp_mm, acceptance_deg - SIGHT_MARGIN_DEG,
+                       (range_m[0] * 1000.0, range_m[1] * 1000.0))
+    off = math.degrees(math.acos(max(-1.0, min(1.0, float((home.rotation @ facing) @ u)))))
+    if off > model.acceptance_deg:
+        raise ConfigError(f"at home the reflector's axis is {off:.1f}° off the beam to the tracker (the "
+                          f"design keeps within ±{model.acceptance_deg:g}°, the reflector's "
+                          f"±{acceptance_deg:g}° less {SIGHT_MARGIN_DEG:g}°): turn the reflector (or the "
+                          "flange) towards the tracker at home, or check --facing")
+    return model
 
 
 @dataclass

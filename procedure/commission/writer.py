@@ -56,7 +56,7 @@ def _entry(key: str, value: Any, why: str) -> list[str]:
     if isinstance(value, list) and value and all(isinstance(x, list) for x in value):
         out = [f"{_key(key)} = [{comment}"]
         out += [f"  {value_text(x)}," for x in value]
-        return out + ["]"]
+        return [*out, "]"]
     return [f"{_key(key)} = {value_text(value)}{comment}"]
 
 

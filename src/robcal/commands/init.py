@@ -50,6 +50,9 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--model", help="the arm's nominal kinematics (kr16_2, ur5e, ...)")
     p.add_argument("--tool", metavar="X,Y,Z", help="the reflector on the flange, roughly (mm, flange "
                    "frame; default 0,0,100)")
+    p.add_argument("--facing", metavar="X,Y,Z",
+                   help="the reflector's axis in the flange frame as mounted (default: it faces the "
+                        "tracker at home)")
     p.add_argument("--box", metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="the safety box for the flange (base frame, mm); default: --box-size around home")
     p.add_argument("--box-size", type=float, default=700.0, metavar="MM",
@@ -57,12 +60,14 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--speed", type=float, metavar="MM_S", help="the run's linear speed")
     p.add_argument("--max-speed", type=float, metavar="MM_S", help="[safety].max_linear_speed_mm_s")
     p.add_argument("--max-joint-speed", type=float, metavar="DEG_S", help="[safety].max_joint_speed_deg_s")
-    p.add_argument("--max-step", type=float, metavar="MM", help="[safety].max_step_mm (default: box diagonal)")
+    p.add_argument("--max-step", type=float, metavar="MM",
+                   help="[safety].max_step_mm (default: the box's diagonal)")
     p.add_argument("--low-speed", type=float, default=50.0, metavar="MM_S",
                    help="speed of init's own moves (locate, sight check; default 50)")
     p.add_argument("--acceptance-deg", type=float, default=30.0,
                    help="the reflector's acceptance half-angle (default 30)")
-    p.add_argument("--range-m", default="0.5,40", metavar="MIN,MAX", help="the tracker's range (default 0.5,40)")
+    p.add_argument("--range-m", default="0.5,40", metavar="MIN,MAX",
+                   help="the tracker's range, m (default 0.5,40)")
     p.add_argument("--tcp-poses", type=int, default=10, metavar="N", help="TCP poses to design (default 10)")
     p.add_argument("--samples", type=int, default=5, metavar="N", help="sample points (default 5)")
     p.add_argument("--verify", type=int, default=10, metavar="N", help="verification points (default 10)")
@@ -128,6 +133,9 @@ def _settings(args: argparse.Namespace, cfg: Any) -> Any:
                             ("max_step", args.max_step), ("pose_convention", args.pose_convention))
              if v is not None}
     tool = _numbers("--tool", args.tool, 3)
+    facing = _numbers("--facing", args.facing, 3)
+    if facing is not None and sum(v * v for v in facing) < 1e-12:
+        raise ConfigError(f"--facing {args.facing!r}: expected a non-zero direction")
     box = _numbers("--box", args.box, 6)
     box_t = None
     if box is not None:
@@ -155,6 +163,7 @@ def _settings(args: argparse.Namespace, cfg: Any) -> Any:
         pose_convention=args.pose_convention or (cfg.procedure.pose_convention if cfg is not None else ""),
         tcp_guess_mm=np.array(tool if tool is not None else [0.0, 0.0, 100.0]),
         tcp_why="asked" if tool is not None else "default",
+        facing_flange=None if facing is None else np.array(facing),
         box=box_t, box_size_mm=args.box_size,
         speed_mm_s=args.speed or (cfg.robot.speed_mm_s if cfg is not None else 250.0),
         max_linear_speed_mm_s=args.max_speed or (safety.max_linear_speed_mm_s if safety else 500.0),
@@ -185,7 +194,8 @@ def _init(args: argparse.Namespace) -> int:
     if args.dry_run:
         cfg = load_config(args.dry_run)
         if cfg.mock is None:
-            raise ConfigError(f"{args.dry_run}: --dry-run needs a config with a [mock] table (the simulated cell)")
+            raise ConfigError(f"{args.dry_run}: --dry-run needs a config with a [mock] table "
+                              "(the simulated cell)")
     else:
         missing = [o for o, v in (("--robot", args.robot), ("--tracker", args.tracker),
                                   ("--dialect", args.dialect)) if not v]
@@ -200,7 +210,8 @@ def _init(args: argparse.Namespace) -> int:
             live, _ = stack.enter_context(mocked(cfg, logs))()
             tracker, robot = build_devices(live)
         else:
-            tracker = open_tracker(s.tracker_driver, dict(s.tracker_options), where=f"--dialect {args.dialect}")
+            tracker = open_tracker(s.tracker_driver, dict(s.tracker_options),
+                                   where=f"--dialect {args.dialect}")
             robot = open_robot(s.robot_driver, dict(s.robot_options), where=f"--robot {args.robot}")
         if not s.pose_convention:
             s.pose_convention = NATIVE.get(robot.capabilities.native_rotation, "kuka_abc_deg")
