@@ -176,7 +176,8 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
             if not visited and not ask(f"visit all {sum(map(len, targets.values()))} targets at "
                                        f"{s.low_speed_mm_s:g} mm/s and measure each once (--check-sight)?"):
                 raise Declined("robcal init: the operator declined the sight check; nothing written")
-            lost = sight_tour(cfg, targets, tracker, robot, journal, s.low_speed_mm_s, visited)
+            lost = sight_tour(cfg, targets, tracker, robot, journal, s.low_speed_mm_s, visited,
+                              sv.tracker_from_base(tcp), tcp)
             if not lost:
                 break
             if any(t.phase == "home" or t.phase in "xyz" for t, _ in lost):
@@ -230,27 +231,35 @@ def predicted_line(p: dict[str, float]) -> str:
 
 
 def sight_tour(cfg: RunConfig, targets: dict[str, list[Any]], tracker: Tracker, robot: Robot,
-               journal: Journal, speed: float, visited: set[tuple[float, ...]]) -> list[tuple[Any, str]]:
+               journal: Journal, speed: float, visited: set[tuple[float, ...]],
+               tracker_from_base: Pose, tcp_mm: np.ndarray) -> list[tuple[Any, str]]:
     """Visit the plan's targets not visited yet, in the plan's order (the pre-flight checked its
-    steps), at ``speed``; measure each once. Returns the targets the tracker did not see."""
+    steps), at ``speed``; measure each once. Returns the targets the tracker did not see. A
+    fault or an interrupt stops the robot."""
     by_label = {t.label: t for ts in targets.values() for t in ts}
     lost = []
-    for m in simulate(full_calibration(cfg, targets)).moves:
-        t = by_label.get(m.label)
-        key = pose_key(m.target)
-        if t is None or key in visited:
-            robot.move_linear(m.target, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
-            continue
-        visited.add(key)
-        try:
-            r = visit(tracker, robot, m.target, speed_mm_s=speed, measure_s=cfg.tracker.measure_duration_s,
-                      timeout_s=cfg.tracker.timeout_s, move_timeout_s=cfg.robot.move_timeout_s,
-                      where=f"at {t.label}")
-            journal.append({"type": "sight", "label": t.label, "seen": True, "tracker": r.to_json()})
-        except ConfigError as exc:
-            journal.append({"type": "sight", "label": t.label, "seen": False, "reason": str(exc.__cause__)})
-            lost.append((t, str(exc.__cause__)))
-    robot.move_linear(targets["axis"][0].pose, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
+    try:
+        for m in simulate(full_calibration(cfg, targets)).moves:
+            t = by_label.get(m.label)
+            key = pose_key(m.target)
+            if t is None or key in visited:
+                robot.move_linear(m.target, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
+                continue
+            visited.add(key)
+            try:
+                r = visit(tracker, robot, m.target, speed_mm_s=speed,
+                          measure_s=cfg.tracker.measure_duration_s, timeout_s=cfg.tracker.timeout_s,
+                          move_timeout_s=cfg.robot.move_timeout_s, where=f"at {t.label}",
+                          near_mm=tracker_from_base.apply(m.target.apply(tcp_mm)))
+                journal.append({"type": "sight", "label": t.label, "seen": True, "tracker": r.to_json()})
+            except ConfigError as exc:
+                journal.append({"type": "sight", "label": t.label, "seen": False,
+                                "reason": str(exc.__cause__)})
+                lost.append((t, str(exc.__cause__)))
+        robot.move_linear(targets["axis"][0].pose, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
+    except BaseException:
+        robot.stop()
+        raise
     return lost
 
 

@@ -131,11 +131,23 @@ def _move(robot: Robot, target: Pose, speed_mm_s: float, timeout_s: float) -> No
 
 
 def visit(tracker: Tracker, robot: Robot, target: Pose, *, speed_mm_s: float, measure_s: float,
-          timeout_s: float, move_timeout_s: float, where: str) -> Any:
+          timeout_s: float, move_timeout_s: float, where: str,
+          near_mm: np.ndarray | None = None) -> Any:
     """Move to ``target`` at ``speed_mm_s``, settle, measure once (raises ConfigError naming
-    ``where`` when the tracker sees nothing there)."""
+    ``where`` when the tracker sees nothing there). A tracker that can search looks for the
+    reflector near ``near_mm`` (tracker frame) once before the target counts as unseen: a beam
+    lost on the way is not a target the tracker cannot see."""
     _move(robot, target, speed_mm_s, move_timeout_s)
-    return _measure(tracker, measure_s, timeout_s, where)
+    try:
+        return tracker.measure(duration_s=measure_s, timeout_s=timeout_s)
+    except TrackerError:
+        if not tracker.capabilities.search:
+            return _measure(tracker, measure_s, timeout_s, where)
+        try:
+            tracker.search(near_mm, 50.0)
+        except (TrackerError, NotImplementedError):
+            pass
+        return _measure(tracker, measure_s, timeout_s, where)
 
 
 def incidence_deg(a: np.ndarray, b: np.ndarray) -> float:

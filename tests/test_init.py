@@ -1,0 +1,185 @@
+"""``robcal init``: commissioning a cell against the mocks (``--dry-run CONFIG``).
+
+The in-process tests (tests/inproc.py) run the command through ``robcal.cli.main`` on the small
+Modbus cell (the KR 16-2 at 100×, no ur_rtde): the prompts (``--yes``, a refused prompt), a home
+near the wrist singularity and a tracker that cannot see most targets. The end-to-end tests
+(slow) commission the UR5e and the Modbus arm from a home other than the shipped one and run
+``robcal dry-run`` on what init wrote.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_runs import result_of
+from cli_runs import robcal as robcal_child
+from inproc import robcal_inproc
+
+from robcal.kinematics import nominal
+from robcal.procedure.setup.config import load_config
+
+DATA = Path(__file__).parent / "procedure_data"
+MODBUS = DATA / "modbus_small.toml"
+UR = DATA / "ur_small.toml"
+SHIPPED_KR = "home_joints_deg = [0.0, -90.0, 90.0, 0.0, 30.0, 0.0]"
+SHIPPED_UR = "home_joints_deg = [0.0, -90.0, 90.0, -90.0, -90.0, 0.0]"
+SMALL = ("--tcp-poses", "5", "--samples", "4", "--verify", "4", "--box-size", "500")
+
+
+def at_home(tmp_path: Path, base: Path, shipped: str, joints_deg: list[float], name: str) -> Path:
+    """A copy of ``base`` whose simulated arm stands at ``joints_deg`` (the operator's home)."""
+    text = base.read_text()
+    assert shipped in text
+    p = tmp_path / name
+    p.write_text(text.replace(shipped, f"home_joints_deg = {joints_deg}"))
+    return p
+
+
+def journal(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line]
+
+
+KR_HOME = [10.0, -85.0, 80.0, 0.0, 35.0, 0.0]
+
+
+def test_init_yes_writes_a_config_the_reader_takes(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
+    out = tmp_path / "site.toml"
+    r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *SMALL)
+    assert r.returncode == 0, r.stderr
+    assert "locate the tracker? yes (--yes)" in r.stdout
+    assert f"next: robcal dry-run {out}" in r.stdout
+    cfg = load_config(out)  # the strict reader takes the file as it is
+    # home is what the arm reports at the joints it stands at (its nominal kinematics)
+    expect = nominal("kr16_2").fk(np.radians(KR_HOME))
+    assert np.allclose(cfg.procedure.home.translation_mm, expect.translation_mm, atol=0.2)
+    assert len(cfg.procedure.tcp_poses) == 5 and len(cfg.procedure.sample_poses) == 4
+    assert len(cfg.procedure.verify_poses) == 4
+    lo, hi = np.array(cfg.safety.box_min_mm), np.array(cfg.safety.box_max_mm)
+    assert np.all(hi - lo <= 500.0 + 1e-6)
+    for p in (*cfg.procedure.tcp_poses, *cfg.procedure.sample_poses, *cfg.procedure.verify_poses):
+        assert np.all(p.translation_mm >= lo) and np.all(p.translation_mm <= hi)
+    text = out.read_text()
+    # every setting says where it came from: a comment on its line, or on its table
+    table_comment = False
+    prev = ""
+    for line in text.splitlines():
+        if line.startswith("["):
+            table_comment = prev.startswith("#")
+        elif "=" in line.split("#", 1)[0] and not line.startswith(" "):
+            assert table_comment or "#" in line, line
+        prev = line
+    assert "read from the robot" in text and "designed" in text
+    assert cfg.mock == load_config(cfg_in).mock
+    recs = journal(tmp_path / "site.init.jsonl")
+    assert [r["type"] for r in recs].count("locate_measured") == 3
+    m = re.search(r"predicted 1σ .*: base ([\d.]+) µm, ([\d.]+)″; TCP ([\d.]+) µm", r.stdout)
+    assert m and all(float(v) > 0 for v in m.groups())
+
+
+def test_init_refused_prompt_moves_nothing_and_writes_nothing(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str],
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
+    out = tmp_path / "site.toml"
+    monkeypatch.setattr("sys.stdin", io.StringIO("n\n"))
+    r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), *SMALL)
+    assert r.returncode == 1, r.stderr
+    assert "[y/N]" in r.stdout
+    assert "declined the locate moves" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+    types = [rec["type"] for rec in journal(tmp_path / "site.init.jsonl")]
+    assert "home_measured" in types and "locate_measured" not in types  # measured, never moved
+
+
+def test_init_refuses_a_home_near_the_wrist_singularity(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, [0.0, -90.0, 90.0, 0.0, 2.0, 0.0], "singular.toml")
+    out = tmp_path / "site.toml"
+    r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *SMALL)
+    assert r.returncode == 2
+    assert "near a singularity" in r.stderr and "joint 5" in r.stderr and "jog the arm" in r.stderr
+    assert "Traceback" not in r.stderr and not out.exists()
+    assert "locate the tracker" not in r.stdout  # refused before the first question, nothing moved
+    assert "locate_measured" not in [rec["type"] for rec in journal(tmp_path / "site.init.jsonl")]
+
+
+def test_init_refuses_a_tracker_that_cannot_see_most_targets(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A tracker whose range ends just beyond the reflector at home (--range-m): most of the box
+    lies beyond it."""
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
+    first = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(tmp_path / "a.toml"),
+                          "--yes", *SMALL)
+    assert first.returncode == 0, first.stderr
+    d_m = float(re.search(r"sees the reflector at ([\d.]+) m", first.stdout).group(1))
+    out = tmp_path / "b.toml"
+    r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *SMALL,
+                      "--range-m", f"0.5,{d_m + 0.05:.3f}")
+    assert r.returncode == 2
+    assert "the tracker can see only" in r.stderr and "out of range" in r.stderr
+    assert "move the tracker" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_init_refuses_bad_options_before_connecting(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    r = robcal_inproc(capsys, "init", "--out", str(tmp_path / "s.toml"), "--robot", "modbus")
+    assert r.returncode == 2 and "give --tracker, --dialect" in r.stderr
+    r = robcal_inproc(capsys, "init", "--dry-run", str(MODBUS), "--out", str(tmp_path / "s.toml"),
+                      "--tool", "1,2")
+    assert r.returncode == 2 and "--tool '1,2': expected 3 comma-separated numbers" in r.stderr
+    assert not (tmp_path / "s.toml").exists()
+
+
+def _sigma_within_spread(site: Path, stdout: str, run: Path) -> None:
+    m = re.search(r"predicted 1σ .*: base ([\d.]+) µm, ([\d.]+)″; TCP ([\d.]+) µm", stdout)
+    assert m, stdout
+    pred = {"translation_mm": float(m.group(1)) / 1000, "rotation_arcsec": float(m.group(2)),
+            "tcp_mm": float(m.group(3)) / 1000}
+    assert f"# predicted 1σ (root of the three axes): base {m.group(1)} µm" in site.read_text()
+    res = result_of(run)
+    u = res["uncertainty"]
+    got = {"translation_mm": math.hypot(*u["translation_std_mm"]),
+           "rotation_arcsec": math.hypot(*u["rotation_std_arcsec"]), "tcp_mm": math.hypot(*u["tcp_std_mm"])}
+    # the run rescales the predicted noise and prior terms by what its residuals say; each
+    # scale's own 95 % interval is the spread the achieved σ may take around the predicted one
+    sc = res["uncertainty_self_check"]
+    lo = math.sqrt(min(sc["noise"]["interval_95"][0], sc["robot_prior"]["interval_95"][0]))
+    hi = math.sqrt(max(sc["noise"]["interval_95"][1], sc["robot_prior"]["interval_95"][1]))
+    for k in pred:
+        assert lo <= got[k] / pred[k] <= hi, (k, pred, got, lo, hi)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize(("base", "shipped", "home", "extra"), [
+    (MODBUS, SHIPPED_KR, KR_HOME, ()),
+    (UR, SHIPPED_UR, [0.0, -100.0, 105.0, -95.0, -90.0, 0.0], ("--facing", "0,-1,0")),
+], ids=["modbus-kr16", "ur5e"])
+def test_init_from_another_home_then_dry_run_passes(tmp_path: Path, base: Path, shipped: str,
+                                                    home: list[float], extra: tuple[str, ...]) -> None:
+    if base == UR:
+        pytest.importorskip("rtde_control")
+    cfg_in = at_home(tmp_path, base, shipped, home, "cell.toml")
+    site = tmp_path / "site.toml"
+    r = robcal_child("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--tcp-poses", "6",
+                     "--samples", "5", "--verify", "5", "--box-size", "600", *extra, timeout=500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert tomllib.loads(site.read_text())["procedure"]["home"] != \
+        tomllib.loads(base.read_text())["procedure"]["home"]
+    run = tmp_path / "run"
+    d = robcal_child("dry-run", str(site), "--out", str(run), "--quiet", "--no-db", timeout=500)
+    assert d.returncode == 0, d.stderr[-3000:]
+    res = result_of(run)
+    assert res["verification"]["passed"] is True
+    assert res["dry_run"]["truth_inside_95"] is True, res["dry_run"]
+    _sigma_within_spread(site, r.stdout, run)
