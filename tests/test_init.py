@@ -106,7 +106,7 @@ def test_init_refuses_a_home_near_the_wrist_singularity(tmp_path: Path,
     out = tmp_path / "site.toml"
     r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *SMALL)
     assert r.returncode == 2
-    assert "near a singularity" in r.stderr and "joint 5" in r.stderr and "jog the arm" in r.stderr
+    assert "near a singularity" in r.stderr and "turn joint 5 by" in r.stderr and "jog the arm" in r.stderr
     assert "Traceback" not in r.stderr and not out.exists()
     assert "locate the tracker" not in r.stdout  # refused before the first question, nothing moved
     assert "locate_measured" not in [rec["type"] for rec in journal(tmp_path / "site.init.jsonl")]

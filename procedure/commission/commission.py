@@ -329,7 +329,7 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
            "designed: spread over the box, home orientation")
     if d.verify:
         pr.add("verify_poses", [pose_values(p, conv) for p in d.verify],
-               "designed: spread over the box, home orientation")
+               f"designed: spread over the box's inner {d.verify_share:g} around home, home orientation")
     tables.append(pr)
     st = _base(s, "procedure.settle")
     tables += raw_tables("procedure.settle", st or {"dwell_s": 0.5, "timeout_s": 30.0, "n_avg": 10},
@@ -357,7 +357,10 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
               "designed (by robcal init around home), default (robcal's), asked (given to robcal init, or",
               f"taken from its --dry-run config). The tracker stood {sv.distance_mm / 1000:.3f} m from the "
               "reflector at home.",
-              "The reflector was taken to face the tracker at home; every target was checked for",
+              f"The design took the reflector at {np.round(s.tcp_guess_mm, 1).tolist()} mm on the flange "
+              f"({s.tcp_why}) with its axis "
+              + (f"along {np.round(s.facing_flange, 3).tolist()} (asked)" if s.facing_flange is not None
+                 else "towards the tracker at home (default)") + "; every target was checked for",
               "reach, joint limits and speeds, the box, and the tracker's range and line of sight.",
               "PREDICTED"]
     return render(header, tables)

@@ -5,7 +5,7 @@ operator's answers, before anything moves again:
 
 - :func:`singularity` / :func:`refuse_singular_home`: the smallest singular value of the nominal
   arm's Jacobian at home (translation rows in metres, so both halves are about 1 for a 1 m arm);
-  a home below :data:`HOME_SINGULAR` is refused with the joint that loses the rank.
+  a home below :data:`HOME_SINGULAR` is refused with the one-joint turn that leaves it best.
 - :func:`default_box`: a box of the stated size around home, each face pulled in to the last
   point (home orientation) the nominal arm reaches within its limits and clear of singularities.
 - :class:`SightModel`: the tracker where the survey put it; a target is visible when its reflector
@@ -43,28 +43,44 @@ SIGHT_MARGIN_DEG = 5.0
 #: candidates screened per TCP design (half as many for the sample and verification points): each
 #: costs an inverse kinematics, and the greedy choice gains little beyond ~100
 CANDIDATES = 120
+#: verification points lie within this share of the way from home to each face of the box
+VERIFY_SHARE = 0.75
 #: a tracker that sees fewer than this share of the reachable candidates is refused
 MIN_VISIBLE_SHARE = 0.5
 
 
-def singularity(kin: Kinematics, q_rad: np.ndarray) -> tuple[float, int]:
-    """(smallest singular value, the joint that moves most along its direction, 1-based)."""
+def singularity(kin: Kinematics, q_rad: np.ndarray) -> float:
+    """The smallest singular value of the nominal Jacobian at ``q_rad`` (translation rows in m)."""
     j = np.array(kin.jacobian(q_rad), dtype=float)
     j[:3] /= 1000.0
-    _, s, vt = np.linalg.svd(j)
-    return float(s[-1]), int(np.argmax(np.abs(vt[-1]))) + 1
+    return float(np.linalg.svd(j, compute_uv=False)[-1])
+
+
+def way_out(kin: Kinematics, q_rad: np.ndarray, step_deg: float = 20.0) -> tuple[int, float, float]:
+    """The one-joint turn of ``step_deg`` (within the limits) that raises :func:`singularity`
+    most: (joint, 1-based; the turn in deg; the value it gives)."""
+    best = (0, 0.0, -1.0)
+    for j in range(kin.n_joints):
+        for d in (step_deg, -step_deg):
+            q = np.array(q_rad, dtype=float)
+            q[j] += math.radians(d)
+            if kin.within_limits(q):
+                v = singularity(kin, q)
+                if v > best[2]:
+                    best = (j + 1, d, v)
+    return best
 
 
 def refuse_singular_home(kin: Kinematics, q_rad: np.ndarray) -> float:
-    s, joint = singularity(kin, q_rad)
+    s = singularity(kin, q_rad)
     if s < HOME_SINGULAR:
         deg = ", ".join(f"{v:.1f}" for v in np.degrees(q_rad))
+        joint, turn, after = way_out(kin, q_rad)
         raise ConfigError(
             f"home is near a singularity of the {kin.name} (joints [{deg}] deg; smallest singular "
-            f"value of the Jacobian {s:.3f}, at least {HOME_SINGULAR:g} needed; the lost direction "
-            f"moves mostly joint {joint}): jog the arm away from it, e.g. turn joint {joint} by 20-30 deg "
-            "(a wrist: bend it clearly off straight; an elbow: off fully stretched or folded), "
-            "then run robcal init again")
+            f"value of the Jacobian {s:.3f}, at least {HOME_SINGULAR:g} needed): jog the arm away "
+            f"from it, e.g. turn joint {joint} by {turn:+g} deg (that gives {after:.2f}), then run "
+            "robcal init again")
     return s
 
 
@@ -73,7 +89,7 @@ def _ok(kin: Kinematics, pose: Pose, seed: np.ndarray) -> np.ndarray | None:
         q = kin.ik(pose, seed)
     except UnreachableError:
         return None
-    if not kin.within_limits(q) or singularity(kin, q)[0] < TARGET_SINGULAR:
+    if not kin.within_limits(q) or singularity(kin, q) < TARGET_SINGULAR:
         return None
     return q
 
@@ -212,6 +228,7 @@ class DesignedTargets:
     verify: list[Pose]
     tcp_tilt_deg: float
     tcp_spread_mm: float
+    verify_share: float = VERIFY_SHARE
 
 
 def design_targets(home: Pose, screen: Screen, *, n_tcp: int, n_sample: int, n_verify: int,
@@ -246,8 +263,12 @@ def design_targets(home: Pose, screen: Screen, *, n_tcp: int, n_sample: int, n_v
         sample = generate_positions(GenerateConfig(count=n_sample, region_min_mm=box[0], region_max_mm=box[1],
                                                    tilt_deg=0.0, seed=seed + 1), home.rotation,
                                     phase="sample", accept=screen, candidates=CANDIDATES // 2)
-        verify = generate_positions(GenerateConfig(count=n_verify, region_min_mm=box[0],
-                                                   region_max_mm=box[1], tilt_deg=0.0, seed=seed + 2),
+        # verification points inside the part of the box the fit's points surround (3/4 of the way
+        # from home to each face): the base and TCP are checked where they were determined
+        v_lo = tuple(float(v) for v in p0 - VERIFY_SHARE * (p0 - lo))
+        v_hi = tuple(float(v) for v in p0 + VERIFY_SHARE * (hi - p0))
+        verify = generate_positions(GenerateConfig(count=n_verify, region_min_mm=v_lo,
+                                                   region_max_mm=v_hi, tilt_deg=0.0, seed=seed + 2),
                                     home.rotation, phase="verify", accept=screen,
                                     candidates=CANDIDATES // 2) if n_verify else []
     except ConfigError as exc:
@@ -255,8 +276,8 @@ def design_targets(home: Pose, screen: Screen, *, n_tcp: int, n_sample: int, n_v
         raise ConfigError(f"cannot design the procedure around this home: {exc}; a larger box, "
                           "another home or fewer targets may help") from exc
     screen.refuse_if_blind(advice)
-    return DesignedTargets(float(axis), tcp, sample, verify, tilt, tcp_spread_mm)
+    return DesignedTargets(float(axis), tcp, sample, verify, tilt, tcp_spread_mm, VERIFY_SHARE)
 
 
 __all__ = ["DesignedTargets", "Screen", "SightModel", "default_box", "design_targets",
-           "refuse_singular_home", "sight_model", "singularity"]
+           "refuse_singular_home", "sight_model", "singularity", "way_out"]

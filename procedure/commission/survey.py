@@ -65,10 +65,20 @@ class Survey:
         return self.tracker_from_base(tcp_mm).inverse().translation_mm
 
 
-def _measure(tracker: Tracker, duration_s: float, timeout_s: float, where: str) -> Any:
+def _measure(tracker: Tracker, duration_s: float, timeout_s: float, where: str,
+             near_mm: np.ndarray | None = None, radius_mm: float = 300.0) -> Any:
+    """One measurement; a tracker that can search looks for the reflector once (near ``near_mm``,
+    tracker frame, or wherever it is) before the reflector counts as unseen."""
     try:
         return tracker.measure(duration_s=duration_s, timeout_s=timeout_s)
-    except TrackerError as exc:
+    except TrackerError as first:
+        exc: TrackerError = first
+        if tracker.capabilities.search:
+            try:
+                tracker.search(near_mm, radius_mm)
+                return tracker.measure(duration_s=duration_s, timeout_s=timeout_s)
+            except (TrackerError, NotImplementedError) as again:
+                exc = again if isinstance(again, TrackerError) else first
         raise ConfigError(f"the tracker does not see the reflector {where}: {exc}; turn the reflector "
                           "towards the tracker (or the tracker towards the robot), clear the beam, "
                           "and run robcal init again") from exc
@@ -138,16 +148,7 @@ def visit(tracker: Tracker, robot: Robot, target: Pose, *, speed_mm_s: float, me
     reflector near ``near_mm`` (tracker frame) once before the target counts as unseen: a beam
     lost on the way is not a target the tracker cannot see."""
     _move(robot, target, speed_mm_s, move_timeout_s)
-    try:
-        return tracker.measure(duration_s=measure_s, timeout_s=timeout_s)
-    except TrackerError:
-        if not tracker.capabilities.search:
-            return _measure(tracker, measure_s, timeout_s, where)
-        try:
-            tracker.search(near_mm, 50.0)
-        except (TrackerError, NotImplementedError):
-            pass
-        return _measure(tracker, measure_s, timeout_s, where)
+    return _measure(tracker, measure_s, timeout_s, where, near_mm, 50.0 if near_mm is not None else 300.0)
 
 
 def incidence_deg(a: np.ndarray, b: np.ndarray) -> float:
