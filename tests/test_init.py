@@ -114,20 +114,17 @@ def test_init_refuses_a_home_near_the_wrist_singularity(tmp_path: Path,
 
 def test_init_refuses_a_tracker_that_cannot_see_most_targets(tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    """A tracker whose range ends just beyond the reflector at home (--range-m): most of the box
-    lies beyond it."""
+    """A reflector that accepts the beam only within ±6° (--acceptance-deg): seen from the
+    tracker, most poses around home turn it away (tilts and parallax of a few degrees)."""
     cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
-    first = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(tmp_path / "a.toml"),
-                          "--yes", *SMALL)
-    assert first.returncode == 0, first.stderr
-    d_m = float(re.search(r"sees the reflector at ([\d.]+) m", first.stdout).group(1))
-    out = tmp_path / "b.toml"
+    out = tmp_path / "site.toml"
     r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *SMALL,
-                      "--range-m", f"0.5,{d_m + 0.05:.3f}")
+                      "--acceptance-deg", "6")
     assert r.returncode == 2
-    assert "the tracker can see only" in r.stderr and "out of range" in r.stderr
-    assert "move the tracker" in r.stderr and "Traceback" not in r.stderr
-    assert not out.exists()
+    m = re.search(r"the tracker can see only (\d+) of the (\d+) candidate poses in the box", r.stderr)
+    assert m and 2 * int(m.group(1)) < int(m.group(2)), r.stderr
+    assert "reflector turned away" in r.stderr and "turn the reflector" in r.stderr
+    assert "Traceback" not in r.stderr and not out.exists()
 
 
 def test_init_refuses_bad_options_before_connecting(tmp_path: Path,

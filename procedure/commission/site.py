@@ -16,7 +16,7 @@ operator's answers, before anything moves again:
 - :func:`design_targets`: the design code's generators (:mod:`robcal.procedure.design.generate`)
   with a filter that adds the tracker's view to the box and reach; TCP poses turn about the
   reflector's axis (so it keeps facing the tracker) and tilt within the cone. A tracker that can
-  see fewer than half of the reachable candidates is refused with what to change.
+  see fewer than half of the candidates in the box is refused with what to change.
 """
 
 from __future__ import annotations
@@ -186,12 +186,12 @@ class Screen:
         if np.any(p < self.box[0]) or np.any(p > self.box[1]):
             self.tally["outside the box"] += 1
             return False
-        if _ok(self.kin, pose, self.q_home) is None:
-            self.tally["unreachable or near a singularity"] += 1
-            return False
-        why = self.sight.why_not(pose)
+        why = self.sight.why_not(pose)  # the cheap test first: an inverse kinematics costs ~10 ms
         if why:
             self.tally[why] += 1
+            return False
+        if _ok(self.kin, pose, self.q_home) is None:
+            self.tally["unreachable or near a singularity"] += 1
             return False
         if self.skip is not None and self.skip(pose):
             self.tally["seen to be blocked"] += 1
@@ -200,13 +200,12 @@ class Screen:
         return True
 
     def refuse_if_blind(self, advice: str) -> None:
-        reach = sum(v for k, v in self.tally.items() if k not in ("outside the box",
-                                                                   "unreachable or near a singularity"))
-        seen = self.tally["visible"]
-        if reach and seen < MIN_VISIBLE_SHARE * reach:
-            lost = ", ".join(f"{k}: {v}" for k, v in self.tally.items()
-                             if k not in ("visible", "outside the box", "unreachable or near a singularity"))
-            raise ConfigError(f"the tracker can see only {seen} of the {reach} reachable candidate poses "
+        inside = sum(v for k, v in self.tally.items() if k != "outside the box")
+        seen = inside - sum(self.tally[k] for k in ("out of range", "reflector turned away"))
+        if inside and seen < MIN_VISIBLE_SHARE * inside:
+            lost = ", ".join(f"{k}: {self.tally[k]}" for k in ("out of range", "reflector turned away")
+                             if self.tally[k])
+            raise ConfigError(f"the tracker can see only {seen} of the {inside} candidate poses in the box "
                               f"around home ({lost}): {advice}")
 
 

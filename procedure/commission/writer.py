@@ -66,10 +66,10 @@ def raw_tables(name: str, data: dict[str, Any], why: str = "") -> list[Table]:
     subs: list[Table] = []
     for k, v in data.items():
         if isinstance(v, dict):
-            subs += raw_tables(f"{name}.{_key(k)}", v)
+            subs += raw_tables(f"{name}.{_key(k)}", v, why and f"(part of [{name}]: {why})")
         elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
             for item in v:
-                t = raw_tables(f"{name}.{_key(k)}", item)
+                t = raw_tables(f"{name}.{_key(k)}", item, why and f"(part of [{name}]: {why})")
                 t[0].array = True
                 subs += t
         else:
