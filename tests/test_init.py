@@ -180,3 +180,16 @@ def test_init_from_another_home_then_dry_run_passes(tmp_path: Path, base: Path, 
     assert res["verification"]["passed"] is True
     assert res["dry_run"]["truth_inside_95"] is True, res["dry_run"]
     _sigma_within_spread(site, r.stdout, run)
+
+
+def test_writer_round_trips_a_parsed_table() -> None:
+    """What init copies ([mock], driver options) reads back as it was parsed."""
+    from robcal.procedure.commission.writer import raw_tables, render
+
+    data = {"seed": 5, "time_scale": 100.0, "name": 'a "q" ü', "flag": True,
+            "robot": {"model": "ur5e", "home_joints_deg": [0.0, -90.0, 90.5], "big": 1e-7},
+            "faults": [{"at_s": 3.0, "kind": "beam_break"}, {"at_s": 9.5, "kind": "no_target"}],
+            "truth": {"tracker_from_base": {"translation_mm": [1.0, 2.0, 3.0]}}}
+    text = render(["header"], raw_tables("mock", data, "copied"))
+    assert tomllib.loads(text) == {"mock": data}
+    assert "# copied" in text and "# (part of [mock]: copied)" in text
