@@ -160,7 +160,7 @@ def _sigma_within_spread(site: Path, stdout: str, run: Path) -> None:
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize(("base", "shipped", "home", "extra"), [
     (MODBUS, SHIPPED_KR, KR_HOME, ()),
-    (UR, SHIPPED_UR, [0.0, -100.0, 105.0, -95.0, -90.0, 0.0], ("--facing", "0,-1,0")),
+    (UR, SHIPPED_UR, [0.0, -85.0, 80.0, -85.0, -90.0, 0.0], ("--facing", "0,-1,0")),
 ], ids=["modbus-kr16", "ur5e"])
 def test_init_from_another_home_then_dry_run_passes(tmp_path: Path, base: Path, shipped: str,
                                                     home: list[float], extra: tuple[str, ...]) -> None:
