@@ -193,3 +193,30 @@ def test_writer_round_trips_a_parsed_table() -> None:
     text = render(["header"], raw_tables("mock", data, "copied"))
     assert tomllib.loads(text) == {"mock": data}
     assert "# copied" in text and "# (part of [mock]: copied)" in text
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_check_sight_replaces_the_targets_the_tracker_does_not_see(tmp_path: Path) -> None:
+    """The simulated reflector accepts the beam within ±14° only; init designs for ±30° (its
+    default), visits every target once, drops what the tracker does not see, designs within the
+    angle it did see, and writes only targets it saw; the dry-run of that file loses none."""
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
+    text = cfg_in.read_text()
+    facing = "reflector_facing = [0.0, 0.0, 1.0]"
+    assert facing in text
+    cfg_in.write_text(text.replace(facing, facing + "\nacceptance_half_angle_deg = 14.0"))
+    site = tmp_path / "site.toml"
+    r = robcal_child("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--check-sight", *SMALL,
+                     timeout=800)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "(--check-sight)? yes (--yes)" in r.stdout and "replaced, visiting the new ones" in r.stdout
+    sights = [rec for rec in journal(tmp_path / "site.init.jsonl") if rec["type"] == "sight"]
+    assert any(not rec["seen"] for rec in sights)
+    seen = np.array([rec["base_from_flange"]["translation_mm"] for rec in sights if rec["seen"]])
+    cfg = load_config(site)
+    for p in (*cfg.procedure.tcp_poses, *cfg.procedure.sample_poses, *cfg.procedure.verify_poses):
+        assert np.min(np.linalg.norm(seen - p.translation_mm, axis=1)) < 0.01  # measured once, seen
+    d = robcal_child("dry-run", str(site), "--out", str(tmp_path / "run"), "--quiet", "--no-db", timeout=500)
+    assert d.returncode == 0, d.stderr[-3000:]
+    assert result_of(tmp_path / "run")["dry_run"]["truth_inside_95"] is True

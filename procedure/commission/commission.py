@@ -12,10 +12,12 @@ is ``<out>.init.jsonl``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import time
 import tomllib
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,6 +45,7 @@ from robcal.procedure.run.plans import full_calibration
 from robcal.procedure.run.preflight import preflight, simulate
 from robcal.procedure.setup.config import RunConfig, parse_config
 from robcal.procedure.setup.journal import Journal
+from robcal.procedure.setup.steps import pose_to_json
 
 
 @dataclass
@@ -157,6 +160,8 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
         blocked: set[tuple[float, ...]] = set()
         screen.skip = lambda p: pose_key(p) in blocked
         visited: set[tuple[float, ...]] = set()
+        seen_poses: list[Pose] = []
+        unseen: list[Any] = []
         for _round in range(12):
             screen.tally.clear()
             designed = design_targets(sv.home, screen, n_tcp=s.n_tcp, n_sample=s.n_sample,
@@ -177,16 +182,28 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
                                        f"{s.low_speed_mm_s:g} mm/s and measure each once (--check-sight)?"):
                 raise Declined("robcal init: the operator declined the sight check; nothing written")
             lost = sight_tour(cfg, targets, tracker, robot, journal, s.low_speed_mm_s, visited,
-                              sv.tracker_from_base(tcp), tcp)
+                              sv.tracker_from_base(tcp), tcp, seen_poses)
             if not lost:
                 break
             if any(t.phase == "home" or t.phase in "xyz" for t, _ in lost):
                 raise ConfigError(f"the tracker does not see the axis moves ({lost[0][1]}): {advice}")
             blocked.update(pose_key(t.pose) for t, _ in lost)
-            seen = len(visited) - len(blocked)
-            if seen < len(blocked):
-                raise ConfigError(f"the tracker saw only {seen} of the {len(visited)} targets visited: "
-                                  f"{advice}")
+            unseen += [t for t, _ in lost]
+            if len(seen_poses) < len(unseen):
+                phases = Counter(t.phase for t in unseen)
+                raise ConfigError(
+                    f"the tracker saw only {len(seen_poses)} of the {len(visited)} targets visited "
+                    "(not seen: "
+                    + ", ".join(f"{n} {ph}" for ph, n in phases.items())
+                    + f"): the reflector may accept less than ±{s.acceptance_deg:g}° (give its real "
+                    f"acceptance with --acceptance-deg), or the beam is blocked; {advice}")
+            # the reflector accepts less than assumed when what was lost faced the tracker worse
+            # than what was seen: design within the angle of the worst target seen from now on
+            worst_seen = max(sight.off_deg(p) for p in seen_poses)
+            if min(sight.off_deg(t.pose) for t, _ in lost) > worst_seen:
+                sight = dataclasses.replace(sight, acceptance_deg=max(worst_seen, 2.0))
+                screen.sight = sight
+                say(f"sight check: designing within {sight.acceptance_deg:.1f}° of the beam from now on")
             say(f"sight check: {len(lost)} target(s) not seen ({lost[0][0].label}: {lost[0][1]}); "
                 "replaced, visiting the new ones")
         else:
@@ -232,7 +249,7 @@ def predicted_line(p: dict[str, float]) -> str:
 
 def sight_tour(cfg: RunConfig, targets: dict[str, list[Any]], tracker: Tracker, robot: Robot,
                journal: Journal, speed: float, visited: set[tuple[float, ...]],
-               tracker_from_base: Pose, tcp_mm: np.ndarray) -> list[tuple[Any, str]]:
+               tracker_from_base: Pose, tcp_mm: np.ndarray, seen: list[Pose]) -> list[tuple[Any, str]]:
     """Visit the plan's targets not visited yet, in the plan's order (the pre-flight checked its
     steps), at ``speed``; measure each once. Returns the targets the tracker did not see. A
     fault or an interrupt stops the robot."""
@@ -251,10 +268,12 @@ def sight_tour(cfg: RunConfig, targets: dict[str, list[Any]], tracker: Tracker, 
                           measure_s=cfg.tracker.measure_duration_s, timeout_s=cfg.tracker.timeout_s,
                           move_timeout_s=cfg.robot.move_timeout_s, where=f"at {t.label}",
                           near_mm=tracker_from_base.apply(m.target.apply(tcp_mm)))
-                journal.append({"type": "sight", "label": t.label, "seen": True, "tracker": r.to_json()})
+                journal.append({"type": "sight", "label": t.label, "seen": True, "tracker": r.to_json(),
+                                "base_from_flange": pose_to_json(m.target)})
+                seen.append(m.target)
             except ConfigError as exc:
                 journal.append({"type": "sight", "label": t.label, "seen": False,
-                                "reason": str(exc.__cause__)})
+                                "reason": str(exc.__cause__), "base_from_flange": pose_to_json(m.target)})
                 lost.append((t, str(exc.__cause__)))
         robot.move_linear(targets["axis"][0].pose, speed_mm_s=speed, timeout_s=cfg.robot.move_timeout_s)
     except BaseException:

@@ -134,6 +134,13 @@ class SightModel:
     acceptance_deg: float
     range_mm: tuple[float, float]
 
+    def off_deg(self, pose: Pose) -> float:
+        """The angle between the reflector's axis at ``pose`` and the beam to the tracker (deg)."""
+        p = pose.apply(self.tcp_mm)
+        d = self.tracker_mm - p
+        c = float((pose.rotation @ self.facing_flange) @ d) / max(float(np.linalg.norm(d)), 1e-9)
+        return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
     def why_not(self, pose: Pose) -> str:
         """"" when the tracker sees the reflector at ``pose``, else the reason."""
         p = pose.apply(self.tcp_mm)
@@ -142,8 +149,7 @@ class SightModel:
         lo, hi = self.range_mm
         if not lo <= dist <= hi:
             return "out of range"
-        c = float((pose.rotation @ self.facing_flange) @ d) / max(dist, 1e-9)
-        if math.degrees(math.acos(max(-1.0, min(1.0, c)))) > self.acceptance_deg:
+        if self.off_deg(pose) > self.acceptance_deg:
             return "reflector turned away"
         return ""
 
