@@ -27,7 +27,7 @@ import numpy as np
 from robcal.drivers.path_limits import PathLimiter
 from robcal.drivers.robot import Robot, SafetyEnvelope
 from robcal.drivers.tracker import Tracker
-from robcal.errors import ConfigError, RobcalError, SafetyError
+from robcal.errors import ConfigError, SafetyError
 from robcal.geometry import Pose, matrix_to_fanuc_wpr_deg
 from robcal.kinematics import nominal
 from robcal.procedure.commission.predict import predict
@@ -381,8 +381,10 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
               + (f"along {np.round(s.facing_flange, 3).tolist()} (asked)" if s.facing_flange is not None
                  else "towards the tracker at home (default)") + "; every target was checked for",
               "reach, joint limits and speeds, the box, and the tracker's range and line of sight.",
+              *(["Every target was visited once at low speed and seen by the tracker (--check-sight)."]
+                if s.check_sight else []),
               "PREDICTED"]
     return render(header, tables)
 
 
-__all__ = ["Commissioned", "RobcalError", "Settings", "commission", "pose_values", "predicted_line"]
+__all__ = ["Commissioned", "Settings", "commission", "pose_values", "predicted_line"]
