@@ -137,6 +137,19 @@ def test_init_refuses_bad_options_before_connecting(tmp_path: Path,
     assert not (tmp_path / "s.toml").exists()
 
 
+def test_init_on_devices_that_do_not_answer_is_a_device_fault(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """The real-device path (--robot/--tracker): a tracker that refuses the connection is exit 3
+    with the driver's reason, nothing written."""
+    out = tmp_path / "site.toml"
+    r = robcal_inproc(capsys, "init", "--robot", "modbus", "--option", "url=modbus://127.0.0.1:1",
+                      "--option", "profile=robcal-mailbox", "--tracker", "socket://127.0.0.1:1",
+                      "--dialect", "geocom", "--model", "kr16_2", "--out", str(out), "--yes")
+    assert r.returncode == 3, r.stderr
+    assert "socket://127.0.0.1:1" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists() and "locate the tracker" not in r.stdout
+
+
 def _sigma_within_spread(site: Path, stdout: str, run: Path) -> None:
     m = re.search(r"predicted 1σ .*: base ([\d.]+) µm, ([\d.]+)″; TCP ([\d.]+) µm", stdout)
     assert m, stdout
