@@ -213,8 +213,10 @@ def test_writer_round_trips_a_parsed_table() -> None:
 def test_check_sight_replaces_the_targets_the_tracker_does_not_see(tmp_path: Path) -> None:
     """The simulated reflector accepts the beam within ±14° only; init designs for ±30° (its
     default), visits every target once, drops what the tracker does not see, designs within the
-    angle it did see, and writes only targets it saw; the dry-run of that file loses none."""
-    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
+    angle it did see, and writes only targets it saw; the dry-run of that file loses none. (With
+    joint 1 turned 10° more the reflector faces the tracker worse at home, and the tracker then
+    sees too few of the targets: init refuses, with the acceptance to give.)"""
+    cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, [0.0, -85.0, 80.0, 0.0, 35.0, 0.0], "cell.toml")
     text = cfg_in.read_text()
     facing = "reflector_facing = [0.0, 0.0, 1.0]"
     assert facing in text
