@@ -17,7 +17,8 @@ from robcal.procedure.run.plans import full_calibration
 from robcal.procedure.run.runner import Progress, Runner, RunStopped
 from robcal.procedure.setup.config import load_config
 from robcal.procedure.setup.journal import Journal
-from robcal.procedure.setup.steps import Note
+from robcal.procedure.setup.records import DoneRecord, EndRecord, RunRecord
+from robcal.procedure.setup.steps import MeasuredPoint, Note
 
 DATA = Path(__file__).parent / "procedure_data"
 N_POINTS = 4 + 6 + 5 + 6
@@ -43,29 +44,30 @@ def test_a_subscriber_sees_every_record_after_it_is_on_disk(tmp_path: Path) -> N
     seen: list[dict[str, Any]] = []
     on_disk_when_seen: list[bool] = []
 
-    def history(record: dict[str, Any]) -> None:  # e.g. a history database
+    def history(record: RunRecord) -> None:  # e.g. a history database
         seen.append(record)
-        if record["type"] not in ("replayed", "end"):
-            on_disk_when_seen.append(_lines(jpath)[-1] == record)
+        if record.journaled:
+            on_disk_when_seen.append(_lines(jpath)[-1] == record.to_json())
 
     runner, cfg, journal = _runner(tmp_path, subscribers=[history])
     with journal:
         points = runner.run(full_calibration(cfg, resolve_targets(cfg.procedure)))
     assert len(points) == N_POINTS
     journaled = _lines(jpath)
-    assert [r for r in seen if r["type"] != "end"] == journaled  # the same records, same order
-    assert seen[-1]["type"] == "end"
+    # the same records, same order
+    assert [r.to_json() for r in seen if not isinstance(r, EndRecord)] == journaled
+    assert isinstance(seen[-1], EndRecord)
     assert on_disk_when_seen and all(on_disk_when_seen)
-    measured = [r for r in seen if r["type"] == "done" and isinstance(r["response"], dict)
-                and "tracker" in r["response"]]
+    measured = [r for r in seen if isinstance(r, DoneRecord) and isinstance(r.response, MeasuredPoint)]
+    assert [r.response for r in measured] == points
     assert len(measured) == N_POINTS
 
 
 def test_a_failing_subscriber_does_not_stop_the_run_or_the_journal(tmp_path: Path) -> None:
     calls = []
 
-    def broken(record: dict[str, Any]) -> None:
-        calls.append(record["type"])
+    def broken(record: RunRecord) -> None:
+        calls.append(record.type)
         raise RuntimeError("UI went away")
 
     runner, cfg, journal = _runner(tmp_path, subscribers=[broken])
@@ -124,3 +126,99 @@ def test_a_step_type_is_executed_by_the_handler_registered_for_it(tmp_path: Path
     notes = [r["step"]["text"] for r in _lines(tmp_path / "b" / "journal.jsonl")
              if r["type"] == "step" and r["step"]["kind"] == "note"]
     assert notes == ["before", "got pong"]
+
+
+# ---- the journal's format: the records are typed, the bytes on disk are the untyped runner's -----
+def test_the_journal_is_byte_for_byte_the_untyped_runners(tmp_path: Path, monkeypatch) -> None:
+    """The same run (monuments, beam breaks, a robot fault, a resume) on a fixed host clock writes
+    the journal the runner wrote when its records were dicts, and asks the tracker to search at
+    the same places (so the reflector's predicted positions, now made by the plan, are the same)."""
+    from runner_golden import OLD_JOURNAL, OLD_SEARCHES, journal_of_a_run
+
+    data, searches = journal_of_a_run(tmp_path, monkeypatch)
+    assert data == OLD_JOURNAL.read_bytes()
+    assert searches == json.loads(OLD_SEARCHES.read_text())
+
+
+def test_a_journal_of_the_untyped_runner_resumes(tmp_path: Path) -> None:
+    """The untyped runner's journal cut after its robot fault resumes to the end, replaying
+    what it measured (read back as typed points and monument readings)."""
+    from procedure_fakes import FakeRobot, FakeTracker
+    from runner_golden import OLD_JOURNAL, fixed_nests, golden_config
+
+    from robcal.procedure.setup.journal import read_journal
+    from robcal.procedure.setup.monuments import monument_handler
+    from robcal.procedure.setup.steps import MeasureFixed
+
+    lines = OLD_JOURNAL.read_bytes().splitlines(keepends=True)
+    first_stop = next(i for i, line in enumerate(lines) if b'"type":"stop"' in line)
+    jpath = tmp_path / "journal.jsonl"
+    jpath.write_bytes(b"".join(lines[:first_stop + 2]))  # the stop and its link_stats
+    state = read_journal(jpath)
+    replayed = [r["response"] for r in state.records
+                if r["type"] == "done" and isinstance(r.get("response"), dict) and "phase" in r["response"]]
+    cfg = golden_config(tmp_path)
+    robot = FakeRobot(cfg.safety)
+    tracker = FakeTracker(robot, seed=9, fixed_mm=fixed_nests())
+    tracker.connect()
+    robot.connect()
+    with Journal(jpath) as journal:
+        runner = Runner(cfg, tracker, robot, journal, replay=state)
+        runner.handle(MeasureFixed, monument_handler(runner))
+        points = runner.run(full_calibration(cfg, resolve_targets(cfg.procedure)))
+    assert len(points) == N_POINTS
+    assert [p.to_json() for p in points[:len(replayed)]] == replayed
+    assert tracker.calls == N_POINTS - len(replayed) + len(cfg.cell.names)  # the nests measured live
+    state = read_journal(jpath)
+    assert state.completed
+    nests = [r["response"] for r in state.records[first_stop + 2:]
+             if r["type"] == "done" and isinstance(r.get("response"), dict) and "monument" in r["response"]]
+    assert [n["monument"] for n in nests] == list(cfg.cell.names) and all(n["reading"] for n in nests)
+
+
+# ---- what a step needs travels with it; what the tracker can do is read from its capabilities ----
+def _plan_measuring_once(settled: bool, near: tuple[float, float, float] | None = None):
+    from robcal.geometry import Pose
+    from robcal.procedure.setup.steps import Measure, Move, Settle
+
+    pose = Pose.from_kuka(1200.0, 0.0, 1000.0, 0.0, 90.0, 0.0)
+    yield Move(pose, "p")
+    reading = yield Settle("p")
+    point = yield Measure("sample", 0, "p", settled=reading if settled else None, near_tracker_mm=near,
+                          search_radius_mm=40.0)
+    return [point]
+
+
+def test_a_measure_without_the_settled_reading_it_pairs_with_is_refused(tmp_path: Path) -> None:
+    runner, _, journal = _runner(tmp_path)
+    with journal, pytest.raises(RunStopped, match=r"step 2: measure without a settled robot reading"):
+        runner.run(_plan_measuring_once(settled=False))
+    runner, _, journal = _runner(tmp_path / "b")
+    with journal:
+        (point,) = runner.run(_plan_measuring_once(settled=True))
+    assert point.robot["n_samples"] >= 1 and point.base_from_flange.translation_mm[0] == pytest.approx(1200.0)
+
+
+@pytest.mark.parametrize(("search", "needs_guess", "near", "searched"), [
+    (True, False, (1.0, 2.0, 3.0), [([1.0, 2.0, 3.0], 40.0)]),
+    (True, False, None, [(None, 40.0)]),
+    (True, True, None, []),         # it needs a point to search near and the step has none
+    (False, False, (1.0, 2.0, 3.0), []),
+])
+def test_the_search_is_where_the_step_says_as_far_as_the_tracker_can(tmp_path: Path, monkeypatch, search,
+                                                                      needs_guess, near, searched) -> None:
+    """The acquisition before the first measurement searches at the step's point within its
+    radius; a tracker whose capabilities say it cannot (search, or search without a point) is
+    given half a second instead, and no search is sent to it."""
+    from robcal.drivers.tracker import TrackerCapabilities
+
+    waits: list[float] = []
+    runner, _, journal = _runner(tmp_path, sleep=waits.append)
+    calls: list[tuple[Any, float]] = []
+    runner.tracker._search_internal = lambda n, r: calls.append((None if n is None else n.tolist(), r))
+    caps = TrackerCapabilities(search=search, search_needs_guess=needs_guess)
+    monkeypatch.setattr(type(runner.tracker), "capabilities", property(lambda self: caps))
+    with journal:
+        runner.run(_plan_measuring_once(settled=True, near=near))
+    assert calls == searched
+    assert waits == ([] if searched else [0.5])

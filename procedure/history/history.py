@@ -45,6 +45,7 @@ from typing import Any
 
 from robcal import __version__
 from robcal.errors import ConfigError, InputFileError, RobcalError
+from robcal.procedure.setup.records import FaultRecord, RunRecord, StopRecord
 
 ENV_URL = "ROBCAL_HISTORY_DB"
 DEFAULT_NAME = "history.sqlite"
@@ -745,12 +746,12 @@ class StopRecorder:
         self.message: str | None = None
         self.stored = False
 
-    def __call__(self, record: dict[str, Any]) -> None:
-        kind = record.get("type")
-        if kind == "fault":
-            self.faults.append({k: record.get(k) for k in ("seq", "during", "error", "message")})
-        elif kind == "stop" and record.get("reason") in ("stopped", "interrupted", "aborted"):
-            self.stored, self.message = self.store(record)
+    def __call__(self, record: RunRecord) -> None:
+        if isinstance(record, FaultRecord):
+            self.faults.append({"seq": record.seq, "during": record.during, "error": record.error,
+                                "message": record.message})
+        elif isinstance(record, StopRecord) and record.reason in ("stopped", "interrupted", "aborted"):
+            self.stored, self.message = self.store(record.to_json())
 
     def store(self, stop: dict[str, Any]) -> tuple[bool, str]:
         start: dict[str, Any] = {}

@@ -28,7 +28,15 @@ from robcal.geometry import Pose
 from robcal.procedure.design.reach import kinematics_of
 from robcal.procedure.run.plans import Plan
 from robcal.procedure.setup.config import RunConfig
-from robcal.procedure.setup.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+from robcal.procedure.setup.steps import (
+    Checkpoint,
+    Measure,
+    MeasuredPoint,
+    Move,
+    Note,
+    Settle,
+    SettledReading,
+)
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md
@@ -86,7 +94,9 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
                 raise ConfigError(f"the plan's {step.label}: settles or measures before any move")
             pose = run.moves[-1].target
             if isinstance(step, Settle):
-                response = {"base_from_flange": pose_to_json(pose), "simulated": True}
+                response = SettledReading(base_from_flange=pose, joints_rad=np.zeros(0), n_samples=0,
+                                          pose_spread_mm=0.0, angle_spread_rad=0.0, joint_spread_rad=0.0,
+                                          t_start_s=0.0, t_end_s=0.0, measured=False)
             else:
                 run.measures.append((step, pose))
                 response = MeasuredPoint(phase=step.phase, index=step.index, label=step.label,

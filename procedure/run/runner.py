@@ -1,19 +1,21 @@
 """The runner: the only code that executes plan steps against the drivers.
 
-Steps are dispatched through a table keyed by step type (:meth:`Runner.handle` adds or replaces
-an entry; a handler takes the step's sequence number and the step and returns the response the
-plan receives). The runner *emits records* (plain dicts with a ``type``; docs/procedure.md lists
-them) to its subscribers, in the spirit of bluesky's callbacks: the journal is always the first
-subscriber and is called synchronously, so every record (the step's intent before it executes,
-its response after) is fsynced before the next step can start and nothing measured is lost;
-the progress bar and the log are two more subscribers, and a history database or a UI is one
-more (``Runner(..., subscribers=[...])``), not an edit of the runner. A subscriber other than
-the journal that raises is logged and kept out of the run. ``replayed`` and ``end`` records
-(a step taken from the journal on resume; the runner is done) are for the subscribers only and
-are not journaled. A resume replays the journal up to its last checkpoint
-(``Runner(..., replay=state)``). Faults:
+Steps are dispatched through a table keyed by step type (:meth:`Runner.handle` adds or replaces an
+entry; a handler takes the step's sequence number and the step and returns the response the plan
+receives). The runner knows no procedure: what a step needs travels with it (a Measure carries the
+settled reading it pairs with and where to search for the reflector; the plan works those out,
+procedure/run/plans.py), and what the tracker can do is read from its ``capabilities``. The runner
+*emits records* (typed, :mod:`robcal.procedure.setup.records`; docs/procedure.md lists them) to
+its subscribers, in the spirit of bluesky's callbacks: the journal is always the first subscriber
+and is called synchronously, so every record (the step's intent before it executes, its response
+after) is fsynced before the next step can start and nothing measured is lost; the progress bar
+and the log are two more subscribers, and a history database or a UI is one more (``Runner(...,
+subscribers=[...])``), not an edit of the runner. A subscriber other than the journal that raises
+is logged and kept out of the run. ``replayed`` and ``end`` records (a step taken from the journal
+on resume; the runner is done) are for the subscribers only and are not journaled. A resume
+replays the journal up to its last checkpoint (``Runner(..., replay=state)``). Faults:
 
-- a beam break or lost target while measuring: search (near the last point seen), re-measure,
+- a beam break or lost target while measuring: search (where the Measure step says), re-measure,
   at most ``[tracker].max_retries`` times; each attempt is journaled;
 - a robot fault or timeout while moving or settling: command the stop, journal it, raise
   :class:`RunStopped` (the journal stays resumable); the driver's error says whether the stop
@@ -42,6 +44,18 @@ from robcal.errors import BeamBrokenError, ConfigError, NoTargetError, RobcalErr
 from robcal.procedure.run.plans import Plan
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState
+from robcal.procedure.setup.records import (
+    CheckpointRecord,
+    DoneRecord,
+    EndRecord,
+    FaultRecord,
+    LinkStatsRecord,
+    NoteRecord,
+    ReplayedRecord,
+    RunRecord,
+    StepRecord,
+    StopRecord,
+)
 from robcal.procedure.setup.steps import (
     Checkpoint,
     Measure,
@@ -49,11 +63,9 @@ from robcal.procedure.setup.steps import (
     Move,
     Note,
     Settle,
+    SettledReading,
     Step,
-    pose_from_json,
-    pose_to_json,
 )
-from robcal.solver.initial import initial_rotation
 
 log = logging.getLogger(__name__)
 
@@ -76,31 +88,28 @@ class RunInterrupted(RunStopped):
         self.exit_code = 128 + self.signum
 
 
-Record = dict[str, Any]
-Subscriber = Callable[[Record], None]
+Subscriber = Callable[[RunRecord], None]
 StepT = TypeVar("StepT", bound=Step)
 Handler = Callable[[int, Any], Any]
 
-#: record types the runner emits for its subscribers only (never journaled)
-TRANSIENT = frozenset({"replayed", "end"})
-
 
 class JournalSubscriber:
-    """The first subscriber: appends every record (except :data:`TRANSIENT` ones) to the journal,
-    fsynced before it returns."""
+    """The first subscriber: appends every journaled record (``record.journaled``) to the journal
+    as its JSON line, fsynced before it returns."""
 
     def __init__(self, journal: Journal) -> None:
         self.journal = journal
 
-    def __call__(self, record: Record) -> None:
-        if record["type"] not in TRANSIENT:
-            self.journal.append(record)
+    def __call__(self, record: RunRecord) -> None:
+        if record.journaled:
+            self.journal.append(record.to_json())
 
 
-def _measured(record: Record) -> dict[str, Any] | None:
+def _measured(record: RunRecord) -> MeasuredPoint | None:
     """The measured point of a ``done`` record (None for other records)."""
-    resp = record.get("response") if record["type"] == "done" else None
-    return resp if isinstance(resp, dict) and "tracker" in resp else None
+    if isinstance(record, DoneRecord) and isinstance(record.response, MeasuredPoint):
+        return record.response
+    return None
 
 
 class Progress:
@@ -112,16 +121,15 @@ class Progress:
         self.total = max(total, 1)
         self.done = 0
 
-    def __call__(self, record: Record) -> None:
-        kind = record["type"]
-        if kind == "step" and record["step"]["kind"] in ("move", "measure"):
-            verb = "moving to" if record["step"]["kind"] == "move" else "measuring"
-            self.update(f"{verb} {record['step']['label']}")
-        elif kind == "replayed":
-            self.update(f"replayed {record['label']}", 1)
+    def __call__(self, record: RunRecord) -> None:
+        if isinstance(record, StepRecord) and isinstance(record.step, Move | Measure):
+            verb = "moving to" if isinstance(record.step, Move) else "measuring"
+            self.update(f"{verb} {record.step.label}")
+        elif isinstance(record, ReplayedRecord):
+            self.update(f"replayed {record.label}", 1)
         elif (point := _measured(record)) is not None:
-            self.update(f"measured {point['label']}", 1)
-        elif kind == "end":
+            self.update(f"measured {point.label}", 1)
+        elif isinstance(record, EndRecord):
             self.close()
 
     def update(self, text: str, advance: int = 0) -> None:
@@ -139,13 +147,13 @@ class Progress:
             self.stream.flush()
 
 
-def log_records(record: Record) -> None:
+def log_records(record: RunRecord) -> None:
     """The log subscriber: the plan's notes and each measured point, at INFO."""
-    if record["type"] == "step" and record["step"]["kind"] == "note":
-        log.info("%s", record["step"]["text"])
+    if isinstance(record, StepRecord) and isinstance(record.step, Note):
+        log.info("%s", record.step.text)
     elif (point := _measured(record)) is not None:
-        t = point["tracker"]
-        log.info("measured %s: tracker (%.3f, %.3f, %.3f) mm", point["label"], t["x_mm"], t["y_mm"],
+        t = point.tracker
+        log.info("measured %s: tracker (%.3f, %.3f, %.3f) mm", point.label, t["x_mm"], t["y_mm"],
                  t["z_mm"])
 
 
@@ -172,8 +180,6 @@ class Runner:
         self.points: list[MeasuredPoint] = []
         self._interrupts = 0
         self._signum = int(signal.SIGINT)  # the signal that interrupted the run
-        self._last_seen_tracker_mm: np.ndarray | None = None
-        self._settled: dict[str, Any] | None = None
         self._acquired = False
         self._handlers: dict[type, Handler] = {}
         self.handle(Note, self._note)
@@ -190,10 +196,10 @@ class Runner:
         """Add a subscriber (called after the journal with every later record)."""
         self.subscribers.append(subscriber)
 
-    def emit(self, record: Record) -> None:
+    def emit(self, record: RunRecord) -> None:
         """Stamp ``record`` with the host time and hand it to every subscriber, the journal first
         (its failure stops the run: nothing unrecorded may happen)."""
-        rec = {"t_host_s": time.time(), **record}
+        rec = record.stamped(time.time())
         journal, *others = self.subscribers
         journal(rec)
         for sub in others:
@@ -238,23 +244,22 @@ class Runner:
         try:
             return self._run(plan)
         except RunInterrupted as exc:
-            self.emit({"type": "stop", "reason": "interrupted", "signal": exc.signal_name,
-                       "exit_code": exc.exit_code, "message": str(exc)})
+            self.emit(StopRecord("interrupted", signal=exc.signal_name, exit_code=exc.exit_code,
+                                 message=str(exc)))
             raise
         except RunStopped as exc:
-            self.emit({"type": "stop", "reason": "stopped", "message": str(exc)})
+            self.emit(StopRecord("stopped", message=str(exc)))
             raise
         except KeyboardInterrupt as exc:
             self._safe_stop()
             name = getattr(exc, "signal_name", signal.Signals(self._signum).name)
-            self.emit({"type": "stop", "reason": "aborted", "signal": name,
-                       "exit_code": getattr(exc, "exit_code", 130)})
+            self.emit(StopRecord("aborted", signal=name, exit_code=getattr(exc, "exit_code", 130)))
             raise
         finally:
             for sig, handler in prev.items():
                 signal.signal(sig, handler)
             self._journal_link_stats()
-            self.emit({"type": "end"})
+            self.emit(EndRecord())
 
     def _prepare_tracker(self) -> None:
         """Tell the tracker the configured reflector and weather, where it can take them."""
@@ -266,16 +271,14 @@ class Runner:
                                      tc.environment)):
             if arg is None:
                 continue
-            if able:
-                try:
-                    fn(arg)  # type: ignore[operator]
-                except NotImplementedError:
-                    able = False
-                except RobcalError as exc:
-                    raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc
             if not able:
-                self.emit({"type": "note", "text": f"tracker cannot set its {what}; "
-                                                   "left as configured on the instrument"})
+                self.emit(NoteRecord(f"tracker cannot set its {what}; left as configured on the "
+                                     "instrument"))
+                continue
+            try:
+                fn(arg)  # type: ignore[operator]
+            except RobcalError as exc:
+                raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc
 
     def _journal_link_stats(self) -> None:
         """Streaming back-ends (RSI) report link statistics: keep them with the run."""
@@ -284,7 +287,7 @@ class Runner:
         except Exception as exc:
             data = {"error": str(exc)}
         if data is not None:
-            self.emit({"type": "link_stats", "robot": data})
+            self.emit(LinkStatsRecord(data))
 
     def _run(self, plan: Plan) -> list[MeasuredPoint]:
         response: Any = None
@@ -292,7 +295,7 @@ class Runner:
             try:
                 step = plan.send(response)
             except StopIteration as stop:
-                self.emit({"type": "stop", "reason": "completed"})
+                self.emit(StopRecord("completed"))
                 return list(stop.value or self.points)
             response = self._execute(step)
             self.seq += 1
@@ -305,7 +308,7 @@ class Runner:
         if self._replaying():
             return self._replay(seq, step)
         self._check_interrupt()
-        self.emit({"type": "step", "seq": seq, "step": step.to_json()})
+        self.emit(StepRecord(seq, step))
         handler = self._handlers.get(type(step))
         if handler is None:
             raise RunStopped(f"step {seq}: unknown step {step!r}")
@@ -319,53 +322,55 @@ class Runner:
             raise RunStopped(f"journal step {seq} is {journaled.get('kind')!r} but the plan now "
                              f"asks for {step.to_json().get('kind')!r}: the plan changed")
         if not isinstance(step, Measure):
-            # a step type that declares it replays its response (e.g. steps.MeasureFixed) gets it
-            return self.replay.responses.get(seq) if getattr(step, "replays_response", False) else None
+            # a step type that declares it replays its response (e.g. steps.MeasureFixed) gets it,
+            # rebuilt by its response_from_json where it has one
+            if not getattr(step, "replays_response", False):
+                return None
+            resp = self.replay.responses.get(seq)
+            rebuild = getattr(step, "response_from_json", None)
+            return rebuild(resp) if rebuild is not None and isinstance(resp, dict) else resp
         point = MeasuredPoint.from_json(self.replay.responses[seq])
         self.points.append(point)
-        self._last_seen_tracker_mm = point.tracker_mm
-        self.emit({"type": "replayed", "seq": seq, "label": step.label})
+        self.emit(ReplayedRecord(seq, step.label))
         return point
 
     # ---- the step handlers ---------------------------------------------------------------
     def _note(self, seq: int, step: Note) -> None:
-        self.emit({"type": "done", "seq": seq, "response": None})
+        self.emit(DoneRecord(seq))
 
     def _checkpoint(self, seq: int, step: Checkpoint) -> None:
-        self.emit({"type": "checkpoint", "seq": seq, "name": step.name})
+        self.emit(CheckpointRecord(seq, step.name))
 
     def _move(self, seq: int, step: Move) -> None:
         self._guard(seq, "move", lambda: self.robot.move_linear(
             step.target, speed_mm_s=step.speed_mm_s or self.cfg.robot.speed_mm_s,
             accel_mm_s2=self.cfg.robot.accel_mm_s2, timeout_s=self.cfg.robot.move_timeout_s))
-        self.emit({"type": "done", "seq": seq, "response": None})
+        self.emit(DoneRecord(seq))
 
-    def _settle(self, seq: int, step: Settle) -> dict[str, Any]:
+    def _settle(self, seq: int, step: Settle) -> SettledReading:
         st = self.cfg.procedure.settle
         s = self._guard(seq, "settle", lambda: self.robot.wait_settled(
             timeout_s=st.timeout_s, pos_tol_mm=st.pos_tol_mm, ang_tol_rad=st.ang_tol_rad,
             dwell_s=st.dwell_s, n_avg=st.n_avg))
-        self._settled = {
-            "base_from_flange": pose_to_json(s.base_from_flange),
-            "joints_rad": [float(v) for v in s.joints_rad],
-            "n_samples": s.n_samples, "pose_spread_mm": s.pose_spread_mm,
-            "angle_spread_rad": s.angle_spread_rad, "joint_spread_rad": s.joint_spread_rad,
-            "t_start_s": s.t_start_s, "t_end_s": s.t_end_s,
-            "measured": self.robot.capabilities.measured_pose,
-        }
-        self.emit({"type": "done", "seq": seq, "response": self._settled})
-        return self._settled
+        settled = SettledReading(
+            base_from_flange=s.base_from_flange, joints_rad=s.joints_rad, n_samples=s.n_samples,
+            pose_spread_mm=s.pose_spread_mm, angle_spread_rad=s.angle_spread_rad,
+            joint_spread_rad=s.joint_spread_rad, t_start_s=s.t_start_s, t_end_s=s.t_end_s,
+            measured=self.robot.capabilities.measured_pose)
+        self.emit(DoneRecord(seq, settled))
+        return settled
 
     def _measure_step(self, seq: int, step: Measure) -> MeasuredPoint:
-        if self._settled is None:
-            raise RunStopped(f"step {seq}: measure without a settled robot reading")
+        if step.settled is None:
+            raise RunStopped(f"step {seq}: measure without a settled robot reading (the plan "
+                             "passes its Settle's response on the Measure step)")
         m = self._measure(seq, step)
-        rec = {"phase": step.phase, "index": step.index, "label": step.label,
-               "repeat": step.repeat, "robot": self._settled, "tracker": m.to_json()}
-        self.emit({"type": "done", "seq": seq, "response": rec})
-        point = MeasuredPoint.from_json(rec)
+        # rebuilt from its JSON form, as on resume, so a live and a replayed run feed the same
+        point = MeasuredPoint.from_json({"phase": step.phase, "index": step.index, "label": step.label,
+                                         "repeat": step.repeat, "robot": step.settled.to_json(),
+                                         "tracker": m.to_json()})
+        self.emit(DoneRecord(seq, point))
         self.points.append(point)
-        self._last_seen_tracker_mm = point.tracker_mm
         return point
 
     def _guard(self, seq: int, what: str, fn: Callable[[], Any]) -> Any:
@@ -374,8 +379,7 @@ class Runner:
             return fn()
         except RobcalError as exc:
             self._safe_stop()
-            self.emit({"type": "fault", "seq": seq, "during": what,
-                                 "error": type(exc).__name__, "message": str(exc)})
+            self.emit(FaultRecord(seq, what, type(exc).__name__, str(exc)))
             if self._interrupts:
                 raise self._interrupted() from exc
             # the driver's error says whether its stop arrived; the runner only commanded one
@@ -392,52 +396,35 @@ class Runner:
         tc = self.cfg.tracker
         if not self._acquired:  # first live measurement: find and lock the reflector first
             self._acquired = True
-            self.emit({"type": "note", "text": "acquiring the reflector"})
-            self._reacquire()
+            self.emit(NoteRecord("acquiring the reflector"))
+            self._reacquire(step)
         attempts = tc.max_retries + 1
         for attempt in range(attempts):
             self._check_interrupt()
             try:
                 return self.tracker.measure(duration_s=tc.measure_duration_s, timeout_s=tc.timeout_s)
             except (BeamBrokenError, NoTargetError) as exc:
-                self.emit({"type": "fault", "seq": seq, "during": "measure",
-                           "attempt": attempt + 1, "error": type(exc).__name__, "message": str(exc)})
+                self.emit(FaultRecord(seq, "measure", type(exc).__name__, str(exc), attempt=attempt + 1))
                 log.warning("%s at %s (attempt %d/%d): re-acquiring", type(exc).__name__,
                             step.label, attempt + 1, attempts)
                 if attempt + 1 == attempts:
                     raise RunStopped(f"no valid measurement at {step.label} after {attempts} attempts "
                                      f"({exc}); the journal is resumable ({self.resume_hint})") from exc
-                self._reacquire()
+                self._reacquire(step)
             except RobcalError as exc:
-                self.emit({"type": "fault", "seq": seq, "during": "measure",
-                           "error": type(exc).__name__, "message": str(exc)})
+                self.emit(FaultRecord(seq, "measure", type(exc).__name__, str(exc)))
                 raise RunStopped(f"tracker failed at {step.label}: {exc}") from exc
         raise AssertionError("unreachable")
 
-    def _predict_tracker_mm(self) -> tuple[np.ndarray | None, float]:
-        """Where the reflector should be now (tracker frame, mm) and how sure (radius, mm).
-
-        Before the axis moves are measured: the last point seen. After: R0 from the axis moves and
-        the home point, with the TCP taken as the flange origin (so within about the TCP length).
-        """
-        by_phase = {p.phase: p for p in self.points if p.phase in ("home", "x", "y", "z")}
-        if self._settled is None or len(by_phase) < 4:
-            return self._last_seen_tracker_mm, 300.0
-        try:
-            init = initial_rotation(*(by_phase[k].tracker_mm for k in ("home", "x", "y", "z")))
-        except RobcalError:
-            return self._last_seen_tracker_mm, 300.0
-        r0 = init.rotation
-        home = by_phase["home"]
-        t0 = home.tracker_mm - r0 @ home.base_from_flange.translation_mm
-        flange_now = pose_from_json(self._settled["base_from_flange"])
-        return r0 @ flange_now.translation_mm + t0, 250.0
-
-    def _reacquire(self) -> None:
-        near, radius = self._predict_tracker_mm()
-        try:
-            self.tracker.search(near, radius)
-        except NotImplementedError:
+    def _reacquire(self, step: Measure) -> None:
+        """Search for the reflector where the step says it should be (a tracker that cannot
+        search, or needs a point to search near and has none: wait half a second instead)."""
+        caps = self.tracker.capabilities
+        near = None if step.near_tracker_mm is None else np.asarray(step.near_tracker_mm, dtype=float)
+        if not caps.search or (near is None and caps.search_needs_guess):
             self.sleep(0.5)
+            return
+        try:
+            self.tracker.search(near, step.search_radius_mm)
         except RobcalError as exc:
             log.warning("search failed: %s", exc)

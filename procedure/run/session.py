@@ -23,7 +23,7 @@ from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
 from robcal.procedure.run.preflight import path_limiter, preflight
-from robcal.procedure.run.runner import Progress, Runner, Subscriber, log_records
+from robcal.procedure.run.runner import Progress, Runner, Subscriber
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.setup.monuments import monument_handler
@@ -197,7 +197,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                 n_points += 5 * cfg.check.iso9283.cycles
             runner = Runner(cfg, tracker, robot, journal, replay=state,
                             progress=Progress(n_points, quiet=quiet),
-                            subscribers=(log_records, *subscribers),
+                            subscribers=subscribers,
                             resume_hint=resume_hint or f"robcal run --resume {out}")
             runner.handle(MeasureFixed, monument_handler(runner))
             points = runner.run(plan())

@@ -11,8 +11,9 @@ Record types (field ``type``):
 - ``link_stats``: the robot link's statistics at the end of a session (``Robot.link_stats()``;
   only from back-ends that keep them).
 
-The records are the runner's (:mod:`robcal.procedure.run.runner`): the journal is its first
-subscriber and fsyncs each one before the runner goes on.
+The records are the runner's (:mod:`robcal.procedure.run.runner`), typed in
+:mod:`robcal.procedure.setup.records` (a line is a record's ``to_json()``): the journal is its
+first subscriber and fsyncs each one before the runner goes on. Reading gives the lines as dicts.
 
 A SIGKILL can leave the last line truncated; :func:`read_journal` ignores an incomplete last
 line (and only that: a malformed line elsewhere is an error naming the line).

@@ -205,44 +205,45 @@ def approx_monuments_in_tracker(cfg: MonumentsConfig, tracker_from_base: Pose,
 # ---- measuring a monument (a runner handler for steps.MeasureFixed) ------------------------------
 def monument_handler(runner: Any) -> Any:
     """``runner.handle(MeasureFixed, monument_handler(runner))``: aim the tracker at the nest,
-    search there, measure; a reflector found farther than the search radius from the aim is
-    refused (the beam caught another reflector). Failures become the response's ``error`` (the
-    location then does without that nest); every attempt's outcome is journaled."""
+    search there (each where the tracker's ``capabilities`` allow), measure; a reflector found
+    farther than the search radius from the aim is refused (the beam caught another reflector).
+    Failures become the response's ``error`` (the location then does without that nest); every
+    attempt's outcome is journaled."""
     from robcal.errors import RobcalError
+    from robcal.procedure.setup.records import DoneRecord
+    from robcal.procedure.setup.steps import FixedReading
 
     cfg = runner.cfg
 
-    def handle(seq: int, step: Any) -> dict[str, Any]:
+    def handle(seq: int, step: Any) -> FixedReading:
         aim = None if step.near_tracker_mm is None else list(step.near_tracker_mm)
-        resp: dict[str, Any] = {"monument": step.name, "reading": None, "error": None, "aimed_at_mm": aim}
+        reading, error = None, None
         if step.near_tracker_mm is None:
-            resp["error"] = ("no position to aim at (the calibration needs [cell].base_in_cell_approx; "
-                             "a check needs a calibration with cell_from_base)")
+            error = ("no position to aim at (the calibration needs [cell].base_in_cell_approx; "
+                     "a check needs a calibration with cell_from_base)")
         else:
             near = np.asarray(step.near_tracker_mm, dtype=float)
+            caps = runner.tracker.capabilities
             for _attempt in range(cfg.tracker.max_retries + 1):
                 try:
-                    try:
+                    if caps.point_to:
                         runner.tracker.point_to(near)
-                    except NotImplementedError:
-                        pass
-                    try:
+                    if caps.search:
                         runner.tracker.search(near, step.radius_mm)
-                    except NotImplementedError:
-                        pass
                     m = runner.tracker.measure(duration_s=cfg.tracker.measure_duration_s,
                                                timeout_s=cfg.tracker.timeout_s)
                 except RobcalError as exc:
-                    resp["error"] = f"{type(exc).__name__}: {exc}"
+                    error = f"{type(exc).__name__}: {exc}"
                     continue
                 off = float(np.linalg.norm(np.asarray(m.xyz_mm) - near))
                 if off > step.radius_mm:
-                    resp["error"] = (f"found a reflector {off:.1f} mm from where {step.name} should be "
-                                     f"(search radius {step.radius_mm:g} mm): not the nest")
+                    error = (f"found a reflector {off:.1f} mm from where {step.name} should be "
+                             f"(search radius {step.radius_mm:g} mm): not the nest")
                     continue
-                resp["reading"], resp["error"] = m.to_json(), None
+                reading, error = m.to_json(), None
                 break
-        runner.emit({"type": "done", "seq": seq, "response": resp})
+        resp = FixedReading(step.name, reading, error, aim)
+        runner.emit(DoneRecord(seq, resp))
         return resp
 
     return handle

@@ -40,12 +40,22 @@ class Settle:
 
 @dataclass(frozen=True)
 class Measure:
-    """Measure the reflector at the current (settled) pose. Response: a :class:`MeasuredPoint`."""
+    """Measure the reflector at the current pose. Response: a :class:`MeasuredPoint`.
+
+    What the step needs travels with it: ``settled``, the robot reading the plan's Settle before
+    it answered (paired with the measurement; a live Measure without one is refused), and where
+    to search when the tracker must (re)acquire the reflector, ``near_tracker_mm`` (tracker frame,
+    mm; None: the tracker searches where it looks) within ``search_radius_mm``. Neither is
+    journaled with the step (the response holds the reading).
+    """
 
     phase: str
     index: int
     label: str
     repeat: int = 0
+    settled: SettledReading | None = field(default=None, repr=False, compare=False)
+    near_tracker_mm: tuple[float, float, float] | None = field(default=None, compare=False)
+    search_radius_mm: float = field(default=300.0, compare=False)
 
     def to_json(self) -> dict[str, Any]:
         return {"kind": "measure", "phase": self.phase, "index": self.index, "label": self.label,
@@ -56,13 +66,18 @@ class Measure:
 class MeasureFixed:
     """Aim the tracker at a fixed reflector (a monument) near ``near_tracker_mm`` (tracker frame),
     search there and measure it; the robot does not move. Response: ``{"monument": name,
-    "reading": <tracker measurement> | None, "error": text | None}`` (journaled, replayed on resume)."""
+    "reading": <tracker measurement> | None, "error": text | None}`` (a :class:`FixedReading`;
+    journaled, replayed on resume)."""
 
     name: str
     near_tracker_mm: tuple[float, float, float] | None
     radius_mm: float = 50.0
     replays_response = True
     moves_robot = False  # the pre-flight lets it through (procedure/run/preflight.py simulate)
+
+    @staticmethod
+    def response_from_json(d: dict[str, Any]) -> FixedReading:
+        return FixedReading.from_json(d)
 
     @property
     def label(self) -> str:
@@ -92,6 +107,51 @@ class Note:
 
 
 Step = Move | Settle | Measure | Checkpoint | Note
+
+
+@dataclass(frozen=True)
+class SettledReading:
+    """A Settle step's response: the robot's averaged reading at standstill, the flange pose in
+    the base frame (mm), the joints (rad), the spreads over the ``n_samples`` averaged (mm, rad),
+    the controller's times of the first and last sample (s) and whether the pose is the
+    controller's measured one (else commanded)."""
+
+    base_from_flange: Pose
+    joints_rad: np.ndarray
+    n_samples: int
+    pose_spread_mm: float
+    angle_spread_rad: float
+    joint_spread_rad: float
+    t_start_s: float
+    t_end_s: float
+    measured: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"base_from_flange": pose_to_json(self.base_from_flange),
+                "joints_rad": [float(v) for v in self.joints_rad],
+                "n_samples": self.n_samples, "pose_spread_mm": self.pose_spread_mm,
+                "angle_spread_rad": self.angle_spread_rad, "joint_spread_rad": self.joint_spread_rad,
+                "t_start_s": self.t_start_s, "t_end_s": self.t_end_s, "measured": self.measured}
+
+
+@dataclass(frozen=True)
+class FixedReading:
+    """A :class:`MeasureFixed` step's response: the monument's name, the tracker's measurement of
+    it (its JSON record, tracker frame, mm) or None with the ``error`` that prevented it, and the
+    point aimed at (tracker frame, mm; None without an aim)."""
+
+    monument: str
+    reading: dict[str, Any] | None = None
+    error: str | None = None
+    aimed_at_mm: list[float] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"monument": self.monument, "reading": self.reading, "error": self.error,
+                "aimed_at_mm": self.aimed_at_mm}
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> FixedReading:
+        return FixedReading(str(d["monument"]), d.get("reading"), d.get("error"), d.get("aimed_at_mm"))
 
 
 @dataclass(frozen=True)
