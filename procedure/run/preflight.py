@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from robcal.drivers.path_limits import PathLimiter
+from robcal.drivers.robot import SettledSample
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
 from robcal.procedure.design.reach import kinematics_of
@@ -94,9 +95,8 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
                 raise ConfigError(f"the plan's {step.label}: settles or measures before any move")
             pose = run.moves[-1].target
             if isinstance(step, Settle):
-                response = SettledReading(base_from_flange=pose, joints_rad=np.zeros(0), n_samples=0,
-                                          pose_spread_mm=0.0, angle_spread_rad=0.0, joint_spread_rad=0.0,
-                                          t_start_s=0.0, t_end_s=0.0, measured=False)
+                response = SettledReading(SettledSample(pose, np.zeros(0), 0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                                          measured=False)
             else:
                 run.measures.append((step, pose))
                 response = MeasuredPoint(phase=step.phase, index=step.index, label=step.label,

@@ -352,11 +352,7 @@ class Runner:
         s = self._guard(seq, "settle", lambda: self.robot.wait_settled(
             timeout_s=st.timeout_s, pos_tol_mm=st.pos_tol_mm, ang_tol_rad=st.ang_tol_rad,
             dwell_s=st.dwell_s, n_avg=st.n_avg))
-        settled = SettledReading(
-            base_from_flange=s.base_from_flange, joints_rad=s.joints_rad, n_samples=s.n_samples,
-            pose_spread_mm=s.pose_spread_mm, angle_spread_rad=s.angle_spread_rad,
-            joint_spread_rad=s.joint_spread_rad, t_start_s=s.t_start_s, t_end_s=s.t_end_s,
-            measured=self.robot.capabilities.measured_pose)
+        settled = SettledReading(s, measured=self.robot.capabilities.measured_pose)
         self.emit(DoneRecord(seq, settled))
         return settled
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from robcal.drivers.robot import SettledSample
 from robcal.geometry import Pose
 
 
@@ -111,27 +112,25 @@ Step = Move | Settle | Measure | Checkpoint | Note
 
 @dataclass(frozen=True)
 class SettledReading:
-    """A Settle step's response: the robot's averaged reading at standstill, the flange pose in
-    the base frame (mm), the joints (rad), the spreads over the ``n_samples`` averaged (mm, rad),
-    the controller's times of the first and last sample (s) and whether the pose is the
-    controller's measured one (else commanded)."""
+    """A Settle step's response: the driver's averaged reading at standstill
+    (:class:`robcal.drivers.robot.SettledSample`: the flange pose in the base frame, mm, the joints,
+    rad, the spreads over the samples averaged, the controller's times of the first and last, s)
+    and whether the pose is the controller's measured one (else commanded)."""
 
-    base_from_flange: Pose
-    joints_rad: np.ndarray
-    n_samples: int
-    pose_spread_mm: float
-    angle_spread_rad: float
-    joint_spread_rad: float
-    t_start_s: float
-    t_end_s: float
+    sample: SettledSample
     measured: bool
 
+    @property
+    def base_from_flange(self) -> Pose:
+        return self.sample.base_from_flange
+
     def to_json(self) -> dict[str, Any]:
-        return {"base_from_flange": pose_to_json(self.base_from_flange),
-                "joints_rad": [float(v) for v in self.joints_rad],
-                "n_samples": self.n_samples, "pose_spread_mm": self.pose_spread_mm,
-                "angle_spread_rad": self.angle_spread_rad, "joint_spread_rad": self.joint_spread_rad,
-                "t_start_s": self.t_start_s, "t_end_s": self.t_end_s, "measured": self.measured}
+        s = self.sample
+        return {"base_from_flange": pose_to_json(s.base_from_flange),
+                "joints_rad": [float(v) for v in s.joints_rad],
+                "n_samples": s.n_samples, "pose_spread_mm": s.pose_spread_mm,
+                "angle_spread_rad": s.angle_spread_rad, "joint_spread_rad": s.joint_spread_rad,
+                "t_start_s": s.t_start_s, "t_end_s": s.t_end_s, "measured": self.measured}
 
 
 @dataclass(frozen=True)
