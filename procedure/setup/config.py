@@ -1,4 +1,6 @@
-"""The run configuration: one strict TOML file per setup, loaded into frozen dataclasses.
+"""Reading the run configuration: one strict TOML file per setup, loaded into the frozen
+dataclasses of :mod:`robcal.procedure.setup.settings` (imported here too: callers take
+``RunConfig`` and its parts from this module or that one alike).
 
 Sections: ``[run]``, ``[tracker]``, ``[robot]``, ``[safety]``, ``[procedure]``, ``[solver]`` and,
 for a dry-run, ``[mock]`` (the simulated cell, validated by :mod:`robcal.mocks.cell`). Unknown
@@ -17,7 +19,6 @@ import hashlib
 import json
 import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,53 +28,23 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.drivers.tracker import Environment, Reflector
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, fanuc_wpr_deg_to_matrix, quat_wxyz_to_matrix
+from robcal.procedure.setup.settings import (
+    CheckConfig,
+    GenerateConfig,
+    Iso9283Config,
+    KinematicsConfig,
+    NoiseConfig,
+    ProcedureConfig,
+    RobotConfig,
+    RobotErrorPrior,
+    RunConfig,
+    SettleConfig,
+    SolverConfig,
+    TrackerConfig,
+)
 from robcal.tomlcheck import Reader, remember_source
 
 POSE_CONVENTIONS = ("kuka_abc_deg", "fanuc_wpr_deg", "ur_rotvec_mm_rad", "quat_wxyz")
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    driver: str
-    options: dict[str, Any]
-    reflector: Reflector
-    environment: Environment | None
-    measure_duration_s: float
-    max_retries: int
-    timeout_s: float
-
-
-@dataclass(frozen=True)
-class RobotConfig:
-    driver: str
-    options: dict[str, Any]
-    model: str | None
-    speed_mm_s: float
-    accel_mm_s2: float | None
-    move_timeout_s: float
-
-
-@dataclass(frozen=True)
-class SettleConfig:
-    dwell_s: float
-    timeout_s: float
-    pos_tol_mm: float
-    ang_tol_rad: float
-    n_avg: int
-
-
-@dataclass(frozen=True)
-class GenerateConfig:
-    """A request to generate poses: ``count`` targets inside ``region_min_mm``..``region_max_mm``
-    (base frame) with flange tilts up to ``tilt_deg`` from the home orientation and, for TCP
-    poses, turns up to ``spin_deg`` about the flange axis."""
-
-    count: int
-    region_min_mm: tuple[float, float, float]
-    region_max_mm: tuple[float, float, float]
-    tilt_deg: float
-    seed: int
-    spin_deg: float = 90.0
 
 
 #: the tracker distance (mm) at which the pose design turns an angular σ into a point σ
@@ -92,122 +63,6 @@ def _point_sigma_mm(noise: NoiseConfig | None) -> float:
         rng, ang = noise.range_sigma_mm or 0.0, (noise.angle_sigma_rad or 0.0) * DESIGN_TRACKER_DISTANCE_MM
         tr2 = (rng ** 2 + 2.0 * ang ** 2) / 3.0
     return float(math.sqrt(tr2 + noise.repeatability_sigma_mm ** 2)) or 0.02
-
-
-@dataclass(frozen=True)
-class KinematicsConfig:
-    """``[procedure.kinematics]``: identify the arm's geometric errors with the base and the TCP
-    from every measured pose (procedure/outputs/kinematics.py, solver/identify.py)."""
-
-    info_threshold: float = 10.0   # a parameter's information in prior units below this: fixed
-    #: extra poses chosen for the identification (procedure/design/kindesign.py), measured after the
-    #: sample points; 0 identifies from the other phases' poses alone
-    count: int = 24
-    region_min_mm: tuple[float, float, float] | None = None   # default: the [safety] box
-    region_max_mm: tuple[float, float, float] | None = None
-    tilt_deg: float = 20.0   # the flange axis within this of home's (the reflector keeps facing the tracker)
-    turn_deg: float = 60.0   # the flange orientation within this of home's
-    seed: int = 0
-    #: candidates within this of home (mm): half of [safety].max_step_mm, so that any two of them,
-    #: and home, are one allowed step apart
-    radius_mm: float = float("inf")
-    model: str = ""                                  # [robot].model
-    prior: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [solver.robot_errors]: deg, mm, deg
-    #: stop adding poses once the predicted 1σ of the base translation (largest tracker axis, mm)
-    #: and rotation (largest axis, arcsec) are reached; ``count`` is then the most poses allowed
-    target_base_mm: float | None = None
-    target_base_arcsec: float | None = None
-    #: the isotropic point σ (mm per axis) the design predicts with: from [solver.noise]
-    point_sigma_mm: float = 0.02
-
-
-@dataclass(frozen=True)
-class ProcedureConfig:
-    pose_convention: str
-    home: Pose
-    axis_distance_mm: float
-    tcp_poses: tuple[Pose, ...]
-    tcp_generate: GenerateConfig | None
-    sample_poses: tuple[Pose, ...]
-    sample_generate: GenerateConfig | None
-    verify_poses: tuple[Pose, ...]
-    verify_generate: GenerateConfig | None
-    repeats: int
-    settle: SettleConfig
-    kinematics: KinematicsConfig | None = None
-
-
-@dataclass(frozen=True)
-class NoiseConfig:
-    """Tracker noise for the fit: isotropic ``sigma_mm`` or range + angle σ (1σ)."""
-
-    sigma_mm: float | None = None
-    range_sigma_mm: float | None = None
-    angle_sigma_rad: float | None = None
-    repeatability_sigma_mm: float = 0.0  # the robot's pose repeatability, isotropic, per axis
-
-
-@dataclass(frozen=True)
-class RobotErrorPrior:
-    """The robot's kinematic errors for the uncertainty budget (1σ; see procedure/outputs/budget.py)."""
-
-    joint_offset_sigma_deg: float
-    link_error_sigma_mm: float
-    axis_tilt_sigma_deg: float
-
-
-@dataclass(frozen=True)
-class SolverConfig:
-    method: str
-    noise: NoiseConfig | None
-    reject_outliers: bool
-    tolerance_mm: float
-    monte_carlo: int
-    seed: int
-    robot_errors: RobotErrorPrior | None = None
-
-
-@dataclass(frozen=True)
-class Iso9283Config:
-    """ISO 9283 pose accuracy and repeatability: the cube's five poses, ``cycles`` times."""
-
-    cycles: int = 30
-    cube_side_mm: float = 400.0
-    centre: Pose | None = None     # flange pose at P1 (the cube's centre); default [procedure].home
-
-
-@dataclass(frozen=True)
-class CheckConfig:
-    """``[check]``: what a recalibration check does besides the verification points."""
-
-    alpha: float = 0.01             # level of the drift test
-    iso9283: Iso9283Config | None = None
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    path: str
-    name: str
-    tracker: TrackerConfig
-    robot: RobotConfig
-    safety: SafetyEnvelope
-    procedure: ProcedureConfig
-    solver: SolverConfig
-    mock: dict[str, Any] | None
-    raw: dict[str, Any] = field(repr=False)
-    sha256: str = ""
-    check: CheckConfig = field(default_factory=CheckConfig)
-    cell: Any = None                # MonumentsConfig (procedure/setup/monuments.py) from [cell], or None
-
-    def with_addresses(self, tracker_options: dict[str, Any],
-                       robot_options: dict[str, Any]) -> RunConfig:
-        """A copy whose driver options are updated (the dry-run points them at the mocks).
-        The hash stays the one of the file, so a dry-run can be resumed against new mocks."""
-        t = TrackerConfig(**{**vars(self.tracker), "options": {**self.tracker.options,
-                                                                **tracker_options}})
-        r = RobotConfig(**{**vars(self.robot), "options": {**self.robot.options, **robot_options}})
-        return RunConfig(**{**{k: getattr(self, k) for k in self.__dataclass_fields__},
-                            "tracker": t, "robot": r})
 
 
 def _pose(t: Reader, key: str, convention: str, value: Any) -> Pose:
@@ -554,3 +409,9 @@ def refuse_placeholders(cfg: RunConfig) -> None:
         raise ConfigError(f"{cfg.path}: still has {len(marks)} placeholder(s) marked {PLACEHOLDER_MARK}: "
                           f"{', '.join(marks)}; check each value for this cell, then delete its "
                           f"{PLACEHOLDER_MARK} mark")
+
+
+__all__ = ["PLACEHOLDER_MARK", "POSE_CONVENTIONS", "CheckConfig", "GenerateConfig", "Iso9283Config",
+           "KinematicsConfig", "NoiseConfig", "ProcedureConfig", "RobotConfig", "RobotErrorPrior",
+           "RunConfig", "SettleConfig", "SolverConfig", "TrackerConfig", "load_config", "parse_config",
+           "placeholders", "refuse_placeholders"]
