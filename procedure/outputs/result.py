@@ -86,7 +86,7 @@ def controller_frames(cal: Calibration) -> dict[str, str]:
     """The result in the controllers' own formats, from the same code as ``robcal export``
     (procedure/outputs/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
     (m, rotation vector)."""
-    from robcal.procedure.outputs.exports import kuka_frame_literal, ur_pose_literal
+    from robcal.procedure.outputs.controller_files import kuka_frame_literal, ur_pose_literal
 
     base_from_tracker = cal.pose.inverse()
     reflector = Pose(np.eye(3), cal.tcp_mm)
