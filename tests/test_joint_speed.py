@@ -16,9 +16,9 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import SafetyError
 from robcal.geometry import Pose, exp_so3, log_so3
 from robcal.kinematics import nominal
-from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.reach import path_limiter, reach_filter
 from robcal.procedure.design.targets import resolve_targets
-from robcal.procedure.run.preflight import joint_speed_findings, path_limiter
+from robcal.procedure.run.preflight import joint_speed_findings
 from robcal.procedure.setup.config import load_config, parse_config
 from robcal.procedure.setup.steps import Move
 

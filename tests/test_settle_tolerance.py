@@ -19,7 +19,7 @@ from robcal.drivers.robot import Capabilities, check_tolerance
 from robcal.errors import ConfigError
 from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
 from robcal.mocks.cell import Cell
-from robcal.procedure.run.session import build_devices, check_settle_tolerances
+from robcal.procedure.run.session import build_devices, refuse_devices
 from robcal.procedure.setup.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,7 +83,7 @@ def test_a_settle_tolerance_below_the_resolution_is_refused_with_both_numbers(tm
     cfg = load_config(_config(tmp_path, "configs/kr16_cia402_dryrun.toml", pos_tol_mm=0.005))
     _, robot = build_devices(cfg)
     with pytest.raises(ConfigError) as ei:
-        check_settle_tolerances(cfg, robot)
+        refuse_devices(cfg, robot)
     msg = str(ei.value)
     assert "[procedure.settle].pos_tol_mm = 0.005 is below the cia402-can driver's declared resolution " \
            "0.0103 mm" in msg, msg
@@ -95,7 +95,7 @@ def test_an_angle_tolerance_below_the_noise_is_refused_in_degrees(tmp_path: Path
     _, robot = build_devices(cfg)
     with pytest.raises(ConfigError, match=r"\[procedure.settle\].ang_tol_deg = 0.0005 is below the "
                                           r"cia402-can driver's declared angle resolution 0.000343 deg"):
-        check_settle_tolerances(cfg, robot)
+        refuse_devices(cfg, robot)
 
 
 @pytest.mark.parametrize("src", ["configs/kr16_cia402_dryrun.toml", "configs/kr16_geocom_dryrun.toml",
@@ -109,7 +109,7 @@ def test_the_shipped_configs_hold_the_rule(src: str) -> None:
         _, robot = build_devices(cfg)
     except ConfigError as exc:  # a driver whose extra is not installed (ur_rtde)
         pytest.skip(str(exc))
-    check_settle_tolerances(cfg, robot)
+    refuse_devices(cfg, robot)
 
 
 def test_an_arrival_tolerance_below_the_resolution_is_refused_for_any_back_end() -> None:

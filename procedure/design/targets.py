@@ -29,13 +29,6 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     else:
         sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
                                     phase="sample", accept=accept)
-    if proc.kinematics is not None and proc.kinematics.count > 0:
-        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
-        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
-                               common=[t.pose for t in axes] + list(tcp) + sample)
-        sample = sample + kd.poses
-        if designs is not None:
-            designs["kinematics"] = kd
     if proc.verify_poses:
         verify = list(proc.verify_poses)
     elif proc.verify_generate is not None:
@@ -43,6 +36,13 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
                                     accept=accept)
     else:
         verify = []
+    if proc.kinematics is not None and proc.kinematics.count > 0:
+        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
+        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
+                               common=[t.pose for t in axes] + list(tcp) + sample)
+        sample = sample + kd.poses
+        if designs is not None:
+            designs["kinematics"] = kd
     return {
         "axis": axes,
         "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],

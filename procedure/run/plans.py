@@ -14,14 +14,16 @@ Every measurement is followed by a checkpoint, so a resume restarts with a move.
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Generator, Sequence
 from typing import Any
 
 import numpy as np
 
+from robcal.errors import ConfigError
 from robcal.geometry import Pose
-from robcal.procedure.design.generate import Target, iso9283_poses
+from robcal.procedure.design.generate import Target
 from robcal.procedure.setup.config import ProcedureConfig, RunConfig
+from robcal.procedure.setup.monuments import aim_for_calibration, aim_for_check
 from robcal.procedure.setup.steps import (
     Checkpoint,
     Measure,
@@ -129,60 +131,9 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
             points += yield from measure_at(t, proc, speed, reflector)
     yield Move(home.pose, "home (end)", speed)
     if cfg.cell is not None:
-        yield from monument_plan(cfg, _aim_for_calibration(cfg, points))
+        yield from monument_plan(cfg, aim_for_calibration(cfg.cell, points))
     yield Note("procedure complete")
     return points
-
-
-def _tracker_from_base_now(points: list[MeasuredPoint], tcp_mm: np.ndarray) -> Pose | None:
-    """This session's tracker_from_base, roughly (an unweighted fit of its robot points), to aim
-    at the monuments; None when the points do not determine it (e.g. in the pre-flight)."""
-    from robcal.errors import RobcalError
-    from robcal.solver.rigid import fit_rigid
-
-    if len(points) < 3:
-        return None
-    try:
-        fit = fit_rigid(np.array([p.base_from_flange.apply(tcp_mm) for p in points]),
-                        np.array([p.tracker_mm for p in points]), method="kabsch")
-    except RobcalError:
-        return None
-    return fit.pose
-
-
-def _aim_for_calibration(cfg: RunConfig, points: list[MeasuredPoint]) -> dict[str, np.ndarray] | None:
-    """Where the nests are, from this run's points (a quick joint fit for base and TCP) and the
-    layout's ``[cell].base_in_cell_approx``."""
-    from robcal.errors import RobcalError
-    from robcal.procedure.setup.monuments import approx_monuments_in_tracker
-    from robcal.solver.calibrate import Measurements, calibrate
-
-    mc = cfg.cell
-    if mc is None or mc.base_in_cell_approx is None:
-        return None
-    try:
-        meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
-                                       np.array([p.tracker_mm for p in points]))
-        cal = calibrate(meas)
-    except (RobcalError, ValueError, np.linalg.LinAlgError):
-        return None
-    return approx_monuments_in_tracker(mc, cal.pose, mc.base_in_cell_approx)
-
-
-def aim_for_check(cfg: RunConfig, points: list[MeasuredPoint],
-                  calibration: dict[str, Any] | None) -> dict[str, np.ndarray] | None:
-    """Where the nests are for a check: this check's robot points through the stored TCP give the
-    tracker's new place roughly; the stored ``cell_from_base`` gives the nests'."""
-    from robcal.procedure.setup.monuments import approx_monuments_in_tracker
-
-    mc = cfg.cell
-    stored = ((calibration or {}).get("cell_frame") or {}).get("cell_from_base")
-    if mc is None or stored is None:
-        return None
-    tfb = _tracker_from_base_now(points, np.asarray(calibration["tcp_mm"], dtype=float))  # type: ignore[index]
-    if tfb is None:
-        return None
-    return approx_monuments_in_tracker(mc, tfb, Pose.from_matrix(np.asarray(stored, dtype=float)))
 
 
 def monument_plan(cfg: RunConfig, aim: dict[str, np.ndarray] | None) -> Plan:
@@ -204,14 +155,18 @@ def check_targets(targets: dict[str, list[Target]]) -> dict[str, list[Target]]:
     return {"axis": targets["axis"][:1], "tcp": [], "sample": [], "verify": targets["verify"]}
 
 
-def iso9283_plan(cfg: RunConfig, reflector: ReflectorAim | None = None) -> Plan:
-    """``cycles`` cycles over P1…P5, each pose approached from the previous one in the cycle;
-    a measurement per pose and cycle (phase ``iso``, index = pose number, repeat = cycle)."""
+def iso9283_plan(cfg: RunConfig, poses: Sequence[Pose], reflector: ReflectorAim | None = None) -> Plan:
+    """``cycles`` cycles over P1…P5 (``poses``: design.generate.iso9283_poses), each pose
+    approached from the previous one in the cycle; a measurement per pose and cycle (phase
+    ``iso``, index = pose number, repeat = cycle)."""
     iso = cfg.check.iso9283
     points: list[MeasuredPoint] = []
     if iso is None:
         return points
-    poses, speed = iso9283_poses(cfg), cfg.robot.speed_mm_s
+    if len(poses) != 5:
+        raise ConfigError(f"[check.iso9283]: the plan needs the five test poses P1…P5, got {len(poses)} "
+                          "(robcal.procedure.design.generate.iso9283_poses makes them)")
+    speed = cfg.robot.speed_mm_s
     reflector = reflector if reflector is not None else ReflectorAim()
     yield Note(f"ISO 9283: poses P1…P5 of a {iso.cube_side_mm:g} mm cube, {iso.cycles} cycles")
     for k in range(iso.cycles):
@@ -224,10 +179,10 @@ def iso9283_plan(cfg: RunConfig, reflector: ReflectorAim | None = None) -> Plan:
 
 
 def check_plan(cfg: RunConfig, targets: dict[str, list[Target]],
-               calibration: dict[str, Any] | None = None) -> Plan:
+               calibration: dict[str, Any] | None = None, *, iso_poses: Sequence[Pose] = ()) -> Plan:
     """The scheduled recalibration check: measure home and the verification points with the
     robot, to compare with a stored calibration, then (with ``[check.iso9283]``) the ISO 9283
-    cycles."""
+    cycles over ``iso_poses`` (:func:`robcal.procedure.design.generate.iso9283_poses`)."""
     proc, speed, reflector = cfg.procedure, cfg.robot.speed_mm_s, ReflectorAim()
     points: list[MeasuredPoint] = []
     yield Note(f"recalibration check: home and {len(targets['verify'])} verification points")
@@ -235,9 +190,9 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]],
     points += yield from measure_at(home, proc, speed, reflector)
     for t in targets["verify"]:
         points += yield from measure_at(t, proc, speed, reflector)
-    points += yield from iso9283_plan(cfg, reflector)
+    points += yield from iso9283_plan(cfg, iso_poses, reflector)
     if cfg.cell is not None:
-        yield from monument_plan(cfg, aim_for_check(cfg, points, calibration))
+        yield from monument_plan(cfg, aim_for_check(cfg.cell, points, calibration))
     yield Move(home.pose, "home (end)", speed)
     yield Note("check complete")
     return points

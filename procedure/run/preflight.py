@@ -23,10 +23,9 @@ from typing import Any
 import numpy as np
 
 from robcal.drivers.path_limits import PathLimiter
-from robcal.drivers.robot import SettledSample
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
-from robcal.procedure.design.reach import kinematics_of
+from robcal.procedure.design.reach import path_limiter
 from robcal.procedure.run.plans import Plan
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.steps import (
@@ -95,8 +94,7 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
                 raise ConfigError(f"the plan's {step.label}: settles or measures before any move")
             pose = run.moves[-1].target
             if isinstance(step, Settle):
-                response = SettledReading(SettledSample(pose, np.zeros(0), 0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                                          measured=False)
+                response = SettledReading.reached(pose)
             else:
                 run.measures.append((step, pose))
                 response = MeasuredPoint(phase=step.phase, index=step.index, label=step.label,
@@ -127,7 +125,8 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                               f"{np.round(b.translation_mm, 1).tolist()} mm), more than "
                               f"[safety].max_step_mm = {env.max_step_mm:g}")
 
-    kin = kinematics_of(cfg.robot.model)
+    limiter = path_limiter(cfg)
+    kin = None if limiter is None else limiter.kin
     if kin is not None:
         q = None
         for m in run.moves:
@@ -139,7 +138,7 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                   f"{cfg.robot.model}: {exc}") from exc
             if env.joint_limits_rad is not None:
                 env.check_joints(q)
-        findings += joint_speed_findings(cfg, run.moves, path_limiter(cfg))
+        findings += joint_speed_findings(cfg, run.moves, limiter)
 
     if not tcp:
         return findings
@@ -175,33 +174,6 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                     f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
                                     f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
     return findings
-
-
-def path_limiter(cfg: RunConfig) -> PathLimiter | None:
-    """The joint-speed limiter for straight-line moves of the configured arm (None without a
-    ``[robot].model``): the pre-flight checks every planned move with it, and the session gives
-    it to the robot driver, whose move_linear applies it again from the pose it actually holds."""
-    kin = kinematics_of(cfg.robot.model)
-    if kin is None:
-        return None
-    env = cfg.safety
-    key = (cfg.robot.model, env, cfg.robot.accel_mm_s2, cfg.robot.move_timeout_s)
-    if key not in _LIMITERS:  # one per arm and limits: the run reuses the pre-flight's walks
-        _LIMITERS.clear()
-        _LIMITERS[key] = _new_limiter(cfg, kin)
-    return _LIMITERS[key]
-
-
-_LIMITERS: dict[Any, PathLimiter] = {}
-
-
-def _new_limiter(cfg: RunConfig, kin: Any) -> PathLimiter:
-    env = cfg.safety
-    return PathLimiter(kin, max_joint_speed_rad_s=env.max_joint_speed_rad_s,
-                       max_angular_speed_rad_s=env.max_angular_speed_rad_s,
-                       max_joint_accel_rad_s2=env.max_joint_accel_rad_s2,
-                       default_accel_mm_s2=cfg.robot.accel_mm_s2 or 1000.0,
-                       max_duration_s=cfg.robot.move_timeout_s)
 
 
 def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None) -> list[Finding]:

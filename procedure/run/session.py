@@ -19,10 +19,11 @@ from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError
-from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.generate import iso9283_poses
+from robcal.procedure.design.reach import path_limiter, reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.run.preflight import path_limiter, preflight
+from robcal.procedure.run.preflight import preflight
 from robcal.procedure.run.runner import Progress, Runner, Subscriber
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
@@ -52,22 +53,20 @@ def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
     return tracker, robot
 
 
-def refuse_devices(cfg: RunConfig) -> None:
-    """Build the configured drivers (building connects nothing) and refuse what no device address
-    can mend: bad driver options, a profile with an error, a robot whose readings are unfit for a
-    calibration. Called first, before targets are designed, the pre-flight runs or a dry-run's
-    mocks start, so a bad config is refused before anything starts."""
-    _, robot = build_devices(cfg)
+def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> None:
+    """Build the configured drivers (building connects nothing; or take ``robot``) and refuse what
+    no device address can mend: bad driver options, a profile with an error, a robot whose
+    readings are unfit for a calibration, settle tolerances below its resolution. Called first,
+    before targets are designed, the pre-flight runs or a dry-run's mocks start, so a bad config
+    is refused before anything starts; and again on the devices the run uses, before any opens."""
+    if robot is None:
+        _, robot = build_devices(cfg)
     refusal = robot.capabilities.calibration_refusal
     if refusal:
         raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
-    check_settle_tolerances(cfg, robot)
-
-
-def check_settle_tolerances(cfg: RunConfig, robot: Robot) -> None:
-    """Refuse ``[procedure.settle]`` tolerances below the robot driver's declared resolution and
-    standstill noise (:meth:`Capabilities.min_pos_tol_mm`): the arm at rest would never read
-    within them and every settle would time out. Before any device is opened."""
+    # [procedure.settle] tolerances below the driver's declared resolution and standstill noise
+    # (Capabilities.min_pos_tol_mm): the arm at rest would never read within them, every settle
+    # would time out
     st, caps = cfg.procedure.settle, robot.capabilities
     try:
         check_tolerance(caps, robot.name, "[procedure.settle].pos_tol_mm", st.pos_tol_mm)
@@ -146,7 +145,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     out.mkdir(parents=True, exist_ok=True)
 
     designs: dict[str, Any] = {}
-    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
+    accept, limiter = reach_filter(cfg), path_limiter(cfg)
+    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs)
+    iso_poses = iso9283_poses(cfg) if check else []  # the check's ISO 9283 cube, designed here too
     if check:
         targets = check_targets(targets)
         if not targets["verify"]:
@@ -154,7 +155,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                               "(verify_poses or [procedure.verify_generate])")
 
     def plan() -> Plan:
-        return check_plan(cfg, targets, calibration) if check else full_calibration(cfg, targets)
+        return (check_plan(cfg, targets, calibration, iso_poses=iso_poses) if check
+                else full_calibration(cfg, targets))
 
     try:
         findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
@@ -172,12 +174,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         extra_provenance = {**(extra_provenance or {}), **more}
     if tracker is None or robot is None:
         tracker, robot = build_devices(cfg)
-    refusal = robot.capabilities.calibration_refusal
-    if refusal:  # before any device is opened, so nothing moves
-        raise ConfigError(f"{cfg.path}: [robot]: {refusal}")
-    check_settle_tolerances(cfg, robot)
+    refuse_devices(cfg, robot)  # before any device is opened, so nothing moves
     if getattr(robot, "path_limit", None) is None:
-        robot.path_limit = path_limiter(cfg)  # joint speed along every straight-line move
+        robot.path_limit = limiter  # joint speed along every straight-line move
     with tracker, robot:
         devices = identify(tracker, robot)
         state = None

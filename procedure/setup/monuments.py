@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from robcal.errors import ConfigError, DegenerateGeometryError
+from robcal.errors import ConfigError, DegenerateGeometryError, RobcalError
 from robcal.geometry import Pose, exp_so3, log_so3
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
 from robcal.solver.rigid import fit_rigid
 from robcal.tomlcheck import unknown_key_error
@@ -202,6 +203,51 @@ def approx_monuments_in_tracker(cfg: MonumentsConfig, tracker_from_base: Pose,
     return {n: tracker_from_cell.apply(cfg.points_mm[i]) for i, n in enumerate(cfg.names)}
 
 
+# ---- where to aim at the nests during a run ---------------------------------------------------------
+def _tracker_from_base_now(points: list[MeasuredPoint], tcp_mm: np.ndarray) -> Pose | None:
+    """This session's tracker_from_base, roughly (an unweighted fit of its robot points), to aim
+    at the monuments; None when the points do not determine it (e.g. in the pre-flight)."""
+    if len(points) < 3:
+        return None
+    try:
+        fit = fit_rigid(np.array([p.base_from_flange.apply(tcp_mm) for p in points]),
+                        np.array([p.tracker_mm for p in points]), method="kabsch")
+    except RobcalError:
+        return None
+    return fit.pose
+
+
+def aim_for_calibration(mc: MonumentsConfig | None,
+                        points: list[MeasuredPoint]) -> dict[str, np.ndarray] | None:
+    """Where the nests are (tracker frame, mm), from this run's points (a quick joint fit for base
+    and TCP) and the layout's ``[cell].base_in_cell_approx``; None when they do not say."""
+    from robcal.solver.calibrate import Measurements, calibrate
+
+    if mc is None or mc.base_in_cell_approx is None:
+        return None
+    try:
+        meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
+                                       np.array([p.tracker_mm for p in points]))
+        cal = calibrate(meas)
+    except (RobcalError, ValueError, np.linalg.LinAlgError):
+        return None
+    return approx_monuments_in_tracker(mc, cal.pose, mc.base_in_cell_approx)
+
+
+def aim_for_check(mc: MonumentsConfig | None, points: list[MeasuredPoint],
+                  calibration: dict[str, Any] | None) -> dict[str, np.ndarray] | None:
+    """Where the nests are for a check (tracker frame, mm): this check's robot points through the
+    stored TCP give the tracker's new place roughly; the stored ``cell_from_base`` gives the
+    nests'."""
+    stored = ((calibration or {}).get("cell_frame") or {}).get("cell_from_base")
+    if mc is None or stored is None:
+        return None
+    tfb = _tracker_from_base_now(points, np.asarray(calibration["tcp_mm"], dtype=float))  # type: ignore[index]
+    if tfb is None:
+        return None
+    return approx_monuments_in_tracker(mc, tfb, Pose.from_matrix(np.asarray(stored, dtype=float)))
+
+
 # ---- measuring a monument (a runner handler for steps.MeasureFixed) ------------------------------
 def monument_handler(runner: Any) -> Any:
     """``runner.handle(MeasureFixed, monument_handler(runner))``: aim the tracker at the nest,
@@ -209,7 +255,6 @@ def monument_handler(runner: Any) -> Any:
     farther than the search radius from the aim is refused (the beam caught another reflector).
     Failures become the response's ``error`` (the location then does without that nest); every
     attempt's outcome is journaled."""
-    from robcal.errors import RobcalError
     from robcal.procedure.setup.records import DoneRecord
     from robcal.procedure.setup.steps import FixedReading
 

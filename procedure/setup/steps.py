@@ -124,6 +124,11 @@ class SettledReading:
     def base_from_flange(self) -> Pose:
         return self.sample.base_from_flange
 
+    @staticmethod
+    def reached(pose: Pose) -> SettledReading:
+        """A stand-in: the robot at ``pose`` exactly, no samples (the pre-flight's answer)."""
+        return SettledReading(SettledSample(pose, np.zeros(0), 0, 0.0, 0.0, 0.0, 0.0, 0.0), measured=False)
+
     def to_json(self) -> dict[str, Any]:
         s = self.sample
         return {"base_from_flange": pose_to_json(s.base_from_flange),
