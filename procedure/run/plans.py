@@ -26,6 +26,7 @@ from robcal.procedure.setup.config import ProcedureConfig, RunConfig
 from robcal.procedure.setup.monuments import aim_for_calibration, aim_for_check
 from robcal.procedure.setup.steps import (
     Checkpoint,
+    FixedReading,
     Measure,
     MeasuredPoint,
     MeasureFixed,
@@ -136,10 +137,11 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     return points
 
 
-def monument_plan(cfg: RunConfig, aim: dict[str, np.ndarray] | None) -> Plan:
+def monument_plan(cfg: RunConfig,
+                  aim: dict[str, np.ndarray] | None) -> Generator[Step, Any, dict[str, FixedReading]]:
     """Measure every monument (``[cell.monuments]``), aiming where ``aim`` puts it."""
     mc = cfg.cell
-    out: dict[str, Any] = {}
+    out: dict[str, FixedReading] = {}
     if mc is None:
         return out
     yield Note(f"monuments: {len(mc.names)} fixed nests locate the tracker in the cell")

@@ -27,6 +27,7 @@ replays the journal up to its last checkpoint (``Runner(..., replay=state)``). F
 
 from __future__ import annotations
 
+import functools
 import logging
 import signal
 import sys
@@ -265,18 +266,21 @@ class Runner:
         """Tell the tracker the configured reflector and weather, where it can take them."""
         caps = self.tracker.capabilities
         tc = self.cfg.tracker
-        for what, able, fn, arg in (("reflector", caps.set_reflector, self.tracker.set_reflector,
-                                     tc.reflector),
-                                    ("environment", caps.set_environment, self.tracker.set_environment,
-                                     tc.environment)):
-            if arg is None:
+        setups: list[tuple[str, bool, Callable[[], None] | None]] = [
+            ("reflector", caps.set_reflector,
+             None if tc.reflector is None else functools.partial(self.tracker.set_reflector, tc.reflector)),
+            ("environment", caps.set_environment,
+             None if tc.environment is None else functools.partial(self.tracker.set_environment,
+                                                                   tc.environment))]
+        for what, able, apply in setups:
+            if apply is None:
                 continue
             if not able:
                 self.emit(NoteRecord(f"tracker cannot set its {what}; left as configured on the "
                                      "instrument"))
                 continue
             try:
-                fn(arg)  # type: ignore[operator]
+                apply()
             except RobcalError as exc:
                 raise ConfigError(f"[tracker].{what}: the tracker refused it: {exc}") from exc
 

@@ -107,7 +107,7 @@ class Note:
         return {"kind": "note", "text": self.text}
 
 
-Step = Move | Settle | Measure | Checkpoint | Note
+Step = Move | Settle | Measure | MeasureFixed | Checkpoint | Note
 
 
 @dataclass(frozen=True)
