@@ -33,6 +33,8 @@ import numpy as np
 from robcal.errors import ConfigError, DegenerateGeometryError
 from robcal.geometry import skew
 from robcal.kinematics import nominal
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
 from robcal.solver.identify import fk_batch
 
@@ -228,13 +230,14 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
 
     ct = _whiten(budget.weights)
     n = ct.shape[0]
-    jw = np.einsum("nab,nbk->nak", ct, budget.jacobian).reshape(3 * n, 9)
+    n_par = budget.jacobian.shape[-1]  # 9 (base + TCP); more for the identification's own check
+    jw = np.einsum("nab,nbk->nak", ct, budget.jacobian).reshape(3 * n, n_par)
     aw = np.einsum("nab,nbm->nam", ct, budget.sensitivity).reshape(3 * n, -1)
     z = np.einsum("nab,nb->na", ct, np.asarray(residuals_mm, dtype=float)).ravel()
     q, _ = np.linalg.qr(jw)
     z = z - q @ (q.T @ z)
     bmat = aw - q @ (q.T @ aw)
-    dof = 3 * n - 9
+    dof = 3 * n - n_par
     if bmat.shape[1]:
         u, lam, _ = np.linalg.svd(bmat, full_matrices=False)
         keep = lam > 1e-6 * max(float(lam.max()), 1e-300)
@@ -326,32 +329,85 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
                         float(a_use), float(nu_a))
     prior_t = ScaleTest("prior", b_hat, interval(b_hat, nu_b_hat), nu_b_hat, p_prior, bool(rej_prior),
                         float(b_use), float(nu_b))
-    c_fit = a_use * np.asarray(cov_fit_unit, dtype=float)
-    c_kin = b_use * budget.covariance
-    total = c_fit + c_kin
-    # Welch-Satterthwaite for the region: in the space whitened by the total covariance, the
-    # fractions f of the 9 dimensions' variance that each scaled term carries give
-    # d² ≈ χ²₉ / (f_fit·χ²_νa/νa + f_kin·χ²_νb/νb), i.e. 9·F(9, ν_eff) with
-    # ν_eff = 1 / (f_fit²/νa + f_kin²/νb).
-    tinv = np.linalg.pinv(total, hermitian=True)
-    f_fit = float(np.trace(tinv @ c_fit)) / 9.0
-    f_kin = float(np.trace(tinv @ c_kin)) / 9.0
-    denom = (f_fit**2 / nu_a if np.isfinite(nu_a) and nu_a > 0 else 0.0) + (
-        f_kin**2 / nu_b if np.isfinite(nu_b) and nu_b > 0 else 0.0)
-    if (nu_a <= 0 and f_fit > 0) or (nu_b <= 0 and f_kin > 1e-12):
-        denom = np.inf
-    dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
-    if np.isfinite(dof_eff):
-        k = float(stats.t.ppf(0.975, max(dof_eff, 1.0)))
-        region = float(9 * stats.f.ppf(0.95, 9, max(dof_eff, 1.0)))
-    else:
-        k = 2.0
-        region = float(stats.chi2.ppf(0.95, 9))
-    claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
+    reg = scaled_region(cov_fit_unit, budget.covariance, noise_t, prior_t)
+    total, dof_eff, k = reg.covariance, reg.dof_eff, reg.k
+    region, claimed = reg.region_d2_95, reg.coverage_claimed
     expected = float(dof + np.sum(lam2))
     verdict = _verdict(noise_t, prior_t, noise_known, have_prior, claimed, dof_eff)
     return SelfCheck(alpha, dof, int(d_perp), expected, cost, noise_t, prior_t, total, dof_eff, k,
                      region, claimed, verdict)
+
+
+@dataclass(frozen=True)
+class ScaledRegion:
+    """A covariance built from two terms with the scales a self-check estimated
+    (:func:`scaled_region`): ``covariance`` = a · C_fit + b · C_prior, its effective degrees of
+    freedom, the coverage factor k = t₀.₉₇₅(ν_eff), the 95 % region d² ≤ ``region_d2_95`` =
+    p·F₀.₉₅(p, ν_eff) over its p parameters, and whether a coverage probability is claimed."""
+
+    covariance: np.ndarray
+    dof_eff: float
+    k: float
+    region_d2_95: float
+    coverage_claimed: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"dof_eff": None if not np.isfinite(self.dof_eff) else self.dof_eff, "k": self.k,
+                "region_d2_95": self.region_d2_95, "coverage_claimed": self.coverage_claimed}
+
+
+def scaled_region(cov_fit_unit: np.ndarray, cov_prior: np.ndarray, noise: ScaleTest,
+                  prior: ScaleTest) -> ScaledRegion:
+    """a · C_fit + b · C_prior with the scales (and their degrees of freedom) of a self-check's
+    two tests (``noise.used``/``used_dof``, ``prior.used``/``used_dof``), the Welch-Satterthwaite
+    ν_eff of the sum, k and the 95 % region: :func:`scaled_terms` with these two terms.
+    :func:`self_check` makes the headline covariance with it."""
+    return scaled_terms([(cov_fit_unit, noise), (cov_prior, prior)])
+
+
+def scaled_terms(terms: list[tuple[np.ndarray, ScaleTest]]) -> ScaledRegion:
+    """Σ scale_i · C_i over terms (C_i, the :class:`ScaleTest` whose ``used`` scale and
+    ``used_dof`` apply to it), the Welch-Satterthwaite ν_eff of the sum, k = t₀.₉₇₅(ν_eff) and the
+    95 % region p·F₀.₉₅(p, ν_eff) over its p parameters; no coverage claimed below
+    MIN_DOF_FOR_COVERAGE. The first term is the fit's (a zero-dof fit term with any share
+    makes ν_eff 0); the kinematic identification combines its terms the same way."""
+    from scipy import stats
+
+    scaled = [t.used * np.asarray(c, dtype=float) for c, t in terms]
+    total = scaled[0]
+    for c in scaled[1:]:
+        total = total + c
+    m = total.shape[0]
+    # Welch-Satterthwaite for the region: in the space whitened by the total covariance, the
+    # fractions f of the m dimensions' variance that each scaled term carries give
+    # d² ≈ χ²_m / Σ f_i·χ²_νi/νi, i.e. m·F(m, ν_eff) with ν_eff = 1 / Σ f_i²/νi.
+    tinv = np.linalg.pinv(total, hermitian=True)
+    fs = [float(np.trace(tinv @ c)) / m for c in scaled]
+    nus = [t.used_dof for _, t in terms]
+    denom = 0.0
+    for f, nu in zip(fs, nus, strict=True):
+        denom = denom + (f**2 / nu if np.isfinite(nu) and nu > 0 else 0.0)
+    if any(nu <= 0 and f > (0.0 if i == 0 else 1e-12) for i, (f, nu) in enumerate(zip(fs, nus, strict=True))):
+        denom = np.inf
+    dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
+    if np.isfinite(dof_eff):
+        k = float(stats.t.ppf(0.975, max(dof_eff, 1.0)))
+        region = float(m * stats.f.ppf(0.95, m, max(dof_eff, 1.0)))
+    else:
+        k = 2.0
+        region = float(stats.chi2.ppf(0.95, m))
+    claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
+    return ScaledRegion(total, dof_eff, k, region, claimed)
+
+
+def propagated(jacobian: np.ndarray, weights: np.ndarray, sensitivity: np.ndarray) -> KinematicBudget:
+    """A :class:`KinematicBudget` of any weighted least-squares fit: ``sensitivity`` (n, 3, m)
+    propagated through the fit of ``jacobian`` (n, 3, p) with ``weights`` (n, 3, 3): covariance
+    (G S)(G S)ᵀ, G = (Jᵀ W J)⁻¹ Jᵀ W."""
+    wj = weights @ jacobian
+    h = np.einsum("nak,nal->kl", jacobian, wj)
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, sensitivity))
+    return KinematicBudget(jacobian, weights, sensitivity, gs @ gs.T)
 
 
 def _verdict(noise: ScaleTest, prior: ScaleTest, noise_known: bool, have_prior: bool, claimed: bool,
@@ -389,3 +445,40 @@ def describe(prior: KinematicPrior) -> dict[str, Any]:
     return {"joint_offset_sigma_deg": prior.joint_offset_sigma_deg,
             "link_error_sigma_mm": prior.link_error_sigma_mm,
             "axis_tilt_sigma_deg": prior.axis_tilt_sigma_deg}
+
+
+# ---- the run's budget and its check (outputs.result, outputs.kinematics) ----------------------
+
+def budget_self_check(cfg: RunConfig, points: list[MeasuredPoint], cal: Any,
+                      noise: TrackerNoise | None) -> tuple[KinematicBudget, SelfCheck | None]:
+    """The kinematic budget of the base + TCP fit and its self-check against the joint fit's
+    residuals (None for a sequential method: only the joint fit has the budget's model)."""
+    prior = cfg.solver.robot_errors
+    assert prior is not None and cfg.robot.model is not None
+    idx = [i for i, p in enumerate(points) if p.phase != "verify"]
+    budget = kinematic_budget(
+        cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
+        cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
+        KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
+                       prior.axis_tilt_sigma_deg))
+    if cal.joint is None:
+        return budget, None
+    # the budget checks itself against the residuals of the joint fit (the points it used)
+    used = np.asarray(cal.joint.used, dtype=bool)
+    sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
+                       _kin_cov_of(budget, used))
+    cov_fit = np.asarray(cal.covariance, dtype=float)
+    unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
+    return budget, self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
+                              noise_known=noise is not None)
+
+
+def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
+    """The kinematic covariance of the fit on the ``used`` points only (as the fit made it)."""
+    if used.all():
+        return np.asarray(budget.covariance)
+    wj = budget.weights[used] @ budget.jacobian[used]
+    h = np.einsum("nak,nal->kl", budget.jacobian[used], wj)
+    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, budget.sensitivity[used]))
+    out: np.ndarray = gs @ gs.T
+    return out
