@@ -72,12 +72,8 @@ def test_protective_stop_mid_run_stops_resumably_and_the_resume_completes(tmp_pa
 [[mock.faults]]
 target = "robot"
 kind = "protective_stop"
-params = { after_moves = 10, after_move_s = 0.0 }
+params = { after_moves = 10, after_move_s = 0.1 }
 """)
-    # after_move_s = 0: the stop lands in the 10th move whatever the load. At ur_small's 100x one
-    # controller iteration advances 0.2 s of robot time, and the mock looks at its faults between
-    # iterations, so a short move could start and end between two looks (a later threshold missed
-    # every move of a loaded run)
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-3000:])

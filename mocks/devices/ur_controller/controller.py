@@ -252,7 +252,16 @@ class UrController:
         dt = n * robot_dt
         with self.lock:
             self._faults_tick()
-            self._motion_tick(dt)
+            # an armed protective stop falls due inside this advance: move up to it, look again
+            # (with a time scale one iteration advances many cycles; a short move could otherwise
+            # start and end between two looks and the fault never land)
+            due = self._protective_stop_due_in()
+            if due is not None and 0.0 < due < dt:
+                self._motion_tick(due)
+                self._faults_tick()
+                self._motion_tick(dt - due)
+            else:
+                self._motion_tick(dt)
             self.t += dt
             self.script.tick()
             q = self.cell.robot.joints_rad
@@ -301,6 +310,16 @@ class UrController:
         if not pending or self.moves_started < int(pending[0].params.get("after_moves", 0)):
             return None
         return faults.take("robot", kind)
+
+    def _protective_stop_due_in(self) -> float | None:
+        """Robot time (s) until a pending protective stop falls due in the current move, or None."""
+        m = self.move
+        if m is None or self.safety_bits & (1 << SAFETY_BIT_PROTECTIVE):
+            return None
+        pending = [f for f in self.cell.faults.pending("robot", "protective_stop") if f.duration_s is None]
+        if not pending or self.moves_started < int(pending[0].params.get("after_moves", 0)):
+            return None
+        return float(pending[0].params.get("after_move_s", 0.0)) - m.t
 
     def _faults_tick(self) -> None:
         faults = self.cell.faults
