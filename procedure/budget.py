@@ -224,7 +224,9 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
     B = P A = U Λ Vᵀ, the components u = Uᵀ z have variances a + b λ_k², the rest of z (the
     residual directions no prior error reaches) has variance a alone: that separates the two.
     """
-    from scipy import optimize, stats
+    from scipy import optimize
+
+    from robcal.solver.distributions import chi2_ppf, chi2_sf, f_ppf, t_ppf
 
     ct = _whiten(budget.weights)
     n = ct.shape[0]
@@ -289,7 +291,7 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
             return (0.0, float("inf"))
         if not np.isfinite(nu):
             return (est, est)
-        lo_q, hi_q = float(stats.chi2.ppf(0.975, nu)), float(stats.chi2.ppf(0.025, nu))
+        lo_q, hi_q = chi2_ppf(0.975, nu), chi2_ppf(0.025, nu)
         return (est * nu / lo_q if lo_q > 0 else 0.0, est * nu / hi_q if hi_q > 0 else float("inf"))
 
     have_prior = lam.size > 0
@@ -297,7 +299,7 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
     a_hat, b_hat, l_full = fit(None, bfix)
     # likelihood-ratio tests (χ²₁) of the stated scales, the other scale free
     def lr_p(nll_restricted: float) -> float:
-        return float(stats.chi2.sf(max(2 * (nll_restricted - l_full), 0.0), 1))
+        return chi2_sf(max(2 * (nll_restricted - l_full), 0.0), 1)
 
     p_noise = lr_p(fit(1.0, bfix)[2]) if noise_known else float("nan")
     p_prior = lr_p(fit(None, 1.0)[2]) if have_prior else float("nan")
@@ -342,11 +344,11 @@ def self_check(budget: KinematicBudget, residuals_mm: np.ndarray, cov_fit_unit: 
         denom = np.inf
     dof_eff = float(1.0 / denom) if denom > 0 else float("inf")
     if np.isfinite(dof_eff):
-        k = float(stats.t.ppf(0.975, max(dof_eff, 1.0)))
-        region = float(9 * stats.f.ppf(0.95, 9, max(dof_eff, 1.0)))
+        k = t_ppf(0.975, max(dof_eff, 1.0))
+        region = 9 * f_ppf(0.95, 9, max(dof_eff, 1.0))
     else:
         k = 2.0
-        region = float(stats.chi2.ppf(0.95, 9))
+        region = chi2_ppf(0.95, 9)
     claimed = not (np.isfinite(dof_eff) and dof_eff < MIN_DOF_FOR_COVERAGE)
     expected = float(dof + np.sum(lam2))
     verdict = _verdict(noise_t, prior_t, noise_known, have_prior, claimed, dof_eff)

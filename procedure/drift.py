@@ -41,12 +41,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from robcal.errors import InputFileError
 from robcal.geometry import Pose, skew
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
+from robcal.solver.distributions import chi2_ppf, chi2_sf
 
 ALPHA = 0.01
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
@@ -200,7 +200,7 @@ def assess(points: list[MeasuredPoint], calibration: dict[str, Any], *, noise: T
     vf = cost / dof if dof > 0 else 1.0
     if noise is None:
         scale, scale_note = vf, "no noise model: covariance from the residual scatter"
-    elif dof > 0 and chi2.sf(cost, dof) < alpha:
+    elif dof > 0 and chi2_sf(cost, dof) < alpha:
         scale = vf
         scale_note = (f"residuals exceed the noise model (variance factor {vf:.3g}): covariance scaled "
                       "by it (a non-rigid change or an optimistic noise model)")
@@ -220,7 +220,7 @@ def assess(points: list[MeasuredPoint], calibration: dict[str, Any], *, noise: T
         extra = extra + _pivot(blk, then.frame_from_tracker.apply(ref_origin), c)
     cov[:6, :6] = cov[:6, :6] + extra
     stat = float(x @ np.linalg.solve(cov, x))
-    limit = float(chi2.ppf(1 - alpha, p))
+    limit = chi2_ppf(1 - alpha, p)
     significant = stat > limit
     d_theta, d_t = x[:3], x[3:6]
     d_p = x[6:] if tcp_observable else None

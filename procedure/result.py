@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
 from robcal.geometry import Pose, log_so3
@@ -20,6 +19,7 @@ from robcal.procedure.report import write_report
 from robcal.procedure.steps import MeasuredPoint
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
+from robcal.solver.distributions import chi2_ppf
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
@@ -161,7 +161,7 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     out: dict[str, Any] = {"covariance_fit": cov_fit.tolist(),
                            "uncertainty_fit": cal.uncertainty.as_dict()}
     prior = cfg.solver.robot_errors
-    region = float(chi2_dist.ppf(0.95, 9))
+    region = chi2_ppf(0.95, 9)
     k = 2.0
     if prior is not None and cfg.robot.model is not None:
         idx = [i for i, p in enumerate(points) if p.phase != "verify"]
@@ -240,9 +240,9 @@ def compare_with_truth(tracker_from_base: Any, tcp_mm: Any, truth_tracker_from_b
     cov = np.asarray(covariance, dtype=float)
     d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
     d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
-    thr9 = float(chi2_dist.ppf(0.95, 9)) if region_d2_95 is None else float(region_d2_95)
+    thr9 = chi2_ppf(0.95, 9) if region_d2_95 is None else float(region_d2_95)
     # the 6-dof region with the same widening (F(6, ν) against F(9, ν) through the same ν)
-    thr6 = float(chi2_dist.ppf(0.95, 6)) * thr9 / float(chi2_dist.ppf(0.95, 9))
+    thr6 = chi2_ppf(0.95, 6) * thr9 / chi2_ppf(0.95, 9)
     return {
         "base_error_mm": float(np.linalg.norm(d_t)),
         "base_error_arcsec": float(np.linalg.norm(d_theta) * ARCSEC_PER_RAD),

@@ -63,7 +63,6 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.stats
 from numpy.typing import ArrayLike
 
 from robcal.errors import DegenerateGeometryError, SolverError
@@ -71,6 +70,7 @@ from robcal.geometry import Pose, exp_so3, rotations_about_axes, skew
 from robcal.kinematics import Kinematics
 from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult
+from robcal.solver.distributions import chi2_sf
 from robcal.solver.joint import JointFit, adjust_joint
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, OutlierTest, snoop
@@ -628,7 +628,7 @@ def identify(
     # a stated noise model the residuals reject (χ² upper tail, p < NOISE_CHECK_ALPHA) is
     # scaled by the variance factor, so the fit covariance stays honest when the instrument is
     # noisier than its spec (as the headline fit's self-check does)
-    p_noise = float(scipy.stats.chi2.sf(cost, dof)) if noise_known and dof > 0 else float("nan")
+    p_noise = chi2_sf(cost, dof) if noise_known and dof > 0 else float("nan")
     noise_scale = vf if noise_known and p_noise < NOISE_CHECK_ALPHA and vf > 1.0 else 1.0
     s2 = noise_scale if noise_known else vf
     a = _whiten(res.jacobian[0], lw, used)

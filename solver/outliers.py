@@ -19,14 +19,14 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy import stats
 
 from robcal.errors import DegenerateGeometryError
 from robcal.solver._arrays import BoolArray, FloatArray
 from robcal.solver._gn import GNResult, inverse_scaled
+from robcal.solver.distributions import chi2_ppf, f_ppf
 
 DEFAULT_ALPHA = 0.01
-_CHI2_3_MEDIAN = float(stats.chi2.median(3))
+_CHI2_3_MEDIAN = chi2_ppf(0.5, 3)
 #: When the robust (median) variance factor of the residuals exceeds this, the noise model does
 #: not describe the scatter (e.g. the robot's own positioning errors dominate it): points are
 #: then tested against the rest of the data instead of against the model, so systematic robot
@@ -53,8 +53,8 @@ class OutlierTest:
 def threshold(n: int, dof: int, *, noise_known: bool, alpha: float = DEFAULT_ALPHA) -> float:
     a = alpha / max(n, 1)
     if noise_known or dof <= 0:
-        return float(stats.chi2.ppf(1.0 - a, 3))
-    return float(3.0 * stats.f.ppf(1.0 - a, 3, dof))
+        return chi2_ppf(1.0 - a, 3)
+    return 3.0 * f_ppf(1.0 - a, 3, dof)
 
 
 def normalized_residuals(

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from scipy import stats
+from robcal.solver.distributions import chi2_cdf, chi2_ppf
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,8 @@ class Chi2Test:
 def chi2_test(cost: float, dof: int, *, alpha: float = 0.05) -> Chi2Test:
     if dof <= 0:
         return Chi2Test(cost, dof, float("nan"), float("nan"), alpha, float("nan"), float("nan"))
-    cdf = float(stats.chi2.cdf(cost, dof))
+    cdf = chi2_cdf(cost, dof)
     p = 2.0 * min(cdf, 1.0 - cdf)
-    lo = float(stats.chi2.ppf(alpha / 2, dof)) / dof
-    hi = float(stats.chi2.ppf(1 - alpha / 2, dof)) / dof
+    lo = chi2_ppf(alpha / 2, dof) / dof
+    hi = chi2_ppf(1 - alpha / 2, dof) / dof
     return Chi2Test(float(cost), int(dof), float(cost) / dof, p, alpha, lo, hi)

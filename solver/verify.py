@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import stats
 
 from robcal.errors import SolverError
 from robcal.geometry import log_so3
 from robcal.solver._arrays import FloatArray, readonly
+from robcal.solver.distributions import chi2_ppf
 from robcal.solver.rigid import RigidFit, apply_rigid, as_points
 
 
@@ -145,7 +145,7 @@ def compare_poses(
     dt = b[:3, 3] - a[:3, 3]
     d = np.concatenate([dth, dt])
     stat = float(d @ np.linalg.pinv(c, rcond=1e-12, hermitian=True) @ d)
-    thr = float(stats.chi2.ppf(1 - alpha, 6))
+    thr = chi2_ppf(1 - alpha, 6)
     return CrossCheck(reference, other, readonly(dth), readonly(dt), stat, thr)
 
 
@@ -163,4 +163,4 @@ def cross_check(reference: RigidFit, other: RigidFit, *, alpha: float = 0.01) ->
 
 def failed_cross_check(reference: str, other: str, error: str) -> CrossCheck:
     nan3 = readonly(np.full(3, np.nan))
-    return CrossCheck(reference, other, nan3, nan3, float("nan"), float(stats.chi2.ppf(0.99, 6)), error)
+    return CrossCheck(reference, other, nan3, nan3, float("nan"), chi2_ppf(0.99, 6), error)
