@@ -1,5 +1,7 @@
-"""Shared by the end-to-end tests: run the installed ``robcal`` command in a child process and
-read what a run left in its folder (result.json, the journal, the measurements).
+"""Shared by the end-to-end tests: run the installed ``robcal`` command in a child process
+(``robcal``) or through ``robcal.cli.main`` in the test's own process (``robcal_here``: the same
+exit code, stdout and stderr, for the runs whose process itself is not under test), and read what
+a run left in its folder (result.json, the journal, the measurements).
 
 One home for these helpers, so every end-to-end test reads a run the same way: ``journal`` is
 strict (every line must be a JSON record: a run that ended, even by a fault, wrote whole lines);
@@ -18,6 +20,37 @@ def robcal(*args: str, timeout: float = 240.0, cwd: Path | None = None) -> subpr
     """``python -m robcal ARGS`` (the installed package), output captured, bounded in time."""
     return subprocess.run([sys.executable, "-m", "robcal", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=cwd)
+
+
+def robcal_here(*args: str) -> subprocess.CompletedProcess[str]:
+    """``robcal ARGS`` through ``robcal.cli.main`` in the test's own process, with what a child
+    process would give: the exit code, stdout, and stderr with the log lines (the CLI's
+    ``logging.basicConfig`` writes to this call's stderr, as in a fresh process). For the runs
+    whose process itself is not under test (no signal, no kill, no exit by a crash): it saves
+    the child's Python start-up and robcal's imports (~1.5 s of CPU a run). A dry-run still
+    starts its mocks in a child process."""
+    import contextlib
+    import io
+    import logging
+
+    from robcal.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    root = logging.getLogger()
+    saved_handlers, saved_level = root.handlers[:], root.level
+    root.handlers = []  # so that main()'s basicConfig sets up logging as in a new process
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exc:  # argparse's usage errors
+                code = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        for h in root.handlers:
+            h.close()
+        root.handlers = saved_handlers
+        root.setLevel(saved_level)
+    return subprocess.CompletedProcess(["robcal", *args], int(code), out.getvalue(), err.getvalue())
 
 
 def result_of(run_dir: Path) -> dict:

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from cli_runs import journal, result_of, robcal
+from cli_runs import journal, result_of, robcal_here
 from inproc import robcal_inproc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,7 +23,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 def test_shipped_cia402_dry_run_recovers_the_truth(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    r = robcal("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert res["dry_run"]["truth_inside_95"] is True, res["dry_run"]
@@ -44,7 +44,7 @@ at_s = 0.0
 params = { joint = 3, code = 0x2310, when = "moving", after_moves = 12 }   # during the 12th move
 """)
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     # the EMCY frame names it, or (the EMCY lost on the UDP bus) the drive's Fault state and 0x603F
     assert "A3 (node 3)" in r.stderr and "0x2310" in r.stderr and "over-current" in r.stderr
@@ -53,7 +53,7 @@ params = { joint = 3, code = 0x2310, when = "moving", after_moves = 12 }   # dur
     assert [f["error"] for f in faults] == ["DriveFaultError"]
     measured = [rec for rec in journal(out) if rec["type"] == "step" and rec["step"]["kind"] == "measure"]
     assert 0 < len(measured) < 20
-    r = robcal("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
+    r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert len(set(res["point_labels"])) == 20

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import measured, result_of, robcal, through_modbus, with_text
+from cli_runs import measured, result_of, robcal, robcal_here, through_modbus, with_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
@@ -55,8 +55,8 @@ def test_an_arm_2x_worse_than_its_prior_stays_honest(tmp_path: Path) -> None:
     tests/test_uncertainty_coverage.py; this run shows it through the drivers, the CLI and the
     report."""
     out = tmp_path / "run"
-    r = robcal("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0, FAST)), "--out", str(out),
-               "--quiet", "--no-db")
+    r = robcal_here("dry-run", str(_arm_worse_than_the_prior(tmp_path, 2.0, FAST)), "--out", str(out),
+                    "--quiet", "--no-db")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     sc = res["uncertainty_self_check"]
@@ -121,15 +121,15 @@ def small_ref(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One uninterrupted run of the 20-point cell (Modbus), shared by the tests that compare
     with it."""
     ref = tmp_path_factory.mktemp("small") / "ref"
-    r = robcal("dry-run", str(FAST), "--out", str(ref), "--quiet")
+    r = robcal_here("dry-run", str(FAST), "--out", str(ref), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     return ref
 
 
 def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, small_ref: Path) -> None:
     history = tmp_path / "history.csv"
-    r = robcal("check", str(FAST), "--calibration", str(small_ref / "result.json"), "--dry-run",
-               "--out", str(tmp_path / "c1"), "--history", str(history), "--quiet")
+    r = robcal_here("check", str(FAST), "--calibration", str(small_ref / "result.json"), "--dry-run",
+                    "--out", str(tmp_path / "c1"), "--history", str(history), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.startswith("check: holds")
     assert "warning" not in r.stderr  # the calibration was made with this configuration
@@ -138,8 +138,8 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
     moved["provenance"]["config_sha256"] = "0" * 64  # and made with another configuration
     bad = tmp_path / "moved.json"
     bad.write_text(json.dumps(moved))
-    r = robcal("check", str(FAST), "--calibration", str(bad), "--dry-run",
-               "--out", str(tmp_path / "c2"), "--history", str(history), "--quiet")
+    r = robcal_here("check", str(FAST), "--calibration", str(bad), "--dry-run",
+                    "--out", str(tmp_path / "c2"), "--history", str(history), "--quiet")
     assert r.returncode == 4, r.stderr[-2000:]
     assert r.stdout.startswith("check: recalibrate")
     assert "robcal: warning:" in r.stderr and "another configuration" in r.stderr
@@ -174,7 +174,7 @@ def test_killed_twice_and_resumed_run_loses_and_duplicates_nothing(tmp_path: Pat
     before_first = measured(run)
     _kill_after([*cmd, "--resume"], run, 12)
     before_second = measured(run)
-    r = robcal(*cmd, "--resume")
+    r = robcal_here(*cmd, "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     final = result_of(run)
     with open(run / "measurements.csv") as fh:
@@ -220,7 +220,7 @@ count = 2
 at_s = 120.0
 """)
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert sum(res["counts"].values()) == 20
@@ -236,7 +236,7 @@ kind = "controller_stop"
 at_s = 150.0
 """)
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     assert "resumable" in r.stderr and "Traceback" not in r.stderr
     # the mock controller's own reason, in the error and the journal
@@ -246,7 +246,7 @@ at_s = 150.0
     assert 0 < len(got) < 20
     assert not (out / "result.json").exists()
     # the world without the injected fault: same configuration hash, so the resume is accepted
-    r = robcal("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
+    r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert sum(res["counts"].values()) == 20
@@ -305,7 +305,7 @@ def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tm
     through Modbus (the design does not depend on the link; RSI runs at 3×)."""
     cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_generated_dryrun.toml")
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     design = res["design"]
@@ -329,8 +329,8 @@ def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, s
     shifted = tmp_path / "shifted.toml"
     shifted.write_text(text.replace("translation_mm = [4006.2, 1449.3, 620.6]",
                                     "translation_mm = [4006.2, 1449.5, 620.6]"))
-    r = robcal("check", str(shifted), "--calibration", str(small_ref / "result.json"), "--dry-run",
-               "--out", str(tmp_path / "c"), "--quiet", "--no-db", "--json")
+    r = robcal_here("check", str(shifted), "--calibration", str(small_ref / "result.json"), "--dry-run",
+                    "--out", str(tmp_path / "c"), "--quiet", "--no-db", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     mes = json.loads(r.stdout)  # --json: one object on stdout, for a plant's MES
     assert mes["exit_code"] == 0 and mes["holds"] and mes["moved"] == "moved, significant"
@@ -351,7 +351,7 @@ def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: 
     with the robot through Modbus (identification does not depend on the link; RSI runs at 3×)."""
     cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml")
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     k = res["kinematics"]

@@ -7,7 +7,7 @@ import csv
 from pathlib import Path
 
 import pytest
-from cli_runs import journal, result_of, robcal, with_text
+from cli_runs import journal, result_of, robcal_here, with_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_modbus_dryrun.toml"
@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 def test_shipped_modbus_dry_run_recovers_the_truth(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    r = robcal("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(SHIPPED), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert res["dry_run"]["truth_inside_95"] is True, res["dry_run"]
@@ -49,7 +49,7 @@ at_s = 10.0
 params = { code = 6, when = "moving" }
 """.replace("[mock.modbus]\nlatency_ms = 1.0\n", ""))
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     assert sum(res["counts"].values()) == 20
@@ -66,7 +66,7 @@ kind = "modbus_drop"
 params = { when = "moving", after_moves = 6 }
 """)  # in the 7th move (after home, x, y and z were measured), whatever the machine's load
     out = tmp_path / "run"
-    r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
+    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     assert "not repeated" in r.stderr and "Traceback" not in r.stderr
     faults = [rec for rec in journal(out) if rec["type"] == "fault"]
@@ -76,7 +76,7 @@ params = { when = "moving", after_moves = 6 }
              and isinstance(rec.get("response"), dict) and "phase" in rec["response"]]
     assert 0 < len(first) < 20
     # the world without the fault has the same configuration hash: the resume is accepted
-    r = robcal("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
+    r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     with open(out / "measurements.csv") as fh:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import robcal as _robcal
+from cli_runs import robcal_here
 
 from robcal.geometry import Pose
 
@@ -62,7 +62,8 @@ def config(tmp: Path, name: str, *, placement: int = 0, bumped: dict | None = No
 
 
 def robcal(*args: str):
-    return _robcal(*args, timeout=300)
+    """The dry-runs and checks in this process (cli_runs.robcal_here); the mocks in their own."""
+    return robcal_here(*args)
 
 
 @pytest.fixture(scope="module")

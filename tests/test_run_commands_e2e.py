@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import journal, robcal
+from cli_runs import journal, robcal_here
 
 SMALL = Path(__file__).parent / "procedure_data" / "modbus_small.toml"
 
@@ -63,7 +63,7 @@ params = { when = "moving", after_moves = 2 }
 
 def test_run_stopped_then_resumed_then_reported(site: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    r = robcal("run", str(site), "--out", str(out), "--quiet", "--no-db")
+    r = robcal_here("run", str(site), "--out", str(out), "--quiet", "--no-db")
     assert r.returncode == 3, (r.returncode, r.stderr[-2000:])
     assert f"robcal run --resume {out}" in r.stderr and "Traceback" not in r.stderr
     assert not (out / "result.json").exists()
@@ -71,7 +71,7 @@ def test_run_stopped_then_resumed_then_reported(site: Path, tmp_path: Path) -> N
              and isinstance(rec.get("response"), dict) and "phase" in rec["response"]]
     assert 0 < len(first) < 20
 
-    r = robcal("run", "--resume", str(out), "--quiet", "--no-db")
+    r = robcal_here("run", "--resume", str(out), "--quiet", "--no-db")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "verification on" in r.stdout and "expanded uncertainty" in r.stdout
     res = json.loads((out / "result.json").read_text())
@@ -88,7 +88,7 @@ def test_run_stopped_then_resumed_then_reported(site: Path, tmp_path: Path) -> N
 
     # robcal report: solves the journal again and rewrites the outputs; the same numbers
     (out / "report.html").unlink()
-    r = robcal("report", str(out))
+    r = robcal_here("report", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     again = json.loads((out / "result.json").read_text())
     np.testing.assert_allclose(again["tracker_from_base"], res["tracker_from_base"], atol=1e-9)

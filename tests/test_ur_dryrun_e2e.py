@@ -18,8 +18,7 @@ from pathlib import Path
 
 import pytest
 from cli_runs import measured as measured_responses
-from cli_runs import records, result_of, with_text
-from cli_runs import robcal as _robcal
+from cli_runs import records, result_of, robcal_here, with_text
 from inproc import robcal_inproc
 from ur_harness import needs_ur_rtde
 
@@ -31,8 +30,10 @@ SMALL_POINTS = 20  # ur_small.toml: home, x, y, z, 6 TCP poses, 5 sample points,
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400), needs_ur_rtde]
 
 
-def robcal(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return _robcal(*args, timeout=timeout)
+def robcal(*args: str) -> subprocess.CompletedProcess[str]:
+    """The dry-runs in this process (cli_runs.robcal_here): the mocks and ur_rtde (the driver's
+    worker) still run in their own processes."""
+    return robcal_here(*args)
 
 
 def measured(run: Path) -> int:
