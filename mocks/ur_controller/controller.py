@@ -626,8 +626,14 @@ class UrController:
         dt = n * robot_dt
         with self._lock:
             self._faults_tick()
-            self._motion_tick(dt)
-            self.t += dt
+            head = self._until_protective_stop(dt)
+            if head is not None:  # the stop falls inside this step: move up to its instant, stop there
+                self._motion_tick(head)
+                self.t += head
+                self._faults_tick()
+            rest = dt - (head or 0.0)
+            self._motion_tick(rest)
+            self.t += rest
             self._script_tick()
             q = self.cell.robot.joints_rad
             self.qd = (q - self.q_prev) / dt
@@ -714,6 +720,20 @@ class UrController:
         if not pending or self.moves_started < int(pending[0].params.get("after_moves", 0)):
             return None
         return faults.take("robot", kind)
+
+    def _until_protective_stop(self, dt: float) -> float | None:
+        """Robot time from now to a due ``protective_stop``'s ``after_move_s`` into the current
+        move, when that instant falls inside the next ``dt``: a step of several cycles (the time
+        scale, or a starved iteration on a loaded machine) must not carry the move past it, or
+        even to its end, unstopped."""
+        m = self.move
+        if m is None or self.safety_bits & (1 << SAFETY_BIT_PROTECTIVE):
+            return None
+        pending = [f for f in self.cell.faults.pending("robot", "protective_stop") if f.duration_s is None]
+        if not pending or self.moves_started < int(pending[0].params.get("after_moves", 0)):
+            return None
+        head = float(pending[0].params.get("after_move_s", 0.0)) - m.t
+        return head if 0.0 < head < dt else None
 
     def _faults_tick(self) -> None:
         faults = self.cell.faults
