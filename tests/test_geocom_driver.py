@@ -111,7 +111,11 @@ def test_incomplete_correction_is_a_flagged_warning(cell: Any, server: GeoComSer
     assert np.linalg.norm(m.xyz_mm - cell.reflector_true_tracker_mm()) < TOL_MM
 
 
-def test_busy_while_the_edm_runs(server: GeoComServer) -> None:
+def test_busy_while_the_edm_runs(cell: Any, server: GeoComServer) -> None:
+    # the instrument's clock at a tenth of real time: the distance measurement started by the
+    # first call lasts seconds of wall time, so the second call lands inside it however loaded
+    # the machine is (at the fixture's 500x it lasted a few ms, and a late second call missed it)
+    cell.clock.time_scale = 0.1
     with driver(server.url, busy_retries=0) as tr:
         tr.call("TMC_DoMeasure", MeasurePrg.DEF_DIST, IncMode.AUTO_INC)
         with pytest.raises(BusyError) as err:
