@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from robcal.errors import ConfigError
-from robcal.procedure.config import load_config
+from robcal.procedure.setup.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -35,7 +35,7 @@ PIPER = ["[robot.options]", 'interface = "virtual"', 'channel = "unused"']
 CASES = [
     ("kr16_geocom_kinematics_dryrun.toml", "procedure.kinematics", None,
      ["count", "info_threshold", "region_max_mm", "region_min_mm", "seed", "target_base_arcsec",
-      "target_base_mm", "tilt_deg", "turn_deg"]),
+      "target_base_mm", "target_gain", "tilt_deg", "turn_deg"]),
     ("kr16_modbus_dryrun.toml", "check", ["[check]"], ["alpha", "iso9283"]),
     ("kr16_modbus_dryrun.toml", "check.iso9283", ["[check.iso9283]"],
      ["centre", "cube_side_mm", "cycles"]),
@@ -79,7 +79,7 @@ def refusal(path: Path) -> str:
     """Everything a dry-run checks before the first move: the configuration, the drivers'
     options, the mocks' tables."""
     from robcal.mocks.serve import start_all
-    from robcal.procedure.session import refuse_devices
+    from robcal.procedure.run.session import refuse_devices
 
     with pytest.raises(ConfigError) as exc:
         cfg = load_config(path)

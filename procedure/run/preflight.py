@@ -1,0 +1,230 @@
+"""Pre-flight checks: everything the plan will do is checked before the robot moves.
+
+The pre-flight runs *the plan itself* without hardware (like bluesky's ``check_limits``):
+:func:`simulate` drives the same generator the runner will execute, answering every settle with
+the last move's target (reached exactly) and every measurement with a stand-in point, and
+records each move and measurement. The checks below read that record, so a move added to a plan
+is checked without any other edit; no second list of the plan's moves exists.
+
+Refused (raises :class:`~robcal.errors.SafetyError` or :class:`~robcal.errors.ConfigError`):
+a target outside the safety box, a step longer than ``max_step_mm``, a target the nominal
+kinematic model cannot reach (when ``[robot].model`` names one), fewer than 3 TCP poses or a
+TCP orientation set that does not determine the TCP. Warned (journaled and reported): a poorly
+conditioned TCP set, axis moves short for the tracker's noise.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from robcal.drivers.path_limits import PathLimiter
+from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
+from robcal.geometry import Pose
+from robcal.procedure.design.reach import kinematics_of
+from robcal.procedure.run.plans import Plan
+from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+from robcal.solver.tcp import tcp_distance_principle
+
+# thresholds, documented in docs/procedure.md
+TCP_COND_WARN = 30.0
+AXIS_DIRECTION_WARN_RAD = 200e-6
+AXIS_MIN_MM = 50.0
+ASSUMED_RANGE_MM = 5000.0
+
+
+@dataclass(frozen=True)
+class Finding:
+    severity: str  # "warning" (refusals raise instead)
+    code: str
+    message: str
+    details: tuple[str, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"severity": self.severity, "code": self.code, "message": self.message}
+        if self.details:
+            out["details"] = list(self.details)
+        return out
+
+
+@dataclass
+class SimulatedRun:
+    """What a plan does, recorded by :func:`simulate`: its moves in order, and each measurement
+    with the flange pose it is taken at."""
+
+    moves: list[Move] = field(default_factory=list)
+    measures: list[tuple[Measure, Pose]] = field(default_factory=list)
+
+
+def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
+    """Drive ``plan`` without hardware and record what it does.
+
+    A settle is answered as if the robot had reached the last move's target exactly; a
+    measurement with a point at that flange pose (the flange position standing in for the
+    tracker's); a checkpoint, a note or a step type that declares ``moves_robot = False`` (e.g.
+    a tracker-only measurement) is answered with None. A plan that settles or measures before it
+    moves anywhere, or that yields another step type (it could move the robot unchecked: teach
+    it to this function when adding it to the runner), is refused.
+    """
+    run = SimulatedRun()
+    response: Any = None
+    for _ in range(max_steps):
+        try:
+            step = plan.send(response)
+        except StopIteration:
+            return run
+        response = None
+        if isinstance(step, Move):
+            run.moves.append(step)
+        elif isinstance(step, Settle | Measure):
+            if not run.moves:
+                raise ConfigError(f"the plan's {step.label}: settles or measures before any move")
+            pose = run.moves[-1].target
+            if isinstance(step, Settle):
+                response = {"base_from_flange": pose_to_json(pose), "simulated": True}
+            else:
+                run.measures.append((step, pose))
+                response = MeasuredPoint(phase=step.phase, index=step.index, label=step.label,
+                                         repeat=step.repeat, base_from_flange=pose,
+                                         joints_rad=np.zeros(0), tracker_mm=pose.translation_mm.copy(),
+                                         robot={"simulated": True}, tracker={"simulated": True})
+        elif not (isinstance(step, Checkpoint | Note) or getattr(type(step), "moves_robot", True) is False):
+            raise ConfigError(f"the pre-flight cannot check a {type(step).__name__} step "
+                              f"({step!r}): it does not know what it does")
+    raise ConfigError(f"the plan did not end within {max_steps} steps")
+
+
+def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
+    """Check what ``plan`` will do (it is driven here, without hardware: :func:`simulate`; pass
+    a fresh generator, the run executes another one); ``tcp=False`` for a plan without TCP
+    poses (a check)."""
+    findings: list[Finding] = []
+    env = cfg.safety
+    run = simulate(plan)
+    moves = [m.target for m in run.moves]
+    for m in run.moves:
+        env.check_point(m.target.translation_mm, what=f"[procedure] target {m.label}")
+    for a, b in itertools.pairwise(moves):
+        step = float(np.linalg.norm(b.translation_mm - a.translation_mm))
+        if step > env.max_step_mm:
+            raise SafetyError(f"the plan moves {step:.1f} mm in one step (from "
+                              f"{np.round(a.translation_mm, 1).tolist()} to "
+                              f"{np.round(b.translation_mm, 1).tolist()} mm), more than "
+                              f"[safety].max_step_mm = {env.max_step_mm:g}")
+
+    kin = kinematics_of(cfg.robot.model)
+    if kin is not None:
+        q = None
+        for m in run.moves:
+            seed = q if q is not None else kin.home_joints_rad
+            try:
+                q = kin.ik(m.target, seed)
+            except UnreachableError as exc:
+                raise SafetyError(f"[procedure] target {m.label} is not reachable by a nominal "
+                                  f"{cfg.robot.model}: {exc}") from exc
+            if env.joint_limits_rad is not None:
+                env.check_joints(q)
+        findings += joint_speed_findings(cfg, run.moves, path_limiter(cfg))
+
+    if not tcp:
+        return findings
+    tcp_poses = [pose for step, pose in run.measures if step.phase == "tcp" and step.repeat == 0]
+    if len(tcp_poses) < 3:
+        raise ConfigError(f"[procedure]: {len(tcp_poses)} TCP poses; at least 3 with clearly "
+                          "different orientations are needed")
+    # the solver's own observability test on the planned orientations (it needs no tracker data:
+    # the flange positions stand in for the tracker points), so a plan the solve would refuse
+    # is refused before the robot moves
+    try:
+        est = tcp_distance_principle(tcp_poses, np.array([p.translation_mm for p in tcp_poses]),
+                                     np.eye(3))
+    except DegenerateGeometryError as exc:
+        raise ConfigError(f"[procedure]: the planned TCP poses do not determine the TCP: {exc}") from exc
+    cond = est.condition_number
+    if cond > TCP_COND_WARN:
+        findings.append(Finding("warning", "tcp_conditioning",
+                                f"TCP orientation set poorly conditioned (condition {cond:.1f} > "
+                                f"{TCP_COND_WARN:g}); the TCP will be weakly determined along flange "
+                                f"direction {np.round(est.weak_direction, 2).tolist()}"))
+
+    d = cfg.procedure.axis_distance_mm
+    if d < AXIS_MIN_MM:
+        raise ConfigError(f"[procedure].axis_distance_mm = {d:g} mm is too short for the initial "
+                          f"rotation (at least {AXIS_MIN_MM:g} mm)")
+    sigma = _point_sigma_mm(cfg)
+    if sigma is not None:
+        dir_sigma = math.sqrt(2.0) * sigma / d
+        if dir_sigma > AXIS_DIRECTION_WARN_RAD:
+            findings.append(Finding("warning", "axis_short",
+                                    f"axis moves of {d:g} mm give the initial axes a direction "
+                                    f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
+                                    f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
+    return findings
+
+
+def path_limiter(cfg: RunConfig) -> PathLimiter | None:
+    """The joint-speed limiter for straight-line moves of the configured arm (None without a
+    ``[robot].model``): the pre-flight checks every planned move with it, and the session gives
+    it to the robot driver, whose move_linear applies it again from the pose it actually holds."""
+    kin = kinematics_of(cfg.robot.model)
+    if kin is None:
+        return None
+    env = cfg.safety
+    key = (cfg.robot.model, env, cfg.robot.accel_mm_s2, cfg.robot.move_timeout_s)
+    if key not in _LIMITERS:  # one per arm and limits: the run reuses the pre-flight's walks
+        _LIMITERS.clear()
+        _LIMITERS[key] = _new_limiter(cfg, kin)
+    return _LIMITERS[key]
+
+
+_LIMITERS: dict[Any, PathLimiter] = {}
+
+
+def _new_limiter(cfg: RunConfig, kin: Any) -> PathLimiter:
+    env = cfg.safety
+    return PathLimiter(kin, max_joint_speed_rad_s=env.max_joint_speed_rad_s,
+                       max_angular_speed_rad_s=env.max_angular_speed_rad_s,
+                       max_joint_accel_rad_s2=env.max_joint_accel_rad_s2,
+                       default_accel_mm_s2=cfg.robot.accel_mm_s2 or 1000.0,
+                       max_duration_s=cfg.robot.move_timeout_s)
+
+
+def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None) -> list[Finding]:
+    """Every planned straight-line move, from the previous target, along its whole path: a move
+    whose joints would exceed ``[safety].max_joint_speed_deg_s`` at its speed is slowed (a warning
+    naming it; the driver then runs at the lowered speed), one that cannot be driven is refused."""
+    if limiter is None:
+        return []
+    slowed: list[tuple[float, str]] = []
+    q = None
+    pairs = list(itertools.pairwise(moves))
+    for a, b in pairs:
+        speed = b.speed_mm_s or cfg.robot.speed_mm_s
+        ps = limiter(a.target, b.target, speed, accel_mm_s2=cfg.robot.accel_mm_s2, q_start=q,
+                     what=f"[procedure] move {a.label} → {b.label}")
+        q = ps.joints_end_rad
+        if ps.lowered:
+            slowed.append((ps.speed_mm_s / speed, ps.reason))
+    if not slowed:
+        return []
+    worst = min(slowed)[1]
+    return [Finding("warning", "joint_speed",
+                    f"{len(slowed)} of {len(pairs)} moves slowed to keep every joint within "
+                    f"[safety].max_joint_speed_deg_s = {math.degrees(cfg.safety.max_joint_speed_rad_s):g} "
+                    f"along its straight line (details in the journal); the slowest: {worst}",
+                    tuple(r for _, r in slowed))]
+
+
+def _point_sigma_mm(cfg: RunConfig) -> float | None:
+    n = cfg.solver.noise
+    if n is None:
+        return None
+    if n.sigma_mm is not None:
+        return n.sigma_mm
+    assert n.range_sigma_mm is not None and n.angle_sigma_rad is not None
+    return max(n.range_sigma_mm, n.angle_sigma_rad * ASSUMED_RANGE_MM)
