@@ -36,7 +36,7 @@ active TCP offset, while the tracker mock sees the cell's true arm. Units on the
 
 **Faults** (``cell.faults``, target ``"robot"``; a counted fault with ``after_moves = N``
 waits until the controller has started N moves, an event rather than a time):
-``protective_stop`` (during a move, at least ``after_move_s`` of robot time into it: the arm
+``protective_stop`` (during a move, ``after_move_s`` of robot time into it: the arm
 stops, ``safety_status_bits`` bit 2, the program pauses inside its move), ``emergency_stop``
 (bits 6 and 7, power off, program stopped), ``program_stop`` (the operator stops the program),
 ``stall`` (no data packets: in a time window given by ``duration_s``, or counted, for
