@@ -44,7 +44,7 @@ def test_cli_measure_against_cli_mock(dialect: str) -> None:
     finally:
         mock.send_signal(signal.SIGINT)
         try:
-            rc = mock.wait(60)  # a liveness bound: on a loaded machine the exit took over 10 s
+            rc = mock.wait(10)
         except subprocess.TimeoutExpired:
             mock.kill()
             raise
