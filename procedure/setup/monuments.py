@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from robcal.errors import ConfigError, DegenerateGeometryError
+from robcal.errors import ConfigError, DegenerateGeometryError, RobcalError
 from robcal.geometry import Pose, exp_so3, log_so3
+from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
 from robcal.solver.rigid import fit_rigid
 from robcal.tomlcheck import unknown_key_error
@@ -202,47 +203,92 @@ def approx_monuments_in_tracker(cfg: MonumentsConfig, tracker_from_base: Pose,
     return {n: tracker_from_cell.apply(cfg.points_mm[i]) for i, n in enumerate(cfg.names)}
 
 
+# ---- where to aim at the nests during a run ---------------------------------------------------------
+def _tracker_from_base_now(points: list[MeasuredPoint], tcp_mm: np.ndarray) -> Pose | None:
+    """This session's tracker_from_base, roughly (an unweighted fit of its robot points), to aim
+    at the monuments; None when the points do not determine it (e.g. in the pre-flight)."""
+    if len(points) < 3:
+        return None
+    try:
+        fit = fit_rigid(np.array([p.base_from_flange.apply(tcp_mm) for p in points]),
+                        np.array([p.tracker_mm for p in points]), method="kabsch")
+    except RobcalError:
+        return None
+    return fit.pose
+
+
+def aim_for_calibration(mc: MonumentsConfig | None,
+                        points: list[MeasuredPoint]) -> dict[str, np.ndarray] | None:
+    """Where the nests are (tracker frame, mm), from this run's points (a quick joint fit for base
+    and TCP) and the layout's ``[cell].base_in_cell_approx``; None when they do not say."""
+    from robcal.solver.calibrate import Measurements, calibrate
+
+    if mc is None or mc.base_in_cell_approx is None:
+        return None
+    try:
+        meas = Measurements.from_poses([p.phase for p in points], [p.base_from_flange for p in points],
+                                       np.array([p.tracker_mm for p in points]))
+        cal = calibrate(meas)
+    except (RobcalError, ValueError, np.linalg.LinAlgError):
+        return None
+    return approx_monuments_in_tracker(mc, cal.pose, mc.base_in_cell_approx)
+
+
+def aim_for_check(mc: MonumentsConfig | None, points: list[MeasuredPoint],
+                  calibration: dict[str, Any] | None) -> dict[str, np.ndarray] | None:
+    """Where the nests are for a check (tracker frame, mm): this check's robot points through the
+    stored TCP give the tracker's new place roughly; the stored ``cell_from_base`` gives the
+    nests'."""
+    stored = ((calibration or {}).get("cell_frame") or {}).get("cell_from_base")
+    if mc is None or stored is None:
+        return None
+    tfb = _tracker_from_base_now(points, np.asarray(calibration["tcp_mm"], dtype=float))  # type: ignore[index]
+    if tfb is None:
+        return None
+    return approx_monuments_in_tracker(mc, tfb, Pose.from_matrix(np.asarray(stored, dtype=float)))
+
+
 # ---- measuring a monument (a runner handler for steps.MeasureFixed) ------------------------------
 def monument_handler(runner: Any) -> Any:
     """``runner.handle(MeasureFixed, monument_handler(runner))``: aim the tracker at the nest,
-    search there, measure; a reflector found farther than the search radius from the aim is
-    refused (the beam caught another reflector). Failures become the response's ``error`` (the
-    location then does without that nest); every attempt's outcome is journaled."""
-    from robcal.errors import RobcalError
+    search there (each where the tracker's ``capabilities`` allow), measure; a reflector found
+    farther than the search radius from the aim is refused (the beam caught another reflector).
+    Failures become the response's ``error`` (the location then does without that nest); every
+    attempt's outcome is journaled."""
+    from robcal.procedure.setup.records import DoneRecord
+    from robcal.procedure.setup.steps import FixedReading
 
     cfg = runner.cfg
 
-    def handle(seq: int, step: Any) -> dict[str, Any]:
+    def handle(seq: int, step: Any) -> FixedReading:
         aim = None if step.near_tracker_mm is None else list(step.near_tracker_mm)
-        resp: dict[str, Any] = {"monument": step.name, "reading": None, "error": None, "aimed_at_mm": aim}
+        reading, error = None, None
         if step.near_tracker_mm is None:
-            resp["error"] = ("no position to aim at (the calibration needs [cell].base_in_cell_approx; "
-                             "a check needs a calibration with cell_from_base)")
+            error = ("no position to aim at (the calibration needs [cell].base_in_cell_approx; "
+                     "a check needs a calibration with cell_from_base)")
         else:
             near = np.asarray(step.near_tracker_mm, dtype=float)
+            caps = runner.tracker.capabilities
             for _attempt in range(cfg.tracker.max_retries + 1):
                 try:
-                    try:
+                    if caps.point_to:
                         runner.tracker.point_to(near)
-                    except NotImplementedError:
-                        pass
-                    try:
+                    if caps.search:
                         runner.tracker.search(near, step.radius_mm)
-                    except NotImplementedError:
-                        pass
                     m = runner.tracker.measure(duration_s=cfg.tracker.measure_duration_s,
                                                timeout_s=cfg.tracker.timeout_s)
                 except RobcalError as exc:
-                    resp["error"] = f"{type(exc).__name__}: {exc}"
+                    error = f"{type(exc).__name__}: {exc}"
                     continue
                 off = float(np.linalg.norm(np.asarray(m.xyz_mm) - near))
                 if off > step.radius_mm:
-                    resp["error"] = (f"found a reflector {off:.1f} mm from where {step.name} should be "
-                                     f"(search radius {step.radius_mm:g} mm): not the nest")
+                    error = (f"found a reflector {off:.1f} mm from where {step.name} should be "
+                             f"(search radius {step.radius_mm:g} mm): not the nest")
                     continue
-                resp["reading"], resp["error"] = m.to_json(), None
+                reading, error = m.to_json(), None
                 break
-        runner.emit({"type": "done", "seq": seq, "response": resp})
+        resp = FixedReading(step.name, reading, error, aim)
+        runner.emit(DoneRecord(seq, resp))
         return resp
 
     return handle
