@@ -10,10 +10,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
 from robcal.geometry import Pose, log_so3
 from robcal.solver.calibrate import Calibration
+from robcal.solver.distributions import chi2_ppf
 from robcal.solver.uncertainty import ARCSEC_PER_RAD
 
 
@@ -38,9 +38,9 @@ def compare_with_truth(tracker_from_base: Any, tcp_mm: Any, truth_tracker_from_b
     cov = np.asarray(covariance, dtype=float)
     d2 = float(e @ np.linalg.pinv(cov, hermitian=True) @ e)
     d2_base = float(e[:6] @ np.linalg.pinv(cov[:6, :6], hermitian=True) @ e[:6])
-    thr9 = float(chi2_dist.ppf(0.95, 9)) if region_d2_95 is None else float(region_d2_95)
+    thr9 = chi2_ppf(0.95, 9) if region_d2_95 is None else float(region_d2_95)
     # the 6-dof region with the same widening (F(6, ν) against F(9, ν) through the same ν)
-    thr6 = float(chi2_dist.ppf(0.95, 6)) * thr9 / float(chi2_dist.ppf(0.95, 9))
+    thr6 = chi2_ppf(0.95, 6) * thr9 / chi2_ppf(0.95, 9)
     return {
         "base_error_mm": float(np.linalg.norm(d_t)),
         "base_error_arcsec": float(np.linalg.norm(d_theta) * ARCSEC_PER_RAD),

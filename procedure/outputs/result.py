@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
 from robcal import __version__
 from robcal.geometry import Pose
@@ -23,6 +22,7 @@ from robcal.procedure.setup.journal import read_journal
 from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise, uncertainty_from_covariance
 from robcal.solver.calibrate import Calibration, Measurements, calibrate
+from robcal.solver.distributions import chi2_ppf
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
@@ -180,7 +180,7 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     out: dict[str, Any] = {"covariance_fit": cov_fit.tolist(),
                            "uncertainty_fit": cal.uncertainty.as_dict()}
     prior = cfg.solver.robot_errors
-    region = float(chi2_dist.ppf(0.95, 9))
+    region = chi2_ppf(0.95, 9)
     k = 2.0
     if prior is not None and cfg.robot.model is not None:
         noise = noise_model(cfg, reading_sigma_mm)
