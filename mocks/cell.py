@@ -109,6 +109,14 @@ _ROBOT_DEFAULTS = {
 }
 
 
+def cell_streams(seed: int) -> list[np.random.SeedSequence]:
+    """The independent streams a cell of seed ``seed`` draws from, in this order: the true arm,
+    the random default geometry, the tracker's systematics, the tracker's noise, the robot's
+    repeatability, ``cell.rng`` (the mocks' jitter). ``seed_arm``, ``seed_tracker`` and
+    ``seed_noise`` take their part's streams from their own seed's list."""
+    return list(np.random.SeedSequence(seed).spawn(6))
+
+
 def _facing_yaw_deg(base_from_flange_home: Pose, tcp_mm: FloatArray, facing_flange: FloatArray,
                     t_mm: FloatArray) -> float:
     """Yaw (deg, about z) of a base at ``t_mm`` (tracker frame) that turns the home reflector
@@ -134,10 +142,19 @@ class Cell:
         r = Reader({} if table is None else table, where, file)
         self.source = file
         self.seed = r.integer("seed", 0, min=0)
+        # the parts of the cell apart: the same arm measured again with fresh noise, another
+        # tracker on the same arm... Each part given its own seed draws what `seed` = that value
+        # would give it, so leaving a key out (or giving it the value of `seed`) changes nothing
+        #: the seed of each part of the cell (docs/cell.md, "Reproducibility")
+        self.seeds = {"arm": r.integer("seed_arm", self.seed, min=0),
+                      "tracker": r.integer("seed_tracker", self.seed, min=0),
+                      "noise": r.integer("seed_noise", self.seed, min=0)}
         time_scale = r.number("time_scale", 1.0, min=0.0, min_open=True)
         self.clock = SimClock(time_scale)
-        ss = np.random.SeedSequence(self.seed)
-        arm_ss, geo_ss, sys_ss, noise_ss, rep_ss, mock_ss = ss.spawn(6)
+        geo_ss = cell_streams(self.seed)[1]  # the layout's random defaults stay with `seed`
+        arm_ss = cell_streams(self.seeds["arm"])[0]
+        sys_ss = cell_streams(self.seeds["tracker"])[2]
+        noise_ss, rep_ss, mock_ss = cell_streams(self.seeds["noise"])[3:]
         #: for mocks that need randomness (jitter, garbling); independent of the cell's own draws
         self.rng = np.random.default_rng(mock_ss)
         self.faults = FaultInjector(self.clock)
@@ -332,5 +349,6 @@ class Cell:
         return self.truth.tracker_from_base.apply(f.apply(self.truth.tcp_mm))
 
     def __repr__(self) -> str:
-        return (f"Cell(seed={self.seed}, robot={self.robot.nominal.name!r}, "
+        parts = "".join(f", seed_{k}={v}" for k, v in self.seeds.items() if v != self.seed)
+        return (f"Cell(seed={self.seed}{parts}, robot={self.robot.nominal.name!r}, "
                 f"time_scale={self.clock.time_scale:g})")

@@ -279,10 +279,15 @@ def append_history(path: str | Path, result: dict[str, Any]) -> Path:
 
 
 def finish_check(cfg: RunConfig, outcome: Any, calibration: dict[str, Any],
-                 history: str | Path | None, *, simulated: bool = False) -> tuple[dict[str, Any], Path]:
+                 history: str | Path | None, *, simulated: bool = False,
+                 noise_seed: int | None = None) -> tuple[dict[str, Any], Path]:
+    """Evaluate and write check.json. ``noise_seed``: a check against the mocks, the simulated
+    cell's measurement-noise seed it ran with (``simulated_noise_seed``: ``--seed-noise`` repeats it)."""
     res = evaluate(cfg, outcome.points, calibration, Path(outcome.out_dir) / "journal.jsonl")
     res["devices"] = outcome.devices
     res["simulated"] = simulated
+    if simulated:
+        res["simulated_noise_seed"] = noise_seed
     out = write_json(res, Path(outcome.out_dir) / "check.json")
     if history is not None:
         append_history(history, res)

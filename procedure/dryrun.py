@@ -155,24 +155,30 @@ def default_out_dir(cfg: RunConfig, *, prefix: str = "") -> Path:
 
 
 @contextlib.contextmanager
-def mocked(cfg: RunConfig, out_dir: str | Path) -> Iterator[Callable[[], tuple[RunConfig, dict[str, Any]]]]:
+def mocked(cfg: RunConfig, out_dir: str | Path, *,
+           seed_noise: int | None = None) -> Iterator[Callable[[], tuple[RunConfig, dict[str, Any]]]]:
     """Start the config's mocks in a child process; yield a function that waits until they
     listen and returns the config pointed at them plus the provenance to journal (so the
     caller can do its pre-flight while the mocks start). The mocks stop when the block ends.
-    The drivers are built first (no connection): a config they refuse starts no mock."""
+    The drivers are built first (no connection): a config they refuse starts no mock.
+    ``seed_noise``: the cell's measurement-noise seed instead of the config's ``[mock]`` one
+    (journaled in the provenance as ``mock_seed_noise``)."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
     from robcal.procedure.session import refuse_devices
 
     refuse_devices(cfg)  # a bad driver config is refused before the mocks start
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    with start_mocks(cfg.path, wait=False, log_path=Path(out_dir) / "mocks.log") as mocks:
+    extra = [] if seed_noise is None else ["--seed-noise", str(int(seed_noise))]
+    with start_mocks(cfg.path, wait=False, log_path=Path(out_dir) / "mocks.log", extra_args=extra) as mocks:
 
         def live() -> tuple[RunConfig, dict[str, Any]]:
             line = dict(mocks.wait_ready())
             overrides = line.pop("driver_options", {})
-            return (cfg.with_addresses(overrides.get("tracker", {}), overrides.get("robot", {})),
-                    {"dry_run": True, "mock_addresses": line})
+            prov: dict[str, Any] = {"dry_run": True, "mock_addresses": line}
+            if seed_noise is not None:
+                prov["mock_seed_noise"] = int(seed_noise)
+            return (cfg.with_addresses(overrides.get("tracker", {}), overrides.get("robot", {})), prov)
 
         yield live
 
@@ -244,9 +250,25 @@ def explain_mock_stop(out_dir: str | Path, exc: RobcalError, since: float) -> Ro
     return new
 
 
+def check_noise_seed(cfg: RunConfig, given: int | None) -> int | None:
+    """The measurement-noise seed of a check against the mocks (docs/check.md): ``given``
+    (``--seed-noise``) if any; else None (the mocks read it) when the config's ``[mock]`` sets
+    ``seed_noise`` itself; else a fresh one, so that checks of an unchanged cell see fresh noise,
+    as a real tracker's checks do, instead of replaying the same draws."""
+    import secrets
+
+    if given is not None:
+        if given < 0:
+            raise ConfigError(f"--seed-noise: expected an integer >= 0, got {given}")
+        return given
+    if cfg.mock is not None and "seed_noise" in cfg.mock:
+        return None
+    return secrets.randbelow(2**63)
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
             resume: bool = False, quiet: bool = False,
-            subscribers: Sequence[Any] = ()) -> tuple[Path, list[str]]:
+            subscribers: Sequence[Any] = (), seed_noise: int | None = None) -> tuple[Path, list[str]]:
     """Start the mocks, run (or resume) the procedure through the drivers, compare with truth.
 
     ``truth_of(cfg)`` gives the simulated cell's truth (``tracker_from_base``, ``tcp_mm``): the
@@ -268,7 +290,7 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     hint = resume_command("dry-run", out_dir, config=cfg.path)
     started = time.time()
     try:
-        with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir) as live:
+        with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir, seed_noise=seed_noise) as live:
             outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
                               subscribers=subscribers, resume_hint=hint)
     except RobcalError as exc:

@@ -25,6 +25,9 @@ def register(sub: Any, mock_sub: Any) -> None:
                    help="choose free loopback addresses for what the mocks must know of the drivers "
                         "(a dry-run); the JSON line's driver_options say which")
     p.add_argument("--json", action="store_true", help="print the addresses as one JSON line")
+    p.add_argument("--seed-noise", type=int, metavar="N",
+                   help="the simulated cell's measurement-noise seed ([mock].seed_noise) instead of "
+                        "the configuration's: the same arm and tracker measured with other noise")
     add_lifetime_options(p)
     p.set_defaults(func=_serve)
 
@@ -37,6 +40,12 @@ def _serve(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: no [mock] table: nothing to simulate")
+    mock = dict(cfg.mock)
+    if args.seed_noise is not None:
+        if args.seed_noise < 0:
+            raise ConfigError("robcal mock serve --seed-noise: expected an integer >= 0, "
+                              f"got {args.seed_noise}")
+        mock["seed_noise"] = args.seed_noise
     robot_options = dict(cfg.robot.options)
     if args.robot_address:
         robot_options["listen"] = args.robot_address
@@ -44,7 +53,7 @@ def _serve(args: argparse.Namespace) -> int:
     gc.collect()
     gc.freeze()
     gc.disable()
-    with start_all(cfg.mock, tracker_driver=cfg.tracker.driver, robot_driver=cfg.robot.driver,
+    with start_all(mock, tracker_driver=cfg.tracker.driver, robot_driver=cfg.robot.driver,
                    tracker_options=dict(cfg.tracker.options), robot_options=robot_options,
                    file=cfg.path, loopback=args.loopback) as mocks:
         if args.json:

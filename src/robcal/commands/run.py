@@ -64,6 +64,9 @@ def register(sub: Any, mock_sub: Any) -> None:
     d.add_argument("--out", metavar="RUN_DIR", help="output folder (default runs/<config>-<time>)")
     d.add_argument("--resume", action="store_true", help="continue the dry-run in --out")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--seed-noise", type=int, metavar="N",
+                   help="the simulated cell's measurement-noise seed instead of [mock].seed_noise "
+                        "(default: the configuration's; the same arm measured with other noise)")
     add_db_argument(d)
     d.set_defaults(func=terminable(_dry_run))
     register_report(sub)
@@ -153,7 +156,8 @@ def _dry_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out_dir(cfg)
     with leave_nothing_on_refusal(out):
         report, summary = dry_run(cfg, out, truth_of=_cell_truth, resume=args.resume, quiet=args.quiet,
-                                  subscribers=stop_recorders(args, "calibration", cfg.name, out))
+                                  subscribers=stop_recorders(args, "calibration", cfg.name, out),
+                                  seed_noise=args.seed_noise)
     for line in summary:
         print(line)
     print(f"report: {report}")
@@ -224,6 +228,9 @@ def register_check(sub: Any) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/check-<config>-<time>)")
     p.add_argument("--history", metavar="CSV", help="append the outcome to this CSV (drift log)")
     p.add_argument("--dry-run", action="store_true", help="against the config's mocks")
+    p.add_argument("--seed-noise", type=int, metavar="N",
+                   help="with --dry-run: the simulated cell's measurement-noise seed (default: a fresh "
+                        "one per check unless [mock].seed_noise is set; check.json keeps it)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted check in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true",
@@ -296,16 +303,20 @@ def _check(args: argparse.Namespace) -> int:
         refuse_foreign_calibration,
     )
     from robcal.procedure.config import load_config, refuse_placeholders
-    from robcal.procedure.dryrun import default_out_dir, leave_nothing_on_refusal, mocked
+    from robcal.procedure.dryrun import check_noise_seed, default_out_dir, leave_nothing_on_refusal, mocked
     from robcal.procedure.journal import refuse_foreign_resume, resume_command
     from robcal.procedure.session import JOURNAL, execute
 
     # everything is validated before the first connection or move
     cfg = load_config(args.config)
+    seed_noise = None
     if not args.dry_run:
+        if args.seed_noise is not None:
+            raise ConfigError("robcal check --seed-noise: only with --dry-run (the simulated cell's noise)")
         refuse_placeholders(cfg)
     else:
         refuse_simulated_monuments(cfg)
+        seed_noise = check_noise_seed(cfg, args.seed_noise)
     calibration = load_calibration(args.calibration)
     refuse_foreign_calibration(cfg, calibration)
     warnings = calibration_warnings(cfg, calibration)
@@ -325,7 +336,7 @@ def _check(args: argparse.Namespace) -> int:
     started = time.time()
     with leave_nothing_on_refusal(out):
         if args.dry_run:
-            with explained(out, started), mocked(cfg, out) as live:
+            with explained(out, started), mocked(cfg, out, seed_noise=seed_noise) as live:
                 outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                                   devices_config=live, extra_provenance=prov, resume_hint=hint,
                                   subscribers=subs, calibration=calibration)
@@ -333,7 +344,9 @@ def _check(args: argparse.Namespace) -> int:
             outcome = execute(cfg, out, resume=args.resume, quiet=args.quiet, check=True,
                               extra_provenance=prov, resume_hint=hint, subscribers=subs,
                               calibration=calibration)
-    res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run)
+    noise = seed_noise if seed_noise is not None else (cfg.mock or {}).get("seed_noise")
+    res, path = finish_check(cfg, outcome, calibration, args.history, simulated=args.dry_run,
+                             noise_seed=noise if args.dry_run else None)
     if args.json:
         stored = record(args, out, quiet=True)
         print(json.dumps(check_summary_json(res, path, stored), allow_nan=False))
