@@ -78,7 +78,23 @@ class PathLimiter:
         self.max_qdd = max_joint_accel_rad_s2
         self.default_accel = default_accel_mm_s2
         self.max_duration_s = max_duration_s
+        #: where the joint limits come from, when not only the envelope (see :meth:`capped`)
+        self.why = ""
         self._done: list[tuple[Pose, Pose, float, float | None, PathSpeed]] = []
+
+    def capped(self, max_joint_speed_rad_s: float, max_joint_accel_rad_s2: float | None = None,
+               *, why: str = "") -> PathLimiter:
+        """This limiter with its joint speed (and acceleration) limits lowered to these, where
+        they are lower: a driver's own bound on top of the envelope's (KUKA RSI: the speed at
+        which held cycles stay within the drives' tolerance, drivers/kuka_rsi/holds.py).
+        ``why`` is added to the reason of every move it slows."""
+        out = PathLimiter(self.kin, max_joint_speed_rad_s=np.minimum(self.max_qd, max_joint_speed_rad_s),
+                          max_angular_speed_rad_s=self.max_omega,
+                          max_joint_accel_rad_s2=(max_joint_accel_rad_s2 if self.max_qdd is None
+                                                  else min(self.max_qdd, max_joint_accel_rad_s2 or math.inf)),
+                          default_accel_mm_s2=self.default_accel, max_duration_s=self.max_duration_s)
+        out.why = why
+        return out
 
     def joints_along(self, start: Pose, target: Pose, q_start: NDArray[np.float64] | None,
                      what: str) -> tuple[NDArray[np.float64], float, float]:
@@ -199,4 +215,6 @@ class PathLimiter:
                   f"{math.degrees(self.max_qd[j]):.0f}°/s, kept below {100 * MARGIN:.0f} %)")
         if accel != accel_mm_s2 and accel is not None:
             reason += f"; acceleration {accel:.3g} mm/s² for the joint acceleration limit"
+        if self.why:
+            reason += f" ({self.why})"
         return PathSpeed(speed, accel, True, reason, float(peak[j] * rate_ok), qs[-1])

@@ -24,6 +24,7 @@ judged by that figure, computed from the mock's parameters and the arm's measure
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 
@@ -33,6 +34,7 @@ from kuka_rsi_rig import DT, moved_mm, offset, options
 from kuka_rsi_rig import rig as _rig
 
 from robcal.drivers.robot import SafetyEnvelope
+from robcal.errors import RobotFaultError
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -133,5 +135,98 @@ def test_lost_replies_in_a_fast_move_fault_only_where_the_hold_itself_exceeds_th
             n_seen = fault_cycle - held[0] + 1 - lag  # held cycles the servo saw
             assert math.isclose(fe_deg, _hold_error_deg(ctl, v_deg_s, n_seen), abs_tol=0.03), fe_deg
             assert errors  # the driver reports the stopped controller
+    finally:
+        r.close()
+
+
+# ---- the planner's bound: joint speed and acceleration at which k held cycles are absorbed ----
+
+def test_hold_safe_speed_matches_the_closed_form_of_short_holds_and_falls_with_k():
+    """One or two held cycles: the error e_k = k·v·dt − k(k+1)/2·a·dt² (the axis braking at a
+    while the command stands) reaches the tolerance at v = (e_max + k(k+1)/2·a·dt²)/(k·dt): 53.7°/s
+    and 38.8°/s at 12 ms with the mock's drives. Longer holds stop the axis, and its restart
+    behind the resumed command bounds the speed too: lower, never higher, with k."""
+    from robcal.drivers.kuka_rsi.holds import hold_limits
+
+    a, dt, tol = 1000.0, 0.012, 0.5
+    speeds = [math.degrees(hold_limits(dt, k, tol, a).joint_speed_rad_s) for k in range(1, 9)]
+    for k in (1, 2):
+        closed = (tol + k * (k + 1) / 2 * a * dt**2) / (k * dt)
+        assert speeds[k - 1] == pytest.approx(closed, abs=0.25), (k, speeds)
+    assert all(b <= s for s, b in itertools.pairwise(speeds)), speeds
+    assert 20.0 < speeds[-1] < speeds[1]
+    h = hold_limits(dt, 8, tol, a)
+    assert math.degrees(h.joint_accel_rad_s2) == pytest.approx(a / 2)
+    assert "8 consecutive held RSI cycles of 12 ms" in h.reason
+    # a looser drive takes more: twice the tolerance, a higher speed
+    assert hold_limits(dt, 8, 2 * tol, a).joint_speed_rad_s > h.joint_speed_rad_s
+
+
+def test_every_rsi_plan_keeps_to_the_hold_limits():
+    """Cartesian moves through the session's joint-speed limiter (capped by the driver), joint
+    moves directly; held_cycles = 0 turns the bound off."""
+    from robcal.drivers.kuka_rsi.driver import KukaRsiRobot
+    from robcal.drivers.kuka_rsi.options import KukaRsiOptions
+    from robcal.drivers.path_limits import PathLimiter
+    from robcal.kinematics import kr16_2
+
+    kin = kr16_2()
+    base = PathLimiter(kin, max_joint_speed_rad_s=math.radians(50.0),
+                       max_angular_speed_rad_s=math.radians(90.0))
+    robot = KukaRsiRobot(KukaRsiOptions(cycle_ms=12.0))
+    robot.path_limit = base
+    h = robot.hold_limits()
+    capped = robot.path_limit
+    assert capped is not base and capped is robot.path_limit  # one capped limiter, kept
+    assert np.allclose(capped.max_qd, np.minimum(base.max_qd, h.joint_speed_rad_s))
+    assert capped.max_qdd == pytest.approx(h.joint_accel_rad_s2)
+    off = KukaRsiRobot(KukaRsiOptions(cycle_ms=12.0, held_cycles=0))
+    off.path_limit = base
+    assert off.path_limit is base
+    with pytest.raises(ValueError, match="held_cycles"):
+        KukaRsiOptions(held_cycles=-1)
+
+
+# lost replies at A3's peak of the 300 mm line; held_cycles 0: the driver's bound off (the control)
+HELD = [(3, 8), (5, 8), (8, 8), (3, 0)]
+
+
+@pytest.mark.parametrize(("n_lost", "held_cycles"), HELD)
+def test_with_the_hold_limits_k_lost_replies_at_the_fastest_point_are_absorbed(n_lost, held_cycles):
+    """The fast line with the session's joint-speed limiter (50°/s per axis, as the kinematics
+    dry-run's [safety]) on the driver: the driver caps it at its held-cycle speed (8 cycles by
+    default), so up to 8 consecutive lost replies where A3 turns fastest stop nothing and the move
+    lands. Without the cap (held_cycles = 0) the same line at the envelope's 50°/s faults with 3."""
+    from robcal.drivers.path_limits import PathLimiter
+    from robcal.kinematics import kr16_2
+
+    r = _rig(opts=options(**FASTER, held_cycles=held_cycles),
+             envelope=SafetyEnvelope(max_linear_speed_mm_s=SPEED))
+    try:
+        robot, ctl = r.robot, r.ctl
+        robot.path_limit = PathLimiter(kr16_2(), max_joint_speed_rad_s=math.radians(50.0),
+                                       max_angular_speed_rad_s=math.radians(90.0),
+                                       default_accel_mm_s2=ACCEL)
+        start = robot.read_pose().base_from_flange
+        target = offset(start, dx=300.0)
+        fired = ctl.inject_when(moved_mm(ctl, 0, 260.0), "lose_reply", count=n_lost)
+        if not held_cycles:
+            with pytest.raises(RobotFaultError):
+                robot.move_linear(target, speed_mm_s=SPEED, timeout_s=30)
+            assert "gear torque" in ctl.error_text, ctl.error_text
+            return
+        robot.move_linear(target, speed_mm_s=SPEED, timeout_s=30)
+        assert fired.is_set()
+        assert ctl.state == "running" and "gear torque" not in ctl.error_text, ctl.error_text
+        reached = robot.wait_settled(timeout_s=10, dwell_s=0.05, n_avg=3, poll_s=0.01).base_from_flange
+        assert np.abs(reached.translation_mm - target.translation_mm).max() < 5e-4
+        hist = list(ctl.history)
+        q = np.array([h.q_act_rad for h in hist])
+        rows, _ok = ctl.commanded()
+        first_held = int(np.argmax(np.abs(rows[:, 0]) >= 260.0))  # the trigger's cycle
+        # the axes up to the hold (after it they catch up with the resumed command)
+        peak = float(np.degrees(np.abs(np.diff(q[:first_held], axis=0)).max())) / DT
+        assert 15.0 < peak <= math.degrees(robot.hold_limits().joint_speed_rad_s), peak
+        assert robot.stats().held_cycles >= n_lost
     finally:
         r.close()

@@ -60,6 +60,7 @@ from numpy.typing import NDArray
 
 from robcal.drivers.kuka_rsi import planner
 from robcal.drivers.kuka_rsi.codec import RobFrame, parse_rob
+from robcal.drivers.kuka_rsi.holds import HoldLimits, hold_limits
 from robcal.drivers.kuka_rsi.loop import (
     C_CYCLE_NS,
     C_CYCLES,
@@ -105,6 +106,9 @@ from robcal.geometry import Pose
 from robcal.net import parse_hostport
 
 log = logging.getLogger(__name__)
+
+#: joint moves keep this fraction of the held-cycle speed (as PathLimiter keeps its MARGIN)
+HOLD_MARGIN = 0.9
 
 _ERRORS = {"protocol": ProtocolError, "fault": RobotFaultError, "lost": ConnectionLostError}
 
@@ -536,6 +540,35 @@ class KukaRsiRobot(Robot):
         return next(iter(kw.values()))
 
     # ---- moves ------------------------------------------------------------------------------
+    def hold_limits(self) -> HoldLimits:
+        """The joint speed and acceleration every plan keeps to, so that ``held_cycles``
+        consecutive held cycles stay within the drives' tolerance (:mod:`.holds`): at the
+        controller's cycle once connected, before that at ``cycle_ms`` or the 12 ms of #IPO (the
+        longest RSI cycle, the tightest bound)."""
+        o = self.options
+        cycle = self._cycle_s() if self._shared is not None else (o.cycle_ms or 12.0) / 1000.0
+        return hold_limits(cycle, o.held_cycles, o.drive_tolerance_deg, o.drive_brake_deg_s2)
+
+    @property  # type: ignore[override]
+    def path_limit(self) -> Any:
+        """The joint-speed limiter of straight-line moves (set by the session), capped by
+        :meth:`hold_limits`: every Cartesian plan keeps its joints within both."""
+        base = self.__dict__.get("_path_limit_base")
+        if base is None or self.options.held_cycles == 0:
+            return base
+        h = self.hold_limits()
+        key = (id(base), h.joint_speed_rad_s, h.joint_accel_rad_s2)
+        cached = self.__dict__.get("_path_limit_capped")
+        if cached is None or cached[0] != key:
+            cached = (key, base.capped(h.joint_speed_rad_s, h.joint_accel_rad_s2, why=h.reason))
+            self.__dict__["_path_limit_capped"] = cached
+        return cached[1]
+
+    @path_limit.setter
+    def path_limit(self, value: Any) -> None:
+        self.__dict__["_path_limit_base"] = value
+        self.__dict__["_path_limit_capped"] = None
+
     def linear_limits(self, speed_mm_s: float, accel_mm_s2: float | None = None) -> PathLimits:
         """The limits a linear move at ``speed_mm_s`` is timed with ([linear mm, angular rad]
         per second): the move's speed and acceleration, the configured jerk and angular limits."""
@@ -568,6 +601,13 @@ class KukaRsiRobot(Robot):
         s1 = q_rad - self.start_joints_rad
         planner.check_axis_limits(s1, o.axis_corr_limit_deg)
         acc = accel_rad_s2 or math.radians(o.joint_accel_deg_s2)
+        if o.held_cycles:  # held cycles stay within the drives' tolerance (.holds)
+            h = self.hold_limits()
+            if speed_rad_s > HOLD_MARGIN * h.joint_speed_rad_s or acc > h.joint_accel_rad_s2:
+                log.info("kuka-rsi: joint move at %.3g rad/s, %.3g rad/s² lowered: %s", speed_rad_s, acc,
+                         h.reason)
+            speed_rad_s = min(speed_rad_s, HOLD_MARGIN * h.joint_speed_rad_s)
+            acc = min(acc, h.joint_accel_rad_s2)
         limits = PathLimits(speed=(speed_rad_s,) * 6, accel=(acc,) * 6,
                             jerk=(max(math.radians(o.joint_jerk_deg_s3), acc),) * 6)
         states = planner.joint_states(self._hold_state.copy(), s1, limits, self._cycle_s())

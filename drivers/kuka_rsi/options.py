@@ -36,7 +36,12 @@ class KukaRsiOptions:
     row from the controller (each one is dropped, counted and not answered). Real time (the loop
     runs in its own process): ``rt_priority`` (its SCHED_FIFO priority, 0 = leave the scheduler
     alone; refused without CAP_SYS_NICE / an rtprio limit, which is logged), ``cpu`` (pin it),
-    ``lock_memory`` (mlockall where the memlock limit allows it).
+    ``lock_memory`` (mlockall where the memlock limit allows it). Held cycles: every plan keeps
+    each axis slow enough that ``held_cycles`` consecutive late or lost replies (the controller
+    holding the last correction) stay within the drives' following tolerance
+    ``drive_tolerance_deg`` for axes that brake at ``drive_brake_deg_s2``
+    (:mod:`robcal.drivers.kuka_rsi.holds`, docs/kuka-rsi.md "How much hold an axis takes"; the
+    defaults are the mock controller's drives; 0 held cycles: no such bound).
     """
 
     host: str = "0.0.0.0"
@@ -68,6 +73,9 @@ class KukaRsiOptions:
     rt_priority: int = 70
     cpu: int | None = None
     lock_memory: bool = True
+    held_cycles: int = 8
+    drive_tolerance_deg: float = positive(0.5)
+    drive_brake_deg_s2: float = positive(1000.0)
 
     def __post_init__(self) -> None:
         if self.correction not in ("cartesian", "joint"):
@@ -81,6 +89,9 @@ class KukaRsiOptions:
             raise ValueError("rt_priority must be 0..99")
         if not (isinstance(self.max_malformed_frames, int) and self.max_malformed_frames >= 1):
             raise ValueError("max_malformed_frames must be a count >= 1")
+        if not (isinstance(self.held_cycles, int) and not isinstance(self.held_cycles, bool)
+                and 0 <= self.held_cycles <= 100):
+            raise ValueError("held_cycles must be a count in 0..100 (consecutive held cycles to absorb)")
         if self.controller is not None:
             controller_address(self.controller)
 
