@@ -229,6 +229,9 @@ class KukaRsiController:
         self.error_text = ""
         self.late_count = 0
         self.late_total = 0
+        #: runs of consecutive late cycles: run length -> how many (what a planner must absorb)
+        self.late_runs: dict[int, int] = {}
+        self._late_run = 0
         self.frames_sent = 0
         self.cycles = 0
         self.replies_accepted = 0
@@ -281,11 +284,24 @@ class KukaRsiController:
         self._thread.start()
         return self
 
+    def late_runs_text(self) -> str:
+        """``late cycles 12 in 9 runs (1×7, 2×1, 3×1), longest 3`` (or ``no late cycles``)."""
+        runs = dict(self.late_runs)
+        if self._late_run:
+            runs[self._late_run] = runs.get(self._late_run, 0) + 1
+        if not runs:
+            return "no late cycles"
+        total = sum(k * n for k, n in runs.items())
+        parts = ", ".join(f"{k}×{runs[k]}" for k in sorted(runs))
+        return (f"late cycles {total} in {sum(runs.values())} runs ({parts}), longest {max(runs)} "
+                "consecutive")
+
     def close(self) -> None:
         self._stop_evt.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+            log.info("mock kuka-rsi: %s", self.late_runs_text())
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -728,6 +744,9 @@ class KukaRsiController:
                         self.replies_accepted += 1
                         if c.delay_counts == "consecutive":
                             self.late_count = 0
+                        if self._late_run:
+                            self.late_runs[self._late_run] = self.late_runs.get(self._late_run, 0) + 1
+                            self._late_run = 0
                         with self._cond:
                             apply(accepted)
                             if self.record:
@@ -750,6 +769,7 @@ class KukaRsiController:
                 if have_reply or c.count_late_before_first_reply:
                     self.late_count += 1
                     self.late_total += 1
+                    self._late_run += 1
                 with self._cond:
                     apply(None)
                     if self.record:

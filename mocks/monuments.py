@@ -5,7 +5,9 @@ base's place in that frame, a tracker that can be set up anew for each session, 
     cell_from_base = { translation_mm = [...], kuka_abc_deg = [...] }  # the robot base in the cell
     placement = 0          # 0: the tracker stands where [mock.truth].tracker_from_base puts it;
                            # N > 0: set up anew, a different seeded place per N (±300 mm, ±25° about
-                           # its vertical axis), as on a site where it is carried in for each check
+                           # its vertical axis), as on a site where it is carried in for each check;
+                           # or a relocation across the cell, as a tripod carried elsewhere:
+                           # placement = { moved_mm = [2000, -1500, 300], turned_deg = 60 }
     base_moved_mm = [0, 0, 0]   # the robot base moved since (cell frame): the drift to find
     [mock.monuments.points]     # the nests, cell frame (mm)
     M1 = [x, y, z]
@@ -63,13 +65,29 @@ class MonumentTruth:
         return best
 
 
+def read_relocation(r: Reader) -> Pose:
+    """``placement = { moved_mm = [dx, dy, dz], turned_deg = θ }``: the tripod carried to a new
+    place, ``moved_mm`` where its head now stands in the tracker frame it had (mm, any distance
+    across the cell) and its zero direction turned by θ about the vertical (deg, counter-clockwise
+    seen from above, [−180, 180]); returns the new tracker frame in the old one (old_from_new)."""
+    moved = r.vector("moved_mm", 3, [0.0, 0.0, 0.0], what="mm")
+    turned = r.number("turned_deg", 0.0, min=-180.0, max=180.0)
+    r.done()
+    return Pose(rotation_about([0.0, 0.0, 1.0], math.radians(turned)), np.asarray(moved, dtype=float))
+
+
 def read_monuments(r: Reader | None, tracker_from_base: Pose,
                    seed: int) -> tuple[MonumentTruth | None, Pose]:
     """``[mock.monuments]`` → the monument truth and this session's ``tracker_from_base``."""
     if r is None:
         return None, tracker_from_base
     cfb0 = read_pose(r, "cell_from_base", Pose.identity())
-    placement = r.integer("placement", 0, min=0)
+    relocation = None
+    if isinstance(r.table.get("placement"), dict):
+        relocation = read_relocation(r.sub("placement"))  # type: ignore[arg-type]
+        placement = 0
+    else:
+        placement = r.integer("placement", 0, min=0)
     moved = r.vector("base_moved_mm", 3, [0.0, 0.0, 0.0])
     pts = r.sub("points")
     if pts is None:
@@ -96,6 +114,8 @@ def read_monuments(r: Reader | None, tracker_from_base: Pose,
         shift = np.array([rng.uniform(-300, 300), rng.uniform(-300, 300), rng.uniform(-50, 50)])
         # the tracker turned about its own vertical axis and carried by `shift`: points seen from it
         tracker_from_cell = Pose(turn, shift) @ tracker_from_cell
+    if relocation is not None:  # the new place in the old tracker frame: points seen from there
+        tracker_from_cell = relocation.inverse() @ tracker_from_cell
     cfb = Pose(np.eye(3), np.asarray(moved, dtype=float)) @ cfb0
     now = {n: p + bumped.get(n, 0.0) for n, p in points.items()}
     truth = MonumentTruth(cfb, tracker_from_cell, now, {n: p.copy() for n, p in points.items()})

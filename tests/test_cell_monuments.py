@@ -54,3 +54,32 @@ def test_config_errors():
         cell(points={"A": [0, 0, 0], "B": [1, 0, 0]})
     with pytest.raises(ConfigError, match="no such nest"):
         cell(bumped_mm={"M9": [0, 0, 1]})
+
+
+def test_a_relocation_carries_the_tracker_across_the_cell():
+    """``placement = { moved_mm, turned_deg }``: the tripod carried metres away and turned; the
+    tracker's new place in its old frame is exactly that, the cell (nests, base) stays put."""
+    moved, turned = [-1500.0, 1000.0, 250.0], -60.0
+    c0, c1 = cell(), cell(placement={"moved_mm": moved, "turned_deg": turned})
+    old_from_new = c0.monuments.tracker_from_cell @ c1.monuments.tracker_from_cell.inverse()
+    np.testing.assert_allclose(old_from_new.translation_mm, moved, atol=1e-9)
+    c, s = np.cos(np.radians(turned)), np.sin(np.radians(turned))
+    np.testing.assert_allclose(old_from_new.rotation, [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]],
+                               atol=1e-12)
+    assert np.allclose(c1.monuments.cell_from_base.matrix, c0.monuments.cell_from_base.matrix)
+    # the nests and the base are where they were, seen from the new place
+    p_old = c0.monuments.tracker_mm("M1")
+    np.testing.assert_allclose(old_from_new.apply(c1.monuments.tracker_mm("M1")), p_old, atol=1e-9)
+    np.testing.assert_allclose((c1.monuments.tracker_from_cell @ c1.monuments.cell_from_base).matrix,
+                               c1.truth.tracker_from_base.matrix, atol=1e-9)
+
+
+@pytest.mark.parametrize(("placement", "message"), [
+    ({"moved_m": [1.0, 0.0, 0.0]}, r"\[mock\.monuments\.placement\]\.moved_m: unknown key"),
+    ({"turned_deg": 200.0},
+     r"\[mock\.monuments\.placement\]\.turned_deg: expected a number in \[-180, 180\], got 200"),
+    ({"moved_mm": [1.0, 0.0]}, r"\[mock\.monuments\.placement\]\.moved_mm: expected a list of 3"),
+])
+def test_a_bad_relocation_is_refused_naming_the_field(placement, message):
+    with pytest.raises(ConfigError, match=message):
+        cell(placement=placement)

@@ -41,16 +41,21 @@ CELL_FROM_BASE = Pose.from_kuka(1000.0, 500.0, 0.0, 10.0, 0.0, 0.0)
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 
-def config(tmp: Path, name: str, *, placement: int = 0, bumped: dict | None = None,
-           moved: list[float] | None = None) -> Path:
+def config(tmp: Path, name: str, *, placement: int | dict = 0, bumped: dict | None = None,
+           moved: list[float] | None = None, cell: bool = True) -> Path:
+    """The cell with nests; ``placement`` a seeded one (N) or a relocation (a table);
+    ``cell`` False: the run configuration has no [cell] (its checks assume a fixed tracker)."""
     t = BASE.read_text()
     start, end = t.index("verify_poses = ["), t.index("[procedure.settle]")
     t = t[:start] + VERIFY + t[end:]
-    t += ("\n[cell]\nmonument_sigma_mm = 0.01\n"
-          "base_in_cell_approx = [1004.0, 497.0, 3.0, 10.3, 0.2, -0.1]   # from the layout drawing\n"
-          "[cell.monuments]\n" + "".join(f"{k} = {v}\n" for k, v in NESTS.items()))
+    if cell:
+        t += ("\n[cell]\nmonument_sigma_mm = 0.01\n"
+              "base_in_cell_approx = [1004.0, 497.0, 3.0, 10.3, 0.2, -0.1]   # from the layout drawing\n"
+              "[cell.monuments]\n" + "".join(f"{k} = {v}\n" for k, v in NESTS.items()))
+    where = (f"placement = {placement}\n" if isinstance(placement, int) else
+             "placement = { " + ", ".join(f"{k} = {v}" for k, v in placement.items()) + " }\n")
     t += ("\n[mock.monuments]\ncell_from_base = { translation_mm = [1000.0, 500.0, 0.0], "
-          "kuka_abc_deg = [10.0, 0.0, 0.0] }\n" f"placement = {placement}\n")
+          "kuka_abc_deg = [10.0, 0.0, 0.0] }\n" + where)
     if moved:
         t += f"base_moved_mm = {moved}\n"
     t += "[mock.monuments.points]\n" + "".join(f"{k} = {v}\n" for k, v in NESTS.items())
@@ -73,9 +78,11 @@ def calibration(tmp_path_factory) -> Path:
     return tmp / "cal" / "result.json"
 
 
-def check(tmp: Path, calibration: Path, name: str, **kw) -> dict:
+def check(tmp: Path, calibration: Path, name: str, *, seed_noise: int = 1, **kw) -> dict:
+    """A check against the mocks with its noise seeded (a check draws fresh noise by default:
+    the verdicts asserted here then hold for these draws, not 99 % of the time)."""
     r = robcal("check", str(config(tmp, name, **kw)), "--calibration", str(calibration), "--dry-run",
-               "--out", str(tmp / name), "--quiet", "--no-db", "--json")
+               "--out", str(tmp / name), "--quiet", "--no-db", "--json", "--seed-noise", str(seed_noise))
     assert r.returncode in (0, 4), r.stderr[-2000:]
     return json.loads((tmp / name / "check.json").read_text())
 
@@ -106,6 +113,44 @@ def test_a_0p2_mm_base_move_is_found_with_the_tracker_set_up_anew(tmp_path, cali
     d = check(tmp_path, calibration, "moved", placement=7, moved=[0.0, 0.2, 0.0])["drift"]
     assert d["verdict_short"] == "moved, significant", d["verdict"]
     assert d["shift_xyz_mm"][1] == pytest.approx(0.2, abs=max(0.05, d["shift_expanded_mm"][1]))
+
+
+# a tripod carried 1.8 m across the cell and turned 60°: the reflector still faces it from there
+RELOCATION = {"moved_mm": [-1500.0, 1000.0, 0.0], "turned_deg": -60.0}
+
+
+def _truth(cfg_path: Path):
+    import tomllib
+
+    from robcal.mocks.serve import build_cell
+
+    return build_cell(tomllib.loads(cfg_path.read_text())["mock"]).truth
+
+
+def test_a_tracker_relocated_across_the_cell_is_located_and_the_base_refound(tmp_path, calibration):
+    """With monuments a relocation of metres and tens of degrees is no drift: the tracker is
+    located from the nests and the base re-found where the relocated truth puts it."""
+    res = check(tmp_path, calibration, "across", placement=RELOCATION)
+    assert res["exit_code"] == 0 and res["check"]["passed"], res["check"]["verdict"]
+    d = res["drift"]
+    assert d["tracker"].startswith("located from 5 monuments") and d["verdict_short"] == "not moved"
+    truth = _truth(tmp_path / "across.toml").tracker_from_base.matrix
+    stored = np.asarray(json.loads(calibration.read_text())["tracker_from_base"])
+    assert np.linalg.norm(truth[:3, 3] - stored[:3, 3]) > 1000.0  # the tracker really went far
+    used = np.asarray(res["check"]["tracker_from_base_used"])
+    # the base through the located tracker: as close to the truth as the calibration's own fit
+    assert np.linalg.norm(used[:3, 3] - truth[:3, 3]) < 1.5
+    angle = np.degrees(np.arccos(np.clip((np.trace(used[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.05
+
+
+def test_without_monuments_a_relocated_tracker_shows_as_a_moved_base(tmp_path, calibration):
+    """The same relocation, the run configuration without [cell]: the check assumes a fixed
+    tracker and says so, and the relocation is a base moved beyond the tolerance (exit 4)."""
+    res = check(tmp_path, calibration, "across-fixed", placement=RELOCATION, cell=False)
+    assert res["exit_code"] == 4 and not res["check"]["passed"]
+    d = res["drift"]
+    assert d["tracker"].startswith("assumed fixed") and d["significant"], d["tracker"]
 
 
 def test_exit_codes_of_an_unattended_check(tmp_path, calibration, capsys):
