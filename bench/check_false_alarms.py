@@ -146,6 +146,9 @@ def main() -> int:
                     help="checks against each calibration (default 1: independent trials)")
     ap.add_argument("--alpha", type=float, default=None,
                     help="[check].alpha for the checks (default: the configuration's, 0.01 if unset)")
+    ap.add_argument("--also-alpha", type=float, nargs="*", default=[0.05, 0.2, 0.5], metavar="A",
+                    help="also count the χ² values beyond the limits of these levels (computed here from "
+                         "the checks' χ² and dof; the checks' own verdicts are at --alpha)")
     ap.add_argument("--in-process", action="store_true",
                     help="run the drivers and the mocks (threads, loopback sockets) in this process")
     ap.add_argument("--first-seed", type=int, default=1000, help="the calibrations' noise seeds start here")
@@ -192,6 +195,15 @@ def main() -> int:
           f"[{s['count_range_95'][0]}, {s['count_range_95'][1]}] (95 %), "
           f"[{s['count_range_99'][0]}, {s['count_range_99'][1]}] (99 %): "
           f"{'consistent with α' if s['consistent_99'] else 'NOT consistent with α'}")
+    from scipy.stats import chi2
+
+    for a in args.also_alpha:
+        ka = sum(x > chi2.ppf(1.0 - a, dof) for x in stats)
+        sa = binomial_summary(ka, n, a)
+        print(f"  at α = {a:g} (limit {chi2.ppf(1.0 - a, dof):.2f}): {ka} of {n} = {sa['rate']:.3f}, "
+              f"95 % interval [{sa['rate_ci95'][0]:.3f}, {sa['rate_ci95'][1]:.3f}]; Binomial 99 % range "
+              f"[{sa['count_range_99'][0]}, {sa['count_range_99'][1]}]: "
+              f"{'consistent' if sa['consistent_99'] else 'NOT consistent'}")
     if args.checks_per_calibration > 1:
         rates = [sum(r) / len(r) for r in flags]
         print("rate per calibration: " + ", ".join(f"{r:.2f}" for r in rates))

@@ -143,8 +143,14 @@ def test_recalibration_check_holds_and_detects_a_moved_tracker(tmp_path: Path, s
     assert r.returncode == 4, r.stderr[-2000:]
     assert r.stdout.startswith("check: recalibrate")
     assert "robcal: warning:" in r.stderr and "another configuration" in r.stderr
-    c2 = json.loads((tmp_path / "c2" / "check.json").read_text())["check"]
+    c2_doc = json.loads((tmp_path / "c2" / "check.json").read_text())
+    c2 = c2_doc["check"]
     assert any("another configuration" in w for w in c2["warnings"])
+    # each check against the mocks measured with fresh noise, its seed kept (docs/check.md)
+    seeds = [json.loads((tmp_path / d / "check.json").read_text())["simulated_noise_seed"]
+             for d in ("c1", "c2")]
+    assert all(isinstance(x, int) for x in seeds) and seeds[0] != seeds[1], seeds
+    assert c2_doc["simulated"] is True
     # measured − predicted: the prediction moved +1 mm in y, so the common error is about −1 mm
     assert c2["mean_error_xyz_mm"][1] == pytest.approx(-1.0, abs=0.2)
     with open(history) as fh:
