@@ -441,3 +441,27 @@ def test_cli_mock_kuka_rsi_runs_against_the_driver(monkeypatch, capsys):
     assert result["rc"] == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert json.loads(last)["state"] == "finished"
+
+
+def test_connect_timeout_counts_from_the_loop_process_being_up():
+    """On a loaded PC the loop process's start (Python, numpy, ruckig) can take longer than
+    ``connect_timeout_s``: the timeout is for the controller's frames and counts from the loop
+    being up. Here the loop's "ready" reaches the driver 1 s late with a 0.3 s timeout: connect
+    still succeeds on the controller's frames (it failed before, the deadline counted from the
+    process start)."""
+    import time as _time
+
+    r = _rig(opts=_options(connect_timeout_s=0.3), connect=False)
+    try:
+        original = r.robot._on_event
+
+        def late_ready(msg):
+            if msg[0] == "ready":
+                _time.sleep(1.0)  # the seam: the loop process reporting in late
+            original(msg)
+
+        r.robot._on_event = late_ready
+        info = r.robot.connect()
+        assert info["cycle_ms"] == "12" and r.robot.read_pose().base_from_flange is not None
+    finally:
+        r.close()

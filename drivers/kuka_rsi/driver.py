@@ -109,6 +109,9 @@ log = logging.getLogger(__name__)
 
 #: joint moves keep this fraction of the held-cycle speed (as PathLimiter keeps its MARGIN)
 HOLD_MARGIN = 0.9
+#: how long the loop process may take to start (Python, numpy, ruckig) before connect gives up;
+#: connect_timeout_s (the controller's first frame) counts from then
+LOOP_START_TIMEOUT_S = 60.0
 
 _ERRORS = {"protocol": ProtocolError, "fault": RobotFaultError, "lost": ConnectionLostError}
 
@@ -271,7 +274,10 @@ class KukaRsiRobot(Robot):
 
     def _await_start(self) -> None:
         o = self.options
-        deadline = time.monotonic() + o.connect_timeout_s
+        # connect_timeout_s is for the controller's frames: it counts from the loop process being
+        # up (its Python start and imports take seconds on a loaded PC), which has its own bound
+        t0 = time.monotonic()
+        deadline: float | None = None
         host, port = self.bind()
         sh = self._shared
         assert sh is not None
@@ -280,7 +286,14 @@ class KukaRsiRobot(Robot):
             if self._over.is_set():
                 self._raise_loop_error()
                 raise ConnectionLostError("kuka-rsi: the RSI loop process ended during connect")
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if deadline is None:
+                if self._ready.is_set():
+                    deadline = now + o.connect_timeout_s
+                elif now - t0 > max(LOOP_START_TIMEOUT_S, o.connect_timeout_s):
+                    raise DeviceTimeoutError(f"kuka-rsi: the RSI loop process did not start within "
+                                             f"{now - t0:.0f} s (a PC too busy to start a process?)")
+            elif now > deadline:
                 what = ("no RSI frame" if sh.read_frame() is None
                         else "no RSI frame with RIst and AIPos, or no IPOC step")
                 raise DeviceTimeoutError(
@@ -549,7 +562,7 @@ class KukaRsiRobot(Robot):
         cycle = self._cycle_s() if self._shared is not None else (o.cycle_ms or 12.0) / 1000.0
         return hold_limits(cycle, o.held_cycles, o.drive_tolerance_deg, o.drive_brake_deg_s2)
 
-    @property  # type: ignore[override]
+    @property
     def path_limit(self) -> Any:
         """The joint-speed limiter of straight-line moves (set by the session), capped by
         :meth:`hold_limits`: every Cartesian plan keeps its joints within both."""
