@@ -228,6 +228,9 @@ class KukaRsiController:
         self.error_text = ""
         self.late_count = 0
         self.late_total = 0
+        #: runs of consecutive late cycles: run length -> how many (what a planner must absorb)
+        self.late_runs: dict[int, int] = {}
+        self._late_run = 0
         self.frames_sent = 0
         self.cycles = 0
         self.replies_accepted = 0
@@ -280,11 +283,24 @@ class KukaRsiController:
         self._thread.start()
         return self
 
+    def late_runs_text(self) -> str:
+        """``late cycles 12 in 9 runs (1×7, 2×1, 3×1), longest 3`` (or ``no late cycles``)."""
+        runs = dict(self.late_runs)
+        if self._late_run:
+            runs[self._late_run] = runs.get(self._late_run, 0) + 1
+        if not runs:
+            return "no late cycles"
+        total = sum(k * n for k, n in runs.items())
+        parts = ", ".join(f"{k}×{runs[k]}" for k in sorted(runs))
+        return (f"late cycles {total} in {sum(runs.values())} runs ({parts}), longest {max(runs)} "
+                "consecutive")
+
     def close(self) -> None:
         self._stop_evt.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+            log.info("mock kuka-rsi: %s", self.late_runs_text())
         if self._sock is not None:
             self._sock.close()
             self._sock = None
@@ -707,6 +723,9 @@ class _CycleLoop:
         ctl.replies_accepted += 1
         if self.c.delay_counts == "consecutive":
             ctl.late_count = 0
+        if ctl._late_run:
+            ctl.late_runs[ctl._late_run] = ctl.late_runs.get(ctl._late_run, 0) + 1
+            ctl._late_run = 0
         with ctl._cond:
             self._apply(reply)
             if ctl.record:
@@ -721,6 +740,7 @@ class _CycleLoop:
         if self.have_reply or c.count_late_before_first_reply:
             ctl.late_count += 1
             ctl.late_total += 1
+            ctl._late_run += 1
         with ctl._cond:
             self._apply(None)
             if ctl.record:
