@@ -300,8 +300,7 @@ class Identification:
     def corrected_target(self, base_from_flange: Pose, q_seed_rad: ArrayLike | None = None) -> Pose:
         """The compensation for controllers that accept no model change: the nominal-model target
         to command so that the real (identified) arm's flange reaches ``base_from_flange``."""
-        q = self.model.ik(base_from_flange, q_seed_rad)
-        return self.nominal.fk(q)
+        return corrected_target(self.nominal, self.model, base_from_flange, q_seed_rad)
 
     def as_dict(self) -> dict[str, Any]:
         n = self.nominal.n_joints
@@ -318,6 +317,17 @@ class Identification:
             "uncertainty_nominal_frame": self.uncertainty(nominal_frame=True).as_dict(),
             "covariance_base_tcp": self.covariance_model_frame[:9, :9].tolist(),
             "covariance_base_tcp_nominal_frame": self.covariance[:9, :9].tolist(),
+            # the whole model-frame covariance (rows: rotation, translation, TCP, then
+            # parameter_order[9:]) and every entry's prior σ: what robcal compensate propagates
+            "parameter_order": ["rot_x_rad", "rot_y_rad", "rot_z_rad", "t_x_mm", "t_y_mm", "t_z_mm",
+                                "tcp_x_mm", "tcp_y_mm", "tcp_z_mm", *ident],
+            "covariance_model_frame": self.covariance_model_frame.tolist(),
+            "prior_sigma": self.prior_sigma.tolist(),
+            "covariance_fit_model_frame": self.covariance_fit.tolist(),
+            "sensitivity_poorly_observed": {  # d estimate (parameter_order) / d that fixed entry
+                nm: self.sensitivity_fixed[:, j].tolist()
+                for j, nm in enumerate(nm for nm in self.names if nm in self.fixed)
+                if self.fixed[nm] == "poorly observed"},
             "identified": {nm: {"value": float(v), "sigma": float(s)}
                            for nm, v, s in zip(ident, self.errors[self.observability.identified], sig[9:],
                                                strict=True)},
@@ -336,6 +346,15 @@ class Identification:
             "points_used": int(self.used.sum()), "points_flagged": int(self.outliers.flagged.sum()),
             "iterations": self.iterations, "converged": self.converged,
         }
+
+
+def corrected_target(nominal: Kinematics, model: Kinematics, base_from_flange: Pose,
+                     q_seed_rad: ArrayLike | None = None) -> Pose:
+    """The nominal-model flange pose to command so that an arm moving as ``model`` reaches
+    ``base_from_flange``: the joints ``model`` needs there (the solution nearest ``q_seed_rad``),
+    through the nominal forward kinematics a controller on its nominal model uses."""
+    q = model.ik(base_from_flange, q_seed_rad)
+    return nominal.fk(q)
 
 
 class _Chain:
@@ -745,6 +764,7 @@ __all__ = [
     "Observability",
     "Reexpressed",
     "analyse",
+    "corrected_target",
     "design_jacobian",
     "fk_batch",
     "identify",

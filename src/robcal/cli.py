@@ -17,7 +17,7 @@ from robcal import __version__
 from robcal.errors import RobcalError
 
 # Modules under robcal.commands that provide ``register(sub, mock_sub)``, in the order of the help.
-COMMAND_MODULES = ("solve", "tracker", "robot", "run", "export", "history", "mock_tracker",
+COMMAND_MODULES = ("solve", "tracker", "robot", "run", "export", "compensate", "history", "mock_tracker",
                    "mock_robot", "mock_modbus", "mock_serve", "mock_ur")
 
 
