@@ -32,6 +32,36 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
+class CorrectionRange:
+    """How far a controller that moves the arm by streamed corrections lets them take it from
+    where its session started (KUKA RSI: the pose at RSI start, which POSCORR / POSCORRMON refer
+    to): ``max_translation_mm`` the norm of the translation, ``max_axis_mm`` each axis's,
+    ``max_rotation_rad`` the rotation angle. A target beyond it would stop the controller part
+    way (POSCORRMON) or be refused at its move: the pre-flight refuses it before any motion."""
+
+    max_translation_mm: float
+    max_axis_mm: float
+    max_rotation_rad: float
+    source: str = ""  # the options it comes from, for the refusal's text
+
+    def excess(self, start: Pose, target: Pose) -> str:
+        """"" when ``target`` (``base_from_flange``) is within range of ``start``, else both
+        numbers: the correction it needs and the range."""
+        d = target.translation_mm - start.translation_mm
+        norm, axis = float(np.linalg.norm(d)), float(np.abs(d).max())
+        ang = rotation_angle_rad(target.rotation @ start.rotation.T)
+        tol = 1e-9
+        if norm <= self.max_translation_mm + tol and axis <= self.max_axis_mm + tol \
+                and ang <= self.max_rotation_rad + 1e-12:
+            return ""
+        return (f"needs a correction of {norm:.1f} mm (largest axis {axis:.1f} mm) and "
+                f"{math.degrees(ang):.2f}° from the session's start pose, beyond the controller's "
+                f"correction range of {self.max_translation_mm:g} mm (each axis {self.max_axis_mm:g} mm) "
+                f"and {math.degrees(self.max_rotation_rad):g}°"
+                + (f" ({self.source})" if self.source else ""))
+
+
+@dataclass(frozen=True)
 class Capabilities:
     """What a back-end can do and how fine its numbers are.
 
@@ -46,6 +76,9 @@ class Capabilities:
     pose ("" when the controller reports its own pose). ``joint_space_paths``: a Cartesian move is
     inverse kinematics plus a joint move, so the path between the end points is not a straight
     line (the driver checks points along it against the safety envelope).
+    ``correction_range``: for a controller moved by streamed corrections (RSI), how far they may
+    take the arm from the session's start pose (:class:`CorrectionRange`); None: no such range
+    (the safety box and the joint limits bound the targets).
     ``standstill_noise_mm`` / ``standstill_noise_rad``: the largest change of the reported pose
     (position mm, rotation angle rad) between two readings of the arm at rest (an encoder
     flickering one count, the controller's rounding); None: one quantum on each of the three
@@ -70,6 +103,7 @@ class Capabilities:
     joint_space_paths: bool = False
     standstill_noise_mm: float | None = None
     standstill_noise_rad: float | None = None
+    correction_range: CorrectionRange | None = None
 
     def noise_mm(self) -> float:
         """The declared standstill noise of the position (mm), √3 quanta when not declared."""

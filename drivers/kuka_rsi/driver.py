@@ -87,6 +87,7 @@ from robcal.drivers.kuka_rsi.stats import LAT_RING, RsiStats, latency_percentile
 from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
+    CorrectionRange,
     JointSample,
     PoseSample,
     Robot,
@@ -145,6 +146,14 @@ class KukaRsiRobot(Robot):
             pose_resolution_mm=1e-4, angle_resolution_rad=math.radians(1e-4),
             joint_resolution_rad=math.radians(1e-4),
             measured_pose=True, measured_joints=True, n_joints=6, max_state_rate_hz=250.0,
+            correction_range=CorrectionRange(
+                max_translation_mm=min(o.corr_mon_mm or math.inf, math.sqrt(3.0) * o.corr_limit_mm),
+                max_axis_mm=o.corr_limit_mm,
+                max_rotation_rad=math.radians(min(o.corr_mon_deg or o.corr_limit_deg, o.corr_limit_deg)),
+                source="kuka-rsi corr_limit_mm/corr_limit_deg (POSCORR)"
+                       + (", corr_mon_mm/corr_mon_deg (POSCORRMON)" if o.corr_mon_mm or o.corr_mon_deg
+                          else ""))
+            if cart else None,
         )
         self._elements = (("Stop",) if o.stop_element else ()) + (("RKorr",) if cart else ("AKorr",))
         self._sock: socket.socket | None = None
@@ -552,6 +561,9 @@ class KukaRsiRobot(Robot):
         o = self.options
         s1 = planner.cartesian_state(self.start_pose, target)
         planner.check_cart_limits(s1, o.corr_limit_mm, o.corr_limit_deg)
+        rng = self.capabilities.correction_range
+        if rng is not None and (why := rng.excess(self.start_pose, target)):
+            raise SafetyError(f"kuka-rsi: the target {why}")  # POSCORRMON would stop RSI on the way
         states = planner.linear_states(self.start_pose, self._hold_state.copy(), target,
                                        self.linear_limits(speed_mm_s, accel_mm_s2), self._cycle_s())
         for st in states[:: max(1, states.shape[0] // 50)]:

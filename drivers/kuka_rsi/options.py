@@ -24,8 +24,12 @@ class KukaRsiOptions:
     ``cycle_ms`` (None: from the IPOC step: 4/12 on KR C4, a step of 1 = RSI 2.x at 12 ms).
     Limits: ``corr_limit_mm`` per axis and ``corr_limit_deg`` (rotation angle) of ``RKorr``,
     ``axis_corr_limit_deg`` per axis of ``AKorr``, all relative to the pose at RSI start; they
-    must not exceed the RSI context's POSCORR/AXISCORR limits. Motion: accelerations and jerks
-    (the speed comes with each move), angular speed of Cartesian moves. Arrival: a move returns
+    must not exceed the RSI context's POSCORR/AXISCORR limits. ``corr_mon_mm`` / ``corr_mon_deg``:
+    the context's POSCORRMON MaxTrans (the norm of the translation, mm) and MaxRotAngle (deg),
+    beyond which the controller stops RSI (None: not known, only the per-axis limits bound the
+    correction); with the limits they are the driver's ``Capabilities.correction_range``, which
+    the pre-flight checks every target against. Motion: accelerations and jerks (the speed comes
+    with each move), angular speed of Cartesian moves. Arrival: a move returns
     when the profile has been sent and ``RIst``/``AIPos`` are within ``arrive_tol_*`` of the
     target. Timing: ``connect_timeout_s`` for the first frame, ``receive_timeout_s`` of silence
     that means RSI stopped; ``max_late_cycles``: fault when the controller's late count grows by
@@ -51,6 +55,8 @@ class KukaRsiOptions:
     corr_limit_mm: float = positive(500.0)
     corr_limit_deg: float = positive(30.0)
     axis_corr_limit_deg: float = positive(90.0)
+    corr_mon_mm: float | None = positive(None)
+    corr_mon_deg: float | None = positive(None)
     accel_mm_s2: float = positive(500.0)
     jerk_mm_s3: float = positive(5000.0)
     angular_speed_deg_s: float = positive(20.0)

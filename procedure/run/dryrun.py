@@ -275,6 +275,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
     report = finish_run(cfg, outcome, extra=dry_run_comparison(truth, wall_time_s=elapsed))
+    if cfg.procedure.kinematics is not None and cfg.procedure.verify_generate is not None:
+        run_closed_loop(cfg, out_dir, quiet=quiet)
     res = json.loads((Path(out_dir) / "result.json").read_text())
     holder = res["dry_run"]
     design = res.get("design")
@@ -298,6 +300,23 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
             f"{m['tcp_error_mm'] * 1000:.1f} µm; truth inside its 95 % region: "
             f"{'yes' if m['truth_inside_95'] else 'NO'} (d² {m['mahalanobis_d2']:.1f}, limit "
             f"{m['region_d2_95']:.1f})")
+    if res.get("closed_loop"):
+        lines.append(res["closed_loop"]["summary"])
     if design:
         lines.append(f"design: {design['summary']}")
     return report, lines
+
+
+def run_closed_loop(cfg: RunConfig, out_dir: str | Path, *, quiet: bool = False) -> dict[str, Any]:
+    """The identified model put to use on the simulated cell (:mod:`robcal.procedure.run.closedloop`):
+    fresh mocks of the same cell (a KUKA RSI controller runs one RSI session), the arm at home."""
+    from robcal.procedure.run.closedloop import closed_loop
+    from robcal.procedure.run.session import run_plan
+
+    started = time.time()
+    try:
+        with mocked(cfg, out_dir) as live:
+            return closed_loop(cfg, out_dir, lambda plan_of, where: run_plan(
+                cfg, plan_of, where, devices_config=live, quiet=quiet))
+    except RobcalError as exc:
+        raise explain_mock_stop(out_dir, exc, started) from exc.__cause__

@@ -9,8 +9,9 @@ is checked without any other edit; no second list of the plan's moves exists.
 Refused (raises :class:`~robcal.errors.SafetyError` or :class:`~robcal.errors.ConfigError`):
 a target outside the safety box, a step longer than ``max_step_mm``, a target the nominal
 kinematic model cannot reach (when ``[robot].model`` names one), fewer than 3 TCP poses or a
-TCP orientation set that does not determine the TCP. Warned (journaled and reported): a poorly
-conditioned TCP set, axis moves short for the tracker's noise.
+TCP orientation set that does not determine the TCP; once the robot is connected and before it
+moves, a target beyond its correction range (:func:`check_correction_range`). Warned (journaled
+and reported): a poorly conditioned TCP set, axis moves short for the tracker's noise.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from robcal.drivers.path_limits import PathLimiter
+from robcal.drivers.robot import CorrectionRange
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
 from robcal.procedure.design.reach import kinematics_of
@@ -165,6 +167,21 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                     f"uncertainty of about {dir_sigma * 1e6:.0f} µrad for the "
                                     f"tracker noise ({sigma * 1000:.0f} µm); longer moves help"))
     return findings
+
+
+def check_correction_range(plan: Plan, correction_range: CorrectionRange, start: Pose) -> int:
+    """Refuse a plan with a target beyond the robot's correction range
+    (:attr:`~robcal.drivers.robot.Capabilities.correction_range`, e.g. KUKA RSI's POSCORR and
+    POSCORRMON) from ``start``, the pose its session started at (read once connected, before
+    anything moves): a SafetyError naming the target with the correction it needs and the range,
+    instead of a controller that stops the arm part way. The straight line between two targets
+    within range stays within it (the range is convex). Returns the number of moves checked."""
+    run = simulate(plan)
+    for m in run.moves:
+        why = correction_range.excess(start, m.target)
+        if why:
+            raise SafetyError(f"pre-flight: [procedure] target {m.label} {why}; nothing moved")
+    return len(run.moves)
 
 
 def path_limiter(cfg: RunConfig) -> PathLimiter | None:

@@ -22,7 +22,7 @@ from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.run.preflight import path_limiter, preflight
+from robcal.procedure.run.preflight import check_correction_range, path_limiter, preflight
 from robcal.procedure.run.runner import Progress, Runner, Subscriber, log_records
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
@@ -75,6 +75,19 @@ def check_settle_tolerances(cfg: RunConfig, robot: Robot) -> None:
                         unit="deg")
     except ConfigError as exc:
         raise ConfigError(f"{cfg.path}: {exc}") from exc
+
+
+def refuse_beyond_range(cfg: RunConfig, plan: Plan, robot: Robot) -> None:
+    """A robot moved by streamed corrections (``Capabilities.correction_range``): every target of
+    ``plan`` within that range of where the session starts, read once connected and before any
+    move, or refused (the devices stop when the caller's ``with`` block ends)."""
+    rng = robot.capabilities.correction_range
+    if rng is None:
+        return
+    try:
+        check_correction_range(plan, rng, robot.read_pose().base_from_flange)
+    except SafetyError as exc:
+        raise SafetyError(f"{cfg.path}: {exc}") from exc
 
 
 def identify(tracker: Tracker, robot: Robot) -> dict[str, Any]:
@@ -180,6 +193,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         robot.path_limit = path_limiter(cfg)  # joint speed along every straight-line move
     with tracker, robot:
         devices = identify(tracker, robot)
+        refuse_beyond_range(cfg, plan(), robot)
         state = None
         if resume:
             state = read_journal(jpath)
@@ -203,3 +217,32 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
             points = runner.run(plan())
     return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets,
                       designs=designs)
+
+
+def run_plan(cfg: RunConfig, plan_of: Callable[[], Plan], out_dir: str | Path, *,
+             devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None,
+             quiet: bool = False, n_points: int = 0) -> list[MeasuredPoint]:
+    """Run one more plan (``plan_of()`` makes it afresh) on the configured devices, journaled into
+    ``out_dir/journal.jsonl``: for a plan made after a run (the dry-run's closed loop), already
+    checked by the caller's pre-flight; the correction range is checked here once connected."""
+    out = Path(out_dir)
+    jpath = out / JOURNAL
+    if jpath.exists():
+        raise ConfigError(f"{out}: already holds a journal; choose another folder")
+    more: dict[str, Any] = {}
+    if devices_config is not None:
+        cfg, more = devices_config()
+    tracker, robot = build_devices(cfg)
+    robot.path_limit = path_limiter(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    with tracker, robot:
+        devices = identify(tracker, robot)
+        refuse_beyond_range(cfg, plan_of(), robot)
+        with Journal(jpath) as journal:
+            rec = start_record("start", str(Path(cfg.path).resolve()), cfg.sha256, devices)
+            if more:
+                rec["provenance"] = more
+            journal.append(rec)
+            runner = Runner(cfg, tracker, robot, journal, progress=Progress(n_points, quiet=quiet),
+                            subscribers=(log_records,), resume_hint="(not resumable: run it again)")
+            return runner.run(plan_of())
