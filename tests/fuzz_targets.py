@@ -276,6 +276,17 @@ def export_names(data: bytes) -> object:
     return files
 
 
+def _target_file(suffix: str):  # type: ignore[no-untyped-def]
+    def run(data: bytes) -> object:
+        """``robcal compensate``'s target file reader, then its writer with every pose unchanged."""
+        from robcal.procedure.outputs.targetfiles import read_targets, render
+
+        tf = read_targets(_file("targets" + suffix, data))
+        return render(tf, [t.pose for t in tf.targets], ["provenance"])
+
+    return run
+
+
 # ---- seeds ---------------------------------------------------------------------------------
 
 def _read(*paths: Path) -> list[bytes]:
@@ -341,6 +352,9 @@ def targets() -> list[Target]:
         Target("csv_measurements", csv_measurements,
                _read(ROOT / "configs" / "examples" / "example_measurements.csv")),
         Target("csv_history", csv_history, [_DRIFT_LOG]),
+        *(Target(f"compensate_targets{suffix.replace('.', '_')}", _target_file(suffix),
+                 _read(ROOT / "configs" / "examples" / f"compensate_targets{suffix}"))
+          for suffix in (".csv", ".dat", ".script")),
     ]
 
 
