@@ -135,7 +135,8 @@ def test_csv_and_urscript_round_trip(run_dir: Path, tmp_path: Path, capsys) -> N
     script.write_text("def prog():\n" + "".join(
         f"  wp{i} = p[{p.translation_mm[0] / 1000}, {p.translation_mm[1] / 1000}, "
         f"{p.translation_mm[2] / 1000}, {', '.join(str(v) for v in p.rotvec())}]  # taught\n"
-        for i, p in enumerate(Pose.from_kuka(*t) for t in TARGETS_KUKA)) + "  movel(wp0, a=1.2, v=0.25)\nend\n")
+        for i, p in enumerate(Pose.from_kuka(*t) for t in TARGETS_KUKA))
+        + "  movel(wp0, a=1.2, v=0.25)\nend\n")
     for src, out, tol in ((csv, tmp_path / "c.csv", 1e-3), (script, tmp_path / "c.script", 1e-3)):
         r = _cli(capsys, run_dir, src, out)
         assert r.returncode == 0, r.stderr
@@ -165,7 +166,8 @@ def test_a_run_without_an_identified_model_is_refused(tmp_path: Path, capsys) ->
     ("a.csv", "name,x_mm,y_mm,z_mm\n", "a.csv:1: header"),
     ("a.csv", "name,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\np,1,2,3,4,5\n", "a.csv:2: 6 fields, expected 7"),
     ("a.csv", "name,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\np,1,2,x3,4,5,6\n", "a.csv:2: column 'z_mm'"),
-    ("a.csv", "name,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\np,1,2,3,4,5,6\np,1,2,3,4,5,6\n", "already used on line 2"),
+    ("a.csv", "name,x_mm,y_mm,z_mm,a_deg,b_deg,c_deg\np,1,2,3,4,5,6\np,1,2,3,4,5,6\n",
+     "already used on line 2"),
     ("a.dat", "DEFDAT a\nDECL E6POS P1={X 1,Y 2,Z 3,A 4,B 5}\nENDDAT\n", "a.dat:2: P1: missing C"),
     ("a.dat", "DECL E6POS P1={X 1,Y 2,Z 3,A 4,B 5,C 6,Q 1}\n", "a.dat:1: P1: field 'Q'"),
     ("a.dat", "DECL FRAME F={X 1,Y 2,Z 3,A 4,B 5,C 6,S 2}\n", "field 'S': not a FRAME component"),

@@ -365,3 +365,22 @@ def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: 
     assert cmp["model_frame"]["truth_inside_95"] and cmp["nominal_frame"]["truth_inside_95"]
     assert "identified kinematics vs truth" in r.stdout
     assert "Kinematic identification" in (out / "report.html").read_text(encoding="utf-8")
+    # the identified model put to use, closed-loop: 20 fresh targets commanded as they are and
+    # compensated (robcal compensate's inverse), each measured and journaled; the compensated
+    # RMSE within 1.5× of the tracker noise's expected RMSE at those points (measured 0.030 mm
+    # against 0.024 mm; 0.129 mm as they are)
+    cl = res["closed_loop"]
+    assert cl["targets"] == 20 and cl["summary"] in r.stdout
+    assert cl["compensated"]["rmse_mm"] <= 1.5 * cl["tracker_noise_rmse_mm"]
+    assert cl["as_is"]["rmse_mm"] > 2.5 * cl["compensated"]["rmse_mm"]
+    assert cl["tracker_noise_rmse_mm"] < cl["noise_floor_rmse_mm"]
+    done = [json.loads(line) for line in (out / "closed_loop" / "journal.jsonl").read_text().splitlines()]
+    phases = [d["response"]["phase"] for d in done if d["type"] == "done"
+              and isinstance(d.get("response"), dict) and "phase" in d["response"]]
+    assert phases.count("as_is") == phases.count("compensated") == 20
+    # robcal compensate on this run: a .dat in, a .dat out
+    dat = tmp_path / "out.dat"
+    src = ROOT / "configs" / "examples" / "compensate_targets.dat"
+    c = robcal("compensate", str(out), "--targets", str(src), "--out", str(dat))
+    assert c.returncode == 0, c.stderr
+    assert "3 targets compensated" in c.stdout and dat.read_text().count("DECL E6POS") == 2

@@ -51,3 +51,31 @@ def test_an_axis_move_too_short_for_the_initial_rotation_is_refused(tmp_path: Pa
 
     _refused(tmp_path, edit, ConfigError,
              r"axis_distance_mm = 20 mm is too short for the initial rotation \(at least 50 mm\)")
+
+
+def test_a_target_beyond_the_robots_correction_range_is_refused_once_connected(tmp_path: Path) -> None:
+    """A robot moved by streamed corrections (KUKA RSI's POSCORR/POSCORRMON) declares its range
+    (Capabilities.correction_range): a plan with a target beyond it from the pose the session
+    starts at is refused once connected, before the first move, naming the target and both
+    numbers (the correction it needs and the range), never stopped part way by the controller."""
+    import dataclasses
+    import math
+
+    from robcal.drivers.robot import CorrectionRange
+
+    cfg = load_config(DATA / "minimal.toml")
+    robot = FakeRobot(cfg.safety)
+    robot.capabilities = dataclasses.replace(robot.capabilities, correction_range=CorrectionRange(
+        max_translation_mm=150.0, max_axis_mm=150.0, max_rotation_rad=math.radians(85.0), source="test"))
+    tracker = FakeTracker(robot)
+    with pytest.raises(SafetyError, match=r"pre-flight: \[procedure\] target .* needs a correction of "
+                       r"[0-9.]+ mm .* beyond the controller's correction range of 150 mm .*nothing moved"):
+        session.execute(cfg, tmp_path / "run", tracker=tracker, robot=robot, quiet=True)
+    assert robot.moves == 0 and tracker.searches == 0
+    assert not (tmp_path / "run" / "journal.jsonl").exists()
+    # the same plan within a range wide enough runs
+    robot2 = FakeRobot(cfg.safety)
+    robot2.capabilities = dataclasses.replace(robot2.capabilities, correction_range=CorrectionRange(
+        max_translation_mm=5000.0, max_axis_mm=5000.0, max_rotation_rad=math.pi, source="test"))
+    out = session.execute(cfg, tmp_path / "run2", tracker=FakeTracker(robot2), robot=robot2, quiet=True)
+    assert robot2.moves > 0 and out.points
