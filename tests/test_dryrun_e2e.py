@@ -378,6 +378,7 @@ def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: 
     phases = [d["response"]["phase"] for d in done if d["type"] == "done"
               and isinstance(d.get("response"), dict) and "phase" in d["response"]]
     assert phases.count("as_is") == phases.count("compensated") == 20
+    assert "(closed loop)" in (out / "report.html").read_text(encoding="utf-8")
     # robcal compensate on this run: a .dat in, a .dat out
     dat = tmp_path / "out.dat"
     src = ROOT / "configs" / "examples" / "compensate_targets.dat"

@@ -268,7 +268,22 @@ def _kinematics_html(result: dict[str, Any], plots: str) -> str:
     fixed = ", ".join(f"{n} ({why})" for n, why in (k.get("fixed") or {}).items())
     return (f"<h2>Kinematic identification</h2><p>{html.escape(str(k.get('summary', '')))}</p>"
             + _table(rows, ["axis", "zero offset (deg)", "1σ (deg)"])
-            + f'<p class="small">fixed to nominal: {html.escape(fixed)}</p>' + plots)
+            + f'<p class="small">fixed to nominal: {html.escape(fixed)}</p>' + plots
+            + _closed_loop_html(result))
+
+
+def _closed_loop_html(result: dict[str, Any]) -> str:
+    """The dry-run's closed loop: fresh targets as they are and compensated (docs/solver.md)."""
+    cl = result.get("closed_loop")
+    if not cl:
+        return ""
+    rows = [["as they are (base + TCP calibration)", _fmt(cl["as_is"]["rmse_mm"], 4), _fmt(cl["as_is"]["max_mm"], 4)],
+            ["compensated (identified model)", _fmt(cl["compensated"]["rmse_mm"], 4),
+             _fmt(cl["compensated"]["max_mm"], 4)],
+            ["noise floor: tracker", _fmt(cl["tracker_noise_rmse_mm"], 4), ""],
+            ["noise floor: tracker + repeatability", _fmt(cl["noise_floor_rmse_mm"], 4), ""]]
+    return (f"<h3>The identified model put to use (closed loop)</h3><p>{html.escape(str(cl['summary']))}</p>"
+            + _table(rows, ["commanded", "RMSE (mm)", "max (mm)"]))
 
 
 def _chi2_html(result: dict[str, Any]) -> str:

@@ -34,6 +34,7 @@ from robcal.procedure.design.generate import Target, generate_positions
 from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.outputs.compensate import compensate_poses, load_model
 from robcal.procedure.outputs.formats import write_json
+from robcal.procedure.outputs.report import write_report
 from robcal.procedure.outputs.result import noise_model, tracker_noise
 from robcal.procedure.run.plans import Plan, measure_at
 from robcal.procedure.run.preflight import preflight
@@ -138,6 +139,7 @@ def closed_loop(cfg: RunConfig, run_dir: str | Path, session: Session, *, count:
     section["summary"] = summary_line(section)
     res["closed_loop"] = section
     write_json(res, run / "result.json")
+    write_report(res, run)
     return section
 
 
