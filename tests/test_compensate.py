@@ -105,6 +105,9 @@ def test_kuka_dat_in_dat_out_names_comments_status_turn_kept(run_dir: Path, tmp_
     r = _cli(capsys, run_dir, src, out)
     assert r.returncode == 0, r.stderr
     assert "3 targets compensated" in r.stdout and "not compensated: line 7" in r.stdout
+    # T 35 says A1 < 0, true for XP1 and XP3 (y > 0 on a KUKA) but not for XP2 (y = -150): a
+    # warning names it (the compensation is for the configuration the arm takes there)
+    assert "XP2: T 35 given" in r.stderr and "XP1" not in r.stderr and "XP3" not in r.stderr
     text = out.read_text().splitlines()
     assert text[:2] == ["&ACCESS RVP", "DEFDAT pick"] and text[-1] == "ENDDAT"
     assert text[2].startswith("; robcal compensate") and any("sha256" in t for t in text[2:6])

@@ -205,7 +205,13 @@ def compensate_file(run_dir: str | Path, targets_path: str | Path, out_path: str
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(render(tf, comp.commands, header), encoding="utf-8")
-    rows = []
+    rows, warnings = [], []
+    for t, q in zip(tf.targets, comp.joints_rad, strict=True):
+        turn = sum(1 << i for i, v in enumerate(q) if v < 0.0)
+        if t.turn is not None and turn != t.turn:
+            warnings.append(f"{tf.path}:{t.line}: {t.name}: T {t.turn} given, but the arm's joints nearest "
+                            f"home at the target are T {turn}: compensated for that configuration, which "
+                            f"the controller takes only with T {turn}")
     for t, cmd, s in zip(tf.targets, comp.commands, comp.sigma_mm, strict=True):
         d = cmd.translation_mm - t.pose.translation_mm
         ang = rotation_angle_rad(cmd.rotation @ t.pose.rotation.T)
@@ -218,7 +224,7 @@ def compensate_file(run_dir: str | Path, targets_path: str | Path, out_path: str
             "accuracy_basis": "the identification's fit covariance and the poorly observed entries' prior "
             "through the point's sensitivity at the target (tracker frame) + repeatability "
             f"{model.repeatability_mm:g} mm per axis",
-            "targets": rows, "not_compensated": tf.passed_through}
+            "targets": rows, "not_compensated": tf.passed_through, "warnings": warnings}
     from robcal.procedure.outputs.formats import write_json
 
     write_json(side, out.with_name(out.name + ".json"))

@@ -55,6 +55,7 @@ class FileTarget:
     pose: Pose
     span: tuple[int, int]  # the characters of the line to replace
     kind: str = ""  # KUKA: E6POS/POS/FRAME
+    turn: int | None = None  # KUKA T (bit i set: axis i + 1 below 0°), when given
 
 
 @dataclass
@@ -196,7 +197,8 @@ def _parse_dat(tf: TargetFile) -> None:
             raise InputFileError(f"{where}: {m['name']}: missing {', '.join(missing)} (a target needs "
                                  "X, Y, Z, A, B, C)")
         pose = Pose.from_kuka(*(values[k] for k in "XYZABC"))
-        tf.targets.append(FileTarget(m["name"], i, pose, (m.start("body"), m.end("body")), kind))
+        turn = int(values["T"]) if "T" in values else None
+        tf.targets.append(FileTarget(m["name"], i, pose, (m.start("body"), m.end("body")), kind, turn))
 
 
 def _parse_ur(tf: TargetFile) -> None:

@@ -5,6 +5,7 @@ docs/solver.md "Using the identified model")."""
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 
@@ -43,6 +44,8 @@ def _compensate(args: argparse.Namespace) -> int:
           f"changes up to {worst['change_norm_mm']:.3f} mm / "
           f"{max(r['change_deg'] for r in rows) * 3600:.1f} arcsec ({worst['name']}); predicted accuracy "
           f"{min(sig):.3f}–{max(sig):.3f} mm (RMS, 3-D)")
+    for w in side["warnings"]:
+        print(f"robcal: warning: {w}", file=sys.stderr)
     for nc in side["not_compensated"]:
         print(f"not compensated: {nc}")
     print(args.out)
