@@ -17,8 +17,8 @@ from robcal import __version__
 from robcal.errors import RobcalError
 
 # Modules under robcal.commands that provide ``register(sub, mock_sub)``, in the order of the help.
-COMMAND_MODULES = ("solve", "tracker", "robot", "run", "export", "compensate", "history", "mock_tracker",
-                   "mock_robot", "mock_modbus", "mock_serve", "mock_ur")
+COMMAND_MODULES = ("init", "solve", "tracker", "robot", "run", "export", "compensate", "history",
+                   "mock_tracker", "mock_robot", "mock_modbus", "mock_serve", "mock_ur")
 
 
 def build_parser() -> argparse.ArgumentParser:
