@@ -215,3 +215,18 @@ def test_a_target_beyond_the_correction_range_is_refused_with_both_numbers() -> 
     assert "t[1]" in msg and "707.1 mm" in msg and "650 mm" in msg and "nothing moved" in msg
     turned = Pose.from_kuka(1066.8, 0.0, 1241.0, 180.0, 60.0 + 86.0, 180.0)
     assert "86.00°" in rng.excess(start, turned) and "85°" in rng.excess(start, turned)
+
+
+def test_the_noise_floor_is_the_expected_rmse_of_the_stated_noise() -> None:
+    """result.json closed_loop's floors: an isotropic σ per axis gives an expected 3-D RMSE of
+    √3 σ; the repeatability adds in quadrature on each axis."""
+    from robcal.procedure.run.closedloop import noise_floor
+    from robcal.procedure.setup.config import load_config, parse_config
+
+    raw = load_config(Path(__file__).parent / "procedure_data" / "minimal.toml").raw
+    raw["solver"]["noise"] = {"sigma_mm": 0.02, "repeatability_sigma_mm": 0.015}
+    cfg = parse_config(raw, file="edited.toml")
+    pts = np.array([[3000.0, 0.0, 0.0], [0.0, 4000.0, 500.0]])
+    f = noise_floor(cfg, pts, 0.0)
+    assert f["tracker_noise_rmse_mm"] == pytest.approx(math.sqrt(3) * 0.02, rel=1e-9)
+    assert f["noise_floor_rmse_mm"] == pytest.approx(math.sqrt(3) * math.hypot(0.02, 0.015), rel=1e-9)
