@@ -183,8 +183,29 @@ def _report(args: argparse.Namespace) -> int:
     state = read_journal(run_dir / "journal.jsonl")
     outcome = RunOutcome(out_dir=run_dir, points=points_from_journal(run_dir / "journal.jsonl"),
                          devices=state.start.get("devices", {}), findings=[])
-    print(f"report: {finish_run(cfg, outcome, extra=_kept_dry_run(cfg, state, run_dir))}")
+    extra = _kept_closed_loop(_kept_dry_run(cfg, state, run_dir), run_dir)
+    print(f"report: {finish_run(cfg, outcome, extra=extra)}")
     return 0
+
+
+def _kept_closed_loop(dry: Any, run_dir: Path) -> Any:
+    """A re-solved dry-run keeps its closed loop (result.json ``closed_loop``: measured on the
+    devices with the commands of the original solve's model, which a re-solve of the journal
+    cannot repeat), marked so."""
+    old: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError):
+        doc = json.loads((run_dir / "result.json").read_text(encoding="utf-8"))
+        old = (doc.get("closed_loop") or {}) if isinstance(doc, dict) else {}
+    if not old:
+        return dry
+    kept = {"closed_loop": {**old, "note": "measured with the commands of the original solve's identified "
+                            "model (robcal report does not repeat the closed loop)"}}
+
+    def extra(cal: Any, res: dict[str, Any]) -> dict[str, Any]:
+        out = dry(cal, res) if callable(dry) else dict(dry or {})
+        return {**out, **kept}
+
+    return extra
 
 
 def _kept_dry_run(cfg: Any, state: Any, run_dir: Path) -> Any:
