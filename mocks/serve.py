@@ -31,27 +31,25 @@ from __future__ import annotations
 
 import importlib
 import socket
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from robcal import net
 from robcal.errors import ConfigError
-from robcal.mocks.cell import Cell
-from robcal.tomlcheck import unknown_key_error
+from robcal.mocks.cell.world import Cell
 
 #: driver name -> "module:factory" of the mock that plays it (the factory signature above)
 MOCK_TRACKERS: dict[str, str] = {
-    "geocom": "robcal.mocks.geocom_server:start_mock",
-    "t2sa": "robcal.mocks.t2sa_server:start_mock",
+    "geocom": "robcal.mocks.devices.geocom_server:start_mock",
+    "t2sa": "robcal.mocks.devices.t2sa_server:start_mock",
 }
 MOCK_ROBOTS: dict[str, str] = {
-    "cia402-can": "robcal.mocks.can.cia402_arm:start_mock",
-    "kuka-rsi": "robcal.mocks.kuka_rsi_controller:start_mock",
-    "modbus": "robcal.mocks.modbus_server:start_mock",
-    "piper-can": "robcal.mocks.can.piper_controller:start_mock",
-    "ur-rtde": "robcal.mocks.ur_controller:start_mock",
+    "cia402-can": "robcal.mocks.devices.can.cia402_arm:start_mock",
+    "kuka-rsi": "robcal.mocks.devices.kuka_rsi_controller:start_mock",
+    "modbus": "robcal.mocks.devices.modbus_server:start_mock",
+    "piper-can": "robcal.mocks.devices.can.piper_controller:start_mock",
+    "ur-rtde": "robcal.mocks.devices.ur_controller:start_mock",
 }
 
 
@@ -113,18 +111,6 @@ def mock_factory(kind: str, driver: str) -> MockFactory:
     module_name, _, fn = table[driver].partition(":")
     factory: MockFactory = getattr(importlib.import_module(module_name), fn)
     return factory
-
-
-def refuse_unknown_keys(factory: MockFactory, table: dict[str, Any], request: MockRequest) -> None:
-    """A factory whose module lists its table's keys (``MOCK_OPTIONS``) has an unknown key refused
-    here, the way every config table is (:func:`robcal.tomlcheck.unknown_key_error`: the file,
-    the key's line, the complete list)."""
-    known = getattr(sys.modules.get(getattr(factory, "__module__", ""), None), "MOCK_OPTIONS", None)
-    if known is None:
-        return
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise unknown_key_error(request.where, unknown[0], known, file=request.file)
 
 
 def free_udp_address(host: str = "127.0.0.1") -> str:
@@ -208,7 +194,6 @@ def start_all(mock: dict[str, Any], *, tracker_driver: str, robot_driver: str,
             request = MockRequest(driver=driver, where=f"[mock.{name}]", file=file,
                                   driver_options=dict(options or {}), loopback=loopback)
             table = devices.get(name, {})
-            refuse_unknown_keys(factory, table, request)
             try:
                 running = factory(cell, table, request)
             except OSError as exc:

@@ -17,8 +17,8 @@ from robcal.drivers.registry import open_robot
 from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import ConfigError, SafetyError
 from robcal.geometry import Pose
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
 
 _channels = itertools.count()
 CPR = [2.0**20] * 6
@@ -230,8 +230,11 @@ def test_bad_options_are_one_line_errors(extra: dict, message: str) -> None:
 
 
 @pytest.mark.parametrize("driver, line, message", [
-    ("cia402-can", "node_ids = [1, 2, 3]", r"^{file}: \[mock.cia402_can\]: node_ids must be a list of 6"),
-    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
+    ("cia402-can", "node_ids = [1, 2, 3]",
+     r"^{file}:\d+: \[mock.cia402_can\]\.node_ids: expected a list of 6 integers in \[1, 127\]"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 3]",
+     r"^{file}:\d+: \[mock.cia402_can\]\.sign: expected a list of 6 integers in \[-1, 1\]"),
+    ("cia402-can", "sign = [1, 1, 1, 1, 1, 0]", r"^{file}: \[mock.cia402_can\]: sign must hold 1 or -1"),
     ("cia402-can", "flicker_counts = \"x\"",
      r"^{file}:\d+: \[mock.cia402_can\]\.flicker_counts: expected an integer"),
     ("piper-can", "feedback_ms = \"fast\"",

@@ -53,9 +53,9 @@ from robcal.errors import (
     RobotFaultError,
 )
 from robcal.geometry import Pose
-from robcal.mocks.can.cia402_arm import Cia402ArmMock, axes_from
-from robcal.mocks.can.piper_controller import PiperMock
-from robcal.mocks.cell import Cell
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.can.cia402_arm import Cia402ArmMock, axes_from
+from robcal.mocks.devices.can.piper_controller import PiperMock
 
 Run = Callable[[str, str], tuple[Any, BaseException, bool | None]]
 

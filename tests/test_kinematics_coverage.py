@@ -6,7 +6,7 @@ or mixed), or with errors the prior does not list (axis tilts, gear ratios), and
 noise 2× or 0.5× ``[solver.noise]``, its systematics 3× or the repeatability 2×. The
 procedure is the shipped kinematics dry-run's (paper procedure + 30 designed poses; the
 verification points are not measured: no fit uses them). The solve, the identification and the
-self-check are the production code; the cell is the mocks' model (mocks/cell.py), driven
+self-check are the production code; the cell is the mocks' model (mocks/cell/world.py), driven
 in-process (no sockets; the dry-run tests cover the devices).
 
 Each frame's 95 % region is tested against its own truth: the model frame against the drawn arm

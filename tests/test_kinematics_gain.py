@@ -7,7 +7,7 @@ test uses (so the arm's errors, the tracker's and the noise are drawn anew, from
 distributions the prior states). The measured gain is the dry-run's
 (``dry_run.kinematics.base_improvement``: the base + TCP fit's base error over the
 identification's, against the simulated truth), computed by the production comparison from the
-cell's truth; the cell is the mocks' model (mocks/cell.py), driven in-process (no sockets).
+cell's truth; the cell is the mocks' model (mocks/cell/world.py), driven in-process (no sockets).
 """
 
 from __future__ import annotations

@@ -17,10 +17,10 @@ import pytest
 from waiting import wait_until
 
 from robcal.drivers.registry import open_tracker
-from robcal.mocks._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
-from robcal.mocks.cell import Cell
-from robcal.mocks.geocom_server import GeoComServer
-from robcal.mocks.t2sa_server import T2saServer
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices._serving import MAX_CONNECTIONS, MAX_LINE_BYTES
+from robcal.mocks.devices.geocom_server import GeoComServer
+from robcal.mocks.devices.t2sa_server import T2saServer
 
 REFLECTOR = np.array([2100.0, -1300.0, 350.0])
 
@@ -114,7 +114,7 @@ def test_connections_beyond_the_limit_are_closed_not_served(cell: Cell) -> None:
 def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> None:
     from pyModbusTCP.client import ModbusClient
 
-    from robcal.mocks.modbus_server import ModbusRobotMock
+    from robcal.mocks.devices.modbus_server import ModbusRobotMock
 
     with ModbusRobotMock(cell, "robcal-mailbox") as mock:
         address = ("127.0.0.1", mock.port)
@@ -144,15 +144,8 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
     the mock answers a good client afterwards and no serving thread failed."""
     import struct
 
-    from robcal.mocks.ur_controller.controller import (
-        T_DATA,
-        T_IN,
-        T_OUT,
-        T_START,
-        V_REQ,
-        UrController,
-        UrControllerConfig,
-    )
+    from robcal.mocks.devices.ur_controller import UrController, UrControllerConfig
+    from robcal.mocks.devices.ur_controller.rtde import T_DATA, T_IN, T_OUT, T_START, V_REQ
 
     def pkt(ptype: int, body: bytes) -> bytes:
         return struct.pack(">HB", len(body) + 3, ptype) + body
@@ -174,7 +167,8 @@ def test_ur_mock_survives_garbage_rtde_packets(cell: Cell) -> None:
                     contextlib.suppress(OSError):
                 s.sendall(flood)  # the mock closes the connection part-way
         # every connection's serving thread has ended (a failure in one is recorded by then)
-        wait_until(lambda: not [t for t in threading.enumerate() if t.name.startswith("mock-ur-conn")],
+        wait_until(lambda: not [t for t in threading.enumerate()
+                                if t.name.startswith("mock-ur-") and t.name.endswith("-conn")],
                    "the mock done with the bad connections")
         with socket.create_connection(address, timeout=30) as s:
             s.sendall(pkt(V_REQ, struct.pack(">H", 2)))

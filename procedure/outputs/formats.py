@@ -28,6 +28,7 @@ from robcal.errors import InputFileError
 from robcal.geometry import Pose
 from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver.calibrate import PHASES
+from robcal.tomlcheck import read_text
 
 PAIR_COLUMNS = ("robot_x", "robot_y", "robot_z", "tracker_x", "tracker_y", "tracker_z")
 MEASUREMENT_COLUMNS = ("phase", "robot_x", "robot_y", "robot_z", "robot_qw", "robot_qx", "robot_qy",
@@ -255,13 +256,10 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     ``tracker_from_base`` a finite 4×4 rigid transform (orthonormal rotation, det +1, last row
     0 0 0 1), ``tcp_mm`` three finite numbers. Each failure names the file and the key."""
     p = Path(path)
+    text = read_text(p, "the calibration (a robcal result.json)", error=InputFileError)
+    raw = text.encode("utf-8")  # the file's bytes again (UTF-8 round-trips): its hash below
     try:
-        raw = p.read_bytes()
-        data = json.loads(raw.decode("utf-8"))
-    except OSError as exc:
-        raise InputFileError(f"{p}: cannot read the calibration: {exc.strerror or exc}") from exc
-    except UnicodeDecodeError:
-        raise InputFileError(f"{p}: not UTF-8 text: expected a robcal result.json") from None
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputFileError(f"{p}: line {exc.lineno}: not JSON ({exc.msg})") from None
     except RecursionError:

@@ -4,7 +4,7 @@ A :class:`Cell` holds a robot (nominal kinematics the controller believes in, a 
 tracker sees, repeatability noise), the true ``tracker_from_base`` and TCP, a reflector, obstacles
 and occlusion windows, a laser tracker model (polar noise from a data-sheet spec, held per-instance
 systematics, weather error, warm-up, lock states, outliers), a :class:`FaultInjector` and a scaled
-:class:`~robcal.mocks.clock.SimClock`. Mocks (GeoCOM/T2SA servers, the RSI controller, ...) run in
+:class:`~robcal.mocks.cell.clock.SimClock`. Mocks (GeoCOM/T2SA servers, the RSI controller, ...) run in
 their own threads and share one cell; every public method here is thread-safe.
 
 Units: mm, rad, simulated seconds. Poses are ``a_from_b`` (``p_a = R p_b + t``). The tracker frame
@@ -15,11 +15,11 @@ zenith angle, slope distance d, and ``x = d·sinV·sinHz, y = d·sinV·cosHz, z 
 Ground truth is read from :attr:`Cell.truth`, never through a device protocol. The model and
 the TOML ``[mock]`` table are described in docs/cell.md.
 
-The parts live in their own modules and are re-exported here (``from robcal.mocks.cell import
-Cell, SimReading, ...`` is the stable API of docs/architecture.md): :mod:`~robcal.mocks.weather`,
-:mod:`~robcal.mocks.faults`, :mod:`~robcal.mocks.sim_robot`, :mod:`~robcal.mocks.occlusion`,
-:mod:`~robcal.mocks.sim_tracker`, and the ``[mock]`` sub-table readers in
-:mod:`~robcal.mocks.cell_config`. This module builds the world from them, in a fixed order of
+The parts live in their own modules and are re-exported here (``from robcal.mocks.cell.world import
+Cell, SimReading, ...`` is the stable API of docs/architecture.md): :mod:`~robcal.mocks.cell.weather`,
+:mod:`~robcal.mocks.cell.faults`, :mod:`~robcal.mocks.cell.sim_robot`, :mod:`~robcal.mocks.cell.occlusion`,
+:mod:`~robcal.mocks.cell.sim_tracker`, and the ``[mock]`` sub-table readers in
+:mod:`~robcal.mocks.cell.config`. This module builds the world from them, in a fixed order of
 seeded draws.
 """
 
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import threading
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,20 +44,20 @@ from robcal.geometry import (
     xyz_to_polar,
 )
 from robcal.kinematics import Kinematics
-from robcal.mocks.cell_config import inject_fault, read_obstacle, read_pose, read_tracker_spec
-from robcal.mocks.clock import SimClock
-from robcal.mocks.faults import Fault, FaultInjector
-from robcal.mocks.kinematics import perturbed
-from robcal.mocks.monuments import read_monuments
-from robcal.mocks.sim_robot import SimRobot
-from robcal.mocks.sim_tracker import (
+from robcal.mocks.cell.clock import SimClock
+from robcal.mocks.cell.config import inject_fault, read_obstacle, read_pose, read_tracker_spec
+from robcal.mocks.cell.faults import Fault, FaultInjector
+from robcal.mocks.cell.kinematics import perturbed
+from robcal.mocks.cell.monuments import read_monuments
+from robcal.mocks.cell.sim_robot import SimRobot
+from robcal.mocks.cell.sim_tracker import (
     REFLECTOR_CONSTANTS_MM,
     SimReading,
     SimTracker,
     TrackerSystematics,
 )
-from robcal.mocks.weather import Weather, refractivity_ppm
-from robcal.tomlcheck import Reader
+from robcal.mocks.cell.weather import Weather, refractivity_ppm
+from robcal.tomlcheck import Reader, read_toml
 
 __all__ = [
     "REFLECTOR_CONSTANTS_MM",
@@ -190,7 +189,7 @@ class Cell:
         reflector = rt.choice("reflector", "RRR1.5", list(REFLECTOR_CONSTANTS_MM))
         static = rt.vector("static_reflector_mm", 3, None)
         rt.done()
-        # monuments: the nests in a cell frame, and the tracker perhaps set up anew (mocks/monuments.py)
+        # monuments: the nests in a cell frame, and the tracker perhaps set up anew (mocks/cell/monuments.py)
         self.monuments, t_fb = read_monuments(r.sub("monuments"), t_fb, self.seed)
         self._static_is_nest = False
 
@@ -224,12 +223,13 @@ class Cell:
             a.setflags(write=False)
         self.robot = SimRobot(nominal, true, home, rep, link_radius, np.random.default_rng(rep_ss),
                               self._lock)
-        self.tracker = SimTracker(self, spec, systematics, obstacles, np.random.default_rng(noise_ss))
+        self.tracker = SimTracker(self, spec, systematics, obstacles, np.random.default_rng(noise_ss),
+                                  self._lock)
         if static is not None:
             self._static_reflector = static
         for fr in fault_specs:
             inject_fault(fr, self.faults)
-        self.tracker._start()
+        self.tracker.start()
 
     # ---- constructors -----------------------------------------------------------------------
     @classmethod
@@ -242,13 +242,7 @@ class Cell:
     def from_file(cls, path: str | Path) -> Cell:
         """A cell from a TOML file with a ``[mock]`` table."""
         p = Path(path)
-        try:
-            with p.open("rb") as fh:
-                doc = tomllib.load(fh)
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read the cell file: {e.strerror or e}") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: not valid TOML: {e}") from e
+        doc, _ = read_toml(p, "the cell file")
         if "mock" not in doc:
             raise ConfigError(f"{p}: no [mock] table (the simulated cell is described there)")
         return cls(doc["mock"], where="[mock]", file=str(p))
@@ -276,9 +270,9 @@ class Cell:
     # ---- world ------------------------------------------------------------------------------
     def reflector_true_tracker_mm(self) -> FloatArray:
         """True reflector centre now, tracker frame (mm)."""
-        return self._reflector_pose()[0]
+        return self.reflector_pose()[0]
 
-    def _reflector_pose(self) -> tuple[FloatArray, FloatArray | None]:
+    def reflector_pose(self) -> tuple[FloatArray, FloatArray | None]:
         """(true reflector centre, tracker frame mm; rotation tracker_from_flange or None when the
         reflector is on a stand)."""
         with self._lock:
@@ -320,7 +314,7 @@ class Cell:
         with self._lock:
             self.monuments.bump(name, np.asarray(offset_mm, dtype=float))
 
-    def _facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float:
+    def facing_angle_rad(self, p_tracker_mm: FloatArray, r_tf: FloatArray) -> float:
         """Angle between the reflector's axis and the direction back to the tracker (rad)."""
         axis = r_tf @ self.truth.reflector_facing_flange
         back = -p_tracker_mm / max(float(np.linalg.norm(p_tracker_mm)), 1e-12)

@@ -5,7 +5,7 @@ path): the profile is data. It does **not** use the driver's loader or value cod
 TOML itself (leniently: the driver's loader is the strict one) and packs registers with
 ``struct``, so a codec bug is not shared by both sides. A new profile gets a mock for free.
 
-The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Cell`):
+The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.world.Cell`):
 
 - **reads** (FC1-4): the pymodbus simulator's ``action`` hook writes the live state into the
   register block *before* each read is served: pose (``cell.robot.flange_nominal()``, what the
@@ -31,14 +31,15 @@ The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.Ce
 **Faults** (``cell.faults``, target "robot"; counted ones are consumed, windows last
 ``duration_s`` of simulated time): ``modbus_exception`` (the next request gets exception
 ``params.code``, default 04; ``params.when = "moving"`` only while a move runs;
-``params.after_moves = N``: only once more than N moves have begun, a place in the run that
-does not depend on the machine's speed as ``at_s`` does), ``modbus_busy`` (window: each
-request answered 06 with probability ``params.rate``, default 0.5), ``modbus_latency`` (window: ``params.ms`` added to every reply), ``modbus_drop`` (the
-next request, or with ``when = "moving"`` the next one during a move, closes every client
-connection unanswered), ``kinematics_error`` (the next move is rejected with ``params.code``,
-default the profile's ``error_unreachable``), ``program_stopped`` (window: the robot
-program does not run, so a register trigger is stored but never acknowledged). Options
-``latency_ms`` and ``busy_rate`` set the same behaviour for the whole session.
+``params.after_moves = N``: only once more than N moves have begun, a place in the run that does
+not depend on the machine's speed as ``at_s`` does), ``modbus_busy`` (window: each request
+answered 06 with probability ``params.rate``, default 0.5), ``modbus_latency`` (window:
+``params.ms`` added to every reply), ``modbus_drop`` (the next request, or with
+``when = "moving"`` the next one during a move, closes every client connection unanswered),
+``kinematics_error`` (the next move is rejected with ``params.code``, default the profile's
+``error_unreachable``), ``program_stopped`` (window: the robot program does not run, so a
+register trigger is stored but never acknowledged). Options ``latency_ms`` and ``busy_rate`` set
+the same behaviour for the whole session.
 
 More link and device faults (counted; with ``when = "moving"`` the first one waits for a
 request during a move, the rest follow whatever the arm does): ``modbus_reset`` (each request
@@ -91,6 +92,7 @@ from robcal.geometry import (
     rotation_angle_rad,
     rotvec_to_matrix,
 )
+from robcal.tomlcheck import Option, Reader, read_options
 
 log = logging.getLogger(__name__)
 
@@ -791,8 +793,14 @@ class ModbusRobotMock:
                 regs[i: i + stop.count] = self._written(stop)
 
 
-MOCK_OPTIONS = ("profile", "host", "port", "latency_ms", "busy_rate", "angular_speed_deg_s",
-                "default_speed_mm_s", "device_id")
+#: what each key of ``[mock.modbus]`` takes (the defaults are :class:`ModbusRobotMock`'s)
+MODBUS_OPTIONS = {
+    "profile": Option("string"), "host": Option("string"), "port": Option("integer", min=0, max=65535),
+    "latency_ms": Option("number", min=0.0), "busy_rate": Option("number", min=0.0, max=1.0),
+    "angular_speed_deg_s": Option("number", min=0.0, min_open=True),
+    "default_speed_mm_s": Option("number", min=0.0, min_open=True),
+    "device_id": Option("integer", min=0, max=255),
+}
 
 
 def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
@@ -801,10 +809,7 @@ def start_mock(cell: Any, table: dict[str, Any], request: Any) -> Any:
     defaults to the driver's (``[robot.options].profile``)."""
     from robcal.mocks.serve import RunningMock
 
-    opts = dict(table)
-    unknown = sorted(set(opts) - set(MOCK_OPTIONS))
-    if unknown:
-        raise request.error(f"unknown key {unknown[0]!r} (known: {', '.join(MOCK_OPTIONS)})")
+    opts = read_options(Reader(table, request.where, request.file), MODBUS_OPTIONS)
     opts.setdefault("profile", str(request.driver_options.get("profile", "robcal-mailbox")))
     try:
         mock = ModbusRobotMock(cell, **opts)
