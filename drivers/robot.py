@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
+from robcal.drivers.joint_path import JointMove, SweepOutsideError, joint_path_limits, plan_joint_move
 from robcal.errors import ConfigError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.geometry import Pose, exp_so3, log_so3, rotation_angle_rad
 
@@ -45,7 +46,9 @@ class Capabilities:
     drives), the kinematic model whose forward kinematics of the measured joints is the reported
     pose ("" when the controller reports its own pose). ``joint_space_paths``: a Cartesian move is
     inverse kinematics plus a joint move, so the path between the end points is not a straight
-    line (the driver checks points along it against the safety envelope).
+    line (the driver checks points along it against the safety envelope). ``joint_path_moves``:
+    the back-end moves to a Cartesian target along a planned joint path (:meth:`Robot.
+    move_joint_path`) though it takes no joint targets (KUKA RSI streaming Cartesian corrections).
     ``standstill_noise_mm`` / ``standstill_noise_rad``: the largest change of the reported pose
     (position mm, rotation angle rad) between two readings of the arm at rest (an encoder
     flickering one count, the controller's rounding); None: one quantum on each of the three
@@ -68,6 +71,7 @@ class Capabilities:
     calibration_refusal: str = ""
     pose_from_fk: str = ""
     joint_space_paths: bool = False
+    joint_path_moves: bool = False
     standstill_noise_mm: float | None = None
     standstill_noise_rad: float | None = None
 
@@ -257,6 +261,9 @@ class Robot(Device[dict[str, str]]):
         #: joint speed along straight-line moves (robcal.drivers.path_limits.PathLimiter), set
         #: when the arm's nominal kinematics are known: move_linear lowers its speed to it
         self.path_limit: Any = None
+        #: acceleration and jerk of every joint on a joint path (a back-end sets its own)
+        self.joint_path_accel_rad_s2 = math.radians(60.0)
+        self.joint_path_jerk_rad_s3 = math.radians(600.0)
 
     @property
     def device_name(self) -> str:
@@ -316,6 +323,47 @@ class Robot(Device[dict[str, str]]):
         q = np.asarray(q_rad, dtype=np.float64).ravel()
         self.envelope.check_joints(q, speed_rad_s)
         self._move_joints_internal(q, speed_rad_s, accel_rad_s2, timeout_s)
+
+    def takes_joint_paths(self) -> bool:
+        """Whether :meth:`move_joint_path` moves in joint space: the arm's kinematics are known
+        (``path_limit``) and the back-end takes joint targets or declares ``joint_path_moves``."""
+        c = self.capabilities
+        return self.path_limit is not None and (c.joint_moves or c.joint_path_moves)
+
+    def move_joint_path(self, target: Pose, *, line_speed_mm_s: float, accel_mm_s2: float | None = None,
+                        timeout_s: float = 120.0) -> str:
+        """Move the flange to ``target`` where no tool path is required: along a synchronous
+        jerk-limited joint path (robcal.drivers.joint_path, checked against the joint limits and
+        the safety box) when :meth:`takes_joint_paths`, else, or when that path's flange would
+        leave the box, along a straight line at ``line_speed_mm_s``. Returns "joint" or "line"."""
+        self._require_open()
+        _check_timing(self.name, timeout_s, accel_mm_s2)
+        if self.takes_joint_paths():
+            kin = self.path_limit.kin
+            pose = self._read_pose_internal().base_from_flange
+            q0 = None
+            with contextlib.suppress(Exception):
+                q = np.asarray(self._read_joints_internal().joints_rad, dtype=np.float64)
+                q0 = q if q.size == kin.n_joints and pose_gap(kin.fk(q), pose)[0] < 1.0 else None
+            what = f"{self.name} joint move to {np.round(target.translation_mm, 1).tolist()} mm"
+            limits = joint_path_limits(kin, self.envelope, self.joint_path_accel_rad_s2,
+                                       self.joint_path_jerk_rad_s3)
+            try:
+                q0 = kin.ik(pose, kin.home_joints_rad) if q0 is None else q0
+                jm = plan_joint_move(kin, q0, target, limits, envelope=self.envelope, what=what)
+            except SweepOutsideError as exc:
+                log.info("%s: going straight", exc)
+            else:
+                self.envelope.check_point(target.translation_mm)
+                log.info("%s: %.2f s", what, jm.duration_s)
+                if self.capabilities.joint_moves:
+                    self.move_joints(jm.q_end, speed_rad_s=min(limits.speed), accel_rad_s2=limits.accel[0],
+                                     timeout_s=timeout_s)
+                else:
+                    self._move_joint_path_internal(jm, target, timeout_s)
+                return "joint"
+        self.move_linear(target, speed_mm_s=line_speed_mm_s, accel_mm_s2=accel_mm_s2, timeout_s=timeout_s)
+        return "line"
 
     def stop(self) -> None:
         """Stop motion now (controlled stop). Safe to call at any time, from any thread."""
@@ -446,6 +494,10 @@ class Robot(Device[dict[str, str]]):
 
     def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
                               accel_rad_s2: float | None, timeout_s: float) -> None:
+        raise NotImplementedError
+
+    def _move_joint_path_internal(self, move: JointMove, target: Pose, timeout_s: float) -> None:
+        """Execute a checked joint path (only for a back-end declaring ``joint_path_moves``)."""
         raise NotImplementedError
 
 

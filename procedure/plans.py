@@ -34,6 +34,7 @@ from robcal.procedure.steps import (
     Settle,
     Step,
 )
+from robcal.procedure.tour import Tour
 
 Plan = Generator[Step, Any, list[MeasuredPoint]]
 
@@ -147,9 +148,12 @@ def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
 
 
 def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
-                    designs: dict[str, Any] | None = None) -> dict[str, list[Target]]:
+                    designs: dict[str, Any] | None = None,
+                    tour: Tour | None = None) -> dict[str, list[Target]]:
     """All targets of the procedure by phase, generated ones included (deterministic).
-    ``designs`` receives the identification's pose design (``"kinematics"``) when there is one."""
+    ``designs`` receives the identification's pose design (``"kinematics"``) when there is one.
+    ``tour`` (procedure/tour.py) orders the TCP poses and the sample points from home and the
+    verification points from the last sample point back to home; each keeps its index."""
     axes = axis_targets(proc.home, proc.axis_distance_mm)
     tcp = list(proc.tcp_poses) or generate_tcp_poses(
         proc.tcp_generate, proc.home, accept=accept,  # type: ignore[arg-type]
@@ -175,18 +179,28 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
                                     accept=accept)
     else:
         verify = []
-    return {
+    out = {
         "axis": axes,
         "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],
         "sample": [Target("sample", i, p) for i, p in enumerate(sample)],
         "verify": [Target("verify", i, p) for i, p in enumerate(verify)],
     }
+    if tour is not None:
+        home = proc.home
+        for phase, start, end in (("tcp", home, None), ("sample", home, None), ("verify", None, home)):
+            ts = out[phase]
+            if not ts:
+                continue
+            begin = start if start is not None else (out["sample"][-1].pose if out["sample"] else home)
+            out[phase] = [ts[k] for k in tour([t.pose for t in ts], begin, end)]
+    return out
 
 
-def measure_at(target: Target, proc: ProcedureConfig, speed_mm_s: float) -> Plan:
-    """Move, settle, measure (``repeats`` times), checkpoint. Returns the measured points."""
+def measure_at(target: Target, proc: ProcedureConfig, speed_mm_s: float, path: str = "line") -> Plan:
+    """Move (``path``: steps.Move), settle, measure (``repeats`` times), checkpoint. Returns the
+    measured points."""
     out: list[MeasuredPoint] = []
-    yield Move(target.pose, target.label, speed_mm_s)
+    yield Move(target.pose, target.label, speed_mm_s, path)
     for rep in range(proc.repeats):
         yield Settle(target.label)
         point = yield Measure(target.phase, target.index, target.label, rep)
@@ -202,23 +216,24 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
     yield Note(f"procedure: {len(targets['tcp'])} TCP poses, {len(targets['sample'])} sample "
                f"points, {len(targets['verify'])} verification points, {proc.repeats} repeat(s)")
     home, *axes = targets["axis"]
+    free = "joint"  # no tool path required: every move but the axis moves themselves
     yield Note("phase 1: initial rotation from axis moves along base X, Y, Z")
-    points += yield from measure_at(home, proc, speed)
+    points += yield from measure_at(home, proc, speed, free)
     for t in axes:
-        points += yield from measure_at(t, proc, speed)
-        yield Move(home.pose, f"home after {t.label}", speed)  # each axis move starts from home
+        points += yield from measure_at(t, proc, speed)  # straight from home along the axis
+        yield Move(home.pose, f"home after {t.label}", speed, free)  # each axis move starts from home
     yield Note("phase 2: optical TCP poses")
     for t in targets["tcp"]:
-        points += yield from measure_at(t, proc, speed)
+        points += yield from measure_at(t, proc, speed, free)
     yield Note("phase 3: sample points")
-    yield Move(home.pose, "home before samples", speed)
+    yield Move(home.pose, "home before samples", speed, free)
     for t in targets["sample"]:
-        points += yield from measure_at(t, proc, speed)
+        points += yield from measure_at(t, proc, speed, free)
     if targets["verify"]:
         yield Note("phase 4: verification points")
         for t in targets["verify"]:
-            points += yield from measure_at(t, proc, speed)
-    yield Move(home.pose, "home (end)", speed)
+            points += yield from measure_at(t, proc, speed, free)
+    yield Move(home.pose, "home (end)", speed, free)
     if cfg.cell is not None:
         yield from monument_plan(cfg, _aim_for_calibration(cfg, points))
     yield Note("procedure complete")

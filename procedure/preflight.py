@@ -22,13 +22,16 @@ from typing import Any
 
 import numpy as np
 
+from robcal.drivers.joint_path import SweepOutsideError, joint_path_limits, plan_joint_move
 from robcal.drivers.path_limits import PathLimiter
+from robcal.drivers.robot import Robot
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
 from robcal.kinematics import nominal
 from robcal.procedure.config import RunConfig
 from robcal.procedure.plans import Plan
 from robcal.procedure.steps import Checkpoint, Measure, MeasuredPoint, Move, Note, Settle, pose_to_json
+from robcal.procedure.tour import Tour, joint_time_tour
 from robcal.solver.tcp import tcp_distance_principle
 
 # thresholds, documented in docs/procedure.md
@@ -109,10 +112,13 @@ def kinematics_of(model: str | None) -> Any:
         raise ConfigError(f"[robot].model: unknown robot model {model!r} ({exc})") from exc
 
 
-def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
+def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True,
+              joint_paths: tuple[float, float] | None = None) -> list[Finding]:
     """Check what ``plan`` will do (it is driven here, without hardware: :func:`simulate`; pass
     a fresh generator, the run executes another one); ``tcp=False`` for a plan without TCP
-    poses (a check)."""
+    poses (a check). ``joint_paths``: the robot moves ``path = "joint"`` moves along joint paths
+    with this (acceleration rad/s², jerk rad/s³) of every joint (:func:`takes_joint_paths`);
+    None: they go straight and are walked as lines."""
     findings: list[Finding] = []
     env = cfg.safety
     run = simulate(plan)
@@ -139,7 +145,7 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True) -> list[Finding]:
                                   f"{cfg.robot.model}: {exc}") from exc
             if env.joint_limits_rad is not None:
                 env.check_joints(q)
-        findings += joint_speed_findings(cfg, run.moves, path_limiter(cfg))
+        findings += joint_speed_findings(cfg, run.moves, path_limiter(cfg), joint_paths)
 
     if not tcp:
         return findings
@@ -204,30 +210,79 @@ def _new_limiter(cfg: RunConfig, kin: Any) -> PathLimiter:
                        max_duration_s=cfg.robot.move_timeout_s)
 
 
-def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None) -> list[Finding]:
-    """Every planned straight-line move, from the previous target, along its whole path: a move
-    whose joints would exceed ``[safety].max_joint_speed_deg_s`` at its speed is slowed (a warning
-    naming it; the driver then runs at the lowered speed), one that cannot be driven is refused."""
+def takes_joint_paths(cfg: RunConfig, robot: Robot) -> tuple[float, float] | None:
+    """The ``joint_paths`` argument of :func:`preflight` for ``robot`` (built, not connected):
+    its joint-path acceleration and jerk when it takes joint paths with the configured arm's
+    kinematics (``[robot].model``), else None."""
+    c = robot.capabilities
+    if cfg.robot.model is None or not (c.joint_moves or c.joint_path_moves):
+        return None
+    return robot.joint_path_accel_rad_s2, robot.joint_path_jerk_rad_s3
+
+
+def joint_tour(cfg: RunConfig, joint_paths: tuple[float, float] | None) -> Tour | None:
+    """The visiting order of the targets (procedure/tour.py) for a robot taking joint paths with
+    ``joint_paths`` (:func:`takes_joint_paths`); None (the configured order) otherwise."""
+    kin = kinematics_of(cfg.robot.model)
+    if kin is None or joint_paths is None:
+        return None
+    return joint_time_tour(kin, joint_path_limits(kin, cfg.safety, *joint_paths))
+
+
+def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None,
+                         joint_paths: tuple[float, float] | None = None) -> list[Finding]:
+    """Every planned move, from the previous target, along its whole path. A straight line (and a
+    ``path = "joint"`` move without ``joint_paths``) is walked: a move whose joints would exceed
+    ``[safety].max_joint_speed_deg_s`` at its speed is slowed (a warning naming it; the driver then
+    runs at the lowered speed), one that cannot be driven is refused. A joint path is planned as
+    the robot will (robcal.drivers.joint_path): its ends within the joint limits, its swept flange
+    path inside the box (sampled; one leaving it goes straight and is walked as a line, noted),
+    each joint's peak speed within ``[safety]``."""
     if limiter is None:
         return []
+    env = cfg.safety
+    jl = None if joint_paths is None else joint_path_limits(limiter.kin, env, *joint_paths)
     slowed: list[tuple[float, str]] = []
+    straight: list[str] = []
+    n_joint = 0
     q = None
     pairs = list(itertools.pairwise(moves))
     for a, b in pairs:
+        what = f"[procedure] move {a.label} → {b.label}"
+        if jl is not None and b.path == "joint":
+            q0 = q if q is not None else limiter.kin.ik(a.target, limiter.kin.home_joints_rad)
+            try:
+                jm = plan_joint_move(limiter.kin, q0, b.target, jl, envelope=env, what=what)
+            except SweepOutsideError as exc:
+                straight.append(str(exc))
+            else:
+                peak = jm.peak_joint_speed_rad_s
+                if np.any(peak > limiter.max_qd * (1 + 1e-9)):
+                    j = int(np.argmax(peak / limiter.max_qd))
+                    raise SafetyError(f"{what}: its joint path turns A{j + 1} at "
+                                      f"{math.degrees(peak[j]):.1f}°/s, over "
+                                      f"{math.degrees(limiter.max_qd[j]):.1f}°/s")
+                q = jm.q_end
+                n_joint += 1
+                continue
         speed = b.speed_mm_s or cfg.robot.speed_mm_s
-        ps = limiter(a.target, b.target, speed, accel_mm_s2=cfg.robot.accel_mm_s2, q_start=q,
-                     what=f"[procedure] move {a.label} → {b.label}")
+        ps = limiter(a.target, b.target, speed, accel_mm_s2=cfg.robot.accel_mm_s2, q_start=q, what=what)
         q = ps.joints_end_rad
         if ps.lowered:
             slowed.append((ps.speed_mm_s / speed, ps.reason))
-    if not slowed:
-        return []
-    worst = min(slowed)[1]
-    return [Finding("warning", "joint_speed",
-                    f"{len(slowed)} of {len(pairs)} moves slowed to keep every joint within "
-                    f"[safety].max_joint_speed_deg_s = {math.degrees(cfg.safety.max_joint_speed_rad_s):g} "
-                    f"along its straight line (details in the journal); the slowest: {worst}",
-                    tuple(r for _, r in slowed))]
+    out: list[Finding] = []
+    if straight:
+        out.append(Finding("warning", "joint_path_outside",
+                           f"{len(straight)} moves go straight: their joint path would leave the "
+                           f"safety box (the first: {straight[0]})", tuple(straight)))
+    if slowed:
+        worst = min(slowed)[1]
+        out.append(Finding("warning", "joint_speed",
+                           f"{len(slowed)} of {len(pairs) - n_joint} straight-line moves slowed to keep "
+                           f"every joint within [safety].max_joint_speed_deg_s = "
+                           f"{math.degrees(env.max_joint_speed_rad_s):g} along its line (details in the "
+                           f"journal); the slowest: {worst}", tuple(r for _, r in slowed)))
+    return out
 
 
 def _point_sigma_mm(cfg: RunConfig) -> float | None:

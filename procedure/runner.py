@@ -335,10 +335,17 @@ class Runner:
         self.emit({"type": "checkpoint", "seq": seq, "name": step.name})
 
     def _move(self, seq: int, step: Move) -> None:
-        self._guard(seq, "move", lambda: self.robot.move_linear(
-            step.target, speed_mm_s=step.speed_mm_s or self.cfg.robot.speed_mm_s,
-            accel_mm_s2=self.cfg.robot.accel_mm_s2, timeout_s=self.cfg.robot.move_timeout_s))
-        self.emit({"type": "done", "seq": seq, "response": None})
+        rc = self.cfg.robot
+        speed = step.speed_mm_s or rc.speed_mm_s
+        if step.path == "joint":  # a joint path where the robot takes one, else a line
+            path = self._guard(seq, "move", lambda: self.robot.move_joint_path(
+                step.target, line_speed_mm_s=speed, accel_mm_s2=rc.accel_mm_s2,
+                timeout_s=rc.move_timeout_s))
+        else:
+            path = "line"
+            self._guard(seq, "move", lambda: self.robot.move_linear(
+                step.target, speed_mm_s=speed, accel_mm_s2=rc.accel_mm_s2, timeout_s=rc.move_timeout_s))
+        self.emit({"type": "done", "seq": seq, "response": None, "path": path})
 
     def _settle(self, seq: int, step: Settle) -> dict[str, Any]:
         st = self.cfg.procedure.settle

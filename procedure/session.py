@@ -27,7 +27,13 @@ from robcal.procedure.config import RunConfig
 from robcal.procedure.journal import Journal, JournalState, read_journal, start_record
 from robcal.procedure.monuments import monument_handler
 from robcal.procedure.plans import Plan, check_plan, check_targets, full_calibration, resolve_targets
-from robcal.procedure.preflight import kinematics_of, path_limiter, preflight
+from robcal.procedure.preflight import (
+    joint_tour,
+    kinematics_of,
+    path_limiter,
+    preflight,
+    takes_joint_paths,
+)
 from robcal.procedure.runner import Progress, Runner, Subscriber, log_records
 from robcal.procedure.steps import MeasuredPoint, MeasureFixed
 
@@ -187,7 +193,11 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     out.mkdir(parents=True, exist_ok=True)
 
     designs: dict[str, Any] = {}
-    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
+    # the drivers are built (nothing connects) to know whether the robot takes joint paths: then
+    # the targets are visited in a short tour of joint-path time
+    joint_paths = takes_joint_paths(cfg, robot or build_devices(cfg)[1])
+    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs,
+                              tour=joint_tour(cfg, joint_paths))
     if check:
         targets = check_targets(targets)
         if not targets["verify"]:
@@ -198,7 +208,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         return check_plan(cfg, targets, calibration) if check else full_calibration(cfg, targets)
 
     try:
-        findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
+        # raises before any device is touched
+        findings = preflight(cfg, plan(), tcp=not check, joint_paths=joint_paths)
     except (SafetyError, ConfigError) as exc:
         if str(exc).startswith(str(cfg.path)):
             raise

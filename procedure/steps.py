@@ -17,15 +17,18 @@ from robcal.geometry import Pose
 
 @dataclass(frozen=True)
 class Move:
-    """Linear flange move to ``target`` (``base_from_flange``, mm)."""
+    """Flange move to ``target`` (``base_from_flange``, mm). ``path``: "line", a straight line
+    (the axis moves need one), or "joint", no tool path required: a joint path where the robot
+    takes one (robcal.drivers.joint_path), else a straight line; ``speed_mm_s`` is the line's."""
 
     target: Pose
     label: str
     speed_mm_s: float | None = None
+    path: str = "line"
 
     def to_json(self) -> dict[str, Any]:
         return {"kind": "move", "label": self.label, "target": pose_to_json(self.target),
-                "speed_mm_s": self.speed_mm_s}
+                "speed_mm_s": self.speed_mm_s, "path": self.path}
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from robcal.drivers.joint_path import JointMove
 from robcal.drivers.kuka_rsi import planner
 from robcal.drivers.kuka_rsi.codec import RobFrame, parse_rob
 from robcal.drivers.kuka_rsi.loop import (
@@ -84,6 +85,7 @@ from robcal.drivers.kuka_rsi.loop import (
 from robcal.drivers.kuka_rsi.options import KukaRsiOptions
 from robcal.drivers.kuka_rsi.planner import PathLimits
 from robcal.drivers.kuka_rsi.stats import LAT_RING, RsiStats, latency_percentiles, ring_in_order
+from robcal.drivers.kuka_rsi.trajectory import sample_times
 from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
@@ -145,7 +147,10 @@ class KukaRsiRobot(Robot):
             pose_resolution_mm=1e-4, angle_resolution_rad=math.radians(1e-4),
             joint_resolution_rad=math.radians(1e-4),
             measured_pose=True, measured_joints=True, n_joints=6, max_state_rate_hz=250.0,
+            joint_path_moves=cart,
         )
+        self.joint_path_accel_rad_s2 = math.radians(o.joint_accel_deg_s2)
+        self.joint_path_jerk_rad_s3 = math.radians(o.joint_jerk_deg_s3)
         self._elements = (("Stop",) if o.stop_element else ()) + (("RKorr",) if cart else ("AKorr",))
         self._sock: socket.socket | None = None
         self._proc: Any = None
@@ -572,6 +577,27 @@ class KukaRsiRobot(Robot):
                             jerk=(max(math.radians(o.joint_jerk_deg_s3), acc),) * 6)
         states = planner.joint_states(self._hold_state.copy(), s1, limits, self._cycle_s())
         self._run_plan(states, q_rad.copy(), timeout_s)
+
+    def _move_joint_path_internal(self, move: JointMove, target: Pose, timeout_s: float) -> None:
+        """A joint path in Cartesian mode: every cycle's correction is the nominal forward
+        kinematics of the path's joints (the controller's inverse kinematics turns it back into
+        those joints); the small gap between the correction held and the path's start (within
+        the arrival tolerance) is blended out along the move, the last state is the target's."""
+        self._check_can_move()
+        o = self.options
+        kin = self.path_limit.kin
+        planner.check_cart_limits(planner.cartesian_state(self.start_pose, target), o.corr_limit_mm,
+                                  o.corr_limit_deg)
+        t = sample_times(move.duration_s, self._cycle_s())
+        s = move.s_at(t)
+        qs = move.q_start[None, :] + s[:, None] * (move.q_end - move.q_start)[None, :]
+        states = np.array([planner.cartesian_state(self.start_pose, kin.fk(q)) for q in qs])
+        gap = self._hold_state - planner.cartesian_state(self.start_pose, kin.fk(move.q_start))
+        states += (1.0 - s)[:, None] * gap[None, :]
+        states[-1] = planner.cartesian_state(self.start_pose, target)
+        for st in states[:: max(1, states.shape[0] // 50)]:
+            planner.check_cart_limits(st, o.corr_limit_mm, o.corr_limit_deg)
+        self._run_plan(states, target, timeout_s)
 
     def _run_plan(self, states: NDArray[np.float64], target: Any, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
