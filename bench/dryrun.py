@@ -5,14 +5,19 @@
     python bench/dryrun.py --realtime      # the same with every clock at 1× (motion in real time)
     python bench/dryrun.py --config FILE
 
-Prints the wall time of the whole command, the procedure's own time (first to last journal
-record), the time by step kind, and the dry-run's errors against the truth.
+Prints the machine's load (1-minute average, before and after: other work on the machine
+slows every figure), the wall time of the whole command, the procedure's own time (first to
+last journal record), the time by step kind and per measured point (move, settle, measure, and
+the journal and turnaround between steps: records written and fsynced, the plan's next step),
+how many moves went along joint paths and how many straight, and the dry-run's errors against
+the truth.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -36,6 +41,7 @@ def main() -> int:
             cfg = Path(tmp) / cfg.name
             cfg.write_text(text)
         out = Path(tmp) / "run"
+        load0 = os.getloadavg()[0]
         t0 = time.monotonic()
         cmd = [sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"]
         r = subprocess.run(cmd, capture_output=True, text=True)
@@ -46,20 +52,34 @@ def main() -> int:
         recs = [json.loads(line) for line in (out / "journal.jsonl").read_text().splitlines()]
         steps: dict[int, tuple[str, float]] = {}
         by_kind: dict[str, float] = {}
+        paths: dict[str, int] = {}
+        between = 0.0  # from a step's end to the next step's intent: journal and turnaround
+        last_end: float | None = None
         for rec in recs:
             if rec["type"] == "step":
                 steps[rec["seq"]] = (rec["step"]["kind"], rec["t_host_s"])
-            elif rec["type"] == "done" and rec["seq"] in steps:
+                if last_end is not None:
+                    between += rec["t_host_s"] - last_end
+            elif rec["type"] in ("done", "checkpoint") and rec["seq"] in steps:
                 kind, t = steps[rec["seq"]]
                 by_kind[kind] = by_kind.get(kind, 0.0) + rec["t_host_s"] - t
+                last_end = rec["t_host_s"]
+                if "path" in rec:
+                    paths[rec["path"]] = paths.get(rec["path"], 0) + 1
         res = json.loads((out / "result.json").read_text())
         n = sum(res["counts"].values())
         print(f"config: {args.config}{' (real time)' if args.realtime else ''}")
+        print(f"machine load (1-min average) before / after: {load0:.2f} / {os.getloadavg()[0]:.2f} "
+              f"on {os.cpu_count()} cores")
         print(f"points measured: {n}")
         print(f"whole command wall time: {wall:.1f} s")
         print(f"procedure (journal start to stop): {recs[-1]['t_host_s'] - recs[0]['t_host_s']:.1f} s")
-        for kind in ("move", "settle", "measure"):
-            print(f"  {kind:8s} {by_kind.get(kind, 0.0):6.1f} s")
+        by_kind["journal and turnaround"] = (between + by_kind.pop("checkpoint", 0.0)
+                                             + by_kind.pop("note", 0.0))
+        for kind in ("move", "settle", "measure", "journal and turnaround"):
+            t = by_kind.get(kind, 0.0)
+            print(f"  {kind:24s} {t:6.1f} s  ({1000 * t / max(n, 1):6.0f} ms per point)")
+        print(f"moves: {paths.get('joint', 0)} along joint paths, {paths.get('line', 0)} straight")
         d = res["dry_run"]
         print(f"base error {d['base_error_mm'] * 1000:.1f} µm / {d['base_error_arcsec']:.1f} arcsec, "
               f"TCP error {d['tcp_error_mm'] * 1000:.1f} µm, truth inside 95 %: {d['truth_inside_95']}")

@@ -372,12 +372,16 @@ class Robot(Device[dict[str, str]]):
 
     def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float | None = None,
                      ang_tol_rad: float | None = None, dwell_s: float = 0.5, n_avg: int = 10,
-                     poll_s: float = 0.02) -> SettledSample:
+                     poll_s: float | None = None) -> SettledSample:
         """Wait until the controller says not moving and readings stay within tolerance for
         ``dwell_s``; return the average of the last ``n_avg`` readings with their spread.
         Tolerances default to 0.01 mm / 2e-5 rad or the driver's least (:meth:`Capabilities.
-        min_pos_tol_mm`), whichever is larger; one below the least is a :class:`ConfigError`."""
+        min_pos_tol_mm`), whichever is larger; one below the least is a :class:`ConfigError`.
+        ``poll_s``: the pause between readings, by default one state period of a back-end that
+        declares ``max_state_rate_hz`` (no idle gap after standstill), else 20 ms."""
         caps = self.capabilities
+        if poll_s is None:
+            poll_s = min(0.02, 1.0 / caps.max_state_rate_hz) if caps.max_state_rate_hz > 0 else 0.02
         if pos_tol_mm is None:
             pos_tol_mm = max(0.01, caps.min_pos_tol_mm())
         if ang_tol_rad is None:
