@@ -16,7 +16,7 @@ anything is sent:
   :class:`SweepOutsideError`, and the callers then go straight instead (a straight line between
   two points inside the box stays inside it: the box is convex).
 
-The pre-flight (procedure/preflight.py) plans the same paths from the planned targets; the robot
+The pre-flight (procedure/run/preflight.py) plans the same paths from the planned targets; the robot
 (:meth:`robcal.drivers.robot.Robot.move_joint_path`) plans them again from the joints it holds.
 """
 

@@ -1,7 +1,7 @@
 """Joint paths between calibration poses (drivers/joint_path.py): synchronous, within every joint's
 limits, the flange's swept path checked against the safety box; the RSI driver streams one in
 Cartesian mode and the mock controller's joints follow it; the pre-flight plans the same paths;
-the targets of a phase are visited in a short joint-time tour (procedure/tour.py)."""
+the targets of a phase are visited in a short joint-time tour (procedure/design/tour.py)."""
 
 from __future__ import annotations
 
@@ -26,12 +26,13 @@ from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import SafetyError
 from robcal.geometry import Pose
 from robcal.kinematics import nominal
-from robcal.procedure.config import load_config
-from robcal.procedure.plans import full_calibration, resolve_targets
-from robcal.procedure.preflight import joint_speed_findings, joint_tour, path_limiter, simulate
-from robcal.procedure.session import reach_filter
-from robcal.procedure.steps import Move
-from robcal.procedure.tour import order
+from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.design.tour import order
+from robcal.procedure.run.plans import full_calibration
+from robcal.procedure.run.preflight import joint_speed_findings, joint_tour, path_limiter, simulate
+from robcal.procedure.setup.config import load_config
+from robcal.procedure.setup.steps import Move
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"

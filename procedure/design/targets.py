@@ -1,0 +1,68 @@
+"""All targets of a procedure by phase: the configured poses, or the generated ones.
+
+:func:`resolve_targets` joins the generators (:mod:`robcal.procedure.design.generate`) and the
+identification's design (:mod:`robcal.procedure.design.kindesign`); it is deterministic, so whoever needs
+the run's targets or its designs again resolves them again from the config.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from robcal.geometry import Pose
+from robcal.procedure.design.generate import Target, axis_targets, generate_positions, generate_tcp_poses
+from robcal.procedure.design.kindesign import design_kinematics
+from robcal.procedure.design.tour import Tour
+from robcal.procedure.setup.config import ProcedureConfig
+
+
+def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
+                    designs: dict[str, Any] | None = None,
+                    tour: Tour | None = None) -> dict[str, list[Target]]:
+    """All targets of the procedure by phase, generated ones included (deterministic).
+    ``designs`` receives the identification's pose design (``"kinematics"``) when there is one.
+    ``tour`` (:mod:`robcal.procedure.design.tour`) orders the TCP poses and the sample points from
+    home and the verification points from the last sample point back to home; each keeps its
+    index."""
+    axes = axis_targets(proc.home, proc.axis_distance_mm)
+    tcp = list(proc.tcp_poses) or generate_tcp_poses(
+        proc.tcp_generate, proc.home, accept=accept,  # type: ignore[arg-type]
+        common=[t.pose for t in axes])
+    if proc.sample_poses:
+        sample = list(proc.sample_poses)
+    else:
+        sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
+                                    phase="sample", accept=accept)
+    if proc.kinematics is not None and proc.kinematics.count > 0:
+        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
+        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
+                               common=[t.pose for t in axes] + list(tcp) + sample)
+        sample = sample + kd.poses
+        if designs is not None:
+            designs["kinematics"] = kd
+    if proc.verify_poses:
+        verify = list(proc.verify_poses)
+    elif proc.verify_generate is not None:
+        verify = generate_positions(proc.verify_generate, proc.home.rotation, phase="verify",
+                                    accept=accept)
+    else:
+        verify = []
+    out = {
+        "axis": axes,
+        "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],
+        "sample": [Target("sample", i, p) for i, p in enumerate(sample)],
+        "verify": [Target("verify", i, p) for i, p in enumerate(verify)],
+    }
+    if tour is not None:
+        home = proc.home
+        for phase, start, end in (("tcp", home, None), ("sample", home, None), ("verify", None, home)):
+            ts = out[phase]
+            if not ts:
+                continue
+            begin = start if start is not None else (out["sample"][-1].pose if out["sample"] else home)
+            out[phase] = [ts[k] for k in tour([t.pose for t in ts], begin, end)]
+    return out
+
+
+__all__ = ["resolve_targets"]
