@@ -125,8 +125,9 @@ def plan_joint_move(kin: Any, q_start: FloatArray, target: Pose, limits: JointLi
     span = float(np.abs(dq).max())
     if envelope is not None and span > 0:
         n = int(np.clip(math.ceil(math.degrees(span) / SWEEP_STEP_DEG), MIN_SWEEP_SAMPLES, MAX_SWEEP_SAMPLES))
-        for k in range(1, n):
-            p = kin.fk(q0 + dq * (k / n)).translation_mm
+        frac = np.arange(1, n) / n
+        ps = kin.fk_matrices(q0[None, :] + frac[:, None] * dq[None, :])[:, :3, 3]
+        for k, p in zip(range(1, n), ps, strict=True):
             try:
                 envelope.check_point(p, what=f"{what} at {100 * k / n:.0f} % of its joint path")
             except SafetyError as exc:

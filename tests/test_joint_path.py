@@ -197,3 +197,11 @@ def test_a_robot_without_kinematics_goes_straight() -> None:
         assert np.linalg.norm(p.translation_mm - target.translation_mm) < 0.02
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("model", ["kr16_2", "ur5e"])
+def test_forward_kinematics_of_a_sampled_path_is_each_sample_s(model: str) -> None:
+    kin = nominal(model)
+    qs = np.random.default_rng(3).uniform(-2.0, 2.0, (17, kin.n_joints))
+    each = np.array([kin.fk(q).matrix for q in qs])
+    assert np.allclose(kin.fk_matrices(qs), each, atol=1e-9)

@@ -103,7 +103,7 @@ from robcal.errors import (
     RobotFaultError,
     SafetyError,
 )
-from robcal.geometry import Pose
+from robcal.geometry import Pose, log_so3
 from robcal.net import parse_hostport
 
 log = logging.getLogger(__name__)
@@ -591,8 +591,12 @@ class KukaRsiRobot(Robot):
         t = sample_times(move.duration_s, self._cycle_s())
         s = move.s_at(t)
         qs = move.q_start[None, :] + s[:, None] * (move.q_end - move.q_start)[None, :]
-        states = np.array([planner.cartesian_state(self.start_pose, kin.fk(q)) for q in qs])
-        gap = self._hold_state - planner.cartesian_state(self.start_pose, kin.fk(move.q_start))
+        start = self.start_pose
+        ms = kin.fk_matrices(qs)
+        states = np.empty((ms.shape[0], 6))
+        states[:, :3] = ms[:, :3, 3] - start.translation_mm
+        states[:, 3:] = log_so3(ms[:, :3, :3] @ start.rotation.T)
+        gap = self._hold_state - planner.cartesian_state(start, kin.fk(move.q_start))
         states += (1.0 - s)[:, None] * gap[None, :]
         states[-1] = planner.cartesian_state(self.start_pose, target)
         for st in states[:: max(1, states.shape[0] // 50)]:

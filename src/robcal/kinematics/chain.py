@@ -179,6 +179,31 @@ class Kinematics:
         m[3] = (0.0, 0.0, 0.0, 1.0)
         return rs, ps, m
 
+    def fk_matrices(self, qs_rad: ArrayLike) -> FloatArray:
+        """base_from_flange (m, 4, 4) for m joint vectors ``qs_rad`` (m, n) at once (a sampled
+        path: the same arithmetic as :meth:`fk_matrix`, vectorised over the samples)."""
+        qs = np.asarray(qs_rad, dtype=np.float64).reshape(-1, self.n_joints)
+        if not np.all(np.isfinite(qs)):
+            raise ValueError(f"{self.name}: joints are not finite")
+        theta = qs * self.joint_scales + self.joint_offsets_rad  # (m, n)
+        c, s = np.cos(theta), np.sin(theta)
+        m = qs.shape[0]
+        r = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
+        p = np.zeros((m, 3))
+        for i in range(self.n_joints):
+            if self._origin_shifts[i]:
+                p = p + r @ self._origin_t[i]
+            if self._origin_turns[i]:
+                r = r @ self._origin_r[i]
+            rot = (np.eye(3) + s[:, i, None, None] * self._axis_k[i]
+                   + (1.0 - c[:, i])[:, None, None] * self._axis_k2[i])
+            r = r @ rot
+        out = np.zeros((m, 4, 4))
+        out[:, :3, :3] = r @ self._tool[:3, :3]
+        out[:, :3, 3] = p + r @ self._tool[:3, 3]
+        out[:, 3, 3] = 1.0
+        return out
+
     def fk_matrix(self, q_rad: ArrayLike) -> FloatArray:
         """base_from_flange as a 4×4 matrix (mm)."""
         return self._frames_arrays(self._check_q(q_rad))[2]
