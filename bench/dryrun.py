@@ -80,6 +80,13 @@ def main() -> int:
             t = by_kind.get(kind, 0.0)
             print(f"  {kind:24s} {t:6.1f} s  ({1000 * t / max(n, 1):6.0f} ms per point)")
         print(f"moves: {paths.get('joint', 0)} along joint paths, {paths.get('line', 0)} straight")
+        first_verify = next((r["t_host_s"] for r in recs if r["type"] == "step"
+                             and r["step"].get("label", "").startswith("verify[")), recs[-1]["t_host_s"])
+        n_cal = sum(v for k, v in res["counts"].items() if k != "verify")
+        t_cal = first_verify - recs[0]["t_host_s"]
+        print(f"calibration part (before the verification points): {t_cal:.1f} s, {n_cal} points")
+        if res.get("design"):
+            print(f"design: {res['design']['summary']}")
         d = res["dry_run"]
         print(f"base error {d['base_error_mm'] * 1000:.1f} µm / {d['base_error_arcsec']:.1f} arcsec, "
               f"TCP error {d['tcp_error_mm'] * 1000:.1f} µm, truth inside 95 %: {d['truth_inside_95']}")

@@ -298,11 +298,11 @@ def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path)
             proc.wait()
 
 
-def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tmp_path: Path) -> None:
-    """The generated-poses dry-run says whether its poses save moves: only at equal or better
-    predicted uncertainty on every reported parameter (the 6 generated TCP poses match the paper
-    set's TCP σ but leave the base worse, so none are saved). The shipped config with the robot
-    through Modbus (the design does not depend on the link; RSI runs at 3×)."""
+def test_generated_poses_dry_run_designs_the_fewest_poses_at_the_paper_s_uncertainty(tmp_path: Path) -> None:
+    """The generated-poses dry-run designs its TCP poses (criterion "paper"): the fewest that reach
+    the paper-style procedure's predicted uncertainty on every reported parameter, and says how
+    many it chose, how many calibration points that makes and their σ. The shipped config with
+    the robot through Modbus (the design does not depend on the link; RSI runs at 3×)."""
     cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_generated_dryrun.toml")
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
@@ -310,14 +310,14 @@ def test_generated_poses_dry_run_claims_saved_moves_only_at_equal_uncertainty(tm
     res = result_of(out)
     design = res["design"]
     assert f"design: {design['summary']}" in r.stdout
-    assert res["counts"]["tcp"] == 6 and res["counts"]["sample"] == 5
-    assert design["reference_moves"] == 10
-    ref, gen = design["reference_sigmas"], design["generated_sigmas"]
-    if design["saved_moves"] is not None:
-        assert all(gen[k] <= ref[k] for k in ("rotation_arcsec", "translation_mm", "tcp_mm"))
-    else:
-        assert "no moves are saved" in design["summary"]
-        assert any(gen[k] > ref[k] for k in ("rotation_arcsec", "translation_mm", "tcp_mm"))
+    n = res["counts"]["tcp"]
+    assert design["criterion"] == "paper" and design["poses"] == n and n < 10
+    assert design["points"] == 4 + n + res["counts"]["sample"] < design["reference_points"] == 19
+    ref, got = design["reference_sigmas"], design["sigmas"]
+    assert design["reached"]
+    assert all(got[k] <= ref[k] for k in ("rotation_arcsec", "translation_mm", "tcp_mm"))
+    summary = design["summary"]
+    assert f"designed {n} TCP poses" in summary and f"{got['tcp_mm'] * 1000:.1f} µm" in summary
     assert res["dry_run"]["truth_inside_95"] is True
 
 

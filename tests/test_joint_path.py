@@ -205,3 +205,22 @@ def test_forward_kinematics_of_a_sampled_path_is_each_sample_s(model: str) -> No
     qs = np.random.default_rng(3).uniform(-2.0, 2.0, (17, kin.n_joints))
     each = np.array([kin.fk(q).matrix for q in qs])
     assert np.allclose(kin.fk_matrices(qs), each, atol=1e-9)
+
+
+def test_the_paper_design_stops_at_the_paper_s_uncertainty_or_says_how_short() -> None:
+    from robcal.procedure.design.design import DESIGN_KEYS, design_to_paper, paper_procedure, predicted_sigmas
+    from robcal.procedure.design.generate import axis_targets, generate_positions
+
+    cfg = load_config(ROOT / "configs" / "kr16_geocom_generated_dryrun.toml")
+    proc, accept = cfg.procedure, reach_filter(cfg)
+    common = [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)]
+    common += generate_positions(proc.sample_generate, proc.home.rotation, phase="sample", accept=accept)
+    pd = design_to_paper(proc, proc.tcp_generate, common, accept=accept)
+    guess = np.array([0.0, 0.0, 100.0])
+    ref = predicted_sigmas(paper_procedure(proc), guess, 0.02)
+    got = predicted_sigmas(common + pd.poses, guess, 0.02)
+    assert pd.reached and all(got[k] <= ref[k] for k in DESIGN_KEYS)
+    fewer = predicted_sigmas(common + pd.poses[:-1], guess, 0.02)
+    assert any(fewer[k] > ref[k] for k in DESIGN_KEYS)  # the fewest that reach it (greedy)
+    short = design_to_paper(proc, replace(proc.tcp_generate, count=3), common, accept=accept)
+    assert not short.reached and "short of the paper-style σ" in short.sentence()

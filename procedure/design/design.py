@@ -10,13 +10,14 @@ model the solver reports the actual covariance after the run.)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.design.generate import Target, axis_targets, generate_tcp_poses
+from robcal.procedure.design.generate import Target, axis_targets, generate_tcp_poses, tcp_candidates
 from robcal.procedure.design.information import information
 from robcal.procedure.setup.config import GenerateConfig, ProcedureConfig
 
@@ -113,3 +114,93 @@ def compare_with_paper(proc: ProcedureConfig, gen: GenerateConfig, sample: list[
             return DesignComparison(len(ref), ref_s, n, s, len(ref) - n, sigma_mm, len(poses))
     return DesignComparison(len(ref), ref_s, None, s, None, sigma_mm, len(poses))
 
+
+
+#: the sample points of the paper procedure as shipped (configs/kr16_geocom_dryrun.toml): offsets
+#: from home (mm, base frame) at home's orientation
+PAPER_SAMPLE_OFFSETS_MM = ((-150.0, -200.0, -150.0), (150.0, -200.0, 150.0), (150.0, 200.0, -150.0),
+                           (-150.0, 200.0, 150.0), (0.0, 0.0, 250.0))
+
+
+def paper_procedure(proc: ProcedureConfig) -> list[Pose]:
+    """The paper-style procedure's calibration poses about ``proc.home``: the 4 axis points, the
+    10 paper-style TCP poses (:func:`paper_tcp_set`) and the 5 sample points as shipped."""
+    home = proc.home
+    sample = [Pose(home.rotation, home.translation_mm + np.asarray(d)) for d in PAPER_SAMPLE_OFFSETS_MM]
+    return [t.pose for t in axis_targets(home, proc.axis_distance_mm)] + paper_tcp_set(home) + sample
+
+
+@dataclass(frozen=True)
+class PaperDesign:
+    """TCP poses designed to reach the paper-style procedure's predicted uncertainty on every
+    reported parameter with as few calibration points as the candidates allow."""
+
+    poses: list[Pose]
+    sigmas: dict[str, float]
+    reference_sigmas: dict[str, float]
+    points: int  # calibration points of the designed procedure (axis + sample + designed)
+    reference_points: int
+    reached: bool
+    sigma_mm: float
+
+    def sentence(self) -> str:
+        s, r = self.sigmas, self.reference_sigmas
+        sig = (f"rotation {s['rotation_arcsec']:.2f}″ (paper-style {r['rotation_arcsec']:.2f}″), translation "
+               f"{s['translation_mm'] * 1000:.1f} µm ({r['translation_mm'] * 1000:.1f}), TCP "
+               f"{s['tcp_mm'] * 1000:.1f} µm ({r['tcp_mm'] * 1000:.1f}) predicted 1σ at σ = "
+               f"{self.sigma_mm * 1000:.0f} µm")
+        head = (f"designed {len(self.poses)} TCP poses: {self.points} calibration points against the "
+                f"paper-style procedure's {self.reference_points} "
+                f"({100 * self.points / self.reference_points:.0f} %), {sig}")
+        if self.reached:
+            return head + f": {self.reference_points - self.points} calibration points saved"
+        worst = max(DESIGN_KEYS, key=lambda k: s[k] / r[k])
+        return (head + f": short of the paper-style σ, most on {worst.split('_')[0]} "
+                f"(× {s[worst] / r[worst]:.2f}) with all {len(self.poses)} the count allows")
+
+
+def design_to_paper(proc: ProcedureConfig, gen: GenerateConfig, common: list[Pose], *,
+                    accept: Callable[[Pose], bool] | None = None, tcp_guess_mm: np.ndarray | None = None,
+                    sigma_mm: float = 0.02) -> PaperDesign:
+    """The fewest TCP poses (at most ``gen.count``) that, with the ``common`` poses (axis and
+    sample points), reach :func:`paper_procedure`'s predicted uncertainty on every reported
+    parameter: greedy among the seeded candidates, each step the pose that most lowers the worst
+    ratio of a predicted σ to the paper-style one (minimax), until every ratio is at most 1."""
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    ref = paper_procedure(proc)
+    ref_s = predicted_sigmas(ref, tcp, sigma_mm)
+    cands = tcp_candidates(gen, proc.home, accept=accept)
+    each = [information([c], tcp) for c in cands]
+    h = information(common, tcp)
+    chosen: list[int] = []
+
+    def worst(hh: np.ndarray) -> tuple[float, dict[str, float]]:
+        s = _sigmas_of(hh, sigma_mm)
+        return max(s[k] / ref_s[k] for k in DESIGN_KEYS), s
+
+    s = _sigmas_of(h, sigma_mm)
+    while len(chosen) < gen.count:
+        reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)  # until the set determines everything
+        scores = [np.inf if k in chosen else worst(h + each[k] + reg)[0] for k in range(len(cands))]
+        k = int(np.argmin(scores))
+        chosen.append(k)
+        h = h + each[k]
+        ratio, s = worst(h)
+        if ratio <= 1.0:
+            break
+    reached = all(s[k] <= ref_s[k] for k in DESIGN_KEYS)
+    return PaperDesign([cands[k] for k in chosen], s, ref_s, len(common) + len(chosen), len(ref), reached,
+                       sigma_mm)
+
+
+def _sigmas_of(h: np.ndarray, sigma_mm: float) -> dict[str, float]:
+    bad = {"rotation_arcsec": np.inf, "translation_mm": np.inf, "tcp_mm": np.inf}
+    try:
+        cov = np.linalg.inv(h) * sigma_mm**2
+    except np.linalg.LinAlgError:
+        return bad
+    d = np.diag(cov)
+    if np.any(d <= 0) or np.linalg.cond(h) > 1e12:
+        return bad
+    return {"rotation_arcsec": float(np.sqrt(d[:3].sum()) * 206264.806),
+            "translation_mm": float(np.sqrt(d[3:6].sum())), "tcp_mm": float(np.sqrt(d[6:].sum()))}

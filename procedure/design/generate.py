@@ -89,17 +89,12 @@ def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     return exp_so3(axis * np.radians(max_deg) * np.sqrt(rng.random()))
 
 
-def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
-                       accept: Callable[[Pose], bool] | None = None,
-                       common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
-                       candidates: int = 300) -> list[Pose]:
-    """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
-    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the
-    flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
-    ``common`` poses measured anyway (home and axis moves)."""
+def tcp_candidates(gen: GenerateConfig, home: Pose, *, accept: Callable[[Pose], bool] | None = None,
+                   candidates: int = 300) -> list[Pose]:
+    """The seeded candidate TCP poses: positions in the region, orientations tilted up to
+    ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the flange axis, reachable."""
     rng = np.random.default_rng(gen.seed)
     lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
-    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
     cands: list[Pose] = []
     tries = 0
     while len(cands) < candidates and tries < candidates * 20:
@@ -111,6 +106,19 @@ def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
     if len(cands) < max(gen.count, 3):
         raise ConfigError(f"[procedure].tcp_generate: only {len(cands)} reachable candidate poses "
                           f"found, {gen.count} asked")
+    return cands
+
+
+def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
+                       accept: Callable[[Pose], bool] | None = None,
+                       common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
+                       candidates: int = 300) -> list[Pose]:
+    """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
+    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the
+    flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
+    ``common`` poses measured anyway (home and axis moves)."""
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    cands = tcp_candidates(gen, home, accept=accept, candidates=candidates)
     base = information(common, tcp)
     each = [information([c], tcp) for c in cands]
     chosen: list[int] = []

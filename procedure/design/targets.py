@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from robcal.geometry import Pose
+from robcal.procedure.design.design import design_to_paper
 from robcal.procedure.design.generate import Target, axis_targets, generate_positions, generate_tcp_poses
 from robcal.procedure.design.kindesign import design_kinematics
 from robcal.procedure.design.tour import Tour
@@ -26,14 +27,22 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     home and the verification points from the last sample point back to home; each keeps its
     index."""
     axes = axis_targets(proc.home, proc.axis_distance_mm)
-    tcp = list(proc.tcp_poses) or generate_tcp_poses(
-        proc.tcp_generate, proc.home, accept=accept,  # type: ignore[arg-type]
-        common=[t.pose for t in axes])
     if proc.sample_poses:
         sample = list(proc.sample_poses)
     else:
         sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
                                     phase="sample", accept=accept)
+    gen = proc.tcp_generate
+    if proc.tcp_poses:
+        tcp = list(proc.tcp_poses)
+    elif gen is not None and gen.criterion == "paper":  # the fewest that reach the paper's σ
+        pd = design_to_paper(proc, gen, [t.pose for t in axes] + sample, accept=accept)
+        tcp = pd.poses
+        if designs is not None:
+            designs["tcp"] = pd
+    else:
+        tcp = generate_tcp_poses(gen, proc.home, accept=accept,  # type: ignore[arg-type]
+                                 common=[t.pose for t in axes])
     if proc.kinematics is not None and proc.kinematics.count > 0:
         # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
         kd = design_kinematics(proc.kinematics, proc.home, accept=accept,

@@ -138,7 +138,17 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
 
         res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
                                                design=(designs or {}).get("kinematics"))
-    if cfg.procedure.tcp_generate is not None:
+    if cfg.procedure.tcp_generate is not None and cfg.procedure.tcp_generate.criterion == "paper":
+        pd = (designs or {}).get("tcp")
+        if pd is None:  # not handed the run's design: resolve it again (deterministic)
+            designs = {}
+            resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
+            pd = designs["tcp"]
+        res["design"] = {"criterion": "paper", "poses": len(pd.poses), "points": pd.points,
+                         "reference_points": pd.reference_points, "reached": pd.reached,
+                         "sigmas": pd.sigmas, "reference_sigmas": pd.reference_sigmas,
+                         "sigma_mm": pd.sigma_mm, "summary": pd.sentence()}
+    elif cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design.design import compare_with_paper
 
         accept = reach_filter(cfg)

@@ -74,6 +74,10 @@ class GenerateConfig:
     tilt_deg: float
     seed: int
     spin_deg: float = 90.0
+    #: TCP poses only: "tcp", the ``count`` poses that minimise the predicted TCP variance;
+    #: "paper", the fewest (at most ``count``) that reach the paper-style procedure's predicted
+    #: uncertainty on every reported parameter (procedure/design/design.py)
+    criterion: str = "tcp"
 
 
 #: the tracker distance (mm) at which the pose design turns an angular σ into a point σ
@@ -257,6 +261,7 @@ def _generate(t: Reader, key: str, seed: int) -> GenerateConfig | None:
         tilt_deg=g.number("tilt_deg", 0.0, min=0.0, max=90.0),
         seed=g.integer("seed", seed),
         spin_deg=g.number("spin_deg", 90.0, min=0.0, max=180.0),
+        criterion=g.choice("criterion", "tcp", ("tcp", "paper")) if key == "tcp_generate" else "tcp",
     )
     g.done()
     if any(a >= b for a, b in zip(out.region_min_mm, out.region_max_mm, strict=True)):
