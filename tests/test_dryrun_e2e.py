@@ -301,9 +301,11 @@ def test_mock_serve_prints_addresses_and_exits_when_stdin_closes(tmp_path: Path)
 def test_generated_poses_dry_run_designs_the_fewest_poses_at_the_paper_s_uncertainty(tmp_path: Path) -> None:
     """The generated-poses dry-run designs its TCP poses (criterion "paper"): the fewest that reach
     the paper-style procedure's predicted uncertainty on every reported parameter, and says how
-    many it chose, how many calibration points that makes and their σ. The shipped config with
-    the robot through Modbus (the design does not depend on the link; RSI runs at 3×)."""
-    cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_generated_dryrun.toml")
+    many it chose, how many calibration points that makes and their σ. The shipped config as
+    shipped: its designed poses turn the wrist far between neighbours, which RSI moves along
+    joint paths (through Modbus, straight, one of those lines passes a wrist singularity and the
+    pre-flight refuses it)."""
+    cfg = ROOT / "configs" / "kr16_geocom_generated_dryrun.toml"
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]

@@ -1,5 +1,5 @@
-"""The end-to-end tests run the shipped generated-poses and kinematics dry-runs with the robot
-through Modbus (tests/cli_runs.through_modbus: identification and pose design do not depend on
+"""The end-to-end tests run the shipped kinematics dry-run (and once the generated-poses one)
+with the robot through Modbus (tests/cli_runs.through_modbus: identification and pose design do not depend on
 the robot's link, and RSI's mock runs at 3×). What that swaps out, their [robot] link and
 [mock.kuka_rsi] controller, must then be exactly what the shipped KUKA RSI dry-run has, which
 runs end to end as shipped (tests/test_kuka_rsi_busy_e2e.py): so every part of each shipped
