@@ -178,12 +178,13 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]],
     points: list[MeasuredPoint] = []
     yield Note(f"recalibration check: home and {len(targets['verify'])} verification points")
     home = targets["axis"][0]
-    points += yield from measure_at(home, proc, speed)
+    free = "joint"  # no tool path required between the check's points (ISO 9283 stays straight)
+    points += yield from measure_at(home, proc, speed, free)
     for t in targets["verify"]:
-        points += yield from measure_at(t, proc, speed)
+        points += yield from measure_at(t, proc, speed, free)
     points += yield from iso9283_plan(cfg)
     if cfg.cell is not None:
         yield from monument_plan(cfg, aim_for_check(cfg, points, calibration))
-    yield Move(home.pose, "home (end)", speed)
+    yield Move(home.pose, "home (end)", speed, free)
     yield Note("check complete")
     return points
