@@ -79,7 +79,8 @@ def main() -> int:
         for kind in ("move", "settle", "measure", "journal and turnaround"):
             t = by_kind.get(kind, 0.0)
             print(f"  {kind:24s} {t:6.1f} s  ({1000 * t / max(n, 1):6.0f} ms per point)")
-        print(f"moves: {paths.get('joint', 0)} along joint paths, {paths.get('line', 0)} straight")
+        n_moves = sum(1 for k, _ in steps.values() if k == "move")
+        print(f"moves: {paths.get('joint', 0)} along joint paths, {n_moves - paths.get('joint', 0)} straight")
         first_verify = next((r["t_host_s"] for r in recs if r["type"] == "step"
                              and r["step"].get("label", "").startswith("verify[")), recs[-1]["t_host_s"])
         n_cal = sum(v for k, v in res["counts"].items() if k != "verify")

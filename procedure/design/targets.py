@@ -43,13 +43,6 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     else:
         tcp = generate_tcp_poses(gen, proc.home, accept=accept,  # type: ignore[arg-type]
                                  common=[t.pose for t in axes])
-    if proc.kinematics is not None and proc.kinematics.count > 0:
-        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
-        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
-                               common=[t.pose for t in axes] + list(tcp) + sample)
-        sample = sample + kd.poses
-        if designs is not None:
-            designs["kinematics"] = kd
     if proc.verify_poses:
         verify = list(proc.verify_poses)
     elif proc.verify_generate is not None:
@@ -57,6 +50,13 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
                                     accept=accept)
     else:
         verify = []
+    if proc.kinematics is not None and proc.kinematics.count > 0:
+        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
+        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
+                               common=[t.pose for t in axes] + list(tcp) + sample)
+        sample = sample + kd.poses
+        if designs is not None:
+            designs["kinematics"] = kd
     out = {
         "axis": axes,
         "tcp": [Target("tcp", i, p) for i, p in enumerate(tcp)],

@@ -14,7 +14,7 @@ from robcal import __version__
 from robcal.geometry import Pose
 from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.design.targets import resolve_targets
-from robcal.procedure.outputs.budget import KinematicPrior, describe, kinematic_budget, self_check
+from robcal.procedure.outputs.budget import budget_self_check, describe
 from robcal.procedure.outputs.compare import truth_comparison
 from robcal.procedure.outputs.formats import kuka_frame, write_json, write_measurements_csv
 from robcal.procedure.outputs.report import write_report
@@ -86,7 +86,7 @@ def controller_frames(cal: Calibration) -> dict[str, str]:
     """The result in the controllers' own formats, from the same code as ``robcal export``
     (procedure/outputs/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
     (m, rotation vector)."""
-    from robcal.procedure.outputs.exports import kuka_frame_literal, ur_pose_literal
+    from robcal.procedure.outputs.controller_files import kuka_frame_literal, ur_pose_literal
 
     base_from_tracker = cal.pose.inverse()
     reflector = Pose(np.eye(3), cal.tcp_mm)
@@ -127,7 +127,8 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     })
     reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
-    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading))
+    kept: dict[str, Any] = {}
+    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading, keep=kept))
     kin = cfg.procedure.kinematics
     if targets is None and (cfg.procedure.tcp_generate is not None or (kin is not None and kin.count > 0)):
         # not handed the run's targets (e.g. robcal report): resolve them again (deterministic)
@@ -137,7 +138,8 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
         from robcal.procedure.outputs.kinematics import kinematics_section
 
         res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
-                                               design=(designs or {}).get("kinematics"))
+                                               design=(designs or {}).get("kinematics"),
+                                               check=kept.get("self_check"))
     if cfg.procedure.tcp_generate is not None and cfg.procedure.tcp_generate.criterion == "paper":
         pd = (designs or {}).get("tcp")
         if pd is None:  # not handed the run's design: resolve it again (deterministic)
@@ -169,7 +171,8 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
 
 
 def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
-                        cal: Calibration, *, reading_sigma_mm: float = 0.0) -> dict[str, Any]:
+                        cal: Calibration, *, reading_sigma_mm: float = 0.0,
+                        keep: dict[str, Any] | None = None) -> dict[str, Any]:
     """The covariance a user should rely on, with its components and the reason.
 
     - With ``[solver.robot_errors]``: the fit's covariance plus the robot's kinematic errors
@@ -177,6 +180,9 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     - Else, with a noise model whose χ² test says the residuals are larger than it explains:
       the model covariance scaled by the a-posteriori variance factor (conservative).
     - Else: the fit's covariance as it is.
+
+    ``keep`` receives the self-check (``"self_check"``: a :class:`SelfCheck`, None when there is
+    none), which the kinematic identification scales its covariances with.
     """
     cov_fit = np.asarray(cal.covariance, dtype=float)
     fit = cal.joint if cal.joint is not None else cal.sequential.fit
@@ -187,24 +193,14 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     region = float(chi2_dist.ppf(0.95, 9))
     k = 2.0
     if prior is not None and cfg.robot.model is not None:
-        idx = [i for i, p in enumerate(points) if p.phase != "verify"]
         noise = noise_model(cfg, reading_sigma_mm)
-        budget = kinematic_budget(
-            cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
-            cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
-            KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
-                           prior.axis_tilt_sigma_deg))
+        budget, check = budget_self_check(cfg, points, cal, noise)
         cov_kin = budget.covariance
         out["covariance_robot_kinematics"] = cov_kin.tolist()
         out["uncertainty_robot_kinematics"] = uncertainty_from_covariance(cov_kin).as_dict()
-        if cal.joint is not None:
-            # the budget checks itself against the residuals of the joint fit (the points it used)
-            used = np.asarray(cal.joint.used, dtype=bool)
-            sub = type(budget)(budget.jacobian[used], budget.weights[used], budget.sensitivity[used],
-                               _kin_cov_of(budget, used))
-            unit = cov_fit if noise is not None else cov_fit / max(cal.joint.variance_factor, 1e-300)
-            check = self_check(sub, np.asarray(cal.joint.residuals_mm)[used], unit,
-                               noise_known=noise is not None)
+        if keep is not None:
+            keep["self_check"] = check
+        if check is not None:
             total = check.covariance
             k, region = check.k, check.region_d2_95
             out["uncertainty_self_check"] = check.as_dict()
@@ -228,17 +224,6 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     out.update({"covariance": total.tolist(),
                 "uncertainty": uncertainty_from_covariance(total, k=k).as_dict() | {"basis": policy},
                 "covariance_policy": policy, "region_d2_95": region})
-    return out
-
-
-def _kin_cov_of(budget: Any, used: np.ndarray) -> np.ndarray:
-    """The kinematic covariance of the fit on the ``used`` points only (as the fit made it)."""
-    if used.all():
-        return np.asarray(budget.covariance)
-    wj = budget.weights[used] @ budget.jacobian[used]
-    h = np.einsum("nak,nal->kl", budget.jacobian[used], wj)
-    gs = np.linalg.solve(h, np.einsum("nak,nam->km", wj, budget.sensitivity[used]))
-    out: np.ndarray = gs @ gs.T
     return out
 
 
