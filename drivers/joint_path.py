@@ -22,6 +22,7 @@ The pre-flight (procedure/run/preflight.py) plans the same paths from the planne
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -34,6 +35,7 @@ from robcal.errors import SafetyError, UnreachableError
 from robcal.geometry import Pose
 
 FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
 
 #: The swept path is sampled at least every this many degrees of the joint that turns most.
 SWEEP_STEP_DEG = 2.0
@@ -165,3 +167,37 @@ def joint_path_limits(kin: Any, envelope: Any, accel_rad_s2: float, jerk_rad_s3:
     if envelope.max_joint_accel_rad_s2 is not None:
         a = min(a, MARGIN * float(envelope.max_joint_accel_rad_s2))
     return JointLimits.of(v, a, jerk_rad_s3, n)
+
+
+def move_along_joint_path(robot: Any, target: Pose, timeout_s: float) -> bool:
+    """:meth:`robcal.drivers.robot.Robot.move_joint_path` for a robot that takes joint paths: plan
+    from the joints it holds (the inverse kinematics of its pose when its joints are not this
+    pose's), check, and execute (``move_joints`` where the back-end takes joint targets, else its
+    ``_move_joint_path_internal``). False, with nothing sent, when the path would leave the box."""
+    kin = robot.path_limit.kin
+    pose = robot._read_pose_internal().base_from_flange
+    q0 = None
+    try:
+        q = np.asarray(robot._read_joints_internal().joints_rad, dtype=np.float64)
+        at = kin.fk_matrix(q) if q.size == kin.n_joints else None
+        if at is not None and float(np.linalg.norm(at[:3, 3] - pose.translation_mm)) < 1.0:
+            q0 = q
+    except Exception:  # a back-end that reads no joints: the IK of the pose
+        q0 = None
+    what = f"{robot.name} joint move to {np.round(target.translation_mm, 1).tolist()} mm"
+    limits = joint_path_limits(kin, robot.envelope, robot.joint_path_accel_rad_s2,
+                               robot.joint_path_jerk_rad_s3)
+    try:
+        q0 = kin.ik(pose, kin.home_joints_rad) if q0 is None else q0
+        jm = plan_joint_move(kin, q0, target, limits, envelope=robot.envelope, what=what)
+    except SweepOutsideError as exc:
+        log.info("%s: going straight", exc)
+        return False
+    robot.envelope.check_point(target.translation_mm)
+    log.info("%s: %.2f s", what, jm.duration_s)
+    if robot.capabilities.joint_moves:
+        robot.move_joints(jm.q_end, speed_rad_s=min(limits.speed), accel_rad_s2=limits.accel[0],
+                          timeout_s=timeout_s)
+    else:
+        robot._move_joint_path_internal(jm, target, timeout_s)
+    return True

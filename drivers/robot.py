@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
-from robcal.drivers.joint_path import JointMove, SweepOutsideError, joint_path_limits, plan_joint_move
+from robcal.drivers.joint_path import JointMove, move_along_joint_path
 from robcal.errors import ConfigError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.geometry import Pose, exp_so3, log_so3, rotation_angle_rad
 
@@ -338,30 +338,8 @@ class Robot(Device[dict[str, str]]):
         leave the box, along a straight line at ``line_speed_mm_s``. Returns "joint" or "line"."""
         self._require_open()
         _check_timing(self.name, timeout_s, accel_mm_s2)
-        if self.takes_joint_paths():
-            kin = self.path_limit.kin
-            pose = self._read_pose_internal().base_from_flange
-            q0 = None
-            with contextlib.suppress(Exception):
-                q = np.asarray(self._read_joints_internal().joints_rad, dtype=np.float64)
-                q0 = q if q.size == kin.n_joints and pose_gap(kin.fk(q), pose)[0] < 1.0 else None
-            what = f"{self.name} joint move to {np.round(target.translation_mm, 1).tolist()} mm"
-            limits = joint_path_limits(kin, self.envelope, self.joint_path_accel_rad_s2,
-                                       self.joint_path_jerk_rad_s3)
-            try:
-                q0 = kin.ik(pose, kin.home_joints_rad) if q0 is None else q0
-                jm = plan_joint_move(kin, q0, target, limits, envelope=self.envelope, what=what)
-            except SweepOutsideError as exc:
-                log.info("%s: going straight", exc)
-            else:
-                self.envelope.check_point(target.translation_mm)
-                log.info("%s: %.2f s", what, jm.duration_s)
-                if self.capabilities.joint_moves:
-                    self.move_joints(jm.q_end, speed_rad_s=min(limits.speed), accel_rad_s2=limits.accel[0],
-                                     timeout_s=timeout_s)
-                else:
-                    self._move_joint_path_internal(jm, target, timeout_s)
-                return "joint"
+        if self.takes_joint_paths() and move_along_joint_path(self, target, timeout_s):
+            return "joint"
         self.move_linear(target, speed_mm_s=line_speed_mm_s, accel_mm_s2=accel_mm_s2, timeout_s=timeout_s)
         return "line"
 
