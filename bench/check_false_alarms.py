@@ -94,9 +94,9 @@ def _in_process(cfg: Any, out: Path, seed_noise: int, calibration: dict[str, Any
 
 def calibrate_in_process(config: Path, out: Path, seed_noise: int) -> Path:
     """A calibration dry-run in this process: result.json and measurements.csv (no report)."""
-    from robcal.procedure.setup.config import load_config
     from robcal.procedure.outputs.formats import write_json, write_measurements_csv
     from robcal.procedure.outputs.result import build_result, solve_points
+    from robcal.procedure.setup.config import load_config
 
     cfg = load_config(str(config))
     outcome = _in_process(cfg, out, seed_noise, None)

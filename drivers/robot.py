@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robcal.drivers.device import Device
+from robcal.drivers.joint_path import JointMove, move_along_joint_path
 from robcal.errors import ConfigError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.geometry import Pose, exp_so3, log_so3, rotation_angle_rad
 
@@ -79,6 +80,9 @@ class Capabilities:
     ``correction_range``: for a controller moved by streamed corrections (RSI), how far they may
     take the arm from the session's start pose (:class:`CorrectionRange`); None: no such range
     (the safety box and the joint limits bound the targets).
+    line (the driver checks points along it against the safety envelope). ``joint_path_moves``:
+    the back-end moves to a Cartesian target along a planned joint path (:meth:`Robot.
+    move_joint_path`) though it takes no joint targets (KUKA RSI streaming Cartesian corrections).
     ``standstill_noise_mm`` / ``standstill_noise_rad``: the largest change of the reported pose
     (position mm, rotation angle rad) between two readings of the arm at rest (an encoder
     flickering one count, the controller's rounding); None: one quantum on each of the three
@@ -101,6 +105,7 @@ class Capabilities:
     calibration_refusal: str = ""
     pose_from_fk: str = ""
     joint_space_paths: bool = False
+    joint_path_moves: bool = False
     standstill_noise_mm: float | None = None
     standstill_noise_rad: float | None = None
     correction_range: CorrectionRange | None = None
@@ -302,6 +307,15 @@ class Robot(Device[dict[str, str]]):
         #: joint speed along straight-line moves (robcal.drivers.path_limits.PathLimiter), set
         #: when the arm's nominal kinematics are known: move_linear lowers its speed to it
         self.path_limit: Any = None
+        #: acceleration and jerk of every joint on a joint path (a back-end sets its own)
+        self.joint_path_accel_rad_s2 = math.radians(60.0)
+        self.joint_path_jerk_rad_s3 = math.radians(600.0)
+
+    def joint_path_dynamics(self) -> tuple[float, float, float | None]:
+        """What a joint path of this back-end runs at: every joint's acceleration (rad/s²), jerk
+        (rad/s³) and a joint-speed cap of the back-end's own (rad/s; None: only ``[safety]``'s
+        and the arm's). The pre-flight plans with the same values the move runs with."""
+        return self.joint_path_accel_rad_s2, self.joint_path_jerk_rad_s3, None
 
     @property
     def device_name(self) -> str:
@@ -362,6 +376,25 @@ class Robot(Device[dict[str, str]]):
         self.envelope.check_joints(q, speed_rad_s)
         self._move_joints_internal(q, speed_rad_s, accel_rad_s2, timeout_s)
 
+    def takes_joint_paths(self) -> bool:
+        """Whether :meth:`move_joint_path` moves in joint space: the arm's kinematics are known
+        (``path_limit``) and the back-end takes joint targets or declares ``joint_path_moves``."""
+        c = self.capabilities
+        return self.path_limit is not None and (c.joint_moves or c.joint_path_moves)
+
+    def move_joint_path(self, target: Pose, *, line_speed_mm_s: float, accel_mm_s2: float | None = None,
+                        timeout_s: float = 120.0) -> str:
+        """Move the flange to ``target`` where no tool path is required: along a synchronous
+        jerk-limited joint path (robcal.drivers.joint_path, checked against the joint limits and
+        the safety box) when :meth:`takes_joint_paths`, else, or when that path's flange would
+        leave the box, along a straight line at ``line_speed_mm_s``. Returns "joint" or "line"."""
+        self._require_open()
+        _check_timing(self.name, timeout_s, accel_mm_s2)
+        if self.takes_joint_paths() and move_along_joint_path(self, target, timeout_s):
+            return "joint"
+        self.move_linear(target, speed_mm_s=line_speed_mm_s, accel_mm_s2=accel_mm_s2, timeout_s=timeout_s)
+        return "line"
+
     def stop(self) -> None:
         """Stop motion now (controlled stop). Safe to call at any time, from any thread."""
         if self._open:
@@ -369,12 +402,16 @@ class Robot(Device[dict[str, str]]):
 
     def wait_settled(self, *, timeout_s: float = 30.0, pos_tol_mm: float | None = None,
                      ang_tol_rad: float | None = None, dwell_s: float = 0.5, n_avg: int = 10,
-                     poll_s: float = 0.02) -> SettledSample:
+                     poll_s: float | None = None) -> SettledSample:
         """Wait until the controller says not moving and readings stay within tolerance for
         ``dwell_s``; return the average of the last ``n_avg`` readings with their spread.
         Tolerances default to 0.01 mm / 2e-5 rad or the driver's least (:meth:`Capabilities.
-        min_pos_tol_mm`), whichever is larger; one below the least is a :class:`ConfigError`."""
+        min_pos_tol_mm`), whichever is larger; one below the least is a :class:`ConfigError`.
+        ``poll_s``: the pause between readings, by default one state period of a back-end that
+        declares ``max_state_rate_hz`` (no idle gap after standstill), else 20 ms."""
         caps = self.capabilities
+        if poll_s is None:
+            poll_s = min(0.02, 1.0 / caps.max_state_rate_hz) if caps.max_state_rate_hz > 0 else 0.02
         if pos_tol_mm is None:
             pos_tol_mm = max(0.01, caps.min_pos_tol_mm())
         if ang_tol_rad is None:
@@ -491,6 +528,10 @@ class Robot(Device[dict[str, str]]):
 
     def _move_joints_internal(self, q_rad: NDArray[np.float64], speed_rad_s: float,
                               accel_rad_s2: float | None, timeout_s: float) -> None:
+        raise NotImplementedError
+
+    def _move_joint_path_internal(self, move: JointMove, target: Pose, timeout_s: float) -> None:
+        """Execute a checked joint path (only for a back-end declaring ``joint_path_moves``)."""
         raise NotImplementedError
 
 

@@ -100,8 +100,8 @@ def test_a_check_against_the_mocks_draws_fresh_noise_unless_told():
     that sets ``[mock].seed_noise`` keeps it (None: the mocks read it); else a fresh one per check."""
     from pathlib import Path
 
-    from robcal.procedure.setup.config import load_config
     from robcal.procedure.run.dryrun import check_noise_seed
+    from robcal.procedure.setup.config import load_config
 
     cfg = load_config(str(Path(__file__).parent / "procedure_data" / "modbus_small.toml"))
     assert "seed_noise" not in cfg.mock

@@ -98,7 +98,7 @@ def test_the_drives_consume_the_masters_heartbeat_and_fault_when_it_stops(rig) -
     def move() -> None:
         try:
             r.move_joints(q0 + np.radians([40.0] * 6), speed_rad_s=0.2, timeout_s=30.0)
-        except BaseException as exc:  # noqa: BLE001 - the test looks at it
+        except BaseException as exc:
             errors.append(exc)
     t = threading.Thread(target=move)
     t.start()

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from robcal.drivers.joint_path import JointMove
 from robcal.drivers.kuka_rsi import planner
 from robcal.drivers.kuka_rsi.codec import RobFrame, parse_rob
 from robcal.drivers.kuka_rsi.holds import HoldLimits, hold_limits
@@ -85,6 +86,7 @@ from robcal.drivers.kuka_rsi.loop import (
 from robcal.drivers.kuka_rsi.options import KukaRsiOptions
 from robcal.drivers.kuka_rsi.planner import PathLimits
 from robcal.drivers.kuka_rsi.stats import LAT_RING, RsiStats, latency_percentiles, ring_in_order
+from robcal.drivers.kuka_rsi.trajectory import sample_times
 from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
@@ -103,7 +105,7 @@ from robcal.errors import (
     RobotFaultError,
     SafetyError,
 )
-from robcal.geometry import Pose
+from robcal.geometry import Pose, log_so3
 from robcal.net import parse_hostport
 
 log = logging.getLogger(__name__)
@@ -161,7 +163,10 @@ class KukaRsiRobot(Robot):
                        + (", corr_mon_mm/corr_mon_deg (POSCORRMON)" if o.corr_mon_mm or o.corr_mon_deg
                           else ""))
             if cart else None,
+            joint_path_moves=cart,
         )
+        self.joint_path_accel_rad_s2 = math.radians(o.joint_accel_deg_s2)
+        self.joint_path_jerk_rad_s3 = math.radians(o.joint_jerk_deg_s3)
         self._elements = (("Stop",) if o.stop_element else ()) + (("RKorr",) if cart else ("AKorr",))
         self._sock: socket.socket | None = None
         self._proc: Any = None
@@ -571,6 +576,15 @@ class KukaRsiRobot(Robot):
         cycle = self._cycle_s() if self._shared is not None else (o.cycle_ms or 12.0) / 1000.0
         return hold_limits(cycle, o.held_cycles, o.drive_tolerance_deg, o.drive_brake_deg_s2)
 
+    def joint_path_dynamics(self) -> tuple[float, float, float | None]:
+        """A joint path keeps to :meth:`hold_limits` too: its acceleration at most the held-cycle
+        limit, every joint's speed at most ``HOLD_MARGIN`` of it."""
+        acc, jerk, _ = super().joint_path_dynamics()
+        if self.options.held_cycles == 0:
+            return acc, jerk, None
+        h = self.hold_limits()
+        return min(acc, h.joint_accel_rad_s2), jerk, HOLD_MARGIN * h.joint_speed_rad_s
+
     @property
     def path_limit(self) -> Any:
         """The joint-speed limiter of straight-line moves (set by the session), capped by
@@ -637,6 +651,31 @@ class KukaRsiRobot(Robot):
                             jerk=(max(math.radians(o.joint_jerk_deg_s3), acc),) * 6)
         states = planner.joint_states(self._hold_state.copy(), s1, limits, self._cycle_s())
         self._run_plan(states, q_rad.copy(), timeout_s)
+
+    def _move_joint_path_internal(self, move: JointMove, target: Pose, timeout_s: float) -> None:
+        """A joint path in Cartesian mode: every cycle's correction is the nominal forward
+        kinematics of the path's joints (the controller's inverse kinematics turns it back into
+        those joints); the small gap between the correction held and the path's start (within
+        the arrival tolerance) is blended out along the move, the last state is the target's."""
+        self._check_can_move()
+        o = self.options
+        kin = self.path_limit.kin
+        planner.check_cart_limits(planner.cartesian_state(self.start_pose, target), o.corr_limit_mm,
+                                  o.corr_limit_deg)
+        t = sample_times(move.duration_s, self._cycle_s())
+        s = move.s_at(t)
+        qs = move.q_start[None, :] + s[:, None] * (move.q_end - move.q_start)[None, :]
+        start = self.start_pose
+        ms = kin.fk_matrices(qs)
+        states = np.empty((ms.shape[0], 6))
+        states[:, :3] = ms[:, :3, 3] - start.translation_mm
+        states[:, 3:] = log_so3(ms[:, :3, :3] @ start.rotation.T)
+        gap = self._hold_state - planner.cartesian_state(start, kin.fk(move.q_start))
+        states += (1.0 - s)[:, None] * gap[None, :]
+        states[-1] = planner.cartesian_state(self.start_pose, target)
+        for st in states[:: max(1, states.shape[0] // 50)]:
+            planner.check_cart_limits(st, o.corr_limit_mm, o.corr_limit_deg)
+        self._run_plan(states, target, timeout_s)
 
     def _run_plan(self, states: NDArray[np.float64], target: Any, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

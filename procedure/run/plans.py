@@ -96,11 +96,12 @@ def settle_and_measure(phase: str, index: int, label: str, repeat: int,
 
 
 def measure_at(target: Target, proc: ProcedureConfig, speed_mm_s: float,
-               reflector: ReflectorAim | None = None) -> Plan:
-    """Move, settle, measure (``repeats`` times), checkpoint. Returns the measured points."""
+               reflector: ReflectorAim | None = None, path: str = "line") -> Plan:
+    """Move (``path``: steps.Move), settle, measure (``repeats`` times), checkpoint. Returns the
+    measured points."""
     reflector = reflector if reflector is not None else ReflectorAim()
     out: list[MeasuredPoint] = []
-    yield Move(target.pose, target.label, speed_mm_s)
+    yield Move(target.pose, target.label, speed_mm_s, path)
     for rep in range(proc.repeats):
         out.append((yield from settle_and_measure(target.phase, target.index, target.label, rep, reflector)))
     yield Checkpoint(f"after {target.label}")
@@ -115,22 +116,23 @@ def full_calibration(cfg: RunConfig, targets: dict[str, list[Target]]) -> Plan:
                f"points, {len(targets['verify'])} verification points, {proc.repeats} repeat(s)")
     home, *axes = targets["axis"]
     yield Note("phase 1: initial rotation from axis moves along base X, Y, Z")
-    points += yield from measure_at(home, proc, speed, reflector)
+    free = "joint"  # no tool path required: every move but the axis moves themselves
+    points += yield from measure_at(home, proc, speed, reflector, free)
     for t in axes:
-        points += yield from measure_at(t, proc, speed, reflector)
-        yield Move(home.pose, f"home after {t.label}", speed)  # each axis move starts from home
+        points += yield from measure_at(t, proc, speed, reflector)  # straight from home along the axis
+        yield Move(home.pose, f"home after {t.label}", speed, free)  # each axis move starts from home
     yield Note("phase 2: optical TCP poses")
     for t in targets["tcp"]:
-        points += yield from measure_at(t, proc, speed, reflector)
+        points += yield from measure_at(t, proc, speed, reflector, free)
     yield Note("phase 3: sample points")
-    yield Move(home.pose, "home before samples", speed)
+    yield Move(home.pose, "home before samples", speed, free)
     for t in targets["sample"]:
-        points += yield from measure_at(t, proc, speed, reflector)
+        points += yield from measure_at(t, proc, speed, reflector, free)
     if targets["verify"]:
         yield Note("phase 4: verification points")
         for t in targets["verify"]:
-            points += yield from measure_at(t, proc, speed, reflector)
-    yield Move(home.pose, "home (end)", speed)
+            points += yield from measure_at(t, proc, speed, reflector, free)
+    yield Move(home.pose, "home (end)", speed, free)
     if cfg.cell is not None:
         yield from monument_plan(cfg, aim_for_calibration(cfg.cell, points))
     yield Note("procedure complete")
@@ -189,12 +191,13 @@ def check_plan(cfg: RunConfig, targets: dict[str, list[Target]],
     points: list[MeasuredPoint] = []
     yield Note(f"recalibration check: home and {len(targets['verify'])} verification points")
     home = targets["axis"][0]
-    points += yield from measure_at(home, proc, speed, reflector)
+    free = "joint"  # no tool path required between the check's points (ISO 9283 stays straight)
+    points += yield from measure_at(home, proc, speed, reflector, free)
     for t in targets["verify"]:
-        points += yield from measure_at(t, proc, speed, reflector)
+        points += yield from measure_at(t, proc, speed, reflector, free)
     points += yield from iso9283_plan(cfg, iso_poses, reflector)
     if cfg.cell is not None:
         yield from monument_plan(cfg, aim_for_check(cfg.cell, points, calibration))
-    yield Move(home.pose, "home (end)", speed)
+    yield Move(home.pose, "home (end)", speed, free)
     yield Note("check complete")
     return points

@@ -24,7 +24,7 @@ from robcal.procedure.design.generate import iso9283_poses
 from robcal.procedure.design.reach import path_limiter, reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.run.preflight import check_correction_range, preflight
+from robcal.procedure.run.preflight import check_correction_range, joint_tour, preflight, takes_joint_paths
 from robcal.procedure.run.runner import Progress, Runner, Subscriber
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
@@ -159,8 +159,12 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     out.mkdir(parents=True, exist_ok=True)
 
     designs: dict[str, Any] = {}
+    # the drivers are built (nothing connects) to know whether the robot takes joint paths: then
+    # the targets are visited in a short tour of joint-path time
+    joint_paths = takes_joint_paths(cfg, robot or build_devices(cfg)[1])
     accept, limiter = reach_filter(cfg), path_limiter(cfg)
-    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs)
+    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs,
+                              tour=joint_tour(cfg, joint_paths))
     iso_poses = iso9283_poses(cfg) if check else []  # the check's ISO 9283 cube, designed here too
     if check:
         targets = check_targets(targets)
@@ -173,7 +177,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                 else full_calibration(cfg, targets))
 
     try:
-        findings = preflight(cfg, plan(), tcp=not check)  # raises before any device is touched
+        # raises before any device is touched
+        findings = preflight(cfg, plan(), tcp=not check, joint_paths=joint_paths)
     except (SafetyError, ConfigError) as exc:
         if str(exc).startswith(str(cfg.path)):
             raise

@@ -3,7 +3,7 @@ dataclasses of :mod:`robcal.procedure.setup.settings` (imported here too: caller
 ``RunConfig`` and its parts from this module or that one alike).
 
 Sections: ``[run]``, ``[tracker]``, ``[robot]``, ``[safety]``, ``[procedure]``, ``[solver]`` and,
-for a dry-run, ``[mock]`` (the simulated cell, validated by :mod:`robcal.mocks.cell`). Unknown
+for a dry-run, ``[mock]`` (the simulated cell, validated by :mod:`robcal.mocks.cell.world`). Unknown
 keys and bad values raise :class:`~robcal.errors.ConfigError` naming the file, the key and what
 was expected. The configuration's hash (SHA-256 of a canonical JSON dump of the parsed tables,
 so comments and layout do not matter) goes into the journal; a resume against a changed
@@ -111,6 +111,7 @@ def _generate(t: Reader, key: str, seed: int) -> GenerateConfig | None:
         tilt_deg=g.number("tilt_deg", 0.0, min=0.0, max=90.0),
         seed=g.integer("seed", seed),
         spin_deg=g.number("spin_deg", 90.0, min=0.0, max=180.0),
+        criterion=g.choice("criterion", "tcp", ("tcp", "paper")) if key == "tcp_generate" else "tcp",
     )
     g.done()
     if any(a >= b for a, b in zip(out.region_min_mm, out.region_max_mm, strict=True)):

@@ -63,14 +63,19 @@ class StepRecord(RunRecord):
 @dataclass(frozen=True)
 class DoneRecord(RunRecord):
     """A step's response, written before the next step: None, or a steps.SettledReading,
-    steps.MeasuredPoint, steps.FixedReading (or JSON already, from a handler of another step)."""
+    steps.MeasuredPoint, steps.FixedReading (or JSON already, from a handler of another step).
+    ``path``: "joint" for a move that went along a joint path (steps.Move; a line has none)."""
 
     seq: int
     response: Any = None
+    path: str | None = None
     type: ClassVar[str] = "done"
 
     def body(self) -> JSON:
-        return {"seq": self.seq, "response": to_json_value(self.response)}
+        out = {"seq": self.seq, "response": to_json_value(self.response)}
+        if self.path is not None:
+            out["path"] = self.path
+        return out
 
 
 @dataclass(frozen=True)

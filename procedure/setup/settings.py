@@ -58,6 +58,10 @@ class GenerateConfig:
     tilt_deg: float
     seed: int
     spin_deg: float = 90.0
+    #: TCP poses only: "tcp", the ``count`` poses that minimise the predicted TCP variance;
+    #: "paper", the fewest (at most ``count``) that reach the paper-style procedure's predicted
+    #: uncertainty on every reported parameter (procedure/design/design.py)
+    criterion: str = "tcp"
 
 
 @dataclass(frozen=True)

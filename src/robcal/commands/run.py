@@ -323,7 +323,12 @@ def _check(args: argparse.Namespace) -> int:
         refuse_foreign_calibration,
     )
     from robcal.procedure.outputs.formats import load_calibration
-    from robcal.procedure.run.dryrun import check_noise_seed, default_out_dir, leave_nothing_on_refusal, mocked
+    from robcal.procedure.run.dryrun import (
+        check_noise_seed,
+        default_out_dir,
+        leave_nothing_on_refusal,
+        mocked,
+    )
     from robcal.procedure.run.session import JOURNAL, execute
     from robcal.procedure.setup.config import load_config, refuse_placeholders
     from robcal.procedure.setup.journal import refuse_foreign_resume, resume_command
