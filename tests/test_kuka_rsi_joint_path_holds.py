@@ -104,3 +104,38 @@ def test_without_the_hold_bound_the_same_joint_path_runs_faster_than_the_hold_li
     bound = hold_limits(DT, 8, 0.5, 1000.0).joint_speed_rad_s  # the default bound's speed
     assert (np.abs(np.diff(q, axis=0)) / DT).max() > bound
     assert float(planned.peak_joint_speed_rad_s.max()) == pytest.approx(0.9 * SAFETY_SPEED, rel=1e-6)
+
+
+@pytest.mark.parametrize("controller_ms", [12, 4])
+def test_a_controller_cycle_other_than_the_planned_one_is_named(controller_ms, caplog) -> None:
+    """Before the first frame (the pre-flight) the limits are planned at ``cycle_ms``, else the
+    12 ms of #IPO; connected, the driver keeps to the limits of the cycle the controller runs. A
+    4 ms controller (#IPO_FAST) with ``cycle_ms`` unset has a lower bound for 8 held cycles than
+    12 ms: the driver then says so, with both speeds and the setting that makes them agree."""
+    from robcal.drivers.kuka_rsi.holds import hold_limits
+    from robcal.mocks.devices.kuka_rsi_controller import RsiControllerConfig
+
+    opts = options()
+    unconnected = KukaRsiRobot(opts)
+    planned = unconnected.hold_limits()
+    assert planned == hold_limits(0.012, opts.held_cycles, opts.drive_tolerance_deg, opts.drive_brake_deg_s2)
+    # a frame every 4 ms of wall time
+    cfg = RsiControllerConfig(cycle_ms=controller_ms, time_scale=controller_ms / 4.0)
+    with caplog.at_level("WARNING", logger="robcal.drivers.kuka_rsi.driver"):
+        r = _rig(opts=opts, cfg=cfg)
+    try:
+        now = r.robot.hold_limits()
+        expected = hold_limits(controller_ms / 1000.0, opts.held_cycles, opts.drive_tolerance_deg,
+                               opts.drive_brake_deg_s2)
+        assert now == expected
+        said = [rec.getMessage() for rec in caplog.records if "pre-flight planned" in rec.getMessage()]
+        if controller_ms == 12:
+            assert not said
+        else:
+            assert now.joint_speed_rad_s < planned.joint_speed_rad_s  # the tighter bound runs
+            (msg,) = said
+            assert "4 ms" in msg and "cycle_ms = 4" in msg
+            assert f"{0.9 * math.degrees(planned.joint_speed_rad_s):.1f}°/s" in msg
+            assert f"{0.9 * math.degrees(now.joint_speed_rad_s):.1f}°/s" in msg
+    finally:
+        r.close()

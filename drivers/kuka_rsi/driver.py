@@ -267,6 +267,7 @@ class KukaRsiRobot(Robot):
         except BaseException:
             self._shutdown_loop()
             raise
+        self._note_cycle()
         assert self._start_frame is not None
         x, y, z, a, b, c = self._start_frame.cart["RIst"]
         return {
@@ -570,11 +571,35 @@ class KukaRsiRobot(Robot):
     def hold_limits(self) -> HoldLimits:
         """The joint speed and acceleration every plan keeps to, so that ``held_cycles``
         consecutive held cycles stay within the drives' tolerance (:mod:`.holds`): at the
-        controller's cycle once connected, before that at ``cycle_ms`` or the 12 ms of #IPO (the
-        longest RSI cycle, the tightest bound)."""
+        controller's cycle once connected, before that (the pre-flight's plan) at ``cycle_ms`` or
+        the 12 ms of #IPO. Not the tightest bound for every k (8 held cycles of 4 ms allow less
+        than of 12 ms): a controller running another cycle than planned is named at connect
+        (:meth:`_note_cycle`)."""
         o = self.options
-        cycle = self._cycle_s() if self._shared is not None else (o.cycle_ms or 12.0) / 1000.0
+        cycle = self._cycle_s() if self._shared is not None else self._planned_cycle_s()
         return hold_limits(cycle, o.held_cycles, o.drive_tolerance_deg, o.drive_brake_deg_s2)
+
+    def _planned_cycle_s(self) -> float:
+        return (self.options.cycle_ms or 12.0) / 1000.0
+
+    def _note_cycle(self) -> None:
+        """Connected: when the controller's cycle gives other held-cycle limits than the cycle the
+        pre-flight planned with, say so (the driver keeps to the controller's; the pre-flight's
+        joint-path times and tour were planned at the other speed)."""
+        o = self.options
+        if not o.held_cycles:
+            return
+        planned = hold_limits(self._planned_cycle_s(), o.held_cycles, o.drive_tolerance_deg,
+                              o.drive_brake_deg_s2)
+        now = self.hold_limits()
+        if now == planned:
+            return
+        ms = self._cycle_s() * 1000.0
+        log.warning("kuka-rsi: the controller runs %g ms cycles; the pre-flight planned at %g ms "
+                    "(held-cycle joint speed %.1f°/s), the moves keep to %.1f°/s at %g ms; set "
+                    "cycle_ms = %g in [robot.options] so that the pre-flight plans what runs", ms,
+                    self._planned_cycle_s() * 1000.0, HOLD_MARGIN * math.degrees(planned.joint_speed_rad_s),
+                    HOLD_MARGIN * math.degrees(now.joint_speed_rad_s), ms, ms)
 
     def joint_path_dynamics(self) -> tuple[float, float, float | None]:
         """A joint path keeps to :meth:`hold_limits` too: its acceleration at most the held-cycle
