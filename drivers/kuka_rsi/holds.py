@@ -16,7 +16,7 @@ same behind. The drives fault when the error passes their tolerance e_max (the m
 cruise or while the command accelerates at ``accel`` (any phase), keeps the error within e_max,
 by running that servo model (rate- and acceleration-limited, aiming at the command each cycle:
 the model docs/kuka-rsi.md states) for a grid of speeds at once. With the mock's drives at a
-12 ms cycle: 53.6°/s for one held cycle, 38.8°/s for two, 36.6°/s for three and about 27°/s for
+12 ms cycle: 53.6°/s for one held cycle, 38.8°/s for two, 36.0°/s for three and 27.4°/s for
 four or more (the axis then stops within the tolerance and restarts within it: no hold of any
 length faults). The RSI driver caps the joint speed and acceleration of every plan with it
 (:meth:`KukaRsiRobot.hold_limits`).
