@@ -20,7 +20,9 @@ reply is complete" from silence.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import socket
 import time
 import urllib.parse
 import warnings
@@ -143,19 +145,35 @@ class LineStream:
         log.debug("opened %s", self.url)
         return self
 
-    def close(self) -> None:
-        """Close the stream. Safe to call any number of times."""
+    def close(self, *, reconnecting: bool = False) -> None:
+        """Close the stream. Safe to call any number of times.
+
+        pyserial's ``socket://`` handler sleeps 0.3 s after closing its socket, "in case of quick
+        reconnects, give the server some time": only :meth:`reopen` reconnects at once, so a
+        final close shuts the socket itself and skips that pause (0.3 s off every session's end).
+        """
         port, self._port = self._port, None
         self._buffer.clear()
-        if port is not None:
-            try:
-                port.close()
-            except (OSError, serial.SerialException):  # already gone
-                pass
+        if port is None:
+            return
+        # pyserial's socket:// handler (serial.urlhandler.protocol_socket) keeps its socket here
+        sock = getattr(port, "_socket", None) if type(port).__module__.endswith("protocol_socket") else None
+        if not reconnecting and sock is not None and getattr(port, "is_open", False):
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            with contextlib.suppress(OSError):
+                sock.close()
+            port._socket = None
+            port.is_open = False
+            return
+        try:
+            port.close()
+        except (OSError, serial.SerialException):  # already gone
+            pass
 
     def reopen(self) -> None:
         """Close and open again (after a dropped link); flushes both ways."""
-        self.close()
+        self.close(reconnecting=True)
         self.open()
 
     def __enter__(self) -> LineStream:

@@ -116,6 +116,28 @@ def test_peer_closing_is_connection_lost_and_reopen_works() -> None:
         t.join(2)
 
 
+def test_close_ends_the_socket_and_the_stream_opens_again() -> None:
+    """A final close shuts the socket itself (not through pyserial's close, which pauses for a
+    quick reconnect): the peer reads end-of-stream, and the stream can be opened again."""
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(2)
+        srv.settimeout(2.0)
+        s = LineStream(f"socket://127.0.0.1:{srv.getsockname()[1]}").open()
+        first, _ = srv.accept()
+        with first:
+            first.settimeout(2.0)
+            s.close()
+            assert first.recv(16) == b""  # the peer sees the connection end
+        s.close()  # idempotent
+        s.open()
+        second, _ = srv.accept()
+        with second:
+            second.sendall(b"back\n")
+            assert s.read_line(b"\n", 2.0) == b"back"
+        s.close()
+
+
 def test_closed_stream() -> None:
     s = LineStream("loop://")
     with pytest.raises(ConnectionLostError):
