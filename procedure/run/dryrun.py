@@ -12,12 +12,14 @@ its standard input closes, so a killed dry-run leaves no mock behind.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import re
 import selectors
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -266,6 +268,30 @@ def check_noise_seed(cfg: RunConfig, given: int | None) -> int | None:
     return secrets.randbelow(2**63)
 
 
+#: Third-party modules only the report needs, imported while the procedure runs (see
+#: :func:`warm_report_imports`); nothing of robcal's own, which the run may import itself.
+REPORT_IMPORTS = ("matplotlib.figure", "matplotlib.backends.backend_agg")
+
+
+def warm_report_imports() -> threading.Thread:
+    """Import the report's plotting library (matplotlib: about 0.6 s of CPU, and its font
+    cache) in a background thread while the procedure runs: the main thread mostly waits on
+    the devices then, and the report needs it right after the last point. Only third-party
+    modules the run itself never imports, so the two threads never wait on each other's
+    imports; a failure here is left to the report's own import to raise."""
+
+    def load() -> None:
+        for name in REPORT_IMPORTS:
+            try:
+                importlib.import_module(name)
+            except Exception:  # the report's import raises it, with the run's context
+                return
+
+    t = threading.Thread(target=load, name="robcal-report-imports", daemon=True)
+    t.start()
+    return t
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
             resume: bool = False, quiet: bool = False,
             subscribers: Sequence[Any] = (), seed_noise: int | None = None) -> tuple[Path, list[str]]:
@@ -277,7 +303,6 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
 
     Returns the report path and a few summary lines for the terminal.
     """
-    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
     from robcal.procedure.outputs.summary import summary_lines
     from robcal.procedure.run.session import execute
 
@@ -291,11 +316,19 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     started = time.time()
     try:
         with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir, seed_noise=seed_noise) as live:
-            outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
+
+            def devices() -> tuple[RunConfig, dict[str, Any]]:
+                pointed = live()  # the pre-flight has passed: the devices open next
+                warm_report_imports()
+                return pointed
+
+            outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=devices,
                               subscribers=subscribers, resume_hint=hint)
     except RobcalError as exc:
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
+    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
+
     report = finish_run(cfg, outcome, extra=dry_run_comparison(truth, wall_time_s=elapsed))
     if cfg.procedure.kinematics is not None and cfg.procedure.verify_generate is not None:
         run_closed_loop(cfg, out_dir, quiet=quiet)
