@@ -62,8 +62,10 @@ def test_measure_equals_truth(cell: Any, server: GeoComServer) -> None:
     assert np.linalg.norm(m.xyz_mm - truth) < TOL_MM
     assert m.distance_mm == pytest.approx(np.linalg.norm(truth), abs=TOL_MM)
     assert m.face == 1 and m.status == "ok" and m.warnings == ()
+    # GeoCOM sends no measurement time (the EDM program sets it): none is claimed for the record
+    assert m.duration_s is None
     j = m.to_json()
-    assert {"x_mm", "y_mm", "z_mm", "status"} <= set(j)
+    assert {"x_mm", "y_mm", "z_mm", "status"} <= set(j) and j["duration_s"] is None
 
 
 def test_moved_reflector_is_found_again(cell: Any, server: GeoComServer) -> None:

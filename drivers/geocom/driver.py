@@ -470,7 +470,9 @@ class GeoComTracker(Tracker):
         warn = tuple(f"{c} {codes.name(c)}" for c in (reply.rc,) if c in codes.WARNING_CODES)
         return Measurement(
             xyz_mm=polar_to_xyz(hz, v, d_mm), hz_rad=hz, v_rad=v, distance_mm=d_mm,
-            face=2 if v > math.pi else 1, duration_s=duration_s,
+            # None: GeoCOM sends no measurement time; the EDM program (BAP_SetMeasPrg) sets it, and
+            # duration_s only raised TMC_GetSimpleMea's longest wait (wait_ms)
+            face=2 if v > math.pi else 1, duration_s=None,
             environment=self._environment, lock=lock, status="ok" if not warn else "warning",
             warnings=warn)
 
