@@ -7,10 +7,10 @@
 
 Prints the machine's load (1-minute average, before and after: other work on the machine
 slows every figure), the wall time of the whole command, the procedure's own time (first to
-last journal record), the time by step kind and per measured point (move, settle, measure, and
-the journal and turnaround between steps: records written and fsynced, the plan's next step),
-how many moves went along joint paths and how many straight, and the dry-run's errors against
-the truth.
+last journal record) and the time before and after it, the time by step kind and per measured
+point (move, settle, measure, and the journal and turnaround between steps: records written
+and fsynced, the plan's next step), how many moves went along joint paths and how many straight,
+and the dry-run's errors against the truth.
 """
 
 from __future__ import annotations
@@ -43,9 +43,11 @@ def main() -> int:
         out = Path(tmp) / "run"
         load0 = os.getloadavg()[0]
         t0 = time.monotonic()
+        started = time.time()  # the journal's clock, for the time before and after the procedure
         cmd = [sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"]
         r = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.monotonic() - t0
+        ended = time.time()
         if r.returncode != 0:
             print(r.stderr, file=sys.stderr)
             return r.returncode
@@ -74,6 +76,10 @@ def main() -> int:
         print(f"points measured: {n}")
         print(f"whole command wall time: {wall:.1f} s")
         print(f"procedure (journal start to stop): {recs[-1]['t_host_s'] - recs[0]['t_host_s']:.1f} s")
+        before, after = recs[0]["t_host_s"] - started, ended - recs[-1]["t_host_s"]
+        print(f"  before it (start-up, imports, pre-flight, mocks and devices starting): {before:.1f} s; "
+              f"after it (devices closing, mocks stopping, the solve with its Monte Carlo, the report, "
+              f"the history): {after:.1f} s")
         by_kind["journal and turnaround"] = (between + by_kind.pop("checkpoint", 0.0)
                                              + by_kind.pop("note", 0.0))
         for kind in ("move", "settle", "measure", "journal and turnaround"):
