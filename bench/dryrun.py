@@ -6,11 +6,12 @@
     python bench/dryrun.py --config FILE
 
 Prints the machine's load (1-minute average, before and after: other work on the machine
-slows every figure), the wall time of the whole command, the procedure's own time (first to
-last journal record) and the time before and after it, the time by step kind and per measured
-point (move, settle, measure, and the journal and turnaround between steps: records written
-and fsynced, the plan's next step), how many moves went along joint paths and how many straight,
-and the dry-run's errors against the truth.
+slows every figure), the wall time of the whole command and the CPU time of its processes
+(the command's and its children's, which the load does not inflate as much), the procedure's
+own time (first to last journal record) and the time before and after it, the time by step kind
+and per measured point (move, settle, measure, and the journal and turnaround between steps:
+records written and fsynced, the plan's next step), how many moves went along joint paths and
+how many straight, and the dry-run's errors against the truth.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -45,9 +47,12 @@ def main() -> int:
         t0 = time.monotonic()
         started = time.time()  # the journal's clock, for the time before and after the procedure
         cmd = [sys.executable, "-m", "robcal", "dry-run", str(cfg), "--out", str(out), "--quiet"]
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         r = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.monotonic() - t0
         ended = time.time()
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
         if r.returncode != 0:
             print(r.stderr, file=sys.stderr)
             return r.returncode
@@ -74,7 +79,8 @@ def main() -> int:
         print(f"machine load (1-min average) before / after: {load0:.2f} / {os.getloadavg()[0]:.2f} "
               f"on {os.cpu_count()} cores")
         print(f"points measured: {n}")
-        print(f"whole command wall time: {wall:.1f} s")
+        print(f"whole command wall time: {wall:.1f} s (CPU time of the command, the mocks and the RSI loop "
+              f"process: {cpu:.1f} s)")
         print(f"procedure (journal start to stop): {recs[-1]['t_host_s'] - recs[0]['t_host_s']:.1f} s")
         before, after = recs[0]["t_host_s"] - started, ended - recs[-1]["t_host_s"]
         print(f"  before it (start-up, imports, pre-flight, mocks and devices starting): {before:.1f} s; "

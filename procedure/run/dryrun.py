@@ -28,6 +28,8 @@ from typing import Any
 
 from robcal.errors import ConfigError, RobcalError
 from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.records import StepRecord
+from robcal.procedure.setup.steps import Move
 
 MOCK_READY_TIMEOUT_S = 60.0
 
@@ -274,8 +276,8 @@ REPORT_IMPORTS = ("matplotlib.figure", "matplotlib.backends.backend_agg")
 
 
 def warm_report_imports() -> threading.Thread:
-    """Import the report's plotting library (matplotlib: about 0.6 s of CPU, and its font
-    cache) in a background thread while the procedure runs: the main thread mostly waits on
+    """Import the report's plotting library (matplotlib: about 0.6 s of CPU) in a background
+    thread while the procedure runs (:class:`WarmAtFirstMove`): the main thread mostly waits on
     the devices then, and the report needs it right after the last point. Only third-party
     modules the run itself never imports, so the two threads never wait on each other's
     imports; a failure here is left to the report's own import to raise."""
@@ -290,6 +292,18 @@ def warm_report_imports() -> threading.Thread:
     t = threading.Thread(target=load, name="robcal-report-imports", daemon=True)
     t.start()
     return t
+
+
+class WarmAtFirstMove:
+    """A runner subscriber that starts :func:`warm_report_imports` at the first move's intent:
+    the devices are connected by then (their processes started) and the run waits on the robot."""
+
+    def __init__(self) -> None:
+        self.thread: threading.Thread | None = None
+
+    def __call__(self, record: Any) -> None:
+        if self.thread is None and isinstance(record, StepRecord) and isinstance(record.step, Move):
+            self.thread = warm_report_imports()
 
 
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
@@ -317,13 +331,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     try:
         with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir, seed_noise=seed_noise) as live:
 
-            def devices() -> tuple[RunConfig, dict[str, Any]]:
-                pointed = live()  # the pre-flight has passed: the devices open next
-                warm_report_imports()
-                return pointed
-
-            outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=devices,
-                              subscribers=subscribers, resume_hint=hint)
+            outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
+                              subscribers=(*subscribers, WarmAtFirstMove()), resume_hint=hint)
     except RobcalError as exc:
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
