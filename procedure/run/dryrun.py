@@ -12,12 +12,14 @@ its standard input closes, so a killed dry-run leaves no mock behind.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import re
 import selectors
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -26,6 +28,8 @@ from typing import Any
 
 from robcal.errors import ConfigError, RobcalError
 from robcal.procedure.setup.config import RunConfig
+from robcal.procedure.setup.records import StepRecord
+from robcal.procedure.setup.steps import Move
 
 MOCK_READY_TIMEOUT_S = 60.0
 
@@ -266,6 +270,42 @@ def check_noise_seed(cfg: RunConfig, given: int | None) -> int | None:
     return secrets.randbelow(2**63)
 
 
+#: Third-party modules only the report needs, imported while the procedure runs (see
+#: :func:`warm_report_imports`); nothing of robcal's own, which the run may import itself.
+REPORT_IMPORTS = ("matplotlib.figure", "matplotlib.backends.backend_agg")
+
+
+def warm_report_imports() -> threading.Thread:
+    """Import the report's plotting library (matplotlib: about 0.6 s of CPU) in a background
+    thread while the procedure runs (:class:`WarmAtFirstMove`): the main thread mostly waits on
+    the devices then, and the report needs it right after the last point. Only third-party
+    modules the run itself never imports, so the two threads never wait on each other's
+    imports; a failure here is left to the report's own import to raise."""
+
+    def load() -> None:
+        for name in REPORT_IMPORTS:
+            try:
+                importlib.import_module(name)
+            except Exception:  # the report's import raises it, with the run's context
+                return
+
+    t = threading.Thread(target=load, name="robcal-report-imports", daemon=True)
+    t.start()
+    return t
+
+
+class WarmAtFirstMove:
+    """A runner subscriber that starts :func:`warm_report_imports` at the first move's intent:
+    the devices are connected by then (their processes started) and the run waits on the robot."""
+
+    def __init__(self) -> None:
+        self.thread: threading.Thread | None = None
+
+    def __call__(self, record: Any) -> None:
+        if self.thread is None and isinstance(record, StepRecord) and isinstance(record.step, Move):
+            self.thread = warm_report_imports()
+
+
 def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfig], Any],
             resume: bool = False, quiet: bool = False,
             subscribers: Sequence[Any] = (), seed_noise: int | None = None) -> tuple[Path, list[str]]:
@@ -277,7 +317,6 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
 
     Returns the report path and a few summary lines for the terminal.
     """
-    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
     from robcal.procedure.outputs.summary import summary_lines
     from robcal.procedure.run.session import execute
 
@@ -291,11 +330,14 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     started = time.time()
     try:
         with leave_nothing_on_refusal(out_dir), mocked(cfg, out_dir, seed_noise=seed_noise) as live:
+
             outcome = execute(cfg, out_dir, resume=resume, quiet=quiet, devices_config=live,
-                              subscribers=subscribers, resume_hint=hint)
+                              subscribers=(*subscribers, WarmAtFirstMove()), resume_hint=hint)
     except RobcalError as exc:
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
+    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
+
     report = finish_run(cfg, outcome, extra=dry_run_comparison(truth, wall_time_s=elapsed))
     if cfg.procedure.kinematics is not None and cfg.procedure.verify_generate is not None:
         run_closed_loop(cfg, out_dir, quiet=quiet)
