@@ -1,5 +1,11 @@
 """The ``cia402-can`` robot driver: an arm whose joints are CiA 402 drives on one CAN bus.
 
+Three modules: :mod:`.options` (the options table and the arm's model), :mod:`.drive` (one
+drive over SDO: the state machine, the typed faults, its set-up and its walk on and off) and
+this one. Why this one is ~670 lines: one class, the Robot side of six drives that share one
+bus, one SYNC clock and one fault path (a fault on any drive halts all of them: the watchdog,
+the halt and its read-back, the reads and the moves all run through that one path).
+
 The bus is python-can's (``interface``, ``channel``, ``bitrate`` and any further
 :func:`can.Bus` keyword in ``[robot.options.bus]``); CANopen is the ``canopen`` package's
 (NMT, SDO, PDO, SYNC, EMCY, heartbeat): this module writes no CAN frame by hand. Each joint
@@ -43,10 +49,6 @@ enabled.
 - **The drives watch the master**: robcal produces a heartbeat (0x700 + ``master_node_id``) and
   each drive whose object dictionary offers 0x1016 consumes it, with 0x6007 = 1 (fault) where
   offered: robcal dead, the drives fault and stop on their own.
-
-Why one module of ~730 lines: one class, the Robot side of six drives that share one bus, one
-SYNC clock and one fault path (a fault on any drive halts all of them); the options, the
-state-machine decoding and the typed faults at its top are what that class needs.
 """
 
 from __future__ import annotations
@@ -55,7 +57,6 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -65,7 +66,7 @@ import canopen
 import numpy as np
 from numpy.typing import NDArray
 
-from robcal.drivers.options import check_numbers, non_negative, options_from_table, positive
+from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -83,192 +84,31 @@ from robcal.drivers.stop_outcome import (
 )
 from robcal.errors import ConfigError, ConnectionLostError, DeviceTimeoutError, RobotFaultError, SafetyError
 from robcal.geometry import Pose
-from robcal.kinematics import Kinematics, nominal
+
+from .drive import (
+    CW_CHANGE_IMMEDIATELY,
+    CW_ENABLE,
+    CW_HALT,
+    CW_NEW_SETPOINT,
+    FAULTED,
+    SW_FOLLOWING_ERROR,
+    SW_SETPOINT_ACK,
+    SW_TARGET_REACHED,
+    Drive,
+    DriveFaultError,
+    HeartbeatLostError,
+    error_text,
+    state_of,
+)
+from .options import LISTS, Cia402Options, kinematics_from, numbers
+
+__all__ = ["Cia402Options", "Cia402Robot", "Drive", "DriveFaultError", "HeartbeatLostError",
+           "error_text", "kinematics_from", "state_of"]
 
 log = logging.getLogger(__name__)
 
 GENERIC_EDS = "cia402_generic.eds"
-
-# statusword states (mask, value): CiA 402
-STATES = (("fault", 0x4F, 0x08), ("fault_reaction_active", 0x4F, 0x0F), ("switch_on_disabled", 0x4F, 0x40),
-          ("ready_to_switch_on", 0x6F, 0x21), ("switched_on", 0x6F, 0x23), ("operation_enabled", 0x6F, 0x27),
-          ("quick_stop_active", 0x6F, 0x07), ("not_ready_to_switch_on", 0x4F, 0x00))
-#: the drive has a fault: reacting to it (stopping) or stopped in Fault
-FAULTED = ("fault", "fault_reaction_active")
-SW_TARGET_REACHED = 1 << 10
-SW_SETPOINT_ACK = 1 << 12
-SW_FOLLOWING_ERROR = 1 << 13
-CW_ENABLE = 0x0F
-CW_NEW_SETPOINT = 0x10
-CW_CHANGE_IMMEDIATELY = 0x20
-CW_HALT = 0x100
-CW_FAULT_RESET = 0x80
 STOP_CONFIRM_S = 1.0  # after a fault: how long SYNC reads wait for every drive halted (wall s)
-
-#: CiA 402 error codes the messages name (the rest: canopen's CiA 301 classes)
-ERROR_TEXT = {0x8611: "following error", 0x8612: "reference limit (software position limit)",
-              0x2310: "continuous over-current", 0x3210: "DC link over-voltage",
-              0x4310: "drive temperature", 0x7305: "incremental encoder"}
-
-
-def state_of(sw: int) -> str:
-    for name, mask, value in STATES:
-        if sw & mask == value:
-            return name
-    return f"unknown (statusword 0x{sw:04X})"
-
-
-def error_text(code: int) -> str:
-    if code in ERROR_TEXT:
-        return ERROR_TEXT[code]
-    return canopen.emcy.EmcyError(code, 0, b"", 0.0).get_desc() or "device specific"
-
-
-class DriveFaultError(RobotFaultError):
-    """A drive reported a fault (EMCY, Fault state or following error); every joint was
-    halted. ``joint`` is 1-based, ``node_id`` the drive's, ``code`` the CiA 402 error code."""
-
-    def __init__(self, message: str, *, joint: int, node_id: int, code: int | None) -> None:
-        super().__init__(message, code=code, device="cia402-can")
-        self.joint = joint
-        self.node_id = node_id
-
-
-class HeartbeatLostError(RobotFaultError):
-    """A drive went silent: its heartbeat stopped or it answered no SYNC (power, cable,
-    bus-off); every joint was halted."""
-
-    def __init__(self, message: str, *, joint: int, node_id: int) -> None:
-        super().__init__(message, device="cia402-can")
-        self.joint = joint
-        self.node_id = node_id
-
-
-_LISTS = ("node_ids", "counts_per_rev", "sign", "zero_counts", "joint_limits_deg", "dh_a_mm",
-          "dh_alpha_deg", "dh_d_mm", "dh_theta_deg")
-
-
-@dataclass(frozen=True)
-class Cia402Options:
-    """Options of ``driver = "cia402-can"`` (docs/can.md has the table with units)."""
-
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int = 1_000_000
-    bus: dict[str, Any] | None = None
-    model: str = ""
-    dh_a_mm: list[float] | None = None
-    dh_alpha_deg: list[float] | None = None
-    dh_d_mm: list[float] | None = None
-    dh_theta_deg: list[float] | None = None
-    node_ids: list[int] | None = None
-    counts_per_rev: list[float] | None = None
-    sign: list[int] | None = None
-    zero_counts: list[int] | None = None
-    joint_limits_deg: list[list[float]] | None = None
-    max_joint_speed_deg_s: float = non_negative(0.0)
-    accel_deg_s2: float = positive(90.0)
-    eds: str = ""
-    heartbeat_ms: int = 50
-    heartbeat_timeout_ms: int = non_negative(0)
-    heartbeat_consumer: bool = True
-    master_node_id: int = 127
-    master_heartbeat_ms: int = non_negative(0)
-    consumer_heartbeat_ms: int = non_negative(0)
-    sdo_timeout_s: float = positive(0.5)
-    pdo_timeout_s: float = positive(0.3)
-    state_timeout_s: float = positive(2.0)
-    ack_timeout_s: float = positive(0.2)
-    poll_s: float = positive(0.01)
-    position_window_counts: int = non_negative(20)
-
-    def __post_init__(self) -> None:
-        if not self.model and self.dh_a_mm is None:
-            raise ValueError("option 'model' (a robot model robcal knows) or the DH parameters "
-                             "dh_a_mm, dh_alpha_deg, dh_d_mm, dh_theta_deg are required")
-        if self.counts_per_rev is None:
-            raise ValueError("option 'counts_per_rev' is required (encoder counts per joint "
-                             "revolution, one per joint, gear included)")
-        check_numbers(self)
-        if not 1 <= self.heartbeat_ms <= 65535:
-            raise ValueError(f"heartbeat_ms must be 1..65535, not {self.heartbeat_ms}")
-        if self.bitrate <= 0:
-            raise ValueError(f"bitrate must be > 0, not {self.bitrate}")
-        if not 1 <= self.master_node_id <= 127:
-            raise ValueError(f"master_node_id must be 1..127, not {self.master_node_id}")
-        if self.master_heartbeat_ms > 65535 or self.consumer_heartbeat_ms > 65535:
-            raise ValueError("master_heartbeat_ms and consumer_heartbeat_ms must be at most 65535")
-
-    @property
-    def master_period_ms(self) -> int:
-        """The master's producer heartbeat period (ms)."""
-        return self.master_heartbeat_ms or self.heartbeat_ms
-
-    @property
-    def consumer_ms(self) -> int:
-        """The consumer heartbeat time written to each drive (ms): the master silent this long
-        is a heartbeat event there (default 10 periods, at least 1 s: a busy PC must not trip
-        it)."""
-        return self.consumer_heartbeat_ms or max(10 * self.master_period_ms, 1000)
-
-
-def _numbers(v: Any, n: int, key: str, *, kind: type = float) -> list[Any]:
-    if not isinstance(v, list) or len(v) != n or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        raise ConfigError(f"option {key!r} must be a list of {n} numbers, got {v!r}")
-    if kind is int and not all(float(x).is_integer() for x in v):
-        raise ConfigError(f"option {key!r} must be a list of {n} integers, got {v!r}")
-    return [kind(x) for x in v]
-
-
-def kinematics_from(o: Cia402Options) -> Kinematics:
-    """The arm's model: ``model`` by name, or the DH parameters (standard DH, mm and degrees;
-    joint limits then required)."""
-    if o.dh_a_mm is None:
-        try:
-            return nominal(o.model)
-        except ValueError as exc:
-            raise ConfigError(f"option 'model': {exc}") from exc
-    n = len(o.dh_a_mm)
-    a = _numbers(o.dh_a_mm, n, "dh_a_mm")
-    alpha = np.radians(_numbers(o.dh_alpha_deg, n, "dh_alpha_deg"))
-    d = _numbers(o.dh_d_mm, n, "dh_d_mm")
-    theta = np.radians(_numbers(o.dh_theta_deg, n, "dh_theta_deg"))
-    if o.joint_limits_deg is None or o.max_joint_speed_deg_s <= 0:
-        raise ConfigError("a DH model needs 'joint_limits_deg' and 'max_joint_speed_deg_s'")
-    lim = np.radians(np.array([_numbers(p, 2, "joint_limits_deg") for p in o.joint_limits_deg]))
-    return Kinematics.from_dh(o.model or "dh", a, list(alpha), d, list(theta), lim,
-                              np.full(n, math.radians(o.max_joint_speed_deg_s)))
-
-
-@dataclass
-class _Joint:
-    index: int
-    node: canopen.RemoteNode
-    counts_per_rev: float
-    sign: int
-    zero: int
-    lo_rad: float
-    hi_rad: float
-    statusword: int = 0
-    counts: int = 0
-    t_rx: float = 0.0
-    target: int = 0
-    last_heartbeat: float = 0.0
-    consumer: bool = False
-
-    @property
-    def name(self) -> str:
-        return f"A{self.index + 1} (node {self.node.id})"
-
-    def to_rad(self, counts: float) -> float:
-        return self.sign * (counts - self.zero) * 2 * math.pi / self.counts_per_rev
-
-    def to_counts(self, rad: float) -> int:
-        return round(self.zero + self.sign * rad * self.counts_per_rev / (2 * math.pi))
-
-    def per_rad(self) -> float:
-        return self.counts_per_rev / (2 * math.pi)
 
 
 class Cia402Robot(Robot):
@@ -281,25 +121,25 @@ class Cia402Robot(Robot):
         self.options = o = options
         self.kin = kinematics_from(o)
         n = self.kin.n_joints
-        self.node_ids = _numbers(o.node_ids if o.node_ids is not None else list(range(1, n + 1)), n,
+        self.node_ids = numbers(o.node_ids if o.node_ids is not None else list(range(1, n + 1)), n,
                                  "node_ids", kind=int)
         if len(set(self.node_ids)) != n or not all(1 <= i <= 127 for i in self.node_ids):
             raise ConfigError(f"option 'node_ids' must be {n} different ids 1..127, got {self.node_ids}")
         if o.heartbeat_consumer and o.master_node_id in self.node_ids:
             raise ConfigError(f"option 'master_node_id' = {o.master_node_id} is a drive's node id "
                               f"({self.node_ids}); the master's heartbeat needs an id of its own")
-        self.cpr = _numbers(o.counts_per_rev, n, "counts_per_rev")
+        self.cpr = numbers(o.counts_per_rev, n, "counts_per_rev")
         if not all(c > 0 for c in self.cpr):
             raise ConfigError("option 'counts_per_rev': every value must be > 0")
-        self.signs = _numbers(o.sign if o.sign is not None else [1] * n, n, "sign", kind=int)
+        self.signs = numbers(o.sign if o.sign is not None else [1] * n, n, "sign", kind=int)
         if not all(s in (1, -1) for s in self.signs):
             raise ConfigError(f"option 'sign' must hold 1 or -1 per joint, got {self.signs}")
-        self.zeros = _numbers(o.zero_counts if o.zero_counts is not None else [0] * n, n, "zero_counts",
+        self.zeros = numbers(o.zero_counts if o.zero_counts is not None else [0] * n, n, "zero_counts",
                               kind=int)
         if o.joint_limits_deg is not None:
             if not isinstance(o.joint_limits_deg, list) or len(o.joint_limits_deg) != n:
                 raise ConfigError(f"option 'joint_limits_deg' must be {n} [min, max] pairs")
-            lim = np.radians(np.array([_numbers(p, 2, "joint_limits_deg") for p in o.joint_limits_deg]))
+            lim = np.radians(np.array([numbers(p, 2, "joint_limits_deg") for p in o.joint_limits_deg]))
         else:
             lim = np.array(self.kin.joint_limits_rad)
         if np.any(lim[:, 0] >= lim[:, 1]):
@@ -323,7 +163,7 @@ class Cia402Robot(Robot):
         self._halt_sent = False  # the halt after the fault went out on the bus
         self._halt_tried = threading.Event()  # ... and that was tried
         self._network: canopen.Network | None = None
-        self._joints: list[_Joint] = []
+        self._joints: list[Drive] = []
         self._watchdog: threading.Thread | None = None
         self._closing = threading.Event()
         self._stats = {"moves": 0, "syncs": 0, "sync_retries": 0, "setpoint_resends": 0, "emcy": 0}
@@ -335,7 +175,7 @@ class Cia402Robot(Robot):
     @classmethod
     def from_options(cls, options: dict[str, Any], *, envelope: SafetyEnvelope | None = None,
                      where: str = "[robot.options]") -> Cia402Robot:
-        types: dict[str, tuple[type, ...]] = {k: (list,) for k in _LISTS}
+        types: dict[str, tuple[type, ...]] = {k: (list,) for k in LISTS}
         types["bus"] = (dict,)
         o = options_from_table(Cia402Options, options, where=where, driver="cia402-can", types=types)
         if o.eds and not Path(o.eds).is_file():  # refused now, not as a FileNotFoundError at connect
@@ -380,7 +220,7 @@ class Cia402Robot(Robot):
                 node.sdo.RESPONSE_TIMEOUT = o.sdo_timeout_s
                 node.sdo.MAX_RETRIES = 2
                 net.add_node(node)
-                self._joints.append(_Joint(i, node, self.cpr[i], self.signs[i], self.zeros[i],
+                self._joints.append(Drive(i, node, self.cpr[i], self.signs[i], self.zeros[i],
                                            float(self.limits_rad[i, 0]), float(self.limits_rad[i, 1])))
             for j in self._joints:
                 self._setup(j)
@@ -388,7 +228,7 @@ class Cia402Robot(Robot):
                 j.node.nmt.state = "OPERATIONAL"
             time.sleep(0.01)
             for j in self._joints:
-                self._enable(j)
+                j.enable(self.options.state_timeout_s)
             self._watchdog = threading.Thread(target=self._watch, name="cia402-heartbeat", daemon=True)
             self._watchdog.start()
             q = self._read_joints_internal().joints_rad
@@ -401,98 +241,14 @@ class Cia402Robot(Robot):
                 "heartbeat_consumer": ",".join(consumers) or "none",
                 "joints_deg": ",".join(f"{v:.3f}" for v in np.degrees(q))}
 
-    def _sdo(self, j: _Joint, what: str, fn: Any) -> Any:
-        try:
-            return fn()
-        except canopen.SdoAbortedError as exc:
-            raise ConfigError(f"cia402-can: drive {j.name} refused {what}: SDO abort 0x{exc.code:08X} "
-                              f"({exc})") from exc
-        except canopen.SdoCommunicationError as exc:
-            raise DeviceTimeoutError(f"cia402-can: drive {j.name} does not answer SDO ({what}): {exc}; "
-                                     "check node id, bitrate and wiring") from exc
-
-    def _setup(self, j: _Joint) -> None:
-        o, node = self.options, j.node
-        node.nmt.state = "PRE-OPERATIONAL"
-        sdo = node.sdo
-
-        def write(index: int, sub: int | None, value: int, what: str) -> None:
-            var = sdo[index] if sub is None else sdo[index][sub]
-            self._sdo(j, f"{what} (0x{index:04X}) = {value}", lambda: setattr(var, "raw", value))
-
-        write(0x6060, None, 1, "profile-position mode")
-        write(0x1017, None, o.heartbeat_ms, "producer heartbeat time")
-        if o.heartbeat_consumer:
-            self._setup_consumer(j)
-        write(0x6067, None, o.position_window_counts, "position window")
-        lo, hi = sorted((j.to_counts(j.lo_rad), j.to_counts(j.hi_rad)))
-        write(0x607D, 1, lo, "software position limit min")
-        write(0x607D, 2, hi, "software position limit max")
-        acc = max(1, round(math.radians(o.accel_deg_s2) * j.per_rad()))
-        write(0x6083, None, acc, "profile acceleration")
-        write(0x6084, None, acc, "profile deceleration")
-
-        def pdos() -> None:
-            node.tpdo.read()
-            node.rpdo.read()
-            for maps in (node.tpdo, node.rpdo):
-                for m in maps.map.values():
-                    m.clear()
-                    m.enabled = False
-            t = node.tpdo[1]
-            t.add_variable(0x6041)
-            t.add_variable(0x6064)
-            t.trans_type = 1  # synchronous: sampled on every SYNC
-            t.enabled = True
-            r = node.rpdo[1]
-            r.add_variable(0x6040)
-            r.add_variable(0x607A)
-            r.trans_type = 255
-            r.enabled = True
-            node.tpdo.save()
-            node.rpdo.save()
-        self._sdo(j, "the PDO mapping", pdos)
-        mode = self._sdo(j, "reading the mode display", lambda: sdo[0x6061].raw)
-        if mode != 1:
-            raise ConfigError(f"cia402-can: drive {j.name} shows mode {mode} after 0x6060 = 1 "
-                              "(profile position not supported?)")
+    def _setup(self, j: Drive) -> None:
+        """The drive's SDO set-up (:meth:`Drive.setup`), then this robot listening to it."""
+        j.setup(self.options)
+        node = j.node
         node.tpdo[1].add_callback(lambda m, j=j: self._on_tpdo(j, m))
         node.nmt.add_heartbeat_callback(lambda state, j=j: self._on_heartbeat(j, state))
         node.emcy.add_callback(lambda err, j=j: self._on_emcy(j, err))
         j.last_heartbeat = time.monotonic()
-
-    def _setup_consumer(self, j: _Joint) -> None:
-        """Consumer heartbeat time 0x1016 sub 1 = the master's node id and the consumer time,
-        where the drive's object dictionary offers it, and the abort connection option 0x6007 =
-        1 (fault) where offered: the drive then faults and stops on its own when the master's
-        heartbeat stops (robcal killed, PC hung, cable pulled). A drive without 0x1016 is
-        logged and named in the identity (``heartbeat_consumer``)."""
-        o, od, sdo = self.options, j.node.object_dictionary, j.node.sdo
-        j.consumer = False
-        if 0x1016 not in od or 1 not in getattr(od[0x1016], "subindices", {}):
-            log.warning("cia402-can: drive %s: its EDS has no consumer heartbeat time 0x1016: it will "
-                        "not stop on its own if robcal dies", j.name)
-            return
-        value = (o.master_node_id << 16) | o.consumer_ms
-        try:
-            sdo[0x1016][1].raw = value
-        except canopen.SdoAbortedError as exc:
-            if exc.code in (0x06020000, 0x06090011):  # object / sub-index does not exist
-                log.warning("cia402-can: drive %s has no consumer heartbeat time 0x1016 (SDO abort "
-                            "0x%08X): it will not stop on its own if robcal dies", j.name, exc.code)
-                return
-            raise ConfigError(f"cia402-can: drive {j.name} refused consumer heartbeat time (0x1016:1) "
-                              f"= 0x{value:08X}: SDO abort 0x{exc.code:08X} ({exc})") from exc
-        except canopen.SdoCommunicationError as exc:
-            raise DeviceTimeoutError(f"cia402-can: drive {j.name} does not answer SDO (consumer "
-                                     f"heartbeat time): {exc}") from exc
-        j.consumer = True
-        if 0x6007 in od and od[0x6007].writable:
-            try:
-                sdo[0x6007].raw = 1  # fault: the drive stops with its fault reaction
-            except canopen.SdoAbortedError as exc:
-                log.warning("cia402-can: drive %s refused abort connection option 0x6007 = 1: %s "
-                            "(its own reaction to a heartbeat event applies)", j.name, exc)
 
     def _producer_stop(self) -> None:
         """Stop the master's heartbeat (close; a test's dying master)."""
@@ -502,48 +258,6 @@ class Cia402Robot(Robot):
                 task.stop()
             except Exception:  # pragma: no cover - the bus is going anyway
                 log.exception("stopping the master heartbeat")
-
-    def _enable(self, j: _Joint) -> None:
-        """Walk the state machine to Operation enabled, checking each state."""
-        state = state_of(self._statusword(j))
-        if state in ("not_ready_to_switch_on", "fault_reaction_active"):
-            # CiA 402: still in its self-test (transition 1 is the drive's own) or stopping on its
-            # fault reaction: it takes no controlword until it leaves that state
-            self._wait_state(j, ("switch_on_disabled", "fault", "ready_to_switch_on", "switched_on",
-                                 "operation_enabled", "quick_stop_active"),
-                             f"waiting in {state.replace('_', ' ')}")
-            state = state_of(self._statusword(j))
-        if state == "fault":
-            code = self._sdo(j, "reading the error code", lambda: j.node.sdo[0x603F].raw)
-            log.warning("drive %s in Fault (0x%04X %s): resetting", j.name, code, error_text(code))
-            self._controlword_sdo(j, 0x00)
-            self._controlword_sdo(j, CW_FAULT_RESET)
-            self._wait_state(j, ("switch_on_disabled",), "fault reset")
-        # the current position becomes the target before enabling: no jump
-        j.target = int(self._sdo(j, "reading the position", lambda: j.node.sdo[0x6064].raw))
-        self._sdo(j, "target = actual", lambda: setattr(j.node.sdo[0x607A], "raw", j.target))
-        for cw, want, what in ((0x06, ("ready_to_switch_on",), "shutdown"),
-                               (0x07, ("switched_on",), "switch on"),
-                               (CW_ENABLE, ("operation_enabled",), "enable operation")):
-            self._controlword_sdo(j, cw)
-            self._wait_state(j, want, what)
-
-    def _statusword(self, j: _Joint) -> int:
-        return int(self._sdo(j, "reading the statusword", lambda: j.node.sdo[0x6041].raw))
-
-    def _controlword_sdo(self, j: _Joint, cw: int) -> None:
-        self._sdo(j, f"controlword 0x{cw:04X}", lambda: setattr(j.node.sdo[0x6040], "raw", cw))
-
-    def _wait_state(self, j: _Joint, want: tuple[str, ...], what: str) -> None:
-        deadline = time.monotonic() + self.options.state_timeout_s
-        while True:
-            state = state_of(self._statusword(j))
-            if state in want:
-                return
-            if time.monotonic() > deadline:
-                raise RobotFaultError(f"cia402-can: drive {j.name} did not reach {want[0].replace('_', ' ')} "
-                                      f"after {what}: it is in {state.replace('_', ' ')}", device=self.name)
-            time.sleep(0.005)
 
     def _shutdown_network(self) -> None:
         self._closing.set()
@@ -578,12 +292,12 @@ class Cia402Robot(Robot):
         timeout = (o.heartbeat_timeout_ms or max(5 * o.heartbeat_ms, 500)) / 1000.0
         now = time.monotonic()
 
-        def note(j: _Joint, what: str, exc: BaseException | str) -> None:
+        def note(j: Drive, what: str, exc: BaseException | str) -> None:
             line = f"{j.name}: {what}: {exc}"
             self.close_report.append(line)
             log.warning("cia402-can: closing: %s", line)
 
-        reach: list[_Joint] = []
+        reach: list[Drive] = []
         for j in self._joints:
             if now - j.last_heartbeat > timeout:
                 note(j, "not reachable", f"no heartbeat for {now - j.last_heartbeat:.1f} s; left to "
@@ -596,10 +310,10 @@ class Cia402Robot(Robot):
                 self._rpdo(j, CW_ENABLE | CW_CHANGE_IMMEDIATELY | CW_HALT, j.target)
             except Exception as exc:
                 note(j, "halt", exc)
-        disabled: list[_Joint] = []
+        disabled: list[Drive] = []
         for j in reach:
             try:
-                self._disable(j)
+                j.disable(self.options.state_timeout_s)
                 disabled.append(j)
             except Exception as exc:
                 note(j, "disable", exc)
@@ -615,39 +329,21 @@ class Cia402Robot(Robot):
             except Exception as exc:
                 note(j, "NMT pre-operational", exc)
 
-    def _disable(self, j: _Joint) -> None:
-        state = state_of(self._statusword(j))
-        if state in FAULTED:  # stopping on its fault reaction, then Fault: no command takes it
-            return
-        if state == "operation_enabled":  # halted: wait for standstill before taking power away
-            deadline = time.monotonic() + self.options.state_timeout_s
-            while not self._statusword(j) & SW_TARGET_REACHED and time.monotonic() < deadline:
-                time.sleep(0.005)
-            self._controlword_sdo(j, 0x07)  # disable operation: the brakes hold the arm
-        self._controlword_sdo(j, 0x06)      # shutdown: Ready to switch on
-        state = state_of(self._statusword(j))
-        if state not in ("ready_to_switch_on", "switch_on_disabled", "fault"):
-            self._controlword_sdo(j, 0x00)  # disable voltage: Switch on disabled
-            state = state_of(self._statusword(j))
-        if state not in ("ready_to_switch_on", "switch_on_disabled", "fault"):
-            raise RobotFaultError(f"cia402-can: drive {j.name} still in {state.replace('_', ' ')} after "
-                                  "shutdown and disable voltage", device=self.name)
-
     # ---- bus events ------------------------------------------------------------------------------
-    def _on_tpdo(self, j: _Joint, m: Any) -> None:
+    def _on_tpdo(self, j: Drive, m: Any) -> None:
         with self._cond:
             j.statusword = int(m.map[0].raw)
             j.counts = int(m.map[1].raw)
             j.t_rx = time.monotonic()
             self._cond.notify_all()
 
-    def _on_heartbeat(self, j: _Joint, state: int) -> None:
+    def _on_heartbeat(self, j: Drive, state: int) -> None:
         j.last_heartbeat = time.monotonic()
         if state == 0 and self._fault is None and not self._closing.is_set():  # boot-up: it reset
             self._set_fault(HeartbeatLostError(f"cia402-can: drive {j.name} rebooted (boot-up message); "
                                                "every joint halted", joint=j.index + 1, node_id=j.node.id))
 
-    def _on_emcy(self, j: _Joint, err: Any) -> None:
+    def _on_emcy(self, j: Drive, err: Any) -> None:
         if err.code == 0:
             return
         self._stats["emcy"] += 1
@@ -749,7 +445,7 @@ class Cia402Robot(Robot):
             time.sleep(0.01)
 
     # ---- PDO I/O ------------------------------------------------------------------------------------
-    def _rpdo(self, j: _Joint, cw: int, target: int) -> None:
+    def _rpdo(self, j: Drive, cw: int, target: int) -> None:
         with self._lock:
             r = j.node.rpdo[1]
             r.map[0].raw = cw
@@ -907,9 +603,9 @@ class Cia402Robot(Robot):
             share = max(float(d) / big, 1e-3)  # time-synchronised: every joint's profile scaled
             v = max(1, round(speed * share * j.per_rad()))
             a = max(1, round(acc * share * j.per_rad()))
-            self._sdo(j, "profile velocity", lambda j=j, v=v: setattr(j.node.sdo[0x6081], "raw", v))
-            self._sdo(j, "profile acceleration", lambda j=j, a=a: setattr(j.node.sdo[0x6083], "raw", a))
-            self._sdo(j, "profile deceleration", lambda j=j, a=a: setattr(j.node.sdo[0x6084], "raw", a))
+            j.sdo("profile velocity", lambda j=j, v=v: setattr(j.node.sdo[0x6081], "raw", v))
+            j.sdo("profile acceleration", lambda j=j, a=a: setattr(j.node.sdo[0x6083], "raw", a))
+            j.sdo("profile deceleration", lambda j=j, a=a: setattr(j.node.sdo[0x6084], "raw", a))
         expected = big / speed + speed / acc
         deadline = time.monotonic() + timeout_s
         cw = CW_ENABLE | CW_CHANGE_IMMEDIATELY
