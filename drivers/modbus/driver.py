@@ -1,5 +1,10 @@
 """The ``modbus`` robot driver: any controller whose register map a profile describes.
 
+Why one module of ~720 lines: one class, whose move protocol (target block, trigger, sequence
+counter, busy/arrived), reconnection, heartbeat and interrupted-move rule all share the one
+link's state and lock. Around it: the register map and its codec (profile.py, codec.py), the
+pose ⇄ values conversion (poses.py), the typed exceptions (errors.py), the options (options.py).
+
 ``driver = "modbus"`` with options ``url`` (``modbus://HOST:PORT``, ``HOST:PORT`` or ``HOST``
 with the profile's port) and ``profile`` (a shipped name such as ``robcal-mailbox`` or a
 profile file, see :mod:`robcal.drivers.modbus.profile` and docs/modbus.md). pymodbus 3.16's
@@ -36,10 +41,6 @@ synchronous TCP client does the Modbus; this module only decides what to read an
   solver adds to its noise model as q/√12) and, for a map too coarse for calibration, the
   reason and what to use instead (``calibration_refusal``; ``robcal run`` refuses it, reading
   works).
-
-Why one module of ~700 lines: one class and its typed Modbus exceptions; the move protocol
-(target block, trigger, sequence counter, busy/arrived), reconnection and the interrupted-move
-rule share the link's state. The register map and its codec are in profile.py and codec.py.
 """
 
 from __future__ import annotations
@@ -53,7 +54,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -68,7 +68,7 @@ from robcal.drivers.modbus.profile import (
     profile_path,
     read_plan,
 )
-from robcal.drivers.options import check_numbers, non_negative, options_from_table, positive
+from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -88,131 +88,32 @@ from robcal.drivers.stop_outcome import (  # the one vocabulary (docs/robots.md)
 from robcal.errors import (
     ConfigError,
     ConnectionLostError,
-    DeviceError,
     DeviceTimeoutError,
     ProtocolError,
     RobcalError,
     RobotFaultError,
 )
-from robcal.geometry import (
-    Pose,
-    fanuc_wpr_deg_to_matrix,
-    kuka_abc_deg_to_matrix,
-    matrix_to_fanuc_wpr_deg,
-    matrix_to_kuka_abc_deg,
-    matrix_to_quat_wxyz,
-    matrix_to_rotvec,
-    quat_wxyz_to_matrix,
-    rotvec_to_matrix,
+from robcal.geometry import Pose
+
+from .errors import (
+    EXCEPTION_CLASS,
+    EXCEPTION_TEXT,
+    DeviceBusyError,
+    DeviceFailureError,
+    IllegalAddressError,
+    IllegalFunctionError,
+    IllegalValueError,
+    ModbusExceptionError,
+    MoveInterruptedError,
 )
+from .options import ModbusOptions, parse_url
+from .poses import pose_from, values_of
+
+__all__ = ["EXCEPTION_TEXT", "DeviceBusyError", "DeviceFailureError", "IllegalAddressError",
+           "IllegalFunctionError", "IllegalValueError", "ModbusExceptionError", "ModbusOptions",
+           "ModbusRobot", "MoveInterruptedError", "parse_url"]
 
 log = logging.getLogger(__name__)
-
-EXCEPTION_TEXT = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
-                  4: "server device failure", 5: "acknowledge", 6: "server device busy",
-                  8: "memory parity error", 10: "gateway path unavailable",
-                  11: "gateway target device failed to respond"}
-
-
-class ModbusExceptionError(DeviceError):
-    """The controller answered a request with a Modbus exception. ``code`` is the exception
-    code, ``what`` the values and registers of the request, ``profile`` the profile's name."""
-
-    def __init__(self, message: str, *, code: int, what: str = "", profile: str = "") -> None:
-        super().__init__(message, code=code, device="modbus")
-        self.what = what
-        self.profile = profile
-
-
-class IllegalFunctionError(ModbusExceptionError):
-    """01: the controller does not support this function code (a profile error)."""
-
-
-class IllegalAddressError(ModbusExceptionError):
-    """02: an address the controller does not serve, or may not be written (a profile error)."""
-
-
-class IllegalValueError(ModbusExceptionError):
-    """03: the controller refused a value (out of its range)."""
-
-
-class DeviceFailureError(ModbusExceptionError, RobotFaultError):
-    """04: the controller failed to perform the request."""
-
-
-class DeviceBusyError(ModbusExceptionError):
-    """06: still busy after ``busy_retry_s`` of retries."""
-
-
-class MoveInterruptedError(ConnectionLostError):
-    """The link failed while a move was in flight (dropped, reset, no reply, device gone). The
-    driver commanded the stop as far as the link allowed and says which of :data:`STOP_OUTCOMES`
-    holds; the move is not repeated: resume the run to re-issue it."""
-
-
-
-
-_EXC_CLASS: dict[int, type[ModbusExceptionError]] = {1: IllegalFunctionError, 2: IllegalAddressError,
-                                                     3: IllegalValueError, 4: DeviceFailureError,
-                                                     6: DeviceBusyError}
-
-
-@dataclass(frozen=True)
-class ModbusOptions:
-    """Options of the ``modbus`` driver (``[robot.options]`` with ``driver = "modbus"``).
-
-    ``url``: the controller (``modbus://HOST:PORT``, ``HOST:PORT``, or ``HOST`` with the
-    profile's port). ``profile``: a shipped profile name or a profile file. ``device_id``: the
-    Modbus unit id (-1: the profile's). ``timeout_s``: per request. ``busy_retry_s``: how long
-    exception 06 is retried. ``reconnect_s``: how long to try to reconnect after a drop.
-    ``poll_s``: status poll interval during a move. ``ack_timeout_s``: a register-triggered
-    command must be acknowledged this fast (is the robot program running?). ``start_timeout_s``:
-    a coil-triggered move must show busy (or be at the target) this fast. ``arrive_tol_mm`` /
-    ``arrive_tol_deg``: how close the actual pose must be to the target after a move (0: three
-    steps of the map's resolution, at least 0.01 mm / 0.001°). ``stop_confirm_s``: after a
-    fault, how long the stop's read-back waits for the robot to report standing still.
-    """
-
-    url: str = ""
-    profile: str = "robcal-mailbox"
-    device_id: int = -1
-    timeout_s: float = positive(1.0)
-    busy_retry_s: float = positive(5.0)
-    reconnect_s: float = positive(10.0)
-    poll_s: float = positive(0.01)
-    ack_timeout_s: float = positive(2.0)
-    start_timeout_s: float = positive(2.0)
-    arrive_tol_mm: float = non_negative(0.0)
-    arrive_tol_deg: float = non_negative(0.0)
-    stop_confirm_s: float = positive(2.0)
-
-    def __post_init__(self) -> None:
-        if not self.url:
-            raise ValueError("option 'url' is required (modbus://HOST:PORT)")
-        check_numbers(self)
-        if not -1 <= self.device_id <= 255:
-            raise ValueError(f"device_id must be 0..255, not {self.device_id}")
-
-
-def parse_url(url: str, default_port: int, where: str) -> tuple[str, int]:
-    """``modbus://h:p`` / ``tcp://h:p`` / ``h:p`` / ``h`` → (host, port)."""
-    text = url
-    for scheme in ("modbus://", "modbus+tcp://", "tcp://"):
-        if text.startswith(scheme):
-            text = text[len(scheme):]
-            break
-    else:
-        if "://" in text:
-            raise ConfigError(f"{where}: url {url!r}: expected modbus://HOST:PORT")
-    text = text.rstrip("/")
-    host, sep, port = text.rpartition(":")
-    if (text.startswith("[") and text.endswith("]")) or not sep or "]" in port:
-        host, port = text, str(default_port)
-    host = host.strip("[]")
-    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
-        raise ConfigError(f"{where}: url {url!r}: expected modbus://HOST:PORT")
-    return host, int(port)
-
 
 @functools.cache
 def _counting(base: type[ModbusTcpClient]) -> type[ModbusTcpClient]:
@@ -455,7 +356,7 @@ class ModbusRobot(Robot):
                     time.sleep(delay)
                     delay = min(delay * 2.0, 0.2)
                     continue
-            cls = _EXC_CLASS.get(code, ModbusExceptionError)
+            cls = EXCEPTION_CLASS.get(code, ModbusExceptionError)
             raise cls(f"modbus: exception {code:02d} ({EXCEPTION_TEXT.get(code, 'unknown')}) on {op} "
                       f"of {what}, profile {self.profile.name} ({self.profile.file})",
                       code=code, what=what, profile=self.profile.name)
@@ -597,41 +498,6 @@ class ModbusRobot(Robot):
                                         f"{address + i} reads back {b} after writing {a} "
                                         f"({', '.join(v.name for v in specs)}, profile {self.profile.name})")
 
-    # ---- poses ---------------------------------------------------------------------------------
-    def _pose_from(self, values: dict[str, Any], names: tuple[str, ...], rotation: str) -> Pose:
-        p = self.profile
-        xyz = np.array([float(values[n]) * p.factor(n) for n in names[:3]])
-        if rotation == "quat_wxyz":
-            return Pose(quat_wxyz_to_matrix([float(values[n]) for n in names[3:]]), xyz)
-        ang = [float(values[n]) * p.factor(n) for n in names[3:]]
-        if rotation == "rotvec":
-            return Pose(rotvec_to_matrix(ang), xyz)
-        d = [math.degrees(a) for a in ang]
-        if rotation == "abc":
-            return Pose(kuka_abc_deg_to_matrix(*d), xyz)
-        if rotation == "wpr":
-            return Pose(fanuc_wpr_deg_to_matrix(*d), xyz)
-        return Pose(kuka_abc_deg_to_matrix(d[2], d[1], d[0]), xyz)  # rpy: roll, pitch, yaw
-
-    def _values_of(self, pose: Pose, names: tuple[str, ...], rotation: str) -> dict[str, float]:
-        p = self.profile
-        out = {n: float(x) / p.factor(n) for n, x in zip(names[:3], pose.translation_mm, strict=True)}
-        r = pose.rotation
-        if rotation == "quat_wxyz":
-            out.update({n: float(q) for n, q in zip(names[3:], matrix_to_quat_wxyz(r), strict=True)})
-            return out
-        if rotation == "rotvec":
-            ang = [float(a) for a in matrix_to_rotvec(r)]
-        elif rotation == "abc":
-            ang = [math.radians(a) for a in matrix_to_kuka_abc_deg(r)]
-        elif rotation == "wpr":
-            ang = [math.radians(a) for a in matrix_to_fanuc_wpr_deg(r)]
-        else:
-            a, b, c = matrix_to_kuka_abc_deg(r)
-            ang = [math.radians(c), math.radians(b), math.radians(a)]
-        out.update({n: a / p.factor(n) for n, a in zip(names[3:], ang, strict=True)})
-        return out
-
     # ---- reads ----------------------------------------------------------------------------------
     def _take_snapshot(self) -> dict[str, Any]:
         """Status, pose and joints in as few requests as the map allows (each group whole)."""
@@ -639,7 +505,7 @@ class ModbusRobot(Robot):
         groups = [*((n,) for n in self._status_names + self._move_names), p.pose, p.joints]
         values = self._read_values([g for g in groups if g])
         t = time.monotonic()
-        self._snap_pose = PoseSample(self._pose_from(values, p.pose, p.pose_rotation), t_monotonic_s=t)
+        self._snap_pose = PoseSample(pose_from(p, values, p.pose, p.pose_rotation), t_monotonic_s=t)
         self._snap_joints = (JointSample(np.array([float(values[n]) * p.factor(n) for n in p.joints]),
                                          t_monotonic_s=t) if p.joints else None)
         self._snapshot = values
@@ -672,7 +538,7 @@ class ModbusRobot(Robot):
             self._snap_pose = None  # each snapshot serves one reading
             return s
         values = self._read_values([self.profile.pose])
-        return PoseSample(self._pose_from(values, self.profile.pose, self.profile.pose_rotation))
+        return PoseSample(pose_from(self.profile, values, self.profile.pose, self.profile.pose_rotation))
 
     def _read_joints_internal(self) -> JointSample:
         if not self.profile.joints:
@@ -705,7 +571,7 @@ class ModbusRobot(Robot):
         p = self.profile
         mv = p.move
         assert mv is not None
-        values: dict[str, Any] = self._values_of(target, mv.target, mv.rotation)
+        values: dict[str, Any] = values_of(self.profile, target, mv.target, mv.rotation)
         if mv.speed is not None:
             sv = p.values[mv.speed]
             values[mv.speed] = (speed_mm_s / mv.max_speed_mm_s * 100.0 if sv.unit == "%"
