@@ -1,9 +1,14 @@
 """A robot controller behind Modbus TCP registers: a pymodbus server driven by a register profile.
 
+Why one module of ~670 lines: one device, whose register tables, motion, heartbeat watchdog and
+fault injection share one state under one lock; its profile reader and codec are
+:mod:`.modbus_profile`.
+
 The mock reads the same profile file as the driver (``drivers/modbus/profiles/NAME.toml``, or a
 path): the profile is data. It does **not** use the driver's loader or value codec: it reads the
 TOML itself (leniently: the driver's loader is the strict one) and packs registers with
-``struct``, so a codec bug is not shared by both sides. A new profile gets a mock for free.
+``struct`` (:mod:`.modbus_profile`), so a codec bug is not shared by both sides. A new profile
+gets a mock for free.
 
 The registers are backed by the one simulated cell (:class:`robcal.mocks.cell.world.Cell`):
 
@@ -55,25 +60,17 @@ Heartbeat (docs/modbus.md, as configs/modbus/robcal_mailbox.script does): the wa
 the heartbeat's age in wall time from the mock's start or the last *change* of the value; a
 move running while the age exceeds ``timeout_s`` stops (result "stopped", the heartbeat error
 code), so a move triggered on a stale heartbeat stops at once.
-
-Why one module of ~670 lines: one device. It reads the profile and packs registers on its own
-(it must not share the driver's codec), and its register tables, its motion and its fault
-injection share one state.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import importlib.util
 import logging
 import math
-import struct
 import threading
 import time
 import tomllib
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,185 +78,30 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from robcal.errors import ConfigError, UnreachableError
-from robcal.geometry import (
-    Pose,
-    kuka_abc_deg_to_matrix,
-    matrix_to_kuka_abc_deg,
-    matrix_to_quat_wxyz,
-    matrix_to_rotvec,
-    quat_wxyz_to_matrix,
-    rotation_angle_rad,
-    rotvec_to_matrix,
-)
+from robcal.errors import UnreachableError
+from robcal.geometry import Pose, rotation_angle_rad
 from robcal.tomlcheck import Option, Reader, read_options
+
+from .modbus_profile import (
+    ANGLE,
+    LENGTH,
+    SPEED,
+    MockProfile,
+    MockValue,
+    pack,
+    profile_text,
+    rotation_from_values,
+    rotation_to_values,
+    unpack,
+)
+
+_Val = MockValue  # the name the tests know
 
 log = logging.getLogger(__name__)
 
-_LENGTH = {"mm": 1.0, "m": 1000.0, "um": 1e-3}
-_ANGLE = {"deg": math.pi / 180.0, "rad": 1.0, "mrad": 1e-3, "urad": 1e-6}
-_SPEED = {"mm/s": 1.0, "m/s": 1000.0}
 _TABLE_OF_FC = {1: "coil", 5: "coil", 15: "coil", 2: "discrete_input", 4: "input",
                 3: "holding", 6: "holding", 16: "holding", 22: "holding", 23: "holding"}
 _TABLES = ("coil", "discrete_input", "holding", "input")
-
-
-@dataclass(frozen=True)
-class _Val:
-    name: str
-    table: str
-    address: int
-    type: str
-    order: str
-    sign: str
-    scale: float
-    unit: str
-    length: int
-    writable: bool
-    byte_order: str = "high_first"  # a string's two characters per register: or "low_first"
-
-    @property
-    def count(self) -> int:
-        if self.type == "string":
-            return self.length
-        return 2 if self.type in ("int32", "uint32", "float32") else 1
-
-    @property
-    def bits(self) -> bool:
-        return self.table in ("coil", "discrete_input")
-
-
-# ---- the mock's own codec (struct) ------------------------------------------------------------
-_STRUCT = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f"}
-
-
-def pack(v: _Val, x: float | int | str) -> list[int]:
-    """Registers of ``x`` (in the value's unit): round to the step, big-endian bytes, then the
-    profile's word/byte order. Values out of range saturate (a controller clamps)."""
-    if v.type == "string":
-        data = str(x).encode("ascii", "replace")[: 2 * v.length].ljust(2 * v.length, b"\0")
-        hi, lo = (1, 0) if v.byte_order == "low_first" else (0, 1)
-        return [data[i + hi] << 8 | data[i + lo] for i in range(0, len(data), 2)]
-    if v.type == "float32":
-        raw = struct.pack(">f", float(x) / v.scale)
-    else:
-        n = round(float(x) / v.scale)
-        bits = 16 if v.type.endswith("16") else 32
-        if v.type.startswith("u"):
-            n = min(max(n, 0), (1 << bits) - 1)
-            raw = struct.pack(_STRUCT[v.type], n)
-        elif v.sign == "sign_magnitude":
-            m = min(abs(n), (1 << (bits - 1)) - 1)
-            raw = struct.pack(">H" if bits == 16 else ">I", m | ((1 << (bits - 1)) if n < 0 else 0))
-        else:
-            n = min(max(n, -(1 << (bits - 1))), (1 << (bits - 1)) - 1)
-            raw = struct.pack(_STRUCT[v.type], n)
-    return _order(raw, v.order)
-
-
-def unpack(v: _Val, regs: list[int]) -> float | int | str:
-    if v.type == "string":
-        fmt = "<H" if v.byte_order == "low_first" else ">H"
-        return b"".join(struct.pack(fmt, r) for r in regs).rstrip(b"\0 ").decode("ascii", "replace")
-    raw = _unorder(regs, v.order)
-    if v.type == "float32":
-        return struct.unpack(">f", raw)[0] * v.scale
-    if v.sign == "sign_magnitude" and not v.type.startswith("u"):
-        (u,) = struct.unpack(">H" if len(raw) == 2 else ">I", raw)
-        top = 1 << (8 * len(raw) - 1)
-        n = -(u & (top - 1)) if u & top else u
-    else:
-        (n,) = struct.unpack(_STRUCT[v.type], raw)
-    return n * v.scale
-
-
-def _order(raw: bytes, order: str) -> list[int]:
-    if len(raw) == 4:
-        a, b, c, d = raw
-        raw = bytes({"ABCD": (a, b, c, d), "CDAB": (c, d, a, b), "BADC": (b, a, d, c),
-                     "DCBA": (d, c, b, a)}[order])
-    elif order in ("BADC", "DCBA"):
-        raw = raw[::-1]
-    return [raw[i] << 8 | raw[i + 1] for i in range(0, len(raw), 2)]
-
-
-def _unorder(regs: list[int], order: str) -> bytes:
-    raw = b"".join(struct.pack(">H", r & 0xFFFF) for r in regs)
-    if len(raw) == 4:
-        p, q, r, s = raw
-        # each order is its own inverse except CDAB/DCBA pairs, which are too
-        return bytes({"ABCD": (p, q, r, s), "CDAB": (r, s, p, q), "BADC": (q, p, s, r),
-                      "DCBA": (s, r, q, p)}[order])
-    return raw[::-1] if order in ("BADC", "DCBA") else raw
-
-
-# ---- the profile, read leniently ---------------------------------------------------------------
-def profile_text(name_or_path: str) -> tuple[str, str]:
-    """The TOML text of a shipped profile (by name) or a profile file, and its name for messages."""
-    p = Path(name_or_path)
-    if name_or_path.endswith(".toml") or p.exists():
-        return p.read_text(encoding="utf-8"), str(p)
-    # the shipped profiles are package data next to the driver: located, never imported
-    spec = importlib.util.find_spec("robcal.drivers.modbus")
-    folders = list(spec.submodule_search_locations or []) if spec is not None else []
-    for folder in folders:
-        f = Path(folder) / "profiles" / f"{name_or_path}.toml"
-        if f.is_file():
-            return f.read_text(encoding="utf-8"), name_or_path
-    raise ConfigError(f"modbus mock: unknown profile {name_or_path!r}")
-
-
-class MockProfile:
-    """What the mock needs from a profile (the driver's loader does the strict validation)."""
-
-    def __init__(self, text: str, name: str) -> None:
-        d = tomllib.loads(text)
-        self.name = str(d.get("profile", {}).get("name", name))
-        df = d.get("defaults", {})
-        self.values: dict[str, _Val] = {}
-        for n, t in d.get("values", {}).items():
-            table = t.get("table", df.get("table", "holding"))
-            bits = table in ("coil", "discrete_input")
-            self.values[n] = _Val(n, table, int(t["address"]),
-                                  "bool" if bits else t.get("type", df.get("type", "int16")),
-                                  t.get("word_order", df.get("word_order", "ABCD")),
-                                  t.get("signedness", df.get("signedness", "twos_complement")),
-                                  float(t.get("scale", 1.0)), t.get("unit", ""), int(t.get("length", 1)),
-                                  bool(t.get("writable", False)), t.get("byte_order", "high_first"))
-        self.pose = list(d["pose"]["values"])
-        self.rotation = d["pose"].get("rotation", "abc")
-        self.joints = list(d.get("joints", {}).get("values", []))
-        self.status = dict(d.get("status", {}))
-        self.move = dict(d.get("move", {}))
-        self.heartbeat = dict(d.get("heartbeat", {}))
-        ident = d.get("identity", {})
-        self.identity = list(ident.get("values", []))
-        self.expect = dict(ident.get("expect", {}))
-
-    def get(self, role: str) -> _Val | None:
-        n = self.status.get(role) if role in self.status else self.move.get(role)
-        return self.values.get(n) if isinstance(n, str) else None
-
-
-def rotation_to_values(rotation: str, r: np.ndarray) -> list[float]:
-    """The rotation matrix in the profile's convention, radians (quaternion: components)."""
-    if rotation in ("abc", "rpy", "wpr"):
-        a, b, c = (math.radians(x) for x in matrix_to_kuka_abc_deg(r))  # C = 0 at B = ±90°
-        return [a, b, c] if rotation == "abc" else [c, b, a]  # A, B, C / roll, pitch, yaw
-    if rotation == "rotvec":
-        return [float(x) for x in matrix_to_rotvec(r)]
-    return [float(x) for x in matrix_to_quat_wxyz(r)]
-
-
-def rotation_from_values(rotation: str, v: list[float]) -> np.ndarray:
-    if rotation == "abc":
-        return kuka_abc_deg_to_matrix(*(math.degrees(x) for x in v))
-    if rotation in ("rpy", "wpr"):
-        return kuka_abc_deg_to_matrix(math.degrees(v[2]), math.degrees(v[1]), math.degrees(v[0]))
-    if rotation == "rotvec":
-        return rotvec_to_matrix(v)
-    q = np.asarray(v, dtype=np.float64)
-    return quat_wxyz_to_matrix(q / np.linalg.norm(q))  # registers round: normalise, as scipy did
 
 
 # ---- the device -------------------------------------------------------------------------------
@@ -537,7 +379,7 @@ class ModbusRobotMock:
                 return None
             return self._write(table, start, address, values, regs)
 
-    def _values_in(self, table: str, lo: int, hi: int) -> list[_Val]:
+    def _values_in(self, table: str, lo: int, hi: int) -> list[MockValue]:
         return [v for v in self.profile.values.values()
                 if v.table == table and v.address < hi and v.address + v.count > lo]
 
@@ -554,7 +396,7 @@ class ModbusRobotMock:
         # apply to a copy first: the trigger sees the whole request (command + sequence number)
         new = {address + i: int(x) & 0xFFFF for i, x in enumerate(values)}
 
-        def reg(v: _Val) -> list[int]:
+        def reg(v: MockValue) -> list[int]:
             return [new.get(a, regs[a - start]) for a in range(v.address, v.address + v.count)]
 
         p = self.profile
@@ -628,10 +470,10 @@ class ModbusRobotMock:
         p = self.profile
         mrot = p.move.get("rotation", p.rotation)
         vals = [float(unpack(p.values[n], self._written(p.values[n]))) for n in p.move["target"]]
-        pos = np.array([x * _LENGTH[p.values[n].unit] for x, n in zip(vals[:3], p.move["target"][:3],
+        pos = np.array([x * LENGTH[p.values[n].unit] for x, n in zip(vals[:3], p.move["target"][:3],
                                                                         strict=True)])
         ang = vals[3:] if mrot == "quat_wxyz" else [
-            x * _ANGLE[p.values[n].unit] for x, n in zip(vals[3:], p.move["target"][3:], strict=True)]
+            x * ANGLE[p.values[n].unit] for x, n in zip(vals[3:], p.move["target"][3:], strict=True)]
         r = rotation_from_values(mrot, ang)
         speed = self.default_speed
         sv = p.get("speed")
@@ -639,10 +481,10 @@ class ModbusRobotMock:
             s = float(unpack(sv, self._written(sv)))
             if s > 0:
                 speed = (s * float(p.move.get("max_speed_mm_s", 1000.0)) / 100.0 if sv.unit == "%"
-                         else s * _SPEED.get(sv.unit, 1.0))
+                         else s * SPEED.get(sv.unit, 1.0))
         return Pose(r, pos), speed
 
-    def _written(self, v: _Val) -> list[int]:
+    def _written(self, v: MockValue) -> list[int]:
         return [self._shadow.get(a, 0) for a in range(v.address, v.address + v.count)]
 
     def _start_move(self, seq: int, command: int) -> None:
@@ -747,12 +589,12 @@ class ModbusRobotMock:
         pose = self.cell.robot.flange_nominal()
         out: dict[str, float | int | str] = {}
         for n, x in zip(p.pose[:3], pose.translation_mm, strict=True):
-            out[n] = float(x) / _LENGTH[p.values[n].unit]
+            out[n] = float(x) / LENGTH[p.values[n].unit]
         ang = rotation_to_values(p.rotation, pose.rotation)
         for n, a in zip(p.pose[3:], ang, strict=True):
-            out[n] = a if p.rotation == "quat_wxyz" else a / _ANGLE[p.values[n].unit]
+            out[n] = a if p.rotation == "quat_wxyz" else a / ANGLE[p.values[n].unit]
         for n, q in zip(p.joints, self.cell.robot.joints_rad, strict=False):
-            out[n] = float(q) / _ANGLE[p.values[n].unit]
+            out[n] = float(q) / ANGLE[p.values[n].unit]
         st = p.status
         in_position = int(not self._moving and self._in_position)
         for role, value in (("busy", int(self._moving)), ("in_position", in_position),
