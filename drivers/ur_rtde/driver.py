@@ -1,5 +1,10 @@
 """The ``ur-rtde`` driver: Universal Robots CB3 / e-Series controllers through ``ur_rtde`` 1.6.5.
 
+Why one module of ~570 lines: one class, the Robot side of one controller session (the
+TCP-offset handling, the fault mapping, the stop and its read-back and the stall watchdog share
+its state). Beside it: the options (options.py), the link to the worker process (link.py) and
+the worker that holds ur_rtde itself (_worker.py).
+
 **Where ur_rtde runs.** ``ur_rtde``'s constructors hold the GIL while they wait for the
 controller, with no timeout on the RTDE handshake, so they run in a worker process of their own
 (:mod:`._worker`, started per connection) that this driver talks to over a socket pair with a
@@ -44,35 +49,21 @@ values after its receive thread died, so every read checks that the controller t
 advances: stuck for ``stall_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`.
 
 Units: UR metres and rotation vectors are converted here only (mm and rotation matrices inside).
-
-Why one module of ~620 lines: one class, the Robot side of one controller session (the worker
-process link, the TCP-offset handling, the fault mapping and the stall watchdog share its
-state); the worker that holds ur_rtde itself is _worker.py.
 """
 
 from __future__ import annotations
 
-import contextlib
-import ipaddress
-import json
 import logging
-import os
-import re
 import socket
-import subprocess
-import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass
 from importlib.util import find_spec
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from robcal.drivers.options import check_numbers, options_from_table, positive
+from robcal.drivers.options import options_from_table
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -97,6 +88,11 @@ from robcal.errors import (
 )
 from robcal.geometry import Pose
 
+from .link import WorkerFault, WorkerLink
+from .options import UrRtdeOptions
+
+__all__ = ["INSTALL_HINT", "PORTS", "UrRtdeOptions", "UrRtdeRobot", "ur_rtde_available"]
+
 log = logging.getLogger(__name__)
 
 PORTS = {"RTDE": 30004, "dashboard": 29999, "script": 30003}
@@ -118,177 +114,6 @@ def ur_rtde_available() -> bool:
     return find_spec("rtde_control") is not None and find_spec("rtde_receive") is not None
 
 
-@dataclass(frozen=True)
-class UrRtdeOptions:
-    """Options of the ``ur-rtde`` driver (the ``[robot.options]`` table).
-
-    ``host``: the controller's address (required). ``frequency_hz``: RTDE rate (-1: ur_rtde's
-    default, 125 Hz on CB3, 500 Hz on e-Series). ``tcp``: "zero" (set the TCP offset to zero for
-    the session, restore it at close) or "compose" (leave it, compute the flange).
-    ``replace_running_program``: allow ur_rtde to stop a program that is running at connect.
-    ``upper_range_registers``: use RTDE registers 24-47 (when a PLC owns 0-23; not on 5.23+,
-    where ur_rtde 1.6.5 reads the lower outputs regardless). Motion: ``accel_mm_s2`` (moveL),
-    ``joint_accel_rad_s2`` (moveJ), ``stop_decel_mm_s2`` / ``stop_decel_rad_s2`` (stopL/stopJ).
-    Arrival: ``arrive_tol_mm`` / ``arrive_tol_deg``. Time: ``port_timeout_s`` (TCP pre-check per
-    port), ``connect_timeout_s`` (handshake + upload), ``call_timeout_s`` (any other call),
-    ``stall_timeout_s`` (controller timestamp not advancing).
-    """
-
-    host: str = ""
-    frequency_hz: float = -1.0
-    tcp: str = "zero"
-    replace_running_program: bool = False
-    upper_range_registers: bool = False
-    accel_mm_s2: float = positive(1200.0)
-    joint_accel_rad_s2: float = positive(1.4)
-    stop_decel_mm_s2: float = positive(2000.0)
-    stop_decel_rad_s2: float = positive(3.0)
-    arrive_tol_mm: float = positive(0.05)
-    arrive_tol_deg: float = positive(0.01)
-    port_timeout_s: float = positive(2.0)
-    connect_timeout_s: float = positive(20.0)
-    call_timeout_s: float = positive(8.0)
-    stall_timeout_s: float = positive(0.6)
-
-    def __post_init__(self) -> None:
-        if not self.host:
-            raise ValueError("host (the controller's address) is required")
-        if not _host_only(self.host):
-            raise ValueError(f"option 'host' must be a host name or an IP address without a port "
-                             f"(the driver uses the controller's own RTDE, dashboard and script "
-                             f"ports), not {self.host!r}")
-        if self.tcp not in ("zero", "compose"):
-            raise ValueError(f"tcp must be 'zero' or 'compose', not {self.tcp!r}")
-        if self.frequency_hz != -1.0 and not 1.0 <= self.frequency_hz <= 500.0:
-            raise ValueError("frequency_hz must be -1 (the controller's rate) or 1..500")
-        check_numbers(self)
-
-
-_HOSTNAME = re.compile(r"^(?=.{1,253}$)(?!-)[A-Za-z0-9-]{1,63}(?<!-)(\.(?!-)[A-Za-z0-9-]{1,63}(?<!-))*\.?$")
-
-
-def _host_only(host: str) -> bool:
-    """``host`` is an IPv4/IPv6 address or an RFC 1123 host name: no port, no brackets, no URL."""
-    try:
-        ipaddress.ip_address(host)
-        return True
-    except ValueError:
-        return bool(_HOSTNAME.match(host))
-
-
-class _Channel:
-    """One JSON-lines socket to the worker; one call at a time (thread-safe)."""
-
-    def __init__(self, sock: socket.socket, link: _WorkerLink) -> None:
-        self.sock = sock
-        self.link = link
-        self.lock = threading.Lock()
-        self._next = 1
-        self._buf = b""
-
-    def call(self, op: str, timeout_s: float, watch: Any = None, **args: Any) -> Any:
-        """Send one request and wait for its reply. ``watch`` is called every 0.1 s while
-        waiting (it may raise, abandoning the call: the driver is then faulted)."""
-        link = self.link
-        with self.lock:
-            if link.dead:
-                raise ConnectionLostError("ur-rtde: the ur_rtde worker is gone")
-            rid = self._next
-            self._next += 1
-            try:
-                self.sock.sendall(json.dumps({"id": rid, "op": op, "args": args}).encode() + b"\n")
-                deadline = time.monotonic() + timeout_s
-                while b"\n" not in self._buf:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        raise TimeoutError
-                    self.sock.settimeout(min(left, 0.1) if watch is not None else left)
-                    try:
-                        chunk = self.sock.recv(65536)
-                    except TimeoutError:
-                        if watch is not None and time.monotonic() < deadline:
-                            watch()
-                            continue
-                        raise
-                    if not chunk:
-                        raise ConnectionResetError("worker closed the link")
-                    self._buf += chunk
-            except TimeoutError:
-                link.kill()
-                raise DeviceTimeoutError(f"ur-rtde: {op} got no answer within {timeout_s:g} s") from None
-            except OSError as exc:
-                link.kill()
-                raise ConnectionLostError(f"ur-rtde: the ur_rtde worker died during {op} ({exc}); "
-                                          f"its last output: {link.last_output()}") from exc
-            line, _, self._buf = self._buf.partition(b"\n")
-        reply = json.loads(line)
-        if reply.get("id") != rid:
-            raise ProtocolError(f"ur-rtde: worker answered request {reply.get('id')}, not {rid}")
-        if reply.get("ok"):
-            return reply.get("result")
-        raise _WorkerFault(str(reply.get("kind")), str(reply.get("error")))
-
-
-class _WorkerLink:
-    """The worker process and its two channels: control calls and readings."""
-
-    def __init__(self, host: str) -> None:
-        here, there = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-        s_here, s_there = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.dead = False
-        self.log_tail: deque[str] = deque(maxlen=40)
-        worker = Path(__file__).with_name("_worker.py")
-        fds = (there.fileno(), s_there.fileno())
-        self.proc = subprocess.Popen(
-            [sys.executable, "-I", str(worker), "--fd", str(fds[0]), "--sample-fd", str(fds[1])],
-            pass_fds=fds, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
-        there.close()
-        s_there.close()
-        self.control = _Channel(here, self)
-        self.readings = _Channel(s_here, self)
-        self._reader = threading.Thread(target=self._drain, daemon=True, name=f"ur-rtde-log-{host}")
-        self._reader.start()
-
-    def _drain(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            line = line.rstrip()
-            if line:
-                self.log_tail.append(line)
-                log.debug("ur_rtde: %s", line)
-
-    def call(self, op: str, timeout_s: float, **args: Any) -> Any:
-        return self.control.call(op, timeout_s, **args)
-
-    def last_output(self) -> str:
-        lines = [ln for ln in self.log_tail if ln.strip()]
-        return " | ".join(lines[-3:]) if lines else "(nothing)"
-
-    def kill(self) -> None:
-        self.dead = True
-        if self.proc.poll() is None:
-            self.proc.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(5)
-        for ch in (self.control, self.readings):
-            with contextlib.suppress(OSError):
-                ch.sock.close()
-
-    def finish(self, timeout_s: float = 5.0) -> None:
-        try:
-            self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            pass
-        self.kill()
-
-
-class _WorkerFault(Exception):
-    def __init__(self, kind: str, message: str) -> None:
-        super().__init__(message)
-        self.kind = kind
-
-
 class UrRtdeRobot(Robot):
     """The ``ur-rtde`` back-end. See the module docstring."""
 
@@ -303,7 +128,7 @@ class UrRtdeRobot(Robot):
             cartesian_moves=True, joint_moves=True, streaming=False, native_rotation="ur_rotvec",
             pose_resolution_mm=1e-9, angle_resolution_rad=1e-12, joint_resolution_rad=1e-12,
             measured_pose=True, measured_joints=True, n_joints=6, max_state_rate_hz=500.0)
-        self._link: _WorkerLink | None = None
+        self._link: WorkerLink | None = None
         self._tcp_user = Pose.identity()
         self._tcp_zeroed = False
         self._last_t: float | None = None
@@ -333,7 +158,7 @@ class UrRtdeRobot(Robot):
                     f"ur-rtde: no UR controller at {o.host}: its {what} port {port} is not reachable "
                     f"({why} within {o.port_timeout_s:g} s); check the address, the network and that "
                     "the controller is booted") from None
-        link = _WorkerLink(o.host)
+        link = WorkerLink(o.host)
         self._link = link
         self._fault = None
         self._script_stopped = False
@@ -347,7 +172,7 @@ class UrRtdeRobot(Robot):
                 f"ur-rtde: the controller at {o.host} accepts connections but did not complete the "
                 f"RTDE handshake and control-script start within {o.connect_timeout_s:g} s (is it a UR "
                 f"controller? ur_rtde said: {link.last_output()})") from None
-        except _WorkerFault as exc:
+        except WorkerFault as exc:
             link.kill()
             self._link = None
             raise self._connect_error(exc, link) from None
@@ -370,7 +195,7 @@ class UrRtdeRobot(Robot):
             "address": o.host,
         }
 
-    def _connect_error(self, exc: _WorkerFault, link: _WorkerLink) -> Exception:
+    def _connect_error(self, exc: WorkerFault, link: WorkerLink) -> Exception:
         host = self.options.host
         msg = str(exc)
         if exc.kind == "remote_off":
@@ -452,7 +277,7 @@ class UrRtdeRobot(Robot):
         except ConnectionLostError as exc:
             self._fault = exc
             raise
-        except _WorkerFault as exc:
+        except WorkerFault as exc:
             raise ProtocolError(f"ur-rtde: {op} failed: {exc}") from None
 
     def _watch(self) -> None:
@@ -474,7 +299,7 @@ class UrRtdeRobot(Robot):
         except ConnectionLostError as exc:
             self._fault = exc
             raise
-        except _WorkerFault as exc:
+        except WorkerFault as exc:
             raise ProtocolError(f"ur-rtde: sample failed: {exc}") from None
         now = time.monotonic()
         t = float(s["t"])
