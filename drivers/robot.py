@@ -1,5 +1,9 @@
 """The robot-controller interface every back-end implements.
 
+Why one module of ~580 lines: one interface. The Robot base class and the types its methods
+take and return (capabilities, status, samples, the safety envelope, the correction range)
+are the contract every back-end implements and the procedure relies on.
+
 Back-ends: KUKA RSI (streaming UDP), KUKA via KUKAVARPROXY/EKI handshake programs, Modbus TCP
 register maps, UR via ur_rtde, CAN controllers (AgileX PiPER Cartesian targets, CiA 402 drives).
 

@@ -1,5 +1,9 @@
 """T2saTracker: a laser tracker behind New River Kinematics' T2SA ASCII interface (TCP).
 
+Why one module of ~520 lines: one protocol. The dialect (the site's data) is read, checked and
+used to parse by the same class that the tracker's exchange consults on every reply; the
+options and the reply type are what that exchange needs.
+
 T2SA (New River Kinematics' SpatialAnalyzer ASCII interface, as used by the Rubin Observatory's
 ``lsst-ts/ts_lasertracker`` client and mock; docs/trackers.md) is a line protocol: ``!NAME:a;b``
 runs an action, ``?NAME`` queries; the answer is ``ACK-ddd <body>`` or ``ERR-ddd <text>``,

@@ -1,5 +1,10 @@
 """GeoComTracker: a Leica GeoCOM instrument (robotic total station) behind the Tracker API.
 
+Why one module of ~510 lines: one class, the Tracker side of one GeoCOM link: the request
+discipline (one request in flight, TrId, CRC, retries), the handshake and the measurement all
+run through the same exchange; the wire format is .codec, the RPCs .catalogue, the return
+codes .codes.
+
 Link discipline (GeoCOM manual §2.2, App. B-2):
 
 * on connect: open the stream, send a lone LF, flush whatever the instrument had queued, then

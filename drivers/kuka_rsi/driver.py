@@ -1,5 +1,9 @@
 """KUKA RSI driver: the PC side of the RSI UDP exchange, moving the arm by absolute corrections.
 
+Why one module of ~750 lines: it is one class, the Robot side of one state machine (life cycle
+of the loop process, its events, readings, moves); the pieces that stand alone (options,
+planning, statistics, the loop, the codec) are modules of their own.
+
 The robot controller (KRC) is the UDP client: every cycle (4 ms with ``#IPO_FAST``, 12 ms with
 ``#IPO``) it sends a ``<Rob Type="KUKA">`` frame to the address in its ethernet config XML and
 expects a ``<Sen Type="...">`` reply echoing the frame's ``<IPOC>`` before its next cycle. This
@@ -36,10 +40,6 @@ when the controller has applied the stop's last sample. After a fault the driver
 **Readings.** ``RIst`` is the flange pose in the base frame when the KRL program runs with
 ``$TOOL = $NULLFRAME`` (and ``$BASE = $NULLFRAME`` for the robot root frame), which is the setup
 this driver documents (docs/kuka-rsi.md); ``AIPos`` are the axis angles. Both are actual values.
-
-Why one module of ~600 lines: it is one class, the Robot side of one state machine (life cycle
-of the loop process, its events, readings, moves); the pieces that stand alone (options,
-planning, statistics, the loop, the codec) are modules of their own.
 
 KUKA mm / degrees / A-B-C are converted only in this package (:mod:`.planner` for corrections).
 """

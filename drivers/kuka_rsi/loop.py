@@ -1,5 +1,9 @@
 """The RSI cycle: one process of its own, answering every frame of the locked controller.
 
+Why one module of ~620 lines: the loop process imports only this module (and the codec,
+ruckig, numpy), so everything it runs is here: the shared-memory layout, the per-cycle state
+machine and the process entry point.
+
 The loop runs in a child process (``python -m robcal.drivers.kuka_rsi.loop``) started by
 :class:`~robcal.drivers.kuka_rsi.driver.KukaRsiRobot` at connect, so it never shares a GIL with
 the procedure, the solver, the journal or the report. In the child: SCHED_FIFO at
@@ -36,10 +40,6 @@ parent going away replaces the playback by a jerk-limited stop from the held sta
 (:class:`~robcal.drivers.kuka_rsi.trajectory.Stopper`, the configured acceleration and jerk per
 component); after a fault, and on close, ``<Stop>1</Stop>`` follows once the arm is at rest
 (the parent hears ``stop_sent`` with the first reply that carries it).
-
-Why one module of ~550 lines: the loop process imports only this module (and the codec,
-ruckig, numpy), so everything it runs is here: the shared-memory layout, the per-cycle state
-machine and the process entry point.
 
 Shared memory (:class:`Shared`) holds the newest frame (seqlock), the counters, the latency ring
 and the plan rows; a pipe carries the few commands and events.

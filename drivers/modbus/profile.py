@@ -1,5 +1,9 @@
 """Modbus register profiles: a robot's register map as data (strict TOML, file:line errors).
 
+Why one module of ~600 lines: one file format. Its data classes and the strict loader with its
+load-time checks (overlaps, request sizes, blocks, units) describe the same profile; the value
+codec is codec.py.
+
 A profile names every value it uses (``[values.NAME]``: table, address, type, word order,
 signedness, scale, unit) and then says what the values mean: the actual flange pose and its
 rotation convention (``[pose]``), the joints (``[joints]``), the status flags and codes
@@ -17,10 +21,6 @@ contiguous for a write); a writable value in a read-only table.
 The resolution of the pose (``pose_resolution_mm``, ``angle_resolution_rad``) comes from the
 values' scales; :meth:`Profile.calibration_refusal` says why a profile is too coarse for
 calibration (and what to use instead), though it stays usable for reading.
-
-Why one module of ~600 lines: one file format. Its data classes and the strict loader with its
-load-time checks (overlaps, request sizes, blocks, units) describe the same profile; the value
-codec is codec.py.
 """
 
 from __future__ import annotations

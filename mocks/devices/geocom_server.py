@@ -1,5 +1,10 @@
 """A protocol-level Leica GeoCOM instrument (robotic total station) backed by the simulated cell.
 
+Why one module of ~760 lines: it is one instrument. The RPC table, its handlers, the EDM and
+ATR state machines and the fault hooks all read and write the same instrument state under one
+lock, and the table is easier to check against the manual in one place; the parts that are not
+the instrument (the line servers, the pacing) are already in :mod:`robcal.mocks.devices._serving`.
+
 It shares no code with ``robcal.drivers``: the line grammar, the CRC and the value formats are
 implemented here a second time from the documents (TPS1200 GeoCOM
 manual), and both sides are checked against ``tests/golden/geocom/``.
@@ -40,11 +45,6 @@ disconnect     the connection is closed instead of replying (a pty line loses th
 asleep         the instrument sleeps: the next request wakes it and is answered 3108; while a
                time-window fault is active every request is answered 3108
 =============  ==================================================================================
-
-Why one module of ~700 lines: it is one instrument. The RPC table, its handlers, the EDM and
-ATR state machines and the fault hooks all read and write the same instrument state under one
-lock, and the table is easier to check against the manual in one place; the parts that are not
-the instrument (the line servers, the pacing) are already in :mod:`robcal.mocks.devices._serving`.
 """
 
 from __future__ import annotations

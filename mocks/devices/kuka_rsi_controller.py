@@ -1,5 +1,9 @@
 """A protocol-level mock of a KUKA robot controller running an RSI context.
 
+Why one module of ~790 lines beside :mod:`.kuka_rsi_servo`: one device, whose frames, replies,
+schedule and faults share each cycle's state, and whose wire format must stay apart from the
+driver's codec.
+
 It is what the KRC does once ``RSI_ON(#ABSOLUTE, #IPO_FAST)`` and ``RSI_MOVECORR()`` run: a UDP
 *client* that sends a ``<Rob Type="KUKA">`` frame every cycle to the sensor's address, from a
 monotonic clock, never waiting for replies, and applies the corrections it gets back to the
@@ -47,9 +51,7 @@ next frame then, never in a burst, so the driver always has a whole cycle to ans
 mock stretches robot time instead of blaming the driver.
 
 The loop runs cycle by cycle in named steps (:class:`_CycleLoop`); the arm's dynamics, the
-corrections' monitors and limits, are :mod:`robcal.mocks.devices.kuka_rsi_servo`. Why one module
-of ~770 lines beside it: one device, whose frames, replies, schedule and faults share each
-cycle's state, and whose wire format must stay apart from the driver's codec.
+corrections' monitors and limits, are :mod:`robcal.mocks.devices.kuka_rsi_servo`.
 
 This module encodes and parses the wire format itself: it must not import robcal.drivers.
 """

@@ -1,5 +1,9 @@
 """A protocol-level mock of a Universal Robots controller (CB3 3.x, e-Series 5.x).
 
+Why one module of ~530 lines: the controller itself, the one state every port's module reads and
+writes (the program, the motion, the safety status, the faults on the cell's clock); each
+protocol is a module of its own beside it.
+
 It listens where a real controller does, on the controller's fixed ports of its own loopback
 address (``127.0.0.N``, so several mocks run side by side), every port served by the shared TCP
 server (:mod:`robcal.mocks.devices._serving`), one module per protocol:

@@ -1,5 +1,9 @@
 """A serial revolute arm: forward kinematics, Jacobian, joint limits, inverse kinematics (mm, rad).
 
+Why one module of ~520 lines: one class, the serial chain: its forward kinematics, Jacobian,
+limits, inverse kinematics and error model all read the same joint origins and axes; the
+named arms are kr16.py, ur.py and piper.py.
+
 A :class:`Kinematics` is a serial chain of revolute joints written the URDF way: joint *i* sits
 at a fixed transform ``parent_from_joint_i`` (its "origin") from the previous joint frame and
 turns about a unit ``axis`` given in its own frame; a fixed ``tool`` transform goes from the last
