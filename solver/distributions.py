@@ -23,26 +23,24 @@ def _bad(*values: float) -> bool:
 
 def chi2_cdf(x: float, df: float) -> float:
     """P(X ≤ x) for X ~ χ²(df)."""
-    x, df = float(x), float(df)
-    if _bad(x, df) or not df > 0:
-        return math.nan
-    if x <= 0.0:
-        return 0.0
-    if x == math.inf:
-        return 1.0
-    return float(special.chdtr(df, x))
+    return _chi2(x, df, upper=False)
 
 
 def chi2_sf(x: float, df: float) -> float:
     """P(X > x) for X ~ χ²(df)."""
+    return _chi2(x, df, upper=True)
+
+
+def _chi2(x: float, df: float, *, upper: bool) -> float:
+    """The χ²(df) distribution's lower (``upper`` False) or upper tail at ``x``."""
     x, df = float(x), float(df)
     if _bad(x, df) or not df > 0:
         return math.nan
     if x <= 0.0:
-        return 1.0
+        return 1.0 if upper else 0.0
     if x == math.inf:
-        return 0.0
-    return float(special.chdtrc(df, x))
+        return 0.0 if upper else 1.0
+    return float(special.chdtrc(df, x) if upper else special.chdtr(df, x))
 
 
 def _ppf(q: float, ok: bool, lower: float, inner: float | None) -> float:

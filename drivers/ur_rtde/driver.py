@@ -263,13 +263,19 @@ class UrRtdeRobot(Robot):
 
     # ---- the worker -------------------------------------------------------------------------
     def _call(self, op: str, **args: Any) -> Any:
+        return self._on_channel("control", op, watch=self._watch, **args)
+
+    def _on_channel(self, channel: str, op: str, *, watch: Any = None, **args: Any) -> Any:
+        """One call on the worker's ``control`` or ``readings`` channel, its failures mapped: no
+        answer in time or the worker gone faults the session (a ConnectionLostError, raised now
+        and on every later call), an error ur_rtde raised is a ProtocolError."""
         if self._fault is not None:
             raise self._fault
         link = self._link
         if link is None:
             raise ConnectionLostError("ur-rtde: not connected")
         try:
-            return link.control.call(op, self.options.call_timeout_s, watch=self._watch, **args)
+            return getattr(link, channel).call(op, self.options.call_timeout_s, watch=watch, **args)
         except DeviceTimeoutError as exc:
             self._fault = ConnectionLostError(f"ur-rtde: {exc} (the connection to {self.options.host} "
                                               "is considered lost)")
@@ -285,22 +291,7 @@ class UrRtdeRobot(Robot):
         self._sample()
 
     def _sample(self) -> dict[str, Any]:
-        if self._fault is not None:
-            raise self._fault
-        link = self._link
-        if link is None:
-            raise ConnectionLostError("ur-rtde: not connected")
-        try:
-            s = link.readings.call("sample", self.options.call_timeout_s)
-        except DeviceTimeoutError as exc:
-            self._fault = ConnectionLostError(f"ur-rtde: {exc} (the connection to {self.options.host} "
-                                              "is considered lost)")
-            raise self._fault from None
-        except ConnectionLostError as exc:
-            self._fault = exc
-            raise
-        except WorkerFault as exc:
-            raise ProtocolError(f"ur-rtde: sample failed: {exc}") from None
+        s = self._on_channel("readings", "sample")
         now = time.monotonic()
         t = float(s["t"])
         if not s["connected"]:

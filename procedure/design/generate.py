@@ -44,17 +44,13 @@ def generate_positions(gen: GenerateConfig, orientation: np.ndarray, *, phase: s
                        candidates: int = 150) -> list[Pose]:
     """Spread ``gen.count`` positions over the region (farthest-point selection among seeded
     random candidates), flange orientation ``orientation`` tilted by up to ``gen.tilt_deg``."""
-    rng = np.random.default_rng(gen.seed)
     lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
-    cands: list[Pose] = []
-    tries = 0
-    while len(cands) < candidates and tries < candidates * 20:
-        tries += 1
+
+    def draw(rng: np.random.Generator) -> Pose:
         p = lo + rng.random(3) * (hi - lo)
-        r = orientation @ _tilt(rng, gen.tilt_deg)
-        pose = Pose(r, p)
-        if accept is None or accept(pose):
-            cands.append(pose)
+        return Pose(orientation @ _tilt(rng, gen.tilt_deg), p)
+
+    cands = _candidates(gen.seed, draw, accept, candidates)
     if len(cands) < gen.count:
         raise ConfigError(f"[procedure].{phase}_generate: only {len(cands)} reachable candidate "
                           f"poses found in the region, {gen.count} asked")
@@ -81,6 +77,21 @@ def short_tour(poses: list[Pose]) -> list[Pose]:
     return [poses[k] for k in order]
 
 
+def _candidates(seed: int, draw: Callable[[np.random.Generator], Pose],
+                accept: Callable[[Pose], bool] | None, candidates: int) -> list[Pose]:
+    """Up to ``candidates`` poses ``draw`` makes from one generator seeded ``seed`` that
+    ``accept`` takes, in at most 20 draws per candidate wanted."""
+    rng = np.random.default_rng(seed)
+    cands: list[Pose] = []
+    tries = 0
+    while len(cands) < candidates and tries < candidates * 20:
+        tries += 1
+        pose = draw(rng)
+        if accept is None or accept(pose):
+            cands.append(pose)
+    return cands
+
+
 def _tilt(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     if max_deg <= 0:
         return np.eye(3)
@@ -93,16 +104,13 @@ def tcp_candidates(gen: GenerateConfig, home: Pose, *, accept: Callable[[Pose], 
                    candidates: int = 300) -> list[Pose]:
     """The seeded candidate TCP poses: positions in the region, orientations tilted up to
     ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the flange axis, reachable."""
-    rng = np.random.default_rng(gen.seed)
     lo, hi = np.asarray(gen.region_min_mm), np.asarray(gen.region_max_mm)
-    cands: list[Pose] = []
-    tries = 0
-    while len(cands) < candidates and tries < candidates * 20:
-        tries += 1
+
+    def draw(rng: np.random.Generator) -> Pose:
         spin = exp_so3([0.0, 0.0, rng.uniform(-1, 1) * np.radians(gen.spin_deg)])
-        pose = Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
-        if accept is None or accept(pose):
-            cands.append(pose)
+        return Pose(home.rotation @ _tilt(rng, gen.tilt_deg) @ spin, lo + rng.random(3) * (hi - lo))
+
+    cands = _candidates(gen.seed, draw, accept, candidates)
     if len(cands) < max(gen.count, 3):
         raise ConfigError(f"[procedure].tcp_generate: only {len(cands)} reachable candidate poses "
                           f"found, {gen.count} asked")

@@ -211,12 +211,16 @@ class Reader:
         return int(v)
 
     def boolean(self, key: str, default: bool) -> bool:
+        return bool(self._typed(key, default, bool, "true or false"))
+
+    def _typed(self, key: str, default: Any, kind: type, expected: str) -> Any:
+        """The value of ``key`` if it is a ``kind`` (``default`` when absent), else the error."""
         self._seen.add(key)
         if key not in self.table:
             return default
         v = self.table[key]
-        if not isinstance(v, bool):
-            raise self.error(key, f"expected true or false, got {_show(v)}")
+        if not isinstance(v, kind):
+            raise self.error(key, f"expected {expected}, got {_show(v)}")
         return v
 
     def choice(self, key: str, default: str, choices: Sequence[str]) -> str:
@@ -229,13 +233,7 @@ class Reader:
         return v
 
     def string(self, key: str, default: str) -> str:
-        self._seen.add(key)
-        if key not in self.table:
-            return default
-        v = self.table[key]
-        if not isinstance(v, str):
-            raise self.error(key, f"expected a string, got {_show(v)}")
-        return v
+        return str(self._typed(key, default, str, "a string"))
 
     def vector(self, key: str, n: int, default: Sequence[float] | None, *, what: str = "numbers",
                check: Callable[[np.ndarray], str | None] | None = None) -> np.ndarray | None:
@@ -244,16 +242,12 @@ class Reader:
         if key not in self.table:
             return None if default is None else np.asarray(default, dtype=np.float64)
         v = self.table[key]
-        ok = (isinstance(v, list) and len(v) == n
-              and all(not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(float(x))
-                      for x in v))
-        if not ok:
+        if not _finite_list(v, n):
             raise self.error(key, f"expected a list of {n} finite {what}, got {_show(v)}")
         a = np.asarray(v, dtype=np.float64)
         if check is not None and (msg := check(a)):
             raise self.error(key, f"{msg}, got {_show(v)}")
         return a
-
 
     def vector_list(self, key: str, n: int, *, what: str = "numbers") -> list[np.ndarray]:
         """A list of lists of ``n`` finite numbers (empty when absent); errors name the item."""
@@ -263,13 +257,17 @@ class Reader:
             raise self.error(key, f"expected a list of [{n} {what}] entries, got {_show(v)}")
         out = []
         for i, item in enumerate(v):
-            ok = (isinstance(item, list) and len(item) == n
-                  and all(not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(float(x))
-                          for x in item))
-            if not ok:
+            if not _finite_list(item, n):
                 raise self.error(f"{key}[{i}]", f"expected a list of {n} finite {what}, got {_show(item)}")
             out.append(np.asarray(item, dtype=np.float64))
         return out
+
+
+def _finite_list(v: Any, n: int) -> bool:
+    """``v`` is a list of ``n`` finite numbers (booleans are not numbers)."""
+    return (isinstance(v, list) and len(v) == n
+            and all(not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(float(x))
+                    for x in v))
 
 
 # ---- declared option tables (the mocks' tables) -------------------------------------------
