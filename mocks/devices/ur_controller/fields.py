@@ -48,6 +48,18 @@ def _rows(names: str, typ: str, since: Since = ALL) -> list[tuple[str, str, Sinc
 _REG_LOW: Since = ((3, 4), (5, 0))
 _REG_HIGH: Since = ((3, 9), (5, 3))
 
+def _register_rows(direction: str) -> list[tuple[str, str, Since]]:
+    """The general-purpose registers of one direction ("output" or "input"): int and double
+    0-47 (0-23 since :data:`_REG_LOW`, 24-47 since :data:`_REG_HIGH`), then bits 64-127."""
+    rows: list[tuple[str, str, Since]] = []
+    for i in range(48):
+        s = _REG_LOW if i < 24 else _REG_HIGH
+        rows += [(f"{direction}_int_register_{i}", "INT32", s),
+                 (f"{direction}_double_register_{i}", "DOUBLE", s)]
+    rows += [(f"{direction}_bit_register_{i}", "BOOL", _REG_LOW) for i in range(64, 128)]
+    return rows
+
+
 _OUT_ROWS = [
     *_rows("timestamp actual_execution_time speed_scaling target_speed_fraction actual_momentum "
            "actual_main_voltage actual_robot_voltage actual_robot_current standard_analog_input0 "
@@ -77,12 +89,7 @@ _OUT_ROWS = [
     *_rows("tool_output_mode tool_digital_output0_mode tool_digital_output1_mode", "UINT8",
            ((3, 15), (5, 0))),
 ]
-for _i in range(48):
-    _s = _REG_LOW if _i < 24 else _REG_HIGH
-    _OUT_ROWS += [(f"output_int_register_{_i}", "INT32", _s),
-                  (f"output_double_register_{_i}", "DOUBLE", _s)]
-for _i in range(64, 128):
-    _OUT_ROWS.append((f"output_bit_register_{_i}", "BOOL", _REG_LOW))
+_OUT_ROWS += _register_rows("output")
 
 _IN_ROWS = [
     ("speed_slider_mask", "UINT32", ALL),
@@ -94,12 +101,7 @@ _IN_ROWS = [
     *_rows("input_bit_registers0_to_31 input_bit_registers32_to_63", "UINT32", _REG_LOW),
     ("external_force_torque", "VECTOR6D", ((3, 14), (5, 9))),
 ]
-for _i in range(48):
-    _s = _REG_LOW if _i < 24 else _REG_HIGH
-    _IN_ROWS += [(f"input_int_register_{_i}", "INT32", _s),
-                 (f"input_double_register_{_i}", "DOUBLE", _s)]
-for _i in range(64, 128):
-    _IN_ROWS.append((f"input_bit_register_{_i}", "BOOL", _REG_LOW))
+_IN_ROWS += _register_rows("input")
 
 #: fields a client can subscribe to (outputs: controller → client). The guide lets a client read
 #: the input registers back as outputs too.
