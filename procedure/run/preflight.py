@@ -25,9 +25,10 @@ import numpy as np
 
 from robcal.drivers.joint_path import SweepOutsideError, joint_path_limits, plan_joint_move
 from robcal.drivers.path_limits import PathLimiter
-from robcal.drivers.robot import CorrectionRange, Robot
+from robcal.drivers.robot import CorrectionRange, Robot, SafetyEnvelope
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
+from robcal.kinematics import Kinematics
 from robcal.procedure.design.reach import kinematics_of, path_limiter
 from robcal.procedure.design.tour import Tour, joint_time_tour
 from robcal.procedure.run.plans import Plan
@@ -113,9 +114,18 @@ def simulate(plan: Plan, *, max_steps: int = 1_000_000) -> SimulatedRun:
 
 def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True,
               joint_paths: tuple[float, float, float | None] | None = None) -> list[Finding]:
+    """:func:`preflight_with` the configured arm's joint-speed limiter
+    (:func:`~robcal.procedure.design.reach.path_limiter`), derived from ``cfg`` here."""
+    return preflight_with(cfg, plan, path_limiter(cfg), tcp=tcp, joint_paths=joint_paths)
+
+
+def preflight_with(cfg: RunConfig, plan: Plan, limiter: PathLimiter | None, *, tcp: bool = True,
+                   joint_paths: tuple[float, float, float | None] | None = None) -> list[Finding]:
     """Check what ``plan`` will do (it is driven here, without hardware: :func:`simulate`; pass
     a fresh generator, the run executes another one); ``tcp=False`` for a plan without TCP
-    poses (a check). ``joint_paths``: the robot moves ``path = "joint"`` moves along joint paths
+    poses (a check). ``limiter``: the configured arm's joint-speed limiter (its nominal arm
+    checks reach; None without a ``[robot].model``), the one the session hands the robot.
+    ``joint_paths``: the robot moves ``path = "joint"`` moves along joint paths
     with this (acceleration rad/s², jerk rad/s³, the back-end's joint-speed cap rad/s or None)
     of every joint (:func:`takes_joint_paths`);
     None: they go straight and are walked as lines."""
@@ -133,7 +143,6 @@ def preflight(cfg: RunConfig, plan: Plan, *, tcp: bool = True,
                               f"{np.round(b.translation_mm, 1).tolist()} mm), more than "
                               f"[safety].max_step_mm = {env.max_step_mm:g}")
 
-    limiter = path_limiter(cfg)
     kin = None if limiter is None else limiter.kin
     if kin is not None:
         q = None
@@ -211,12 +220,18 @@ def takes_joint_paths(cfg: RunConfig, robot: Robot) -> tuple[float, float, float
 
 
 def joint_tour(cfg: RunConfig, joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
-    """The visiting order of the targets (procedure/design/tour.py) for a robot taking joint paths with
-    ``joint_paths`` (:func:`takes_joint_paths`); None (the configured order) otherwise."""
-    kin = kinematics_of(cfg.robot.model)
+    """:func:`tour_of` the configured arm (``[robot].model``), derived from ``cfg`` here."""
+    return tour_of(kinematics_of(cfg.robot.model), cfg.safety, joint_paths)
+
+
+def tour_of(kin: Kinematics | None, safety: SafetyEnvelope,
+            joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
+    """The visiting order of the targets (procedure/design/tour.py) for the nominal arm ``kin``
+    taking joint paths with ``joint_paths`` (:func:`takes_joint_paths`) within ``safety``; None
+    (the configured order) without an arm or joint paths."""
     if kin is None or joint_paths is None:
         return None
-    return joint_time_tour(kin, joint_path_limits(kin, cfg.safety, *joint_paths))
+    return joint_time_tour(kin, joint_path_limits(kin, safety, *joint_paths))
 
 
 def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None,

@@ -24,7 +24,7 @@ from robcal.procedure.design.generate import iso9283_poses
 from robcal.procedure.design.reach import path_limiter, reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.run.preflight import check_correction_range, joint_tour, preflight, takes_joint_paths
+from robcal.procedure.run.preflight import check_correction_range, preflight_with, takes_joint_paths, tour_of
 from robcal.procedure.run.runner import Progress, Runner, Subscriber
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
@@ -54,12 +54,13 @@ def build_devices(cfg: RunConfig) -> tuple[Tracker, Robot]:
     return tracker, robot
 
 
-def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> None:
+def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> Robot:
     """Build the configured drivers (building connects nothing; or take ``robot``) and refuse what
     no device address can mend: bad driver options, a profile with an error, a robot whose
     readings are unfit for a calibration, settle tolerances below its resolution. Called first,
     before targets are designed, the pre-flight runs or a dry-run's mocks start, so a bad config
-    is refused before anything starts; and again on the devices the run uses, before any opens."""
+    is refused before anything starts; and again on the devices the run uses, before any opens.
+    Returns the robot it checked (built, not connected)."""
     if robot is None:
         _, robot = build_devices(cfg)
     refusal = robot.capabilities.calibration_refusal
@@ -75,6 +76,7 @@ def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> None:
                         unit="deg")
     except ConfigError as exc:
         raise ConfigError(f"{cfg.path}: {exc}") from exc
+    return robot
 
 
 def refuse_beyond_range(cfg: RunConfig, plan: Plan, robot: Robot) -> None:
@@ -154,17 +156,19 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     if not resume and jpath.exists():
         raise ConfigError(f"{out}: already holds a run ({JOURNAL}); use --resume to continue it "
                           "or choose another --out folder")
-    if tracker is None or robot is None:
-        refuse_devices(cfg)  # before any target is designed (and before the journal's folder)
+    # the drivers are built (nothing connects) and refused before any target is designed (and
+    # before the journal's folder); the robot says whether it takes joint paths: then the targets
+    # are visited in a short tour of joint-path time
+    probe = robot if tracker is not None and robot is not None else refuse_devices(cfg)
     out.mkdir(parents=True, exist_ok=True)
 
     designs: dict[str, Any] = {}
-    # the drivers are built (nothing connects) to know whether the robot takes joint paths: then
-    # the targets are visited in a short tour of joint-path time
-    joint_paths = takes_joint_paths(cfg, robot or build_devices(cfg)[1])
+    joint_paths = takes_joint_paths(cfg, probe)
+    # the arm's reach, derived once: the targets' filter, and the joint-speed limiter whose
+    # nominal arm the tour, the pre-flight and the robot (path_limit) use
     accept, limiter = reach_filter(cfg), path_limiter(cfg)
     targets = resolve_targets(cfg.procedure, accept=accept, designs=designs,
-                              tour=joint_tour(cfg, joint_paths))
+                              tour=tour_of(None if limiter is None else limiter.kin, cfg.safety, joint_paths))
     iso_poses = iso9283_poses(cfg) if check else []  # the check's ISO 9283 cube, designed here too
     if check:
         targets = check_targets(targets)
@@ -178,7 +182,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
 
     try:
         # raises before any device is touched
-        findings = preflight(cfg, plan(), tcp=not check, joint_paths=joint_paths)
+        findings = preflight_with(cfg, plan(), limiter, tcp=not check, joint_paths=joint_paths)
     except (SafetyError, ConfigError) as exc:
         if str(exc).startswith(str(cfg.path)):
             raise
