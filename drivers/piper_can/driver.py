@@ -5,16 +5,21 @@ protocol V2; python-can carries the frames, whose 8-byte payloads are packed her
 ``struct``: big-endian int32 in 0.001 mm and 0.001°):
 
 - connect: the bus (``interface``, ``channel``, ``bitrate``, ``[robot.options.bus]``), a
-  ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints);
-  resume (0x150 0x02), motors enabled (0x471 7 0x02), CAN command mode (0x151);
+  ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints,
+  0x261–0x266 the drivers' status bits); the reset (0x150 0x02) only when the arm reports an
+  emergency stop, a fault or teach mode (piper_sdk's ``ResetPiper``: the arm loses power and
+  falls, so never sent to an arm that may be holding a pose); motors enabled (0x471 7 0x02) and
+  every driver's enable bit read back (piper_sdk's ``EnablePiper``); CAN command mode (0x151);
 - reads: the pose is one feedback cycle's three frames (0x2A2, 0x2A3, 0x2A4 in order after the
   call), never a mix of two cycles; the joints likewise;
 - moves: 0x151 (CAN mode, MOVE L or MOVE J, speed %), then the three target frames; done when
   ``motion_status`` went to "moving" and back to "arrived" (or the arm was already there) and
   the reported pose is within ``arrive_tol_mm`` / ``arrive_tol_deg``;
-- faults: an arm status other than normal (e-stop, no solution, limit, collision, …) is a
-  :class:`PiperFaultError`; feedback older than ``feedback_timeout_s`` is a
-  :class:`~robcal.errors.ConnectionLostError`; stop is the emergency stop frame (0x150 0x01).
+- faults: an arm status other than normal (e-stop, no solution, limit, collision, …), or during a
+  move a driver (0x261–0x266) reporting itself disabled, a collision, a driver error, over-current
+  or a stall (the arm status can still read normal then), is a :class:`PiperFaultError`;
+  feedback older than ``feedback_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`;
+  stop is the emergency stop frame (0x150 0x01).
   Every fault during a move (the arm refusing the target, the move not taken, a send refused by
   the bus, the feedback gone silent, the arm's own fault, a move timeout) sends the emergency
   stop and reads the feedback back: the error ends with "stopped, confirmed" when a status frame
@@ -23,7 +28,7 @@ protocol V2; python-can carries the frames, whose 8-byte payloads are packed her
   when no such feedback comes within ``STOP_CONFIRM_S``, "could not send the stop" when the bus
   refused the frame (:mod:`robcal.drivers.stop_outcome`, docs/robots.md). Close after a fault
   sends the emergency stop again and disables the motors (0x471 7 0x01); the next connect
-  resumes and enables them.
+  finds the arm stopped, resets and enables it.
 
 **The Euler convention** of RX, RY, RZ is not documented by AgileX; ``euler`` chooses
 ``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the convention of piper_sdk's forward-kinematics
@@ -90,6 +95,11 @@ MOTORS_ON = bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0])    # 0x471: all motors enabled
 MOTORS_OFF = bytes([0x07, 0x01, 0, 0, 0, 0, 0, 0])   # 0x471: all motors disabled
 STOP_CONFIRM_S = 1.0  # after a fault: how long the feedback is read for the arm at rest (wall s)
 STANDSTILL_COUNTS = 2  # joint feedback counts (0.001°) between cycles that still mean "at rest"
+ENABLE_TIMEOUT_S = 2.0  # connect: how long the drivers' enable bits are waited for (0.1 s between enables)
+#: 0x261-0x266 byte 5, piper_sdk's FOC_Status bits: enabled, and the ones that stop a move
+FOC_ENABLED = 1 << 6
+FOC_FAULTS = {1 << 2: "over-current", 1 << 4: "collision protection", 1 << 5: "driver error",
+              1 << 7: "stall protection"}
 
 
 class PiperFaultError(RobotFaultError):
@@ -150,15 +160,19 @@ class _Feedback(can.Listener):
         self.pose: tuple[list[bytes], float] | None = None
         self.joints: tuple[list[bytes], float] | None = None
         self._partial: dict[int, list[bytes]] = {0x2A2: [], 0x2A5: []}
+        #: joint (1-6) → (0x261-0x266 byte 5, the driver status bits; time received)
+        self.drivers: dict[int, tuple[int, float]] = {}
 
     def on_message_received(self, msg: can.Message) -> None:
         cid = msg.arbitration_id
-        if msg.is_extended_id or len(msg.data) != 8 or not 0x2A1 <= cid <= 0x2A7:
+        if msg.is_extended_id or len(msg.data) != 8 or not (0x2A1 <= cid <= 0x2A7 or 0x261 <= cid <= 0x266):
             return
         data = bytes(msg.data)
         now = time.monotonic()
         with self.cond:
-            if cid == 0x2A1:
+            if cid <= 0x266:
+                self.drivers[cid - 0x260] = (data[5], now)
+            elif cid == 0x2A1:
                 self.status = struct.unpack(">BBBBBBH", data)
                 self.t_status = now
             else:
@@ -227,9 +241,15 @@ class PiperRobot(Robot):
         self._faulted = False
         self._notifier = can.Notifier(self._bus, [self._fb], timeout=0.05)
         try:
-            self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
-            self._send(0x150, RESUME)
-            self._send(0x471, MOTORS_ON)
+            st = self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
+            if st[1] != 0x00 or st[0] == 0x02:
+                # piper_sdk's ResetPiper: the arm "will immediately lose power and fall down, clearing
+                # all errors": only for an arm already stopped (e-stop, a fault, teach mode), never
+                # for one that may be holding a pose
+                log.info("piper-can: the arm reports %s: reset (0x150 0x02), then enable",
+                         ARM_STATUS.get(st[1], f"status 0x{st[1]:02X}") if st[1] else "teach mode")
+                self._send(0x150, RESUME)
+            self._enable()
             self._mode(MOVE_J, 10)
             q = self._read_joints_internal().joints_rad
             pose = self._read_pose_internal().base_from_flange
@@ -293,6 +313,41 @@ class PiperRobot(Robot):
         except can.CanError as exc:
             raise ConnectionLostError(f"piper-can: sending 0x{can_id:03X} failed: {exc}") from exc
         self._stats["frames_sent"] += 1
+
+    def _enable(self) -> None:
+        """All motors enabled (0x471 7 0x02), read back as piper_sdk's EnablePiper does: every
+        driver's enable bit (0x261-0x266) after the enable, the enable sent again every 0.1 s, for
+        ``ENABLE_TIMEOUT_S``."""
+        t0 = last = time.monotonic()
+        self._send(0x471, MOTORS_ON)
+        while True:
+            with self._fb.cond:
+                off = [j for j in range(1, 7) if not (j in self._fb.drivers and self._fb.drivers[j][1] >= t0
+                                                      and self._fb.drivers[j][0] & FOC_ENABLED)]
+                if not off:
+                    return
+                now = time.monotonic()
+                if now - t0 > ENABLE_TIMEOUT_S:
+                    joints = ", ".join(map(str, off))
+                    raise PiperFaultError(f"piper-can: the drivers of joint(s) {joints} did not report "
+                                          f"enabled within {ENABLE_TIMEOUT_S:g} s of the enable (0x471)",
+                                          device=self.name)
+                self._fb.cond.wait(0.02)
+            if time.monotonic() - last >= 0.1:
+                self._send(0x471, MOTORS_ON)
+                last = time.monotonic()
+
+    def _driver_fault(self, after: float) -> PiperFaultError | None:
+        """The drivers' own reports (0x261-0x266) received after ``after``: one disabled, or with a
+        fault bit (:data:`FOC_FAULTS`), is a fault (the arm status may still read normal)."""
+        with self._fb.cond:
+            bits = {j: b for j, (b, t) in sorted(self._fb.drivers.items()) if t >= after}
+        bad = [f"joint {j}: " + ", ".join([*([] if b & FOC_ENABLED else ["disabled"]),
+                                             *(text for bit, text in FOC_FAULTS.items() if b & bit)])
+               for j, b in bits.items() if not b & FOC_ENABLED or any(b & bit for bit in FOC_FAULTS)]
+        if not bad:
+            return None
+        return PiperFaultError(f"piper-can: the arm's drivers report {'; '.join(bad)}", device=self.name)
 
     def _mode(self, move_mode: int, speed_pct: int) -> None:
         self._send(0x151, bytes([0x01, move_mode, max(1, min(100, speed_pct)), 0, 0, 0, 0, 0]))
@@ -436,6 +491,9 @@ class PiperRobot(Robot):
             st = self._status_internal()
             if st.error:
                 raise PiperFaultError(f"piper-can: {st.error_text}", code=st.error_code, device=self.name)
+            bad = self._driver_fault(t0)
+            if bad is not None:
+                raise bad
             return st.moving
 
         def fail(_gap: str, no_start: bool) -> DeviceTimeoutError:

@@ -38,7 +38,8 @@ class): 0x02 enable, 0x01 disable; a disabled motor does not move.
 (collision: arm status 0x07, the driver's collision bit; ``driver_error``: arm status 0x09
 joint status abnormal, the driver's error bit), :meth:`disable` (drivers disabled by the arm:
 their enable bit off, arm status still normal), :meth:`silence` (neither sends nor takes a
-frame), :meth:`die` (gone); ``drop_next`` (the next n frames in are lost). :attr:`log` records
+frame), :meth:`die` (gone); ``drop_next`` (the next n frames in are lost), ``refuse_enable``
+(joints whose drivers stay disabled). :attr:`log` records
 every control frame taken — ``("estop", moving)``, ``("reset", enabled, moving)``,
 ``("enable" | "disable", motor, moving)``, ``("mode", ctrl, move, pct)``, ``("target", kind,
 values)`` — and the faults, in order.
@@ -94,6 +95,8 @@ class PiperPeer:
         self.ctrl_mode, self.move_mode, self.speed_pct = 0x00, 0x01, 50
         self.arm_status, self.err_code = NORMAL, 0
         self.drop_next = 0
+        #: joints (1-6) whose drivers do not enable (a faulty drive)
+        self.refuse_enable: set[int] = set()
         self.log: list[tuple[Any, ...]] = []
         self._cart: dict[int, tuple[int, int]] = {}
         self._joint: dict[int, tuple[int, int]] = {}
@@ -294,7 +297,7 @@ class PiperPeer:
             on = m.enable_flag == 0x02
             motors = range(6) if m.motor_num in (7, 0xFF) else [m.motor_num - 1]
             for i in motors:
-                self.enabled[i] = on
+                self.enabled[i] = on and i + 1 not in self.refuse_enable
             self.log.append(("enable" if on else "disable", m.motor_num, self.moving))
             if not on:
                 self.target = None

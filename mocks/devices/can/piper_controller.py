@@ -11,7 +11,9 @@ big-endian):
   (byte 0 motor 1..6 or 7 = all, byte 1 0x01 disable, 0x02 enable);
 - out, every ``feedback_ms`` of wall time: **0x2A1** status (control mode, arm status, move
   mode, teach status, motion status 0x00 arrived / 0x01 moving, trajectory number, error code
-  u16), **0x2A2–0x2A4** the flange pose (X, Y / Z, RX / RY, RZ), **0x2A5–0x2A7** the joints.
+  u16), **0x2A2–0x2A4** the flange pose (X, Y / Z, RX / RY, RZ), **0x2A5–0x2A7** the joints;
+  every 10th cycle **0x261–0x266** each joint driver's low-speed report (voltage u16 0.1 V,
+  driver / motor temperature, status bits with bit 6 = enabled, current u16).
 
 The Euler angles RX, RY, RZ follow ``euler``: ``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the
 convention of piper_sdk's forward-kinematics helper) or ``intrinsic_xyz`` (R = Rx·Ry·Rz); which
@@ -208,10 +210,15 @@ class PiperMock:
 
     # ---- motion and feedback ------------------------------------------------------------------
     def _tick_loop(self) -> None:
+        n = 0
         while not self._stop.wait(self.feedback_s):
             with self.lock:
                 self._advance()
                 frames = self._feedback()
+                if n % 10 == 0:  # the drivers' low-speed reports: 24.0 V, 35/30 °C, enabled bit, 0 A
+                    frames += [(0x261 + j, struct.pack(">HhbBH", 240, 35, 30, 0x40 if self.enabled else 0, 0))
+                               for j in range(6)]
+            n += 1
             if self._off():
                 continue
             assert self.bus is not None
