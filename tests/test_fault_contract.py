@@ -4,13 +4,15 @@ For each back-end × fault class a move is interrupted, against robcal's mock an
 exists, against a peer written from the protocol's public document that shares no code with
 robcal or its mocks (Modbus: tests/peers/modbus_mailbox_peer.py from docs/modbus.md; KUKA RSI:
 tests/peers/rsi_peer.py from KUKA's RSI description, a process of its own; CiA 402:
-tests/peers/cia402_peer.py from CiA 301/402; UR is driven by the real ur_rtde client against
-the mock, tests/test_ur_driver.py). The test checks: (1) the stop / halt was commanded where the
-link allowed it: the device's own log shows it arriving (the peer's log, or the mock's), or the
-error says it could not be sent; (2) the error ends with exactly one of the three outcomes of
-:mod:`robcal.drivers.stop_outcome`, the true one, also on ``exc.stop_outcome``; (3) it is a
-RobcalError, which the runner's guard turns into a resumable ``RunStopped``. Faults fire on the
-devices' events (a point of the motion, "when moving"), never after a guessed delay.
+tests/peers/cia402_peer.py from CiA 301/402; AgileX PiPER: tests/peers/piper_peer.py, whose
+codec, units, joint limits and kinematics are AgileX's own piper_sdk; UR is driven by the real
+ur_rtde client against the mock, tests/test_ur_driver.py). The test checks: (1) the stop / halt
+was commanded where the link allowed it: the device's own log shows it arriving (the peer's
+log, or the mock's), or the error says it could not be sent; (2) the error ends with exactly
+one of the three outcomes of :mod:`robcal.drivers.stop_outcome`, the true one, also on
+``exc.stop_outcome``; (3) it is a RobcalError, which the runner's guard turns into a resumable
+``RunStopped``. Faults fire on the devices' events (a point of the motion, "when moving"),
+never after a guessed delay.
 """
 
 from __future__ import annotations
@@ -283,11 +285,12 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
             watch = when(lambda: mock._plan is not None, lambda: bus_off_now(cell))
         elif fault == "dies":
             watch = when(lambda: mock._plan is not None, mock.stop)
+        n0 = len(mock.control_log)  # after connect's enable
         with pytest.raises(RobcalError) as ei:  # the move takes ~2 s of wall time
             robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=0.3 if fault == "move_timeout" else 30.0)
-        during = [name for name, _moving in mock.control_log[2:]]  # after connect's resume + enable
+        during = [name for name, _moving in mock.control_log[n0:]]
         robot.close()
-        after = [name for name, _moving in mock.control_log[2:]]
+        after = [name for name, _moving in mock.control_log[n0:]]
         if fault not in ("frozen", "dies"):  # the safe close: the stop again, the motors disabled
             assert after[-2:] == ["estop", "disable"], mock.control_log
         if fault in ("frozen", "dies"):  # the mock's bus silent / the mock gone: nothing can arrive
@@ -298,6 +301,62 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
         watch.set()
         robot.close()
         mock.stop()
+
+
+# ---- AgileX PiPER against the peer (tests/peers/piper_peer.py, AgileX's piper_sdk codec) --------------
+try:
+    from peers.piper_peer import PiperPeer
+    PIPER_SDK = ""
+except ImportError as _exc:  # the test extra pins piper-sdk==0.6.2
+    PIPER_SDK = f"piper_sdk is not importable ({_exc}): pip install 'robcal[test]' (piper-sdk==0.6.2)"
+
+
+def piper_peer(fault: str) -> tuple[Any, BaseException, bool | None]:
+    """The same joint move as :func:`piper` against the piper_sdk peer (2× clock, ~1.2 s of wall
+    time); the faults on the peer's motion (``peer.moving``): the target beyond piper_sdk's J6
+    limit (arm status 0x04), the move's four frames lost, the peer silent (frozen) or gone
+    (dies), a collision on J3, the arm's own emergency stop, J2's driver error (arm status 0x09),
+    J4's driver disabled by the arm, a move timeout. The peer's ``log`` is the evidence: the
+    emergency stop arriving after the fault, and close's motor disable after it."""
+    if PIPER_SDK:
+        pytest.skip(PIPER_SDK)
+    channel = f"contract-piper-peer{next(_channels)}-{time.monotonic_ns()}"
+    peer = PiperPeer({"interface": "virtual", "channel": channel}, time_scale=2.0).start()
+    robot = open_robot("piper-can", {"interface": "virtual", "channel": channel})
+    watch = threading.Event()
+    moving = lambda: peer.moving  # noqa: E731
+    try:
+        robot.connect()
+        q0 = robot.read_joints().joints_rad
+        step = np.radians([30.0, 20.0, -20.0, 30.0, 20.0, 30.0])
+        if fault == "refused":
+            step = np.radians([0.0, 0.0, 0.0, 0.0, 0.0, 200.0])
+        elif fault == "frames_lost":
+            peer.drop_next = 4  # 0x151 and the three target frames
+        else:
+            action = {"frozen": peer.silence, "dies": peer.die,
+                      "collision": lambda: peer.joint_fault(3, "collision"), "estop": peer.press_estop,
+                      "driver_error": lambda: peer.joint_fault(2, "driver_error"),
+                      "disabled": lambda: peer.disable([4])}.get(fault)
+            if action is not None:
+                watch = when(moving, action)
+        n0 = len(peer.log)
+        with pytest.raises(RobcalError) as ei:
+            robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=0.3 if fault == "move_timeout" else 30.0)
+        during = [e[0] for e in peer.log[n0:]]
+        robot.close()
+        after = [e[0] for e in peer.log[n0:]]
+        peer.check()
+        assert not peer.events("rejected") and not peer.events("fell"), peer.log
+        if fault in ("frozen", "dies"):  # the peer hears nothing: no stop can arrive
+            assert "estop" not in after, peer.log
+            return robot, ei.value, None
+        assert [e for e in after if e in ("estop", "disable")][-2:] == ["estop", "disable"], peer.log
+        return robot, ei.value, "estop" in during
+    finally:
+        watch.set()
+        robot.close()
+        peer.stop()
 
 
 MOCK_AND_PEER = ("mock", "peer")
@@ -335,6 +394,17 @@ CASES = [
         ("frozen", ConnectionLostError, STOP_SENT),
         ("dies", ConnectionLostError, STOP_SENT),
         ("collision", PiperFaultError, STOP_CONFIRMED),
+        ("move_timeout", DeviceTimeoutError, STOP_CONFIRMED))),
+    # PiPER against the peer: its own faults besides (the arm's e-stop, a driver error, a disable)
+    *(Case("piper-can", f, e, o, lambda fault, _t: piper_peer(fault), "peer") for f, e, o in (
+        ("refused", PiperFaultError, STOP_CONFIRMED),
+        ("frames_lost", DeviceTimeoutError, STOP_CONFIRMED),
+        ("frozen", ConnectionLostError, STOP_SENT),
+        ("dies", ConnectionLostError, STOP_SENT),
+        ("collision", PiperFaultError, STOP_CONFIRMED),
+        ("estop", PiperFaultError, STOP_CONFIRMED),
+        ("driver_error", PiperFaultError, STOP_CONFIRMED),
+        ("disabled", PiperFaultError, STOP_CONFIRMED),
         ("move_timeout", DeviceTimeoutError, STOP_CONFIRMED))),
 ]
 
