@@ -16,15 +16,16 @@ driver's voltage, temperatures, status bits, current), packed with piper_sdk's
 ``ConvertToList_*`` helpers in the order its ``DecodeMessage`` reads them; every frame is read
 back by ``DecodeMessage`` before it is sent, a mismatch is the peer's own error (``check()``).
 
-**The arm.** Joints in 0.001° (piper_sdk's unit) within the limits of piper_sdk's ``JointCtrl``
-table; the end pose from piper_sdk's forward kinematics (``C_PiperForwardKinematics``, the 2°
+**The arm.** Joints in 0.001° (piper_sdk's unit) within piper_sdk's joint limits (its
+``C_PiperParamManager``, rad: J1 ±2.6179, J2 0..3.14, J3 −2.967..0, J4 ±1.745, J5 ±1.22, J6
+±2.09439); the end pose from piper_sdk's forward kinematics (``C_PiperForwardKinematics``, the 2°
 offset DH; RX, RY, RZ as its matrix-to-Euler extracts them, R = Rz·Ry·Rx). Motion: each joint
 steps toward its target at most ``full_speed_deg_s`` × the 0x151 speed % per second of the
 peer's clock (``time_scale`` × wall time). A Cartesian target (MOVE P or MOVE L) is solved for
-joints by Gauss-Newton on piper_sdk's FK and approached the same way (no straight
-line: the peer judges what arrives and what stops, not the path's shape). A target is taken
-when the last of its three frames arrives (0x154, 0x157: piper_sdk sends them in order), only in
-CAN command mode (0x151 byte 0 = 0x01) with every motor enabled and the arm status normal.
+joints by Gauss-Newton on piper_sdk's FK and approached the same way (no straight line: the
+peer judges what arrives and what stops, not the path's shape). A target is taken when the
+last of its three frames arrives (0x154, 0x157: piper_sdk sends them in order), only in CAN
+command mode (0x151 byte 0 = 0x01) with every motor enabled and the arm status normal.
 
 **What the frames do (piper_sdk's texts).** 0x150 byte 0 = 0x01 emergency stop: arm status
 0x01, the motion ends. 0x150 byte 0 = 0x02 resume, piper_sdk's ``ResetPiper``: "the robot will
@@ -64,12 +65,13 @@ from piper_sdk.piper_msgs.msg_v2 import (
     ArmMsgType,
     PiperMessage,
 )
+from piper_sdk.piper_param.piper_param_manager import C_PiperParamManager
 from piper_sdk.protocol.protocol_v2 import C_PiperParserV2
 from scipy.spatial.transform import Rotation
 
-#: piper_sdk's JointCtrl table (0.001°)
-JOINT_LIMITS = [(-150_000, 150_000), (0, 180_000), (-170_000, 0), (-100_000, 100_000), (-70_000, 70_000),
-                (-120_000, 120_000)]
+#: piper_sdk's joint limits (its parameter manager, rad; the JointCtrl table), here in 0.001°
+JOINT_LIMITS = [tuple(round(math.degrees(v) * 1000) for v in C_PiperParamManager().GetJointLimitParam(j))
+                for j in ("j1", "j2", "j3", "j4", "j5", "j6")]
 NORMAL, ESTOP, LIMIT, COLLISION, JOINT_ABNORMAL = 0x00, 0x01, 0x04, 0x07, 0x09
 #: 0x261–0x266 byte 5 (piper_sdk's FOC_Status)
 FOC_COLLISION, FOC_ERROR, FOC_ENABLED = 1 << 4, 1 << 5, 1 << 6
