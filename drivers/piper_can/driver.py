@@ -243,9 +243,7 @@ class PiperRobot(Robot):
         try:
             st = self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
             if st[1] != 0x00 or st[0] == 0x02:
-                # piper_sdk's ResetPiper: the arm "will immediately lose power and fall down, clearing
-                # all errors": only for an arm already stopped (e-stop, a fault, teach mode), never
-                # for one that may be holding a pose
+                # the reset drops the arm (piper_sdk's ResetPiper): only for one already stopped
                 log.info("piper-can: the arm reports %s: reset (0x150 0x02), then enable",
                          ARM_STATUS.get(st[1], f"status 0x{st[1]:02X}") if st[1] else "teach mode")
                 self._send(0x150, RESUME)
