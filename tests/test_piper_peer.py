@@ -183,3 +183,18 @@ def test_a_driver_disabled_mid_move_is_named_and_the_arm_stopped(rig) -> None:
         robot.move_joints(q + np.radians([20, 10, -10, 20, 10, 20]), speed_rad_s=0.3)
     t.join(5.0)
     assert peer.events("estop")
+
+
+def test_the_peer_shares_no_code_with_robcal() -> None:
+    """Its imports: piper_sdk, python-can, numpy, scipy, the standard library; nothing of robcal."""
+    import ast
+    import pathlib
+
+    import peers.piper_peer as module
+
+    tree = ast.parse(pathlib.Path(module.__file__).read_text(encoding="utf-8"))
+    names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    allowed = {"__future__", "math", "threading", "time", "typing", "can", "numpy", "piper_sdk", "scipy"}
+    assert names <= allowed, names
+    assert "piper_sdk" in names
