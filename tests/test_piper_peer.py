@@ -41,6 +41,7 @@ from robcal.drivers.piper_can.driver import (
     encode_pose,
 )
 from robcal.drivers.registry import open_robot
+from robcal.drivers.stop_outcome import STOP_SENT
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
 
@@ -198,3 +199,20 @@ def test_the_peer_shares_no_code_with_robcal() -> None:
     allowed = {"__future__", "math", "threading", "time", "typing", "can", "numpy", "piper_sdk", "scipy"}
     assert names <= allowed, names
     assert "piper_sdk" in names
+
+
+def test_an_arm_that_sinks_after_the_stop_is_not_called_stopped(rig) -> None:
+    """piper_sdk's demo says the emergency-stopped arm may "descend slowly": the peer's J2 sinks
+    at 2°/s after it; the driver's read-back sees the joints move and says the stop was sent,
+    not that it held."""
+    peer, robot = rig(estop_sink_deg_s=2.0)
+    robot.connect()
+    q = robot.read_joints().joints_rad
+    watch = threading.Thread(target=wait_until, args=(lambda: peer.moving and (peer.joint_fault(3) or True),
+                                                      "the move"), daemon=True)
+    watch.start()
+    with pytest.raises(PiperFaultError, match="collision") as ei:
+        robot.move_joints(q + np.radians([20, 10, -10, 20, 10, 20]), speed_rad_s=0.3)
+    watch.join(5.0)
+    assert str(ei.value).endswith(STOP_SENT) and ei.value.stop_outcome == STOP_SENT
+    assert peer.events("estop")  # it arrived; the arm just did not hold

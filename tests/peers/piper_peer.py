@@ -82,12 +82,15 @@ class PiperPeer:
 
     def __init__(self, bus: dict[str, Any], *, joints_mdeg: list[int] | None = None, feedback_ms: float = 5.0,
                  low_speed_every: int = 4, full_speed_deg_s: float = 180.0, time_scale: float = 1.0,
-                 enabled: bool = False) -> None:
+                 enabled: bool = False, estop_sink_deg_s: float = 0.0) -> None:
         self.bus_kwargs = dict(bus)
         self.feedback_s = feedback_ms / 1000.0
         self.low_speed_every = low_speed_every
         self.full_speed = full_speed_deg_s * 1000.0  # 0.001°/s
         self.time_scale = time_scale
+        #: after an emergency stop J2 sinks at this speed (piper_sdk's demo: the stopped arm may
+        #: "descend slowly"); 0 = it holds still
+        self.estop_sink = estop_sink_deg_s * 1000.0
         self.parser = C_PiperParserV2()
         self.fk = C_PiperForwardKinematics()
         self.q = [float(v) for v in (joints_mdeg or [0, 30_000, -40_000, 0, 20_000, 0])]
@@ -381,6 +384,8 @@ class PiperPeer:
     def _advance(self) -> None:
         now = self.now()
         dt, self._t_last = now - self._t_last, now
+        if self.arm_status == ESTOP and self.estop_sink and any(self.enabled):
+            self.q[1] = max(float(JOINT_LIMITS[1][0]), self.q[1] - self.estop_sink * dt)
         if self.target is None or not all(self.enabled):
             return
         step = self.full_speed * self.speed_pct / 100.0 * dt
