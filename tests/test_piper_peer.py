@@ -216,3 +216,14 @@ def test_an_arm_that_sinks_after_the_stop_is_not_called_stopped(rig) -> None:
     watch.join(5.0)
     assert str(ei.value).endswith(STOP_SENT) and ei.value.stop_outcome == STOP_SENT
     assert peer.events("estop")  # it arrived; the arm just did not hold
+
+
+def test_a_refused_target_names_the_joint_from_piper_sdks_error_bits(rig) -> None:
+    """0x2A1's error code, bit 8 + j: joint j + 1 beyond its angle limit (piper_sdk's ErrStatus)."""
+    peer, robot = rig()
+    robot.connect()
+    q = robot.read_joints().joints_rad
+    limit = r"target angle beyond a limit \(joint 6 beyond its angle limit\)"
+    with pytest.raises(PiperFaultError, match=limit):
+        robot.move_joints(q + np.radians([0, 0, 0, 0, 0, 200.0]), speed_rad_s=0.3)
+    assert peer.err_code == 1 << 13 and peer.events("estop")

@@ -102,6 +102,14 @@ FOC_FAULTS = {1 << 2: "over-current", 1 << 4: "collision protection", 1 << 5: "d
               1 << 7: "stall protection"}
 
 
+def err_text(err: int) -> str:
+    """0x2A1's error code as piper_sdk's ErrStatus reads it: bits 8-13 joint 1-6 beyond its angle
+    limit, bits 0-5 joint 1-6 communication error."""
+    parts = [f"joint {j + 1} beyond its angle limit" for j in range(6) if err >> (8 + j) & 1]
+    parts += [f"joint {j + 1} communication error" for j in range(6) if err >> j & 1]
+    return "; ".join(parts) or f"error code {err}"
+
+
 class PiperFaultError(RobotFaultError):
     """The PiPER reports an arm status other than normal (``code``: the status byte)."""
 
@@ -382,7 +390,7 @@ class PiperRobot(Robot):
         bad = arm not in (0x00, 0x0B, 0x0C, 0x0D)
         return RobotStatus(enabled=ctrl == 0x01 and not bad, moving=motion == 0x01, error=bad,
                            error_code=arm if bad else None,
-                           error_text=f"{ARM_STATUS.get(arm, f'status 0x{arm:02X}')} (error code {err})"
+                           error_text=f"{ARM_STATUS.get(arm, f'status 0x{arm:02X}')} ({err_text(err)})"
                            if bad else "", emergency_stop=arm == 0x01, mode=f"move mode {mode}")
 
     def _read_pose_internal(self) -> PoseSample:
