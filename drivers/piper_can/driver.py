@@ -1,8 +1,9 @@
 """The ``piper-can`` robot driver: the AgileX PiPER's own controller over CAN.
 
 The PiPER plans its moves itself; robcal sends targets and reads feedback (AgileX piper_sdk,
-protocol V2; python-can carries the frames, whose 8-byte payloads are packed here with
-``struct``: big-endian int32 in 0.001 mm and 0.001°):
+protocol V2; python-can carries the frames, whose 8-byte payloads
+:mod:`robcal.drivers.piper_can.frames` packs with ``struct``: big-endian int32 in 0.001 mm and
+0.001°):
 
 - connect: the bus (``interface``, ``channel``, ``bitrate``, ``[robot.options.bus]``), a
   ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints,
@@ -46,7 +47,6 @@ import contextlib
 import logging
 import math
 import struct
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -55,9 +55,25 @@ from typing import Any
 import can
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from robcal.drivers.options import check_numbers, options_from_table, positive
+from robcal.drivers.piper_can.frames import (
+    ARM_STATUS,
+    ESTOP,
+    EULER,
+    FOC_ENABLED,
+    FOC_FAULTS,
+    MOTORS_OFF,
+    MOTORS_ON,
+    MOVE_J,
+    MOVE_L,
+    RESUME,
+    Feedback,
+    decode_pose,
+    encode_joints,
+    encode_pose,
+    err_text,
+)
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -79,35 +95,9 @@ from robcal.kinematics import nominal
 
 log = logging.getLogger(__name__)
 
-EULER = {"extrinsic_xyz": "xyz", "intrinsic_xyz": "XYZ"}
-
-#: arm status codes (0x2A1 byte 1), piper_sdk's texts
-ARM_STATUS = {0x00: "normal", 0x01: "emergency stop", 0x02: "no inverse-kinematics solution",
-              0x03: "singularity", 0x04: "target angle beyond a limit", 0x05: "joint communication error",
-              0x06: "joint brake not released", 0x07: "collision", 0x08: "over-speed while teaching",
-              0x09: "joint status abnormal", 0x0A: "other error", 0x0B: "teach record",
-              0x0C: "teach execution", 0x0D: "teach pause", 0x0E: "controller over-temperature",
-              0x0F: "release resistor over-temperature"}
-MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02
-ESTOP = bytes([0x01, 0, 0, 0, 0, 0, 0, 0])           # 0x150: emergency stop
-RESUME = bytes([0x02, 0, 0, 0, 0, 0, 0, 0])          # 0x150: resume
-MOTORS_ON = bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0])    # 0x471: all motors enabled
-MOTORS_OFF = bytes([0x07, 0x01, 0, 0, 0, 0, 0, 0])   # 0x471: all motors disabled
 STOP_CONFIRM_S = 1.0  # after a fault: how long the feedback is read for the arm at rest (wall s)
 STANDSTILL_COUNTS = 2  # joint feedback counts (0.001°) between cycles that still mean "at rest"
 ENABLE_TIMEOUT_S = 2.0  # connect: how long the drivers' enable bits are waited for (0.1 s between enables)
-#: 0x261-0x266 byte 5, piper_sdk's FOC_Status bits: enabled, and the ones that stop a move
-FOC_ENABLED = 1 << 6
-FOC_FAULTS = {1 << 2: "over-current", 1 << 4: "collision protection", 1 << 5: "driver error",
-              1 << 7: "stall protection"}
-
-
-def err_text(err: int) -> str:
-    """0x2A1's error code as piper_sdk's ErrStatus reads it: bits 8-13 joint 1-6 beyond its angle
-    limit, bits 0-5 joint 1-6 communication error."""
-    parts = [f"joint {j + 1} beyond its angle limit" for j in range(6) if err >> (8 + j) & 1]
-    parts += [f"joint {j + 1} communication error" for j in range(6) if err >> j & 1]
-    return "; ".join(parts) or f"error code {err}"
 
 
 class PiperFaultError(RobotFaultError):
@@ -139,69 +129,6 @@ class PiperOptions:
         check_numbers(self)
 
 
-def encode_pose(pose: Pose, euler: str) -> list[bytes]:
-    """The payloads of 0x152, 0x153, 0x154 for ``pose`` (base_from_flange, mm)."""
-    rx, ry, rz = Rotation.from_matrix(pose.rotation).as_euler(EULER[euler], degrees=True)
-    v = [round(x * 1000.0) for x in (*pose.translation_mm, rx, ry, rz)]
-    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
-
-
-def decode_pose(payloads: list[bytes], euler: str) -> Pose:
-    v = [x for p in payloads for x in struct.unpack(">ii", p)]
-    r = Rotation.from_euler(EULER[euler], [x / 1000.0 for x in v[3:]], degrees=True).as_matrix()
-    return Pose(r, np.array([x / 1000.0 for x in v[:3]]))
-
-
-def encode_joints(q_rad: NDArray[np.float64]) -> list[bytes]:
-    v = [round(math.degrees(x) * 1000.0) for x in q_rad]
-    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
-
-
-class _Feedback(can.Listener):
-    """Decodes the feedback frames; a triple (pose or joints) is complete when its three frames
-    arrived in order within one cycle."""
-
-    def __init__(self) -> None:
-        self.cond = threading.Condition()
-        self.status: tuple[int, ...] | None = None
-        self.t_status = 0.0
-        self.pose: tuple[list[bytes], float] | None = None
-        self.joints: tuple[list[bytes], float] | None = None
-        self._partial: dict[int, list[bytes]] = {0x2A2: [], 0x2A5: []}
-        #: joint (1-6) → (0x261-0x266 byte 5, the driver status bits; time received)
-        self.drivers: dict[int, tuple[int, float]] = {}
-
-    def on_message_received(self, msg: can.Message) -> None:
-        cid = msg.arbitration_id
-        if msg.is_extended_id or len(msg.data) != 8 or not (0x2A1 <= cid <= 0x2A7 or 0x261 <= cid <= 0x266):
-            return
-        data = bytes(msg.data)
-        now = time.monotonic()
-        with self.cond:
-            if cid <= 0x266:
-                self.drivers[cid - 0x260] = (data[5], now)
-            elif cid == 0x2A1:
-                self.status = struct.unpack(">BBBBBBH", data)
-                self.t_status = now
-            else:
-                base = 0x2A2 if cid <= 0x2A4 else 0x2A5
-                part = self._partial[base]
-                k = cid - base
-                if k == 0:
-                    part[:] = [data]
-                elif len(part) == k:
-                    part.append(data)
-                    if k == 2:
-                        if base == 0x2A2:
-                            self.pose = (list(part), now)
-                        else:
-                            self.joints = (list(part), now)
-                        part.clear()
-                else:
-                    part.clear()  # a frame of this cycle was lost: wait for the next cycle
-            self.cond.notify_all()
-
-
 class PiperRobot(Robot):
     """The ``piper-can`` back-end; see the module docstring."""
 
@@ -221,7 +148,7 @@ class PiperRobot(Robot):
             measured_pose=True, measured_joints=True, n_joints=6)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
-        self._fb = _Feedback()
+        self._fb = Feedback()
         self._stats = {"moves": 0, "frames_sent": 0}
         self._faulted = False  # a fault during a move this session: close disables the motors
 
@@ -245,7 +172,7 @@ class PiperRobot(Robot):
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise ConnectionLostError(f"piper-can: cannot open the CAN bus {o.interface} {o.channel!r}: "
                                       f"{exc}") from exc
-        self._fb = _Feedback()
+        self._fb = Feedback()
         self._faulted = False
         self._notifier = can.Notifier(self._bus, [self._fb], timeout=0.05)
         try:
