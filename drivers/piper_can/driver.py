@@ -17,8 +17,8 @@ protocol V2; python-can carries the frames, whose 8-byte payloads
   ``motion_status`` went to "moving" and back to "arrived" (or the arm was already there) and
   the reported pose is within ``arrive_tol_mm`` / ``arrive_tol_deg``;
 - faults: an arm status other than normal (e-stop, no solution, limit, collision, …), or during a
-  move a driver (0x261–0x266) reporting itself disabled, a collision, a driver error, over-current
-  or a stall (the arm status can still read normal then), is a :class:`PiperFaultError`;
+  move a driver (0x261–0x266) reporting itself disabled, a driver error or over-current (the arm
+  status can still read normal then), is a :class:`PiperFaultError`;
   feedback older than ``feedback_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`;
   stop is the emergency stop frame (0x150 0x01).
   Every fault during a move (the arm refusing the target, the move not taken, a send refused by
