@@ -33,8 +33,9 @@ RESUME = bytes([0x02, 0, 0, 0, 0, 0, 0, 0])          # 0x150: resume = reset (pi
 MOTORS_ON = bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0])    # 0x471: all motors enabled
 MOTORS_OFF = bytes([0x07, 0x01, 0, 0, 0, 0, 0, 0])   # 0x471: all motors disabled
 #: 0x261-0x266 byte 5, piper_sdk's FOC_Status bits: enabled, and the ones that stop a move. Not
-#: bits 4 and 7: collision / stall protection since firmware of 2024-07-25, before that sensor
-#: and homing status (set on a healthy arm); a collision shows in the arm status (0x07) anyway
+#: bits 4 and 7: collision / stall protection since the protocol revision of 2024-07-25 (piper_sdk's
+#: note), sensor and homing status before it (set on a healthy arm); a collision shows in the arm
+#: status (0x07) anyway
 FOC_ENABLED = 1 << 6
 FOC_FAULTS = {1 << 2: "over-current", 1 << 5: "driver error"}
 
