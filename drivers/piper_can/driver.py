@@ -1,20 +1,26 @@
 """The ``piper-can`` robot driver: the AgileX PiPER's own controller over CAN.
 
 The PiPER plans its moves itself; robcal sends targets and reads feedback (AgileX piper_sdk,
-protocol V2; python-can carries the frames, whose 8-byte payloads are packed here with
-``struct``: big-endian int32 in 0.001 mm and 0.001°):
+protocol V2; python-can carries the frames, whose 8-byte payloads
+:mod:`robcal.drivers.piper_can.frames` packs with ``struct``: big-endian int32 in 0.001 mm and
+0.001°):
 
 - connect: the bus (``interface``, ``channel``, ``bitrate``, ``[robot.options.bus]``), a
-  ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints);
-  resume (0x150 0x02), motors enabled (0x471 7 0x02), CAN command mode (0x151);
+  ``can.Notifier`` decoding the feedback (0x2A1 status, 0x2A2–0x2A4 pose, 0x2A5–0x2A7 joints,
+  0x261–0x266 the drivers' status bits); the reset (0x150 0x02) only when the arm reports an
+  emergency stop, a fault or teach mode (piper_sdk's ``ResetPiper``: the arm loses power and
+  falls, so never sent to an arm that may be holding a pose); motors enabled (0x471 7 0x02) and
+  every driver's enable bit read back (piper_sdk's ``EnablePiper``); CAN command mode (0x151);
 - reads: the pose is one feedback cycle's three frames (0x2A2, 0x2A3, 0x2A4 in order after the
   call), never a mix of two cycles; the joints likewise;
 - moves: 0x151 (CAN mode, MOVE L or MOVE J, speed %), then the three target frames; done when
   ``motion_status`` went to "moving" and back to "arrived" (or the arm was already there) and
   the reported pose is within ``arrive_tol_mm`` / ``arrive_tol_deg``;
-- faults: an arm status other than normal (e-stop, no solution, limit, collision, …) is a
-  :class:`PiperFaultError`; feedback older than ``feedback_timeout_s`` is a
-  :class:`~robcal.errors.ConnectionLostError`; stop is the emergency stop frame (0x150 0x01).
+- faults: an arm status other than normal (e-stop, no solution, limit, collision, …), or during a
+  move a driver (0x261–0x266) reporting itself disabled, a driver error or over-current (the arm
+  status can still read normal then), is a :class:`PiperFaultError`;
+  feedback older than ``feedback_timeout_s`` is a :class:`~robcal.errors.ConnectionLostError`;
+  stop is the emergency stop frame (0x150 0x01).
   Every fault during a move (the arm refusing the target, the move not taken, a send refused by
   the bus, the feedback gone silent, the arm's own fault, a move timeout) sends the emergency
   stop and reads the feedback back: the error ends with "stopped, confirmed" when a status frame
@@ -23,7 +29,7 @@ protocol V2; python-can carries the frames, whose 8-byte payloads are packed her
   when no such feedback comes within ``STOP_CONFIRM_S``, "could not send the stop" when the bus
   refused the frame (:mod:`robcal.drivers.stop_outcome`, docs/robots.md). Close after a fault
   sends the emergency stop again and disables the motors (0x471 7 0x01); the next connect
-  resumes and enables them.
+  finds the arm stopped, resets and enables it.
 
 **The Euler convention** of RX, RY, RZ is not documented by AgileX; ``euler`` chooses
 ``extrinsic_xyz`` (R = Rz(RZ)·Ry(RY)·Rx(RX), the convention of piper_sdk's forward-kinematics
@@ -41,7 +47,6 @@ import contextlib
 import logging
 import math
 import struct
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -50,9 +55,25 @@ from typing import Any
 import can
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from robcal.drivers.options import check_numbers, options_from_table, positive
+from robcal.drivers.piper_can.frames import (
+    ARM_STATUS,
+    ESTOP,
+    EULER,
+    FOC_ENABLED,
+    FOC_FAULTS,
+    MOTORS_OFF,
+    MOTORS_ON,
+    MOVE_J,
+    MOVE_L,
+    RESUME,
+    Feedback,
+    decode_pose,
+    encode_joints,
+    encode_pose,
+    err_text,
+)
 from robcal.drivers.robot import (
     Capabilities,
     JointSample,
@@ -74,22 +95,9 @@ from robcal.kinematics import nominal
 
 log = logging.getLogger(__name__)
 
-EULER = {"extrinsic_xyz": "xyz", "intrinsic_xyz": "XYZ"}
-
-#: arm status codes (0x2A1 byte 1), piper_sdk's texts
-ARM_STATUS = {0x00: "normal", 0x01: "emergency stop", 0x02: "no inverse-kinematics solution",
-              0x03: "singularity", 0x04: "target angle beyond a limit", 0x05: "joint communication error",
-              0x06: "joint brake not released", 0x07: "collision", 0x08: "over-speed while teaching",
-              0x09: "joint status abnormal", 0x0A: "other error", 0x0B: "teach record",
-              0x0C: "teach execution", 0x0D: "teach pause", 0x0E: "controller over-temperature",
-              0x0F: "release resistor over-temperature"}
-MOVE_P, MOVE_J, MOVE_L = 0x00, 0x01, 0x02
-ESTOP = bytes([0x01, 0, 0, 0, 0, 0, 0, 0])           # 0x150: emergency stop
-RESUME = bytes([0x02, 0, 0, 0, 0, 0, 0, 0])          # 0x150: resume
-MOTORS_ON = bytes([0x07, 0x02, 0, 0, 0, 0, 0, 0])    # 0x471: all motors enabled
-MOTORS_OFF = bytes([0x07, 0x01, 0, 0, 0, 0, 0, 0])   # 0x471: all motors disabled
 STOP_CONFIRM_S = 1.0  # after a fault: how long the feedback is read for the arm at rest (wall s)
 STANDSTILL_COUNTS = 2  # joint feedback counts (0.001°) between cycles that still mean "at rest"
+ENABLE_TIMEOUT_S = 2.0  # connect: how long the drivers' enable bits are waited for (0.1 s between enables)
 
 
 class PiperFaultError(RobotFaultError):
@@ -121,65 +129,6 @@ class PiperOptions:
         check_numbers(self)
 
 
-def encode_pose(pose: Pose, euler: str) -> list[bytes]:
-    """The payloads of 0x152, 0x153, 0x154 for ``pose`` (base_from_flange, mm)."""
-    rx, ry, rz = Rotation.from_matrix(pose.rotation).as_euler(EULER[euler], degrees=True)
-    v = [round(x * 1000.0) for x in (*pose.translation_mm, rx, ry, rz)]
-    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
-
-
-def decode_pose(payloads: list[bytes], euler: str) -> Pose:
-    v = [x for p in payloads for x in struct.unpack(">ii", p)]
-    r = Rotation.from_euler(EULER[euler], [x / 1000.0 for x in v[3:]], degrees=True).as_matrix()
-    return Pose(r, np.array([x / 1000.0 for x in v[:3]]))
-
-
-def encode_joints(q_rad: NDArray[np.float64]) -> list[bytes]:
-    v = [round(math.degrees(x) * 1000.0) for x in q_rad]
-    return [struct.pack(">ii", v[0], v[1]), struct.pack(">ii", v[2], v[3]), struct.pack(">ii", v[4], v[5])]
-
-
-class _Feedback(can.Listener):
-    """Decodes the feedback frames; a triple (pose or joints) is complete when its three frames
-    arrived in order within one cycle."""
-
-    def __init__(self) -> None:
-        self.cond = threading.Condition()
-        self.status: tuple[int, ...] | None = None
-        self.t_status = 0.0
-        self.pose: tuple[list[bytes], float] | None = None
-        self.joints: tuple[list[bytes], float] | None = None
-        self._partial: dict[int, list[bytes]] = {0x2A2: [], 0x2A5: []}
-
-    def on_message_received(self, msg: can.Message) -> None:
-        cid = msg.arbitration_id
-        if msg.is_extended_id or len(msg.data) != 8 or not 0x2A1 <= cid <= 0x2A7:
-            return
-        data = bytes(msg.data)
-        now = time.monotonic()
-        with self.cond:
-            if cid == 0x2A1:
-                self.status = struct.unpack(">BBBBBBH", data)
-                self.t_status = now
-            else:
-                base = 0x2A2 if cid <= 0x2A4 else 0x2A5
-                part = self._partial[base]
-                k = cid - base
-                if k == 0:
-                    part[:] = [data]
-                elif len(part) == k:
-                    part.append(data)
-                    if k == 2:
-                        if base == 0x2A2:
-                            self.pose = (list(part), now)
-                        else:
-                            self.joints = (list(part), now)
-                        part.clear()
-                else:
-                    part.clear()  # a frame of this cycle was lost: wait for the next cycle
-            self.cond.notify_all()
-
-
 class PiperRobot(Robot):
     """The ``piper-can`` back-end; see the module docstring."""
 
@@ -199,7 +148,7 @@ class PiperRobot(Robot):
             measured_pose=True, measured_joints=True, n_joints=6)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
-        self._fb = _Feedback()
+        self._fb = Feedback()
         self._stats = {"moves": 0, "frames_sent": 0}
         self._faulted = False  # a fault during a move this session: close disables the motors
 
@@ -223,13 +172,17 @@ class PiperRobot(Robot):
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise ConnectionLostError(f"piper-can: cannot open the CAN bus {o.interface} {o.channel!r}: "
                                       f"{exc}") from exc
-        self._fb = _Feedback()
+        self._fb = Feedback()
         self._faulted = False
         self._notifier = can.Notifier(self._bus, [self._fb], timeout=0.05)
         try:
-            self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
-            self._send(0x150, RESUME)
-            self._send(0x471, MOTORS_ON)
+            st = self._wait_feedback(time.monotonic() - 1.0, max(1.0, o.feedback_timeout_s))
+            if st[1] != 0x00 or st[0] == 0x02:
+                # the reset drops the arm (piper_sdk's ResetPiper): only for one already stopped
+                log.info("piper-can: the arm reports %s: reset (0x150 0x02), then enable",
+                         ARM_STATUS.get(st[1], f"status 0x{st[1]:02X}") if st[1] else "teach mode")
+                self._send(0x150, RESUME)
+            self._enable()
             self._mode(MOVE_J, 10)
             q = self._read_joints_internal().joints_rad
             pose = self._read_pose_internal().base_from_flange
@@ -294,6 +247,41 @@ class PiperRobot(Robot):
             raise ConnectionLostError(f"piper-can: sending 0x{can_id:03X} failed: {exc}") from exc
         self._stats["frames_sent"] += 1
 
+    def _enable(self) -> None:
+        """All motors enabled (0x471 7 0x02), read back as piper_sdk's EnablePiper does: every
+        driver's enable bit (0x261-0x266) after the enable, the enable sent again every 0.1 s, for
+        ``ENABLE_TIMEOUT_S``."""
+        t0 = last = time.monotonic()
+        self._send(0x471, MOTORS_ON)
+        while True:
+            with self._fb.cond:
+                off = [j for j in range(1, 7) if not (j in self._fb.drivers and self._fb.drivers[j][1] >= t0
+                                                      and self._fb.drivers[j][0] & FOC_ENABLED)]
+                if not off:
+                    return
+                now = time.monotonic()
+                if now - t0 > ENABLE_TIMEOUT_S:
+                    joints = ", ".join(map(str, off))
+                    raise PiperFaultError(f"piper-can: the drivers of joint(s) {joints} did not report "
+                                          f"enabled within {ENABLE_TIMEOUT_S:g} s of the enable (0x471)",
+                                          device=self.name)
+                self._fb.cond.wait(0.02)
+            if time.monotonic() - last >= 0.1:
+                self._send(0x471, MOTORS_ON)
+                last = time.monotonic()
+
+    def _driver_fault(self, after: float) -> PiperFaultError | None:
+        """The drivers' own reports (0x261-0x266) received after ``after``: one disabled, or with a
+        fault bit (:data:`FOC_FAULTS`), is a fault (the arm status may still read normal)."""
+        with self._fb.cond:
+            bits = {j: b for j, (b, t) in sorted(self._fb.drivers.items()) if t >= after}
+        bad = [f"joint {j}: " + ", ".join([*([] if b & FOC_ENABLED else ["disabled"]),
+                                             *(text for bit, text in FOC_FAULTS.items() if b & bit)])
+               for j, b in bits.items() if not b & FOC_ENABLED or any(b & bit for bit in FOC_FAULTS)]
+        if not bad:
+            return None
+        return PiperFaultError(f"piper-can: the arm's drivers report {'; '.join(bad)}", device=self.name)
+
     def _mode(self, move_mode: int, speed_pct: int) -> None:
         self._send(0x151, bytes([0x01, move_mode, max(1, min(100, speed_pct)), 0, 0, 0, 0, 0]))
 
@@ -329,7 +317,7 @@ class PiperRobot(Robot):
         bad = arm not in (0x00, 0x0B, 0x0C, 0x0D)
         return RobotStatus(enabled=ctrl == 0x01 and not bad, moving=motion == 0x01, error=bad,
                            error_code=arm if bad else None,
-                           error_text=f"{ARM_STATUS.get(arm, f'status 0x{arm:02X}')} (error code {err})"
+                           error_text=f"{ARM_STATUS.get(arm, f'status 0x{arm:02X}')} ({err_text(err)})"
                            if bad else "", emergency_stop=arm == 0x01, mode=f"move mode {mode}")
 
     def _read_pose_internal(self) -> PoseSample:
@@ -436,6 +424,9 @@ class PiperRobot(Robot):
             st = self._status_internal()
             if st.error:
                 raise PiperFaultError(f"piper-can: {st.error_text}", code=st.error_code, device=self.name)
+            bad = self._driver_fault(t0)
+            if bad is not None:
+                raise bad
             return st.moving
 
         def fail(_gap: str, no_start: bool) -> DeviceTimeoutError:
