@@ -124,7 +124,12 @@ def test_lost_replies_in_a_fast_move_fault_only_where_the_hold_itself_exceeds_th
             acc = np.linalg.norm(np.diff(p, 2, axis=0), axis=1) / DT**2
             ok = acc_ok[2:] & acc_ok[1:-1] & acc_ok[:-2]  # second differences without a hold
             assert acc[ok].max() <= ACCEL * 1.05
-            assert robot.stats().held_cycles >= n_lost
+            st = robot.stats()
+            assert st.late_cycles >= n_lost  # the controller's Delay grew by the lost replies
+            if st.stale_frames == 0 and st.missed_cycles == 0:
+                # the driver saw every frame, so it knew each lost reply's cycle was held and sent
+                # that sample again (a loaded machine's drained frames hide some holds from it)
+                assert st.held_cycles >= n_lost
         else:
             # the arm runs ahead of the held command by more than the tolerance while the
             # controller is still holding: the fault comes in a held cycle (within the servo's
