@@ -125,9 +125,14 @@ PAPER_SAMPLE_OFFSETS_MM = ((-150.0, -200.0, -150.0), (150.0, -200.0, 150.0), (15
 def paper_procedure(proc: ProcedureConfig) -> list[Pose]:
     """The paper-style procedure's calibration poses about ``proc.home``: the 4 axis points, the
     10 paper-style TCP poses (:func:`paper_tcp_set`) and the 5 sample points as shipped."""
-    home = proc.home
+    return paper_reference(proc.home, [t.pose for t in axis_targets(proc.home, proc.axis_distance_mm)])
+
+
+def paper_reference(home: Pose, axes: list[Pose]) -> list[Pose]:
+    """:func:`paper_procedure` about ``home`` with its axis points ``axes`` (home and the three
+    axis-move ends) given: those, the paper-style TCP set and the shipped sample points."""
     sample = [Pose(home.rotation, home.translation_mm + np.asarray(d)) for d in PAPER_SAMPLE_OFFSETS_MM]
-    return [t.pose for t in axis_targets(home, proc.axis_distance_mm)] + paper_tcp_set(home) + sample
+    return list(axes) + paper_tcp_set(home) + sample
 
 
 @dataclass(frozen=True)
@@ -162,14 +167,23 @@ class PaperDesign:
 def design_to_paper(proc: ProcedureConfig, gen: GenerateConfig, common: list[Pose], *,
                     accept: Callable[[Pose], bool] | None = None, tcp_guess_mm: np.ndarray | None = None,
                     sigma_mm: float = 0.02) -> PaperDesign:
-    """The fewest TCP poses (at most ``gen.count``) that, with the ``common`` poses (axis and
-    sample points), reach :func:`paper_procedure`'s predicted uncertainty on every reported
-    parameter: greedy among the seeded candidates, each step the pose that most lowers the worst
-    ratio of a predicted σ to the paper-style one (minimax), until every ratio is at most 1."""
+    """:func:`paper_design` among ``gen``'s seeded candidates (:func:`tcp_candidates`) against
+    :func:`paper_procedure` about ``proc.home``."""
+    return paper_design(tcp_candidates(gen, proc.home, accept=accept), paper_procedure(proc), common,
+                        gen.count, tcp_guess_mm=tcp_guess_mm, sigma_mm=sigma_mm)
+
+
+def paper_design(candidates: list[Pose], reference: list[Pose], common: list[Pose], count: int, *,
+                 tcp_guess_mm: np.ndarray | None = None, sigma_mm: float = 0.02) -> PaperDesign:
+    """The fewest TCP poses among ``candidates`` (at most ``count``) that, with the ``common``
+    poses (axis and sample points), reach the ``reference`` procedure's (:func:`paper_reference`)
+    predicted uncertainty on every reported parameter: greedy, each step the pose that most lowers
+    the worst ratio of a predicted σ to the paper-style one (minimax), until every ratio is at
+    most 1."""
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
-    ref = paper_procedure(proc)
+    ref = reference
     ref_s = predicted_sigmas(ref, tcp, sigma_mm)
-    cands = tcp_candidates(gen, proc.home, accept=accept)
+    cands = candidates
     each = [information([c], tcp) for c in cands]
     h = information(common, tcp)
     chosen: list[int] = []
@@ -179,7 +193,7 @@ def design_to_paper(proc: ProcedureConfig, gen: GenerateConfig, common: list[Pos
         return max(s[k] / ref_s[k] for k in DESIGN_KEYS), s
 
     s = _sigmas_of(h, sigma_mm)
-    while len(chosen) < gen.count:
+    while len(chosen) < count:
         reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)  # until the set determines everything
         scores = [np.inf if k in chosen else worst(h + each[k] + reg)[0] for k in range(len(cands))]
         k = int(np.argmin(scores))

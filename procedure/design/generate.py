@@ -14,7 +14,7 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose, exp_so3
-from robcal.procedure.design.information import information, tcp_variance_sum
+from robcal.procedure.design.information import a_optimal_tcp
 from robcal.procedure.setup.config import GenerateConfig, RunConfig
 
 
@@ -121,25 +121,12 @@ def generate_tcp_poses(gen: GenerateConfig, home: Pose, *,
                        accept: Callable[[Pose], bool] | None = None,
                        common: Iterable[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                        candidates: int = 300) -> list[Pose]:
-    """``gen.count`` flange poses chosen greedily among seeded candidates (positions in the
-    region, orientations tilted up to ``gen.tilt_deg`` and turned up to ``gen.spin_deg`` about the
-    flange axis) to minimise the predicted TCP variance of the joint fit (A-optimal), given the
-    ``common`` poses measured anyway (home and axis moves)."""
-    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    """``gen.count`` flange poses chosen greedily among seeded candidates (:func:`tcp_candidates`)
+    to minimise the predicted TCP variance of the joint fit (A-optimal:
+    :func:`~robcal.procedure.design.information.a_optimal_tcp`), given the ``common`` poses
+    measured anyway (home and axis moves)."""
     cands = tcp_candidates(gen, home, accept=accept, candidates=candidates)
-    base = information(common, tcp)
-    each = [information([c], tcp) for c in cands]
-    chosen: list[int] = []
-    h = base.copy()
-    while len(chosen) < gen.count:
-        # regularised until the set determines everything, then the true A-criterion
-        reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)
-        scores = [np.inf if k in chosen else tcp_variance_sum(h + each[k] + reg)
-                  for k in range(len(cands))]
-        k = int(np.argmin(scores))
-        chosen.append(k)
-        h = h + each[k]
-    return [cands[k] for k in chosen]
+    return a_optimal_tcp(cands, gen.count, common=common, tcp_guess_mm=tcp_guess_mm)
 
 
 def iso9283_poses(cfg: RunConfig) -> list[Pose]:

@@ -1,4 +1,4 @@
-"""Fisher information of a pose set for the joint calibration model (used to design plans).
+"""Fisher information of a pose set for the joint calibration model, and the A-optimal TCP choice.
 
 Model: ``y_i = R (R_Ei p + p_Ei) + t``; Jacobian over (δθ rad, t mm, p mm) is
 ``[-[R b_i]×, I, R R_Ei]`` with ``b_i = R_Ei p + p_Ei``. For isotropic noise the covariance
@@ -7,7 +7,7 @@ Model: ``y_i = R (R_Ei p + p_Ei) + t``; Jacobian over (δθ rad, t mm, p mm) is
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -32,3 +32,23 @@ def tcp_variance_sum(h: np.ndarray) -> float:
         return float("inf")
     v = float(np.trace(c[6:, 6:]))
     return v if np.isfinite(v) and v > 0 and np.linalg.cond(h) < 1e14 else float("inf")
+
+
+def a_optimal_tcp(candidates: Sequence[Pose], count: int, *, common: Iterable[Pose] = (),
+                  tcp_guess_mm: np.ndarray | None = None) -> list[Pose]:
+    """``count`` of ``candidates`` chosen greedily to minimise the predicted TCP variance of the
+    joint fit (A-optimal), given the ``common`` poses measured anyway (home and axis moves)."""
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    base = information(common, tcp)
+    each = [information([c], tcp) for c in candidates]
+    chosen: list[int] = []
+    h = base.copy()
+    while len(chosen) < count:
+        # regularised until the set determines everything, then the true A-criterion
+        reg = np.eye(9) * 1e-9 * max(np.trace(h), 1.0)
+        scores = [np.inf if k in chosen else tcp_variance_sum(h + each[k] + reg)
+                  for k in range(len(candidates))]
+        k = int(np.argmin(scores))
+        chosen.append(k)
+        h = h + each[k]
+    return [candidates[k] for k in chosen]

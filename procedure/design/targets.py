@@ -1,8 +1,11 @@
 """All targets of a procedure by phase: the configured poses, or the generated ones.
 
-:func:`resolve_targets` joins the generators (:mod:`robcal.procedure.design.generate`) and the
-identification's design (:mod:`robcal.procedure.design.kindesign`); it is deterministic, so whoever needs
-the run's targets or its designs again resolves them again from the config.
+:func:`resolve_targets` draws every generated set first (:mod:`robcal.procedure.design.generate`),
+then hands the TCP candidates to the design that chooses among them (A-optimal,
+:mod:`robcal.procedure.design.information`, or to the paper's σ, :mod:`robcal.procedure.design.design`)
+and designs the identification's poses (:mod:`robcal.procedure.design.kindesign`); it is
+deterministic, so whoever needs the run's targets or its designs again resolves them again from
+the config.
 """
 
 from __future__ import annotations
@@ -11,8 +14,9 @@ from collections.abc import Callable
 from typing import Any
 
 from robcal.geometry import Pose
-from robcal.procedure.design.design import design_to_paper
-from robcal.procedure.design.generate import Target, axis_targets, generate_positions, generate_tcp_poses
+from robcal.procedure.design.design import paper_design, paper_reference
+from robcal.procedure.design.generate import Target, axis_targets, generate_positions, tcp_candidates
+from robcal.procedure.design.information import a_optimal_tcp
 from robcal.procedure.design.kindesign import design_kinematics
 from robcal.procedure.design.tour import Tour
 from robcal.procedure.setup.config import ProcedureConfig
@@ -26,23 +30,14 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     ``tour`` (:mod:`robcal.procedure.design.tour`) orders the TCP poses and the sample points from
     home and the verification points from the last sample point back to home; each keeps its
     index."""
+    # generation first (pure functions of [procedure] and its seeds), then the designs that
+    # choose among the generated candidates
     axes = axis_targets(proc.home, proc.axis_distance_mm)
     if proc.sample_poses:
         sample = list(proc.sample_poses)
     else:
         sample = generate_positions(proc.sample_generate, proc.home.rotation,  # type: ignore[arg-type]
                                     phase="sample", accept=accept)
-    gen = proc.tcp_generate
-    if proc.tcp_poses:
-        tcp = list(proc.tcp_poses)
-    elif gen is not None and gen.criterion == "paper":  # the fewest that reach the paper's σ
-        pd = design_to_paper(proc, gen, [t.pose for t in axes] + sample, accept=accept)
-        tcp = pd.poses
-        if designs is not None:
-            designs["tcp"] = pd
-    else:
-        tcp = generate_tcp_poses(gen, proc.home, accept=accept,  # type: ignore[arg-type]
-                                 common=[t.pose for t in axes])
     if proc.verify_poses:
         verify = list(proc.verify_poses)
     elif proc.verify_generate is not None:
@@ -50,10 +45,22 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
                                     accept=accept)
     else:
         verify = []
+    gen = proc.tcp_generate
+    cands = [] if proc.tcp_poses else tcp_candidates(gen, proc.home, accept=accept)  # type: ignore[arg-type]
+    axis_poses = [t.pose for t in axes]
+    if proc.tcp_poses:
+        tcp = list(proc.tcp_poses)
+    elif gen is not None and gen.criterion == "paper":  # the fewest that reach the paper's σ
+        pd = paper_design(cands, paper_reference(proc.home, axis_poses), axis_poses + sample, gen.count)
+        tcp = pd.poses
+        if designs is not None:
+            designs["tcp"] = pd
+    else:
+        tcp = a_optimal_tcp(cands, gen.count, common=axis_poses)  # type: ignore[union-attr]
     if proc.kinematics is not None and proc.kinematics.count > 0:
         # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
         kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
-                               common=[t.pose for t in axes] + list(tcp) + sample)
+                               common=axis_poses + list(tcp) + sample)
         sample = sample + kd.poses
         if designs is not None:
             designs["kinematics"] = kd

@@ -18,9 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from robcal.drivers.joint_path import JointLimits, path_duration
+from robcal.drivers.joint_path import JointLimits, joint_path_limits, path_duration
+from robcal.drivers.robot import SafetyEnvelope
 from robcal.errors import UnreachableError
 from robcal.geometry import Pose
+from robcal.kinematics import Kinematics
 
 #: ``tour(poses, start, end)`` → the visiting order (indices into ``poses``).
 Tour = Callable[[list[Pose], Pose, Pose | None], list[int]]
@@ -45,6 +47,16 @@ def joint_time_tour(kin: Any, limits: JointLimits) -> Tour:
         return order(d, first, last)
 
     return tour
+
+
+def tour_of(kin: Kinematics | None, safety: SafetyEnvelope,
+            joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
+    """The visiting order of the targets (:func:`joint_time_tour`) for the nominal arm ``kin``
+    taking joint paths with ``joint_paths`` (robcal.procedure.run.session.takes_joint_paths)
+    within ``safety``; None (the configured order) without an arm or joint paths."""
+    if kin is None or joint_paths is None:
+        return None
+    return joint_time_tour(kin, joint_path_limits(kin, safety, *joint_paths))
 
 
 def order(d: np.ndarray, first: np.ndarray, last: np.ndarray) -> list[int]:

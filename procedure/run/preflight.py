@@ -25,12 +25,11 @@ import numpy as np
 
 from robcal.drivers.joint_path import SweepOutsideError, joint_path_limits, plan_joint_move
 from robcal.drivers.path_limits import PathLimiter
-from robcal.drivers.robot import CorrectionRange, Robot, SafetyEnvelope
+from robcal.drivers.robot import CorrectionRange
 from robcal.errors import ConfigError, DegenerateGeometryError, SafetyError, UnreachableError
 from robcal.geometry import Pose
-from robcal.kinematics import Kinematics
 from robcal.procedure.design.reach import kinematics_of, path_limiter
-from robcal.procedure.design.tour import Tour, joint_time_tour
+from robcal.procedure.design.tour import Tour, tour_of
 from robcal.procedure.run.plans import Plan
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.steps import (
@@ -127,10 +126,10 @@ def preflight_with(cfg: RunConfig, plan: Plan, limiter: PathLimiter | None, *, t
     checks reach; None without a ``[robot].model``), the one the session hands the robot.
     ``joint_paths``: the robot moves ``path = "joint"`` moves along joint paths
     with this (acceleration rad/s², jerk rad/s³, the back-end's joint-speed cap rad/s or None)
-    of every joint (:func:`takes_joint_paths`);
+    of every joint (:func:`robcal.procedure.run.session.takes_joint_paths`);
     None: they go straight and are walked as lines."""
     findings: list[Finding] = []
-    env = cfg.safety
+    env, sigma = cfg.safety, _point_sigma_mm(cfg)  # what the checks below read of the config
     run = simulate(plan)
     moves = [m.target for m in run.moves]
     for m in run.moves:
@@ -182,7 +181,6 @@ def preflight_with(cfg: RunConfig, plan: Plan, limiter: PathLimiter | None, *, t
     if d < AXIS_MIN_MM:
         raise ConfigError(f"[procedure].axis_distance_mm = {d:g} mm is too short for the initial "
                           f"rotation (at least {AXIS_MIN_MM:g} mm)")
-    sigma = _point_sigma_mm(cfg)
     if sigma is not None:
         dir_sigma = math.sqrt(2.0) * sigma / d
         if dir_sigma > AXIS_DIRECTION_WARN_RAD:
@@ -208,30 +206,10 @@ def check_correction_range(plan: Plan, correction_range: CorrectionRange, start:
     return len(run.moves)
 
 
-def takes_joint_paths(cfg: RunConfig, robot: Robot) -> tuple[float, float, float | None] | None:
-    """The ``joint_paths`` argument of :func:`preflight` for ``robot`` (built, not connected):
-    its joint-path acceleration, jerk and speed cap (:meth:`~robcal.drivers.robot.Robot.
-    joint_path_dynamics`) when it takes joint paths with the configured arm's
-    kinematics (``[robot].model``), else None."""
-    c = robot.capabilities
-    if cfg.robot.model is None or not (c.joint_moves or c.joint_path_moves):
-        return None
-    return robot.joint_path_dynamics()
-
-
 def joint_tour(cfg: RunConfig, joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
-    """:func:`tour_of` the configured arm (``[robot].model``), derived from ``cfg`` here."""
+    """:func:`~robcal.procedure.design.tour.tour_of` the configured arm (``[robot].model``),
+    derived from ``cfg`` here."""
     return tour_of(kinematics_of(cfg.robot.model), cfg.safety, joint_paths)
-
-
-def tour_of(kin: Kinematics | None, safety: SafetyEnvelope,
-            joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
-    """The visiting order of the targets (procedure/design/tour.py) for the nominal arm ``kin``
-    taking joint paths with ``joint_paths`` (:func:`takes_joint_paths`) within ``safety``; None
-    (the configured order) without an arm or joint paths."""
-    if kin is None or joint_paths is None:
-        return None
-    return joint_time_tour(kin, joint_path_limits(kin, safety, *joint_paths))
 
 
 def joint_speed_findings(cfg: RunConfig, moves: list[Move], limiter: PathLimiter | None,

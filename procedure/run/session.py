@@ -23,8 +23,9 @@ from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.design.generate import iso9283_poses
 from robcal.procedure.design.reach import path_limiter, reach_filter
 from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.design.tour import tour_of
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
-from robcal.procedure.run.preflight import check_correction_range, preflight_with, takes_joint_paths, tour_of
+from robcal.procedure.run.preflight import check_correction_range, preflight_with
 from robcal.procedure.run.runner import Progress, Runner, Subscriber
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.journal import Journal, JournalState, read_journal, start_record
@@ -77,6 +78,17 @@ def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> Robot:
     except ConfigError as exc:
         raise ConfigError(f"{cfg.path}: {exc}") from exc
     return robot
+
+
+def takes_joint_paths(cfg: RunConfig, robot: Robot) -> tuple[float, float, float | None] | None:
+    """The ``joint_paths`` argument of :func:`~robcal.procedure.run.preflight.preflight` for
+    ``robot`` (built, not connected): its joint-path acceleration, jerk and speed cap
+    (:meth:`~robcal.drivers.robot.Robot.joint_path_dynamics`) when it takes joint paths with the
+    configured arm's kinematics (``[robot].model``), else None."""
+    c = robot.capabilities
+    if cfg.robot.model is None or not (c.joint_moves or c.joint_path_moves):
+        return None
+    return robot.joint_path_dynamics()
 
 
 def refuse_beyond_range(cfg: RunConfig, plan: Plan, robot: Robot) -> None:
@@ -167,8 +179,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     # the arm's reach, derived once: the targets' filter, and the joint-speed limiter whose
     # nominal arm the tour, the pre-flight and the robot (path_limit) use
     accept, limiter = reach_filter(cfg), path_limiter(cfg)
-    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs,
-                              tour=tour_of(None if limiter is None else limiter.kin, cfg.safety, joint_paths))
+    tour = tour_of(None if limiter is None else limiter.kin, cfg.safety, joint_paths)
+    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs, tour=tour)
     iso_poses = iso9283_poses(cfg) if check else []  # the check's ISO 9283 cube, designed here too
     if check:
         targets = check_targets(targets)
