@@ -98,6 +98,25 @@ def controller_frames(cal: Calibration) -> dict[str, str]:
     }
 
 
+def run_designs(cfg: RunConfig, targets: dict[str, Any] | None,
+                designs: dict[str, Any] | None) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """The run's targets and pose designs as the result's sections need them: as handed (the
+    session's), or, where not handed them (e.g. robcal report from a journal), resolved again
+    from the config once (deterministic): the targets when the procedure generates poses, the
+    TCP design when ``[procedure.tcp_generate]`` asks for the paper's criterion."""
+    proc = cfg.procedure
+    gen, kin = proc.tcp_generate, proc.kinematics
+    want_targets = targets is None and (gen is not None or (kin is not None and kin.count > 0))
+    want_tcp = gen is not None and gen.criterion == "paper" and "tcp" not in (designs or {})
+    if not (want_targets or want_tcp):
+        return targets, dict(designs or {})
+    again: dict[str, Any] = {}
+    resolved = resolve_targets(proc, accept=reach_filter(cfg), designs=again)
+    if want_targets:
+        return resolved, again
+    return targets, {**(designs or {}), "tcp": again["tcp"]}
+
+
 def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  devices: dict[str, Any], out_dir: Path,
                  findings: list[Any] | None = None,
@@ -130,10 +149,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     kept: dict[str, Any] = {}
     res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading, keep=kept))
     kin = cfg.procedure.kinematics
-    if targets is None and (cfg.procedure.tcp_generate is not None or (kin is not None and kin.count > 0)):
-        # not handed the run's targets (e.g. robcal report): resolve them again (deterministic)
-        designs = {}
-        targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
+    targets, designs = run_designs(cfg, targets, designs)
     if kin is not None:
         from robcal.procedure.outputs.kinematics import kinematics_section
 
@@ -141,11 +157,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                                                design=(designs or {}).get("kinematics"),
                                                check=kept.get("self_check"))
     if cfg.procedure.tcp_generate is not None and cfg.procedure.tcp_generate.criterion == "paper":
-        pd = (designs or {}).get("tcp")
-        if pd is None:  # not handed the run's design: resolve it again (deterministic)
-            designs = {}
-            resolve_targets(cfg.procedure, accept=reach_filter(cfg), designs=designs)
-            pd = designs["tcp"]
+        pd = designs["tcp"]
         res["design"] = {"criterion": "paper", "poses": len(pd.poses), "points": pd.points,
                          "reference_points": pd.reference_points, "reached": pd.reached,
                          "sigmas": pd.sigmas, "reference_sigmas": pd.reference_sigmas,
