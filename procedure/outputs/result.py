@@ -122,6 +122,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  findings: list[Any] | None = None,
                  targets: dict[str, Any] | None = None,
                  designs: dict[str, Any] | None = None) -> dict[str, Any]:
+    targets, designs = run_designs(cfg, targets, designs)  # what the design sections read
     res = cal.as_dict()
     res.update({
         "name": cfg.name,
@@ -149,7 +150,6 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     kept: dict[str, Any] = {}
     res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading, keep=kept))
     kin = cfg.procedure.kinematics
-    targets, designs = run_designs(cfg, targets, designs)
     if kin is not None:
         from robcal.procedure.outputs.kinematics import kinematics_section
 
