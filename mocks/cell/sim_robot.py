@@ -32,6 +32,7 @@ class SimRobot:
         self._lock = lock
         self._q = np.array(self._home)
         self._rest_offset_mm: FloatArray | None = None
+        self._moving = False  # set_joints(moving=True): on a path, not at a rest position
         if not nominal.within_limits(self._q):
             raise ConfigError("home joints outside the limits: "
                               + "; ".join(nominal.limit_violations(self._q)))
@@ -46,8 +47,21 @@ class SimRobot:
         with self._lock:
             return np.array(self._q)
 
-    def set_joints(self, q_rad: ArrayLike) -> None:
-        """The mock controller moves the arm to ``q_rad`` (rad). Outside the limits: UnreachableError."""
+    @property
+    def moving(self) -> bool:
+        """The last :meth:`set_joints` was a point on a path (``moving=True``)."""
+        with self._lock:
+            return self._moving
+
+    def set_joints(self, q_rad: ArrayLike, *, moving: bool = False) -> None:
+        """The mock controller moves the arm to ``q_rad`` (rad). Outside the limits: UnreachableError.
+
+        ``moving=True``: a point on a path the controller is still moving along, not a rest
+        position. A look at the true flange there (a tracker following the arm) draws nothing
+        from the repeatability stream, so how often the arm was looked at while moving, which
+        depends on timing, cannot shift the draws of the rest positions after it (the stream
+        is consumed once per rest position looked at, in the order the arm reaches them). The
+        controller's last call of a move, at rest, leaves ``moving`` False."""
         q = np.asarray(q_rad, dtype=np.float64).reshape(-1)
         if q.shape != (self.nominal.n_joints,) or not np.all(np.isfinite(q)):
             raise ValueError(f"set_joints: expected {self.nominal.n_joints} finite joint values (rad), "
@@ -55,9 +69,10 @@ class SimRobot:
         if not self.nominal.within_limits(q):
             raise UnreachableError(f"set_joints: {'; '.join(self.nominal.limit_violations(q))}")
         with self._lock:
-            if not np.array_equal(q, self._q):
+            if not np.array_equal(q, self._q) or moving != self._moving:
                 self._q = q.copy()
                 self._rest_offset_mm = None  # a new rest position: a new repeatability draw
+            self._moving = moving
 
     def move_to(self, base_from_flange: Pose) -> FloatArray:
         """Convenience for tests and the dry run: nominal IK from the current joints, then set."""
@@ -70,12 +85,16 @@ class SimRobot:
         return self.nominal.fk(self.joints_rad)
 
     def flange_true(self) -> Pose:
-        """base_from_flange of the real arm (true model + this rest position's repeatability)."""
+        """base_from_flange of the real arm (true model + this rest position's repeatability;
+        on a path, ``set_joints(moving=True)``, the true model alone: no draw)."""
         with self._lock:
             q = np.array(self._q)
-            if self._rest_offset_mm is None:
-                self._rest_offset_mm = self._rng.normal(0.0, 1.0, 3) * self.repeatability_sigma_mm
-            off = self._rest_offset_mm
+            if self._moving:
+                off = np.zeros(3)
+            else:
+                if self._rest_offset_mm is None:
+                    self._rest_offset_mm = self._rng.normal(0.0, 1.0, 3) * self.repeatability_sigma_mm
+                off = self._rest_offset_mm
         p = self.true.fk(q)
         return Pose(p.rotation, p.translation_mm + off)
 

@@ -380,17 +380,26 @@ class UrController:
 
     # ---- motion ---------------------------------------------------------------------------
     def _motion_tick(self, dt: float) -> None:
+        """Advance the move in progress by ``dt`` of robot time. The arm is on a path
+        (``set_joints(moving=True)``) until the move ends; where it ends does not depend on how
+        the move was cut into ticks (an iteration's dt follows the wall clock): a joint move ends
+        on its target, a linear move on the joints solved at its start from the joints it
+        started at (the IK's last ulps depend on its seed, the joints of the tick before)."""
         m = self.move
+        robot = self.cell.robot
         if m is None:
+            if robot.moving:  # a move dropped mid-path (runtime error, replaced): it rests there
+                robot.set_joints(robot.joints_rad)
             return
         m.t += dt
         d, _ = m.profile.at(m.t)
-        s = 1.0 if m.full <= 0 else min(1.0, d / m.full)
-        robot = self.cell.robot
+        moving = not m.done
+        on_target = m.done and m.profile.length == m.full  # not ended early by a stop
+        s = 1.0 if m.full <= 0 or on_target else min(1.0, d / m.full)
         try:
             if m.kind == "joint":
                 assert m.q1 is not None
-                robot.set_joints(m.q0 + s * (m.q1 - m.q0))
+                robot.set_joints(m.q1 if on_target else m.q0 + s * (m.q1 - m.q0), moving=moving)
             else:
                 tcp = m.tcp_at(s)
                 flange = tcp @ Pose.from_ur(self.tcp_offset).inverse()
@@ -401,7 +410,9 @@ class UrController:
                 if np.any(np.abs(q - robot.joints_rad) > limit):
                     raise UnreachableError("the linear path passes close to a singularity (a joint "
                                            "would exceed its speed limit)")
-                robot.set_joints(q)
+                if on_target and m.q_end is not None and float(np.max(np.abs(q - m.q_end))) < 1e-6:
+                    q = m.q_end  # on its planned target, in the branch the path followed
+                robot.set_joints(q, moving=moving)
         except UnreachableError as exc:
             self.runtime_error(f"{m.kind} move: {exc}")
             self.move = None
@@ -433,11 +444,12 @@ class UrController:
                 p1 = (self.kin.fk(target) @ Pose.from_ur(self.tcp_offset) if kind == "movel_fk"
                       else Pose.from_ur(target))
                 flange1 = p1 @ Pose.from_ur(self.tcp_offset).inverse()
-                self.kin.ik(flange1, q0)  # the target itself must be reachable
+                q_end = self.kin.ik(flange1, q0)  # the target itself must be reachable
                 lin = float(np.linalg.norm(p1.translation_mm - p0.translation_mm)) / 1000.0
                 rot = float(np.linalg.norm(log_so3(p0.rotation.T @ p1.rotation)))
                 prof = Profile(max(lin, rot * ROTATION_LEVER_M), v, a)
                 move = Move("linear", q0, prof, p0=p0, p1=p1, is_async=is_async)
+                move.q_end = q_end
         except UnreachableError as exc:
             self.runtime_error(f"{kind}: {exc}")
             return

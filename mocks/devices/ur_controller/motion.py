@@ -99,6 +99,8 @@ class Move:
             self.dr = log_so3(p0.rotation.T @ p1.rotation)
 
         self.full = profile.length  # the planned path; a stop ends it earlier
+        #: a linear move's joints on its target, solved once from ``q0`` (set by the controller)
+        self.q_end: NDArray[np.float64] | None = None
 
     @property
     def done(self) -> bool:

@@ -1,0 +1,51 @@
+"""The mock UR controller's motion does not depend on how its clock cut a move into ticks: the
+controller advances a wall-clock-dependent dt each iteration, and a tracker may look at the arm
+any number of times while it moves; the rest positions (joints) and the true flange there (with
+the cell's repeatability draw) come out the same. Driven tick by tick, no sockets, no threads."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robcal.mocks.cell.world import Cell
+from robcal.mocks.devices.ur_controller.config import UrControllerConfig
+from robcal.mocks.devices.ur_controller.controller import UrController
+
+
+def _rests(ticks: list[float], looks: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A movel, a movej and a movel, each ticked through by ``ticks`` (robot s, cycled) until it
+    ends; ``looks``: the reflector is looked at after every tick (a tracker following the arm).
+    Returns, at each rest, (joints rad, true reflector centre in the tracker frame mm)."""
+    c = UrController(Cell.default(seed=3, robot="ur5e"), UrControllerConfig(host="auto"))
+    cell = c.cell
+    q_home = cell.robot.joints_rad
+    p0 = c.tcp_pose(q_home)
+    moves = [("movel", [p0[0] + 0.08, p0[1] - 0.03, p0[2] + 0.05, *p0[3:]]),
+             ("movej", list(q_home + np.radians([10.0, -5.0, 8.0, 4.0, -6.0, 12.0]))),
+             ("movel", [p0[0] - 0.04, p0[1] + 0.06, p0[2] - 0.02, *p0[3:]])]
+    out = []
+    for kind, target in moves:
+        c.start_move(kind, target, 0.25 if kind == "movel" else 1.0, 1.2, is_async=False)
+        assert c.move is not None and not c.errors, c.errors
+        i = 0
+        while c.move is not None:
+            c._motion_tick(ticks[i % len(ticks)])
+            i += 1
+            assert i < 100_000
+            if looks:
+                cell.reflector_pose()
+        assert not c.errors, c.errors
+        out.append((cell.robot.joints_rad, cell.reflector_true_tracker_mm()))
+    return out
+
+
+def test_rest_positions_do_not_depend_on_the_ticks_or_on_looks_while_moving() -> None:
+    punctual = _rests([0.002], looks=False)
+    rng = np.random.default_rng(11)
+    starved = _rests(list(0.002 * rng.integers(1, 40, 57)), looks=True)  # iterations of 1..39 cycles
+    assert len(punctual) == len(starved) == 3
+    for (qa, pa), (qb, pb) in zip(punctual, starved, strict=True):
+        np.testing.assert_array_equal(qa, qb)
+        np.testing.assert_array_equal(pa, pb)
+    # the three rest positions differ, each with its own repeatability draw
+    assert len({tuple(p.round(6)) for _, p in punctual}) == 3
