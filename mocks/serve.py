@@ -30,6 +30,7 @@ driver names is read only for the sub-table names.
 from __future__ import annotations
 
 import importlib
+import logging
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -185,6 +186,11 @@ def start_all(mock: dict[str, Any], *, tracker_driver: str, robot_driver: str,
     ``loopback``: see :class:`MockRequest`."""
     _, devices = split_mock_table(mock)
     cell = build_cell(mock, file=file)
+    timed = cell.tracker.time_dependent_terms()
+    if timed:
+        logging.getLogger(__name__).info(
+            "the cell's tracker model varies with the clock (%s): its readings depend on when they "
+            "are taken, and two runs of one seed measure different values", "; ".join(timed))
     ms = MockSet(cell, {})
     try:
         for kind, driver, options in (("tracker", tracker_driver, tracker_options),

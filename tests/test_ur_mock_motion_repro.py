@@ -49,3 +49,24 @@ def test_rest_positions_do_not_depend_on_the_ticks_or_on_looks_while_moving() ->
         np.testing.assert_array_equal(pa, pb)
     # the three rest positions differ, each with its own repeatability draw
     assert len({tuple(p.round(6)) for _, p in punctual}) == 3
+
+
+def test_the_shipped_dry_runs_have_no_clock_dependent_tracker_terms() -> None:
+    """A reading that depends on the clock's time (which follows the wall clock) differs between
+    two runs of one seed: the shipped dry-runs keep such terms off; the cells for real-time runs
+    may have them, and the check names them."""
+    import tomllib
+    from pathlib import Path
+
+    from robcal.mocks.serve import build_cell
+
+    root = Path(__file__).resolve().parents[1]
+    small = root / "tests" / "procedure_data" / "ur_small.toml"
+    dry_runs = [*sorted((root / "configs").glob("*_dryrun.toml")), small]
+    assert len(dry_runs) >= 6
+    for path in dry_runs:
+        with path.open("rb") as f:
+            assert build_cell(tomllib.load(f)["mock"]).tracker.time_dependent_terms() == [], path.name
+    with (root / "configs/cells/kr16_paper_cell.toml").open("rb") as f:
+        terms = build_cell(tomllib.load(f)["mock"]).tracker.time_dependent_terms()
+    assert len(terms) == 3 and any("drift" in t for t in terms), terms

@@ -178,6 +178,23 @@ class SimTracker:
                 self._point_at(self._cell.reflector_true_tracker_mm())
             self._started = True
 
+    def time_dependent_terms(self) -> list[str]:
+        """The parts of the reading model that depend on the cell clock's time of a reading
+        (which follows the wall clock): with any of them, two runs of one seed measure
+        different values (docs/cell.md, "Reproducibility"). Empty: a reading is a function of the
+        true point and the noise draw alone."""
+        s = self.spec
+        out = []
+        if s.settle_tau_s > 0 and s.warm_noise_factor != 1.0:
+            out.append(f"noise × {s.warm_noise_factor:g} settling with {s.settle_tau_s:g} s after warm-up")
+        if s.settle_tau_s > 0 and s.warm_drift_um != 0.0:
+            out.append(f"a {s.warm_drift_um:g} µm distance drift settling with {s.settle_tau_s:g} s")
+        if s.temp_drift_c_per_h != 0.0:
+            out.append(f"the air temperature drifting {s.temp_drift_c_per_h:g} °C/h")
+        if any(ob.start_s > 0 or math.isfinite(ob.end_s) for ob in self._obstacles):
+            out.append("occlusions in time windows")
+        return out
+
     # ---- configuration --------------------------------------------------------------------
     @property
     def systematics(self) -> TrackerSystematics:
