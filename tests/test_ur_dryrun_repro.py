@@ -44,6 +44,9 @@ def test_the_same_ur_dry_run_twice_measures_byte_identical_values(tmp_path: Path
         out = tmp_path / name
         r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--quiet")
         assert r.returncode == 0, r.stderr[-3000:]
+        # every reading with the arm at rest (the mock tracker warns of one while it moved)
+        mocks_log = (out / "mocks.log").read_text()
+        assert "mock UR" in mocks_log and "while the arm moved" not in mocks_log, mocks_log[-3000:]
         runs.append(out / "measurements.csv")
     a, b = (p.read_bytes() for p in runs)
     assert a.count(b"\n") == 21  # the header and ur_small's 20 points

@@ -70,3 +70,18 @@ def test_the_shipped_dry_runs_have_no_clock_dependent_tracker_terms() -> None:
     with (root / "configs/cells/kr16_paper_cell.toml").open("rb") as f:
         terms = build_cell(tomllib.load(f)["mock"]).tracker.time_dependent_terms()
     assert len(terms) == 3 and any("drift" in t for t in terms), terms
+
+
+def test_a_reading_while_the_arm_moves_is_counted_and_one_at_rest_is_not() -> None:
+    cell = Cell.default(seed=3, robot="ur5e")
+    robot, tracker = cell.robot, cell.tracker
+    assert tracker.measure(0.5).ok and tracker.readings_while_moving == 0  # never moved
+    q = robot.joints_rad
+    robot.set_joints(q + np.radians([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]), moving=True)
+    assert tracker.measure(0.5).ok and tracker.readings_while_moving == 1
+    robot.set_joints(q + np.radians([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]))  # comes to rest there
+    cell.clock.advance(0.2)
+    assert tracker.measure(0.5).ok and tracker.readings_while_moving == 2  # moved 0.2 s into it
+    cell.clock.advance(1.0)
+    robot.set_joints(robot.joints_rad)  # the same joints again: no motion
+    assert tracker.measure(0.5).ok and tracker.readings_while_moving == 2

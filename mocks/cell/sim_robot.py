@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import itertools
+import math
 import threading
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -18,7 +20,7 @@ class SimRobot:
 
     def __init__(self, nominal: Kinematics, true: Kinematics, home_joints_rad: FloatArray,
                  repeatability_mm: float, link_radius_mm: float, rng: np.random.Generator,
-                 lock: threading.RLock) -> None:
+                 lock: threading.RLock, clock: Any = None) -> None:
         self.nominal = nominal
         self.true = true
         self._home = np.array(home_joints_rad, dtype=np.float64)
@@ -33,6 +35,8 @@ class SimRobot:
         self._q = np.array(self._home)
         self._rest_offset_mm: FloatArray | None = None
         self._moving = False  # set_joints(moving=True): on a path, not at a rest position
+        self._clock = clock  # the cell's clock (now()): when the arm last moved
+        self._moved_at = -math.inf
         if not nominal.within_limits(self._q):
             raise ConfigError("home joints outside the limits: "
                               + "; ".join(nominal.limit_violations(self._q)))
@@ -53,6 +57,13 @@ class SimRobot:
         with self._lock:
             return self._moving
 
+    @property
+    def last_moved_s(self) -> float:
+        """The cell clock's time (s) the joints last changed by more than :data:`MOVED_RAD` or were
+        set on a path; -inf when they never did (or the arm has no clock)."""
+        with self._lock:
+            return self._moved_at
+
     def set_joints(self, q_rad: ArrayLike, *, moving: bool = False) -> None:
         """The mock controller moves the arm to ``q_rad`` (rad). Outside the limits: UnreachableError.
 
@@ -69,6 +80,8 @@ class SimRobot:
         if not self.nominal.within_limits(q):
             raise UnreachableError(f"set_joints: {'; '.join(self.nominal.limit_violations(q))}")
         with self._lock:
+            if self._clock is not None and (moving or float(np.max(np.abs(q - self._q))) > MOVED_RAD):
+                self._moved_at = float(self._clock.now())
             if not np.array_equal(q, self._q) or moving != self._moving:
                 self._q = q.copy()
                 self._rest_offset_mm = None  # a new rest position: a new repeatability draw
@@ -106,8 +119,11 @@ class SimRobot:
                 if float(np.linalg.norm(b - a)) > 1e-6]
 
 
+#: a change of a joint larger than this (rad) is motion (for :attr:`SimRobot.last_moved_s`)
+MOVED_RAD = 1e-9
+
 #: index of the first wrist joint per model: links up to there can block the beam
 WRIST_INDEX = {"kr16_2": 3, "ur5e": 3}
 
 
-__all__ = ["WRIST_INDEX", "SimRobot"]
+__all__ = ["MOVED_RAD", "WRIST_INDEX", "SimRobot"]

@@ -8,6 +8,7 @@ it sees the cell through :class:`CellView` (the cell's public methods) and impor
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections.abc import Sequence
@@ -23,6 +24,8 @@ from robcal.mocks.cell.faults import FaultInjector
 from robcal.mocks.cell.occlusion import Obstacle, segment_segment_distance
 from robcal.mocks.cell.sim_robot import SimRobot
 from robcal.mocks.cell.weather import Weather, refractivity_ppm
+
+log = logging.getLogger(__name__)
 
 _TWO_PI = 2.0 * math.pi
 
@@ -167,6 +170,9 @@ class SimTracker:
         self._last_dir: tuple[float, float] = (0.0, math.pi / 2)
         self._locked_at = -math.inf  # when the automatic re-lock caught the reflector again
         self._started = False
+        #: readings ("ok") whose interval saw the arm (with the reflector on it) move: a driver
+        #: that measured before the arm stood still (logged as a warning each time)
+        self.readings_while_moving = 0
 
     def start(self) -> None:
         """Initial lock (called once the cell is fully built)."""
@@ -449,7 +455,14 @@ class SimTracker:
                 elif self._locked_at > t0:
                     status, msg = "beam_broken", (f"lock re-acquired at t = {self._locked_at:.3f} s, "
                                                   "during the measurement")
+            if status == "ok" and self._cell.robot.last_moved_s > t0 and self._on_robot():
+                self.readings_while_moving += 1
+                log.warning("mock tracker: a reading over t = %.3f..%.3f s while the arm moved (last at "
+                            "%.3f s): the reflector was not at rest", t0, now, self._cell.robot.last_moved_s)
             return self._reading(now, float(duration_s), status, msg, z, u, p)
+
+    def _on_robot(self) -> bool:
+        return self._cell.reflector_pose()[1] is not None
 
     def _reading(self, now: float, duration: float, status: str, msg: str, z: FloatArray,
                  u: FloatArray, p: FloatArray | None = None) -> SimReading:

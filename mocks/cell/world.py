@@ -239,7 +239,7 @@ class Cell:
         for a in (self.truth.tcp_mm, self.truth.reflector_facing_flange):
             a.setflags(write=False)
         self.robot = SimRobot(nominal, true, home, rep, link_radius, np.random.default_rng(rep_ss),
-                              self._lock)
+                              self._lock, clock=self.clock)
         self.tracker = SimTracker(self, spec, systematics, obstacles, np.random.default_rng(noise_ss),
                                   self._lock)
         if static is not None:
