@@ -85,3 +85,30 @@ def test_a_reading_while_the_arm_moves_is_counted_and_one_at_rest_is_not() -> No
     cell.clock.advance(1.0)
     robot.set_joints(robot.joints_rad)  # the same joints again: no motion
     assert tracker.measure(0.5).ok and tracker.readings_while_moving == 2
+
+
+#: a straight line near a wrist singularity, from a UR5e dry-run (`robcal init` from home
+#: (0, -85, 80, -85, -90, 0)°, tcp[4] → tcp[5]): the joints at its start and on its target
+_NEAR_SINGULAR_START = [-0.29846328400246813, -1.2465497633745097, 0.9641733412285874,
+                        -0.23984065366819224, -0.5336827272411746, -1.316988918154665]
+_NEAR_SINGULAR_END = [0.0022165159379210486, -1.4950187379504083, 2.047941564888584,
+                      -2.59873793112782, -2.673513072582645, -0.3063976192788328]
+
+
+def test_a_starved_iteration_does_not_change_the_branch_a_linear_move_ends_in() -> None:
+    """At time scale 100 an iteration 20 ms late advances 2 s of robot time (the whole move
+    here): the arm must still follow the line, not jump to the IK branch nearest its start."""
+    ends = []
+    for ticks in ([0.002], [0.2], [2.0], [5.0], list(0.002 * np.random.default_rng(5).integers(1, 1500, 23))):
+        c = UrController(Cell.default(seed=3, robot="ur5e"), UrControllerConfig(host="auto"))
+        c.cell.robot.set_joints(_NEAR_SINGULAR_START)
+        c.start_move("movel", c.tcp_pose(np.array(_NEAR_SINGULAR_END)), 0.25, 1.2, is_async=False)
+        i = 0
+        while c.move is not None and i < 100_000:
+            c._motion_tick(ticks[i % len(ticks)])
+            i += 1
+        assert c.move is None and not c.errors, c.errors
+        ends.append(c.cell.robot.joints_rad)
+    for q in ends:
+        np.testing.assert_array_equal(q, ends[0])
+    np.testing.assert_allclose(ends[0], _NEAR_SINGULAR_END, atol=1e-6)  # the branch along the line

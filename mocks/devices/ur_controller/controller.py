@@ -383,8 +383,10 @@ class UrController:
         """Advance the move in progress by ``dt`` of robot time. The arm is on a path
         (``set_joints(moving=True)``) until the move ends; where it ends does not depend on how
         the move was cut into ticks (an iteration's dt follows the wall clock): a joint move ends
-        on its target, a linear move on the joints solved at its start from the joints it
-        started at (the IK's last ulps depend on its seed, the joints of the tick before)."""
+        on its target, a linear move follows its joint grid (:meth:`_linear_q`: seeded from the
+        joints of the tick before, a tick of 0.2 s at time scale 100 and 250 mm/s spans 50 mm,
+        and near a wrist singularity the IK then took another branch in one run than in the
+        next)."""
         m = self.move
         robot = self.cell.robot
         if m is None:
@@ -401,17 +403,13 @@ class UrController:
                 assert m.q1 is not None
                 robot.set_joints(m.q1 if on_target else m.q0 + s * (m.q1 - m.q0), moving=moving)
             else:
-                tcp = m.tcp_at(s)
-                flange = tcp @ Pose.from_ur(self.tcp_offset).inverse()
-                q = self.kin.ik(flange, robot.joints_rad)
+                q = self._linear_q(m, s)
                 # a joint faster than its limit: the straight line passes close to a singularity
                 # (a real controller stops with "joint speed limit"); 1.5× the limit over this step
                 limit = 1.5 * np.asarray(self.kin.max_joint_speed_rad_s) * dt + 0.02
                 if np.any(np.abs(q - robot.joints_rad) > limit):
                     raise UnreachableError("the linear path passes close to a singularity (a joint "
                                            "would exceed its speed limit)")
-                if on_target and m.q_end is not None and float(np.max(np.abs(q - m.q_end))) < 1e-6:
-                    q = m.q_end  # on its planned target, in the branch the path followed
                 robot.set_joints(q, moving=moving)
         except UnreachableError as exc:
             self.runtime_error(f"{m.kind} move: {exc}")
@@ -420,6 +418,20 @@ class UrController:
         if m.done:
             self.move = None
             self._move_finished(m)
+
+    def _linear_q(self, m: Move, s: float) -> NDArray[np.float64]:
+        """The joints at path parameter ``s`` of linear move ``m``: the grid extended up to
+        ``s`` (each point solved from the one before), then ``s`` solved from the grid point
+        at or below it; on a grid point, that point."""
+        tool = Pose.from_ur(self.tcp_offset).inverse()
+        n = m.grid_n
+        k = min(n, math.floor(s * n))
+        while len(m.grid_q) <= k:
+            j = len(m.grid_q)
+            m.grid_q.append(self.kin.ik(m.tcp_at(j / n) @ tool, m.grid_q[-1]))
+        if s * n == k:
+            return np.array(m.grid_q[k])
+        return self.kin.ik(m.tcp_at(s) @ tool, m.grid_q[k])
 
     def start_move(self, kind: str, target: list[float], v: float, a: float, is_async: bool) -> None:
         q0 = self.cell.robot.joints_rad
@@ -444,12 +456,11 @@ class UrController:
                 p1 = (self.kin.fk(target) @ Pose.from_ur(self.tcp_offset) if kind == "movel_fk"
                       else Pose.from_ur(target))
                 flange1 = p1 @ Pose.from_ur(self.tcp_offset).inverse()
-                q_end = self.kin.ik(flange1, q0)  # the target itself must be reachable
+                self.kin.ik(flange1, q0)  # the target itself must be reachable
                 lin = float(np.linalg.norm(p1.translation_mm - p0.translation_mm)) / 1000.0
                 rot = float(np.linalg.norm(log_so3(p0.rotation.T @ p1.rotation)))
                 prof = Profile(max(lin, rot * ROTATION_LEVER_M), v, a)
                 move = Move("linear", q0, prof, p0=p0, p1=p1, is_async=is_async)
-                move.q_end = q_end
         except UnreachableError as exc:
             self.runtime_error(f"{kind}: {exc}")
             return

@@ -22,6 +22,8 @@ from robcal.geometry import Pose, exp_so3, log_so3
 
 #: a movel's rotation counts as a path of this many metres per radian (mock model)
 ROTATION_LEVER_M = 0.1
+#: the spacing of a linear move's joint grid along its path (mm, or mm of ROTATION_LEVER_M)
+GRID_STEP_MM = 1.0
 
 
 @dataclass
@@ -99,8 +101,12 @@ class Move:
             self.dr = log_so3(p0.rotation.T @ p1.rotation)
 
         self.full = profile.length  # the planned path; a stop ends it earlier
-        #: a linear move's joints on its target, solved once from ``q0`` (set by the controller)
-        self.q_end: NDArray[np.float64] | None = None
+        #: a linear move's joints on a fixed grid of the path parameter, s = k / grid_n, each
+        #: solved from the one before (the controller extends it as the move advances): the
+        #: IK at any s is seeded from the grid, so the branch the arm follows does not depend on
+        #: the ticks the wall clock cut the move into
+        self.grid_n = max(1, math.ceil(profile.length * 1000.0 / GRID_STEP_MM))
+        self.grid_q: list[NDArray[np.float64]] = [np.array(q0)]
 
     @property
     def done(self) -> bool:
