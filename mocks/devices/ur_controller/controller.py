@@ -1,6 +1,6 @@
 """A protocol-level mock of a Universal Robots controller (CB3 3.x, e-Series 5.x).
 
-Why one module of ~530 lines: the controller itself, the one state every port's module reads and
+Why one module of ~540 lines: the controller itself, the one state every port's module reads and
 writes (the program, the motion, the safety status, the faults on the cell's clock); each
 protocol is a module of its own beside it.
 
@@ -383,7 +383,7 @@ class UrController:
         """Advance the move in progress by ``dt`` of robot time. The arm is on a path
         (``set_joints(moving=True)``) until the move ends; where it ends does not depend on how
         the move was cut into ticks (an iteration's dt follows the wall clock): a joint move ends
-        on its target, a linear move follows its joint grid (:meth:`_linear_q`: seeded from the
+        on its target, a linear move follows its joint grid (:meth:`Move.joints_at`; seeded from the
         joints of the tick before, a tick of 0.2 s at time scale 100 and 250 mm/s spans 50 mm,
         and near a wrist singularity the IK then took another branch in one run than in the
         next)."""
@@ -403,7 +403,7 @@ class UrController:
                 assert m.q1 is not None
                 robot.set_joints(m.q1 if on_target else m.q0 + s * (m.q1 - m.q0), moving=moving)
             else:
-                q = self._linear_q(m, s)
+                q = m.joints_at(s, self.kin, Pose.from_ur(self.tcp_offset).inverse())
                 # a joint faster than its limit: the straight line passes close to a singularity
                 # (a real controller stops with "joint speed limit"); 1.5× the limit over this step
                 limit = 1.5 * np.asarray(self.kin.max_joint_speed_rad_s) * dt + 0.02
@@ -418,20 +418,6 @@ class UrController:
         if m.done:
             self.move = None
             self._move_finished(m)
-
-    def _linear_q(self, m: Move, s: float) -> NDArray[np.float64]:
-        """The joints at path parameter ``s`` of linear move ``m``: the grid extended up to
-        ``s`` (each point solved from the one before), then ``s`` solved from the grid point
-        at or below it; on a grid point, that point."""
-        tool = Pose.from_ur(self.tcp_offset).inverse()
-        n = m.grid_n
-        k = min(n, math.floor(s * n))
-        while len(m.grid_q) <= k:
-            j = len(m.grid_q)
-            m.grid_q.append(self.kin.ik(m.tcp_at(j / n) @ tool, m.grid_q[-1]))
-        if s * n == k:
-            return np.array(m.grid_q[k])
-        return self.kin.ik(m.tcp_at(s) @ tool, m.grid_q[k])
 
     def start_move(self, kind: str, target: list[float], v: float, a: float, is_async: bool) -> None:
         q0 = self.cell.robot.joints_rad

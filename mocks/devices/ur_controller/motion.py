@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -115,3 +116,16 @@ class Move:
     def tcp_at(self, s: float) -> Pose:
         assert self.p0 is not None
         return Pose(self.p0.rotation @ exp_so3(s * self.dr), self.p0.translation_mm + s * self.dp)
+
+    def joints_at(self, s: float, kin: Any, flange_from_tcp: Pose) -> NDArray[np.float64]:
+        """A linear move's joints at path parameter ``s``: the grid extended up to ``s`` (each
+        point solved by ``kin.ik`` from the one before), then ``s`` solved from the grid point
+        at or below it; on a grid point, that point. ``flange_from_tcp``: the inverse TCP offset."""
+        n = self.grid_n
+        k = min(n, math.floor(s * n))
+        while len(self.grid_q) <= k:
+            j = len(self.grid_q)
+            self.grid_q.append(kin.ik(self.tcp_at(j / n) @ flange_from_tcp, self.grid_q[-1]))
+        if s * n == k:
+            return np.array(self.grid_q[k])
+        return kin.ik(self.tcp_at(s) @ flange_from_tcp, self.grid_q[k])
