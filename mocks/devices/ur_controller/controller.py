@@ -1,6 +1,6 @@
 """A protocol-level mock of a Universal Robots controller (CB3 3.x, e-Series 5.x).
 
-Why one module of ~530 lines: the controller itself, the one state every port's module reads and
+Why one module of ~540 lines: the controller itself, the one state every port's module reads and
 writes (the program, the motion, the safety status, the faults on the cell's clock); each
 protocol is a module of its own beside it.
 
@@ -380,28 +380,37 @@ class UrController:
 
     # ---- motion ---------------------------------------------------------------------------
     def _motion_tick(self, dt: float) -> None:
+        """Advance the move in progress by ``dt`` of robot time. The arm is on a path
+        (``set_joints(moving=True)``) until the move ends; where it ends does not depend on how
+        the move was cut into ticks (an iteration's dt follows the wall clock): a joint move ends
+        on its target, a linear move follows its joint grid (:meth:`Move.joints_at`; seeded from the
+        joints of the tick before, a tick of 0.2 s at time scale 100 and 250 mm/s spans 50 mm,
+        and near a wrist singularity the IK then took another branch in one run than in the
+        next)."""
         m = self.move
+        robot = self.cell.robot
         if m is None:
+            if robot.moving:  # a move dropped mid-path (runtime error, replaced): it rests there
+                robot.set_joints(robot.joints_rad)
             return
         m.t += dt
         d, _ = m.profile.at(m.t)
-        s = 1.0 if m.full <= 0 else min(1.0, d / m.full)
-        robot = self.cell.robot
+        moving = not m.done
+        on_target = m.done and m.profile.length == m.full  # not ended early by a stop
+        s = 1.0 if m.full <= 0 or on_target else min(1.0, d / m.full)
         try:
             if m.kind == "joint":
                 assert m.q1 is not None
-                robot.set_joints(m.q0 + s * (m.q1 - m.q0))
+                robot.set_joints(m.q1 if on_target else m.q0 + s * (m.q1 - m.q0), moving=moving)
             else:
-                tcp = m.tcp_at(s)
-                flange = tcp @ Pose.from_ur(self.tcp_offset).inverse()
-                q = self.kin.ik(flange, robot.joints_rad)
+                q = m.joints_at(s, self.kin, Pose.from_ur(self.tcp_offset).inverse())
                 # a joint faster than its limit: the straight line passes close to a singularity
                 # (a real controller stops with "joint speed limit"); 1.5× the limit over this step
                 limit = 1.5 * np.asarray(self.kin.max_joint_speed_rad_s) * dt + 0.02
                 if np.any(np.abs(q - robot.joints_rad) > limit):
                     raise UnreachableError("the linear path passes close to a singularity (a joint "
                                            "would exceed its speed limit)")
-                robot.set_joints(q)
+                robot.set_joints(q, moving=moving)
         except UnreachableError as exc:
             self.runtime_error(f"{m.kind} move: {exc}")
             self.move = None

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +23,8 @@ from robcal.geometry import Pose, exp_so3, log_so3
 
 #: a movel's rotation counts as a path of this many metres per radian (mock model)
 ROTATION_LEVER_M = 0.1
+#: the spacing of a linear move's joint grid along its path (mm, or mm of ROTATION_LEVER_M)
+GRID_STEP_MM = 1.0
 
 
 @dataclass
@@ -99,6 +102,12 @@ class Move:
             self.dr = log_so3(p0.rotation.T @ p1.rotation)
 
         self.full = profile.length  # the planned path; a stop ends it earlier
+        #: a linear move's joints on a fixed grid of the path parameter, s = k / grid_n, each
+        #: solved from the one before (the controller extends it as the move advances): the
+        #: IK at any s is seeded from the grid, so the branch the arm follows does not depend on
+        #: the ticks the wall clock cut the move into
+        self.grid_n = max(1, math.ceil(profile.length * 1000.0 / GRID_STEP_MM))
+        self.grid_q: list[NDArray[np.float64]] = [np.array(q0)]
 
     @property
     def done(self) -> bool:
@@ -107,3 +116,16 @@ class Move:
     def tcp_at(self, s: float) -> Pose:
         assert self.p0 is not None
         return Pose(self.p0.rotation @ exp_so3(s * self.dr), self.p0.translation_mm + s * self.dp)
+
+    def joints_at(self, s: float, kin: Any, flange_from_tcp: Pose) -> NDArray[np.float64]:
+        """A linear move's joints at path parameter ``s``: the grid extended up to ``s`` (each
+        point solved by ``kin.ik`` from the one before), then ``s`` solved from the grid point
+        at or below it; on a grid point, that point. ``flange_from_tcp``: the inverse TCP offset."""
+        n = self.grid_n
+        k = min(n, math.floor(s * n))
+        while len(self.grid_q) <= k:
+            j = len(self.grid_q)
+            self.grid_q.append(kin.ik(self.tcp_at(j / n) @ flange_from_tcp, self.grid_q[-1]))
+        if s * n == k:
+            return np.array(self.grid_q[k])
+        return kin.ik(self.tcp_at(s) @ flange_from_tcp, self.grid_q[k])
