@@ -90,11 +90,19 @@ def with_text(tmp_path: Path, base: Path, extra: str, name: str = "faulty.toml")
     return p
 
 
+#: the cell's clock of a config run through Modbus: the Modbus mock's fastest (docs/cell.md, "How
+#: fast the mock clocks may run"; a 'when = moving' fault is what bounds it, and the shipped
+#: RSI configs schedule none). The cell's results are drawn on its simulated clock, so only the
+#: wall time changes.
+THROUGH_MODBUS_TIME_SCALE = 100.0
+
+
 def through_modbus(tmp_path: Path, base: Path, name: str = "modbus.toml") -> Path:
     """A copy of a KUKA RSI dry-run config ``base`` with the robot driven through Modbus TCP (the
     robcal-mailbox profile) instead: the same cell, procedure, safety and solver. For the tests
     of what does not depend on the robot's link (identification, designed poses): the Modbus mock
-    runs at the cell clock's rate, RSI at 3× (bound by its 4 ms wall cycle, docs/cell.md)."""
+    runs at the cell clock's rate, RSI at 3× (bound by its 4 ms wall cycle, docs/cell.md), and
+    the cell's clock ([mock].time_scale) at ``THROUGH_MODBUS_TIME_SCALE``."""
     text = base.read_text()
 
     def table(name: str) -> tuple[int, int]:
@@ -109,6 +117,12 @@ def through_modbus(tmp_path: Path, base: Path, name: str = "modbus.toml") -> Pat
             'profile = "robcal-mailbox"\n\n' + text[b:])
     a, b = table("mock.kuka_rsi")
     text = text[:a] + "[mock.modbus]\nlatency_ms = 1.0\n" + text[b:]
+    a, b = table("mock")
+    mock = text[a:b]
+    assert "[[mock.faults]]" not in text and mock.count("\ntime_scale = ") == 1, base
+    start = mock.index("\ntime_scale = ") + 1
+    end = mock.index("\n", start)
+    text = text[:a] + mock[:start] + f"time_scale = {THROUGH_MODBUS_TIME_SCALE}" + mock[end:] + text[b:]
     p = tmp_path / name
     p.write_text(text)
     return p

@@ -390,11 +390,11 @@ def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: 
     # robcal compensate on this run: a .dat in, a .dat out
     dat = tmp_path / "out.dat"
     src = ROOT / "configs" / "examples" / "compensate_targets.dat"
-    c = robcal("compensate", str(out), "--targets", str(src), "--out", str(dat))
+    c = robcal_here("compensate", str(out), "--targets", str(src), "--out", str(dat))
     assert c.returncode == 0, c.stderr
     assert "3 targets compensated" in c.stdout and dat.read_text().count("DECL E6POS") == 2
     # a re-solve keeps the closed loop as it was measured, and says so
-    rr = robcal("report", str(out))
+    rr = robcal_here("report", str(out))
     assert rr.returncode == 0, rr.stderr
     kept = result_of(out)["closed_loop"]
     assert kept["compensated"] == cl["compensated"] and "does not repeat" in kept["note"]

@@ -4,7 +4,8 @@ The in-process tests (tests/inproc.py) run the command through ``robcal.cli.main
 Modbus cell (the KR 16-2 at 100×, no ur_rtde): the prompts (``--yes``, a refused prompt), a home
 near the wrist singularity and a tracker that cannot see most targets. The end-to-end tests
 (slow) commission the UR5e and the Modbus arm from a home other than the shipped one and run
-``robcal dry-run`` on what init wrote.
+``robcal dry-run`` on what init wrote, in this process too (cli_runs.robcal_here: the same exit
+code and output; the mocks still run in their own process).
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import result_of
-from cli_runs import robcal as robcal_child
+from cli_runs import result_of, robcal_here
 from inproc import robcal_inproc
 
 from robcal.kinematics import nominal
@@ -181,13 +181,13 @@ def test_init_from_another_home_then_dry_run_passes(tmp_path: Path, base: Path, 
         pytest.importorskip("rtde_control")
     cfg_in = at_home(tmp_path, base, shipped, home, "cell.toml")
     site = tmp_path / "site.toml"
-    r = robcal_child("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--tcp-poses", "6",
-                     "--samples", "5", "--verify", "5", "--box-size", "600", *extra, timeout=500)
+    r = robcal_here("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--tcp-poses", "6",
+                     "--samples", "5", "--verify", "5", "--box-size", "600", *extra)
     assert r.returncode == 0, r.stderr[-3000:]
     assert tomllib.loads(site.read_text())["procedure"]["home"] != \
         tomllib.loads(base.read_text())["procedure"]["home"]
     run = tmp_path / "run"
-    d = robcal_child("dry-run", str(site), "--out", str(run), "--quiet", "--no-db", timeout=500)
+    d = robcal_here("dry-run", str(site), "--out", str(run), "--quiet", "--no-db")
     assert d.returncode == 0, d.stderr[-3000:]
     res = result_of(run)
     assert res["verification"]["passed"] is True
@@ -222,8 +222,7 @@ def test_check_sight_replaces_the_targets_the_tracker_does_not_see(tmp_path: Pat
     assert facing in text
     cfg_in.write_text(text.replace(facing, facing + "\nacceptance_half_angle_deg = 14.0"))
     site = tmp_path / "site.toml"
-    r = robcal_child("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--check-sight", *SMALL,
-                     timeout=800)
+    r = robcal_here("init", "--dry-run", str(cfg_in), "--out", str(site), "--yes", "--check-sight", *SMALL)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "(--check-sight)? yes (--yes)" in r.stdout and "replaced, visiting the new ones" in r.stdout
     sights = [rec for rec in journal(tmp_path / "site.init.jsonl") if rec["type"] == "sight"]
@@ -232,6 +231,6 @@ def test_check_sight_replaces_the_targets_the_tracker_does_not_see(tmp_path: Pat
     cfg = load_config(site)
     for p in (*cfg.procedure.tcp_poses, *cfg.procedure.sample_poses, *cfg.procedure.verify_poses):
         assert np.min(np.linalg.norm(seen - p.translation_mm, axis=1)) < 0.01  # measured once, seen
-    d = robcal_child("dry-run", str(site), "--out", str(tmp_path / "run"), "--quiet", "--no-db", timeout=500)
+    d = robcal_here("dry-run", str(site), "--out", str(tmp_path / "run"), "--quiet", "--no-db")
     assert d.returncode == 0, d.stderr[-3000:]
     assert result_of(tmp_path / "run")["dry_run"]["truth_inside_95"] is True

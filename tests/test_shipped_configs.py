@@ -1,9 +1,9 @@
 """The end-to-end tests run the shipped kinematics dry-run (and once the generated-poses one)
-with the robot through Modbus (tests/cli_runs.through_modbus: identification and pose design do not depend on
-the robot's link, and RSI's mock runs at 3×). What that swaps out, their [robot] link and
-[mock.kuka_rsi] controller, must then be exactly what the shipped KUKA RSI dry-run has, which
-runs end to end as shipped (tests/test_kuka_rsi_busy_e2e.py): so every part of each shipped
-file is run by some test."""
+with the robot through Modbus (tests/cli_runs.through_modbus: identification and pose design do
+not depend on the robot's link, and RSI's mock runs at 3×; the cell's clock then runs at the
+Modbus mock's fastest). What that swaps out, their [robot] link and [mock.kuka_rsi] controller,
+must then be exactly what the shipped KUKA RSI dry-run has, which runs end to end as shipped
+(tests/test_kuka_rsi_busy_e2e.py): so every part of each shipped file is run by some test."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def test_the_rsi_parts_of_a_config_run_through_modbus_are_the_busy_tested_ones(n
 
 
 def test_through_modbus_swaps_only_the_link(tmp_path: Path) -> None:
-    from cli_runs import through_modbus
+    from cli_runs import THROUGH_MODBUS_TIME_SCALE, through_modbus
 
     for name in SWAPPED:
         src = _load(ROOT / "configs" / name)
@@ -45,5 +45,7 @@ def test_through_modbus_swaps_only_the_link(tmp_path: Path) -> None:
             assert out[key] == src[key], key
         assert {k: v for k, v in out["robot"].items() if k not in ("driver", "options")} == \
             {k: v for k, v in src["robot"].items() if k not in ("driver", "options")}
-        assert {k: v for k, v in out["mock"].items() if k != "modbus"} == \
-            {k: v for k, v in src["mock"].items() if k != "kuka_rsi"}
+        # and the cell's clock, to the Modbus mock's fastest (a faster wall clock, the same cell)
+        assert out["mock"]["time_scale"] == THROUGH_MODBUS_TIME_SCALE > src["mock"]["time_scale"]
+        assert {k: v for k, v in out["mock"].items() if k not in ("modbus", "time_scale")} == \
+            {k: v for k, v in src["mock"].items() if k not in ("kuka_rsi", "time_scale")}
