@@ -4,9 +4,9 @@ production drivers (ur_rtde 1.6.5 in the ur-rtde driver's worker process), over 
 
 The shipped configuration runs once (``shipped_run``, module scope); the scenarios (faults, resume,
 refusals) run on tests/procedure_data/ur_small.toml, the same cell with 20 points and the mock
-clocks at their fastest (docs/cell.md, "How fast the mock clocks may run"). Commands that stop
-before anything moves, and the commissioning commands against ``robcal mock serve``, run in this
-process through robcal.cli.main (tests/inproc.py)."""
+clocks at their fastest (docs/cell.md, "How fast the mock clocks may run"). Every command runs in
+this process through robcal.cli.main (tests/inproc.py, cli_runs.robcal_here); ``robcal mock
+serve`` runs as a child, its lifetime is under test."""
 
 from __future__ import annotations
 
@@ -18,8 +18,7 @@ from pathlib import Path
 
 import pytest
 from cli_runs import measured as measured_responses
-from cli_runs import records, result_of, with_text
-from cli_runs import robcal as _robcal
+from cli_runs import records, result_of, robcal_here, with_text
 from inproc import robcal_inproc
 from ur_harness import needs_ur_rtde
 
@@ -31,8 +30,11 @@ SMALL_POINTS = 20  # ur_small.toml: home, x, y, z, 6 TCP poses, 5 sample points,
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400), needs_ur_rtde]
 
 
-def robcal(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return _robcal(*args, timeout=timeout)
+def robcal(*args: str) -> subprocess.CompletedProcess[str]:
+    """``robcal ARGS`` in this process (cli_runs.robcal_here: the exit code, stdout and stderr a
+    child would give; nothing here tests the process itself). The dry-run's mocks and the
+    ur-rtde driver's worker still run in their own processes; the module's timeout bounds a hang."""
+    return robcal_here(*args)
 
 
 def measured(run: Path) -> int:
@@ -44,7 +46,8 @@ def with_faults(tmp_path: Path, text: str, base: Path = SMALL) -> Path:
 
 
 @pytest.fixture(scope="module")
-def shipped_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], Path, float]:
+def shipped_run(tmp_path_factory: pytest.TempPathFactory,
+                ) -> tuple[subprocess.CompletedProcess[str], Path, float]:
     """`robcal dry-run` of the shipped UR5e configuration, once for the module."""
     out = tmp_path_factory.mktemp("ur5e_shipped") / "run"
     t0 = time.monotonic()
@@ -52,7 +55,8 @@ def shipped_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.Co
     return r, out, time.monotonic() - t0
 
 
-def test_shipped_ur5e_dry_run_recovers_the_truth(shipped_run: tuple[subprocess.CompletedProcess[str], Path, float]) -> None:
+def test_shipped_ur5e_dry_run_recovers_the_truth(
+        shipped_run: tuple[subprocess.CompletedProcess[str], Path, float]) -> None:
     r, out, wall = shipped_run
     assert r.returncode == 0, r.stderr[-3000:]
     res = result_of(out)
@@ -115,8 +119,8 @@ params = { after_moves = 10, for_s = 600.0 }
     assert faults[-1]["error"] == "ConnectionLostError" and "timestamp stayed" in faults[-1]["message"]
 
 
-def test_refused_script_upload_is_a_clear_error_before_anything_moves(tmp_path: Path,
-                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_refused_script_upload_is_a_clear_error_before_anything_moves(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = with_faults(tmp_path, """
 [[mock.faults]]
 target = "robot"
@@ -130,8 +134,8 @@ count = 1
     assert not (out / "journal.jsonl").exists() or measured(out) == 0
 
 
-def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(tmp_path: Path,
-                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     far = tmp_path / "far.toml"
     far.write_text(SMALL.read_text()
                    .replace("box_min_mm = [-800.0, -450.0, 250.0]", "box_min_mm = [-1300.0, -450.0, 250.0]")
@@ -147,10 +151,11 @@ def test_preflight_refuses_an_unreachable_ur_pose_before_anything_moves(tmp_path
     assert not (out / "journal.jsonl").exists()
 
 
-def test_mock_serve_starts_the_ur_mock_and_the_cli_reads_and_moves_it(capsys: pytest.CaptureFixture[str]) -> None:
+def test_mock_serve_starts_the_ur_mock_and_the_cli_reads_and_moves_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "robcal", "mock", "serve", str(SHIPPED), "--json",
-                             "--loopback", "--exit-on-stdin-close"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+                             "--loopback", "--exit-on-stdin-close"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         assert proc.stdout is not None and proc.stdin is not None
         line = json.loads(proc.stdout.readline())
@@ -170,7 +175,8 @@ def test_mock_serve_starts_the_ur_mock_and_the_cli_reads_and_moves_it(capsys: py
         assert r.returncode == 0, r.stderr[-2000:]
         assert json.loads(r.stdout)["pose"][:3] == pytest.approx([-450.0, -133.3, 520.0], abs=0.01)
         r = robcal_inproc(capsys, "robot", "move", "--driver", "ur-rtde", "--option", f"host={host}",
-                          "--pose-convention", "ur_rotvec_mm_rad", "--pose=-450,-133.3,5200,2.22144,2.22144,0")
+                          "--pose-convention", "ur_rotvec_mm_rad",
+                          "--pose=-450,-133.3,5200,2.22144,2.22144,0")
         assert r.returncode == 2 and "safety box" in r.stderr and "Traceback" not in r.stderr
         proc.stdin.close()
         assert proc.wait(timeout=20) == 0
