@@ -28,6 +28,7 @@ gives them σ 0): those cells count in both frames.
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Any
 
@@ -108,10 +109,23 @@ def _d2(section: dict[str, Any], truth_tfb: Any, truth_tcp: Any, cov: Any) -> fl
     return float(e @ np.linalg.solve(np.asarray(cov), e))
 
 
+_TARGETS: dict[str, dict[str, Any]] = {}
+
+
+def _targets(cfg: RunConfig) -> dict[str, Any]:
+    """The designed poses, the same in every cell (and every world: the design reads
+    [procedure], [safety], [solver] and the robot's nominal model, never [mock]); designed once
+    per distinct configuration outside [mock] (about 1 s of CPU each)."""
+    key = json.dumps({k: v for k, v in cfg.raw.items() if k != "mock"}, sort_keys=True, default=str)
+    if key not in _TARGETS:
+        _TARGETS[key] = resolve_targets(cfg.procedure, accept=reach_filter(cfg))
+    return _TARGETS[key]
+
+
 def _cells(world: int) -> list[dict[str, Any]]:
     _name, n, robot, tracker = WORLDS[world]
     cfg = _config(robot, tracker)
-    targets = resolve_targets(cfg.procedure, accept=reach_filter(cfg))  # the same poses in every cell
+    targets = _targets(cfg)
     out = []
     for s in range(n):
         points, truth = _measure(cfg, targets, SEED0 + 1000 * world + s)
