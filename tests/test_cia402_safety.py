@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from waiting import wait_until
+from waiting import DEADLINE_S, wait_until
 
 from robcal.cli import main
 from robcal.drivers.cia402_can.driver import Cia402Robot, DriveFaultError, HeartbeatLostError
@@ -37,7 +37,8 @@ def rig():
     cell = Cell.default(seed=0, robot="kr16_2")
     cell.clock.time_scale = 20.0
     channel = f"safe{next(_channels)}-{time.monotonic_ns()}"
-    mock = Cia402ArmMock(cell, axes_from({}, {}, 6, "t"), {"interface": "virtual", "channel": channel}).start()
+    mock = Cia402ArmMock(cell, axes_from({}, {}, 6, "t"),
+                         {"interface": "virtual", "channel": channel}).start()
     robots: list[Cia402Robot] = []
 
     def make(**extra) -> Cia402Robot:
@@ -104,8 +105,8 @@ def test_the_drives_consume_the_masters_heartbeat_and_fault_when_it_stops(rig) -
     t.start()
     wait_until(lambda: all(d.moving for d in mock.drives))
     r._producer_stop()                            # the master dies (its heartbeat stops)
-    assert all(d.consumer_timeout.wait(5.0) for d in mock.drives)
-    t.join(10.0)
+    assert all(d.consumer_timeout.wait(DEADLINE_S) for d in mock.drives)
+    t.join(DEADLINE_S)
     assert not t.is_alive()
     assert all(d.state == "fault" and d.error_code == 0x8130 for d in mock.drives), \
         [(d.state, hex(d.error_code)) for d in mock.drives]

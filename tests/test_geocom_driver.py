@@ -3,13 +3,13 @@ true reflector within noise; CRC and precision negotiation; warnings; the lock s
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 from test_geocom_standin_cell import real_cell_or_standin
+from waiting import wait_until
 
 from robcal.drivers.geocom import GeoComTracker
 from robcal.drivers.geocom.catalogue import IncMode, MeasurePrg, OnOff
@@ -161,10 +161,7 @@ def test_options_are_strict() -> None:
 
 
 def _connections_become(server: GeoComServer, n: int) -> bool:
-    deadline = time.monotonic() + 2.0
-    while server.connections != n and time.monotonic() < deadline:
-        time.sleep(0.005)
-    return server.connections == n
+    return bool(wait_until(lambda: server.connections == n, f"{n} connections to the mock"))
 
 
 def test_close_is_idempotent(server: GeoComServer, mocker: Any) -> None:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from peers.modbus_mailbox_peer import MailboxPeer
+from waiting import wait_until
 
 from robcal.drivers.modbus.driver import (
     STOP_CONFIRMED,
@@ -183,11 +184,8 @@ def fast_heartbeat(tmp_path: Any) -> str:
     return str(f)
 
 
-def wait_for(cond: Any, what: str, limit_s: float = 5.0) -> None:
-    end = time.monotonic() + limit_s
-    while not cond():
-        assert time.monotonic() < end, what
-        time.sleep(0.005)
+def wait_for(cond: Any, what: str) -> None:
+    wait_until(cond, what, poll_s=0.005)
 
 
 @pytest.mark.parametrize("target", ["mock", "peer"])

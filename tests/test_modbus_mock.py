@@ -158,7 +158,7 @@ def test_injected_exception_and_dropped_connection(cell: Cell) -> None:
         assert c.read_holding_registers(128, 1) == [1]
         cell.faults.inject("robot", "modbus_drop")
         assert c.read_holding_registers(128, 1) in (None, [])
-        wait_for(lambda: not c.is_open or c.read_holding_registers(128, 1) is None, 5.0)
+        wait_for(lambda: not c.is_open or c.read_holding_registers(128, 1) is None)
         c.close()
         assert c.read_holding_registers(128, 1) == [1]  # a new connection is served
         assert mock.stats["drops"] == 1

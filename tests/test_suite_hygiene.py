@@ -12,6 +12,13 @@ tests/test_*.py and names ``file:line`` of:
    ``_ns`` forms) or with a name assigned from one of them, or a name assigned from such a
    difference (``elapsed = time.monotonic() - t0``).
 
+3. a wait that fails the test when it runs out, shorter than ``MIN_WAIT_S`` (10 s): a deadline
+   ``time.monotonic() + C`` (``C`` a number, or a parameter whose default is one), an
+   ``assert x.wait(C)`` (an event, a process: ``wait(timeout=C)`` alike), and a
+   ``t.join(C)`` right before an ``assert``. A condition met in milliseconds on an idle machine
+   may take seconds beside two workers and an end-to-end run; tests/waiting.py waits 30 s.
+   A negative wait (``pytest.raises(TimeoutExpired)``) is not one: it cannot fail by load.
+
 Not flagged: a deadline poll (``assert time.monotonic() < deadline`` is not a difference),
 differences on a mock's clock (``cell.clock.now() - t0``). A justified case may carry
 ``# hygiene: ok <reason>`` on the flagged line. Left out: tests/test_kuka_rsi_busy_e2e.py and the
@@ -69,8 +76,46 @@ def _scopes(tree: ast.Module) -> list[ast.AST]:
     return [module, *funcs]
 
 
+MIN_WAIT_S = 10.0
+
+
+def _number(node: ast.AST | None, defaults: dict[str, float]) -> float | None:
+    """A numeric literal's value, or the default of the parameter ``node`` names."""
+    if (isinstance(node, ast.Constant) and isinstance(node.value, int | float)
+            and not isinstance(node.value, bool)):
+        return float(node.value)
+    if isinstance(node, ast.Name):
+        return defaults.get(node.id)
+    return None
+
+
+def _defaults(scope: ast.AST) -> dict[str, float]:
+    """Parameter name -> numeric default, of every function in ``scope``."""
+    out: dict[str, float] = {}
+    for f in ast.walk(scope):
+        if isinstance(f, ast.FunctionDef | ast.AsyncFunctionDef):
+            a = f.args
+            pos = [*a.posonlyargs, *a.args]
+            pairs = [*zip(pos[len(pos) - len(a.defaults):], a.defaults, strict=True),
+                     *((k, d) for k, d in zip(a.kwonlyargs, a.kw_defaults, strict=True) if d is not None)]
+            for arg, d in pairs:
+                v = _number(d, {})
+                if v is not None:
+                    out[arg.arg] = v
+    return out
+
+
+def _wait_timeout(call: ast.AST, names: tuple[str, ...], defaults: dict[str, float]) -> float | None:
+    """The timeout of ``x.NAME(C)`` / ``x.NAME(timeout=C)`` when it is a number."""
+    if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Attribute) and call.func.attr in names):
+        return None
+    arg = call.args[0] if call.args else next((k.value for k in call.keywords if k.arg == "timeout"), None)
+    return _number(arg, defaults)
+
+
 def find_races(source: str, filename: str = "<source>") -> list[str]:
-    """``file:line: what`` for each sleep-then-assert and each wall-clock bound in ``source``."""
+    """``file:line: what`` for each sleep-then-assert, each wall-clock bound and each short wait
+    in ``source``."""
     tree = ast.parse(source, filename)
     lines = source.splitlines()
     wall_names, sleep_names = _time_imports(tree)
@@ -133,6 +178,33 @@ def find_races(source: str, filename: str = "<source>") -> list[str]:
                     found.append(f"{filename}:{node.lineno}: assert bounds an elapsed wall-clock time: "
                                  "assert the behaviour (or a figure the code reports); bench/ prints times")
                     break
+    # 3. waits that fail the test, shorter than MIN_WAIT_S
+    for scope in _scopes(tree):
+        defaults = _defaults(scope)
+        short = (f"shorter than {MIN_WAIT_S:g} s fails on a loaded machine: wait on the condition "
+                 "(tests/waiting.py)")
+        for node in ast.walk(scope):
+            if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add) and not opted_out(node.lineno):
+                for wall, other in ((node.left, node.right), (node.right, node.left)):
+                    c = _number(other, defaults) if is_wall(wall) else None
+                    if c is not None and c < MIN_WAIT_S:
+                        found.append(f"{filename}:{node.lineno}: a deadline of {c:g} s {short}")
+            if isinstance(node, ast.Assert) and not opted_out(node.lineno):
+                for call in ast.walk(node.test):
+                    c = _wait_timeout(call, ("wait",), defaults)
+                    if c is not None and c < MIN_WAIT_S:
+                        found.append(f"{filename}:{node.lineno}: an asserted wait of {c:g} s {short}")
+        for node in ast.walk(scope):
+            for field in ("body", "orelse", "finalbody"):
+                block = getattr(node, field, None)
+                if not isinstance(block, list):
+                    continue
+                for a, b in itertools.pairwise(block):
+                    c = _wait_timeout(a.value, ("join",), defaults) if isinstance(a, ast.Expr) else None
+                    if (c is not None and c < MIN_WAIT_S and isinstance(b, ast.Assert)
+                            and not opted_out(a.lineno) and not opted_out(b.lineno)):
+                        found.append(f"{filename}:{b.lineno}: assert after a join of {c:g} s "
+                                     f"(line {a.lineno}) {short}")
     return sorted(set(found), key=lambda s: int(s.split(":")[1]))
 
 
@@ -166,6 +238,14 @@ CAUGHT = [
      "    assert mono() - t > 0.3\n", [5]),
     ("import time\nclass T:\n    def test(self):\n        t0 = time.monotonic_ns()\n"
      "        assert (time.monotonic_ns() - t0) / 1e9 < 2\n", [5]),
+    # 3. short waits that fail the test
+    ("import time\ndef become(s, n):\n    deadline = time.monotonic() + 2.0\n"
+     "    while s.n != n and time.monotonic() < deadline:\n        time.sleep(0.005)\n"
+     "    return s.n == n\n", [3]),
+    ("import time\ndef wait_for(cond, limit_s=5.0):\n    end = limit_s + time.monotonic()\n"
+     "    while not cond():\n        assert time.monotonic() < end\n", [3]),
+    ("def test(ev, proc):\n    assert ev.wait(5.0)\n    assert proc.wait(timeout=2) == 0\n", [2, 3]),
+    ("def test(t):\n    t.join(3)\n    assert not t.is_alive()\n", [3]),
 ]
 
 CLEAN = [
@@ -187,6 +267,11 @@ CLEAN = [
     "    assert True\n",
     # clock.sleep is a mock's clock, not time.sleep
     "def test(cell):\n    cell.clock.sleep(1.0)\n    assert cell.ok\n",
+    # generous waits, a negative wait, a join not followed by an assert, a mock-clock deadline
+    "import time\ndef test(ev, proc, t, cell):\n    deadline = time.monotonic() + 30\n"
+    "    assert ev.wait(30.0)\n"
+    "    with pytest.raises(TimeoutExpired):\n        proc.wait(timeout=1.5)\n    t.join(1.0)\n    x = 1\n"
+    "    end = cell.clock.now() + 2.0\n    assert x\n",
 ]
 
 
