@@ -71,8 +71,9 @@ def test_quaternion_convention_is_wxyz() -> None:
     q = np.array([np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)])
     np.testing.assert_allclose(quat_wxyz_to_matrix(q), rz(90.0), atol=1e-12)
     np.testing.assert_allclose(matrix_to_quat_wxyz(rz(90.0)), q, atol=1e-12)
-    # w ≥ 0 on output
-    assert matrix_to_quat_wxyz(rz(-170.0))[0] >= 0
+    # w ≥ 0 on output: -170° about z is (cos 85°, 0, 0, -sin 85°), not its negative
+    np.testing.assert_allclose(matrix_to_quat_wxyz(rz(-170.0)),
+                               [np.cos(np.radians(85.0)), 0.0, 0.0, -np.sin(np.radians(85.0))], atol=1e-12)
 
 
 def test_ur_pose_units_and_rotvec() -> None:

@@ -44,7 +44,8 @@ def rig():
     cell = Cell.default(seed=0, robot="kr16_2")
     cell.clock.time_scale = 20.0
     channel = f"tol{next(_channels)}-{time.monotonic_ns()}"
-    mock = Cia402ArmMock(cell, axes_from({}, {}, 6, "t"), {"interface": "virtual", "channel": channel}).start()
+    mock = Cia402ArmMock(cell, axes_from({}, {}, 6, "t"),
+                         {"interface": "virtual", "channel": channel}).start()
     try:
         yield cell, mock, channel
     finally:
@@ -109,7 +110,12 @@ def test_the_shipped_configs_hold_the_rule(src: str) -> None:
         _, robot = build_devices(cfg)
     except ConfigError as exc:  # a driver whose extra is not installed (ur_rtde)
         pytest.skip(str(exc))
-    refuse_devices(cfg, robot)
+    caps, st = robot.capabilities, cfg.procedure.settle
+    # the rule, read here from what the driver declares: tolerances at or above its floor
+    assert caps.calibration_refusal in (None, "")
+    assert st.pos_tol_mm >= caps.min_pos_tol_mm() * (1 - 1e-9), (st.pos_tol_mm, caps.min_pos_tol_mm())
+    assert st.ang_tol_rad >= caps.min_ang_tol_rad() * (1 - 1e-9), (st.ang_tol_rad, caps.min_ang_tol_rad())
+    refuse_devices(cfg, robot)  # and the run's own refusal agrees: it raises nothing
 
 
 def test_an_arrival_tolerance_below_the_resolution_is_refused_for_any_back_end() -> None:
