@@ -23,8 +23,14 @@ from robcal.geometry import Pose, exp_so3, log_so3
 
 #: a movel's rotation counts as a path of this many metres per radian (mock model)
 ROTATION_LEVER_M = 0.1
-#: the spacing of a linear move's joint grid along its path (mm, or mm of ROTATION_LEVER_M)
-GRID_STEP_MM = 1.0
+#: the spacing of a linear move's joint grid along its path (mm, or mm of ROTATION_LEVER_M): an
+#: IK costs ~2 ms, and one loop iteration at time scale 100 may cover a whole 200 mm move, which
+#: must not hold the RTDE stream for longer than a few of its periods
+GRID_STEP_MM = 10.0
+#: a grid step whose IK turns a joint more than this is solved through its midpoint (halved down
+#: to GRID_MIN_STEP of the path), so the joints stay on the branch the line starts on; the split
+#: depends only on the path, never on the ticks
+GRID_TURN_RAD, GRID_MIN_STEP = math.radians(10.0), 1e-4
 
 
 @dataclass
@@ -125,7 +131,19 @@ class Move:
         k = min(n, math.floor(s * n))
         while len(self.grid_q) <= k:
             j = len(self.grid_q)
-            self.grid_q.append(kin.ik(self.tcp_at(j / n) @ flange_from_tcp, self.grid_q[-1]))
+            self.grid_q.append(self._walk((j - 1) / n, j / n, self.grid_q[-1], kin, flange_from_tcp))
         if s * n == k:
             return np.array(self.grid_q[k])
-        return kin.ik(self.tcp_at(s) @ flange_from_tcp, self.grid_q[k])
+        return self._walk(k / n, s, self.grid_q[k], kin, flange_from_tcp)
+
+    def _walk(self, a: float, b: float, q_a: NDArray[np.float64], kin: Any,
+              flange_from_tcp: Pose) -> NDArray[np.float64]:
+        """The joints at path parameter ``b`` followed from ``q_a`` at ``a``: one IK seeded from
+        ``q_a``, or, where it turns a joint more than :data:`GRID_TURN_RAD`, the first half then
+        the second (a controller tracking its line every cycle stays on one branch)."""
+        q_b = kin.ik(self.tcp_at(b) @ flange_from_tcp, q_a)
+        if np.abs(q_b - q_a).max() <= GRID_TURN_RAD or b - a <= GRID_MIN_STEP:
+            return q_b
+        mid = 0.5 * (a + b)
+        q_mid = self._walk(a, mid, q_a, kin, flange_from_tcp)
+        return self._walk(mid, b, q_mid, kin, flange_from_tcp)
