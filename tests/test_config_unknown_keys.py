@@ -34,7 +34,7 @@ PIPER = ["[robot.options]", 'interface = "virtual"', 'channel = "unused"']
 # list of keys the section takes)
 CASES = [
     ("kr16_geocom_kinematics_dryrun.toml", "procedure.kinematics", None,
-     ["count", "info_threshold", "region_max_mm", "region_min_mm", "seed", "target_base_arcsec",
+     ["count", "info_threshold", "poses", "region_max_mm", "region_min_mm", "seed", "target_base_arcsec",
       "target_base_mm", "target_gain", "tilt_deg", "turn_deg"]),
     ("kr16_modbus_dryrun.toml", "check", ["[check]"], ["alpha", "iso9283"]),
     ("kr16_modbus_dryrun.toml", "check.iso9283", ["[check.iso9283]"],

@@ -30,6 +30,7 @@ from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError
 from robcal.geometry import Pose, matrix_to_fanuc_wpr_deg
 from robcal.kinematics import nominal
+from robcal.procedure.commission import kinposes
 from robcal.procedure.commission.predict import predict
 from robcal.procedure.commission.site import (
     Screen,
@@ -40,6 +41,7 @@ from robcal.procedure.commission.site import (
 )
 from robcal.procedure.commission.survey import Ask, Declined, Survey, survey, visit
 from robcal.procedure.commission.writer import Table, raw_tables, render
+from robcal.procedure.design.generate import axis_targets
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.run.plans import full_calibration
 from robcal.procedure.run.preflight import preflight, simulate
@@ -76,6 +78,7 @@ class Settings:
     n_tcp: int = 10
     n_sample: int = 5
     n_verify: int = 10
+    n_kinematics: int = 0   # poses for the kinematic identification (0: none; commission/kinposes.py)
     seed: int = 1
     check_sight: bool = False
     name: str = "site"
@@ -166,7 +169,9 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
             screen.tally.clear()
             designed = design_targets(sv.home, screen, n_tcp=s.n_tcp, n_sample=s.n_sample,
                                       n_verify=s.n_verify, seed=s.seed, tcp_guess_mm=tcp, advice=advice)
-            text = render_config(s, sv, designed, (lo, hi, box_why), out_name)
+            kd = (_kinematics(s, sv, designed, (lo, hi, box_why), out_name, screen, advice)
+                  if s.n_kinematics else None)
+            text = render_config(s, sv, designed, (lo, hi, box_why), out_name, kd)
             cfg = parse_config(tomllib.loads(text), file=out_name, source=text)
             targets = resolve_targets(cfg.procedure)
             findings = _preflight(cfg, targets, blocked, say)
@@ -211,14 +216,17 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
                               + advice)
         predicted = predict(cfg, targets, sv.tracker_from_base(tcp), tcp, sv.joints_rad)
         journal.append({"type": "designed", "predicted": predicted,
-                        "counts": {k: len(v) for k, v in targets.items()}})
+                        "counts": {k: len(v) for k, v in targets.items()}}
+                       | ({"kinematics": kd.design.as_dict()} if kd is not None else {}))
     text = text.replace("# PREDICTED", predicted_line(predicted), 1)
     cfg = parse_config(tomllib.loads(text), file=out_name, source=text)
-    lines = [f"designed: {len(targets['tcp'])} TCP poses, {len(targets['sample'])} sample points, "
-             f"{len(targets['verify'])} verification points, axis moves of {designed.axis_distance_mm:g} mm; "
-             f"the box {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()} mm",
+    lines = [f"designed: {len(targets['tcp'])} TCP poses, {len(designed.sample)} sample points, "
+             f"{len(targets['verify'])} verification points, axis moves of {designed.axis_distance_mm:g} mm"
+             + (f", {len(kd.poses)} poses for the kinematic identification" if kd is not None else "")
+             + f"; the box {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()} mm",
              *(f"pre-flight: {f.message}" for f in findings),
-             predicted_line(predicted).removeprefix("# ")]
+             predicted_line(predicted).removeprefix("# "),
+             *([f"kinematics: {kd.summary()}"] if kd is not None else [])]
     return Commissioned(text, cfg, predicted, lines)
 
 
@@ -289,7 +297,22 @@ def _base(s: Settings, table: str) -> dict[str, Any]:
     return dict(v) if isinstance(v, dict) else {}
 
 
-def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], out_name: str) -> str:
+def _kinematics(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], out_name: str,
+                screen: Screen, advice: str) -> kinposes.Designed:
+    """The identification's poses around home (``--kinematics N``), designed with the config's own
+    ``[procedure.kinematics]`` reading (region, reach, prior and point σ from the rest of it)."""
+    table = kinposes.design_table(s.n_kinematics, _base(s, "procedure.kinematics"), s.base_why)
+    text = render_config(s, sv, d, box, out_name, table)
+    cfg = parse_config(tomllib.loads(text), file=out_name, source=text)
+    pr = cfg.procedure
+    assert pr.kinematics is not None
+    common = [t.pose for t in axis_targets(pr.home, pr.axis_distance_mm)]
+    common += [*pr.tcp_poses, *pr.sample_poses]
+    return kinposes.design(pr.kinematics, pr.home, sv.joints_rad, screen, common, s.tcp_guess_mm, advice)
+
+
+def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], out_name: str,
+                  kinematics: kinposes.Designed | Table | None = None) -> str:
     lo, hi, box_why = box
     bw = s.base_why
     conv = s.pose_convention
@@ -350,6 +373,11 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
         pr.add("verify_poses", [pose_values(p, conv) for p in d.verify],
                f"designed: spread over the box's inner {d.verify_share:g} around home, home orientation")
     tables.append(pr)
+    if isinstance(kinematics, Table):  # the design's own reading of the table (kinposes.design_table)
+        tables.append(kinematics)
+    elif kinematics is not None:
+        tables.append(kinposes.poses_table(kinematics, [pose_values(p, conv) for p in kinematics.poses],
+                                           bw, _base(s, "procedure.kinematics")))
     st = _base(s, "procedure.settle")
     tables += raw_tables("procedure.settle", st or {"dwell_s": 0.5, "timeout_s": 30.0, "n_avg": 10},
                          f"settling before each measurement ({bw if st else 'default'})")
@@ -383,6 +411,7 @@ def render_config(s: Settings, sv: Survey, d: Any, box: tuple[Any, Any, str], ou
               "reach, joint limits and speeds, the box, and the tracker's range and line of sight.",
               *(["Every target was visited once at low speed and seen by the tracker (--check-sight)."]
                 if s.check_sight else []),
+              *(kinposes.gain_comment(kinematics) if isinstance(kinematics, kinposes.Designed) else []),
               "PREDICTED"]
     return render(header, tables)
 

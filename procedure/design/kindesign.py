@@ -67,11 +67,11 @@ def _rows(nom: Kinematics, sig: np.ndarray, joints: np.ndarray, tcp: np.ndarray,
     return out
 
 
-def _joints(nom: Kinematics, poses: Sequence[Pose]) -> np.ndarray:
+def _joints(nom: Kinematics, poses: Sequence[Pose], seed: np.ndarray | None = None) -> np.ndarray:
     out = []
     for p in poses:
         try:
-            out.append(nom.ik(p, nom.home_joints_rad))
+            out.append(nom.ik(p, nom.home_joints_rad if seed is None else seed))
         except UnreachableError:
             continue
     return np.array(out).reshape(-1, nom.n_joints)
@@ -176,13 +176,38 @@ def generate_kinematics_poses(kin: KinematicsConfig, home: Pose, *,
                              candidates=candidates).poses
 
 
+def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], *, common: Sequence[Pose] = (),
+                        tcp_guess_mm: np.ndarray | None = None,
+                        home_joints_rad: np.ndarray | None = None) -> KinematicsDesign:
+    """What given identification poses (``[procedure.kinematics].poses``, in their order) are
+    predicted to give with ``common``: the same figures as :func:`design_kinematics`' (no choice)."""
+    sigma_mm = kin.point_sigma_mm
+    nom, sig = _scaled_prior(kin)
+    tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
+    q, qc = _joints(nom, poses, home_joints_rad), _joints(nom, common, home_joints_rad)
+    a = _rows(nom, sig, q, tcp, sigma_mm)
+    ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, a.shape[-1])
+    keep, redundant = _not_redundant(nom, sig, np.concatenate([ac, a.reshape(-1, a.shape[-1])]))
+    a, ac = a[..., keep], ac[:, keep]
+    h = _prior_info(a.shape[-1]) + ac.T @ ac
+    predicted = []
+    for ai in a:
+        h = h + ai.T @ ai
+        predicted.append(_predicted(np.linalg.inv(h)))
+    gain = predict_gain(nom, sig, np.concatenate([qc, q]), tcp, sigma_mm,
+                        info_threshold=kin.info_threshold, seed=kin.seed)
+    return KinematicsDesign(list(poses), predicted, sigma_mm, None, redundant, gain)
+
+
 def design_kinematics(kin: KinematicsConfig, home: Pose, *,
                       accept: Callable[[Pose], bool] | None = None,
                       common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
-                      candidates: int = 100) -> KinematicsDesign:
+                      candidates: int = 100, home_joints_rad: np.ndarray | None = None) -> KinematicsDesign:
     """Up to ``kin.count`` flange poses chosen greedily to minimise trace (H + P)⁻¹ given
     ``common``; with a target, the first ones that meet it. A target that ``kin.count`` poses do
-    not meet is refused here, before anything moves, with the σ they reach."""
+    not meet is refused here, before anything moves, with the σ they reach. ``home_joints_rad``:
+    the joints the arm stands at home (robcal init reads them; default the nominal arm's inverse
+    kinematics from its own home joints), around which candidates are drawn."""
     sigma_mm = kin.point_sigma_mm
     if kin.count == 0:
         return KinematicsDesign([], [], sigma_mm, None)
@@ -191,7 +216,8 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     rng = np.random.default_rng(kin.seed)
     lo, hi = np.asarray(kin.region_min_mm), np.asarray(kin.region_max_mm)
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
-    q_home = nom.ik(home, nom.home_joints_rad)
+    q_home = (nom.ik(home, nom.home_joints_rad) if home_joints_rad is None
+              else np.asarray(home_joints_rad, dtype=float))
     spread = np.radians(JOINT_SPREAD_DEG[:nom.n_joints])
     lim = nom.joint_limits_rad
     cos_tilt = math.cos(math.radians(kin.tilt_deg))
@@ -222,7 +248,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
         raise ConfigError(f"[procedure.kinematics]: only {len(cands)} reachable candidate poses found in "
                           f"the region, {kin.count} asked")
     q = np.array(qs)
-    qc = _joints(nom, common)
+    qc = _joints(nom, common, home_joints_rad)
     a = _rows(nom, sig, q, tcp, sigma_mm)  # (nc, 3, k)
     ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, a.shape[-1])
     keep, redundant = _not_redundant(nom, sig, np.concatenate([ac, a.reshape(-1, a.shape[-1])]))
@@ -271,4 +297,5 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant, expect)
 
 
-__all__ = ["KinematicsDesign", "design_kinematics", "generate_kinematics_poses", "predicted_trace"]
+__all__ = ["KinematicsDesign", "design_kinematics", "evaluate_kinematics", "generate_kinematics_poses",
+           "predicted_trace"]

@@ -17,7 +17,7 @@ from robcal.geometry import Pose
 from robcal.procedure.design.design import paper_design, paper_reference
 from robcal.procedure.design.generate import Target, axis_targets, generate_positions, tcp_candidates
 from robcal.procedure.design.information import a_optimal_tcp
-from robcal.procedure.design.kindesign import design_kinematics
+from robcal.procedure.design.kindesign import design_kinematics, evaluate_kinematics
 from robcal.procedure.design.tour import Tour
 from robcal.procedure.setup.config import ProcedureConfig
 
@@ -58,9 +58,13 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     else:
         tcp = a_optimal_tcp(cands, gen.count, common=axis_poses)  # type: ignore[union-attr]
     if proc.kinematics is not None and proc.kinematics.count > 0:
-        # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
-        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
-                               common=axis_poses + list(tcp) + sample)
+        # the identification's poses, measured after the sample points (procedure/design/kindesign.py):
+        # as given (designed by robcal init), else designed here
+        common = axis_poses + list(tcp) + sample
+        if proc.kinematics.poses:
+            kd = evaluate_kinematics(proc.kinematics, proc.kinematics.poses, common=common)
+        else:
+            kd = design_kinematics(proc.kinematics, proc.home, accept=accept, common=common)
         sample = sample + kd.poses
         if designs is not None:
             designs["kinematics"] = kd

@@ -240,7 +240,18 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>",
     kinematics = None
     kn = pr.sub("kinematics")
     if kn is not None:
-        count = kn.integer("count", 24, min=0)
+        # poses: the identification's poses as designed (robcal init writes them out); then
+        # nothing is designed at run time, so the design's own keys do not apply
+        kposes = _poses(kn, "poses", conv) if kn.has("poses") else ()
+        if kn.has("poses"):
+            if not kposes:
+                raise kn.error("poses", "expected at least one pose (or leave it out and give count)")
+            for key in ("count", "region_min_mm", "region_max_mm", "tilt_deg", "turn_deg", "seed",
+                        "target_base_mm", "target_base_arcsec", "target_gain"):
+                if kn.has(key):
+                    raise kn.error(key, "give either poses (designed already) or the design's keys "
+                                        "(count, region, tilt, turn, seed, targets), not both")
+        count = len(kposes) if kposes else kn.integer("count", 24, min=0)
         # default region: the safety box (every candidate is also checked against it and the reach)
         region = [_vec3(kn, "region_min_mm") if kn.has("region_min_mm") else safety.box_min_mm,
                   _vec3(kn, "region_max_mm") if kn.has("region_max_mm") else safety.box_max_mm]
@@ -257,8 +268,9 @@ def parse_config(data: dict[str, Any], *, file: str = "<config>",
             target_base_arcsec=kn.number("target_base_arcsec", None, min=0.0, min_open=True)
             if kn.has("target_base_arcsec") else None,
             target_gain=kn.number("target_gain", None, min=1.0, min_open=True)
-            if kn.has("target_gain") else None)
-        kn.known("region_min_mm", "region_max_mm", "target_base_mm", "target_base_arcsec", "target_gain")
+            if kn.has("target_gain") else None, poses=kposes)
+        kn.known("poses", "region_min_mm", "region_max_mm", "target_base_mm", "target_base_arcsec",
+                 "target_gain")
         kn.done()
     procedure = ProcedureConfig(
         pose_convention=conv,

@@ -92,6 +92,9 @@ class KinematicsConfig:
     target_gain: float | None = None
     #: the isotropic point σ (mm per axis) the design predicts with: from [solver.noise]
     point_sigma_mm: float = 0.02
+    #: the identification's poses as given (``poses``: robcal init writes the ones it designed and
+    #: checked); empty: ``count`` poses are designed at run time
+    poses: tuple[Pose, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
     robcal init --robot ur-rtde --option host=192.168.1.20 --model ur5e \
         --tracker socket://192.168.1.30:700 --dialect t2sa --tool 0,0,70 --out site.toml
     robcal init --dry-run tests/procedure_data/ur_small.toml --out site.toml --yes
+    robcal init --dry-run tests/procedure_data/modbus_small.toml --kinematics 12 --out site.toml --yes
 
 The logic is :mod:`robcal.procedure.commission`; this module parses the options, opens the
 devices (a dry-run: the mocks of CONFIG, started the way ``robcal dry-run`` starts them), asks
@@ -71,6 +72,9 @@ def register(sub: Any, mock_sub: Any) -> None:
     p.add_argument("--tcp-poses", type=int, default=10, metavar="N", help="TCP poses to design (default 10)")
     p.add_argument("--samples", type=int, default=5, metavar="N", help="sample points (default 5)")
     p.add_argument("--verify", type=int, default=10, metavar="N", help="verification points (default 10)")
+    p.add_argument("--kinematics", type=int, default=0, metavar="N",
+                   help="also design N poses for the kinematic identification ([procedure.kinematics]: "
+                        "the arm's geometric errors with the base and the TCP; default 0, none)")
     p.add_argument("--seed", type=int, default=1, help="seed of the design (default 1)")
     p.add_argument("--pose-convention", choices=POSE_CONVENTIONS,
                    help="how poses are written (default: the controller's own)")
@@ -122,8 +126,9 @@ def _settings(args: argparse.Namespace, cfg: Any) -> Any:
     for opt, n in (("--tcp-poses", args.tcp_poses), ("--samples", args.samples)):
         if n < 3:
             raise ConfigError(f"{opt} {n}: expected at least 3")
-    if args.verify < 0:
-        raise ConfigError(f"--verify {args.verify}: expected 0 or more")
+    for opt, n in (("--verify", args.verify), ("--kinematics", args.kinematics)):
+        if n < 0:
+            raise ConfigError(f"{opt} {n}: expected 0 or more")
     rng = _numbers("--range-m", args.range_m, 2)
     assert rng is not None
     if not 0 <= rng[0] < rng[1]:
@@ -171,7 +176,8 @@ def _settings(args: argparse.Namespace, cfg: Any) -> Any:
             math.degrees(safety.max_joint_speed_rad_s) if safety else 30.0),
         max_step_mm=args.max_step, low_speed_mm_s=args.low_speed,
         acceptance_deg=args.acceptance_deg, range_m=(rng[0], rng[1]),
-        n_tcp=args.tcp_poses, n_sample=args.samples, n_verify=args.verify, seed=args.seed,
+        n_tcp=args.tcp_poses, n_sample=args.samples, n_verify=args.verify, n_kinematics=args.kinematics,
+        seed=args.seed,
         check_sight=args.check_sight, name=args.name or Path(args.out).stem, asked=asked, base=base,
         base_why=f"asked: from {args.dry_run}" if cfg is not None else "default",
         mock=cfg.mock if cfg is not None else None,
