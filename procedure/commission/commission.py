@@ -226,7 +226,9 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
              + f"; the box {np.round(lo, 1).tolist()} .. {np.round(hi, 1).tolist()} mm",
              *(f"pre-flight: {f.message}" for f in findings),
              predicted_line(predicted).removeprefix("# "),
-             *([f"kinematics: {kd.summary()}"] if kd is not None else [])]
+             *([f"kinematics: {kd.summary()}"] if kd is not None else []),
+             *([kinposes.unchecked_facing(kd, sight)] if kd is not None and s.facing_flange is None
+               and not s.check_sight else [])]
     return Commissioned(text, cfg, predicted, lines)
 
 

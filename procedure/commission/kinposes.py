@@ -23,7 +23,7 @@ import numpy as np
 
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
-from robcal.procedure.commission.site import Screen
+from robcal.procedure.commission.site import Screen, SightModel
 from robcal.procedure.commission.writer import Table
 from robcal.procedure.design.kindesign import KinematicsDesign, design_kinematics
 from robcal.procedure.setup.settings import KinematicsConfig
@@ -68,13 +68,16 @@ def design(kin: KinematicsConfig, home: Pose, q_home: np.ndarray, screen: Screen
         kd = design_kinematics(kin, home, accept=screen, common=common, tcp_guess_mm=tcp_mm,
                                home_joints_rad=q_home)
     except ConfigError as exc:
-        lost = ", ".join(f"{k}: {v}" for k, v in screen.tally.most_common() if k != "visible")
+        t = screen.tally
+        lost = ", ".join(f"{k}: {v}" for k, v in t.most_common() if k != "visible")
+        blind = t["reflector turned away"] + t["out of range"] > t["visible"]
         raise ConfigError(
             f"cannot design {kin.count} poses for the kinematic identification around this home "
-            f"({str(exc).removeprefix('[procedure.kinematics]: ')}; candidates dropped: {lost or 'none'}): "
-            f"ask for fewer (--kinematics {screen.tally['visible']} at most), give a larger box (--box, "
-            "--box-size) or a longer step (--max-step: the poses stay within half of it from home), or "
-            f"improve the tracker's view ({advice})") from exc
+            f"({str(exc).removeprefix('[procedure.kinematics]: ')}"
+            + (f"; of those in it, dropped: {lost}" if lost else "") + "): "
+            f"ask for fewer (--kinematics {t['visible']} at most), or give them more room: a larger "
+            "box (--box, --box-size) or a longer step (--max-step; the poses stay within half of it "
+            "from home)" + (f"; most were out of the tracker's view: {advice}" if blind else "")) from exc
     return Designed(kd, kin)
 
 
@@ -96,6 +99,14 @@ def poses_table(d: Designed, values: list[list[float]], base_why: str, asked: di
     return t
 
 
+def unchecked_facing(d: Designed, sight: SightModel) -> str:
+    """The note for poses designed on an assumed reflector axis (no ``--facing``, no ``--check-sight``)."""
+    worst = max(sight.off_deg(p) for p in d.poses)
+    return (f"kinematics: its poses turn the reflector up to {worst:.0f}° off the beam, for a reflector "
+            "whose axis faces the tracker at home (assumed: no --facing); an axis off the beam there "
+            "adds to that: give --facing as mounted, or --check-sight to see each pose once")
+
+
 def gain_comment(d: Designed) -> list[str]:
     """The config's header lines on the identification's predicted gain."""
     g = d.design.gain
@@ -104,4 +115,4 @@ def gain_comment(d: Designed) -> list[str]:
     return [f"The identification's predicted gain over the base + TCP fit: {g.text()}."]
 
 
-__all__ = ["Designed", "design", "design_table", "gain_comment", "poses_table"]
+__all__ = ["Designed", "design", "design_table", "gain_comment", "poses_table", "unchecked_facing"]
