@@ -14,6 +14,7 @@ and refuses them mixed with the design's keys.
 from __future__ import annotations
 
 import copy
+import itertools
 import re
 from pathlib import Path
 
@@ -94,8 +95,8 @@ def test_init_designs_identification_poses_and_the_dry_run_identifies_the_arm(
     assert res["dry_run"]["truth_inside_95"] is True
 
 
-def test_init_refuses_more_identification_poses_than_the_box_holds(tmp_path: Path,
-                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_init_refuses_more_identification_poses_than_the_box_holds(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A 250 mm box holds the other targets but only a few of the identification's candidates
     (joint vectors around home's whose flange lands inside it): refused, with the count it
     could design and what gives the poses room; nothing written."""
@@ -148,7 +149,7 @@ def test_given_identification_poses_are_measured_as_they_are_and_evaluated() -> 
     assert len(kd.poses) == 4 and len(kd.predicted) == 4 and kd.gain is not None
     # each pose adds information: the predicted σ never grows along the list
     base = [p["base_mm"] for p in kd.predicted]
-    assert all(b <= a + 1e-12 for a, b in zip(base, base[1:], strict=False))
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(base))
 
 
 @pytest.mark.parametrize("key", ["count", "tilt_deg", "target_gain"])
