@@ -116,17 +116,21 @@ def test_init_refuses_more_identification_poses_than_the_box_holds(
 def test_init_says_when_the_poses_rest_on_an_assumed_reflector_axis(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """No --facing, no --check-sight: the identification's poses were designed for a reflector
-    aimed at the tracker at home; init writes them and says how far they turn it."""
+    aimed at the tracker at home; init writes them and says how far they turn it. On the way the
+    pre-flight refuses the straight move to one of them (through the wrist singularity): that
+    pose is dropped and another designed in its place."""
     cfg_in = at_home(tmp_path, MODBUS, SHIPPED_KR, KR_HOME, "cell.toml")
     out = tmp_path / "site.toml"
     r = robcal_inproc(capsys, "init", "--dry-run", str(cfg_in), "--out", str(out), "--yes", *TARGETS,
-                      "--box-size", "600", "--kinematics", "8")
+                      "--box-size", "600", "--kinematics", "12")
     assert r.returncode == 0, r.stderr
+    assert re.search(r"pre-flight: dropped sample\[\d+\] \(an identification pose\) \(.*singularity.*\); "
+                     "designing again", r.stdout), r.stdout
     m = re.search(r"kinematics: its poses turn the reflector up to (\d+)° off the beam.*\(assumed: no "
                   r"--facing\).*give --facing as mounted, or --check-sight", r.stdout)
     assert m and 0 < int(m.group(1)) <= 25, r.stdout  # within the ±30° acceptance less 5°
     kin = load_config(out).procedure.kinematics
-    assert kin is not None and len(kin.poses) == 8
+    assert kin is not None and len(kin.poses) == 12
 
 
 def test_init_refuses_a_negative_count_before_connecting(tmp_path: Path,

@@ -174,7 +174,8 @@ def commission(s: Settings, tracker: Tracker, robot: Robot, ask: Ask, *, journal
             text = render_config(s, sv, designed, (lo, hi, box_why), out_name, kd)
             cfg = parse_config(tomllib.loads(text), file=out_name, source=text)
             targets = resolve_targets(cfg.procedure)
-            findings = _preflight(cfg, targets, blocked, say)
+            kin_keys = {pose_key(p) for p in kd.poses} if kd is not None else set()
+            findings = _preflight(cfg, targets, blocked, say, kin_keys)
             if findings is None:
                 continue  # a target whose move the pre-flight refused was dropped: design again
             for t in targets["axis"]:
@@ -236,7 +237,7 @@ _MOVE = re.compile(r"move (?P<a>[^ ]+(?: [^→]*?)?) → (?P<b>[^:]+):")
 
 
 def _preflight(cfg: RunConfig, targets: dict[str, list[Any]], blocked: set[tuple[float, ...]],
-               say: Callable[[str], None]) -> list[Any] | None:
+               say: Callable[[str], None], kin_keys: set[tuple[float, ...]]) -> list[Any] | None:
     """The run's pre-flight on the designed plan. A move it refuses whose end (or else start) is
     a designed target drops that target (None: design again); any other refusal is final."""
     try:
@@ -246,8 +247,11 @@ def _preflight(cfg: RunConfig, targets: dict[str, list[Any]], blocked: set[tuple
         by_label = {t.label: t for ph in ("tcp", "sample", "verify") for t in targets[ph]}
         for label in (m.group("b"), m.group("a")) if m else ():
             if label.strip() in by_label:
-                blocked.add(pose_key(by_label[label.strip()].pose))
-                say(f"pre-flight: dropped {label.strip()} ({str(exc).split(': ', 1)[-1]}); designing again")
+                key = pose_key(by_label[label.strip()].pose)
+                blocked.add(key)
+                what = " (an identification pose)" if key in kin_keys else ""
+                say(f"pre-flight: dropped {label.strip()}{what} ({str(exc).split(': ', 1)[-1]}); "
+                    "designing again")
                 return None
         raise type(exc)(f"the designed procedure fails its pre-flight: {exc}") from exc
 
