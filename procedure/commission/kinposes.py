@@ -16,6 +16,7 @@ where it has them, else robcal's defaults; its region is the safety box and its 
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,7 +96,8 @@ def poses_table(d: Designed, values: list[list[float]], base_why: str, asked: di
     t.add("poses", values,
           f"designed: around home's joints, flange axis within {k.tilt_deg:g}° and orientation within "
           f"{k.turn_deg:g}° of home's, within {k.radius_mm:g} mm of home (half of max_step_mm), in the "
-          f"box, seen by the tracker (seed {k.seed})")
+          f"box, seen by the tracker (seed {k.seed})"
+          + "".join(f"; {key} {base_why}" for key in ("tilt_deg", "turn_deg", "seed") if key in asked))
     return t
 
 
@@ -112,7 +114,7 @@ def gain_comment(d: Designed) -> list[str]:
     g = d.design.gain
     if g is None:
         return []
-    return [f"The identification's predicted gain over the base + TCP fit: {g.text()}."]
+    return textwrap.wrap(f"The identification's predicted gain over the base + TCP fit: {g.text()}.", 100)
 
 
 __all__ = ["Designed", "design", "design_table", "gain_comment", "poses_table", "unchecked_facing"]
