@@ -23,6 +23,22 @@ procedure's own files only, the drivers', solver's and geometry's left out. A st
 the code (every branch once, values derived from the config followed too) gives other figures.
 Nothing is asserted: the figures are for comparing a tree before and after a change (run this
 file from each tree: it copies the tree it stands in).
+
+How an entry is counted, precisely, and why. An *entry* is a stop, so a file is entered again
+whenever the config reaches it after having reached another file, whatever the call depth: a
+function of A that hands the config to B and then to a helper of its own enters A twice, though
+the run never left A's function; a loop that hands the config to B at every turn, between calls
+in A, enters both A and B once per turn. The count is of crossings of the config between
+files, the order in which the code hands it on, not of call chains: a file entered many times
+is one the config zig-zags through (A → B → A) or one every stage re-derives something from (the
+same section read again in each). A loop's repetitions are counted too, on purpose: they are
+what the run does (a generator per target in ``run/plans.py``, between the steps it yields; the
+drivers' envelope check once per move), and they are told apart from a zig-zag by the stop's
+functions (``--stops``): one function entered again and again from one caller is a loop, a
+callback or a helper called after a call out of the file is a zig-zag. The solver is not seen
+here at all: it is handed the noise model and the measurements, values made from the config, not
+the config or a section; a static reading that follows values made from the config does enter
+it (docs/architecture.md, "How the config travels", says with which figures and why).
 """
 
 from __future__ import annotations

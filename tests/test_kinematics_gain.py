@@ -22,6 +22,7 @@ from scipy import stats
 from test_kinematics_coverage import _measure
 
 from robcal.errors import ConfigError
+from robcal.kinematics import nominal
 from robcal.procedure.design.generate import axis_targets
 from robcal.procedure.design.kindesign import design_kinematics
 from robcal.procedure.design.reach import reach_filter
@@ -85,7 +86,7 @@ def _design(**kw):
     proc = cfg.procedure
     axes = axis_targets(proc.home, proc.axis_distance_mm)
     common = [t.pose for t in axes] + list(proc.tcp_poses) + list(proc.sample_poses)
-    return kin, design_kinematics(kin, proc.home, accept=reach_filter(cfg), common=common)
+    return kin, design_kinematics(kin, proc.home, nominal(kin.model), accept=reach_filter(cfg), common=common)
 
 
 def test_a_target_stated_as_a_gain_stops_the_design_where_the_expected_gain_reaches_it() -> None:

@@ -51,10 +51,14 @@ WRIST_CLEARANCE_RAD = math.radians(20.0)
 
 def _scaled_prior(kin: KinematicsConfig) -> tuple[Kinematics, np.ndarray]:
     nom = nominal(kin.model)
+    return nom, _prior_sigmas(nom, kin)
+
+
+def _prior_sigmas(nom: Kinematics, kin: KinematicsConfig) -> np.ndarray:
+    """1σ of every error entry of ``nom`` from ``[procedure.kinematics].prior``."""
     off, link, tilt = kin.prior
-    sig = prior_sigmas(nom, joint_offset_rad=math.radians(off), link_mm=link,
-                       axis_tilt_rad=math.radians(tilt))
-    return nom, sig
+    return prior_sigmas(nom, joint_offset_rad=math.radians(off), link_mm=link,
+                        axis_tilt_rad=math.radians(tilt))
 
 
 def _rows(nom: Kinematics, sig: np.ndarray, joints: np.ndarray, tcp: np.ndarray,
@@ -171,23 +175,25 @@ def generate_kinematics_poses(kin: KinematicsConfig, home: Pose, *,
                               accept: Callable[[Pose], bool] | None = None,
                               common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                               candidates: int = 100) -> list[Pose]:
-    """The poses of :func:`design_kinematics` (what the plan measures)."""
-    return design_kinematics(kin, home, accept=accept, common=common, tcp_guess_mm=tcp_guess_mm,
-                             candidates=candidates).poses
+    """The poses of :func:`design_kinematics` (what the plan measures) for the nominal arm of
+    ``kin.model``."""
+    return design_kinematics(kin, home, nominal(kin.model), accept=accept, common=common,
+                             tcp_guess_mm=tcp_guess_mm, candidates=candidates).poses
 
 
-def design_kinematics(kin: KinematicsConfig, home: Pose, *,
+def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
                       accept: Callable[[Pose], bool] | None = None,
                       common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                       candidates: int = 100) -> KinematicsDesign:
     """Up to ``kin.count`` flange poses chosen greedily to minimise trace (H + P)⁻¹ given
     ``common``; with a target, the first ones that meet it. A target that ``kin.count`` poses do
-    not meet is refused here, before anything moves, with the σ they reach."""
+    not meet is refused here, before anything moves, with the σ they reach. ``arm``: the nominal
+    arm of ``kin.model`` (the one the run's reach filter screens with, handed down)."""
     sigma_mm = kin.point_sigma_mm
     if kin.count == 0:
         return KinematicsDesign([], [], sigma_mm, None)
     assert kin.region_min_mm is not None and kin.region_max_mm is not None
-    nom, sig = _scaled_prior(kin)
+    nom, sig = arm, _prior_sigmas(arm, kin)
     rng = np.random.default_rng(kin.seed)
     lo, hi = np.asarray(kin.region_min_mm), np.asarray(kin.region_max_mm)
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from robcal.geometry import Pose
+from robcal.kinematics import Kinematics, nominal
 from robcal.procedure.design.design import paper_design, paper_reference
 from robcal.procedure.design.generate import Target, axis_targets, generate_positions, tcp_candidates
 from robcal.procedure.design.information import a_optimal_tcp
@@ -24,12 +25,14 @@ from robcal.procedure.setup.config import ProcedureConfig
 
 def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
                     designs: dict[str, Any] | None = None,
-                    tour: Tour | None = None) -> dict[str, list[Target]]:
+                    tour: Tour | None = None, arm: Kinematics | None = None) -> dict[str, list[Target]]:
     """All targets of the procedure by phase, generated ones included (deterministic).
     ``designs`` receives the identification's pose design (``"kinematics"``) when there is one.
     ``tour`` (:mod:`robcal.procedure.design.tour`) orders the TCP poses and the sample points from
     home and the verification points from the last sample point back to home; each keeps its
-    index."""
+    index. ``arm``: the nominal arm of ``[robot].model`` the identification's poses are designed
+    for (the session's :attr:`~robcal.procedure.design.reach.ArmReach.arm`); made here from the
+    model's name where not handed."""
     # generation first (pure functions of [procedure] and its seeds), then the designs that
     # choose among the generated candidates
     axes = axis_targets(proc.home, proc.axis_distance_mm)
@@ -59,7 +62,8 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
         tcp = a_optimal_tcp(cands, gen.count, common=axis_poses)  # type: ignore[union-attr]
     if proc.kinematics is not None and proc.kinematics.count > 0:
         # the identification's poses, measured after the sample points (procedure/design/kindesign.py)
-        kd = design_kinematics(proc.kinematics, proc.home, accept=accept,
+        kd = design_kinematics(proc.kinematics, proc.home,
+                               nominal(proc.kinematics.model) if arm is None else arm, accept=accept,
                                common=axis_poses + list(tcp) + sample)
         sample = sample + kd.poses
         if designs is not None:

@@ -21,7 +21,7 @@ from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.design.generate import iso9283_poses
-from robcal.procedure.design.reach import path_limiter, reach_filter
+from robcal.procedure.design.reach import arm_reach, path_limiter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.design.tour import tour_of
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
@@ -176,11 +176,13 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
 
     designs: dict[str, Any] = {}
     joint_paths = takes_joint_paths(cfg, probe)
-    # the arm's reach, derived once: the targets' filter, and the joint-speed limiter whose
-    # nominal arm the tour, the pre-flight and the robot (path_limit) use
-    accept, limiter = reach_filter(cfg), path_limiter(cfg)
-    tour = tour_of(None if limiter is None else limiter.kin, cfg.safety, joint_paths)
-    targets = resolve_targets(cfg.procedure, accept=accept, designs=designs, tour=tour)
+    # the arm's reach, derived once: the nominal arm the tour and the identification's design
+    # use, the targets' filter, and the joint-speed limiter (on that arm) the pre-flight and the
+    # robot (path_limit) use
+    reach = arm_reach(cfg)
+    limiter = reach.limiter
+    tour = tour_of(reach.arm, cfg.safety, joint_paths)
+    targets = resolve_targets(cfg.procedure, accept=reach.accept, designs=designs, tour=tour, arm=reach.arm)
     iso_poses = iso9283_poses(cfg) if check else []  # the check's ISO 9283 cube, designed here too
     if check:
         targets = check_targets(targets)
