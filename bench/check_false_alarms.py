@@ -103,7 +103,7 @@ def calibrate_in_process(config: Path, out: Path, seed_noise: int) -> Path:
     write_measurements_csv(outcome.points, out / "measurements.csv")
     cal = solve_points(cfg, outcome.points, outcome.devices)
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
-                       getattr(outcome, "targets", None), getattr(outcome, "designs", None))
+                       outcome.targets, outcome.designs, reach=outcome.reach)
     write_json(res, out / "result.json")
     return out / "result.json"
 

@@ -31,7 +31,7 @@ def budget(q: np.ndarray):
     nom = nominal("kr16_2")
     offset = np.array([3000.0, 0.0, 0.0])  # tracker_from_base: a pure shift
     pts = np.array([nom.fk(qi).apply(TCP) + offset for qi in q]).reshape(-1, 3)
-    return kinematic_budget("kr16_2", q, tracker_from_base(), TCP, pts, None, PRIOR)
+    return kinematic_budget(nominal("kr16_2"), q, tracker_from_base(), TCP, pts, None, PRIOR)
 
 
 def test_one_configuration_for_every_point_is_refused_naming_what_is_open() -> None:

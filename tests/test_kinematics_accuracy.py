@@ -21,6 +21,7 @@ import pytest
 from incell import measure_in_cell
 from scipy import stats
 
+from robcal.kinematics import nominal
 from robcal.procedure.outputs.kinematics import kinematics_section, truth_comparison
 from robcal.procedure.outputs.result import noise_model, solve_points
 from robcal.procedure.setup.config import load_config, parse_config
@@ -37,7 +38,7 @@ def _measure(seed: int | None = None, **kinematics):
     cfg = parse_config(raw, file=str(SHIPPED))
     points, truth = measure_in_cell(cfg)
     cal = solve_points(cfg, [p for p in points if p.phase != "verify"])
-    section = kinematics_section(cfg, points, cal, noise_model(cfg))
+    section = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
     base_tcp = _drawn(cal, truth)
     return cfg, points, cal, section, truth_comparison(section, truth, cal, base_tcp), truth
 

@@ -37,6 +37,7 @@ import pytest
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
+from robcal.kinematics import nominal
 from robcal.mocks.serve import build_cell
 from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.design.targets import resolve_targets
@@ -130,7 +131,7 @@ def _cells(world: int) -> list[dict[str, Any]]:
     for s in range(n):
         points, truth = _measure(cfg, targets, SEED0 + 1000 * world + s)
         cal = solve_points(cfg, points)
-        sec = kinematics_section(cfg, points, cal, noise_model(cfg))
+        sec = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
         red = [nm for nm, why in sec["fixed"].items() if why == "redundant"]
         tr = reexpress(truth.robot_nominal, truth.robot_true, truth.tracker_from_base, truth.tcp_mm, red,
                        samples=100)

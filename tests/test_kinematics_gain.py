@@ -57,7 +57,7 @@ def test_predicted_gain_agrees_with_the_measured_one_on_held_out_cells() -> None
     for seed in SEEDS:
         points, truth = _measure(cfg, targets, seed)
         cal = solve_points(cfg, points)
-        sec = kinematics_section(cfg, points, cal, noise_model(cfg))
+        sec = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
         cmp = truth_comparison(sec, truth, cal, base_tcp_truth(cal, truth.tracker_from_base, truth.tcp_mm))
         for key in measured:
             measured[key].append(cmp["base_improvement"][key])

@@ -13,6 +13,7 @@ import pytest
 from incell import measure_in_cell
 
 from robcal.errors import ConfigError
+from robcal.kinematics import nominal
 from robcal.procedure.design.reach import reach_filter
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.outputs.kinematics import kinematics_section
@@ -39,7 +40,7 @@ def run():
 
 def test_result_section_names_fixed_parameters_and_gives_offsets(run) -> None:
     cfg, points, cal, _truth = run
-    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    k = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
     assert len(k["joint_zero_offsets_deg"]) == 6
     assert k["fixed"]["j1.offset_rad"] == "redundant"
     assert k["fixed"]["tool.x_mm"] == "redundant"
@@ -59,7 +60,7 @@ def test_result_section_names_fixed_parameters_and_gives_offsets(run) -> None:
 
 def test_verification_on_fresh_points_improves_with_the_identified_kinematics(run) -> None:
     cfg, points, cal, _truth = run
-    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    k = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
     v = k["verification"]
     assert v["points"] == sum(p.phase == "verify" for p in points) > 0
     # the verification points are not in the fit: the identified model predicts them better
@@ -88,7 +89,7 @@ def test_report_shows_the_identification_and_both_verifications(run, tmp_path) -
     from robcal.procedure.outputs.report import write_report
 
     cfg, points, cal, _truth = run
-    k = kinematics_section(cfg, points, cal, noise_model(cfg))
+    k = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
     res = cal.as_dict() | {"name": "kin", "kinematics": k}
     html = write_report(res, tmp_path).read_text(encoding="utf-8")
     assert "Kinematic identification" in html and "j1.offset_rad (redundant)" in html

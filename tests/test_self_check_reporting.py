@@ -11,8 +11,9 @@ import pytest
 from scipy import stats
 from test_uncertainty_coverage import _config, _simulate
 
+from robcal.procedure.design.reach import kinematics_of
 from robcal.procedure.outputs.report import _self_check_html
-from robcal.procedure.outputs.result import headline_covariance, solve_points
+from robcal.procedure.outputs.result import headline_covariance, noise_model, solve_points
 from robcal.procedure.outputs.summary import summary_lines
 
 
@@ -20,7 +21,9 @@ def _headline(robot: dict[str, float], seed: int) -> dict:
     cfg = _config(robot, {})
     points, _ = _simulate(cfg, seed)
     cal = solve_points(cfg, points)
-    return copy.deepcopy(headline_covariance(cfg, points, cal)) | {"tcp_mm": cal.tcp_mm.tolist()}
+    head = headline_covariance(cfg, points, cal, arm=kinematics_of(cfg.robot.model),
+                               noise=noise_model(cfg))
+    return copy.deepcopy(head) | {"tcp_mm": cal.tcp_mm.tolist()}
 
 
 def test_an_arm_worse_than_the_prior_is_reported_with_its_numbers() -> None:

@@ -29,8 +29,9 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from robcal.mocks.serve import build_cell
+from robcal.procedure.design.reach import kinematics_of
 from robcal.procedure.design.targets import resolve_targets
-from robcal.procedure.outputs.result import headline_covariance, solve_points
+from robcal.procedure.outputs.result import headline_covariance, noise_model, solve_points
 from robcal.procedure.setup.config import RunConfig, load_config, parse_config
 from robcal.procedure.setup.steps import MeasuredPoint, pose_to_json
 
@@ -102,7 +103,8 @@ def _cells(robot: dict[str, float], tracker: dict[str, float], n: int, seed0: in
     for s in range(n):
         points, truth = _simulate(cfg, seed0 + s)
         cal = solve_points(cfg, points)
-        h = headline_covariance(cfg, points, cal)
+        h = headline_covariance(cfg, points, cal, arm=kinematics_of(cfg.robot.model),
+                               noise=noise_model(cfg))
         d2 = _d2(cal, truth, np.array(h["covariance"]))
         nu = h["uncertainty_self_check"]["dof_eff"]
         pit = stats.chi2.cdf(d2, 9) if nu is None else stats.f.cdf(d2 / 9.0, 9, nu)

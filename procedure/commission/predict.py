@@ -44,7 +44,7 @@ def predict(cfg: RunConfig, targets: dict[str, list[Any]], tracker_from_base: Po
     prior = cfg.solver.robot_errors
     kp = (KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm, prior.axis_tilt_sigma_deg)
           if prior is not None else KinematicPrior(0.0, 0.0, 0.0))
-    budget = kinematic_budget(cfg.robot.model, qs, tracker_from_base.matrix, tcp_mm, pts,
+    budget = kinematic_budget(kin, qs, tracker_from_base.matrix, tcp_mm, pts,
                               noise_model(cfg), kp)
     h = np.einsum("nak,nal->kl", budget.jacobian, budget.weights @ budget.jacobian)
     cov = np.linalg.inv(h) + budget.covariance

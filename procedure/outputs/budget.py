@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from robcal.errors import ConfigError, DegenerateGeometryError
+from robcal.errors import DegenerateGeometryError
 from robcal.geometry import skew
-from robcal.kinematics import nominal
+from robcal.kinematics import Kinematics
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.steps import MeasuredPoint
 from robcal.solver import TrackerNoise
@@ -62,15 +62,13 @@ class KinematicBudget:
     covariance: np.ndarray
 
 
-def kinematic_budget(model: str, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
+def kinematic_budget(arm: Kinematics, joints_rad: np.ndarray, tracker_from_base: np.ndarray,
                      tcp_mm: np.ndarray, tracker_points_mm: np.ndarray,
                      noise: TrackerNoise | None, prior: KinematicPrior) -> KinematicBudget:
     """The kinematic prior's sensitivities and its 9×9 covariance over (δθ rad, t mm, tcp mm)
-    (linearised; O(n·m) memory: the weights are block-diagonal, one 3×3 per point)."""
-    try:
-        nom = nominal(model)
-    except ValueError as exc:
-        raise ConfigError(f"[robot].model: {exc}") from exc
+    (linearised; O(n·m) memory: the weights are block-diagonal, one 3×3 per point). ``arm``: the
+    nominal arm of ``[robot].model`` the errors perturb."""
+    nom = arm
     q = np.asarray(joints_rad, dtype=float)
     if q.ndim != 2 or q.shape[0] == 0:
         raise DegenerateGeometryError("kinematic budget ([solver.robot_errors]): no points with joints to "
@@ -452,14 +450,16 @@ def describe(prior: KinematicPrior) -> dict[str, Any]:
 # ---- the run's budget and its check (outputs.result, outputs.kinematics) ----------------------
 
 def budget_self_check(cfg: RunConfig, points: list[MeasuredPoint], cal: Any,
-                      noise: TrackerNoise | None) -> tuple[KinematicBudget, SelfCheck | None]:
+                      noise: TrackerNoise | None,
+                      arm: Kinematics) -> tuple[KinematicBudget, SelfCheck | None]:
     """The kinematic budget of the base + TCP fit and its self-check against the joint fit's
-    residuals (None for a sequential method: only the joint fit has the budget's model)."""
+    residuals (None for a sequential method: only the joint fit has the budget's model).
+    ``arm``: the nominal arm of ``[robot].model`` (the session's, handed down)."""
     prior = cfg.solver.robot_errors
     assert prior is not None and cfg.robot.model is not None
     idx = [i for i, p in enumerate(points) if p.phase != "verify"]
     budget = kinematic_budget(
-        cfg.robot.model, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
+        arm, np.array([points[i].joints_rad for i in idx]), cal.tracker_from_base,
         cal.tcp_mm, np.array([points[i].tracker_mm for i in idx]), noise,
         KinematicPrior(prior.joint_offset_sigma_deg, prior.link_error_sigma_mm,
                        prior.axis_tilt_sigma_deg))

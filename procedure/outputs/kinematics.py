@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robcal.errors import ConfigError
-from robcal.kinematics import nominal
+from robcal.kinematics import Kinematics
 from robcal.procedure.outputs.budget import (
     ScaleTest,
     SelfCheck,
@@ -42,12 +42,13 @@ from robcal.solver.identify import Identification, identify, parameter_kinds, pr
 
 
 def identify_run(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
-                 noise: Any) -> Identification:
-    """The identification on the run's fit points (every phase but ``verify``)."""
+                 noise: Any, arm: Kinematics) -> Identification:
+    """The identification on the run's fit points (every phase but ``verify``), of ``arm``, the
+    nominal arm of ``[robot].model``."""
     kin, prior = cfg.procedure.kinematics, cfg.solver.robot_errors
     if kin is None or prior is None or cfg.robot.model is None:
         raise ConfigError(f"{cfg.path}: [procedure.kinematics] needs [solver.robot_errors] and [robot].model")
-    nom = nominal(cfg.robot.model)
+    nom = arm
     sig = prior_sigmas(nom, joint_offset_rad=math.radians(prior.joint_offset_sigma_deg),
                        link_mm=prior.link_error_sigma_mm,
                        axis_tilt_rad=math.radians(prior.axis_tilt_sigma_deg))
@@ -168,15 +169,17 @@ def checked(ident: Identification, check: SelfCheck | None) -> tuple[Identificat
 
 
 def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
-                       noise: Any, *, design: Any = None, check: SelfCheck | None = None) -> dict[str, Any]:
+                       noise: Any, arm: Kinematics, *, design: Any = None,
+                       check: SelfCheck | None = None) -> dict[str, Any]:
     """result.json's ``kinematics``: the identification, the model, the verification both ways,
     and the pose design (``design``, the run's :class:`~robcal.procedure.design.kindesign.KinematicsDesign`,
     handed in by whoever resolved the targets; no ``design`` key without it). ``check``: the base +
     TCP fit's self-check (computed here when not given), applied to both frames' covariances
-    (:func:`checked`)."""
-    ident = identify_run(cfg, points, cal, noise)
+    (:func:`checked`). ``arm``: the nominal arm of ``[robot].model`` (the session's, handed
+    down)."""
+    ident = identify_run(cfg, points, cal, noise, arm)
     if check is None and cal.joint is not None and cfg.solver.robot_errors is not None:
-        check = budget_self_check(cfg, points, cal, noise)[1]
+        check = budget_self_check(cfg, points, cal, noise, arm)[1]
     stated = ident
     ident, sc = checked(ident, check)
     regions = sc.pop("_regions")

@@ -11,7 +11,8 @@ import numpy as np
 
 from robcal import __version__
 from robcal.geometry import Pose
-from robcal.procedure.design.reach import reach_filter
+from robcal.kinematics import Kinematics
+from robcal.procedure.design.reach import ArmReach
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.outputs.budget import budget_self_check, describe
 from robcal.procedure.outputs.compare import truth_comparison
@@ -98,12 +99,13 @@ def controller_frames(cal: Calibration) -> dict[str, str]:
     }
 
 
-def run_designs(cfg: RunConfig, targets: dict[str, Any] | None,
-                designs: dict[str, Any] | None) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+def run_designs(cfg: RunConfig, targets: dict[str, Any] | None, designs: dict[str, Any] | None,
+                reach: ArmReach) -> tuple[dict[str, Any] | None, dict[str, Any]]:
     """The run's targets and pose designs as the result's sections need them: as handed (the
     session's), or, where not handed them (e.g. robcal report from a journal), resolved again
-    from the config once (deterministic): the targets when the procedure generates poses, the
-    TCP design when ``[procedure.tcp_generate]`` asks for the paper's criterion."""
+    from the config once (deterministic) with the run's ``reach``: the targets when the
+    procedure generates poses, the TCP design when ``[procedure.tcp_generate]`` asks for the
+    paper's criterion."""
     proc = cfg.procedure
     gen, kin = proc.tcp_generate, proc.kinematics
     want_targets = targets is None and (gen is not None or (kin is not None and kin.count > 0))
@@ -111,7 +113,7 @@ def run_designs(cfg: RunConfig, targets: dict[str, Any] | None,
     if not (want_targets or want_tcp):
         return targets, dict(designs or {})
     again: dict[str, Any] = {}
-    resolved = resolve_targets(proc, accept=reach_filter(cfg), designs=again)
+    resolved = resolve_targets(proc, accept=reach.accept, designs=again, arm=reach.arm)
     if want_targets:
         return resolved, again
     return targets, {**(designs or {}), "tcp": again["tcp"]}
@@ -121,8 +123,11 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  devices: dict[str, Any], out_dir: Path,
                  findings: list[Any] | None = None,
                  targets: dict[str, Any] | None = None,
-                 designs: dict[str, Any] | None = None) -> dict[str, Any]:
-    targets, designs = run_designs(cfg, targets, designs)  # what the design sections read
+                 designs: dict[str, Any] | None = None, *, reach: ArmReach) -> dict[str, Any]:
+    """result.json of a solved run. ``reach``: the run's arm, filter and limiter (the session's
+    :attr:`~robcal.procedure.run.session.RunOutcome.reach`), which the design and kinematics
+    sections use instead of deriving them again."""
+    targets, designs = run_designs(cfg, targets, designs, reach)  # what the design sections read
     res = cal.as_dict()
     res.update({
         "name": cfg.name,
@@ -148,12 +153,14 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
     kept: dict[str, Any] = {}
-    res.update(headline_covariance(cfg, points, cal, reading_sigma_mm=reading, keep=kept))
+    noise = noise_model(cfg, reading)  # the fit's, with the reading at the fitted TCP's lever
+    res.update(headline_covariance(cfg, points, cal, arm=reach.arm, noise=noise, keep=kept))
     kin = cfg.procedure.kinematics
     if kin is not None:
         from robcal.procedure.outputs.kinematics import kinematics_section
 
-        res["kinematics"] = kinematics_section(cfg, points, cal, noise_model(cfg, reading),
+        assert reach.arm is not None  # [procedure.kinematics] needs [robot].model (setup.config)
+        res["kinematics"] = kinematics_section(cfg, points, cal, noise, reach.arm,
                                                design=(designs or {}).get("kinematics"),
                                                check=kept.get("self_check"))
     if cfg.procedure.tcp_generate is not None and cfg.procedure.tcp_generate.criterion == "paper":
@@ -165,7 +172,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
     elif cfg.procedure.tcp_generate is not None:
         from robcal.procedure.design.design import compare_with_paper
 
-        accept = reach_filter(cfg)
+        accept = reach.accept
         sample = targets["sample"]  # type: ignore[index]
         # the number of poses needed does not depend on σ (isotropic design), only the σ quoted
         cmp = compare_with_paper(cfg.procedure, cfg.procedure.tcp_generate, sample,
@@ -183,7 +190,7 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
 
 
 def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
-                        cal: Calibration, *, reading_sigma_mm: float = 0.0,
+                        cal: Calibration, *, arm: Kinematics | None, noise: TrackerNoise | None,
                         keep: dict[str, Any] | None = None) -> dict[str, Any]:
     """The covariance a user should rely on, with its components and the reason.
 
@@ -194,7 +201,9 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     - Else: the fit's covariance as it is.
 
     ``keep`` receives the self-check (``"self_check"``: a :class:`SelfCheck`, None when there is
-    none), which the kinematic identification scales its covariances with.
+    none), which the kinematic identification scales its covariances with. ``arm``: the nominal
+    arm of ``[robot].model`` (None without one), the budget's; ``noise``: the fit's noise model
+    (:func:`noise_model`), which the budget weights its points with.
     """
     cov_fit = np.asarray(cal.covariance, dtype=float)
     fit = cal.joint if cal.joint is not None else cal.sequential.fit
@@ -204,9 +213,8 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     prior = cfg.solver.robot_errors
     region = chi2_ppf(0.95, 9)
     k = 2.0
-    if prior is not None and cfg.robot.model is not None:
-        noise = noise_model(cfg, reading_sigma_mm)
-        budget, check = budget_self_check(cfg, points, cal, noise)
+    if prior is not None and arm is not None:
+        budget, check = budget_self_check(cfg, points, cal, noise, arm)
         cov_kin = budget.covariance
         out["covariance_robot_kinematics"] = cov_kin.tolist()
         out["uncertainty_robot_kinematics"] = uncertainty_from_covariance(cov_kin).as_dict()
@@ -265,7 +273,7 @@ def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = N
     write_measurements_csv(outcome.points, out / "measurements.csv")
     cal = solve_points(cfg, outcome.points, outcome.devices)
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
-                       getattr(outcome, "targets", None), getattr(outcome, "designs", None))
+                       outcome.targets, outcome.designs, reach=outcome.reach)
     if cfg.cell is not None:
         res["cell_frame"] = cell_section(cfg, out, cal, res)
         if res["cell_frame"].get("cell_from_base") is not None:

@@ -31,13 +31,13 @@ import numpy as np
 from robcal.errors import ConfigError
 from robcal.geometry import Pose
 from robcal.procedure.design.generate import Target, generate_positions
-from robcal.procedure.design.reach import reach_filter
+from robcal.procedure.design.reach import ArmReach
 from robcal.procedure.outputs.compensate import compensate_poses, load_model
 from robcal.procedure.outputs.formats import write_json
 from robcal.procedure.outputs.report import write_report
 from robcal.procedure.outputs.result import noise_model, tracker_noise
 from robcal.procedure.run.plans import Plan, measure_at
-from robcal.procedure.run.preflight import preflight
+from robcal.procedure.run.preflight import preflight_with
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.steps import MeasuredPoint, Move, Note
 
@@ -55,7 +55,9 @@ class LoopTargets:
     expected_compensated: np.ndarray
 
 
-def loop_targets(cfg: RunConfig, run_dir: Path, count: int) -> LoopTargets:
+def loop_targets(cfg: RunConfig, run_dir: Path, count: int, accept: Callable[[Pose], bool]) -> LoopTargets:
+    """The fresh targets, generated in ``[procedure.verify_generate]``'s region and screened with
+    ``accept`` (the run's reach filter), as they are and compensated."""
     gen = cfg.procedure.verify_generate
     if gen is None:
         raise ConfigError(f"{cfg.path}: the closed-loop check needs [procedure.verify_generate] (its region)")
@@ -66,7 +68,7 @@ def loop_targets(cfg: RunConfig, run_dir: Path, count: int) -> LoopTargets:
     tcp_id = np.asarray(kin["tcp_mm"], dtype=float)
     model = load_model(run_dir)
     fresh = dataclasses.replace(gen, count=count, seed=gen.seed + SEED_OFFSET)
-    base = generate_positions(fresh, cfg.procedure.home.rotation, phase="verify", accept=reach_filter(cfg))
+    base = generate_positions(fresh, cfg.procedure.home.rotation, phase="verify", accept=accept)
     world = [t_fit @ p for p in base]
     in_id = [model.tracker_from_base.inverse() @ w for w in world]
     comp = compensate_poses(model, in_id, [f"fresh[{i}]" for i in range(len(in_id))])
@@ -109,13 +111,16 @@ def noise_floor(cfg: RunConfig, points_mm: np.ndarray, reading_sigma_mm: float) 
 Session = Callable[[Callable[[], Plan], Path], list[MeasuredPoint]]
 
 
-def closed_loop(cfg: RunConfig, run_dir: str | Path, session: Session, *, count: int = 20) -> dict[str, Any]:
+def closed_loop(cfg: RunConfig, run_dir: str | Path, session: Session, reach: ArmReach, *,
+                count: int = 20) -> dict[str, Any]:
     """Command ``count`` fresh targets as they are and compensated, measure, and add result.json
     ``closed_loop``. ``session(plan_of, journal_dir)`` runs a plan on the live devices
-    (:func:`robcal.procedure.run.session.run_plan`); the plan passes the pre-flight here first."""
+    (:func:`robcal.procedure.run.session.run_plan`); the plan passes the pre-flight here first.
+    ``reach``: the run's (:attr:`robcal.procedure.run.session.RunOutcome.reach`): its filter
+    screens the fresh targets, its limiter checks the plan."""
     run = Path(run_dir)
-    lt = loop_targets(cfg, run, count)
-    preflight(cfg, loop_plan(cfg, lt), tcp=False)  # raises before anything moves
+    lt = loop_targets(cfg, run, count, reach.accept)
+    preflight_with(cfg, loop_plan(cfg, lt), reach.limiter, tcp=False)  # raises before anything moves
     points = session(lambda: loop_plan(cfg, lt), run / "closed_loop")
     by = {ph: sorted((p for p in points if p.phase == ph and p.repeat == 0), key=lambda p: p.index)
           for ph in PHASES}

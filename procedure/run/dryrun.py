@@ -24,12 +24,15 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robcal.errors import ConfigError, RobcalError
 from robcal.procedure.setup.config import RunConfig
 from robcal.procedure.setup.records import StepRecord
 from robcal.procedure.setup.steps import Move
+
+if TYPE_CHECKING:
+    from robcal.procedure.design.reach import ArmReach
 
 MOCK_READY_TIMEOUT_S = 60.0
 
@@ -340,7 +343,7 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
 
     report = finish_run(cfg, outcome, extra=dry_run_comparison(truth, wall_time_s=elapsed))
     if cfg.procedure.kinematics is not None and cfg.procedure.verify_generate is not None:
-        run_closed_loop(cfg, out_dir, quiet=quiet)
+        run_closed_loop(cfg, out_dir, outcome.reach, quiet=quiet)
     res = json.loads((Path(out_dir) / "result.json").read_text())
     holder = res["dry_run"]
     design = res.get("design")
@@ -380,9 +383,11 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     return report, lines
 
 
-def run_closed_loop(cfg: RunConfig, out_dir: str | Path, *, quiet: bool = False) -> dict[str, Any]:
+def run_closed_loop(cfg: RunConfig, out_dir: str | Path, reach: ArmReach, *,
+                    quiet: bool = False) -> dict[str, Any]:
     """The identified model put to use on the simulated cell (:mod:`robcal.procedure.run.closedloop`):
-    fresh mocks of the same cell (a KUKA RSI controller runs one RSI session), the arm at home."""
+    fresh mocks of the same cell (a KUKA RSI controller runs one RSI session), the arm at home.
+    ``reach``: the run's arm reach (:attr:`robcal.procedure.run.session.RunOutcome.reach`)."""
     from robcal.procedure.run.closedloop import closed_loop
     from robcal.procedure.run.session import run_plan
 
@@ -390,6 +395,6 @@ def run_closed_loop(cfg: RunConfig, out_dir: str | Path, *, quiet: bool = False)
     try:
         with mocked(cfg, out_dir) as live:
             return closed_loop(cfg, out_dir, lambda plan_of, where: run_plan(
-                cfg, plan_of, where, devices_config=live, quiet=quiet))
+                cfg, plan_of, where, reach.limiter, devices_config=live, quiet=quiet), reach)
     except RobcalError as exc:
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__

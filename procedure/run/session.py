@@ -16,12 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from robcal.drivers.path_limits import PathLimiter
 from robcal.drivers.registry import open_robot, open_tracker
 from robcal.drivers.robot import Robot, check_tolerance
 from robcal.drivers.tracker import Tracker
 from robcal.errors import ConfigError, SafetyError
 from robcal.procedure.design.generate import iso9283_poses
-from robcal.procedure.design.reach import arm_reach, path_limiter
+from robcal.procedure.design.reach import ArmReach, arm_reach
 from robcal.procedure.design.targets import resolve_targets
 from robcal.procedure.design.tour import tour_of
 from robcal.procedure.run.plans import Plan, check_plan, check_targets, full_calibration
@@ -43,6 +44,9 @@ class RunOutcome:
     points: list[MeasuredPoint]
     devices: dict[str, Any]
     findings: list[Any]
+    #: the arm's reach the run was designed and checked with (design.reach.arm_reach): the nominal
+    #: arm, the filter of generated poses and the joint-speed limiter, handed on to the result
+    reach: ArmReach
     targets: dict[str, Any] | None = None
     designs: dict[str, Any] | None = None  # the pose designs resolve_targets made (e.g. "kinematics")
 
@@ -243,16 +247,18 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
                             resume_hint=resume_hint or f"robcal run --resume {out}")
             runner.handle(MeasureFixed, monument_handler(runner))
             points = runner.run(plan())
-    return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, targets=targets,
-                      designs=designs)
+    return RunOutcome(out_dir=out, points=points, devices=devices, findings=findings, reach=reach,
+                      targets=targets, designs=designs)
 
 
-def run_plan(cfg: RunConfig, plan_of: Callable[[], Plan], out_dir: str | Path, *,
+def run_plan(cfg: RunConfig, plan_of: Callable[[], Plan], out_dir: str | Path,
+             limiter: PathLimiter | None, *,
              devices_config: Callable[[], tuple[RunConfig, dict[str, Any]]] | None = None,
              quiet: bool = False, n_points: int = 0) -> list[MeasuredPoint]:
     """Run one more plan (``plan_of()`` makes it afresh) on the configured devices, journaled into
     ``out_dir/journal.jsonl``: for a plan made after a run (the dry-run's closed loop), already
-    checked by the caller's pre-flight; the correction range is checked here once connected."""
+    checked by the caller's pre-flight with ``limiter`` (the run's joint-speed limiter, which the
+    robot is handed here); the correction range is checked here once connected."""
     out = Path(out_dir)
     jpath = out / JOURNAL
     if jpath.exists():
@@ -261,7 +267,7 @@ def run_plan(cfg: RunConfig, plan_of: Callable[[], Plan], out_dir: str | Path, *
     if devices_config is not None:
         cfg, more = devices_config()
     tracker, robot = build_devices(cfg)
-    robot.path_limit = path_limiter(cfg)
+    robot.path_limit = limiter
     out.mkdir(parents=True, exist_ok=True)
     with tracker, robot:
         devices = identify(tracker, robot)

@@ -177,6 +177,7 @@ def register_report(sub: Any) -> None:
 
 
 def _report(args: argparse.Namespace) -> int:
+    from robcal.procedure.design.reach import arm_reach
     from robcal.procedure.outputs.result import finish_run, points_from_journal
     from robcal.procedure.run.session import RunOutcome
     from robcal.procedure.setup.config import load_config
@@ -186,7 +187,7 @@ def _report(args: argparse.Namespace) -> int:
     cfg = load_config(args.config or _config_for_resume(args.run_dir))
     state = read_journal(run_dir / "journal.jsonl")
     outcome = RunOutcome(out_dir=run_dir, points=points_from_journal(run_dir / "journal.jsonl"),
-                         devices=state.start.get("devices", {}), findings=[])
+                         devices=state.start.get("devices", {}), findings=[], reach=arm_reach(cfg))
     extra = _kept_closed_loop(_kept_dry_run(cfg, state, run_dir), run_dir)
     print(f"report: {finish_run(cfg, outcome, extra=extra)}")
     return 0
