@@ -18,9 +18,9 @@ from robcal.errors import DegenerateGeometryError, SolverError
 from robcal.geometry import Pose
 from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
+from robcal.solver.fit import TransformFit, as_points, transform_fit_fields
 from robcal.solver.noise import TrackerNoise, weights_from_covariance
 from robcal.solver.outliers import DEFAULT_ALPHA, snoop
-from robcal.solver.rigid import TransformFit, as_points, transform_fit_fields
 from robcal.solver.tcp import FlangePoses, flange_arrays
 
 

@@ -12,7 +12,8 @@ from robcal.errors import SolverError
 from robcal.geometry import log_so3
 from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver.distributions import chi2_ppf
-from robcal.solver.rigid import RigidFit, apply_rigid, as_points
+from robcal.solver.fit import as_points
+from robcal.solver.rigid import RigidFit, apply_rigid
 
 
 @dataclass(frozen=True)
