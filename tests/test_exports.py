@@ -259,8 +259,8 @@ def test_ros_by_hand():
 
 
 def test_same_kuka_and_ur_strings_as_result_json():
+    from robcal.procedure.outputs.controller_files import controller_frames
     from robcal.procedure.outputs.exports import kuka_frame_literal, ur_pose_literal
-    from robcal.procedure.outputs.result import controller_frames
 
     class Cal:
         pose = HAND.inverse()

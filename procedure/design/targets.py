@@ -85,4 +85,24 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     return out
 
 
-__all__ = ["resolve_targets"]
+def run_designs(proc: ProcedureConfig, targets: dict[str, Any] | None, designs: dict[str, Any] | None, *,
+                accept: Callable[[Pose], bool] | None,
+                arm: Kinematics | None) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """A run's targets and pose designs as its result's sections need them: as handed (the
+    session's), or, where not handed them (e.g. robcal report from a journal), resolved again
+    (deterministic) with the run's filter ``accept`` and nominal ``arm``: the targets when the
+    procedure generates poses, the TCP design when ``[procedure.tcp_generate]`` asks for the
+    paper's criterion."""
+    gen, kin = proc.tcp_generate, proc.kinematics
+    want_targets = targets is None and (gen is not None or (kin is not None and kin.count > 0))
+    want_tcp = gen is not None and gen.criterion == "paper" and "tcp" not in (designs or {})
+    if not (want_targets or want_tcp):
+        return targets, dict(designs or {})
+    again: dict[str, Any] = {}
+    resolved = resolve_targets(proc, accept=accept, designs=again, arm=arm)
+    if want_targets:
+        return resolved, again
+    return targets, {**(designs or {}), "tcp": again["tcp"]}
+
+
+__all__ = ["resolve_targets", "run_designs"]

@@ -27,6 +27,7 @@ import json
 import shlex
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 from xml.sax.saxutils import escape as xml_escape
 from xml.sax.saxutils import quoteattr
 
@@ -245,3 +246,18 @@ def _ros(frames: list[Frame], prov: list[str], opt: ExportOptions) -> dict[str, 
 WRITERS: dict[str, Callable[[list[Frame], list[str], ExportOptions], dict[str, str]]] = {
     "kuka": _kuka, "ur": _ur, "abb": _abb, "fanuc": _fanuc, "ros": _ros,
 }
+
+
+def controller_frames(cal: Any) -> dict[str, str]:
+    """A calibration (``cal.pose``: tracker_from_base, ``cal.tcp_mm``) in the controllers' own
+    formats, from the same code as ``robcal export`` (procedure/outputs/exports.py): KUKA FRAME
+    literals (mm, A, B, C deg about Z, Y, X) and UR poses (m, rotation vector); result.json's
+    ``controller_frames``."""
+    base_from_tracker = cal.pose.inverse()
+    reflector = Pose(np.eye(3), cal.tcp_mm)
+    return {
+        "kuka_base_data_tracker_frame": kuka_frame_literal(base_from_tracker),
+        "kuka_tool_data_reflector": kuka_frame_literal(reflector),
+        "ur_feature_tracker_frame": ur_pose_literal(base_from_tracker),
+        "ur_tcp_reflector": ur_pose_literal(reflector),
+    }

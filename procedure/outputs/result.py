@@ -10,12 +10,12 @@ from typing import Any
 import numpy as np
 
 from robcal import __version__
-from robcal.geometry import Pose
 from robcal.kinematics import Kinematics
 from robcal.procedure.design.reach import ArmReach
-from robcal.procedure.design.targets import resolve_targets
+from robcal.procedure.design.targets import run_designs
 from robcal.procedure.outputs.budget import budget_self_check, describe
-from robcal.procedure.outputs.compare import truth_comparison
+from robcal.procedure.outputs.cellframe import cell_section
+from robcal.procedure.outputs.controller_files import controller_frames
 from robcal.procedure.outputs.formats import kuka_frame, write_json, write_measurements_csv
 from robcal.procedure.outputs.report import write_report
 from robcal.procedure.setup.config import RunConfig
@@ -83,42 +83,6 @@ def solve_points(cfg: RunConfig, points: list[MeasuredPoint],
     return fit(reading_sigma_mm(devices, 0.0), cfg.solver.monte_carlo)
 
 
-def controller_frames(cal: Calibration) -> dict[str, str]:
-    """The result in the controllers' own formats, from the same code as ``robcal export``
-    (procedure/outputs/exports.py): KUKA FRAME literals (mm, A, B, C deg about Z, Y, X) and UR poses
-    (m, rotation vector)."""
-    from robcal.procedure.outputs.controller_files import kuka_frame_literal, ur_pose_literal
-
-    base_from_tracker = cal.pose.inverse()
-    reflector = Pose(np.eye(3), cal.tcp_mm)
-    return {
-        "kuka_base_data_tracker_frame": kuka_frame_literal(base_from_tracker),
-        "kuka_tool_data_reflector": kuka_frame_literal(reflector),
-        "ur_feature_tracker_frame": ur_pose_literal(base_from_tracker),
-        "ur_tcp_reflector": ur_pose_literal(reflector),
-    }
-
-
-def run_designs(cfg: RunConfig, targets: dict[str, Any] | None, designs: dict[str, Any] | None,
-                reach: ArmReach) -> tuple[dict[str, Any] | None, dict[str, Any]]:
-    """The run's targets and pose designs as the result's sections need them: as handed (the
-    session's), or, where not handed them (e.g. robcal report from a journal), resolved again
-    from the config once (deterministic) with the run's ``reach``: the targets when the
-    procedure generates poses, the TCP design when ``[procedure.tcp_generate]`` asks for the
-    paper's criterion."""
-    proc = cfg.procedure
-    gen, kin = proc.tcp_generate, proc.kinematics
-    want_targets = targets is None and (gen is not None or (kin is not None and kin.count > 0))
-    want_tcp = gen is not None and gen.criterion == "paper" and "tcp" not in (designs or {})
-    if not (want_targets or want_tcp):
-        return targets, dict(designs or {})
-    again: dict[str, Any] = {}
-    resolved = resolve_targets(proc, accept=reach.accept, designs=again, arm=reach.arm)
-    if want_targets:
-        return resolved, again
-    return targets, {**(designs or {}), "tcp": again["tcp"]}
-
-
 def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  devices: dict[str, Any], out_dir: Path,
                  findings: list[Any] | None = None,
@@ -126,8 +90,14 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                  designs: dict[str, Any] | None = None, *, reach: ArmReach) -> dict[str, Any]:
     """result.json of a solved run. ``reach``: the run's arm, filter and limiter (the session's
     :attr:`~robcal.procedure.run.session.RunOutcome.reach`), which the design and kinematics
-    sections use instead of deriving them again."""
-    targets, designs = run_designs(cfg, targets, designs, reach)  # what the design sections read
+    sections use instead of deriving them again. What is derived here comes first (the robot's
+    reading σ, the fit's noise model, the headline covariance), then the sections handed it."""
+    reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
+    noise = noise_model(cfg, reading)  # the fit's, with the reading at the fitted TCP's lever
+    kept: dict[str, Any] = {}
+    head = headline_covariance(cfg, points, cal, arm=reach.arm, noise=noise, keep=kept)
+    # what the design sections read
+    targets, designs = run_designs(cfg.procedure, targets, designs, accept=reach.accept, arm=reach.arm)
     res = cal.as_dict()
     res.update({
         "name": cfg.name,
@@ -150,11 +120,8 @@ def build_result(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibration,
                            for i in cal.outliers],
         "preflight": [f.to_json() for f in (findings or [])],
     })
-    reading = reading_sigma_mm(devices, float(np.linalg.norm(cal.tcp_mm)))
     res["robot_reading_sigma_mm"] = reading
-    kept: dict[str, Any] = {}
-    noise = noise_model(cfg, reading)  # the fit's, with the reading at the fitted TCP's lever
-    res.update(headline_covariance(cfg, points, cal, arm=reach.arm, noise=noise, keep=kept))
+    res.update(head)
     kin = cfg.procedure.kinematics
     if kin is not None:
         from robcal.procedure.outputs.kinematics import kinematics_section
@@ -247,60 +214,22 @@ def headline_covariance(cfg: RunConfig, points: list[MeasuredPoint],
     return out
 
 
-def dry_run_comparison(truth: Any, *, wall_time_s: float | None = None) -> Any:
-    """The ``extra`` of :func:`finish_run` for a simulated cell: result.json's ``dry_run``, the
-    estimate against ``truth`` (``tracker_from_base``, ``tcp_mm``; with ``robot_nominal`` and
-    ``robot_true`` also the identified kinematics,
-    :func:`robcal.procedure.outputs.kinematics.truth_comparison`)."""
-
-    def extra(cal: Calibration, res: dict[str, Any]) -> dict[str, Any]:
-        cmp = truth_comparison(cal, truth.tracker_from_base, truth.tcp_mm, res["covariance"],
-                               res.get("region_d2_95"))
-        if res.get("kinematics") and getattr(truth, "robot_true", None) is not None:
-            from robcal.procedure.outputs.kinematics import truth_comparison as kin_truth
-
-            cmp["kinematics"] = kin_truth(res["kinematics"], truth, cal, cmp)
-        if wall_time_s is not None:
-            cmp["wall_time_s"] = wall_time_s
-        return {"dry_run": cmp}
-
-    return extra
-
-
 def finish_run(cfg: RunConfig, outcome: Any, *, extra: dict[str, Any] | None = None) -> Path:
     """Solve the run's points and write measurements.csv, result.json and report.html."""
     out = Path(outcome.out_dir)
     write_measurements_csv(outcome.points, out / "measurements.csv")
+    tracker = tracker_noise(cfg)  # the tracker's own noise, which locates it from the monuments
     cal = solve_points(cfg, outcome.points, outcome.devices)
     res = build_result(cfg, outcome.points, cal, outcome.devices, out, outcome.findings,
                        outcome.targets, outcome.designs, reach=outcome.reach)
     if cfg.cell is not None:
-        res["cell_frame"] = cell_section(cfg, out, cal, res)
+        res["cell_frame"] = cell_section(cfg.cell, out, cal, res["covariance"], tracker)
         if res["cell_frame"].get("cell_from_base") is not None:
             res["cell_from_base"] = res["cell_frame"]["cell_from_base"]
     if extra:
         res.update(extra(cal, res) if callable(extra) else extra)
     write_json(res, out / "result.json")
     return write_report(res, out)
-
-
-def cell_section(cfg: RunConfig, out: Path, cal: Calibration, res: dict[str, Any]) -> dict[str, Any]:
-    """With ``[cell.monuments]``: the tracker located from the monuments this run measured, and
-    ``cell_from_base`` (the robot base in the cell frame) with its covariance from both fits."""
-    from robcal.errors import RobcalError
-    from robcal.procedure.setup.monuments import cell_from_base, locate_tracker, monuments_from_journal
-
-    measured = monuments_from_journal(out / "journal.jsonl") if (out / "journal.jsonl").exists() else {}
-    seen = {k: v.tolist() for k, v in measured.items()}
-    try:
-        loc = locate_tracker(cfg.cell, measured, tracker_noise(cfg))
-    except RobcalError as exc:
-        return {"located": False, "reason": str(exc), "measured": seen}
-    cov6 = np.asarray(res["covariance"], dtype=float)[:6, :6]
-    pose, cov = cell_from_base(loc, cal.pose, cov6)
-    return {"located": True, "location": loc.to_json(), "measured": seen,
-            "cell_from_base": pose.matrix.tolist(), "cell_from_base_covariance": cov.tolist(),
-            "cell_from_base_kuka": kuka_frame(pose), "warnings": list(loc.warnings)}
 
 
 def points_from_journal(journal_path: str | Path) -> list[MeasuredPoint]:

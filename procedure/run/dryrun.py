@@ -339,7 +339,8 @@ def dry_run(cfg: RunConfig, out_dir: str | Path, *, truth_of: Callable[[RunConfi
     except RobcalError as exc:
         raise explain_mock_stop(out_dir, exc, started) from exc.__cause__
     elapsed = time.monotonic() - t0
-    from robcal.procedure.outputs.result import dry_run_comparison, finish_run
+    from robcal.procedure.outputs.result import finish_run
+    from robcal.procedure.outputs.truth import dry_run_comparison
 
     report = finish_run(cfg, outcome, extra=dry_run_comparison(truth, wall_time_s=elapsed))
     if cfg.procedure.kinematics is not None and cfg.procedure.verify_generate is not None:

@@ -217,7 +217,7 @@ def _kept_dry_run(cfg: Any, state: Any, run_dir: Path) -> Any:
     """A re-solved dry-run keeps its comparison with the truth, against the new solve: the truth
     comes from the [mock] table of CONFIG, or else of the configuration the journal names; if
     neither has one, the earlier comparison is kept as it was (marked so)."""
-    from robcal.procedure.outputs.result import dry_run_comparison
+    from robcal.procedure.outputs.truth import dry_run_comparison
     from robcal.procedure.setup.config import load_config
     from robcal.procedure.setup.journal import journal_kind
 
