@@ -93,10 +93,10 @@ def test_a_target_stated_as_a_gain_stops_the_design_where_the_expected_gain_reac
     kin, full = _design()
     assert full.gain is not None and full.needed is None
     target = 0.5 * min(full.gain.expected)  # below what the full design expects: met earlier
-    kin_t, d = _design(target_gain=target)
+    _, d = _design(target_gain=target)
     assert d.needed is not None and d.needed == len(d.poses) < kin.count
     assert min(d.gain.expected) >= target
-    assert "expected gain" in d.summary(kin_t) and f"{target:g}×" in d.summary(kin_t)
+    assert "expected gain" in d.summary() and f"{target:g}×" in d.summary()
     # the pre-flight's line and result.json carry the prediction with named units
     pg = d.as_dict()["predicted_gain"]
     assert pg["gain_translation"]["p05"] <= pg["gain_translation"]["p50"] <= pg["gain_translation"]["p95"]

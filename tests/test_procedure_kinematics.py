@@ -160,7 +160,7 @@ def test_a_target_sets_the_number_of_poses_needed() -> None:
     targets, kd = _design(_kin_cfg(target_base_mm=target))
     assert kd.needed == len(kd.poses) == 12
     assert len(targets["sample"]) == 5 + 12
-    assert "reached with 12" in kd.summary(_kin_cfg(target_base_mm=target).procedure.kinematics)
+    assert "reached with 12" in kd.summary()
 
 
 def test_an_unreachable_target_is_refused_before_anything_moves() -> None:

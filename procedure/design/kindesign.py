@@ -125,14 +125,16 @@ class KinematicsDesign:
     redundant: list[str] = field(default_factory=list)
     #: the base + TCP fit's predicted base error and the expected gain (procedure/design/kingain.py)
     gain: GainPrediction | None = None
+    #: the target it was designed to (``[procedure.kinematics]``'s, in words), None without one
+    target: str | None = None
 
-    def summary(self, kin: KinematicsConfig) -> str:
+    def summary(self) -> str:
         p = self.predicted[len(self.poses) - 1] if self.poses else {}
         s = (f"{len(self.poses)} poses designed for the identification; predicted 1σ (point σ "
              f"{self.point_sigma_mm:.3f} mm): base {p.get('base_mm', float('nan')):.3f} mm, "
              f"{p.get('base_arcsec', float('nan')):.1f} arcsec, TCP {p.get('tcp_mm', float('nan')):.3f} mm")
-        if _targeted(kin):
-            s += f" (target {_target_text(kin)}: reached with {self.needed})"
+        if self.target is not None:
+            s += f" (target {self.target}: reached with {self.needed})"
         if self.gain is not None:
             s += "; " + self.gain.text()
         return s
@@ -190,8 +192,9 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
     not meet is refused here, before anything moves, with the σ they reach. ``arm``: the nominal
     arm of ``kin.model`` (the one the run's reach filter screens with, handed down)."""
     sigma_mm = kin.point_sigma_mm
+    target = _target_text(kin) if _targeted(kin) else None
     if kin.count == 0:
-        return KinematicsDesign([], [], sigma_mm, None)
+        return KinematicsDesign([], [], sigma_mm, None, target=target)
     assert kin.region_min_mm is not None and kin.region_max_mm is not None
     nom, sig = arm, _prior_sigmas(arm, kin)
     rng = np.random.default_rng(kin.seed)
@@ -238,7 +241,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
     chosen: list[int] = []
     predicted: list[dict[str, float]] = []
     needed = None
-    targeted = _targeted(kin)
+    targeted = target is not None
     expect: GainPrediction | None = None
 
     def gain_of(chosen_now: list[int]) -> GainPrediction:
@@ -265,7 +268,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
     if targeted and needed is None:
         p = predicted[-1]
         raise ConfigError(
-            f"[procedure.kinematics]: target {_target_text(kin)} (predicted 1σ, expected gain) not reached "
+            f"[procedure.kinematics]: target {target} (predicted 1σ, expected gain) not reached "
             f"with count = {kin.count} poses: they reach base {p['base_mm']:.3f} mm, "
             f"{p['base_arcsec']:.1f} arcsec, expected gain "
             f"{expect.expected[0]:.1f}×/{expect.expected[1]:.1f}×; "
@@ -274,7 +277,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
     # generated set; the pre-flight still checks each step against [safety].max_step_mm)
     picked = sorted((cands[i] for i in chosen),
                     key=lambda p: float(np.linalg.norm(p.translation_mm - home.translation_mm)))
-    return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant, expect)
+    return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant, expect, target)
 
 
 __all__ = ["KinematicsDesign", "design_kinematics", "generate_kinematics_poses", "predicted_trace"]

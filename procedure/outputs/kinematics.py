@@ -201,7 +201,7 @@ def kinematics_section(cfg: RunConfig, points: list[MeasuredPoint], cal: Calibra
               f"kinematics, {ver['base_tcp_only']['rmse_mm']:.4f} mm base + TCP only")
     out["tracker_from_base_kuka"] = kuka_frame(ident.tracker_from_base)
     if design is not None:
-        out["design"] = design.as_dict() | {"summary": design.summary(cfg.procedure.kinematics)}
+        out["design"] = design.as_dict() | {"summary": design.summary()}
     out["summary"] = s
     return out
 

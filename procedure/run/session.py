@@ -209,7 +209,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
         log.warning("pre-flight: %s", f.message)
     if "kinematics" in designs and not check:  # the identification's design: what it will give,
         # the predicted gain included, printed before anything moves (the log with --quiet)
-        line = "pre-flight: " + designs["kinematics"].summary(cfg.procedure.kinematics)
+        line = "pre-flight: " + designs["kinematics"].summary()
         if quiet:
             log.info(line)
         else:
