@@ -22,6 +22,7 @@ from scipy import stats
 from test_kinematics_coverage import _measure
 
 from robcal.errors import ConfigError
+from robcal.kinematics import nominal
 from robcal.procedure.design.generate import axis_targets
 from robcal.procedure.design.kindesign import design_kinematics
 from robcal.procedure.design.reach import reach_filter
@@ -56,7 +57,7 @@ def test_predicted_gain_agrees_with_the_measured_one_on_held_out_cells() -> None
     for seed in SEEDS:
         points, truth = _measure(cfg, targets, seed)
         cal = solve_points(cfg, points)
-        sec = kinematics_section(cfg, points, cal, noise_model(cfg))
+        sec = kinematics_section(cfg, points, cal, noise_model(cfg), nominal(cfg.robot.model))
         cmp = truth_comparison(sec, truth, cal, base_tcp_truth(cal, truth.tracker_from_base, truth.tcp_mm))
         for key in measured:
             measured[key].append(cmp["base_improvement"][key])
@@ -85,17 +86,17 @@ def _design(**kw):
     proc = cfg.procedure
     axes = axis_targets(proc.home, proc.axis_distance_mm)
     common = [t.pose for t in axes] + list(proc.tcp_poses) + list(proc.sample_poses)
-    return kin, design_kinematics(kin, proc.home, accept=reach_filter(cfg), common=common)
+    return kin, design_kinematics(kin, proc.home, nominal(kin.model), accept=reach_filter(cfg), common=common)
 
 
 def test_a_target_stated_as_a_gain_stops_the_design_where_the_expected_gain_reaches_it() -> None:
     kin, full = _design()
     assert full.gain is not None and full.needed is None
     target = 0.5 * min(full.gain.expected)  # below what the full design expects: met earlier
-    kin_t, d = _design(target_gain=target)
+    _, d = _design(target_gain=target)
     assert d.needed is not None and d.needed == len(d.poses) < kin.count
     assert min(d.gain.expected) >= target
-    assert "expected gain" in d.summary(kin_t) and f"{target:g}×" in d.summary(kin_t)
+    assert "expected gain" in d.summary() and f"{target:g}×" in d.summary()
     # the pre-flight's line and result.json carry the prediction with named units
     pg = d.as_dict()["predicted_gain"]
     assert pg["gain_translation"]["p05"] <= pg["gain_translation"]["p50"] <= pg["gain_translation"]["p95"]

@@ -45,7 +45,7 @@ class Designed:
         return self.design.poses
 
     def summary(self) -> str:
-        return self.design.summary(self.config)
+        return self.design.summary()
 
 
 def design_table(count: int, base: dict[str, Any], why: str) -> Table:
@@ -66,7 +66,7 @@ def design(kin: KinematicsConfig, home: Pose, q_home: np.ndarray, screen: Screen
     too few candidates pass it."""
     screen.tally.clear()
     try:
-        kd = design_kinematics(kin, home, accept=screen, common=common, tcp_guess_mm=tcp_mm,
+        kd = design_kinematics(kin, home, screen.kin, accept=screen, common=common, tcp_guess_mm=tcp_mm,
                                home_joints_rad=q_home)
     except ConfigError as exc:
         t = screen.tally

@@ -51,10 +51,14 @@ WRIST_CLEARANCE_RAD = math.radians(20.0)
 
 def _scaled_prior(kin: KinematicsConfig) -> tuple[Kinematics, np.ndarray]:
     nom = nominal(kin.model)
+    return nom, _prior_sigmas(nom, kin)
+
+
+def _prior_sigmas(nom: Kinematics, kin: KinematicsConfig) -> np.ndarray:
+    """1σ of every error entry of ``nom`` from ``[procedure.kinematics].prior``."""
     off, link, tilt = kin.prior
-    sig = prior_sigmas(nom, joint_offset_rad=math.radians(off), link_mm=link,
-                       axis_tilt_rad=math.radians(tilt))
-    return nom, sig
+    return prior_sigmas(nom, joint_offset_rad=math.radians(off), link_mm=link,
+                        axis_tilt_rad=math.radians(tilt))
 
 
 def _rows(nom: Kinematics, sig: np.ndarray, joints: np.ndarray, tcp: np.ndarray,
@@ -121,14 +125,16 @@ class KinematicsDesign:
     redundant: list[str] = field(default_factory=list)
     #: the base + TCP fit's predicted base error and the expected gain (procedure/design/kingain.py)
     gain: GainPrediction | None = None
+    #: the target it was designed to (``[procedure.kinematics]``'s, in words), None without one
+    target: str | None = None
 
-    def summary(self, kin: KinematicsConfig) -> str:
+    def summary(self) -> str:
         p = self.predicted[len(self.poses) - 1] if self.poses else {}
         s = (f"{len(self.poses)} poses designed for the identification; predicted 1σ (point σ "
              f"{self.point_sigma_mm:.3f} mm): base {p.get('base_mm', float('nan')):.3f} mm, "
              f"{p.get('base_arcsec', float('nan')):.1f} arcsec, TCP {p.get('tcp_mm', float('nan')):.3f} mm")
-        if _targeted(kin):
-            s += f" (target {_target_text(kin)}: reached with {self.needed})"
+        if self.target is not None:
+            s += f" (target {self.target}: reached with {self.needed})"
         if self.gain is not None:
             s += "; " + self.gain.text()
         return s
@@ -171,18 +177,20 @@ def generate_kinematics_poses(kin: KinematicsConfig, home: Pose, *,
                               accept: Callable[[Pose], bool] | None = None,
                               common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                               candidates: int = 100) -> list[Pose]:
-    """The poses of :func:`design_kinematics` (what the plan measures)."""
-    return design_kinematics(kin, home, accept=accept, common=common, tcp_guess_mm=tcp_guess_mm,
-                             candidates=candidates).poses
+    """The poses of :func:`design_kinematics` (what the plan measures) for the nominal arm of
+    ``kin.model``."""
+    return design_kinematics(kin, home, nominal(kin.model), accept=accept, common=common,
+                             tcp_guess_mm=tcp_guess_mm, candidates=candidates).poses
 
 
-def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], *, common: Sequence[Pose] = (),
-                        tcp_guess_mm: np.ndarray | None = None,
+def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], arm: Kinematics, *,
+                        common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                         home_joints_rad: np.ndarray | None = None) -> KinematicsDesign:
     """What given identification poses (``[procedure.kinematics].poses``, in their order) are
-    predicted to give with ``common``: the same figures as :func:`design_kinematics`' (no choice)."""
+    predicted to give with ``common``: the same figures as :func:`design_kinematics`' (no choice).
+    ``arm``: the nominal arm of ``kin.model``."""
     sigma_mm = kin.point_sigma_mm
-    nom, sig = _scaled_prior(kin)
+    nom, sig = arm, _prior_sigmas(arm, kin)
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
     q, qc = _joints(nom, poses, home_joints_rad), _joints(nom, common, home_joints_rad)
     a = _rows(nom, sig, q, tcp, sigma_mm)
@@ -199,20 +207,22 @@ def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], *, common:
     return KinematicsDesign(list(poses), predicted, sigma_mm, None, redundant, gain)
 
 
-def design_kinematics(kin: KinematicsConfig, home: Pose, *,
+def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
                       accept: Callable[[Pose], bool] | None = None,
                       common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                       candidates: int = 100, home_joints_rad: np.ndarray | None = None) -> KinematicsDesign:
     """Up to ``kin.count`` flange poses chosen greedily to minimise trace (H + P)⁻¹ given
     ``common``; with a target, the first ones that meet it. A target that ``kin.count`` poses do
-    not meet is refused here, before anything moves, with the σ they reach. ``home_joints_rad``:
-    the joints the arm stands at home (robcal init reads them; default the nominal arm's inverse
-    kinematics from its own home joints), around which candidates are drawn."""
+    not meet is refused here, before anything moves, with the σ they reach. ``arm``: the nominal
+    arm of ``kin.model`` (the one the run's reach filter screens with, handed down).
+    ``home_joints_rad``: the joints the arm stands at home (robcal init reads them; default the
+    nominal arm's inverse kinematics from its own home joints), around which candidates are drawn."""
     sigma_mm = kin.point_sigma_mm
+    target = _target_text(kin) if _targeted(kin) else None
     if kin.count == 0:
-        return KinematicsDesign([], [], sigma_mm, None)
+        return KinematicsDesign([], [], sigma_mm, None, target=target)
     assert kin.region_min_mm is not None and kin.region_max_mm is not None
-    nom, sig = _scaled_prior(kin)
+    nom, sig = arm, _prior_sigmas(arm, kin)
     rng = np.random.default_rng(kin.seed)
     lo, hi = np.asarray(kin.region_min_mm), np.asarray(kin.region_max_mm)
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
@@ -258,7 +268,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     chosen: list[int] = []
     predicted: list[dict[str, float]] = []
     needed = None
-    targeted = _targeted(kin)
+    targeted = target is not None
     expect: GainPrediction | None = None
 
     def gain_of(chosen_now: list[int]) -> GainPrediction:
@@ -285,7 +295,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     if targeted and needed is None:
         p = predicted[-1]
         raise ConfigError(
-            f"[procedure.kinematics]: target {_target_text(kin)} (predicted 1σ, expected gain) not reached "
+            f"[procedure.kinematics]: target {target} (predicted 1σ, expected gain) not reached "
             f"with count = {kin.count} poses: they reach base {p['base_mm']:.3f} mm, "
             f"{p['base_arcsec']:.1f} arcsec, expected gain "
             f"{expect.expected[0]:.1f}×/{expect.expected[1]:.1f}×; "
@@ -294,7 +304,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, *,
     # generated set; the pre-flight still checks each step against [safety].max_step_mm)
     picked = sorted((cands[i] for i in chosen),
                     key=lambda p: float(np.linalg.norm(p.translation_mm - home.translation_mm)))
-    return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant, expect)
+    return KinematicsDesign(short_tour(picked), predicted, sigma_mm, needed, redundant, expect, target)
 
 
 __all__ = ["KinematicsDesign", "design_kinematics", "evaluate_kinematics", "generate_kinematics_poses",

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from robcal.geometry import Pose
+from robcal.kinematics import Kinematics, nominal
 from robcal.procedure.design.design import paper_design, paper_reference
 from robcal.procedure.design.generate import Target, axis_targets, generate_positions, tcp_candidates
 from robcal.procedure.design.information import a_optimal_tcp
@@ -24,12 +25,14 @@ from robcal.procedure.setup.config import ProcedureConfig
 
 def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None = None, *,
                     designs: dict[str, Any] | None = None,
-                    tour: Tour | None = None) -> dict[str, list[Target]]:
+                    tour: Tour | None = None, arm: Kinematics | None = None) -> dict[str, list[Target]]:
     """All targets of the procedure by phase, generated ones included (deterministic).
     ``designs`` receives the identification's pose design (``"kinematics"``) when there is one.
     ``tour`` (:mod:`robcal.procedure.design.tour`) orders the TCP poses and the sample points from
     home and the verification points from the last sample point back to home; each keeps its
-    index."""
+    index. ``arm``: the nominal arm of ``[robot].model`` the identification's poses are designed
+    for (the session's :attr:`~robcal.procedure.design.reach.ArmReach.arm`); made here from the
+    model's name where not handed."""
     # generation first (pure functions of [procedure] and its seeds), then the designs that
     # choose among the generated candidates
     axes = axis_targets(proc.home, proc.axis_distance_mm)
@@ -61,10 +64,11 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
         # the identification's poses, measured after the sample points (procedure/design/kindesign.py):
         # as given (designed by robcal init), else designed here
         common = axis_poses + list(tcp) + sample
+        nom = nominal(proc.kinematics.model) if arm is None else arm
         if proc.kinematics.poses:
-            kd = evaluate_kinematics(proc.kinematics, proc.kinematics.poses, common=common)
+            kd = evaluate_kinematics(proc.kinematics, proc.kinematics.poses, nom, common=common)
         else:
-            kd = design_kinematics(proc.kinematics, proc.home, accept=accept, common=common)
+            kd = design_kinematics(proc.kinematics, proc.home, nom, accept=accept, common=common)
         sample = sample + kd.poses
         if designs is not None:
             designs["kinematics"] = kd
@@ -85,4 +89,24 @@ def resolve_targets(proc: ProcedureConfig, accept: Callable[[Pose], bool] | None
     return out
 
 
-__all__ = ["resolve_targets"]
+def run_designs(proc: ProcedureConfig, targets: dict[str, Any] | None, designs: dict[str, Any] | None, *,
+                accept: Callable[[Pose], bool] | None,
+                arm: Kinematics | None) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """A run's targets and pose designs as its result's sections need them: as handed (the
+    session's), or, where not handed them (e.g. robcal report from a journal), resolved again
+    (deterministic) with the run's filter ``accept`` and nominal ``arm``: the targets when the
+    procedure generates poses, the TCP design when ``[procedure.tcp_generate]`` asks for the
+    paper's criterion."""
+    gen, kin = proc.tcp_generate, proc.kinematics
+    want_targets = targets is None and (gen is not None or (kin is not None and kin.count > 0))
+    want_tcp = gen is not None and gen.criterion == "paper" and "tcp" not in (designs or {})
+    if not (want_targets or want_tcp):
+        return targets, dict(designs or {})
+    again: dict[str, Any] = {}
+    resolved = resolve_targets(proc, accept=accept, designs=again, arm=arm)
+    if want_targets:
+        return resolved, again
+    return targets, {**(designs or {}), "tcp": again["tcp"]}
+
+
+__all__ = ["resolve_targets", "run_designs"]
