@@ -182,7 +182,7 @@ def test_a_driver_disabled_mid_move_is_named_and_the_arm_stopped(rig) -> None:
     t.start()
     with pytest.raises(PiperFaultError, match=r"joint 4: disabled; stopped, confirmed$"):
         robot.move_joints(q + np.radians([20, 10, -10, 20, 10, 20]), speed_rad_s=0.3)
-    t.join(5.0)
+    wait_until(lambda: not t.is_alive(), "the watcher's end")
     assert peer.events("estop")
 
 
@@ -213,7 +213,7 @@ def test_an_arm_that_sinks_after_the_stop_is_not_called_stopped(rig) -> None:
     watch.start()
     with pytest.raises(PiperFaultError, match="collision") as ei:
         robot.move_joints(q + np.radians([20, 10, -10, 20, 10, 20]), speed_rad_s=0.3)
-    watch.join(5.0)
+    wait_until(lambda: not watch.is_alive(), "the watcher's end")
     assert str(ei.value).endswith(STOP_SENT) and ei.value.stop_outcome == STOP_SENT
     assert peer.events("estop")  # it arrived; the arm just did not hold
 
