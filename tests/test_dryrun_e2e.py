@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import measured, result_of, robcal, robcal_here, through_modbus, with_text
+from cli_runs import measured, result_of, robcal, robcal_here, with_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
@@ -349,52 +349,5 @@ def test_check_reports_a_real_0p2_mm_base_shift_as_significant(tmp_path: Path, s
     assert not (tmp_path / "history.sqlite").exists()  # --no-db
 
 
-def test_kinematics_dry_run_identifies_the_arm_and_verifies_both_ways(tmp_path: Path) -> None:
-    """The shipped [procedure.kinematics] dry-run through the production drivers and mocks: the
-    designed poses are measured, the identification names what it fixed, the 20 fresh
-    verification points are predicted ≥ 2× better with the identified kinematics than with
-    base + TCP only (the cell's arm errors dominate the latter; measured 0.031 vs 0.121 mm), and
-    the identified base is ≥ 3× closer to the truth (re-expressed in the identified model) than
-    the base + TCP fit's, the truth inside the identification's 95 % region. The shipped config
-    with the robot through Modbus (identification does not depend on the link; RSI runs at 3×)."""
-    cfg = through_modbus(tmp_path, ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml")
-    out = tmp_path / "run"
-    r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = result_of(out)
-    k = res["kinematics"]
-    assert res["counts"]["sample"] == 5 + 30
-    assert k["fixed"]["j1.offset_rad"] == "redundant" and len(k["identified"]) >= 4
-    v = k["verification"]
-    assert v["points"] == 20
-    assert v["identified"]["rmse_mm"] * 2.0 < v["base_tcp_only"]["rmse_mm"]
-    cmp = res["dry_run"]["kinematics"]
-    assert cmp["base_improvement"]["translation"] >= 3.0 and cmp["base_improvement"]["rotation"] >= 3.0
-    assert cmp["model_frame"]["truth_inside_95"] and cmp["nominal_frame"]["truth_inside_95"]
-    assert "identified kinematics vs truth" in r.stdout
-    assert "Kinematic identification" in (out / "report.html").read_text(encoding="utf-8")
-    # the identified model put to use, closed-loop: 20 fresh targets commanded as they are and
-    # compensated (robcal compensate's inverse), each measured and journaled; the compensated
-    # RMSE within 1.5× of the tracker noise's expected RMSE at those points (measured 0.030 mm
-    # against 0.024 mm; 0.129 mm as they are)
-    cl = res["closed_loop"]
-    assert cl["targets"] == 20 and cl["summary"] in r.stdout
-    assert cl["compensated"]["rmse_mm"] <= 1.5 * cl["tracker_noise_rmse_mm"]
-    assert cl["as_is"]["rmse_mm"] > 2.5 * cl["compensated"]["rmse_mm"]
-    assert cl["tracker_noise_rmse_mm"] < cl["noise_floor_rmse_mm"]
-    done = [json.loads(line) for line in (out / "closed_loop" / "journal.jsonl").read_text().splitlines()]
-    phases = [d["response"]["phase"] for d in done if d["type"] == "done"
-              and isinstance(d.get("response"), dict) and "phase" in d["response"]]
-    assert phases.count("as_is") == phases.count("compensated") == 20
-    assert "(closed loop)" in (out / "report.html").read_text(encoding="utf-8")
-    # robcal compensate on this run: a .dat in, a .dat out
-    dat = tmp_path / "out.dat"
-    src = ROOT / "configs" / "examples" / "compensate_targets.dat"
-    c = robcal_here("compensate", str(out), "--targets", str(src), "--out", str(dat))
-    assert c.returncode == 0, c.stderr
-    assert "3 targets compensated" in c.stdout and dat.read_text().count("DECL E6POS") == 2
-    # a re-solve keeps the closed loop as it was measured, and says so
-    rr = robcal_here("report", str(out))
-    assert rr.returncode == 0, rr.stderr
-    kept = result_of(out)["closed_loop"]
-    assert kept["compensated"] == cl["compensated"] and "does not repeat" in kept["note"]
+# The shipped kinematics dry-run (identification, closed loop, robcal compensate) is asserted on
+# its busy run through RSI: tests/test_kuka_rsi_busy_kinematics.py.

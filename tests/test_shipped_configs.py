@@ -1,9 +1,9 @@
-"""The end-to-end tests run the shipped kinematics dry-run (and once the generated-poses one)
-with the robot through Modbus (tests/cli_runs.through_modbus: identification and pose design do
-not depend on the robot's link, and RSI's mock runs at 3×; the cell's clock then runs at the
-Modbus mock's fastest). What that swaps out, their [robot] link and [mock.kuka_rsi] controller,
-must then be exactly what the shipped KUKA RSI dry-run has, which runs end to end as shipped
-(tests/test_kuka_rsi_busy_e2e.py): so every part of each shipped file is run by some test."""
+"""The shipped configs that add to the KUKA RSI dry-run (the generated poses, the kinematic
+identification) run end to end as shipped (tests/test_dryrun_e2e.py; the kinematics one in its busy
+run, tests/test_kuka_rsi_busy_kinematics.py); their [robot] link and [mock.kuka_rsi] controller are
+the shipped RSI dry-run's (tests/test_kuka_rsi_busy_e2e.py), and their speed limits no looser.
+tests/cli_runs.through_modbus (the same file with the robot through Modbus, for a test of what does
+not depend on the robot's link) must swap only the link and the cell's clock."""
 
 from __future__ import annotations
 
