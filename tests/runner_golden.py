@@ -97,6 +97,10 @@ def journal_of_a_run(tmp_path: Path, monkeypatch: Any) -> tuple[bytes, list[Any]
     """The journal's bytes and the searches of a run that a robot fault stops and a resume ends."""
     clock = itertools.count(1_000_000)
     monkeypatch.setattr("time.time", lambda: float(next(clock)))
+    # a log record takes its time from the same clock on every Python: time.time() up to 3.12,
+    # time.time_ns() from 3.13 (the golden bytes were written on 3.11, where each warning the run
+    # logs took a tick)
+    monkeypatch.setattr("time.time_ns", lambda: next(clock) * 1_000_000_000)
     cfg = golden_config(tmp_path)
     targets = resolve_targets(cfg.procedure)
     fixed = fixed_nests()
