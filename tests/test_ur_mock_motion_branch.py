@@ -2,7 +2,7 @@
 one iteration of its loop advances (a time scale of 100 makes a punctual iteration 100 cycles,
 a starved process many more): its joints stay on the branch the line starts on, as a real
 controller's do, instead of jumping to another branch of the inverse kinematics in one step (the
-mock walks a movel on a fixed 1 mm grid of its path, Move.joints_at)."""
+mock walks a movel on a fixed 10 mm grid of its path, Move.joints_at)."""
 
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ from robcal.geometry import Pose, exp_so3, log_so3
 #: a movel's rotation counts as a path of this many metres per radian (mock model)
 ROTATION_LEVER_M = 0.1
 #: the spacing of a linear move's joint grid along its path (mm, or mm of ROTATION_LEVER_M)
-GRID_STEP_MM = 1.0
+GRID_STEP_MM = 10.0
 
 
 @dataclass
