@@ -62,7 +62,8 @@ params = { joint = 3, code = 0x2310, when = "moving", after_moves = 12 }   # dur
     assert res["dry_run"]["truth_inside_95"] is True
 
 
-def test_preflight_refuses_a_target_outside_a_joint_limit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_preflight_refuses_a_target_outside_a_joint_limit(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "limits.toml"
     cfg.write_text(SMALL.read_text().replace(
         "[safety]\n", "[safety]\njoint_limits_deg = [[-10, 10], [-185, 35], [-120, 156], [-350, 350], "
