@@ -24,12 +24,20 @@ def _first_line(proc: subprocess.Popen[str], timeout_s: float) -> str:
     raise AssertionError("the mock printed no URL in time")
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("dialect", ["geocom", "t2sa"])
 def test_cli_measure_against_cli_mock(dialect: str) -> None:
     mock = subprocess.Popen(
         [sys.executable, "-m", "robcal", "mock", "tracker", "--dialect", dialect, "--listen", "127.0.0.1:0",
          "--smr", "1250.5,-2100.25,480.0", "--time-scale", "200"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # as a terminal's Ctrl-C finds it: SIGINT at its default disposition whatever shell started
+        # pytest (a non-interactive shell's background job inherits SIGINT ignored, and Python
+        # keeps an inherited SIG_IGN)
+        preexec_fn=_sigint_default)
     try:
         url = _first_line(mock, 30.0)
         assert url.startswith("socket://127.0.0.1:")
