@@ -183,6 +183,17 @@ def generate_kinematics_poses(kin: KinematicsConfig, home: Pose, *,
                              tcp_guess_mm=tcp_guess_mm, candidates=candidates).poses
 
 
+def _information(nom: Kinematics, sig: np.ndarray, q: np.ndarray, qc: np.ndarray, tcp: np.ndarray,
+                 sigma_mm: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The candidates' whitened rows ``a`` (n, 3, k) and the information ``h`` (k, k) of the prior
+    and the common poses at joints ``qc``, both without the redundant entries (named)."""
+    a = _rows(nom, sig, q, tcp, sigma_mm)
+    ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, a.shape[-1])
+    keep, redundant = _not_redundant(nom, sig, np.concatenate([ac, a.reshape(-1, a.shape[-1])]))
+    a, ac = a[..., keep], ac[:, keep]
+    return a, _prior_info(a.shape[-1]) + ac.T @ ac, redundant
+
+
 def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], arm: Kinematics, *,
                         common: Sequence[Pose] = (), tcp_guess_mm: np.ndarray | None = None,
                         home_joints_rad: np.ndarray | None = None) -> KinematicsDesign:
@@ -193,11 +204,7 @@ def evaluate_kinematics(kin: KinematicsConfig, poses: Sequence[Pose], arm: Kinem
     nom, sig = arm, _prior_sigmas(arm, kin)
     tcp = np.array([0.0, 0.0, 100.0]) if tcp_guess_mm is None else np.asarray(tcp_guess_mm, float)
     q, qc = _joints(nom, poses, home_joints_rad), _joints(nom, common, home_joints_rad)
-    a = _rows(nom, sig, q, tcp, sigma_mm)
-    ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, a.shape[-1])
-    keep, redundant = _not_redundant(nom, sig, np.concatenate([ac, a.reshape(-1, a.shape[-1])]))
-    a, ac = a[..., keep], ac[:, keep]
-    h = _prior_info(a.shape[-1]) + ac.T @ ac
+    a, h, redundant = _information(nom, sig, q, qc, tcp, sigma_mm)  # a: (nc, 3, k)
     predicted = []
     for ai in a:
         h = h + ai.T @ ai
@@ -259,11 +266,7 @@ def design_kinematics(kin: KinematicsConfig, home: Pose, arm: Kinematics, *,
                           f"the region, {kin.count} asked")
     q = np.array(qs)
     qc = _joints(nom, common, home_joints_rad)
-    a = _rows(nom, sig, q, tcp, sigma_mm)  # (nc, 3, k)
-    ac = _rows(nom, sig, qc, tcp, sigma_mm).reshape(-1, a.shape[-1])
-    keep, redundant = _not_redundant(nom, sig, np.concatenate([ac, a.reshape(-1, a.shape[-1])]))
-    a, ac = a[..., keep], ac[:, keep]
-    h = _prior_info(a.shape[-1]) + ac.T @ ac
+    a, h, redundant = _information(nom, sig, q, qc, tcp, sigma_mm)  # a: (nc, 3, k)
     c = np.linalg.inv(h)
     chosen: list[int] = []
     predicted: list[dict[str, float]] = []
