@@ -27,6 +27,7 @@ def arm():
     mock = Cia402ArmMock(cell, axes_from({}, {}, 6, "t"), {"interface": "virtual", "channel": channel})
     mock.start()
     net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.05  # disconnect within 50 ms (canopen's default cycle is 1 s)
     net.connect(interface="virtual", channel=channel)
     try:
         yield cell, mock, net, channel

@@ -197,6 +197,9 @@ class Cia402Robot(Robot):
         o = self.options
         eds = o.eds or str(resources.files("robcal.drivers.cia402_can").joinpath(GENERIC_EDS))
         net = canopen.Network()
+        # canopen's notifier blocks up to NOTIFIER_CYCLE (1 s by default) per receive, and
+        # disconnect waits for it: a close that ends within 50 ms, not a second
+        net.NOTIFIER_CYCLE = 0.05
         try:
             net.connect(**self._bus_kwargs())
         except (can.CanError, OSError, ValueError, ImportError) as exc:

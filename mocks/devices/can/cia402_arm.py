@@ -72,6 +72,10 @@ class _MockNetwork(canopen.Network):
     """canopen's network with the mock's bus faults: frames the mock would receive can be lost
     (``can_drop``) and nothing passes while its controller is bus-off (``bus_off``)."""
 
+    #: canopen's notifier waits this long per receive (its default 1 s is also how long
+    #: ``disconnect`` waits for the reader to notice): a mock that stops within a tick
+    NOTIFIER_CYCLE = 0.05
+
     def __init__(self, cell: Any) -> None:
         super().__init__()
         self.cell = cell
