@@ -64,8 +64,8 @@ def abuse(srv: Any) -> None:
     seen = srv.accepted_connections + srv.refused_connections
     try:
         for _ in range(4 * MAX_CONNECTIONS):
-            try:
-                c = socket.create_connection(address, timeout=2)
+            try:  # a stranger's flood: an attempt the full backlog drops is given up, not waited out
+                c = socket.create_connection(address, timeout=0.25)
             except OSError:
                 continue
             c.sendall(os.urandom(64))
@@ -120,14 +120,16 @@ def test_modbus_mock_survives_garbage_and_answers_a_good_client(cell: Cell) -> N
         address = ("127.0.0.1", mock.port)
         with socket.create_connection(address, timeout=5) as s:
             s.sendall(os.urandom(100_000))
-            s.sendall(b"\x00\x01\x00\x00\xff\xff\x01\x03" + b"\x00" * 1_000_000)  # MBAP length 65535
-        # pymodbus decodes (and logs) the megabyte frame by frame: 1.5 s idle, far more on a
-        # loaded machine; a poll, so only a mock that never recovers waits this out
+            # an MBAP header announcing 65535 bytes, then three such frames' worth of zeros
+            s.sendall(b"\x00\x01\x00\x00\xff\xff\x01\x03" + b"\x00" * 200_000)
+        # pymodbus decodes (and logs) the garbage frame by frame, in time that grows faster than
+        # its length (a megabyte: 1.5 s idle, 30 s beside two other test workers); a poll, so
+        # only a mock that never recovers waits this out
         wait_until(lambda: mock.connections == 0, "the garbage connection gone", timeout_s=150.0)
         held = []
         for _ in range(50):
-            try:
-                held.append(socket.create_connection(address, timeout=2))
+            try:  # as above: an attempt the full backlog drops is given up
+                held.append(socket.create_connection(address, timeout=0.25))
             except OSError:
                 pass
         for c in held:
