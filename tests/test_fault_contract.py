@@ -290,9 +290,11 @@ def piper(fault: str, _target: str) -> tuple[Any, BaseException, bool | None]:
             robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=0.3 if fault == "move_timeout" else 30.0)
         during = [name for name, _moving in mock.control_log[n0:]]
         robot.close()
-        after = [name for name, _moving in mock.control_log[n0:]]
         if fault not in ("frozen", "dies"):  # the safe close: the stop again, the motors disabled
-            assert after[-2:] == ["estop", "disable"], mock.control_log
+            # close sends its two frames and returns; the mock logs them as its bus thread reads them
+            wait_until(lambda: [name for name, _m in mock.control_log[n0:]][-2:] == ["estop", "disable"],
+                       f"close's stop and motor disable at the mock (log as the wait began: "
+                       f"{mock.control_log})")
         if fault in ("frozen", "dies"):  # the mock's bus silent / the mock gone: nothing can arrive
             assert "estop" not in during
             return robot, ei.value, None
@@ -345,13 +347,17 @@ def piper_peer(fault: str) -> tuple[Any, BaseException, bool | None]:
             robot.move_joints(q0 + step, speed_rad_s=0.2, timeout_s=0.3 if fault == "move_timeout" else 30.0)
         during = [e[0] for e in peer.log[n0:]]
         robot.close()
+        if fault not in ("frozen", "dies"):
+            # close sends its two frames and returns; the peer logs them as its bus thread reads them
+            wait_until(lambda: [e[0] for e in peer.log[n0:] if e[0] in ("estop", "disable")][-2:]
+                       == ["estop", "disable"],
+                       f"close's stop and motor disable at the peer (log as the wait began: {peer.log})")
         after = [e[0] for e in peer.log[n0:]]
         peer.check()
         assert not peer.events("rejected") and not peer.events("fell"), peer.log
         if fault in ("frozen", "dies"):  # the peer hears nothing: no stop can arrive
             assert "estop" not in after, peer.log
             return robot, ei.value, None
-        assert [e for e in after if e in ("estop", "disable")][-2:] == ["estop", "disable"], peer.log
         return robot, ei.value, "estop" in during
     finally:
         watch.set()
