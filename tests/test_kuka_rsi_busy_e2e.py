@@ -7,8 +7,8 @@ own process this run stopped at step 6-38 with "no RSI frame for 1 s" and a gear
 
 This is the suite's one run of the shipped KUKA RSI + GeoCOM dry-run: the tests below assert on
 its outputs (the link under load; the truth, the report, the offline re-solve), so the load is
-there for all of it. It is marked ``exclusive``: it makes its own load, so it runs with no other
-test beside it (.ci/run runs it after the parallel part).
+there for all of it. The load is a floor, not a ceiling: on pytest-xdist workers (scripts/test,
+.ci/run) the suite's other tests run beside it and the machine is busier still.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from cli_runs import result_of, robcal
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_geocom_dryrun.toml"
 
-pytestmark = [pytest.mark.slow, pytest.mark.exclusive, pytest.mark.timeout(400)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 
 @dataclass

@@ -14,7 +14,8 @@ without it) and tests/test_kuka_rsi_joint_path_holds.py reads back that a joint 
 through the RSI loop at 3× with a core kept busy, the run held the whole time. (It ran three
 times until issue 20: 291 s of the suite's exclusive phase for the same three assertions.)
 
-Marked ``exclusive``: it makes its own load, so it runs with no other test beside it.
+It makes its own load; that load is a floor, not a ceiling: on pytest-xdist workers (scripts/test,
+.ci/run) the suite's other tests run beside it and the machine is busier still.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from cli_runs import result_of, robcal_here
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "kr16_geocom_kinematics_dryrun.toml"
 
-pytestmark = [pytest.mark.slow, pytest.mark.exclusive, pytest.mark.timeout(700)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(700)]
 
 
 @dataclass

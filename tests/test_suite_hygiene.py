@@ -21,8 +21,8 @@ tests/test_*.py and names ``file:line`` of:
 
 Not flagged: a deadline poll (``assert time.monotonic() < deadline`` is not a difference),
 differences on a mock's clock (``cell.clock.now() - t0``). A justified case may carry
-``# hygiene: ok <reason>`` on the flagged line. Left out: tests/test_kuka_rsi_busy_e2e.py and the
-modules marked ``exclusive`` (they make their own load and run alone).
+``# hygiene: ok <reason>`` on the flagged line. Every test module is read, the busy-PC runs
+(which make their own load) included.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from pathlib import Path
 import pytest
 
 TESTS = Path(__file__).resolve().parent
-EXEMPT = {"test_kuka_rsi_busy_e2e.py"}
 WALL = {"monotonic", "perf_counter", "time", "monotonic_ns", "perf_counter_ns"}
 OPT_OUT = re.compile(r"#\s*hygiene:\s*ok\s+\S")
 BOUNDS = (ast.Lt, ast.LtE, ast.Gt, ast.GtE)
@@ -208,12 +207,8 @@ def find_races(source: str, filename: str = "<source>") -> list[str]:
     return sorted(set(found), key=lambda s: int(s.split(":")[1]))
 
 
-MARKED_EXCLUSIVE = re.compile(r"^(pytestmark\b.*|@pytest)\.?.*\bmark\.exclusive\b", re.M)
-
-
 def _checked_files() -> list[Path]:
-    return [p for p in sorted(TESTS.glob("test_*.py"))
-            if p.name not in EXEMPT and not MARKED_EXCLUSIVE.search(p.read_text())]
+    return sorted(TESTS.glob("test_*.py"))
 
 
 def test_the_suite_has_no_wall_clock_races() -> None:
