@@ -52,7 +52,7 @@ def joint_time_tour(kin: Any, limits: JointLimits) -> Tour:
 def tour_of(kin: Kinematics | None, safety: SafetyEnvelope,
             joint_paths: tuple[float, float, float | None] | None) -> Tour | None:
     """The visiting order of the targets (:func:`joint_time_tour`) for the nominal arm ``kin``
-    taking joint paths with ``joint_paths`` (robcal.procedure.run.session.takes_joint_paths)
+    taking joint paths with ``joint_paths`` (robcal.procedure.run.session.probe_drivers)
     within ``safety``; None (the configured order) without an arm or joint paths."""
     if kin is None or joint_paths is None:
         return None

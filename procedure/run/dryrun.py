@@ -161,33 +161,48 @@ def default_out_dir(cfg: RunConfig, *, prefix: str = "") -> Path:
         return path
 
 
+class MockedDevices:
+    """The config's mocks, started in a child process by :meth:`start` (or the first call), not
+    before: a session starts them once it has refused the drivers, so a config they refuse starts
+    no mock. Called, it waits until they listen and returns the config pointed at them plus the
+    provenance to journal (so the caller can do its pre-flight while the mocks start)."""
+
+    def __init__(self, cfg: RunConfig, out_dir: str | Path, seed_noise: int | None,
+                 stack: contextlib.ExitStack) -> None:
+        self.cfg, self.out_dir, self.seed_noise, self._stack = cfg, Path(out_dir), seed_noise, stack
+        self._mocks: MockProcess | None = None
+
+    def start(self) -> None:
+        if self._mocks is not None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        extra = [] if self.seed_noise is None else ["--seed-noise", str(int(self.seed_noise))]
+        self._mocks = self._stack.enter_context(start_mocks(
+            self.cfg.path, wait=False, log_path=self.out_dir / "mocks.log", extra_args=extra))
+
+    def __call__(self) -> tuple[RunConfig, dict[str, Any]]:
+        self.start()
+        assert self._mocks is not None
+        line = dict(self._mocks.wait_ready())
+        overrides = line.pop("driver_options", {})
+        prov: dict[str, Any] = {"dry_run": True, "mock_addresses": line}
+        if self.seed_noise is not None:
+            prov["mock_seed_noise"] = int(self.seed_noise)
+        return (self.cfg.with_addresses(overrides.get("tracker", {}), overrides.get("robot", {})), prov)
+
+
 @contextlib.contextmanager
 def mocked(cfg: RunConfig, out_dir: str | Path, *,
-           seed_noise: int | None = None) -> Iterator[Callable[[], tuple[RunConfig, dict[str, Any]]]]:
-    """Start the config's mocks in a child process; yield a function that waits until they
-    listen and returns the config pointed at them plus the provenance to journal (so the
-    caller can do its pre-flight while the mocks start). The mocks stop when the block ends.
-    The drivers are built first (no connection): a config they refuse starts no mock.
+           seed_noise: int | None = None) -> Iterator[MockedDevices]:
+    """The config's mocks (:class:`MockedDevices`), stopped when the block ends. Nothing starts
+    until the session has refused the drivers (:func:`robcal.procedure.run.session.execute`
+    starts them right after its refusal, then designs and checks the plan while they start).
     ``seed_noise``: the cell's measurement-noise seed instead of the config's ``[mock]`` one
     (journaled in the provenance as ``mock_seed_noise``)."""
     if cfg.mock is None:
         raise ConfigError(f"{cfg.path}: a dry-run needs a [mock] table (the simulated cell)")
-    from robcal.procedure.run.session import refuse_devices
-
-    refuse_devices(cfg)  # a bad driver config is refused before the mocks start
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    extra = [] if seed_noise is None else ["--seed-noise", str(int(seed_noise))]
-    with start_mocks(cfg.path, wait=False, log_path=Path(out_dir) / "mocks.log", extra_args=extra) as mocks:
-
-        def live() -> tuple[RunConfig, dict[str, Any]]:
-            line = dict(mocks.wait_ready())
-            overrides = line.pop("driver_options", {})
-            prov: dict[str, Any] = {"dry_run": True, "mock_addresses": line}
-            if seed_noise is not None:
-                prov["mock_seed_noise"] = int(seed_noise)
-            return (cfg.with_addresses(overrides.get("tracker", {}), overrides.get("robot", {})), prov)
-
-        yield live
+    with contextlib.ExitStack() as stack:
+        yield MockedDevices(cfg, out_dir, seed_noise, stack)
 
 
 @contextlib.contextmanager

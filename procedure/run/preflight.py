@@ -126,7 +126,7 @@ def preflight_with(cfg: RunConfig, plan: Plan, limiter: PathLimiter | None, *, t
     checks reach; None without a ``[robot].model``), the one the session hands the robot.
     ``joint_paths``: the robot moves ``path = "joint"`` moves along joint paths
     with this (acceleration rad/s², jerk rad/s³, the back-end's joint-speed cap rad/s or None)
-    of every joint (:func:`robcal.procedure.run.session.takes_joint_paths`);
+    of every joint (:func:`robcal.procedure.run.session.probe_drivers`);
     None: they go straight and are walked as lines."""
     findings: list[Finding] = []
     env, sigma = cfg.safety, _point_sigma_mm(cfg)  # what the checks below read of the config

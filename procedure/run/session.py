@@ -84,15 +84,25 @@ def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> Robot:
     return robot
 
 
-def takes_joint_paths(cfg: RunConfig, robot: Robot) -> tuple[float, float, float | None] | None:
-    """The ``joint_paths`` argument of :func:`~robcal.procedure.run.preflight.preflight` for
-    ``robot`` (built, not connected): its joint-path acceleration, jerk and speed cap
-    (:meth:`~robcal.drivers.robot.Robot.joint_path_dynamics`) when it takes joint paths with the
-    configured arm's kinematics (``[robot].model``), else None."""
-    c = robot.capabilities
-    if cfg.robot.model is None or not (c.joint_moves or c.joint_path_moves):
-        return None
-    return robot.joint_path_dynamics()
+@dataclass(frozen=True)
+class DriverProbe:
+    """The configured drivers as a session first sees them: the robot built (nothing connected)
+    and refused (:func:`refuse_devices`), and the ``joint_paths`` argument of
+    :func:`~robcal.procedure.run.preflight.preflight` for it: its joint-path acceleration, jerk
+    and speed cap (:meth:`~robcal.drivers.robot.Robot.joint_path_dynamics`) when it takes joint
+    paths with the configured arm's kinematics (``[robot].model``), else None."""
+
+    robot: Robot
+    joint_paths: tuple[float, float, float | None] | None
+
+
+def probe_drivers(cfg: RunConfig, robot: Robot | None = None) -> DriverProbe:
+    """Build and refuse the configured drivers (or take ``robot``, refused later, on the devices
+    the run uses) and say whether the robot takes joint paths (:class:`DriverProbe`)."""
+    probe = refuse_devices(cfg) if robot is None else robot
+    c = probe.capabilities
+    takes = cfg.robot.model is not None and (c.joint_moves or c.joint_path_moves)
+    return DriverProbe(probe, probe.joint_path_dynamics() if takes else None)
 
 
 def refuse_beyond_range(cfg: RunConfig, plan: Plan, robot: Robot) -> None:
@@ -158,7 +168,9 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     ``check=True``: the recalibration check instead (home and the verification points only).
     ``devices_config``: called after the pre-flight, before any device is opened; returns the
     configuration whose driver options to use and provenance to journal (a dry-run points the
-    drivers at its mocks this way, while they start).
+    drivers at its mocks this way). Where it has a ``start()`` (a dry-run's
+    :class:`~robcal.procedure.run.dryrun.MockedDevices`), that is called once the drivers are
+    refused, so the devices start while the targets are designed and checked.
     ``resume_hint``: the command line that resumes this run, for the stop messages.
     ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
     the history database's (:class:`robcal.procedure.history.history.StopRecorder`).
@@ -175,11 +187,14 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     # the drivers are built (nothing connects) and refused before any target is designed (and
     # before the journal's folder); the robot says whether it takes joint paths: then the targets
     # are visited in a short tour of joint-path time
-    probe = robot if tracker is not None and robot is not None else refuse_devices(cfg)
+    probe = probe_drivers(cfg, robot if tracker is not None and robot is not None else None)
+    joint_paths = probe.joint_paths
     out.mkdir(parents=True, exist_ok=True)
+    start_devices = getattr(devices_config, "start", None)
+    if start_devices is not None:
+        start_devices()  # a dry-run's mocks start now, refused drivers first, while the plan is made
 
     designs: dict[str, Any] = {}
-    joint_paths = takes_joint_paths(cfg, probe)
     # the arm's reach, derived once: the nominal arm the tour and the identification's design
     # use, the targets' filter, and the joint-speed limiter (on that arm) the pre-flight and the
     # robot (path_limit) use
