@@ -37,10 +37,10 @@ from robcal.geometry import Pose, quat_wxyz_to_matrix, rotation_angle_rad
 from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver._gn import Model
 from robcal.solver.initial import InitialRotation, initial_rotation
-from robcal.solver.joint import JointFit, adjust_joint
+from robcal.solver.joint import JointFit, adjust_weighted
 from robcal.solver.montecarlo import MonteCarloResult, run_monte_carlo
-from robcal.solver.noise import TrackerNoise
-from robcal.solver.rigid import METHODS, RigidFit, fit_rigid
+from robcal.solver.noise import TrackerNoise, Weighting, weigh
+from robcal.solver.rigid import METHODS, RigidFit, fit_weighted
 from robcal.solver.tcp import FlangePoses, TcpEstimate, flange_arrays, tcp_distance_principle
 from robcal.solver.uncertainty import Uncertainty, uncertainty_from_covariance
 from robcal.solver.verify import (
@@ -253,16 +253,17 @@ class Calibration:
 
 
 def _sequential(
-    meas: Measurements, rotation: FloatArray, method: str, noise: TrackerNoise | None, reject: bool
+    meas: Measurements, rotation: FloatArray, method: str, weighting: Weighting, reject: bool
 ) -> Sequential:
-    """Steps 2-4 with one rigid method: TCP from ``rotation``, fit, TCP again, fit again."""
+    """Steps 2-4 with one rigid method: TCP from ``rotation``, fit, TCP again, fit again.
+    ``weighting``: the noise model at every measurement's tracker point."""
     it = meas.indices("tcp")
     ismp = meas.indices("sample")
 
     def tcp_then_fit(r: FloatArray) -> tuple[TcpEstimate, RigidFit]:
         tcp = tcp_distance_principle(meas.base_from_flange[it], meas.tracker_mm[it], r)
-        fit = fit_rigid(meas.robot_points(tcp.tcp_mm)[ismp], meas.tracker_mm[ismp], method=method,
-                        noise=noise, reject_outliers=reject)
+        fit = fit_weighted(meas.robot_points(tcp.tcp_mm)[ismp], meas.tracker_mm[ismp], weighting[ismp],
+                           method=method, reject_outliers=reject)
         return tcp, fit
 
     tcp, fit = tcp_then_fit(rotation)
@@ -311,30 +312,34 @@ def calibrate(
     it = meas.indices("tcp")
     tcp0 = tcp_distance_principle(meas.base_from_flange[it], y[it], init.rotation)
 
+    # the noise model at every tracker point, evaluated once: each fit weights its points with it
+    wt = weigh(noise, y, what="measurement")
+
     # 3-4. sequential pipelines
+    # (the run's method's, then the paper's Cayley one as a cross-check: its failure is reported)
     seq_method = "optimal" if method == "optimal" else method
-    sequential = _sequential(meas, init.rotation, seq_method, noise, reject_outliers)
-    paper: Sequential | None
+    pipelines: dict[str, Sequential] = {}
     paper_error: str | None = None
-    try:
-        paper = (
-            sequential
-            if seq_method == "cayley"
-            else _sequential(meas, init.rotation, "cayley", noise, reject_outliers)
-        )
-    except SolverError as exc:
-        paper, paper_error = None, str(exc)
+    for m in dict.fromkeys((seq_method, "cayley")):
+        try:
+            pipelines[m] = _sequential(meas, init.rotation, m, wt, reject_outliers)
+        except SolverError as exc:
+            if m == seq_method:
+                raise
+            paper_error = str(exc)
+    sequential = pipelines[seq_method]
+    paper = pipelines.get("cayley")
 
     # 5. joint adjustment
     fit_idx = meas.indices("home", "x", "y", "z", "tcp", "sample")
     joint: JointFit | None = None
     if method == "optimal":
-        joint = adjust_joint(
+        joint = adjust_weighted(
             meas.base_from_flange[fit_idx],
             y[fit_idx],
+            wt[fit_idx],
             initial_tracker_from_base=sequential.tracker_from_base,
             initial_tcp_mm=sequential.tcp_mm,
-            noise=noise,
             reject_outliers=reject_outliers,
         )
         tfb, tcp, cov = joint.tracker_from_base, joint.tcp_mm, joint.covariance

@@ -19,7 +19,7 @@ from robcal.geometry import Pose
 from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.fit import TransformFit, as_points, transform_fit_fields
-from robcal.solver.noise import TrackerNoise, weights_from_covariance
+from robcal.solver.noise import TrackerNoise, Weighting, weigh
 from robcal.solver.outliers import DEFAULT_ALPHA, snoop
 from robcal.solver.tcp import FlangePoses, flange_arrays
 
@@ -56,8 +56,26 @@ def adjust_joint(
 
     Start from ``initial_tracker_from_base`` (4×4 or Pose) and ``initial_tcp_mm`` (flange frame),
     e.g. from steps 1-3. Gross errors are always tested and listed; ``reject_outliers`` leaves
-    them out.
+    them out. The points are weighted with the noise model at each
+    (:func:`~robcal.solver.noise.weigh`), then adjusted by :func:`adjust_weighted`.
     """
+    y = as_points(tracker_mm, "tracker points")
+    return adjust_weighted(base_from_flange, y, weigh(noise, y), initial_tracker_from_base=initial_tracker_from_base,
+                           initial_tcp_mm=initial_tcp_mm, reject_outliers=reject_outliers, alpha=alpha)
+
+
+def adjust_weighted(
+    base_from_flange: FlangePoses,
+    tracker_mm: ArrayLike,
+    weighting: Weighting,
+    *,
+    initial_tracker_from_base: ArrayLike | Pose,
+    initial_tcp_mm: ArrayLike,
+    reject_outliers: bool = False,
+    alpha: float = DEFAULT_ALPHA,
+) -> JointFit:
+    """:func:`adjust_joint` with the noise model already evaluated at the tracker points
+    (``weighting``: a :class:`~robcal.solver.noise.Weighting` of these n points)."""
     model = joint_model(base_from_flange)
     y = as_points(tracker_mm, "tracker points")
     n = model.n
@@ -65,14 +83,16 @@ def adjust_joint(
         raise SolverError(f"joint adjustment: {n} flange poses but {y.shape[0]} tracker points")
     if n < 4:
         raise DegenerateGeometryError(f"joint adjustment: need at least 4 measurements, got {n}")
+    if weighting.covariance.shape[0] != n:
+        raise SolverError(f"joint adjustment: a weighting of {weighting.covariance.shape[0]} points for {n} measurements")
     init = initial_tracker_from_base
     m0 = init.matrix if isinstance(init, Pose) else np.asarray(init, dtype=np.float64)
     r0 = Pose.from_matrix(m0).rotation[None]
     t0 = m0[:3, 3][None]
     p0 = np.asarray(initial_tcp_mm, dtype=np.float64).reshape(1, 3)
-    cov = np.broadcast_to(np.eye(3), (n, 3, 3)).copy() if noise is None else noise.covariance(y)
-    w = weights_from_covariance(cov, what="tracker point")
-    noise_known = noise is not None
+    cov = weighting.covariance
+    w = weighting.weights
+    noise_known = weighting.known
 
     def fit_on(mask: BoolArray) -> GNResult:
         return gauss_newton(model, y[None], w, r0, t0, p0, mask=mask.astype(np.float64))
@@ -100,6 +120,6 @@ def adjust_joint(
     return JointFit(
         tcp_mm=readonly(res.p[0]),
         converged=res.converged,
-        **transform_fit_fields(res, used, test, c, dof=dof, noise=noise, noise_known=noise_known,
+        **transform_fit_fields(res, used, test, c, dof=dof, noise=weighting.noise, noise_known=noise_known,
                                iterations=res.iterations),
     )

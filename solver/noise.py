@@ -123,3 +123,33 @@ def weights_from_covariance(cov: FloatArray, *, what: str = "point") -> FloatArr
         )
     w = np.asarray(np.linalg.inv(cov), dtype=np.float64)
     return w
+
+
+@dataclass(frozen=True)
+class Weighting:
+    """The noise model evaluated once at a set of tracker points, what a fit weights them with:
+    ``covariance`` (n, 3, 3, mm²) of each point and its inverse ``weights``; without a noise model
+    (``noise`` None: unknown isotropic noise, estimated from the residuals) the identity.
+    ``weighting[idx]`` is the weighting of those points (the same arrays, indexed)."""
+
+    noise: TrackerNoise | None
+    covariance: FloatArray
+    weights: FloatArray
+
+    @property
+    def known(self) -> bool:
+        """Whether the covariances are a noise model's (else the identity, scaled by the fit)."""
+        return self.noise is not None
+
+    def __getitem__(self, idx: ArrayLike) -> Weighting:
+        i = np.asarray(idx)
+        return Weighting(self.noise, self.covariance[i], self.weights[i])
+
+
+def weigh(noise: TrackerNoise | None, points_mm: ArrayLike, *, what: str = "tracker point") -> Weighting:
+    """The :class:`Weighting` of tracker points (n, 3) in {L}: the noise model's covariance at
+    each and its inverse (a singular one is a clear error naming ``what`` and the index), or the
+    identity without a noise model."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    cov = np.broadcast_to(np.eye(3), (p.shape[0], 3, 3)).copy() if noise is None else noise.covariance(p)
+    return Weighting(noise, cov, weights_from_covariance(cov, what=what))

@@ -26,7 +26,7 @@ from robcal.geometry import log_so3, skew
 from robcal.solver._arrays import BoolArray, FloatArray, readonly
 from robcal.solver._gn import GNResult, Model, gauss_newton, inverse_scaled
 from robcal.solver.fit import TransformFit, as_points, transform_fit_fields
-from robcal.solver.noise import TrackerNoise, inv3, weights_from_covariance
+from robcal.solver.noise import TrackerNoise, Weighting, inv3, weigh
 from robcal.solver.outliers import DEFAULT_ALPHA, snoop
 
 METHODS = ("optimal", "kabsch", "cayley")
@@ -138,12 +138,6 @@ class RigidFit(TransformFit):
 # ---- the fit ---------------------------------------------------------------------------------
 
 
-def _noise_cov(noise: TrackerNoise | None, y: FloatArray) -> FloatArray:
-    if noise is None:
-        return np.broadcast_to(np.eye(3), (y.shape[0], 3, 3)).copy()
-    return noise.covariance(y)
-
-
 #: The robust start scores every point against at most this many anchor points (evenly spread
 #: over the input), so it costs O(n) memory and time instead of the O(n²) of all pairs.
 ROBUST_ANCHORS = 256
@@ -198,7 +192,26 @@ def fit_rigid(
     ``noise``: the tracker noise model; None means unknown isotropic noise, estimated from the
     residuals. Gross errors are always tested (family-wise false-alarm rate ``alpha``) and
     listed in ``.outliers``; ``reject_outliers=True`` also leaves them out of the fit.
+    The points are weighted with the noise model at each (:func:`~robcal.solver.noise.weigh`),
+    then fitted by :func:`fit_weighted`.
     """
+    y = as_points(tracker_mm, "tracker points")
+    return fit_weighted(robot_mm, y, weigh(noise, y), method=method, reject_outliers=reject_outliers,
+                        alpha=alpha)
+
+
+def fit_weighted(
+    robot_mm: ArrayLike,
+    tracker_mm: ArrayLike,
+    weighting: Weighting,
+    *,
+    method: str = "optimal",
+    reject_outliers: bool = False,
+    alpha: float = DEFAULT_ALPHA,
+) -> RigidFit:
+    """:func:`fit_rigid` with the noise model already evaluated at the tracker points
+    (``weighting``: a :class:`~robcal.solver.noise.Weighting` of these n points, e.g. a run's,
+    indexed: :func:`robcal.solver.calibrate.calibrate` weighs every measurement once)."""
     if method not in METHODS:
         raise SolverError(f"unknown fit method {method!r}; expected one of {', '.join(METHODS)}")
     x = as_points(robot_mm, "robot points")
@@ -208,10 +221,12 @@ def fit_rigid(
     check_geometry(x, "robot points")
     check_geometry(y, "tracker points")
     n = x.shape[0]
-    cov = _noise_cov(noise, y)
-    w = weights_from_covariance(cov, what="tracker point")
+    if weighting.covariance.shape[0] != n:
+        raise SolverError(f"fit_rigid: a weighting of {weighting.covariance.shape[0]} points for {n} point pairs")
+    cov = weighting.covariance
+    w = weighting.weights
+    noise_known = weighting.known
     model = Model(f=x)
-    noise_known = noise is not None
     ws = 1.0 / np.trace(cov, axis1=-2, axis2=-1)
 
     r_s, t_s = _robust_start(x, y, ws)
@@ -259,7 +274,7 @@ def fit_rigid(
     return RigidFit(
         method=method,
         cayley_parameters=None if abc is None else readonly(abc),
-        **transform_fit_fields(res, used, test, covariance, dof=dof, noise=noise,
+        **transform_fit_fields(res, used, test, covariance, dof=dof, noise=weighting.noise,
                                noise_known=noise_known, iterations=iterations),
     )
 
@@ -366,5 +381,6 @@ __all__ = [
     "check_geometry",
     "fit_rigid",
     "fit_rigid_batch",
+    "fit_weighted",
     "kabsch_batch",
 ]
