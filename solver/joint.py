@@ -60,8 +60,9 @@ def adjust_joint(
     (:func:`~robcal.solver.noise.weigh`), then adjusted by :func:`adjust_weighted`.
     """
     y = as_points(tracker_mm, "tracker points")
-    return adjust_weighted(base_from_flange, y, weigh(noise, y), initial_tracker_from_base=initial_tracker_from_base,
-                           initial_tcp_mm=initial_tcp_mm, reject_outliers=reject_outliers, alpha=alpha)
+    return adjust_weighted(base_from_flange, y, weigh(noise, y),
+                           initial_tracker_from_base=initial_tracker_from_base, initial_tcp_mm=initial_tcp_mm,
+                           reject_outliers=reject_outliers, alpha=alpha)
 
 
 def adjust_weighted(
@@ -84,7 +85,8 @@ def adjust_weighted(
     if n < 4:
         raise DegenerateGeometryError(f"joint adjustment: need at least 4 measurements, got {n}")
     if weighting.covariance.shape[0] != n:
-        raise SolverError(f"joint adjustment: a weighting of {weighting.covariance.shape[0]} points for {n} measurements")
+        raise SolverError(f"joint adjustment: a weighting of {weighting.covariance.shape[0]} points "
+                          f"for {n} measurements")
     init = initial_tracker_from_base
     m0 = init.matrix if isinstance(init, Pose) else np.asarray(init, dtype=np.float64)
     r0 = Pose.from_matrix(m0).rotation[None]

@@ -20,9 +20,10 @@ from robcal.errors import SolverError
 from robcal.geometry import log_so3
 from robcal.solver._arrays import FloatArray, readonly
 from robcal.solver._gn import Model, gauss_newton
+from robcal.solver.estimators import cayley_batch, kabsch_batch
 from robcal.solver.fit import as_points
 from robcal.solver.noise import TrackerNoise, inv3
-from robcal.solver.rigid import RigidFit, cayley_batch, kabsch_batch
+from robcal.solver.rigid import RigidFit
 
 CHUNK = 2000
 #: at most this many simulated points (draws × n) per batch, so the memory of a batch stays

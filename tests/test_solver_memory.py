@@ -72,7 +72,7 @@ def test_joint_fit_of_1e5_points_is_linear_in_memory() -> None:
 def test_cayley_covariance_in_closed_form_matches_finite_differences() -> None:
     """The O(n) closed-form derivative of the Cayley estimator against central differences of
     the estimator itself (computed here, one coordinate at a time)."""
-    from robcal.solver.rigid import _cayley_covariance, cayley_batch
+    from robcal.solver.estimators import cayley_batch, cayley_covariance
 
     rng = np.random.default_rng(2)
     x = rng.uniform(-500, 500, (15, 3))
@@ -93,7 +93,7 @@ def test_cayley_covariance_in_closed_form_matches_finite_differences() -> None:
     big = np.zeros((45, 45))
     for i in range(15):
         big[3 * i:3 * i + 3, 3 * i:3 * i + 3] = cov[i]
-    np.testing.assert_allclose(_cayley_covariance(x, y, cov), g @ big @ g.T, rtol=1e-5, atol=1e-14)
+    np.testing.assert_allclose(cayley_covariance(x, y, cov), g @ big @ g.T, rtol=1e-5, atol=1e-14)
 
 
 def test_monte_carlo_of_a_large_fit_batches_by_points_not_draws() -> None:
