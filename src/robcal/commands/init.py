@@ -190,7 +190,7 @@ def _init(args: argparse.Namespace) -> int:
     from robcal.drivers.registry import open_robot, open_tracker
     from robcal.procedure.commission.commission import commission
     from robcal.procedure.run.dryrun import mocked
-    from robcal.procedure.run.session import build_devices
+    from robcal.procedure.run.session import build_devices, refuse_devices
     from robcal.procedure.setup.config import load_config
 
     out = Path(args.out)
@@ -212,6 +212,7 @@ def _init(args: argparse.Namespace) -> int:
     ask = make_ask(args.yes)
     with contextlib.ExitStack() as stack:
         if cfg is not None:
+            refuse_devices(cfg)  # a config its drivers refuse starts no mock
             logs = stack.enter_context(tempfile.TemporaryDirectory(prefix="robcal-init-"))
             live, _ = stack.enter_context(mocked(cfg, logs))()
             tracker, robot = build_devices(live)
