@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import threading
 
+import numpy as np
 import pytest
 
 from robcal.mocks.cell.clock import SimClock
@@ -114,3 +115,37 @@ def test_clock_scales_time_and_is_monotonic() -> None:
         t.join(10.0)
     for s in seen:
         assert all(b >= a for a, b in itertools.pairwise(s))
+
+
+def test_a_fault_after_readings_waits_for_the_tracker_s_good_readings() -> None:
+    """``after_readings`` holds a counted fault back until the tracker's N-th good reading, however
+    much simulated time has passed; a window cannot wait for readings."""
+    clock = SimClock(1.0)
+    fi = FaultInjector(clock)
+    f = fi.inject("robot", "controller_stop", at_s=0.0, after_readings=3)
+    clock.advance(1000.0)
+    for _ in range(2):
+        fi.reading_given()
+        assert fi.take("robot", "controller_stop") is None
+    fi.reading_given()
+    assert fi.take("robot", "controller_stop") is f and fi.pending() == []
+    with pytest.raises(ValueError, match="after_readings"):
+        fi.inject("robot", "drop", duration_s=1.0, after_readings=2)
+    with pytest.raises(ValueError, match="after_readings"):
+        fi.inject("robot", "drop", after_readings=-1)
+
+
+def test_the_sim_tracker_counts_only_good_readings() -> None:
+    cell = Cell.default(seed=3)
+    cell.set_static_reflector(np.array([2100.0, -1300.0, 350.0]))
+    assert cell.tracker.search()
+    cell.clock.advance(cell.tracker.spec.warm_up_s + 1.0)
+    cell.faults.inject("tracker", "beam_break", count=1)
+    f = cell.faults.inject("robot", "controller_stop", after_readings=2)
+    assert cell.tracker.measure(0.5).status == "beam_broken"
+    assert cell.faults.readings == 0
+    assert cell.tracker.search()
+    assert cell.tracker.measure(0.5).status == "ok" and cell.faults.readings == 1
+    assert cell.faults.take("robot", "controller_stop") is None
+    assert cell.tracker.measure(0.5).status == "ok"
+    assert cell.faults.take("robot", "controller_stop") is f

@@ -239,7 +239,7 @@ def test_controller_fault_stops_the_run_resumably(tmp_path: Path) -> None:
 [[mock.faults]]
 target = "robot"
 kind = "controller_stop"
-at_s = 150.0
+after_readings = 6
 """)
     out = tmp_path / "run"
     r = robcal_here("dry-run", str(cfg), "--out", str(out), "--quiet")
@@ -249,7 +249,7 @@ at_s = 150.0
     assert "the mock devices said: mock kuka-rsi: RSI stopped by the controller" in r.stderr
     assert "fault injection: controller_stop" in (out / "journal.jsonl").read_text()
     got = measured(out)
-    assert 0 < len(got) < 20
+    assert 6 <= len(got) < 20  # the controller stopped after the tracker's sixth good reading
     assert not (out / "result.json").exists()
     # the world without the injected fault: same configuration hash, so the resume is accepted
     r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")

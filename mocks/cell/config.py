@@ -135,12 +135,15 @@ def inject_fault(f: Reader, faults: FaultInjector) -> None:
     count = f.integer("count", 1, min=1)
     at = f.number("at_s", 0.0, min=0.0)
     dur = f.number("duration_s", 0.0, min=0.0)
+    after = f.integer("after_readings", 0, min=0)
+    if after and dur > 0:
+        raise f.error("after_readings", "applies to a counted fault: give count, not duration_s")
     params = f.raw("params", {})
     if not isinstance(params, dict):
         raise f.error("params", f"expected a table of fault parameters, got {params!r}")
     f.done()
     faults.inject(target, kind, count=count, at_s=at, duration_s=dur if dur > 0 else None,
-                       **params)
+                  after_readings=after, **params)
 
 
 __all__ = ["inject_fault", "read_obstacle", "read_pose", "read_tracker_spec"]

@@ -13,7 +13,10 @@ from robcal.mocks.cell.clock import SimClock
 @dataclass
 class Fault:
     """A scheduled fault. ``at_s``: simulated time from which it applies (None = at injection);
-    ``duration_s``: a time window ([at_s, at_s + duration_s)) instead of a count of takes."""
+    ``duration_s``: a time window ([at_s, at_s + duration_s)) instead of a count of takes;
+    ``after_readings``: a counted fault is due only once the simulated tracker has given that many
+    good readings as well (a point in the procedure, whatever the machine's load made of the
+    time before it: a run's start-up takes wall time, which the cell's clock scales)."""
 
     id: int
     target: str
@@ -23,6 +26,7 @@ class Fault:
     duration_s: float | None
     params: dict[str, Any] = field(default_factory=dict)
     taken: int = 0
+    after_readings: int = 0
 
     @property
     def end_s(self) -> float:
@@ -48,9 +52,11 @@ class FaultInjector:
         self._faults: list[Fault] = []
         self._next_id = 1
         self.history: list[tuple[float, Fault]] = []  # (t_sim_s, fault) of every take, in order
+        #: good readings the simulated tracker has given (``after_readings`` counts against it)
+        self.readings = 0
 
     def inject(self, target: str, kind: str, *, count: int = 1, at_s: float | None = None,
-               duration_s: float | None = None, **params: Any) -> Fault:
+               duration_s: float | None = None, after_readings: int = 0, **params: Any) -> Fault:
         """Schedule a fault; returns it (its ``id`` lets ``cancel`` remove it)."""
         if target not in self.TARGETS:
             raise ValueError(f"fault target must be one of {self.TARGETS}, got {target!r}")
@@ -60,9 +66,14 @@ class FaultInjector:
             raise ValueError(f"fault duration_s must be > 0, got {duration_s!r}")
         if duration_s is None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
             raise ValueError(f"fault count must be an integer >= 1, got {count!r}")
+        if isinstance(after_readings, bool) or not isinstance(after_readings, int) or after_readings < 0:
+            raise ValueError(f"fault after_readings must be an integer >= 0, got {after_readings!r}")
+        if after_readings and duration_s is not None:
+            raise ValueError("fault after_readings applies to a counted fault, not a window (duration_s)")
         with self._lock:
             f = Fault(self._next_id, target, kind, int(count), self._clock.now() if at_s is None
-                      else float(at_s), None if duration_s is None else float(duration_s), dict(params))
+                      else float(at_s), None if duration_s is None else float(duration_s), dict(params),
+                      after_readings=int(after_readings))
             self._next_id += 1
             self._faults.append(f)
             return f
@@ -72,7 +83,8 @@ class FaultInjector:
         now = self._clock.now()
         with self._lock:
             for f in self._faults:
-                if f.target == target and f.kind == kind and f.duration_s is None and f.at_s <= now:
+                if (f.target == target and f.kind == kind and f.duration_s is None and f.at_s <= now
+                        and self.readings >= f.after_readings):
                     f.count -= 1
                     f.taken += 1
                     if f.count <= 0:
@@ -80,6 +92,11 @@ class FaultInjector:
                     self.history.append((now, f))
                     return f
         return None
+
+    def reading_given(self) -> None:
+        """The simulated tracker gave a good reading (what ``after_readings`` counts)."""
+        with self._lock:
+            self.readings += 1
 
     def active(self, target: str, kind: str, t_sim_s: float | None = None) -> Fault | None:
         """A window fault in force at ``t_sim_s`` (default now), not consumed; or None."""

@@ -459,6 +459,8 @@ class SimTracker:
                 self.readings_while_moving += 1
                 log.warning("mock tracker: a reading over t = %.3f..%.3f s while the arm moved (last at "
                             "%.3f s): the reflector was not at rest", t0, now, self._cell.robot.last_moved_s)
+            if status == "ok":
+                faults.reading_given()
             return self._reading(now, float(duration_s), status, msg, z, u, p)
 
     def _on_robot(self) -> bool:
