@@ -97,8 +97,8 @@ params = { after_moves = 10, after_move_s = 0.1 }
 
 
 def test_stalled_stream_is_detected_and_stops_the_run(tmp_path: Path) -> None:
-    # for_s is robot time: 600 s are 6 s of wall time at ur_small's 100x, ten times the driver's
-    # stall_timeout_s (0.6 s). call_timeout_s: once the stall is seen, the driver's stopL waits on a
+    # for_s is robot time: 2000 s are 20 s of wall time at ur_small's 100x, ten times the driver's
+    # stall_timeout_s there (2 s). call_timeout_s: once the stall is seen, the driver's stopL waits on a
     # controller that sends nothing; 2 s (default 8 s) bounds that wait; every call to the mock
     # is answered in milliseconds otherwise
     base = with_text(tmp_path, SMALL, "", name="stall_base.toml")
@@ -109,7 +109,7 @@ def test_stalled_stream_is_detected_and_stops_the_run(tmp_path: Path) -> None:
 [[mock.faults]]
 target = "robot"
 kind = "stall"
-params = { after_moves = 10, for_s = 600.0 }
+params = { after_moves = 10, for_s = 2000.0 }
 """, base=base)
     out = tmp_path / "run"
     r = robcal("dry-run", str(cfg), "--out", str(out), "--quiet")
