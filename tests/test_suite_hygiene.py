@@ -3,7 +3,7 @@
 A test waits on an event, a condition (a poll with a generous deadline, tests/waiting.py) or a
 mock's clock; it never sleeps and then asserts, and never asserts how long something took on the
 wall clock (figures like that belong to bench/ scripts that print them). Both fail on a loaded
-machine (two pytest-xdist workers beside end-to-end runs on two cores). The checker parses every
+machine (three pytest-xdist workers beside end-to-end runs on two cores). The checker parses every
 tests/test_*.py and names ``file:line`` of:
 
 1. a ``time.sleep(...)`` statement directly followed, in the same block, by an ``assert``;
@@ -16,7 +16,7 @@ tests/test_*.py and names ``file:line`` of:
    ``time.monotonic() + C`` (``C`` a number, or a parameter whose default is one), an
    ``assert x.wait(C)`` (an event, a process: ``wait(timeout=C)`` alike), and a
    ``t.join(C)`` right before an ``assert``. A condition met in milliseconds on an idle machine
-   may take seconds beside two workers and an end-to-end run; tests/waiting.py waits 30 s.
+   may take seconds beside other workers and an end-to-end run; tests/waiting.py waits 30 s.
    A negative wait (``pytest.raises(TimeoutExpired)``) is not one: it cannot fail by load.
 
 Not flagged: a deadline poll (``assert time.monotonic() < deadline`` is not a difference),

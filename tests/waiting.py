@@ -1,6 +1,6 @@
 """Waiting in tests on a condition, never on the wall clock: ``wait_until`` polls ``cond`` until
 it holds and fails only if it never does within a generous deadline (30 s: a loaded 2-core
-machine running two pytest-xdist workers beside end-to-end runs still gets there in time; a
+machine running three pytest-xdist workers beside end-to-end runs still gets there in time; a
 condition that is never reached costs the deadline once). No assertion here bounds how long
 anything took."""
 
