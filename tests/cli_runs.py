@@ -126,3 +126,17 @@ def through_modbus(tmp_path: Path, base: Path, name: str = "modbus.toml") -> Pat
     p = tmp_path / name
     p.write_text(text)
     return p
+
+
+#: the cell's clock for a fault that must land inside a move (``when = "moving"``): at 100× the
+#: small Modbus cell's shortest moves last about 11 ms of wall time, no longer than the driver's
+#: 10 ms poll plus a round trip, so a poll may miss every move; at 20× a move spans several polls
+MOVING_FAULT_TIME_SCALE = 20.0
+
+
+def slower_clock(text: str, scale: float = MOVING_FAULT_TIME_SCALE) -> str:
+    """``text`` (the small Modbus cell's config, clock at 100×) with ``[mock].time_scale`` at
+    ``scale``; the cell's draws are on its simulated clock, so only the wall time changes."""
+    line = "\ntime_scale = 100.0"
+    assert text.count(line) == 1, "expected one [mock] time_scale = 100.0"
+    return text.replace(line, f"\ntime_scale = {scale}")

@@ -7,7 +7,7 @@ import csv
 from pathlib import Path
 
 import pytest
-from cli_runs import journal, result_of, robcal_here, with_text
+from cli_runs import journal, result_of, robcal_here, slower_clock, with_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "configs" / "kr16_modbus_dryrun.toml"
@@ -59,7 +59,9 @@ params = { code = 6, when = "moving" }
 
 
 def test_dropped_connection_mid_move_is_resumable_and_nothing_is_measured_twice(tmp_path: Path) -> None:
-    cfg = with_text(tmp_path, SMALL, """
+    world = tmp_path / "world.toml"  # the fault's move must span a poll: the clock at 20×
+    world.write_text(slower_clock(SMALL.read_text()))
+    cfg = with_text(tmp_path, world, """
 [[mock.faults]]
 target = "robot"
 kind = "modbus_drop"
@@ -76,7 +78,7 @@ params = { when = "moving", after_moves = 6 }
              and isinstance(rec.get("response"), dict) and "phase" in rec["response"]]
     assert 0 < len(first) < 20
     # the world without the fault has the same configuration hash: the resume is accepted
-    r = robcal_here("dry-run", str(SMALL), "--out", str(out), "--resume", "--quiet")
+    r = robcal_here("dry-run", str(world), "--out", str(out), "--resume", "--quiet")
     assert r.returncode == 0, r.stderr[-2000:]
     res = result_of(out)
     with open(out / "measurements.csv") as fh:

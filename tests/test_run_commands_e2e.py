@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runs import journal, robcal_here
+from cli_runs import journal, robcal_here, slower_clock
 
 SMALL = Path(__file__).parent / "procedure_data" / "modbus_small.toml"
 
@@ -32,7 +32,8 @@ def site(tmp_path: Path) -> Iterator[Path]:
     """Mocks serving the world of SMALL with one dropped Modbus connection mid-move, and a site
     config (no [mock]) pointing at them."""
     world = tmp_path / "world.toml"
-    world.write_text(SMALL.read_text() + """
+    # the clock at 20×: the move the fault waits for spans the driver's polls
+    world.write_text(slower_clock(SMALL.read_text()) + """
 [[mock.faults]]
 target = "robot"
 kind = "modbus_drop"
