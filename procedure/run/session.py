@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from robcal.drivers.path_limits import PathLimiter
 from robcal.drivers.registry import open_robot, open_tracker
@@ -82,6 +82,15 @@ def refuse_devices(cfg: RunConfig, robot: Robot | None = None) -> Robot:
     except ConfigError as exc:
         raise ConfigError(f"{cfg.path}: {exc}") from exc
     return robot
+
+
+@runtime_checkable
+class StartsEarly(Protocol):
+    """A ``devices_config`` of :func:`execute` whose devices can be started before it is called
+    (a dry-run's mocks, :class:`~robcal.procedure.run.dryrun.MockedDevices`): ``start`` runs once
+    the drivers are refused, so the devices come up while the plan is designed and checked."""
+
+    def start(self) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -168,8 +177,7 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     ``check=True``: the recalibration check instead (home and the verification points only).
     ``devices_config``: called after the pre-flight, before any device is opened; returns the
     configuration whose driver options to use and provenance to journal (a dry-run points the
-    drivers at its mocks this way). Where it has a ``start()`` (a dry-run's
-    :class:`~robcal.procedure.run.dryrun.MockedDevices`), that is called once the drivers are
+    drivers at its mocks this way). One that :class:`StartsEarly` is started once the drivers are
     refused, so the devices start while the targets are designed and checked.
     ``resume_hint``: the command line that resumes this run, for the stop messages.
     ``subscribers``: more receivers of the runner's records (after the journal and the log), e.g.
@@ -190,9 +198,8 @@ def execute(cfg: RunConfig, out_dir: str | Path, *, resume: bool = False, quiet:
     probe = probe_drivers(cfg, robot if tracker is not None and robot is not None else None)
     joint_paths = probe.joint_paths
     out.mkdir(parents=True, exist_ok=True)
-    start_devices = getattr(devices_config, "start", None)
-    if start_devices is not None:
-        start_devices()  # a dry-run's mocks start now, refused drivers first, while the plan is made
+    if isinstance(devices_config, StartsEarly):
+        devices_config.start()  # a dry-run's mocks start now, refused drivers first, while the plan is made
 
     designs: dict[str, Any] = {}
     # the arm's reach, derived once: the nominal arm the tour and the identification's design
